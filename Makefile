@@ -1,0 +1,47 @@
+# Two commands do all set-up on a fresh Debian machine:
+#   make demo   - create .venv, install everything, run the main job on the built-in default
+#   make test   - create .venv, install everything, run the test suite
+PY ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+DEMO_OUT ?= demo_out
+DEB_PACKAGES := libusb-1.0-0 libgomp1
+
+.PHONY: demo test deps system-deps clean figures bench
+
+# Debian packages the stack needs (libusb: `import open3d` fails without it). Installed only
+# when run as root and only when missing; otherwise a hint is printed.
+system-deps:
+	@missing=""; for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    echo "installing Debian packages:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	  else echo "missing Debian packages:$$missing (run: sudo apt-get install$$missing)"; exit 1; fi; \
+	fi
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+deps: system-deps $(VENV)/.installed
+
+demo: deps
+	$(BIN)/gg-data synth --out $(DEMO_OUT)/scenes --scenes 6 --seed 0
+	$(BIN)/gg-data info-scenes $(DEMO_OUT)/scenes
+
+test: deps
+	$(BIN)/python -m pytest -q
+
+figures: deps
+	$(BIN)/python docs/figures.py
+
+bench: deps
+	$(BIN)/python benchmarks/bench_synth.py
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT)

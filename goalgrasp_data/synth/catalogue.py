@@ -1,0 +1,107 @@
+"""The category catalogue (``pipelines/categories.yaml``) as typed, validated objects.
+
+Config I/O lives here; the generator takes a ``Catalogue`` and never reads files itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.scene.model import ShapeClass
+from goalgrasp_data.synth.meshes import MESH_BUILDERS
+
+DEFAULT_CATALOGUE = Path(__file__).resolve().parents[2] / "pipelines" / "categories.yaml"
+_KEYS = {"shape_class", "mesh", "size", "rest", "colours"}
+_REST = ("upright", "any")
+
+
+@dataclass(frozen=True)
+class Category:
+    """One catalogue entry. ``size`` maps a mesh parameter to its [low, high] range (metres)."""
+
+    name: str
+    shape_class: ShapeClass
+    mesh: str
+    size: dict[str, tuple[float, float]]
+    rest: str
+    colours: tuple[tuple[float, float, float], ...]
+
+    def draw_params(self, rng: np.random.Generator) -> dict[str, float]:
+        """Draw one set of mesh parameters uniformly from the ranges."""
+        return {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in sorted(self.size.items())}
+
+    def nominal_height(self) -> float:
+        """A rough height scale (metres) used to pick occluders: the largest mean extent."""
+        return max(0.5 * (lo + hi) for k, (lo, hi) in self.size.items() if not k.endswith("_deg")
+                   and k not in ("taper", "wall", "lid", "head_length"))
+
+
+@dataclass(frozen=True)
+class Catalogue:
+    categories: dict[str, Category]
+
+    def names(self) -> list[str]:
+        return sorted(self.categories)
+
+    def __getitem__(self, name: str) -> Category:
+        if name not in self.categories:
+            raise ConfigError(f"unknown category {name!r}; the catalogue has {self.names()}")
+        return self.categories[name]
+
+
+def _parse_category(name: str, d, where: str) -> Category:
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: categories.{name} must be a mapping")
+    unknown = set(d) - _KEYS
+    missing = {"shape_class", "mesh", "size"} - set(d)
+    if unknown or missing:
+        raise ConfigError(f"{where}: categories.{name}: unknown keys {sorted(unknown)}, missing {sorted(missing)}")
+    try:
+        sc = ShapeClass(d["shape_class"])
+    except ValueError:
+        raise ConfigError(f"{where}: categories.{name}.shape_class {d['shape_class']!r} is not one of "
+                          f"{[s.value for s in ShapeClass]}") from None
+    if d["mesh"] not in MESH_BUILDERS:
+        raise ConfigError(f"{where}: categories.{name}.mesh {d['mesh']!r} is not one of {sorted(MESH_BUILDERS)}")
+    size = {}
+    for k, v in (d["size"] or {}).items():
+        if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)
+                and 0 <= v[0] <= v[1]):
+            raise ConfigError(f"{where}: categories.{name}.size.{k} must be [low, high] with 0 <= low <= high, got {v!r}")
+        size[k] = (float(v[0]), float(v[1]))
+    rest = d.get("rest", "any")
+    if rest not in _REST:
+        raise ConfigError(f"{where}: categories.{name}.rest {rest!r} must be one of {_REST}")
+    colours = tuple(tuple(float(x) for x in c) for c in d.get("colours", [[0.6, 0.6, 0.6]]))
+    if not colours or any(len(c) != 3 or min(c) < 0 or max(c) > 1 for c in colours):
+        raise ConfigError(f"{where}: categories.{name}.colours must be a list of RGB triples in [0, 1]")
+    return Category(name, sc, d["mesh"], size, rest, colours)
+
+
+def load_catalogue(path: str | Path | None = None) -> Catalogue:
+    """Load and check a catalogue YAML (default: ``pipelines/categories.yaml``)."""
+    import yaml
+
+    path = Path(path) if path is not None else DEFAULT_CATALOGUE
+    if not path.is_file():
+        raise ConfigError(f"{path}: catalogue file is missing")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("categories"), dict) or not data["categories"]:
+        raise ConfigError(f"{path}: needs a non-empty 'categories' mapping")
+    cats = {n: _parse_category(n, d, str(path)) for n, d in data["categories"].items()}
+    # a mesh builder must accept the sizes given: build each once at its mid-range to check
+    from goalgrasp_data.synth.meshes import build_mesh
+    for c in cats.values():
+        mid = {k: 0.5 * (lo + hi) for k, (lo, hi) in c.size.items()}
+        try:
+            build_mesh(c.mesh, mid)
+        except KeyError as e:
+            raise ConfigError(f"{path}: categories.{c.name}.size lacks {e} needed by mesh {c.mesh!r}") from None
+    return Catalogue(cats)

@@ -1,0 +1,316 @@
+"""Compose synthetic tabletop scenes: camera, objects at rest, occlusion, render, ground truth.
+
+Pure: ``make_scene(catalogue, config, seed, index)`` returns the Scene and its meshes and depends
+only on its arguments (the rng is derived from ``(seed, index)``), so a resumed or parallel run
+writes exactly what an uninterrupted serial one does.
+
+Placement: each object takes a stable resting pose of its template (quasi-static, see
+``templates``), a uniform random yaw and a position, and is accepted only if its footprint
+rectangle (plus a margin) overlaps no other object's and its whole amodal box projects into the
+image. Objects rest on the table, never on each other, so no physics settle is needed: the
+stable pose is exact, contacts are exact, and there is no interpenetration by construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from goalgrasp_data.errors import GGDataError
+from goalgrasp_data.geometry.box3d import Box3D, box_corners, yaw_box_from_points
+from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_x, rot_z
+from goalgrasp_data.scene.model import Camera, ObjectGT, Scene, SceneGT
+from goalgrasp_data.synth.catalogue import Catalogue, Category
+from goalgrasp_data.synth.render import Light, NoiseModel, render_scene, visible_fraction_candidates
+from goalgrasp_data.synth.templates import N_VARIANTS, template
+
+MIXES = ("single", "multi", "occluded")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Settings of the synthetic generator (lengths in metres, angles in degrees where named _deg).
+
+    The default camera imitates an Azure Kinect DK depth camera in NFOV unbinned mode (640 x 576;
+    focal length about 504 px), with colour registered to depth.
+    """
+
+    width: int = 640
+    height: int = 576
+    fx: float = 504.0
+    fy: float = 504.0
+    cx: float = 319.5
+    cy: float = 287.5
+    distance_m: tuple[float, float] = (0.5, 0.9)       # camera to the look-at point on the table
+    elevation_deg: tuple[float, float] = (45.0, 75.0)  # optical axis below the horizon
+    roll_deg: float = 4.0                              # +- roll about the optical axis
+    table_size_m: tuple[float, float] = (2.0, 1.6)
+    mix: tuple[tuple[str, float], ...] = (("single", 0.3), ("multi", 0.4), ("occluded", 0.3))
+    multi_objects: tuple[int, int] = (2, 8)
+    occluded_visible: tuple[float, float] = (0.3, 0.7)  # target visible fraction ("about half")
+    footprint_margin_m: float = 0.006
+    image_margin_px: int = 4
+    noise: NoiseModel = field(default_factory=NoiseModel)
+
+    def __post_init__(self):
+        names = [m for m, _ in self.mix]
+        if set(names) - set(MIXES) or not names:
+            raise ValueError(f"mix names must be among {MIXES}, got {names}")
+        if any(w < 0 for _, w in self.mix) or sum(w for _, w in self.mix) <= 0:
+            raise ValueError(f"mix weights must be >= 0 and not all 0, got {dict(self.mix)}")
+        lo, hi = self.multi_objects
+        if not 1 <= lo <= hi:
+            raise ValueError(f"multi_objects must be 1 <= low <= high, got {self.multi_objects}")
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    def camera(self, table_from_cam=None) -> Camera:
+        return Camera(self.K, self.width, self.height, 1000.0, table_from_cam)
+
+
+@dataclass
+class Placed:
+    """An object set on the table: its scaled mesh (obj frame) and pose ``table_from_obj``."""
+
+    category: Category
+    mesh: trimesh.Trimesh
+    table_from_obj: np.ndarray
+    verts_table: np.ndarray
+    box: Box3D
+
+
+def scene_rng(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+
+
+def sample_camera(cfg: SynthConfig, rng: np.random.Generator, target=(0.0, 0.0, 0.0),
+                  low_half: bool = False) -> np.ndarray:
+    """``table_from_cam`` (4, 4): a camera on a stand looking down at ``target`` (table frame).
+    ``low_half`` keeps the elevation in the lower half of its range (occluded scenes: from a
+    steep view an object in front hides little of what stands behind it)."""
+    r = rng.uniform(*cfg.distance_m)
+    e0, e1 = cfg.elevation_deg
+    el = np.deg2rad(rng.uniform(e0, 0.5 * (e0 + e1) if low_half else e1))
+    az = rng.uniform(0, 2 * np.pi)
+    eye = np.asarray(target) + r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    T = look_at_cam(eye, target)
+    roll = np.eye(4)
+    roll[:3, :3] = rot_z(np.deg2rad(rng.uniform(-cfg.roll_deg, cfg.roll_deg)))
+    return T @ roll
+
+
+def _make_placed(cat: Category, rng, xy, yaw) -> Placed:
+    tpl = template(cat, int(rng.integers(N_VARIANTS)))
+    s = rng.uniform(*tpl.scale_range)
+    k = int(rng.choice(len(tpl.rest_probs), p=tpl.rest_probs))
+    rest = tpl.rest_from_obj[k].copy()
+    rest[:3, 3] *= s                                   # the scaled mesh rests the same way
+    place = np.eye(4)
+    place[:3, :3] = rot_z(yaw)
+    place[:2, 3] = xy
+    table_from_obj = place @ rest
+    mesh = tpl.mesh.copy()
+    mesh.apply_scale(s)
+    verts = mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3]
+    verts[:, 2] -= verts[:, 2].min()                   # exact contact with z = 0
+    table_from_obj[2, 3] -= (mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3])[:, 2].min()
+    return Placed(cat, mesh, table_from_obj, verts, yaw_box_from_points(verts, z_min=0.0))
+
+
+def _rects_overlap(box: Box3D, others: list[Box3D], margin: float) -> bool:
+    """Separating-axis test of footprint rectangles (yaw boxes, grown by ``margin`` each side)."""
+    if not others:
+        return False
+    c = np.stack([o.center[:2] for o in others])
+    h = np.stack([0.5 * o.size[:2] + margin for o in others])
+    ax = np.stack([o.R[:2, :2] for o in others])                    # (m, 2, 2) columns = axes
+    c0, h0, a0 = box.center[:2], 0.5 * box.size[:2] + margin, box.R[:2, :2]
+    axes = np.concatenate([np.broadcast_to(a0.T[None], (len(others), 2, 2)), np.swapaxes(ax, 1, 2)], 1)
+    d = c - c0
+    sep = np.abs(np.einsum("mkc,mc->mk", axes, d))
+    r0 = np.abs(np.einsum("mkc,cj->mkj", axes, a0)) @ h0
+    r1 = np.einsum("mkj,mj->mk", np.abs(np.einsum("mkc,mcj->mkj", axes, ax)), h)
+    return bool(np.any(np.all(sep <= r0 + r1, axis=1)))
+
+
+def _in_view(box: Box3D, cam: Camera, cam_from_table, margin_px: int) -> bool:
+    corners = box_corners(box.center[None], box.size[None], box.R[None])[0]
+    pc = corners @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    if np.any(pc[:, 2] < 0.15):
+        return False
+    u = cam.K[0, 0] * pc[:, 0] / pc[:, 2] + cam.K[0, 2]
+    v = cam.K[1, 1] * pc[:, 1] / pc[:, 2] + cam.K[1, 2]
+    return bool(u.min() >= margin_px and v.min() >= margin_px and u.max() <= cam.width - 1 - margin_px
+                and v.max() <= cam.height - 1 - margin_px)
+
+
+def place_random(cat, rng, placed, cam, cam_from_table, cfg, radius, centre=(0.0, 0.0), tries=40):
+    """Rejection-sample a free, fully visible resting pose within ``radius`` of ``centre``."""
+    for _ in range(tries):
+        rad = radius * np.sqrt(rng.random())
+        ang = rng.uniform(0, 2 * np.pi)
+        xy = np.asarray(centre) + rad * np.array([np.cos(ang), np.sin(ang)])
+        p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
+        if _in_view(p.box, cam, cam_from_table, cfg.image_margin_px) and not _rects_overlap(
+                p.box, [q.box for q in placed], cfg.footprint_margin_m):
+            return p
+    return None
+
+
+def _vf(target: Placed, occluders: list[Placed], cam, table_from_cam, timings) -> float:
+    """Visible fraction of ``target`` with all ``occluders`` present together."""
+    merged = trimesh.util.concatenate([trimesh.Trimesh(o.verts_table, o.mesh.faces, process=False)
+                                       for o in occluders])
+    return float(visible_fraction_candidates((target.verts_table, target.mesh.faces),
+                                             [(merged.vertices, merged.faces)], cam, table_from_cam,
+                                             timings=timings)[0])
+
+
+def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_from_cam, cfg, timings,
+                   tries: int = 8):
+    """Put an object between the camera and ``target`` so that about half the target is hidden.
+
+    The occluder stands on the camera side of the target (footprints apart by their bounding
+    circles) and slides sideways; the lateral offset whose visible fraction is nearest the middle
+    of ``cfg.occluded_visible`` wins. Returns the occluder or None.
+    """
+    lo, hi = cfg.occluded_visible
+    goal = 0.5 * (lo + hi)
+    t_xy = target.box.center[:2]
+    to_cam = table_from_cam[:2, 3] - t_xy
+    u = to_cam / max(np.linalg.norm(to_cam), 1e-9)
+    v = np.array([-u[1], u[0]])
+    t_h = target.box.size[2]
+    names = [n for n in catalogue.names() if catalogue[n].nominal_height() >= 1.1 * t_h] or catalogue.names()
+    r_t = 0.5 * np.linalg.norm(target.box.size[:2])
+    for _ in range(tries):
+        cat = catalogue[names[int(rng.integers(len(names)))]]
+        probe = _make_placed(cat, rng, np.zeros(2), rng.uniform(-np.pi, np.pi))
+        r_o = 0.5 * np.linalg.norm(probe.box.size[:2])
+        offsets = np.linspace(-(r_t + r_o), r_t + r_o, 13)
+        gap = cfg.footprint_margin_m + rng.uniform(0.0, 0.02)
+        cands = [_shift(probe, t_xy + _closest_free(probe, target, u, v * s, r_t + r_o, cfg) * u + s * v + gap * u)
+                 for s in offsets]
+        cands = [c for c in cands if _in_view(c.box, cam, cam_from_table, cfg.image_margin_px)]
+        if not cands:
+            continue
+        vf = visible_fraction_candidates((target.verts_table, target.mesh.faces),
+                                         [(c.verts_table, c.mesh.faces) for c in cands],
+                                         cam, table_from_cam, timings=timings)
+        ok = (vf >= lo) & (vf <= hi)
+        best = cands[int(np.argmin(np.where(ok, np.abs(vf - goal), np.inf)))] if ok.any() else None
+        if best is not None:
+            return best
+    return None
+
+
+def _closest_free(probe: Placed, target: Placed, u, lateral, d_max, cfg) -> float:
+    """Smallest distance along ``u`` (bisection, 10 steps) at which ``probe`` shifted by
+    ``lateral`` clears ``target``'s footprint."""
+    lo, hi = 0.0, d_max + cfg.footprint_margin_m
+    c = target.box.center[:2] + lateral
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if _rects_overlap(_shift(probe, c + mid * u).box, [target.box], cfg.footprint_margin_m):
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def _shift(p: Placed, xy) -> Placed:
+    T = p.table_from_obj.copy()
+    delta = np.asarray(xy) - p.box.center[:2]
+    T[:2, 3] += delta
+    verts = p.verts_table.copy()
+    verts[:, :2] += delta
+    box = Box3D(np.r_[p.box.center[:2] + delta, p.box.center[2]], p.box.size, p.box.R)
+    return Placed(p.category, p.mesh, T, verts, box)
+
+
+def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings):
+    cam_from_table = invert_rigid(table_from_cam)
+    dist = np.linalg.norm(table_from_cam[:3, 3])
+    radius = 0.3 * dist
+    names = catalogue.names()
+    pick = lambda: catalogue[names[int(rng.integers(len(names)))]]   # noqa: E731
+    placed: list[Placed] = []
+    target_idx = None
+    if mix == "single":
+        p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, 0.4 * radius)
+        return ([p], None) if p is not None else (None, None)
+    if mix == "multi":
+        k = int(rng.integers(cfg.multi_objects[0], cfg.multi_objects[1] + 1))
+        for _ in range(k):
+            p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, radius)
+            if p is not None:
+                placed.append(p)
+        return (placed, None) if len(placed) >= min(2, k) else (None, None)
+    # occluded: a target, an occluder in front of it, and up to two distractors behind or beside
+    tgt = place_random(pick(), rng, [], cam, cam_from_table, cfg, 0.3 * radius)
+    if tgt is None:
+        return None, None
+    occ = place_occluder(catalogue, tgt, rng, cam, cam_from_table, table_from_cam, cfg, timings)
+    if occ is None:
+        return None, None
+    placed = [tgt, occ]
+    target_idx = 0
+    for _ in range(int(rng.integers(0, 3))):
+        p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, radius)
+        if p is not None and cfg.occluded_visible[0] <= _vf(tgt, placed[1:] + [p], cam, table_from_cam, timings):
+            placed.append(p)
+    return placed, target_idx
+
+
+def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
+               timings: dict | None = None, mix: str | None = None) -> tuple[Scene, dict[str, trimesh.Trimesh]]:
+    """Generate scene ``index`` of the synthetic set with ``seed``.
+
+    Returns the Scene (rgb, depth in metres, camera with exact ``table_from_cam``, instance mask,
+    ground truth with amodal yaw boxes in the table frame and visible fractions) and its meshes
+    (``{"meshes/<id>.ply": mesh in the obj frame}``). Raises ``GGDataError`` if no layout is found.
+    """
+    rng = scene_rng(seed, index)
+    names = [m for m, _ in cfg.mix]
+    w = np.array([x for _, x in cfg.mix], dtype=float)
+    drawn = names[int(rng.choice(len(names), p=w / w.sum()))]
+    mix = mix or drawn
+    for _ in range(12):
+        table_from_cam = sample_camera(cfg, rng, low_half=(mix == "occluded"))
+        cam = cfg.camera(table_from_cam)
+        placed, target_idx = _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings)
+        if placed:
+            break
+    else:
+        raise GGDataError(f"scene {index} (seed {seed}, mix {mix}): no valid layout found in 12 tries")
+    return _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings)
+
+
+def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings):
+    tw, tl = cfg.table_size_m
+    table = trimesh.creation.box(extents=[tw, tl, 0.03])
+    table.apply_translation([0, 0, -0.015])
+    colours = np.stack([np.clip(np.asarray(p.category.colours[int(rng.integers(len(p.category.colours)))])
+                                + rng.uniform(-0.05, 0.05, 3), 0, 1) for p in placed])
+    table_rgb = np.array([0.62, 0.45, 0.30]) * rng.uniform(0.8, 1.15) + rng.uniform(-0.04, 0.04, 3)
+    el, az = np.deg2rad(rng.uniform(40, 80)), rng.uniform(0, 2 * np.pi)
+    light = Light(np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]))
+    out = render_scene(cam, table_from_cam, (table.vertices, table.faces),
+                       [(p.verts_table, p.mesh.faces) for p in placed], colours, np.clip(table_rgb, 0, 1),
+                       light, cfg.noise, rng, timings, texture_seed=int(rng.integers(1 << 30)))
+    objects, meshes = [], {}
+    for i, p in enumerate(placed):
+        oid = i + 1
+        vis, amo = int(out.visible_px[i]), int(out.amodal_px[i])
+        rel = f"meshes/{oid}.ply"
+        meshes[rel] = p.mesh
+        objects.append(ObjectGT(oid, p.category.name, p.category.shape_class, p.box, p.table_from_obj, rel,
+                                float(vis / amo) if amo else 0.0, vis, amo))
+    gt = SceneGT(tuple(objects), mix, int(seed), int(index), None if target_idx is None else target_idx + 1,
+                 {"light_direction_table": light.direction_table.tolist()})
+    scene = Scene(out.rgb, out.depth, cam, out.mask, gt, name=f"scene_{index:06d}")
+    return scene, meshes

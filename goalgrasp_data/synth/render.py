@@ -1,0 +1,289 @@
+"""Render RGB, z-depth, instance mask and visibility of a tabletop with Open3D ray casting.
+
+Pure function of its inputs (meshes in the table frame, camera, light, noise model, rng): no files.
+Frames: meshes and light in the table frame (z up, metres); images in the OpenCV camera frame.
+Time spent inside Open3D (BVH build + ray queries) is added to ``timings['raycast_s']`` when a
+``timings`` dict is passed, so benchmarks can set it against our own code.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from goalgrasp_data.scene.model import Camera
+
+INVALID = np.uint32(0xFFFFFFFF)   # RaycastingScene.INVALID_ID
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Depth-sensor noise, after the axial model of Nguyen, Izadi & Lovell, "Modeling Kinect Sensor
+    Noise for Improved 3D Reconstruction and Tracking" (3DIMPVT 2012):
+    ``sigma_z = a + b (z - 0.4)^2 + c / sqrt(z) * theta^2 / (pi/2 - theta)^2`` metres, with their
+    coefficients a = 0.0012, b = 0.0019, c = 0.0001 (theta = incidence angle). About 1.4 mm at
+    0.7 m, well inside the Azure Kinect DK datasheet bound (random error std <= 17 mm).
+    Missing readings: incidence beyond ``grazing_start_deg`` drops pixels with a probability that
+    ramps to 1 at ``grazing_end_deg``; pixels beside a depth jump of more than ``edge_jump_m``
+    (mixed / flying pixels, which ToF sensors invalidate) are dropped with ``edge_drop_prob``;
+    plus random ``dropout_prob``. ``enabled=False`` gives the exact ray-cast depth.
+    """
+
+    enabled: bool = True
+    sigma_a_m: float = 0.0012
+    sigma_b_m: float = 0.0019
+    sigma_c_m: float = 0.0001
+    grazing_start_deg: float = 72.0
+    grazing_end_deg: float = 86.0
+    edge_jump_m: float = 0.015
+    edge_drop_prob: float = 0.6
+    dropout_prob: float = 0.002
+    rgb_sigma: float = 2.0            # colour noise, 8-bit levels
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light: ``direction_table`` (3,) unit vector from the scene towards the light."""
+
+    direction_table: np.ndarray
+    ambient: float = 0.35
+
+
+@dataclass
+class RenderOutput:
+    rgb: np.ndarray            # (H, W, 3) uint8
+    depth: np.ndarray          # (H, W) float32 metres, noisy (0 = no reading)
+    depth_clean: np.ndarray    # (H, W) float32 metres, exact ray-cast z-depth (0 = miss)
+    mask: np.ndarray           # (H, W) int32 object ids, 0 = table / background
+    visible_px: np.ndarray     # (n_objects,) visible pixel count per object
+    amodal_px: np.ndarray      # (n_objects,) pixels each object would cover if nothing hid it
+
+
+def camera_rays(camera: Camera, table_from_cam: np.ndarray, rows=None, cols=None) -> np.ndarray:
+    """Rays (n, 6) float32 in the table frame: origin and direction whose cam-z component is 1,
+    so Open3D's ``t_hit`` is the z-depth. Pixels (u = col, v = row) at integer centres; all
+    pixels in row-major order by default, or the given flat ``rows``/``cols`` index arrays."""
+    K = camera.K
+    if rows is None:
+        v, u = np.mgrid[0:camera.height, 0:camera.width]
+        u, v = u.ravel(), v.ravel()
+    else:
+        u, v = cols, rows
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
+    d_tab = d_cam @ table_from_cam[:3, :3].T
+    o = np.broadcast_to(table_from_cam[:3, 3], d_tab.shape)
+    return np.ascontiguousarray(np.concatenate([o, d_tab], 1), dtype=np.float32)
+
+
+def _scene(meshes, timings):
+    import open3d as o3d
+
+    t0 = time.perf_counter()
+    rs = o3d.t.geometry.RaycastingScene()
+    for verts, faces in meshes:
+        rs.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts, np.float32)),
+                         o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)))
+    _tick(timings, t0)
+    return rs
+
+
+def _tick(timings, t0):
+    if timings is not None:
+        timings["raycast_s"] = timings.get("raycast_s", 0.0) + time.perf_counter() - t0
+
+
+def _cast(rs, rays, timings):
+    import open3d as o3d
+
+    t0 = time.perf_counter()
+    out = rs.cast_rays(o3d.core.Tensor(rays))
+    res = {k: out[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_normals")}
+    _tick(timings, t0)
+    return res
+
+
+def table_texture(xy: np.ndarray, base_rgb: np.ndarray, seed: int) -> np.ndarray:
+    """Procedural wood-like albedo (n, 3) in [0, 1] at table points ``xy`` (n, 2) metres."""
+    ph = (seed % 997) * 0.37
+    x, y = xy[:, 0], xy[:, 1]
+    warp = 0.004 * np.sin(40.0 * y + ph) + 0.002 * np.sin(113.0 * y + 2 * ph)
+    grain = 0.5 + 0.5 * np.sin(2 * np.pi * (x + warp) * 55.0 + 3.0 * np.sin(7.0 * y + ph))
+    planks = 0.06 * np.sin(2 * np.pi * np.floor(y / 0.12) * 0.618 + ph)
+    shade = 0.85 + 0.12 * grain ** 3 + planks
+    return np.clip(base_rgb[None] * shade[:, None], 0, 1)
+
+
+def visible_and_amodal(object_meshes, camera, table_from_cam, mask, n_objects, timings=None):
+    """Visible and amodal pixel counts per object (ids 1..n_objects).
+
+    object_meshes : list of (verts (v,3) table frame, faces) for objects only (no table).
+    Amodal counts come from every intersection along each ray (``list_intersections``), over
+    the pixels inside the objects' projected bounds, so hidden parts count too.
+    """
+    import open3d as o3d
+
+    visible = np.bincount(mask.ravel(), minlength=n_objects + 1)[1:n_objects + 1]
+    if n_objects == 0:
+        return visible, np.zeros(0, np.int64)
+    cam_from_table = np.linalg.inv(table_from_cam)
+    allv = np.concatenate([v for v, _ in object_meshes])
+    pc = allv @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    pc = pc[pc[:, 2] > 1e-3]
+    K = camera.K
+    u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
+    v = K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
+    u0, u1 = int(np.clip(np.floor(u.min()), 0, camera.width)), int(np.clip(np.ceil(u.max()) + 1, 0, camera.width))
+    v0, v1 = int(np.clip(np.floor(v.min()), 0, camera.height)), int(np.clip(np.ceil(v.max()) + 1, 0, camera.height))
+    if u1 <= u0 or v1 <= v0:
+        return visible, np.zeros(n_objects, np.int64)
+    rr, cc = np.mgrid[v0:v1, u0:u1]
+    rays = camera_rays(camera, table_from_cam, rr.ravel(), cc.ravel())
+    rs = _scene(object_meshes, timings)
+    t0 = time.perf_counter()
+    hits = rs.list_intersections(o3d.core.Tensor(rays))
+    ray_ids = hits["ray_ids"].numpy().astype(np.int64)
+    geom = hits["geometry_ids"].numpy().astype(np.int64)
+    _tick(timings, t0)
+    pairs = np.unique(ray_ids * (n_objects + 1) + geom)
+    amodal = np.bincount(pairs % (n_objects + 1), minlength=n_objects)[:n_objects]
+    return visible, amodal
+
+
+def render_scene(camera: Camera, table_from_cam: np.ndarray, table_mesh, object_meshes,
+                 object_colours: np.ndarray, table_rgb: np.ndarray, light: Light,
+                 noise: NoiseModel, rng: np.random.Generator, timings: dict | None = None,
+                 texture_seed: int = 0) -> RenderOutput:
+    """Ray-cast one RGB-D frame.
+
+    camera : intrinsics and size. table_from_cam : (4, 4) camera pose in the table frame.
+    table_mesh, object_meshes[i] : (verts (v, 3) float metres in the table frame, faces (f, 3));
+    object i gets id i + 1 in the mask. object_colours : (n, 3) albedo in [0, 1].
+    Returns a ``RenderOutput``: depth is z-depth in metres along the camera's optical axis.
+    """
+    H, W = camera.height, camera.width
+    n = len(object_meshes)
+    rays = camera_rays(camera, table_from_cam)
+    rs = _scene([table_mesh] + list(object_meshes), timings)
+    hit = _cast(rs, rays, timings)
+    gid = hit["geometry_ids"]
+    valid = gid != INVALID
+    t = np.where(valid, hit["t_hit"], 0.0).astype(np.float32)
+    mask = np.where(valid, gid.astype(np.int64), 0).astype(np.int32)  # table is geometry 0 -> 0
+    d = rays[:, 3:].astype(np.float64)
+    nrm = hit["primitive_normals"].astype(np.float64)
+    facing = np.einsum("ij,ij->i", nrm, d)
+    nrm = np.where(facing[:, None] > 0, -nrm, nrm)                    # face the camera
+    dn = d / np.linalg.norm(d, axis=1, keepdims=True)
+    cos_inc = np.clip(-np.einsum("ij,ij->i", nrm, dn), 0.0, 1.0)
+    pts = rays[:, :3] + t[:, None] * d
+    rgb = _shade(rs, pts, nrm, dn, valid, mask, object_colours, table_rgb, light, timings, texture_seed)
+    depth_clean = t.reshape(H, W)
+    depth = _noisy_depth(depth_clean, cos_inc.reshape(H, W), valid.reshape(H, W), noise, rng)
+    if noise.enabled and noise.rgb_sigma > 0:
+        rgb = rgb + rng.normal(0.0, noise.rgb_sigma, rgb.shape)
+    rgb8 = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(H, W, 3)
+    mask = mask.reshape(H, W)
+    visible, amodal = visible_and_amodal(object_meshes, camera, table_from_cam, mask, n, timings)
+    return RenderOutput(rgb8, depth, depth_clean, mask, visible, amodal)
+
+
+def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, texture_seed):
+    """Lambertian + specular shading with cast shadows; returns (n, 3) float 0..255 sRGB."""
+    import open3d as o3d
+
+    l = np.asarray(light.direction_table, dtype=np.float64)
+    l = l / np.linalg.norm(l)
+    idx = np.flatnonzero(valid)
+    srays = np.concatenate([pts[idx] + 1e-4 * nrm[idx], np.broadcast_to(l, (len(idx), 3))], 1)
+    t0 = time.perf_counter()
+    shadow = rs.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(srays, np.float32))).numpy()
+    _tick(timings, t0)
+    albedo = np.zeros((len(pts), 3))
+    on_table = valid & (mask == 0)
+    albedo[on_table] = table_texture(pts[on_table, :2], table_rgb, texture_seed)
+    obj = valid & (mask > 0)
+    albedo[obj] = colours[mask[obj] - 1]
+    lam = np.clip(nrm @ l, 0.0, 1.0)
+    lit = np.ones(len(pts))
+    lit[idx] = np.where(shadow, 0.25, 1.0)
+    half = l[None] - dn
+    half /= np.linalg.norm(half, axis=1, keepdims=True)
+    spec = np.where(obj, 0.25 * np.clip(np.einsum("ij,ij->i", nrm, half), 0, 1) ** 40, 0.0) * lit
+    lin = albedo * (light.ambient + (1 - light.ambient) * lam * lit)[:, None] + spec[:, None]
+    srgb = 255.0 * np.clip(lin, 0, 1) ** (1 / 2.2)
+    srgb[~valid] = 38.0
+    return srgb
+
+
+def _noisy_depth(depth, cos_inc, valid, noise: NoiseModel, rng) -> np.ndarray:
+    """Apply the ``NoiseModel`` to a clean z-depth image (H, W) metres; 0 marks no reading."""
+    if not noise.enabled:
+        return np.where(valid, depth, 0).astype(np.float32)
+    z = depth.astype(np.float64)
+    theta = np.arccos(np.clip(cos_inc, 0.0, 1.0))
+    ang = np.minimum(theta, np.deg2rad(89.0))
+    sigma = (noise.sigma_a_m + noise.sigma_b_m * (z - 0.4) ** 2
+             + noise.sigma_c_m / np.sqrt(np.maximum(z, 1e-3)) * ang ** 2 / (np.pi / 2 - ang) ** 2)
+    out = z + rng.normal(0.0, 1.0, z.shape) * sigma
+    g0, g1 = np.deg2rad(noise.grazing_start_deg), np.deg2rad(noise.grazing_end_deg)
+    p_drop = np.clip((theta - g0) / (g1 - g0), 0.0, 1.0)
+    far = np.where(valid, z, 100.0)
+    jump = np.zeros_like(z)
+    for axis in (0, 1):                                   # 4-neighbour jumps, vectorised per axis
+        dz = np.abs(np.diff(far, axis=axis))
+        pad = [(0, 0), (0, 0)]
+        pad[axis] = (1, 0)
+        jump = np.maximum(jump, np.pad(dz, pad))
+        pad[axis] = (0, 1)
+        jump = np.maximum(jump, np.pad(dz, pad))
+    p_drop = np.maximum(p_drop, np.where(jump > noise.edge_jump_m, noise.edge_drop_prob, 0.0))
+    p_drop = np.maximum(p_drop, noise.dropout_prob)
+    keep = valid & (rng.random(z.shape) >= p_drop) & (out > 0)
+    return np.where(keep, out, 0.0).astype(np.float32)
+
+
+
+def visible_fraction_candidates(target, candidates, camera: Camera, table_from_cam: np.ndarray,
+                                stride: int = 2, timings: dict | None = None) -> np.ndarray:
+    """Visible fraction (k,) of ``target`` behind each one of k alternative occluders, alone.
+
+    target, candidates[j] : (verts (v, 3) table frame metres, faces). Rays on every ``stride``-th
+    pixel of the target's projected bounds; two Open3D calls in all: the target's own depth, then
+    every hit along each ray against all candidates at once (``list_intersections``), so a
+    candidate hides a target pixel when it is hit nearer than the target there.
+    """
+    import open3d as o3d
+
+    verts = target[0]
+    cam_from_table = np.linalg.inv(table_from_cam)
+    pc = verts @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    K = camera.K
+    u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
+    v = K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
+    u0, u1 = int(max(np.floor(u.min()), 0)), int(min(np.ceil(u.max()) + 1, camera.width))
+    v0, v1 = int(max(np.floor(v.min()), 0)), int(min(np.ceil(v.max()) + 1, camera.height))
+    k = len(candidates)
+    if u1 <= u0 or v1 <= v0 or k == 0:
+        return np.zeros(k)
+    rr, cc = np.mgrid[v0:v1:stride, u0:u1:stride]
+    rays = camera_rays(camera, table_from_cam, rr.ravel(), cc.ravel())
+    own = _cast(_scene([target], timings), rays, timings)
+    hit = own["geometry_ids"] == 0
+    n = int(hit.sum())
+    if n == 0:
+        return np.zeros(k)
+    rays = rays[hit]
+    t_target = own["t_hit"][hit]
+    rs = _scene(list(candidates), timings)
+    t0 = time.perf_counter()
+    res = rs.list_intersections(o3d.core.Tensor(rays))
+    ray_ids = res["ray_ids"].numpy().astype(np.int64)
+    geom = res["geometry_ids"].numpy().astype(np.int64)
+    t_hit = res["t_hit"].numpy()
+    _tick(timings, t0)
+    nearest = np.full((n, k), np.inf, dtype=np.float32)
+    np.minimum.at(nearest, (ray_ids, geom), t_hit)
+    hidden = nearest < t_target[:, None]
+    return 1.0 - hidden.mean(axis=0)
