@@ -193,8 +193,9 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
         r_o = 0.5 * np.linalg.norm(probe.box.size[:2])
         offsets = np.linspace(-(r_t + r_o), r_t + r_o, 13)
         gap = cfg.footprint_margin_m + rng.uniform(0.0, 0.02)
-        cands = [_shift(probe, t_xy + _closest_free(probe, target, u, v * s, r_t + r_o, cfg) * u + s * v + gap * u)
-                 for s in offsets]
+        lat = offsets[:, None] * v[None]
+        dist = _closest_free(probe, target, u, lat, r_t + r_o, cfg) + gap
+        cands = [_shift(probe, t_xy + di * u + li) for di, li in zip(dist, lat)]
         cands = [c for c in cands if _in_view(c.box, cam, cam_from_table, cfg.image_margin_px)]
         if not cands:
             continue
@@ -208,17 +209,27 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
     return None
 
 
-def _closest_free(probe: Placed, target: Placed, u, lateral, d_max, cfg) -> float:
-    """Smallest distance along ``u`` (bisection, 10 steps) at which ``probe`` shifted by
-    ``lateral`` clears ``target``'s footprint."""
-    lo, hi = 0.0, d_max + cfg.footprint_margin_m
-    c = target.box.center[:2] + lateral
-    for _ in range(10):
+def _footprint_overlap(c, h, A, c2, h2, A2) -> np.ndarray:
+    """Separating-axis test of k rectangles (centres c (k, 2), one shape: half sizes h (2,),
+    axes A (2, 2) columns) against one rectangle (c2, h2, A2). Returns (k,) bool."""
+    axes = np.concatenate([A.T, A2.T])                       # (4, 2) candidate separating axes
+    sep = np.abs((c2[None] - c) @ axes.T)                    # (k, 4)
+    r = np.abs(axes @ A) @ h + np.abs(axes @ A2) @ h2        # (4,)
+    return np.all(sep <= r[None], axis=1)
+
+
+def _closest_free(probe: Placed, target: Placed, u, laterals, d_max, cfg) -> np.ndarray:
+    """Smallest distances (k,) along ``u`` at which ``probe`` shifted sideways by each of
+    ``laterals`` (k, 2) clears ``target``'s footprint; bisection, all k at once."""
+    m = cfg.footprint_margin_m
+    h, A = 0.5 * probe.box.size[:2] + m, probe.box.R[:2, :2]
+    h2, A2 = 0.5 * target.box.size[:2] + m, target.box.R[:2, :2]
+    c0 = target.box.center[:2] + laterals
+    lo, hi = np.zeros(len(laterals)), np.full(len(laterals), d_max + 2 * m)
+    for _ in range(12):
         mid = 0.5 * (lo + hi)
-        if _rects_overlap(_shift(probe, c + mid * u).box, [target.box], cfg.footprint_margin_m):
-            lo = mid
-        else:
-            hi = mid
+        hit = _footprint_overlap(c0 + mid[:, None] * u, h, A, target.box.center[:2], h2, A2)
+        lo, hi = np.where(hit, mid, lo), np.where(hit, hi, mid)
     return hi
 
 

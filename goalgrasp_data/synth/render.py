@@ -61,20 +61,33 @@ class RenderOutput:
     amodal_px: np.ndarray      # (n_objects,) pixels each object would cover if nothing hid it
 
 
+_DIRS_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _cam_dirs(camera: Camera) -> np.ndarray:
+    """(H*W, 3) float32 ray directions in the cam frame (z = 1), row-major; cached per camera."""
+    key = (tuple(camera.K.ravel()), camera.width, camera.height)
+    if key not in _DIRS_CACHE:
+        v, u = np.mgrid[0:camera.height, 0:camera.width]
+        K = camera.K
+        d = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1],
+                      np.ones(u.size)], 1).astype(np.float32)
+        _DIRS_CACHE.clear()
+        _DIRS_CACHE[key] = d
+    return _DIRS_CACHE[key]
+
+
 def camera_rays(camera: Camera, table_from_cam: np.ndarray, rows=None, cols=None) -> np.ndarray:
     """Rays (n, 6) float32 in the table frame: origin and direction whose cam-z component is 1,
     so Open3D's ``t_hit`` is the z-depth. Pixels (u = col, v = row) at integer centres; all
     pixels in row-major order by default, or the given flat ``rows``/``cols`` index arrays."""
-    K = camera.K
-    if rows is None:
-        v, u = np.mgrid[0:camera.height, 0:camera.width]
-        u, v = u.ravel(), v.ravel()
-    else:
-        u, v = cols, rows
-    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
-    d_tab = d_cam @ table_from_cam[:3, :3].T
-    o = np.broadcast_to(table_from_cam[:3, 3], d_tab.shape)
-    return np.ascontiguousarray(np.concatenate([o, d_tab], 1), dtype=np.float32)
+    d_cam = _cam_dirs(camera)
+    if rows is not None:
+        d_cam = d_cam[np.asarray(rows) * camera.width + np.asarray(cols)]
+    out = np.empty((len(d_cam), 6), dtype=np.float32)
+    out[:, :3] = table_from_cam[:3, 3]
+    out[:, 3:] = d_cam @ table_from_cam[:3, :3].T.astype(np.float32)
+    return out
 
 
 def _scene(meshes, timings):
@@ -106,13 +119,13 @@ def _cast(rs, rays, timings):
 
 def table_texture(xy: np.ndarray, base_rgb: np.ndarray, seed: int) -> np.ndarray:
     """Procedural wood-like albedo (n, 3) in [0, 1] at table points ``xy`` (n, 2) metres."""
-    ph = (seed % 997) * 0.37
-    x, y = xy[:, 0], xy[:, 1]
+    ph = np.float32((seed % 997) * 0.37)
+    x, y = xy[:, 0].astype(np.float32), xy[:, 1].astype(np.float32)
     warp = 0.004 * np.sin(40.0 * y + ph) + 0.002 * np.sin(113.0 * y + 2 * ph)
     grain = 0.5 + 0.5 * np.sin(2 * np.pi * (x + warp) * 55.0 + 3.0 * np.sin(7.0 * y + ph))
     planks = 0.06 * np.sin(2 * np.pi * np.floor(y / 0.12) * 0.618 + ph)
     shade = 0.85 + 0.12 * grain ** 3 + planks
-    return np.clip(base_rgb[None] * shade[:, None], 0, 1)
+    return np.clip(base_rgb.astype(np.float32)[None] * shade[:, None], 0, 1)
 
 
 def visible_and_amodal(object_meshes, camera, table_from_cam, mask, n_objects, timings=None):
@@ -169,67 +182,69 @@ def render_scene(camera: Camera, table_from_cam: np.ndarray, table_mesh, object_
     hit = _cast(rs, rays, timings)
     gid = hit["geometry_ids"]
     valid = gid != INVALID
-    t = np.where(valid, hit["t_hit"], 0.0).astype(np.float32)
-    mask = np.where(valid, gid.astype(np.int64), 0).astype(np.int32)  # table is geometry 0 -> 0
-    d = rays[:, 3:].astype(np.float64)
-    nrm = hit["primitive_normals"].astype(np.float64)
-    facing = np.einsum("ij,ij->i", nrm, d)
-    nrm = np.where(facing[:, None] > 0, -nrm, nrm)                    # face the camera
+    t = np.where(valid, hit["t_hit"], np.float32(0.0)).astype(np.float32)
+    mask = np.where(valid, gid, 0).astype(np.int32)                  # table is geometry 0 -> 0
+    idx = np.flatnonzero(valid)
+    d = rays[idx, 3:]
+    nrm = hit["primitive_normals"][idx]
+    nrm = np.where(((nrm * d).sum(1) > 0)[:, None], -nrm, nrm)       # face the camera
     dn = d / np.linalg.norm(d, axis=1, keepdims=True)
-    cos_inc = np.clip(-np.einsum("ij,ij->i", nrm, dn), 0.0, 1.0)
-    pts = rays[:, :3] + t[:, None] * d
-    rgb = _shade(rs, pts, nrm, dn, valid, mask, object_colours, table_rgb, light, timings, texture_seed)
+    cos_inc = np.zeros(H * W, np.float32)
+    cos_inc[idx] = np.clip(-(nrm * dn).sum(1), 0.0, 1.0)
+    pts = rays[idx, :3] + t[idx, None] * d
+    rgb = np.full((H * W, 3), 38.0, np.float32)                      # background: no surface
+    rgb[idx] = _shade(rs, pts, nrm, dn, mask[idx], object_colours, table_rgb, light, timings, texture_seed)
     depth_clean = t.reshape(H, W)
     depth = _noisy_depth(depth_clean, cos_inc.reshape(H, W), valid.reshape(H, W), noise, rng)
     if noise.enabled and noise.rgb_sigma > 0:
-        rgb = rgb + rng.normal(0.0, noise.rgb_sigma, rgb.shape)
-    rgb8 = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(H, W, 3)
+        rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(noise.rgb_sigma)
+    rgb8 = np.clip(rgb + 0.5, 0, 255).astype(np.uint8).reshape(H, W, 3)
     mask = mask.reshape(H, W)
     visible, amodal = visible_and_amodal(object_meshes, camera, table_from_cam, mask, n, timings)
     return RenderOutput(rgb8, depth, depth_clean, mask, visible, amodal)
 
 
-def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, texture_seed):
-    """Lambertian + specular shading with cast shadows; returns (n, 3) float 0..255 sRGB."""
+def _shade(rs, pts, nrm, dn, mask, colours, table_rgb, light, timings, texture_seed):
+    """Lambertian + specular shading with cast shadows at surface points (n, 3) float32, table
+    frame. Returns (n, 3) float32 0..255 display values (gamma 2)."""
     import open3d as o3d
 
-    l = np.asarray(light.direction_table, dtype=np.float64)
+    l = np.asarray(light.direction_table, dtype=np.float32)
     l = l / np.linalg.norm(l)
-    idx = np.flatnonzero(valid)
-    srays = np.concatenate([pts[idx] + 1e-4 * nrm[idx], np.broadcast_to(l, (len(idx), 3))], 1)
+    srays = np.empty((len(pts), 6), np.float32)
+    srays[:, :3] = pts + 1e-4 * nrm
+    srays[:, 3:] = l
     t0 = time.perf_counter()
-    shadow = rs.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(srays, np.float32))).numpy()
+    shadow = rs.test_occlusions(o3d.core.Tensor(srays)).numpy()
     _tick(timings, t0)
-    albedo = np.zeros((len(pts), 3))
-    on_table = valid & (mask == 0)
+    on_table = mask == 0
+    albedo = np.empty((len(pts), 3), np.float32)
     albedo[on_table] = table_texture(pts[on_table, :2], table_rgb, texture_seed)
-    obj = valid & (mask > 0)
-    albedo[obj] = colours[mask[obj] - 1]
-    lam = np.clip(nrm @ l, 0.0, 1.0)
-    lit = np.ones(len(pts))
-    lit[idx] = np.where(shadow, 0.25, 1.0)
+    albedo[~on_table] = colours[mask[~on_table] - 1]
+    lit = np.where(shadow, np.float32(0.25), np.float32(1.0))
+    lam = np.clip(nrm @ l, 0.0, 1.0) * lit
     half = l[None] - dn
     half /= np.linalg.norm(half, axis=1, keepdims=True)
-    spec = np.where(obj, 0.25 * np.clip(np.einsum("ij,ij->i", nrm, half), 0, 1) ** 40, 0.0) * lit
-    lin = albedo * (light.ambient + (1 - light.ambient) * lam * lit)[:, None] + spec[:, None]
-    srgb = 255.0 * np.clip(lin, 0, 1) ** (1 / 2.2)
-    srgb[~valid] = 38.0
-    return srgb
+    spec = np.zeros(len(pts), np.float32)
+    obj = ~on_table
+    spec[obj] = 0.25 * np.clip((nrm[obj] * half[obj]).sum(1), 0, 1) ** 40 * lit[obj]
+    lin = albedo * (light.ambient + (1 - light.ambient) * lam)[:, None] + spec[:, None]
+    return np.float32(255.0) * np.sqrt(np.clip(lin, 0, 1))
 
 
 def _noisy_depth(depth, cos_inc, valid, noise: NoiseModel, rng) -> np.ndarray:
     """Apply the ``NoiseModel`` to a clean z-depth image (H, W) metres; 0 marks no reading."""
     if not noise.enabled:
         return np.where(valid, depth, 0).astype(np.float32)
-    z = depth.astype(np.float64)
+    z = depth
     theta = np.arccos(np.clip(cos_inc, 0.0, 1.0))
-    ang = np.minimum(theta, np.deg2rad(89.0))
+    ang = np.minimum(theta, np.float32(np.deg2rad(89.0)))
     sigma = (noise.sigma_a_m + noise.sigma_b_m * (z - 0.4) ** 2
              + noise.sigma_c_m / np.sqrt(np.maximum(z, 1e-3)) * ang ** 2 / (np.pi / 2 - ang) ** 2)
-    out = z + rng.normal(0.0, 1.0, z.shape) * sigma
+    out = z + rng.standard_normal(z.shape, dtype=np.float32) * sigma.astype(np.float32)
     g0, g1 = np.deg2rad(noise.grazing_start_deg), np.deg2rad(noise.grazing_end_deg)
     p_drop = np.clip((theta - g0) / (g1 - g0), 0.0, 1.0)
-    far = np.where(valid, z, 100.0)
+    far = np.where(valid, z, np.float32(100.0))
     jump = np.zeros_like(z)
     for axis in (0, 1):                                   # 4-neighbour jumps, vectorised per axis
         dz = np.abs(np.diff(far, axis=axis))
@@ -240,7 +255,7 @@ def _noisy_depth(depth, cos_inc, valid, noise: NoiseModel, rng) -> np.ndarray:
         jump = np.maximum(jump, np.pad(dz, pad))
     p_drop = np.maximum(p_drop, np.where(jump > noise.edge_jump_m, noise.edge_drop_prob, 0.0))
     p_drop = np.maximum(p_drop, noise.dropout_prob)
-    keep = valid & (rng.random(z.shape) >= p_drop) & (out > 0)
+    keep = valid & (rng.random(z.shape, dtype=np.float32) >= p_drop) & (out > 0)
     return np.where(keep, out, 0.0).astype(np.float32)
 
 
