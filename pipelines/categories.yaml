@@ -1,6 +1,7 @@
 # The category catalogue: each category names its shape class (which grasp generator it gets),
 # the procedural mesh that stands in for it in synthetic scenes, and size ranges in metres.
 # Sizes centre on DESIGN.md's table (YCB objects where one exists); each range spans about +-15 %.
+# The banana's bend (95-125 deg of arc, tapered ends) gives its 0.197 x 0.074 x 0.039 m box.
 # A user adds a category here, with no code: give shape_class, mesh and the mesh's size ranges.
 #
 #   shape_class : box | sphere | cylinder | container | curved | tool | ring
@@ -61,7 +62,7 @@ categories:
   banana:
     shape_class: curved
     mesh: tube
-    size: {length: [0.16, 0.22], diameter: [0.031, 0.041], bend_deg: [45, 70], taper: [1.6, 2.4]}
+    size: {length: [0.16, 0.22], diameter: [0.031, 0.041], bend_deg: [95, 125], taper: [1.6, 2.4]}
     rest: any
     colours: [[0.95, 0.85, 0.25], [0.90, 0.80, 0.30]]
   tape:
