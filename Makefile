@@ -38,7 +38,8 @@ test: deps
 	$(BIN)/python -m pytest -q
 
 figures: deps
-	$(BIN)/python docs/figures.py
+	$(BIN)/python docs/figures/frames_diagram.py
+	$(BIN)/python docs/figures/contact_sheet.py
 
 bench: deps
 	$(BIN)/python benchmarks/bench_synth.py

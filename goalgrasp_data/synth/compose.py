@@ -13,6 +13,7 @@ stable pose is exact, contacts are exact, and there is no interpenetration by co
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -290,6 +291,7 @@ def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
     w = np.array([x for _, x in cfg.mix], dtype=float)
     drawn = names[int(rng.choice(len(names), p=w / w.sum()))]
     mix = mix or drawn
+    t0 = time.perf_counter()
     for _ in range(12):
         table_from_cam = sample_camera(cfg, rng, low_half=(mix == "occluded"))
         cam = cfg.camera(table_from_cam)
@@ -298,7 +300,12 @@ def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
             break
     else:
         raise GGDataError(f"scene {index} (seed {seed}, mix {mix}): no valid layout found in 12 tries")
-    return _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings)
+    t1 = time.perf_counter()
+    out = _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings)
+    if timings is not None:
+        timings["compose_s"] = timings.get("compose_s", 0.0) + t1 - t0
+        timings["render_s"] = timings.get("render_s", 0.0) + time.perf_counter() - t1
+    return out
 
 
 def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings):

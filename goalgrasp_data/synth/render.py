@@ -72,8 +72,17 @@ def _cam_dirs(camera: Camera) -> np.ndarray:
         K = camera.K
         d = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1],
                       np.ones(u.size)], 1).astype(np.float32)
-        _DIRS_CACHE.clear()
+        if len(_DIRS_CACHE) > 8:
+            _DIRS_CACHE.clear()
         _DIRS_CACHE[key] = d
+    return _DIRS_CACHE[key]
+
+
+def _cam_inv_norms(camera: Camera) -> np.ndarray:
+    """(H*W,) float32 inverse lengths of the cached cam-frame ray directions."""
+    key = ("inv", tuple(camera.K.ravel()), camera.width, camera.height)
+    if key not in _DIRS_CACHE:
+        _DIRS_CACHE[key] = (1.0 / np.linalg.norm(_cam_dirs(camera), axis=1)).astype(np.float32)
     return _DIRS_CACHE[key]
 
 
@@ -84,10 +93,9 @@ def camera_rays(camera: Camera, table_from_cam: np.ndarray, rows=None, cols=None
     d_cam = _cam_dirs(camera)
     if rows is not None:
         d_cam = d_cam[np.asarray(rows) * camera.width + np.asarray(cols)]
-    out = np.empty((len(d_cam), 6), dtype=np.float32)
-    out[:, :3] = table_from_cam[:3, 3]
-    out[:, 3:] = d_cam @ table_from_cam[:3, :3].T.astype(np.float32)
-    return out
+    d_tab = d_cam @ table_from_cam[:3, :3].T.astype(np.float32)
+    o = np.broadcast_to(table_from_cam[:3, 3].astype(np.float32), d_tab.shape)
+    return np.concatenate([o, d_tab], axis=1)
 
 
 def _scene(meshes, timings):
@@ -128,6 +136,32 @@ def table_texture(xy: np.ndarray, base_rgb: np.ndarray, seed: int) -> np.ndarray
     return np.clip(base_rgb.astype(np.float32)[None] * shade[:, None], 0, 1)
 
 
+_TEXTURES: dict[int, np.ndarray] = {}
+TEXTURE_EXTENT_M = 2.048        # texture tile side, metres
+TEXTURE_PX = 1024               # 2 mm texels (a power of two)
+N_TEXTURES = 4
+
+
+def table_texture_lookup(xy: np.ndarray, base_rgb: np.ndarray, seed: int) -> np.ndarray:
+    """Albedo (n, 3) float32 of the table at points ``xy`` (n, 2) metres, table frame: a nearest-
+    texel lookup in a cached tile of ``table_texture`` (one of ``N_TEXTURES`` patterns, chosen by
+    ``seed``, which also shifts the tile), tinted by ``base_rgb``. The tile repeats every
+    ``TEXTURE_EXTENT_M``."""
+    key = int(seed) % N_TEXTURES
+    shift = np.array([(seed // 7) % 1000, (seed // 7000) % 1000], dtype=np.float32) * 1e-3 * TEXTURE_EXTENT_M
+    if key not in _TEXTURES:
+        g = (np.arange(TEXTURE_PX) + 0.5) * (TEXTURE_EXTENT_M / TEXTURE_PX) - TEXTURE_EXTENT_M / 2
+        gx, gy = np.meshgrid(g, g)
+        tile = table_texture(np.stack([gx.ravel(), gy.ravel()], 1), np.ones(3), key)[:, 0]
+        _TEXTURES[key] = tile.reshape(TEXTURE_PX, TEXTURE_PX).astype(np.float32)
+    tile = _TEXTURES[key]
+    # texel index; the offset keeps values positive so truncation is floor; & wraps (power of 2)
+    q = ((xy + shift) * np.float32(TEXTURE_PX / TEXTURE_EXTENT_M) + np.float32(TEXTURE_PX * 64.5))
+    q = q.astype(np.int32) & (TEXTURE_PX - 1)
+    shade = tile.ravel()[q[:, 1] * TEXTURE_PX + q[:, 0]]
+    return shade[:, None] * base_rgb.astype(np.float32)[None]
+
+
 def visible_and_amodal(object_meshes, camera, table_from_cam, mask, n_objects, timings=None):
     """Visible and amodal pixel counts per object (ids 1..n_objects).
 
@@ -159,8 +193,9 @@ def visible_and_amodal(object_meshes, camera, table_from_cam, mask, n_objects, t
     ray_ids = hits["ray_ids"].numpy().astype(np.int64)
     geom = hits["geometry_ids"].numpy().astype(np.int64)
     _tick(timings, t0)
-    pairs = np.unique(ray_ids * (n_objects + 1) + geom)
-    amodal = np.bincount(pairs % (n_objects + 1), minlength=n_objects)[:n_objects]
+    seen = np.zeros((len(rays), n_objects), dtype=bool)   # a ray crosses a mesh twice or more
+    seen[ray_ids, geom] = True
+    amodal = seen.sum(0)
     return visible, amodal
 
 
@@ -184,52 +219,47 @@ def render_scene(camera: Camera, table_from_cam: np.ndarray, table_mesh, object_
     valid = gid != INVALID
     t = np.where(valid, hit["t_hit"], np.float32(0.0)).astype(np.float32)
     mask = np.where(valid, gid, 0).astype(np.int32)                  # table is geometry 0 -> 0
-    idx = np.flatnonzero(valid)
-    d = rays[idx, 3:]
-    nrm = hit["primitive_normals"][idx]
-    nrm = np.where(((nrm * d).sum(1) > 0)[:, None], -nrm, nrm)       # face the camera
-    dn = d / np.linalg.norm(d, axis=1, keepdims=True)
-    cos_inc = np.zeros(H * W, np.float32)
-    cos_inc[idx] = np.clip(-(nrm * dn).sum(1), 0.0, 1.0)
-    pts = rays[idx, :3] + t[idx, None] * d
-    rgb = np.full((H * W, 3), 38.0, np.float32)                      # background: no surface
-    rgb[idx] = _shade(rs, pts, nrm, dn, mask[idx], object_colours, table_rgb, light, timings, texture_seed)
+    d = np.ascontiguousarray(rays[:, 3:])
+    nrm = hit["primitive_normals"]
+    np.negative(nrm, out=nrm, where=(np.einsum("ij,ij->i", nrm, d) > 0)[:, None])  # face the camera
+    inv = _cam_inv_norms(camera)
+    dn = d * inv[:, None]                                             # unit view directions
+    cos_inc = np.clip(-np.einsum("ij,ij->i", nrm, d) * inv, 0.0, 1.0) * valid
+    pts = table_from_cam[:3, 3].astype(np.float32) + t[:, None] * d
+    rgb = _shade(rs, pts, nrm, dn, valid, mask, object_colours, table_rgb, light, timings, texture_seed)
     depth_clean = t.reshape(H, W)
     depth = _noisy_depth(depth_clean, cos_inc.reshape(H, W), valid.reshape(H, W), noise, rng)
-    if noise.enabled and noise.rgb_sigma > 0:
-        rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(noise.rgb_sigma)
+    if noise.enabled and noise.rgb_sigma > 0:                         # sensor noise, per pixel
+        rgb += (rng.standard_normal(H * W, dtype=np.float32) * np.float32(noise.rgb_sigma))[:, None]
     rgb8 = np.clip(rgb + 0.5, 0, 255).astype(np.uint8).reshape(H, W, 3)
     mask = mask.reshape(H, W)
     visible, amodal = visible_and_amodal(object_meshes, camera, table_from_cam, mask, n, timings)
     return RenderOutput(rgb8, depth, depth_clean, mask, visible, amodal)
 
 
-def _shade(rs, pts, nrm, dn, mask, colours, table_rgb, light, timings, texture_seed):
+def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, texture_seed):
     """Lambertian + specular shading with cast shadows at surface points (n, 3) float32, table
-    frame. Returns (n, 3) float32 0..255 display values (gamma 2)."""
+    frame. Returns (n, 3) float32 0..255 display values (gamma 2); no surface gives grey 38."""
     import open3d as o3d
 
     l = np.asarray(light.direction_table, dtype=np.float32)
     l = l / np.linalg.norm(l)
-    srays = np.empty((len(pts), 6), np.float32)
-    srays[:, :3] = pts + 1e-4 * nrm
-    srays[:, 3:] = l
+    srays = np.concatenate([pts + np.float32(1e-4) * nrm, np.broadcast_to(l, pts.shape)], axis=1)
     t0 = time.perf_counter()
     shadow = rs.test_occlusions(o3d.core.Tensor(srays)).numpy()
     _tick(timings, t0)
-    on_table = mask == 0
-    albedo = np.empty((len(pts), 3), np.float32)
-    albedo[on_table] = table_texture(pts[on_table, :2], table_rgb, texture_seed)
-    albedo[~on_table] = colours[mask[~on_table] - 1]
+    obj = np.flatnonzero(valid & (mask > 0))
+    albedo = table_texture_lookup(pts[:, :2], table_rgb, texture_seed)
+    albedo[obj] = colours[mask[obj] - 1]
     lit = np.where(shadow, np.float32(0.25), np.float32(1.0))
-    lam = np.clip(nrm @ l, 0.0, 1.0) * lit
-    half = l[None] - dn
+    shade = light.ambient + (1 - light.ambient) * np.clip(nrm @ l, 0.0, 1.0) * lit
+    lin = albedo * shade[:, None]
+    half = l[None] - dn[obj]
     half /= np.linalg.norm(half, axis=1, keepdims=True)
-    spec = np.zeros(len(pts), np.float32)
-    obj = ~on_table
-    spec[obj] = 0.25 * np.clip((nrm[obj] * half[obj]).sum(1), 0, 1) ** 40 * lit[obj]
-    lin = albedo * (light.ambient + (1 - light.ambient) * lam)[:, None] + spec[:, None]
-    return np.float32(255.0) * np.sqrt(np.clip(lin, 0, 1))
+    lin[obj] += (0.25 * np.clip((nrm[obj] * half).sum(1), 0, 1) ** 40 * lit[obj])[:, None]
+    out = np.float32(255.0) * np.sqrt(np.clip(lin, 0, 1))
+    out[~valid] = 38.0
+    return out
 
 
 def _noisy_depth(depth, cos_inc, valid, noise: NoiseModel, rng) -> np.ndarray:

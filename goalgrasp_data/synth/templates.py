@@ -83,3 +83,14 @@ def template(category: Category, variant: int) -> Template:
     if key not in _CACHE:
         _CACHE[key] = _make_template(category, variant)
     return _CACHE[key]
+
+
+def warm_up(catalogue) -> None:
+    """Build every template of every category now (they are otherwise built on first use)."""
+    from goalgrasp_data.synth.render import N_TEXTURES, table_texture_lookup
+
+    for name in catalogue.names():
+        for v in range(N_VARIANTS):
+            template(catalogue[name], v)
+    for k in range(N_TEXTURES):
+        table_texture_lookup(np.zeros((1, 2)), np.ones(3), k)
