@@ -66,6 +66,15 @@ class Box3D:
         object.__setattr__(self, "R", R)
 
     @classmethod
+    def trusted(cls, center: np.ndarray, size: np.ndarray, R: np.ndarray) -> "Box3D":
+        """Build from float64 arrays already known to be valid (internal fast path: no checks)."""
+        box = object.__new__(cls)
+        object.__setattr__(box, "center", center)
+        object.__setattr__(box, "size", size)
+        object.__setattr__(box, "R", R)
+        return box
+
+    @classmethod
     def from_yaw(cls, center, size, yaw: float) -> "Box3D":
         """Yaw-only box: R is a rotation by ``yaw`` radians about the frame's +z (table up)."""
         return cls(center, size, rot_z(float(yaw)))
@@ -330,4 +339,4 @@ def yaw_box_from_points(points_table: np.ndarray, z_min: float | None = None) ->
     z0 = P[:, 2].min() if z_min is None else float(z_min)
     z1 = P[:, 2].max()
     center = np.array([center_xy[0], center_xy[1], 0.5 * (z0 + z1)])
-    return Box3D.from_yaw(center, [ext[0], ext[1], z1 - z0], a)
+    return Box3D.trusted(center, np.array([ext[0], ext[1], z1 - z0]), rot_z(float(a)))

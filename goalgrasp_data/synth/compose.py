@@ -114,8 +114,7 @@ def _make_placed(cat: Category, rng, xy, yaw) -> Placed:
     place[:3, :3] = rot_z(yaw)
     place[:2, 3] = xy
     table_from_obj = place @ rest
-    mesh = tpl.mesh.copy()
-    mesh.apply_scale(s)
+    mesh = trimesh.Trimesh(tpl.mesh.vertices * s, tpl.mesh.faces, process=False)
     verts = mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3]
     verts[:, 2] -= verts[:, 2].min()                   # exact contact with z = 0
     table_from_obj[2, 3] -= (mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3])[:, 2].min()
@@ -164,11 +163,11 @@ def place_random(cat, rng, placed, cam, cam_from_table, cfg, radius, centre=(0.0
 
 def _vf(target: Placed, occluders: list[Placed], cam, table_from_cam, timings) -> float:
     """Visible fraction of ``target`` with all ``occluders`` present together."""
-    merged = trimesh.util.concatenate([trimesh.Trimesh(o.verts_table, o.mesh.faces, process=False)
-                                       for o in occluders])
+    starts = np.cumsum([0] + [len(o.verts_table) for o in occluders[:-1]])
+    verts = np.concatenate([o.verts_table for o in occluders])
+    faces = np.concatenate([o.mesh.faces + k for o, k in zip(occluders, starts)])
     return float(visible_fraction_candidates((target.verts_table, target.mesh.faces),
-                                             [(merged.vertices, merged.faces)], cam, table_from_cam,
-                                             timings=timings)[0])
+                                             [(verts, faces)], cam, table_from_cam, timings=timings)[0])
 
 
 def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_from_cam, cfg, timings,
@@ -240,7 +239,7 @@ def _shift(p: Placed, xy) -> Placed:
     T[:2, 3] += delta
     verts = p.verts_table.copy()
     verts[:, :2] += delta
-    box = Box3D(np.r_[p.box.center[:2] + delta, p.box.center[2]], p.box.size, p.box.R)
+    box = Box3D.trusted(np.r_[p.box.center[:2] + delta, p.box.center[2]], p.box.size, p.box.R)
     return Placed(p.category, p.mesh, T, verts, box)
 
 
