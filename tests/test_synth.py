@@ -220,3 +220,17 @@ def test_cli(tmp_path):
     assert info["scenes"] == 2 and info["per_mix"] == {"single": 2}
     res = runner.invoke(main, ["synth", "--out", str(out), "--scenes", "2", "--mix", "crowded=1"])
     assert res.exit_code == 2 and "unknown scene type 'crowded'" in res.output
+
+
+def test_table_estimated_from_a_rendered_scene_matches_truth(scenes):
+    from goalgrasp_data.geometry import estimate_table_from_cam
+
+    scene, _ = scenes["multi"][0]
+    pts, _ = backproject(scene.depth, scene.camera.K, stride=2)
+    est = estimate_table_from_cam(pts, np.random.default_rng(0))
+    true_up = scene.camera.table_from_cam[2, :3]                  # table z in cam coordinates
+    assert np.degrees(np.arccos(np.clip(est[2, :3] @ true_up, -1, 1))) < 1.0
+    # the estimated table frame puts table points at z ~ 0, like the true one
+    on_table = (scene.instance_mask == 0) & (scene.depth > 0)
+    p, _ = backproject(scene.depth, scene.camera.K, mask=on_table, stride=4)
+    assert np.abs(np.median(transform_points(est, p)[:, 2])) < 2e-3
