@@ -9,6 +9,8 @@
 #   size        : the mesh builder's parameters, each [low, high] (metres, degrees where named _deg)
 #   rest        : upright (only resting poses with the object's +z up) | any (all stable poses)
 #   colours     : RGB in [0, 1]; one is picked per object and jittered
+#   grasp       : optional parameters of the shape class's grasp generator (docs/grasp_generators.md):
+#                 open_top (rim grasps), handle, wall_m, lid_ratio, lid_m (containers), inner_ratio (rings)
 schema_version: 1.0.0
 categories:
   large_box:
@@ -40,18 +42,21 @@ categories:
     mesh: bowl
     size: {diameter: [0.135, 0.183], height: [0.045, 0.061], wall: [0.003, 0.005]}
     rest: upright
+    grasp: {open_top: true, wall_m: 0.004}
     colours: [[0.90, 0.20, 0.20], [0.95, 0.95, 0.92], [0.20, 0.50, 0.75]]
   mug:
     shape_class: container
     mesh: mug
     size: {diameter: [0.068, 0.092], height: [0.070, 0.094], wall: [0.004, 0.006], handle: [0.030, 0.040]}
     rest: upright
+    grasp: {open_top: true, handle: true, wall_m: 0.005}
     colours: [[0.95, 0.95, 0.92], [0.10, 0.30, 0.60], [0.80, 0.30, 0.20]]
   jar:
     shape_class: container
     mesh: jar
     size: {diameter: [0.064, 0.086], height: [0.094, 0.126], lid: [0.015, 0.022]}
     rest: upright
+    grasp: {lid_ratio: 0.9, lid_m: 0.015}
     colours: [[0.60, 0.35, 0.15], [0.85, 0.70, 0.40]]
   cucumber:
     shape_class: curved
@@ -70,6 +75,7 @@ categories:
     mesh: ring
     size: {outer_diameter: [0.090, 0.120], inner_diameter: [0.070, 0.082], width: [0.041, 0.055]}
     rest: any
+    grasp: {inner_ratio: 0.72}
     colours: [[0.75, 0.65, 0.50], [0.30, 0.30, 0.32], [0.85, 0.80, 0.70]]
   screw:
     shape_class: tool

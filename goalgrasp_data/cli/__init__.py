@@ -95,5 +95,51 @@ def info_scenes_cmd(folder, as_json):
         click.echo(f"failed scenes: {len(s['failed'])} (see synth.json)")
 
 
+@main.command("grasps")
+@click.argument("scene_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--boxes", type=click.Choice(["gt", "visible"]), default="gt", show_default=True,
+              help="Box source: ground truth, or the box around each object's visible points.")
+@click.option("--target", default=None, help="Mode 2: only this category (or object id); default all objects.")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output .npz file.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
+@click.option("--config", "config", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="Grasp pipeline YAML (gripper, grasp sections); default pipelines/grasp.yaml.")
+def grasps_cmd(scene_dir, boxes, target, out, seed, config):
+    """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
+
+    Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
+    the grasp point), width, depth, score (M x confidence), stability (M), d1, d2, object_id,
+    filter_bits (0 = passed Eq. 2-5) and kind, plus the per-object boxes. Prints a summary.
+
+    \b
+    Example:
+      gg-data grasps scenes/scene_000003 --boxes gt --out grasps.npz
+      gg-data grasps scenes/scene_000003 --boxes visible --target mug --out mug.npz
+    """
+    from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
+    from goalgrasp_data.grasp.scene import scene_grasps
+    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    try:
+        gripper, cfg = load_grasp_config(config)
+        scene = read_capture(scene_dir)
+        objects, table_from_cam, skipped = objects_from_scene(scene, boxes)
+        res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
+        write_grasps_npz(out, res, scene.camera, boxes)
+    except (GGDataError, ValueError) as e:
+        _fail(e)
+    click.echo(f"{'id':>3} {'category':<15} {'candidates':>10} {'surviving':>9} {'best score':>10}")
+    for j, o in enumerate(res.objects):
+        g = res.of(j)
+        ok = g.extra["filter_bits"] == 0
+        best = f"{g.extra['score'][ok].max():.3f}" if ok.any() else "-"
+        click.echo(f"{o.object_id:>3} {o.category:<15} {len(g):>10} {int(ok.sum()):>9} {best:>10}")
+    for oid, why in sorted(skipped.items()):
+        click.echo(f"{oid:>3} no {boxes} box: {why}")
+    click.echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")
+
+
 if __name__ == "__main__":
     main()

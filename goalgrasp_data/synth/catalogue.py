@@ -15,7 +15,7 @@ from goalgrasp_data.scene.model import ShapeClass
 from goalgrasp_data.synth.meshes import MESH_BUILDERS
 
 DEFAULT_CATALOGUE = Path(__file__).resolve().parents[2] / "pipelines" / "categories.yaml"
-_KEYS = {"shape_class", "mesh", "size", "rest", "colours"}
+_KEYS = {"shape_class", "mesh", "size", "rest", "colours", "grasp"}
 _REST = ("upright", "any")
 
 
@@ -29,6 +29,7 @@ class Category:
     size: dict[str, tuple[float, float]]
     rest: str
     colours: tuple[tuple[float, float, float], ...]
+    grasp: dict = None          # grasp-generator parameters of this category (open_top, handle, ...)
 
     def draw_params(self, rng: np.random.Generator) -> dict[str, float]:
         """Draw one set of mesh parameters uniformly from the ranges."""
@@ -79,7 +80,10 @@ def _parse_category(name: str, d, where: str) -> Category:
     colours = tuple(tuple(float(x) for x in c) for c in d.get("colours", [[0.6, 0.6, 0.6]]))
     if not colours or any(len(c) != 3 or min(c) < 0 or max(c) > 1 for c in colours):
         raise ConfigError(f"{where}: categories.{name}.colours must be a list of RGB triples in [0, 1]")
-    return Category(name, sc, d["mesh"], size, rest, colours)
+    grasp = d.get("grasp") or {}
+    if not isinstance(grasp, dict):
+        raise ConfigError(f"{where}: categories.{name}.grasp must be a mapping of generator parameters")
+    return Category(name, sc, d["mesh"], size, rest, colours, dict(grasp))
 
 
 def load_catalogue(path: str | Path | None = None) -> Catalogue:

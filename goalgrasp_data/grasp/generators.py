@@ -1,0 +1,464 @@
+"""Heuristic grasp generators, one per shape class, registered by name (STYLE.md habit 7).
+
+Every generator is pure and vectorised: it takes a ``ShapeInput`` (the box size, the object's
+points in the box frame when enough are visible, the category's grasp parameters), the gripper
+and an rng, and returns a ``GraspSet`` in the **box frame** ``obj``: origin at the box centre,
+axes along the box axes; for RCV and ground-truth boxes (yaw-only in the table frame) +z is up.
+Lengths in metres, angles in radians. The caller moves grasps into the table or camera frame.
+
+The box generator is the paper's Algorithm 1. The paper's supplementary material with the other
+six is not public; ours follow DESIGN.md's proposals (``docs/grasp_generators.md`` shows each).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.grasp.graspset import GraspSet, frames_from_xy, kind_code, rotate_about_closing
+from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.scene.model import ShapeClass
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """Sampling and filter parameters (all from the pipeline config, none hard-coded in code).
+
+    samples : grasp points per sampling trajectory or per ring (box: Alg. 1's N).
+    tilt_rad : the random tilt about Y of Alg. 1, drawn in [-tilt_rad, tilt_rad] (paper: pi/4).
+    th0 : Eq. 2 threshold on 1 - cos(X, g) (DESIGN.md: 1.05). th1_m : Eq. 3 height above the
+    table (0.015 m). th2_m : Eq. 5 clearance to other boxes (0.03 m). alpha : Eq. 6 weight (0.5).
+    min_points : object points needed to use them instead of the box alone.
+    clearance_m : extra opening beyond an object's extent for grasps sized from points.
+    rim_width_m : finger opening for rim and handle grasps (straddles a wall or bar).
+    """
+
+    samples: int = 20
+    tilt_rad: float = np.pi / 4
+    th0: float = 1.05
+    th1_m: float = 0.015
+    th2_m: float = 0.03
+    alpha: float = 0.5
+    min_points: int = 60
+    clearance_m: float = 0.006
+    rim_width_m: float = 0.022
+
+    def __post_init__(self):
+        if self.samples < 1:
+            raise ConfigError(f"grasp.samples must be >= 1, got {self.samples}")
+        if not 0 <= self.alpha <= 1:
+            raise ConfigError(f"grasp.alpha must be in [0, 1], got {self.alpha}")
+        for f in ("th1_m", "th2_m", "clearance_m", "rim_width_m", "tilt_rad"):
+            if getattr(self, f) < 0:
+                raise ConfigError(f"grasp.{f} must be >= 0, got {getattr(self, f)}")
+
+
+@dataclass(frozen=True)
+class ShapeInput:
+    """What a generator sees of one object.
+
+    size : (3,) box extents, metres, along the box axes. points : (n, 3) object points in the box
+    frame, metres, or None. category : catalogue name. params : the category's ``grasp`` entry
+    from the catalogue (e.g. ``open_top``, ``handle``, ``inner_ratio``).
+    """
+
+    size: np.ndarray
+    points: np.ndarray | None = None
+    category: str = ""
+    params: dict = field(default_factory=dict)
+
+    def usable_points(self, cfg: GraspConfig) -> np.ndarray | None:
+        p = self.points
+        return p if p is not None and len(p) >= cfg.min_points else None
+
+
+Generator = Callable[[ShapeInput, GripperSpec, GraspConfig, np.random.Generator], GraspSet]
+
+
+class GraspRegistry:
+    """Maps a shape class to its generator. An instance, not a global: tests build empty ones."""
+
+    def __init__(self):
+        self._gens: dict[ShapeClass, Generator] = {}
+
+    def register(self, shape_class: ShapeClass):
+        def deco(fn: Generator) -> Generator:
+            self._gens[ShapeClass(shape_class)] = fn
+            return fn
+        return deco
+
+    def __getitem__(self, shape_class) -> Generator:
+        try:
+            return self._gens[ShapeClass(shape_class)]
+        except (KeyError, ValueError):
+            raise ConfigError(f"no grasp generator for shape class {shape_class!r}; "
+                              f"known: {sorted(str(k) for k in self._gens)}") from None
+
+    def __contains__(self, shape_class) -> bool:
+        try:
+            return ShapeClass(shape_class) in self._gens
+        except ValueError:
+            return False
+
+    def names(self) -> list[str]:
+        return sorted(str(k) for k in self._gens)
+
+
+def _make(R, T, w, d, kind: str) -> GraspSet:
+    n = len(T)
+    return GraspSet(R, T, np.broadcast_to(np.asarray(w, float), (n,)).copy(),
+                    np.broadcast_to(np.asarray(d, float), (n,)).copy(), np.full(n, kind_code(kind), np.int16))
+
+
+def _perpendicular(X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A random unit vector perpendicular to each row of X (n, 3)."""
+    r = rng.normal(size=X.shape)
+    r -= np.einsum("ij,ij->i", r, X)[:, None] * X
+    return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+
+def extent_along(size: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Extent (n,) of a box of ``size`` (3,) along unit directions ``dirs`` (n, 3) in its frame:
+    sum_i size_i |dir_i| (our reading of Alg. 1's width formula, see docs/grasp_generators.md)."""
+    return np.abs(dirs) @ np.asarray(size, float)
+
+
+# ----------------------------------------------------------------------------------------------
+# box: the paper's Algorithm 1
+# ----------------------------------------------------------------------------------------------
+
+#: the 12 sampling trajectories ST_0 of Alg. 1 in box coordinates: (face axis, face side, line
+#: axis). Face axis a on side s (-1 min, +1 max); the line runs along `line` through the face's
+#: middle. The paper lists them with coordinates 0..max; centred here.
+ST0 = np.array([
+    (1, -1, 2), (1, +1, 2), (0, -1, 2), (0, +1, 2),     # z lines on the y and x faces
+    (2, -1, 1), (2, +1, 1), (0, -1, 1), (0, +1, 1),     # y lines on the z and x faces
+    (2, -1, 0), (2, +1, 0), (1, -1, 0), (1, +1, 0),     # x lines on the z and y faces
+])
+
+
+def box_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
+    """Alg. 1: for each of the 12 trajectories, N random points p on the line; X from p into the
+    box (the inward face normal), Y perpendicular to the line and to X, Z = X x Y; width = the box's
+    extent along Y; depth = min(l_x/2, l_y/2, l_z/2, gd); plus a copy rotated about Y by
+    U(-tilt, tilt)."""
+    s = np.asarray(shape.size, float)
+    h = s / 2
+    N = cfg.samples
+    face, side, line = ST0[:, 0], ST0[:, 1], ST0[:, 2]
+    other = 3 - face - line                                     # the third axis
+    E = np.eye(3)
+    t = rng.uniform(-1.0, 1.0, (12, N)) * h[line][:, None]     # position along each line
+    p = np.zeros((12, N, 3))
+    p[np.arange(12)[:, None], np.arange(N)[None], face[:, None]] = (side * h[face])[:, None]
+    p[np.arange(12)[:, None], np.arange(N)[None], line[:, None]] = t
+    X = np.repeat((-side[:, None] * E[face])[:, None], N, axis=1).reshape(-1, 3)
+    Y = np.repeat(E[other][:, None], N, axis=1).reshape(-1, 3)
+    R = frames_from_xy(X, Y)
+    T = p.reshape(-1, 3)
+    w = extent_along(s, Y)
+    d = min(h.min(), gripper.finger_depth_m)
+    tilt = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad, cfg.tilt_rad, len(R)))
+    return _make(np.concatenate([R, tilt]), np.concatenate([T, T]), np.concatenate([w, w]), d, "box_face")
+
+
+# ----------------------------------------------------------------------------------------------
+# sphere: X through the centre, random roll, width = the ellipsoid's extent along Y
+# ----------------------------------------------------------------------------------------------
+
+def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
+    """Points p on the ellipsoid inscribed in the box (semi-axes size/2), X = -p/|p| through the
+    centre, Y a random roll about X; width = the ellipsoid's extent along Y,
+    2 sqrt(sum (a_i Y_i)^2); depth min(|p|, gd). Where that width exceeds w_max, a fingertip
+    grasp instead: the fingers stop at depth delta where the chord across the body equals
+    0.9 w_max, delta = r - sqrt(r^2 - (0.45 w_max)^2) (r = |p|)."""
+    a = np.asarray(shape.size, float) / 2
+    n = 12 * cfg.samples
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    p = u * a
+    r = np.linalg.norm(p, axis=1)
+    X = -p / r[:, None]
+    Y = _perpendicular(X, rng)
+    R = frames_from_xy(X, Y)
+    w = 2 * np.sqrt(((a * R[:, :, 1]) ** 2).sum(1))
+    d = np.minimum(r, gripper.finger_depth_m)
+    wide = w >= gripper.w_max_m
+    chord = 0.9 * gripper.w_max_m
+    delta = r - np.sqrt(np.maximum(r ** 2 - (chord / 2) ** 2, 0.0))
+    w = np.where(wide, chord, w)
+    d = np.where(wide, np.minimum(delta, gripper.finger_depth_m), d)
+    out = _make(R, p, w, d, "sphere")
+    out.kind[wide] = kind_code("sphere_fingertip")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# cylinder: side rings (X radial, Y tangent), end caps, and axial grasps for short ones
+# ----------------------------------------------------------------------------------------------
+
+def cylinder_axis(size: np.ndarray) -> int:
+    """The box axis along a cylinder: the one whose two other extents are most alike (the round
+    cross-section). Ties go to z (an upright can)."""
+    s = np.asarray(size, float)
+    diff = []
+    for k in range(3):
+        i, j = [a for a in range(3) if a != k]
+        diff.append(abs(s[i] - s[j]) / max(s[i], s[j], 1e-9))
+    diff = np.array(diff)
+    return 2 if diff[2] <= diff.min() + 0.05 else int(np.argmin(diff))
+
+
+def _ring_grasps(axis: int, radius: float, length: float, centre_shift, gripper, cfg, rng,
+                 positions: np.ndarray, kind: str, width: float, skip_dir=None):
+    """Grasps around a circular cross-section: for each axial position and angle phi, T on the
+    surface, X radially inward, Y tangent (so the fingers close across the diameter)."""
+    E = np.eye(3)
+    ax = E[axis]
+    b1, b2 = E[(axis + 1) % 3], E[(axis + 2) % 3]
+    m = cfg.samples
+    phi = rng.uniform(0, 2 * np.pi, (len(positions), m))
+    radial = np.cos(phi)[..., None] * b1 + np.sin(phi)[..., None] * b2     # (k, m, 3)
+    T = (np.asarray(centre_shift, float) + positions[:, None, None] * ax + radius * radial).reshape(-1, 3)
+    X = -radial.reshape(-1, 3)
+    Y = np.cross(ax, X)
+    keep = np.ones(len(X), bool)
+    if skip_dir is not None:                                  # e.g. a mug's handle side
+        keep = -(X @ skip_dir) < np.cos(np.deg2rad(40))
+    R = frames_from_xy(X[keep], Y[keep])
+    d = min(radius, gripper.finger_depth_m)
+    return _make(R, T[keep], width, d, kind)
+
+
+def cylinder_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
+    """Side grasps on rings at 5 positions over the middle 60 % of the length (X radial, Y
+    tangent, width = diameter), cap grasps at both end centres (X along the axis into the body, Y
+    a random roll, width = diameter), and, when the length fits the gripper, axial grasps closing
+    along the length from the side (X radial, Y along the axis, width = length)."""
+    s = np.asarray(shape.size, float)
+    k = cylinder_axis(s)
+    others = [a for a in range(3) if a != k]
+    diam = float(np.mean(s[others]))
+    L = float(s[k])
+    pos = np.linspace(-0.3, 0.3, 5) * L
+    side = _ring_grasps(k, diam / 2, L, np.zeros(3), gripper, cfg, rng, pos, "cylinder_side", diam)
+    E = np.eye(3)
+    m = cfg.samples
+    caps = []
+    for sign in (-1, 1):
+        X = np.repeat(-sign * E[k][None], m, axis=0)
+        R = frames_from_xy(X, _perpendicular(X, rng))
+        caps.append(_make(R, np.repeat(sign * L / 2 * E[k][None], m, 0), diam,
+                          min(L / 2, gripper.finger_depth_m), "cylinder_cap"))
+    sets = [side] + caps
+    if L < gripper.w_max_m:
+        ax = _ring_grasps(k, diam / 2, L, np.zeros(3), gripper, cfg, rng, np.zeros(1), "cylinder_axial", L)
+        ax.R = frames_from_xy(ax.R[:, :, 0], np.repeat(E[k][None], len(ax), 0))
+        sets.append(ax)
+    return GraspSet.concat(sets)
+
+
+# ----------------------------------------------------------------------------------------------
+# container: rim, body, handle, lid
+# ----------------------------------------------------------------------------------------------
+
+def _body_axis_xy(shape: ShapeInput, cfg) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """Centre (3,) of a round container's body in the box frame, its radius, and the unit
+    direction of its handle (or None). A handle makes the box longer along x; the body sits at
+    the end away from it, found from the points (their median x leans to the body), else +x is
+    taken for the handle."""
+    s = np.asarray(shape.size, float)
+    radius = s[1] / 2
+    centre = np.zeros(3)
+    handle = None
+    if shape.params.get("handle") and s[0] > 1.12 * s[1]:
+        sign = 1.0
+        pts = shape.usable_points(cfg)
+        if pts is not None and np.median(pts[:, 0]) > 0:
+            sign = -1.0
+        handle = np.array([sign, 0.0, 0.0])
+        centre = -handle * (s[0] / 2 - radius)
+    else:
+        radius = min(s[0], s[1]) / 2
+    return centre, radius, handle
+
+
+def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
+    """Open containers (``open_top``): rim grasps, X down onto the rim, Y radial, the fingers
+    straddling the wall (opening ``rim_width_m``). All containers: body side grasps as a
+    cylinder's (skipping the handle side) and, for closed ones, lid grasps from the top centre.
+    Mugs (``handle``): grasps from above on the top of the handle loop, closing across its bar."""
+    s = np.asarray(shape.size, float)
+    centre, radius, handle = _body_axis_xy(shape, cfg)
+    H = s[2]
+    m = 3 * cfg.samples
+    sets = []
+    if shape.params.get("open_top", False):
+        phi = rng.uniform(0, 2 * np.pi, m)
+        radial = np.stack([np.cos(phi), np.sin(phi), np.zeros(m)], 1)
+        if handle is not None:
+            keep = radial @ handle < np.cos(np.deg2rad(30))
+            radial = radial[keep]
+        wall = float(shape.params.get("wall_m", 0.005))
+        T = centre + (radius - wall / 2) * radial + np.array([0, 0, H / 2])
+        X = np.repeat(np.array([[0, 0, -1.0]]), len(T), 0)
+        R = frames_from_xy(X, radial)
+        R = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, len(R)))
+        sets.append(_make(R, T, cfg.rim_width_m, min(gripper.finger_depth_m, 0.8 * H), "container_rim"))
+    pos = np.linspace(-0.2, 0.2, 3) * H
+    sets.append(_ring_grasps(2, radius, H, centre, gripper, cfg, rng, pos, "container_body", 2 * radius,
+                             skip_dir=handle))
+    if not shape.params.get("open_top", False):
+        X = np.repeat(np.array([[0, 0, -1.0]]), cfg.samples, 0)
+        R = frames_from_xy(X, _perpendicular(X, rng))
+        lid = float(shape.params.get("lid_ratio", 0.9)) * 2 * radius
+        sets.append(_make(R, np.repeat((centre + [0, 0, H / 2])[None], len(R), 0), lid,
+                          min(gripper.finger_depth_m, float(shape.params.get("lid_m", 0.015))), "container_lid"))
+    if handle is not None:
+        span = s[0] - 2 * radius                                   # handle reach beyond the body
+        top = centre + handle * (radius + 0.5 * span) + np.array([0, 0, 0.5 * H * 0.5 + 0.25 * H])
+        n = cfg.samples
+        T = np.repeat(top[None], n, 0) + rng.uniform(-0.25, 0.25, (n, 1)) * span * handle
+        X = np.repeat(np.array([[0, 0, -1.0]]), n, 0)
+        Y = np.repeat(np.cross([0, 0, 1.0], handle)[None], n, 0)
+        R = rotate_about_closing(frames_from_xy(X, Y), rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, n))
+        sets.append(_make(R, T, cfg.rim_width_m, gripper.finger_depth_m / 2, "container_handle"))
+    return GraspSet.concat(sets)
+
+
+# ----------------------------------------------------------------------------------------------
+# curved (banana, cucumber) and tool (screw, pen): along a centreline from above
+# ----------------------------------------------------------------------------------------------
+
+def _centreline(shape: ShapeInput, cfg, bins: int = 12):
+    """Centreline samples (k, 3), unit tangents (k, 3) and local thickness (k,) across the line,
+    in the box frame. From the points: bins along the points' main horizontal direction (PCA),
+    each bin's xy centroid and top z, thickness from the spread across the line. Without enough
+    points: the box's long axis at the top, thickness the smaller of the box's y and z extents."""
+    s = np.asarray(shape.size, float)
+    pts = shape.usable_points(cfg)
+    if pts is None:
+        t = np.linspace(-0.4, 0.4, bins) * s[0]
+        c = np.stack([t, np.zeros(bins), np.full(bins, s[2] / 2)], 1)
+        tan = np.repeat(np.array([[1.0, 0, 0]]), bins, 0)
+        # a lying body is about as thick as it is tall; the box's width also holds its bend
+        return c, tan, np.full(bins, min(s[1], s[2]))
+    xy = pts[:, :2] - pts[:, :2].mean(0)
+    u = np.linalg.svd(xy, full_matrices=False)[2][0]
+    v = np.array([-u[1], u[0]])
+    a = xy @ u
+    lo, hi = np.percentile(a, [3, 97])
+    edges = np.linspace(lo, hi, bins + 1)
+    idx = np.clip(np.searchsorted(edges, a) - 1, 0, bins - 1)
+    cnt = np.bincount(idx, minlength=bins)
+    ok = cnt >= 3
+    mean_xy = np.stack([np.bincount(idx, weights=pts[:, j], minlength=bins) for j in range(2)], 1) / np.maximum(cnt, 1)[:, None]
+    top = np.full(bins, -np.inf)
+    np.maximum.at(top, idx, pts[:, 2])
+    across = (pts[:, :2] - mean_xy[idx]) @ v
+    wmax = np.full(bins, -np.inf)
+    wmin = np.full(bins, np.inf)
+    np.maximum.at(wmax, idx, across)
+    np.minimum.at(wmin, idx, across)
+    c = np.concatenate([mean_xy, top[:, None]], 1)[ok]
+    thick = (wmax - wmin)[ok]
+    if len(c) < 2:
+        return _centreline(ShapeInput(shape.size, None, shape.category, shape.params), cfg, bins)
+    tan2 = np.gradient(c[:, :2], axis=0)
+    tan = np.concatenate([tan2, np.zeros((len(c), 1))], 1)
+    tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-9)
+    # visible points see only the near side: the body is at least as thick as its height
+    thick = np.maximum(thick, np.minimum(s[2], s[1]))
+    return c, tan, thick
+
+
+def _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, kind, central: float):
+    """Grasps from above along a centreline: T at line samples in the central fraction, X down
+    tilted about the line by U(-tilt, tilt) (so also from the sides), Y across the line."""
+    k = len(c)
+    keep = np.abs(np.linspace(-1, 1, k)) <= central
+    c, tan, thick = c[keep], tan[keep], thick[keep]
+    m = cfg.samples
+    j = rng.integers(0, len(c), 2 * m * 3)
+    ang = rng.uniform(-cfg.tilt_rad, cfg.tilt_rad, len(j))
+    up = np.array([0, 0, 1.0])
+    across = np.cross(up, tan[j])
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    X = -(np.cos(ang)[:, None] * up + np.sin(ang)[:, None] * across)
+    Y = np.cross(tan[j], X)                                   # across the line, perpendicular to X
+    h = np.asarray(shape.size, float)[2]
+    # T on the body's surface where X enters: the line's top moved around the section
+    r = np.minimum(thick[j], h) / 2
+    T = c[j] - np.array([0, 0, 1.0]) * r[:, None] - X * r[:, None]
+    R = frames_from_xy(X, Y)
+    w = thick[j] + cfg.clearance_m
+    d = np.minimum(r, gripper.finger_depth_m)
+    return _make(R, T, w, d, kind)
+
+
+def curved_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
+    """Along the centreline of the object's points (PCA + bins; the box's long axis under
+    occlusion), over the central 80 %: X down (tilted about the line), Y normal to the tangent,
+    width = the local thickness plus clearance."""
+    c, tan, thick = _centreline(shape, cfg)
+    return _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, "curved_top", central=0.8)
+
+
+def tool_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
+    """Along the long axis near the centre (central 60 %): X down (tilted about the axis), Y
+    across, width = the local thickness plus clearance."""
+    c, tan, thick = _centreline(shape, cfg)
+    return _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, "tool_top", central=0.6)
+
+
+# ----------------------------------------------------------------------------------------------
+# ring (tape): rim of a flat one, across a standing one
+# ----------------------------------------------------------------------------------------------
+
+def ring_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
+    """Flat ring (axis up: the box is wider than tall): rim grasps, X down onto the wall, Y
+    radial, straddling the wall (opening: wall + clearance; the inner radius from the points'
+    radial distribution, else ``inner_ratio`` of the outer). Standing ring (axis horizontal):
+    X down onto the top of the ring, Y along the ring's axis, width = the ring's width."""
+    s = np.asarray(shape.size, float)
+    m = 3 * cfg.samples
+    flat = s[2] < 0.8 * min(s[0], s[1])
+    if flat:
+        R_out = min(s[0], s[1]) / 2
+        R_in = float(shape.params.get("inner_ratio", 0.72)) * R_out
+        pts = shape.usable_points(cfg)
+        if pts is not None:
+            rad = np.linalg.norm(pts[:, :2], axis=1)
+            top = pts[:, 2] > s[2] / 2 - 0.01
+            if top.sum() >= 20:
+                R_in = float(np.clip(np.percentile(rad[top], 2), 0.3 * R_out, 0.97 * R_out))
+        phi = rng.uniform(0, 2 * np.pi, m)
+        radial = np.stack([np.cos(phi), np.sin(phi), np.zeros(m)], 1)
+        T = 0.5 * (R_in + R_out) * radial + [0, 0, s[2] / 2]
+        X = np.repeat(np.array([[0, 0, -1.0]]), m, 0)
+        R = frames_from_xy(X, radial)
+        R = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, m))
+        return _make(R, T, (R_out - R_in) + cfg.clearance_m + 0.004, min(gripper.finger_depth_m, s[2]), "ring_rim")
+    axis = 1 if s[1] < s[0] else 0                                # the ring's axis: its thin side
+    other = 1 - axis
+    E = np.eye(3)
+    t = rng.uniform(-0.3, 0.3, m) * s[other]
+    T = t[:, None] * E[other] + np.array([0, 0, s[2] / 2])
+    X = np.repeat(np.array([[0, 0, -1.0]]), m, 0)
+    R = frames_from_xy(X, np.repeat(E[axis][None], m, 0))
+    R = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, m))
+    return _make(R, T, s[axis], min(gripper.finger_depth_m, s[2] / 2), "ring_across")
+
+
+def default_registry() -> GraspRegistry:
+    """The seven shape classes and their generators, in one readable list."""
+    reg = GraspRegistry()
+    for sc, fn in [(ShapeClass.BOX, box_grasps), (ShapeClass.SPHERE, sphere_grasps),
+                   (ShapeClass.CYLINDER, cylinder_grasps), (ShapeClass.CONTAINER, container_grasps),
+                   (ShapeClass.CURVED, curved_grasps), (ShapeClass.TOOL, tool_grasps),
+                   (ShapeClass.RING, ring_grasps)]:
+        reg.register(sc)(fn)
+    return reg

@@ -1,0 +1,66 @@
+"""I/O edge of the grasp stage: the pipeline YAML and the ``.npz`` that ``gg-data grasps`` writes."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.grasp.generators import GraspConfig
+from goalgrasp_data.grasp.gripper import GripperSpec
+
+DEFAULT_GRASP_YAML = Path(__file__).resolve().parents[2] / "pipelines" / "grasp.yaml"
+
+
+def load_grasp_config(path: str | Path | None = None) -> tuple[GripperSpec, GraspConfig]:
+    """Read ``gripper`` and ``grasp`` sections; unknown keys are errors naming the field."""
+    import yaml
+
+    path = Path(path) if path else DEFAULT_GRASP_YAML
+    if not path.is_file():
+        raise ConfigError(f"{path}: grasp config file is missing")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    unknown = set(data) - {"gripper", "grasp"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown sections {sorted(unknown)}; expected gripper, grasp")
+    gripper = GripperSpec.from_dict(data.get("gripper") or {}, where=f"{path}: gripper")
+    g = data.get("grasp") or {}
+    known = {f.name for f in fields(GraspConfig)}
+    bad = set(g) - known
+    if bad:
+        raise ConfigError(f"{path}: grasp: unknown keys {sorted(bad)}; known: {sorted(known)}")
+    return gripper, GraspConfig(**g)
+
+
+def write_grasps_npz(path: str | Path, res, camera, source: str) -> Path:
+    """Write a ``SceneGrasps`` atomically. Poses are ``cam_from_grasp`` (N, 4, 4), metres."""
+    path = Path(path)
+    g = res.grasps
+    boxes = [o.box_table.transformed(camera.cam_from_table) if camera.table_from_cam is not None else o.box_table
+             for o in res.objects]
+    arrays = dict(
+        poses=g.poses, width=g.width, depth=g.depth, kind=g.kind,
+        score=g.extra.get("score", np.zeros(len(g))), stability=g.extra.get("stability", np.zeros(len(g))),
+        d1=g.extra.get("d1", np.zeros(len(g))), d2=g.extra.get("d2", np.zeros(len(g))),
+        filter_bits=g.extra.get("filter_bits", np.zeros(len(g), np.uint8)),
+        object_id=g.extra.get("object_id", np.zeros(len(g), np.int32)),
+        object_offsets=res.offsets,
+        objects_id=np.array([o.object_id for o in res.objects], np.int32),
+        objects_category=np.array([o.category for o in res.objects], dtype="U32"),
+        objects_confidence=np.array([o.confidence for o in res.objects]),
+        objects_box_center_cam=np.array([b.center for b in boxes]).reshape(-1, 3),
+        objects_box_size=np.array([b.size for b in boxes]).reshape(-1, 3),
+        objects_box_R_cam=np.array([b.R for b in boxes]).reshape(-1, 3, 3),
+        box_source=np.array(source), frame=np.array("cam"),
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,188 @@
+"""Algorithm 2: grasps for every object of a scene (or one target), filtered (Eq. 2-5) and
+scored (Eq. 6 x confidence), grouped by object.
+
+Inputs are boxes in the table frame (yaw-only, z up), categories, confidences and object points;
+outputs are in the camera frame (OpenCV), the frame consumers and GraspNet export expect.
+Filters use the scene's gravity ``g_cam = cam_from_table[:3, :3] @ [0, 0, -1]``, never a fixed axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.geometry.box3d import Box3D, box_corners, point_box_distance, stack_boxes
+from goalgrasp_data.geometry.transforms import invert_rigid
+from goalgrasp_data.grasp.generators import GraspConfig, GraspRegistry, ShapeInput, default_registry
+from goalgrasp_data.grasp.graspset import GraspSet
+from goalgrasp_data.grasp.gripper import GripperSpec
+
+#: a candidate's filter bits: set where it FAILS the criterion (0 = survives all)
+EQ2_APPROACH = 1      # 1 - cos(X, g) >= TH0: approaching upwards
+EQ3_HEIGHT = 2        # grasp point not TH1 above the object's lowest point
+EQ4_WIDTH = 4         # width >= w_max
+EQ5_CLEARANCE = 8     # within TH2 of another object's box
+FILTER_NAMES = {EQ2_APPROACH: "eq2_approach", EQ3_HEIGHT: "eq3_height", EQ4_WIDTH: "eq4_width",
+                EQ5_CLEARANCE: "eq5_clearance"}
+
+
+@dataclass(frozen=True)
+class ObjectInput:
+    """One detected (or ground-truth) object.
+
+    box_table : Box3D in the table frame, metres (yaw-only for RCV and ground truth).
+    category : catalogue name. confidence : detection confidence in [0, 1] (1 for ground truth).
+    points_table : (n, 3) metres, table frame, the object's points (RCV's obj_pcs), or None.
+    object_id : the id to report grasps under.
+    """
+
+    box_table: Box3D
+    category: str
+    confidence: float = 1.0
+    points_table: np.ndarray | None = None
+    object_id: int = 0
+
+    def __post_init__(self):
+        if not np.all(self.box_table.size > 0):
+            raise ValueError(f"object {self.object_id} ({self.category}): box size must be > 0 metres, "
+                             f"got {self.box_table.size.tolist()}")
+        if not 0.0 <= float(self.confidence) <= 1.0:
+            raise ValueError(f"object {self.object_id}: confidence must be in [0, 1], got {self.confidence}")
+        if self.points_table is not None:
+            P = np.asarray(self.points_table)
+            if P.ndim != 2 or P.shape[1] != 3:
+                raise ValueError(f"object {self.object_id}: points_table must be (n, 3), got {P.shape}")
+            if not np.all(np.isfinite(P)):
+                raise ValueError(f"object {self.object_id} ({self.category}): points_table contains NaN or inf; "
+                                 "drop invalid depth pixels before back-projection")
+
+
+def filter_bits(grasps_cam: GraspSet, box_cam: Box3D, others_cam: list[Box3D], gravity_cam: np.ndarray,
+                gripper: GripperSpec, cfg: GraspConfig) -> np.ndarray:
+    """Eq. 2-5 for grasps (camera frame) of one object: (n,) uint8 bits of failed criteria.
+
+    Eq. 2: ``1 - cos(X, g) < TH0``. Eq. 3: the grasp point lies more than TH1 above the box's
+    lowest corner, measured against gravity (the paper's ``max(BBox[:,1]) - T_y`` for g = +y);
+    for objects lower than 2 TH1 (a pen lying down is 12 mm tall) the threshold becomes half the
+    object's height, so their top grasps survive and grasps at their sides still fail.
+    Eq. 4: ``w_max - w > 0``. Eq. 5: exact distance from T to every other oriented box > TH2.
+    """
+    g = np.asarray(gravity_cam, float)
+    g = g / np.linalg.norm(g)
+    X = grasps_cam.approach
+    bits = np.zeros(len(grasps_cam), np.uint8)
+    dcos = 1.0 - X @ g / np.linalg.norm(X, axis=1)
+    bits |= np.where(dcos >= cfg.th0, EQ2_APPROACH, 0).astype(np.uint8)
+    lowest = (box_corners(box_cam.center[None], box_cam.size[None], box_cam.R[None])[0] @ g).max()
+    height = lowest - grasps_cam.T @ g
+    tall = lowest - (box_corners(box_cam.center[None], box_cam.size[None], box_cam.R[None])[0] @ g).min()
+    th1 = min(cfg.th1_m, 0.5 * tall)
+    bits |= np.where(height <= th1, EQ3_HEIGHT, 0).astype(np.uint8)
+    bits |= np.where(grasps_cam.width >= gripper.w_max_m, EQ4_WIDTH, 0).astype(np.uint8)
+    if others_cam:
+        dist = point_box_distance(grasps_cam.T, *stack_boxes(others_cam)).min(axis=1)
+        bits |= np.where(dist <= cfg.th2_m, EQ5_CLEARANCE, 0).astype(np.uint8)
+    return bits
+
+
+def stability(grasps_cam: GraspSet, box_cam: Box3D, alpha: float):
+    """Eq. 6 with the box centre as the COG: returns ``(M, d1, d2)``, each (n,).
+
+    d1 : distance (m) from the COG to the gripper plane (the plane through T spanned by X and Y,
+    normal Z). d2 : distance (m) from the touch point T to the COG. Both normalised by half the
+    box diagonal: ``M = alpha (1 - d1 / (l/2)) + (1 - alpha) (1 - d2 / (l/2))``.
+    """
+    c = box_cam.center
+    half = 0.5 * float(np.linalg.norm(box_cam.size))
+    Z = grasps_cam.R[:, :, 2]
+    d1 = np.abs(np.einsum("ij,ij->i", c[None] - grasps_cam.T, Z))
+    d2 = np.linalg.norm(grasps_cam.T - c, axis=1)
+    M = alpha * (1 - d1 / half) + (1 - alpha) * (1 - d2 / half)
+    return M, d1, d2
+
+
+@dataclass
+class SceneGrasps:
+    """All grasps of a scene in the camera frame, grouped by object (CSR).
+
+    grasps : GraspSet (frame "cam") with extras ``score``, ``stability``, ``d1``, ``d2``,
+    ``filter_bits``, ``object_id``. offsets : (k+1,) grasps of object j are
+    ``grasps[offsets[j]:offsets[j+1]]``. objects : the k ObjectInputs, in that order.
+    """
+
+    grasps: GraspSet
+    offsets: np.ndarray
+    objects: list[ObjectInput]
+
+    def of(self, j: int) -> GraspSet:
+        return self.grasps.select(slice(self.offsets[j], self.offsets[j + 1]))
+
+    @property
+    def survivors(self) -> np.ndarray:
+        return self.grasps.extra["filter_bits"] == 0
+
+
+def object_rng(seed: int, object_id: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), 0x6772, int(object_id)]))
+
+
+def object_grasps(obj: ObjectInput, others: list[ObjectInput], table_from_cam: np.ndarray, catalogue,
+                  gripper: GripperSpec, cfg: GraspConfig, registry: GraspRegistry, rng) -> GraspSet:
+    """Generate, filter and score the grasps of one object; returns them in the camera frame."""
+    cat = catalogue[obj.category]
+    table_from_obj = obj.box_table.frame_from_obj
+    obj_from_table = invert_rigid(table_from_obj)
+    pts = None
+    if obj.points_table is not None and len(obj.points_table):
+        P = np.asarray(obj.points_table, float)
+        pts = P @ obj_from_table[:3, :3].T + obj_from_table[:3, 3]
+    shape = ShapeInput(obj.box_table.size, pts, obj.category, cat.grasp or {})
+    g_obj = registry[cat.shape_class](shape, gripper, cfg, rng)
+    cam_from_table = invert_rigid(table_from_cam)
+    g_cam = g_obj.transformed(cam_from_table @ table_from_obj, "cam")
+    box_cam = obj.box_table.transformed(cam_from_table)
+    others_cam = [o.box_table.transformed(cam_from_table) for o in others]
+    gravity_cam = cam_from_table[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    bits = filter_bits(g_cam, box_cam, others_cam, gravity_cam, gripper, cfg)
+    M, d1, d2 = stability(g_cam, box_cam, cfg.alpha)
+    g_cam.extra.update(filter_bits=bits, stability=M, d1=d1, d2=d2, score=M * float(obj.confidence),
+                       object_id=np.full(len(g_cam), obj.object_id, np.int32))
+    return g_cam
+
+
+def select_targets(objects: list[ObjectInput], target=None) -> list[int]:
+    """Mode 1 (``target`` None): all objects. Mode 2: the objects of a category name, or the one
+    with an integer object id. Raises ``ConfigError`` when nothing matches."""
+    if target is None:
+        return list(range(len(objects)))
+    if isinstance(target, (int, np.integer)) or (isinstance(target, str) and target.isdigit()):
+        idx = [i for i, o in enumerate(objects) if o.object_id == int(target)]
+    else:
+        idx = [i for i, o in enumerate(objects) if o.category == target]
+    if not idx:
+        raise ConfigError(f"target {target!r} matches no object; the scene has "
+                          f"{sorted({(o.object_id, o.category) for o in objects})}")
+    return idx
+
+
+def scene_grasps(objects: list[ObjectInput], table_from_cam: np.ndarray, catalogue,
+                 gripper: GripperSpec | None = None, cfg: GraspConfig | None = None,
+                 registry: GraspRegistry | None = None, seed: int = 0, target=None) -> SceneGrasps:
+    """Algorithm 2 over a scene. Every object's grasps are filtered against all the others' boxes;
+    ``target`` picks mode 2 (see ``select_targets``). Object j's rng derives from (seed, id)."""
+    gripper = gripper or GripperSpec()
+    cfg = cfg or GraspConfig()
+    registry = registry or default_registry()
+    for o in objects:
+        catalogue[o.category]                                  # unknown category: clear error
+    sets, objs = [], []
+    for i in select_targets(objects, target):                  # per object, not per grasp
+        others = [o for j, o in enumerate(objects) if j != i]
+        sets.append(object_grasps(objects[i], others, table_from_cam, catalogue, gripper, cfg, registry,
+                                  object_rng(seed, objects[i].object_id)))
+        objs.append(objects[i])
+    offsets = np.concatenate([[0], np.cumsum([len(s) for s in sets])]).astype(np.int64)
+    allg = GraspSet.concat(sets) if sets else GraspSet.empty("cam")
+    return SceneGrasps(allg, offsets, objs)

@@ -1,0 +1,61 @@
+"""Box sources for grasp generation: where each object's 3D box and points come from.
+
+``gt``: the synthetic ground truth (isolates grasp quality from detection). ``visible``: the
+non-learned baseline, the smallest yaw box around the object's visible points extended down to
+the table (what occlusion costs without RCV). RCV joins as a third source in its own stage.
+All boxes and points are in the table frame (z up), metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from goalgrasp_data.errors import CaptureError
+from goalgrasp_data.geometry.box3d import yaw_box_from_points
+from goalgrasp_data.geometry.plane import estimate_table_from_cam
+from goalgrasp_data.geometry.pointcloud import backproject
+from goalgrasp_data.geometry.transforms import transform_points
+from goalgrasp_data.grasp.scene import ObjectInput
+from goalgrasp_data.scene.model import Scene
+
+BOX_SOURCES = ("gt", "visible")
+MIN_VISIBLE_POINTS = 30
+
+
+def table_from_cam_of(scene: Scene, seed: int = 0) -> np.ndarray:
+    """The scene's ``table_from_cam``: from the camera if calibrated, else a RANSAC plane fit."""
+    if scene.camera.table_from_cam is not None:
+        return scene.camera.table_from_cam
+    pts, _ = backproject(scene.depth, scene.camera.K, stride=2)
+    return estimate_table_from_cam(pts, np.random.default_rng(seed))
+
+
+def object_points_table(scene: Scene, object_id: int, table_from_cam: np.ndarray) -> np.ndarray:
+    """Visible points (n, 3) of one object, table frame, from the instance mask and depth."""
+    pts, _ = backproject(scene.depth, scene.camera.K, mask=scene.instance_mask == object_id)
+    return transform_points(table_from_cam, pts)
+
+
+def objects_from_scene(scene: Scene, source: str = "gt") -> tuple[list[ObjectInput], np.ndarray, dict]:
+    """The scene's objects as ``ObjectInput`` from box source ``source``; also ``table_from_cam``.
+
+    Both sources need the instance mask (points per object); ``gt`` needs ``gt.json``. Objects
+    with fewer than ``MIN_VISIBLE_POINTS`` visible points get no ``visible`` box (they are left out
+    and listed in the returned ``skipped`` {object_id: reason}, as a detector would miss them).
+    """
+    if source not in BOX_SOURCES:
+        raise ValueError(f"unknown box source {source!r}; use one of {BOX_SOURCES} (rcv arrives with the RCV stage)")
+    if scene.gt is None or scene.instance_mask is None:
+        raise CaptureError(scene.name or "scene", f"--boxes {source} needs gt.json and mask.png (a synthetic "
+                           "scene or a labelled capture)")
+    table_from_cam = table_from_cam_of(scene)
+    out, skipped = [], {}
+    for o in scene.gt.objects:
+        pts = object_points_table(scene, o.object_id, table_from_cam)
+        if source == "gt":
+            out.append(ObjectInput(o.box_table, o.category, 1.0, pts, o.object_id))
+        elif len(pts) >= MIN_VISIBLE_POINTS:
+            out.append(ObjectInput(yaw_box_from_points(pts, z_min=0.0), o.category, 1.0, pts, o.object_id))
+        else:
+            skipped[o.object_id] = f"{o.category}: only {len(pts)} visible points (< {MIN_VISIBLE_POINTS})"
+    return out, table_from_cam, skipped

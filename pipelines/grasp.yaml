@@ -1,0 +1,23 @@
+# Grasp generation defaults (paper Sec. III, DESIGN.md "Starting parameters").
+# Units in the key names: _m metres, _rad radians.
+gripper:                    # UFactory xArm Gripper (stroke 0-84 mm)
+  name: xarm_gripper
+  stroke_m: [0.0, 0.084]
+  w_max_m: 0.080            # Eq. 4
+  finger_depth_m: 0.03      # gd, Alg. 1
+  finger_length_m: 0.05
+  finger_width_m: 0.02
+  finger_thickness_m: 0.01
+  palm_depth_m: 0.03
+  palm_height_m: 0.06
+  height_m: 0.02            # GraspNet's "height" field
+grasp:
+  samples: 20               # Alg. 1's N, points per sampling trajectory
+  tilt_rad: 0.7853981634    # Alg. 1: random rotation about Y in [-pi/4, pi/4]
+  th0: 1.05                 # Eq. 2
+  th1_m: 0.015              # Eq. 3
+  th2_m: 0.03               # Eq. 5
+  alpha: 0.5                # Eq. 6
+  min_points: 60
+  clearance_m: 0.006
+  rim_width_m: 0.022

@@ -1,0 +1,227 @@
+"""Heuristic grasp generation (Alg. 1, the other six classes), filters Eq. 2-5, score Eq. 6, Alg. 2."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from goalgrasp_data.cli import main
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.geometry import Box3D, look_at_cam, rot_z
+from goalgrasp_data.grasp.generators import (
+    GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along, sphere_grasps,
+)
+from goalgrasp_data.grasp.graspset import GraspSet, frames_from_xy, kind_code
+from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.grasp.scene import (
+    EQ2_APPROACH, EQ3_HEIGHT, EQ4_WIDTH, EQ5_CLEARANCE, ObjectInput, filter_bits, scene_grasps, stability,
+)
+from goalgrasp_data.scene.model import ShapeClass
+
+GRIPPER = GripperSpec()
+CFG = GraspConfig()
+
+
+def check_frames(g: GraspSet):
+    R = g.R
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    np.testing.assert_allclose(R[:, :, 2], np.cross(R[:, :, 0], R[:, :, 1]), atol=1e-9)
+
+
+SHAPES = {
+    "box": ([0.06, 0.158, 0.21], {}),
+    "sphere": ([0.075, 0.075, 0.07], {}),
+    "cylinder": ([0.075, 0.075, 0.25], {}),
+    "container": ([0.116, 0.08, 0.082], {"open_top": True, "handle": True}),
+    "curved": ([0.197, 0.074, 0.039], {}),
+    "tool": ([0.145, 0.012, 0.012], {}),
+    "ring": ([0.105, 0.105, 0.048], {"inner_ratio": 0.72}),
+}
+
+
+@pytest.mark.parametrize("sc", sorted(SHAPES))
+def test_every_class_gives_valid_frames(sc, rng):
+    size, params = SHAPES[sc]
+    g = default_registry()[sc](ShapeInput(np.array(size), None, sc, params), GRIPPER, CFG, rng)
+    assert len(g) >= 60
+    check_frames(g)
+    assert np.all(g.width > 0) and np.all(g.depth > 0) and np.all(g.depth <= GRIPPER.finger_depth_m + 1e-12)
+    h = np.array(size) / 2
+    assert np.all(np.abs(g.T) <= h + 1e-9)                      # grasp points on or in the box
+    approach_in = np.einsum("ij,ij->i", -g.T, g.approach)        # X points into the object (towards the centre side)
+    assert np.mean(approach_in >= -1e-9) > 0.9
+
+
+def test_box_algorithm_1(rng):
+    size = np.array([0.06, 0.158, 0.21])
+    N = 15
+    cfg = GraspConfig(samples=N)
+    g = box_grasps(ShapeInput(size), GRIPPER, cfg, rng)
+    assert len(g) == 12 * N * 2                                  # 12 trajectories, N points, + tilted copy
+    half = size / 2
+    base, tilt = g.select(slice(0, 12 * N)), g.select(slice(12 * N, None))
+    # each untilted grasp: T on a face, X the inward face normal, Y along a box axis
+    X, Y = base.approach, base.closing
+    face = np.argmax(np.abs(X), axis=1)
+    np.testing.assert_allclose(np.abs(X).max(1), 1.0)
+    np.testing.assert_allclose(np.abs(base.T[np.arange(len(X)), face]), half[face])
+    assert np.all(np.sign(base.T[np.arange(len(X)), face]) == -np.sign(X[np.arange(len(X)), face]))
+    np.testing.assert_allclose(np.abs(Y).max(1), 1.0)
+    # T lies on a symmetry axis of its face: one coordinate other than the face axis is 0
+    other_zero = (np.abs(base.T) < 1e-12).sum(1)
+    assert np.all(other_zero >= 1)
+    # width = the box's extent along Y; depth = min(l/2, gd)
+    np.testing.assert_allclose(base.width, np.abs(Y) @ size)
+    np.testing.assert_allclose(g.width, extent_along(size, g.closing))
+    assert np.all(g.depth == min(half.min(), GRIPPER.finger_depth_m))
+    # tilted copy: same T and Y, X rotated about Y by at most pi/4
+    np.testing.assert_allclose(tilt.T, base.T)
+    np.testing.assert_allclose(tilt.closing, base.closing, atol=1e-12)
+    ang = np.arccos(np.clip(np.einsum("ij,ij->i", tilt.approach, base.approach), -1, 1))
+    assert ang.max() <= np.pi / 4 + 1e-9 and ang.max() > 0.5
+    # all 12 trajectories are used: 6 faces x 2 lines each
+    keys = {(int(f), int(np.sign(base.T[i, f])), int(np.argmax(np.abs(Y[i])))) for i, f in enumerate(face)}
+    assert len(keys) == 12
+
+
+def test_sphere_grasps_pass_through_centre(rng):
+    for d in (0.075, 0.12):                                     # an apple and a grapefruit
+        g = sphere_grasps(ShapeInput(np.full(3, d)), GRIPPER, CFG, rng)
+        check_frames(g)
+        # distance from the centre to the approach line T + t X is 0
+        proj = g.T - np.einsum("ij,ij->i", g.T, g.approach)[:, None] * g.approach
+        np.testing.assert_allclose(np.linalg.norm(proj, axis=1), 0.0, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(g.T, axis=1), d / 2)
+        if d < GRIPPER.w_max_m:
+            np.testing.assert_allclose(g.width, d)              # diameter along Y
+            assert np.all(g.kind == kind_code("sphere"))
+        else:                                                   # fingertip grasps on a chord
+            assert np.all(g.kind == kind_code("sphere_fingertip"))
+            assert np.all(g.width < GRIPPER.w_max_m)
+            r = d / 2
+            chord = 2 * np.sqrt(r ** 2 - (r - g.depth) ** 2)      # chord at the fingertips' depth
+            np.testing.assert_allclose(chord, g.width, rtol=1e-9)
+
+
+def test_curved_uses_points_and_falls_back_to_box(rng):
+    # points of an arc-shaped banana (in the box frame); the centreline follows the arc
+    t = np.linspace(-1, 1, 400)
+    xs = 0.09 * t
+    ys = 0.025 * (1 - t ** 2) - 0.0125
+    pts = np.stack([xs, ys, np.full_like(t, 0.018)], 1) + rng.normal(0, 0.002, (400, 3))
+    size = np.array([0.197, 0.074, 0.039])
+    gen = default_registry()["curved"]
+    g = gen(ShapeInput(size, pts), GRIPPER, CFG, rng)
+    near = np.abs(g.T[:, 0]) < 0.02                               # grasps near the middle follow the bulge
+    assert np.mean(g.T[near, 1]) > 0.005
+    fb = gen(ShapeInput(size, pts[:10]), GRIPPER, CFG, rng)      # too few points: the box's axis
+    assert np.allclose(fb.T[:, 1], 0.0, atol=0.03) and np.all(fb.width < GRIPPER.w_max_m)
+
+
+def test_registry_is_explicit():
+    reg = GraspRegistry()
+    with pytest.raises(ConfigError, match="known: \\[\\]"):
+        reg["box"]
+    reg.register(ShapeClass.BOX)(box_grasps)
+    assert reg["box"] is box_grasps and "box" in reg and "sphere" not in reg
+    assert default_registry().names() == sorted(s.value for s in ShapeClass)
+
+
+def hand_grasps(T, X, Y, width):
+    T = np.atleast_2d(np.asarray(T, float))
+    R = frames_from_xy(np.atleast_2d(np.asarray(X, float)), np.atleast_2d(np.asarray(Y, float)))
+    n = len(T)
+    return GraspSet(R, T, np.full(n, width), np.full(n, 0.02), np.zeros(n, np.int16), "cam")
+
+
+def test_filters_on_hand_built_cases():
+    # work in a table-like frame used as "cam": gravity -z
+    g = np.array([0, 0, -1.0])
+    box = Box3D([0, 0, 0.05], [0.06, 0.06, 0.1], np.eye(3))
+    other = Box3D([0.2, 0, 0.05], [0.06, 0.06, 0.1], np.eye(3))
+    cases = hand_grasps(
+        T=[[0, 0, 0.1], [0, 0, 0.1], [0.03, 0, 0.05], [0.03, 0, 0.01], [0, 0, 0.1], [0.165, 0, 0.1], [0.135, 0, 0.1]],
+        X=[[0, 0, -1], [0, 0, 1], [-1, 0, 0], [-1, 0, 0], [0, 0, -1], [0, 0, -1], [0, 0, -1]],
+        Y=[[1, 0, 0], [1, 0, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0]],
+        width=0.07)
+    cases.width[4] = 0.081                                      # wider than w_max
+    bits = filter_bits(cases, box, [other], g, GRIPPER, CFG)
+    # 0 top-down: ok; 1 upward approach: 1 - cos = 2 >= 1.05; 2 horizontal at mid height: ok
+    # 3 horizontal 1 cm above the table: Eq. 3; 4 too wide: Eq. 4; 5 at 5 mm from the other box: Eq. 5
+    # 6 at 35 mm from the other box: ok
+    assert bits.tolist() == [0, EQ2_APPROACH, 0, EQ3_HEIGHT, EQ4_WIDTH, EQ5_CLEARANCE, 0]
+    # Eq. 2 boundary: 1 - cos(X, g) < 1.05 <=> cos > -0.05, i.e. at most ~2.9 deg upward
+    a = np.deg2rad([2.0, 4.0])
+    up = hand_grasps(T=[[0, 0, 0.05]] * 2, X=np.stack([np.cos(a), 0 * a, np.sin(a)], 1), Y=[[0, 1, 0]] * 2, width=0.07)
+    assert filter_bits(up, box, [], g, GRIPPER, CFG).tolist() == [0, EQ2_APPROACH]
+    # gravity is taken from the caller: the same grasps under a tilted gravity change verdicts
+    tilted = filter_bits(cases, box, [other], np.array([1.0, 0, 0]), GRIPPER, CFG)
+    assert tilted[2] & EQ2_APPROACH and not tilted[1] & EQ2_APPROACH
+
+
+def test_stability_matches_hand_computation():
+    box = Box3D([0, 0, 0.05], [0.06, 0.08, 0.1], np.eye(3))
+    half_diag = 0.5 * np.sqrt(0.06 ** 2 + 0.08 ** 2 + 0.1 ** 2)
+    # top-down at the top centre, closing along x: gripper plane is y = 0 through the COG -> d1 = 0
+    g = hand_grasps(T=[[0, 0, 0.1], [0.01, 0.02, 0.1]], X=[[0, 0, -1]] * 2, Y=[[1, 0, 0]] * 2, width=0.07)
+    M, d1, d2 = stability(g, box, 0.5)
+    assert d1[0] == pytest.approx(0.0) and d2[0] == pytest.approx(0.05)
+    assert M[0] == pytest.approx(0.5 * 1 + 0.5 * (1 - 0.05 / half_diag))
+    # offset grasp: plane normal Z = X x Y = (0,0,-1) x (1,0,0) = (0,-1,0); d1 = |y offset| = 0.02
+    assert d1[1] == pytest.approx(0.02)
+    assert d2[1] == pytest.approx(np.sqrt(0.01 ** 2 + 0.02 ** 2 + 0.05 ** 2))
+    assert M[1] == pytest.approx(0.5 * (1 - 0.02 / half_diag) + 0.5 * (1 - d2[1] / half_diag))
+
+
+def test_scene_grasps_modes_and_errors(catalogue):
+    table_from_cam = look_at_cam([0.5, 0.1, 0.5], [0, 0, 0])
+    objs = [ObjectInput(Box3D([0, 0, 0.03], [0.158, 0.06, 0.06], rot_z(0.3)), "large_box", 0.8, None, 1),
+            ObjectInput(Box3D([0.15, 0.1, 0.0375], [0.075, 0.075, 0.075], np.eye(3)), "apple", 0.9, None, 2),
+            ObjectInput(Box3D([-0.15, 0.1, 0.04], [0.116, 0.08, 0.082], np.eye(3)), "mug", 1.0, None, 3)]
+    res = scene_grasps(objs, table_from_cam, catalogue, seed=1)
+    assert len(res.objects) == 3 and res.offsets[-1] == len(res.grasps)
+    assert res.grasps.frame == "cam"
+    for j, o in enumerate(res.objects):
+        g = res.of(j)
+        assert np.all(g.extra["object_id"] == o.object_id)
+        np.testing.assert_allclose(g.extra["score"], g.extra["stability"] * o.confidence)
+        assert (g.extra["filter_bits"] == 0).any()
+    again = scene_grasps(objs, table_from_cam, catalogue, seed=1)
+    np.testing.assert_array_equal(again.grasps.T, res.grasps.T)   # deterministic
+    only = scene_grasps(objs, table_from_cam, catalogue, seed=1, target="apple")
+    assert [o.object_id for o in only.objects] == [2]
+    np.testing.assert_array_equal(only.grasps.T, res.of(1).T)     # same grasps as in mode 1
+    assert [o.object_id for o in scene_grasps(objs, table_from_cam, catalogue, target=3).objects] == [3]
+    with pytest.raises(ConfigError, match="matches no object"):
+        scene_grasps(objs, table_from_cam, catalogue, target="banana")
+    with pytest.raises(ConfigError, match="unknown category 'teapot'"):
+        scene_grasps([ObjectInput(objs[0].box_table, "teapot")], table_from_cam, catalogue)
+    with pytest.raises(ValueError, match="size must be > 0"):
+        ObjectInput(Box3D([0, 0, 0], [0.1, 0.0, 0.1], np.eye(3)), "apple")
+    with pytest.raises(ValueError, match="finite"):
+        Box3D([0, 0, 0], [0.1, np.nan, 0.1], np.eye(3))
+    with pytest.raises(ValueError, match="NaN"):
+        ObjectInput(objs[1].box_table, "apple", points_table=np.array([[0, 0, np.nan]]))
+    # an empty point set is the documented fallback: the box alone
+    empty = scene_grasps([ObjectInput(objs[1].box_table, "apple", 1.0, np.zeros((0, 3)), 2)], table_from_cam, catalogue)
+    assert len(empty.grasps) > 0
+
+
+def test_cli_grasps(tmp_path):
+    runner = CliRunner()
+    scenes = tmp_path / "s"
+    assert runner.invoke(main, ["synth", "--out", str(scenes), "--scenes", "1", "--seed", "2", "--quiet",
+                                "--mix", "multi=1"]).exit_code == 0
+    out = tmp_path / "g.npz"
+    res = runner.invoke(main, ["grasps", str(scenes / "scene_000000"), "--boxes", "gt", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    d = np.load(out)
+    n = len(d["poses"])
+    assert d["poses"].shape == (n, 4, 4) and n > 100
+    for k in ("width", "depth", "score", "stability", "object_id", "filter_bits"):
+        assert d[k].shape == (n,)
+    R = d["poses"][:, :3, :3]
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    assert "surviving" in res.output and str(d["objects_category"][0]) in res.output
+    res = runner.invoke(main, ["grasps", str(scenes / "scene_000000"), "--target", "teapot", "--out", str(out)])
+    assert res.exit_code == 2 and "matches no object" in res.output
