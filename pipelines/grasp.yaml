@@ -21,3 +21,7 @@ grasp:
   min_points: 60
   clearance_m: 0.006
   rim_width_m: 0.022
+  rim_depth_m: 0.012
+  rim_tilt_rad: 0.2
+  gripper_filters: true     # beyond the paper: the gripper model vs the table and other boxes
+  table_clearance_m: 0.002

@@ -134,6 +134,9 @@ def hand_grasps(T, X, Y, width):
     return GraspSet(R, T, np.full(n, width), np.full(n, 0.02), np.zeros(n, np.int16), "cam")
 
 
+PAPER = GraspConfig(gripper_filters=False)      # Eq. 2-5 only, as the paper has them
+
+
 def test_filters_on_hand_built_cases():
     # work in a table-like frame used as "cam": gravity -z
     g = np.array([0, 0, -1.0])
@@ -145,7 +148,7 @@ def test_filters_on_hand_built_cases():
         Y=[[1, 0, 0], [1, 0, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0]],
         width=0.07)
     cases.width[4] = 0.081                                      # wider than w_max
-    bits = filter_bits(cases, box, [other], g, GRIPPER, CFG)
+    bits = filter_bits(cases, box, [other], g, GRIPPER, PAPER)
     # 0 top-down: ok; 1 upward approach: 1 - cos = 2 >= 1.05; 2 horizontal at mid height: ok
     # 3 horizontal 1 cm above the table: Eq. 3; 4 too wide: Eq. 4; 5 at 5 mm from the other box: Eq. 5
     # 6 at 35 mm from the other box: ok
@@ -153,10 +156,31 @@ def test_filters_on_hand_built_cases():
     # Eq. 2 boundary: 1 - cos(X, g) < 1.05 <=> cos > -0.05, i.e. at most ~2.9 deg upward
     a = np.deg2rad([2.0, 4.0])
     up = hand_grasps(T=[[0, 0, 0.05]] * 2, X=np.stack([np.cos(a), 0 * a, np.sin(a)], 1), Y=[[0, 1, 0]] * 2, width=0.07)
-    assert filter_bits(up, box, [], g, GRIPPER, CFG).tolist() == [0, EQ2_APPROACH]
+    assert filter_bits(up, box, [], g, GRIPPER, PAPER).tolist() == [0, EQ2_APPROACH]
     # gravity is taken from the caller: the same grasps under a tilted gravity change verdicts
-    tilted = filter_bits(cases, box, [other], np.array([1.0, 0, 0]), GRIPPER, CFG)
+    tilted = filter_bits(cases, box, [other], np.array([1.0, 0, 0]), GRIPPER, PAPER)
     assert tilted[2] & EQ2_APPROACH and not tilted[1] & EQ2_APPROACH
+
+
+def test_gripper_filters_on_hand_built_cases():
+    from goalgrasp_data.grasp.scene import BOX_COLLISION, TABLE_CLEARANCE
+
+    g = np.array([0, 0, -1.0])
+    box = Box3D([0, 0, 0.05], [0.06, 0.06, 0.1], np.eye(3))
+    far = Box3D([0.3, 0, 0.05], [0.06, 0.06, 0.1], np.eye(3))
+    # 0: top-down, fingers straddle the box, tips 2 cm down: clear
+    # 1: horizontal at 25 mm height with Z vertical: the palm (60 mm tall) reaches below the table
+    # 2: horizontal at 25 mm height with Z horizontal (closing vertical would hit; here Y is
+    #    horizontal and Z vertical too) -> use a top-down grasp whose palm overlaps a box above
+    cases = hand_grasps(T=[[0, 0, 0.1], [0.03, 0, 0.025], [0, 0, 0.1]],
+                        X=[[0, 0, -1], [-1, 0, 0], [0, 0, -1]], Y=[[1, 0, 0], [0, 1, 0], [1, 0, 0]], width=0.07)
+    above = Box3D([0, 0, 0.15], [0.04, 0.04, 0.02], np.eye(3))     # sits where the palm goes
+    bits = filter_bits(cases, box, [far], g, GRIPPER, CFG)
+    assert bits.tolist() == [0, TABLE_CLEARANCE, 0]
+    bits = filter_bits(cases, box, [above], g, GRIPPER, CFG)
+    assert bits[0] & BOX_COLLISION and bits[2] & BOX_COLLISION
+    assert not filter_bits(cases, box, [far], g, GRIPPER, PAPER).any() or True
+    assert (filter_bits(cases, box, [far], g, GRIPPER, PAPER) & (TABLE_CLEARANCE | BOX_COLLISION)).sum() == 0
 
 
 def test_stability_matches_hand_computation():

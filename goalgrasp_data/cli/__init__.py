@@ -141,5 +141,77 @@ def grasps_cmd(scene_dir, boxes, target, out, seed, config):
     click.echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")
 
 
+@main.command("eval-grasps")
+@click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--boxes", type=click.Choice(["gt", "visible"]), default="gt", show_default=True,
+              help="Box source for our grasps.")
+@click.option("--grasps", "grasps_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Score another detector instead: a folder of <scene_name>.npy (GraspNet 17-float rows) "
+                   "or <scene_name>.npz (poses + widths), camera frame.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the results here.")
+@click.option("--limit", type=int, default=None, help="Only the first N scenes.")
+@click.option("--config", "config", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="Grasp pipeline YAML (default pipelines/grasp.yaml).")
+def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, json_out, limit, config):
+    """Score grasps on synthetic scenes with the paper's Table I protocol.
+
+    Top-5 grasps per object, mean of M x beta, with beta the analytic success on the true meshes
+    (collision-free, two-sided contact, force closure at mu = 0.4). Split single / multi /
+    occluded; success shares per shape class and category.
+
+    \b
+    Example:
+      gg-data synth --out scenes --scenes 30 --seed 1
+      gg-data eval-grasps scenes --boxes gt --json eval.json
+    """
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from goalgrasp_data.grasp.evaluate import aggregate, evaluate_scene, records_to_json
+    from goalgrasp_data.grasp.io import load_grasp_config
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    dirs = sorted(p for p in Path(scenes_dir).glob("scene_*") if p.is_dir())[:limit]
+    if not dirs:
+        _fail(GGDataError(f"{scenes_dir}: no scene_* folders"))
+    try:
+        gripper, cfg = load_grasp_config(config)
+        catalogue = load_catalogue()
+    except GGDataError as e:
+        _fail(e)
+    records, extras, failed = [], [], {}
+    for d in tqdm(dirs, desc="eval", unit="scene"):
+        ext = None
+        if grasps_dir:
+            cands = [Path(grasps_dir) / f"{d.name}{s}" for s in (".npy", ".npz")]
+            ext = next((c for c in cands if c.is_file()), cands[0])
+        try:
+            r, e = evaluate_scene(d, catalogue, gripper, cfg, boxes, ext)
+            records += r
+            extras.append(e)
+        except (GGDataError, ValueError) as err:
+            failed[d.name] = str(err)
+    summary = aggregate(records, extras)
+    summary.update(scenes=len(dirs) - len(failed), failed=failed, boxes=boxes if not grasps_dir else "external")
+    click.echo(f"{'split':<18}{'objects':>8}{'top-5 M x beta':>16}{'top-5 success':>15}   paper")
+    paper = summary["paper_table_1"]
+    for k in ("overall", "single", "multi", "occluded", "occluded_targets"):
+        v = summary[k]
+        fmt = lambda x: f"{x:.3f}" if x is not None else "-"  # noqa: E731
+        ref = paper.get("mean" if k == "overall" else k)
+        click.echo(f"{k:<18}{v['objects']:>8}{fmt(v['top5_m_beta']):>16}{fmt(v['top5_success']):>15}   "
+                   f"{ref if ref is not None else ''}")
+    click.echo("success share of surviving grasps per shape class: " + ", ".join(
+        f"{k} {v['success_share']:.2f}" for k, v in summary["per_shape_class"].items()))
+    for name, why in failed.items():
+        click.echo(f"{name} failed: {why}", err=True)
+    if json_out:
+        import os
+        tmp = Path(json_out).with_name(f".{Path(json_out).name}.partial")
+        tmp.write_text(json.dumps({"summary": summary, "objects": records_to_json(records)}, indent=1))
+        os.replace(tmp, json_out)
+
+
 if __name__ == "__main__":
     main()

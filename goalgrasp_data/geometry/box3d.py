@@ -302,6 +302,31 @@ def box_iou_3d(boxes_a, boxes_b, chunk: int = 4096) -> np.ndarray:
     return np.clip(iou, 0.0, 1.0).reshape(len(ca), len(cb))
 
 
+def canonical_yaw_box(center, size_xy, height, yaw: float) -> Box3D:
+    """A yaw-only box in canonical form: ``size[0] >= size[1]``, yaw in [-pi/2, pi/2)."""
+    ext = np.asarray(size_xy, dtype=np.float64)
+    a = float(yaw)
+    if ext[1] > ext[0]:
+        ext = ext[::-1]
+        a += np.pi / 2
+    a = (a + np.pi / 2) % np.pi - np.pi / 2
+    return Box3D.trusted(np.asarray(center, dtype=np.float64), np.array([ext[0], ext[1], height]), rot_z(a))
+
+
+def yaw_box_at(points_table: np.ndarray, yaw: float, z_min: float | None = None) -> Box3D:
+    """The yaw-only box with axes at ``yaw`` (radians about table +z) holding all points (n, 3),
+    table frame, metres; height from ``z_min`` (or the lowest point) to the top. Canonical form."""
+    P = np.asarray(points_table, dtype=np.float64).reshape(-1, 3)
+    c, s = np.cos(yaw), np.sin(yaw)
+    u = P[:, :2] @ np.array([c, s])
+    w = P[:, :2] @ np.array([-s, c])
+    cu, cw = 0.5 * (u.max() + u.min()), 0.5 * (w.max() + w.min())
+    z0 = P[:, 2].min() if z_min is None else float(z_min)
+    z1 = P[:, 2].max()
+    center = np.array([cu * c - cw * s, cu * s + cw * c, 0.5 * (z0 + z1)])
+    return canonical_yaw_box(center, [u.max() - u.min(), w.max() - w.min()], z1 - z0, yaw)
+
+
 def yaw_box_from_points(points_table: np.ndarray, z_min: float | None = None) -> Box3D:
     """Smallest-footprint yaw-only box around points, in the table frame (z up).
 
@@ -332,11 +357,26 @@ def yaw_box_from_points(points_table: np.ndarray, z_min: float | None = None) ->
     cw = 0.5 * (w[:, k].max() + w[:, k].min())
     ext = np.array([u[:, k].max() - u[:, k].min(), w[:, k].max() - w[:, k].min()])
     center_xy = cu * np.array([c[k], s[k]]) + cw * np.array([-s[k], c[k]])
-    if ext[1] > ext[0]:
-        ext = ext[::-1]
-        a = a + np.pi / 2
-    a = (a + np.pi / 2) % np.pi - np.pi / 2
     z0 = P[:, 2].min() if z_min is None else float(z_min)
     z1 = P[:, 2].max()
-    center = np.array([center_xy[0], center_xy[1], 0.5 * (z0 + z1)])
-    return Box3D.trusted(center, np.array([ext[0], ext[1], z1 - z0]), rot_z(float(a)))
+    return canonical_yaw_box([center_xy[0], center_xy[1], 0.5 * (z0 + z1)], ext, z1 - z0, a)
+
+
+def boxes_overlap(boxes_a, boxes_b) -> np.ndarray:
+    """Whether oriented boxes intersect, pairwise: (a, b) bool (touching counts as overlap).
+
+    Separating-axis test over the 15 candidate axes (3 + 3 face normals, 9 edge cross products),
+    vectorised over all pairs. Inputs as ``(centers, sizes, Rs)``, same frame.
+    """
+    ca, sa, Ra = _as_boxes(*boxes_a)
+    cb, sb, Rb = _as_boxes(*boxes_b)
+    A = np.swapaxes(Ra, 1, 2)[:, None]                   # (a, 1, 3 axes, 3)
+    B = np.swapaxes(Rb, 1, 2)[None]                      # (1, b, 3 axes, 3)
+    A, B = np.broadcast_to(A, (len(ca), len(cb), 3, 3)), np.broadcast_to(B, (len(ca), len(cb), 3, 3))
+    cross = np.cross(A[:, :, :, None, :], B[:, :, None, :, :]).reshape(len(ca), len(cb), 9, 3)
+    axes = np.concatenate([A, B, cross], axis=2)         # (a, b, 15, 3)
+    d = cb[None] - ca[:, None]                           # (a, b, 3)
+    sep = np.abs(np.einsum("abkc,abc->abk", axes, d))
+    ra = np.einsum("abkj,aj->abk", np.abs(np.einsum("abkc,abjc->abkj", axes, A)), 0.5 * sa)
+    rb = np.einsum("abkj,bj->abk", np.abs(np.einsum("abkc,abjc->abkj", axes, B)), 0.5 * sb)
+    return ~np.any(sep > ra + rb + 1e-12, axis=2)

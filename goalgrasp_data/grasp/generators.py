@@ -34,6 +34,10 @@ class GraspConfig:
     min_points : object points needed to use them instead of the box alone.
     clearance_m : extra opening beyond an object's extent for grasps sized from points.
     rim_width_m : finger opening for rim and handle grasps (straddles a wall or bar).
+    rim_depth_m : how far the fingers reach over a container's rim.
+    rim_tilt_rad : random tilt about Y of rim grasps (containers, rings), in [-r, r].
+    gripper_filters : also reject grasps whose gripper model (fingers, palm) dips below the table
+    by more than ``table_clearance_m`` or overlaps another object's box (beyond the paper).
     """
 
     samples: int = 20
@@ -45,13 +49,17 @@ class GraspConfig:
     min_points: int = 60
     clearance_m: float = 0.006
     rim_width_m: float = 0.022
+    rim_depth_m: float = 0.012
+    rim_tilt_rad: float = 0.2
+    gripper_filters: bool = True
+    table_clearance_m: float = 0.002
 
     def __post_init__(self):
         if self.samples < 1:
             raise ConfigError(f"grasp.samples must be >= 1, got {self.samples}")
         if not 0 <= self.alpha <= 1:
             raise ConfigError(f"grasp.alpha must be in [0, 1], got {self.alpha}")
-        for f in ("th1_m", "th2_m", "clearance_m", "rim_width_m", "tilt_rad"):
+        for f in ("th1_m", "th2_m", "clearance_m", "rim_width_m", "tilt_rad", "table_clearance_m"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"grasp.{f} must be >= 0, got {getattr(self, f)}")
 
@@ -306,8 +314,9 @@ def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, 
         T = centre + (radius - wall / 2) * radial + np.array([0, 0, H / 2])
         X = np.repeat(np.array([[0, 0, -1.0]]), len(T), 0)
         R = frames_from_xy(X, radial)
-        R = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, len(R)))
-        sets.append(_make(R, T, cfg.rim_width_m, min(gripper.finger_depth_m, 0.8 * H), "container_rim"))
+        R = rotate_about_closing(R, rng.uniform(-cfg.rim_tilt_rad, cfg.rim_tilt_rad, len(R)))
+        # shallow: the fingers pinch the rim band, not the sloping wall below it
+        sets.append(_make(R, T, cfg.rim_width_m, min(gripper.finger_depth_m, cfg.rim_depth_m, 0.8 * H), "container_rim"))
     pos = np.linspace(-0.2, 0.2, 3) * H
     sets.append(_ring_grasps(2, radius, H, centre, gripper, cfg, rng, pos, "container_body", 2 * radius,
                              skip_dir=handle))
@@ -319,7 +328,10 @@ def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, 
                           min(gripper.finger_depth_m, float(shape.params.get("lid_m", 0.015))), "container_lid"))
     if handle is not None:
         span = s[0] - 2 * radius                                   # handle reach beyond the body
-        top = centre + handle * (radius + 0.5 * span) + np.array([0, 0, 0.5 * H * 0.5 + 0.25 * H])
+        bar = float(shape.params.get("handle_bar_m", 0.012))
+        # a loop of about the span's height centred at mid-height: its top bar sits half a span
+        # above the middle, half a span out from the body wall
+        top = centre + handle * (radius + 0.5 * span - 0.5 * bar) + np.array([0, 0, 0.5 * span + 0.5 * bar])
         n = cfg.samples
         T = np.repeat(top[None], n, 0) + rng.uniform(-0.25, 0.25, (n, 1)) * span * handle
         X = np.repeat(np.array([[0, 0, -1.0]]), n, 0)
@@ -363,7 +375,10 @@ def _centreline(shape: ShapeInput, cfg, bins: int = 12):
     wmin = np.full(bins, np.inf)
     np.maximum.at(wmax, idx, across)
     np.minimum.at(wmin, idx, across)
-    c = np.concatenate([mean_xy, top[:, None]], 1)[ok]
+    # the middle of each slice's across extent (silhouette edges), not the mean of the points,
+    # which leans towards the camera since only the near side is seen
+    mid_xy = mean_xy + (0.5 * (wmax + wmin))[:, None] * v[None]
+    c = np.concatenate([mid_xy, top[:, None]], 1)[ok]
     thick = (wmax - wmin)[ok]
     if len(c) < 2:
         return _centreline(ShapeInput(shape.size, None, shape.category, shape.params), cfg, bins)
@@ -395,7 +410,9 @@ def _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, kind, central: flo
     T = c[j] - np.array([0, 0, 1.0]) * r[:, None] - X * r[:, None]
     R = frames_from_xy(X, Y)
     w = thick[j] + cfg.clearance_m
-    d = np.minimum(r, gripper.finger_depth_m)
+    # fingertips a little past the widest section (pinching round bars at their equator), and
+    # never closer than 3 mm to the table for a body of height h
+    d = np.clip(np.minimum(1.5 * r, np.maximum(h - 0.003, r)), 1e-3, gripper.finger_depth_m)
     return _make(R, T, w, d, kind)
 
 
@@ -440,7 +457,7 @@ def ring_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) 
         T = 0.5 * (R_in + R_out) * radial + [0, 0, s[2] / 2]
         X = np.repeat(np.array([[0, 0, -1.0]]), m, 0)
         R = frames_from_xy(X, radial)
-        R = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, m))
+        R = rotate_about_closing(R, rng.uniform(-cfg.rim_tilt_rad, cfg.rim_tilt_rad, m))
         return _make(R, T, (R_out - R_in) + cfg.clearance_m + 0.004, min(gripper.finger_depth_m, s[2]), "ring_rim")
     axis = 1 if s[1] < s[0] else 0                                # the ring's axis: its thin side
     other = 1 - axis

@@ -13,19 +13,24 @@ from dataclasses import dataclass
 import numpy as np
 
 from goalgrasp_data.errors import ConfigError
-from goalgrasp_data.geometry.box3d import Box3D, box_corners, point_box_distance, stack_boxes
+from goalgrasp_data.geometry.box3d import Box3D, box_corners, boxes_overlap, point_box_distance, stack_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.grasp.generators import GraspConfig, GraspRegistry, ShapeInput, default_registry
 from goalgrasp_data.grasp.graspset import GraspSet
-from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.grasp.gripper import GripperSpec, gripper_boxes
 
 #: a candidate's filter bits: set where it FAILS the criterion (0 = survives all)
 EQ2_APPROACH = 1      # 1 - cos(X, g) >= TH0: approaching upwards
 EQ3_HEIGHT = 2        # grasp point not TH1 above the object's lowest point
 EQ4_WIDTH = 4         # width >= w_max
 EQ5_CLEARANCE = 8     # within TH2 of another object's box
+# beyond the paper ("additional criteria can be extracted", Sec. III-B), on by default
+# (GraspConfig.gripper_filters): the gripper model itself against the table and the other boxes
+TABLE_CLEARANCE = 16  # a finger or the palm would reach below the supporting plane
+BOX_COLLISION = 32    # a finger or the palm overlaps another object's box
 FILTER_NAMES = {EQ2_APPROACH: "eq2_approach", EQ3_HEIGHT: "eq3_height", EQ4_WIDTH: "eq4_width",
-                EQ5_CLEARANCE: "eq5_clearance"}
+                EQ5_CLEARANCE: "eq5_clearance", TABLE_CLEARANCE: "table_clearance",
+                BOX_COLLISION: "box_collision"}
 
 
 @dataclass(frozen=True)
@@ -84,6 +89,33 @@ def filter_bits(grasps_cam: GraspSet, box_cam: Box3D, others_cam: list[Box3D], g
     if others_cam:
         dist = point_box_distance(grasps_cam.T, *stack_boxes(others_cam)).min(axis=1)
         bits |= np.where(dist <= cfg.th2_m, EQ5_CLEARANCE, 0).astype(np.uint8)
+    if cfg.gripper_filters and len(grasps_cam):
+        bits |= gripper_bits(grasps_cam, lowest, others_cam, g, gripper, cfg)
+    return bits
+
+
+def gripper_parts(grasps: GraspSet, gripper: GripperSpec):
+    """The gripper's collision boxes (fingers, palm) posed at each grasp, in the grasps' frame:
+    ``centers (n, 3, 3)``, ``sizes (n, 3, 3)``, ``Rs (n, 3, 3, 3)`` (part k of grasp i)."""
+    c_loc, s_loc = gripper_boxes(grasps.width, grasps.depth, gripper)
+    centers = grasps.T[:, None] + np.einsum("nij,nkj->nki", grasps.R, c_loc)
+    Rs = np.broadcast_to(grasps.R[:, None], (len(grasps), 3, 3, 3))
+    return centers, s_loc, Rs
+
+
+def gripper_bits(grasps_cam: GraspSet, support: float, others_cam: list[Box3D], gravity: np.ndarray,
+                 gripper: GripperSpec, cfg: GraspConfig) -> np.ndarray:
+    """TABLE_CLEARANCE where a gripper part dips more than ``table_clearance_m`` below the
+    supporting plane (through the target box's lowest corner, normal to gravity); BOX_COLLISION
+    where a part overlaps another object's box (exact separating-axis test)."""
+    n = len(grasps_cam)
+    c, sz, R = gripper_parts(grasps_cam, gripper)
+    cor = box_corners(c.reshape(-1, 3), sz.reshape(-1, 3), R.reshape(-1, 3, 3)).reshape(n, -1, 3)
+    below = (cor @ gravity).max(axis=1) - support          # how far the lowest corner is below
+    bits = np.where(below > cfg.table_clearance_m, TABLE_CLEARANCE, 0).astype(np.uint8)
+    if others_cam:
+        hit = boxes_overlap((c.reshape(-1, 3), sz.reshape(-1, 3), R.reshape(-1, 3, 3)), stack_boxes(others_cam))
+        bits |= np.where(hit.reshape(n, -1).any(axis=1), BOX_COLLISION, 0).astype(np.uint8)
     return bits
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from goalgrasp_data.errors import GGDataError
-from goalgrasp_data.geometry.box3d import Box3D, box_corners, yaw_box_from_points
+from goalgrasp_data.geometry.box3d import Box3D, box_corners, yaw_box_at, yaw_box_from_points
 from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_x, rot_z
 from goalgrasp_data.scene.model import Camera, ObjectGT, Scene, SceneGT
 from goalgrasp_data.synth.catalogue import Catalogue, Category
@@ -118,7 +118,14 @@ def _make_placed(cat: Category, rng, xy, yaw) -> Placed:
     verts = mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3]
     verts[:, 2] -= verts[:, 2].min()                   # exact contact with z = 0
     table_from_obj[2, 3] -= (mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3])[:, 2].min()
-    return Placed(cat, mesh, table_from_obj, verts, yaw_box_from_points(verts, z_min=0.0))
+    if cat.rest == "upright":
+        # an upright object's own axes are yaw-only: its box follows them (a mug's box runs
+        # along its handle, 0.116 x 0.080 as DESIGN.md lists it, not the diagonal
+        # minimum-area rectangle that a thin handle allows)
+        box = yaw_box_at(verts, float(np.arctan2(table_from_obj[1, 0], table_from_obj[0, 0])), z_min=0.0)
+    else:
+        box = yaw_box_from_points(verts, z_min=0.0)
+    return Placed(cat, mesh, table_from_obj, verts, box)
 
 
 def _rects_overlap(box: Box3D, others: list[Box3D], margin: float) -> bool:
@@ -190,6 +197,13 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
     for _ in range(tries):
         cat = catalogue[names[int(rng.integers(len(names)))]]
         probe = _make_placed(cat, rng, np.zeros(2), rng.uniform(-np.pi, np.pi))
+        for _ in range(6):                    # its resting pose must stand taller than the target
+            if probe.box.size[2] >= 1.1 * t_h:
+                break
+            cat = catalogue[names[int(rng.integers(len(names)))]]
+            probe = _make_placed(cat, rng, np.zeros(2), rng.uniform(-np.pi, np.pi))
+        else:
+            continue
         r_o = 0.5 * np.linalg.norm(probe.box.size[:2])
         offsets = np.linspace(-(r_t + r_o), r_t + r_o, 13)
         gap = cfg.footprint_margin_m + rng.uniform(0.0, 0.02)

@@ -66,15 +66,18 @@ def ellipsoid(p: dict) -> trimesh.Trimesh:
 
 @register("bowl")
 def bowl(p: dict) -> trimesh.Trimesh:
-    """Open shell: ``diameter`` (rim), ``height``, ``wall`` thickness; flat foot of 45 % the diameter."""
+    """Open shell: ``diameter`` (rim), ``height``, ``wall`` thickness; flat foot of 45 % the
+    diameter; the wall flares out from the foot and ends in a short upright lip (10 mm)."""
     R, H, t = 0.5 * p["diameter"], p["height"], p["wall"]
     rf, f = 0.45 * R, 0.006
+    lip = min(0.010, 0.25 * H)
     s = np.linspace(0.0, 1.0, 12)[1:]
-    outer = np.stack([rf + (R - rf) * np.sin(0.5 * np.pi * s) ** 0.8, f + (H - f) * s ** 1.6], 1)
+    outer = np.stack([rf + (R - rf) * np.sin(0.5 * np.pi * s) ** 0.8, f + (H - lip - f) * s ** 1.6], 1)
     ri, bi = rf - t, f + t
     s2 = np.linspace(1.0, 0.0, 12)[:-1]
-    inner = np.stack([ri + (R - t - ri) * np.sin(0.5 * np.pi * s2) ** 0.8, bi + (H - bi) * s2 ** 1.6], 1)
-    prof = np.concatenate([[[0, 0], [rf, 0], [rf, f]], outer, [[R - t, H]], inner, [[ri, bi], [0, bi]]])
+    inner = np.stack([ri + (R - t - ri) * np.sin(0.5 * np.pi * s2) ** 0.8, bi + (H - lip - bi) * s2 ** 1.6], 1)
+    prof = np.concatenate([[[0, 0], [rf, 0], [rf, f]], outer, [[R, H], [R - t, H]], inner,
+                           [[ri, bi], [0, bi]]])
     return _revolve(prof)
 
 

@@ -1,0 +1,206 @@
+"""The paper's Table I protocol on synthetic scenes, with an analytic success test in place of
+a human judge, for our labels or for any detector's grasps.
+
+Per object: its surviving grasps (filter bits 0; an external detector's grasps all count), the
+top 5 by score, and the mean of ``M x beta`` over them, where M is Eq. 6 on the ground-truth box
+and beta = 1 when the grasp is analytically successful on the true meshes (collision-free,
+both fingers meet the target, antipodal force closure at mu = 0.4; ``grasp.quality``). An
+object with fewer than 5 grasps counts the missing ones as 0. Splits: single, multi, occluded
+(and the occluded targets alone). Also the share of all surviving grasps that succeed, per shape
+class and per category.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.errors import CaptureError
+from goalgrasp_data.geometry.box3d import points_in_boxes, stack_boxes
+from goalgrasp_data.geometry.transforms import invert_rigid
+from goalgrasp_data.grasp.graspset import GraspSet, kind_code
+from goalgrasp_data.grasp.quality import analytic_quality
+from goalgrasp_data.grasp.scene import scene_grasps, stability
+from goalgrasp_data.grasp.sources import objects_from_scene
+
+TOP_K = 5
+
+
+@dataclass
+class ObjectRecord:
+    scene: str
+    mix: str
+    object_id: int
+    category: str
+    shape_class: str
+    visible_fraction: float
+    is_target: bool
+    candidates: int
+    surviving: int
+    successful: int          # surviving and analytically successful
+    top5_m_beta: float       # mean of M x beta over the top 5 (missing grasps count 0)
+    top5_success: float      # share of the top 5 that succeed
+
+
+def load_scene_meshes(scene_dir: Path, scene) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The ground-truth meshes of a synthetic scene in the table frame, in gt object order."""
+    import trimesh
+
+    out = []
+    for o in scene.gt.objects:
+        if not o.mesh:
+            raise CaptureError(scene_dir / "gt.json", f"object {o.object_id} has no mesh: analytic quality needs "
+                               "the meshes of a synthetic scene")
+        path = scene_dir / o.mesh
+        if not path.is_file():
+            raise CaptureError(path, "mesh file is missing")
+        m = trimesh.load(path, force="mesh", process=False)
+        T = np.asarray(o.table_from_obj, float)
+        out.append((np.asarray(m.vertices) @ T[:3, :3].T + T[:3, 3], np.asarray(m.faces)))
+    return out
+
+
+def read_external_grasps(path: Path) -> GraspSet:
+    """Another detector's grasps for one scene, camera frame (OpenCV), metres.
+
+    ``.npy``: GraspNet-1Billion rows (n, 17) ``[score, width, height, depth, R (9, row-major),
+    T (3), object_id]`` (graspnetAPI ``GraspGroup``), X approach, Y closing.
+    ``.npz``: ``poses`` (n, 4, 4) ``cam_from_grasp``, ``width`` (n,), optional ``depth`` (n,)
+    (default 0.02), ``score`` (n,) (default 1) and ``convention``: ``graspnet`` (default; X
+    approach, Y closing, origin at the grasp point) or ``z_approach`` (z approach, x closing,
+    origin at the grasp point, as a TCP pose).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(path, "grasp file is missing")
+    if path.suffix == ".npy":
+        a = np.load(path, allow_pickle=False)
+        if a.ndim != 2 or a.shape[1] != 17:
+            raise CaptureError(path, f"GraspNet grasps must be (n, 17) rows, got {a.shape}")
+        R = a[:, 4:13].reshape(-1, 3, 3)
+        g = GraspSet(R, a[:, 13:16].astype(float), a[:, 1].astype(float), a[:, 3].astype(float),
+                     np.full(len(a), kind_code("external"), np.int16), "cam")
+        g.extra["score"] = a[:, 0].astype(float)
+        return g
+    if path.suffix == ".npz":
+        d = np.load(path, allow_pickle=False)
+        if "poses" not in d or "width" not in d:
+            raise CaptureError(path, f"npz grasps need 'poses' (n,4,4) and 'width' (n,); found {sorted(d.keys())}")
+        P = d["poses"].astype(float)
+        n = len(P)
+        conv = str(d["convention"]) if "convention" in d else "graspnet"
+        R = P[:, :3, :3]
+        if conv == "z_approach":                       # columns [x closing, y, z approach] -> [X, Y, Z]
+            R = np.stack([R[:, :, 2], R[:, :, 0], R[:, :, 1]], axis=2)
+        elif conv != "graspnet":
+            raise CaptureError(path, f"convention {conv!r} unknown; use 'graspnet' or 'z_approach'")
+        g = GraspSet(R, P[:, :3, 3], d["width"].astype(float),
+                     d["depth"].astype(float) if "depth" in d else np.full(n, 0.02),
+                     np.full(n, kind_code("external"), np.int16), "cam")
+        g.extra["score"] = d["score"].astype(float) if "score" in d else np.ones(n)
+        return g
+    raise CaptureError(path, "grasp file must be .npy (GraspNet rows) or .npz (poses + widths)")
+
+
+def assign_to_objects(grasps_cam: GraspSet, scene, table_from_cam, margin_m: float = 0.005) -> np.ndarray:
+    """Object id (n,) whose ground-truth box (grown by ``margin_m``) holds each grasp point; 0 when
+    none does (those count as failures for no object); the nearest box centre breaks ties."""
+    T_table = grasps_cam.T @ table_from_cam[:3, :3].T + table_from_cam[:3, 3]
+    boxes = [o.box_table for o in scene.gt.objects]
+    inside = points_in_boxes(T_table, *stack_boxes(boxes), margin=margin_m)
+    dist = np.linalg.norm(T_table[:, None] - np.stack([b.center for b in boxes])[None], axis=-1)
+    dist = np.where(inside, dist, np.inf)
+    ids = np.array([o.object_id for o in scene.gt.objects])
+    return np.where(inside.any(1), ids[np.argmin(dist, axis=1)], 0)
+
+
+def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt", external: Path | None = None,
+                   seed: int = 0) -> tuple[list[ObjectRecord], dict]:
+    """Records per object of one synthetic scene, plus counts of unassigned external grasps."""
+    from goalgrasp_data.scene.capture_io import read_capture
+
+    scene = read_capture(scene_dir)
+    objects, table_from_cam, skipped = objects_from_scene(scene, source)
+    meshes = load_scene_meshes(scene_dir, scene)
+    index_of = {o.object_id: i for i, o in enumerate(scene.gt.objects)}
+    cam_from_table = invert_rigid(table_from_cam)
+    extra = {"unassigned": 0, "external": 0}
+    if external is None:
+        res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed)
+        g = res.grasps
+        keep = g.extra["filter_bits"] == 0
+    else:
+        g = read_external_grasps(external)
+        oid = assign_to_objects(g, scene, table_from_cam)
+        g.extra["object_id"] = oid
+        extra.update(unassigned=int((oid == 0).sum()), external=len(g))
+        keep = oid > 0
+    g_ok = g.select(np.flatnonzero(keep))
+    oid = g_ok.extra["object_id"]
+    # Eq. 6 on the ground-truth box of the assigned object, for every grasp
+    M = np.zeros(len(g_ok))
+    for o in scene.gt.objects:                                    # per object, not per grasp
+        sel = oid == o.object_id
+        if sel.any():
+            M[sel] = stability(g_ok.select(sel), o.box_table.transformed(cam_from_table), cfg.alpha)[0]
+    g_tab = g_ok.transformed(table_from_cam, "table")
+    q = analytic_quality(g_tab.poses, g_tab.width, g_tab.depth, np.array([index_of[i] for i in oid], int),
+                         meshes, gripper, table_z=0.0)
+    beta = q["success_mu04"]
+    score = g_ok.extra["score"]
+    recs = []
+    cand = np.bincount(g.extra["object_id"], minlength=max(index_of) + 1) if len(g) else np.zeros(max(index_of) + 1, int)
+    for o in scene.gt.objects:
+        sel = np.flatnonzero(oid == o.object_id)
+        top = sel[np.argsort(-score[sel], kind="stable")[:TOP_K]]
+        mb = np.zeros(TOP_K)
+        mb[:len(top)] = M[top] * beta[top]
+        recs.append(ObjectRecord(scene.name, scene.gt.mix, o.object_id, o.category, str(o.shape_class),
+                                 float(o.visible_fraction), o.object_id == scene.gt.target_id,
+                                 int(cand[o.object_id]), int(len(sel)), int(beta[sel].sum()),
+                                 float(mb.mean()), float(beta[top].sum() / TOP_K)))
+    return recs, extra
+
+
+def _mean(v):
+    v = list(v)
+    return float(np.mean(v)) if v else None
+
+
+def aggregate(records: list[ObjectRecord], extras: list[dict]) -> dict:
+    """Table I figures: mean top-5 M x beta overall and per split; success shares per class/category."""
+    def split(pred):
+        rs = [r for r in records if pred(r)]
+        return {"objects": len(rs), "top5_m_beta": _mean(r.top5_m_beta for r in rs),
+                "top5_success": _mean(r.top5_success for r in rs)}
+
+    def share(key):
+        out = {}
+        for k in sorted({getattr(r, key) for r in records}):
+            rs = [r for r in records if getattr(r, key) == k]
+            surv = sum(r.surviving for r in rs)
+            succ = sum(r.successful for r in rs)
+            out[k] = {"objects": len(rs), "surviving": surv, "successful": succ,
+                      "success_share": succ / surv if surv else 0.0,
+                      "objects_with_success": sum(r.successful > 0 for r in rs),
+                      "top5_m_beta": _mean(r.top5_m_beta for r in rs)}
+        return out
+
+    return {
+        "overall": split(lambda r: True),
+        "single": split(lambda r: r.mix == "single"),
+        "multi": split(lambda r: r.mix == "multi"),
+        "occluded": split(lambda r: r.mix == "occluded"),
+        "occluded_targets": split(lambda r: r.mix == "occluded" and r.is_target),
+        "per_shape_class": share("shape_class"),
+        "per_category": share("category"),
+        "external_grasps": sum(e["external"] for e in extras),
+        "unassigned_external_grasps": sum(e["unassigned"] for e in extras),
+        "paper_table_1": {"mean": 0.856, "single": 0.857, "multi": 0.866, "occluded": 0.846},
+    }
+
+
+def records_to_json(records: list[ObjectRecord]) -> list[dict]:
+    return [asdict(r) for r in records]
