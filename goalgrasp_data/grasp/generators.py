@@ -377,10 +377,11 @@ def _centreline(shape: ShapeInput, cfg, bins: int = 12):
     np.minimum.at(wmin, idx, across)
     # the middle of each slice's across extent (silhouette edges), not the mean of the points,
     # which leans towards the camera since only the near side is seen
-    mid_xy = mean_xy + (0.5 * (wmax + wmin))[:, None] * v[None]
+    mid_off = np.where(ok, 0.5 * (np.where(ok, wmax, 0) + np.where(ok, wmin, 0)), 0.0)
+    mid_xy = mean_xy + mid_off[:, None] * v[None]
     c = np.concatenate([mid_xy, top[:, None]], 1)[ok]
     thick = (wmax - wmin)[ok]
-    if len(c) < 2:
+    if len(c) < 2:                       # too few slices hold points: the box's axis instead
         return _centreline(ShapeInput(shape.size, None, shape.category, shape.params), cfg, bins)
     tan2 = np.gradient(c[:, :2], axis=0)
     tan = np.concatenate([tan2, np.zeros((len(c), 1))], 1)

@@ -64,3 +64,18 @@ def write_grasps_npz(path: str | Path, res, camera, source: str) -> Path:
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
     return path
+
+
+def to_graspnet_rows(grasps, height_m: float = 0.02) -> np.ndarray:
+    """GraspNet-1Billion rows (n, 17) float32 ``[score, width, height, depth, R (9, row-major),
+    T (3), object_id]`` from a GraspSet in the camera frame (graspnetAPI ``GraspGroup`` layout)."""
+    n = len(grasps)
+    rows = np.zeros((n, 17), np.float32)
+    rows[:, 0] = grasps.extra.get("score", np.ones(n))
+    rows[:, 1] = grasps.width
+    rows[:, 2] = height_m
+    rows[:, 3] = grasps.depth
+    rows[:, 4:13] = grasps.R.reshape(n, 9)
+    rows[:, 13:16] = grasps.T
+    rows[:, 16] = grasps.extra.get("object_id", np.full(n, -1))
+    return rows

@@ -28,6 +28,7 @@ EQ5_CLEARANCE = 8     # within TH2 of another object's box
 # (GraspConfig.gripper_filters): the gripper model itself against the table and the other boxes
 TABLE_CLEARANCE = 16  # a finger or the palm would reach below the supporting plane
 BOX_COLLISION = 32    # a finger or the palm overlaps another object's box
+POINT_MARGIN_M = 0.005   # object points kept within this distance outside their box
 FILTER_NAMES = {EQ2_APPROACH: "eq2_approach", EQ3_HEIGHT: "eq3_height", EQ4_WIDTH: "eq4_width",
                 EQ5_CLEARANCE: "eq5_clearance", TABLE_CLEARANCE: "table_clearance",
                 BOX_COLLISION: "box_collision"}
@@ -170,6 +171,8 @@ def object_grasps(obj: ObjectInput, others: list[ObjectInput], table_from_cam: n
     if obj.points_table is not None and len(obj.points_table):
         P = np.asarray(obj.points_table, float)
         pts = P @ obj_from_table[:3, :3].T + obj_from_table[:3, 3]
+        # the box defines the object: points beyond it (flying pixels, a neighbour's edge) are noise
+        pts = pts[np.all(np.abs(pts) <= 0.5 * obj.box_table.size + POINT_MARGIN_M, axis=1)]
     shape = ShapeInput(obj.box_table.size, pts, obj.category, cat.grasp or {})
     g_obj = registry[cat.shape_class](shape, gripper, cfg, rng)
     cam_from_table = invert_rigid(table_from_cam)
