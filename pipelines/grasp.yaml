@@ -24,4 +24,5 @@ grasp:
   rim_depth_m: 0.012
   rim_tilt_rad: 0.2
   gripper_filters: true     # beyond the paper: the gripper model vs the table and other boxes
-  table_clearance_m: 0.002
+  table_clearance_m: 0.001
+  line_tilt_rad: 0.4        # curved / tool grasps: tilt about the centreline

@@ -186,14 +186,15 @@ def test_gripper_filters_on_hand_built_cases():
 def test_stability_matches_hand_computation():
     box = Box3D([0, 0, 0.05], [0.06, 0.08, 0.1], np.eye(3))
     half_diag = 0.5 * np.sqrt(0.06 ** 2 + 0.08 ** 2 + 0.1 ** 2)
-    # top-down at the top centre, closing along x: gripper plane is y = 0 through the COG -> d1 = 0
+    # top-down at the top centre, closing along x: gripper plane is y = 0 through the COG -> d1 = 0;
+    # the touch point is T + (d/2) X = (0, 0, 0.1 - 0.01): 0.04 from the COG
     g = hand_grasps(T=[[0, 0, 0.1], [0.01, 0.02, 0.1]], X=[[0, 0, -1]] * 2, Y=[[1, 0, 0]] * 2, width=0.07)
     M, d1, d2 = stability(g, box, 0.5)
-    assert d1[0] == pytest.approx(0.0) and d2[0] == pytest.approx(0.05)
-    assert M[0] == pytest.approx(0.5 * 1 + 0.5 * (1 - 0.05 / half_diag))
+    assert d1[0] == pytest.approx(0.0) and d2[0] == pytest.approx(0.04)
+    assert M[0] == pytest.approx(0.5 * 1 + 0.5 * (1 - 0.04 / half_diag))
     # offset grasp: plane normal Z = X x Y = (0,0,-1) x (1,0,0) = (0,-1,0); d1 = |y offset| = 0.02
     assert d1[1] == pytest.approx(0.02)
-    assert d2[1] == pytest.approx(np.sqrt(0.01 ** 2 + 0.02 ** 2 + 0.05 ** 2))
+    assert d2[1] == pytest.approx(np.sqrt(0.01 ** 2 + 0.02 ** 2 + 0.04 ** 2))
     assert M[1] == pytest.approx(0.5 * (1 - 0.02 / half_diag) + 0.5 * (1 - d2[1] / half_diag))
 
 

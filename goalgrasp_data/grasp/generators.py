@@ -36,8 +36,9 @@ class GraspConfig:
     rim_width_m : finger opening for rim and handle grasps (straddles a wall or bar).
     rim_depth_m : how far the fingers reach over a container's rim.
     rim_tilt_rad : random tilt about Y of rim grasps (containers, rings), in [-r, r].
-    gripper_filters : also reject grasps whose gripper model (fingers, palm) dips below the table
-    by more than ``table_clearance_m`` or overlaps another object's box (beyond the paper).
+    line_tilt_rad : random tilt about the centreline of curved and tool grasps, in [-r, r].
+    gripper_filters : also reject grasps whose gripper model (fingers, palm) comes nearer than
+    ``table_clearance_m`` to the table or overlaps another object's box (beyond the paper).
     """
 
     samples: int = 20
@@ -51,8 +52,9 @@ class GraspConfig:
     rim_width_m: float = 0.022
     rim_depth_m: float = 0.012
     rim_tilt_rad: float = 0.2
+    line_tilt_rad: float = 0.4
     gripper_filters: bool = True
-    table_clearance_m: float = 0.002
+    table_clearance_m: float = 0.001
 
     def __post_init__(self):
         if self.samples < 1:
@@ -399,7 +401,7 @@ def _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, kind, central: flo
     c, tan, thick = c[keep], tan[keep], thick[keep]
     m = cfg.samples
     j = rng.integers(0, len(c), 2 * m * 3)
-    ang = rng.uniform(-cfg.tilt_rad, cfg.tilt_rad, len(j))
+    ang = rng.uniform(-cfg.line_tilt_rad, cfg.line_tilt_rad, len(j))
     up = np.array([0, 0, 1.0])
     across = np.cross(up, tan[j])
     across /= np.linalg.norm(across, axis=1, keepdims=True)
@@ -411,15 +413,18 @@ def _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, kind, central: flo
     T = c[j] - np.array([0, 0, 1.0]) * r[:, None] - X * r[:, None]
     R = frames_from_xy(X, Y)
     w = thick[j] + cfg.clearance_m
-    # fingertips a little past the widest section (pinching round bars at their equator), and
-    # never closer than 3 mm to the table for a body of height h
-    d = np.clip(np.minimum(1.5 * r, np.maximum(h - 0.003, r)), 1e-3, gripper.finger_depth_m)
+    # fingertips a little past the widest section (pinching round bars at their equator), but the
+    # lower finger's lowest corner stays 3 mm above the table (the box bottom, z = -h/2)
+    lift = (T[:, 2] + h / 2 - 0.003 - (w / 2 + gripper.finger_thickness_m) * np.abs(R[:, 2, 1])
+            - 0.5 * gripper.finger_width_m * np.abs(R[:, 2, 2]))
+    d_table = lift / np.maximum(-R[:, 2, 0], 1e-6)
+    d = np.clip(np.minimum(1.5 * r, d_table), 1e-3, gripper.finger_depth_m)
     return _make(R, T, w, d, kind)
 
 
 def curved_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
     """Along the centreline of the object's points (PCA + bins; the box's long axis under
-    occlusion), over the central 80 %: X down (tilted about the line), Y normal to the tangent,
+    occlusion), over the central 80 %: X down (tilted about the line by up to ``line_tilt_rad``), Y normal to the tangent,
     width = the local thickness plus clearance."""
     c, tan, thick = _centreline(shape, cfg)
     return _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, "curved_top", central=0.8)

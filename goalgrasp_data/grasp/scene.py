@@ -106,14 +106,14 @@ def gripper_parts(grasps: GraspSet, gripper: GripperSpec):
 
 def gripper_bits(grasps_cam: GraspSet, support: float, others_cam: list[Box3D], gravity: np.ndarray,
                  gripper: GripperSpec, cfg: GraspConfig) -> np.ndarray:
-    """TABLE_CLEARANCE where a gripper part dips more than ``table_clearance_m`` below the
-    supporting plane (through the target box's lowest corner, normal to gravity); BOX_COLLISION
+    """TABLE_CLEARANCE where a gripper part comes nearer than ``table_clearance_m`` to the
+    supporting plane (or below it) (through the target box's lowest corner, normal to gravity); BOX_COLLISION
     where a part overlaps another object's box (exact separating-axis test)."""
     n = len(grasps_cam)
     c, sz, R = gripper_parts(grasps_cam, gripper)
     cor = box_corners(c.reshape(-1, 3), sz.reshape(-1, 3), R.reshape(-1, 3, 3)).reshape(n, -1, 3)
     below = (cor @ gravity).max(axis=1) - support          # how far the lowest corner is below
-    bits = np.where(below > cfg.table_clearance_m, TABLE_CLEARANCE, 0).astype(np.uint8)
+    bits = np.where(below > -cfg.table_clearance_m, TABLE_CLEARANCE, 0).astype(np.uint8)
     if others_cam:
         hit = boxes_overlap((c.reshape(-1, 3), sz.reshape(-1, 3), R.reshape(-1, 3, 3)), stack_boxes(others_cam))
         bits |= np.where(hit.reshape(n, -1).any(axis=1), BOX_COLLISION, 0).astype(np.uint8)
@@ -124,16 +124,19 @@ def stability(grasps_cam: GraspSet, box_cam: Box3D, alpha: float):
     """Eq. 6 with the box centre as the COG: returns ``(M, d1, d2)``, each (n,).
 
     d1 : distance (m) from the COG to the gripper plane (the plane through T spanned by X and Y,
-    normal Z). d2 : distance (m) from the touch point T to the COG. Both normalised by half the
-    box diagonal: ``M = alpha (1 - d1 / (l/2)) + (1 - alpha) (1 - d2 / (l/2))``.
+    normal Z). d2 : distance (m) from the touch point to the COG, the touch point being the
+    centre of the finger pads' reach, ``T + (d / 2) X`` (the fingers touch the object between the
+    grasp point and their tips; the paper does not define it further). Both normalised by half
+    the box diagonal: ``M = alpha (1 - d1 / (l/2)) + (1 - alpha) (1 - d2 / (l/2))``, clipped to [0, 1].
     """
     c = box_cam.center
     half = 0.5 * float(np.linalg.norm(box_cam.size))
     Z = grasps_cam.R[:, :, 2]
     d1 = np.abs(np.einsum("ij,ij->i", c[None] - grasps_cam.T, Z))
-    d2 = np.linalg.norm(grasps_cam.T - c, axis=1)
+    touch = grasps_cam.T + 0.5 * grasps_cam.depth[:, None] * grasps_cam.approach
+    d2 = np.linalg.norm(touch - c, axis=1)
     M = alpha * (1 - d1 / half) + (1 - alpha) * (1 - d2 / half)
-    return M, d1, d2
+    return np.clip(M, 0.0, 1.0), d1, d2
 
 
 @dataclass
