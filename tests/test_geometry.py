@@ -170,3 +170,14 @@ def test_table_plane_ransac(rng):
     assert np.abs(np.median(z_in_est)) < 1e-3                   # origin on the plane
     with pytest.raises(GeometryError, match="no table plane"):
         estimate_table_from_cam(rng.uniform(-1, 1, (3000, 3)) + [0, 0, 2], rng)
+
+
+def test_boxes_overlap_agrees_with_exact_intersection(rng):
+    from goalgrasp_data.geometry.box3d import boxes_overlap
+
+    ca, sa, Ra = random_boxes(rng, 150)
+    cb, sb, Rb = random_boxes(rng, 150)
+    ov = np.diag(boxes_overlap((ca, sa, Ra), (cb, sb, Rb)))
+    ref = np.array([reference_iou((ca[i], sa[i], Ra[i]), (cb[i], sb[i], Rb[i])) > 0 for i in range(150)])
+    np.testing.assert_array_equal(ov, ref)
+    assert ov.any() and not ov.all()

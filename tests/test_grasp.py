@@ -250,3 +250,25 @@ def test_cli_grasps(tmp_path):
     assert "surviving" in res.output and str(d["objects_category"][0]) in res.output
     res = runner.invoke(main, ["grasps", str(scenes / "scene_000000"), "--target", "teapot", "--out", str(out)])
     assert res.exit_code == 2 and "matches no object" in res.output
+
+
+def test_gripper_and_grasp_config_from_yaml(tmp_path):
+    from goalgrasp_data.grasp.io import load_grasp_config
+
+    gripper, cfg = load_grasp_config()                       # pipelines/grasp.yaml: the xArm Gripper
+    assert gripper.stroke_m == (0.0, 0.084) and gripper.w_max_m == 0.080 and gripper.finger_depth_m == 0.03
+    assert (cfg.th0, cfg.th1_m, cfg.th2_m, cfg.alpha) == (1.05, 0.015, 0.03, 0.5)
+    p = tmp_path / "g.yaml"
+    p.write_text("gripper:\n  stroke_m: [0, 0.1]\n  w_max_m: 0.095\ngrasp:\n  samples: 5\n")
+    g2, c2 = load_grasp_config(p)
+    assert g2.w_max_m == 0.095 and c2.samples == 5
+    assert GripperSpec.from_yaml(p).w_max_m == 0.095
+    p.write_text("gripper:\n  stroke: [0, 0.1]\n")
+    with pytest.raises(ConfigError, match="unknown keys \\['stroke'\\]"):
+        load_grasp_config(p)
+    p.write_text("gripper:\n  w_max_m: 0.2\n")
+    with pytest.raises(ConfigError, match="w_max_m must be in"):
+        load_grasp_config(p)
+    p.write_text("grasp:\n  alpha: 2\n")
+    with pytest.raises(ConfigError, match="alpha"):
+        load_grasp_config(p)

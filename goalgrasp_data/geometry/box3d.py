@@ -366,17 +366,24 @@ def boxes_overlap(boxes_a, boxes_b) -> np.ndarray:
     """Whether oriented boxes intersect, pairwise: (a, b) bool (touching counts as overlap).
 
     Separating-axis test over the 15 candidate axes (3 + 3 face normals, 9 edge cross products),
-    vectorised over all pairs. Inputs as ``(centers, sizes, Rs)``, same frame.
+    vectorised over the pairs whose bounding spheres meet (the others cannot overlap). Inputs as
+    ``(centers, sizes, Rs)``, same frame.
     """
     ca, sa, Ra = _as_boxes(*boxes_a)
     cb, sb, Rb = _as_boxes(*boxes_b)
-    A = np.swapaxes(Ra, 1, 2)[:, None]                   # (a, 1, 3 axes, 3)
-    B = np.swapaxes(Rb, 1, 2)[None]                      # (1, b, 3 axes, 3)
-    A, B = np.broadcast_to(A, (len(ca), len(cb), 3, 3)), np.broadcast_to(B, (len(ca), len(cb), 3, 3))
-    cross = np.cross(A[:, :, :, None, :], B[:, :, None, :, :]).reshape(len(ca), len(cb), 9, 3)
-    axes = np.concatenate([A, B, cross], axis=2)         # (a, b, 15, 3)
-    d = cb[None] - ca[:, None]                           # (a, b, 3)
-    sep = np.abs(np.einsum("abkc,abc->abk", axes, d))
-    ra = np.einsum("abkj,aj->abk", np.abs(np.einsum("abkc,abjc->abkj", axes, A)), 0.5 * sa)
-    rb = np.einsum("abkj,bj->abk", np.abs(np.einsum("abkc,abjc->abkj", axes, B)), 0.5 * sb)
-    return ~np.any(sep > ra + rb + 1e-12, axis=2)
+    out = np.zeros((len(ca), len(cb)), dtype=bool)
+    ra, rb = 0.5 * np.linalg.norm(sa, axis=1), 0.5 * np.linalg.norm(sb, axis=1)
+    near = np.linalg.norm(ca[:, None] - cb[None], axis=-1) <= ra[:, None] + rb[None]
+    i, j = np.nonzero(near)
+    if len(i) == 0:
+        return out
+    A, B = np.swapaxes(Ra[i], 1, 2), np.swapaxes(Rb[j], 1, 2)          # (p, 3 axes, 3)
+    cross = np.cross(A[:, :, None, :], B[:, None, :, :]).reshape(len(i), 9, 3)
+    axes = np.concatenate([A, B, cross], axis=1)                      # (p, 15, 3)
+    d = cb[j] - ca[i]
+    sep = np.abs(np.einsum("pkc,pc->pk", axes, d))
+    proj_a = np.abs(axes @ np.swapaxes(A, 1, 2))                       # (p, 15, 3): |L . A_k|
+    proj_b = np.abs(axes @ np.swapaxes(B, 1, 2))
+    r = np.einsum("pkj,pj->pk", proj_a, 0.5 * sa[i]) + np.einsum("pkj,pj->pk", proj_b, 0.5 * sb[j])
+    out[i, j] = ~np.any(sep > r + 1e-12, axis=1)
+    return out
