@@ -19,7 +19,7 @@ grasp:
   th2_m: 0.03               # Eq. 5
   alpha: 0.5                # Eq. 6
   min_points: 60
-  clearance_m: 0.006
+  clearance_m: 0.012
   rim_width_m: 0.022
   rim_depth_m: 0.012
   rim_tilt_rad: 0.2

@@ -48,7 +48,7 @@ class GraspConfig:
     th2_m: float = 0.03
     alpha: float = 0.5
     min_points: int = 60
-    clearance_m: float = 0.006
+    clearance_m: float = 0.012
     rim_width_m: float = 0.022
     rim_depth_m: float = 0.012
     rim_tilt_rad: float = 0.2

@@ -27,11 +27,13 @@ Resolution limits (both set by the keyword arguments of ``analytic_quality``):
   smaller than about ``2 * spacing_m`` wholly inside a box. The table test is exact (the shrunk
   boxes' corners against ``z = table_z``). Meshes must be watertight; overlapping connected
   components (a mug's handle through its wall) are tested one by one, so their union counts.
-* Contacts come from 3 x 3 closing rays per finger: X at the fingertip (``depth``), half-way, and
-  ``max(depth - finger_length, 0)`` (the pad is clipped at the grasp point: material behind the
-  grasp point is left to the collision test), Z at ``0, +-0.4 * finger_width``. A feature that
-  lies between the rays is not seen as a contact. Hits within ``tol_m`` of a finger's first touch
-  form its contact patch; the contact is the patch centroid and its normal the mean face normal.
+* Contacts come from 5 x 3 closing rays per finger: X at 5 even steps from the fingertip
+  (``depth``) to ``max(depth - finger_length, min(GRAZE_M, depth / 2))`` (the pad is clipped just
+  short of the grasp point: material behind it is left to the collision test, and rays in the
+  surface plane at T would graze it), Z at ``0, +-0.4 * finger_width``. A feature that lies
+  between the rays is not seen as a contact. Hits within ``PATCH_M`` (1.5 mm, pad compliance) of
+  a finger's first touch form its contact patch; the contact is the patch centroid and its normal
+  the mean face normal.
   Face normals of the mesh are used (faceted meshes give faceted normals).
 """
 
@@ -43,7 +45,7 @@ from goalgrasp_data.grasp.gripper import GripperSpec, gripper_boxes
 
 #: default friction coefficients tested for force closure (GraspNet-1Billion's list)
 DEFAULT_MUS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)
-_PAD_X_FRACTIONS = (0.0, 0.5, 1.0)        # 0: fingertip (X = depth), 1: X = max(depth - L, 0)
+_PAD_X_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)   # 0: fingertip (X = depth), 1: the pad end nearest T
 _PAD_Z_FRACTIONS = (0.0, -0.4, 0.4)       # times finger_width_m
 _POINTS_PER_CHUNK = 1_000_000             # collision samples handled per Open3D call
 
@@ -315,7 +317,7 @@ def pad_rays(poses, width, depth, spec: GripperSpec, tol_m: float = 5e-4):
     """Closing rays of both fingers in W.
 
     Returns origins (n, 2, k, 3) and unit directions (n, 2, k, 3), side 0 the +Y ("left") finger
-    casting towards -Y, side 1 the -Y ("right") finger casting towards +Y; k = 9 pad lines. The
+    casting towards -Y, side 1 the -Y ("right") finger casting towards +Y; k = 15 pad lines. The
     origins sit ``tol_m`` behind each inner face (a hit distance minus ``tol_m`` is the distance
     from the face).
     """
@@ -366,7 +368,7 @@ def closing_contacts(poses, width, depth, target, meshes, spec: GripperSpec, tol
                      patch_m: float = PATCH_M) -> dict:
     """Where each finger first touches when closing from ``width`` (frame W, metres).
 
-    Returns ``ok_left``/``ok_right`` (n,) bool (that finger's first touch, over its 9 pad lines and
+    Returns ``ok_left``/``ok_right`` (n,) bool (that finger's first touch, over its 15 pad lines and
     all meshes, is the target and lies within the opening), ``left``/``right`` (n, 3) contact
     points (patch centroids: hits on the target within ``patch_m`` of the first touch, a stand-in
     for the compliance of real finger pads, which spread a contact over curved or thin walls) and
