@@ -196,7 +196,7 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, json_out, limit, config):
     summary.update(scenes=len(dirs) - len(failed), failed=failed, boxes=boxes if not grasps_dir else "external")
     click.echo(f"{'split':<18}{'objects':>8}{'top-5 M x beta':>16}{'top-5 success':>15}   paper")
     paper = summary["paper_table_1"]
-    for k in ("overall", "single", "multi", "occluded", "occluded_targets"):
+    for k in ("overall", "single", "multi", "occluded", "occluded_targets", "graspable_objects"):
         v = summary[k]
         fmt = lambda x: f"{x:.3f}" if x is not None else "-"  # noqa: E731
         ref = paper.get("mean" if k == "overall" else k)

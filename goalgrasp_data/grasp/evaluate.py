@@ -194,6 +194,9 @@ def aggregate(records: list[ObjectRecord], extras: list[dict]) -> dict:
         "multi": split(lambda r: r.mix == "multi"),
         "occluded": split(lambda r: r.mix == "occluded"),
         "occluded_targets": split(lambda r: r.mix == "occluded" and r.is_target),
+        # objects whose surviving pool holds at least one successful grasp: how well the score
+        # ranks what the generator offers, apart from objects no grasp of this gripper can hold
+        "graspable_objects": split(lambda r: r.successful > 0),
         "per_shape_class": share("shape_class"),
         "per_category": share("category"),
         "external_grasps": sum(e["external"] for e in extras),

@@ -338,7 +338,8 @@ def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, 
         T = np.repeat(top[None], n, 0) + rng.uniform(-0.25, 0.25, (n, 1)) * span * handle
         X = np.repeat(np.array([[0, 0, -1.0]]), n, 0)
         Y = np.repeat(np.cross([0, 0, 1.0], handle)[None], n, 0)
-        R = rotate_about_closing(frames_from_xy(X, Y), rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, n))
+        # no tilt about Y here: it would swing the fingers along the handle into the body
+        R = frames_from_xy(X, Y)
         sets.append(_make(R, T, cfg.rim_width_m, gripper.finger_depth_m / 2, "container_handle"))
     return GraspSet.concat(sets)
 
