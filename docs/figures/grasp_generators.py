@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from goalgrasp_data.geometry.box3d import EDGES, box_corners, yaw_box_from_points  # noqa: E402
-from goalgrasp_data.geometry.transforms import invert_rigid, transform_points  # noqa: E402
+from goalgrasp_data.geometry.transforms import transform_points  # noqa: E402
 from goalgrasp_data.grasp import GraspConfig, GripperSpec, ShapeInput, default_registry  # noqa: E402
 from goalgrasp_data.synth.catalogue import load_catalogue  # noqa: E402
 from goalgrasp_data.synth.templates import template  # noqa: E402
@@ -54,8 +54,6 @@ def main(out=ROOT / "docs" / "img" / "grasp_generators.png"):
         rest = tpl.rest_from_obj[int(np.argmax(tpl.rest_probs))]
         verts = transform_points(rest, tpl.mesh.vertices)            # resting on z = 0, table frame
         box = yaw_box_from_points(verts, z_min=0.0)
-        obj_from_table = invert_rigid(box.frame_from_obj)
-        pts_obj = transform_points(obj_from_table, verts)
         g = reg[c.shape_class](ShapeInput(box.size, None, name, c.grasp or {}), gripper, cfg, rng)
         g = g.transformed(box.frame_from_obj, "table")
         ax = fig.add_subplot(3, 3, k + 1, projection="3d")
@@ -74,7 +72,6 @@ def main(out=ROOT / "docs" / "img" / "grasp_generators.png"):
         ax.view_init(elev=25, azim=-60)
         ax.set_title(f"{name}: {title}\n{len(g)} candidates (28 drawn)", fontsize=9)
         ax.tick_params(labelsize=5)
-        del pts_obj
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)

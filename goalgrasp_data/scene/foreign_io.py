@@ -28,14 +28,13 @@ reading). Every bad input raises ``CaptureError`` naming the file and the proble
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from goalgrasp_data.errors import CaptureError
-from goalgrasp_data.scene.capture_io import _imread, read_depth, read_rgb
+from goalgrasp_data.scene.capture_io import _imread, _read_json, read_depth, read_rgb
 from goalgrasp_data.scene.model import Camera, Scene
 
 AZURE_COLOR_EXTS = (".jpg", ".jpeg", ".png")
@@ -51,12 +50,7 @@ def _frame_sort_key(stem: str):
 
 
 def _read_json_object(path: Path) -> dict:
-    if not path.is_file():
-        raise CaptureError(path, "file is missing")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CaptureError(path, f"is not valid JSON: {e}") from None
+    data = _read_json(path, None)
     if not isinstance(data, dict):
         raise CaptureError(path, f"must hold a JSON object, got {type(data).__name__}")
     return data

@@ -21,7 +21,7 @@ import trimesh
 
 from goalgrasp_data.errors import GGDataError
 from goalgrasp_data.geometry.box3d import Box3D, box_corners, yaw_box_at, yaw_box_from_points
-from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_x, rot_z
+from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_z
 from goalgrasp_data.scene.model import Camera, ObjectGT, Scene, SceneGT
 from goalgrasp_data.synth.catalogue import Catalogue, Category
 from goalgrasp_data.synth.render import Light, NoiseModel, render_scene, visible_fraction_candidates
