@@ -272,3 +272,29 @@ def test_gripper_and_grasp_config_from_yaml(tmp_path):
     p.write_text("grasp:\n  alpha: 2\n")
     with pytest.raises(ConfigError, match="alpha"):
         load_grasp_config(p)
+
+
+def test_uncalibrated_capture_uses_ransac_table(tmp_path):
+    """A capture without table_from_cam: the table frame comes from the plane fit, and the
+    visible-points boxes and grasps come out as with the true frame (within a few mm)."""
+    import json as _json
+
+    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.synth.runner import run_synth
+
+    run_synth(tmp_path / "s", 1, seed=8, mix=(("multi", 1.0),), progress=False)
+    d = tmp_path / "s" / "scene_000000"
+    true_objs, true_T, _ = objects_from_scene(read_capture(d), "visible")
+    cam = _json.loads((d / "camera.json").read_text())
+    cam["table_from_cam"] = None
+    (d / "camera.json").write_text(_json.dumps(cam))
+    scene = read_capture(d)
+    assert scene.camera.table_from_cam is None
+    est_objs, est_T, _ = objects_from_scene(scene, "visible")
+    assert np.degrees(np.arccos(np.clip(est_T[2, :3] @ true_T[2, :3], -1, 1))) < 1.0
+    for a, b in zip(true_objs, est_objs):
+        assert abs(a.box_table.size[2] - b.box_table.size[2]) < 0.006      # heights above the table agree
+    res = CliRunner().invoke(main, ["grasps", str(d), "--boxes", "visible", "--out", str(tmp_path / "g.npz")])
+    assert res.exit_code == 0, res.output
+    assert "surviving" in res.output
