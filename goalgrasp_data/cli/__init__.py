@@ -213,5 +213,77 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, json_out, limit, config):
         os.replace(tmp, json_out)
 
 
+@main.group("rcv")
+def rcv_group():
+    """Recursive Cross-View: 3D boxes from 2D detectors (front RGB, top and side projections).
+
+    \b
+    Example:
+      gg-data synth --out scenes --scenes 200 --seed 1
+      gg-data rcv labels scenes --out labels
+      gg-data rcv train labels --out model --epochs 50
+    """
+
+
+@rcv_group.command("labels")
+@click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Label set folder to write.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the train/val split and box jitter.")
+@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Share of scenes kept for validation.")
+def rcv_labels_cmd(scenes_dir, out, seed, val_fraction):
+    """Write RCV training labels from synthetic scenes' ground truth (ultralytics layout).
+
+    One dataset per view under OUT/{front,top,side}/ with data.yaml: front = the RGB image with
+    every object's amodal 2D box; top / side = the orthographic projections of each object's
+    frustum at each recursion level, with the projected 3D box (oriented in the top view).
+
+    \b
+    Example:
+      gg-data rcv labels scenes --out labels
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.rcv.labels import write_label_set
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    dirs = sorted(p for p in Path(scenes_dir).glob("scene_*") if p.is_dir())
+    if not dirs:
+        _fail(GGDataError(f"{scenes_dir}: no scene_* folders; run `gg-data synth --out {scenes_dir}` first"))
+    try:
+        m = write_label_set(dirs, out, load_catalogue().names(), seed=seed, val_fraction=val_fraction)
+    except (GGDataError, ValueError) as e:
+        _fail(e)
+    click.echo(f"wrote label set {out}: " + ", ".join(f"{v} {c['train']} train / {c['val']} val"
+                                                     for v, c in sorted(m["images"].items())))
+
+
+@rcv_group.command("train")
+@click.argument("labels_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Model folder to write.")
+@click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True)
+@click.option("--imgsz", type=click.IntRange(min=32), default=None, help="One image size for every view (default: 320 front, 256 top/side).")
+@click.option("--device", default="cpu", show_default=True, help="cpu, or a CUDA device index such as 0.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True)
+def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
+    """Train the per-view YOLO detectors (from model yamls, offline) on a label set.
+
+    Writes OUT/front.pt, OUT/top.pt (oriented boxes), OUT/side.pt and OUT/manifest.json (views,
+    classes, image sizes, data hash, metrics).
+
+    \b
+    Example:
+      gg-data rcv train labels --out model --epochs 50
+    """
+    from goalgrasp_data.rcv.train import train_rcv
+
+    try:
+        m = train_rcv(labels_dir, out, epochs=epochs, imgsz=imgsz, device=device, seed=seed, batch=batch)
+    except (GGDataError, ValueError) as e:
+        _fail(e)
+    click.echo(f"wrote {out}: " + ", ".join(f"{v} mAP50 {m['metrics'][v].get('metrics/mAP50(B)', 0):.3f}"
+                                          for v in m["views"]))
+
+
 if __name__ == "__main__":
     main()

@@ -1,0 +1,181 @@
+"""RCV label sets: 2D labels per view (front RGB, top, side) and per recursion level, turned into
+ultralytics datasets (one per view) with ``data.yaml``.
+
+The recursion (DESIGN.md, RCV; shared by label generation and inference, so both see the same
+images): level 1 takes the frustum of the object's front-view 2D box (valid-depth pixels inside
+it, in the table frame, without the table itself: points lower than ``TABLE_CLEAR_M``) and
+renders its top and side views centred on the points; level k > 1 keeps the frustum points inside
+the previous level's 3D box grown by ``GROW_M`` and renders views centred on that box. For
+synthetic scenes the labels are the ground-truth amodal box projected into each view; the
+"previous box" of level 2 is the ground truth jittered the way a detector errs, so the
+detectors learn to correct it. Real captures get the same labels from the labelling tool, in
+``labels.json`` (``schemas/labels/rcv_labels.v1.schema.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.geometry.box3d import Box3D, box_corners, points_in_boxes
+from goalgrasp_data.geometry.pointcloud import backproject, project_points
+from goalgrasp_data.geometry.transforms import invert_rigid, rot_z, transform_points
+from goalgrasp_data.rcv.crossview import box_to_view_aabb, box_to_view_obb, render_view, views_for_points
+
+TABLE_CLEAR_M = 0.004
+GROW_M = 0.02
+LEVELS = 2
+VIEW_SCALE_M = 0.002
+VIEW_SIZE_PX = 256
+LABEL_SCHEMA_VERSION = "1.0.0"
+
+
+def front_box(box_table: Box3D, camera, cam_from_table: np.ndarray) -> np.ndarray | None:
+    """Amodal 2D box ``[u0, v0, u1, v1]`` (pixels) of a table-frame 3D box in the camera image,
+    clipped to the image; None when the box is behind the camera or outside the image."""
+    cor = box_corners(box_table.center[None], box_table.size[None], box_table.R[None])[0]
+    uv, z = project_points(transform_points(cam_from_table, cor), camera.K)
+    if np.any(z <= 0):
+        return None
+    lo = np.clip(uv.min(0), 0, [camera.width - 1, camera.height - 1])
+    hi = np.clip(uv.max(0), 0, [camera.width - 1, camera.height - 1])
+    return None if np.any(hi - lo < 2) else np.concatenate([lo, hi])
+
+
+def frustum_points(scene, box2d: np.ndarray, table_from_cam: np.ndarray):
+    """Valid-depth points inside a front-view box: ``points (n, 3)`` table frame, metres, above
+    the table, and their ``colours (n, 3)`` uint8 from the RGB image."""
+    u0, v0, u1, v1 = [int(round(x)) for x in box2d]
+    m = np.zeros(scene.depth.shape, bool)
+    m[max(v0, 0):v1 + 1, max(u0, 0):u1 + 1] = True
+    pts, px = backproject(scene.depth, scene.camera.K, mask=m)
+    pts = transform_points(table_from_cam, pts)
+    keep = pts[:, 2] >= TABLE_CLEAR_M
+    return pts[keep], scene.rgb[px[keep, 1], px[keep, 0]]
+
+
+def level_views(points, colours, table_from_cam, prev_box: Box3D | None):
+    """The points and rendered top/side views of one recursion level (see the module docstring)."""
+    if prev_box is not None:
+        keep = points_in_boxes(points, [prev_box.center], [prev_box.size], [prev_box.R], margin=GROW_M)[:, 0]
+        points, colours = points[keep], colours[keep]
+        center = prev_box.center
+    else:
+        if len(points) == 0:
+            return points, colours, None
+        center = 0.5 * (points.min(0) + points.max(0))
+    views = views_for_points(points, table_from_cam, VIEW_SCALE_M, VIEW_SIZE_PX, center)
+    return points, colours, {k: render_view(points, colours, v) for k, v in views.items()}
+
+
+def jitter_box(box: Box3D, rng: np.random.Generator) -> Box3D:
+    """A ground-truth box disturbed like a detector's estimate: 1.5 cm centre, 15 % size, 10 deg yaw."""
+    c = box.center + np.r_[rng.normal(0, 0.015, 2), rng.normal(0, 0.008)]
+    s = box.size * np.exp(rng.normal(0, 0.15, 3))
+    R = rot_z(rng.normal(0, np.deg2rad(10))) @ box.R
+    return Box3D(c, s, R)
+
+
+@dataclass
+class Sample:
+    """One training image: ``view`` (front | top | side), its image, class index and label
+    (front / side: ``[u0, v0, u1, v1]``; top: ``[cu, cv, w, h, angle]``), pixels."""
+
+    view: str
+    name: str
+    image: np.ndarray
+    cls: int
+    label: np.ndarray
+
+
+def gt_samples(scene, categories: list[str], rng: np.random.Generator, min_visible: float = 0.1) -> list[Sample]:
+    """Training samples of one synthetic scene from its ground truth: one front image with all
+    objects' amodal boxes, and per object and level a top and a side view with its projected box."""
+    T = scene.camera.table_from_cam
+    cam_from_table = invert_rigid(T)
+    out = []
+    front = []
+    for o in scene.gt.objects:
+        b2 = front_box(o.box_table, scene.camera, cam_from_table)
+        if b2 is None or o.visible_fraction < min_visible:
+            continue
+        cls = categories.index(o.category)
+        front.append((cls, b2))
+        pts, cols = frustum_points(scene, b2, T)
+        prev = None
+        for level in range(1, LEVELS + 1):
+            _, _, views = level_views(pts, cols, T, prev)
+            if views is None:
+                break
+            tag = f"{scene.name}_o{o.object_id}_L{level}"
+            out.append(Sample("top", tag, views["top"].image, cls, box_to_view_obb(o.box_table, views["top"].view)))
+            out.append(Sample("side", tag, views["side"].image, cls, box_to_view_aabb(o.box_table, views["side"].view)))
+            prev = jitter_box(o.box_table, rng)
+    if front:
+        out += [Sample("front", scene.name, scene.rgb, c, b) for c, b in front]
+    return out
+
+
+def _obb_corners(obb: np.ndarray) -> np.ndarray:
+    cu, cv, w, h, a = obb
+    d1 = 0.5 * w * np.array([np.cos(a), np.sin(a)])
+    d2 = 0.5 * h * np.array([-np.sin(a), np.cos(a)])
+    return np.array([[cu, cv]]) + np.array([d1 + d2, -d1 + d2, -d1 - d2, d1 - d2])
+
+
+def yolo_line(s: Sample, width: int, height: int) -> str:
+    """The ultralytics label line: detect ``cls cx cy w h`` or OBB ``cls x1 y1 ... x4 y4``,
+    normalised to [0, 1] by the image size."""
+    if s.view == "top":
+        c = np.clip(_obb_corners(s.label) / [width, height], 0, 1)
+        return f"{s.cls} " + " ".join(f"{x:.6f}" for x in c.ravel())
+    u0, v0, u1, v1 = np.clip(np.asarray(s.label, float), 0, [width, height, width, height])
+    return f"{s.cls} {(u0 + u1) / 2 / width:.6f} {(v0 + v1) / 2 / height:.6f} {(u1 - u0) / width:.6f} {(v1 - v0) / height:.6f}"
+
+
+def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[str], seed: int = 0,
+                    val_fraction: float = 0.2) -> dict:
+    """Write one ultralytics dataset per view under ``out/{front,top,side}/`` (``images/{train,val}``,
+    ``labels/{train,val}``, ``data.yaml`` with absolute paths) from synthetic scenes' ground truth.
+    Scenes are split by a hash of their name. Returns the manifest (also ``out/labels.json``)."""
+    import cv2
+    import yaml
+
+    from goalgrasp_data.scene.capture_io import read_capture
+
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    counts: dict = {}
+    for i, d in enumerate(sorted(scene_dirs)):
+        scene = read_capture(d)
+        split = "val" if (np.random.default_rng([seed, i]).random() < val_fraction) else "train"
+        rng = np.random.default_rng([seed, i, 1])
+        by_image: dict = {}
+        for s in gt_samples(scene, categories, rng):
+            by_image.setdefault((s.view, s.name), []).append(s)
+        for (view, name), ss in by_image.items():
+            img_dir, lab_dir = tmp / view / "images" / split, tmp / view / "labels" / split
+            img_dir.mkdir(parents=True, exist_ok=True)
+            lab_dir.mkdir(parents=True, exist_ok=True)
+            img = ss[0].image
+            cv2.imwrite(str(img_dir / f"{name}.png"), img[..., ::-1])
+            (lab_dir / f"{name}.txt").write_text("\n".join(yolo_line(s, img.shape[1], img.shape[0]) for s in ss) + "\n")
+            counts.setdefault(view, {"train": 0, "val": 0})[split] += 1
+    for view in counts:
+        data = {"path": str((out / view).resolve()), "train": "images/train", "val": "images/val",
+                "names": dict(enumerate(categories))}
+        (tmp / view / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    manifest = {"schema_version": LABEL_SCHEMA_VERSION, "views": sorted(counts), "classes": categories,
+                "images": counts, "levels": LEVELS, "view_scale_m": VIEW_SCALE_M, "view_size_px": VIEW_SIZE_PX,
+                "table_clear_m": TABLE_CLEAR_M, "grow_m": GROW_M, "seed": seed, "scenes": len(scene_dirs)}
+    (tmp / "labels.json").write_text(json.dumps(manifest, indent=1))
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return manifest

@@ -1,0 +1,102 @@
+"""``gg-data rcv train``: one YOLO detector per view (front RGB, top, side), trained with
+ultralytics from model yamls (no downloaded weights), offline (STACK.md), on a label set written by
+``rcv.labels``. Writes ``MODEL_DIR/{view}.pt`` and ``MODEL_DIR/manifest.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+from goalgrasp_data import __version__
+from goalgrasp_data.errors import ConfigError
+
+#: model yaml per view: the top view predicts oriented boxes (its yaw), the others axis-aligned ones
+MODEL_YAMLS = {"front": "yolov8n.yaml", "top": "yolov8n-obb.yaml", "side": "yolov8n.yaml"}
+VIEWS = ("front", "top", "side")
+
+
+def setup_ultralytics(config_dir: str | Path) -> None:
+    """Make ultralytics work offline before it is imported: no network, no auto-install, settings
+    in ``config_dir``, and a local font where it would download Arial.ttf (STACK.md)."""
+    config_dir = Path(config_dir)
+    (config_dir / "Ultralytics").mkdir(parents=True, exist_ok=True)
+    os.environ["YOLO_OFFLINE"] = "1"
+    os.environ["YOLO_AUTOINSTALL"] = "0"
+    os.environ["YOLO_CONFIG_DIR"] = str(config_dir)
+    os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
+    import matplotlib
+
+    font = Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf"
+    for name in ("Arial.ttf", "Arial.Unicode.ttf"):
+        dst = config_dir / "Ultralytics" / name
+        if not dst.exists():
+            shutil.copyfile(font, dst)
+    from ultralytics import settings
+    from ultralytics.utils import torch_utils
+
+    settings.update({"sync": False})
+    torch_utils.NUM_THREADS = os.cpu_count() or 1
+
+
+def data_hash(labels_dir: Path) -> str:
+    """sha256 over the label set's label files and manifest (names and contents, sorted)."""
+    h = hashlib.sha256()
+    for p in sorted(Path(labels_dir).rglob("*")):
+        if p.is_file() and p.suffix in (".txt", ".json", ".yaml"):
+            h.update(str(p.relative_to(labels_dir)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def train_rcv(labels_dir: str | Path, out: str | Path, epochs: int = 50, imgsz: dict | int | None = None,
+              device: str = "cpu", seed: int = 0, batch: int = 16, views=VIEWS) -> dict:
+    """Train the per-view detectors; returns the manifest written to ``out/manifest.json``."""
+    labels_dir, out = Path(labels_dir), Path(out)
+    man_path = labels_dir / "labels.json"
+    if not man_path.is_file():
+        raise ConfigError(f"{labels_dir}: not a label set (no labels.json); write one with `gg-data rcv labels`")
+    labels = json.loads(man_path.read_text())
+    missing = [v for v in views if not (labels_dir / v / "data.yaml").is_file()]
+    if missing:
+        raise ConfigError(f"{labels_dir}: the label set has no {missing} view(s); it holds {labels['views']}")
+    sizes = {"front": 320, "top": labels["view_size_px"], "side": labels["view_size_px"]}
+    if isinstance(imgsz, int):
+        sizes = {v: imgsz for v in sizes}
+    elif isinstance(imgsz, dict):
+        sizes.update(imgsz)
+    setup_ultralytics(out / ".ultralytics")
+    from ultralytics import YOLO
+
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    metrics = {}
+    for v in views:
+        model = YOLO(MODEL_YAMLS[v])
+        res = model.train(data=str((labels_dir / v / "data.yaml").resolve()), epochs=epochs, imgsz=sizes[v],
+                          device=device, seed=seed, deterministic=True, workers=0, batch=batch, plots=False,
+                          project=str(tmp / "runs"), name=v, exist_ok=True, verbose=False, amp=False)
+        best = Path(res.save_dir) / "weights" / "best.pt"
+        if not best.is_file():
+            best = Path(res.save_dir) / "weights" / "last.pt"
+        shutil.copyfile(best, tmp / f"{v}.pt")
+        rd = getattr(res, "results_dict", {}) or {}
+        metrics[v] = {k: float(val) for k, val in rd.items() if isinstance(val, (int, float))}
+    manifest = {"schema_version": "1.0.0", "generator": f"goalgrasp-data {__version__}", "views": list(views),
+                "model_yamls": {v: MODEL_YAMLS[v] for v in views}, "classes": labels["classes"],
+                "imgsz": {v: sizes[v] for v in views}, "epochs": epochs, "seed": seed,
+                "labels": {k: labels[k] for k in ("levels", "view_scale_m", "view_size_px", "table_clear_m", "grow_m")},
+                "data_sha256": data_hash(labels_dir), "metrics": metrics}
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    shutil.rmtree(tmp / "runs", ignore_errors=True)
+    if out.exists():
+        keep = out / ".ultralytics"
+        if keep.exists():
+            shutil.move(str(keep), str(tmp / ".ultralytics"))
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return manifest

@@ -1,0 +1,84 @@
+"""RCV label sets from ground truth, and a real (tiny) ultralytics training run."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from goalgrasp_data.cli import main
+from goalgrasp_data.geometry import box_iou_3d
+from goalgrasp_data.rcv import lift_box
+from goalgrasp_data.rcv.labels import LEVELS, gt_samples, jitter_box, level_views, yolo_line
+from goalgrasp_data.synth.runner import run_synth
+
+
+def test_labels_lift_back_to_the_ground_truth(scenes, catalogue, rng):
+    scene, _ = scenes["occluded"][0]
+    names = catalogue.names()
+    samples = gt_samples(scene, names, rng)
+    fronts = [s for s in samples if s.view == "front"]
+    assert len(fronts) == len([o for o in scene.gt.objects if o.visible_fraction >= 0.1])
+    tops = {s.name: s for s in samples if s.view == "top"}
+    sides = {s.name: s for s in samples if s.view == "side"}
+    assert tops.keys() == sides.keys() and len(tops) == LEVELS * len(fronts)
+    T = scene.camera.table_from_cam
+    # recompute the level-1 views and lift the labels: the ground-truth box comes back
+    from goalgrasp_data.geometry import invert_rigid
+    from goalgrasp_data.rcv.labels import front_box, frustum_points
+
+    for o in scene.gt.objects:
+        name = f"{scene.name}_o{o.object_id}_L1"
+        if name not in tops:
+            continue
+        b2 = front_box(o.box_table, scene.camera, invert_rigid(T))
+        pts, cols = frustum_points(scene, b2, T)
+        assert np.all(pts[:, 2] >= 0.004)                       # the table is not in the frustum
+        _, _, views = level_views(pts, cols, T, None)
+        lifted = lift_box(tops[name].label, sides[name].label, views["top"].view, views["side"].view)
+        b = o.box_table
+        iou = box_iou_3d(([b.center], [b.size], [b.R]), ([lifted.center], [lifted.size], [lifted.R]))[0, 0]
+        assert iou > 0.999
+        assert tops[name].cls == names.index(o.category)
+
+
+def test_yolo_lines_are_normalised(rng):
+    from goalgrasp_data.rcv.labels import Sample
+
+    det = Sample("side", "x", np.zeros((100, 200, 3), np.uint8), 3, np.array([20.0, 10.0, 60.0, 50.0]))
+    assert yolo_line(det, 200, 100) == "3 0.200000 0.300000 0.200000 0.400000"
+    obb = Sample("top", "x", np.zeros((100, 100, 3), np.uint8), 1, np.array([50.0, 50.0, 40.0, 20.0, 0.0]))
+    vals = np.array(yolo_line(obb, 100, 100).split()[1:], float).reshape(4, 2)
+    assert sorted(map(tuple, vals.round(6))) == sorted([(0.7, 0.6), (0.3, 0.6), (0.3, 0.4), (0.7, 0.4)])
+
+
+def test_jitter_moves_the_box(rng, scenes):
+    b = scenes["single"][0][0].gt.objects[0].box_table
+    j = jitter_box(b, rng)
+    iou = box_iou_3d(([b.center], [b.size], [b.R]), ([j.center], [j.size], [j.R]))[0, 0]
+    assert 0.2 < iou < 0.999
+
+
+def test_label_set_and_one_epoch_training(tmp_path):
+    runner = CliRunner()
+    run_synth(tmp_path / "s", 3, seed=31, mix=(("multi", 1.0),), progress=False)
+    res = runner.invoke(main, ["rcv", "labels", str(tmp_path / "s"), "--out", str(tmp_path / "labels"),
+                               "--val-fraction", "0.34"])
+    assert res.exit_code == 0, res.output
+    man = json.loads((tmp_path / "labels" / "labels.json").read_text())
+    assert man["views"] == ["front", "side", "top"] and len(man["classes"]) == 15
+    for v in man["views"]:
+        imgs = list((tmp_path / "labels" / v / "images").rglob("*.png"))
+        labs = list((tmp_path / "labels" / v / "labels").rglob("*.txt"))
+        assert len(imgs) == len(labs) > 0
+    res = runner.invoke(main, ["rcv", "train", str(tmp_path / "labels"), "--out", str(tmp_path / "model"),
+                               "--epochs", "1", "--imgsz", "64", "--batch", "8"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "model" / "manifest.json").read_text())
+    assert m["views"] == ["front", "top", "side"] and m["classes"] == man["classes"]
+    for v in m["views"]:
+        w = tmp_path / "model" / f"{v}.pt"
+        assert w.is_file() and w.stat().st_size > 1e6              # real weights, a nano model
+    assert len(m["data_sha256"]) == 64
+    res = runner.invoke(main, ["rcv", "train", str(tmp_path / "s"), "--out", str(tmp_path / "m2")])
+    assert res.exit_code == 2 and "not a label set" in res.output
