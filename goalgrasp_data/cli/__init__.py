@@ -285,5 +285,79 @@ def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
                                           for v in m["views"]))
 
 
+@rcv_group.command("detect")
+@click.argument("capture", type=click.Path(file_okay=False, exists=True))
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Model folder (default: the shipped goalgrasp_data/models/rcv_default).")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="boxes.json to write.")
+@click.option("--conf", type=float, default=0.25, show_default=True, help="Front-view detection threshold.")
+def rcv_detect_cmd(capture, model_dir, out, conf):
+    """3D boxes of the objects in one capture (recursive cross-view inference).
+
+    \b
+    Example:
+      gg-data rcv detect scenes/scene_000003 --out boxes.json
+    """
+    import os
+    from pathlib import Path
+
+    from goalgrasp_data.grasp.sources import table_from_cam_of
+    from goalgrasp_data.rcv.detect import RCVModel, detect_scene, detections_to_json
+    from goalgrasp_data.scene.capture_io import read_capture
+
+    try:
+        model = RCVModel(model_dir)
+        scene = read_capture(capture)
+        T = table_from_cam_of(scene)
+        dets = detect_scene(scene, model, T, conf=conf)
+    except (GGDataError, ValueError) as e:
+        _fail(e)
+    data = detections_to_json(dets, T)
+    tmp = Path(out).with_name(f".{Path(out).name}.partial")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, out)
+    if not dets:
+        click.echo("no objects detected in the front view")
+    for o in data["objects"]:
+        size = "x".join(f"{x:.3f}" for x in o["box_table"]["size"]) if "box_table" in o else "-"
+        click.echo(f"{o['id']:>3} {o['category']:<15} conf {o['confidence']:.2f} box {size} m  ({o['stop']})")
+
+
+@rcv_group.command("eval")
+@click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None)
+@click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None)
+@click.option("--limit", type=int, default=None, help="Only the first N scenes.")
+def rcv_eval_cmd(scenes_dir, model_dir, json_out, limit):
+    """RCV against ground truth on synthetic scenes: oriented 3D IoU, AP@0.25 / AP@0.5 per class,
+    split by visible fraction, with the visible-points box as the baseline.
+
+    \b
+    Example:
+      gg-data synth --out heldout --scenes 40 --seed 999
+      gg-data rcv eval heldout --json rcv_eval.json
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.rcv.detect import RCVModel
+    from goalgrasp_data.rcv.evaluate import evaluate_rcv
+
+    dirs = sorted(p for p in Path(scenes_dir).glob("scene_*") if p.is_dir())[:limit]
+    if not dirs:
+        _fail(GGDataError(f"{scenes_dir}: no scene_* folders"))
+    try:
+        res = evaluate_rcv(dirs, RCVModel(model_dir))
+    except (GGDataError, ValueError) as e:
+        _fail(e)
+    fmt = lambda x: f"{x:.3f}" if x is not None else "-"  # noqa: E731
+    click.echo(f"{'objects':<18}{'n':>5}{'RCV IoU':>10}{'visible-box IoU':>17}{'AP@0.25':>9}{'AP@0.5':>8}")
+    for k, v in res["bins"].items():
+        click.echo(f"{k:<18}{v['objects']:>5}{fmt(v['rcv_mean_iou']):>10}{fmt(v['baseline_mean_iou']):>17}"
+                   f"{fmt(v['AP25']):>9}{fmt(v['AP50']):>8}")
+    click.echo(f"mAP@0.25 {fmt(res['mAP25'])}  mAP@0.5 {fmt(res['mAP50'])}")
+    if json_out:
+        Path(json_out).write_text(json.dumps(res, indent=1))
+
+
 if __name__ == "__main__":
     main()

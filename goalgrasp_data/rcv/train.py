@@ -52,9 +52,10 @@ def data_hash(labels_dir: Path) -> str:
     return h.hexdigest()
 
 
-def train_rcv(labels_dir: str | Path, out: str | Path, epochs: int = 50, imgsz: dict | int | None = None,
+def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, imgsz: dict | int | None = None,
               device: str = "cpu", seed: int = 0, batch: int = 16, views=VIEWS) -> dict:
-    """Train the per-view detectors; returns the manifest written to ``out/manifest.json``."""
+    """Train the per-view detectors; returns the manifest written to ``out/manifest.json``.
+    ``epochs`` and ``imgsz`` are one number for every view or a {view: number} mapping."""
     labels_dir, out = Path(labels_dir), Path(out)
     man_path = labels_dir / "labels.json"
     if not man_path.is_file():
@@ -68,7 +69,8 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: int = 50, imgsz: 
         sizes = {v: imgsz for v in sizes}
     elif isinstance(imgsz, dict):
         sizes.update(imgsz)
-    setup_ultralytics(out / ".ultralytics")
+    epochs = {v: int(epochs) for v in views} if isinstance(epochs, int) else {v: int(epochs[v]) for v in views}
+    setup_ultralytics(out.parent / f".{out.name}.ultralytics")
     from ultralytics import YOLO
 
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
@@ -77,7 +79,7 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: int = 50, imgsz: 
     metrics = {}
     for v in views:
         model = YOLO(MODEL_YAMLS[v])
-        res = model.train(data=str((labels_dir / v / "data.yaml").resolve()), epochs=epochs, imgsz=sizes[v],
+        res = model.train(data=str((labels_dir / v / "data.yaml").resolve()), epochs=epochs[v], imgsz=sizes[v],
                           device=device, seed=seed, deterministic=True, workers=0, batch=batch, plots=False,
                           project=str(tmp / "runs"), name=v, exist_ok=True, verbose=False, amp=False)
         best = Path(res.save_dir) / "weights" / "best.pt"
@@ -94,9 +96,27 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: int = 50, imgsz: 
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     shutil.rmtree(tmp / "runs", ignore_errors=True)
     if out.exists():
-        keep = out / ".ultralytics"
-        if keep.exists():
-            shutil.move(str(keep), str(tmp / ".ultralytics"))
         shutil.rmtree(out)
     os.replace(tmp, out)
     return manifest
+
+
+def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path, device: str = "cpu") -> dict:
+    """Make a model from a recipe YAML (``pipelines/rcv_default.yaml``): synthetic scenes with a
+    seed of its own, their label set, then training. ``work`` holds the scenes and labels."""
+    import yaml
+
+    from goalgrasp_data.rcv.labels import write_label_set
+    from goalgrasp_data.synth.catalogue import load_catalogue
+    from goalgrasp_data.synth.runner import parse_mix, run_synth
+
+    r = yaml.safe_load(Path(recipe_path).read_text())
+    work = Path(work)
+    run_synth(work / "scenes", int(r["scenes"]), seed=int(r["seed"]), mix=parse_mix(r["mix"]), progress=True)
+    write_label_set(sorted((work / "scenes").glob("scene_*")), work / "labels", load_catalogue().names(),
+                    seed=int(r["seed"]), val_fraction=float(r["val_fraction"]))
+    m = train_rcv(work / "labels", out, epochs=r["epochs"], imgsz=r["imgsz"], device=device,
+                  seed=int(r["seed"]), batch=int(r["batch"]))
+    m["recipe"] = r
+    (Path(out) / "manifest.json").write_text(json.dumps(m, indent=1))
+    return m

@@ -1,0 +1,188 @@
+"""``gg-data rcv detect``: recursive cross-view inference with a trained model folder.
+
+1. The front detector finds each object's class, confidence and amodal 2D box in the RGB image.
+2. Each box's frustum points (table frame, table removed) are rendered into top and side views;
+   the top detector gives the footprint and yaw (oriented box), the side detector the height;
+   ``lift_box`` turns them into a yaw-only 3D box.
+3. The next level keeps the points inside that box (grown by ``GROW_M``) and renders views
+   centred on it; repeat until the box changes less than ``iou_stop`` or ``max_levels``.
+All crops of a level go to the detectors in one batched call per view.
+Outputs per object: Box3D in the table frame and in the camera frame, class, confidence (the front
+detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
+stopped. Objects that cannot be lifted are reported with their reason, never silently dropped.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.geometry.box3d import Box3D, box_iou_3d, points_in_boxes
+from goalgrasp_data.geometry.transforms import invert_rigid
+from goalgrasp_data.rcv.crossview import lift_box
+from goalgrasp_data.rcv.labels import GROW_M, frustum_points, level_views
+from goalgrasp_data.rcv.train import VIEWS, setup_ultralytics
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"
+
+
+@dataclass
+class Detection:
+    """One RCV object. box_table : yaw-only Box3D, table frame, metres. category, confidence.
+    points_table : (n, 3) the frustum points inside the box. front_box : [u0, v0, u1, v1] px.
+    levels : recursion levels run. stop : "converged" | "max_levels" | a failure reason
+    (then box_table is None)."""
+
+    category: str
+    confidence: float
+    front_box: np.ndarray
+    box_table: Box3D | None = None
+    points_table: np.ndarray | None = None
+    levels: int = 0
+    stop: str = ""
+    view_conf: dict = field(default_factory=dict)
+
+
+class RCVModel:
+    """A model folder: ``manifest.json`` and ``{front,top,side}.pt``, loaded lazily."""
+
+    def __init__(self, model_dir: str | Path | None = None):
+        self.dir = Path(model_dir) if model_dir else DEFAULT_MODEL
+        man = self.dir / "manifest.json"
+        if not man.is_file():
+            raise ConfigError(f"{self.dir}: not an RCV model folder (no manifest.json); train one with `gg-data rcv train`")
+        self.manifest = json.loads(man.read_text())
+        missing = [v for v in VIEWS if v not in self.manifest.get("views", []) or not (self.dir / f"{v}.pt").is_file()]
+        if missing:
+            raise ConfigError(f"{self.dir}: the model lacks the {missing} view(s); it needs {list(VIEWS)}")
+        self.classes = list(self.manifest["classes"])
+        self._models = {}
+
+    def check_classes(self, catalogue_names: list[str]) -> None:
+        unknown = [c for c in self.classes if c not in catalogue_names]
+        if unknown:
+            raise ConfigError(f"{self.dir}: model classes {unknown} are not in the catalogue; "
+                              "add them to pipelines/categories.yaml or retrain")
+
+    def _model(self, view: str):
+        if view not in self._models:
+            setup_ultralytics(self.dir.parent / f".{self.dir.name}.ultralytics")
+            from ultralytics import YOLO
+
+            self._models[view] = YOLO(str(self.dir / f"{view}.pt"))
+        return self._models[view]
+
+    def predict(self, view: str, images_rgb: list[np.ndarray], conf: float, timings: dict | None = None):
+        """Batched YOLO call: per image ``(boxes, cls, conf)``; boxes ``(k, 4)`` xyxy or, in the top
+        view, ``(k, 5)`` [cu, cv, w, h, angle] (pixels, radians)."""
+        import time
+
+        if not images_rgb:
+            return []
+        t0 = time.perf_counter()
+        res = self._model(view).predict([im[..., ::-1] for im in images_rgb], imgsz=self.manifest["imgsz"][view],
+                                        conf=conf, verbose=False, device="cpu")
+        if timings is not None:
+            timings["yolo_s"] = timings.get("yolo_s", 0.0) + time.perf_counter() - t0
+        out = []
+        for r in res:
+            b = r.obb if view == "top" else r.boxes
+            if b is None or len(b) == 0:
+                out.append((np.zeros((0, 5 if view == "top" else 4)), np.zeros(0, int), np.zeros(0)))
+                continue
+            xy = (b.xywhr if view == "top" else b.xyxy).cpu().numpy().astype(np.float64)
+            out.append((xy, b.cls.cpu().numpy().astype(int), b.conf.cpu().numpy().astype(np.float64)))
+        return out
+
+
+def _best(pred, want_cls: int):
+    """The most confident box, preferring the front detection's class."""
+    boxes, cls, conf = pred
+    if len(conf) == 0:
+        return None, 0.0
+    score = conf + (cls == want_cls)
+    i = int(np.argmax(score))
+    return boxes[i], float(conf[i])
+
+
+def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float = 0.25,
+                 max_levels: int = 4, iou_stop: float = 0.95, timings: dict | None = None) -> list[Detection]:
+    """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres."""
+    front = model.predict("front", [scene.rgb], conf, timings)[0]
+    dets, state = [], []
+    for b, c, s in zip(*front):
+        d = Detection(model.classes[int(c)], float(s), b)
+        pts, cols = frustum_points(scene, b, table_from_cam)
+        if len(pts) < 10:
+            d.stop = f"its 2D box holds {len(pts)} valid depth points above the table (need 10)"
+        else:
+            state.append([d, pts, cols, None])
+        dets.append(d)
+    for level in range(1, max_levels + 1):
+        active = [st for st in state if not st[0].stop]
+        if not active:
+            break
+        views = []
+        for st in active:
+            _, _, v = level_views(st[1], st[2], table_from_cam, st[3])
+            views.append(v)
+        ok = [v is not None for v in views]
+        tops = model.predict("top", [v["top"].image for v, k in zip(views, ok) if k], 0.05, timings)
+        sides = model.predict("side", [v["side"].image for v, k in zip(views, ok) if k], 0.05, timings)
+        j = 0
+        for st, v, k in zip(active, views, ok):
+            d = st[0]
+            d.levels = level
+            if not k:
+                d.stop = "no points left inside the previous level's box"
+                continue
+            want = model.classes.index(d.category)
+            t_box, t_conf = _best(tops[j], want)
+            s_box, s_conf = _best(sides[j], want)
+            j += 1
+            if t_box is None or s_box is None:
+                d.stop = f"no {'top' if t_box is None else 'side'} view detection at level {level}"
+                continue
+            box = lift_box(t_box, s_box, v["top"].view, v["side"].view)
+            d.view_conf[f"L{level}"] = {"top": t_conf, "side": s_conf}
+            prev = st[3]
+            st[3] = box
+            d.box_table = box
+            if prev is not None:
+                iou = box_iou_3d(([prev.center], [prev.size], [prev.R]), ([box.center], [box.size], [box.R]))[0, 0]
+                if iou > iou_stop:
+                    d.stop = "converged"
+        for st in active:
+            if not st[0].stop and st[0].levels >= max_levels:
+                st[0].stop = "max_levels"
+    for d, pts, _, box in state:
+        if box is not None:
+            d.box_table = box
+            keep = points_in_boxes(pts, [box.center], [box.size], [box.R], margin=0.005)[:, 0]
+            d.points_table = pts[keep]
+            if d.stop not in ("converged", "max_levels"):
+                d.stop = d.stop or "max_levels"
+    for d in dets:                                    # a failed later level keeps the last good box
+        if d.box_table is None and not d.stop:
+            d.stop = "not lifted"
+    return dets
+
+
+def detections_to_json(dets: list[Detection], table_from_cam: np.ndarray) -> dict:
+    """JSON of detections: boxes in the table and camera frames (metres), class, confidence."""
+    cam_from_table = invert_rigid(table_from_cam)
+    objs = []
+    for i, d in enumerate(dets):
+        o = {"id": i + 1, "category": d.category, "confidence": d.confidence, "front_box_px": d.front_box.tolist(),
+             "levels": d.levels, "stop": d.stop, "view_conf": d.view_conf}
+        if d.box_table is not None:
+            o["box_table"] = d.box_table.to_dict()
+            o["box_cam"] = d.box_table.transformed(cam_from_table).to_dict()
+            o["n_points"] = int(len(d.points_table)) if d.points_table is not None else 0
+        objs.append(o)
+    return {"schema_version": "1.0.0", "frame_note": "box_table: table frame (z up); box_cam: OpenCV camera frame; metres",
+            "table_from_cam": np.asarray(table_from_cam).tolist(), "objects": objs}
