@@ -248,7 +248,8 @@ def test_cli_grasps(tmp_path):
     R = d["poses"][:, :3, :3]
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
     assert "surviving" in res.output and str(d["objects_category"][0]) in res.output
-    res = runner.invoke(main, ["grasps", str(scenes / "scene_000000"), "--target", "teapot", "--out", str(out)])
+    res = runner.invoke(main, ["grasps", str(scenes / "scene_000000"), "--boxes", "gt", "--target", "teapot",
+                               "--out", str(out)])
     assert res.exit_code == 2 and "matches no object" in res.output
 
 

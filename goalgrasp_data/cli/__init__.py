@@ -97,14 +97,17 @@ def info_scenes_cmd(folder, as_json):
 
 @main.command("grasps")
 @click.argument("scene_dir", type=click.Path(file_okay=False, exists=True))
-@click.option("--boxes", type=click.Choice(["gt", "visible"]), default="gt", show_default=True,
-              help="Box source: ground truth, or the box around each object's visible points.")
+@click.option("--boxes", type=click.Choice(["rcv", "gt", "visible"]), default="rcv", show_default=True,
+              help="Box source: RCV (the shipped model unless --model), ground truth, or the box around "
+                   "each object's visible points.")
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="RCV model folder for --boxes rcv (default: the shipped one).")
 @click.option("--target", default=None, help="Mode 2: only this category (or object id); default all objects.")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output .npz file.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
 @click.option("--config", "config", type=click.Path(dir_okay=False, exists=True), default=None,
               help="Grasp pipeline YAML (gripper, grasp sections); default pipelines/grasp.yaml.")
-def grasps_cmd(scene_dir, boxes, target, out, seed, config):
+def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, config):
     """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
 
     Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
@@ -113,8 +116,8 @@ def grasps_cmd(scene_dir, boxes, target, out, seed, config):
 
     \b
     Example:
-      gg-data grasps scenes/scene_000003 --boxes gt --out grasps.npz
-      gg-data grasps scenes/scene_000003 --boxes visible --target mug --out mug.npz
+      gg-data grasps scenes/scene_000003 --out grasps.npz
+      gg-data grasps scenes/scene_000003 --boxes gt --target mug --out mug.npz
     """
     from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
     from goalgrasp_data.grasp.scene import scene_grasps
@@ -125,7 +128,7 @@ def grasps_cmd(scene_dir, boxes, target, out, seed, config):
     try:
         gripper, cfg = load_grasp_config(config)
         scene = read_capture(scene_dir)
-        objects, table_from_cam, skipped = objects_from_scene(scene, boxes)
+        objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir)
         res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
         write_grasps_npz(out, res, scene.camera, boxes)
     except (GGDataError, ValueError) as e:
@@ -143,8 +146,8 @@ def grasps_cmd(scene_dir, boxes, target, out, seed, config):
 
 @main.command("eval-grasps")
 @click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
-@click.option("--boxes", type=click.Choice(["gt", "visible"]), default="gt", show_default=True,
-              help="Box source for our grasps.")
+@click.option("--boxes", type=click.Choice(["gt", "visible", "rcv"]), default="gt", show_default=True,
+              help="Box source for our grasps (rcv: the shipped model).")
 @click.option("--grasps", "grasps_dir", type=click.Path(file_okay=False, exists=True), default=None,
               help="Score another detector instead: a folder of <scene_name>.npy (GraspNet 17-float rows) "
                    "or <scene_name>.npz (poses + widths), camera frame.")

@@ -131,6 +131,9 @@ def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt",
         res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed)
         g = res.grasps
         keep = g.extra["filter_bits"] == 0
+        if source == "rcv":                       # detections carry their own ids: assign to gt
+            g.extra["object_id"] = assign_to_objects(g, scene, table_from_cam)
+            keep &= g.extra["object_id"] > 0
     else:
         g = read_external_grasps(external)
         oid = assign_to_objects(g, scene, table_from_cam)

@@ -1,8 +1,9 @@
 """Box sources for grasp generation: where each object's 3D box and points come from.
 
+``rcv`` (default): the RCV detector (``goalgrasp_data.rcv``), from the RGB-D capture alone.
 ``gt``: the synthetic ground truth (isolates grasp quality from detection). ``visible``: the
 non-learned baseline, the smallest yaw box around the object's visible points extended down to
-the table (what occlusion costs without RCV). RCV joins as a third source in its own stage.
+the table (what occlusion costs without RCV).
 All boxes and points are in the table frame (z up), metres.
 """
 
@@ -18,7 +19,7 @@ from goalgrasp_data.geometry.transforms import transform_points
 from goalgrasp_data.grasp.scene import ObjectInput
 from goalgrasp_data.scene.model import Scene
 
-BOX_SOURCES = ("gt", "visible")
+BOX_SOURCES = ("rcv", "gt", "visible")
 MIN_VISIBLE_POINTS = 30
 
 
@@ -36,7 +37,24 @@ def object_points_table(scene: Scene, object_id: int, table_from_cam: np.ndarray
     return transform_points(table_from_cam, pts)
 
 
-def objects_from_scene(scene: Scene, source: str = "gt") -> tuple[list[ObjectInput], np.ndarray, dict]:
+def objects_from_rcv(scene: Scene, model=None, conf: float = 0.25) -> tuple[list[ObjectInput], np.ndarray, dict]:
+    """Objects from RCV (the default source): boxes, classes, confidences and points from the
+    model folder ``model`` (an ``RCVModel``, a path, or None for the shipped default). Detections
+    that could not be lifted to 3D are listed in ``skipped`` with their reason."""
+    from goalgrasp_data.rcv.detect import RCVModel, detect_scene
+
+    model = model if isinstance(model, RCVModel) else RCVModel(model)
+    T = table_from_cam_of(scene)
+    out, skipped = [], {}
+    for i, d in enumerate(detect_scene(scene, model, T, conf=conf)):
+        if d.box_table is None or not np.all(d.box_table.size > 0):
+            skipped[i + 1] = f"{d.category}: {d.stop}"
+            continue
+        out.append(ObjectInput(d.box_table, d.category, d.confidence, d.points_table, i + 1))
+    return out, T, skipped
+
+
+def objects_from_scene(scene: Scene, source: str = "gt", model=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
     """The scene's objects as ``ObjectInput`` from box source ``source``; also ``table_from_cam``.
 
     Both sources need the instance mask (points per object); ``gt`` needs ``gt.json``. Objects
@@ -44,7 +62,9 @@ def objects_from_scene(scene: Scene, source: str = "gt") -> tuple[list[ObjectInp
     and listed in the returned ``skipped`` {object_id: reason}, as a detector would miss them).
     """
     if source not in BOX_SOURCES:
-        raise ValueError(f"unknown box source {source!r}; use one of {BOX_SOURCES} (rcv arrives with the RCV stage)")
+        raise ValueError(f"unknown box source {source!r}; use one of {BOX_SOURCES}")
+    if source == "rcv":
+        return objects_from_rcv(scene, model)
     if scene.gt is None or scene.instance_mask is None:
         raise CaptureError(scene.name or "scene", f"--boxes {source} needs gt.json and mask.png (a synthetic "
                            "scene or a labelled capture)")
