@@ -82,3 +82,17 @@ def test_label_set_and_one_epoch_training(tmp_path):
     assert len(m["data_sha256"]) == 64
     res = runner.invoke(main, ["rcv", "train", str(tmp_path / "s"), "--out", str(tmp_path / "m2")])
     assert res.exit_code == 2 and "not a label set" in res.output
+
+
+def test_labels_json_from_gt_matches_the_schema(scenes, rng):
+    from goalgrasp_data.rcv.labels import labels_json_from_gt
+    from goalgrasp_data.schemas import validate_json
+
+    scene, _ = scenes["multi"][0]
+    rec = labels_json_from_gt(scene, rng)
+    assert validate_json(rec, "labels/rcv_labels.v1") == []
+    assert len(rec["objects"]) >= 2 and all(len(o["levels"]) == LEVELS for o in rec["objects"])
+    bad = json.loads(json.dumps(rec))
+    bad["objects"][0]["top"] = [1, 2, 3]
+    problems = validate_json(bad, "labels/rcv_labels.v1")
+    assert problems and "objects/0" in problems[0]

@@ -179,3 +179,31 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
         shutil.rmtree(out)
     os.replace(tmp, out)
     return manifest
+
+
+def labels_json_from_gt(scene, rng: np.random.Generator, min_visible: float = 0.1) -> dict:
+    """The ``labels.json`` record (schema ``labels/rcv_labels.v1``) of a synthetic scene's ground
+    truth: what a person would draw with the labelling tool, at every recursion level."""
+    T = scene.camera.table_from_cam
+    cam_from_table = invert_rigid(T)
+    objs = []
+    for o in scene.gt.objects:
+        b2 = front_box(o.box_table, scene.camera, cam_from_table)
+        if b2 is None or o.visible_fraction < min_visible:
+            continue
+        pts, cols = frustum_points(scene, b2, T)
+        levels, prev = [], None
+        for _ in range(LEVELS):
+            _, _, views = level_views(pts, cols, T, prev)
+            if views is None:
+                break
+            v = views["top"].view
+            rec = {"center_table": v.center_table.tolist(), "scale_m": v.scale_m, "size_px": v.width}
+            if prev is not None:
+                rec["prev_box_table"] = prev.to_dict()
+            levels.append({"view": rec, "top": box_to_view_obb(o.box_table, v).tolist(),
+                           "side": box_to_view_aabb(o.box_table, views["side"].view).tolist()})
+            prev = jitter_box(o.box_table, rng)
+        objs.append({"id": o.object_id, "category": o.category, "source": "ground_truth",
+                     "front": b2.tolist(), "levels": levels})
+    return {"schema_version": LABEL_SCHEMA_VERSION, "image": "rgb.png", "reviewed": True, "objects": objs}
