@@ -293,7 +293,7 @@ def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
 @click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
               help="Model folder (default: the shipped goalgrasp_data/models/rcv_default).")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="boxes.json to write.")
-@click.option("--conf", type=float, default=0.25, show_default=True, help="Front-view detection threshold.")
+@click.option("--conf", type=float, default=None, help="Front-view detection threshold (default: the model's).")
 def rcv_detect_cmd(capture, model_dir, out, conf):
     """3D boxes of the objects in one capture (recursive cross-view inference).
 

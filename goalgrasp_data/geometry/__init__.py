@@ -9,6 +9,8 @@ from goalgrasp_data.geometry.box3d import (
     box_corners,
     box_iou_3d,
     box_volume,
+    boxes_overlap,
+    stack_boxes,
     point_box_distance,
     points_in_boxes,
     yaw_box_from_points,
@@ -26,7 +28,7 @@ from goalgrasp_data.geometry.transforms import (
 )
 
 __all__ = [
-    "Box3D", "CORNER_SIGNS", "box_corners", "box_iou_3d", "box_volume", "point_box_distance",
+    "Box3D", "CORNER_SIGNS", "box_corners", "box_iou_3d", "box_volume", "boxes_overlap", "stack_boxes", "point_box_distance",
     "points_in_boxes", "yaw_box_from_points", "estimate_table_from_cam", "fit_plane_ransac",
     "backproject", "project_points", "check_rigid", "invert_rigid", "look_at_cam", "rot_x",
     "rot_y", "rot_z", "transform_points",

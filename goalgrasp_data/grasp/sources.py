@@ -37,7 +37,7 @@ def object_points_table(scene: Scene, object_id: int, table_from_cam: np.ndarray
     return transform_points(table_from_cam, pts)
 
 
-def objects_from_rcv(scene: Scene, model=None, conf: float = 0.25) -> tuple[list[ObjectInput], np.ndarray, dict]:
+def objects_from_rcv(scene: Scene, model=None, conf: float | None = None) -> tuple[list[ObjectInput], np.ndarray, dict]:
     """Objects from RCV (the default source): boxes, classes, confidences and points from the
     model folder ``model`` (an ``RCVModel``, a path, or None for the shipped default). Detections
     that could not be lifted to 3D are listed in ``skipped`` with their reason."""

@@ -165,15 +165,19 @@ def box_to_view_obb(box_table: Box3D, view: OrthoView) -> np.ndarray:
     return np.array([uv[0, 0], uv[0, 1], box_table.size[0] / view.scale_m, box_table.size[1] / view.scale_m, ang])
 
 
-def lift_box(top_obb: np.ndarray, side_aabb: np.ndarray, top: OrthoView, side: OrthoView) -> Box3D:
+def lift_box(top_obb: np.ndarray, side_aabb: np.ndarray, top: OrthoView, side: OrthoView,
+             table_snap_m: float = 0.0) -> Box3D:
     """RCV's lift: the footprint and yaw from the top view's oriented box ``[cu, cv, w, h,
     angle]`` and the height from the side view's box ``[u0, v0, u1, v1]`` (its v range is the
-    z range). Returns a yaw-only Box3D in the table frame, canonical form."""
+    z range). With ``table_snap_m`` > 0 a bottom within that height of the table (z = 0) is put
+    on it: tabletop objects rest on the table. Returns a yaw-only Box3D, table frame, canonical."""
     cu, cv, w, h, ang = [float(x) for x in top_obb]
     c_top = top.px_to_table(np.array([[cu, cv]]), np.zeros(1))[0]
     u0, v0, u1, v1 = [float(x) for x in side_aabb]
     z_pts = side.px_to_table(np.array([[u0, v0], [u0, v1]]), np.zeros(2))[:, 2]
     z_lo, z_hi = float(z_pts.min()), float(z_pts.max())
+    if table_snap_m > 0 and z_lo < table_snap_m:
+        z_lo = 0.0
     dir_img = np.array([np.cos(ang), np.sin(ang)])                         # box x in (u, v)
     dir_table = dir_img @ top.axes[:2]
     yaw = float(np.arctan2(dir_table[1], dir_table[0]))

@@ -7,8 +7,9 @@
 3. The next level keeps the points inside that box (grown by ``GROW_M``) and renders views
    centred on it; repeat until the box changes less than ``iou_stop`` or ``max_levels``.
 All crops of a level go to the detectors in one batched call per view.
-Outputs per object: Box3D in the table frame and in the camera frame, class, confidence (the front
-detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
+Outputs per object: Box3D in the table frame and in the camera frame, class (the one with the
+most confidence summed over the front view and every level's top and side views), confidence
+(the front detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
 stopped. Objects that cannot be lifted are reported with their reason, never silently dropped.
 """
 
@@ -28,6 +29,8 @@ from goalgrasp_data.rcv.labels import GROW_M, frustum_points, level_views
 from goalgrasp_data.rcv.train import VIEWS, setup_ultralytics
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"
+#: objects rest on the table: a side-view box whose bottom is within this of it starts at z = 0
+TABLE_SNAP_M = 0.03
 
 
 @dataclass
@@ -60,6 +63,8 @@ class RCVModel:
         if missing:
             raise ConfigError(f"{self.dir}: the model lacks the {missing} view(s); it needs {list(VIEWS)}")
         self.classes = list(self.manifest["classes"])
+        #: the front-view confidence threshold the model was validated with (manifest "detect_conf")
+        self.detect_conf = float(self.manifest.get("detect_conf", 0.25))
         self._models = {}
 
     def check_classes(self, catalogue_names: list[str]) -> None:
@@ -84,8 +89,10 @@ class RCVModel:
         if not images_rgb:
             return []
         t0 = time.perf_counter()
+        # one box per object in the front view (class-agnostic NMS): a weak classifier would
+        # otherwise return the same object once per class it hesitates between
         res = self._model(view).predict([im[..., ::-1] for im in images_rgb], imgsz=self.manifest["imgsz"][view],
-                                        conf=conf, verbose=False, device="cpu")
+                                        conf=conf, verbose=False, device="cpu", agnostic_nms=(view == "front"))
         if timings is not None:
             timings["yolo_s"] = timings.get("yolo_s", 0.0) + time.perf_counter() - t0
         out = []
@@ -99,20 +106,20 @@ class RCVModel:
         return out
 
 
-def _best(pred, want_cls: int):
-    """The most confident box, preferring the front detection's class."""
+def _best(pred):
+    """The most confident box of a view: ``(box, class, confidence)`` or ``(None, -1, 0)``."""
     boxes, cls, conf = pred
     if len(conf) == 0:
-        return None, 0.0
-    score = conf + (cls == want_cls)
-    i = int(np.argmax(score))
-    return boxes[i], float(conf[i])
+        return None, -1, 0.0
+    i = int(np.argmax(conf))
+    return boxes[i], int(cls[i]), float(conf[i])
 
 
-def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float = 0.25,
+def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = 4, iou_stop: float = 0.95, timings: dict | None = None) -> list[Detection]:
-    """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres."""
-    front = model.predict("front", [scene.rgb], conf, timings)[0]
+    """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
+    ``conf`` is the front-view threshold (default: the model's ``detect_conf``)."""
+    front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     dets, state = [], []
     for b, c, s in zip(*front):
         d = Detection(model.classes[int(c)], float(s), b)
@@ -120,7 +127,9 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         if len(pts) < 10:
             d.stop = f"its 2D box holds {len(pts)} valid depth points above the table (need 10)"
         else:
-            state.append([d, pts, cols, None])
+            votes = np.zeros(len(model.classes))
+            votes[int(c)] += float(s)
+            state.append([d, pts, cols, None, votes])
         dets.append(d)
     for level in range(1, max_levels + 1):
         active = [st for st in state if not st[0].stop]
@@ -140,14 +149,16 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
             if not k:
                 d.stop = "no points left inside the previous level's box"
                 continue
-            want = model.classes.index(d.category)
-            t_box, t_conf = _best(tops[j], want)
-            s_box, s_conf = _best(sides[j], want)
+            t_box, t_cls, t_conf = _best(tops[j])
+            s_box, s_cls, s_conf = _best(sides[j])
             j += 1
+            for c_, p_ in ((t_cls, t_conf), (s_cls, s_conf)):          # class vote across views
+                if c_ >= 0:
+                    st[4][c_] += p_
             if t_box is None or s_box is None:
                 d.stop = f"no {'top' if t_box is None else 'side'} view detection at level {level}"
                 continue
-            box = lift_box(t_box, s_box, v["top"].view, v["side"].view)
+            box = lift_box(t_box, s_box, v["top"].view, v["side"].view, table_snap_m=TABLE_SNAP_M)
             d.view_conf[f"L{level}"] = {"top": t_conf, "side": s_conf}
             prev = st[3]
             st[3] = box
@@ -159,7 +170,10 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         for st in active:
             if not st[0].stop and st[0].levels >= max_levels:
                 st[0].stop = "max_levels"
-    for d, pts, _, box in state:
+    for d, pts, _, box, votes in state:
+        # the class is the one with the most confidence summed over the front view and every
+        # level's top and side views: the cross views see shape, the front view colour
+        d.category = model.classes[int(np.argmax(votes))]
         if box is not None:
             d.box_table = box
             keep = points_in_boxes(pts, [box.center], [box.size], [box.R], margin=0.005)[:, 0]

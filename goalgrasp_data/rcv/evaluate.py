@@ -37,7 +37,7 @@ def average_precision(scores, tp, n_gt) -> float:
     return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
 
 
-def scene_records(scene_dir: Path, model: RCVModel, conf: float = 0.25):
+def scene_records(scene_dir: Path, model: RCVModel, conf: float | None = None):
     """Per-scene ground truth records and detections with their IoU to every ground truth."""
     from goalgrasp_data.scene.capture_io import read_capture
 
@@ -87,7 +87,7 @@ def _ap_for(gt_by_scene, det_by_scene, classes, thr, in_bin):
     return out
 
 
-def evaluate_rcv(scene_dirs: list[Path], model: RCVModel, conf: float = 0.25) -> dict:
+def evaluate_rcv(scene_dirs: list[Path], model: RCVModel, conf: float | None = None) -> dict:
     gt_by_scene, det_by_scene, all_recs = {}, {}, []
     for d in scene_dirs:
         recs, dets = scene_records(d, model, conf)
