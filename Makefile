@@ -33,7 +33,8 @@ deps: system-deps $(VENV)/.installed
 demo: deps
 	$(BIN)/gg-data synth --out $(DEMO_OUT)/scenes --scenes 6 --seed 0
 	$(BIN)/gg-data info-scenes $(DEMO_OUT)/scenes
-	$(BIN)/gg-data grasps $(DEMO_OUT)/scenes/scene_000000 --boxes gt --out $(DEMO_OUT)/scene_000000_grasps.npz
+	$(BIN)/gg-data rcv detect $(DEMO_OUT)/scenes/scene_000000 --out $(DEMO_OUT)/scene_000000_boxes.json
+	$(BIN)/gg-data grasps $(DEMO_OUT)/scenes/scene_000000 --out $(DEMO_OUT)/scene_000000_grasps.npz
 	$(BIN)/gg-data eval-grasps $(DEMO_OUT)/scenes --boxes gt --json $(DEMO_OUT)/eval_grasps.json
 
 test: deps
@@ -47,6 +48,7 @@ figures: deps
 bench: deps
 	$(BIN)/python benchmarks/bench_synth.py
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_grasps.py
+	$(BIN)/python benchmarks/bench_rcv.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT)
