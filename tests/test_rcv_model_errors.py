@@ -28,3 +28,17 @@ def test_classes_not_in_catalogue(tmp_path, catalogue):
     m = RCVModel(tmp_path)
     with pytest.raises(ConfigError, match=r"\['teapot'\] are not in the catalogue"):
         m.check_classes(catalogue.names())
+
+
+def test_duplicates_are_suppressed_in_3d():
+    import numpy as np
+
+    from goalgrasp_data.geometry import Box3D
+    from goalgrasp_data.rcv.detect import Detection, suppress_duplicates
+
+    a = Detection("mug", 0.9, np.zeros(4), Box3D([0, 0, 0.04], [0.1, 0.08, 0.08], np.eye(3)), np.zeros((5, 3)))
+    b = Detection("tape", 0.5, np.zeros(4), Box3D([0.01, 0, 0.04], [0.1, 0.08, 0.08], np.eye(3)), np.zeros((5, 3)))
+    c = Detection("apple", 0.4, np.zeros(4), Box3D([0.3, 0, 0.04], [0.07, 0.07, 0.07], np.eye(3)), np.zeros((5, 3)))
+    out = suppress_duplicates([b, a, c])
+    assert out[1].box_table is not None and out[2].box_table is not None      # the mug and the apple stay
+    assert out[0].box_table is None and "duplicate of detection 2" in out[0].stop

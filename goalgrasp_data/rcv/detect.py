@@ -7,7 +7,8 @@
 3. The next level keeps the points inside that box (grown by ``GROW_M``) and renders views
    centred on it; repeat until the box changes less than ``iou_stop`` or ``max_levels``.
 All crops of a level go to the detectors in one batched call per view.
-Outputs per object: Box3D in the table frame and in the camera frame, class (the one with the
+Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same object and lose their
+box (``suppress_duplicates``). Outputs per object: Box3D in the table frame and in the camera frame, class (the one with the
 most confidence summed over the front view and every level's top and side views), confidence
 (the front detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
 stopped. Objects that cannot be lifted are reported with their reason, never silently dropped.
@@ -183,6 +184,33 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     for d in dets:                                    # a failed later level keeps the last good box
         if d.box_table is None and not d.stop:
             d.stop = "not lifted"
+    return suppress_duplicates(dets)
+
+
+#: 3D boxes overlapping a more confident detection by more than this IoU are the same object
+NMS_IOU_3D = 0.25
+
+
+def suppress_duplicates(dets: list[Detection], iou_thr: float = NMS_IOU_3D) -> list[Detection]:
+    """3D non-maximum suppression: a lifted box that overlaps a more confident lifted box by more
+    than ``iou_thr`` loses its box (kept in the list, ``stop`` says which detection it duplicates),
+    so one object does not crowd out its own grasps through Eq. 5."""
+    lifted = [i for i, d in enumerate(dets) if d.box_table is not None]
+    if len(lifted) < 2:
+        return dets
+    from goalgrasp_data.geometry.box3d import stack_boxes
+
+    order = sorted(lifted, key=lambda i: -dets[i].confidence)
+    iou = box_iou_3d(stack_boxes([dets[i].box_table for i in order]), stack_boxes([dets[i].box_table for i in order]))
+    kept: list[int] = []
+    for a, i in enumerate(order):
+        dup = next((b for b in kept if iou[a, b] > iou_thr), None)
+        if dup is None:
+            kept.append(a)
+        else:
+            dets[i].stop = f"duplicate of detection {order[dup] + 1} (3D IoU {iou[a, dup]:.2f})"
+            dets[i].box_table = None
+            dets[i].points_table = None
     return dets
 
 
