@@ -299,3 +299,10 @@ def test_uncalibrated_capture_uses_ransac_table(tmp_path):
     res = CliRunner().invoke(main, ["grasps", str(d), "--boxes", "visible", "--out", str(tmp_path / "g.npz")])
     assert res.exit_code == 0, res.output
     assert "surviving" in res.output
+
+
+def test_scene_without_objects_gives_an_empty_result_with_all_fields(catalogue):
+    res = scene_grasps([], look_at_cam([0.5, 0, 0.5], [0, 0, 0]), catalogue)
+    assert len(res.grasps) == 0 and res.offsets.tolist() == [0]
+    for k in ("filter_bits", "stability", "d1", "d2", "score", "object_id"):
+        assert res.grasps.extra[k].shape == (0,)

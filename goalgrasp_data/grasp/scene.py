@@ -222,5 +222,10 @@ def scene_grasps(objects: list[ObjectInput], table_from_cam: np.ndarray, catalog
                                   object_rng(seed, objects[i].object_id)))
         objs.append(objects[i])
     offsets = np.concatenate([[0], np.cumsum([len(s) for s in sets])]).astype(np.int64)
-    allg = GraspSet.concat(sets) if sets else GraspSet.empty("cam")
+    if sets:
+        allg = GraspSet.concat(sets)
+    else:                                            # no objects (e.g. nothing detected): empty, same fields
+        allg = GraspSet.empty("cam")
+        allg.extra.update(filter_bits=np.zeros(0, np.uint8), stability=np.zeros(0), d1=np.zeros(0),
+                          d2=np.zeros(0), score=np.zeros(0), object_id=np.zeros(0, np.int32))
     return SceneGrasps(allg, offsets, objs)
