@@ -1,10 +1,10 @@
 """Write docs/eval_grasps.md from two `gg-data eval-grasps --json` results (gt and visible boxes).
 
 Run (about a minute):
-  .venv/bin/gg-data synth --out /tmp/ev --scenes 40 --seed 101 --quiet
-  .venv/bin/gg-data eval-grasps /tmp/ev --boxes gt --json /tmp/ev_gt.json
-  .venv/bin/gg-data eval-grasps /tmp/ev --boxes visible --json /tmp/ev_vis.json
-  .venv/bin/python docs/figures/eval_tables.py /tmp/ev_gt.json /tmp/ev_vis.json
+  .venv/bin/gg-data synth --out ev --scenes 40 --seed 101 --quiet
+  .venv/bin/gg-data eval-grasps ev --boxes gt --json ev_gt.json
+  .venv/bin/gg-data eval-grasps ev --boxes visible --json ev_vis.json
+  .venv/bin/python docs/figures/eval_tables.py ev_gt.json ev_vis.json
 """
 
 from __future__ import annotations

@@ -76,7 +76,7 @@ class RCVModel:
 
     def _model(self, view: str):
         if view not in self._models:
-            setup_ultralytics(self.dir.parent / f".{self.dir.name}.ultralytics")
+            setup_ultralytics()
             from ultralytics import YOLO
 
             self._models[view] = YOLO(str(self.dir / f"{view}.pt"))

@@ -19,10 +19,16 @@ MODEL_YAMLS = {"front": "yolov8n.yaml", "top": "yolov8n-obb.yaml", "side": "yolo
 VIEWS = ("front", "top", "side")
 
 
-def setup_ultralytics(config_dir: str | Path) -> None:
+def cache_dir() -> Path:
+    """Where ultralytics keeps its settings for us: ``$GG_DATA_CACHE`` or ``~/.cache/goalgrasp-data``
+    (never inside the package or a model folder)."""
+    return Path(os.environ.get("GG_DATA_CACHE", Path.home() / ".cache" / "goalgrasp-data")) / "ultralytics"
+
+
+def setup_ultralytics(config_dir: str | Path | None = None) -> None:
     """Make ultralytics work offline before it is imported: no network, no auto-install, settings
     in ``config_dir``, and a local font where it would download Arial.ttf (STACK.md)."""
-    config_dir = Path(config_dir)
+    config_dir = Path(config_dir) if config_dir is not None else cache_dir()
     (config_dir / "Ultralytics").mkdir(parents=True, exist_ok=True)
     os.environ["YOLO_OFFLINE"] = "1"
     os.environ["YOLO_AUTOINSTALL"] = "0"
@@ -70,7 +76,7 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     elif isinstance(imgsz, dict):
         sizes.update(imgsz)
     epochs = {v: int(epochs) for v in views} if isinstance(epochs, int) else {v: int(epochs[v]) for v in views}
-    setup_ultralytics(out.parent / f".{out.name}.ultralytics")
+    setup_ultralytics()
     from ultralytics import YOLO
 
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
