@@ -2,7 +2,7 @@
 # with a seed used for nothing else, their ground-truth label set, and nano YOLO models trained
 # from model yamls on CPU. Runs in about 40 minutes on the project's 2-core CPU machine:
 #   .venv/bin/python -c "from goalgrasp_data.rcv.train import train_from_recipe as t; \
-#     t('pipelines/rcv_default.yaml', 'goalgrasp_data/models/rcv_default', '/tmp/rcv_work')"
+#     t('pipelines/rcv_default.yaml', 'goalgrasp_data/models/rcv_default', 'rcv_work')"
 # Evaluate on held-out scenes (another seed) with `gg-data rcv eval`.
 seed: 7001
 scenes: 120

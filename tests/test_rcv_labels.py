@@ -79,6 +79,7 @@ def test_label_set_and_one_epoch_training(tmp_path):
     for v in m["views"]:
         w = tmp_path / "model" / f"{v}.pt"
         assert w.is_file() and w.stat().st_size > 1e6              # real weights, a nano model
+        assert str(tmp_path).encode() not in w.read_bytes()        # no machine paths inside
     assert len(m["data_sha256"]) == 64
     res = runner.invoke(main, ["rcv", "train", str(tmp_path / "s"), "--out", str(tmp_path / "m2")])
     assert res.exit_code == 2 and "not a label set" in res.output

@@ -48,6 +48,26 @@ def setup_ultralytics(config_dir: str | Path | None = None) -> None:
     torch_utils.NUM_THREADS = os.cpu_count() or 1
 
 
+def strip_machine_paths(weights: Path) -> None:
+    """Remove this machine's paths from an ultralytics checkpoint (its training arguments and git
+    record name the label set, run folder and checkout); the weights are untouched."""
+    import torch
+
+    def clean(v):
+        return v.rsplit("/", 1)[-1] if isinstance(v, str) and v.startswith("/") else v
+
+    ck = torch.load(weights, map_location="cpu", weights_only=False)   # our own fresh checkpoint
+    ck["git"] = {}
+    for holder in (ck.get("train_args"), getattr(ck.get("model"), "args", None), getattr(ck.get("ema"), "args", None)):
+        if isinstance(holder, dict):
+            for k in list(holder):
+                holder[k] = clean(holder[k])
+        elif holder is not None:
+            for k in list(vars(holder)):
+                setattr(holder, k, clean(getattr(holder, k)))
+    torch.save(ck, weights)
+
+
 def data_hash(labels_dir: Path) -> str:
     """sha256 over the label set's label files and manifest (names and contents, sorted)."""
     h = hashlib.sha256()
@@ -92,6 +112,7 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
         if not best.is_file():
             best = Path(res.save_dir) / "weights" / "last.pt"
         shutil.copyfile(best, tmp / f"{v}.pt")
+        strip_machine_paths(tmp / f"{v}.pt")
         rd = getattr(res, "results_dict", {}) or {}
         metrics[v] = {k: float(val) for k, val in rd.items() if isinstance(val, (int, float))}
     manifest = {"schema_version": "1.0.0", "generator": f"goalgrasp-data {__version__}", "views": list(views),
