@@ -95,10 +95,15 @@ def test_corrupt_image(cap):
     expect(cap, "rgb.png", "cannot be decoded")
 
 
-def test_intrinsics_do_not_fit_image(cap):
+def edit_camera(cap, edit):
+    """Apply ``edit(dict)`` to the capture's camera.json in place."""
     d = json.loads((cap / "camera.json").read_text())
-    d["K"][0][2] = 400.0
+    edit(d)
     (cap / "camera.json").write_text(json.dumps(d))
+
+
+def test_intrinsics_do_not_fit_image(cap):
+    edit_camera(cap, lambda d: d["K"][0].__setitem__(2, 400.0))
     expect(cap, "camera.json", "intrinsics do not fit the image")
 
 
@@ -116,16 +121,12 @@ def test_bad_json_and_schema(cap):
 
 
 def test_schema_version_mismatch(cap):
-    d = json.loads((cap / "camera.json").read_text())
-    d["schema_version"] = "2.0.0"
-    (cap / "camera.json").write_text(json.dumps(d))
+    edit_camera(cap, lambda d: d.__setitem__("schema_version", "2.0.0"))
     expect(cap, "camera.json", "upgrade goalgrasp-data")
 
 
 def test_not_rigid_extrinsic(cap):
-    d = json.loads((cap / "camera.json").read_text())
-    d["table_from_cam"][0][0] = 3.0
-    (cap / "camera.json").write_text(json.dumps(d))
+    edit_camera(cap, lambda d: d["table_from_cam"][0].__setitem__(0, 3.0))
     expect(cap, "camera.json", "not a rigid transform")
 
 

@@ -26,7 +26,7 @@ from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry.box3d import Box3D, box_iou_3d, points_in_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.rcv.crossview import lift_box
-from goalgrasp_data.rcv.labels import GROW_M, frustum_points, level_views
+from goalgrasp_data.rcv.labels import frustum_points, level_views
 from goalgrasp_data.rcv.train import VIEWS, setup_ultralytics
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"

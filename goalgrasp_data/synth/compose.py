@@ -20,7 +20,9 @@ import numpy as np
 import trimesh
 
 from goalgrasp_data.errors import GGDataError
-from goalgrasp_data.geometry.box3d import Box3D, box_corners, yaw_box_at, yaw_box_from_points
+from goalgrasp_data.geometry.box3d import (
+    Box3D, box_corners, boxes_overlap, stack_boxes, yaw_box_at, yaw_box_from_points,
+)
 from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_z
 from goalgrasp_data.scene.model import Camera, ObjectGT, Scene, SceneGT
 from goalgrasp_data.synth.catalogue import Catalogue, Category
@@ -128,20 +130,16 @@ def _make_placed(cat: Category, rng, xy, yaw) -> Placed:
     return Placed(cat, mesh, table_from_obj, verts, box)
 
 
+def _grown(boxes: list[Box3D], margin: float):
+    """Stacked ``(centers, sizes, Rs)`` of boxes grown by ``margin`` metres on every side in x, y."""
+    c, sz, R = stack_boxes(boxes)
+    return c, sz + np.array([2 * margin, 2 * margin, 0.0]), R
+
+
 def _rects_overlap(box: Box3D, others: list[Box3D], margin: float) -> bool:
-    """Separating-axis test of footprint rectangles (yaw boxes, grown by ``margin`` each side)."""
-    if not others:
-        return False
-    c = np.stack([o.center[:2] for o in others])
-    h = np.stack([0.5 * o.size[:2] + margin for o in others])
-    ax = np.stack([o.R[:2, :2] for o in others])                    # (m, 2, 2) columns = axes
-    c0, h0, a0 = box.center[:2], 0.5 * box.size[:2] + margin, box.R[:2, :2]
-    axes = np.concatenate([np.broadcast_to(a0.T[None], (len(others), 2, 2)), np.swapaxes(ax, 1, 2)], 1)
-    d = c - c0
-    sep = np.abs(np.einsum("mkc,mc->mk", axes, d))
-    r0 = np.abs(np.einsum("mkc,cj->mkj", axes, a0)) @ h0
-    r1 = np.einsum("mkj,mj->mk", np.abs(np.einsum("mkc,mcj->mkj", axes, ax)), h)
-    return bool(np.any(np.all(sep <= r0 + r1, axis=1)))
+    """Whether ``box``'s footprint (grown by ``margin``) overlaps any of ``others``'. All boxes
+    rest on the table (z from 0), so the 3D separating-axis test decides the footprints."""
+    return bool(others) and bool(boxes_overlap(_grown([box], margin), _grown(others, margin)).any())
 
 
 def _in_view(box: Box3D, cam: Camera, cam_from_table, margin_px: int) -> bool:
@@ -223,26 +221,20 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
     return None
 
 
-def _footprint_overlap(c, h, A, c2, h2, A2) -> np.ndarray:
-    """Separating-axis test of k rectangles (centres c (k, 2), one shape: half sizes h (2,),
-    axes A (2, 2) columns) against one rectangle (c2, h2, A2). Returns (k,) bool."""
-    axes = np.concatenate([A.T, A2.T])                       # (4, 2) candidate separating axes
-    sep = np.abs((c2[None] - c) @ axes.T)                    # (k, 4)
-    r = np.abs(axes @ A) @ h + np.abs(axes @ A2) @ h2        # (4,)
-    return np.all(sep <= r[None], axis=1)
-
-
 def _closest_free(probe: Placed, target: Placed, u, laterals, d_max, cfg) -> np.ndarray:
     """Smallest distances (k,) along ``u`` at which ``probe`` shifted sideways by each of
     ``laterals`` (k, 2) clears ``target``'s footprint; bisection, all k at once."""
     m = cfg.footprint_margin_m
-    h, A = 0.5 * probe.box.size[:2] + m, probe.box.R[:2, :2]
-    h2, A2 = 0.5 * target.box.size[:2] + m, target.box.R[:2, :2]
+    k = len(laterals)
+    pc, ps, pR = _grown([probe.box], m)
+    tgt = _grown([target.box], m)
     c0 = target.box.center[:2] + laterals
-    lo, hi = np.zeros(len(laterals)), np.full(len(laterals), d_max + 2 * m)
+    lo, hi = np.zeros(k), np.full(k, d_max + 2 * m)
     for _ in range(12):
         mid = 0.5 * (lo + hi)
-        hit = _footprint_overlap(c0 + mid[:, None] * u, h, A, target.box.center[:2], h2, A2)
+        centers = np.repeat(pc, k, axis=0)
+        centers[:, :2] = c0 + mid[:, None] * u
+        hit = boxes_overlap((centers, np.repeat(ps, k, 0), np.repeat(pR, k, 0)), tgt)[:, 0]
         lo, hi = np.where(hit, mid, lo), np.where(hit, hi, mid)
     return hi
 
