@@ -362,5 +362,141 @@ def rcv_eval_cmd(scenes_dir, model_dir, json_out, limit):
         Path(json_out).write_text(json.dumps(res, indent=1))
 
 
+# -- dataset ---------------------------------------------------------------------------------------
+@main.command("build-dataset")
+@click.option("--pipeline", "pipeline", required=True,
+              help="Pipeline YAML (or a shipped name: smoke, tabletop-1000).")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset folder to write (or resume).")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Worker processes (local) or CPUs (ray).")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: a process pool on this machine; ray: Ray tasks (pip install 'goalgrasp-data[ray]').")
+@click.option("--ray-address", default=None, help="Connect to this Ray cluster instead of starting a local one.")
+@click.option("--limit", type=click.IntRange(min=0), default=None, help="Build at most N missing scenes, then stop.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quiet):
+    """Build the HDF5 dataset of a pipeline: scenes, 3D boxes and dense grasp labels.
+
+    Rerunning the same command after an interruption (even kill -9) resumes and ends with
+    the arrays an uninterrupted run writes. Scenes that fail are recorded and skipped.
+
+    \b
+    Example:
+      gg-data build-dataset --pipeline smoke --out smoke_ds
+      gg-data build-dataset --pipeline pipelines/tabletop-1000.yaml --out tabletop-1000 --workers 2
+    """
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.runner import build_dataset
+
+    try:
+        p = load_pipeline(pipeline)
+        rep = build_dataset(p, out, workers=workers, executor=executor, limit=limit, progress=not quiet,
+                            ray_address=ray_address)
+    except GGDataError as e:
+        _fail(e)
+    click.echo(f"{out}: built {len(rep.built)} scenes, {len(rep.failed)} failed, {rep.already} already there, "
+               f"of {rep.planned} ({rep.seconds:.1f} s)")
+    for sid, why in sorted(rep.failed.items()):
+        click.echo(f"  failed {sid}: {why}")
+
+
+@main.command("validate")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True))
+def validate_cmd(dataset):
+    """Check a dataset: manifest and shards agree, every dataset has the layout's dtype and
+    shape, rotations are orthonormal, widths within the stroke, CSR offsets consistent, no
+    NaN, content hashes unchanged. Exit status 1 when a problem is found.
+
+    \b
+    Example:
+      gg-data validate smoke_ds
+    """
+    from goalgrasp_data.dataset.reader import validate_dataset
+
+    try:
+        problems = validate_dataset(dataset)
+    except GGDataError as e:
+        _fail(e)
+    for p in problems:
+        click.echo(p)
+    if problems:
+        click.echo(f"{dataset}: {len(problems)} problems", err=True)
+        sys.exit(1)
+    click.echo(f"{dataset}: valid")
+
+
+@main.command("info")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True))
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def info_cmd(dataset, as_json):
+    """Counts per category, shape class and split, grasps per object, failures, size on disk.
+
+    \b
+    Example:
+      gg-data info smoke_ds
+    """
+    from goalgrasp_data.dataset.reader import dataset_info
+
+    try:
+        info = dataset_info(dataset)
+    except GGDataError as e:
+        _fail(e)
+    if as_json:
+        click.echo(json.dumps(info, indent=1))
+        return
+    s, g = info["scenes"], info["grasps"]
+    click.echo(f"{info['dataset']}: pipeline {info['pipeline']}, schema {info['schema_version']}, "
+               f"{info['generator']}")
+    click.echo(f"scenes  {s['done']} of {s['planned']} built, {s['failed']} failed, {s['staged']} staged; "
+               f"{info['shards']} shards, {info['size_mb']} MB")
+    click.echo("splits  " + ", ".join(f"{k} {v}" for k, v in info["splits"].items()))
+    click.echo("mix     " + ", ".join(f"{k} {v}" for k, v in info["mix"].items()))
+    click.echo(f"objects {info['objects']} detected, per shape class: "
+               + ", ".join(f"{k} {v}" for k, v in info["objects_per_shape_class"].items()))
+    click.echo(f"{'category':<16}{'detected':>9}{'ground truth':>14}")
+    cats = sorted(set(info["objects_per_category"]) | set(info["gt_objects_per_category"]))
+    for c in cats:
+        click.echo(f"{c:<16}{info['objects_per_category'].get(c, 0):>9}{info['gt_objects_per_category'].get(c, 0):>14}")
+    line = (f"grasps  {g['candidates']} candidates, {g['accepted']} accepted; per object {g['per_object_mean']} "
+            f"candidates, {g['accepted_per_object_mean']} accepted (median {g['accepted_per_object_median']}), "
+            f"{g['objects_without_accepted']} objects without an accepted grasp")
+    if "accepted_analytic_success" in g:
+        line += f"; analytic success of accepted {g['accepted_analytic_success']:.3f}"
+    click.echo(line)
+    for reason, n in info["failure_reasons"].items():
+        click.echo(f"failed  {n} x {reason}")
+    if "note" in info:
+        click.echo(f"note    {info['note']}")
+
+
+@main.group("export")
+def export_group():
+    """Export a dataset to other formats."""
+
+
+@export_group.command("graspnet")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write.")
+@click.option("--camera", default="kinect", show_default=True, help="Camera folder name in the GraspNet layout.")
+@click.option("--rejected", is_flag=True, help="Also export candidates a filter rejected.")
+@click.option("--split", default=None, help="Only scenes of this split (train, val, test, novel).")
+def export_graspnet_cmd(dataset, out, camera, rejected, split):
+    """GraspNet-1Billion-style per-view grasps: OUT/<scene>/<camera>/0000.npy of (n, 17) rows
+    [score, width, height, depth, R (9), t (3), object_id] in the camera frame (graspnetAPI
+    GraspGroup().from_npy), plus rgb/depth PNGs and camK.npy.
+
+    \b
+    Example:
+      gg-data export graspnet smoke_ds --out smoke_graspnet
+    """
+    from goalgrasp_data.dataset.export import export_graspnet
+
+    try:
+        n = export_graspnet(dataset, out, camera=camera, rejected=rejected, split=split)
+    except GGDataError as e:
+        _fail(e)
+    click.echo(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")
+
+
 if __name__ == "__main__":
     main()

@@ -1,0 +1,232 @@
+"""The per-scene work of ``gg-data build-dataset``: scene -> boxes -> grasps -> quality -> record.
+
+``scene_items(pipeline)`` lists the work (synthetic indices or capture folders) in a fixed
+order; ``process_item`` turns one item into a ``SceneRecord`` or a failure reason. It depends
+only on the pipeline and the item, so any executor (serial, process pool, Ray) gives the same
+records. Heavy state (catalogue, RCV model) is built once per process (``Worker``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from goalgrasp_data.dataset.pipeline import SPLITS, Pipeline, pipeline_from_dict
+from goalgrasp_data.dataset.record import SceneRecord, scene_arrays
+from goalgrasp_data.errors import GGDataError
+
+
+@dataclass(frozen=True)
+class Item:
+    """One scene to build: ``index`` in the pipeline's list, ``scene_id``, and for captures the
+    folder (relative to the pipeline's capture root)."""
+
+    index: int
+    scene_id: str
+    folder: str | None = None
+
+
+@dataclass
+class Failure:
+    scene_id: str
+    index: int
+    reason: str
+
+
+def scene_items(p: Pipeline) -> list[Item]:
+    """The pipeline's scenes in build order (synthetic: indices; captures: sorted folder names)."""
+    from goalgrasp_data.synth.runner import scene_dir_name
+
+    src = p.source
+    if src["kind"] == "synth":
+        return [Item(i, scene_dir_name(i)) for i in range(int(src["scenes"]))]
+    root = p.resolve(src["path"])
+    folders = sorted(d.name for d in root.iterdir() if d.is_dir() and not d.name.startswith("."))
+    return [Item(i, name, name) for i, name in enumerate(folders)]
+
+
+def scene_split(seed: int, scene_id: str, fractions: dict) -> str:
+    """train / val / test from a hash of (dataset seed, scene id): stable under resume, order and
+    executor, and independent of which other scenes exist."""
+    names = list(SPLITS)
+    w = np.array([float(fractions[k]) for k in names])
+    u = zlib.crc32(f"{seed}:{scene_id}".encode()) / 2**32
+    return names[int(np.searchsorted(np.cumsum(w / w.sum()), u, side="right").clip(0, len(names) - 1))]
+
+
+class Worker:
+    """Per-process state for one pipeline: catalogue, grasp config, RCV model (lazily)."""
+
+    def __init__(self, raw: dict, base: str):
+        from goalgrasp_data.grasp.io import load_grasp_config
+        from goalgrasp_data.synth.catalogue import load_catalogue
+
+        self.p = pipeline_from_dict(raw, base)
+        self.catalogue = load_catalogue(self.p.resolve(self.p.source.get("catalogue")))
+        self.gripper, self.cfg = load_grasp_config(self.p.resolve(self.p.raw.get("grasp_config")))
+        self.class_index = {n: i for i, n in enumerate(self.catalogue.names())}
+        self.shape_of = {n: str(self.catalogue[n].shape_class) for n in self.catalogue.names()}
+        self._model = None
+        self._synth_cfg = None
+
+    @property
+    def model(self):
+        if self._model is None:
+            from goalgrasp_data.rcv.detect import RCVModel
+
+            self._model = RCVModel(self.p.resolve(self.p.raw.get("model")))
+            self._model.check_classes(self.catalogue.names())
+        return self._model
+
+    def synth_config(self):
+        if self._synth_cfg is None:
+            from goalgrasp_data.synth.compose import SynthConfig
+
+            src, kw = self.p.source, {}
+            if src.get("mix"):
+                kw["mix"] = tuple((k, float(v)) for k, v in src["mix"].items())
+            if src.get("multi_objects"):
+                kw["multi_objects"] = tuple(int(x) for x in src["multi_objects"])
+            self._synth_cfg = SynthConfig(**kw)
+        return self._synth_cfg
+
+    def load_scene(self, item: Item):
+        """(Scene, meshes in the table frame as [(V, F)] in gt order, or None, scene seed)."""
+        if self.p.source["kind"] == "synth":
+            from goalgrasp_data.synth.compose import make_scene
+
+            scene, meshes = make_scene(self.catalogue, self.synth_config(), self.p.seed, item.index)
+            tab = []
+            for o in scene.gt.objects:
+                m, P = meshes[o.mesh], np.asarray(o.table_from_obj, float)
+                tab.append((np.asarray(m.vertices) @ P[:3, :3].T + P[:3, 3], np.asarray(m.faces)))
+            return scene, tab, int(np.random.SeedSequence([self.p.seed, item.index]).generate_state(1)[0])
+        from goalgrasp_data.grasp.evaluate import load_scene_meshes
+        from goalgrasp_data.scene.capture_io import read_capture
+
+        folder = self.p.resolve(self.p.source["path"]) / item.folder
+        scene = read_capture(folder)
+        meshes = None
+        if scene.gt is not None and all(o.mesh for o in scene.gt.objects):
+            meshes = load_scene_meshes(folder, scene)
+        return scene, meshes, -1
+
+    def process(self, item: Item) -> SceneRecord:
+        """Build one scene's record. Raises ``GGDataError`` / ``ValueError`` for a bad scene."""
+        from goalgrasp_data.geometry.transforms import invert_rigid
+        from goalgrasp_data.grasp.quality import analytic_quality
+        from goalgrasp_data.grasp.scene import scene_grasps, stability
+        from goalgrasp_data.grasp.sources import objects_from_scene
+
+        t = {}
+        t0 = time.perf_counter()
+        scene, meshes, scene_seed = self.load_scene(item)
+        t["scene_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        src = self.p.boxes
+        objects, T, skipped = objects_from_scene(scene, src, self.model if src == "rcv" else None)
+        scene = _with_table(scene, T)
+        t["boxes_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        gseed = zlib.crc32(f"{self.p.seed}:{item.scene_id}".encode())
+        res = scene_grasps(objects, T, self.catalogue, self.gripper, self.cfg, seed=gseed)
+        keep = None if self.p.store["rejected"] else res.grasps.extra["filter_bits"] == 0
+        t["grasps_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        quality = gt_M = None
+        store_gt = self.p.store["gt_boxes"] and scene.gt is not None
+        if self.p.store["quality"] and meshes is not None and scene.gt is not None:
+            quality, gt_M = self._quality(res, objects, scene, T, meshes, analytic_quality, stability, invert_rigid)
+        t["quality_s"] = time.perf_counter() - t0
+        arrays = scene_arrays(scene, res.objects, res, self.class_index, self.shape_of, quality, gt_M,
+                              self.p.store["images"], store_gt, keep)
+        gt = scene.gt
+        novel = set(self.p.splits["novel_categories"])
+        cats = {o.category for o in res.objects} | ({o.category for o in gt.objects} if gt else set())
+        split = "novel" if cats & novel else scene_split(self.p.seed, item.scene_id, self.p.splits["fractions"])
+        attrs = {"scene_id": item.scene_id, "index": item.index,
+                 "source": "synth" if self.p.source["kind"] == "synth" else "capture",
+                 "seed": scene_seed, "mix": (gt.mix or "") if gt else "", "box_source": src, "split": split,
+                 "target_id": int(gt.target_id) if gt is not None and gt.target_id is not None else -1,
+                 "skipped_detections": "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items()))}
+        return SceneRecord(item.scene_id, item.index, attrs, arrays, t)
+
+    def _quality(self, res, objects, scene, T, meshes, analytic_quality, stability, invert_rigid):
+        """Analytic quality of every candidate on the true meshes (table frame), for grasps of
+        objects matched to a ground-truth box; unmatched objects' grasps fail with M = 0."""
+        from goalgrasp_data.dataset.record import match_to_gt
+
+        g = res.grasps
+        n = len(g)
+        gi = match_to_gt([o.box_table for o in res.objects], [o.box_table for o in scene.gt.objects])
+        per = np.repeat(gi, np.diff(res.offsets)) if n else np.zeros(0, np.int32)
+        ok = per >= 0
+        q = {"success_mu04": np.zeros(n, bool), "min_mu": np.full(n, np.inf), "collision": np.zeros(n, bool),
+             "contact_both": np.zeros(n, bool)}
+        M = np.zeros(n)
+        if ok.any():
+            sel = np.flatnonzero(ok)
+            gt_ = g.select(sel).transformed(T, "table")
+            qq = analytic_quality(gt_.poses, gt_.width, gt_.depth, per[sel], meshes, self.gripper, table_z=0.0)
+            for k in q:
+                q[k][sel] = qq[k]
+            cam_from_table = invert_rigid(T)
+            for j in np.unique(per[sel]):                      # per object, not per grasp
+                s = sel[per[sel] == j]
+                M[s] = stability(g.select(s), scene.gt.objects[j].box_table.transformed(cam_from_table),
+                                 self.cfg.alpha)[0]
+        return q, M
+
+
+def _with_table(scene, T):
+    from dataclasses import replace
+
+    if scene.camera.table_from_cam is not None:
+        return scene
+    return replace(scene, camera=scene.camera.with_table(T))
+
+
+_WORKERS: dict[str, Worker] = {}
+
+
+def _key(raw: dict, base: str) -> str:
+    import json
+
+    return hashlib.sha256((json.dumps(raw, sort_keys=True) + "|" + base).encode()).hexdigest()
+
+
+def init_process(threads: int = 1):
+    """Settings for a build process: one torch thread (same results in every executor)."""
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+    except ImportError:                                # pragma: no cover - torch is a dependency
+        pass
+
+
+def process_item(raw: dict, base: str, item: Item) -> SceneRecord | Failure:
+    """Build one item in this process (the worker state is cached per pipeline). A bad scene
+    returns a ``Failure`` with its reason instead of raising, so the batch goes on."""
+    key = _key(raw, base)
+    if key not in _WORKERS:
+        init_process()
+        _WORKERS[key] = Worker(raw, base)
+    try:
+        return _WORKERS[key].process(item)
+    except GGDataError as e:
+        return Failure(item.scene_id, item.index, str(e))
+    except Exception as e:                 # a scene we cannot handle must not stop the batch
+        return Failure(item.scene_id, item.index, f"unexpected {type(e).__name__}: {e}")
+
+
+def process_block(raw: dict, base: str, items: list[Item]) -> list[SceneRecord | Failure]:
+    """A block of items (one Ray task)."""
+    return [process_item(raw, base, it) for it in items]

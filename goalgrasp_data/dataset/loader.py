@@ -1,0 +1,158 @@
+"""Streaming torch datasets over a built dataset, safe with ``DataLoader`` workers.
+
+``SceneDataset``: one item per scene. ``ObjectDataset``: one item per detected object, with its
+box, class and grasps (and optionally a fixed-size sample of its points). Nothing is loaded up
+front: the index comes from ``manifest.json``; each process (each ``DataLoader`` worker) opens
+its own read-only h5py handles on first use, so no handle crosses a fork. Frames: grasp poses
+are ``cam_from_grasp`` (OpenCV camera frame), boxes and points are in the table frame, metres.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from goalgrasp_data.dataset.reader import DatasetReader
+
+SCENE_FIELDS = ("camera/K", "camera/table_from_cam", "rgb", "depth", "objects/class_id", "objects/confidence",
+                "objects/box_center", "objects/box_size", "objects/box_R", "objects/grasp_offsets",
+                "grasps/pose", "grasps/width", "grasps/depth", "grasps/score", "grasps/filter_bits")
+GRASP_FIELDS = ("pose", "width", "depth", "score", "stability", "filter_bits", "kind")
+
+
+class _Base(torch.utils.data.Dataset):
+    def __init__(self, root, split: str | tuple[str, ...] | None = None):
+        self.root = root
+        idx = DatasetReader(root)                      # the manifest only; closed at once
+        splits = (split,) if isinstance(split, str) else split
+        sc = idx.manifest["scenes"]
+        self.scene_ids = [s for s in idx.scene_ids if splits is None or sc[s].get("split") in splits]
+        self._objects_per_scene = [int(sc[s].get("objects", 0)) for s in self.scene_ids]
+        idx.close()
+        self._reader = None
+        self._pid = None
+
+    @property
+    def reader(self) -> DatasetReader:
+        if self._reader is None or self._pid != os.getpid():   # first use in this process
+            self._reader = DatasetReader(self.root)
+            self._pid = os.getpid()
+        return self._reader
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_reader"] = None
+        return d
+
+
+class SceneDataset(_Base):
+    """Items: dict of tensors for ``fields`` (dataset paths of the layout, default
+    ``SCENE_FIELDS``; missing optional ones are left out) plus ``scene_id`` (str).
+    ``accepted_only`` drops rejected candidates and fixes ``objects/grasp_offsets``."""
+
+    def __init__(self, root, split=None, fields=SCENE_FIELDS, accepted_only: bool = False):
+        super().__init__(root, split)
+        self.fields = tuple(fields)
+        self.accepted_only = accepted_only
+
+    def __len__(self):
+        return len(self.scene_ids)
+
+    def __getitem__(self, i):
+        sid = self.scene_ids[i]
+        g = self.reader.group(sid)
+        out = {f: g[f][()] for f in self.fields if f in g}
+        if self.accepted_only:
+            fb = g["grasps/filter_bits"][()]
+            keep = fb == 0
+            for f in [f for f in out if f.startswith("grasps/")]:
+                out[f] = out[f][keep]
+            if "objects/grasp_offsets" in out:
+                c = np.concatenate([[0], np.cumsum(keep)])
+                out["objects/grasp_offsets"] = c[out["objects/grasp_offsets"]]
+        item = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items() if v.dtype.kind != "S"}
+        item["scene_id"] = sid
+        return item
+
+
+class ObjectDataset(_Base):
+    """Items (one per detected object): ``class_id``, ``confidence``, ``box_center`` / ``box_size``
+    (3,) / ``box_R`` (3, 3) (table frame, m), ``table_from_cam`` (4, 4), ``grasps/<f>`` for
+    ``GRASP_FIELDS`` (accepted only unless ``accepted_only=False``; the ``max_grasps`` best by
+    score when given), ``quality/success`` where stored, ``points`` (``points``, 3) object points
+    in the table frame sampled from the depth inside the box (when ``points`` > 0), and
+    ``scene_id`` / ``object_index``."""
+
+    def __init__(self, root, split=None, accepted_only: bool = True, max_grasps: int | None = None,
+                 points: int = 0, seed: int = 0):
+        super().__init__(root, split)
+        counts = np.array(self._objects_per_scene, np.int64)
+        self._scene_of = np.repeat(np.arange(len(counts)), counts)
+        self._first = np.concatenate([[0], np.cumsum(counts)])
+        self.accepted_only = accepted_only
+        self.max_grasps = max_grasps
+        self.points = int(points)
+        self.seed = seed
+
+    def __len__(self):
+        return int(self._first[-1])
+
+    def __getitem__(self, i):
+        s = int(self._scene_of[i])
+        j = int(i - self._first[s])
+        sid = self.scene_ids[s]
+        g = self.reader.group(sid)
+        off = g["objects/grasp_offsets"][j:j + 2]
+        sl = slice(int(off[0]), int(off[1]))
+        fb = g["grasps/filter_bits"][sl]
+        keep = np.flatnonzero(fb == 0) if self.accepted_only else np.arange(len(fb))
+        score = g["grasps/score"][sl][keep]
+        order = np.argsort(-score, kind="stable")
+        if self.max_grasps is not None:
+            order = order[:self.max_grasps]
+        sel = keep[order]
+        item = {
+            "class_id": torch.tensor(int(g["objects/class_id"][j])),
+            "confidence": torch.tensor(float(g["objects/confidence"][j])),
+            "box_center": torch.from_numpy(g["objects/box_center"][j]),
+            "box_size": torch.from_numpy(g["objects/box_size"][j]),
+            "box_R": torch.from_numpy(g["objects/box_R"][j]),
+            "table_from_cam": torch.from_numpy(g["camera/table_from_cam"][()]),
+            "scene_id": sid, "object_index": j,
+        }
+        for f in GRASP_FIELDS:
+            item[f"grasps/{f}"] = torch.from_numpy(g[f"grasps/{f}"][sl][sel])
+        if "grasps/quality/success" in g:
+            item["quality/success"] = torch.from_numpy(g["grasps/quality/success"][sl][sel])
+        if self.points:
+            item["points"] = torch.from_numpy(self._points(g, j, i))
+        return item
+
+    def _points(self, g, j, i) -> np.ndarray:
+        from goalgrasp_data.geometry.box3d import points_in_boxes
+        from goalgrasp_data.geometry.pointcloud import backproject
+        from goalgrasp_data.geometry.transforms import transform_points
+
+        pts, _ = backproject(g["depth"][()], g["camera/K"][()], stride=1)
+        pts = transform_points(g["camera/table_from_cam"][()], pts)
+        c, s, R = (g[f"objects/box_{k}"][j:j + 1] for k in ("center", "size", "R"))
+        pts = pts[points_in_boxes(pts, c, s, R, margin=0.005)[:, 0]]
+        rng = np.random.default_rng([self.seed, i])
+        if len(pts) == 0:
+            return np.zeros((self.points, 3), np.float32)
+        pick = rng.choice(len(pts), self.points, replace=len(pts) < self.points)
+        return pts[pick].astype(np.float32)
+
+
+def collate_ragged(batch: list[dict]) -> dict:
+    """Stack what has one shape across the batch; keep the rest (ragged grasps, ids) as lists."""
+    out = {}
+    for k in batch[0]:
+        vals = [b[k] for b in batch]
+        if isinstance(vals[0], torch.Tensor) and all(v.shape == vals[0].shape for v in vals):
+            out[k] = torch.stack(vals)
+        else:
+            out[k] = vals
+    return out

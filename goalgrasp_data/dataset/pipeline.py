@@ -1,0 +1,141 @@
+"""Pipeline files (``pipelines/*.yaml``): what ``gg-data build-dataset`` builds, as validated data.
+
+A pipeline names its scene source (synthetic indices or a folder of captures), the box source,
+the RCV model and grasp config, what to store and how to split. Paths inside are relative to
+the pipeline file. ``Pipeline.identity()`` is what a resumed build must match.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.schemas import validate_json
+
+SCHEMA = "pipeline/pipeline.v1"
+PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+SPLITS = ("train", "val", "test")
+
+_STORE_DEFAULTS = {"rejected": True, "gt_boxes": True, "quality": True, "images": True,
+                   "compression": "lzf", "shard_mb": 512}
+_SPLIT_DEFAULTS = {"fractions": {"train": 0.8, "val": 0.1, "test": 0.1}, "novel_categories": []}
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """A validated pipeline. ``raw`` is the file's content with defaults filled in; ``base`` the
+    folder relative paths resolve against (never stored in a dataset)."""
+
+    raw: dict
+    base: Path
+    path: Path | None = None
+    store: dict = field(default_factory=dict)
+    splits: dict = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.raw["name"]
+
+    @property
+    def seed(self) -> int:
+        return int(self.raw["seed"])
+
+    @property
+    def source(self) -> dict:
+        return self.raw["source"]
+
+    @property
+    def boxes(self) -> str:
+        return self.raw.get("boxes", "rcv")
+
+    def resolve(self, rel: str | None) -> Path | None:
+        """A path from the pipeline, resolved against the pipeline file's folder."""
+        if rel is None:
+            return None
+        p = Path(rel)
+        return p if p.is_absolute() else (self.base / p)
+
+    def identity(self) -> dict:
+        """What defines the dataset's content: the normalised config and the hashes of the files it
+        names (grasp config, catalogue, RCV model manifest). A resume must match it exactly."""
+        files = {}
+        for key, p in (("grasp_config", self.resolve(self.raw.get("grasp_config"))),
+                       ("catalogue", self.resolve(self.source.get("catalogue")))):
+            if p is not None and p.is_file():
+                files[key] = hashlib.sha256(p.read_bytes()).hexdigest()
+        cfg = {k: v for k, v in self.raw.items() if k != "description"}
+        return {"config": cfg, "files": files}
+
+
+def _fill(raw: dict) -> tuple[dict, dict]:
+    store = dict(_STORE_DEFAULTS, **(raw.get("store") or {}))
+    splits = dict(_SPLIT_DEFAULTS, **(raw.get("splits") or {}))
+    return store, splits
+
+
+def pipeline_from_dict(raw: dict, base: str | Path, where: str = "pipeline") -> Pipeline:
+    """Validate a pipeline given as a dict. Raises ``ConfigError`` naming every bad field."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: a pipeline must be a YAML mapping, got {type(raw).__name__}")
+    problems = validate_json(raw, SCHEMA)
+    if problems:
+        raise ConfigError(f"{where}: invalid pipeline (schema {SCHEMA}):\n  " + "\n  ".join(problems))
+    store, splits = _fill(raw)
+    fr = splits["fractions"]
+    if sum(fr.values()) <= 0:
+        raise ConfigError(f"{where}: splits.fractions must not all be 0, got {fr}")
+    src = raw["source"]
+    if src["kind"] == "synth":
+        mix = src.get("mix")
+        if mix is not None and sum(mix.values()) <= 0:
+            raise ConfigError(f"{where}: source.mix weights must not all be 0, got {mix}")
+        mo = src.get("multi_objects")
+        if mo is not None and mo[0] > mo[1]:
+            raise ConfigError(f"{where}: source.multi_objects must be [low, high] with low <= high, got {mo}")
+    p = Pipeline(dict(raw), Path(base), None, store, splits)
+    for key in ("grasp_config",):
+        q = p.resolve(raw.get(key))
+        if q is not None and not q.is_file():
+            raise ConfigError(f"{where}: {key}: file {raw[key]!r} not found (relative to {Path(base).name or '.'}/)")
+    for key, q in (("source.catalogue", p.resolve(src.get("catalogue"))), ("model", p.resolve(raw.get("model")))):
+        if q is not None and not q.exists():
+            raise ConfigError(f"{where}: {key}: {q.name!r} not found; paths are relative to the pipeline file")
+    if src["kind"] == "captures":
+        q = p.resolve(src["path"])
+        if not q.is_dir():
+            raise ConfigError(f"{where}: source.path: folder {src['path']!r} not found "
+                              "(relative to the pipeline file)")
+    return p
+
+
+def load_pipeline(path: str | Path) -> Pipeline:
+    """Read and validate ``path`` (YAML). A bare name like ``smoke`` means ``pipelines/smoke.yaml``."""
+    import yaml
+
+    path = Path(path)
+    if not path.exists() and not path.suffix and (PIPELINES_DIR / f"{path}.yaml").is_file():
+        path = PIPELINES_DIR / f"{path}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"{path}: pipeline file not found; shipped ones are "
+                          f"{sorted(p.stem for p in PIPELINES_DIR.glob('*.yaml') if _is_pipeline(p))}")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    p = pipeline_from_dict(raw, path.resolve().parent, where=str(path))
+    return Pipeline(p.raw, p.base, path, p.store, p.splits)
+
+
+def _is_pipeline(p: Path) -> bool:
+    try:
+        return "schema_version" in p.read_text()[:2000] and "source:" in p.read_text()
+    except OSError:
+        return False
+
+
+def config_json(p: Pipeline) -> str:
+    """The normalised config as JSON (stored in every shard, no absolute paths)."""
+    return json.dumps(p.identity()["config"], sort_keys=True)

@@ -1,0 +1,237 @@
+"""One scene's dataset record: the arrays and attributes of ``/scenes/<id>/`` (layout:
+``schemas/dataset/hdf5.v1.json``), built by pure functions from a scene, its objects and their
+grasps. No files are touched here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.geometry.box3d import box_iou_3d, stack_boxes
+
+SPEC_PATH = Path(__file__).resolve().parents[2] / "schemas" / "dataset" / "hdf5.v1.json"
+SCHEMA_VERSION = "1.0.0"
+MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
+
+
+@lru_cache(maxsize=1)
+def layout_spec() -> dict:
+    """The HDF5 layout spec (``schemas/dataset/hdf5.v1.json``)."""
+    return json.loads(SPEC_PATH.read_text())
+
+
+@dataclass
+class SceneRecord:
+    """``arrays`` maps dataset paths relative to the scene group (``grasps/pose``) to arrays;
+    ``attrs`` the scene group's attributes. ``timings`` (seconds per stage) is not stored."""
+
+    scene_id: str
+    index: int
+    attrs: dict
+    arrays: dict[str, np.ndarray]
+    timings: dict = field(default_factory=dict)
+
+    def content_hash(self) -> str:
+        return content_hash(self.arrays)
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in self.arrays.values()))
+
+
+def content_hash(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over every array's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _fixed(strings, width: int) -> np.ndarray:
+    return np.array([s.encode("ascii", "replace")[:width] for s in strings], dtype=f"S{width}")
+
+
+def match_to_gt(boxes_table: list, gt_boxes_table: list, thr: float = MATCH_IOU) -> np.ndarray:
+    """Greedy one-to-one matching of boxes to ground-truth boxes by oriented 3D IoU (both in the
+    table frame, metres): (k,) int index into the ground truth, -1 when no IoU reaches ``thr``."""
+    out = np.full(len(boxes_table), -1, np.int32)
+    if not boxes_table or not gt_boxes_table:
+        return out
+    iou = box_iou_3d(stack_boxes(boxes_table), stack_boxes(gt_boxes_table))
+    order = np.dstack(np.unravel_index(np.argsort(-iou, axis=None), iou.shape))[0]
+    used_a, used_b = set(), set()
+    for a, b in order:                           # pairs, not grasps or points: k x g is tiny
+        if iou[a, b] < thr:
+            break
+        if a in used_a or b in used_b:
+            continue
+        out[a] = b
+        used_a.add(a)
+        used_b.add(b)
+    return out
+
+
+def scene_arrays(scene, objects, grasps, class_index: dict[str, int], shape_of: dict[str, str],
+                 quality: dict | None = None, gt_stability: np.ndarray | None = None,
+                 store_images: bool = True, store_gt: bool = True, keep=None) -> dict[str, np.ndarray]:
+    """The arrays of one scene (layout ``schemas/dataset/hdf5.v1.json``).
+
+    scene : ``Scene`` (camera with ``table_from_cam``; rgb, depth, optional mask and gt).
+    objects : the ``ObjectInput`` list the grasps were made for (boxes in the table frame, m).
+    grasps : ``SceneGrasps`` (camera frame, metres) in the order of ``objects``.
+    quality : ``analytic_quality`` output for every grasp (or None); gt_stability (n,) M on the
+    matched ground-truth box. keep : optional (n,) bool, the grasps to store (e.g. accepted only);
+    offsets are recomputed from it.
+    """
+    cam = scene.camera
+    T = np.asarray(cam.table_from_cam, np.float64)
+    a: dict[str, np.ndarray] = {
+        "camera/K": np.asarray(cam.K, np.float64),
+        "camera/size": np.array([cam.width, cam.height], np.int32),
+        "camera/table_from_cam": T,
+    }
+    if cam.base_from_cam is not None:
+        a["camera/base_from_cam"] = np.asarray(cam.base_from_cam, np.float64)
+    if store_images:
+        a["rgb"] = np.ascontiguousarray(scene.rgb, np.uint8)
+        a["depth"] = np.ascontiguousarray(scene.depth, np.float32)
+        if scene.instance_mask is not None:
+            a["instance_mask"] = np.ascontiguousarray(scene.instance_mask, np.int16)
+    gt = scene.gt if store_gt else None
+    gt_boxes = [o.box_table for o in gt.objects] if gt is not None else []
+    gt_index = match_to_gt([o.box_table for o in objects], gt_boxes)
+    k = len(objects)
+    cats = [o.category for o in objects]
+    vf = np.array([gt.objects[j].visible_fraction if j >= 0 else -1.0 for j in gt_index], np.float32) \
+        if gt is not None else np.full(k, -1.0, np.float32)
+    c, s, R = stack_boxes([o.box_table for o in objects]) if k else (np.zeros((0, 3)), np.zeros((0, 3)),
+                                                                       np.zeros((0, 3, 3)))
+    n_all = len(grasps.grasps)
+    keep = np.ones(n_all, bool) if keep is None else np.asarray(keep, bool)
+    counts = np.add.reduceat(keep.astype(np.int64), grasps.offsets[:-1]) if n_all and k else np.zeros(k, np.int64)
+    counts = np.where(np.diff(grasps.offsets) > 0, counts, 0)    # reduceat quirk on empty segments
+    a.update({
+        "objects/object_id": np.array([o.object_id for o in objects], np.int32),
+        "objects/class_id": np.array([class_index[x] for x in cats], np.int16),
+        "objects/category": _fixed(cats, 32),
+        "objects/shape_class": _fixed([shape_of[x] for x in cats], 16),
+        "objects/confidence": np.array([o.confidence for o in objects], np.float32),
+        "objects/visible_fraction": vf,
+        "objects/box_center": np.asarray(c, np.float64).reshape(k, 3),
+        "objects/box_size": np.asarray(s, np.float64).reshape(k, 3),
+        "objects/box_R": np.asarray(R, np.float64).reshape(k, 3, 3),
+        "objects/gt_index": gt_index,
+        "objects/n_points": np.array([0 if o.points_table is None else len(o.points_table) for o in objects], np.int32),
+        "objects/grasp_offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+    })
+    if gt is not None:
+        go = gt.objects
+        gc, gs, gR = stack_boxes(gt_boxes) if go else (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+        a.update({
+            "gt_objects/object_id": np.array([o.object_id for o in go], np.int32),
+            "gt_objects/class_id": np.array([class_index[o.category] for o in go], np.int16),
+            "gt_objects/category": _fixed([o.category for o in go], 32),
+            "gt_objects/shape_class": _fixed([str(o.shape_class) for o in go], 16),
+            "gt_objects/box_center": np.asarray(gc, np.float64).reshape(-1, 3),
+            "gt_objects/box_size": np.asarray(gs, np.float64).reshape(-1, 3),
+            "gt_objects/box_R": np.asarray(gR, np.float64).reshape(-1, 3, 3),
+            "gt_objects/table_from_obj": np.array([o.table_from_obj for o in go], np.float64).reshape(-1, 4, 4),
+            "gt_objects/visible_fraction": np.array([o.visible_fraction for o in go], np.float32),
+            "gt_objects/is_target": np.array([o.object_id == gt.target_id for o in go], bool),
+        })
+    g = grasps.grasps.select(np.flatnonzero(keep))
+    ex = g.extra
+    a.update({
+        "grasps/pose": g.poses.astype(np.float32),
+        "grasps/width": g.width.astype(np.float32),
+        "grasps/depth": g.depth.astype(np.float32),
+        "grasps/kind": g.kind.astype(np.int16),
+        "grasps/score": ex["score"].astype(np.float32),
+        "grasps/stability": ex["stability"].astype(np.float32),
+        "grasps/d1": ex["d1"].astype(np.float32),
+        "grasps/d2": ex["d2"].astype(np.float32),
+        "grasps/filter_bits": ex["filter_bits"].astype(np.uint8),
+    })
+    if quality is not None:
+        a.update({
+            "grasps/quality/success": quality["success_mu04"][keep].astype(bool),
+            "grasps/quality/min_mu": quality["min_mu"][keep].astype(np.float32),
+            "grasps/quality/collision": quality["collision"][keep].astype(bool),
+            "grasps/quality/contact_both": quality["contact_both"][keep].astype(bool),
+            "grasps/quality/gt_stability": np.asarray(gt_stability, np.float32)[keep],
+        })
+    return a
+
+
+def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(0.0, 0.1)) -> list[str]:
+    """Problems of one scene's arrays against the layout spec and the invariants: every required
+    dataset present with its dtype and shape, dimensions consistent (K, G, N, H, W), rotations
+    orthonormal, widths within the gripper stroke ``stroke_m`` (metres; only candidates rejected
+    by Eq. 4 may lie outside), CSR offsets consistent, no NaN. Empty list = valid."""
+    from goalgrasp_data.grasp.scene import EQ4_WIDTH
+
+    spec = layout_spec()["datasets"]
+    out = []
+    dims: dict[str, int] = {}
+    for name, sp in spec.items():
+        if name not in arrays:
+            if not sp.get("optional"):
+                out.append(f"{where}/{name}: missing")
+            continue
+        x = arrays[name]
+        if np.dtype(x.dtype) != np.dtype(sp["dtype"]):
+            out.append(f"{where}/{name}: dtype {x.dtype}, expected {sp['dtype']}")
+        shape = sp["shape"]
+        if len(x.shape) != len(shape):
+            out.append(f"{where}/{name}: shape {x.shape}, expected {shape}")
+            continue
+        for n, want in zip(x.shape, shape):
+            if isinstance(want, int):
+                if n != want:
+                    out.append(f"{where}/{name}: shape {x.shape}, expected {shape}")
+            else:
+                key, plus = (want[:-2], 1) if want.endswith("+1") else (want, 0)
+                if dims.setdefault(key, n - plus) != n - plus:
+                    out.append(f"{where}/{name}: dimension {want} is {n - plus}, elsewhere {dims[key]}")
+    for name in set(arrays) - set(spec):
+        out.append(f"{where}/{name}: not in layout v1")
+    for name, x in arrays.items():
+        if x.dtype.kind == "f" and np.isnan(x).any():
+            out.append(f"{where}/{name}: {int(np.isnan(x).sum())} NaN values")
+    P = arrays.get("grasps/pose")
+    if P is not None and len(P):
+        R = P[:, :3, :3].astype(np.float64)
+        err = np.abs(R.transpose(0, 2, 1) @ R - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(R)
+        bad = (err > 1e-4) | (np.abs(det - 1) > 1e-4)
+        if bad.any():
+            out.append(f"{where}/grasps/pose: {int(bad.sum())} rotations not orthonormal with det +1 "
+                       f"(worst |R^T R - I| {err.max():.2e})")
+        if np.abs(P[:, 3] - np.array([0, 0, 0, 1], np.float32)).max() > 0:
+            out.append(f"{where}/grasps/pose: last row is not [0, 0, 0, 1]")
+    w = arrays.get("grasps/width")
+    fb = arrays.get("grasps/filter_bits")
+    if w is not None and fb is not None and len(w) == len(fb):
+        lo, hi = stroke_m
+        bad = ((w < lo - 1e-6) | (w > hi + 1e-6)) & ((fb & EQ4_WIDTH) == 0)
+        if bad.any():
+            out.append(f"{where}/grasps/width: {int(bad.sum())} widths outside the stroke [{lo}, {hi}] m "
+                       "that Eq. 4 did not reject")
+    off = arrays.get("objects/grasp_offsets")
+    if off is not None and P is not None:
+        if len(off) == 0 or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != len(P):
+            out.append(f"{where}/objects/grasp_offsets: must start at 0, not decrease and end at N={len(P)}, "
+                       f"got {off[:3].tolist()}...{off[-1:].tolist()}")
+    gi = arrays.get("objects/gt_index")
+    ng = len(arrays.get("gt_objects/object_id", []))
+    if gi is not None and len(gi) and (gi.max() >= ng or gi.min() < -1):
+        out.append(f"{where}/objects/gt_index: values must be in [-1, {ng - 1}], got {gi.min()}..{gi.max()}")
+    return out

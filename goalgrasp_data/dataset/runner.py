@@ -1,0 +1,168 @@
+"""``gg-data build-dataset``: run a pipeline into a dataset folder, serially, on a local process
+pool or on Ray. Workers compute scene records; only this (driver) process writes files, so the
+crash-safety rules of ``store`` hold for every executor and workers need no shared disk.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from goalgrasp_data import __version__
+from goalgrasp_data.dataset.build import Failure, process_block, process_item, scene_items
+from goalgrasp_data.dataset.pipeline import Pipeline, config_json
+from goalgrasp_data.dataset.record import SCHEMA_VERSION
+from goalgrasp_data.dataset.store import DatasetStore
+from goalgrasp_data.errors import ConfigError
+
+EXECUTORS = ("local", "ray")
+RAY_BLOCK = 4                    # scenes per Ray task
+
+
+@dataclass
+class BuildReport:
+    out: Path
+    planned: int
+    built: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    already: int = 0
+    seconds: float = 0.0
+    timings: dict = field(default_factory=dict)    # summed seconds per stage, over built scenes
+    write_s: float = 0.0
+
+
+def _root_attrs(p: Pipeline) -> tuple[dict, list[tuple[str, str]]]:
+    from goalgrasp_data.grasp.graspset import KINDS
+    from goalgrasp_data.grasp.io import load_grasp_config
+    from goalgrasp_data.grasp.scene import FILTER_NAMES
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    cat = load_catalogue(p.resolve(p.source.get("catalogue")))
+    gripper, cfg = load_grasp_config(p.resolve(p.raw.get("grasp_config")))
+    rcv = None
+    if p.boxes == "rcv":
+        from goalgrasp_data.rcv.detect import RCVModel
+
+        m = RCVModel(p.resolve(p.raw.get("model")))
+        m.check_classes(cat.names())
+        rcv = {k: m.manifest.get(k) for k in ("classes", "detect_conf", "views", "recipe") if k in m.manifest}
+    attrs = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
+             "pipeline": config_json(p), "identity": json.dumps(p.identity(), sort_keys=True),
+             "seed": p.seed, "gripper": json.dumps(gripper.to_dict(), sort_keys=True),
+             "grasp_config": json.dumps(asdict(cfg), sort_keys=True), "grasp_kinds": json.dumps(list(KINDS)),
+             "filter_bits": json.dumps({str(k): v for k, v in FILTER_NAMES.items()}),
+             "rcv_model": json.dumps(rcv, sort_keys=True)}
+    return attrs, [(n, str(cat[n].shape_class)) for n in cat.names()]
+
+
+def _serial(raw, base, items):
+    for it in items:
+        yield process_item(raw, base, it)
+
+
+def _local_pool(raw, base, items, workers):
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    # spawn, not fork: the driver may hold torch / Open3D thread pools that do not survive a fork
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        pending = set()
+        it = iter(items)
+        for x in it:                                   # keep 2 x workers in flight
+            pending.add(ex.submit(process_item, raw, base, x))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                yield f.result()
+                nxt = next(it, None)
+                if nxt is not None:
+                    pending.add(ex.submit(process_item, raw, base, nxt))
+
+
+def _ray(raw, base, items, workers, address=None):
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--executor ray needs Ray: pip install 'goalgrasp-data[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(process_block)
+        blocks = [items[i:i + RAY_BLOCK] for i in range(0, len(items), RAY_BLOCK)]
+        refs = [task.remote(raw, base, b) for b in blocks]
+        while refs:
+            done, refs = ray.wait(refs, num_returns=1)
+            for rec in ray.get(done[0]):
+                yield rec
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str = "local",
+                  limit: int | None = None, progress: bool = True, ray_address: str | None = None) -> BuildReport:
+    """Build (or resume) the dataset of pipeline ``p`` in ``out``.
+
+    workers : processes (local) or Ray CPUs; 1 with ``local`` runs in this process.
+    limit : build at most this many of the missing scenes, then stop (rerun to continue).
+    Returns a BuildReport; scenes that fail are recorded in the manifest and skipped.
+    Raises ``ConfigError`` for bad arguments or an ``out`` built with other settings, and
+    ``DatasetError`` when writing fails (the scenes already written are kept).
+    """
+    from tqdm import tqdm
+
+    if executor not in EXECUTORS:
+        raise ConfigError(f"--executor {executor!r}: use one of {EXECUTORS}")
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if limit is not None and limit < 0:
+        raise ConfigError(f"--limit must be >= 0, got {limit}")
+    t_start = time.perf_counter()
+    items = scene_items(p)
+    attrs, cats = _root_attrs(p)
+    store = DatasetStore.open(out, p.identity(), attrs, cats, [it.scene_id for it in items],
+                              int(p.store["shard_mb"] * 1e6), p.store["compression"])
+    todo_ids = set(store.todo())
+    todo = [it for it in items if it.scene_id in todo_ids]
+    report = BuildReport(Path(out), len(items), already=len(items) - len(todo))
+    if limit is not None:
+        todo = todo[:limit]
+    raw, base = p.raw, str(p.base)
+    if executor == "ray":
+        results = _ray(raw, base, todo, workers, ray_address)
+    elif workers > 1 and len(todo) > 1:
+        results = _local_pool(raw, base, todo, min(workers, len(todo)))
+    else:
+        results = _serial(raw, base, todo)
+    bar = tqdm(total=len(todo), desc=f"build {p.name}", unit="scene", disable=not progress or not todo)
+    try:
+        for rec in results:
+            t0 = time.perf_counter()
+            if isinstance(rec, Failure):
+                store.fail(rec.scene_id, rec.index, rec.reason)
+                report.failed[rec.scene_id] = rec.reason
+            else:
+                store.stage(rec)
+                store.pack()
+                report.built.append(rec.scene_id)
+                for k, v in rec.timings.items():
+                    report.timings[k] = report.timings.get(k, 0.0) + v
+            report.write_s += time.perf_counter() - t0
+            bar.update(1)
+            bar.set_postfix(failed=len(report.failed))
+        t0 = time.perf_counter()
+        store.pack(final=True)
+        report.write_s += time.perf_counter() - t0
+    finally:
+        bar.close()
+    report.seconds = time.perf_counter() - t_start
+    return report
