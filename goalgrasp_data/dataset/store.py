@@ -202,7 +202,7 @@ class DatasetStore:
                 write_scene_group(f.create_group("scenes").create_group(rec.scene_id),
                                   _with_hash(rec), self.compression)
             os.replace(tmp, path)
-        except OSError as e:
+        except (OSError, RuntimeError) as e:      # h5py reports some failed writes as RuntimeError
             tmp.unlink(missing_ok=True)
             raise _disk_error(path, e) from None
         self.m["scenes"][rec.scene_id] = {"index": rec.index, "status": "staged", "shard": None,
@@ -275,7 +275,7 @@ class DatasetStore:
             with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
             os.replace(tmp, path)
-        except OSError as e:
+        except (OSError, RuntimeError) as e:      # h5py reports some failed writes as RuntimeError
             tmp.unlink(missing_ok=True)
             raise _disk_error(path, e) from None
         entry = {"name": name, "scenes": (open_shard["scenes"] if open_shard else []) + take,
@@ -300,7 +300,7 @@ def _disk_error(path: Path, e: OSError) -> DatasetError:
     import errno
 
     full = getattr(e, "errno", None) in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT) or \
-        any(w in str(e).lower() for w in ("no space", "file too large", "quota"))
+        any(w in str(e).lower() for w in ("no space", "file too large", "quota", "errno = 28", "errno = 27"))
     what = "disk full (or file size limit reached)" if full else f"write failed ({e})"
     return DatasetError(f"{path}: {what}; the scenes already written are safe: free space and rerun the "
                         "same command to resume")
