@@ -30,12 +30,12 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 
 deps: system-deps $(VENV)/.installed
 
+# The main job: the smoke dataset (synthetic scenes, shipped RCV model, dense grasps) in HDF5,
+# checked and summarised.
 demo: deps
-	$(BIN)/gg-data synth --out $(DEMO_OUT)/scenes --scenes 6 --seed 0
-	$(BIN)/gg-data info-scenes $(DEMO_OUT)/scenes
-	$(BIN)/gg-data rcv detect $(DEMO_OUT)/scenes/scene_000000 --out $(DEMO_OUT)/scene_000000_boxes.json
-	$(BIN)/gg-data grasps $(DEMO_OUT)/scenes/scene_000000 --out $(DEMO_OUT)/scene_000000_grasps.npz
-	$(BIN)/gg-data eval-grasps $(DEMO_OUT)/scenes --boxes gt --json $(DEMO_OUT)/eval_grasps.json
+	$(BIN)/gg-data build-dataset --pipeline smoke --out $(DEMO_OUT)/smoke_ds --workers 2
+	$(BIN)/gg-data validate $(DEMO_OUT)/smoke_ds
+	$(BIN)/gg-data info $(DEMO_OUT)/smoke_ds
 
 test: deps
 	$(BIN)/python -m pytest -q
@@ -44,11 +44,13 @@ figures: deps
 	$(BIN)/python docs/figures/frames_diagram.py
 	$(BIN)/python docs/figures/contact_sheet.py
 	$(BIN)/python docs/figures/grasp_generators.py
+	$(BIN)/python docs/figures/dataset_layout.py
 
 bench: deps
 	$(BIN)/python benchmarks/bench_synth.py
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_grasps.py
 	$(BIN)/python benchmarks/bench_rcv.py
+	$(BIN)/python benchmarks/bench_dataset.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT)

@@ -456,3 +456,15 @@ def test_loaders_with_dataloader_workers(tiny):
     split = SceneDataset(out, split="train")
     assert all(r.scene(s)[0]["split"] == "train" for s in split.scene_ids)
     r.close()
+
+
+def test_docs_training_example_learns(tiny):
+    """docs/examples/train_grasp_scorer.py runs on a dataset and its loss goes down."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_grasp_scorer", REPO / "docs/examples/train_grasp_scorer.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    losses = mod.train(str(tiny[1]), epochs=6, workers=2)
+    assert len(losses) == 6 and all(np.isfinite(losses))
+    assert losses[-1] < losses[0]

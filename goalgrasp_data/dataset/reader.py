@@ -105,8 +105,10 @@ class DatasetReader:
 def validate_dataset(root: str | Path) -> list[str]:
     """Every problem found in a dataset: manifest <-> shards, the layout spec, the invariants
     of every scene (``record.check_arrays``) and each scene's content hash. [] = valid."""
+    from goalgrasp_data.schemas import validate_json
+
     r = DatasetReader(root)
-    out = []
+    out = [f"manifest.json: {p}" for p in validate_json(r.manifest, "dataset/manifest.v1")]
     listed = {}
     for s in r.manifest["shards"]:
         for sid in s["scenes"]:

@@ -6,6 +6,7 @@ crash-safety rules of ``store`` hold for every executor and workers need no shar
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -18,6 +19,9 @@ from goalgrasp_data.dataset.store import DatasetStore
 from goalgrasp_data.errors import ConfigError
 
 EXECUTORS = ("local", "ray")
+#: one thread per worker for every library that would start its own pool: the workers already
+#: fill the cores, and nested pools oversubscribe them (set before the worker imports numpy)
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 RAY_BLOCK = 4                    # scenes per Ray task
 
 
@@ -66,21 +70,31 @@ def _local_pool(raw, base, items, workers):
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    # spawn, not fork: the driver may hold torch / Open3D thread pools that do not survive a fork
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-        pending = set()
-        it = iter(items)
-        for x in it:                                   # keep 2 x workers in flight
-            pending.add(ex.submit(process_item, raw, base, x))
-            if len(pending) >= 2 * workers:
-                break
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                yield f.result()
-                nxt = next(it, None)
-                if nxt is not None:
-                    pending.add(ex.submit(process_item, raw, base, nxt))
+    # spawn, not fork: the driver may hold torch / Open3D thread pools that do not survive a fork;
+    # spawned workers inherit the environment, so single-threaded libraries are set here
+    saved = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)                     # workers start on demand: keep it while the pool lives
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+            pending = set()
+            it = iter(items)
+            for x in it:                                   # keep 2 x workers in flight
+                pending.add(ex.submit(process_item, raw, base, x))
+                if len(pending) >= 2 * workers:
+                    break
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    yield f.result()
+                    nxt = next(it, None)
+                    if nxt is not None:
+                        pending.add(ex.submit(process_item, raw, base, nxt))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _ray(raw, base, items, workers, address=None):
@@ -93,7 +107,8 @@ def _ray(raw, base, items, workers, address=None):
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": dict(WORKER_ENV)})
         started = True
     try:
         task = ray.remote(num_cpus=1)(process_block)

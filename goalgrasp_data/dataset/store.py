@@ -198,15 +198,16 @@ class DatasetStore:
         tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
         self._check_space(rec.nbytes, path)
         try:
+            digest = rec.content_hash()
+            rec.attrs["sha256"] = digest
             with h5py.File(tmp, "w", libver=LIBVER) as f:
-                write_scene_group(f.create_group("scenes").create_group(rec.scene_id),
-                                  _with_hash(rec), self.compression)
+                write_scene_group(f.create_group("scenes").create_group(rec.scene_id), rec, self.compression)
             os.replace(tmp, path)
         except (OSError, RuntimeError) as e:      # h5py reports some failed writes as RuntimeError
             tmp.unlink(missing_ok=True)
             raise _disk_error(path, e) from None
         self.m["scenes"][rec.scene_id] = {"index": rec.index, "status": "staged", "shard": None,
-                                          "sha256": rec.content_hash(), "bytes": path.stat().st_size,
+                                          "sha256": digest, "bytes": path.stat().st_size,
                                           "split": rec.attrs["split"],
                                           "objects": int(len(rec.arrays["objects/object_id"])),
                                           "grasps": int(len(rec.arrays["grasps/width"]))}
@@ -289,11 +290,6 @@ class DatasetStore:
         self._save()
         for sid in take:
             (self.root / STAGING / f"{sid}.h5").unlink(missing_ok=True)
-
-
-def _with_hash(rec: SceneRecord) -> SceneRecord:
-    rec.attrs["sha256"] = rec.content_hash()
-    return rec
 
 
 def _disk_error(path: Path, e: OSError) -> DatasetError:

@@ -32,6 +32,10 @@ from goalgrasp_data.rcv.train import VIEWS, setup_ultralytics
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"
 #: objects rest on the table: a side-view box whose bottom is within this of it starts at z = 0
 TABLE_SNAP_M = 0.03
+#: recursion levels. Measured on 16 held-out scenes (seed 999, shipped model): mean best IoU
+#: 0.326 / 0.346 / 0.344 / 0.339 after 1 / 2 / 3 / 4 levels at 0.49 / 0.52 / 0.72 / 0.87 s per
+#: scene, so levels past 2 cost time and buy nothing (docs/rcv.md)
+MAX_LEVELS = 2
 
 
 @dataclass
@@ -117,7 +121,7 @@ def _best(pred):
 
 
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
-                 max_levels: int = 4, iou_stop: float = 0.95, timings: dict | None = None) -> list[Detection]:
+                 max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
     ``conf`` is the front-view threshold (default: the model's ``detect_conf``)."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]

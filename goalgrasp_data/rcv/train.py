@@ -45,7 +45,12 @@ def setup_ultralytics(config_dir: str | Path | None = None) -> None:
     from ultralytics.utils import torch_utils
 
     settings.update({"sync": False})
-    torch_utils.NUM_THREADS = os.cpu_count() or 1
+    # ultralytics resets torch to NUM_THREADS whenever it picks the CPU device: keep the count
+    # the process chose (all cores for training; 1 in a build worker, where two processes with
+    # two threads each on 2 cores made YOLO 10x slower)
+    import torch
+
+    torch_utils.NUM_THREADS = torch.get_num_threads()
 
 
 def strip_machine_paths(weights: Path) -> None:

@@ -1,0 +1,147 @@
+"""Benchmark of ``gg-data build-dataset`` and its consumers.
+
+Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [--json out.json]
+
+1. End to end: a synthetic pipeline (the tabletop-1000 settings, fewer scenes) built with a
+   local pool of ``--workers`` processes: scenes per second, and where the time goes (scene
+   generation and rendering, RCV, grasps, analytic quality, writing), summed over workers.
+2. HDF5 writing: the built scenes written again through the store (staging file per scene, then
+   packed into a shard, with the pipeline's compression), against a plain sequential write of the
+   same array bytes to one file on the same disk (with fsync), in the same run. Throughput counts
+   the uncompressed array bytes in both.
+3. Loading: ``SceneDataset`` items per second (every array of the scene) against ``np.load`` of
+   the same arrays saved as one ``.npy`` per array, in the same run, warm page cache for both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+
+def end_to_end(tmp: Path, scenes: int, workers: int) -> tuple[dict, Path]:
+    import yaml
+
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.runner import build_dataset
+
+    raw = yaml.safe_load((Path(__file__).resolve().parents[1] / "pipelines" / "tabletop-1000.yaml").read_text())
+    raw["source"]["scenes"] = scenes
+    raw["name"] = "bench"
+    raw["grasp_config"] = str(Path(__file__).resolve().parents[1] / "pipelines" / "grasp.yaml")
+    (tmp / "bench.yaml").write_text(yaml.safe_dump(raw))
+    p = load_pipeline(tmp / "bench.yaml")
+    # the wall time includes each worker's start (imports, RCV model, template cache: ~15 s)
+    t0 = time.perf_counter()
+    rep = build_dataset(p, tmp / "ds", workers=workers, progress=False)
+    wall = time.perf_counter() - t0
+    n = len(rep.built)
+    per = {k: v / max(n, 1) for k, v in rep.timings.items()}
+    return {"scenes": n, "failed": len(rep.failed), "workers": workers, "wall_s": wall,
+            "scenes_per_s": n / wall, "per_scene_s": {**per, "write_s": rep.write_s / max(n, 1)},
+            "extrapolated_1000_min": 1000 / (n / wall) / 60}, tmp / "ds"
+
+
+def write_throughput(ds: Path, tmp: Path, compression: str) -> dict:
+    from goalgrasp_data.dataset.reader import DatasetReader
+    from goalgrasp_data.dataset.record import SceneRecord
+    from goalgrasp_data.dataset.store import DatasetStore
+
+    r = DatasetReader(ds)
+    recs = []
+    for sid in r.scene_ids:
+        attrs, arrays = r.scene(sid)
+        recs.append(SceneRecord(sid, int(attrs["index"]), {k: v for k, v in attrs.items() if k != "sha256"}, arrays))
+    root_attrs = {k: v for k, v in r.root_attrs.items() if k != "git_commit"}
+    cats = list(zip(r.categories(), ["box"] * len(r.categories())))
+    r.close()
+    nbytes = sum(rec.nbytes for rec in recs)
+    out = tmp / f"w_{compression}"
+    t0 = time.perf_counter()
+    st = DatasetStore.open(out, {"config": {"bench": compression}, "files": {}}, root_attrs, cats,
+                           [x.scene_id for x in recs], 64 * 10**6, compression)
+    for rec in recs:
+        st.stage(rec)
+        st.pack()
+    st.pack(final=True)
+    ours = time.perf_counter() - t0
+    raw_path = tmp / "raw.bin"
+    t0 = time.perf_counter()
+    with open(raw_path, "wb") as f:
+        for rec in recs:
+            for a in rec.arrays.values():
+                f.write(np.ascontiguousarray(a).tobytes())
+        f.flush()
+        os.fsync(f.fileno())
+    raw = time.perf_counter() - t0
+    on_disk = sum(p.stat().st_size for p in (out / "shards").glob("*.h5"))
+    shutil.rmtree(out)
+    raw_path.unlink()
+    return {"compression": compression, "array_mb": nbytes / 1e6, "on_disk_mb": on_disk / 1e6,
+            "ours_mb_s": nbytes / 1e6 / ours, "raw_mb_s": nbytes / 1e6 / raw, "ratio": raw / ours}
+
+
+def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
+    from goalgrasp_data.dataset.loader import SceneDataset
+    from goalgrasp_data.dataset.reader import DatasetReader
+
+    r = DatasetReader(ds)
+    fields = sorted(r.scene(r.scene_ids[0])[1])
+    npy = tmp / "npy"
+    for sid in r.scene_ids:
+        _, a = r.scene(sid)
+        for k, v in a.items():
+            p = npy / sid / (k.replace("/", "__") + ".npy")
+            p.parent.mkdir(parents=True, exist_ok=True)
+            np.save(p, v)
+    r.close()
+    ds_ = SceneDataset(ds, fields=fields)
+    n = len(ds_)
+    for i in range(n):                    # warm both caches
+        ds_[i]
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        for i in range(n):
+            ds_[i]
+    ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        for sid in ds_.scene_ids:
+            {p.name: np.load(p) for p in (npy / sid).iterdir()}
+    raw = time.perf_counter() - t0
+    shutil.rmtree(npy)
+    return {"samples": n * reps, "ours_per_s": n * reps / ours, "npy_per_s": n * reps / raw,
+            "slowdown": ours / raw}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", type=int, default=16)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(dir=os.environ.get("GG_BENCH_TMP")) as t:
+        tmp = Path(t)
+        e2e, ds = end_to_end(tmp, args.scenes, args.workers)
+        writes = [write_throughput(ds, tmp, c) for c in ("lzf", "gzip", "none")]
+        load = load_throughput(ds, tmp)
+    res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
+           "end_to_end": e2e, "write": writes, "load": load}
+    print(json.dumps(res, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

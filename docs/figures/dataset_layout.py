@@ -1,0 +1,32 @@
+"""Write schemas/dataset/README.md (the HDF5 layout as tables) from schemas/dataset/hdf5.v1.json,
+the spec the writer and `gg-data validate` check against, so the two cannot drift apart.
+
+Run: .venv/bin/python docs/figures/dataset_layout.py
+"""
+
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+spec = json.loads((ROOT / "schemas/dataset/hdf5.v1.json").read_text())
+L = [f"# Dataset layout v{spec['schema_version']} (HDF5)", "",
+     "Generated from `hdf5.v1.json` by `docs/figures/dataset_layout.py`; the writer and "
+     "`gg-data validate` check every scene against that file. The guide is `docs/dataset.md`.", "",
+     spec["doc"], "", "Folder: `manifest.json` (schema `manifest.v1.schema.json`), `shards/shard-NNNNN.h5`, "
+     "`staging/` (scenes of an unfinished build).", "", "## Root attributes (every shard)", "",
+     "| attribute | meaning |", "|---|---|"]
+L += [f"| `{k}` | {v} |" for k, v in spec["root_attrs"].items()]
+L += ["", "## Root datasets", "", "| dataset | dtype | shape | meaning |", "|---|---|---|---|"]
+L += [f"| `/{k}` | {v['dtype']} | ({', '.join(map(str, v['shape']))}) | {v['doc']} |" for k, v in spec["root_datasets"].items()]
+L += ["", "## `/scenes/<scene_id>/` attributes", "", "| attribute | meaning |", "|---|---|"]
+L += [f"| `{k}` | {v} |" for k, v in spec["scene_attrs"].items()]
+L += ["", "## `/scenes/<scene_id>/` datasets", "",
+      "Frames: `table` is the gravity-aligned table frame, `cam_from_grasp` / `table_from_box` name the "
+      "transform stored (`docs/frames.md`). Units: m metres, px pixels.", "",
+      "| dataset | dtype | shape | units | frame | meaning |", "|---|---|---|---|---|---|"]
+for k, v in spec["datasets"].items():
+    opt = " (optional)" if v.get("optional") else ""
+    shape = "(" + ", ".join(str(s) for s in v["shape"]) + ")"
+    L.append(f"| `{k}`{opt} | {v['dtype']} | {shape} | {v['units']} | {v['frame']} | {v['doc']} |")
+(ROOT / "schemas/dataset/README.md").write_text("\n".join(L) + "\n")
+print("wrote schemas/dataset/README.md")
