@@ -31,11 +31,12 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 deps: system-deps $(VENV)/.installed
 
 # The main job: the smoke dataset (synthetic scenes, shipped RCV model, dense grasps) in HDF5,
-# checked and summarised.
+# checked, summarised and written as a rerun recording (open it with .venv/bin/rerun).
 demo: deps
 	$(BIN)/gg-data build-dataset --pipeline smoke --out $(DEMO_OUT)/smoke_ds --workers 2
 	$(BIN)/gg-data validate $(DEMO_OUT)/smoke_ds
 	$(BIN)/gg-data info $(DEMO_OUT)/smoke_ds
+	$(BIN)/gg-data review $(DEMO_OUT)/smoke_ds --save $(DEMO_OUT)/smoke.rrd
 
 test: deps
 	$(BIN)/python -m pytest -q

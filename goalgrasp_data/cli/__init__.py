@@ -498,5 +498,62 @@ def export_graspnet_cmd(dataset, out, camera, rejected, split):
     click.echo(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")
 
 
+@main.command("review")
+@click.argument("source", type=click.Path(exists=True))
+@click.option("--scene", "scenes", multiple=True, help="Scene id to include (repeatable; default: all).")
+@click.option("--grasps", "grasps_npz", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="With a single capture folder as SOURCE: the .npz of `gg-data grasps`.")
+@click.option("--save", "save", type=click.Path(dir_okay=False), default=None, help="Write a .rrd file (headless).")
+@click.option("--spawn", is_flag=True, help="Stream to a native rerun viewer started now.")
+@click.option("--serve", is_flag=True, help="Serve to a web viewer on localhost.")
+@click.option("--top-k", type=click.IntRange(min=0), default=5, show_default=True, help="Best accepted grasps drawn per object.")
+@click.option("--all", "all_grasps", is_flag=True, help="Draw every accepted and rejected grasp.")
+@click.option("--points-stride", type=click.IntRange(min=1), default=6, show_default=True,
+              help="Every n-th depth pixel goes into the point cloud.")
+def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps, points_stride):
+    """Look at a dataset (or one capture and its grasps) in rerun: RGB, depth, the point cloud,
+    3D boxes (detected and ground truth), gripper wireframes coloured by score, rejected
+    candidates coloured by filter, and a per-scene summary, on a timeline over scenes.
+
+    \b
+    Example:
+      gg-data review smoke_ds --save smoke.rrd
+      gg-data review smoke_ds --scene scene_000002 --all --spawn
+      gg-data review scenes/scene_000003 --grasps grasps.npz --save one.rrd
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.review.recording import review_capture, review_dataset
+
+    if sum([save is not None, spawn, serve]) != 1:
+        _fail(GGDataError("give exactly one of --save FILE.rrd, --spawn or --serve"))
+    try:
+        if (Path(source) / "manifest.json").is_file():
+            if grasps_npz:
+                raise GGDataError("--grasps goes with a capture folder, not a dataset")
+            n = review_dataset(source, list(scenes) or None, save, spawn, serve, top_k, all_grasps, points_stride)
+        else:
+            if not grasps_npz:
+                raise GGDataError(f"{source}: not a dataset (no manifest.json); for a capture folder give "
+                                  "--grasps FILE.npz from `gg-data grasps`")
+            n = review_capture(source, grasps_npz, save, spawn, serve, top_k, all_grasps, points_stride)
+    except GGDataError as e:
+        _fail(e)
+    msg = f"{n['scenes']} scenes, {n['top']} top grasps, {n['rejected']} rejected candidates drawn"
+    if save:
+        kib = Path(save).stat().st_size / 1024
+        msg += f"; {save}: {kib:.0f} KiB ({kib / max(n['scenes'], 1):.0f} KiB per scene)"
+    click.echo(msg)
+    if serve:
+        click.echo("serving; press Ctrl-C to stop")
+        import time
+
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+
+
 if __name__ == "__main__":
     main()
