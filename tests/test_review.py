@@ -43,7 +43,8 @@ def read_rrd(path: Path) -> dict:
     out = defaultdict(dict)
     for ch in RrdReader(path).stream():
         rb = ch.to_record_batch()
-        cols = {n: rb.column(n).to_pylist() for n in rb.schema.names}
+        cols = {n: rb.column(n).to_pylist() for n in rb.schema.names
+                if n not in ("log_time", "rerun.controls.RowId")}          # nanosecond times need pandas
         steps = cols.get("scene", [None] * ch.num_rows)
         for i, st in enumerate(steps):
             out[ch.entity_path].setdefault(st, {}).update({k: v[i] for k, v in cols.items()})
@@ -77,11 +78,11 @@ def test_recording_holds_every_entity_with_the_right_counts(ds, tmp_path):
         assert sid in got["/summary"][step]["TextDocument:text"][0]
     # the annotation context names the filters in the legend
     ctx = got["/world/grasps/rejected"][None]["AnnotationContext:context"]
-    labels = {c["class_description"]["info"]["label"] for c in ctx}
+    labels = {c["class_description"]["info"]["label"] for batch in ctx for c in batch}
     assert {"eq2_approach", "eq4_width", "box_collision"} <= labels
     from rerun.chunk import RrdReader
 
-    assert list(RrdReader(rrd).blueprints)                          # a blueprint travels with it
+    assert [b.application_id for b in RrdReader(rrd).blueprints()] == ["goalgrasp-data review"]   # blueprint
     res = subprocess.run([str(BIN / "rerun"), "rrd", "verify", str(rrd)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     r.close()
