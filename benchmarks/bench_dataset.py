@@ -6,9 +6,9 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
    local pool of ``--workers`` processes: scenes per second, and where the time goes (scene
    generation and rendering, RCV, grasps, analytic quality, writing), summed over workers.
 2. HDF5 writing: the built scenes written again through the store (staging file per scene, then
-   packed into a shard, with the pipeline's compression), against a plain sequential write of the
-   same array bytes to one file on the same disk (with fsync), in the same run. Throughput counts
-   the uncompressed array bytes in both.
+   packed into a shard; the default filters and three others), against a plain sequential write
+   of the same array bytes to one file on the same disk (with fsync), in the same run.
+   Throughput counts the uncompressed array bytes in both.
 3. Loading: ``SceneDataset`` items per second (every array of the scene) against ``np.load`` of
    the same arrays saved as one ``.npy`` per array, in the same run, warm page cache for both.
 """
@@ -53,7 +53,7 @@ def end_to_end(tmp: Path, scenes: int, workers: int) -> tuple[dict, Path]:
             "extrapolated_1000_min": 1000 / (n / wall) / 60}, tmp / "ds"
 
 
-def write_throughput(ds: Path, tmp: Path, compression: str) -> dict:
+def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: str) -> dict:
     from goalgrasp_data.dataset.reader import DatasetReader
     from goalgrasp_data.dataset.record import SceneRecord
     from goalgrasp_data.dataset.store import DatasetStore
@@ -67,12 +67,15 @@ def write_throughput(ds: Path, tmp: Path, compression: str) -> dict:
     cats = list(zip(r.categories(), ["box"] * len(r.categories())))
     r.close()
     nbytes = sum(rec.nbytes for rec in recs)
-    out = tmp / f"w_{compression}"
+    out = tmp / f"w_{compression}_{image_compression}"
     t0 = time.perf_counter()
     st = DatasetStore.open(out, {"config": {"bench": compression}, "files": {}}, root_attrs, cats,
-                           [x.scene_id for x in recs], 64 * 10**6, compression)
+                           [x.scene_id for x in recs], 64 * 10**6, compression, image_compression)
+    t_stage = 0.0
     for rec in recs:
+        t1 = time.perf_counter()
         st.stage(rec)
+        t_stage += time.perf_counter() - t1
         st.pack()
     st.pack(final=True)
     ours = time.perf_counter() - t0
@@ -88,8 +91,9 @@ def write_throughput(ds: Path, tmp: Path, compression: str) -> dict:
     on_disk = sum(p.stat().st_size for p in (out / "shards").glob("*.h5"))
     shutil.rmtree(out)
     raw_path.unlink()
-    return {"compression": compression, "array_mb": nbytes / 1e6, "on_disk_mb": on_disk / 1e6,
-            "ours_mb_s": nbytes / 1e6 / ours, "raw_mb_s": nbytes / 1e6 / raw, "ratio": raw / ours}
+    return {"compression": compression, "image_compression": image_compression, "array_mb": nbytes / 1e6,
+            "on_disk_mb": on_disk / 1e6, "ours_mb_s": nbytes / 1e6 / ours, "stage_mb_s": nbytes / 1e6 / t_stage,
+            "pack_mb_s": nbytes / 1e6 / (ours - t_stage), "raw_mb_s": nbytes / 1e6 / raw, "ratio": raw / ours}
 
 
 def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
@@ -134,7 +138,8 @@ def main():
     with tempfile.TemporaryDirectory(dir=os.environ.get("GG_BENCH_TMP")) as t:
         tmp = Path(t)
         e2e, ds = end_to_end(tmp, args.scenes, args.workers)
-        writes = [write_throughput(ds, tmp, c) for c in ("lzf", "gzip", "none")]
+        writes = [write_throughput(ds, tmp, c, i) for c, i in
+                  (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
         load = load_throughput(ds, tmp)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
            "end_to_end": e2e, "write": writes, "load": load}

@@ -17,7 +17,8 @@ store:
   gt_boxes: true
   quality: true
   images: true
-  compression: lzf
+  compression: lzf           # everything but rgb and depth
+  image_compression: none   # rgb and depth: most of the bytes, slow to compress (docs/benchmarks.md)
   shard_mb: 8               # small, so even this build makes more than one shard
 splits:
   fractions: {train: 0.6, val: 0.2, test: 0.2}

@@ -21,7 +21,8 @@ store:
   gt_boxes: true
   quality: true             # analytic quality of every candidate against the true meshes
   images: true
-  compression: lzf
+  compression: lzf           # everything but rgb and depth
+  image_compression: none   # rgb and depth: most of the bytes, slow to compress (docs/benchmarks.md)
   shard_mb: 512
 splits:
   fractions: {train: 0.8, val: 0.1, test: 0.1}

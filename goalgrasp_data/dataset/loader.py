@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from goalgrasp_data.dataset.reader import DatasetReader
+from goalgrasp_data.dataset.store import read_datasets
 
 SCENE_FIELDS = ("camera/K", "camera/table_from_cam", "rgb", "depth", "objects/class_id", "objects/confidence",
                 "objects/box_center", "objects/box_size", "objects/box_R", "objects/grasp_offsets",
@@ -63,7 +64,7 @@ class SceneDataset(_Base):
     def __getitem__(self, i):
         sid = self.scene_ids[i]
         g = self.reader.group(sid)
-        out = {f: g[f][()] for f in self.fields if f in g}
+        out = read_datasets(g, self.fields)
         if self.accepted_only:
             fb = g["grasps/filter_bits"][()]
             keep = fb == 0

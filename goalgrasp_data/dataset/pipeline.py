@@ -20,7 +20,7 @@ PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
 SPLITS = ("train", "val", "test")
 
 _STORE_DEFAULTS = {"rejected": True, "gt_boxes": True, "quality": True, "images": True,
-                   "compression": "lzf", "shard_mb": 512}
+                   "compression": "lzf", "image_compression": "none", "shard_mb": 512}
 _SPLIT_DEFAULTS = {"fractions": {"train": 0.8, "val": 0.1, "test": 0.1}, "novel_categories": []}
 
 

@@ -145,7 +145,7 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
     items = scene_items(p)
     attrs, cats = _root_attrs(p)
     store = DatasetStore.open(out, p.identity(), attrs, cats, [it.scene_id for it in items],
-                              int(p.store["shard_mb"] * 1e6), p.store["compression"])
+                              int(p.store["shard_mb"] * 1e6), p.store["compression"], p.store["image_compression"])
     todo_ids = set(store.todo())
     todo = [it for it in items if it.scene_id in todo_ids]
     report = BuildReport(Path(out), len(items), already=len(items) - len(todo))

@@ -68,14 +68,19 @@ def check_schema_version(version: str, where: str):
                            "upgrade goalgrasp-data to read it")
 
 
-def write_scene_group(h5group, rec: SceneRecord, compression: str):
-    """Write a record into an (empty) h5py group: attrs and chunked, compressed datasets."""
-    comp = {"gzip": dict(compression="gzip", compression_opts=4, shuffle=True),
-            "lzf": dict(compression="lzf", shuffle=True), "none": {}}[compression]
+IMAGES = ("rgb", "depth")
+FILTERS = {"gzip": dict(compression="gzip", compression_opts=4, shuffle=True),
+           "lzf": dict(compression="lzf", shuffle=True), "none": {}}
+
+
+def write_scene_group(h5group, rec: SceneRecord, compression: str, image_compression: str = "none"):
+    """Write a record into an (empty) h5py group: attrs and chunked, compressed datasets
+    (``image_compression`` for rgb and depth, ``compression`` for the rest)."""
     for k, v in rec.attrs.items():
         h5group.attrs[k] = v
     for name, a in sorted(rec.arrays.items()):
         a = np.ascontiguousarray(a)
+        comp = FILTERS[image_compression if name in IMAGES else compression]
         kw = {}
         if a.size and a.ndim and comp:
             chunks = (a.shape if a.ndim >= 2 and name in ("rgb", "depth", "instance_mask")
@@ -84,37 +89,53 @@ def write_scene_group(h5group, rec: SceneRecord, compression: str):
         h5group.create_dataset(name, data=a, **kw)
 
 
+def read_datasets(h5group, names) -> dict[str, np.ndarray]:
+    """Read the datasets ``names`` (paths relative to ``h5group``) that exist, through h5py's
+    low-level API: a third of the time of ``group[name][()]`` for a scene's many small arrays."""
+    import h5py
+
+    out = {}
+    gid = h5group.id
+    for name in names:
+        try:
+            d = h5py.h5d.open(gid, name.encode())
+        except KeyError:
+            continue
+        x = np.empty(d.shape, d.dtype)
+        if x.size:
+            d.read(h5py.h5s.ALL, h5py.h5s.ALL, x)
+        out[name] = x
+    return out
+
+
 def read_scene_group(h5group) -> tuple[dict, dict[str, np.ndarray]]:
     """(attrs, {relative path: array}) of a stored scene group."""
-    arrays = {}
+    import h5py
 
-    def visit(name, obj):
-        import h5py
-
-        if isinstance(obj, h5py.Dataset):
-            arrays[name] = obj[()]
-
-    h5group.visititems(visit)
+    names = []
+    h5group.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
     attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h5group.attrs.items()}
-    return attrs, arrays
+    return attrs, read_datasets(h5group, names)
 
 
 class DatasetStore:
     """Owns one dataset folder while a build runs (one writer process: the build's driver)."""
 
     def __init__(self, root: Path, manifest: dict, root_attrs: dict, categories: list[tuple[str, str]],
-                 shard_bytes: int, compression: str):
+                 shard_bytes: int, compression: str, image_compression: str = "none"):
         self.root = root
         self.m = manifest
         self.root_attrs = root_attrs
         self.categories = categories
         self.shard_bytes = int(shard_bytes)
         self.compression = compression
+        self.image_compression = image_compression
 
     # -- opening -------------------------------------------------------------------------------
     @classmethod
     def open(cls, root: str | Path, identity: dict, root_attrs: dict, categories: list[tuple[str, str]],
-             order: list[str], shard_bytes: int, compression: str) -> "DatasetStore":
+             order: list[str], shard_bytes: int, compression: str,
+             image_compression: str = "none") -> "DatasetStore":
         """Open (or create) ``root`` for a build with ``identity``; clean up after a crash.
         ``root_attrs`` go on every shard; ``categories`` are (name, shape class) in class-id
         order; ``order`` is the pipeline's scene ids in build order."""
@@ -141,7 +162,7 @@ class DatasetStore:
             m = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
                  "identity": identity, "scenes": {}, "shards": []}
         m["order"] = list(order)
-        store = cls(root, m, root_attrs, categories, shard_bytes, compression)
+        store = cls(root, m, root_attrs, categories, shard_bytes, compression, image_compression)
         store._recover()
         store._save()
         return store
@@ -201,7 +222,8 @@ class DatasetStore:
             digest = rec.content_hash()
             rec.attrs["sha256"] = digest
             with h5py.File(tmp, "w", libver=LIBVER) as f:
-                write_scene_group(f.create_group("scenes").create_group(rec.scene_id), rec, self.compression)
+                write_scene_group(f.create_group("scenes").create_group(rec.scene_id), rec, self.compression,
+                                  self.image_compression)
             os.replace(tmp, path)
         except (OSError, RuntimeError) as e:      # h5py reports some failed writes as RuntimeError
             tmp.unlink(missing_ok=True)
