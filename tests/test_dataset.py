@@ -333,6 +333,20 @@ def test_capture_folder_with_broken_scenes(tmp_path, catalogue):
     assert attrs["source"] == "capture" and attrs["box_source"] == "gt"
     assert "grasps/quality/success" in a               # meshes in the capture: analytic quality too
     assert validate_dataset(tmp_path / "ds") == []
+    # novel-object split: scenes holding a novel category form their own split, whole
+    novel = a["objects/category"][0].decode()
+    pipe2 = write_pipeline(tmp_path / "cfg2", source={"kind": "captures", "path": "../captures"}, boxes="gt",
+                           splits={"fractions": {"train": 1, "val": 0, "test": 0}, "novel_categories": [novel]})
+    build_dataset(load_pipeline(pipe2), tmp_path / "ds2", progress=False)
+    r2 = DatasetReader(tmp_path / "ds2")
+    for sid in r2.scene_ids:
+        at, arr = r2.scene(sid)
+        cats = {c.decode() for c in arr["objects/category"]} | {c.decode() for c in arr["gt_objects/category"]}
+        assert at["split"] == ("novel" if novel in cats else "train")
+    from goalgrasp_data.dataset.loader import ObjectDataset
+
+    objs = ObjectDataset(tmp_path / "ds2", split="novel")
+    assert len(objs) >= 1 and all(r2.scene(s)[0]["split"] == "novel" for s in objs.scene_ids)
 
 
 # -- validate, versions ----------------------------------------------------------------------------
