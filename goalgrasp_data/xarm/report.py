@@ -1,0 +1,177 @@
+"""``gg-data check-xarm``: sample scenes of a dataset, check their accepted grasps on the xArm7
+(``checks``), optionally replay them in physics (``sim``), and write a JSON report
+(``schemas/reports/xarm_check.v1.schema.json``) with a summary per reason, category and scene mix.
+
+Frames: the robot base is placed by ``base_from_cam`` (a JSON 4x4, metres) when given, else by
+the default stand-beside-the-table extrinsic ``default_base_from_table`` composed with the scene's
+``table_from_cam``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.xarm.checks import REASONS, CheckConfig, check_grasps, reason_names
+
+SCHEMA_VERSION = "1.0.0"
+#: robot base 0.45 m behind the table origin on the table top, x towards the table centre
+BASE_X_M = -0.45
+
+
+def default_base_from_table() -> np.ndarray:
+    """``base_from_table``: the base stands on the table plane at (-0.45, 0, 0) of the table
+    frame, axes aligned with it (so the objects around the origin are 0.2-0.8 m in front)."""
+    T = np.eye(4)
+    T[0, 3] = -BASE_X_M
+    return T
+
+
+def read_extrinsic(path: str | Path) -> np.ndarray:
+    """``base_from_cam`` from a JSON file ({"base_from_cam": 4x4} or a bare 4x4 list), metres."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read the extrinsic ({e})") from None
+    M = np.asarray(data.get("base_from_cam") if isinstance(data, dict) else data, dtype=float)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        raise ConfigError(f"{path}: base_from_cam must be a 4x4 matrix of numbers, got shape {M.shape}")
+    R = M[:3, :3]
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6 or np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise ConfigError(f"{path}: base_from_cam is not a rigid transform (|R^T R - I| = {err:.2e}, "
+                          f"det {np.linalg.det(R):.4f}, last row {M[3].tolist()}); give metres and a rotation")
+    if np.linalg.norm(M[:3, 3]) > 10:
+        raise ConfigError(f"{path}: translation {M[:3, 3].tolist()} is over 10 m: the file is probably in millimetres")
+    return M
+
+
+def _boxes(a, prefix, T):
+    c = a[f"{prefix}/box_center"] @ T[:3, :3].T + T[:3, 3]
+    R = np.einsum("ij,njk->nik", T[:3, :3], a[f"{prefix}/box_R"])
+    return c, a[f"{prefix}/box_size"], R
+
+
+def check_scene(attrs: dict, a: dict, base_from_cam: np.ndarray | None, cfg: CheckConfig, gripper,
+                categories: list[str], max_per_object: int | None = None) -> list[dict]:
+    """Records (one per accepted grasp) of one dataset scene."""
+    T_tc = a["camera/table_from_cam"]
+    B = base_from_cam if base_from_cam is not None else default_base_from_table() @ T_tc
+    base_from_table = B @ np.linalg.inv(T_tc)
+    table_z = float(base_from_table[2, 3])             # table plane height in the base frame
+    off, fb, score = a["objects/grasp_offsets"], a["grasps/filter_bits"], a["grasps/score"]
+    sel, obj = [], []
+    for j in range(len(off) - 1):                      # per object, not per grasp
+        idx = np.arange(off[j], off[j + 1])
+        idx = idx[fb[idx] == 0]
+        idx = idx[np.argsort(-score[idx], kind="stable")][:max_per_object]
+        sel.append(idx)
+        obj.append(np.full(len(idx), j))
+    sel = np.concatenate(sel).astype(int) if sel else np.zeros(0, int)
+    obj = np.concatenate(obj).astype(int) if obj else np.zeros(0, int)
+    if len(sel) == 0:
+        return []
+    G = np.einsum("ij,njk->nik", B, a["grasps/pose"][sel].astype(np.float64))
+    c, s, R = _boxes(a, "objects", base_from_table)
+    out = []
+    for j in np.unique(obj):                           # obstacles differ per object
+        m = obj == j
+        others = np.arange(len(c)) != j
+        res = check_grasps(G[m], a["grasps/width"][sel[m]], a["grasps/depth"][sel[m]],
+                           (np.repeat(c[j:j + 1], m.sum(), 0), np.repeat(s[j:j + 1], m.sum(), 0),
+                            np.repeat(R[j:j + 1], m.sum(), 0)),
+                           (c[others], s[others], R[others]), table_z, gripper, cfg)
+        for k, gi in enumerate(sel[m]):
+            bits = int(res["reasons"][k])
+            out.append({"grasp": int(gi), "object_index": int(j),
+                        "category": categories[int(a["objects/class_id"][j])], "mix": attrs.get("mix") or "-",
+                        "score": float(score[gi]), "ok": bits == 0, "reasons": reason_names(bits),
+                        "joint_margin_rad": _f(res["joint_margin_rad"][k]), "clearance_m": _f(res["clearance_m"][k]),
+                        "q_grasp": _q(res["q_grasp"][k]), "q_pregrasp": _q(res["q_pregrasp"][k])})
+    return out
+
+
+def _f(x):
+    return None if not np.isfinite(x) else round(float(x), 6)
+
+
+def _q(q):
+    return None if not np.all(np.isfinite(q)) else [round(float(v), 6) for v in q]
+
+
+def summarise(records: list[dict]) -> dict:
+    n = len(records)
+    ok = sum(r["ok"] for r in records)
+    per_reason = Counter(x for r in records for x in r["reasons"])
+    by = lambda key: {k: {"grasps": len(v), "ok": sum(r["ok"] for r in v),   # noqa: E731
+                          "ok_rate": round(sum(r["ok"] for r in v) / len(v), 3)}
+                      for k, v in sorted(_group(records, key).items())}
+    out = {"grasps": n, "ok": ok, "ok_rate": round(ok / n, 3) if n else None,
+           "per_reason": {name: per_reason.get(name, 0) for name in REASONS.values()},
+           "per_category": by("category"), "per_mix": by("mix")}
+    sims = [r for r in records if r.get("sim") is not None]
+    if sims:
+        out["sim"] = {"grasps": len(sims), "held": sum(r["sim"]["held"] for r in sims),
+                      "success_rate": round(sum(r["sim"]["held"] for r in sims) / len(sims), 3),
+                      "per_mix": {k: round(sum(r["sim"]["held"] for r in v) / len(v), 3)
+                                  for k, v in sorted(_group(sims, "mix").items())}}
+    return out
+
+
+def _group(records, key):
+    g = defaultdict(list)
+    for r in records:
+        g[r[key]].append(r)
+    return g
+
+
+def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: str | Path | None = None,
+                  sim: bool = False, max_per_object: int | None = 20, cfg: CheckConfig | None = None,
+                  progress: bool = True) -> dict:
+    """Check ``sample`` scenes drawn (with ``seed``) from a dataset; returns the report dict."""
+    from tqdm import tqdm
+
+    from goalgrasp_data.dataset.reader import DatasetReader
+    from goalgrasp_data.grasp.gripper import GripperSpec
+
+    if sample < 1:
+        raise ConfigError(f"--sample must be >= 1, got {sample}")
+    r = DatasetReader(dataset)
+    if not r.scene_ids:
+        raise ConfigError(f"{dataset}: the dataset has no built scenes")
+    B = read_extrinsic(extrinsic) if extrinsic else None
+    cfg = cfg or CheckConfig(seed=seed)
+    gripper = GripperSpec.from_dict(json.loads(r.root_attrs.get("gripper", "{}")), where=f"{dataset}: gripper")
+    cats = r.categories()
+    rng = np.random.default_rng(seed)
+    ids = sorted(rng.choice(r.scene_ids, size=min(sample, len(r.scene_ids)), replace=False).tolist(),
+                 key=r.scene_ids.index)
+    scenes = []
+    replay = None
+    if sim:
+        from goalgrasp_data.xarm.sim import SceneReplayer
+
+        replay = SceneReplayer(r)
+    for sid in tqdm(ids, desc="check-xarm", unit="scene", disable=not progress):
+        attrs, a = r.scene(sid)
+        recs = check_scene(attrs, a, B, cfg, gripper, cats, max_per_object)
+        if not recs:
+            scenes.append({"scene_id": sid, "mix": attrs.get("mix") or "-", "grasps": [],
+                           "note": "no accepted grasps in this scene"})
+            continue
+        if replay is not None:
+            replay.run(sid, attrs, a, recs, gripper)
+        for rec in recs:
+            rec["id"] = f"{sid}/{rec['grasp']}"
+        scenes.append({"scene_id": sid, "mix": attrs.get("mix") or "-", "grasps": recs})
+    r.close()
+    records = [g for s in scenes for g in s["grasps"]]
+    return {"schema_version": SCHEMA_VERSION, "dataset": Path(dataset).name, "sample": len(ids), "seed": seed,
+            "extrinsic": "file" if extrinsic else "default_base_from_table",
+            "config": {k: (float(v) if isinstance(v, float) else v) for k, v in cfg.__dict__.items()},
+            "scenes": scenes, "summary": summarise(records)}
