@@ -58,6 +58,20 @@ def scene_split(seed: int, scene_id: str, fractions: dict) -> str:
     return names[int(np.searchsorted(np.cumsum(w / w.sum()), u, side="right").clip(0, len(names) - 1))]
 
 
+def synth_config_of(src: dict):
+    """The ``SynthConfig`` of a synthetic source. The mix is put in the generator's own order
+    (single, multi, occluded) whatever the order of the keys in the file, so a config read back
+    from a dataset (stored with sorted keys) regenerates the same scenes."""
+    from goalgrasp_data.synth.compose import MIXES, SynthConfig
+
+    kw = {}
+    if src.get("mix"):
+        kw["mix"] = tuple((k, float(src["mix"][k])) for k in MIXES if k in src["mix"])
+    if src.get("multi_objects"):
+        kw["multi_objects"] = tuple(int(x) for x in src["multi_objects"])
+    return SynthConfig(**kw)
+
+
 class Worker:
     """Per-process state for one pipeline: catalogue, grasp config, RCV model (lazily)."""
 
@@ -84,14 +98,7 @@ class Worker:
 
     def synth_config(self):
         if self._synth_cfg is None:
-            from goalgrasp_data.synth.compose import SynthConfig
-
-            src, kw = self.p.source, {}
-            if src.get("mix"):
-                kw["mix"] = tuple((k, float(v)) for k, v in src["mix"].items())
-            if src.get("multi_objects"):
-                kw["multi_objects"] = tuple(int(x) for x in src["multi_objects"])
-            self._synth_cfg = SynthConfig(**kw)
+            self._synth_cfg = synth_config_of(self.p.source)
         return self._synth_cfg
 
     def load_scene(self, item: Item):

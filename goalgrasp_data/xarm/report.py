@@ -90,7 +90,8 @@ def check_scene(attrs: dict, a: dict, base_from_cam: np.ndarray | None, cfg: Che
             bits = int(res["reasons"][k])
             out.append({"grasp": int(gi), "object_index": int(j),
                         "category": categories[int(a["objects/class_id"][j])], "mix": attrs.get("mix") or "-",
-                        "score": float(score[gi]), "ok": bits == 0, "reasons": reason_names(bits),
+                        "score": float(score[gi]), "width_m": round(float(a["grasps/width"][gi]), 6),
+                        "table_z_m": round(table_z, 6), "ok": bits == 0, "reasons": reason_names(bits),
                         "joint_margin_rad": _f(res["joint_margin_rad"][k]), "clearance_m": _f(res["clearance_m"][k]),
                         "q_grasp": _q(res["q_grasp"][k]), "q_pregrasp": _q(res["q_pregrasp"][k])})
     return out
