@@ -6,8 +6,8 @@ top is the plane z = ``table_z`` in the base frame; obstacle boxes are in the ba
 
 Collision model (ours, from the xArm7 drawings, rounded up): each link between consecutive DH
 frame origins is a chain of spheres of radius ``LINK_RADII_M``; the gripper is its finger and palm
-boxes (``grasp.gripper.gripper_boxes``). The base links (0-1) stand on the table and are not
-tested against it.
+boxes (``grasp.gripper.gripper_boxes``) plus a box for the gripper's body up to the flange. The
+base links (0-1) stand on the table and are not tested against it. Obstacles are boxes.
 """
 
 from __future__ import annotations
@@ -64,12 +64,29 @@ def link_spheres(q: np.ndarray) -> np.ndarray:
     return a[:, :, None] + (b - a)[:, :, None] * t[None, None, :, None]
 
 
+#: the gripper's body between the palm and the flange, extents across (Y, Z), metres: our estimate
+#: from the xArm Gripper drawing, rounded up
+GRIPPER_BODY_YZ_M = (0.09, 0.06)
+
+
 def _gripper_boxes_base(base_from_tcp: np.ndarray, grasps_G: np.ndarray, width, depth, gripper):
-    """Finger and palm boxes (n, 3) in the base frame at each grasp pose (grasp frame G)."""
+    """Finger, palm and gripper-body boxes (n, 4) in the base frame at each grasp (grasp frame G).
+    The body fills the grasp-frame X range from the flange (``TCP_OFFSET_M`` behind the TCP) to
+    the palm's back face."""
+    from goalgrasp_data.xarm.model import PAD_CENTRE_M, TCP_OFFSET_M
+
     c_loc, s_loc = gripper_boxes(width, depth, gripper)
+    d = np.asarray(depth, float)
+    back = d - gripper.finger_length_m - gripper.palm_depth_m
+    flange = d - PAD_CENTRE_M - TCP_OFFSET_M
+    n = len(d)
+    cb = np.stack([(back + flange) / 2, np.zeros(n), np.zeros(n)], 1)[:, None]
+    sb = np.stack([np.maximum(back - flange, 1e-4), np.full(n, GRIPPER_BODY_YZ_M[0]),
+                   np.full(n, GRIPPER_BODY_YZ_M[1])], 1)[:, None]
+    c_loc, s_loc = np.concatenate([c_loc, cb], 1), np.concatenate([s_loc, sb], 1)
     R = grasps_G[:, :3, :3]
     centers = grasps_G[:, None, :3, 3] + np.einsum("nij,nkj->nki", R, c_loc)
-    return centers, s_loc, np.repeat(R[:, None], 3, axis=1)
+    return centers, s_loc, np.repeat(R[:, None], 4, axis=1)
 
 
 def _solve(targets: np.ndarray, cfg: CheckConfig, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -150,12 +167,12 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         clearance = np.minimum(clearance, obj_clear)
         bits[ok_g & (obj_clear < cfg.clearance_m)] |= COLLISION_OBJECTS
     gc, gs, gR = _gripper_boxes_base(tcp, G, w, d, gripper)
-    corners_z = _box_min_z(gc.reshape(-1, 3), gs.reshape(-1, 3), gR.reshape(-1, 3, 3)).reshape(n, 3)
+    corners_z = _box_min_z(gc.reshape(-1, 3), gs.reshape(-1, 3), gR.reshape(-1, 3, 3)).reshape(n, 4)
     bits[corners_z.min(axis=1) < table_z - 1e-4] |= COLLISION_TABLE
     if len(oc):
         hit = boxes_overlap((gc.reshape(-1, 3), gs.reshape(-1, 3), gR.reshape(-1, 3, 3)),
                             (np.asarray(oc), np.asarray(os_), np.asarray(oR)))
-        bits[hit.reshape(n, 3, -1).any(axis=(1, 2))] |= COLLISION_OBJECTS
+        bits[hit.reshape(n, 4, -1).any(axis=(1, 2))] |= COLLISION_OBJECTS
     # the target must lie in the finger gap: the region the pads sweep when closing from the width
     tc, ts, tR = (np.asarray(x, float).reshape(shape) for x, shape in
                   zip(target_box, ((n, 3), (n, 3), (n, 3, 3))))

@@ -26,6 +26,9 @@ LIFT_M = 0.10
 HELD_RISE_M = 0.08
 DT = 0.002
 DENSITY = 500.0                # kg/m^3, a light household object
+#: stiff contacts: with MuJoCo's default softness (solref 0.02) a 15 N pinch on a 75 g object
+#: let the fingers sink through it (measured: they met in the middle of a 5 cm box)
+CONTACT = 'condim="4" solref="0.004 1" solimp="0.95 0.99 0.001"'
 
 
 def _mesh_xml(i: int, V: np.ndarray, F: np.ndarray) -> str:
@@ -40,17 +43,17 @@ def scene_mjcf(meshes_obj: list[tuple[np.ndarray, np.ndarray]], gripper: Gripper
     assets = "".join(_mesh_xml(i, V, F) for i, (V, F) in enumerate(meshes_obj))
     objs = "".join(f'<body name="obj{i}"><freejoint name="free{i}"/>'
                    f'<geom type="mesh" mesh="m{i}" density="{DENSITY}" friction="{FRICTION} 0.005 0.0001" '
-                   f'condim="4"/></body>' for i in range(len(meshes_obj)))
+                   f'{CONTACT}/></body>' for i in range(len(meshes_obj)))
     L, t, fw = g.finger_length_m, g.finger_thickness_m, g.finger_width_m
     hand = (f'<body name="hand" mocap="false"><freejoint name="hand_free"/>'
             f'<geom type="box" pos="{-L - g.palm_depth_m / 2} 0 0" size="{g.palm_depth_m / 2} {g.stroke_m[1] / 2 + t} '
             f'{g.palm_height_m / 2}" density="1000"/>'
             f'<body name="left"><joint name="jl" type="slide" axis="0 1 0" range="0 {g.stroke_m[1] / 2}"/>'
             f'<geom type="box" pos="{-L / 2} {t / 2} 0" size="{L / 2} {t / 2} {fw / 2}" friction="{FRICTION} 0.005 0.0001" '
-            f'condim="4" density="1000"/></body>'
+            f'{CONTACT} density="1000"/></body>'
             f'<body name="right"><joint name="jr" type="slide" axis="0 -1 0" range="0 {g.stroke_m[1] / 2}"/>'
             f'<geom type="box" pos="{-L / 2} {-t / 2} 0" size="{L / 2} {t / 2} {fw / 2}" friction="{FRICTION} 0.005 0.0001" '
-            f'condim="4" density="1000"/></body></body>')
+            f'{CONTACT} density="1000"/></body></body>')
     return (f'<mujoco model="grasp_replay"><compiler angle="radian"/>'
             f'<option timestep="{DT}" gravity="0 0 -9.81" cone="elliptic" impratio="10"/>'
             f'<asset>{assets}</asset><worldbody>'
@@ -123,7 +126,7 @@ class GraspSim:
         move(p_grasp, lift, 0.5)
         move(lift, lift, 0.3)
         z1 = d.xpos[self.obj_ids[target], 2]
-        gap = d.qpos[m.jnt_qposadr[mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, "jl")]] * 2
+        gap = sum(d.qpos[m.jnt_qposadr[mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, j)]] for j in ("jl", "jr"))
         rise = float(z1 - z0)
         return {"held": bool(rise >= HELD_RISE_M and gap > 1e-3), "rise_m": round(rise, 4),
                 "final_gap_m": round(float(gap), 4)}

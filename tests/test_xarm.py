@@ -1,0 +1,212 @@
+"""xArm7 checks: our DH kinematics against MuJoCo, IK, the executability checks on hand-made
+grasps, real physics replay, the report, and replay against a recording stand-in of XArmAPI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+
+from goalgrasp_data.errors import ConfigError, GGDataError
+from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.schemas import validate_json
+from goalgrasp_data.xarm import checks as C
+from goalgrasp_data.xarm.model import Q_MAX, Q_MIN, fk_tcp, ik
+
+BIN = Path(sys.executable).parent
+
+
+def test_mujoco_model_fk_equals_dh_table():
+    from goalgrasp_data.xarm.mjcf import mujoco_fk_tcp
+
+    rng = np.random.default_rng(3)
+    q = rng.uniform(np.maximum(Q_MIN, -np.pi), np.minimum(Q_MAX, np.pi), (300, 7))
+    a, b = mujoco_fk_tcp(q), fk_tcp(q)
+    assert np.abs(a[:, :3, 3] - b[:, :3, 3]).max() < 1e-6          # micrometres
+    assert np.abs(a[:, :3, :3] - b[:, :3, :3]).max() < 1e-9
+    # a known value: the DH chain at q = 0 puts the flange 206 mm forward, tool pointing down
+    z = fk_tcp(np.zeros(7))[0]
+    assert np.allclose(z[:3, 2], [0, 0, -1]) and np.isclose(z[0, 3], 0.0525 + 0.0775 + 0.076)
+
+
+def test_ik_recovers_reachable_poses():
+    rng = np.random.default_rng(4)
+    q = rng.uniform(np.maximum(Q_MIN, -2.5), np.minimum(Q_MAX, 2.5), (200, 7))
+    T = fk_tcp(q)
+    qs, ok = ik(T, q + rng.normal(0, 0.2, q.shape))
+    assert ok.mean() > 0.9
+    assert np.abs(fk_tcp(qs[ok])[:, :3, 3] - T[ok, :3, 3]).max() < 2e-4
+
+
+def _top_down(x, y, z):
+    """A grasp at (x, y, z) in the base frame approaching straight down, closing along base y."""
+    G = np.eye(4)
+    G[:3, 0] = [0, 0, -1]          # X approach
+    G[:3, 1] = [0, 1, 0]           # Y closing
+    G[:3, 2] = np.cross(G[:3, 0], G[:3, 1])
+    G[:3, 3] = [x, y, z]
+    return G
+
+
+def _box(center, size):
+    return (np.array([center], float), np.array([size], float), np.eye(3)[None])
+
+
+def test_checks_on_hand_made_grasps():
+    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    none = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    G = np.stack([_top_down(0.45, 0.0, 0.06),                     # nominal: a box in front of the robot
+                  _top_down(1.40, 0.0, 0.06),                     # beyond reach
+                  _top_down(0.45, 0.0, 0.06),                     # width over the stroke
+                  _top_down(0.45, 0.2, 0.06)])                    # the box is not between the fingers
+    w = np.array([0.05, 0.05, 0.095, 0.05])
+    d = np.full(4, 0.02)
+    tb = tuple(np.repeat(x, 4, 0) for x in box)
+    res = C.check_grasps(G, w, d, tb, none, table_z=0.0)
+    bits = res["reasons"]
+    assert bits[0] == 0, C.reason_names(int(bits[0]))
+    assert bits[1] & C.REACH and bits[1] & C.IK_GRASP
+    assert bits[2] & C.WIDTH
+    assert bits[3] & C.TARGET_NOT_IN_GAP
+    assert np.all(np.isfinite(res["q_grasp"][0])) and np.isnan(res["q_grasp"][1]).all()
+    assert np.allclose(fk_tcp(res["q_grasp"][:1])[0, :3, 3], [0.45, 0.0, 0.06 - (0.02 - 0.01)], atol=2e-4)   # TCP = T + (d - pad) X
+    # an obstacle where the palm goes, and a grasp so low the fingers enter the table
+    wall = _box([0.45, 0.0, 0.14], [0.2, 0.2, 0.02])
+    res = C.check_grasps(G[:1], w[:1], d[:1], box, wall, table_z=0.0)
+    assert res["reasons"][0] & C.COLLISION_OBJECTS
+    low = _top_down(0.45, 0.0, 0.005)
+    res = C.check_grasps(low[None], w[:1], np.array([0.03]), box, none, table_z=0.0)
+    assert res["reasons"][0] & C.COLLISION_TABLE
+
+
+def test_physics_replay_holds_a_box_and_misses_in_air():
+    from goalgrasp_data.xarm.sim import GraspSim
+
+    cube = trimesh.creation.box(extents=[0.05, 0.05, 0.06])
+    P = np.eye(4)
+    P[2, 3] = 0.03
+    sim = GraspSim([(np.asarray(cube.vertices), np.asarray(cube.faces))], [P], GripperSpec())
+    H = _top_down(0.0, 0.0, 0.045)            # fingertips 15 mm below the box top
+    hit = sim.run(H, 0.05, 0)
+    assert hit["held"] and hit["rise_m"] > 0.08
+    H_air = _top_down(0.0, 0.15, 0.045)
+    miss = sim.run(H_air, 0.05, 0)
+    assert not miss["held"] and abs(miss["rise_m"]) < 0.01
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.runner import build_dataset
+
+    base = tmp_path_factory.mktemp("xarm")
+    raw = {"schema_version": "1.0", "name": "xarm", "seed": 2,
+           "source": {"kind": "synth", "scenes": 3, "mix": {"single": 1, "multi": 1}, "multi_objects": [2, 3]},
+           "boxes": "gt", "store": {"shard_mb": 50}}
+    (base / "p.yaml").write_text(yaml.safe_dump(raw))
+    build_dataset(load_pipeline(base / "p.yaml"), base / "ds", progress=False)
+    return base / "ds"
+
+
+def test_check_xarm_report(ds, tmp_path):
+    out = tmp_path / "r.json"
+    res = subprocess.run([str(BIN / "gg-data"), "check-xarm", str(ds), "--sample", "2", "--sim", "--per-object", "3",
+                          "--out", str(out)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rep = json.loads(out.read_text())
+    assert validate_json(rep, "reports/xarm_check.v1") == []
+    recs = [g for s in rep["scenes"] for g in s["grasps"]]
+    s = rep["summary"]
+    assert s["grasps"] == len(recs) > 0 and s["ok"] == sum(g["ok"] for g in recs)
+    assert sum(v["grasps"] for v in s["per_category"].values()) == len(recs)
+    for g in recs:
+        assert g["ok"] == (g["reasons"] == [])
+        if g["ok"]:
+            assert len(g["q_grasp"]) == 7 and len(g["q_pregrasp"]) == 7
+        assert "held" in g["sim"]
+    assert "sim" in s and 0 <= s["sim"]["success_rate"] <= 1
+    assert "executable" in res.stdout and "physics replay" in res.stdout
+
+
+class FakeXArm:
+    """Stands in for xarm.wrapper.XArmAPI (no robot here): records every call; FK from our model
+    plus an optional error, in the SDK's units (degrees, millimetres)."""
+
+    def __init__(self, ip, fk_error_mm=0.0):
+        self.ip, self.calls, self.err = ip, [], fk_error_mm
+
+    def get_forward_kinematics(self, angles, input_is_radian=None, return_is_radian=None):
+        self.calls.append(("get_forward_kinematics", {}))
+        p = fk_tcp(np.deg2rad(angles))[0, :3, 3] * 1000
+        return 0, [p[0] + self.err, p[1], p[2], 180.0, 0.0, 0.0]
+
+    def disconnect(self):
+        self.calls.append(("disconnect", {}))
+
+    def __getattr__(self, name):
+        def call(**kw):
+            self.calls.append((name, kw))
+            return 0
+        return call
+
+
+def test_replay_dry_run_and_recorded_motion(ds, tmp_path):
+    from goalgrasp_data.xarm.replay import replay
+    from goalgrasp_data.xarm.report import check_dataset
+
+    rep = check_dataset(ds, 2, max_per_object=5, progress=False)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(rep))
+    gid = next(g["id"] for s in rep["scenes"] for g in s["grasps"] if g["ok"])
+    printed = []
+    made = []
+
+    def factory(ip, err=0.0):
+        made.append(FakeXArm(ip, err))
+        return made[-1]
+
+    plan = replay(path, gid, None, move=False, api_factory=factory, echo=printed.append)
+    assert not made and printed[-1].startswith("dry run")
+    assert any("set_servo_angle" in p for p in printed)
+    sent = replay(path, gid, "10.0.0.1", move=True, api_factory=factory, echo=lambda *_: None)
+    moves = [c for c in made[0].calls if c[0] not in ("get_forward_kinematics", "disconnect")]
+    assert moves == plan == sent
+    speeds = [kw["speed"] for n, kw in moves if n == "set_servo_angle"]
+    assert speeds and max(speeds) <= 15.0                              # reduced speed
+    g = next(g for s in rep["scenes"] for g in s["grasps"] if g["id"] == gid)
+    angles = [kw["angle"] for n, kw in moves if n == "set_servo_angle"]
+    assert np.allclose(angles[2], np.rad2deg(g["q_grasp"]), atol=1e-3)   # joint space, from our IK
+    with pytest.raises(GGDataError, match="FK differs"):
+        replay(path, gid, "10.0.0.1", move=True, api_factory=lambda ip: factory(ip, 5.0), echo=lambda *_: None)
+    assert not [c for c in made[1].calls if c[0] == "set_servo_angle"]    # nothing moved
+    bad = next((g["id"] for s in rep["scenes"] for g in s["grasps"] if not g["ok"]), None)
+    if bad:
+        with pytest.raises(ConfigError, match="failed the checks"):
+            replay(path, bad, None, echo=lambda *_: None)
+
+
+def test_bad_extrinsic_and_empty_scenes(ds, tmp_path):
+    from goalgrasp_data.xarm.report import check_dataset, read_extrinsic
+
+    p = tmp_path / "e.json"
+    M = np.eye(4)
+    M[0, 0] = 2.0
+    p.write_text(json.dumps({"base_from_cam": M.tolist()}))
+    with pytest.raises(ConfigError, match="not a rigid transform"):
+        read_extrinsic(p)
+    M = np.eye(4)
+    M[0, 3] = 450.0
+    p.write_text(json.dumps(M.tolist()))
+    with pytest.raises(ConfigError, match="millimetres"):
+        read_extrinsic(p)
+    p.write_text("[1, 2")
+    with pytest.raises(ConfigError, match="cannot read"):
+        read_extrinsic(p)
+    with pytest.raises(ConfigError, match="sample"):
+        check_dataset(ds, 0)
