@@ -52,6 +52,7 @@ bench: deps
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_grasps.py
 	$(BIN)/python benchmarks/bench_rcv.py
 	$(BIN)/python benchmarks/bench_dataset.py
+	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_xarm.py $(DEMO_OUT)/smoke_ds
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT)
