@@ -210,3 +210,25 @@ def test_bad_extrinsic_and_empty_scenes(ds, tmp_path):
         read_extrinsic(p)
     with pytest.raises(ConfigError, match="sample"):
         check_dataset(ds, 0)
+    with pytest.raises(ConfigError, match="unknown device type"):
+        check_dataset(ds, 1, device="ur5")
+    # a scene without grasps (every candidate rejected) is reported with a note, not an error
+    import shutil
+
+    import h5py
+
+    from goalgrasp_data.dataset.reader import DatasetReader
+
+    other = tmp_path / "nograsps"
+    shutil.copytree(ds, other)
+    r = DatasetReader(other)
+    sids = list(r.scene_ids)
+    shards = {s: r.shard_of(s) for s in sids}
+    r.close()
+    for sid in sids:
+        with h5py.File(shards[sid], "r+") as f:
+            fb = f["scenes"][sid]["grasps/filter_bits"]
+            fb[...] = np.full(fb.shape, 1, np.uint8)
+    rep = check_dataset(other, 3, progress=False)
+    assert rep["summary"]["grasps"] == 0
+    assert all(s["note"] == "no accepted grasps in this scene" for s in rep["scenes"])

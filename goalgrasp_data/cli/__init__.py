@@ -564,8 +564,9 @@ def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps
 @click.option("--sim", is_flag=True, help="Also replay each grasp in MuJoCo physics (synthetic scenes).")
 @click.option("--per-object", type=click.IntRange(min=1), default=20, show_default=True,
               help="Best accepted grasps checked per object.")
+@click.option("--device", default="xarm7", show_default=True, help="Robot and gripper model (xarm7: xArm7 + xArm Gripper).")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Report JSON to write.")
-def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, out):
+def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, device, out):
     """Will the dataset's grasps execute on an xArm7 with the xArm Gripper? Kinematic and
     collision checks per grasp (every failure recorded), optional physics replay, and a summary
     per reason, category and scene mix.
@@ -582,7 +583,7 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, out):
     from goalgrasp_data.xarm.report import check_dataset
 
     try:
-        rep = check_dataset(dataset, sample, seed, extrinsic, sim, per_object)
+        rep = check_dataset(dataset, sample, seed, extrinsic, sim, per_object, device=device)
     except GGDataError as e:
         _fail(e)
     problems = validate_json(rep, "reports/xarm_check.v1")

@@ -19,6 +19,8 @@ from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.xarm.checks import REASONS, CheckConfig, check_grasps, reason_names
 
 SCHEMA_VERSION = "1.0.0"
+#: robot + gripper models this module has (checks, MuJoCo model, SDK replay)
+DEVICES = ("xarm7",)
 #: robot base 0.45 m behind the table origin on the table top, x towards the table centre
 BASE_X_M = -0.45
 
@@ -133,8 +135,11 @@ def _group(records, key):
 
 def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: str | Path | None = None,
                   sim: bool = False, max_per_object: int | None = 20, cfg: CheckConfig | None = None,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, device: str = "xarm7") -> dict:
     """Check ``sample`` scenes drawn (with ``seed``) from a dataset; returns the report dict."""
+    if device not in DEVICES:
+        raise ConfigError(f"--device {device!r}: unknown device type; supported: {', '.join(DEVICES)} "
+                          "(with the xArm Gripper)")
     from tqdm import tqdm
 
     from goalgrasp_data.dataset.reader import DatasetReader
@@ -172,7 +177,7 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
         scenes.append({"scene_id": sid, "mix": attrs.get("mix") or "-", "grasps": recs})
     r.close()
     records = [g for s in scenes for g in s["grasps"]]
-    return {"schema_version": SCHEMA_VERSION, "dataset": Path(dataset).name, "sample": len(ids), "seed": seed,
+    return {"schema_version": SCHEMA_VERSION, "device": device, "dataset": Path(dataset).name, "sample": len(ids), "seed": seed,
             "extrinsic": "file" if extrinsic else "default_base_from_table",
             "config": {k: (float(v) if isinstance(v, float) else v) for k, v in cfg.__dict__.items()},
             "scenes": scenes, "summary": summarise(records)}
