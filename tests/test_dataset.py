@@ -327,6 +327,7 @@ def test_capture_folder_with_broken_scenes(tmp_path, catalogue):
     assert sorted(rep.built) == ["cap_0", "cap_1"]
     assert set(rep.failed) == {"cap_2", "cap_3"}
     assert "rgb.png" in rep.failed["cap_2"] and "camera.json" in rep.failed["cap_3"]
+    assert str(tmp_path) not in json.dumps(rep.failed)            # no machine paths in the manifest
     info = dataset_info(tmp_path / "ds")
     assert info["scenes"]["failed"] == 2 and "cap_2" in info["failures"]
     attrs, a = DatasetReader(tmp_path / "ds").scene("cap_0")

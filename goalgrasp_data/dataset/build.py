@@ -12,6 +12,7 @@ import hashlib
 import time
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -86,6 +87,15 @@ class Worker:
         self.shape_of = {n: str(self.catalogue[n].shape_class) for n in self.catalogue.names()}
         self._model = None
         self._synth_cfg = None
+
+    def relative(self, text: str) -> str:
+        """A message with this machine's folders cut off (the manifest holds no absolute paths)."""
+        roots = [self.p.base]
+        if self.p.source["kind"] == "captures":
+            roots.insert(0, self.p.resolve(self.p.source["path"]))
+        for root in roots:
+            text = text.replace(str(Path(root).resolve()) + "/", "").replace(str(root) + "/", "")
+        return text
 
     @property
     def model(self):
@@ -226,12 +236,13 @@ def process_item(raw: dict, base: str, item: Item) -> SceneRecord | Failure:
     if key not in _WORKERS:
         init_process()
         _WORKERS[key] = Worker(raw, base)
+    w = _WORKERS[key]
     try:
-        return _WORKERS[key].process(item)
+        return w.process(item)
     except GGDataError as e:
-        return Failure(item.scene_id, item.index, str(e))
+        return Failure(item.scene_id, item.index, w.relative(str(e)))
     except Exception as e:                 # a scene we cannot handle must not stop the batch
-        return Failure(item.scene_id, item.index, f"unexpected {type(e).__name__}: {e}")
+        return Failure(item.scene_id, item.index, w.relative(f"unexpected {type(e).__name__}: {e}"))
 
 
 def process_block(raw: dict, base: str, items: list[Item]) -> list[SceneRecord | Failure]:

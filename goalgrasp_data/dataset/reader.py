@@ -215,8 +215,13 @@ def dataset_info(root: str | Path) -> dict:
 
 
 def _reason_kind(reason: str) -> str:
-    head = reason.split(":")[0] if reason else "unknown"
-    return head if len(head) < 60 else head[:57] + "..."
+    """What kind of failure a reason is, for counting: the problem after a leading file name."""
+    if not reason:
+        return "unknown"
+    head, _, rest = reason.partition(": ")
+    if rest and ("/" in head or "." in head):          # "<file>: <problem>" (CaptureError)
+        head = f"{Path(head).name}: {rest}"
+    return head if len(head) < 70 else head[:67] + "..."
 
 
 def staging_files(root: str | Path) -> list[Path]:
