@@ -161,3 +161,32 @@ def test_gripper_wireframe_geometry():
     strip = W[0, 0]
     edges = {tuple(sorted((tuple(np.round(a, 6)), tuple(np.round(b, 6))))) for a, b in zip(strip[:-1], strip[1:])}
     assert len(edges) == 12
+
+
+def test_xarm_report_is_drawn(ds, tmp_path):
+    from goalgrasp_data.xarm.report import check_dataset
+
+    rep = check_dataset(ds, 2, max_per_object=3, progress=False)
+    path = tmp_path / "x.json"
+    path.write_text(json.dumps(rep))
+    rrd = tmp_path / "x.rrd"
+    review_dataset(ds, save=rrd, progress=False, xarm_report=path)
+    got = read_rrd(rrd)
+    r = DatasetReader(ds)
+    checked = {s["scene_id"]: s["grasps"] for s in rep["scenes"]}
+    for sid in r.scene_ids:
+        step = int(r.scene(sid)[0]["index"])
+        row = got["/world/xarm"][step]
+        if checked.get(sid):
+            gs = checked[sid]
+            assert len(row["LineStrips3D:strips"]) == 4 * len(gs)
+            labels = row["LineStrips3D:labels"][::4]
+            assert labels == ["ok" if g["ok"] else ", ".join(g["reasons"]) for g in gs]
+            assert "xArm7 check" in got["/summary"][step]["TextDocument:text"][0]
+        else:
+            assert row.get("Clear:is_recursive") is not None
+    r.close()
+    bad = dict(rep, dataset="other")
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ConfigError, match="not 'ds'"):
+        review_dataset(ds, save=tmp_path / "y.rrd", progress=False, xarm_report=path)

@@ -510,7 +510,9 @@ def export_graspnet_cmd(dataset, out, camera, rejected, split):
 @click.option("--all", "all_grasps", is_flag=True, help="Draw every accepted and rejected grasp.")
 @click.option("--points-stride", type=click.IntRange(min=1), default=6, show_default=True,
               help="Every n-th depth pixel goes into the point cloud.")
-def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps, points_stride):
+@click.option("--xarm", "xarm_report", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="A check-xarm report of this dataset: draw its checked grasps, green = executable.")
+def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps, points_stride, xarm_report):
     """Look at a dataset (or one capture and its grasps) in rerun: RGB, depth, the point cloud,
     3D boxes (detected and ground truth), gripper wireframes coloured by score, rejected
     candidates coloured by filter, and a per-scene summary, on a timeline over scenes.
@@ -520,6 +522,7 @@ def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps
       gg-data review smoke_ds --save smoke.rrd
       gg-data review smoke_ds --scene scene_000002 --all --spawn
       gg-data review scenes/scene_000003 --grasps grasps.npz --save one.rrd
+      gg-data review smoke_ds --xarm xarm.json --save checked.rrd
     """
     from pathlib import Path
 
@@ -531,7 +534,8 @@ def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps
         if (Path(source) / "manifest.json").is_file():
             if grasps_npz:
                 raise GGDataError("--grasps goes with a capture folder, not a dataset")
-            n = review_dataset(source, list(scenes) or None, save, spawn, serve, top_k, all_grasps, points_stride)
+            n = review_dataset(source, list(scenes) or None, save, spawn, serve, top_k, all_grasps, points_stride,
+                               xarm_report=xarm_report)
         else:
             if not grasps_npz:
                 raise GGDataError(f"{source}: not a dataset (no manifest.json); for a capture folder give "

@@ -14,6 +14,8 @@ One recording, a ``scene`` timeline (one step per scene). Entities, all in the t
   ``world/grasps/all`` every accepted grasp when asked; ``world/grasps/rejected`` rejected
   candidates coloured (and labelled, via an annotation context) by the first filter that
   rejected them;
+- ``world/xarm`` with a ``check-xarm`` report: the checked grasps as wireframes, green when
+  executable, red when not (labelled with the reasons); the summary adds the counts;
 - ``summary`` a per-scene markdown text.
 A blueprint is sent so the viewer opens with the 3D view, the image and the summary.
 """
@@ -88,7 +90,7 @@ def summary_markdown(scene_id: str, attrs: dict, a: dict, categories: list[str],
 
 def log_scene(rec, step: int, scene_id: str, attrs: dict, a: dict, gripper: GripperSpec, categories: list[str],
               filter_names: dict, top_k: int = 5, all_grasps: bool = False, rejected_k: int = 20,
-              points_stride: int = 6, jpeg_quality: int = 80):
+              points_stride: int = 6, jpeg_quality: int = 80, xarm: list[dict] | None = None):
     """Log one scene (dataset layout arrays ``a``, ``schemas/dataset/hdf5.v1.json``) at ``step``."""
     import rerun as rr
 
@@ -154,9 +156,21 @@ def log_scene(rec, step: int, scene_id: str, attrs: dict, a: dict, gripper: Grip
                                                     radii=0.0005))
     rec.log("world/grasps/rejected", rr.LineStrips3D(strips(rej), class_ids=np.repeat(first_bit(fb[rej]), 4),
                                                      radii=0.0005))
-    rec.log("summary", rr.TextDocument(summary_markdown(scene_id, attrs, a, categories, filter_names),
-                                       media_type=rr.MediaType.MARKDOWN))
-    return {"top": len(top), "rejected": len(rej)}
+    text = summary_markdown(scene_id, attrs, a, categories, filter_names)
+    if xarm:
+        sel = np.array([g["grasp"] for g in xarm], int)
+        ok = np.array([g["ok"] for g in xarm], bool)
+        cols = np.where(ok[:, None], np.array([[40, 200, 60]]), np.array([[220, 40, 40]])).astype(np.uint8)
+        labels = ["ok" if g["ok"] else ", ".join(g["reasons"]) for g in xarm]
+        rec.log("world/xarm", rr.LineStrips3D(strips(sel), colors=np.repeat(cols, 4, 0), radii=0.0008,
+                                              labels=[x for x in labels for _ in range(4)], show_labels=False))
+        sims = [g["sim"]["held"] for g in xarm if g.get("sim") and "skipped" not in g["sim"]]
+        text += (f"\n\nxArm7 check: {int(ok.sum())} of {len(ok)} checked grasps executable"
+                 + (f"; physics replay held {sum(sims)} of {len(sims)}" if sims else ""))
+    elif xarm is not None:
+        rec.log("world/xarm", rr.Clear(recursive=False))
+    rec.log("summary", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+    return {"top": len(top), "rejected": len(rej), "xarm": len(xarm or [])}
 
 
 def _recording(save: str | Path | None, spawn: bool, serve: bool):
@@ -188,8 +202,9 @@ def _static(rec, filter_names: dict):
 
 def review_dataset(dataset: str | Path, scene_ids: list[str] | None = None, save: str | Path | None = None,
                    spawn: bool = False, serve: bool = False, top_k: int = 5, all_grasps: bool = False,
-                   points_stride: int = 6, progress: bool = True) -> dict:
-    """Write (or stream) a recording of a dataset's scenes (all, or ``scene_ids``)."""
+                   points_stride: int = 6, progress: bool = True, xarm_report: str | Path | None = None) -> dict:
+    """Write (or stream) a recording of a dataset's scenes (all, or ``scene_ids``), with the
+    results of a ``check-xarm`` report where one is given."""
     from tqdm import tqdm
 
     from goalgrasp_data.dataset.reader import DatasetReader
@@ -204,16 +219,25 @@ def review_dataset(dataset: str | Path, scene_ids: list[str] | None = None, save
     gripper = GripperSpec.from_dict(json.loads(ra.get("gripper", "{}")), where=f"{dataset}: gripper")
     filter_names = {int(k): v for k, v in json.loads(ra.get("filter_bits", "{}")).items()}
     cats = r.categories()
+    xarm = None
+    if xarm_report is not None:
+        try:
+            rep = json.loads(Path(xarm_report).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ConfigError(f"{xarm_report}: cannot read the check-xarm report ({e})") from None
+        if rep.get("dataset") != Path(dataset).name:
+            raise ConfigError(f"{xarm_report}: the report is for dataset {rep.get('dataset')!r}, not "
+                              f"{Path(dataset).name!r}")
+        xarm = {s["scene_id"]: s["grasps"] for s in rep.get("scenes", [])}
     rec = _recording(save, spawn, serve)
     _static(rec, filter_names)
-    counts = {"scenes": 0, "top": 0, "rejected": 0}
+    counts = {"scenes": 0, "top": 0, "rejected": 0, "xarm": 0}
     for sid in tqdm(ids, desc="review", unit="scene", disable=not progress):
         attrs, a = r.scene(sid)
         c = log_scene(rec, int(attrs["index"]), sid, attrs, a, gripper, cats, filter_names, top_k, all_grasps,
-                      points_stride=points_stride)
-        counts["scenes"] += 1
-        counts["top"] += c["top"]
-        counts["rejected"] += c["rejected"]
+                      points_stride=points_stride, xarm=None if xarm is None else xarm.get(sid, []))
+        for k in counts:
+            counts[k] += 1 if k == "scenes" else c[k]
     rec.flush()
     r.close()
     return counts
