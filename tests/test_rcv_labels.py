@@ -96,3 +96,25 @@ def test_labels_json_from_gt_matches_the_schema(scenes, rng):
     bad["objects"][0]["top"] = [1, 2, 3]
     problems = validate_json(bad, "labels/rcv_labels.v1")
     assert problems and "objects/0" in problems[0]
+
+
+def test_recipe_with_scenes_per_view(tmp_path):
+    """A recipe whose views train on different scene counts: label sets per count, one merged
+    model folder whose manifest names each view's label-set hash and carries the recipe."""
+    import yaml
+
+    from goalgrasp_data.rcv.detect import RCVModel
+    from goalgrasp_data.rcv.train import train_from_recipe
+
+    recipe = {"seed": 2, "scenes": {"front": 3, "top": 2, "side": 2}, "mix": "multi=1", "val_fraction": 0.5,
+              "batch": 8, "epochs": {"front": 1, "top": 1, "side": 1}, "imgsz": {"front": 64, "top": 64, "side": 64},
+              "detect_conf": 0.07}
+    (tmp_path / "r.yaml").write_text(yaml.safe_dump(recipe))       # seed 2: scenes 0-1 give a train and a val split
+    m = train_from_recipe(tmp_path / "r.yaml", tmp_path / "model", tmp_path / "work")
+    assert m["views"] == ["front", "top", "side"] and m["detect_conf"] == 0.07 and m["recipe"] == recipe
+    f2 = json.loads((tmp_path / "work" / "labels_2" / "labels.json").read_text())
+    f3 = json.loads((tmp_path / "work" / "labels_3" / "labels.json").read_text())
+    assert f2["scenes"] == 2 and f3["scenes"] == 3
+    assert m["data_sha256"]["top"] == m["data_sha256"]["side"] != m["data_sha256"]["front"]
+    model = RCVModel(tmp_path / "model")                    # loads as a model folder
+    assert model.detect_conf == 0.07 and all((tmp_path / "model" / f"{v}.pt").is_file() for v in m["views"])

@@ -133,9 +133,26 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     return manifest
 
 
+def merge_manifests(parts: list[tuple[tuple[str, ...], dict]]) -> dict:
+    """One model manifest from per-view-group manifests [(views, manifest)]: per-view entries
+    (yamls, sizes, epochs, metrics, label-set hash) are taken from the group that trained them."""
+    first = parts[0][1]
+    out = {k: first[k] for k in ("schema_version", "generator", "classes", "seed", "labels")}
+    out["views"] = [v for v in VIEWS if any(v in vs for vs, _ in parts)]
+    for key in ("model_yamls", "imgsz", "epochs", "metrics"):
+        out[key] = {v: m[key][v] for vs, m in parts for v in vs}
+    out["data_sha256"] = {v: m["data_sha256"] if isinstance(m["data_sha256"], str) else m["data_sha256"][v]
+                          for vs, m in parts for v in vs}
+    if any(m["classes"] != first["classes"] for _, m in parts):
+        raise ConfigError("the view groups were trained on different class lists; retrain from one catalogue")
+    return out
+
+
 def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path, device: str = "cpu") -> dict:
     """Make a model from a recipe YAML (``pipelines/rcv_default.yaml``): synthetic scenes with a
-    seed of its own, their label set, then training. ``work`` holds the scenes and labels."""
+    seed of its own, their label sets, then training. ``scenes`` is one count for every view or a
+    {view: count} mapping (a view trains on the first ``count`` scenes; views with the same count
+    share a label set). ``work`` holds the scenes, labels and per-group models."""
     import yaml
 
     from goalgrasp_data.rcv.labels import write_label_set
@@ -143,12 +160,39 @@ def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path
     from goalgrasp_data.synth.runner import parse_mix, run_synth
 
     r = yaml.safe_load(Path(recipe_path).read_text())
-    work = Path(work)
-    run_synth(work / "scenes", int(r["scenes"]), seed=int(r["seed"]), mix=parse_mix(r["mix"]), progress=True)
-    write_label_set(sorted((work / "scenes").glob("scene_*")), work / "labels", load_catalogue().names(),
-                    seed=int(r["seed"]), val_fraction=float(r["val_fraction"]))
-    m = train_rcv(work / "labels", out, epochs=r["epochs"], imgsz=r["imgsz"], device=device,
-                  seed=int(r["seed"]), batch=int(r["batch"]))
+    work, out = Path(work), Path(out)
+    sc = r["scenes"]
+    per = {v: int(sc[v]) if isinstance(sc, dict) else int(sc) for v in VIEWS}
+    run_synth(work / "scenes", max(per.values()), seed=int(r["seed"]), mix=parse_mix(r["mix"]), progress=True)
+    dirs = sorted((work / "scenes").glob("scene_*"))
+    groups: dict[int, list[str]] = {}
+    for v, n in per.items():
+        groups.setdefault(n, []).append(v)
+    parts = []
+    for n, views in sorted(groups.items()):
+        labels = work / ("labels" if len(groups) == 1 else f"labels_{n}")
+        write_label_set(dirs[:n], labels, load_catalogue().names(), seed=int(r["seed"]),
+                        val_fraction=float(r["val_fraction"]))
+        dest = out if len(groups) == 1 else work / f"model_{n}"
+        m = train_rcv(labels, dest, epochs=r["epochs"], imgsz=r["imgsz"], device=device, seed=int(r["seed"]),
+                      batch=int(r["batch"]), views=tuple(views))
+        parts.append((tuple(views), m))
+    if len(groups) == 1:
+        m = parts[0][1]
+    else:
+        m = merge_manifests(parts)
+        tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for n, views in groups.items():
+            for v in views:
+                shutil.copyfile(work / f"model_{n}" / f"{v}.pt", tmp / f"{v}.pt")
+        (tmp / "manifest.json").write_text(json.dumps(m, indent=1))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    if "detect_conf" in r:
+        m["detect_conf"] = float(r["detect_conf"])
     m["recipe"] = r
-    (Path(out) / "manifest.json").write_text(json.dumps(m, indent=1))
+    (out / "manifest.json").write_text(json.dumps(m, indent=1))
     return m
