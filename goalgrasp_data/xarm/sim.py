@@ -79,6 +79,9 @@ class GraspSim:
     def __init__(self, meshes_obj, poses_table_from_obj, gripper: GripperSpec):
         import mujoco
 
+        # MuJoCo's warnings would go to MUJOCO_LOG.TXT in the working folder; we read them from
+        # the data's warning counters instead (an unstable episode is reported as such)
+        mujoco.set_mju_user_warning(lambda msg: None)
         self.mj = mujoco
         self.m = mujoco.MjModel.from_xml_string(scene_mjcf(meshes_obj, gripper))
         self.d = mujoco.MjData(self.m)
@@ -126,6 +129,8 @@ class GraspSim:
         move(p_grasp, lift, 0.5)
         move(lift, lift, 0.3)
         z1 = d.xpos[self.obj_ids[target], 2]
+        if d.warning[mj.mjtWarning.mjWARN_BADQACC].number > 0:
+            return {"held": False, "skipped": "the simulation went unstable (MuJoCo reset it)"}
         gap = sum(d.qpos[m.jnt_qposadr[mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, j)]] for j in ("jl", "jr"))
         rise = float(z1 - z0)
         return {"held": bool(rise >= HELD_RISE_M and gap > 1e-3), "rise_m": round(rise, 4),
