@@ -61,7 +61,10 @@ def _boxes(a, prefix, T):
 
 def check_scene(attrs: dict, a: dict, base_from_cam: np.ndarray | None, cfg: CheckConfig, gripper,
                 categories: list[str], max_per_object: int | None = None) -> list[dict]:
-    """Records (one per accepted grasp) of one dataset scene."""
+    """Records (one per checked grasp: the ``max_per_object`` best accepted ones of each object) of
+    one dataset scene. ``a`` holds the scene's arrays (grasp poses ``cam_from_grasp``, boxes in the
+    table frame, metres); ``base_from_cam`` (4, 4) metres places the robot, or None for
+    ``default_base_from_table() @ table_from_cam``. Joint solutions in the records are radians."""
     T_tc = a["camera/table_from_cam"]
     B = base_from_cam if base_from_cam is not None else default_base_from_table() @ T_tc
     base_from_table = B @ np.linalg.inv(T_tc)
