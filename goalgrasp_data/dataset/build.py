@@ -170,6 +170,11 @@ class Worker:
                  "seed": scene_seed, "mix": (gt.mix or "") if gt else "", "box_source": src, "split": split,
                  "target_id": int(gt.target_id) if gt is not None and gt.target_id is not None else -1,
                  "skipped_detections": "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items()))}
+        from goalgrasp_data.dataset.record import check_arrays
+
+        problems = check_arrays(arrays, item.scene_id, self.gripper.stroke_m)
+        if problems:                                   # never store a scene that breaks the layout
+            raise GGDataError("record breaks the dataset layout: " + "; ".join(problems[:3]))
         return SceneRecord(item.scene_id, item.index, attrs, arrays, t)
 
     def _quality(self, res, objects, scene, T, meshes, analytic_quality, stability, invert_rigid):
