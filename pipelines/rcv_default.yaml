@@ -1,11 +1,11 @@
 # Recipe of the shipped default RCV model (goalgrasp_data/models/rcv_default): synthetic scenes
 # with a seed used for nothing else, their ground-truth label set, and nano YOLO models trained
-# from model yamls on CPU. Runs in about 45 minutes on the project's 2-core CPU machine:
+# from model yamls on CPU. Runs in about 65 minutes on the project's 2-core CPU machine:
 #   .venv/bin/python -c "from goalgrasp_data.rcv.train import train_from_recipe as t; \
 #     t('pipelines/rcv_default.yaml', 'goalgrasp_data/models/rcv_default', 'rcv_work')"
 # Evaluate on held-out scenes (another seed) with `gg-data rcv eval`.
 seed: 7001
-scenes: {front: 360, top: 120, side: 120}   # per view: the front detector gains most from more scenes
+scenes: {front: 360, top: 240, side: 240}   # per view: the front detector gains most from more scenes
 mix: single=0.3,multi=0.4,occluded=0.3
 val_fraction: 0.15
 batch: 16
