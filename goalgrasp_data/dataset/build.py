@@ -134,9 +134,7 @@ class Worker:
 
     def process(self, item: Item) -> SceneRecord:
         """Build one scene's record. Raises ``GGDataError`` / ``ValueError`` for a bad scene."""
-        from goalgrasp_data.geometry.transforms import invert_rigid
-        from goalgrasp_data.grasp.quality import analytic_quality
-        from goalgrasp_data.grasp.scene import scene_grasps, stability
+        from goalgrasp_data.grasp.scene import scene_grasps
         from goalgrasp_data.grasp.sources import objects_from_scene
 
         t = {}
@@ -157,7 +155,7 @@ class Worker:
         quality = gt_M = None
         store_gt = self.p.store["gt_boxes"] and scene.gt is not None
         if self.p.store["quality"] and meshes is not None and scene.gt is not None:
-            quality, gt_M = self._quality(res, objects, scene, T, meshes, analytic_quality, stability, invert_rigid)
+            quality, gt_M = self._quality(res, scene, T, meshes)
         t["quality_s"] = time.perf_counter() - t0
         arrays = scene_arrays(scene, res.objects, res, self.class_index, self.shape_of, quality, gt_M,
                               self.p.store["images"], store_gt, keep)
@@ -177,10 +175,14 @@ class Worker:
             raise GGDataError("record breaks the dataset layout: " + "; ".join(problems[:3]))
         return SceneRecord(item.scene_id, item.index, attrs, arrays, t)
 
-    def _quality(self, res, objects, scene, T, meshes, analytic_quality, stability, invert_rigid):
-        """Analytic quality of every candidate on the true meshes (table frame), for grasps of
-        objects matched to a ground-truth box; unmatched objects' grasps fail with M = 0."""
+    def _quality(self, res, scene, T, meshes):
+        """Analytic quality of every candidate on the true meshes (table frame, metres; ``T`` is
+        ``table_from_cam``), for grasps of objects matched to a ground-truth box; unmatched
+        objects' grasps fail with M = 0."""
         from goalgrasp_data.dataset.record import match_to_gt
+        from goalgrasp_data.geometry.transforms import invert_rigid
+        from goalgrasp_data.grasp.quality import analytic_quality
+        from goalgrasp_data.grasp.scene import stability
 
         g = res.grasps
         n = len(g)

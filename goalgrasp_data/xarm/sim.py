@@ -45,7 +45,7 @@ def scene_mjcf(meshes_obj: list[tuple[np.ndarray, np.ndarray]], gripper: Gripper
                    f'<geom type="mesh" mesh="m{i}" density="{DENSITY}" friction="{FRICTION} 0.005 0.0001" '
                    f'{CONTACT}/></body>' for i in range(len(meshes_obj)))
     L, t, fw = g.finger_length_m, g.finger_thickness_m, g.finger_width_m
-    hand = (f'<body name="hand" mocap="false"><freejoint name="hand_free"/>'
+    hand = (f'<body name="hand"><freejoint name="hand_free"/>'
             f'<geom type="box" pos="{-L - g.palm_depth_m / 2} 0 0" size="{g.palm_depth_m / 2} {g.stroke_m[1] / 2 + t} '
             f'{g.palm_height_m / 2}" density="1000"/>'
             f'<body name="left"><joint name="jl" type="slide" axis="0 1 0" range="0 {g.stroke_m[1] / 2}"/>'
