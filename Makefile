@@ -5,11 +5,12 @@ PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
 DEMO_OUT ?= demo_out
-DEB_PACKAGES := libusb-1.0-0 libgomp1
+DEB_PACKAGES := libusb-1.0-0 libgomp1 chromium
 
 .PHONY: demo test deps system-deps clean figures bench
 
-# Debian packages the stack needs (libusb: `import open3d` fails without it). Installed only
+# Debian packages the stack needs (libusb: `import open3d` fails without it; chromium: the
+# label app's browser tests, driven by Playwright). Installed only
 # when run as root and only when missing; otherwise a hint is printed.
 system-deps:
 	@missing=""; for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \

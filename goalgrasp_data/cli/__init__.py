@@ -635,3 +635,109 @@ def replay_xarm_cmd(report, grasp_id, robot, move):
 
 if __name__ == "__main__":
     main()
+
+
+@main.command("label")
+@click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="RCV model folder for pre-labels (default: the shipped model).")
+@click.option("--port", type=click.IntRange(1, 65535), default=8765, show_default=True)
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address to bind. The default serves this machine only; 0.0.0.0 exposes the labels to the network.")
+@click.option("--keys", "keys_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="YAML 'action: key' overriding the keyboard shortcuts (see docs/labelling.md).")
+def label_cmd(captures_dir, model_dir, port, host, keys_file):
+    """Label 2D boxes in the browser: RGB image, then the top and side projections of each box's
+    frustum, level by level (the paper's Sec. IV). Writes CAPTURE/labels.json, which
+    `gg-data rcv labels` turns into RCV training sets.
+
+    \b
+    Example:
+      gg-data label captures/            # then open http://127.0.0.1:8765
+      gg-data rcv labels captures/ --out labels && gg-data rcv train labels --out model
+    """
+    from goalgrasp_data.label.app import create_app, load_keys
+
+    try:
+        app = create_app(captures_dir, model_dir, load_keys(keys_file))
+    except GGDataError as e:
+        _fail(e)
+    import uvicorn
+
+    click.echo(f"labelling {captures_dir}: open http://{host}:{port}  (Ctrl-C to stop)")
+    uvicorn.run(app, host=host, port=port, log_level="warning")
+
+
+@main.command("label-export")
+@click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True)
+@click.option("--out", "out", required=True, type=click.Path(), help="Folder (yolo) or .json file (coco) to write.")
+@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="YOLO: share of images in val (by name hash).")
+def label_export_cmd(captures_dir, fmt, out, val_fraction):
+    """Export the RGB labels as a YOLO dataset (ultralytics data.yaml layout) or a COCO file.
+
+    \b
+    Example:
+      gg-data label-export captures/ --format yolo --out rgb_yolo
+      gg-data label-export captures/ --format coco --out rgb.json
+    """
+    from goalgrasp_data.label import interchange
+    from goalgrasp_data.label.store import LabelStore
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    try:
+        store = LabelStore(captures_dir)
+        docs, bad = store.read_all()
+        if bad:
+            raise GGDataError("unreadable labels, fix them first: " + "; ".join(bad.values()))
+        classes = load_catalogue().names()
+        if fmt == "yolo":
+            c = interchange.export_yolo(store, docs, classes, out, val_fraction)
+            click.echo(f"wrote {out}: {c['train']} train / {c['val']} val images, {c['objects']} boxes")
+        else:
+            c = interchange.export_coco(store, docs, classes, out)
+            click.echo(f"wrote {out}: {c['images']} images, {c['objects']} boxes")
+    except GGDataError as e:
+        _fail(e)
+
+
+@main.command("label-import")
+@click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
+@click.argument("source", type=click.Path(exists=True))
+@click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True,
+              help="yolo: a folder with data.yaml and labels/*.txt; coco: a .json file.")
+def label_import_cmd(captures_dir, source, fmt):
+    """Bring in RGB boxes labelled elsewhere (CVAT, Label Studio, X-AnyLabeling): YOLO or COCO.
+    Images match captures by name (<capture>.png or <capture>/rgb.png); boxes already on an image
+    (same class, IoU >= 0.7) are skipped; the rest are added without cross-view levels.
+
+    \b
+    Example:
+      gg-data label-import captures/ cvat_export/ --format yolo
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.label import interchange
+    from goalgrasp_data.label.app import create_app
+    from goalgrasp_data.scene.capture_io import read_camera
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    try:
+        app = create_app(captures_dir)
+        store = app.state.store
+        classes = load_catalogue().names()
+        if fmt == "yolo":
+            if not Path(source).is_dir():
+                raise GGDataError(f"{source}: a YOLO import is a folder with data.yaml and labels/")
+            sizes = {}
+            for cid in store.captures():
+                cam = read_camera(store.folder(cid) / "camera.json")
+                sizes[cid] = (cam.width, cam.height)
+            boxes, unmatched = interchange.parse_yolo(interchange.read_yolo_folder(Path(source)), classes, sizes)
+        else:
+            boxes, unmatched = interchange.parse_coco(Path(source).read_text(), classes, set(store.captures()), source)
+        r = app.state.apply_import(boxes, unmatched)
+    except GGDataError as e:
+        _fail(e)
+    click.echo(f"added {r['added']} boxes to {r['images']} images, skipped {r['skipped']} already there"
+               + (f"; no capture for {len(r['unmatched'])} files: {', '.join(r['unmatched'][:5])}" if r["unmatched"] else ""))

@@ -26,12 +26,10 @@ from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry.box3d import Box3D, box_iou_3d, points_in_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.rcv.crossview import lift_box
-from goalgrasp_data.rcv.labels import frustum_points, level_views
+from goalgrasp_data.rcv.labels import TABLE_SNAP_M, frustum_points, level_views
 from goalgrasp_data.rcv.train import VIEWS, setup_ultralytics
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"
-#: objects rest on the table: a side-view box whose bottom is within this of it starts at z = 0
-TABLE_SNAP_M = 0.03
 #: recursion levels. Measured on 16 held-out scenes (seed 999, shipped model): mean best IoU
 #: 0.326 / 0.346 / 0.344 / 0.339 after 1 / 2 / 3 / 4 levels at 0.49 / 0.52 / 0.72 / 0.87 s per
 #: scene, so levels past 2 cost time and buy nothing (docs/rcv.md)

@@ -29,10 +29,32 @@ from goalgrasp_data.rcv.crossview import box_to_view_aabb, box_to_view_obb, rend
 
 TABLE_CLEAR_M = 0.004
 GROW_M = 0.02
+#: objects rest on the table: a side-view box whose bottom is within this of it starts at z = 0
+TABLE_SNAP_M = 0.03
 LEVELS = 2
 VIEW_SCALE_M = 0.002
 VIEW_SIZE_PX = 256
-LABEL_SCHEMA_VERSION = "1.0.0"
+LABEL_SCHEMA_VERSION = "1.1.0"
+
+
+def read_labels_json(path: str | Path) -> dict:
+    """Read and check a capture's ``labels.json`` (schema ``labels/rcv_labels.v1``); a file that does
+    not parse, does not match the schema or has another major version raises ``CaptureError``
+    naming the file and the field."""
+    from goalgrasp_data.errors import CaptureError
+    from goalgrasp_data.schemas import validate_json
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CaptureError(path, f"not readable JSON ({e}); fix the file or move it away to start again")
+    problems = validate_json(doc, "labels/rcv_labels.v1")
+    if problems:
+        raise CaptureError(path, "; ".join(problems[:3]))
+    if not str(doc["schema_version"]).startswith("1."):
+        raise CaptureError(path, f"schema_version {doc['schema_version']} is not 1.x: upgrade gg-data")
+    return doc
 
 
 def front_box(box_table: Box3D, camera, cam_from_table: np.ndarray) -> np.ndarray | None:
@@ -71,6 +93,84 @@ def level_views(points, colours, table_from_cam, prev_box: Box3D | None):
         center = 0.5 * (points.min(0) + points.max(0))
     views = views_for_points(points, table_from_cam, VIEW_SCALE_M, VIEW_SIZE_PX, center)
     return points, colours, {k: render_view(points, colours, v) for k, v in views.items()}
+
+
+def view_record(views: dict, prev_box: Box3D | None) -> dict:
+    """The ``view`` record of one level in ``labels.json``: what re-renders exactly the image that was
+    labelled (table-frame centre in metres, metres per pixel, canvas size, previous level's box)."""
+    v = views["top"].view
+    rec = {"center_table": v.center_table.tolist(), "scale_m": v.scale_m, "size_px": v.width}
+    if prev_box is not None:
+        rec["prev_box_table"] = prev_box.to_dict()
+    return rec
+
+
+def render_from_record(points, colours, table_from_cam, rec: dict) -> dict:
+    """Re-render the top and side views a level was labelled in, from its ``view`` record
+    (points (n, 3) table frame, metres; ``table_from_cam`` (4, 4)). Returns {view name: CrossView}."""
+    if "prev_box_table" in rec:
+        b = Box3D.from_dict(rec["prev_box_table"])
+        keep = points_in_boxes(points, [b.center], [b.size], [b.R], margin=GROW_M)[:, 0]
+        points, colours = points[keep], colours[keep]
+    views = views_for_points(points, table_from_cam, float(rec["scale_m"]), int(rec["size_px"]),
+                             np.asarray(rec["center_table"], float))
+    return {k: render_view(points, colours, v) for k, v in views.items()}
+
+
+def lift_level(level: dict, table_from_cam) -> Box3D:
+    """The 3D box (yaw-only, table frame, metres) of one labelled level: its top view oriented box
+    and side view box lifted with ``crossview.lift_box`` in the views its record describes."""
+    from goalgrasp_data.rcv.crossview import lift_box
+
+    rec = level["view"]
+    views = views_for_points(np.zeros((0, 3)), table_from_cam, float(rec["scale_m"]), int(rec["size_px"]),
+                             np.asarray(rec["center_table"], float))
+    return lift_box(np.asarray(level["top"], float), np.asarray(level["side"], float), views["top"], views["side"],
+                    table_snap_m=TABLE_SNAP_M)
+
+
+def levels_for_box(points, colours, table_from_cam, box: Box3D, n_levels: int = LEVELS) -> list[dict]:
+    """The level records a person would write when every box they draw is the projection of
+    ``box`` (table frame, metres): level 1 in the frustum views, level k > 1 in the views around
+    the box lifted at level k - 1. Used for model pre-labels and ground-truth label files."""
+    levels, prev = [], None
+    for _ in range(n_levels):
+        _, _, views = level_views(points, colours, table_from_cam, prev)
+        if views is None:
+            break
+        levels.append({"view": view_record(views, prev), "top": box_to_view_obb(box, views["top"].view).tolist(),
+                       "side": box_to_view_aabb(box, views["side"].view).tolist()})
+        prev = lift_level(levels[-1], table_from_cam)
+    return levels
+
+
+def samples_from_labels(scene, doc: dict, categories: list[str], source: str = "labels.json") -> list[Sample]:
+    """Training samples of one capture from its ``labels.json`` document (what the labelling tool
+    wrote): the RGB image with every object's front box, and each labelled level's top and side
+    views re-rendered from their records with the boxes drawn in them."""
+    T = scene.camera.table_from_cam
+    if T is None:
+        from goalgrasp_data.grasp.sources import table_from_cam_of
+        T = table_from_cam_of(scene)
+    out, front = [], []
+    for o in doc.get("objects", []):
+        if o["category"] not in categories:
+            raise ValueError(f"{source}: object {o['id']} has category {o['category']!r}, which is not one of the "
+                             f"label set's classes {categories}; fix the label or add the category to the catalogue")
+        cls = categories.index(o["category"])
+        b2 = np.asarray(o["front"], float)
+        front.append((cls, b2))
+        if not o.get("levels"):
+            continue
+        pts, cols = frustum_points(scene, b2, T)
+        for k, lev in enumerate(o["levels"], start=1):
+            views = render_from_record(pts, cols, T, lev["view"])
+            tag = f"{scene.name}_o{o['id']}_L{k}"
+            out.append(Sample("top", tag, views["top"].image, cls, np.asarray(lev["top"], float)))
+            out.append(Sample("side", tag, views["side"].image, cls, np.asarray(lev["side"], float)))
+    if front:
+        out += [Sample("front", scene.name, scene.rgb, c, b) for c, b in front]
+    return out
 
 
 def jitter_box(box: Box3D, rng: np.random.Generator) -> Box3D:
@@ -152,12 +252,21 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     counts: dict = {}
+    unlabelled = 0
     for i, d in enumerate(sorted(scene_dirs)):
         scene = read_capture(d)
         split = "val" if (np.random.default_rng([seed, i]).random() < val_fraction) else "train"
         rng = np.random.default_rng([seed, i, 1])
         by_image: dict = {}
-        for s in gt_samples(scene, categories, rng):
+        lab = Path(d) / "labels.json"
+        if lab.is_file():
+            samples = samples_from_labels(scene, read_labels_json(lab), categories, str(lab))
+        elif scene.gt is not None:
+            samples = gt_samples(scene, categories, rng)
+        else:
+            unlabelled += 1
+            continue
+        for s in samples:
             by_image.setdefault((s.view, s.name), []).append(s)
         for (view, name), ss in by_image.items():
             img_dir, lab_dir = tmp / view / "images" / split, tmp / view / "labels" / split
@@ -173,7 +282,8 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
         (tmp / view / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     manifest = {"schema_version": LABEL_SCHEMA_VERSION, "views": sorted(counts), "classes": categories,
                 "images": counts, "levels": LEVELS, "view_scale_m": VIEW_SCALE_M, "view_size_px": VIEW_SIZE_PX,
-                "table_clear_m": TABLE_CLEAR_M, "grow_m": GROW_M, "seed": seed, "scenes": len(scene_dirs)}
+                "table_clear_m": TABLE_CLEAR_M, "grow_m": GROW_M, "seed": seed, "scenes": len(scene_dirs),
+                "unlabelled": unlabelled}
     (tmp / "labels.json").write_text(json.dumps(manifest, indent=1))
     if out.exists():
         shutil.rmtree(out)
@@ -197,11 +307,7 @@ def labels_json_from_gt(scene, rng: np.random.Generator, min_visible: float = 0.
             _, _, views = level_views(pts, cols, T, prev)
             if views is None:
                 break
-            v = views["top"].view
-            rec = {"center_table": v.center_table.tolist(), "scale_m": v.scale_m, "size_px": v.width}
-            if prev is not None:
-                rec["prev_box_table"] = prev.to_dict()
-            levels.append({"view": rec, "top": box_to_view_obb(o.box_table, v).tolist(),
+            levels.append({"view": view_record(views, prev), "top": box_to_view_obb(o.box_table, views["top"].view).tolist(),
                            "side": box_to_view_aabb(o.box_table, views["side"].view).tolist()})
             prev = jitter_box(o.box_table, rng)
         objs.append({"id": o.object_id, "category": o.category, "source": "ground_truth",

@@ -1,0 +1,487 @@
+// gg-data label: the browser side of the labelling tool (no build step, no dependencies).
+// Pixels: (u, v) = (column, row), pixel centres at integers, as in labels.json.
+// Front and side boxes are [u0, v0, u1, v1]; the top box is oriented: [cu, cv, w, h, angle]
+// (angle in radians from image u towards v). The server (goalgrasp_data/label/app.py) renders
+// the cross views, lifts the 3D box and saves; this file draws, edits, undoes and autosaves.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const S = {
+  config: null, captures: [], progress: null, cid: null,
+  doc: null, rev: 0, saved: null, W: 0, H: 0, img: null, boxes: {},
+  sel: null, history: [], future: [], suggestions: [], selSug: null,
+  view: { s: 1, ox: 0, oy: 0 }, cross: null, cls: 0, drawForce: false,
+  chain: Promise.resolve(), lastViewsMs: null, pending: 0,
+};
+const COLOURS = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0", "#f032e6", "#bcf60c",
+  "#fabebe", "#008080", "#e6beff", "#9a6324", "#fffac8", "#800000", "#aaffc3"];
+const HANDLE = 7;
+
+// ---------- API ----------
+async function api(method, path, body) {
+  const r = await fetch(path, { method, headers: body ? { "Content-Type": "application/json" } : {},
+    body: body ? JSON.stringify(body) : undefined });
+  let data = null;
+  try { data = await r.json(); } catch (e) { data = { detail: r.statusText }; }
+  if (!r.ok) { const err = new Error(data.detail || r.statusText); err.status = r.status; err.data = data; throw err; }
+  return data;
+}
+function message(text, info) {
+  const m = $("message");
+  if (!text) { m.hidden = true; return; }
+  m.textContent = text; m.className = info ? "info" : ""; m.hidden = false;
+  clearTimeout(message.t); message.t = setTimeout(() => { m.hidden = true; }, info ? 4000 : 9000);
+}
+const clone = (x) => JSON.parse(JSON.stringify(x));
+
+// ---------- loading ----------
+async function init() {
+  S.config = await api("GET", "/api/config");
+  const sel = $("class");
+  S.config.classes.forEach((c, i) => { const o = document.createElement("option"); o.value = i; o.textContent = `${i < 9 ? i + 1 + " " : ""}${c}`; sel.appendChild(o); });
+  sel.onchange = () => { setClass(+sel.value); sel.blur(); };
+  const kl = $("keys");
+  const labels = { draw: "draw a box (even over another)", next: "next image", previous: "previous image",
+    next_unlabelled: "next unlabelled image", save: "save now", undo: "undo", redo: "redo",
+    delete: "delete the selected box", accept_suggestion: "accept the selected (or best) suggestion",
+    suggest: "model suggestions", reviewed: "toggle reviewed", rotate_left: "rotate top box -5° (shift: 1°)",
+    rotate_right: "rotate top box +5° (shift: 1°)", reset_zoom: "reset zoom", next_object: "select the next object",
+    cancel: "deselect" };
+  for (const [a, k] of Object.entries(S.config.keys)) {
+    const dt = document.createElement("dt"); dt.textContent = k; const dd = document.createElement("dd"); dd.textContent = labels[a] || a;
+    dt.dataset.action = a; kl.append(dt, dd);
+  }
+  kl.insertAdjacentHTML("beforeend", "<dt>1-9</dt><dd>class (of the selected box, and of new boxes)</dd><dt>Enter</dt><dd>confirm this level's top and side boxes</dd>");
+  await refreshList();
+  const want = decodeURIComponent(location.hash.slice(1));
+  const first = S.captures.find((c) => c.id === want) || S.captures.find((c) => c.status !== "labelled") || S.captures[0];
+  if (first) await openCapture(first.id);
+  window.gg.ready = true;
+}
+
+async function refreshList() {
+  const r = await api("GET", "/api/captures");
+  S.captures = r.captures; S.progress = r.progress;
+  const sel = $("capture"); const cur = S.cid;
+  sel.innerHTML = "";
+  for (const c of S.captures) {
+    const o = document.createElement("option"); o.value = c.id;
+    o.textContent = `${c.id} · ${c.status}${c.reviewed ? " ✓" : ""}`; sel.appendChild(o);
+  }
+  if (cur) sel.value = cur;
+  const p = S.progress;
+  $("progress").textContent = `labelled ${p.labelled} / ${p.total} · partial ${p.status.partial} · reviewed ${p.reviewed}`;
+  $("counts").innerHTML = Object.entries(p.per_class).map(([c, n]) => `<li>${c}: ${n}</li>`).join("") || "<li>none yet</li>";
+}
+
+async function openCapture(cid) {
+  await S.chain;
+  let r;
+  try { r = await api("GET", `/api/captures/${encodeURIComponent(cid)}/labels`); }
+  catch (e) { message(e.message); S.cid = cid; $("capture").value = cid; S.doc = null; S.img = null; drawFront(); return; }
+  const img = new Image();
+  await new Promise((ok, bad) => { img.onload = ok; img.onerror = () => bad(new Error("image failed to load")); img.src = `/api/captures/${encodeURIComponent(cid)}/image?r=${Date.now()}`; });
+  Object.assign(S, { cid, img, W: r.width, H: r.height, doc: r.doc, rev: r.doc.revision, saved: JSON.stringify(r.doc),
+    boxes: r.boxes, sel: null, history: [], future: [], suggestions: [], selSug: null, cross: null });
+  history.replaceState(null, "", "#" + encodeURIComponent(cid));
+  $("capture").value = cid; $("reviewed").checked = !!S.doc.reviewed;
+  fitView(); renderAll(); setSaveState(`rev ${S.rev}`, "ok");
+}
+
+// ---------- editing: every change goes through commit (undo history + autosave) ----------
+function commit(mutate) {
+  const before = JSON.stringify(S.doc);
+  mutate(S.doc);
+  if (JSON.stringify(S.doc) === before) return;
+  S.history.push(before); S.future = [];
+  save(); renderAll();
+}
+function undo() { if (!S.history.length) return; S.future.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.history.pop()); afterHistory(); }
+function redo() { if (!S.future.length) return; S.history.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.future.pop()); afterHistory(); }
+function afterHistory() {
+  if (S.sel && !objById(S.sel)) S.sel = null;
+  S.cross = null; $("reviewed").checked = !!S.doc.reviewed; save(); renderAll();
+  if (S.sel) openCross(S.sel);
+}
+function save() {
+  const cid = S.cid, snapshot = clone(S.doc);
+  S.pending++; setSaveState("saving…", "");
+  S.chain = S.chain.then(async () => {
+    try {
+      const r = await api("PUT", `/api/captures/${encodeURIComponent(cid)}/labels`, { base_revision: S.rev, doc: snapshot });
+      if (cid !== S.cid) return;
+      S.rev = r.doc.revision; S.saved = JSON.stringify(r.doc); S.boxes = r.boxes;
+      setSaveState(`saved rev ${S.rev}`, "ok");
+      refreshList(); drawFront();
+    } catch (e) {
+      if (cid !== S.cid) return;
+      if (e.status === 409) {
+        // another tab saved first: its labels win, this tab reloads them (docs/labelling.md)
+        message("These labels were changed in another tab or window; reloaded them. Your last change was not saved.");
+        S.doc = e.data.current; S.rev = S.doc.revision; S.saved = JSON.stringify(S.doc);
+        S.history = []; S.future = []; S.cross = null; S.sel = null;
+        const r = await api("GET", `/api/captures/${encodeURIComponent(cid)}/labels`); S.boxes = r.boxes;
+      } else {
+        message(`Not saved: ${e.message}`);
+        S.doc = JSON.parse(S.saved);
+      }
+      setSaveState("not saved", "err"); renderAll();
+    } finally { S.pending--; }
+  });
+  return S.chain;
+}
+function setSaveState(t, cls) { const e = $("save-state"); e.textContent = t; e.className = cls || "muted"; }
+const objById = (id) => S.doc && S.doc.objects.find((o) => o.id === id);
+const nextId = () => Math.max(0, ...S.doc.objects.map((o) => o.id)) + 1;
+
+function setClass(i) {
+  S.cls = i; $("class").value = i;
+  const o = objById(S.sel);
+  if (o && o.category !== S.config.classes[i]) commit(() => { o.category = S.config.classes[i]; o.source = "human"; delete o.score; });
+  renderSide();
+}
+
+// ---------- the front (RGB) view: zoom, pan, draw, move, resize ----------
+const front = $("front"), fctx = front.getContext("2d");
+function fitView() {
+  front.width = front.clientWidth; front.height = front.clientHeight;
+  if (!S.W) return;
+  const s = Math.min(front.width / S.W, front.height / S.H);
+  S.view = { s, ox: (front.width - S.W * s) / 2, oy: (front.height - S.H * s) / 2 };
+}
+const toImg = (x, y) => [(x - S.view.ox) / S.view.s - 0.5, (y - S.view.oy) / S.view.s - 0.5];
+const toCanvas = (u, v) => [S.view.ox + (u + 0.5) * S.view.s, S.view.oy + (v + 0.5) * S.view.s];
+function classColour(cat) { return COLOURS[Math.max(0, S.config.classes.indexOf(cat)) % COLOURS.length]; }
+
+function drawFront() {
+  if (front.width !== front.clientWidth || front.height !== front.clientHeight) fitView();
+  fctx.setTransform(1, 0, 0, 1, 0, 0); fctx.fillStyle = "#000"; fctx.fillRect(0, 0, front.width, front.height);
+  if (!S.img || !S.doc) return;
+  fctx.imageSmoothingEnabled = S.view.s < 2;
+  fctx.drawImage(S.img, S.view.ox, S.view.oy, S.W * S.view.s, S.H * S.view.s);
+  for (const o of S.doc.objects) {
+    const fb = S.boxes[o.id];
+    if (fb && fb.wireframe) drawWire(fb.wireframe, o.id === S.sel ? "#7fff7f" : "rgba(127,255,127,.65)");
+  }
+  for (const o of S.doc.objects) drawRect(o.front, classColour(o.category), o.id === S.sel, `${o.id} ${o.category}${o.levels.length < S.config.levels ? " (" + o.levels.length + "/" + S.config.levels + ")" : ""}`, false);
+  S.suggestions.forEach((sg, i) => {
+    drawRect(sg.front, "#e8c547", i === S.selSug, `${sg.category} ${sg.score.toFixed(2)}`, true);
+    if (i === S.selSug && sg.feedback && sg.feedback.wireframe) drawWire(sg.feedback.wireframe, "rgba(232,197,71,.8)");
+  });
+  if (S.drag && S.drag.kind === "new") drawRect(S.drag.box, classColour(S.config.classes[S.cls]), true, "", false);
+}
+function drawRect(b, colour, selected, label, dashed) {
+  const [x0, y0] = toCanvas(b[0], b[1]), [x1, y1] = toCanvas(b[2], b[3]);
+  fctx.save(); fctx.strokeStyle = colour; fctx.lineWidth = selected ? 2.5 : 1.5;
+  if (dashed) fctx.setLineDash([6, 4]);
+  fctx.strokeRect(x0, y0, x1 - x0, y1 - y0); fctx.setLineDash([]);
+  if (selected && !dashed) { fctx.fillStyle = colour; for (const [x, y] of [[x0, y0], [x1, y0], [x0, y1], [x1, y1]]) fctx.fillRect(x - 4, y - 4, 8, 8); }
+  if (label) { fctx.font = "12px sans-serif"; const w = fctx.measureText(label).width + 6; fctx.fillStyle = "rgba(0,0,0,.6)"; fctx.fillRect(x0, y0 - 16, w, 16); fctx.fillStyle = colour; fctx.fillText(label, x0 + 3, y0 - 4); }
+  fctx.restore();
+}
+function drawWire(w, colour) {
+  fctx.save(); fctx.strokeStyle = colour; fctx.lineWidth = 1.5; fctx.beginPath();
+  for (const [a, b] of w.edges) { const p = toCanvas(...w.corners[a]), q = toCanvas(...w.corners[b]); fctx.moveTo(...p); fctx.lineTo(...q); }
+  fctx.stroke(); fctx.restore();
+}
+function hitFront(x, y) {
+  // a corner handle of the selected box, then the inside of any box (smallest first)
+  const o = objById(S.sel);
+  if (o) {
+    const [x0, y0] = toCanvas(o.front[0], o.front[1]), [x1, y1] = toCanvas(o.front[2], o.front[3]);
+    const cs = [[x0, y0, 0, 1], [x1, y0, 2, 1], [x0, y1, 0, 3], [x1, y1, 2, 3]];
+    for (const [cx, cy, iu, iv] of cs) if (Math.abs(x - cx) <= HANDLE && Math.abs(y - cy) <= HANDLE) return { kind: "resize", id: o.id, iu, iv };
+  }
+  const [u, v] = toImg(x, y);
+  const inside = (b) => u >= b[0] && u <= b[2] && v >= b[1] && v <= b[3];
+  const area = (b) => (b[2] - b[0]) * (b[3] - b[1]);
+  const sgs = S.suggestions.map((sg, i) => ({ sg, i })).filter(({ sg }) => inside(sg.front)).sort((a, b) => area(a.sg.front) - area(b.sg.front));
+  const objs = S.doc.objects.filter((ob) => inside(ob.front)).sort((a, b) => area(a.front) - area(b.front));
+  if (objs.length) return { kind: "move", id: objs[0].id };
+  if (sgs.length) return { kind: "suggestion", i: sgs[0].i };
+  return null;
+}
+front.addEventListener("contextmenu", (e) => e.preventDefault());
+front.addEventListener("mousedown", (e) => {
+  if (!S.doc) return;
+  const x = e.offsetX, y = e.offsetY;
+  if (e.button === 2 || e.button === 1) { S.drag = { kind: "pan", x, y, ox: S.view.ox, oy: S.view.oy }; return; }
+  const hit = S.drawForce ? null : hitFront(x, y);
+  S.drawForce = false;
+  const [u, v] = toImg(x, y);
+  if (hit && hit.kind === "suggestion") { S.selSug = hit.i; S.sel = null; renderAll(); return; }
+  if (hit) {
+    if (S.sel !== hit.id) { S.sel = hit.id; S.selSug = null; openCross(hit.id); }
+    const o = objById(hit.id);
+    S.drag = { kind: hit.kind, id: hit.id, iu: hit.iu, iv: hit.iv, u, v, orig: o.front.slice(), box: o.front.slice() };
+  } else {
+    S.drag = { kind: "new", u, v, box: [u, v, u, v] };
+  }
+  renderAll();
+});
+window.addEventListener("mousemove", (e) => {
+  const d = S.drag; if (!d) return;
+  const r = front.getBoundingClientRect(), x = e.clientX - r.left, y = e.clientY - r.top;
+  if (d.kind === "pan") { S.view.ox = d.ox + x - d.x; S.view.oy = d.oy + y - d.y; drawFront(); return; }
+  const [u, v] = toImg(x, y).map((a, k) => Math.max(0, Math.min(a, (k ? S.H : S.W) - 1)));
+  if (d.kind === "new") d.box = [Math.min(d.u, u), Math.min(d.v, v), Math.max(d.u, u), Math.max(d.v, v)];
+  else if (d.kind === "move") { const du = u - d.u, dv = v - d.v; d.box = [d.orig[0] + du, d.orig[1] + dv, d.orig[2] + du, d.orig[3] + dv]; }
+  else if (d.kind === "resize") { const b = d.orig.slice(); b[d.iu] = u; b[d.iv] = v; d.box = [Math.min(b[0], b[2]), Math.min(b[1], b[3]), Math.max(b[0], b[2]), Math.max(b[1], b[3])]; }
+  if (d.kind !== "new") { const o = objById(d.id); o.front = d.box; }
+  drawFront();
+});
+window.addEventListener("mouseup", () => {
+  const d = S.drag; S.drag = null; if (!d || d.kind === "pan") return;
+  const round = (b) => b.map((a) => Math.round(a * 100) / 100);
+  if (d.kind === "new") {
+    const b = round(d.box);
+    if (b[2] - b[0] < 3 || b[3] - b[1] < 3) { S.sel = null; S.cross = null; renderAll(); return; }
+    const id = nextId();
+    commit((doc) => doc.objects.push({ id, category: S.config.classes[S.cls], source: "human", front: b, levels: [] }));
+    S.sel = id; S.t0 = performance.now(); openCross(id);
+  } else {
+    const o = objById(d.id); const nb = round(d.box);
+    o.front = d.orig;                            // restore, then change through commit
+    if (nb.some((a, k) => Math.abs(a - d.orig[k]) > 0.01)) {
+      const hadLevels = o.levels.length > 0;
+      commit(() => { o.front = nb; o.levels = []; o.source = "human"; delete o.score; delete o.box_table; });
+      if (hadLevels) message("The front box changed, so its frustum did: label its cross views again.", true);
+      S.t0 = performance.now(); openCross(d.id);
+    }
+    renderAll();
+  }
+});
+front.addEventListener("wheel", (e) => {
+  e.preventDefault(); const f = Math.exp(-e.deltaY * 0.0015), x = e.offsetX, y = e.offsetY;
+  S.view.ox = x - (x - S.view.ox) * f; S.view.oy = y - (y - S.view.oy) * f; S.view.s *= f; drawFront();
+}, { passive: false });
+window.addEventListener("resize", () => { fitView(); drawFront(); });
+
+// ---------- cross views: top (oriented box) and side, one recursion level at a time ----------
+const vcan = { top: $("top"), side: $("side") };
+async function openCross(id, level) {
+  const o = objById(id); if (!o) return;
+  const k = level || Math.min(o.levels.length + 1, S.config.levels);      // 1-based level to show
+  const req = { front: o.front, levels: o.levels.slice(0, k - 1) };
+  const token = (S.crossToken = (S.crossToken || 0) + 1);
+  let r;
+  try { r = await api("POST", `/api/captures/${encodeURIComponent(S.cid)}/views`, req); }
+  catch (e) { if (token === S.crossToken) { S.cross = null; message(e.message); renderSide(); } return; }
+  if (token !== S.crossToken) return;
+  const imgs = {};
+  await Promise.all(["top", "side"].map((n) => new Promise((ok) => { const im = new Image(); im.onload = ok; im.src = r.images[n]; imgs[n] = im; })));
+  if (token !== S.crossToken) return;
+  const vt = {};
+  for (const n of ["top", "side"]) vt[n] = fitContent(r.extent[n], vcan[n]);
+  const stored = o.levels[k - 1];
+  const same = stored && JSON.stringify(stored.view) === JSON.stringify(r.view);
+  S.cross = { id, level: k, data: r, imgs, top: same ? stored.top.slice() : (r.guess ? r.guess.top.slice() : null),
+    side: same ? stored.side.slice() : (r.guess ? r.guess.side.slice() : null), edited: !same && !!r.guess, sel: null, vt };
+  if (S.t0) { S.lastViewsMs = performance.now() - S.t0; window.gg.viewsMs.push(S.lastViewsMs); S.t0 = null; }
+  renderSide();
+}
+// each cross view is shown zoomed onto its points (the object is small at 2 mm per pixel)
+function fitContent(ext, cv) {
+  const [u0, v0, u1, v1] = ext, m = 24, w = u1 - u0 + 1 + 2 * m, h = v1 - v0 + 1 + 2 * m;
+  const s = Math.max(1, Math.min(6, cv.width / w, cv.height / h));
+  return { s, ox: cv.width / 2 - s * (u0 + u1 + 1) / 2, oy: cv.height / 2 - s * (v0 + v1 + 1) / 2 };
+}
+function obbCorners(b) {
+  const [cu, cv, w, h, a] = b, c = Math.cos(a), s = Math.sin(a);
+  const d1 = [0.5 * w * c, 0.5 * w * s], d2 = [-0.5 * h * s, 0.5 * h * c];
+  return [[1, 1], [-1, 1], [-1, -1], [1, -1]].map(([i, j]) => [cu + i * d1[0] + j * d2[0], cv + i * d1[1] + j * d2[1]]);
+}
+function drawViews() {
+  for (const n of ["top", "side"]) {
+    const cv = vcan[n], ctx = cv.getContext("2d");
+    ctx.setTransform(1, 0, 0, 1, 0, 0); ctx.fillStyle = "#000"; ctx.fillRect(0, 0, cv.width, cv.height);
+    if (!S.cross) continue;
+    const t = S.cross.vt[n];
+    ctx.setTransform(t.s, 0, 0, t.s, t.ox, t.oy); ctx.imageSmoothingEnabled = false;
+    ctx.drawImage(S.cross.imgs[n], 0, 0);
+    const b = S.cross[n]; if (!b) continue;
+    const o = objById(S.cross.id); ctx.strokeStyle = o ? classColour(o.category) : "#fff"; ctx.lineWidth = 1.5 / t.s;
+    const pts = n === "top" ? obbCorners(b) : [[b[0], b[1]], [b[2], b[1]], [b[2], b[3]], [b[0], b[3]]];
+    ctx.beginPath(); pts.forEach(([u, v], i) => (i ? ctx.lineTo(u + 0.5, v + 0.5) : ctx.moveTo(u + 0.5, v + 0.5))); ctx.closePath(); ctx.stroke();
+    ctx.fillStyle = ctx.strokeStyle; const hs = 3 / t.s; for (const [u, v] of pts) ctx.fillRect(u + 0.5 - hs, v + 0.5 - hs, 2 * hs, 2 * hs);
+    if (n === "top") { const [p, q] = [pts[0], pts[3]]; ctx.beginPath(); ctx.moveTo((p[0] + q[0]) / 2 + .5, (p[1] + q[1]) / 2 + .5); ctx.lineTo(b[0] + .5, b[1] + .5); ctx.stroke(); }
+  }
+}
+function viewPos(n, e) {
+  const r = vcan[n].getBoundingClientRect(), t = S.cross.vt[n];
+  const x = (e.clientX - r.left) * vcan[n].width / r.width, y = (e.clientY - r.top) * vcan[n].height / r.height;
+  return [(x - t.ox) / t.s - 0.5, (y - t.oy) / t.s - 0.5];
+}
+for (const n of ["top", "side"]) {
+  vcan[n].addEventListener("mousedown", (e) => {
+    if (!S.cross) return; e.preventDefault();
+    const [u, v] = viewPos(n, e), b = S.cross[n]; S.cross.sel = n;
+    let kind = "new", corner = -1;
+    if (b) {
+      const pts = n === "top" ? obbCorners(b) : [[b[0], b[1]], [b[2], b[1]], [b[2], b[3]], [b[0], b[3]]];
+      const tol = 6 / S.cross.vt[n].s;
+      corner = pts.findIndex(([a, c]) => Math.abs(a - u) <= tol && Math.abs(c - v) <= tol);
+      if (corner >= 0) kind = "resize";
+      else if (n === "top" ? insideObb(b, u, v) : (u >= b[0] && u <= b[2] && v >= b[1] && v <= b[3])) kind = "move";
+    }
+    S.vdrag = { n, kind, corner, u, v, orig: b ? b.slice() : null };
+  });
+}
+function insideObb(b, u, v) { const [cu, cv, w, h, a] = b, du = u - cu, dv = v - cv; const x = du * Math.cos(a) + dv * Math.sin(a), y = -du * Math.sin(a) + dv * Math.cos(a); return Math.abs(x) <= w / 2 && Math.abs(y) <= h / 2; }
+window.addEventListener("mousemove", (e) => {
+  const d = S.vdrag; if (!d || !S.cross) return;
+  const [u, v] = viewPos(d.n, e);
+  if (d.kind === "new") {
+    const b = [Math.min(d.u, u), Math.min(d.v, v), Math.max(d.u, u), Math.max(d.v, v)];
+    S.cross[d.n] = d.n === "top" ? [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, b[2] - b[0], b[3] - b[1], 0] : b;
+  } else if (d.kind === "move") {
+    const o = d.orig.slice(), du = u - d.u, dv = v - d.v;
+    S.cross[d.n] = d.n === "top" ? [o[0] + du, o[1] + dv, o[2], o[3], o[4]] : [o[0] + du, o[1] + dv, o[2] + du, o[3] + dv];
+  } else if (d.n === "top") {
+    const [cu, cv, , , a] = d.orig, pts = obbCorners(d.orig), opp = pts[(d.corner + 2) % 4];
+    const c = Math.cos(a), s = Math.sin(a), loc = (p) => [(p[0] - cu) * c + (p[1] - cv) * s, -(p[0] - cu) * s + (p[1] - cv) * c];
+    const p = loc([u, v]), q = loc(opp), m = [(p[0] + q[0]) / 2, (p[1] + q[1]) / 2];
+    S.cross.top = [cu + m[0] * c - m[1] * s, cv + m[0] * s + m[1] * c, Math.abs(p[0] - q[0]), Math.abs(p[1] - q[1]), a];
+  } else {
+    const b = d.orig.slice(), ix = [[0, 1], [2, 1], [2, 3], [0, 3]][d.corner]; b[ix[0]] = u; b[ix[1]] = v;
+    S.cross.side = [Math.min(b[0], b[2]), Math.min(b[1], b[3]), Math.max(b[0], b[2]), Math.max(b[1], b[3])];
+  }
+  S.cross.edited = true; drawViews(); renderCrossControls();
+});
+window.addEventListener("mouseup", () => { if (S.vdrag) { S.vdrag = null; renderCrossControls(); } });
+function rotateTop(deg) { if (!S.cross || !S.cross.top) return; S.cross.top[4] += deg * Math.PI / 180; S.cross.edited = true; drawViews(); renderCrossControls(); }
+const valid = (c) => c && c.top && c.side && c.top[2] >= 1 && c.top[3] >= 1 && c.side[2] - c.side[0] >= 1 && c.side[3] - c.side[1] >= 1;
+async function confirmLevel() {
+  const c = S.cross; if (!valid(c)) return;
+  const o = objById(c.id); if (!o) return;
+  const r3 = (a) => a.map((x) => Math.round(x * 1000) / 1000);
+  const lev = { view: c.data.view, top: r3(c.top), side: r3(c.side) };
+  const old = o.levels[c.level - 1];
+  if (!old || JSON.stringify(old) !== JSON.stringify(lev)) {
+    // a changed level changes the views of the levels after it: those are labelled again
+    commit(() => { o.levels = o.levels.slice(0, c.level - 1).concat([lev]); o.source = "human"; delete o.score; });
+  }
+  if (c.level < S.config.levels) await openCross(c.id, c.level + 1);
+  else { await S.chain; renderSide(); }
+}
+function renderCrossControls() {
+  $("confirm-level").disabled = !valid(S.cross);
+  const c = S.cross;
+  $("box-info").textContent = c ? `top ${c.top ? c.top.slice(0, 4).map((x) => x.toFixed(1)).join(", ") + ", " + (c.top[4] * 180 / Math.PI).toFixed(1) + "°" : "-"} · side ${c.side ? c.side.map((x) => x.toFixed(1)).join(", ") : "-"} · ${c.data.n_points} points` : "";
+}
+function renderSide() {
+  const o = objById(S.sel), tabs = $("level-tabs");
+  tabs.innerHTML = "";
+  if (o) {
+    for (let k = 1; k <= S.config.levels; k++) {
+      const b = document.createElement("button"); b.textContent = `L${k}${o.levels.length >= k ? " ✓" : ""}`;
+      b.disabled = k > o.levels.length + 1; if (S.cross && S.cross.level === k) b.className = "cur";
+      b.onclick = () => openCross(o.id, k); tabs.appendChild(b);
+    }
+  }
+  const fb = o && S.boxes[o.id];
+  $("level-label").textContent = !o ? "(select or draw a box)" : S.cross ? `object ${o.id}, level ${S.cross.level} of ${S.config.levels}` : "";
+  if (o && o.levels.length >= S.config.levels && fb && fb.box_table) $("level-label").textContent += ` · box ${fb.box_table.size.map((x) => (x * 100).toFixed(1)).join(" × ")} cm`;
+  drawViews(); renderCrossControls();
+}
+
+// ---------- lists ----------
+function renderAll() {
+  drawFront();
+  const ul = $("objects"); ul.innerHTML = "";
+  if (S.doc) for (const o of S.doc.objects) {
+    const li = document.createElement("li"); li.dataset.id = o.id;
+    li.textContent = `${o.id} ${o.category} · ${o.source || "human"}${o.score != null ? " " + o.score.toFixed(2) : ""} · levels ${o.levels.length}/${S.config.levels}`;
+    if (o.id === S.sel) li.className = "sel";
+    li.onclick = () => { S.sel = o.id; S.selSug = null; openCross(o.id); renderAll(); };
+    ul.appendChild(li);
+  }
+  const su = $("suggestions"); su.innerHTML = "";
+  S.suggestions.forEach((sg, i) => {
+    const li = document.createElement("li"); li.textContent = `suggestion: ${sg.category} ${sg.score.toFixed(2)} (press ${S.config.keys.accept_suggestion})`;
+    if (i === S.selSug) li.className = "sel";
+    li.onclick = () => { S.selSug = i; S.sel = null; renderAll(); }; su.appendChild(li);
+  });
+  $("undo").disabled = !S.history.length; $("redo").disabled = !S.future.length;
+  renderSide();
+}
+
+// ---------- suggestions, navigation, import / export ----------
+async function suggest() {
+  if (!S.doc) return; setSaveState("model running…", "");
+  try {
+    const r = await api("POST", `/api/captures/${encodeURIComponent(S.cid)}/suggest`);
+    S.suggestions = r.suggestions.sort((a, b) => b.score - a.score); S.selSug = S.suggestions.length ? 0 : null;
+    message(`${S.suggestions.length} suggestions from the model (${Math.round(r.server_ms)} ms)`, true);
+  } catch (e) { message(e.message); }
+  setSaveState(`rev ${S.rev}`, "ok"); renderAll();
+}
+function acceptSuggestion() {
+  if (!S.suggestions.length) return;
+  const i = S.selSug != null ? S.selSug : 0, sg = S.suggestions[i], id = nextId();
+  S.suggestions.splice(i, 1); S.selSug = S.suggestions.length ? 0 : null;
+  commit((doc) => doc.objects.push({ id, category: sg.category, source: "model", score: sg.score, front: sg.front, levels: sg.levels }));
+  S.sel = id; openCross(id);
+}
+function deleteSelected() {
+  if (S.sel) { const id = S.sel; S.sel = null; S.cross = null; commit((doc) => { doc.objects = doc.objects.filter((o) => o.id !== id); }); }
+  else if (S.selSug != null) { S.suggestions.splice(S.selSug, 1); S.selSug = null; renderAll(); }
+}
+function go(step) {
+  const i = S.captures.findIndex((c) => c.id === S.cid), j = i + step;
+  if (j >= 0 && j < S.captures.length) openCapture(S.captures[j].id);
+}
+async function nextUnlabelled() {
+  await S.chain; await refreshList();
+  const i = S.captures.findIndex((c) => c.id === S.cid), n = S.captures.length;
+  for (let k = 1; k <= n; k++) { const c = S.captures[(i + k) % n]; if (c.status !== "labelled" && c.status !== "error") return openCapture(c.id); }
+  message("Every image is labelled.", true);
+}
+async function exportAs(format) {
+  await S.chain;
+  try { const r = await api("POST", "/api/export", { format }); message(`exported ${format.toUpperCase()} to ${r.path}`, true); window.gg.lastExport = r; }
+  catch (e) { message(e.message); }
+}
+$("import").addEventListener("change", async (e) => {
+  const files = {}; for (const f of e.target.files) files[f.webkitRelativePath || f.name] = await f.text();
+  const format = Object.keys(files).some((n) => n.endsWith(".json")) ? "coco" : "yolo";
+  try { const r = await api("POST", "/api/import", { format, files }); message(`imported ${r.added} boxes into ${r.images} images (${r.skipped} already there${r.unmatched.length ? ", no capture for " + r.unmatched.join(", ") : ""})`, true); await refreshList(); await openCapture(S.cid); }
+  catch (err) { message(err.message); }
+  e.target.value = "";
+});
+$("prev").onclick = () => go(-1); $("next").onclick = () => go(1); $("next-unlabelled").onclick = nextUnlabelled;
+$("capture").onchange = (e) => { openCapture(e.target.value); e.target.blur(); };
+$("reviewed").onchange = (e) => commit((doc) => { doc.reviewed = e.target.checked; });
+$("undo").onclick = undo; $("redo").onclick = redo; $("suggest").onclick = suggest;
+$("export-yolo").onclick = () => exportAs("yolo"); $("export-coco").onclick = () => exportAs("coco");
+$("confirm-level").onclick = confirmLevel;
+
+document.addEventListener("keydown", (e) => {
+  if (!S.config || e.target.tagName === "INPUT") return;
+  const name = (e.ctrlKey || e.metaKey ? "ctrl+" : "") + (e.altKey ? "alt+" : "") + e.key;
+  const keys = S.config.keys, act = Object.keys(keys).find((a) => keys[a] === name || keys[a] === name.toLowerCase());
+  if (!act && !e.ctrlKey && !e.metaKey && /^[1-9]$/.test(e.key)) { const i = +e.key - 1; if (i < S.config.classes.length) setClass(i); return; }
+  if (!act && (e.key === "{" || e.key === "}")) { rotateTop(e.key === "{" ? -1 : 1); e.preventDefault(); return; }
+  if (!act && e.key === "Enter") { confirmLevel(); e.preventDefault(); return; }
+  if (!act && (e.ctrlKey || e.metaKey) && e.key.toLowerCase() === "z" && e.shiftKey) { redo(); e.preventDefault(); return; }
+  if (!act) return;
+  e.preventDefault();
+  ({ draw: () => { S.drawForce = true; }, next: () => go(1), previous: () => go(-1), next_unlabelled: nextUnlabelled,
+    save: () => save(), undo, redo, delete: deleteSelected, accept_suggestion: acceptSuggestion, suggest,
+    reviewed: () => { $("reviewed").checked = !$("reviewed").checked; commit((doc) => { doc.reviewed = $("reviewed").checked; }); },
+    rotate_left: () => rotateTop(-5), rotate_right: () => rotateTop(5), reset_zoom: () => { fitView(); drawFront(); },
+    next_object: () => { if (!S.doc.objects.length) return; const i = S.doc.objects.findIndex((o) => o.id === S.sel); S.sel = S.doc.objects[(i + 1) % S.doc.objects.length].id; openCross(S.sel); renderAll(); },
+    cancel: () => { S.sel = null; S.selSug = null; S.cross = null; renderAll(); } })[act]();
+});
+
+// test and scripting hooks: coordinates of image pixels on screen, state, timings
+window.gg = {
+  ready: false, viewsMs: [], lastExport: null,
+  state: () => S, doc: () => S.doc, idle: async () => { await S.chain; return S.pending === 0; },
+  imageToClient: (u, v) => { const r = front.getBoundingClientRect(), [x, y] = toCanvas(u, v); return [r.left + x, r.top + y]; },
+  viewToClient: (n, u, v) => {
+    const r = vcan[n].getBoundingClientRect(), t = S.cross.vt[n];
+    return [r.left + (t.ox + (u + 0.5) * t.s) * r.width / vcan[n].width, r.top + (t.oy + (v + 0.5) * t.s) * r.height / vcan[n].height];
+  },
+};
+init().catch((e) => message(`could not start: ${e.message}`));

@@ -1,0 +1,254 @@
+"""YOLO (ultralytics ``data.yaml`` layout) and COCO import and export of the RGB labels, so a team
+can label front boxes in CVAT, Label Studio or X-AnyLabeling and bring them in (or train a
+detector on ours).
+
+Pixel convention (the same as ``rcv.labels.yolo_line``, which RCV trains on): a front box
+``[u0, v0, u1, v1]`` maps to YOLO ``cx = (u0 + u1) / 2 / W``, ``w = (u1 - u0) / W`` (likewise v
+with H) and to COCO ``bbox = [u0, v0, u1 - u0, v1 - v0]``; import is the exact inverse.
+
+Import rule: an imported box that matches an object already on the image (same class, 2D IoU
+>= ``SAME_IOU``) is skipped; the others are added with ``source = human`` and no levels (the
+cross views are labelled in the tool). Images are matched to captures by name: a file
+``<capture>.png`` / ``<capture>.txt`` or a path ``.../<capture>/rgb.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import zlib
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from goalgrasp_data.errors import GGDataError
+from goalgrasp_data.label.document import next_id
+
+SAME_IOU = 0.7
+
+
+class LabelImportError(GGDataError, ValueError):
+    """An import file that cannot be read; the message names the file (and line) and the fix."""
+
+
+def _norm(name: str) -> str:
+    return str(name).strip().lower().replace(" ", "_").replace("-", "_")
+
+
+def class_map(names, classes: list[str], source: str) -> dict:
+    """Foreign class index or name -> our class name (matched case- and separator-insensitively)."""
+    ours = {_norm(c): c for c in classes}
+    items = names.items() if isinstance(names, dict) else enumerate(names)
+    out, unknown = {}, []
+    for k, n in items:
+        if _norm(n) in ours:
+            out[k] = ours[_norm(n)]
+        else:
+            unknown.append(str(n))
+    if unknown:
+        raise LabelImportError(f"{source}: classes {unknown} are not in the catalogue {classes}; rename them or add "
+                           f"the categories to pipelines/categories.yaml")
+    return out
+
+
+def split_of(cid: str, val_fraction: float) -> str:
+    """``train`` or ``val`` by a hash of the capture id (stable across runs and machines)."""
+    return "val" if (zlib.crc32(cid.encode()) % 10000) < val_fraction * 10000 else "train"
+
+
+def _atomic_dir(out: Path):
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val_fraction: float = 0.2) -> dict:
+    """Write an ultralytics detection dataset of the RGB labels: ``images/{train,val}/<capture>.<ext>``,
+    ``labels/{train,val}/<capture>.txt`` (``cls cx cy w h``, normalised) and ``data.yaml`` (absolute
+    ``path``, as ultralytics resolves it). Images with no objects are exported only when reviewed
+    (as true negatives). Atomic: the folder appears whole."""
+    import cv2
+    import yaml
+
+    out = Path(out)
+    tmp = _atomic_dir(out)
+    counts = {"train": 0, "val": 0, "objects": 0}
+    for cid, doc in sorted(docs.items()):
+        if not doc.get("objects") and not doc.get("reviewed"):
+            continue
+        split = split_of(cid, val_fraction)
+        src = store.folder(cid) / doc.get("image", "rgb.png")
+        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise LabelImportError(f"{store.rel(src)}: image does not decode")
+        H, W = img.shape[:2]
+        (tmp / "images" / split).mkdir(parents=True, exist_ok=True)
+        (tmp / "labels" / split).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, tmp / "images" / split / f"{cid}{src.suffix}")
+        lines = []
+        for o in doc.get("objects", []):
+            u0, v0, u1, v1 = np.clip(np.asarray(o["front"], float), 0, [W, H, W, H])
+            lines.append(f"{classes.index(o['category'])} {(u0 + u1) / 2 / W:.6f} {(v0 + v1) / 2 / H:.6f} "
+                         f"{(u1 - u0) / W:.6f} {(v1 - v0) / H:.6f}")
+        (tmp / "labels" / split / f"{cid}.txt").write_text("".join(l + "\n" for l in lines))
+        counts[split] += 1
+        counts["objects"] += len(lines)
+    data = {"path": str(out.resolve()), "train": "images/train", "val": "images/val", "names": dict(enumerate(classes))}
+    (tmp / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return counts
+
+
+def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path) -> dict:
+    """Write a COCO detection file of the RGB labels (``file_name = <capture>/<image>``, category
+    ids 1..K in catalogue order, ``bbox = [u0, v0, w, h]`` pixels). Atomic."""
+    import cv2
+
+    images, anns = [], []
+    for i, (cid, doc) in enumerate(sorted(docs.items()), start=1):
+        src = store.folder(cid) / doc.get("image", "rgb.png")
+        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise LabelImportError(f"{store.rel(src)}: image does not decode")
+        images.append({"id": i, "file_name": f"{cid}/{src.name}", "width": int(img.shape[1]), "height": int(img.shape[0])})
+        for o in doc.get("objects", []):
+            u0, v0, u1, v1 = [float(x) for x in o["front"]]
+            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": classes.index(o["category"]) + 1,
+                         "bbox": [u0, v0, u1 - u0, v1 - v0], "area": (u1 - u0) * (v1 - v0), "iscrowd": 0,
+                         "attributes": {"source": o.get("source", "human"), **({"score": o["score"]} if "score" in o else {})}})
+    data = {"info": {"description": "goalgrasp-data RGB labels", "date_created": time.strftime("%Y-%m-%dT%H:%M:%S")},
+            "images": images, "annotations": anns,
+            "categories": [{"id": k + 1, "name": c, "supercategory": "object"} for k, c in enumerate(classes)]}
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, out)
+    return {"images": len(images), "objects": len(anns)}
+
+
+def _iou(a, b) -> float:
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def merge_boxes(doc: dict, boxes: list[tuple[str, list[float]]]) -> tuple[dict, int, int]:
+    """Add imported ``(category, [u0, v0, u1, v1])`` boxes to a label document by the import rule
+    (module docstring). Returns the new document, how many were added and skipped."""
+    doc = json.loads(json.dumps(doc))
+    added = skipped = 0
+    for cat, b in boxes:
+        if any(o["category"] == cat and _iou(o["front"], b) >= SAME_IOU for o in doc["objects"]):
+            skipped += 1
+            continue
+        doc["objects"].append({"id": next_id(doc), "category": cat, "source": "human",
+                               "front": [round(float(x), 2) for x in b], "levels": []})
+        added += 1
+    return doc, added, skipped
+
+
+def capture_of(name: str, captures: set[str]) -> str | None:
+    """The capture an imported image or label file belongs to (module docstring), or None."""
+    p = PurePosixPath(str(name).replace("\\", "/"))
+    if p.stem in captures:
+        return p.stem
+    if p.parent.name in captures:
+        return p.parent.name
+    return None
+
+
+def parse_yolo(files: dict[str, str], classes: list[str], sizes: dict[str, tuple[int, int]]) -> tuple[dict, list[str]]:
+    """YOLO label files ``{name: text}`` (with ``data.yaml`` for the class names) -> ``{capture:
+    [(category, box px)]}`` and the names that match no capture. Detection lines ``cls cx cy w h``;
+    polygon lines (segmentation or OBB exports) become their bounding box. ``sizes`` maps each
+    capture to its image ``(W, H)``."""
+    import yaml
+
+    yamls = [n for n in files if PurePosixPath(n).name in ("data.yaml", "dataset.yaml", "data.yml")]
+    if not yamls:
+        raise LabelImportError("YOLO import: no data.yaml among the files; it names the classes (ultralytics layout)")
+    try:
+        data = yaml.safe_load(files[yamls[0]])
+        names = data["names"]
+    except (yaml.YAMLError, KeyError, TypeError) as e:
+        raise LabelImportError(f"{yamls[0]}: not an ultralytics data.yaml with 'names' ({e})") from None
+    cmap = class_map(names, classes, yamls[0])
+    cmap = {int(k): v for k, v in cmap.items()}
+    out, unmatched = {}, []
+    for name, text in sorted(files.items()):
+        if not name.endswith(".txt") or PurePosixPath(name).name in ("classes.txt", "train.txt", "val.txt", "test.txt"):
+            continue
+        cid = capture_of(name, set(sizes))
+        if cid is None:
+            unmatched.append(name)
+            continue
+        W, H = sizes[cid]
+        for ln, line in enumerate(text.splitlines(), start=1):
+            parts = line.split()
+            if not parts:
+                continue
+            try:
+                vals = [float(x) for x in parts]
+            except ValueError:
+                raise LabelImportError(f"{name}:{ln}: not numbers: {line!r}") from None
+            k = int(vals[0])
+            if k not in cmap:
+                raise LabelImportError(f"{name}:{ln}: class {k} is not in data.yaml names")
+            c = vals[1:]
+            if len(c) == 4:
+                cx, cy, w, h = c
+                u0, u1, v0, v1 = (cx - w / 2) * W, (cx + w / 2) * W, (cy - h / 2) * H, (cy + h / 2) * H
+            elif len(c) >= 6 and len(c) % 2 == 0:
+                xy = np.asarray(c).reshape(-1, 2) * [W, H]
+                (u0, v0), (u1, v1) = xy.min(0), xy.max(0)
+            else:
+                raise LabelImportError(f"{name}:{ln}: expected 'cls cx cy w h' or a polygon, got {len(parts)} values")
+            if min(c) < -0.01 or max(c) > 1.01:
+                raise LabelImportError(f"{name}:{ln}: coordinates must be normalised to [0, 1]")
+            out.setdefault(cid, []).append((cmap[k], [u0, v0, u1, v1]))
+    return out, unmatched
+
+
+def parse_coco(text: str, classes: list[str], captures: set[str], source: str = "COCO file") -> tuple[dict, list[str]]:
+    """A COCO detection file -> ``{capture: [(category, box px)]}`` and the image names that match
+    no capture. ``bbox = [x, y, w, h]`` pixels (module docstring)."""
+    try:
+        data = json.loads(text)
+        cats = {c["id"]: c["name"] for c in data["categories"]}
+        images = {im["id"]: im["file_name"] for im in data["images"]}
+        anns = data.get("annotations", [])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise LabelImportError(f"{source}: not a COCO detection file ({type(e).__name__}: {e}); it needs images, "
+                           f"categories and annotations") from None
+    cmap = class_map(cats, classes, source)
+    out, unmatched = {}, set()
+    for i, a in enumerate(anns):
+        try:
+            x, y, w, h = [float(v) for v in a["bbox"]]
+            fname = images[a["image_id"]]
+            cat = cmap[a["category_id"]]
+        except (KeyError, TypeError, ValueError) as e:
+            raise LabelImportError(f"{source}: annotations[{i}] is malformed ({type(e).__name__}: {e})") from None
+        cid = capture_of(fname, captures)
+        if cid is None:
+            unmatched.add(fname)
+            continue
+        out.setdefault(cid, []).append((cat, [x, y, x + w, y + h]))
+    return out, sorted(unmatched)
+
+
+def read_yolo_folder(folder: Path) -> dict[str, str]:
+    """The text files of a YOLO export folder (``data.yaml`` and ``labels/**/*.txt``) as ``{name: text}``."""
+    folder = Path(folder)
+    files = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and (p.suffix == ".txt" or p.name in ("data.yaml", "dataset.yaml", "data.yml")):
+            files[str(p.relative_to(folder))] = p.read_text()
+    return files

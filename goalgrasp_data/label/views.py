@@ -1,0 +1,146 @@
+"""Cross-view projections for the labelling tool, lifted boxes and model pre-labels.
+
+The tool walks one object through RCV's recursion (DESIGN.md, RCV) exactly as training and
+inference do (``rcv.labels``): level 1 renders the top and side views of the front box's frustum;
+the boxes drawn there lift to a 3D box; level k > 1 renders the views around that box (grown by
+``GROW_M``). Frames: points and boxes in the table frame (z up), metres; view pixels as in
+``rcv.crossview``; image pixels (u, v) = (column, row).
+"""
+
+from __future__ import annotations
+
+import base64
+import threading
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.errors import GGDataError
+from goalgrasp_data.geometry.box3d import EDGES, Box3D, box_corners
+from goalgrasp_data.geometry.pointcloud import project_points
+from goalgrasp_data.geometry.transforms import invert_rigid, transform_points
+from goalgrasp_data.rcv.crossview import box_to_view_aabb, box_to_view_obb
+from goalgrasp_data.rcv.labels import LEVELS, frustum_points, level_views, levels_for_box, lift_level, view_record
+
+MIN_POINTS = 10
+
+
+class LabelInputError(GGDataError, ValueError):
+    """A request the projections cannot answer (too few points, a level without its boxes)."""
+
+
+def png_data_url(image_rgb: np.ndarray) -> str:
+    """An RGB uint8 image as a ``data:image/png;base64,...`` URL (fast PNG level)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image_rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def wireframe_px(box: Box3D, K: np.ndarray, cam_from_table: np.ndarray) -> dict | None:
+    """A table-frame box (metres) projected into the image: ``corners`` (8, 2) pixels in
+    ``CORNER_SIGNS`` order and ``edges`` (12, 2) index pairs; None if a corner is behind the camera."""
+    cor = box_corners(box.center[None], box.size[None], box.R[None])[0]
+    uv, z = project_points(transform_points(cam_from_table, cor), K)
+    if np.any(z <= 0):
+        return None
+    return {"corners": np.round(uv, 2).tolist(), "edges": EDGES.tolist()}
+
+
+def box_json(box: Box3D) -> dict:
+    d = box.to_dict()
+    return {k: np.round(np.asarray(v, float), 6).tolist() for k, v in d.items()}
+
+
+def next_level(scene, table_from_cam: np.ndarray, front, levels: list[dict]) -> dict:
+    """What the tool shows after a front box (``[u0, v0, u1, v1]`` px) and ``levels`` (records
+    already labelled, in order): the lifted box of the last level (table frame, metres) with its
+    wireframe in the image, and, while fewer than ``LEVELS`` are labelled, the next level's view
+    record, its top and side images (PNG data URLs) with the pixel extent of their points
+    (``[u0, v0, u1, v1]``, for zooming), and the previous box projected into them as a starting point (top: ``[cu, cv, w, h, angle]``, side: ``[u0, v0, u1, v1]``)."""
+    front = np.asarray(front, float)
+    pts, cols = frustum_points(scene, front, table_from_cam)
+    if len(pts) < MIN_POINTS:
+        raise LabelInputError(f"the box {np.round(front).astype(int).tolist()} holds {len(pts)} valid depth points above "
+                              f"the table (need {MIN_POINTS}); draw it around an object")
+    cam_from_table = invert_rigid(table_from_cam)
+    prev = lift_level(levels[-1], table_from_cam) if levels else None
+    out = {"level": len(levels) + 1, "levels": LEVELS, "n_frustum_points": int(len(pts)), "done": len(levels) >= LEVELS,
+           "box_table": box_json(prev) if prev is not None else None,
+           "wireframe": wireframe_px(prev, scene.camera.K, cam_from_table) if prev is not None else None}
+    if out["done"]:
+        return out
+    kept, _, views = level_views(pts, cols, table_from_cam, prev)
+    if views is None or len(kept) == 0:
+        raise LabelInputError(f"no points left inside the level {len(levels)} box: redraw that level's boxes")
+    out["n_points"] = int(len(kept))
+    out["view"] = view_record(views, prev)
+    out["images"] = {k: png_data_url(v.image) for k, v in views.items()}
+    out["extent"] = {k: _extent(v.index >= 0) for k, v in views.items()}
+    if prev is not None:
+        out["guess"] = {"top": np.round(box_to_view_obb(prev, views["top"].view), 3).tolist(),
+                        "side": np.round(box_to_view_aabb(prev, views["side"].view), 3).tolist()}
+    return out
+
+
+def _extent(filled: np.ndarray) -> list[int]:
+    """``[u0, v0, u1, v1]`` of the filled pixels of a view (the whole canvas if none)."""
+    rows, cols = np.flatnonzero(filled.any(1)), np.flatnonzero(filled.any(0))
+    if len(rows) == 0:
+        return [0, 0, filled.shape[1] - 1, filled.shape[0] - 1]
+    return [int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])]
+
+
+def final_box(table_from_cam: np.ndarray, obj: dict) -> Box3D | None:
+    """The 3D box of a labelled object: its last level lifted (table frame, metres), or None."""
+    return lift_level(obj["levels"][-1], table_from_cam) if obj.get("levels") else None
+
+
+def suggestions(scene, table_from_cam: np.ndarray, model) -> list[dict]:
+    """Model pre-labels: RCV on the capture; each lifted detection becomes an object record with
+    ``source = model``, its score (the front detection's confidence), class, front box, and the
+    levels a person would draw if they agreed with the model's box (``levels_for_box``)."""
+    from goalgrasp_data.rcv.detect import detect_scene
+
+    out = []
+    for d in detect_scene(scene, model, table_from_cam):
+        if d.box_table is None:
+            continue
+        pts, cols = frustum_points(scene, d.front_box, table_from_cam)
+        out.append({"category": d.category, "source": "model", "score": round(float(d.confidence), 4),
+                    "front": np.round(d.front_box, 2).tolist(),
+                    "levels": levels_for_box(pts, cols, table_from_cam, d.box_table)})
+    return out
+
+
+class SceneCache:
+    """Read captures once: ``get(folder)`` -> (Scene, table_from_cam), keyed by the folder and its
+    files' modification times, at most ``size`` scenes. Thread-safe."""
+
+    def __init__(self, size: int = 8):
+        self.size = size
+        self._d: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _key(folder: Path):
+        return (str(folder),) + tuple(p.stat().st_mtime_ns for p in sorted(folder.iterdir())
+                                      if p.name in ("rgb.png", "rgb.jpg", "rgb.jpeg", "depth.png", "camera.json"))
+
+    def get(self, folder: Path):
+        from goalgrasp_data.grasp.sources import table_from_cam_of
+        from goalgrasp_data.scene.capture_io import read_capture
+
+        key = self._key(folder)
+        with self._lock:
+            if key in self._d:
+                self._d.move_to_end(key)
+                return self._d[key]
+        scene = read_capture(folder)
+        val = (scene, table_from_cam_of(scene))
+        with self._lock:
+            self._d[key] = val
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+        return val
