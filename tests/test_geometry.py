@@ -181,3 +181,21 @@ def test_boxes_overlap_agrees_with_exact_intersection(rng):
     ref = np.array([reference_iou((ca[i], sa[i], Ra[i]), (cb[i], sb[i], Rb[i])) > 0 for i in range(150)])
     np.testing.assert_array_equal(ov, ref)
     assert ov.any() and not ov.all()
+
+
+def test_iou_of_boxes_read_back_from_rounded_json():
+    """Rotations rounded to 8 digits (as in JSON files) are orthonormal only to ~1e-9; equal and
+    nearly equal boxes must still overlap (a too tight on-plane tolerance once gave IoU 0)."""
+    from goalgrasp_data.geometry import box_iou_3d
+
+    c = np.array([[0.11024852, 0.09404508, 0.04937908]])
+    s = np.array([[0.09875816, 0.04275366, 0.09875816]])
+    R = np.array([[[0.96581697, 0.25922497, 0.0], [-0.25922497, 0.96581697, 0.0], [0.0, 0.0, 1.0]]])
+    assert abs(np.linalg.det(R[0]) - 1) > 1e-9                    # not exactly a rotation
+    assert box_iou_3d((c, s, R), (c, s, R))[0, 0] == pytest.approx(1.0, abs=1e-6)
+    assert box_iou_3d((c, s, R), (c + 1e-9, s, R))[0, 0] == pytest.approx(1.0, abs=1e-6)
+    # shifted 1 mm along every table axis: the overlap of an axis-aligned box shifted by the
+    # shift expressed in the box axes (yaw only, so z stays 1 mm)
+    d = np.abs(R[0].T @ np.full(3, 1e-3))
+    inter = np.prod(s[0] - d)
+    assert box_iou_3d((c, s, R), (c + 1e-3, s, R))[0, 0] == pytest.approx(inter / (2 * np.prod(s[0]) - inter), rel=1e-6)

@@ -246,7 +246,10 @@ def _intersection_volume(ca, sa, Ra, cb, sb, Rb):
     """
     p = len(ca)
     scale = np.maximum(np.maximum(sa.max(1), sb.max(1)), 1e-12)
-    eps = 1e-9 * scale
+    # tolerance of "on a plane": 1e-6 of the box size (0.1 um for a 10 cm box). Rotations read
+    # back from JSON are orthonormal only to ~1e-9, which puts a corner ~1e-10 m off its own
+    # face; a tighter tolerance (1e-9 of the size) lost every vertex and gave IoU 0 for equal boxes
+    eps = 1e-6 * scale
     cor_a = box_corners(ca, sa, Ra)
     cor_b = box_corners(cb, sb, Rb)
     na, oa = _planes(ca, sa, Ra)
@@ -261,7 +264,7 @@ def _intersection_volume(ca, sa, Ra, cb, sb, Rb):
     sd = np.swapaxes(sd, 1, 2)  # (p, 12, 160)
     valid = cand & np.all(sd <= eps[:, None, None], axis=1)
     # a face of B lying on a face of A (same outward normal and offset) would count twice
-    same = (np.einsum("pic,pjc->pij", nb, na) > 1 - 1e-12) & (
+    same = (np.einsum("pic,pjc->pij", nb, na) > 1 - 1e-9) & (
         np.abs(ob[:, :, None] - oa[:, None, :]) <= eps[:, None, None])
     use_plane = np.concatenate([np.ones((p, 6), bool), ~same.any(-1)], 1)
     on_plane = valid[:, None, :] & (np.abs(sd) <= eps[:, None, None]) & use_plane[..., None]
