@@ -41,7 +41,7 @@ async function init() {
   S.config.classes.forEach((c, i) => { const o = document.createElement("option"); o.value = i; o.textContent = `${i < 9 ? i + 1 + " " : ""}${c}`; sel.appendChild(o); });
   sel.onchange = () => { setClass(+sel.value); sel.blur(); };
   const kl = $("keys");
-  const labels = { draw: "draw a box (even over another)", next: "next image", previous: "previous image",
+  const labels = { draw: "draw a new box with the next drag (even over a box)", next: "next image", previous: "previous image",
     next_unlabelled: "next unlabelled image", save: "save now", undo: "undo", redo: "redo",
     delete: "delete the selected box", accept_suggestion: "accept the selected (or best) suggestion",
     suggest: "model suggestions", reviewed: "toggle reviewed", rotate_left: "rotate top box -5° (shift: 1°)",
@@ -317,13 +317,14 @@ for (const n of ["top", "side"]) {
     if (!S.cross) return; e.preventDefault();
     const [u, v] = viewPos(n, e), b = S.cross[n]; S.cross.sel = n;
     let kind = "new", corner = -1;
-    if (b) {
+    if (b && !S.drawForce) {
       const pts = n === "top" ? obbCorners(b) : [[b[0], b[1]], [b[2], b[1]], [b[2], b[3]], [b[0], b[3]]];
       const tol = 6 / S.cross.vt[n].s;
       corner = pts.findIndex(([a, c]) => Math.abs(a - u) <= tol && Math.abs(c - v) <= tol);
       if (corner >= 0) kind = "resize";
       else if (n === "top" ? insideObb(b, u, v) : (u >= b[0] && u <= b[2] && v >= b[1] && v <= b[3])) kind = "move";
     }
+    S.drawForce = false;
     S.vdrag = { n, kind, corner, u, v, orig: b ? b.slice() : null };
   });
 }
@@ -403,6 +404,7 @@ function renderAll() {
     li.onclick = () => { S.selSug = i; S.sel = null; renderAll(); }; su.appendChild(li);
   });
   $("undo").disabled = !S.history.length; $("redo").disabled = !S.future.length;
+  $("reviewed").checked = !!(S.doc && S.doc.reviewed);
   renderSide();
 }
 
@@ -468,7 +470,7 @@ document.addEventListener("keydown", (e) => {
   e.preventDefault();
   ({ draw: () => { S.drawForce = true; }, next: () => go(1), previous: () => go(-1), next_unlabelled: nextUnlabelled,
     save: () => save(), undo, redo, delete: deleteSelected, accept_suggestion: acceptSuggestion, suggest,
-    reviewed: () => { $("reviewed").checked = !$("reviewed").checked; commit((doc) => { doc.reviewed = $("reviewed").checked; }); },
+    reviewed: () => commit((doc) => { doc.reviewed = !doc.reviewed; }),
     rotate_left: () => rotateTop(-5), rotate_right: () => rotateTop(5), reset_zoom: () => { fitView(); drawFront(); },
     next_object: () => { if (!S.doc.objects.length) return; const i = S.doc.objects.findIndex((o) => o.id === S.sel); S.sel = S.doc.objects[(i + 1) % S.doc.objects.length].id; openCross(S.sel); renderAll(); },
     cancel: () => { S.sel = null; S.selSug = null; S.cross = null; renderAll(); } })[act]();

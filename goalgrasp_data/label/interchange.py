@@ -69,7 +69,8 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
     """Write an ultralytics detection dataset of the RGB labels: ``images/{train,val}/<capture>.<ext>``,
     ``labels/{train,val}/<capture>.txt`` (``cls cx cy w h``, normalised) and ``data.yaml`` (absolute
     ``path``, as ultralytics resolves it). Images with no objects are exported only when reviewed
-    (as true negatives). Atomic: the folder appears whole."""
+    (as true negatives). When no image falls in val, ``val`` points at the train images. Atomic:
+    the folder appears whole."""
     import cv2
     import yaml
 
@@ -96,7 +97,9 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
         (tmp / "labels" / split / f"{cid}.txt").write_text("".join(l + "\n" for l in lines))
         counts[split] += 1
         counts["objects"] += len(lines)
-    data = {"path": str(out.resolve()), "train": "images/train", "val": "images/val", "names": dict(enumerate(classes))}
+    # a small set can leave val empty: then val is the train images (ultralytics needs one)
+    val = "images/val" if counts["val"] else "images/train"
+    data = {"path": str(out.resolve()), "train": "images/train", "val": val, "names": dict(enumerate(classes))}
     (tmp / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     if out.exists():
         shutil.rmtree(out)
