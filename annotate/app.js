@@ -121,6 +121,7 @@ function save() {
         S.doc = e.data.current; S.rev = S.doc.revision; S.saved = JSON.stringify(S.doc);
         S.history = []; S.future = []; S.cross = null; S.sel = null;
         const r = await api("GET", `/api/captures/${encodeURIComponent(cid)}/labels`); S.boxes = r.boxes;
+        refreshList();
       } else {
         message(`Not saved: ${e.message}`);
         S.doc = JSON.parse(S.saved);
@@ -405,6 +406,8 @@ function renderAll() {
   });
   $("undo").disabled = !S.history.length; $("redo").disabled = !S.future.length;
   $("reviewed").checked = !!(S.doc && S.doc.reviewed);
+  const so = objById(S.sel);                      // the class list shows the selected box's class
+  if (so && S.config.classes.indexOf(so.category) >= 0) { S.cls = S.config.classes.indexOf(so.category); $("class").value = S.cls; }
   renderSide();
 }
 

@@ -11,6 +11,8 @@ import threading
 import time
 from contextlib import contextmanager
 
+import numpy as np
+
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--no-first-run", "--disable-sync", "--disable-quic"]
 
@@ -67,3 +69,44 @@ def drag(page, start, end, steps: int = 8, button: str = "left"):
     page.mouse.down(button=button)
     page.mouse.move(*end, steps=steps)
     page.mouse.up(button=button)
+
+
+def img(page, u, v):
+    return page.evaluate(f"gg.imageToClient({u}, {v})")
+
+
+def view(page, name, u, v):
+    return page.evaluate(f"gg.viewToClient('{name}', {u}, {v})")
+
+
+def draw_object(page, o, levels: int = 2):
+    """Label one object through every level with the mouse, from its label record ``o`` (front
+    box and per-level top and side boxes, as ``rcv.labels.labels_json_from_gt`` writes them)."""
+    u0, v0, u1, v1 = o["front"]
+    page.keyboard.press("b")                      # a new box even where it starts on another one
+    drag(page, img(page, u0, v0), img(page, u1, v1))
+    for k in range(1, levels + 1):
+        page.wait_for_function(f"gg.state().cross && gg.state().cross.level === {k}")
+        # the projections are on screen: the top and side canvases show points (not all black)
+        lit = page.evaluate("""['top', 'side'].map(n => { const c = document.getElementById(n);
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n_ = 0;
+            for (let i = 0; i < d.length; i += 4) n_ += (d[i] + d[i + 1] + d[i + 2]) > 0; return n_; })""")
+        assert min(lit) > 200, lit
+        lev = o["levels"][k - 1]
+        cu, cv, w, h, a = lev["top"]
+        # draw the footprint axis-aligned, then rotate it with the keys; from level 2 on the
+        # previous box is already drawn as a starting point, so "b" first: draw a new one
+        page.keyboard.press("b")
+        drag(page, view(page, "top", cu - w / 2, cv - h / 2), view(page, "top", cu + w / 2, cv + h / 2))
+        turns = int(round(np.rad2deg(a)))
+        for _ in range(abs(turns) // 5):
+            page.keyboard.press("]" if turns > 0 else "[")
+        for _ in range(abs(turns) % 5):
+            page.keyboard.press("}" if turns > 0 else "{")
+        sb = lev["side"]
+        page.keyboard.press("b")
+        drag(page, view(page, "side", sb[0], sb[1]), view(page, "side", sb[2], sb[3]))
+        page.keyboard.press("Enter")
+    page.wait_for_function(f"gg.doc().objects.some(x => x.levels.length === {levels} && "
+                           f"Math.abs(x.front[0] - {u0}) < 2)")
+    page.evaluate("gg.idle()")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from browser import browser, chromium_path, drag, serve_app  # noqa: E402
+from browser import browser, chromium_path, drag, draw_object, img, serve_app  # noqa: E402
 
 from goalgrasp_data.geometry import Box3D, box_iou_3d  # noqa: E402
 from goalgrasp_data.label.app import create_app  # noqa: E402
@@ -49,55 +49,16 @@ def open_page(s, cid):
     return page
 
 
-def img(page, u, v):
-    return page.evaluate(f"gg.imageToClient({u}, {v})")
-
-
-def view(page, name, u, v):
-    return page.evaluate(f"gg.viewToClient('{name}', {u}, {v})")
-
-
 def on_disk(s, cid):
     p = s["caps"] / cid / "labels.json"
     return json.loads(p.read_text()) if p.exists() else None
-
-
-def draw_object(page, o):
-    """Label one object through every level with the mouse, from its ground-truth label record."""
-    u0, v0, u1, v1 = o["front"]
-    drag(page, img(page, u0, v0), img(page, u1, v1))
-    for k in range(1, LEVELS + 1):
-        page.wait_for_function(f"gg.state().cross && gg.state().cross.level === {k}")
-        # the projections are on screen: the top and side canvases show points (not all black)
-        lit = page.evaluate("""['top', 'side'].map(n => { const c = document.getElementById(n);
-            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n_ = 0;
-            for (let i = 0; i < d.length; i += 4) n_ += (d[i] + d[i + 1] + d[i + 2]) > 0; return n_; })""")
-        assert min(lit) > 200, lit
-        lev = o["levels"][k - 1]
-        cu, cv, w, h, a = lev["top"]
-        # draw the footprint axis-aligned, then rotate it with the keys; from level 2 on the
-        # previous box is already drawn as a starting point, so "b" first: draw a new one
-        page.keyboard.press("b")
-        drag(page, view(page, "top", cu - w / 2, cv - h / 2), view(page, "top", cu + w / 2, cv + h / 2))
-        turns = int(round(np.rad2deg(a)))
-        for _ in range(abs(turns) // 5):
-            page.keyboard.press("]" if turns > 0 else "[")
-        for _ in range(abs(turns) % 5):
-            page.keyboard.press("}" if turns > 0 else "{")
-        sb = lev["side"]
-        page.keyboard.press("b")
-        drag(page, view(page, "side", sb[0], sb[1]), view(page, "side", sb[2], sb[3]))
-        page.keyboard.press("Enter")
-    page.wait_for_function(f"gg.doc().objects.some(x => x.levels.length === {LEVELS} && "
-                           f"Math.abs(x.front[0] - {u0}) < 2)")
-    page.evaluate("gg.idle()")
 
 
 def test_label_an_image_in_the_browser(session):
     s, cid = session, "scene_000000"
     page = open_page(s, cid)
     o = s["gt"][cid]["objects"][0]
-    draw_object(page, o)
+    draw_object(page, o, LEVELS)
     saved = on_disk(s, cid)
     assert saved["revision"] >= 3 and len(saved["objects"]) == 1
     got = saved["objects"][0]
