@@ -47,6 +47,7 @@ figures: deps
 	$(BIN)/python docs/figures/contact_sheet.py
 	$(BIN)/python docs/figures/grasp_generators.py
 	$(BIN)/python docs/figures/dataset_layout.py
+	$(BIN)/python docs/figures/label_screens.py
 
 bench: deps
 	$(BIN)/python benchmarks/bench_synth.py
@@ -54,6 +55,7 @@ bench: deps
 	$(BIN)/python benchmarks/bench_rcv.py
 	$(BIN)/python benchmarks/bench_dataset.py
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_xarm.py $(DEMO_OUT)/smoke_ds
+	$(BIN)/python benchmarks/bench_label.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT)
