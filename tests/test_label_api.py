@@ -280,3 +280,49 @@ def test_labelled_captures_become_rcv_training_sets(caps, tmp_path):
     assert len([x for x in lines if x]) == n
     r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(tmp_path / "c.json")])
     assert r.exit_code == 0 and "1 images" not in r.output and f"{n} boxes" in r.output
+
+
+def test_label_command_serves_on_localhost(caps, tmp_path):
+    import os
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from browser import free_port
+
+    port = free_port()
+    exe = os.path.join(os.path.dirname(sys.executable), "gg-data")
+    p = subprocess.Popen([exe, "label", str(caps), "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        cfg = None
+        for _ in range(200):
+            try:
+                cfg = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/api/config", timeout=1).read())
+                break
+            except OSError:
+                time.sleep(0.1)
+        assert cfg is not None and cfg["levels"] == LEVELS and cfg["keys"]["undo"] == "ctrl+z"
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2).read().decode()
+        assert "gg-data label" in page and "app.js" in page
+    finally:
+        p.terminate()
+        p.wait(10)
+    bad = tmp_path / "keys.yaml"
+    bad.write_text("undo: n\n")
+    r = CliRunner().invoke(main, ["label", str(caps), "--keys", str(bad)])
+    assert r.exit_code != 0 and "more than one action" in r.output
+
+
+def test_label_import_export_commands(caps, tmp_path):
+    client = TestClient(create_app(caps))
+    d = gt_doc(caps, "scene_000001")
+    assert put(client, "scene_000001", {"schema_version": "1.1.0", "image": "rgb.png", "objects": d["objects"]}, 0).status_code == 200
+    r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "yolo", "--out", str(tmp_path / "y")])
+    assert r.exit_code == 0, r.output
+    (caps / "scene_000001" / "labels.json").unlink()
+    r = CliRunner().invoke(main, ["label-import", str(caps), str(tmp_path / "y"), "--format", "yolo"])
+    assert r.exit_code == 0 and f"added {len(d['objects'])} boxes to 1 images" in r.output, r.output
+    r = CliRunner().invoke(main, ["label-import", str(caps), str(tmp_path / "y" / "data.yaml"), "--format", "yolo"])
+    assert r.exit_code != 0 and "folder" in r.output

@@ -718,13 +718,12 @@ def label_import_cmd(captures_dir, source, fmt):
     from pathlib import Path
 
     from goalgrasp_data.label import interchange
-    from goalgrasp_data.label.app import create_app
+    from goalgrasp_data.label.store import LabelStore
     from goalgrasp_data.scene.capture_io import read_camera
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     try:
-        app = create_app(captures_dir)
-        store = app.state.store
+        store = LabelStore(captures_dir)
         classes = load_catalogue().names()
         if fmt == "yolo":
             if not Path(source).is_dir():
@@ -736,7 +735,7 @@ def label_import_cmd(captures_dir, source, fmt):
             boxes, unmatched = interchange.parse_yolo(interchange.read_yolo_folder(Path(source)), classes, sizes)
         else:
             boxes, unmatched = interchange.parse_coco(Path(source).read_text(), classes, set(store.captures()), source)
-        r = app.state.apply_import(boxes, unmatched)
+        r = interchange.apply_import(store, boxes, unmatched)
     except GGDataError as e:
         _fail(e)
     click.echo(f"added {r['added']} boxes to {r['images']} images, skipped {r['skipped']} already there"

@@ -249,20 +249,9 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             boxes, unmatched = interchange.parse_coco(text, classes, set(ids), name)
         else:
             raise HTTPException(422, f"format must be 'yolo' or 'coco', got {fmt!r}")
-        return apply_import(boxes, unmatched)
-
-    def apply_import(boxes, unmatched):
-        added = skipped = 0
-        for cid, bs in sorted(boxes.items()):
-            doc = store.read(cid)
-            new, a, s = interchange.merge_boxes(doc, bs)
-            if a:
-                store.write(cid, new, doc.get("revision", 0))
-            added, skipped = added + a, skipped + s
-        return {"added": added, "skipped": skipped, "images": len(boxes), "unmatched": unmatched}
+        return interchange.apply_import(store, boxes, unmatched)
 
     app.state.store = store
-    app.state.apply_import = apply_import
     app.mount("/", StaticFiles(directory=str(ANNOTATE_DIR), html=True), name="annotate")
     return app
 

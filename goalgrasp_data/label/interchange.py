@@ -255,3 +255,16 @@ def read_yolo_folder(folder: Path) -> dict[str, str]:
         if p.is_file() and (p.suffix == ".txt" or p.name in ("data.yaml", "dataset.yaml", "data.yml")):
             files[str(p.relative_to(folder))] = p.read_text()
     return files
+
+
+def apply_import(store, boxes: dict, unmatched: list[str]) -> dict:
+    """Merge parsed boxes ``{capture: [(category, box px)]}`` into the store's label files (each
+    a revision-checked atomic save); returns counts and the files that matched no capture."""
+    added = skipped = 0
+    for cid, bs in sorted(boxes.items()):
+        doc = store.read(cid)
+        new, a, s = merge_boxes(doc, bs)
+        if a:
+            store.write(cid, new, doc.get("revision", 0))
+        added, skipped = added + a, skipped + s
+    return {"added": added, "skipped": skipped, "images": len(boxes), "unmatched": unmatched}
