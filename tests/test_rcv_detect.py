@@ -50,3 +50,57 @@ def test_cli_detect_writes_boxes_in_both_frames(tmp_path, catalogue):
     for o in lifted:                                   # the camera-frame box is the same box
         c_t, c_c = np.array(o["box_table"]["center"]), np.array(o["box_cam"]["center"])
         np.testing.assert_allclose(T[:3, :3] @ c_c + T[:3, 3], c_t, atol=1e-9)
+
+
+def test_refine_with_points_moves_seen_faces_only():
+    """A detected box 1 cm too short at +x where the points reach past it, and 3 cm too long at
+    -y where the points stop 7 cm short (a hidden face): the seen face moves half-way to the
+    points, the hidden one keeps the detector's amodal extent, the bottom stays on the table."""
+    from goalgrasp_data.geometry import Box3D
+    from goalgrasp_data.rcv.detect import REFINE_SEEN_M, refine_with_points
+
+    rng = np.random.default_rng(0)
+    true_lo, true_hi = np.array([-0.05, -0.03, 0.0]), np.array([0.04, 0.03, 0.08])
+    pts = rng.uniform(true_lo, true_hi, (4000, 3))
+    pts = pts[pts[:, 1] > -0.03 + 0.04]                         # -y side hidden: points from y = 0.01
+    det = Box3D.from_yaw([-0.01, -0.015, 0.04], [0.08, 0.09, 0.08], 0.0)   # x: -0.05..0.03, y: -0.06..0.03
+    out = refine_with_points(det, pts)
+    lo, hi = out.corners().min(0), out.corners().max(0)           # table frame (yaw 0 or 90 deg)
+    assert hi[0] == pytest.approx((0.03 + 0.04) / 2, abs=0.002)  # seen, short: half-way out
+    assert lo[0] == pytest.approx(-0.05, abs=0.002)              # seen, right: stays
+    assert lo[1] == pytest.approx(-0.06, abs=1e-9)               # hidden (points stop 7 cm short)
+    assert -0.06 + REFINE_SEEN_M < 0.01                          # the -y face is beyond "seen"
+    assert lo[2] == pytest.approx(0.0, abs=1e-9)
+    assert np.sin(2 * out.yaw) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_refine_turns_an_elongated_box_to_its_points():
+    from goalgrasp_data.geometry import Box3D
+    from goalgrasp_data.geometry.transforms import rot_z, transform_points
+    from goalgrasp_data.rcv.detect import refine_with_points
+
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-0.08, -0.01, 0.0], [0.08, 0.01, 0.02], (3000, 3))
+    T = np.eye(4)
+    T[:3, :3] = rot_z(0.3)
+    pts = transform_points(T, pts)
+    det = Box3D.from_yaw([0, 0, 0.01], [0.16, 0.03, 0.02], 0.3 + np.deg2rad(12))
+    out = refine_with_points(det, pts)
+    d = (out.yaw - 0.3 + np.pi / 2) % np.pi - np.pi / 2
+    assert abs(d) < np.deg2rad(1.5)
+    assert refine_with_points(det, pts[:5]) is det               # too few points: unchanged
+
+
+def test_lift_boxes_equals_lift_box():
+    from goalgrasp_data.geometry import Box3D, box_iou_3d
+    from goalgrasp_data.rcv.crossview import lift_box, lift_boxes, views_for_points
+
+    views = views_for_points(np.zeros((1, 3)), np.eye(4)[[0, 2, 1, 3]] * [1, -1, 1, 1], 0.002, 256, np.zeros(3))
+    rng = np.random.default_rng(2)
+    tops = np.c_[rng.uniform(60, 190, (6, 2)), rng.uniform(10, 60, (6, 2)), rng.uniform(-3, 3, 6)]
+    sides = np.c_[rng.uniform(40, 120, (6, 2)), rng.uniform(130, 200, (6, 2))]
+    c, s, y = lift_boxes(tops, sides, views["top"], views["side"], table_snap_m=0.03)
+    for k in range(6):
+        one = lift_box(tops[k], sides[k], views["top"], views["side"], table_snap_m=0.03)
+        b = Box3D.from_yaw(c[k], s[k], y[k])
+        assert box_iou_3d(([b.center], [b.size], [b.R]), ([one.center], [one.size], [one.R]))[0, 0] == pytest.approx(1, abs=1e-6)

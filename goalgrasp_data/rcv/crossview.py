@@ -123,17 +123,32 @@ def render_view(points_table: np.ndarray, colours: np.ndarray, view: OrthoView, 
         return CrossView(image, depth, index, view)
     uv, d = view.table_to_px(P)
     base = np.floor(uv + 0.5 - (splat - 1) / 2.0).astype(np.int64)          # top-left of each splat
-    offs = np.stack(np.meshgrid(np.arange(splat), np.arange(splat), indexing="ij"), -1).reshape(-1, 2)
-    px = (base[:, None, :] + offs[None]).reshape(-1, 2)                       # (n * s^2, 2)
-    pid = np.repeat(np.arange(len(P)), len(offs))
-    ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
-    px, pid = px[ok], pid[ok]
-    flat = px[:, 1] * W + px[:, 0]
-    # nearest first; ties broken by the point's own coordinates and colour (order-independent)
-    order = np.lexsort((C[pid, 2], C[pid, 1], C[pid, 0], P[pid, 2], P[pid, 1], P[pid, 0], d[pid], flat))
-    flat_sorted = flat[order]
+    U = base[:, :1] + np.repeat(np.arange(splat), splat)[None]               # (n, s^2) pixel columns
+    V = base[:, 1:] + np.tile(np.arange(splat), splat)[None]                 # (n, s^2) pixel rows
+    ok = (U >= 0) & (U < W) & (V >= 0) & (V < H)
+    flat = (V * W + U)[ok]
+    pid = np.broadcast_to(np.arange(len(P))[:, None], U.shape)[ok]
+    # nearest first (one sort on an int64 key); exact depth ties at a pixel, rare, are then broken by the
+    # points' own coordinates and colour, so the image does not depend on the order of the points
+    _, d_rank = np.unique(d, return_inverse=True)                # equal depths share a rank
+    key = flat * len(P) + d_rank.reshape(-1)[pid]               # one int64 key: pixel, then depth
+    order = np.argsort(key)
+    flat_sorted, d_sorted = flat[order], key[order]
     first = np.ones(len(order), bool)
     first[1:] = flat_sorted[1:] != flat_sorted[:-1]
+    tie = np.zeros(len(order), bool)
+    tie[1:] = ~first[1:] & (d_sorted[1:] == d_sorted[:-1])
+    if tie.any():
+        grp = np.cumsum(first) - 1                                 # pixel group of each entry
+        tied_grp = np.unique(grp[tie])
+        sel = np.flatnonzero(np.isin(grp, tied_grp))
+        sel = sel[d_sorted[sel] == d_sorted[np.flatnonzero(first)][grp[sel]]]   # entries at their pixel's min depth
+        q = pid[order][sel]
+        sub = np.lexsort((C[q, 2], C[q, 1], C[q, 0], P[q, 2], P[q, 1], P[q, 0], grp[sel]))
+        sub_first = np.ones(len(sub), bool)
+        sub_first[1:] = grp[sel][sub][1:] != grp[sel][sub][:-1]
+        order = order.copy()
+        order[np.flatnonzero(first)[grp[sel][sub][sub_first]]] = order[sel[sub][sub_first]]
     win_px, win_pt = flat_sorted[first], pid[order][first]
     if len(d) > 1 and np.ptp(d) > 0:
         s = (d - d.min()) / np.ptp(d)
@@ -165,21 +180,31 @@ def box_to_view_obb(box_table: Box3D, view: OrthoView) -> np.ndarray:
     return np.array([uv[0, 0], uv[0, 1], box_table.size[0] / view.scale_m, box_table.size[1] / view.scale_m, ang])
 
 
+def lift_boxes(top_obbs: np.ndarray, side_aabbs: np.ndarray, top: OrthoView, side: OrthoView,
+               table_snap_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``lift_box`` for n (top, side) pairs at once: ``top_obbs (n, 5)`` and ``side_aabbs (n, 4)``
+    pixels -> ``centers (n, 3)``, ``sizes (n, 3)`` metres and ``yaws (n,)`` radians, table frame
+    (not canonicalised: size 0 lies along the top box's own axis)."""
+    t = np.asarray(top_obbs, dtype=np.float64).reshape(-1, 5)
+    sa = np.asarray(side_aabbs, dtype=np.float64).reshape(-1, 4)
+    c_top = top.px_to_table(t[:, :2], np.zeros(len(t)))
+    z0 = side.px_to_table(sa[:, [0, 1]], np.zeros(len(sa)))[:, 2]
+    z1 = side.px_to_table(sa[:, [0, 3]], np.zeros(len(sa)))[:, 2]
+    z_lo, z_hi = np.minimum(z0, z1), np.maximum(z0, z1)
+    if table_snap_m > 0:
+        z_lo = np.where(z_lo < table_snap_m, 0.0, z_lo)
+    dir_table = np.stack([np.cos(t[:, 4]), np.sin(t[:, 4])], 1) @ top.axes[:2]    # box x in the table frame
+    yaws = np.arctan2(dir_table[:, 1], dir_table[:, 0])
+    centers = np.stack([c_top[:, 0], c_top[:, 1], 0.5 * (z_lo + z_hi)], 1)
+    sizes = np.stack([t[:, 2] * top.scale_m, t[:, 3] * top.scale_m, z_hi - z_lo], 1)
+    return centers, sizes, yaws
+
+
 def lift_box(top_obb: np.ndarray, side_aabb: np.ndarray, top: OrthoView, side: OrthoView,
              table_snap_m: float = 0.0) -> Box3D:
     """RCV's lift: the footprint and yaw from the top view's oriented box ``[cu, cv, w, h,
     angle]`` and the height from the side view's box ``[u0, v0, u1, v1]`` (its v range is the
     z range). With ``table_snap_m`` > 0 a bottom within that height of the table (z = 0) is put
     on it: tabletop objects rest on the table. Returns a yaw-only Box3D, table frame, canonical."""
-    cu, cv, w, h, ang = [float(x) for x in top_obb]
-    c_top = top.px_to_table(np.array([[cu, cv]]), np.zeros(1))[0]
-    u0, v0, u1, v1 = [float(x) for x in side_aabb]
-    z_pts = side.px_to_table(np.array([[u0, v0], [u0, v1]]), np.zeros(2))[:, 2]
-    z_lo, z_hi = float(z_pts.min()), float(z_pts.max())
-    if table_snap_m > 0 and z_lo < table_snap_m:
-        z_lo = 0.0
-    dir_img = np.array([np.cos(ang), np.sin(ang)])                         # box x in (u, v)
-    dir_table = dir_img @ top.axes[:2]
-    yaw = float(np.arctan2(dir_table[1], dir_table[0]))
-    center = np.array([c_top[0], c_top[1], 0.5 * (z_lo + z_hi)])
-    return canonical_yaw_box(center, [w * top.scale_m, h * top.scale_m], z_hi - z_lo, yaw)
+    c, s, y = lift_boxes(top_obb, side_aabb, top, side, table_snap_m)
+    return canonical_yaw_box(c[0], s[0, :2], s[0, 2], float(y[0]))

@@ -118,10 +118,62 @@ def _best(pred):
     return boxes[i], int(cls[i]), float(conf[i])
 
 
+#: refinement by the object's points (measured on 60 held-out scenes, seed 998: mean IoU of
+#: objects >= 90 % visible 0.540 -> 0.556; on the 30 of docs/rcv.md 0.493 -> 0.516).
+#: Footprints at least this elongated take the points' yaw
+REFINE_ELONGATED = 1.4
+#: points within this of the detected box are the object's
+REFINE_MARGIN_M = 0.01
+#: a face whose points reach within this of it is seen: it moves half-way to the points
+REFINE_SEEN_M = 0.02
+
+
+def refine_with_points(box: Box3D, points_table: np.ndarray) -> Box3D:
+    """The lifted box corrected by the frustum points it holds (table frame, metres; docs/rcv.md).
+
+    1. Yaw: an elongated footprint (ratio >= ``REFINE_ELONGATED``) turns to the principal axis of
+       its points' footprint, taken as the symmetric direction nearest the detected yaw.
+    2. Extents: along each box axis, a face whose points come within ``REFINE_SEEN_M`` of it
+       (or pass it) is seen, and moves half-way to the points' extent (1st / 99th percentile). A
+       face the points stop short of is hidden, and the detector's amodal extent stands. The
+       bottom stays on the table when it was there.
+    Fewer than 20 points leave the box as it is."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+
+    P = np.asarray(points_table, dtype=np.float64).reshape(-1, 3)
+    inside = points_in_boxes(P, [box.center], [box.size], [box.R], margin=REFINE_MARGIN_M)[:, 0]
+    if inside.sum() < 20:
+        return box
+    yaw = box.yaw
+    if box.size[0] >= REFINE_ELONGATED * box.size[1]:
+        q = P[inside, :2] - P[inside, :2].mean(0)
+        ax = np.linalg.eigh(q.T @ q)[1][:, -1]
+        cand = np.arctan2(ax[1], ax[0]) + np.arange(4) * np.pi / 2
+        d = (cand - yaw + np.pi) % (2 * np.pi) - np.pi
+        box = canonical_yaw_box(box.center, box.size[:2], box.size[2], yaw + d[np.argmin(np.abs(d))])
+        inside = points_in_boxes(P, [box.center], [box.size], [box.R], margin=REFINE_MARGIN_M)[:, 0]
+        if inside.sum() < 20:
+            return box
+    loc = (P[inside] - box.center) @ box.R
+    lo_p, hi_p = np.percentile(loc, 1, axis=0), np.percentile(loc, 99, axis=0)
+    lo_d, hi_d = -0.5 * box.size, 0.5 * box.size
+    lo = np.where(lo_p <= lo_d + REFINE_SEEN_M, 0.5 * (lo_p + lo_d), lo_d)
+    hi = np.where(hi_p >= hi_d - REFINE_SEEN_M, 0.5 * (hi_p + hi_d), hi_d)
+    on_table = box.center[2] - 0.5 * box.size[2] <= 1e-6
+    center = box.center + box.R @ (0.5 * (lo + hi))
+    size = hi - lo
+    if on_table:
+        top = center[2] + 0.5 * size[2]
+        center[2], size[2] = 0.5 * top, top
+    return canonical_yaw_box(center, size[:2], size[2], box.yaw)
+
+
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
-                 max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None) -> list[Detection]:
+                 max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
+                 refine: bool = True) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
-    ``conf`` is the front-view threshold (default: the model's ``detect_conf``)."""
+    ``conf`` is the front-view threshold (default: the model's ``detect_conf``). ``refine``
+    corrects the final boxes with ``refine_with_points``."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     dets, state = [], []
     for b, c, s in zip(*front):
@@ -178,6 +230,8 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         # level's top and side views: the cross views see shape, the front view colour
         d.category = model.classes[int(np.argmax(votes))]
         if box is not None:
+            if refine:
+                box = refine_with_points(box, pts)
             d.box_table = box
             keep = points_in_boxes(pts, [box.center], [box.size], [box.R], margin=0.005)[:, 0]
             d.points_table = pts[keep]
