@@ -4,6 +4,9 @@
 #   .venv/bin/python -c "from goalgrasp_data.rcv.train import train_from_recipe as t; \
 #     t('pipelines/rcv_default.yaml', 'goalgrasp_data/models/rcv_default', 'rcv_work')"
 # Evaluate on held-out scenes (another seed) with `gg-data rcv eval`.
+# The label sets also record each class's box sizes (`size_prior`), which the model manifest
+# carries and RCV's class vote uses (docs/rcv.md). The shipped manifest's prior was added from
+# the same 360 scenes' ground truth after its training (rcv.labels.size_prior).
 seed: 7001
 scenes: {front: 360, top: 240, side: 240}   # per view: the front detector gains most from more scenes
 mix: single=0.3,multi=0.4,occluded=0.3

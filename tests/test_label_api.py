@@ -274,6 +274,9 @@ def test_labelled_captures_become_rcv_training_sets(caps, tmp_path):
     out = tmp_path / "labels"
     m = write_label_set(sorted(caps.glob("scene_*")), out, load_catalogue().names(), val_fraction=0.0)
     assert m["unlabelled"] == 2
+    # the tool's lifted boxes give the label set its per-class size prior
+    assert {c: v["n"] for c, v in m["size_prior"].items()} == {
+        c: sum(o["category"] == c for o in d["objects"]) for c in {o["category"] for o in d["objects"]}}
     n = len(d["objects"])
     assert m["images"]["front"]["train"] == 1 and m["images"]["top"]["train"] == n * LEVELS
     lines = (out / "front" / "labels" / "train" / "scene_000000.txt").read_text().split("\n")

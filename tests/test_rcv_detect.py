@@ -104,3 +104,27 @@ def test_lift_boxes_equals_lift_box():
         one = lift_box(tops[k], sides[k], views["top"], views["side"], table_snap_m=0.03)
         b = Box3D.from_yaw(c[k], s[k], y[k])
         assert box_iou_3d(([b.center], [b.size], [b.R]), ([one.center], [one.size], [one.R]))[0, 0] == pytest.approx(1, abs=1e-6)
+
+
+def test_size_prior_tells_a_pen_from_a_screw():
+    """The class vote weighs each class by how well the lifted box's size fits its training sizes:
+    equal votes for pen and screw, a 0.145 m long box is a pen, a 0.09 m one a screw."""
+    from goalgrasp_data.rcv.detect import size_log_likelihood
+    from goalgrasp_data.rcv.labels import size_prior
+
+    rng = np.random.default_rng(0)
+    prior = size_prior({"pen": (np.array([0.145, 0.012, 0.012]) * rng.uniform(0.9, 1.1, (40, 3))).tolist(),
+                        "screw": (np.array([0.012, 0.09, 0.012]) * rng.uniform(0.9, 1.1, (40, 3))).tolist()})
+    assert prior["pen"]["n"] == 40
+    assert np.exp(prior["screw"]["log_mean"][0]) == pytest.approx(0.09, rel=0.05)   # sorted: pose-free
+    classes = ["pen", "screw", "apple"]
+    ll = size_log_likelihood([0.013, 0.14, 0.012], prior, classes)
+    assert ll[0] > ll[1] and ll[2] == 0.0                       # no prior for apple: neutral
+    ll = size_log_likelihood([0.088, 0.012, 0.013], prior, classes)
+    assert ll[1] > ll[0]
+
+
+def test_shipped_model_carries_a_size_prior():
+    m = RCVModel()
+    assert set(m.size_prior) == set(m.classes)
+    assert all(v["n"] >= 30 for v in m.size_prior.values())

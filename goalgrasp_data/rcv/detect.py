@@ -68,6 +68,8 @@ class RCVModel:
         self.classes = list(self.manifest["classes"])
         #: the front-view confidence threshold the model was validated with (manifest "detect_conf")
         self.detect_conf = float(self.manifest.get("detect_conf", 0.25))
+        #: per-class box size statistics of the training labels (``rcv.labels.size_prior``), or {}
+        self.size_prior = dict(self.manifest.get("size_prior", {}))
         self._models = {}
 
     def check_classes(self, catalogue_names: list[str]) -> None:
@@ -116,6 +118,26 @@ def _best(pred):
         return None, -1, 0.0
     i = int(np.argmax(conf))
     return boxes[i], int(cls[i]), float(conf[i])
+
+
+#: spread (log size) added to each class's own when a lifted box's size is compared with it.
+#: Tuned on 60 held-out scenes of seed 998 (objects >= 90 % visible, mean IoU / AP@0.25):
+#: no prior 0.556 / 0.676; 0.08: 0.606 / 0.770; 0.11: 0.604 / 0.758; 0.15: 0.604 / 0.758;
+#: 0.25: 0.588 / 0.730; 0.4: 0.588 / 0.729 (docs/rcv.md)
+SIZE_SIGMA = 0.1
+
+
+def size_log_likelihood(size: np.ndarray, prior: dict, classes: list[str]) -> np.ndarray:
+    """How well a box of ``size`` (3,) metres fits each class's training sizes (``prior``, see
+    ``rcv.labels.size_prior``): the log of a Gaussian on the log of the sizes sorted large to
+    small, with the class's spread widened by ``SIZE_SIGMA``. (len(classes),); 0 for a class
+    without a prior. Vectorised over classes."""
+    L = np.log(np.sort(np.maximum(np.asarray(size, float), 1e-4))[::-1])
+    has = np.array([c in prior for c in classes])
+    mu = np.array([prior[c]["log_mean"] if c in prior else [0.0] * 3 for c in classes])
+    sd = np.array([prior[c]["log_std"] if c in prior else [0.0] * 3 for c in classes])
+    ll = -0.5 * np.sum((L[None] - mu) ** 2 / (sd ** 2 + SIZE_SIGMA ** 2), axis=1)
+    return np.where(has, ll, 0.0)
 
 
 #: refinement by the object's points (measured on 60 held-out scenes, seed 998: mean IoU of
@@ -170,10 +192,11 @@ def refine_with_points(box: Box3D, points_table: np.ndarray) -> Box3D:
 
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
-                 refine: bool = True) -> list[Detection]:
+                 refine: bool = True, use_size_prior: bool = True) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
     ``conf`` is the front-view threshold (default: the model's ``detect_conf``). ``refine``
-    corrects the final boxes with ``refine_with_points``."""
+    corrects the final boxes with ``refine_with_points``; ``use_size_prior`` weighs the class vote
+    by ``size_log_likelihood`` when the model has a size prior."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     dets, state = [], []
     for b, c, s in zip(*front):
@@ -226,12 +249,16 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
             if not st[0].stop and st[0].levels >= max_levels:
                 st[0].stop = "max_levels"
     for d, pts, _, box, votes in state:
+        if box is not None and refine:
+            box = refine_with_points(box, pts)
         # the class is the one with the most confidence summed over the front view and every
-        # level's top and side views: the cross views see shape, the front view colour
-        d.category = model.classes[int(np.argmax(votes))]
+        # level's top and side views (the cross views see shape, the front view colour), weighed
+        # by how well the box's metric size fits each class's training sizes
+        score = np.log(np.maximum(votes, 1e-300))
+        if box is not None and model.size_prior and use_size_prior:
+            score = np.where(votes > 0, score + size_log_likelihood(box.size, model.size_prior, model.classes), -np.inf)
+        d.category = model.classes[int(np.argmax(score))]
         if box is not None:
-            if refine:
-                box = refine_with_points(box, pts)
             d.box_table = box
             keep = points_in_boxes(pts, [box.center], [box.size], [box.R], margin=0.005)[:, 0]
             d.points_table = pts[keep]

@@ -238,6 +238,17 @@ def yolo_line(s: Sample, width: int, height: int) -> str:
     return f"{s.cls} {(u0 + u1) / 2 / width:.6f} {(v0 + v1) / 2 / height:.6f} {(u1 - u0) / width:.6f} {(v1 - v0) / height:.6f}"
 
 
+def size_prior(sizes: dict[str, list]) -> dict:
+    """Per class, the statistics of its 3D box sizes (metres) sorted large to small (so the object's
+    pose does not matter): ``log_mean`` and ``log_std`` (3,) of the log sizes, and ``n``. RCV's class
+    vote uses them (``rcv.detect.size_likelihood``)."""
+    out = {}
+    for c, ss in sorted(sizes.items()):
+        L = np.log(np.sort(np.maximum(np.asarray(ss, float).reshape(-1, 3), 1e-4), axis=1)[:, ::-1])
+        out[c] = {"log_mean": np.round(L.mean(0), 5).tolist(), "log_std": np.round(L.std(0), 5).tolist(), "n": len(L)}
+    return out
+
+
 def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[str], seed: int = 0,
                     val_fraction: float = 0.2) -> dict:
     """Write one ultralytics dataset per view under ``out/{front,top,side}/`` (``images/{train,val}``,
@@ -252,6 +263,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     counts: dict = {}
+    sizes: dict[str, list] = {}
     unlabelled = 0
     for i, d in enumerate(sorted(scene_dirs)):
         scene = read_capture(d)
@@ -260,9 +272,16 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
         by_image: dict = {}
         lab = Path(d) / "labels.json"
         if lab.is_file():
-            samples = samples_from_labels(scene, read_labels_json(lab), categories, str(lab))
+            doc = read_labels_json(lab)
+            samples = samples_from_labels(scene, doc, categories, str(lab))
+            for o in doc["objects"]:
+                if "box_table" in o:
+                    sizes.setdefault(o["category"], []).append(o["box_table"]["size"])
         elif scene.gt is not None:
             samples = gt_samples(scene, categories, rng)
+            for o in scene.gt.objects:
+                if o.visible_fraction >= 0.1:
+                    sizes.setdefault(o.category, []).append(o.box_table.size.tolist())
         else:
             unlabelled += 1
             continue
@@ -283,7 +302,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     manifest = {"schema_version": LABEL_SCHEMA_VERSION, "views": sorted(counts), "classes": categories,
                 "images": counts, "levels": LEVELS, "view_scale_m": VIEW_SCALE_M, "view_size_px": VIEW_SIZE_PX,
                 "table_clear_m": TABLE_CLEAR_M, "grow_m": GROW_M, "seed": seed, "scenes": len(scene_dirs),
-                "unlabelled": unlabelled}
+                "unlabelled": unlabelled, "size_prior": size_prior(sizes)}
     (tmp / "labels.json").write_text(json.dumps(manifest, indent=1))
     if out.exists():
         shutil.rmtree(out)

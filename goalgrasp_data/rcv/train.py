@@ -125,6 +125,8 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
                 "imgsz": {v: sizes[v] for v in views}, "epochs": epochs, "seed": seed,
                 "labels": {k: labels[k] for k in ("levels", "view_scale_m", "view_size_px", "table_clear_m", "grow_m")},
                 "data_sha256": data_hash(labels_dir), "metrics": metrics}
+    if labels.get("size_prior"):
+        manifest["size_prior"] = labels["size_prior"]
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     shutil.rmtree(tmp / "runs", ignore_errors=True)
     if out.exists():
@@ -143,6 +145,9 @@ def merge_manifests(parts: list[tuple[tuple[str, ...], dict]]) -> dict:
         out[key] = {v: m[key][v] for vs, m in parts for v in vs}
     out["data_sha256"] = {v: m["data_sha256"] if isinstance(m["data_sha256"], str) else m["data_sha256"][v]
                           for vs, m in parts for v in vs}
+    priors = [m["size_prior"] for _, m in parts if m.get("size_prior")]
+    if priors:                                        # from the largest label set
+        out["size_prior"] = max(priors, key=lambda p: sum(c["n"] for c in p.values()))
     if any(m["classes"] != first["classes"] for _, m in parts):
         raise ConfigError("the view groups were trained on different class lists; retrain from one catalogue")
     return out
