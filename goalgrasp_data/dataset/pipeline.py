@@ -13,10 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.resources import data_dir
 from goalgrasp_data.schemas import validate_json
 
 SCHEMA = "pipeline/pipeline.v1"
-PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+PIPELINES_DIR = data_dir("pipelines")
 SPLITS = ("train", "val", "test")
 
 _STORE_DEFAULTS = {"rejected": True, "gt_boxes": True, "quality": True, "images": True,

@@ -9,13 +9,13 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
 from goalgrasp_data.geometry.box3d import box_iou_3d, stack_boxes
+from goalgrasp_data.resources import data_dir
 
-SPEC_PATH = Path(__file__).resolve().parents[2] / "schemas" / "dataset" / "hdf5.v1.json"
+SPEC_PATH = data_dir("schemas") / "dataset" / "hdf5.v1.json"
 SCHEMA_VERSION = "1.0.0"
 MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
 

@@ -11,8 +11,9 @@ import numpy as np
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.grasp.generators import GraspConfig
 from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.resources import data_dir
 
-DEFAULT_GRASP_YAML = Path(__file__).resolve().parents[2] / "pipelines" / "grasp.yaml"
+DEFAULT_GRASP_YAML = data_dir("pipelines") / "grasp.yaml"
 
 
 def load_grasp_config(path: str | Path | None = None) -> tuple[GripperSpec, GraspConfig]:

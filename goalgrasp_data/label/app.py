@@ -25,8 +25,9 @@ from pathlib import Path
 
 
 from goalgrasp_data.errors import CaptureError, GGDataError
+from goalgrasp_data.resources import data_dir
 
-ANNOTATE_DIR = Path(__file__).resolve().parents[2] / "annotate"
+ANNOTATE_DIR = data_dir("annotate")
 #: default keyboard shortcuts (action -> key, as KeyboardEvent.key; "ctrl+" prefix for Ctrl/Cmd)
 DEFAULT_KEYS = {
     "draw": "b", "next": "n", "previous": "p", "next_unlabelled": "u", "save": "ctrl+s",
@@ -72,7 +73,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     from goalgrasp_data.label import interchange
     from goalgrasp_data.label.document import check_doc, doc_status, progress
     from goalgrasp_data.label.store import Conflict, Forbidden, LabelStore, NotFound
-    from goalgrasp_data.label.views import LabelInputError, SceneCache, box_json, final_box, next_level, suggestions
+    from goalgrasp_data.label.views import SceneCache, box_json, final_box, next_level, suggestions
     from goalgrasp_data.rcv.labels import LEVELS
     from goalgrasp_data.synth.catalogue import load_catalogue
 

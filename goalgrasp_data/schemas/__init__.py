@@ -9,8 +9,10 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
+from goalgrasp_data.resources import data_dir
+
 _HERE = Path(__file__).resolve().parent
-_CANDIDATES = (_HERE.parents[1] / "schemas", _HERE / "data")
+_CANDIDATES = (data_dir("schemas"),)
 
 
 @lru_cache(maxsize=None)

@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.resources import data_dir
 from goalgrasp_data.scene.model import ShapeClass
 from goalgrasp_data.synth.meshes import MESH_BUILDERS
 
-DEFAULT_CATALOGUE = Path(__file__).resolve().parents[2] / "pipelines" / "categories.yaml"
+DEFAULT_CATALOGUE = data_dir("pipelines") / "categories.yaml"
 _KEYS = {"shape_class", "mesh", "size", "rest", "colours", "grasp"}
 _REST = ("upright", "any")
 
