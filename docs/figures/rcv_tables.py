@@ -23,6 +23,8 @@ def main(eval_path, bench_path, doc=ROOT / "docs" / "rcv.md"):
     b = json.loads(Path(bench_path).read_text())
     rows = [f"| {k} | {v['objects']} | {f(v['rcv_mean_iou'])} | {f(v['baseline_mean_iou'])} | {f(v['AP25'])} | {f(v['AP50'])} |"
             for k, v in e["bins"].items()]
+    found = [f"| {k} | {v['objects']} | {f(v.get('found_share'))} | {f(v.get('rcv_mean_iou_found'))} | {f(v.get('baseline_mean_iou_found'))} |"
+             for k, v in e["bins"].items()]
     cls = [f"| {k} | {v['objects']} | {f(v['rcv_mean_iou'])} | {f(v['baseline_mean_iou'])} | {f(v['AP25'])} | {f(v['AP50'])} |"
            for k, v in e["per_class"].items()]
     text = f"""{BEGIN}
@@ -38,6 +40,15 @@ pixels are the object).
 {chr(10).join(rows)}
 
 mAP@0.25 {f(e['mAP25'])}, mAP@0.5 {f(e['mAP50'])} over classes.
+
+Detection and box quality apart: the share of objects found with the right class (a box of
+their class overlapping them), and for those the mean IoU of RCV's box beside the
+visible-points box of the same objects. An object missed or given the wrong class counts 0 in
+the table above.
+
+| ground truth | objects | found, right class | RCV IoU of those | visible-points box IoU of those |
+|---|---|---|---|---|
+{chr(10).join(found)}
 
 | class | objects | RCV IoU | visible-box IoU | AP@0.25 | AP@0.5 |
 |---|---|---|---|---|---|

@@ -106,6 +106,13 @@ def evaluate_rcv(scene_dirs: list[Path], model: RCVModel, conf: float | None = N
                              "baseline_mean_iou": float(np.mean([r["baseline_iou"] for r in rs])) if rs else None,
                              "AP25": float(np.nanmean(list(ap25.values()))) if ap25 else None,
                              "AP50": float(np.nanmean(list(ap50.values()))) if ap50 else None}
+        # detection and box quality apart: objects found with the right class (IoU > 0), and
+        # the IoU of their boxes beside the visible-points box of the same objects
+        found = [r for r in rs if r["rcv_iou"] > 0]
+        out["bins"][name].update({
+            "found_share": len(found) / len(rs) if rs else None,
+            "rcv_mean_iou_found": float(np.mean([r["rcv_iou"] for r in found])) if found else None,
+            "baseline_mean_iou_found": float(np.mean([r["baseline_iou"] for r in found])) if found else None})
     every = lambda g: True  # noqa: E731
     ap25, ap50 = _ap_for(gt_by_scene, det_by_scene, classes, 0.25, every), _ap_for(gt_by_scene, det_by_scene, classes, 0.5, every)
     for c in classes:
