@@ -314,8 +314,18 @@ function viewPos(n, e) {
   return [(x - t.ox) / t.s - 0.5, (y - t.oy) / t.s - 0.5];
 }
 for (const n of ["top", "side"]) {
+  vcan[n].addEventListener("contextmenu", (e) => e.preventDefault());
+  vcan[n].addEventListener("wheel", (e) => {                 // zoom at the cursor
+    if (!S.cross) return; e.preventDefault();
+    const t = S.cross.vt[n], r = vcan[n].getBoundingClientRect(), f = Math.exp(-e.deltaY * 0.0015);
+    const x = (e.clientX - r.left) * vcan[n].width / r.width, y = (e.clientY - r.top) * vcan[n].height / r.height;
+    t.ox = x - (x - t.ox) * f; t.oy = y - (y - t.oy) * f; t.s *= f; drawViews();
+  }, { passive: false });
   vcan[n].addEventListener("mousedown", (e) => {
     if (!S.cross) return; e.preventDefault();
+    if (e.button === 2 || e.button === 1) {                    // pan
+      const t = S.cross.vt[n]; S.vdrag = { n, kind: "pan", x: e.clientX, y: e.clientY, ox: t.ox, oy: t.oy }; return;
+    }
     const [u, v] = viewPos(n, e), b = S.cross[n]; S.cross.sel = n;
     let kind = "new", corner = -1;
     if (b && !S.drawForce) {
@@ -332,6 +342,11 @@ for (const n of ["top", "side"]) {
 function insideObb(b, u, v) { const [cu, cv, w, h, a] = b, du = u - cu, dv = v - cv; const x = du * Math.cos(a) + dv * Math.sin(a), y = -du * Math.sin(a) + dv * Math.cos(a); return Math.abs(x) <= w / 2 && Math.abs(y) <= h / 2; }
 window.addEventListener("mousemove", (e) => {
   const d = S.vdrag; if (!d || !S.cross) return;
+  if (d.kind === "pan") {
+    const t = S.cross.vt[d.n], r = vcan[d.n].getBoundingClientRect();
+    t.ox = d.ox + (e.clientX - d.x) * vcan[d.n].width / r.width; t.oy = d.oy + (e.clientY - d.y) * vcan[d.n].height / r.height;
+    drawViews(); return;
+  }
   const [u, v] = viewPos(d.n, e);
   if (d.kind === "new") {
     const b = [Math.min(d.u, u), Math.min(d.v, v), Math.max(d.u, u), Math.max(d.v, v)];
@@ -350,7 +365,7 @@ window.addEventListener("mousemove", (e) => {
   }
   S.cross.edited = true; drawViews(); renderCrossControls();
 });
-window.addEventListener("mouseup", () => { if (S.vdrag) { S.vdrag = null; renderCrossControls(); } });
+window.addEventListener("mouseup", () => { if (S.vdrag) { const pan = S.vdrag.kind === "pan"; S.vdrag = null; if (!pan) renderCrossControls(); } });
 function rotateTop(deg) { if (!S.cross || !S.cross.top) return; S.cross.top[4] += deg * Math.PI / 180; S.cross.edited = true; drawViews(); renderCrossControls(); }
 const valid = (c) => c && c.top && c.side && c.top[2] >= 1 && c.top[3] >= 1 && c.side[2] - c.side[0] >= 1 && c.side[3] - c.side[1] >= 1;
 async function confirmLevel() {

@@ -68,6 +68,18 @@ def test_label_an_image_in_the_browser(session):
     b = Box3D.from_dict(got["box_table"])
     tb = read_gt_box(s, cid, o["id"])
     assert box_iou_3d(([tb.center], [tb.size], [tb.R]), ([b.center], [b.size], [b.R]))[0, 0] > 0.75
+    # the cross views zoom at the cursor and pan; the boxes drawn in them stay where they are
+    page.click("#level-tabs button:nth-child(1)")
+    page.wait_for_function("gg.state().cross && gg.state().cross.level === 1")
+    top_before = page.evaluate("gg.state().cross.top")
+    p0 = page.evaluate("gg.viewToClient('top', 128, 128)")
+    page.mouse.move(*page.evaluate("gg.viewToClient('top', 100, 100)"))
+    page.mouse.wheel(0, -300)
+    p1 = page.evaluate("gg.viewToClient('top', 128, 128)")
+    drag(page, p1, [p1[0] + 20, p1[1]], button="right")
+    p2 = page.evaluate("gg.viewToClient('top', 128, 128)")
+    assert p1 != p0 and abs(p2[0] - p1[0] - 20) < 1.5
+    assert page.evaluate("gg.state().cross.top") == top_before
     # the box is drawn back on the image as a projected wireframe
     assert len(page.evaluate(f"gg.state().boxes[{got['id']}].wireframe.corners")) == 8
     # set the class of the selected object with a number key: an edit, saved
