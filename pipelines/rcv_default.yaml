@@ -1,6 +1,7 @@
 # Recipe of the shipped default RCV model (goalgrasp_data/models/rcv_default): synthetic scenes
 # with a seed used for nothing else, their ground-truth label set, and nano YOLO models trained
-# from model yamls on CPU. Runs in about 65 minutes on the project's 2-core CPU machine:
+# from model yamls on CPU. Runs in about 75 minutes on the project's 2-core CPU machine
+# (the front detector, 36 epochs at 416 px, took 23 of them):
 #   .venv/bin/python -c "from goalgrasp_data.rcv.train import train_from_recipe as t; \
 #     t('pipelines/rcv_default.yaml', 'goalgrasp_data/models/rcv_default', 'rcv_work')"
 # Evaluate on held-out scenes (another seed) with `gg-data rcv eval`.
@@ -12,6 +13,6 @@ scenes: {front: 360, top: 240, side: 240}   # per view: the front detector gains
 mix: single=0.3,multi=0.4,occluded=0.3
 val_fraction: 0.15
 batch: 16
-epochs: {front: 30, top: 14, side: 14}
+epochs: {front: 36, top: 14, side: 14}
 detect_conf: 0.05          # front-view threshold the model is validated with (its confidences stay low)
-imgsz: {front: 320, top: 256, side: 256}
+imgsz: {front: 416, top: 256, side: 256}   # 416 px front: thin objects (pens, screws) need the pixels

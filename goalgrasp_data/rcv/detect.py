@@ -248,6 +248,8 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         for st in active:
             if not st[0].stop and st[0].levels >= max_levels:
                 st[0].stop = "max_levels"
+        if level < max_levels:
+            _drop_duplicates_early(dets, [st for st in active if not st[0].stop and st[3] is not None])
     for d, pts, _, box, votes in state:
         if box is not None and refine:
             box = refine_with_points(box, pts)
@@ -268,6 +270,29 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         if d.box_table is None and not d.stop:
             d.stop = "not lifted"
     return suppress_duplicates(dets)
+
+
+def _drop_duplicates_early(dets: list, live: list) -> None:
+    """Between levels: a live object whose current box overlaps a more confident one's by more
+    than ``NMS_IOU_3D`` is the same object (as ``suppress_duplicates`` would find at the end), so
+    it stops now instead of costing the next level's crops. ``live`` holds the states
+    ``[detection, points, colours, box, votes]``; the duplicates lose their box."""
+    if len(live) < 2:
+        return
+    from goalgrasp_data.geometry.box3d import stack_boxes
+
+    live = sorted(live, key=lambda st: -st[0].confidence)
+    boxes = stack_boxes([st[3] for st in live])
+    iou = box_iou_3d(boxes, boxes)
+    kept: list[int] = []
+    for a, st in enumerate(live):
+        dup = next((b for b in kept if iou[a, b] > NMS_IOU_3D), None)
+        if dup is None:
+            kept.append(a)
+            continue
+        st[0].stop = f"duplicate of detection {dets.index(live[dup][0]) + 1} (3D IoU {iou[a, dup]:.2f})"
+        st[3] = None
+        st[0].box_table = None
 
 
 #: 3D boxes overlapping a more confident detection by more than this IoU are the same object
