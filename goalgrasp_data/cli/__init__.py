@@ -719,7 +719,6 @@ def label_import_cmd(captures_dir, source, fmt):
 
     from goalgrasp_data.label import interchange
     from goalgrasp_data.label.store import LabelStore
-    from goalgrasp_data.scene.capture_io import read_camera
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     try:
@@ -728,11 +727,8 @@ def label_import_cmd(captures_dir, source, fmt):
         if fmt == "yolo":
             if not Path(source).is_dir():
                 raise GGDataError(f"{source}: a YOLO import is a folder with data.yaml and labels/")
-            sizes = {}
-            for cid in store.captures():
-                cam = read_camera(store.folder(cid) / "camera.json")
-                sizes[cid] = (cam.width, cam.height)
-            boxes, unmatched = interchange.parse_yolo(interchange.read_yolo_folder(Path(source)), classes, sizes)
+            boxes, unmatched = interchange.parse_yolo(interchange.read_yolo_folder(Path(source)), classes,
+                                                      interchange.image_sizes(store))
         else:
             boxes, unmatched = interchange.parse_coco(Path(source).read_text(), classes, set(store.captures()), source)
         r = interchange.apply_import(store, boxes, unmatched)

@@ -208,8 +208,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         t0 = time.perf_counter()
         sug = suggestions(scene, T, model())
         for s in sug:
-            b = final_box(T, s)
-            s["feedback"] = _box_feedback(scene, T, s) if b is not None else None
+            s["feedback"] = _box_feedback(scene, T, s)
         return {"suggestions": sug, "server_ms": round(1000 * (time.perf_counter() - t0), 1)}
 
     @app.post("/api/export")
@@ -238,11 +237,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             raise HTTPException(422, "files must be {name: text}")
         ids = store.captures()
         if fmt == "yolo":
-            sizes = {}
-            for cid in ids:
-                s, _ = scene_of(cid)
-                sizes[cid] = (s.camera.width, s.camera.height)
-            boxes, unmatched = interchange.parse_yolo(files, classes, sizes)
+            boxes, unmatched = interchange.parse_yolo(files, classes, interchange.image_sizes(store))
         elif fmt == "coco":
             if len(files) != 1:
                 raise HTTPException(422, "COCO import takes one JSON file")

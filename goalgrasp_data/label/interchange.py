@@ -167,6 +167,17 @@ def capture_of(name: str, captures: set[str]) -> str | None:
     return None
 
 
+def image_sizes(store) -> dict[str, tuple[int, int]]:
+    """``{capture: (W, H)}`` pixels of every capture, from its ``camera.json`` (no image decoding)."""
+    from goalgrasp_data.scene.capture_io import read_camera
+
+    out = {}
+    for cid in store.captures():
+        cam = read_camera(store.folder(cid) / "camera.json")
+        out[cid] = (cam.width, cam.height)
+    return out
+
+
 def parse_yolo(files: dict[str, str], classes: list[str], sizes: dict[str, tuple[int, int]]) -> tuple[dict, list[str]]:
     """YOLO label files ``{name: text}`` (with ``data.yaml`` for the class names) -> ``{capture:
     [(category, box px)]}`` and the names that match no capture. Detection lines ``cls cx cy w h``;

@@ -248,8 +248,12 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         for st in active:
             if not st[0].stop and st[0].levels >= max_levels:
                 st[0].stop = "max_levels"
-        if level < max_levels:
-            _drop_duplicates_early(dets, [st for st in active if not st[0].stop and st[3] is not None])
+        if level < max_levels:                        # duplicates stop before the next level
+            live = [st for st in active if not st[0].stop and st[3] is not None]
+            suppress_duplicates(dets, among=[dets.index(st[0]) for st in live])
+            for st in live:
+                if st[0].box_table is None:
+                    st[3] = None
     for d, pts, _, box, votes in state:
         if box is not None and refine:
             box = refine_with_points(box, pts)
@@ -272,38 +276,19 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     return suppress_duplicates(dets)
 
 
-def _drop_duplicates_early(dets: list, live: list) -> None:
-    """Between levels: a live object whose current box overlaps a more confident one's by more
-    than ``NMS_IOU_3D`` is the same object (as ``suppress_duplicates`` would find at the end), so
-    it stops now instead of costing the next level's crops. ``live`` holds the states
-    ``[detection, points, colours, box, votes]``; the duplicates lose their box."""
-    if len(live) < 2:
-        return
-    from goalgrasp_data.geometry.box3d import stack_boxes
-
-    live = sorted(live, key=lambda st: -st[0].confidence)
-    boxes = stack_boxes([st[3] for st in live])
-    iou = box_iou_3d(boxes, boxes)
-    kept: list[int] = []
-    for a, st in enumerate(live):
-        dup = next((b for b in kept if iou[a, b] > NMS_IOU_3D), None)
-        if dup is None:
-            kept.append(a)
-            continue
-        st[0].stop = f"duplicate of detection {dets.index(live[dup][0]) + 1} (3D IoU {iou[a, dup]:.2f})"
-        st[3] = None
-        st[0].box_table = None
-
-
 #: 3D boxes overlapping a more confident detection by more than this IoU are the same object
 NMS_IOU_3D = 0.25
 
 
-def suppress_duplicates(dets: list[Detection], iou_thr: float = NMS_IOU_3D) -> list[Detection]:
-    """3D non-maximum suppression: a lifted box that overlaps a more confident lifted box by more
-    than ``iou_thr`` loses its box (kept in the list, ``stop`` says which detection it duplicates),
-    so one object does not crowd out its own grasps through Eq. 5."""
-    lifted = [i for i, d in enumerate(dets) if d.box_table is not None]
+def suppress_duplicates(dets: list[Detection], iou_thr: float = NMS_IOU_3D,
+                        among: list[int] | None = None) -> list[Detection]:
+    """3D non-maximum suppression: a lifted box (table frame) that overlaps a more confident
+    lifted box by more than ``iou_thr`` loses its box (kept in the list, ``stop`` says which
+    detection it duplicates), so one object does not crowd out its own grasps through Eq. 5.
+    ``among``: only these indices of ``dets`` take part (``detect_scene`` uses it between levels,
+    so a duplicate stops before it costs the next level's crops)."""
+    idx = range(len(dets)) if among is None else among
+    lifted = [i for i in idx if dets[i].box_table is not None]
     if len(lifted) < 2:
         return dets
     from goalgrasp_data.geometry.box3d import stack_boxes
