@@ -1,7 +1,8 @@
 # Recipe of the shipped default RCV model (goalgrasp_data/models/rcv_default): synthetic scenes
 # with a seed used for nothing else, their ground-truth label set, and nano YOLO models trained
-# from model yamls on CPU. Runs in about 75 minutes on the project's 2-core CPU machine
-# (the front detector, 36 epochs at 416 px, took 23 of them):
+# from model yamls on CPU, plus the crop classifier of the front boxes (yolov8n-cls, 96 px crops).
+# Runs in about 80 minutes on the project's 2-core CPU machine (the front detector, 36 epochs at
+# 416 px, took 23 of them; the crop classifier 4):
 #   .venv/bin/python -c "from goalgrasp_data.rcv.train import train_from_recipe as t; \
 #     t('pipelines/rcv_default.yaml', 'goalgrasp_data/models/rcv_default', 'rcv_work')"
 # Evaluate on held-out scenes (another seed) with `gg-data rcv eval`.
@@ -9,10 +10,10 @@
 # carries and RCV's class vote uses (docs/rcv.md). The shipped manifest's prior was added from
 # the same 360 scenes' ground truth after its training (rcv.labels.size_prior).
 seed: 7001
-scenes: {front: 360, top: 240, side: 240}   # per view: the front detector gains most from more scenes
+scenes: {front: 360, top: 240, side: 240, classify: 360}   # per view: the front detector gains most from more scenes
 mix: single=0.3,multi=0.4,occluded=0.3
 val_fraction: 0.15
-batch: 16
-epochs: {front: 36, top: 14, side: 14}
+batch: {front: 16, top: 16, side: 16, classify: 64}
+epochs: {front: 36, top: 14, side: 14, classify: 15}
 detect_conf: 0.05          # front-view threshold the model is validated with (its confidences stay low)
-imgsz: {front: 416, top: 256, side: 256}   # 416 px front: thin objects (pens, screws) need the pixels
+imgsz: {front: 416, top: 256, side: 256, classify: 96}   # 416 px front: thin objects (pens, screws) need the pixels

@@ -128,3 +128,73 @@ def test_shipped_model_carries_a_size_prior():
     m = RCVModel()
     assert set(m.size_prior) == set(m.classes)
     assert all(v["n"] >= 30 for v in m.size_prior.values())
+
+
+def test_group_front_keeps_one_box_per_object_and_its_other_classes_as_votes():
+    """Per-class front boxes of one object become one box whose vote holds every class offered
+    (best confidence per class); a box elsewhere stays its own object."""
+    from goalgrasp_data.rcv.detect import group_front
+
+    xy = np.array([[10, 10, 50, 50], [11, 10, 50, 51], [100, 100, 130, 140], [10, 11, 51, 50], [12, 12, 49, 49.0]])
+    cl = np.array([2, 5, 1, 2, 5])
+    cf = np.array([0.6, 0.4, 0.3, 0.2, 0.1])
+    boxes, cls, conf, votes = group_front((xy[::-1], cl[::-1], cf[::-1]), 6)     # order must not matter
+    assert boxes.tolist() == [[10, 10, 50, 50], [100, 100, 130, 140]] and cls.tolist() == [2, 1]
+    assert conf.tolist() == [0.6, 0.3]
+    assert votes[0].tolist() == [0, 0, 0.6, 0, 0, 0.4] and votes[1].tolist() == [0, 0.3, 0, 0, 0, 0]
+    empty = group_front((np.zeros((0, 4)), np.zeros(0, int), np.zeros(0)), 6)
+    assert empty[0].shape == (0, 4) and empty[3].shape == (0, 6)
+
+
+def test_view_votes_count_only_boxes_on_the_same_object():
+    from goalgrasp_data.rcv.detect import view_votes
+
+    side = (np.array([[10, 10, 50, 90], [12, 11, 50, 88], [60, 10, 90, 90.0]]), np.array([0, 3, 1]), np.array([0.7, 0.2, 0.9]))
+    assert view_votes(side, side[0][0], 4, obb=False).tolist() == [0.7, 0, 0, 0.2]     # the far box is not in
+    top = (np.array([[50, 50, 40, 20, 0.3], [52, 49, 38, 22, 0.1], [90, 50, 40, 20, 0.3]]), np.array([2, 0, 1]),
+           np.array([0.5, 0.3, 0.8]))
+    assert view_votes(top, top[0][0], 3, obb=True).tolist() == [0.3, 0, 0.5]
+    assert view_votes(top, None, 3, obb=True).tolist() == [0, 0, 0]
+
+
+def test_class_scores_floor_lets_the_size_pick_a_class_no_view_named():
+    """All views said screw, but the box is pen-sized: with the vote floor and the size prior,
+    pen wins; without a prior the votes decide."""
+    from goalgrasp_data.rcv.detect import class_scores
+    from goalgrasp_data.rcv.labels import size_prior
+
+    rng = np.random.default_rng(1)
+    prior = size_prior({"pen": (np.array([0.145, 0.012, 0.012]) * rng.uniform(0.95, 1.05, (40, 3))).tolist(),
+                        "screw": (np.array([0.09, 0.012, 0.012]) * rng.uniform(0.95, 1.05, (40, 3))).tolist()})
+    classes = ["pen", "screw"]
+    votes = np.array([0.0, 0.4])
+    assert np.argmax(class_scores(votes, np.array([0.146, 0.012, 0.011]), prior, classes)) == 0
+    assert np.argmax(class_scores(votes, None, prior, classes)) == 1
+    assert np.argmax(class_scores(votes, np.array([0.146, 0.012, 0.011]), {}, classes)) == 1
+
+
+def test_square_crop_is_centred_and_padded():
+    from goalgrasp_data.rcv.labels import CROP_PAD, square_crop
+
+    img = np.zeros((100, 200, 3), np.uint8)
+    img[40:60, 90:110] = 255                                  # a white 20 px square at (100, 50)
+    c = square_crop(img, [90, 40, 110, 60], 46, margin=2.3)  # 46 px around it: 1 crop px = 1 image px
+    assert c.shape == (46, 46, 3)
+    assert (c[13:33, 13:33] == 255).all() and (c[:10] == 0).all()
+    edge = square_crop(img, [-20, -20, 20, 20], 40, margin=1.0)      # half outside the image
+    assert (edge[:19, :19] == CROP_PAD).all() and (edge[21:, 21:] == 0).all()
+
+
+def test_crop_set_gives_both_splits_every_class(tmp_path):
+    """A class with crops in one split only gets one copied into the other, so ultralytics
+    indexes both splits' classes alike; crops.txt lists every crop."""
+    from goalgrasp_data.rcv.labels import finish_crop_set, write_crop
+
+    img = np.full((8, 8, 3), 7, np.uint8)
+    written = [write_crop(tmp_path, "train", "apple", "a0", img), write_crop(tmp_path, "train", "pen", "p0", img),
+               write_crop(tmp_path, "val", "pen", "p1", img), write_crop(tmp_path, "val", "tape", "t1", img)]
+    counts = finish_crop_set(tmp_path, written)
+    assert counts == {"train": 3, "val": 3}
+    for sp in ("train", "val"):
+        assert sorted(p.name for p in (tmp_path / sp).iterdir()) == ["apple", "pen", "tape"]
+    assert len((tmp_path / "crops.txt").read_text().split()) == 6

@@ -65,8 +65,11 @@ def test_label_set_and_one_epoch_training(tmp_path):
                                "--val-fraction", "0.34"])
     assert res.exit_code == 0, res.output
     man = json.loads((tmp_path / "labels" / "labels.json").read_text())
-    assert man["views"] == ["front", "side", "top"] and len(man["classes"]) == 15
-    for v in man["views"]:
+    assert man["views"] == ["classify", "front", "side", "top"] and len(man["classes"]) == 15
+    crops = list((tmp_path / "labels" / "classify").rglob("*.png"))
+    assert len(crops) == sum(man["images"]["classify"].values()) > 0
+    assert {p.parent.name for p in crops} <= set(man["classes"])
+    for v in ("front", "side", "top"):
         imgs = list((tmp_path / "labels" / v / "images").rglob("*.png"))
         labs = list((tmp_path / "labels" / v / "labels").rglob("*.txt"))
         assert len(imgs) == len(labs) > 0
@@ -74,12 +77,21 @@ def test_label_set_and_one_epoch_training(tmp_path):
                                "--epochs", "1", "--imgsz", "64", "--batch", "8"])
     assert res.exit_code == 0, res.output
     m = json.loads((tmp_path / "model" / "manifest.json").read_text())
-    assert m["views"] == ["front", "top", "side"] and m["classes"] == man["classes"]
+    assert m["views"] == ["front", "top", "side", "classify"] and m["classes"] == man["classes"]
+    assert m["imgsz"]["classify"] == 96 and "metrics/accuracy_top1" in m["metrics"]["classify"]
     for v in m["views"]:
         w = tmp_path / "model" / f"{v}.pt"
         assert w.is_file() and w.stat().st_size > 1e6              # real weights, a nano model
         assert str(tmp_path).encode() not in w.read_bytes()        # no machine paths inside
     assert len(m["data_sha256"]) == 64
+    # the crop classifier of the 1-epoch model gives a distribution over the model's classes
+    from goalgrasp_data.rcv.detect import RCVModel
+    from goalgrasp_data.scene.capture_io import read_capture
+
+    model = RCVModel(tmp_path / "model")
+    scene = read_capture(sorted((tmp_path / "s").glob("scene_*"))[0])
+    probs = model.classify(scene.rgb, np.array([[100, 100, 180, 200], [0, 0, 50, 40.0]]))
+    assert probs.shape == (2, 15) and np.allclose(probs.sum(1), 1, atol=1e-4) and (probs >= 0).all()
     res = runner.invoke(main, ["rcv", "train", str(tmp_path / "s"), "--out", str(tmp_path / "m2")])
     assert res.exit_code == 2 and "not a label set" in res.output
 

@@ -21,6 +21,17 @@ def test_missing_view(tmp_path):
         RCVModel(tmp_path)
 
 
+def test_listed_classifier_missing(tmp_path):
+    (tmp_path / "manifest.json").write_text(json.dumps({"views": ["front", "top", "side", "classify"], "classes": ["mug"]}))
+    for v in ("front", "top", "side"):
+        (tmp_path / f"{v}.pt").write_bytes(b"x")
+    with pytest.raises(ConfigError, match="classify.pt is missing"):
+        RCVModel(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"views": ["front", "top", "side"], "classes": ["mug"]}))
+    m = RCVModel(tmp_path)                    # a model without the classifier: the detectors vote alone
+    assert not m.has_classifier and m.classify(None, [[0, 0, 1, 1]]) is None
+
+
 def test_classes_not_in_catalogue(tmp_path, catalogue):
     (tmp_path / "manifest.json").write_text(json.dumps({"views": ["front", "top", "side"], "classes": ["mug", "teapot"]}))
     for v in ("front", "top", "side"):

@@ -264,15 +264,16 @@ def rcv_labels_cmd(scenes_dir, out, seed, val_fraction):
 @click.argument("labels_dir", type=click.Path(file_okay=False, exists=True))
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Model folder to write.")
 @click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True)
-@click.option("--imgsz", type=click.IntRange(min=32), default=None, help="One image size for every view (default: 320 front, 256 top/side).")
+@click.option("--imgsz", type=click.IntRange(min=32), default=None, help="One image size for every detector (default: 320 front, 256 top/side; the crop classifier keeps its 96 px crops).")
 @click.option("--device", default="cpu", show_default=True, help="cpu, or a CUDA device index such as 0.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True)
 def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
-    """Train the per-view YOLO detectors (from model yamls, offline) on a label set.
+    """Train the per-view YOLO detectors (from model yamls, offline) on a label set, and the crop
+    classifier of the front boxes when the label set holds its crops.
 
-    Writes OUT/front.pt, OUT/top.pt (oriented boxes), OUT/side.pt and OUT/manifest.json (views,
-    classes, image sizes, data hash, metrics).
+    Writes OUT/front.pt, OUT/top.pt (oriented boxes), OUT/side.pt, OUT/classify.pt and
+    OUT/manifest.json (views, classes, image sizes, data hash, metrics).
 
     \b
     Example:
@@ -284,8 +285,9 @@ def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
         m = train_rcv(labels_dir, out, epochs=epochs, imgsz=imgsz, device=device, seed=seed, batch=batch)
     except (GGDataError, ValueError) as e:
         _fail(e)
-    click.echo(f"wrote {out}: " + ", ".join(f"{v} mAP50 {m['metrics'][v].get('metrics/mAP50(B)', 0):.3f}"
-                                          for v in m["views"]))
+    click.echo(f"wrote {out}: " + ", ".join(
+        f"{v} top-1 {m['metrics'][v].get('metrics/accuracy_top1', 0):.3f}" if v == "classify"
+        else f"{v} mAP50 {m['metrics'][v].get('metrics/mAP50(B)', 0):.3f}" for v in m["views"]))
 
 
 @rcv_group.command("detect")

@@ -1,6 +1,8 @@
 """``gg-data rcv detect``: recursive cross-view inference with a trained model folder.
 
-1. The front detector finds each object's class, confidence and amodal 2D box in the RGB image.
+1. The front detector finds each object's class, confidence and amodal 2D box in the RGB image
+   (its per-class boxes grouped into one per object, ``group_front``); the crop classifier, when
+   the model has one, gives each box's class probabilities from a crop of the RGB image.
 2. Each box's frustum points (table frame, table removed) are rendered into top and side views;
    the top detector gives the footprint and yaw (oriented box), the side detector the height;
    ``lift_box`` turns them into a yaw-only 3D box.
@@ -8,8 +10,9 @@
    centred on it; repeat until the box changes less than ``iou_stop`` or ``max_levels``.
 All crops of a level go to the detectors in one batched call per view.
 Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same object and lose their
-box (``suppress_duplicates``). Outputs per object: Box3D in the table frame and in the camera frame, class (the one with the
-most confidence summed over the front view and every level's top and side views), confidence
+box (``suppress_duplicates``). Outputs per object: Box3D in the table frame and in the camera frame,
+class (the one with the most confidence summed over the front view, the crop classifier and every
+level's top and side views, weighed by how the box's size fits each class), confidence
 (the front detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
 stopped. Objects that cannot be lifted are reported with their reason, never silently dropped.
 """
@@ -65,6 +68,9 @@ class RCVModel:
         missing = [v for v in VIEWS if v not in self.manifest.get("views", []) or not (self.dir / f"{v}.pt").is_file()]
         if missing:
             raise ConfigError(f"{self.dir}: the model lacks the {missing} view(s); it needs {list(VIEWS)}")
+        if "classify" in self.manifest.get("views", []) and not (self.dir / "classify.pt").is_file():
+            raise ConfigError(f"{self.dir}: the manifest lists the crop classifier but classify.pt is missing; "
+                              "copy it back, or remove \"classify\" from the manifest's views to run without it")
         self.classes = list(self.manifest["classes"])
         #: the front-view confidence threshold the model was validated with (manifest "detect_conf")
         self.detect_conf = float(self.manifest.get("detect_conf", 0.25))
@@ -86,6 +92,38 @@ class RCVModel:
             self._models[view] = YOLO(str(self.dir / f"{view}.pt"))
         return self._models[view]
 
+    @property
+    def has_classifier(self) -> bool:
+        """Whether the model folder has the crop classifier (``classify.pt``, optional)."""
+        return "classify" in self.manifest.get("views", []) and (self.dir / "classify.pt").is_file()
+
+    def classify(self, rgb: np.ndarray, boxes: np.ndarray, timings: dict | None = None) -> np.ndarray | None:
+        """Class probabilities ``(k, n_classes)``, in the model's class order, of the front boxes
+        ``boxes`` (k, 4) xyxy pixels of ``rgb``, from the crop classifier in one batched call
+        (``rcv.labels.square_crop``); None when the model has no classifier. A class the
+        classifier was not trained on gets probability 0."""
+        import time
+
+        from goalgrasp_data.rcv.labels import square_crop
+
+        if not self.has_classifier or len(boxes) == 0:
+            return None
+        size = int(self.manifest["imgsz"]["classify"])
+        crops = [square_crop(rgb, b, size)[..., ::-1] for b in boxes]     # ultralytics takes BGR
+        t0 = time.perf_counter()
+        res = self._model("classify").predict(crops, imgsz=size, verbose=False, device="cpu")
+        if timings is not None:
+            timings["yolo_s"] = timings.get("yolo_s", 0.0) + time.perf_counter() - t0
+        names = res[0].names
+        unknown = [n for n in names.values() if n not in self.classes]
+        if unknown:
+            raise ConfigError(f"{self.dir / 'classify.pt'}: classifier classes {unknown} are not the model's "
+                              f"{self.classes}; retrain it on this model's label set")
+        probs = np.zeros((len(res), len(self.classes)))
+        cols = [self.classes.index(n) for _, n in sorted(names.items())]
+        probs[:, cols] = np.stack([r.probs.data.cpu().numpy() for r in res])
+        return probs
+
     def predict(self, view: str, images_rgb: list[np.ndarray], conf: float, timings: dict | None = None):
         """Batched YOLO call: per image ``(boxes, cls, conf)``; boxes ``(k, 4)`` xyxy or, in the top
         view, ``(k, 5)`` [cu, cv, w, h, angle] (pixels, radians)."""
@@ -94,10 +132,8 @@ class RCVModel:
         if not images_rgb:
             return []
         t0 = time.perf_counter()
-        # one box per object in the front view (class-agnostic NMS): a weak classifier would
-        # otherwise return the same object once per class it hesitates between
         res = self._model(view).predict([im[..., ::-1] for im in images_rgb], imgsz=self.manifest["imgsz"][view],
-                                        conf=conf, verbose=False, device="cpu", agnostic_nms=(view == "front"))
+                                        conf=conf, verbose=False, device="cpu")
         if timings is not None:
             timings["yolo_s"] = timings.get("yolo_s", 0.0) + time.perf_counter() - t0
         out = []
@@ -109,6 +145,82 @@ class RCVModel:
             xy = (b.xywhr if view == "top" else b.xyxy).cpu().numpy().astype(np.float64)
             out.append((xy, b.cls.cpu().numpy().astype(int), b.conf.cpu().numpy().astype(np.float64)))
         return out
+
+
+#: class vote (measured on 60 held-out scenes, seed 998, objects >= 90 % visible, mean IoU /
+#: AP@0.25; docs/rcv.md): the best class per view only 0.645 / 0.806; every class each view
+#: offers for the object (``group_front``, ``view_votes``) 0.656 / 0.825; plus a floor so the size
+#: prior can pick a class no view offered 0.660 / 0.837; plus the crop classifier at weight 1:
+#: 0.664 / 0.842, 3: 0.667 / 0.851, 6: 0.663 / 0.844
+CLS_WEIGHT = 3.0
+#: vote every class gets, so a box whose size fits only a class no view named can still take it
+VOTE_FLOOR = 0.05
+#: front boxes overlapping a more confident one by more than this 2D IoU are the same object
+#: (ultralytics' own NMS threshold); their classes join its vote
+FRONT_GROUP_IOU = 0.7
+
+
+def class_scores(votes: np.ndarray, size: np.ndarray | None, prior: dict, classes: list[str]) -> np.ndarray:
+    """Log score per class (len(classes),) of one object: its summed view votes plus
+    ``VOTE_FLOOR``, weighed by how its box size ``size`` (3,) metres fits each class's training
+    sizes (``size_log_likelihood``; skipped without a box or a prior)."""
+    score = np.log(np.asarray(votes, float) + VOTE_FLOOR)
+    if size is not None and prior:
+        score = score + size_log_likelihood(size, prior, classes)
+    return score
+
+
+def iou_xyxy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """2D IoU (n, m) of axis-aligned boxes ``a`` (n, 4) and ``b`` (m, 4), xyxy pixels."""
+    x1 = np.maximum(a[:, None, 0], b[None, :, 0])
+    y1 = np.maximum(a[:, None, 1], b[None, :, 1])
+    x2 = np.minimum(a[:, None, 2], b[None, :, 2])
+    y2 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-12)
+
+
+def group_front(pred, n_classes: int, iou_thr: float = FRONT_GROUP_IOU):
+    """One front box per object from the detector's per-class boxes (class-agnostic NMS that
+    keeps what it suppresses): ``(boxes (k, 4), cls (k,), conf (k,), votes (k, n_classes))``,
+    where ``votes[i, c]`` is the best confidence any box of class c overlapping box i gave. A
+    weak classifier returns one object once per class it hesitates between; those become votes.
+    Pixels."""
+    xy, cl, cf = pred
+    order = np.argsort(-cf, kind="stable")
+    xy, cl, cf = xy[order], cl[order], cf[order]
+    iou = iou_xyxy(xy, xy)
+    keep: list[int] = []
+    owner = np.full(len(cf), -1)
+    for i in range(len(cf)):                       # greedy NMS over the (few) front boxes
+        over = [a for a, j in enumerate(keep) if iou[i, j] > iou_thr]
+        if over:
+            owner[i] = over[0]
+        else:
+            owner[i] = len(keep)
+            keep.append(i)
+    votes = np.zeros((len(keep), n_classes))
+    np.maximum.at(votes, (owner, cl), cf)
+    k = np.array(keep, int)
+    return xy[k], cl[k], cf[k], votes
+
+
+def view_votes(pred, best: np.ndarray | None, n_classes: int, obb: bool) -> np.ndarray:
+    """Class votes (n_classes,) of one cross view: per class, the best confidence of the boxes
+    on the same object as the view's best box ``best`` (side: 2D IoU >= 0.5; top, oriented
+    boxes [cu, cv, w, h, angle]: centre within 0.3 of its shorter side). Pixels."""
+    v = np.zeros(n_classes)
+    if best is None:
+        return v
+    boxes, cls, conf = pred
+    if obb:
+        near = np.linalg.norm(boxes[:, :2] - best[:2], axis=1) <= 0.3 * min(best[2], best[3])
+    else:
+        near = iou_xyxy(boxes, best[None])[:, 0] >= 0.5
+    np.maximum.at(v, cls[near], conf[near])
+    return v
 
 
 def _best(pred):
@@ -198,16 +310,18 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     corrects the final boxes with ``refine_with_points``; ``use_size_prior`` weighs the class vote
     by ``size_log_likelihood`` when the model has a size prior."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
+    boxes, cls, confs, fvotes = group_front(front, len(model.classes))
+    probs = model.classify(scene.rgb, boxes, timings)
+    if probs is not None:
+        fvotes = fvotes + CLS_WEIGHT * probs
     dets, state = [], []
-    for b, c, s in zip(*front):
+    for b, c, s, fv in zip(boxes, cls, confs, fvotes):
         d = Detection(model.classes[int(c)], float(s), b)
         pts, cols = frustum_points(scene, b, table_from_cam)
         if len(pts) < 10:
             d.stop = f"its 2D box holds {len(pts)} valid depth points above the table (need 10)"
         else:
-            votes = np.zeros(len(model.classes))
-            votes[int(c)] += float(s)
-            state.append([d, pts, cols, None, votes])
+            state.append([d, pts, cols, None, fv.copy()])
         dets.append(d)
     for level in range(1, max_levels + 1):
         active = [st for st in state if not st[0].stop]
@@ -230,9 +344,8 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
             t_box, t_cls, t_conf = _best(tops[j])
             s_box, s_cls, s_conf = _best(sides[j])
             j += 1
-            for c_, p_ in ((t_cls, t_conf), (s_cls, s_conf)):          # class vote across views
-                if c_ >= 0:
-                    st[4][c_] += p_
+            st[4] += view_votes(tops[j - 1], t_box, len(model.classes), obb=True)     # class votes
+            st[4] += view_votes(sides[j - 1], s_box, len(model.classes), obb=False)
             if t_box is None or s_box is None:
                 d.stop = f"no {'top' if t_box is None else 'side'} view detection at level {level}"
                 continue
@@ -260,10 +373,9 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         # the class is the one with the most confidence summed over the front view and every
         # level's top and side views (the cross views see shape, the front view colour), weighed
         # by how well the box's metric size fits each class's training sizes
-        score = np.log(np.maximum(votes, 1e-300))
-        if box is not None and model.size_prior and use_size_prior:
-            score = np.where(votes > 0, score + size_log_likelihood(box.size, model.size_prior, model.classes), -np.inf)
-        d.category = model.classes[int(np.argmax(score))]
+        prior = model.size_prior if use_size_prior else {}
+        d.category = model.classes[int(np.argmax(class_scores(votes, box.size if box is not None else None,
+                                                              prior, model.classes)))]
         if box is not None:
             d.box_table = box
             keep = points_in_boxes(pts, [box.center], [box.size], [box.R], margin=0.005)[:, 0]

@@ -69,6 +69,80 @@ def front_box(box_table: Box3D, camera, cam_from_table: np.ndarray) -> np.ndarra
     return None if np.any(hi - lo < 2) else np.concatenate([lo, hi])
 
 
+#: a classifier crop is the square around the box's centre, this much larger than its longer side
+CROP_MARGIN = 1.15
+#: side (pixels) of the crop classifier's images
+CROP_PX = 96
+#: training crops per front box: the box as labelled, then copies with its centre and sides
+#: jittered by a normal of this spread (fraction of the box size), like a detector's boxes
+CROP_REPEATS = 3
+CROP_JITTER = 0.06
+#: grey of the padding where a crop leaves the image (ultralytics' letterbox grey)
+CROP_PAD = 114
+
+
+def square_crop(rgb: np.ndarray, box2d, size: int, margin: float = CROP_MARGIN) -> np.ndarray:
+    """The classifier's input for a front box ``[u0, v0, u1, v1]`` (pixels): the square of side
+    ``margin`` x the box's longer side around its centre, padded grey outside the image, resized
+    to ``size`` x ``size`` (bilinear). (size, size, 3) uint8 RGB."""
+    from PIL import Image
+
+    u0, v0, u1, v1 = [float(x) for x in box2d]
+    side = max(int(round(max(u1 - u0, v1 - v0) * margin)), 2)
+    x0, y0 = int(round(0.5 * (u0 + u1) - side / 2)), int(round(0.5 * (v0 + v1) - side / 2))
+    H, W = rgb.shape[:2]
+    canvas = np.full((side, side, 3), CROP_PAD, np.uint8)
+    ax0, ay0, ax1, ay1 = max(x0, 0), max(y0, 0), min(x0 + side, W), min(y0 + side, H)
+    if ax1 > ax0 and ay1 > ay0:
+        canvas[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0] = rgb[ay0:ay1, ax0:ax1, :3]
+    return np.asarray(Image.fromarray(canvas).resize((size, size), Image.BILINEAR))
+
+
+def jittered_crops(rgb: np.ndarray, box2d, rng: np.random.Generator, repeats: int = CROP_REPEATS,
+                   size: int = CROP_PX) -> list[np.ndarray]:
+    """Training crops of one front box ``[u0, v0, u1, v1]`` (pixels): the box itself, then
+    ``repeats - 1`` copies with centre and sides jittered by ``CROP_JITTER`` of its size."""
+    b = np.asarray(box2d, float)
+    c, wh = 0.5 * (b[:2] + b[2:]), b[2:] - b[:2]
+    out = [square_crop(rgb, b, size)]
+    for j in rng.normal(0.0, CROP_JITTER, (repeats - 1, 4)):
+        cc, hw = c + j[:2] * wh, 0.5 * wh * (1 + j[2:])
+        out.append(square_crop(rgb, np.concatenate([cc - hw, cc + hw]), size))
+    return out
+
+
+def write_crop(root: Path, split: str, category: str, name: str, image: np.ndarray) -> str:
+    """One crop of the crop classifier's set (ImageFolder layout ``root/{split}/{class}/NAME.png``);
+    returns its path relative to ``root``."""
+    import cv2
+
+    d = root / split / category
+    d.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(d / f"{name}.png"), image[..., ::-1])
+    return f"{split}/{category}/{name}.png"
+
+
+def finish_crop_set(root: Path, written: list[str]) -> dict:
+    """Close the crop set: a class with crops in only one split gets one copied into the other
+    (ultralytics indexes each split's classes by their folders, so both must hold the same
+    ones), and ``root/crops.txt`` lists every crop (hashed into the model's ``data_sha256``).
+    Returns the crop counts per split."""
+    by = {}
+    for rel in written:
+        sp, cat, _ = rel.split("/")
+        by.setdefault(cat, {}).setdefault(sp, []).append(rel)
+    for cat, sps in by.items():
+        for sp, other in (("train", "val"), ("val", "train")):
+            if sp not in sps:
+                src = sps[other][0]
+                dst = f"{sp}/{cat}/{Path(src).stem}_copy.png"
+                (root / sp / cat).mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(root / src, root / dst)
+                written.append(dst)
+    (root / "crops.txt").write_text("\n".join(sorted(written)) + "\n")
+    return {sp: sum(r.startswith(sp + "/") for r in written) for sp in ("train", "val")}
+
+
 def frustum_points(scene, box2d: np.ndarray, table_from_cam: np.ndarray):
     """Valid-depth points inside a front-view box: ``points (n, 3)`` table frame, metres, above
     the table, and their ``colours (n, 3)`` uint8 from the RGB image."""
@@ -252,7 +326,9 @@ def size_prior(sizes: dict[str, list]) -> dict:
 def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[str], seed: int = 0,
                     val_fraction: float = 0.2) -> dict:
     """Write one ultralytics dataset per view under ``out/{front,top,side}/`` (``images/{train,val}``,
-    ``labels/{train,val}``, ``data.yaml`` with absolute paths) from synthetic scenes' ground truth.
+    ``labels/{train,val}``, ``data.yaml`` with absolute paths) from synthetic scenes' ground truth
+    or each capture's ``labels.json``, and the crop classifier's set of front-box crops under
+    ``out/classify/`` (``write_crop``, ``finish_crop_set``).
     Scenes are split by a hash of their name. Returns the manifest (also ``out/labels.json``)."""
     import cv2
     import yaml
@@ -264,6 +340,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     shutil.rmtree(tmp, ignore_errors=True)
     counts: dict = {}
     sizes: dict[str, list] = {}
+    crops: list[str] = []
     unlabelled = 0
     for i, d in enumerate(sorted(scene_dirs)):
         scene = read_capture(d)
@@ -285,8 +362,12 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
         else:
             unlabelled += 1
             continue
-        for s in samples:
+        crop_rng = np.random.default_rng([seed, i, 2])
+        for k, s in enumerate(samples):
             by_image.setdefault((s.view, s.name), []).append(s)
+            if s.view == "front":
+                crops += [write_crop(tmp / "classify", split, categories[s.cls], f"{s.name}_{k}_{r}", im)
+                          for r, im in enumerate(jittered_crops(s.image, s.label, crop_rng))]
         for (view, name), ss in by_image.items():
             img_dir, lab_dir = tmp / view / "images" / split, tmp / view / "labels" / split
             img_dir.mkdir(parents=True, exist_ok=True)
@@ -295,7 +376,9 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
             cv2.imwrite(str(img_dir / f"{name}.png"), img[..., ::-1])
             (lab_dir / f"{name}.txt").write_text("\n".join(yolo_line(s, img.shape[1], img.shape[0]) for s in ss) + "\n")
             counts.setdefault(view, {"train": 0, "val": 0})[split] += 1
-    for view in counts:
+    if crops:
+        counts["classify"] = finish_crop_set(tmp / "classify", crops)
+    for view in [v for v in counts if v != "classify"]:
         data = {"path": str((out / view).resolve()), "train": "images/train", "val": "images/val",
                 "names": dict(enumerate(categories))}
         (tmp / view / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))

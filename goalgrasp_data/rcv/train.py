@@ -1,6 +1,7 @@
-"""``gg-data rcv train``: one YOLO detector per view (front RGB, top, side), trained with
-ultralytics from model yamls (no downloaded weights), offline (STACK.md), on a label set written by
-``rcv.labels``. Writes ``MODEL_DIR/{view}.pt`` and ``MODEL_DIR/manifest.json``.
+"""``gg-data rcv train``: one YOLO detector per view (front RGB, top, side), and a crop classifier
+of the front boxes (``classify``, optional), trained with ultralytics from model yamls (no
+downloaded weights), offline (STACK.md), on a label set written by ``rcv.labels``. Writes
+``MODEL_DIR/{view}.pt`` and ``MODEL_DIR/manifest.json``.
 """
 
 from __future__ import annotations
@@ -15,8 +16,18 @@ from goalgrasp_data import __version__
 from goalgrasp_data.errors import ConfigError
 
 #: model yaml per view: the top view predicts oriented boxes (its yaw), the others axis-aligned ones
-MODEL_YAMLS = {"front": "yolov8n.yaml", "top": "yolov8n-obb.yaml", "side": "yolov8n.yaml"}
+#: and the crop classifier a classification model
+MODEL_YAMLS = {"front": "yolov8n.yaml", "top": "yolov8n-obb.yaml", "side": "yolov8n.yaml",
+               "classify": "yolov8n-cls.yaml"}
+#: the views every model has
 VIEWS = ("front", "top", "side")
+#: the crop classifier: models without it vote on the class with the detectors alone
+OPTIONAL_VIEWS = ("classify",)
+ALL_VIEWS = VIEWS + OPTIONAL_VIEWS
+
+
+def _has_view(labels_dir: Path, v: str) -> bool:
+    return (labels_dir / v / "train").is_dir() if v == "classify" else (labels_dir / v / "data.yaml").is_file()
 
 
 def cache_dir() -> Path:
@@ -84,23 +95,32 @@ def data_hash(labels_dir: Path) -> str:
 
 
 def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, imgsz: dict | int | None = None,
-              device: str = "cpu", seed: int = 0, batch: int = 16, views=VIEWS) -> dict:
-    """Train the per-view detectors; returns the manifest written to ``out/manifest.json``.
-    ``epochs`` and ``imgsz`` are one number for every view or a {view: number} mapping."""
+              device: str = "cpu", seed: int = 0, batch: dict | int = 16, views=None) -> dict:
+    """Train the per-view detectors and, where the label set has its crops, the crop classifier;
+    returns the manifest written to ``out/manifest.json``. ``epochs``, ``imgsz`` and ``batch`` are
+    one number for every view or a {view: number} mapping. ``views`` defaults to the three
+    detectors plus ``classify`` when the label set holds it."""
     labels_dir, out = Path(labels_dir), Path(out)
     man_path = labels_dir / "labels.json"
     if not man_path.is_file():
         raise ConfigError(f"{labels_dir}: not a label set (no labels.json); write one with `gg-data rcv labels`")
     labels = json.loads(man_path.read_text())
-    missing = [v for v in views if not (labels_dir / v / "data.yaml").is_file()]
+    if views is None:
+        views = VIEWS + tuple(v for v in OPTIONAL_VIEWS if _has_view(labels_dir, v))
+    missing = [v for v in views if not _has_view(labels_dir, v)]
     if missing:
         raise ConfigError(f"{labels_dir}: the label set has no {missing} view(s); it holds {labels['views']}")
-    sizes = {"front": 320, "top": labels["view_size_px"], "side": labels["view_size_px"]}
-    if isinstance(imgsz, int):
-        sizes = {v: imgsz for v in sizes}
+    from goalgrasp_data.rcv.labels import CROP_PX
+
+    sizes = {"front": 320, "top": labels["view_size_px"], "side": labels["view_size_px"], "classify": CROP_PX}
+    if isinstance(imgsz, int):                      # one size for the detectors; crops stay CROP_PX
+        sizes.update({v: imgsz for v in VIEWS})
     elif isinstance(imgsz, dict):
         sizes.update(imgsz)
+    if "classify" in views and sizes["classify"] != CROP_PX:
+        raise ConfigError(f"imgsz for classify is {sizes['classify']}, but the label set's crops are {CROP_PX} px")
     epochs = {v: int(epochs) for v in views} if isinstance(epochs, int) else {v: int(epochs[v]) for v in views}
+    batches = {v: int(batch) for v in views} if isinstance(batch, int) else {v: int(batch.get(v, 16)) for v in views}
     setup_ultralytics()
     from ultralytics import YOLO
 
@@ -110,8 +130,9 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     metrics = {}
     for v in views:
         model = YOLO(MODEL_YAMLS[v])
-        res = model.train(data=str((labels_dir / v / "data.yaml").resolve()), epochs=epochs[v], imgsz=sizes[v],
-                          device=device, seed=seed, deterministic=True, workers=0, batch=batch, plots=False,
+        data = labels_dir / v if v == "classify" else labels_dir / v / "data.yaml"
+        res = model.train(data=str(data.resolve()), epochs=epochs[v], imgsz=sizes[v],
+                          device=device, seed=seed, deterministic=True, workers=0, batch=batches[v], plots=False,
                           project=str(tmp / "runs"), name=v, exist_ok=True, verbose=False, amp=False)
         best = Path(res.save_dir) / "weights" / "best.pt"
         if not best.is_file():
@@ -140,7 +161,7 @@ def merge_manifests(parts: list[tuple[tuple[str, ...], dict]]) -> dict:
     (yamls, sizes, epochs, metrics, label-set hash) are taken from the group that trained them."""
     first = parts[0][1]
     out = {k: first[k] for k in ("schema_version", "generator", "classes", "seed", "labels")}
-    out["views"] = [v for v in VIEWS if any(v in vs for vs, _ in parts)]
+    out["views"] = [v for v in ALL_VIEWS if any(v in vs for vs, _ in parts)]
     for key in ("model_yamls", "imgsz", "epochs", "metrics"):
         out[key] = {v: m[key][v] for vs, m in parts for v in vs}
     out["data_sha256"] = {v: m["data_sha256"] if isinstance(m["data_sha256"], str) else m["data_sha256"][v]
@@ -167,7 +188,8 @@ def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path
     r = yaml.safe_load(Path(recipe_path).read_text())
     work, out = Path(work), Path(out)
     sc = r["scenes"]
-    per = {v: int(sc[v]) if isinstance(sc, dict) else int(sc) for v in VIEWS}
+    views_in = [v for v in ALL_VIEWS if not isinstance(sc, dict) or v in sc]
+    per = {v: int(sc[v]) if isinstance(sc, dict) else int(sc) for v in views_in}
     run_synth(work / "scenes", max(per.values()), seed=int(r["seed"]), mix=parse_mix(r["mix"]), progress=True)
     dirs = sorted((work / "scenes").glob("scene_*"))
     groups: dict[int, list[str]] = {}
@@ -180,7 +202,7 @@ def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path
                         val_fraction=float(r["val_fraction"]))
         dest = out if len(groups) == 1 else work / f"model_{n}"
         m = train_rcv(labels, dest, epochs=r["epochs"], imgsz=r["imgsz"], device=device, seed=int(r["seed"]),
-                      batch=int(r["batch"]), views=tuple(views))
+                      batch=r["batch"], views=tuple(views))
         parts.append((tuple(views), m))
     if len(groups) == 1:
         m = parts[0][1]
