@@ -118,6 +118,50 @@ def test_curved_uses_points_and_falls_back_to_box(rng):
     assert np.allclose(fb.T[:, 1], 0.0, atol=0.03) and np.all(fb.width < GRIPPER.w_max_m)
 
 
+def _lying_bar_points(rng, length, diam, yaw_deg, near_side_only=False, n=1500, noise=0.0015):
+    """Surface points of a round bar lying along x (rotated by yaw about z), in its box frame."""
+    a = rng.uniform(-0.5, 0.5, n) * length
+    phi = rng.uniform(0, np.pi if near_side_only else 2 * np.pi, n)      # near side: y < 0 half only
+    r = diam / 2
+    p = np.stack([a, -np.abs(r * np.cos(phi)) if near_side_only else r * np.cos(phi), r * np.sin(phi)], 1)
+    p = p[p[:, 2] > -r * 0.2]                                      # the camera sees the top
+    return p @ rot_z(np.deg2rad(yaw_deg))[:3, :3].T + rng.normal(0, noise, p.shape)
+
+
+def test_tool_grasps_close_square_to_the_axis(rng):
+    """A pen's grasps close perpendicular to its axis (a few degrees off and two parallel fingers
+    touch a thin bar at opposite ends of their pads), from noisy points; the grasp point is never
+    above the box top however noisy the highest points are."""
+    size = np.array([0.145, 0.012, 0.012])
+    pts = _lying_bar_points(rng, 0.145, 0.012, 0.0) + [0, 0, 0.0]
+    g = default_registry()["tool"](ShapeInput(size, pts, "pen"), GRIPPER, CFG, rng)
+    off_axis = np.degrees(np.arcsin(np.abs(g.closing[:, 0])))     # Y's component along the bar
+    assert off_axis.max() < 1.0
+    assert g.T[:, 2].max() <= size[2] / 2 + 1e-9
+
+
+def test_curved_centreline_stays_inside_the_box(rng):
+    """Seen from one side, a bar's silhouette middle leans towards the camera; a body as thick as
+    its box is wide has its middle on the box's axis, so both fingers clear it."""
+    size = np.array([0.24, 0.05, 0.05])
+    pts = _lying_bar_points(rng, 0.24, 0.05, 0.0, near_side_only=True)
+    g = default_registry()["curved"](ShapeInput(size, pts, "cucumber"), GRIPPER, CFG, rng)
+    assert np.abs(g.T[:, 1]).max() <= 0.05 / 2 * np.sin(CFG.line_tilt_rad) + 1e-6   # T: the axis moved round the section
+    assert np.all(g.width >= 0.05)
+
+
+def test_standing_tool_gets_side_grasps(rng):
+    """A screw standing on its head: horizontal side grasps around the upright body, over the
+    middle 60 % of its height."""
+    size = np.array([0.02, 0.02, 0.1])
+    g = default_registry()["tool"](ShapeInput(size, None, "screw"), GRIPPER, CFG, rng)
+    assert set(g.kind.tolist()) == {kind_code("tool_side")}
+    assert np.abs(g.approach[:, 2]).max() < 1e-9                  # X horizontal, into the axis
+    assert np.abs(g.T[:, 2]).max() <= 0.3 * 0.1 + 1e-9
+    np.testing.assert_allclose(np.linalg.norm(g.T[:, :2], axis=1), 0.01, atol=1e-9)
+    check_frames(g)
+
+
 def test_registry_is_explicit():
     reg = GraspRegistry()
     with pytest.raises(ConfigError, match="known: \\[\\]"):

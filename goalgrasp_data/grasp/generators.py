@@ -348,11 +348,13 @@ def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, 
 # curved (banana, cucumber) and tool (screw, pen): along a centreline from above
 # ----------------------------------------------------------------------------------------------
 
-def _centreline(shape: ShapeInput, cfg, bins: int = 12):
+def _centreline(shape: ShapeInput, cfg, bins: int = 12, degree: int = 2):
     """Centreline samples (k, 3), unit tangents (k, 3) and local thickness (k,) across the line,
-    in the box frame. From the points: bins along the points' main horizontal direction (PCA),
-    each bin's xy centroid and top z, thickness from the spread across the line. Without enough
-    points: the box's long axis at the top, thickness the smaller of the box's y and z extents."""
+    in the box frame (metres). From the points: bins along the points' main horizontal direction
+    (PCA), each bin's silhouette middle and top z, thickness from the spread across the line; the
+    middles are then fitted by a polynomial of ``degree`` (1: a straight tool, 2: a curved body)
+    that gives the line and its tangents. Without enough points: the box's long axis at the top,
+    thickness the smaller of the box's y and z extents."""
     s = np.asarray(shape.size, float)
     pts = shape.usable_points(cfg)
     if pts is None:
@@ -385,12 +387,28 @@ def _centreline(shape: ShapeInput, cfg, bins: int = 12):
     c = np.concatenate([mid_xy, top[:, None]], 1)[ok]
     thick = (wmax - wmin)[ok]
     if len(c) < 2:                       # too few slices hold points: the box's axis instead
-        return _centreline(ShapeInput(shape.size, None, shape.category, shape.params), cfg, bins)
-    tan2 = np.gradient(c[:, :2], axis=0)
-    tan = np.concatenate([tan2, np.zeros((len(c), 1))], 1)
+        return _centreline(ShapeInput(shape.size, None, shape.category, shape.params), cfg, bins, degree)
+    # a smooth line through the slice middles: a least-squares polynomial of the across offset
+    # in the along coordinate (degree 1, a straight line, for tools; 2 for curved bodies), whose
+    # derivative gives the tangents. Finite differences of the slices jittered by a millimetre
+    # or so, which turned the closing direction several degrees off a pen's axis.
+    mean = pts[:, :2].mean(0)
+    al, ac = (c[:, :2] - mean) @ u, (c[:, :2] - mean) @ v
+    coef = np.polyfit(al, ac, min(degree, len(c) - 1))
+    ac = np.polyval(coef, al)
+    slope = np.polyval(np.polyder(coef), al) if len(coef) > 1 else np.zeros(len(al))
+    c[:, :2] = mean + al[:, None] * u + ac[:, None] * v
+    tan = np.concatenate([u[None] + slope[:, None] * v[None], np.zeros((len(c), 1))], 1)
     tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-9)
     # visible points see only the near side: the body is at least as thick as its height
     thick = np.maximum(thick, np.minimum(s[2], s[1]))
+    # the visible silhouette leans towards the camera; a body of this thickness lies inside the
+    # box, so its middle is at most (box width - thickness) / 2 off the box's axis across the line
+    k = int(np.argmax(np.abs(v)))
+    half = np.maximum(s[k] - thick, 0.0) / 2
+    c[:, k] = np.clip(c[:, k], -half, half)
+    # each slice's top is its highest point, which depth noise lifts by millimetres: not above the box
+    c[:, 2] = np.minimum(c[:, 2], s[2] / 2)
     return c, tan, thick
 
 
@@ -433,8 +451,15 @@ def curved_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng
 
 def tool_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
     """Along the long axis near the centre (central 60 %): X down (tilted about the axis), Y
-    across, width = the local thickness plus clearance."""
-    c, tan, thick = _centreline(shape, cfg)
+    across, width = the local thickness plus clearance. A tool standing on an end (a screw on its
+    head: the box at least 1.5 times taller than wide) gets side grasps around its upright body
+    instead, on rings over the middle 60 % of its height (X radial, Y tangent)."""
+    s = np.asarray(shape.size, float)
+    if s[2] >= 1.5 * max(s[0], s[1]):
+        diam = float(np.mean(s[:2]))
+        return _ring_grasps(2, diam / 2, float(s[2]), np.zeros(3), gripper, cfg, rng,
+                            np.linspace(-0.3, 0.3, 5) * s[2], "tool_side", diam)
+    c, tan, thick = _centreline(shape, cfg, degree=1)
     return _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, "tool_top", central=0.6)
 
 

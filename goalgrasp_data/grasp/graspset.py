@@ -15,7 +15,7 @@ import numpy as np
 #: kinds of heuristic grasp (stored per grasp so consumers can tell them apart)
 KINDS = ("box_face", "sphere", "sphere_fingertip", "cylinder_side", "cylinder_cap", "cylinder_axial",
          "container_rim", "container_body", "container_handle", "container_lid", "curved_top",
-         "tool_top", "ring_rim", "ring_across", "external")
+         "tool_top", "ring_rim", "ring_across", "external", "tool_side")
 
 
 def kind_code(name: str) -> int:
