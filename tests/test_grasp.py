@@ -8,7 +8,8 @@ from goalgrasp_data.cli import main
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry import Box3D, look_at_cam, rot_z
 from goalgrasp_data.grasp.generators import (
-    GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along, sphere_grasps,
+    FINGERTIP_MARGIN_M, GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along,
+    sphere_grasps,
 )
 from goalgrasp_data.grasp.graspset import GraspSet, frames_from_xy, kind_code
 from goalgrasp_data.grasp.gripper import GripperSpec
@@ -100,7 +101,17 @@ def test_sphere_grasps_pass_through_centre(rng):
             assert np.all(g.width < GRIPPER.w_max_m)
             r = d / 2
             chord = 2 * np.sqrt(r ** 2 - (r - g.depth) ** 2)      # chord at the fingertips' depth
-            np.testing.assert_allclose(chord, g.width, rtol=1e-9)
+            np.testing.assert_allclose(chord, g.width - 2 * FINGERTIP_MARGIN_M, rtol=1e-9)   # clear by the margin
+    # a flattened body (an ellipsoid, 0.12 x 0.12 x 0.10): the fingertips still clear it, where a
+    # sphere of the grasp point's radius would put them into it
+    a = np.array([0.06, 0.06, 0.05])
+    g = sphere_grasps(ShapeInput(2 * a), GRIPPER, CFG, rng)
+    tip = (g.T + g.depth[:, None] * g.approach)[g.kind == kind_code("sphere_fingertip")]
+    h = (g.width / 2 - FINGERTIP_MARGIN_M)[g.kind == kind_code("sphere_fingertip")][:, None]
+    Y = g.closing[g.kind == kind_code("sphere_fingertip")]
+    e = np.stack([(((tip + s * h * Y) / a) ** 2).sum(1) for s in (-1, 1)], 1)   # 1 on the surface
+    assert len(tip) > 100 and np.all(e >= 1 - 1e-9)             # both fingers at least the margin clear
+    np.testing.assert_allclose(e.min(1), 1.0, atol=1e-6)        # and one exactly there
 
 
 def test_curved_uses_points_and_falls_back_to_box(rng):

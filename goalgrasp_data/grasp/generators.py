@@ -179,12 +179,16 @@ def box_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -
 # sphere: X through the centre, random roll, width = the ellipsoid's extent along Y
 # ----------------------------------------------------------------------------------------------
 
+#: a fingertip grasp's fingers stop where they clear the body by this much on each side (m)
+FINGERTIP_MARGIN_M = 0.006
+
+
 def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
     """Points p on the ellipsoid inscribed in the box (semi-axes size/2), X = -p/|p| through the
     centre, Y a random roll about X; width = the ellipsoid's extent along Y,
     2 sqrt(sum (a_i Y_i)^2); depth min(|p|, gd). Where that width exceeds w_max, a fingertip
-    grasp instead: the fingers stop at depth delta where the chord across the body equals
-    0.9 w_max, delta = r - sqrt(r^2 - (0.45 w_max)^2) (r = |p|)."""
+    grasp instead: opening 0.9 w_max, the fingertips at the depth where the ellipsoid's
+    half-width along Y is ``FINGERTIP_MARGIN_M`` less than half the opening."""
     a = np.asarray(shape.size, float) / 2
     n = 12 * cfg.samples
     u = rng.normal(size=(n, 3))
@@ -197,10 +201,20 @@ def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng
     w = 2 * np.sqrt(((a * R[:, :, 1]) ** 2).sum(1))
     d = np.minimum(r, gripper.finger_depth_m)
     wide = w >= gripper.w_max_m
-    chord = 0.9 * gripper.w_max_m
-    delta = r - np.sqrt(np.maximum(r ** 2 - (chord / 2) ** 2, 0.0))
-    w = np.where(wide, chord, w)
-    d = np.where(wide, np.minimum(delta, gripper.finger_depth_m), d)
+    opening = 0.9 * gripper.w_max_m
+    # fingertips where the body's half-width along Y is the half opening less a margin: the
+    # smallest delta >= 0 with p + delta X +- h Y on the ellipsoid, h = opening / 2 - margin
+    # (a quadratic in delta; a sphere's r - sqrt(r^2 - h^2) understated it on flattened bodies)
+    h = opening / 2 - FINGERTIP_MARGIN_M
+    Xa = R[:, :, 0] / a
+    A = (Xa ** 2).sum(1)
+    delta = np.full(n, np.inf)
+    for side in (-1.0, 1.0):                       # both fingers clear: the shallower of the two
+        q = (p + side * h * R[:, :, 1]) / a
+        B, C = 2 * (q * Xa).sum(1), (q ** 2).sum(1) - 1
+        delta = np.minimum(delta, (-B - np.sqrt(np.maximum(B ** 2 - 4 * A * C, 0.0))) / (2 * A))
+    w = np.where(wide, opening, w)
+    d = np.where(wide, np.clip(delta, 1e-3, gripper.finger_depth_m), d)
     out = _make(R, p, w, d, "sphere")
     out.kind[wide] = kind_code("sphere_fingertip")
     return out
