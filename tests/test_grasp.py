@@ -8,7 +8,7 @@ from goalgrasp_data.cli import main
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry import Box3D, look_at_cam, rot_z
 from goalgrasp_data.grasp.generators import (
-    FINGERTIP_MARGIN_M, GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along,
+    FINGERTIP_MARGIN_M, PAST_AXIS, GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along,
     sphere_grasps,
 )
 from goalgrasp_data.grasp.graspset import GraspSet, frames_from_xy, kind_code
@@ -149,6 +149,8 @@ def test_tool_grasps_close_square_to_the_axis(rng):
     off_axis = np.degrees(np.arcsin(np.abs(g.closing[:, 0])))     # Y's component along the bar
     assert off_axis.max() < 1.0
     assert g.T[:, 2].max() <= size[2] / 2 + 1e-9
+    # the fingertips reach past the bar's axis (its widest line across Y), 6 mm below T
+    assert len(g) == 6 * CFG.samples and np.all(g.depth >= PAST_AXIS * 0.006 - 1e-12)
 
 
 def test_curved_centreline_stays_inside_the_box(rng):

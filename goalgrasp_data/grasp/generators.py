@@ -426,14 +426,20 @@ def _centreline(shape: ShapeInput, cfg, bins: int = 12, degree: int = 2):
     return c, tan, thick
 
 
+#: line grasps keep the fingertips at least this many section radii past the grasp point
+PAST_AXIS = 1.05
+
+
 def _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, kind, central: float):
     """Grasps from above along a centreline: T at line samples in the central fraction, X down
-    tilted about the line by U(-tilt, tilt) (so also from the sides), Y across the line."""
+    tilted about the line by U(-tilt, tilt) (so also from the sides), Y across the line. Up to
+    6 x ``samples`` grasps: three times as many are drawn, and the first that reach past the
+    bar's axis kept (``PAST_AXIS``)."""
     k = len(c)
     keep = np.abs(np.linspace(-1, 1, k)) <= central
     c, tan, thick = c[keep], tan[keep], thick[keep]
     m = cfg.samples
-    j = rng.integers(0, len(c), 2 * m * 3)
+    j = rng.integers(0, len(c), 3 * 2 * m * 3)
     ang = rng.uniform(-cfg.line_tilt_rad, cfg.line_tilt_rad, len(j))
     up = np.array([0, 0, 1.0])
     across = np.cross(up, tan[j])
@@ -452,7 +458,10 @@ def _top_line_grasps(c, tan, thick, shape, gripper, cfg, rng, kind, central: flo
             - 0.5 * gripper.finger_width_m * np.abs(R[:, 2, 2]))
     d_table = lift / np.maximum(-R[:, 2, 0], 1e-6)
     d = np.clip(np.minimum(1.5 * r, d_table), 1e-3, gripper.finger_depth_m)
-    return _make(R, T, w, d, kind)
+    # a round bar is pinched on its widest line across Y, which is its axis, r past T: grasps
+    # whose fingertips stop short of it (steep tilts near the table) only touch its upper flanks
+    ok = np.flatnonzero(d >= PAST_AXIS * r)[:2 * m * 3]
+    return _make(R[ok], T[ok], w[ok], d[ok], kind)
 
 
 def curved_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
