@@ -8,7 +8,7 @@ from goalgrasp_data.cli import main
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry import Box3D, look_at_cam, rot_z
 from goalgrasp_data.grasp.generators import (
-    FINGERTIP_MARGIN_M, PAST_AXIS, GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along,
+    FINGERTIP_MARGIN_M, PAST_AXIS, SPHERE_SPARE_M, GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along,
     sphere_grasps,
 )
 from goalgrasp_data.grasp.graspset import GraspSet, frames_from_xy, kind_code
@@ -94,7 +94,8 @@ def test_sphere_grasps_pass_through_centre(rng):
         np.testing.assert_allclose(np.linalg.norm(proj, axis=1), 0.0, atol=1e-12)
         np.testing.assert_allclose(np.linalg.norm(g.T, axis=1), d / 2)
         if d < GRIPPER.w_max_m:
-            np.testing.assert_allclose(g.width, d)              # diameter along Y
+            # the diameter along Y plus the clearance, as far as w_max allows
+            np.testing.assert_allclose(g.width, min(d + CFG.clearance_m, GRIPPER.w_max_m - SPHERE_SPARE_M))
             assert np.all(g.kind == kind_code("sphere"))
         else:                                                   # fingertip grasps on a chord
             assert np.all(g.kind == kind_code("sphere_fingertip"))

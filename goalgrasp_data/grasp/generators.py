@@ -179,6 +179,8 @@ def box_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -
 # sphere: X through the centre, random roll, width = the ellipsoid's extent along Y
 # ----------------------------------------------------------------------------------------------
 
+#: a body grasp on a sphere opens at most to w_max less this (m), so Eq. 4 keeps it
+SPHERE_SPARE_M = 0.001
 #: a fingertip grasp's fingers stop where they clear the body by this much on each side (m)
 FINGERTIP_MARGIN_M = 0.006
 
@@ -186,7 +188,8 @@ FINGERTIP_MARGIN_M = 0.006
 def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
     """Points p on the ellipsoid inscribed in the box (semi-axes size/2), X = -p/|p| through the
     centre, Y a random roll about X; width = the ellipsoid's extent along Y,
-    2 sqrt(sum (a_i Y_i)^2); depth min(|p|, gd). Where that width exceeds w_max, a fingertip
+    2 sqrt(sum (a_i Y_i)^2), plus ``clearance_m`` up to ``SPHERE_SPARE_M`` short of w_max; depth
+    min(|p|, gd). Where that width exceeds w_max, a fingertip
     grasp instead: opening 0.9 w_max, the fingertips at the depth where the ellipsoid's
     half-width along Y is ``FINGERTIP_MARGIN_M`` less than half the opening."""
     a = np.asarray(shape.size, float) / 2
@@ -201,6 +204,9 @@ def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng
     w = 2 * np.sqrt(((a * R[:, :, 1]) ** 2).sum(1))
     d = np.minimum(r, gripper.finger_depth_m)
     wide = w >= gripper.w_max_m
+    # open wider than the body by the clearance, as far as the gripper allows (a lemon's pointed
+    # ends stick out of the inscribed ellipsoid)
+    w = np.where(wide, w, np.minimum(w + cfg.clearance_m, np.maximum(w, gripper.w_max_m - SPHERE_SPARE_M)))
     opening = 0.9 * gripper.w_max_m
     # fingertips where the body's half-width along Y is the half opening less a margin: the
     # smallest delta >= 0 with p + delta X +- h Y on the ellipsoid, h = opening / 2 - margin
