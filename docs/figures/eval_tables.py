@@ -1,10 +1,12 @@
-"""Write docs/eval_grasps.md from two `gg-data eval-grasps --json` results (gt and visible boxes).
+"""Write docs/eval_grasps.md from the `gg-data eval-grasps --json` results with gt, visible and
+RCV boxes.
 
-Run (about a minute):
+Run (a few minutes):
   .venv/bin/gg-data synth --out ev --scenes 40 --seed 101 --quiet
   .venv/bin/gg-data eval-grasps ev --boxes gt --json ev_gt.json
   .venv/bin/gg-data eval-grasps ev --boxes visible --json ev_vis.json
-  .venv/bin/python docs/figures/eval_tables.py ev_gt.json ev_vis.json
+  .venv/bin/gg-data eval-grasps ev --boxes rcv --json ev_rcv.json
+  .venv/bin/python docs/figures/eval_tables.py ev_gt.json ev_vis.json ev_rcv.json
 """
 
 from __future__ import annotations
@@ -22,9 +24,14 @@ def f(x):
     return f"{x:.3f}" if x is not None else "-"
 
 
-def main(gt_path, vis_path, out=ROOT / "docs" / "eval_grasps.md"):
+def main(gt_path, vis_path, rcv_path, out=ROOT / "docs" / "eval_grasps.md"):
     gt_all = json.loads(Path(gt_path).read_text())
+    rc_all = json.loads(Path(rcv_path).read_text())
+    rc = rc_all["summary"]
     gt, vi, objs = gt_all["summary"], json.loads(Path(vis_path).read_text())["summary"], gt_all["objects"]
+    rcv_rows = [f"| {k} | {rc[k]['objects']} | {f(rc[k]['top5_m_beta'])} | {f(rc[k]['top5_success'])} | "
+                f"{f(gt[k]['top5_m_beta'])} |" for k in SPLITS[:5]]
+    rcv_found = sum(o["successful"] > 0 for o in rc_all["objects"])
     mixes = {}
     for o in objs:
         mixes.setdefault(o["mix"], set()).add(o["scene"])
@@ -42,10 +49,13 @@ def main(gt_path, vis_path, out=ROOT / "docs" / "eval_grasps.md"):
             .replace("{SCENES}", str(gt["scenes"])).replace("{MIX}", mix_text).replace("{OBJECTS}", str(len(objs)))
             .replace("{SPLIT_ROWS}", "\n".join(rows)).replace("{CLASS_ROWS}", "\n".join(cls))
             .replace("{CATEGORY_ROWS}", "\n".join(cats)).replace("{GT_OVERALL}", f(gt["overall"]["top5_m_beta"]))
-            .replace("{GT_GRASPABLE}", f(gt["graspable_objects"]["top5_m_beta"])))
+            .replace("{GT_GRASPABLE}", f(gt["graspable_objects"]["top5_m_beta"]))
+            .replace("{GT_GRASPABLE_SUCCESS}", f(gt["graspable_objects"]["top5_success"]))
+            .replace("{RCV_ROWS}", "\n".join(rcv_rows)).replace("{RCV_WITH_SUCCESS}", str(rcv_found))
+            .replace("{GRASPABLE_N}", str(gt["graspable_objects"]["objects"])))
     out.write_text(text)
     print(f"wrote {out}")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    main(sys.argv[1], sys.argv[2], sys.argv[3])
