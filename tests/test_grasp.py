@@ -8,7 +8,7 @@ from goalgrasp_data.cli import main
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry import Box3D, look_at_cam, rot_z
 from goalgrasp_data.grasp.generators import (
-    FINGERTIP_MARGIN_M, PAST_AXIS, SPHERE_SPARE_M, GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along,
+    FINGERTIP_MARGIN_M, PAST_AXIS, OPENING_SPARE_M, GraspConfig, GraspRegistry, ShapeInput, box_grasps, default_registry, extent_along,
     sphere_grasps,
 )
 from goalgrasp_data.grasp.graspset import GraspSet, frames_from_xy, kind_code
@@ -95,7 +95,7 @@ def test_sphere_grasps_pass_through_centre(rng):
         np.testing.assert_allclose(np.linalg.norm(g.T, axis=1), d / 2)
         if d < GRIPPER.w_max_m:
             # the diameter along Y plus the clearance, as far as w_max allows
-            np.testing.assert_allclose(g.width, min(d + CFG.clearance_m, GRIPPER.w_max_m - SPHERE_SPARE_M))
+            np.testing.assert_allclose(g.width, min(d + CFG.clearance_m, GRIPPER.w_max_m - OPENING_SPARE_M))
             assert np.all(g.kind == kind_code("sphere"))
         else:                                                   # fingertip grasps on a chord
             assert np.all(g.kind == kind_code("sphere_fingertip"))
@@ -364,3 +364,16 @@ def test_scene_without_objects_gives_an_empty_result_with_all_fields(catalogue):
     assert len(res.grasps) == 0 and res.offsets.tolist() == [0]
     for k in ("filter_bits", "stability", "d1", "d2", "score", "object_id"):
         assert res.grasps.extra[k].shape == (0,)
+
+
+def test_round_bodies_open_by_the_clearance_up_to_w_max(rng):
+    """Side grasps on a cylinder open to its diameter plus the clearance, but no wider than
+    w_max less the spare, so a 75 mm can still passes Eq. 4; a 90 mm one keeps its diameter
+    and fails Eq. 4 as it should."""
+    from goalgrasp_data.grasp.generators import cylinder_grasps, opening_for
+
+    for diam, want in ((0.05, 0.05 + CFG.clearance_m), (0.075, GRIPPER.w_max_m - OPENING_SPARE_M), (0.09, 0.09)):
+        g = cylinder_grasps(ShapeInput(np.array([diam, diam, 0.2])), GRIPPER, CFG, rng)
+        side = g.kind == kind_code("cylinder_side")
+        np.testing.assert_allclose(g.width[side], want)
+        assert opening_for(diam, GRIPPER, CFG) == pytest.approx(want)

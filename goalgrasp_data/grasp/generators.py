@@ -123,6 +123,15 @@ def _make(R, T, w, d, kind: str) -> GraspSet:
                     np.broadcast_to(np.asarray(d, float), (n,)).copy(), np.full(n, kind_code(kind), np.int16))
 
 
+def opening_for(extent, gripper: GripperSpec, cfg: GraspConfig):
+    """The finger opening (m) for a body ``extent`` (m) across the closing direction: the extent
+    plus ``clearance_m``, but no more than ``OPENING_SPARE_M`` short of w_max (never less than
+    the extent), so a body that fits keeps passing Eq. 4. Grasps sized from a box need the room:
+    a detected box a few millimetres short of the body would otherwise put the fingers into it."""
+    e = np.asarray(extent, float)
+    return np.minimum(e + cfg.clearance_m, np.maximum(e, gripper.w_max_m - OPENING_SPARE_M))
+
+
 def _perpendicular(X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A random unit vector perpendicular to each row of X (n, 3)."""
     r = rng.normal(size=X.shape)
@@ -179,8 +188,8 @@ def box_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -
 # sphere: X through the centre, random roll, width = the ellipsoid's extent along Y
 # ----------------------------------------------------------------------------------------------
 
-#: a body grasp on a sphere opens at most to w_max less this (m), so Eq. 4 keeps it
-SPHERE_SPARE_M = 0.001
+#: an opening sized from an extent stops this short of w_max (m), so Eq. 4 keeps what fits
+OPENING_SPARE_M = 0.001
 #: a fingertip grasp's fingers stop where they clear the body by this much on each side (m)
 FINGERTIP_MARGIN_M = 0.006
 
@@ -188,7 +197,7 @@ FINGERTIP_MARGIN_M = 0.006
 def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
     """Points p on the ellipsoid inscribed in the box (semi-axes size/2), X = -p/|p| through the
     centre, Y a random roll about X; width = the ellipsoid's extent along Y,
-    2 sqrt(sum (a_i Y_i)^2), plus ``clearance_m`` up to ``SPHERE_SPARE_M`` short of w_max; depth
+    2 sqrt(sum (a_i Y_i)^2), opened by ``opening_for``; depth
     min(|p|, gd). Where that width exceeds w_max, a fingertip
     grasp instead: opening 0.9 w_max, the fingertips at the depth where the ellipsoid's
     half-width along Y is ``FINGERTIP_MARGIN_M`` less than half the opening."""
@@ -206,7 +215,7 @@ def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng
     wide = w >= gripper.w_max_m
     # open wider than the body by the clearance, as far as the gripper allows (a lemon's pointed
     # ends stick out of the inscribed ellipsoid)
-    w = np.where(wide, w, np.minimum(w + cfg.clearance_m, np.maximum(w, gripper.w_max_m - SPHERE_SPARE_M)))
+    w = np.where(wide, w, opening_for(w, gripper, cfg))
     opening = 0.9 * gripper.w_max_m
     # fingertips where the body's half-width along Y is the half opening less a margin: the
     # smallest delta >= 0 with p + delta X +- h Y on the ellipsoid, h = opening / 2 - margin
@@ -260,7 +269,7 @@ def _ring_grasps(axis: int, radius: float, length: float, centre_shift, gripper,
         keep = -(X @ skip_dir) < np.cos(np.deg2rad(40))
     R = frames_from_xy(X[keep], Y[keep])
     d = min(radius, gripper.finger_depth_m)
-    return _make(R, T[keep], width, d, kind)
+    return _make(R, T[keep], opening_for(width, gripper, cfg), d, kind)
 
 
 def cylinder_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
@@ -281,7 +290,7 @@ def cylinder_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, r
     for sign in (-1, 1):
         X = np.repeat(-sign * E[k][None], m, axis=0)
         R = frames_from_xy(X, _perpendicular(X, rng))
-        caps.append(_make(R, np.repeat(sign * L / 2 * E[k][None], m, 0), diam,
+        caps.append(_make(R, np.repeat(sign * L / 2 * E[k][None], m, 0), opening_for(diam, gripper, cfg),
                           min(L / 2, gripper.finger_depth_m), "cylinder_cap"))
     sets = [side] + caps
     if L < gripper.w_max_m:
@@ -528,7 +537,7 @@ def ring_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) 
     X = np.repeat(np.array([[0, 0, -1.0]]), m, 0)
     R = frames_from_xy(X, np.repeat(E[axis][None], m, 0))
     R = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad / 2, cfg.tilt_rad / 2, m))
-    return _make(R, T, s[axis], min(gripper.finger_depth_m, s[2] / 2), "ring_across")
+    return _make(R, T, opening_for(s[axis], gripper, cfg), min(gripper.finger_depth_m, s[2] / 2), "ring_across")
 
 
 def default_registry() -> GraspRegistry:
