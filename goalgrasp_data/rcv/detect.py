@@ -57,7 +57,7 @@ class Detection:
 
 
 class RCVModel:
-    """A model folder: ``manifest.json`` and ``{front,top,side}.pt``, loaded lazily."""
+    """A model folder: ``manifest.json``, ``{front,top,side}.pt`` and optionally ``classify.pt``, loaded lazily."""
 
     def __init__(self, model_dir: str | Path | None = None):
         self.dir = Path(model_dir) if model_dir else DEFAULT_MODEL
