@@ -377,3 +377,18 @@ def test_round_bodies_open_by_the_clearance_up_to_w_max(rng):
         side = g.kind == kind_code("cylinder_side")
         np.testing.assert_allclose(g.width[side], want)
         assert opening_for(diam, GRIPPER, CFG) == pytest.approx(want)
+
+
+def test_box_clearance_is_off_by_default_and_opens_alg1_widths(rng):
+    """Alg. 1's width is the box's extent along Y unless box_clearance_m asks for room."""
+    from dataclasses import replace
+
+    size = np.array([0.05, 0.07, 0.2])
+    g0 = box_grasps(ShapeInput(size), GRIPPER, CFG, rng)
+    np.testing.assert_allclose(g0.width, extent_along(size, g0.closing))
+    g1 = box_grasps(ShapeInput(size), GRIPPER, replace(CFG, box_clearance_m=0.012), rng)
+    e = extent_along(size, g1.closing)
+    np.testing.assert_allclose(g1.width, np.minimum(e + 0.012, np.maximum(e, GRIPPER.w_max_m - OPENING_SPARE_M)))
+    assert (g1.width > e).any() and np.all(g1.width >= e)
+    with pytest.raises(ConfigError, match="box_clearance_m"):
+        GraspConfig(box_clearance_m=-0.01)

@@ -32,7 +32,11 @@ class GraspConfig:
     th0 : Eq. 2 threshold on 1 - cos(X, g) (DESIGN.md: 1.05). th1_m : Eq. 3 height above the
     table (0.015 m). th2_m : Eq. 5 clearance to other boxes (0.03 m). alpha : Eq. 6 weight (0.5).
     min_points : object points needed to use them instead of the box alone.
-    clearance_m : extra opening beyond an object's extent for grasps sized from points.
+    clearance_m : extra opening beyond an object's extent for grasps sized from points or from
+    round bodies' boxes (``opening_for``).
+    box_clearance_m : the same for Alg. 1's box grasps; 0 (the default) keeps the paper's width,
+    the box's exact extent along Y. With detected boxes, which run a few millimetres short, a
+    clearance keeps the fingers out of the body (docs/grasp_generators.md).
     rim_width_m : finger opening for rim and handle grasps (straddles a wall or bar).
     rim_depth_m : how far the fingers reach over a container's rim.
     rim_tilt_rad : random tilt about Y of rim grasps (containers, rings), in [-r, r].
@@ -49,6 +53,7 @@ class GraspConfig:
     alpha: float = 0.5
     min_points: int = 60
     clearance_m: float = 0.012
+    box_clearance_m: float = 0.0
     rim_width_m: float = 0.022
     rim_depth_m: float = 0.012
     rim_tilt_rad: float = 0.2
@@ -61,7 +66,7 @@ class GraspConfig:
             raise ConfigError(f"grasp.samples must be >= 1, got {self.samples}")
         if not 0 <= self.alpha <= 1:
             raise ConfigError(f"grasp.alpha must be in [0, 1], got {self.alpha}")
-        for f in ("th1_m", "th2_m", "clearance_m", "rim_width_m", "tilt_rad", "table_clearance_m"):
+        for f in ("th1_m", "th2_m", "clearance_m", "box_clearance_m", "rim_width_m", "tilt_rad", "table_clearance_m"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"grasp.{f} must be >= 0, got {getattr(self, f)}")
 
@@ -123,13 +128,14 @@ def _make(R, T, w, d, kind: str) -> GraspSet:
                     np.broadcast_to(np.asarray(d, float), (n,)).copy(), np.full(n, kind_code(kind), np.int16))
 
 
-def opening_for(extent, gripper: GripperSpec, cfg: GraspConfig):
+def opening_for(extent, gripper: GripperSpec, cfg: GraspConfig, clearance_m: float | None = None):
     """The finger opening (m) for a body ``extent`` (m) across the closing direction: the extent
-    plus ``clearance_m``, but no more than ``OPENING_SPARE_M`` short of w_max (never less than
+    plus ``clearance_m`` (default ``cfg.clearance_m``), but no more than ``OPENING_SPARE_M`` short of w_max (never less than
     the extent), so a body that fits keeps passing Eq. 4. Grasps sized from a box need the room:
     a detected box a few millimetres short of the body would otherwise put the fingers into it."""
     e = np.asarray(extent, float)
-    return np.minimum(e + cfg.clearance_m, np.maximum(e, gripper.w_max_m - OPENING_SPARE_M))
+    c = cfg.clearance_m if clearance_m is None else clearance_m
+    return np.minimum(e + c, np.maximum(e, gripper.w_max_m - OPENING_SPARE_M))
 
 
 def _perpendicular(X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -179,6 +185,8 @@ def box_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -
     R = frames_from_xy(X, Y)
     T = p.reshape(-1, 3)
     w = extent_along(s, Y)
+    if cfg.box_clearance_m > 0:
+        w = opening_for(w, gripper, cfg, cfg.box_clearance_m)
     d = min(h.min(), gripper.finger_depth_m)
     tilt = rotate_about_closing(R, rng.uniform(-cfg.tilt_rad, cfg.tilt_rad, len(R)))
     return _make(np.concatenate([R, tilt]), np.concatenate([T, T]), np.concatenate([w, w]), d, "box_face")
