@@ -124,10 +124,14 @@ def test_size_prior_tells_a_pen_from_a_screw():
     assert ll[1] > ll[0]
 
 
-def test_shipped_model_carries_a_size_prior():
+def test_shipped_model_carries_a_size_prior_a_classifier_and_its_evaluation():
     m = RCVModel()
     assert set(m.size_prior) == set(m.classes)
     assert all(v["n"] >= 30 for v in m.size_prior.values())
+    assert m.has_classifier and m.manifest["imgsz"]["classify"] == 96
+    ev = m.manifest["evaluation"]["heldout_seed999"]               # the figures docs/rcv.md shows
+    assert ev["seed"] == 999 and set(ev["bins"]) == {"visible>=0.9", "visible 0.5-0.9", "visible<0.5"}
+    assert 0 < ev["bins"]["visible>=0.9"]["AP25"] <= 1
 
 
 def test_group_front_keeps_one_box_per_object_and_its_other_classes_as_votes():
