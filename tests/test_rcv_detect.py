@@ -202,3 +202,33 @@ def test_crop_set_gives_both_splits_every_class(tmp_path):
     for sp in ("train", "val"):
         assert sorted(p.name for p in (tmp_path / sp).iterdir()) == ["apple", "pen", "tape"]
     assert len((tmp_path / "crops.txt").read_text().split()) == 6
+
+
+def test_point_proposals_cover_what_no_box_explains(catalogue):
+    """With no detections, the proposals cover every object that shows enough pixels (each
+    object's projected box overlaps one); with the true boxes given, nothing is left over."""
+    from goalgrasp_data.geometry.transforms import invert_rigid
+    from goalgrasp_data.rcv.detect import iou_xyxy, point_proposals
+    from goalgrasp_data.rcv.labels import front_box
+
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=4242, index=1, mix="multi")
+    T = scene.camera.table_from_cam
+    pb = point_proposals(scene, [], T)
+    assert pb.shape[1] == 4 and len(pb) >= 1
+    big = [o for o in scene.gt.objects if o.visible_fraction > 0.5 and o.box_table.size.min() > 0.02]
+    for o in big:
+        fb = front_box(o.box_table, scene.camera, invert_rigid(T))
+        assert iou_xyxy(pb, fb[None]).max() > 0.1, o.category
+    assert len(point_proposals(scene, [o.box_table for o in scene.gt.objects], T)) == 0
+
+
+def test_proposals_pass_marks_its_detections(model, catalogue):
+    """The second pass only adds: without it the detections are the front detector's alone, and
+    every detection says where its box came from."""
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=4242, index=1, mix="multi")
+    T = scene.camera.table_from_cam
+    a = detect_scene(scene, model, T, proposals=False)
+    b = detect_scene(scene, model, T)
+    assert all(d.source == "front" for d in a) and {d.source for d in b} <= {"front", "points"}
+    assert len([d for d in b if d.source == "front"]) == len(a)
+    assert all(d.confidence < model.detect_conf for d in b if d.source == "points")

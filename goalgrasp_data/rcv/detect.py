@@ -9,6 +9,9 @@
 3. The next level keeps the points inside that box (grown by ``GROW_M``) and renders views
    centred on it; repeat until the box changes less than ``iou_stop`` or ``max_levels``.
 All crops of a level go to the detectors in one batched call per view.
+4. A second pass (ours) lifts boxes around the above-table points that no lifted box holds
+   (``point_proposals``: DBSCAN clusters, projected to pixel boxes), with a confidence below the
+   front detector's, so objects the front detector missed (thin, or mostly hidden) are found.
 Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same object and lose their
 box (``suppress_duplicates``). Outputs per object: Box3D in the table frame and in the camera frame,
 class (the one with the most confidence summed over the front view, the crop classifier and every
@@ -44,7 +47,8 @@ class Detection:
     """One RCV object. box_table : yaw-only Box3D, table frame, metres. category, confidence.
     points_table : (n, 3) the frustum points inside the box. front_box : [u0, v0, u1, v1] px.
     levels : recursion levels run. stop : "converged" | "max_levels" | a failure reason
-    (then box_table is None)."""
+    (then box_table is None). source : "front" (the front detector's box) or "points" (a box
+    around points no front detection explained, ``point_proposals``)."""
 
     category: str
     confidence: float
@@ -54,6 +58,7 @@ class Detection:
     levels: int = 0
     stop: str = ""
     view_conf: dict = field(default_factory=dict)
+    source: str = "front"
 
 
 class RCVModel:
@@ -304,13 +309,83 @@ def refine_with_points(box: Box3D, points_table: np.ndarray) -> Box3D:
 
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
-                 refine: bool = True, use_size_prior: bool = True) -> list[Detection]:
+                 refine: bool = True, use_size_prior: bool = True, proposals: bool = True) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
     ``conf`` is the front-view threshold (default: the model's ``detect_conf``). ``refine``
     corrects the final boxes with ``refine_with_points``; ``use_size_prior`` weighs the class vote
-    by ``size_log_likelihood`` when the model has a size prior."""
+    by ``size_log_likelihood`` when the model has a size prior. ``proposals``: a second pass
+    lifts boxes around the points no detection explained (``point_proposals``), with
+    confidence ``PROPOSAL_CONF``, for objects the front detector missed."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     boxes, cls, confs, fvotes = group_front(front, len(model.classes))
+    args = (max_levels, iou_stop, timings, refine, use_size_prior)
+    dets = _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, *args)
+    if proposals:
+        pb = point_proposals(scene, [d.box_table for d in dets if d.box_table is not None], table_from_cam)
+        extra = _lift_front_boxes(scene, model, table_from_cam, pb, np.zeros(len(pb), int),
+                                  np.full(len(pb), PROPOSAL_CONF), np.zeros((len(pb), len(model.classes))),
+                                  min(max_levels, PROPOSAL_LEVELS), *args[1:])
+        for d in extra:
+            d.source = "points"
+        dets += extra
+    return suppress_duplicates(dets)
+
+
+#: second pass (measured on three held-out sets, shipped model; docs/rcv.md): half-hidden objects
+#: found 66 % -> 82 % (seed 997), mean IoU 0.421 -> 0.505; objects >= 90 % visible unchanged or
+#: better. Below the front detector's own confidences, so a proposal never outranks a detection
+PROPOSAL_CONF = 0.02
+PROPOSAL_LEVELS = 1
+#: pixels whose points (table frame) are higher than this may seed a proposal (the table's fringe is not)
+PROPOSAL_MIN_Z_M = 0.008
+#: points within this of a detected box are explained by it
+PROPOSAL_MARGIN_M = 0.01
+#: the smallest blob of such pixels (full-resolution count, after a 3 x 3 opening) that becomes a proposal
+PROPOSAL_MIN_PIXELS = 150
+#: the mask is built on every PROPOSAL_STRIDE-th row and column (a proposal only needs a blob's extent)
+PROPOSAL_STRIDE = 2
+
+
+def point_proposals(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray) -> np.ndarray:
+    """Front boxes (k, 4) xyxy pixels around the blobs of pixels whose points (table frame,
+    metres) are above the table and in none of ``boxes_table`` (grown by ``PROPOSAL_MARGIN_M``):
+    a 3 x 3 opening of that pixel mask (on every ``PROPOSAL_STRIDE``-th pixel), its 8-connected
+    components (OpenCV) of at least
+    ``PROPOSAL_MIN_PIXELS``, each bounding box grown by 15 % and 3 px. The cross views then lift
+    them like front boxes, and the crop classifier and the cross views give their class."""
+    import cv2
+
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    H, W = scene.depth.shape[:2]
+    S = PROPOSAL_STRIDE
+    pts, px = backproject(scene.depth, scene.camera.K, stride=S)
+    px = px // S
+    pts = transform_points(table_from_cam, pts)
+    free = pts[:, 2] > PROPOSAL_MIN_Z_M
+    if boxes_table and free.any():
+        held = points_in_boxes(pts[free], [b.center for b in boxes_table], [b.size for b in boxes_table],
+                               [b.R for b in boxes_table], margin=PROPOSAL_MARGIN_M).any(axis=1)
+        free[np.flatnonzero(free)[held]] = False
+    mask = np.zeros(((H + S - 1) // S, (W + S - 1) // S), np.uint8)
+    mask[px[free, 1], px[free, 0]] = 1
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    st = stats[1:][stats[1:, cv2.CC_STAT_AREA] * S * S >= PROPOSAL_MIN_PIXELS].astype(np.float64)
+    if len(st) == 0:
+        return np.zeros((0, 4))
+    lo = S * st[:, [cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP]]
+    hi = lo + S * st[:, [cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT]] - 1
+    pad = 0.15 * (hi - lo) + 3
+    return np.concatenate([np.maximum(lo - pad, 0), np.minimum(hi + pad, [W - 1, H - 1])], 1)
+
+
+def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, max_levels, iou_stop, timings,
+                      refine, use_size_prior) -> list[Detection]:
+    """The recursion of ``detect_scene`` for a set of front boxes (k, 4) pixels with their
+    classes, confidences and class votes (k, n_classes): one Detection per box, duplicates
+    among them stopped between levels (not yet against other sets)."""
     probs = model.classify(scene.rgb, boxes, timings)
     if probs is not None:
         fvotes = fvotes + CLS_WEIGHT * probs
@@ -363,7 +438,8 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
                 st[0].stop = "max_levels"
         if level < max_levels:                        # duplicates stop before the next level
             live = [st for st in active if not st[0].stop and st[3] is not None]
-            suppress_duplicates(dets, among=[dets.index(st[0]) for st in live])
+            pos = {id(d): i for i, d in enumerate(dets)}       # by identity: Detection holds arrays
+            suppress_duplicates(dets, among=[pos[id(st[0])] for st in live])
             for st in live:
                 if st[0].box_table is None:
                     st[3] = None
@@ -385,7 +461,7 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     for d in dets:                                    # a failed later level keeps the last good box
         if d.box_table is None and not d.stop:
             d.stop = "not lifted"
-    return suppress_duplicates(dets)
+    return dets
 
 
 #: 3D boxes overlapping a more confident detection by more than this IoU are the same object
@@ -425,7 +501,7 @@ def detections_to_json(dets: list[Detection], table_from_cam: np.ndarray) -> dic
     objs = []
     for i, d in enumerate(dets):
         o = {"id": i + 1, "category": d.category, "confidence": d.confidence, "front_box_px": d.front_box.tolist(),
-             "levels": d.levels, "stop": d.stop, "view_conf": d.view_conf}
+             "levels": d.levels, "stop": d.stop, "view_conf": d.view_conf, "source": d.source}
         if d.box_table is not None:
             o["box_table"] = d.box_table.to_dict()
             o["box_cam"] = d.box_table.transformed(cam_from_table).to_dict()
