@@ -10,8 +10,8 @@
    centred on it; repeat until the box changes less than ``iou_stop`` or ``max_levels``.
 All crops of a level go to the detectors in one batched call per view.
 4. A second pass (ours) lifts boxes around the above-table points that no lifted box holds
-   (``point_proposals``: DBSCAN clusters, projected to pixel boxes), with a confidence below the
-   front detector's, so objects the front detector missed (thin, or mostly hidden) are found.
+   (``point_proposals``: connected blobs of those pixels), for one level, with a confidence below
+   the front detector's, so objects the front detector missed (thin, or mostly hidden) are found.
 Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same object and lose their
 box (``suppress_duplicates``). Outputs per object: Box3D in the table frame and in the camera frame,
 class (the one with the most confidence summed over the front view, the crop classifier and every
@@ -331,10 +331,12 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     return suppress_duplicates(dets)
 
 
-#: second pass (measured on three held-out sets, shipped model; docs/rcv.md): half-hidden objects
-#: found 66 % -> 82 % (seed 997), mean IoU 0.421 -> 0.505; objects >= 90 % visible unchanged or
-#: better. Below the front detector's own confidences, so a proposal never outranks a detection
+#: second pass (measured on three held-out sets, shipped model; docs/decisions.md): half-hidden
+#: objects found 66 % -> 79 % (seed 997), mean IoU 0.421 -> 0.504; objects >= 90 % visible
+#: unchanged or better. Below the front detector's own confidences, so a proposal never
+#: outranks a detection in 3D suppression or in AP
 PROPOSAL_CONF = 0.02
+#: recursion levels for proposals (two bought nothing on seed 997: 0.505 / 0.695 against 0.512 / 0.696)
 PROPOSAL_LEVELS = 1
 #: pixels whose points (table frame) are higher than this may seed a proposal (the table's fringe is not)
 PROPOSAL_MIN_Z_M = 0.008
