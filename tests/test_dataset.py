@@ -65,8 +65,23 @@ def assert_same_dataset(a: Path, b: Path):
             assert xa[k].dtype == xb[k].dtype and np.array_equal(xa[k], xb[k]), f"{sid}/{k}"
     ma = json.loads((a / "manifest.json").read_text())
     mb = json.loads((b / "manifest.json").read_text())
-    assert ma["shards"] == mb["shards"]                   # same shard layout too
-    assert {k: v for k, v in ma["scenes"].items()} == {k: v for k, v in mb["scenes"].items()}
+    # same shard layout and scene records too. HDF5 can lay out identical content in a file a byte
+    # or two longer or shorter (1-2 bytes of 2.7-5.4 MB in about one run of five of the crash
+    # test), so file sizes ("bytes") are compared to within 0.1 % and everything else exactly
+    assert_same_records(ma["shards"], mb["shards"])
+    assert sorted(ma["scenes"]) == sorted(mb["scenes"])
+    assert_same_records([ma["scenes"][k] for k in sorted(ma["scenes"])], [mb["scenes"][k] for k in sorted(mb["scenes"])])
+
+
+def assert_same_records(ra: list[dict], rb: list[dict]):
+    def strip(r):
+        return {k: v for k, v in r.items() if k != "bytes"}
+
+    assert [strip(r) for r in ra] == [strip(r) for r in rb]
+    for a, b in zip(ra, rb):
+        assert ("bytes" in a) == ("bytes" in b)
+        if "bytes" in a:
+            assert abs(a["bytes"] - b["bytes"]) <= 1e-3 * a["bytes"], (a, b)
 
 
 @pytest.fixture(scope="module")
