@@ -25,6 +25,7 @@ import numpy as np
 
 from goalgrasp_data.errors import GGDataError
 from goalgrasp_data.label.document import next_id
+from goalgrasp_data.rcv.detect import iou_xyxy
 
 SAME_IOU = 0.7
 
@@ -134,21 +135,14 @@ def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path) -> 
     return {"images": len(images), "objects": len(anns)}
 
 
-def _iou(a, b) -> float:
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def merge_boxes(doc: dict, boxes: list[tuple[str, list[float]]]) -> tuple[dict, int, int]:
     """Add imported ``(category, [u0, v0, u1, v1])`` boxes to a label document by the import rule
     (module docstring). Returns the new document, how many were added and skipped."""
     doc = json.loads(json.dumps(doc))
     added = skipped = 0
     for cat, b in boxes:
-        if any(o["category"] == cat and _iou(o["front"], b) >= SAME_IOU for o in doc["objects"]):
+        if any(o["category"] == cat and iou_xyxy(np.array([o["front"]], float), np.array([b], float))[0, 0] >= SAME_IOU
+               for o in doc["objects"]):
             skipped += 1
             continue
         doc["objects"].append({"id": next_id(doc), "category": cat, "source": "human",
