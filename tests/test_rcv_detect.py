@@ -232,3 +232,72 @@ def test_proposals_pass_marks_its_detections(model, catalogue):
     assert all(d.source == "front" for d in a) and {d.source for d in b} <= {"front", "points"}
     assert len([d for d in b if d.source == "front"]) == len(a)
     assert all(d.confidence < model.detect_conf for d in b if d.source == "points")
+
+
+def test_size_prior_allows_a_few_millimetres_on_thin_sides(model):
+    """A pen's box 5 mm too thick (0.017 m against 0.012) is still a pen with the shipped prior:
+    the prior widens each class's spread by ``SIZE_ABS_M`` relative to its size. Without that
+    widening the same box reads as a screw; a real screw's box stays a screw."""
+    import goalgrasp_data.rcv.detect as D
+
+    C, prior = model.classes, model.size_prior
+    pen, screw = C.index("pen"), C.index("screw")
+    ll = D.size_log_likelihood(np.array([0.13, 0.017, 0.016]), prior, C)
+    assert ll[pen] > ll[screw] + 2
+    ll = D.size_log_likelihood(np.array([0.09, 0.022, 0.02]), prior, C)
+    assert ll[screw] > ll[pen] + 2
+    old = D.SIZE_ABS_M
+    try:
+        D.SIZE_ABS_M = 0.0
+        ll = D.size_log_likelihood(np.array([0.13, 0.017, 0.016]), prior, C)
+        assert ll[pen] < ll[screw] + 1       # without it, the thick sides nearly outweigh the length
+    finally:
+        D.SIZE_ABS_M = old
+
+
+def test_pick_pair_takes_the_cross_view_boxes_the_front_box_sees(catalogue):
+    """A frustum holds the target and a neighbour behind it; the cross views find the neighbour
+    with more confidence. ``pick_pair`` lifts every (top, side) pair, projects it into the camera
+    and keeps the one that matches the front box: the target's pair for the target's front box,
+    the neighbour's for the neighbour's."""
+    from goalgrasp_data.geometry import Box3D
+    from goalgrasp_data.rcv.crossview import box_to_view_aabb, box_to_view_obb, views_for_points
+    from goalgrasp_data.rcv.detect import pick_pair
+    from goalgrasp_data.rcv.labels import front_box
+    from goalgrasp_data.geometry.transforms import invert_rigid
+
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=4242, index=0, mix="single")
+    T = scene.camera.table_from_cam
+    cam_T = invert_rigid(T)
+    cam_xy = T[:2, 3]
+    away = -cam_xy / np.linalg.norm(cam_xy)                          # from the camera across the table
+    target = Box3D.from_yaw(np.r_[0.0, 0.0, 0.045], [0.058, 0.058, 0.09], 0.3)
+    behind = Box3D.from_yaw(np.r_[0.09 * away, 0.027], [0.095, 0.095, 0.054], -0.4)
+    views = views_for_points(np.zeros((1, 3)), T, 0.002, 256, 0.5 * (target.center + behind.center))
+    top = (np.stack([box_to_view_obb(b, views["top"]) for b in (behind, target)]), np.array([0, 1]),
+           np.array([0.6, 0.08]))
+    side = (np.stack([box_to_view_aabb(b, views["side"]) for b in (behind, target)]), np.array([0, 1]),
+            np.array([0.5, 0.1]))
+    fb_target = front_box(target, scene.camera, cam_T)
+    fb_behind = front_box(behind, scene.camera, cam_T)
+    assert pick_pair(top, side, views["top"], views["side"], fb_target, scene.camera, cam_T) == (1, 1)
+    assert pick_pair(top, side, views["top"], views["side"], fb_behind, scene.camera, cam_T) == (0, 0)
+    empty = (np.zeros((0, 4)), np.zeros(0, int), np.zeros(0))
+    assert pick_pair(top, empty, views["top"], views["side"], fb_target, scene.camera, cam_T) == (-1, -1)
+
+
+def test_front_boxes_equal_front_box_and_mark_boxes_behind_the_camera(catalogue):
+    from goalgrasp_data.geometry import Box3D
+    from goalgrasp_data.geometry.transforms import invert_rigid
+    from goalgrasp_data.rcv.labels import front_box, front_boxes
+
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=4242, index=0, mix="multi")
+    cam_T = invert_rigid(scene.camera.table_from_cam)
+    boxes = [o.box_table for o in scene.gt.objects]
+    behind_cam = Box3D.from_yaw(scene.camera.table_from_cam[:3, 3] + [0, 0, 0.5], [0.05, 0.05, 0.05], 0.0)
+    allb = boxes + [behind_cam]
+    fb = front_boxes(np.stack([b.center for b in allb]), np.stack([b.size for b in allb]),
+                     np.stack([b.R for b in allb]), scene.camera, cam_T)
+    for k, b in enumerate(boxes):
+        np.testing.assert_allclose(fb[k], front_box(b, scene.camera, cam_T))
+    assert np.isnan(fb[-1]).all() and front_box(behind_cam, scene.camera, cam_T) is None

@@ -31,7 +31,7 @@ import numpy as np
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry.box3d import Box3D, box_iou_3d, points_in_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
-from goalgrasp_data.rcv.crossview import lift_box
+from goalgrasp_data.rcv.crossview import lift_box, lift_boxes
 from goalgrasp_data.rcv.labels import TABLE_SNAP_M, frustum_points, level_views
 from goalgrasp_data.rcv.train import VIEWS, setup_ultralytics
 
@@ -165,13 +165,22 @@ VOTE_FLOOR = 0.05
 FRONT_GROUP_IOU = 0.7
 
 
+#: weight of the size prior's log likelihood against the log of the summed votes. Measured with
+#: ``pick_pair`` (seed 998 / 999 / 997, objects >= 90 % visible, IoU / AP@0.25): 1: 0.716 / 0.930,
+#: 0.676 / 0.914, 0.773 / 0.961; 0.7: 0.716 / 0.930, 0.693 / 0.936, 0.773 / 0.961; 0.5: 0.715 /
+#: 0.928, 0.693 / 0.939, 0.773 / 0.963 (half hidden on seed 998: 0.361 -> 0.418). Once the crop
+#: classifier joined the vote, the full prior overruled it too often (a slightly thick pen's box
+#: reads as a screw's)
+SIZE_WEIGHT = 0.5
+
+
 def class_scores(votes: np.ndarray, size: np.ndarray | None, prior: dict, classes: list[str]) -> np.ndarray:
-    """Log score per class (len(classes),) of one object: its summed view votes plus
-    ``VOTE_FLOOR``, weighed by how its box size ``size`` (3,) metres fits each class's training
-    sizes (``size_log_likelihood``; skipped without a box or a prior)."""
+    """Log score per class (len(classes),) of one object: the log of its summed view votes plus
+    ``VOTE_FLOOR``, plus ``SIZE_WEIGHT`` times how its box size ``size`` (3,) metres fits each
+    class's training sizes (``size_log_likelihood``; skipped without a box or a prior)."""
     score = np.log(np.asarray(votes, float) + VOTE_FLOOR)
     if size is not None and prior:
-        score = score + size_log_likelihood(size, prior, classes)
+        score = score + SIZE_WEIGHT * size_log_likelihood(size, prior, classes)
     return score
 
 
@@ -237,6 +246,46 @@ def _best(pred):
     return boxes[i], int(cls[i]), float(conf[i])
 
 
+#: cross-view detections (top, side) at least this confident are candidates
+CROSS_CONF = 0.01
+#: candidates per cross view tried in ``pick_pair`` (the most confident)
+PAIR_TOPK = 5
+#: exponent of the 2D IoU in ``pick_pair``'s score
+PAIR_IOU_POWER = 6.0
+
+
+def pick_pair(top_pred, side_pred, top_view, side_view, box2d: np.ndarray, camera,
+              cam_from_table: np.ndarray) -> tuple[int, int]:
+    """The (top, side) detection pair of one crop whose lifted 3D box agrees best with the
+    front box ``box2d`` [u0, v0, u1, v1] pixels: each of the ``PAIR_TOPK`` most confident top
+    boxes [cu, cv, w, h, angle] and side boxes [u0, v0, u1, v1] (view pixels) is lifted
+    (``lift_boxes``, table frame, metres), projected into the camera image
+    (``rcv.labels.front_boxes``), and the pair with the largest
+    ``conf_top * conf_side * IoU_2d ** PAIR_IOU_POWER`` wins. A frustum holds every object behind
+    or in front of the target, and the most confident cross-view box is often one of those; the
+    front box says which object the crop is about. Indices into the predictions, or (-1, -1)
+    when a view has none. Vectorised over the pairs."""
+    from goalgrasp_data.geometry.transforms import rot_z
+    from goalgrasp_data.rcv.labels import front_boxes
+
+    tb, _, tc = top_pred
+    sb, _, sc = side_pred
+    if len(tc) == 0 or len(sc) == 0:
+        return -1, -1
+    ti = np.argsort(-tc, kind="stable")[:PAIR_TOPK]
+    si = np.argsort(-sc, kind="stable")[:PAIR_TOPK]
+    a, b = np.repeat(ti, len(si)), np.tile(si, len(ti))
+    c, sz, yaw = lift_boxes(tb[a], sb[b], top_view, side_view, table_snap_m=TABLE_SNAP_M)
+    fb = front_boxes(c, np.maximum(sz, 1e-4), rot_z(yaw).reshape(-1, 3, 3), camera, cam_from_table)
+    ok = np.isfinite(fb).all(1)
+    iou = np.zeros(len(a))
+    if ok.any():
+        iou[ok] = iou_xyxy(fb[ok], np.asarray(box2d, float)[None])[:, 0]
+    score = tc[a] * sc[b] * iou ** PAIR_IOU_POWER
+    k = int(np.argmax(score)) if score.max() > 0 else 0      # no overlap at all: the most confident pair
+    return int(a[k]), int(b[k])
+
+
 #: spread (log size) added to each class's own when a lifted box's size is compared with it.
 #: Tuned on 60 held-out scenes of seed 998 (objects >= 90 % visible, mean IoU / AP@0.25):
 #: no prior 0.556 / 0.676; 0.08: 0.606 / 0.770; 0.11: 0.604 / 0.758; 0.15: 0.604 / 0.758;
@@ -244,16 +293,25 @@ def _best(pred):
 SIZE_SIGMA = 0.1
 
 
+#: absolute error (metres) of a lifted box's sides, added to the size prior's spread in log
+#: units relative to each class's mean size: the cross views are rendered at 2 mm per pixel and
+#: their boxes are a few pixels off, which is a large share of a pen's 12 mm but not of a box's
+#: 200 mm. Measured on 60 held-out scenes of seed 998 (objects >= 90 % visible, IoU / AP@0.25,
+#: with ``pick_pair``): 0 mm 0.720 / 0.922; 5 mm 0.724 / 0.935
+SIZE_ABS_M = 0.005
+
+
 def size_log_likelihood(size: np.ndarray, prior: dict, classes: list[str]) -> np.ndarray:
     """How well a box of ``size`` (3,) metres fits each class's training sizes (``prior``, see
     ``rcv.labels.size_prior``): the log of a Gaussian on the log of the sizes sorted large to
-    small, with the class's spread widened by ``SIZE_SIGMA``. (len(classes),); 0 for a class
-    without a prior. Vectorised over classes."""
+    small, with the class's spread widened by ``SIZE_SIGMA`` and by ``SIZE_ABS_M`` relative to its
+    mean size. (len(classes),); 0 for a class without a prior. Vectorised over classes."""
     L = np.log(np.sort(np.maximum(np.asarray(size, float), 1e-4))[::-1])
     has = np.array([c in prior for c in classes])
     mu = np.array([prior[c]["log_mean"] if c in prior else [0.0] * 3 for c in classes])
     sd = np.array([prior[c]["log_std"] if c in prior else [0.0] * 3 for c in classes])
-    ll = -0.5 * np.sum((L[None] - mu) ** 2 / (sd ** 2 + SIZE_SIGMA ** 2), axis=1)
+    var = sd ** 2 + SIZE_SIGMA ** 2 + (SIZE_ABS_M / np.exp(mu)) ** 2
+    ll = -0.5 * np.sum((L[None] - mu) ** 2 / var, axis=1)
     return np.where(has, ll, 0.0)
 
 
@@ -391,6 +449,7 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
     probs = model.classify(scene.rgb, boxes, timings)
     if probs is not None:
         fvotes = fvotes + CLS_WEIGHT * probs
+    cam_from_table = invert_rigid(table_from_cam)
     dets, state = [], []
     for b, c, s, fv in zip(boxes, cls, confs, fvotes):
         d = Detection(model.classes[int(c)], float(s), b)
@@ -409,8 +468,8 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
             _, _, v = level_views(st[1], st[2], table_from_cam, st[3])
             views.append(v)
         ok = [v is not None for v in views]
-        tops = model.predict("top", [v["top"].image for v, k in zip(views, ok) if k], 0.05, timings)
-        sides = model.predict("side", [v["side"].image for v, k in zip(views, ok) if k], 0.05, timings)
+        tops = model.predict("top", [v["top"].image for v, k in zip(views, ok) if k], CROSS_CONF, timings)
+        sides = model.predict("side", [v["side"].image for v, k in zip(views, ok) if k], CROSS_CONF, timings)
         j = 0
         for st, v, k in zip(active, views, ok):
             d = st[0]
@@ -418,8 +477,13 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
             if not k:
                 d.stop = "no points left inside the previous level's box"
                 continue
-            t_box, t_cls, t_conf = _best(tops[j])
-            s_box, s_cls, s_conf = _best(sides[j])
+            it, is_ = pick_pair(tops[j], sides[j], v["top"].view, v["side"].view, d.front_box, scene.camera, cam_from_table)
+            t_box, t_conf = (tops[j][0][it], float(tops[j][2][it])) if it >= 0 else (None, 0.0)
+            s_box, s_conf = (sides[j][0][is_], float(sides[j][2][is_])) if is_ >= 0 else (None, 0.0)
+            if t_box is None and len(tops[j][2]):
+                t_box, _, t_conf = _best(tops[j])
+            if s_box is None and len(sides[j][2]):
+                s_box, _, s_conf = _best(sides[j])
             j += 1
             st[4] += view_votes(tops[j - 1], t_box, len(model.classes), obb=True)     # class votes
             st[4] += view_votes(sides[j - 1], s_box, len(model.classes), obb=False)

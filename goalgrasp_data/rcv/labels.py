@@ -57,16 +57,29 @@ def read_labels_json(path: str | Path) -> dict:
     return doc
 
 
+def front_boxes(centers, sizes, Rs, camera, cam_from_table: np.ndarray) -> np.ndarray:
+    """Amodal 2D boxes ``(m, 4)`` [u0, v0, u1, v1] (pixels, clipped to the image) of m table-frame
+    3D boxes (``centers (m, 3)``, ``sizes (m, 3)`` metres, ``Rs (m, 3, 3)`` table_from_box) in the
+    camera image (``cam_from_table`` (4, 4)); a row is NaN where its box is behind the camera or
+    less than 2 px wide inside the image. Vectorised over boxes."""
+    cor = box_corners(centers, sizes, Rs)                                  # (m, 8, 3)
+    m = len(cor)
+    uv, z = project_points(transform_points(cam_from_table, cor.reshape(-1, 3)), camera.K)
+    uv, z = uv.reshape(m, 8, 2), z.reshape(m, 8)
+    lim = np.array([camera.width - 1, camera.height - 1], float)
+    lo = np.clip(uv.min(1), 0, lim)
+    hi = np.clip(uv.max(1), 0, lim)
+    out = np.concatenate([lo, hi], 1)
+    bad = np.any(z <= 0, axis=1) | np.any(hi - lo < 2, axis=1) | ~np.isfinite(out).all(1)
+    out[bad] = np.nan
+    return out
+
+
 def front_box(box_table: Box3D, camera, cam_from_table: np.ndarray) -> np.ndarray | None:
     """Amodal 2D box ``[u0, v0, u1, v1]`` (pixels) of a table-frame 3D box in the camera image,
     clipped to the image; None when the box is behind the camera or outside the image."""
-    cor = box_corners(box_table.center[None], box_table.size[None], box_table.R[None])[0]
-    uv, z = project_points(transform_points(cam_from_table, cor), camera.K)
-    if np.any(z <= 0):
-        return None
-    lo = np.clip(uv.min(0), 0, [camera.width - 1, camera.height - 1])
-    hi = np.clip(uv.max(0), 0, [camera.width - 1, camera.height - 1])
-    return None if np.any(hi - lo < 2) else np.concatenate([lo, hi])
+    b = front_boxes(box_table.center[None], box_table.size[None], box_table.R[None], camera, cam_from_table)[0]
+    return None if np.isnan(b).any() else b
 
 
 #: a classifier crop is the square around the box's centre, this much larger than its longer side
