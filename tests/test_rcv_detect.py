@@ -301,3 +301,25 @@ def test_front_boxes_equal_front_box_and_mark_boxes_behind_the_camera(catalogue)
     for k, b in enumerate(boxes):
         np.testing.assert_allclose(fb[k], front_box(b, scene.camera, cam_T))
     assert np.isnan(fb[-1]).all() and front_box(behind_cam, scene.camera, cam_T) is None
+
+
+def test_size_prior_is_lenient_with_boxes_that_fall_short(model):
+    """A partly hidden pen's box is short (0.10 m of its 0.148): the prior's spread is
+    ``SIZE_SHORT_FACTOR`` wider below a class's mean, so the size no longer outvotes the views
+    for the screw, while a box past the mean is judged as before."""
+    import goalgrasp_data.rcv.detect as D
+
+    C, prior = model.classes, model.size_prior
+    pen, screw = C.index("pen"), C.index("screw")
+    old = D.SIZE_SHORT_FACTOR
+    try:
+        D.SIZE_SHORT_FACTOR = 1.0
+        sym = D.size_log_likelihood(np.array([0.10, 0.013, 0.012]), prior, C)
+        long_sym = D.size_log_likelihood(1.2 * np.exp(prior["pen"]["log_mean"]), prior, C)
+    finally:
+        D.SIZE_SHORT_FACTOR = old
+    assert D.SIZE_SHORT_FACTOR > 1
+    short = D.size_log_likelihood(np.array([0.10, 0.013, 0.012]), prior, C)
+    assert (short[screw] - short[pen]) < 0.5 < (sym[screw] - sym[pen])
+    long_ = D.size_log_likelihood(1.2 * np.exp(prior["pen"]["log_mean"]), prior, C)
+    assert long_[pen] == pytest.approx(long_sym[pen])

@@ -299,18 +299,26 @@ SIZE_SIGMA = 0.1
 #: 200 mm. Measured on 60 held-out scenes of seed 998 (objects >= 90 % visible, IoU / AP@0.25,
 #: with ``pick_pair``): 0 mm 0.720 / 0.922; 5 mm 0.724 / 0.935
 SIZE_ABS_M = 0.005
+#: the spread of sides shorter than the class's mean is this many times wider: a box lifted from
+#: partly hidden points falls short of the object more often than it overshoots it. Measured
+#: (seed 998 / 999 / 997, IoU / AP@0.25 of objects >= 90 % visible; half hidden): 1: 0.715 / 0.928,
+#: 0.693 / 0.939, 0.773 / 0.963; 0.325 / 0.418, 0.474 / 0.600, 0.494 / 0.668. 1.5: 0.717 / 0.939,
+#: 0.693 / 0.932, 0.764 / 0.949; 0.356 / 0.471, 0.572 / 0.760, 0.501 / 0.719. 2: 0.712 / 0.939,
+#: 0.680 / 0.922, 0.762 / 0.889; 0.410 / 0.615, 0.606 / 0.827, 0.501 / 0.705
+SIZE_SHORT_FACTOR = 1.5
 
 
 def size_log_likelihood(size: np.ndarray, prior: dict, classes: list[str]) -> np.ndarray:
     """How well a box of ``size`` (3,) metres fits each class's training sizes (``prior``, see
     ``rcv.labels.size_prior``): the log of a Gaussian on the log of the sizes sorted large to
     small, with the class's spread widened by ``SIZE_SIGMA`` and by ``SIZE_ABS_M`` relative to its
-    mean size. (len(classes),); 0 for a class without a prior. Vectorised over classes."""
+    mean size, and by ``SIZE_SHORT_FACTOR`` for sides shorter than the mean. (len(classes),); 0 for a class without a prior. Vectorised over classes."""
     L = np.log(np.sort(np.maximum(np.asarray(size, float), 1e-4))[::-1])
     has = np.array([c in prior for c in classes])
     mu = np.array([prior[c]["log_mean"] if c in prior else [0.0] * 3 for c in classes])
     sd = np.array([prior[c]["log_std"] if c in prior else [0.0] * 3 for c in classes])
     var = sd ** 2 + SIZE_SIGMA ** 2 + (SIZE_ABS_M / np.exp(mu)) ** 2
+    var = np.where(L[None] < mu, var * SIZE_SHORT_FACTOR ** 2, var)
     ll = -0.5 * np.sum((L[None] - mu) ** 2 / var, axis=1)
     return np.where(has, ll, 0.0)
 
