@@ -130,3 +130,22 @@ def test_recipe_with_scenes_per_view(tmp_path):
     assert m["data_sha256"]["top"] == m["data_sha256"]["side"] != m["data_sha256"]["front"]
     model = RCVModel(tmp_path / "model")                    # loads as a model folder
     assert model.detect_conf == 0.07 and all((tmp_path / "model" / f"{v}.pt").is_file() for v in m["views"])
+
+
+def test_data_hash_is_the_same_wherever_the_labels_are(tmp_path):
+    """The same label set written to two folders hashes the same (data.yaml's absolute ``path:``
+    is left out), and a changed label file changes the hash."""
+    from goalgrasp_data.rcv.labels import write_label_set
+    from goalgrasp_data.rcv.train import data_hash
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    run_synth(tmp_path / "s", 2, seed=32, mix=(("multi", 1.0),), progress=False)
+    dirs = sorted((tmp_path / "s").glob("scene_*"))
+    names = load_catalogue().names()
+    write_label_set(dirs, tmp_path / "a" / "labels", names, seed=3)
+    write_label_set(dirs, tmp_path / "b" / "other", names, seed=3)
+    assert str(tmp_path / "a") in (tmp_path / "a" / "labels" / "front" / "data.yaml").read_text()
+    assert data_hash(tmp_path / "a" / "labels") == data_hash(tmp_path / "b" / "other")
+    lab = sorted((tmp_path / "b" / "other" / "top" / "labels").rglob("*.txt"))[0]
+    lab.write_text(lab.read_text() + "0 0.5 0.5 0.5 0.5 0.6 0.6 0.4 0.6\n")
+    assert data_hash(tmp_path / "a" / "labels") != data_hash(tmp_path / "b" / "other")

@@ -85,12 +85,17 @@ def strip_machine_paths(weights: Path) -> None:
 
 
 def data_hash(labels_dir: Path) -> str:
-    """sha256 over the label set's label files and manifest (names and contents, sorted)."""
+    """sha256 over the label set's label files and manifest (names and contents, sorted). The
+    ``path:`` line of each ``data.yaml`` (the set's absolute location, which ultralytics needs) is
+    left out, so the same labels hash the same wherever they were written."""
     h = hashlib.sha256()
     for p in sorted(Path(labels_dir).rglob("*")):
         if p.is_file() and p.suffix in (".txt", ".json", ".yaml"):
             h.update(str(p.relative_to(labels_dir)).encode())
-            h.update(p.read_bytes())
+            data = p.read_bytes()
+            if p.name == "data.yaml":
+                data = b"".join(ln for ln in data.splitlines(keepends=True) if not ln.startswith(b"path:"))
+            h.update(data)
     return h.hexdigest()
 
 
