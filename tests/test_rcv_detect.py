@@ -323,3 +323,40 @@ def test_size_prior_is_lenient_with_boxes_that_fall_short(model):
     assert (short[screw] - short[pen]) < 0.5 < (sym[screw] - sym[pen])
     long_ = D.size_log_likelihood(1.2 * np.exp(prior["pen"]["log_mean"]), prior, C)
     assert long_[pen] == pytest.approx(long_sym[pen])
+
+
+def test_complete_hidden_grows_short_boxes_of_hidden_objects_only(model, catalogue):
+    """``complete_hidden`` on the visible-points boxes of 10 occluded scenes (a box that falls
+    short where the object is hidden, like RCV's): the hidden objects' boxes grow towards the
+    truth, none gets worse, and the fully visible objects' boxes are left as they are. With the
+    depth image pushed far away (every ray sees past the boxes) nothing grows."""
+    import dataclasses
+
+    from goalgrasp_data.geometry.box3d import yaw_box_from_points
+    from goalgrasp_data.grasp.sources import object_points_table
+    from goalgrasp_data.rcv.detect import complete_hidden
+
+    def iou(x, b):
+        return box_iou_3d(([x.center], [x.size], [x.R]), ([b.center], [b.size], [b.R]))[0, 0]
+
+    hidden, visible, far_changed = [], [], 0
+    for i in range(10):
+        scene, _ = make_scene(catalogue, SynthConfig(), seed=4244, index=i, mix="occluded")
+        T = scene.camera.table_from_cam
+        far = dataclasses.replace(scene, depth=np.full_like(scene.depth, 50.0))
+        for o in scene.gt.objects:
+            pts = object_points_table(scene, o.object_id, T)
+            if len(pts) < 30:
+                continue
+            vb = yaw_box_from_points(pts, z_min=0.0)
+            mean = np.exp(model.size_prior[o.category]["log_mean"])
+            grown = complete_hidden(vb, mean, scene, T)
+            (hidden if o.visible_fraction < 0.9 else visible).append((iou(vb, o.box_table), iou(grown, o.box_table)))
+            far_changed += not np.allclose(complete_hidden(vb, mean, far, T).size, vb.size)
+    hidden, visible = np.array(hidden), np.array(visible)
+    assert len(hidden) >= 8 and len(visible) >= 15
+    assert hidden[:, 1].mean() > hidden[:, 0].mean() + 0.03
+    assert (hidden[:, 1] > hidden[:, 0] + 1e-6).sum() >= len(hidden) // 3
+    assert (hidden[:, 1] < hidden[:, 0] - 1e-6).sum() == 0
+    np.testing.assert_allclose(visible[:, 1], visible[:, 0])
+    assert far_changed == 0

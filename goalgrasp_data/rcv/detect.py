@@ -13,7 +13,10 @@ All crops of a level go to the detectors in one batched call per view.
    (``point_proposals``: connected blobs of those pixels), for one level, with a confidence below
    the front detector's, so objects the front detector missed (thin, or mostly hidden) are found.
 Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same object and lose their
-box (``suppress_duplicates``). Outputs per object: Box3D in the table frame and in the camera frame,
+box (``suppress_duplicates``).
+5. Amodal completion (ours, ``complete_hidden``): a box short of its class's mean size grows
+   towards it on a face the camera cannot see past (the slab behind a nearer surface), so a
+   partly hidden object's box reaches behind its occluder. Outputs per object: Box3D in the table frame and in the camera frame,
 class (the one with the most confidence summed over the front view, the crop classifier and every
 level's top and side views, weighed by how the box's size fits each class), confidence
 (the front detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
@@ -373,15 +376,91 @@ def refine_with_points(box: Box3D, points_table: np.ndarray) -> Box3D:
     return canonical_yaw_box(center, size[:2], size[2], box.yaw)
 
 
+#: amodal completion by the class's size (ours; see ``complete_hidden``). Measured (shipped
+#: model; half-hidden objects, mean IoU, seeds 998 / 999 / 997 / 996 / 995 / 994): 0.417 / 0.572
+#: / 0.501 / 0.349 / 0.436 / 0.521 without, 0.468 / 0.589 / 0.526 / 0.396 / 0.469 / 0.539 with;
+#: objects >= 90 % visible level or up (seed 994: 0.746 -> 0.751). Counting only a nearer
+#: surface outside the box as hiding (not the object's own) gave less: 0.459 / 0.596 / 0.527 /
+#: 0.383 / 0.462 / 0.539. A side shorter than this share of the class's mean size may grow
+COMPLETE_SHORT = 0.85
+#: share of the samples beyond a face that must lie behind a nearer surface (or show no depth)
+COMPLETE_HIDDEN_SHARE = 0.8
+#: a sample is hidden when the depth image is this much nearer than the sample (metres)
+COMPLETE_DEPTH_M = 0.01
+#: how far towards the class's mean size a hidden side grows (1 = all the way)
+COMPLETE_GAIN = 1.0
+
+
+def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_cam: np.ndarray) -> Box3D:
+    """Grow a lifted box (table frame, metres) towards its class's mean size where the growth
+    would be out of the camera's sight. For each horizontal box axis whose side is shorter than
+    ``COMPLETE_SHORT`` × the class's mean for that rank (``mean_size_sorted`` (3,) metres, large
+    to small, as the size prior keeps them), each of its two faces is tested: samples in the slab
+    the growth would add are projected into the depth image (``scene.camera``, ``table_from_cam``
+    (4, 4)); if at least ``COMPLETE_HIDDEN_SHARE`` of them lie behind a nearer surface (or on a
+    pixel without depth), the object could continue there unseen. The side grows by
+    ``COMPLETE_GAIN`` × the shortfall, on its hidden face (split between them when both are
+    hidden). A face the camera sees past (the table or background beyond it) stays: the object
+    ends there. Vectorised over the samples."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.geometry.pointcloud import project_points
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    size = np.asarray(box.size, float)
+    rank = np.argsort(-size, kind="stable")                  # box axis -> rank of its side
+    target = np.empty(3)
+    target[rank] = np.asarray(mean_size_sorted, float)
+    grow = COMPLETE_GAIN * np.maximum(target - size, 0.0)
+    grow[2] = 0.0                                            # the height is the side view's
+    todo = [a for a in (0, 1) if size[a] < COMPLETE_SHORT * target[a] and grow[a] > 0.005]
+    if not todo:
+        return box
+    cam_T = invert_rigid(table_from_cam)
+    H, W = scene.depth.shape[:2]
+    g = np.linspace(0.15, 0.85, 3)
+    lo, hi = -0.5 * size.copy(), 0.5 * size.copy()
+    for a in todo:
+        b = 1 - a
+        hidden = []
+        for sign in (-1.0, 1.0):
+            t, u, w = np.meshgrid(g, g, g, indexing="ij")
+            loc = np.zeros((t.size, 3))
+            loc[:, a] = sign * (0.5 * size[a] + t.ravel() * grow[a])
+            loc[:, b] = (u.ravel() - 0.5) * size[b]
+            loc[:, 2] = (w.ravel() - 0.5) * size[2]
+            pts_cam = transform_points(cam_T, box.center + loc @ box.R.T)
+            uv, z = project_points(pts_cam, scene.camera.K)
+            ok = np.isfinite(uv).all(1) & (z > 0)
+            px = np.round(uv[ok]).astype(int)
+            inside = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+            d = np.zeros(ok.sum())
+            d[inside] = scene.depth[px[inside, 1], px[inside, 0]]
+            behind = (d <= 0) | ~np.isfinite(d) | (d < z[ok] - COMPLETE_DEPTH_M)
+            hidden.append(ok.sum() > 0 and behind.mean() >= COMPLETE_HIDDEN_SHARE)
+        if hidden[0] and hidden[1]:
+            lo[a] -= 0.5 * grow[a]
+            hi[a] += 0.5 * grow[a]
+        elif hidden[0]:
+            lo[a] -= grow[a]
+        elif hidden[1]:
+            hi[a] += grow[a]
+    center = box.center + box.R @ (0.5 * (lo + hi))
+    ext = hi - lo
+    return canonical_yaw_box(center, ext[:2], ext[2], box.yaw)
+
+
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
-                 refine: bool = True, use_size_prior: bool = True, proposals: bool = True) -> list[Detection]:
+                 refine: bool = True, use_size_prior: bool = True, proposals: bool = True,
+                 complete: bool = True) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
     ``conf`` is the front-view threshold (default: the model's ``detect_conf``). ``refine``
     corrects the final boxes with ``refine_with_points``; ``use_size_prior`` weighs the class vote
     by ``size_log_likelihood`` when the model has a size prior. ``proposals``: a second pass
     lifts boxes around the points no detection explained (``point_proposals``), with
-    confidence ``PROPOSAL_CONF``, for objects the front detector missed."""
+    confidence ``PROPOSAL_CONF``, for objects the front detector missed. ``complete``: boxes
+    short of their class's mean size grow where the camera cannot see (``complete_hidden``);
+    ``points_table`` stays the points of the box before it grew."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     boxes, cls, confs, fvotes = group_front(front, len(model.classes))
     args = (max_levels, iou_stop, timings, refine, use_size_prior)
@@ -394,7 +473,13 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         for d in extra:
             d.source = "points"
         dets += extra
-    return suppress_duplicates(dets)
+    dets = suppress_duplicates(dets)
+    if complete:
+        for d in dets:
+            if d.box_table is not None and d.category in model.size_prior:
+                d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
+                                              scene, table_from_cam)
+    return dets
 
 
 #: second pass (measured on three held-out sets, shipped model; docs/decisions.md): half-hidden
