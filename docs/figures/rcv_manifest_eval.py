@@ -2,7 +2,7 @@
 JSON files of `gg-data rcv eval SCENES --json FILE`.
 
 Run: .venv/bin/python docs/figures/rcv_manifest_eval.py MODEL_DIR NAME:SEED:MIX:FILE.json [...]
-e.g. goalgrasp_data/models/rcv_default heldout_seed999:999:default:/tmp/e999.json
+e.g. goalgrasp_data/models/rcv_default heldout_seed999:999:default:rcv_eval_999.json
 The manifest is rewritten atomically; the other entries are kept as they are.
 """
 

@@ -16,7 +16,8 @@ Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same obje
 box (``suppress_duplicates``).
 5. Amodal completion (ours, ``complete_hidden``): a box short of its class's mean size grows
    towards it on a face the camera cannot see past (the slab behind a nearer surface), so a
-   partly hidden object's box reaches behind its occluder. Outputs per object: Box3D in the table frame and in the camera frame,
+   partly hidden object's box reaches behind its occluder.
+Outputs per object: Box3D in the table frame and in the camera frame,
 class (the one with the most confidence summed over the front view, the crop classifier and every
 level's top and side views, weighed by how the box's size fits each class), confidence
 (the front detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
@@ -262,8 +263,8 @@ def pick_pair(top_pred, side_pred, top_view, side_view, box2d: np.ndarray, camer
     """The (top, side) detection pair of one crop whose lifted 3D box agrees best with the
     front box ``box2d`` [u0, v0, u1, v1] pixels: each of the ``PAIR_TOPK`` most confident top
     boxes [cu, cv, w, h, angle] and side boxes [u0, v0, u1, v1] (view pixels) is lifted
-    (``lift_boxes``, table frame, metres), projected into the camera image
-    (``rcv.labels.front_boxes``), and the pair with the largest
+    (``lift_boxes``, table frame, metres), projected into the camera image (``camera.K``,
+    ``cam_from_table`` (4, 4), metres; ``rcv.labels.front_boxes``), and the pair with the largest
     ``conf_top * conf_side * IoU_2d ** PAIR_IOU_POWER`` wins. A frustum holds every object behind
     or in front of the target, and the most confident cross-view box is often one of those; the
     front box says which object the crop is about. Indices into the predictions, or (-1, -1)
@@ -401,7 +402,79 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
     pixel without depth), the object could continue there unseen. The side grows by
     ``COMPLETE_GAIN`` × the shortfall, on its hidden face (split between them when both are
     hidden). A face the camera sees past (the table or background beyond it) stays: the object
-    ends there. Vectorised over the samples."""
+    ends there. Vectorised over the samples of all faces (one projection)."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.geometry.pointcloud import project_points
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    size = np.asarray(box.size, float)
+    rank = np.argsort(-size, kind="stable")                  # box axis -> rank of its side
+    target = np.empty(3)
+    target[rank] = np.asarray(mean_size_sorted, float)
+    grow = COMPLETE_GAIN * np.maximum(target - size, 0.0)
+    grow[2] = 0.0                                            # the height is the side view's
+    todo = [a for a in (0, 1) if size[a] < COMPLETE_SHORT * target[a] and grow[a] > 0.005]
+    if not todo:
+        return box
+    H, W = scene.depth.shape[:2]
+    g = np.linspace(0.15, 0.85, 3)
+    t, u, w = (x.ravel() for x in np.meshgrid(g, g, g, indexing="ij"))
+    faces = [(a, sign) for a in todo for sign in (-1.0, 1.0)]             # at most 4 faces
+    loc = np.zeros((len(faces), t.size, 3))                               # box frame, metres
+    for f, (a, sign) in enumerate(faces):
+        loc[f, :, a] = sign * (0.5 * size[a] + t * grow[a])
+        loc[f, :, 1 - a] = (u - 0.5) * size[1 - a]
+        loc[f, :, 2] = (w - 0.5) * size[2]
+    pts_cam = transform_points(invert_rigid(table_from_cam), box.center + loc.reshape(-1, 3) @ box.R.T)
+    uv, z = project_points(pts_cam, scene.camera.K)
+    px = np.round(np.nan_to_num(uv, nan=-1.0)).astype(int)
+    seen = np.isfinite(uv).all(1) & (z > 0)
+    inside = seen & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+    d = np.zeros(len(z))
+    d[inside] = scene.depth[px[inside, 1], px[inside, 0]]
+    behind = ((d <= 0) | ~np.isfinite(d) | (d < z - COMPLETE_DEPTH_M)) & seen
+    n_seen = seen.reshape(len(faces), -1).sum(1)
+    share = behind.reshape(len(faces), -1).sum(1) / np.maximum(n_seen, 1)
+    hidden = dict(zip(faces, (n_seen > 0) & (share >= COMPLETE_HIDDEN_SHARE)))
+    lo, hi = -0.5 * size, 0.5 * size
+    for a in todo:
+        part = 0.5 if hidden[(a, -1.0)] and hidden[(a, 1.0)] else 1.0
+        lo[a] -= part * grow[a] * hidden[(a, -1.0)]
+        hi[a] += part * grow[a] * hidden[(a, 1.0)]
+    center = box.center + box.R @ (0.5 * (lo + hi))
+    size = hi - lo
+    if on_table:
+        top = center[2] + 0.5 * size[2]
+        center[2], size[2] = 0.5 * top, top
+    return canonical_yaw_box(center, size[:2], size[2], box.yaw)
+
+
+#: amodal completion by the class's size (ours; see ``complete_hidden``). Measured (shipped
+#: model; half-hidden objects, mean IoU, seeds 998 / 999 / 997 / 996 / 995 / 994): 0.417 / 0.572
+#: / 0.501 / 0.349 / 0.436 / 0.521 without, 0.468 / 0.589 / 0.526 / 0.396 / 0.469 / 0.539 with;
+#: objects >= 90 % visible level or up (seed 994: 0.746 -> 0.751). Counting only a nearer
+#: surface outside the box as hiding (not the object's own) gave less: 0.459 / 0.596 / 0.527 /
+#: 0.383 / 0.462 / 0.539. A side shorter than this share of the class's mean size may grow
+COMPLETE_SHORT = 0.85
+#: share of the samples beyond a face that must lie behind a nearer surface (or show no depth)
+COMPLETE_HIDDEN_SHARE = 0.8
+#: a sample is hidden when the depth image is this much nearer than the sample (metres)
+COMPLETE_DEPTH_M = 0.01
+#: how far towards the class's mean size a hidden side grows (1 = all the way)
+COMPLETE_GAIN = 1.0
+
+
+def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_cam: np.ndarray) -> Box3D:
+    """Grow a lifted box (table frame, metres) towards its class's mean size where the growth
+    would be out of the camera's sight. For each horizontal box axis whose side is shorter than
+    ``COMPLETE_SHORT`` × the class's mean for that rank (``mean_size_sorted`` (3,) metres, large
+    to small, as the size prior keeps them), each of its two faces is tested: samples in the slab
+    the growth would add are projected into the depth image (``scene.camera``, ``table_from_cam``
+    (4, 4)); if at least ``COMPLETE_HIDDEN_SHARE`` of them lie behind a nearer surface (or on a
+    pixel without depth), the object could continue there unseen. The side grows by
+    ``COMPLETE_GAIN`` × the shortfall, on its hidden face (split between them when both are
+    hidden). A face the camera sees past (the table or background beyond it) stays: the object
+    ends there. Vectorised over the samples of all faces (one projection)."""
     from goalgrasp_data.geometry.box3d import canonical_yaw_box
     from goalgrasp_data.geometry.pointcloud import project_points
     from goalgrasp_data.geometry.transforms import transform_points
