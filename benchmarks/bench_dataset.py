@@ -64,7 +64,7 @@ def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: s
         attrs, arrays = r.scene(sid)
         recs.append(SceneRecord(sid, int(attrs["index"]), {k: v for k, v in attrs.items() if k != "sha256"}, arrays))
     root_attrs = {k: v for k, v in r.root_attrs.items() if k != "git_commit"}
-    cats = list(zip(r.categories(), ["box"] * len(r.categories())))
+    cats = list(zip(r.categories(), ["box"] * len(r.categories()), strict=True))
     r.close()
     nbytes = sum(rec.nbytes for rec in recs)
     out = tmp / f"w_{compression}_{image_compression}"

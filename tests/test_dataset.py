@@ -78,7 +78,7 @@ def assert_same_records(ra: list[dict], rb: list[dict]):
         return {k: v for k, v in r.items() if k != "bytes"}
 
     assert [strip(r) for r in ra] == [strip(r) for r in rb]
-    for a, b in zip(ra, rb):
+    for a, b in zip(ra, rb, strict=True):
         assert ("bytes" in a) == ("bytes" in b)
         if "bytes" in a:
             assert abs(a["bytes"] - b["bytes"]) <= 1e-3 * a["bytes"], (a, b)
@@ -265,7 +265,7 @@ def test_crash_at_every_rename_then_resume_equals_uninterrupted(tiny, tmp_path, 
         out = tmp_path / f"crash{k}"
         seen = {"n": 0}
 
-        def dying(a, b, k=k):
+        def dying(a, b, k=k, seen=seen):
             seen["n"] += 1
             if seen["n"] == k + 1:
                 raise Crash()

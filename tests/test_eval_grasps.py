@@ -55,7 +55,7 @@ def test_external_graspnet_rows_score_like_ours(scene_dirs, catalogue, tmp_path)
     ours, _ = evaluate_scene(d, catalogue, gripper, cfg, "gt")
     theirs, extra = evaluate_scene(d, catalogue, gripper, cfg, "gt", tmp_path / f"{d.name}.npy")
     assert extra == {"unassigned": 3, "external": len(rows) + 3}
-    for a, b in zip(ours, theirs):
+    for a, b in zip(ours, theirs, strict=True):
         assert a.object_id == b.object_id
         assert b.surviving == a.surviving                     # every grasp went to its own object
         assert b.top5_success == pytest.approx(a.top5_success)

@@ -352,7 +352,7 @@ def test_uncalibrated_capture_uses_ransac_table(tmp_path):
     assert scene.camera.table_from_cam is None
     est_objs, est_T, _ = objects_from_scene(scene, "visible")
     assert np.degrees(np.arccos(np.clip(est_T[2, :3] @ true_T[2, :3], -1, 1))) < 1.0
-    for a, b in zip(true_objs, est_objs):
+    for a, b in zip(true_objs, est_objs, strict=True):
         assert abs(a.box_table.size[2] - b.box_table.size[2]) < 0.006      # heights above the table agree
     res = CliRunner().invoke(main, ["grasps", str(d), "--boxes", "visible", "--out", str(tmp_path / "g.npz")])
     assert res.exit_code == 0, res.output

@@ -325,11 +325,55 @@ def test_size_prior_is_lenient_with_boxes_that_fall_short(model):
     assert long_[pen] == pytest.approx(long_sym[pen])
 
 
+def _complete_hidden_per_face(box, mean_size_sorted, scene, table_from_cam):
+    """Reference for ``complete_hidden``: the same rule, one face at a time (the loop the
+    vectorised version replaced)."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.geometry.pointcloud import project_points
+    from goalgrasp_data.geometry.transforms import invert_rigid, transform_points
+    import goalgrasp_data.rcv.detect as D
+
+    size = np.asarray(box.size, float)
+    target = np.empty(3)
+    target[np.argsort(-size, kind="stable")] = np.asarray(mean_size_sorted, float)
+    grow = D.COMPLETE_GAIN * np.maximum(target - size, 0.0)
+    grow[2] = 0.0
+    H, W = scene.depth.shape[:2]
+    g = np.linspace(0.15, 0.85, 3)
+    lo, hi = -0.5 * size.copy(), 0.5 * size.copy()
+    for a in (0, 1):
+        if not (size[a] < D.COMPLETE_SHORT * target[a] and grow[a] > 0.005):
+            continue
+        hidden = []
+        for sign in (-1.0, 1.0):
+            t, u, w = np.meshgrid(g, g, g, indexing="ij")
+            loc = np.zeros((t.size, 3))
+            loc[:, a] = sign * (0.5 * size[a] + t.ravel() * grow[a])
+            loc[:, 1 - a] = (u.ravel() - 0.5) * size[1 - a]
+            loc[:, 2] = (w.ravel() - 0.5) * size[2]
+            uv, z = project_points(transform_points(invert_rigid(table_from_cam), box.center + loc @ box.R.T),
+                                   scene.camera.K)
+            ok = np.isfinite(uv).all(1) & (z > 0)
+            px = np.round(uv[ok]).astype(int)
+            inside = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+            d = np.zeros(ok.sum())
+            d[inside] = scene.depth[px[inside, 1], px[inside, 0]]
+            behind = (d <= 0) | ~np.isfinite(d) | (d < z[ok] - D.COMPLETE_DEPTH_M)
+            hidden.append(ok.sum() > 0 and behind.mean() >= D.COMPLETE_HIDDEN_SHARE)
+        part = 0.5 if hidden[0] and hidden[1] else 1.0
+        lo[a] -= part * grow[a] * hidden[0]
+        hi[a] += part * grow[a] * hidden[1]
+    center = box.center + box.R @ (0.5 * (lo + hi))
+    ext = hi - lo
+    return canonical_yaw_box(center, ext[:2], ext[2], box.yaw)
+
+
 def test_complete_hidden_grows_short_boxes_of_hidden_objects_only(model, catalogue):
     """``complete_hidden`` on the visible-points boxes of 10 occluded scenes (a box that falls
     short where the object is hidden, like RCV's): the hidden objects' boxes grow towards the
     truth, none gets worse, and the fully visible objects' boxes are left as they are. With the
-    depth image pushed far away (every ray sees past the boxes) nothing grows."""
+    depth image pushed far away (every ray sees past the boxes) nothing grows. The vectorised
+    code gives the per-face reference's boxes (raised and shifted boxes too)."""
     import dataclasses
 
     from goalgrasp_data.geometry.box3d import yaw_box_from_points
@@ -351,6 +395,11 @@ def test_complete_hidden_grows_short_boxes_of_hidden_objects_only(model, catalog
             vb = yaw_box_from_points(pts, z_min=0.0)
             mean = np.exp(model.size_prior[o.category]["log_mean"])
             grown = complete_hidden(vb, mean, scene, T)
+            for b in (vb, dataclasses.replace(vb, center=vb.center + [0.004, -0.003, 0.01])):
+                want = _complete_hidden_per_face(b, mean, scene, T)
+                got = complete_hidden(b, mean, scene, T)
+                np.testing.assert_allclose(got.center, want.center, atol=1e-12)
+                np.testing.assert_allclose(got.size, want.size, atol=1e-12)
             (hidden if o.visible_fraction < 0.9 else visible).append((iou(vb, o.box_table), iou(grown, o.box_table)))
             far_changed += not np.allclose(complete_hidden(vb, mean, far, T).size, vb.size)
     hidden, visible = np.array(hidden), np.array(visible)

@@ -159,7 +159,7 @@ def test_gripper_wireframe_geometry():
         assert np.isclose(palm[:, 2].max() - palm[:, 2].min(), g.palm_height_m)
     # every one of a box's 12 edges is traced by the strip
     strip = W[0, 0]
-    edges = {tuple(sorted((tuple(np.round(a, 6)), tuple(np.round(b, 6))))) for a, b in zip(strip[:-1], strip[1:])}
+    edges = {tuple(sorted((tuple(np.round(a, 6)), tuple(np.round(b, 6))))) for a, b in zip(strip[:-1], strip[1:], strict=True)}
     assert len(edges) == 12
 
 

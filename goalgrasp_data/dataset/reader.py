@@ -166,7 +166,7 @@ def dataset_info(root: str | Path) -> dict:
         g = r.group(sid)
         split[g.attrs["split"]] += 1
         mix[g.attrs["mix"] or "-"] += 1
-        for c, s in zip(g["objects/category"][()], g["objects/shape_class"][()]):
+        for c, s in zip(g["objects/category"][()], g["objects/shape_class"][()], strict=True):
             cat[c.decode()] += 1
             shape[s.decode()] += 1
         if "gt_objects/category" in g:

@@ -193,7 +193,7 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(
         if len(x.shape) != len(shape):
             out.append(f"{where}/{name}: shape {x.shape}, expected {shape}")
             continue
-        for n, want in zip(x.shape, shape):
+        for n, want in zip(x.shape, shape, strict=True):
             if isinstance(want, int):
                 if n != want:
                     out.append(f"{where}/{name}: shape {x.shape}, expected {shape}")

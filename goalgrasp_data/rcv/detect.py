@@ -435,91 +435,15 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
     behind = ((d <= 0) | ~np.isfinite(d) | (d < z - COMPLETE_DEPTH_M)) & seen
     n_seen = seen.reshape(len(faces), -1).sum(1)
     share = behind.reshape(len(faces), -1).sum(1) / np.maximum(n_seen, 1)
-    hidden = dict(zip(faces, (n_seen > 0) & (share >= COMPLETE_HIDDEN_SHARE)))
+    hidden = dict(zip(faces, (n_seen > 0) & (share >= COMPLETE_HIDDEN_SHARE), strict=True))
     lo, hi = -0.5 * size, 0.5 * size
     for a in todo:
         part = 0.5 if hidden[(a, -1.0)] and hidden[(a, 1.0)] else 1.0
         lo[a] -= part * grow[a] * hidden[(a, -1.0)]
         hi[a] += part * grow[a] * hidden[(a, 1.0)]
-    center = box.center + box.R @ (0.5 * (lo + hi))
+    center = box.center + box.R @ (0.5 * (lo + hi))         # only x, y move: z and height stand
     size = hi - lo
-    if on_table:
-        top = center[2] + 0.5 * size[2]
-        center[2], size[2] = 0.5 * top, top
     return canonical_yaw_box(center, size[:2], size[2], box.yaw)
-
-
-#: amodal completion by the class's size (ours; see ``complete_hidden``). Measured (shipped
-#: model; half-hidden objects, mean IoU, seeds 998 / 999 / 997 / 996 / 995 / 994): 0.417 / 0.572
-#: / 0.501 / 0.349 / 0.436 / 0.521 without, 0.468 / 0.589 / 0.526 / 0.396 / 0.469 / 0.539 with;
-#: objects >= 90 % visible level or up (seed 994: 0.746 -> 0.751). Counting only a nearer
-#: surface outside the box as hiding (not the object's own) gave less: 0.459 / 0.596 / 0.527 /
-#: 0.383 / 0.462 / 0.539. A side shorter than this share of the class's mean size may grow
-COMPLETE_SHORT = 0.85
-#: share of the samples beyond a face that must lie behind a nearer surface (or show no depth)
-COMPLETE_HIDDEN_SHARE = 0.8
-#: a sample is hidden when the depth image is this much nearer than the sample (metres)
-COMPLETE_DEPTH_M = 0.01
-#: how far towards the class's mean size a hidden side grows (1 = all the way)
-COMPLETE_GAIN = 1.0
-
-
-def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_cam: np.ndarray) -> Box3D:
-    """Grow a lifted box (table frame, metres) towards its class's mean size where the growth
-    would be out of the camera's sight. For each horizontal box axis whose side is shorter than
-    ``COMPLETE_SHORT`` × the class's mean for that rank (``mean_size_sorted`` (3,) metres, large
-    to small, as the size prior keeps them), each of its two faces is tested: samples in the slab
-    the growth would add are projected into the depth image (``scene.camera``, ``table_from_cam``
-    (4, 4)); if at least ``COMPLETE_HIDDEN_SHARE`` of them lie behind a nearer surface (or on a
-    pixel without depth), the object could continue there unseen. The side grows by
-    ``COMPLETE_GAIN`` × the shortfall, on its hidden face (split between them when both are
-    hidden). A face the camera sees past (the table or background beyond it) stays: the object
-    ends there. Vectorised over the samples of all faces (one projection)."""
-    from goalgrasp_data.geometry.box3d import canonical_yaw_box
-    from goalgrasp_data.geometry.pointcloud import project_points
-    from goalgrasp_data.geometry.transforms import transform_points
-
-    size = np.asarray(box.size, float)
-    rank = np.argsort(-size, kind="stable")                  # box axis -> rank of its side
-    target = np.empty(3)
-    target[rank] = np.asarray(mean_size_sorted, float)
-    grow = COMPLETE_GAIN * np.maximum(target - size, 0.0)
-    grow[2] = 0.0                                            # the height is the side view's
-    todo = [a for a in (0, 1) if size[a] < COMPLETE_SHORT * target[a] and grow[a] > 0.005]
-    if not todo:
-        return box
-    cam_T = invert_rigid(table_from_cam)
-    H, W = scene.depth.shape[:2]
-    g = np.linspace(0.15, 0.85, 3)
-    lo, hi = -0.5 * size.copy(), 0.5 * size.copy()
-    for a in todo:
-        b = 1 - a
-        hidden = []
-        for sign in (-1.0, 1.0):
-            t, u, w = np.meshgrid(g, g, g, indexing="ij")
-            loc = np.zeros((t.size, 3))
-            loc[:, a] = sign * (0.5 * size[a] + t.ravel() * grow[a])
-            loc[:, b] = (u.ravel() - 0.5) * size[b]
-            loc[:, 2] = (w.ravel() - 0.5) * size[2]
-            pts_cam = transform_points(cam_T, box.center + loc @ box.R.T)
-            uv, z = project_points(pts_cam, scene.camera.K)
-            ok = np.isfinite(uv).all(1) & (z > 0)
-            px = np.round(uv[ok]).astype(int)
-            inside = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
-            d = np.zeros(ok.sum())
-            d[inside] = scene.depth[px[inside, 1], px[inside, 0]]
-            behind = (d <= 0) | ~np.isfinite(d) | (d < z[ok] - COMPLETE_DEPTH_M)
-            hidden.append(ok.sum() > 0 and behind.mean() >= COMPLETE_HIDDEN_SHARE)
-        if hidden[0] and hidden[1]:
-            lo[a] -= 0.5 * grow[a]
-            hi[a] += 0.5 * grow[a]
-        elif hidden[0]:
-            lo[a] -= grow[a]
-        elif hidden[1]:
-            hi[a] += grow[a]
-    center = box.center + box.R @ (0.5 * (lo + hi))
-    ext = hi - lo
-    return canonical_yaw_box(center, ext[:2], ext[2], box.yaw)
 
 
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
@@ -617,7 +541,7 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
         fvotes = fvotes + CLS_WEIGHT * probs
     cam_from_table = invert_rigid(table_from_cam)
     dets, state = [], []
-    for b, c, s, fv in zip(boxes, cls, confs, fvotes):
+    for b, c, s, fv in zip(boxes, cls, confs, fvotes, strict=True):
         d = Detection(model.classes[int(c)], float(s), b)
         pts, cols = frustum_points(scene, b, table_from_cam)
         if len(pts) < 10:
@@ -634,10 +558,10 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
             _, _, v = level_views(st[1], st[2], table_from_cam, st[3])
             views.append(v)
         ok = [v is not None for v in views]
-        tops = model.predict("top", [v["top"].image for v, k in zip(views, ok) if k], CROSS_CONF, timings)
-        sides = model.predict("side", [v["side"].image for v, k in zip(views, ok) if k], CROSS_CONF, timings)
+        tops = model.predict("top", [v["top"].image for v, k in zip(views, ok, strict=True) if k], CROSS_CONF, timings)
+        sides = model.predict("side", [v["side"].image for v, k in zip(views, ok, strict=True) if k], CROSS_CONF, timings)
         j = 0
-        for st, v, k in zip(active, views, ok):
+        for st, v, k in zip(active, views, ok, strict=True):
             d = st[0]
             d.levels = level
             if not k:

@@ -48,7 +48,7 @@ def read_labels_json(path: str | Path) -> dict:
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CaptureError(path, f"not readable JSON ({e}); fix the file or move it away to start again")
+        raise CaptureError(path, f"not readable JSON ({e}); fix the file or move it away to start again") from e
     problems = validate_json(doc, "labels/rcv_labels.v1")
     if problems:
         raise CaptureError(path, "; ".join(problems[:3]))

@@ -118,7 +118,7 @@ def log_scene(rec, step: int, scene_id: str, attrs: dict, a: dict, gripper: Grip
         pts, pix = backproject(a["depth"], K, stride=points_stride)
         cols = a["rgb"][pix[:, 1], pix[:, 0]] if "rgb" in a and len(pts) else None
         rec.log("world/points", rr.Points3D(transform_points(T, pts).astype(np.float32), colors=cols, radii=0.0015))
-    labels = [f"{categories[c]} {p:.2f}" for c, p in zip(a["objects/class_id"], a["objects/confidence"])]
+    labels = [f"{categories[c]} {p:.2f}" for c, p in zip(a["objects/class_id"], a["objects/confidence"], strict=True)]
     k = len(labels)
     rec.log("world/boxes/detected", rr.Boxes3D(
         centers=a["objects/box_center"].reshape(k, 3), half_sizes=a["objects/box_size"].reshape(k, 3) / 2,
@@ -263,7 +263,7 @@ def arrays_from_capture(capture: str | Path, grasps_npz: str | Path) -> tuple[di
     T = table_from_cam_of(scene)
     cats = load_catalogue().names()
     boxes = [Box3D(c, s, R).transformed(T) for c, s, R in
-             zip(d["objects_box_center_cam"], d["objects_box_size"], d["objects_box_R_cam"])]
+             zip(d["objects_box_center_cam"], d["objects_box_size"], d["objects_box_R_cam"], strict=True)]
     unknown = [c for c in d["objects_category"] if str(c) not in cats]
     if unknown:
         raise GGDataError(f"{p}: category {unknown[0]!r} is not in the catalogue")

@@ -170,7 +170,7 @@ def _vf(target: Placed, occluders: list[Placed], cam, table_from_cam, timings) -
     """Visible fraction of ``target`` with all ``occluders`` present together."""
     starts = np.cumsum([0] + [len(o.verts_table) for o in occluders[:-1]])
     verts = np.concatenate([o.verts_table for o in occluders])
-    faces = np.concatenate([o.mesh.faces + k for o, k in zip(occluders, starts)])
+    faces = np.concatenate([o.mesh.faces + k for o, k in zip(occluders, starts, strict=True)])
     return float(visible_fraction_candidates((target.verts_table, target.mesh.faces),
                                              [(verts, faces)], cam, table_from_cam, timings=timings)[0])
 
@@ -207,7 +207,7 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
         gap = cfg.footprint_margin_m + rng.uniform(0.0, 0.02)
         lat = offsets[:, None] * v[None]
         dist = _closest_free(probe, target, u, lat, r_t + r_o, cfg) + gap
-        cands = [_shift(probe, t_xy + di * u + li) for di, li in zip(dist, lat)]
+        cands = [_shift(probe, t_xy + di * u + li) for di, li in zip(dist, lat, strict=True)]
         cands = [c for c in cands if _in_view(c.box, cam, cam_from_table, cfg.image_margin_px)]
         if not cands:
             continue

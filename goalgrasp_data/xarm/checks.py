@@ -175,7 +175,7 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         bits[hit.reshape(n, 4, -1).any(axis=(1, 2))] |= COLLISION_OBJECTS
     # the target must lie in the finger gap: the region the pads sweep when closing from the width
     tc, ts, tR = (np.asarray(x, float).reshape(shape) for x, shape in
-                  zip(target_box, ((n, 3), (n, 3), (n, 3, 3))))
+                  zip(target_box, ((n, 3), (n, 3), (n, 3, 3)), strict=True))
     gap_c = G[:, :3, 3] + G[:, :3, 0] * (d - gripper.finger_length_m / 2)[:, None]
     gap_s = np.stack([np.full(n, gripper.finger_length_m), np.maximum(w, 1e-4), np.full(n, gripper.finger_width_m)], 1)
     _, which = np.unique(np.round(np.concatenate([tc, ts], 1), 9), axis=0, return_inverse=True)
