@@ -377,7 +377,7 @@ def test_complete_hidden_grows_short_boxes_of_hidden_objects_only(model, catalog
     import dataclasses
 
     from goalgrasp_data.geometry.box3d import yaw_box_from_points
-    from goalgrasp_data.grasp.sources import object_points_table
+    from goalgrasp_data.scene.points import object_points_table
     from goalgrasp_data.rcv.detect import complete_hidden
 
     def iou(x, b):

@@ -306,7 +306,7 @@ def rcv_detect_cmd(capture, model_dir, out, conf):
     import os
     from pathlib import Path
 
-    from goalgrasp_data.grasp.sources import table_from_cam_of
+    from goalgrasp_data.scene.points import table_from_cam_of
     from goalgrasp_data.rcv.detect import RCVModel, detect_scene, detections_to_json
     from goalgrasp_data.scene.capture_io import read_capture
 

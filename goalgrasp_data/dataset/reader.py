@@ -7,7 +7,6 @@ status ``done`` are visible (staged ones belong to an unfinished build).
 from __future__ import annotations
 
 import json
-import subprocess
 from collections import Counter
 from functools import lru_cache
 from pathlib import Path
@@ -19,18 +18,6 @@ from goalgrasp_data.dataset.store import MANIFEST, SHARDS, STAGING, DatasetError
 
 
 @lru_cache(maxsize=1)
-def git_commit() -> str:
-    """The commit of this checkout, '' when not in a git checkout (an installed wheel)."""
-    here = Path(__file__).resolve().parents[2]
-    if not (here / ".git").exists():
-        return ""
-    try:
-        out = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() if out.returncode == 0 else ""
-    except (OSError, subprocess.SubprocessError):
-        return ""
-
-
 class DatasetReader:
     """A built dataset. ``scene_ids`` (done scenes, build order), ``scene(id)`` -> (attrs, arrays),
     ``root_attrs``. Shard handles are opened lazily and cached (one reader per process)."""

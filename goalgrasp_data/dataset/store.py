@@ -273,7 +273,7 @@ class DatasetStore:
     def _write_shard(self, open_shard: dict | None, take: list[str], total: int, closes: bool):
         import h5py
 
-        from goalgrasp_data.dataset.reader import git_commit
+        from goalgrasp_data.provenance import git_commit
 
         name = open_shard["name"] if open_shard else f"shard-{len(self.m['shards']):05d}.h5"
         path = self.root / SHARDS / name

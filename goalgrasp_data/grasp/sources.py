@@ -13,30 +13,14 @@ import numpy as np
 
 from goalgrasp_data.errors import CaptureError
 from goalgrasp_data.geometry.box3d import yaw_box_from_points
-from goalgrasp_data.geometry.plane import estimate_table_from_cam
-from goalgrasp_data.geometry.pointcloud import backproject
-from goalgrasp_data.geometry.transforms import transform_points
 from goalgrasp_data.grasp.scene import ObjectInput
 from goalgrasp_data.scene.model import Scene
+# re-exported: they live below both this stage and RCV
+from goalgrasp_data.scene.points import MIN_VISIBLE_POINTS, object_points_table, table_from_cam_of
 
 BOX_SOURCES = ("rcv", "gt", "visible")
-MIN_VISIBLE_POINTS = 30
-
-
-def table_from_cam_of(scene: Scene, seed: int = 0) -> np.ndarray:
-    """The scene's ``table_from_cam``: from the camera if calibrated, else a RANSAC plane fit."""
-    if scene.camera.table_from_cam is not None:
-        return scene.camera.table_from_cam
-    pts, _ = backproject(scene.depth, scene.camera.K, stride=2)
-    return estimate_table_from_cam(pts, np.random.default_rng(seed))
-
-
-def object_points_table(scene: Scene, object_id: int, table_from_cam: np.ndarray) -> np.ndarray:
-    """Visible points (n, 3) of one object, table frame, from the instance mask and depth."""
-    pts, _ = backproject(scene.depth, scene.camera.K, mask=scene.instance_mask == object_id)
-    return transform_points(table_from_cam, pts)
-
-
+__all__ = ["BOX_SOURCES", "MIN_VISIBLE_POINTS", "object_points_table", "objects_from_rcv", "objects_from_scene",
+           "table_from_cam_of"]
 def objects_from_rcv(scene: Scene, model=None, conf: float | None = None) -> tuple[list[ObjectInput], np.ndarray, dict]:
     """Objects from RCV (the default source): boxes, classes, confidences and points from the
     model folder ``model`` (an ``RCVModel``, a path, or None for the shipped default). Detections

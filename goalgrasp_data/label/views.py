@@ -129,7 +129,7 @@ class SceneCache:
                                       if p.name in ("rgb.png", "rgb.jpg", "rgb.jpeg", "depth.png", "camera.json"))
 
     def get(self, folder: Path):
-        from goalgrasp_data.grasp.sources import table_from_cam_of
+        from goalgrasp_data.scene.points import table_from_cam_of
         from goalgrasp_data.scene.capture_io import read_capture
 
         key = self._key(folder)

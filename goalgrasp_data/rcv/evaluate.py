@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.geometry.box3d import box_iou_3d, stack_boxes, yaw_box_from_points
-from goalgrasp_data.grasp.sources import MIN_VISIBLE_POINTS, object_points_table
+from goalgrasp_data.scene.points import MIN_VISIBLE_POINTS, object_points_table
 from goalgrasp_data.rcv.detect import RCVModel, detect_scene
 
 BINS = {"visible>=0.9": (0.9, 1.01), "visible 0.5-0.9": (0.5, 0.9), "visible<0.5": (0.0, 0.5)}

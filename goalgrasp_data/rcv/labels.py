@@ -237,7 +237,7 @@ def samples_from_labels(scene, doc: dict, categories: list[str], source: str = "
     views re-rendered from their records with the boxes drawn in them."""
     T = scene.camera.table_from_cam
     if T is None:
-        from goalgrasp_data.grasp.sources import table_from_cam_of
+        from goalgrasp_data.scene.points import table_from_cam_of
         T = table_from_cam_of(scene)
     out, front = [], []
     for o in doc.get("objects", []):

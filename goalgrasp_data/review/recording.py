@@ -247,7 +247,7 @@ def arrays_from_capture(capture: str | Path, grasps_npz: str | Path) -> tuple[di
     """A capture folder plus the ``.npz`` of ``gg-data grasps`` as dataset-layout arrays (boxes
     moved from the camera to the table frame), its attrs and the category list."""
     from goalgrasp_data.geometry.box3d import Box3D
-    from goalgrasp_data.grasp.sources import table_from_cam_of
+    from goalgrasp_data.scene.points import table_from_cam_of
     from goalgrasp_data.scene.capture_io import read_capture
     from goalgrasp_data.synth.catalogue import load_catalogue
 
