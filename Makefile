@@ -1,6 +1,6 @@
 # Two commands do all set-up on a fresh Debian machine:
 #   make demo   - create .venv, install everything, run the main job on the built-in default
-#   make test   - create .venv, install everything, run the test suite
+#   make test   - create .venv, install everything, run the lint gate (ruff) and the test suite
 PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -40,6 +40,7 @@ demo: deps
 	$(BIN)/gg-data review $(DEMO_OUT)/smoke_ds --save $(DEMO_OUT)/smoke.rrd
 
 test: deps
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
 figures: deps
