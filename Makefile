@@ -37,7 +37,7 @@ demo: deps
 	$(BIN)/gg-data build-dataset --pipeline smoke --out $(DEMO_OUT)/smoke_ds --workers 2
 	$(BIN)/gg-data validate $(DEMO_OUT)/smoke_ds
 	$(BIN)/gg-data info $(DEMO_OUT)/smoke_ds
-	$(BIN)/gg-data review $(DEMO_OUT)/smoke_ds --save $(DEMO_OUT)/smoke.rrd
+	$(BIN)/gg-data review $(DEMO_OUT)/smoke_ds --out $(DEMO_OUT)/smoke.rrd
 
 test: deps
 	$(BIN)/ruff check .

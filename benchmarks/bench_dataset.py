@@ -129,20 +129,62 @@ def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
             "slowdown": ours / raw}
 
 
+def object_points(ds: Path, points: int = 1024) -> dict:
+    """``ObjectDataset`` items per second with ``points=0`` and ``points=N`` (the path a training
+    loop runs), and with ``points=N`` through the whole-frame back-projection the loader used
+    before (the reference, measured in the same run)."""
+    from goalgrasp_data.dataset.loader import ObjectDataset
+    from goalgrasp_data.geometry.box3d import points_in_boxes
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    def whole_frame(self, g, j, i):
+        pts, _ = backproject(g["depth"][()], g["camera/K"][()], stride=1)
+        pts = transform_points(g["camera/table_from_cam"][()], pts)
+        c, s, R = (g[f"objects/box_{k}"][j:j + 1] for k in ("center", "size", "R"))
+        pts = pts[points_in_boxes(pts, c, s, R, margin=0.005)[:, 0]]
+        pick = np.random.default_rng([self.seed, i]).choice(len(pts), self.points, replace=len(pts) < self.points) \
+            if len(pts) else np.zeros(0, int)
+        return pts[pick].astype(np.float32)
+
+    def per_item(d) -> float:
+        for i in range(len(d)):          # warm the shard handles
+            d[i]
+        t0 = time.perf_counter()
+        for i in range(len(d)):
+            d[i]
+        return (time.perf_counter() - t0) / len(d)
+
+    t0 = per_item(ObjectDataset(ds, points=0))
+    tn = per_item(ObjectDataset(ds, points=points))
+    ref = ObjectDataset(ds, points=points)
+    ref._points = whole_frame.__get__(ref)
+    tr = per_item(ref)
+    return {"objects": len(ObjectDataset(ds)), "points": points, "ms_per_item_points0": 1e3 * t0,
+            "ms_per_item_points": 1e3 * tn, "ms_per_item_whole_frame": 1e3 * tr,
+            "points_over_points0": tn / t0, "whole_frame_over_window": tr / tn}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--objects-only", default=None, metavar="DATASET",
+                    help="Only the ObjectDataset points figure, on this built dataset.")
     args = ap.parse_args()
+    if args.objects_only:
+        print(json.dumps(object_points(Path(args.objects_only)), indent=1))
+        return
     with tempfile.TemporaryDirectory(dir=os.environ.get("GG_BENCH_TMP")) as t:
         tmp = Path(t)
         e2e, ds = end_to_end(tmp, args.scenes, args.workers)
         writes = [write_throughput(ds, tmp, c, i) for c, i in
                   (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
         load = load_throughput(ds, tmp)
+        objects = object_points(ds)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
-           "end_to_end": e2e, "write": writes, "load": load}
+           "end_to_end": e2e, "write": writes, "load": load, "object_points": objects}
     print(json.dumps(res, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

@@ -9,4 +9,4 @@ Frames and units: ``docs/frames.md``. Metres, radians, OpenCV camera frame, tran
 named ``a_from_b`` (4x4 float64, ``p_a = a_from_b @ p_b``).
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -178,6 +178,10 @@ def test_info_counts(tiny):
     assert info["grasps"]["candidates"] >= info["grasps"]["accepted"] > 0
     cli = subprocess.run(GG + ["info", str(out)], capture_output=True, text=True, cwd=REPO)
     assert cli.returncode == 0 and "grasps" in cli.stdout and "splits" in cli.stdout
+    quiet = subprocess.run(GG + ["info", str(out), "--quiet"], capture_output=True, text=True, cwd=REPO)
+    assert quiet.returncode == 0 and quiet.stdout == ""
+    ok = subprocess.run(GG + ["validate", str(out), "--json"], capture_output=True, text=True, cwd=REPO)
+    assert ok.returncode == 0 and json.loads(ok.stdout) == {"dataset": str(out), "valid": True, "problems": []}
 
 
 def test_resume_of_a_complete_build_does_nothing(tiny, tmp_path):
@@ -384,6 +388,9 @@ def test_validate_finds_a_changed_value(tiny, tmp_path):
     assert any(sid in p and "hash" in p for p in problems)
     res = subprocess.run(GG + ["validate", str(out)], cwd=REPO, capture_output=True, text=True)
     assert res.returncode == 1
+    res = subprocess.run(GG + ["validate", str(out), "--json"], cwd=REPO, capture_output=True, text=True)
+    doc = json.loads(res.stdout)                       # stdout holds the JSON and nothing else
+    assert res.returncode == 1 and doc["valid"] is False and doc["problems"] == problems
 
 
 def test_check_arrays_invariants(tiny):
@@ -445,6 +452,15 @@ def test_export_graspnet_rows(tiny, tmp_path):
         total += len(rows)
     assert n["grasps"] == total and total > 0
     assert json.loads((tmp_path / "gn" / "categories.json").read_text()) == r.categories()
+    # the command never writes over an existing export unless asked to
+    npy = tmp_path / "gn" / r.scene_ids[0] / "kinect" / "0000.npy"
+    before = npy.read_bytes()
+    res = subprocess.run(GG + ["export", "graspnet", str(tiny[1]), "--out", str(tmp_path / "gn"), "--quiet"],
+                         cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 2 and "--overwrite" in res.stderr and npy.read_bytes() == before
+    res = subprocess.run(GG + ["export", "graspnet", str(tiny[1]), "--out", str(tmp_path / "gn"), "--quiet",
+                               "--overwrite"], cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 0 and res.stdout == "" and res.stderr == "", res.stderr
 
 
 def test_loaders_with_dataloader_workers(tiny):
@@ -498,3 +514,30 @@ def test_docs_training_example_learns(tiny):
     losses = mod.train(str(tiny[1]), epochs=6, workers=2)
     assert len(losses) == 6 and all(np.isfinite(losses))
     assert losses[-1] < losses[0]
+
+
+def test_object_points_read_only_the_box_window(tiny):
+    """``ObjectDataset(points=n)`` reads the image window its box projects into, and samples the
+    same points as back-projecting the whole frame (the reference below) for every object."""
+    from goalgrasp_data.dataset.loader import ObjectDataset
+    from goalgrasp_data.geometry.box3d import points_in_boxes
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    objs = ObjectDataset(tiny[1], points=64, seed=3)
+    compared = 0
+    for i in range(len(objs)):
+        item = objs[i]
+        g = objs.reader.group(item["scene_id"])
+        j = item["object_index"]
+        pts, _ = backproject(g["depth"][()], g["camera/K"][()], stride=1)
+        pts = transform_points(g["camera/table_from_cam"][()], pts)
+        c, s, R = (g[f"objects/box_{k}"][j:j + 1] for k in ("center", "size", "R"))
+        pts = pts[points_in_boxes(pts, c, s, R, margin=0.005)[:, 0]]
+        if len(pts) == 0:
+            assert not item["points"].numpy().any()
+            continue
+        pick = np.random.default_rng([3, i]).choice(len(pts), 64, replace=len(pts) < 64)
+        np.testing.assert_allclose(item["points"].numpy(), pts[pick].astype(np.float32), atol=1e-6)
+        compared += 1
+    assert compared >= len(objs) // 2

@@ -89,7 +89,7 @@ def test_npz_conventions(tmp_path, scene_dirs, catalogue):
 def test_cli_eval_grasps(scene_dirs, tmp_path):
     out = tmp_path / "eval.json"
     res = CliRunner().invoke(main, ["eval-grasps", str(scene_dirs[0].parent), "--boxes", "visible",
-                                    "--json", str(out)])
+                                    "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert "top-5 M x beta" in res.output and "multi" in res.output
     data = json.loads(out.read_text())

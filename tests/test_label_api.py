@@ -329,3 +329,23 @@ def test_label_import_export_commands(caps, tmp_path):
     assert r.exit_code == 0 and f"added {len(d['objects'])} boxes to 1 images" in r.output, r.output
     r = CliRunner().invoke(main, ["label-import", str(caps), str(tmp_path / "y" / "data.yaml"), "--format", "yolo"])
     assert r.exit_code != 0 and "folder" in r.output
+
+
+def test_label_export_errors_are_clear(caps, tmp_path):
+    """COCO into a folder that does not exist yet creates it (as YOLO does); a folder with no
+    captures is an error, not an empty file; an existing --out is kept unless --overwrite."""
+    client = TestClient(create_app(caps))
+    d = gt_doc(caps, "scene_000001")
+    assert put(client, "scene_000001", {"schema_version": "1.1.0", "image": "rgb.png", "objects": d["objects"]}, 0).status_code == 200
+    coco = tmp_path / "missing_dir" / "x.json"
+    r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(coco)])
+    assert r.exit_code == 0 and json.loads(coco.read_text())["annotations"], r.output
+    before = coco.read_bytes()
+    r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(coco)])
+    assert r.exit_code == 2 and "--overwrite" in r.stderr and coco.read_bytes() == before
+    r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(coco), "--overwrite"])
+    assert r.exit_code == 0, r.output
+    empty = tmp_path / "no_captures"
+    empty.mkdir()
+    r = CliRunner().invoke(main, ["label-export", str(empty), "--format", "coco", "--out", str(tmp_path / "e.json")])
+    assert r.exit_code == 2 and "no captures" in r.stderr and not (tmp_path / "e.json").exists()

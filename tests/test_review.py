@@ -94,7 +94,7 @@ def test_cli_scene_selection_all_grasps_and_size(ds, tmp_path):
     _, a = r.scene(sid)
     r.close()
     rrd = tmp_path / "one.rrd"
-    res = subprocess.run([str(BIN / "gg-data"), "review", str(ds), "--scene", sid, "--all", "--save", str(rrd)],
+    res = subprocess.run([str(BIN / "gg-data"), "review", str(ds), "--scene", sid, "--all", "--out", str(rrd)],
                          capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stderr
     assert "KiB per scene" in res.stdout
@@ -114,11 +114,11 @@ def test_bad_inputs(ds, tmp_path):
     m = json.loads((other / "manifest.json").read_text())
     m["schema_version"] = "2.0.0"
     (other / "manifest.json").write_text(json.dumps(m))
-    res = subprocess.run([str(BIN / "gg-data"), "review", str(other), "--save", str(tmp_path / "y.rrd")],
+    res = subprocess.run([str(BIN / "gg-data"), "review", str(other), "--out", str(tmp_path / "y.rrd")],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "newer" in res.stderr
     res = subprocess.run([str(BIN / "gg-data"), "review", str(ds)], capture_output=True, text=True)
-    assert res.returncode == 2 and "--save" in res.stderr
+    assert res.returncode == 2 and "--out" in res.stderr
 
 
 def test_capture_and_grasps_npz(tmp_path, catalogue):
@@ -133,7 +133,7 @@ def test_capture_and_grasps_npz(tmp_path, catalogue):
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     rrd = tmp_path / "c.rrd"
-    res = subprocess.run([str(BIN / "gg-data"), "review", str(cap), "--grasps", str(npz), "--save", str(rrd)],
+    res = subprocess.run([str(BIN / "gg-data"), "review", str(cap), "--grasps", str(npz), "--out", str(rrd)],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     got = read_rrd(rrd)

@@ -16,6 +16,24 @@ L = [f"# Dataset layout v{spec['schema_version']} (HDF5)", "",
      "`staging/` (scenes of an unfinished build).", "", "## Root attributes (every shard)", "",
      "| attribute | meaning |", "|---|---|"]
 L += [f"| `{k}` | {v} |" for k, v in spec["root_attrs"].items()]
+L += ["", "## `manifest.json`", "",
+      "The index of the folder (schema `manifest.v1.schema.json`); readers look scenes up through it.", "",
+      "| field | meaning |", "|---|---|"]
+man = json.loads((ROOT / "schemas/dataset/manifest.v1.schema.json").read_text())
+
+
+def _fields(props: dict, prefix: str = ""):
+    for k, v in props.items():
+        sub = v.get("additionalProperties") if isinstance(v.get("additionalProperties"), dict) else v.get("items")
+        t = v.get("type", "")
+        kind = " or ".join(t) if isinstance(t, list) else t or ("one of " + ", ".join(map(str, v["enum"])) if "enum" in v else "")
+        yield f"| `{prefix}{k}` | {kind}{': ' + v['description'] if 'description' in v else ''} |"
+        if isinstance(sub, dict) and "properties" in sub:
+            key = ".<scene_id>." if "additionalProperties" in v and isinstance(v["additionalProperties"], dict) else "[]."
+            yield from _fields(sub["properties"], f"{prefix}{k}{key}")
+
+
+L += list(_fields(man["properties"]))
 L += ["", "## Root datasets", "", "| dataset | dtype | shape | meaning |", "|---|---|---|---|"]
 L += [f"| `/{k}` | {v['dtype']} | ({', '.join(map(str, v['shape']))}) | {v['doc']} |" for k, v in spec["root_datasets"].items()]
 L += ["", "## `/scenes/<scene_id>/` attributes", "", "| attribute | meaning |", "|---|---|"]

@@ -3,9 +3,9 @@ RCV boxes.
 
 Run (a few minutes):
   .venv/bin/gg-data synth --out ev --scenes 40 --seed 101 --quiet
-  .venv/bin/gg-data eval-grasps ev --boxes gt --json ev_gt.json
-  .venv/bin/gg-data eval-grasps ev --boxes visible --json ev_vis.json
-  .venv/bin/gg-data eval-grasps ev --boxes rcv --json ev_rcv.json
+  .venv/bin/gg-data eval-grasps ev --boxes gt --out ev_gt.json
+  .venv/bin/gg-data eval-grasps ev --boxes visible --out ev_vis.json
+  .venv/bin/gg-data eval-grasps ev --boxes rcv --out ev_rcv.json
   .venv/bin/python docs/figures/eval_tables.py ev_gt.json ev_vis.json ev_rcv.json
 """
 

@@ -132,19 +132,49 @@ class ObjectDataset(_Base):
         return item
 
     def _points(self, g, j, i) -> np.ndarray:
+        """(``points``, 3) float32 table-frame points (metres) of object ``j``: the depth pixels
+        whose points fall in its box (5 mm margin), sampled with a seed of (``seed``, item).
+        Only the image window the box projects into is read and back-projected (the points of
+        a convex box in front of the camera all lie in its corners' bounding rectangle); the
+        points and their order are those of the whole frame's back-projection."""
         from goalgrasp_data.geometry.box3d import points_in_boxes
-        from goalgrasp_data.geometry.pointcloud import backproject
-        from goalgrasp_data.geometry.transforms import transform_points
 
-        pts, _ = backproject(g["depth"][()], g["camera/K"][()], stride=1)
-        pts = transform_points(g["camera/table_from_cam"][()], pts)
         c, s, R = (g[f"objects/box_{k}"][j:j + 1] for k in ("center", "size", "R"))
+        pts = _box_window_points(g["depth"], g["camera/K"][()], g["camera/table_from_cam"][()], c[0], s[0], R[0],
+                                 margin=0.005)
         pts = pts[points_in_boxes(pts, c, s, R, margin=0.005)[:, 0]]
         rng = np.random.default_rng([self.seed, i])
         if len(pts) == 0:
             return np.zeros((self.points, 3), np.float32)
         pick = rng.choice(len(pts), self.points, replace=len(pts) < self.points)
         return pts[pick].astype(np.float32)
+
+
+def _box_window_points(depth, K: np.ndarray, table_from_cam: np.ndarray, center: np.ndarray, size: np.ndarray,
+                       R: np.ndarray, margin: float) -> np.ndarray:
+    """Table-frame points (n, 3), metres, of the depth pixels inside the image rectangle that the
+    box (table frame: ``center`` (3,), ``size`` (3,) grown by ``margin`` on every side, axes
+    ``R`` (3, 3)) projects into; the whole frame when a corner is behind the camera. ``depth``
+    is an (H, W) array or HDF5 dataset (z-depth, metres); only the window is read."""
+    from goalgrasp_data.geometry.box3d import box_corners
+    from goalgrasp_data.geometry.pointcloud import backproject, project_points
+    from goalgrasp_data.geometry.transforms import invert_rigid, transform_points
+
+    H, W = depth.shape
+    corners_cam = transform_points(invert_rigid(table_from_cam),
+                                   box_corners(center[None], (np.asarray(size) + 2 * margin)[None], R[None])[0])
+    u0, v0, u1, v1 = 0, 0, W, H
+    if np.all(corners_cam[:, 2] > 1e-6):
+        uv, _ = project_points(corners_cam, K)
+        u0, v0 = np.clip(np.floor(uv.min(0)).astype(int) - 1, 0, [W, H])
+        u1, v1 = np.clip(np.ceil(uv.max(0)).astype(int) + 2, 0, [W, H])
+    if u1 <= u0 or v1 <= v0:
+        return np.zeros((0, 3))
+    Kw = np.array(K, dtype=np.float64)
+    Kw[0, 2] -= u0
+    Kw[1, 2] -= v0
+    pts, _ = backproject(np.asarray(depth[v0:v1, u0:u1]), Kw, stride=1)
+    return transform_points(table_from_cam, pts)
 
 
 def collate_ragged(batch: list[dict]) -> dict:

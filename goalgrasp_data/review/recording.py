@@ -186,7 +186,7 @@ def _recording(save: str | Path | None, spawn: bool, serve: bool):
         url = rec.serve_grpc()
         rr.serve_web_viewer(connect_to=url)
     else:
-        raise ConfigError("give one of --save FILE.rrd, --spawn or --serve")
+        raise ConfigError("give one of --out FILE.rrd, --spawn or --serve")
     rec.send_blueprint(blueprint())
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     return rec

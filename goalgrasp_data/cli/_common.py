@@ -1,0 +1,145 @@
+"""What every ``gg-data`` command shares: the conventions of the README's "Conventions" section.
+
+* ``--out PATH`` names what a command writes (a file or a folder), ``--json`` prints a
+  machine-readable summary on stdout (and nothing else there), ``--quiet`` turns progress bars
+  and summaries off (errors still go to stderr), ``--device`` is a torch device,
+  ``--pipeline`` a build pipeline YAML, ``--grasp-config`` a grasp config YAML (gripper, grasp).
+* Exit codes: 0 done; 1 the command ran and found problems (``validate``); 2 bad input or a
+  failure before any work was kept; ``EXIT_PARTIAL`` (3) the command finished what it could
+  but some items failed (listed on stderr).
+* Old spellings stay for one minor version as hidden options that warn on stderr
+  (``deprecated_option``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from goalgrasp_data.errors import GGDataError
+
+#: the version in which the deprecated spellings go
+REMOVED_IN = "0.3.0"
+#: a command that finished what it could while some scenes / items failed
+EXIT_PARTIAL = 3
+
+
+def fail(e: Exception | str, code: int = 2):
+    """Print ``error: ...`` on stderr and exit with ``code`` (2: bad input)."""
+    click.echo(f"error: {e}", err=True)
+    sys.exit(code)
+
+
+def quiet_option(f):
+    """``--quiet``: no progress bars or summaries; errors still go to stderr, ``--json`` to stdout."""
+    return click.option("--quiet", "-q", is_flag=True,
+                        help="No progress bars or summaries (errors still go to stderr, --json output to stdout).")(f)
+
+
+def json_option(f):
+    """``--json``: print the summary as JSON on stdout instead of text."""
+    return click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout (nothing else).")(f)
+
+
+class Echo:
+    """``echo(msg)`` that respects ``--quiet`` and ``--json`` (text summaries go nowhere then);
+    ``echo.err(msg)`` always prints on stderr."""
+
+    def __init__(self, quiet: bool = False, as_json: bool = False):
+        self.silent = quiet or as_json
+
+    def __call__(self, msg: str = "") -> None:
+        if not self.silent:
+            click.echo(msg)
+
+    @staticmethod
+    def err(msg: str) -> None:
+        click.echo(msg, err=True)
+
+
+def deprecated_option(old: str, new: str, **kw):
+    """A hidden option spelt the old way (``old``, e.g. ``--save``) for the option ``new`` (e.g.
+    ``--out``): it warns on stderr and its value is taken by ``from_deprecated(new, value)``."""
+
+    def remember(ctx, param, value):
+        if value is not None and value is not False and value != ():
+            click.echo(f"warning: {old} is deprecated and goes in {REMOVED_IN}; use {new}", err=True)
+            ctx.meta.setdefault("gg_data.deprecated", {})[new] = value
+        return value
+
+    return click.option(old, hidden=True, expose_value=False, callback=remember, **kw)
+
+
+def from_deprecated(new: str, value):
+    """``value`` of option ``new``, or the value given under its deprecated spelling."""
+    given = click.get_current_context().meta.get("gg_data.deprecated", {})
+    if new in given:
+        if value not in (None, False):
+            fail(f"give {new} once (it was also given under its old spelling)")
+        return given[new]
+    return value
+
+
+def need(value, option: str):
+    """A required option that may also come from its deprecated spelling."""
+    if value is None:
+        fail(f"missing option {option}")
+    return value
+
+
+def write_json_atomic(path: str | Path, data: dict) -> None:
+    """Write ``data`` as JSON to ``path`` atomically (temporary file, then rename); the parent
+    folder is created."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def print_json(data) -> None:
+    click.echo(json.dumps(data, indent=1))
+
+
+def refuse_existing(out: str | Path, overwrite: bool, what: str = "--out") -> None:
+    """An export never writes over an existing, non-empty ``out`` unless ``--overwrite``."""
+    p = Path(out)
+    if overwrite or not p.exists():
+        return
+    if p.is_dir() and not any(p.iterdir()):
+        return
+    fail(GGDataError(f"{what} {p} already exists and is not empty; choose another path, remove it, "
+                     "or pass --overwrite"))
+
+
+def scene_dirs(folder: str | Path, limit: int | None = None, hint: str = "") -> list[Path]:
+    """The ``scene_*`` capture folders of ``folder`` (sorted), or exit 2 naming the folder."""
+    dirs = sorted(p for p in Path(folder).glob("scene_*") if p.is_dir())[:limit]
+    if not dirs:
+        fail(GGDataError(f"{folder}: no scene_* folders{hint}"))
+    return dirs
+
+
+def json_or_out_option(f):
+    """``--json`` of a command that also writes a results file with ``--out``: alone it prints the
+    summary as JSON on stdout; followed by a file name (the old spelling) it writes that file and
+    warns."""
+    return click.option("--json", "json_arg", is_flag=False, flag_value="-", default=None, metavar="",
+                        help="Print the summary as JSON on stdout (nothing else). The old `--json FILE` still "
+                             "writes FILE, with a warning: use --out FILE.")(f)
+
+
+def json_or_out(json_arg: str | None, out: str | None) -> tuple[str | None, bool]:
+    """``--json`` alone prints JSON on stdout; the old ``--json FILE`` writes FILE (deprecated,
+    warns). Returns (the file to write or None, whether to print JSON)."""
+    if json_arg is None or json_arg == "-":
+        return out, json_arg == "-"
+    Echo.err(f"warning: --json FILE is deprecated and goes in {REMOVED_IN}; use --out FILE (--json alone prints "
+             "the summary as JSON)")
+    if out is not None:
+        fail("give the results file once: --out FILE")
+    return json_arg, False

@@ -1,0 +1,155 @@
+"""``gg-data build-dataset``, ``validate``, ``info`` and ``export``: the HDF5 dataset."""
+
+from __future__ import annotations
+
+import click
+
+from goalgrasp_data.cli._common import Echo, fail, json_option, print_json, quiet_option, refuse_existing
+from goalgrasp_data.errors import GGDataError
+
+
+@click.command("build-dataset")
+@click.option("--pipeline", "pipeline", required=True,
+              help="Pipeline YAML (or a shipped name: smoke, tabletop-1000).")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset folder to write (or resume).")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Worker processes (local) or CPUs (ray).")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: a process pool on this machine; ray: Ray tasks (pip install 'goalgrasp-data[ray]').")
+@click.option("--ray-address", default=None, help="Connect to this Ray cluster instead of starting a local one.")
+@click.option("--limit", type=click.IntRange(min=0), default=None, help="Build at most N missing scenes, then stop.")
+@quiet_option
+def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quiet):
+    """Build the HDF5 dataset of a pipeline: scenes, 3D boxes and dense grasp labels.
+
+    Rerunning the same command after an interruption (even kill -9) resumes and ends with
+    the arrays an uninterrupted run writes. Scenes that fail are recorded and skipped.
+
+    \b
+    Example:
+      gg-data build-dataset --pipeline smoke --out smoke_ds
+      gg-data build-dataset --pipeline pipelines/tabletop-1000.yaml --out tabletop-1000 --workers 2
+    """
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.runner import build_dataset
+
+    try:
+        p = load_pipeline(pipeline)
+        rep = build_dataset(p, out, workers=workers, executor=executor, limit=limit, progress=not quiet,
+                            ray_address=ray_address)
+    except GGDataError as e:
+        fail(e)
+    echo = Echo(quiet)
+    echo(f"{out}: built {len(rep.built)} scenes, {len(rep.failed)} failed, {rep.already} already there, "
+         f"of {rep.planned} ({rep.seconds:.1f} s)")
+    for sid, why in sorted(rep.failed.items()):
+        echo(f"  failed {sid}: {why}")
+
+
+@click.command("validate")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True))
+@json_option
+@quiet_option
+def validate_cmd(dataset, as_json, quiet):
+    """Check a dataset: manifest and shards agree, every dataset has the layout's dtype and
+    shape, rotations are orthonormal, widths within the stroke, CSR offsets consistent, no
+    NaN, content hashes unchanged. Exit status 1 when a problem is found.
+
+    \b
+    Example:
+      gg-data validate smoke_ds
+      gg-data validate smoke_ds --json
+    """
+    from goalgrasp_data.dataset.reader import validate_dataset
+
+    try:
+        problems = validate_dataset(dataset)
+    except GGDataError as e:
+        fail(e)
+    if as_json:
+        print_json({"dataset": str(dataset), "valid": not problems, "problems": problems})
+    echo = Echo(quiet, as_json)
+    for p in problems:
+        echo(p)
+    if problems:
+        if not as_json:
+            Echo.err(f"{dataset}: {len(problems)} problems")
+        raise SystemExit(1)
+    echo(f"{dataset}: valid")
+
+
+@click.command("info")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True))
+@json_option
+@quiet_option
+def info_cmd(dataset, as_json, quiet):
+    """Counts per category, shape class and split, grasps per object, failures, size on disk.
+
+    \b
+    Example:
+      gg-data info smoke_ds
+    """
+    from goalgrasp_data.dataset.reader import dataset_info
+
+    try:
+        info = dataset_info(dataset)
+    except GGDataError as e:
+        fail(e)
+    if as_json:
+        print_json(info)
+        return
+    echo = Echo(quiet)
+    s, g = info["scenes"], info["grasps"]
+    echo(f"{info['dataset']}: pipeline {info['pipeline']}, schema {info['schema_version']}, {info['generator']}")
+    echo(f"scenes  {s['done']} of {s['planned']} built, {s['failed']} failed, {s['staged']} staged; "
+         f"{info['shards']} shards, {info['size_mb']} MB")
+    echo("splits  " + ", ".join(f"{k} {v}" for k, v in info["splits"].items()))
+    echo("mix     " + ", ".join(f"{k} {v}" for k, v in info["mix"].items()))
+    echo(f"objects {info['objects']} detected, per shape class: "
+         + ", ".join(f"{k} {v}" for k, v in info["objects_per_shape_class"].items()))
+    echo(f"{'category':<16}{'detected':>9}{'ground truth':>14}")
+    cats = sorted(set(info["objects_per_category"]) | set(info["gt_objects_per_category"]))
+    for c in cats:
+        echo(f"{c:<16}{info['objects_per_category'].get(c, 0):>9}{info['gt_objects_per_category'].get(c, 0):>14}")
+    line = (f"grasps  {g['candidates']} candidates, {g['accepted']} accepted; per object {g['per_object_mean']} "
+            f"candidates, {g['accepted_per_object_mean']} accepted (median {g['accepted_per_object_median']}), "
+            f"{g['objects_without_accepted']} objects without an accepted grasp")
+    if "accepted_analytic_success" in g:
+        line += f"; analytic success of accepted {g['accepted_analytic_success']:.3f}"
+    echo(line)
+    for reason, n in info["failure_reasons"].items():
+        echo(f"failed  {n} x {reason}")
+    if "note" in info:
+        echo(f"note    {info['note']}")
+
+
+@click.group("export")
+def export_group():
+    """Export a dataset to other formats."""
+
+
+@export_group.command("graspnet")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
+@click.option("--camera", default="kinect", show_default=True, help="Camera folder name in the GraspNet layout.")
+@click.option("--rejected", is_flag=True, help="Also export candidates a filter rejected.")
+@click.option("--split", default=None, help="Only scenes of this split (train, val, test, novel).")
+@click.option("--overwrite", is_flag=True, help="Write into an existing, non-empty --out (files of the same name are replaced).")
+@quiet_option
+def export_graspnet_cmd(dataset, out, camera, rejected, split, overwrite, quiet):
+    """GraspNet-1Billion-style per-view grasps: OUT/<scene>/<camera>/0000.npy of (n, 17) rows
+    [score, width, height, depth, R (9), t (3), object_id] in the camera frame (graspnetAPI
+    GraspGroup().from_npy), plus rgb/depth PNGs and camK.npy.
+
+    \b
+    Example:
+      gg-data export graspnet smoke_ds --out smoke_graspnet
+    """
+    from goalgrasp_data.dataset.export import export_graspnet
+
+    refuse_existing(out, overwrite)
+    try:
+        n = export_graspnet(dataset, out, camera=camera, rejected=rejected, split=split, progress=not quiet)
+    except GGDataError as e:
+        fail(e)
+    Echo(quiet)(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")

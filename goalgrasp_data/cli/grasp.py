@@ -1,0 +1,147 @@
+"""``gg-data grasps`` and ``gg-data eval-grasps``: dense heuristic grasps and their evaluation."""
+
+from __future__ import annotations
+
+import click
+
+from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, json_or_out, json_or_out_option,
+                                        print_json, quiet_option, scene_dirs, write_json_atomic)
+from goalgrasp_data.errors import GGDataError
+
+GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pipelines/grasp.yaml."
+
+
+@click.command("grasps")
+@click.argument("scene_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--boxes", type=click.Choice(["rcv", "gt", "visible"]), default="rcv", show_default=True,
+              help="Box source: RCV (the shipped model unless --model), ground truth, or the box around "
+                   "each object's visible points.")
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="RCV model folder for --boxes rcv (default: the shipped one).")
+@click.option("--target", default=None, help="Mode 2: only this category (or object id); default all objects.")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output .npz file.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
+@click.option("--grasp-config", "grasp_config", type=click.Path(dir_okay=False, exists=True), default=None,
+              help=GRASP_CONFIG_HELP)
+@deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
+@quiet_option
+def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, quiet):
+    """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
+
+    Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
+    the grasp point), width, depth, score (M x confidence), stability (M), d1, d2, object_id,
+    filter_bits (0 = passed Eq. 2-5) and kind, plus the per-object boxes. Prints a summary.
+
+    \b
+    Example:
+      gg-data grasps scenes/scene_000003 --out grasps.npz
+      gg-data grasps scenes/scene_000003 --boxes gt --target mug --out mug.npz
+    """
+    from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
+    from goalgrasp_data.grasp.scene import scene_grasps
+    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    grasp_config = from_deprecated("--grasp-config", grasp_config)
+    echo = Echo(quiet)
+    try:
+        gripper, cfg = load_grasp_config(grasp_config)
+        scene = read_capture(scene_dir)
+        objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir)
+        res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
+        write_grasps_npz(out, res, scene.camera, boxes)
+    except (GGDataError, ValueError) as e:
+        fail(e)
+    echo(f"{'id':>3} {'category':<15} {'candidates':>10} {'surviving':>9} {'best score':>10}")
+    for j, o in enumerate(res.objects):
+        g = res.of(j)
+        ok = g.extra["filter_bits"] == 0
+        best = f"{g.extra['score'][ok].max():.3f}" if ok.any() else "-"
+        echo(f"{o.object_id:>3} {o.category:<15} {len(g):>10} {int(ok.sum()):>9} {best:>10}")
+    for oid, why in sorted(skipped.items()):
+        echo(f"{oid:>3} no {boxes} box: {why}")
+    echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")
+
+
+def _fmt(x):
+    return f"{x:.3f}" if x is not None else "-"
+
+
+@click.command("eval-grasps")
+@click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--boxes", type=click.Choice(["gt", "visible", "rcv"]), default="gt", show_default=True,
+              help="Box source for our grasps (rcv: the shipped model).")
+@click.option("--grasps", "grasps_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Score another detector instead: a folder of <scene_name>.npy (GraspNet 17-float rows) "
+                   "or <scene_name>.npz (poses + widths), camera frame.")
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="Write the results (summary and per-object records) as JSON here.")
+@json_or_out_option
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N scenes.")
+@click.option("--grasp-config", "grasp_config", type=click.Path(dir_okay=False, exists=True), default=None,
+              help=GRASP_CONFIG_HELP)
+@deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
+@quiet_option
+def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_config, quiet):
+    """Score grasps on synthetic scenes with the paper's Table I protocol.
+
+    Top-5 grasps per object, mean of M x beta, with beta the analytic success on the true meshes
+    (collision-free, two-sided contact, force closure at mu = 0.4). Split single / multi /
+    occluded; success shares per shape class and category. Exit 3 when some scenes failed.
+
+    \b
+    Example:
+      gg-data synth --out scenes --scenes 30 --seed 1
+      gg-data eval-grasps scenes --boxes gt --out eval.json
+    """
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from goalgrasp_data.cli._common import EXIT_PARTIAL
+    from goalgrasp_data.grasp.evaluate import aggregate, evaluate_scene, records_to_json
+    from goalgrasp_data.grasp.io import load_grasp_config
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    out, as_json = json_or_out(json_arg, out)
+    grasp_config = from_deprecated("--grasp-config", grasp_config)
+    dirs = scene_dirs(scenes_dir, limit)
+    try:
+        gripper, cfg = load_grasp_config(grasp_config)
+        catalogue = load_catalogue()
+    except GGDataError as e:
+        fail(e)
+    records, extras, failed = [], [], {}
+    for d in tqdm(dirs, desc="eval", unit="scene", disable=quiet or as_json):
+        ext = None
+        if grasps_dir:
+            cands = [Path(grasps_dir) / f"{d.name}{s}" for s in (".npy", ".npz")]
+            ext = next((c for c in cands if c.is_file()), cands[0])
+        try:
+            r, e = evaluate_scene(d, catalogue, gripper, cfg, boxes, ext)
+            records += r
+            extras.append(e)
+        except (GGDataError, ValueError) as err:
+            failed[d.name] = str(err)
+    summary = aggregate(records, extras)
+    summary.update(scenes=len(dirs) - len(failed), failed=failed, boxes=boxes if not grasps_dir else "external")
+    if out:
+        write_json_atomic(out, {"summary": summary, "objects": records_to_json(records)})
+    if as_json:
+        print_json(summary)
+    echo = Echo(quiet, as_json)
+    echo(f"{'split':<18}{'objects':>8}{'top-5 M x beta':>16}{'top-5 success':>15}   paper")
+    paper = summary["paper_table_1"]
+    for k in ("overall", "single", "multi", "occluded", "occluded_targets", "graspable_objects"):
+        v = summary[k]
+        ref = paper.get("mean" if k == "overall" else k)
+        echo(f"{k:<18}{v['objects']:>8}{_fmt(v['top5_m_beta']):>16}{_fmt(v['top5_success']):>15}   "
+             f"{ref if ref is not None else ''}")
+    echo("success share of surviving grasps per shape class: " + ", ".join(
+        f"{k} {v['success_share']:.2f}" for k, v in summary["per_shape_class"].items()))
+    for name, why in failed.items():
+        Echo.err(f"{name} failed: {why}")
+    if failed:
+        raise SystemExit(EXIT_PARTIAL)
+

@@ -1,0 +1,122 @@
+"""``gg-data label``, ``label-export`` and ``label-import``: the labelling tool and its files."""
+
+from __future__ import annotations
+
+import click
+
+from goalgrasp_data.cli._common import Echo, fail, quiet_option, refuse_existing
+from goalgrasp_data.errors import GGDataError
+
+
+@click.command("label")
+@click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="RCV model folder for pre-labels (default: the shipped model).")
+@click.option("--port", type=click.IntRange(1, 65535), default=8765, show_default=True, help="Port to serve on.")
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address to bind. The default serves this machine only; 0.0.0.0 exposes the labels to the network.")
+@click.option("--keys", "keys_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="YAML 'action: key' overriding the keyboard shortcuts (see docs/labelling.md).")
+@quiet_option
+def label_cmd(captures_dir, model_dir, port, host, keys_file, quiet):
+    """Label 2D boxes in the browser: RGB image, then the top and side projections of each box's
+    frustum, level by level (the paper's Sec. IV). Writes CAPTURE/labels.json, which
+    `gg-data rcv labels` turns into RCV training sets.
+
+    \b
+    Example:
+      gg-data label captures/            # then open http://127.0.0.1:8765
+      gg-data rcv labels captures/ --out labels && gg-data rcv train labels --out model
+    """
+    from goalgrasp_data.label.app import create_app, load_keys
+
+    try:
+        app = create_app(captures_dir, model_dir, load_keys(keys_file))
+    except GGDataError as e:
+        fail(e)
+    import uvicorn
+
+    Echo(quiet)(f"labelling {captures_dir}: open http://{host}:{port}  (Ctrl-C to stop)")
+    uvicorn.run(app, host=host, port=port, log_level="warning")
+
+
+@click.command("label-export")
+@click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True, help="Format to write.")
+@click.option("--out", "out", required=True, type=click.Path(), help="Folder (yolo) or .json file (coco) to write.")
+@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="YOLO: share of images in val (by name hash).")
+@click.option("--overwrite", is_flag=True, help="Write over an existing --out.")
+@quiet_option
+def label_export_cmd(captures_dir, fmt, out, val_fraction, overwrite, quiet):
+    """Export the RGB labels as a YOLO dataset (ultralytics data.yaml layout) or a COCO file.
+
+    \b
+    Example:
+      gg-data label-export captures/ --format yolo --out rgb_yolo
+      gg-data label-export captures/ --format coco --out rgb.json
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.label import interchange
+    from goalgrasp_data.label.store import LabelStore
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    refuse_existing(out, overwrite)
+    echo = Echo(quiet)
+    try:
+        store = LabelStore(captures_dir)
+        if not store.captures():
+            raise GGDataError(f"{captures_dir}: no captures (sub-folders with camera.json) to export; "
+                              "give the folder that holds the capture folders")
+        docs, bad = store.read_all()
+        if bad:
+            raise GGDataError("unreadable labels, fix them first: " + "; ".join(bad.values()))
+        classes = load_catalogue().names()
+        if fmt == "yolo":
+            c = interchange.export_yolo(store, docs, classes, out, val_fraction)
+            echo(f"wrote {out}: {c['train']} train / {c['val']} val images, {c['objects']} boxes")
+        else:
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            c = interchange.export_coco(store, docs, classes, out)
+            echo(f"wrote {out}: {c['images']} images, {c['objects']} boxes")
+    except GGDataError as e:
+        fail(e)
+
+
+@click.command("label-import")
+@click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
+@click.argument("source", type=click.Path(exists=True))
+@click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True,
+              help="yolo: a folder with data.yaml and labels/*.txt; coco: a .json file.")
+@quiet_option
+def label_import_cmd(captures_dir, source, fmt, quiet):
+    """Bring in RGB boxes labelled elsewhere (CVAT, Label Studio, X-AnyLabeling): YOLO or COCO.
+    Images match captures by name (<capture>.png or <capture>/rgb.png); boxes already on an image
+    (same class, IoU >= 0.7) are skipped; the rest are added without cross-view levels.
+
+    \b
+    Example:
+      gg-data label-import captures/ cvat_export/ --format yolo
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.label import interchange
+    from goalgrasp_data.label.store import LabelStore
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    try:
+        store = LabelStore(captures_dir)
+        classes = load_catalogue().names()
+        if fmt == "yolo":
+            if not Path(source).is_dir():
+                raise GGDataError(f"{source}: a YOLO import is a folder with data.yaml and labels/")
+            boxes, unmatched = interchange.parse_yolo(interchange.read_yolo_folder(Path(source)), classes,
+                                                      interchange.image_sizes(store))
+        else:
+            boxes, unmatched = interchange.parse_coco(Path(source).read_text(), classes, set(store.captures()), source)
+        r = interchange.apply_import(store, boxes, unmatched)
+    except GGDataError as e:
+        fail(e)
+    Echo(quiet)(f"added {r['added']} boxes to {r['images']} images, skipped {r['skipped']} already there"
+                + (f"; no capture for {len(r['unmatched'])} files: {', '.join(r['unmatched'][:5])}"
+                   if r["unmatched"] else ""))

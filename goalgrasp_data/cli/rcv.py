@@ -1,0 +1,164 @@
+"""``gg-data rcv ...``: Recursive Cross-View labels, training, detection and evaluation."""
+
+from __future__ import annotations
+
+import click
+
+from goalgrasp_data.cli._common import (Echo, fail, json_option, json_or_out, json_or_out_option, print_json,
+                                        quiet_option, scene_dirs, write_json_atomic)
+from goalgrasp_data.errors import GGDataError
+
+MODEL_HELP = "RCV model folder (default: the shipped goalgrasp_data/models/rcv_default)."
+
+
+@click.group("rcv")
+def rcv_group():
+    """Recursive Cross-View: 3D boxes from 2D detectors (front RGB, top and side projections).
+
+    \b
+    Example:
+      gg-data synth --out scenes --scenes 200 --seed 1
+      gg-data rcv labels scenes --out labels
+      gg-data rcv train labels --out model --epochs 50
+    """
+
+
+@rcv_group.command("labels")
+@click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Label set folder to write.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the train/val split and box jitter.")
+@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Share of scenes kept for validation.")
+@quiet_option
+def rcv_labels_cmd(scenes_dir, out, seed, val_fraction, quiet):
+    """Write RCV training labels from synthetic scenes' ground truth (ultralytics layout).
+
+    One dataset per view under OUT/{front,top,side}/ with data.yaml: front = the RGB image with
+    every object's amodal 2D box; top / side = the orthographic projections of each object's
+    frustum at each recursion level, with the projected 3D box (oriented in the top view).
+
+    \b
+    Example:
+      gg-data rcv labels scenes --out labels
+    """
+    from goalgrasp_data.rcv.labels import write_label_set
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    dirs = scene_dirs(scenes_dir, hint=f"; run `gg-data synth --out {scenes_dir}` first")
+    try:
+        m = write_label_set(dirs, out, load_catalogue().names(), seed=seed, val_fraction=val_fraction)
+    except (GGDataError, ValueError) as e:
+        fail(e)
+    Echo(quiet)(f"wrote label set {out}: " + ", ".join(f"{v} {c['train']} train / {c['val']} val"
+                                                      for v, c in sorted(m["images"].items())))
+
+
+@rcv_group.command("train")
+@click.argument("labels_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Model folder to write.")
+@click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Training epochs per detector.")
+@click.option("--imgsz", type=click.IntRange(min=32), default=None,
+              help="One image size for every detector (default: 320 front, 256 top/side; the crop classifier "
+                   "keeps its 96 px crops).")
+@click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, or a CUDA device index such as 0.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Training seed.")
+@click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True, help="Batch size.")
+@quiet_option
+def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch, quiet):
+    """Train the per-view YOLO detectors (from model yamls, offline) on a label set, and the crop
+    classifier of the front boxes when the label set holds its crops.
+
+    Writes OUT/front.pt, OUT/top.pt (oriented boxes), OUT/side.pt, OUT/classify.pt and
+    OUT/manifest.json (views, classes, image sizes, data hash, metrics).
+
+    \b
+    Example:
+      gg-data rcv train labels --out model --epochs 50
+    """
+    from goalgrasp_data.rcv.train import train_rcv
+
+    try:
+        m = train_rcv(labels_dir, out, epochs=epochs, imgsz=imgsz, device=device, seed=seed, batch=batch)
+    except (GGDataError, ValueError) as e:
+        fail(e)
+    Echo(quiet)(f"wrote {out}: " + ", ".join(
+        f"{v} top-1 {m['metrics'][v].get('metrics/accuracy_top1', 0):.3f}" if v == "classify"
+        else f"{v} mAP50 {m['metrics'][v].get('metrics/mAP50(B)', 0):.3f}" for v in m["views"]))
+
+
+@rcv_group.command("detect")
+@click.argument("capture", type=click.Path(file_okay=False, exists=True))
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None, help=MODEL_HELP)
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="boxes.json to write.")
+@click.option("--conf", type=float, default=None, help="Front-view detection threshold (default: the model's).")
+@json_option
+@quiet_option
+def rcv_detect_cmd(capture, model_dir, out, conf, as_json, quiet):
+    """3D boxes of the objects in one capture (recursive cross-view inference).
+
+    \b
+    Example:
+      gg-data rcv detect scenes/scene_000003 --out boxes.json
+    """
+    from goalgrasp_data.rcv.detect import RCVModel, detect_scene, detections_to_json
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.scene.points import table_from_cam_of
+
+    try:
+        model = RCVModel(model_dir)
+        scene = read_capture(capture)
+        T = table_from_cam_of(scene)
+        dets = detect_scene(scene, model, T, conf=conf)
+    except (GGDataError, ValueError) as e:
+        fail(e)
+    data = detections_to_json(dets, T)
+    write_json_atomic(out, data)
+    if as_json:
+        print_json(data)
+    echo = Echo(quiet, as_json)
+    if not dets:
+        echo("no objects detected in the front view")
+    for o in data["objects"]:
+        size = "x".join(f"{x:.3f}" for x in o["box_table"]["size"]) if "box_table" in o else "-"
+        echo(f"{o['id']:>3} {o['category']:<15} conf {o['confidence']:.2f} box {size} m  ({o['stop']})")
+
+
+def _fmt(x):
+    return f"{x:.3f}" if x is not None else "-"
+
+
+@rcv_group.command("eval")
+@click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None, help=MODEL_HELP)
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="Write the results (bins, per-class AP, per-object matches) as JSON here.")
+@json_or_out_option
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N scenes.")
+@quiet_option
+def rcv_eval_cmd(scenes_dir, model_dir, out, json_arg, limit, quiet):
+    """RCV against ground truth on synthetic scenes: oriented 3D IoU, AP@0.25 / AP@0.5 per class,
+    split by visible fraction, with the visible-points box as the baseline.
+
+    \b
+    Example:
+      gg-data synth --out heldout --scenes 40 --seed 999
+      gg-data rcv eval heldout --out rcv_eval.json
+    """
+    from goalgrasp_data.rcv.detect import RCVModel
+    from goalgrasp_data.rcv.evaluate import evaluate_rcv
+
+    out, as_json = json_or_out(json_arg, out)
+    dirs = scene_dirs(scenes_dir, limit)
+    try:
+        res = evaluate_rcv(dirs, RCVModel(model_dir))
+    except (GGDataError, ValueError) as e:
+        fail(e)
+    if out:
+        write_json_atomic(out, res)
+    if as_json:
+        print_json(res)
+    echo = Echo(quiet, as_json)
+    echo(f"{'objects':<18}{'n':>5}{'RCV IoU':>10}{'visible-box IoU':>17}{'AP@0.25':>9}{'AP@0.5':>8}")
+    for k, v in res["bins"].items():
+        echo(f"{k:<18}{v['objects']:>5}{_fmt(v['rcv_mean_iou']):>10}{_fmt(v['baseline_mean_iou']):>17}"
+             f"{_fmt(v['AP25']):>9}{_fmt(v['AP50']):>8}")
+    echo(f"mAP@0.25 {_fmt(res['mAP25'])}  mAP@0.5 {_fmt(res['mAP50'])}")

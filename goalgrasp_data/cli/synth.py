@@ -1,0 +1,76 @@
+"""``gg-data synth`` and ``gg-data info-scenes``: synthetic scenes."""
+
+from __future__ import annotations
+
+import click
+
+from goalgrasp_data.cli._common import Echo, fail, json_option, print_json, quiet_option
+from goalgrasp_data.errors import GGDataError
+
+
+@click.command("synth")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write scene_NNNNNN/ capture folders into.")
+@click.option("--scenes", type=click.IntRange(min=0), required=True, help="Number of scenes (indices 0..N-1).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Dataset seed; scene i depends only on (seed, i).")
+@click.option("--mix", default="single=0.3,multi=0.4,occluded=0.3", show_default=True,
+              help="Scene types and weights: single (1 object), multi (2-8), occluded (a target about half hidden).")
+@click.option("--catalogue", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="Category catalogue YAML (default: pipelines/categories.yaml).")
+@quiet_option
+def synth_cmd(out, scenes, seed, mix, catalogue, quiet):
+    """Render synthetic tabletop RGB-D scenes with ground truth.
+
+    Each scene is a capture folder (rgb.png, depth.png in mm, camera.json, mask.png, gt.json,
+    meshes/). Rerunning the same command resumes an interrupted run; on a complete folder it
+    does nothing. Exit 3 when some scenes failed (listed on stderr).
+
+    \b
+    Example:
+      gg-data synth --out scenes --scenes 100 --seed 7 --mix single=0.3,multi=0.4,occluded=0.3
+    """
+    from goalgrasp_data.cli._common import EXIT_PARTIAL
+    from goalgrasp_data.synth.runner import parse_mix, run_synth
+
+    echo = Echo(quiet)
+    try:
+        rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet)
+    except GGDataError as e:
+        fail(e)
+    if not rep.written and not rep.failed:
+        echo(f"nothing to do: all {scenes} scenes are already in {out}")
+    else:
+        echo(f"wrote {len(rep.written)} scenes to {out} ({len(rep.skipped)} were already there)")
+    for i, why in sorted(rep.failed.items()):
+        echo.err(f"scene {i} failed: {why}")
+    if rep.failed:
+        raise SystemExit(EXIT_PARTIAL)
+
+
+@click.command("info-scenes")
+@click.argument("folder", type=click.Path(file_okay=False, exists=True))
+@json_option
+@quiet_option
+def info_scenes_cmd(folder, as_json, quiet):
+    """Summarise a folder of synthetic scenes: counts per scene type and category, visibility.
+
+    \b
+    Example:
+      gg-data info-scenes scenes
+    """
+    from goalgrasp_data.synth.runner import summarise_scenes
+
+    try:
+        s = summarise_scenes(folder)
+    except GGDataError as e:
+        fail(e)
+    if as_json:
+        print_json(s)
+        return
+    echo = Echo(quiet)
+    echo(f"{s['scenes']} scenes, {s['objects']} objects in {s['folder']}")
+    echo("scene types: " + ", ".join(f"{k} {v}" for k, v in sorted(s["per_mix"].items())))
+    echo("categories:  " + ", ".join(f"{k} {v}" for k, v in s["per_category"].items()))
+    mv = {k: (f"{v:.2f}" if v is not None else "-") for k, v in s["mean_visible_fraction"].items()}
+    echo(f"mean visible fraction: single {mv['single']}, multi {mv['multi']}, occluded targets {mv['occluded_target']}")
+    if s["failed"]:
+        echo(f"failed scenes: {len(s['failed'])} (see synth.json)")

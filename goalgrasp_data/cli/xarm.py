@@ -1,0 +1,95 @@
+"""``gg-data check-xarm`` and ``gg-data replay-xarm``: the grasps on an xArm7."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, json_option, print_json,
+                                        quiet_option)
+from goalgrasp_data.errors import GGDataError
+
+
+@click.command("check-xarm")
+@click.argument("dataset", type=click.Path(file_okay=False, exists=True))
+@click.option("--sample", type=click.IntRange(min=1), default=10, show_default=True, help="Scenes drawn from the dataset.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the scene sample.")
+@click.option("--extrinsic", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="JSON with base_from_cam (4x4, metres); default: the robot stands 0.45 m behind the table origin.")
+@click.option("--sim", is_flag=True, help="Also replay each grasp in MuJoCo physics (synthetic scenes).")
+@click.option("--per-object", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Best accepted grasps checked per object.")
+@click.option("--robot-model", "robot_model", default="xarm7", show_default=True,
+              help="Robot and gripper model (xarm7: xArm7 + xArm Gripper).")
+@deprecated_option("--device", "--robot-model")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Report JSON to write.")
+@json_option
+@quiet_option
+def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_model, out, as_json, quiet):
+    """Will the dataset's grasps execute on an xArm7 with the xArm Gripper? Kinematic and
+    collision checks per grasp (every failure recorded), optional physics replay, and a summary
+    per reason, category and scene mix.
+
+    \b
+    Example:
+      gg-data check-xarm smoke_ds --sample 6 --out xarm.json
+      gg-data check-xarm tabletop-1000 --sample 50 --sim --out xarm_sim.json
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.dataset.store import atomic_write_bytes
+    from goalgrasp_data.schemas import validate_json
+    from goalgrasp_data.xarm.report import check_dataset
+
+    robot_model = from_deprecated("--robot-model", robot_model if robot_model != "xarm7" else None) or robot_model
+    try:
+        rep = check_dataset(dataset, sample, seed, extrinsic, sim, per_object, progress=not (quiet or as_json),
+                            device=robot_model)
+    except GGDataError as e:
+        fail(e)
+    problems = validate_json(rep, "reports/xarm_check.v1")
+    if problems:                                       # our own output: a bug, say so loudly
+        fail(GGDataError("report does not match its schema: " + "; ".join(problems[:3])))
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(Path(out), json.dumps(rep, indent=1).encode())
+    s = rep["summary"]
+    if as_json:
+        print_json(s)
+    echo = Echo(quiet, as_json)
+    echo(f"{s['grasps']} grasps in {rep['sample']} scenes: {s['ok']} executable ({s['ok_rate']})")
+    echo(f"{'failure':<28}{'grasps':>7}")
+    for k, v in s["per_reason"].items():
+        echo(f"{k:<28}{v:>7}")
+    echo(f"{'category':<16}{'grasps':>7}{'ok rate':>9}")
+    for k, v in s["per_category"].items():
+        echo(f"{k:<16}{v['grasps']:>7}{v['ok_rate']:>9.3f}")
+    for k, v in s["per_mix"].items():
+        echo(f"mix {k:<12}{v['grasps']:>7}{v['ok_rate']:>9.3f}")
+    if "sim" in s:
+        echo(f"physics replay: {s['sim']['held']} of {s['sim']['grasps']} held ({s['sim']['success_rate']}); "
+             + ", ".join(f"{k} {v}" for k, v in s["sim"]["per_mix"].items()))
+    echo(f"wrote {out}")
+
+
+@click.command("replay-xarm")
+@click.argument("report", type=click.Path(dir_okay=False, exists=True))
+@click.option("--grasp", "grasp_id", required=True, help="Grasp id from the report (<scene_id>/<row>).")
+@click.option("--robot", default=None, help="Controller IP address (needed with --move).")
+@click.option("--move", is_flag=True, help="Really move the robot. Without it: a dry run that prints the commands.")
+def replay_xarm_cmd(report, grasp_id, robot, move):
+    """Execute one checked grasp on an xArm7 in joint space from our IK, at reduced speed.
+    A dry run unless --move; before any motion the controller's FK is checked against ours.
+    It has no --quiet: the plan it prints is its output, and always the plan it sends.
+
+    \b
+    Example:
+      gg-data replay-xarm xarm.json --grasp scene_000003/412
+      gg-data replay-xarm xarm.json --grasp scene_000003/412 --robot 192.168.1.208 --move
+    """
+    from goalgrasp_data.xarm.replay import replay
+
+    try:
+        replay(report, grasp_id, robot, move, echo=click.echo)
+    except GGDataError as e:
+        fail(e)
