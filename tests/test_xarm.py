@@ -181,7 +181,18 @@ def test_replay_dry_run_and_recorded_motion(ds, tmp_path):
     assert speeds and max(speeds) <= 15.0                              # reduced speed
     g = next(g for s in rep["scenes"] for g in s["grasps"] if g["id"] == gid)
     angles = [kw["angle"] for n, kw in moves if n == "set_servo_angle"]
-    assert np.allclose(angles[2], np.rad2deg(g["q_grasp"]), atol=1e-3)   # joint space, from our IK
+    w = len(g["trajectory"])
+    # ready, the waypoints pre-grasp -> grasp, then back along them to the pre-grasp, ready
+    assert len(angles) == 2 * w + 1
+    assert np.allclose(angles[1:w + 1], np.rad2deg(g["trajectory"]), atol=1e-3)   # joint space, from our IK
+    assert np.allclose(angles[w], np.rad2deg(g["q_grasp"]), atol=1e-3)
+    assert np.allclose(angles[w + 1:2 * w], np.rad2deg(g["trajectory"][-2::-1]), atol=1e-3)
+    # the printed plan is the plan that is sent: the dry run's lines are the recorded calls
+    from goalgrasp_data.xarm.replay import format_call
+
+    assert printed[:-1] == [format_call(n, kw) for n, kw in moves]
+    fk_checked = [c for c in made[0].calls if c[0] == "get_forward_kinematics"]
+    assert len(fk_checked) == w                                           # every waypoint's FK, before moving
     with pytest.raises(GGDataError, match="FK differs"):
         replay(path, gid, "10.0.0.1", move=True, api_factory=lambda ip: factory(ip, 5.0), echo=lambda *_: None)
     assert not [c for c in made[1].calls if c[0] == "set_servo_angle"]    # nothing moved
@@ -232,3 +243,183 @@ def test_bad_extrinsic_and_empty_scenes(ds, tmp_path):
     rep = check_dataset(other, 3, progress=False)
     assert rep["summary"]["grasps"] == 0
     assert all(s["note"] == "no accepted grasps in this scene" for s in rep["scenes"])
+
+
+# --- the approach: one branch, joint waypoints on the straight line (issue 18, part 1) ---------
+
+def _grasp(x, y, z, yaw_deg):
+    """A top-down grasp at (x, y, z) in the base frame, closing direction turned ``yaw_deg``
+    about the vertical (0: base y)."""
+    yaw = np.deg2rad(yaw_deg)
+    G = np.eye(4)
+    G[:3, 0] = [0, 0, -1]
+    G[:3, 1] = [-np.sin(yaw), np.cos(yaw), 0]
+    G[:3, 2] = np.cross(G[:3, 0], G[:3, 1])
+    G[:3, 3] = [x, y, z]
+    return G
+
+
+NONE = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+YAWS = [0, 180, 30, 210, 60, 240, 90, 270]         # pairs of roll twins: the same grasp for a parallel jaw
+
+
+def _check_twins(cfg=None):
+    G = np.stack([_grasp(0.45, 0.0, 0.06, y) for y in YAWS])
+    n = len(G)
+    box = tuple(np.repeat(x, n, 0) for x in _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06]))
+    return C.check_grasps(G, np.full(n, 0.05), np.full(n, 0.02), box, NONE, table_z=0.0, cfg=cfg)
+
+
+def _sub_step_deviation(traj, substeps=20):
+    """FK of the linear joint-space moves between waypoints (traj (w, 7) radians), ``substeps``
+    points per segment: the largest TCP distance (m) from the segment between the ends' TCPs."""
+    t = np.linspace(0, 1, substeps + 1)
+    Q = (traj[:-1, None] + (traj[1:] - traj[:-1])[:, None] * t[None, :, None]).reshape(-1, 7)
+    p = fk_tcp(Q)[:, :3, 3]
+    a, b = fk_tcp(traj[[0, -1]])[:, :3, 3]
+    u = np.clip((p - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+    return np.linalg.norm(p - (a + u[:, None] * (b - a)), axis=1).max()
+
+
+def test_twin_grasp_solution_keeps_its_branch_to_the_pregrasp():
+    """Where the chosen grasp solution is the roll twin, the old approach solved the pre-grasp for
+    the untwinned pose: a wrist flip (J7 by ~pi) between pre-grasp and grasp that went to the robot."""
+    res = _check_twins()
+    Tg, Tp = fk_tcp(res["q_grasp"]), fk_tcp(res["q_pregrasp"])
+    assert np.einsum("ni,ni->n", Tg[:, :3, 0], Tp[:, :3, 0]).min() > 0.999     # old: -1 for every twin
+    assert np.abs(res["q_pregrasp"] - res["q_grasp"]).max() < 1.0              # old: up to 3.2 rad
+    assert (res["reasons"] == 0).all(), [C.reason_names(int(b)) for b in res["reasons"]]
+    twin = res["twin"]
+    assert twin.any() and not twin.all()                # each pair: one grasp's solution is its twin's
+    cfg = C.CheckConfig()
+    for k in range(len(YAWS)):
+        traj = res["trajectory"][k]
+        assert traj.shape == (cfg.path_steps, 7)
+        assert np.allclose(traj[-1], res["q_grasp"][k]) and np.allclose(traj[0], res["q_pregrasp"][k])
+        T = fk_tcp(traj)
+        # every waypoint has the grasp solution's gripper orientation (same branch, no flip)
+        assert np.einsum("wi,i->w", T[:, :3, 0], T[-1, :3, 0]).min() > 0.999
+        assert np.abs(np.diff(traj, axis=0)).max() <= cfg.max_joint_step_rad
+        assert _sub_step_deviation(traj) <= cfg.max_line_dev_m
+
+
+def test_large_joint_change_between_waypoints_is_refused_first_step_included():
+    res = _check_twins()
+    steps = np.abs(np.diff(res["trajectory"], axis=1)).max(axis=2)           # (n, segments)
+    assert np.allclose(res["max_joint_step_rad"], steps.max(axis=1))
+    # grasps whose largest change is on the segment into the grasp (the step the old test exempted)
+    rows = np.flatnonzero(steps[:, -1] > steps[:, :-1].max(axis=1) + 1e-4)
+    assert len(rows)
+    k = rows[0]
+    limit = float((steps[k, -1] + steps[k, :-1].max()) / 2)
+    tight = _check_twins(C.CheckConfig(max_joint_step_rad=limit))
+    assert tight["reasons"][k] & C.APPROACH_PATH
+    assert C.reason_names(int(tight["reasons"][k])) == ["approach_joint_jump"]
+    assert (tight["reasons"][steps.max(axis=1) <= limit] == 0).all()
+
+
+def test_tcp_off_the_approach_line_is_refused():
+    """Two waypoints (pre-grasp and grasp only): moving linearly in joint space across 10 cm, the
+    TCP bows several mm off the line the collision check covered; six waypoints keep it under 1 mm."""
+    coarse = _check_twins(C.CheckConfig(path_steps=2))
+    assert (coarse["line_dev_m"] > C.CheckConfig().max_line_dev_m).all()
+    assert all(int(b) & C.APPROACH_OFF_LINE for b in coarse["reasons"])
+    for k in range(len(YAWS)):                            # the checks' figure is what FK measures
+        assert abs(_sub_step_deviation(coarse["trajectory"][k], 64) - coarse["line_dev_m"][k]) < 2e-4
+    fine = _check_twins()
+    assert (fine["line_dev_m"] < 1e-3).all() and not any(int(b) & C.APPROACH_OFF_LINE for b in fine["reasons"])
+
+
+def test_gripper_is_checked_at_every_waypoint():
+    """A thin post beside the grasp, above the palm: the open fingers of the pre-grasp (10 cm
+    higher) pass through it, the gripper at the grasp and the arm do not. Checking the gripper
+    only at the grasp let this approach through."""
+    G = _grasp(0.45, 0.0, 0.06, 0)[None]
+    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    w, d = np.array([0.08]), np.array([0.02])
+    assert C.check_grasps(G, w, d, box, NONE)["reasons"][0] == 0
+    post = _box([0.45, 0.048, 0.16], [0.01, 0.004, 0.02])        # fingers at the pre-grasp: y 40-50 mm, z 140-190 mm
+    hit = C.check_grasps(G, w, d, box, post)
+    assert C.reason_names(int(hit["reasons"][0])) == ["collision_objects"]
+    assert hit["clearance_m"][0] > 0.02                          # not the arm spheres: the gripper boxes
+    # the same post masked out for this grasp (as the grasp's own object is): no collision
+    masked = C.check_grasps(G, w, d, box, post, obstacle_mask=np.zeros((1, 1), bool))
+    assert masked["reasons"][0] == 0
+
+
+def test_executable_grasps_never_jump_and_stay_on_the_line(ds):
+    """Property over a small built dataset: every executable grasp's trajectory stays on one
+    branch, changes no joint by more than the threshold between consecutive waypoints, and
+    under linear joint interpolation (FK at 20 sub-steps per segment) keeps the TCP within the
+    tolerance of the straight approach."""
+    from goalgrasp_data.xarm.report import check_dataset
+
+    rep = check_dataset(ds, 3, max_per_object=20, progress=False)
+    assert validate_json(rep, "reports/xarm_check.v1") == []
+    cfg = C.CheckConfig()
+    recs = [g for s in rep["scenes"] for g in s["grasps"]]
+    ok = [g for g in recs if g["ok"]]
+    assert len(ok) >= 20
+    for g in ok:
+        traj = np.asarray(g["trajectory"])
+        assert traj.shape == (cfg.path_steps, 7)
+        assert np.allclose(traj[0], g["q_pregrasp"]) and np.allclose(traj[-1], g["q_grasp"])
+        assert np.abs(np.diff(traj, axis=0)).max() <= cfg.max_joint_step_rad, g["id"]
+        T = fk_tcp(traj)
+        assert np.einsum("wi,i->w", T[:, :3, 0], T[-1, :3, 0]).min() > 0.999, g["id"]
+        assert _sub_step_deviation(traj) <= cfg.max_line_dev_m + 1e-5, g["id"]
+        assert g["line_dev_m"] <= cfg.max_line_dev_m and g["max_joint_step_rad"] <= cfg.max_joint_step_rad
+    assert any(g["twin"] for g in ok)                   # the twin branch occurs and is covered
+
+
+def _report_with(ds, tmp_path):
+    from goalgrasp_data.xarm.report import check_dataset
+
+    rep = check_dataset(ds, 2, max_per_object=5, progress=False)
+    gid = next(g["id"] for s in rep["scenes"] for g in s["grasps"] if g["ok"])
+    return rep, gid
+
+
+def _grasp_rec(rep, gid):
+    return next(g for s in rep["scenes"] for g in s["grasps"] if g["id"] == gid)
+
+
+def test_replay_refuses_reports_before_the_one_branch_approach(ds, tmp_path):
+    from goalgrasp_data.xarm.replay import replay
+
+    rep, gid = _report_with(ds, tmp_path)
+    old = json.loads(json.dumps(rep))
+    old["schema_version"] = "1.0.0"
+    for s in old["scenes"]:
+        for g in s["grasps"]:
+            g.pop("trajectory", None)
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match="Rerun check-xarm"):
+        replay(path, gid, None, echo=lambda *_: None)
+    res = subprocess.run([str(BIN / "gg-data"), "replay-xarm", str(path), "--grasp", gid], capture_output=True, text=True)
+    assert res.returncode != 0 and "Rerun check-xarm" in res.stderr + res.stdout
+    assert "set_servo_angle" not in res.stdout                                     # nothing printed as a plan
+
+
+def test_replay_refuses_an_edited_trajectory(ds, tmp_path):
+    """Replay checks the trajectory against the report's own limits before printing or sending."""
+    from goalgrasp_data.xarm.replay import replay
+
+    rep, gid = _report_with(ds, tmp_path)
+    path = tmp_path / "r.json"
+    # a wrist flip at the first waypoint: J7 turned by pi, the TCP does not move, only the jump test sees it
+    bad = json.loads(json.dumps(rep))
+    g = _grasp_rec(bad, gid)
+    g["trajectory"][0][6] += np.pi
+    g["q_pregrasp"] = g["trajectory"][0]
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ConfigError, match="joint changes by 3.1"):
+        replay(path, gid, None, echo=lambda *_: None)
+    # a mid waypoint pushed off the line: J1 by 0.03 rad (under the jump threshold) moves the TCP ~15 mm
+    bad = json.loads(json.dumps(rep))
+    g = _grasp_rec(bad, gid)
+    g["trajectory"][2][0] += 0.03
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ConfigError, match="leaves the straight approach"):
+        replay(path, gid, None, echo=lambda *_: None)

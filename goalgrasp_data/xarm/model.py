@@ -18,7 +18,11 @@ import numpy as np
 DH_A = np.array([0.0, 0.0, 0.0525, 0.0775, 0.0, 0.076, 0.0])
 DH_D = np.array([0.267, 0.0, 0.293, 0.0, 0.3425, 0.0, 0.097])
 DH_ALPHA = np.array([-np.pi / 2, np.pi / 2, np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, 0.0])
-#: joint limits (degrees in the datasheet): J2 -118..120, J4 -11..225, J6 -97..180, others +-360
+#: joint limits (degrees in the datasheet): J2 -118..120, J4 -11..225, J6 -97..180, others +-360.
+#: The same values, in radians, are xarm-python-sdk 1.18.4's ``core/config/x_config.py``
+#: ``JOINT_LIMITS[XARM7][XARM7_X4]`` (J2 -2.059488 rad = -118.000 deg); MuJoCo Menagerie's
+#: ``ufactory_xarm7`` writes J2's lower limit as -2.059 rad (-117.97 deg), that value rounded to
+#: three decimals, so ours stays at the datasheet's -118 deg.
 Q_MIN = np.deg2rad([-360.0, -118.0, -360.0, -11.0, -360.0, -97.0, -360.0])
 Q_MAX = np.deg2rad([360.0, 120.0, 360.0, 225.0, 360.0, 180.0, 360.0])
 TCP_OFFSET_M = 0.172          # xArm Gripper TCP along the flange z (UFactory datasheet)
@@ -80,7 +84,10 @@ def jacobian_tcp(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     z = F[:, :-1, :3, 2]                          # joint i rotates about z of frame i-1
     o = F[:, :-1, :3, 3]
     p = tcp[:, None, :3, 3]
-    J = np.concatenate([np.cross(z, p - o), z], axis=2).transpose(0, 2, 1)
+    r = p - o
+    lin = np.stack([z[..., 1] * r[..., 2] - z[..., 2] * r[..., 1], z[..., 2] * r[..., 0] - z[..., 0] * r[..., 2],
+                    z[..., 0] * r[..., 1] - z[..., 1] * r[..., 0]], axis=2)          # z x (p - o)
+    J = np.concatenate([lin, z], axis=2).transpose(0, 2, 1)
     return tcp, J
 
 
@@ -103,13 +110,47 @@ def roll_twin(base_from_tcp: np.ndarray) -> np.ndarray:
     return out
 
 
+def rotvec_of(R: np.ndarray) -> np.ndarray:
+    """Axis * angle (n, 3) radians of rotation matrices R (n, 3, 3), angle in [0, pi]: through
+    the unit quaternion (Shepperd's method: the largest of w, x, y, z computed first), so it
+    stays exact near 0 and near pi. The same result as scipy's ``Rotation.as_rotvec`` for a
+    proper rotation, without its per-call cost."""
+    R = np.asarray(R, np.float64).reshape(-1, 3, 3)
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    d = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], 1)
+    k = d.argmax(axis=1)
+    quat = np.empty((len(R), 4))                      # (w, x, y, z); each case uses its own pivot
+    for case in range(4):                             # the four pivots, vectorised over matrices
+        m = k == case
+        if not m.any():
+            continue
+        Rm = R[m]
+        if case == 0:
+            s = np.sqrt(1.0 + tr[m]) * 2
+            quat[m] = np.stack([s / 4, (Rm[:, 2, 1] - Rm[:, 1, 2]) / s, (Rm[:, 0, 2] - Rm[:, 2, 0]) / s,
+                                (Rm[:, 1, 0] - Rm[:, 0, 1]) / s], 1)
+        else:
+            i = case - 1
+            j, h = (i + 1) % 3, (i + 2) % 3
+            s = np.sqrt(np.maximum(1.0 + Rm[:, i, i] - Rm[:, j, j] - Rm[:, h, h], 1e-300)) * 2
+            v = np.empty((m.sum(), 4))
+            v[:, 0] = (Rm[:, h, j] - Rm[:, j, h]) / s
+            v[:, 1 + i] = s / 4
+            v[:, 1 + j] = (Rm[:, j, i] + Rm[:, i, j]) / s
+            v[:, 1 + h] = (Rm[:, h, i] + Rm[:, i, h]) / s
+            quat[m] = v
+    quat[quat[:, 0] < 0] *= -1                        # w >= 0: the angle in [0, pi]
+    vn = np.linalg.norm(quat[:, 1:], axis=1)
+    angle = 2 * np.arctan2(vn, quat[:, 0])
+    scale = np.where(vn > 1e-12, angle / np.maximum(vn, 1e-300), 2.0)   # small angles: rotvec ~ 2 v
+    return quat[:, 1:] * scale[:, None]
+
+
 def pose_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(n, 6) [position error (m), rotation error (axis * angle, rad)] of target vs current, base frame."""
-    from scipy.spatial.transform import Rotation
-
     dp = target[:, :3, 3] - current[:, :3, 3]
     dR = target[:, :3, :3] @ current[:, :3, :3].transpose(0, 2, 1)
-    return np.concatenate([dp, Rotation.from_matrix(dR).as_rotvec()], axis=1)
+    return np.concatenate([dp, rotvec_of(dR)], axis=1)
 
 
 def ik(target: np.ndarray, seeds: np.ndarray, iters: int = 80, damping: float = 0.05,
@@ -118,17 +159,27 @@ def ik(target: np.ndarray, seeds: np.ndarray, iters: int = 80, damping: float = 
 
     target : (n, 4, 4) ``base_from_tcp``. seeds : (n, 7) radians, one start per target.
     Returns (q (n, 7), converged (n,) bool): within ``tol_pos`` m and ``tol_rot`` rad, and
-    within the joint limits (the iterate is clipped to them every step).
+    within the joint limits (the iterate is clipped to them every step). A target whose error is
+    already 100 times below the tolerances stops iterating (the others go on), so a batch costs
+    what its slowest members need, not ``iters`` for all.
     """
+    target = np.asarray(target, np.float64)
     q = np.clip(np.asarray(seeds, np.float64).copy(), Q_MIN, Q_MAX)
     lam2 = damping ** 2
     eye6 = np.eye(6)
-    for _ in range(iters):                        # iterations, each vectorised over n targets
-        tcp, J = jacobian_tcp(q)
-        e = pose_error(tcp, target)
+    active = np.arange(len(q))
+    for _ in range(iters):                        # iterations, each vectorised over the unconverged targets
+        tcp, J = jacobian_tcp(q[active])
+        e = pose_error(tcp, target[active])
+        done = (np.linalg.norm(e[:, :3], axis=1) < tol_pos / 100) & (np.linalg.norm(e[:, 3:], axis=1) < tol_rot / 100)
+        if done.any():
+            keep = ~done
+            active, J, e = active[keep], J[keep], e[keep]
+            if not len(active):
+                break
         JJt = J @ J.transpose(0, 2, 1) + lam2 * eye6
         dq = (J.transpose(0, 2, 1) @ np.linalg.solve(JJt, e[..., None]))[..., 0]
-        q = np.clip(q + dq, Q_MIN, Q_MAX)
+        q[active] = np.clip(q[active] + dq, Q_MIN, Q_MAX)
     e = pose_error(fk_tcp(q), target)
     ok = (np.linalg.norm(e[:, :3], axis=1) < tol_pos) & (np.linalg.norm(e[:, 3:], axis=1) < tol_rot)
     return q, ok

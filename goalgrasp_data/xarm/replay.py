@@ -1,11 +1,19 @@
 """``gg-data replay-xarm``: execute one checked grasp on a real xArm7 through ``xarm-python-sdk``.
 
-Joint space from our IK (the report's ``q_pregrasp`` and ``q_grasp``), never Cartesian moves the
-controller would solve differently. The default is a dry run: the exact command sequence is
-printed and nothing is sent. ``--move`` connects, checks the controller's FK of our joint
-solutions against ours (refuses on a mismatch over ``FK_TOL_MM``), and moves at reduced speed:
-ready -> pre-grasp (gripper open) -> grasp -> close -> lift (pre-grasp) -> stop. A safety
-boundary: the planned TCP must stay ``MIN_TCP_Z_M`` above the table in every pose.
+Joint space from our IK (the report's ``trajectory``: joint waypoints on one branch from the
+pre-grasp to the grasp), never Cartesian moves the controller would solve differently. The
+default is a dry run: the exact command sequence is printed and nothing is sent; with ``--move``
+the same sequence is printed and sent. ``--move`` connects, checks the controller's FK of every
+waypoint against ours (refuses on a mismatch over ``FK_TOL_MM``), and moves at reduced speed:
+ready -> pre-grasp (gripper open) -> each waypoint to the grasp -> close -> the waypoints back
+to the pre-grasp (lift) -> ready. Each waypoint is one joint move (the controller interpolates
+linearly in joint space, the motion the checks measured) that ends before the next starts.
+
+Refused before anything is printed or sent: reports older than schema 1.1.0 (their pre-grasp and
+grasp may lie on opposite roll twins), grasps that failed a check, and trajectories that break
+the report's own limits: a joint change over ``max_joint_step_rad`` between consecutive
+waypoints, a TCP off the straight approach by more than ``max_line_dev_m``, or a TCP less than
+``MIN_TCP_Z_M`` above the table.
 
 Units at the SDK edge: degrees and millimetres (``is_radian=False``), gripper positions 0-850.
 """
@@ -32,6 +40,22 @@ def gripper_command(width_m: float) -> int:
     return int(round(np.clip(width_m / STROKE_M[1], 0, 1) * GRIPPER_OPEN))
 
 
+def check_report_version(report: dict, where: str = "report"):
+    """Refuse reports older than ``report.MIN_REPLAY_VERSION``: their approach may flip the wrist."""
+    from goalgrasp_data.xarm.report import MIN_REPLAY_VERSION, SCHEMA_VERSION
+
+    v = str(report.get("schema_version", "0.0.0"))
+    try:
+        parts = tuple(int(x) for x in v.split("."))
+    except ValueError:
+        parts = (0,)
+    if parts < MIN_REPLAY_VERSION or parts[:1] != MIN_REPLAY_VERSION[:1]:
+        raise ConfigError(f"{where}: check-xarm report schema {v}, replay-xarm needs "
+                          f"{'.'.join(map(str, MIN_REPLAY_VERSION))} or later (this version writes {SCHEMA_VERSION}): "
+                          "reports before it hold a pre-grasp and a grasp that may lie on opposite roll twins "
+                          "(a wrist flip on the approach). Rerun check-xarm on the dataset and replay from the new report.")
+
+
 def find_grasp(report: dict, grasp_id: str) -> tuple[dict, dict]:
     for s in report.get("scenes", []):
         for g in s["grasps"]:
@@ -41,20 +65,51 @@ def find_grasp(report: dict, grasp_id: str) -> tuple[dict, dict]:
     raise ConfigError(f"--grasp {grasp_id!r} is not in the report; executable ones are e.g. {ids}")
 
 
+def approach_trajectory(report: dict, g: dict) -> np.ndarray:
+    """The grasp's joint waypoints (w, 7) radians, pre-grasp first, after checking them against
+    the report's own limits (``config``: ``max_joint_step_rad``, ``max_line_dev_m``,
+    ``line_substeps``) and the table boundary. Raises ConfigError naming the grasp and the value."""
+    from goalgrasp_data.xarm.checks import CheckConfig, interpolate_joints, line_deviation
+
+    gid = g.get("id")
+    traj = g.get("trajectory")
+    W = np.asarray(traj if traj is not None else [], float)
+    if W.ndim != 2 or W.shape[0] < 2 or W.shape[1] != 7 or not np.all(np.isfinite(W)):
+        raise ConfigError(f"grasp {gid}: no usable trajectory in the report (shape {W.shape}); rerun check-xarm")
+    if np.abs(W[-1] - np.asarray(g["q_grasp"], float)).max() > 1e-5:
+        raise ConfigError(f"grasp {gid}: the trajectory does not end at q_grasp; the report was edited, rerun check-xarm")
+    cfg = {**CheckConfig().__dict__, **report.get("config", {})}
+    step = float(np.abs(np.diff(W, axis=0)).max())
+    if step > cfg["max_joint_step_rad"] + 1e-9:
+        raise ConfigError(f"grasp {gid}: a joint changes by {step:.3f} rad between consecutive waypoints, over "
+                          f"max_joint_step_rad {cfg['max_joint_step_rad']}; not moving")
+    T = fk_tcp(W)
+    p = fk_tcp(interpolate_joints(W[None], int(cfg["line_substeps"]))[0])[:, :3, 3]
+    dev = float(line_deviation(p[None], T[:1, :3, 3], T[-1:, :3, 3]).max())
+    if dev > cfg["max_line_dev_m"] + 1e-6:
+        raise ConfigError(f"grasp {gid}: the TCP leaves the straight approach by {1000 * dev:.1f} mm between "
+                          f"waypoints, over max_line_dev_m {1000 * cfg['max_line_dev_m']:.1f} mm; not moving")
+    return W
+
+
 def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) -> list[tuple]:
     """The command sequence for one grasp: [(sdk method, kwargs)], degrees / SDK units."""
+    check_report_version(report)
     scene, g = find_grasp(report, grasp_id)
     if not g["ok"]:
         raise ConfigError(f"grasp {grasp_id} failed the checks ({', '.join(g['reasons'])}); only executable "
                           "grasps are replayed")
-    qg, qp = np.asarray(g["q_grasp"]), np.asarray(g["q_pregrasp"])
-    for name, q in (("grasp", qg), ("pre-grasp", qp)):
-        z = fk_tcp(q)[0, 2, 3]
-        if z < table_z_m + MIN_TCP_Z_M:
-            raise ConfigError(f"grasp {grasp_id}: the {name} TCP is {1000 * (z - table_z_m):.0f} mm above the table, "
-                              f"below the {1000 * MIN_TCP_Z_M:.0f} mm safety boundary")
+    W = approach_trajectory(report, g)
+    z = fk_tcp(W)[:, 2, 3]
+    low = int(np.argmin(z))
+    if z[low] < table_z_m + MIN_TCP_Z_M:
+        raise ConfigError(f"grasp {grasp_id}: the TCP at waypoint {low} of {len(W)} is "
+                          f"{1000 * (z[low] - table_z_m):.0f} mm above the table, below the "
+                          f"{1000 * MIN_TCP_Z_M:.0f} mm safety boundary")
     deg = lambda q: [round(float(x), 4) for x in np.rad2deg(q)]      # noqa: E731
     mv = {"speed": SPEED_DEG_S, "mvacc": MVACC_DEG_S2, "is_radian": False, "wait": True}
+    approach = [("set_servo_angle", {"angle": deg(q), **mv}) for q in W]          # pre-grasp ... grasp
+    lift = [("set_servo_angle", {"angle": deg(q), **mv}) for q in W[-2::-1]]      # back along the same line
     return [("clean_error", {}), ("motion_enable", {"enable": True}), ("set_mode", {"mode": 0}),
             ("set_state", {"state": 0}), ("set_reduced_mode", {"on": True}),
             ("set_reduced_max_joint_speed", {"speed": SPEED_DEG_S, "is_radian": False}),
@@ -62,11 +117,15 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
             ("set_gripper_mode", {"mode": 0}), ("set_gripper_enable", {"enable": True}),
             ("set_servo_angle", {"angle": deg(Q_READY), **mv}),
             ("set_gripper_position", {"pos": gripper_command(min(width_m + 0.02, STROKE_M[1])), "wait": True}),
-            ("set_servo_angle", {"angle": deg(qp), **mv}),
-            ("set_servo_angle", {"angle": deg(qg), **mv}),
+            *approach,
             ("set_gripper_position", {"pos": 0, "wait": True}),
-            ("set_servo_angle", {"angle": deg(qp), **mv}),
+            *lift,
             ("set_servo_angle", {"angle": deg(Q_READY), **mv})]
+
+
+def format_call(name: str, kw: dict) -> str:
+    """One command as the dry run prints it: ``arm.<method>(<key>=<value>, ...)``."""
+    return f"arm.{name}({', '.join(f'{k}={v!r}' for k, v in kw.items())})"
 
 
 def check_controller_fk(arm, q_list: list[np.ndarray]):
@@ -92,10 +151,11 @@ def replay(report_path: str | Path, grasp_id: str, robot: str | None, move: bool
         report = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ConfigError(f"{path}: cannot read the report ({e})") from None
+    check_report_version(report, str(path))
     scene, g = find_grasp(report, grasp_id)
     steps = plan(report, grasp_id, float(g["width_m"]), float(g.get("table_z_m", 0.0)))
     for name, kw in steps:
-        echo(f"arm.{name}({', '.join(f'{k}={v!r}' for k, v in kw.items())})")
+        echo(format_call(name, kw))
     if not move:
         echo("dry run: nothing was sent (add --move to execute)")
         return steps
@@ -105,7 +165,7 @@ def replay(report_path: str | Path, grasp_id: str, robot: str | None, move: bool
         from xarm.wrapper import XArmAPI as api_factory
     arm = api_factory(robot)
     try:
-        check_controller_fk(arm, [np.asarray(g["q_grasp"]), np.asarray(g["q_pregrasp"])])
+        check_controller_fk(arm, list(approach_trajectory(report, g)))
         for name, kw in steps:
             code = getattr(arm, name)(**kw)
             code = code[0] if isinstance(code, tuple) else code

@@ -18,7 +18,11 @@ import numpy as np
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.xarm.checks import REASONS, CheckConfig, check_grasps, reason_names
 
-SCHEMA_VERSION = "1.0.0"
+#: 1.1.0: the approach is one joint trajectory on one branch (``trajectory``); reports before it
+#: hold a pre-grasp and a grasp solution that may lie on opposite roll twins (a wrist flip)
+SCHEMA_VERSION = "1.1.0"
+#: the oldest report version ``replay-xarm`` executes
+MIN_REPLAY_VERSION = (1, 1, 0)
 #: robot + gripper models this module has (checks, MuJoCo model, SDK replay)
 DEVICES = ("xarm7",)
 #: robot base 0.45 m behind the table origin on the table top, x towards the table centre
@@ -83,22 +87,23 @@ def check_scene(attrs: dict, a: dict, base_from_cam: np.ndarray | None, cfg: Che
         return []
     G = np.einsum("ij,njk->nik", B, a["grasps/pose"][sel].astype(np.float64))
     c, s, R = _boxes(a, "objects", base_from_table)
+    # one batch for the whole scene: each grasp's obstacles are every object but its own
+    res = check_grasps(G, a["grasps/width"][sel], a["grasps/depth"][sel], (c[obj], s[obj], R[obj]),
+                       (c, s, R), table_z, gripper, cfg, obstacle_mask=obj[:, None] != np.arange(len(c))[None])
     out = []
-    for j in np.unique(obj):                           # obstacles differ per object
-        m = obj == j
-        others = np.arange(len(c)) != j
-        res = check_grasps(G[m], a["grasps/width"][sel[m]], a["grasps/depth"][sel[m]],
-                           (np.repeat(c[j:j + 1], m.sum(), 0), np.repeat(s[j:j + 1], m.sum(), 0),
-                            np.repeat(R[j:j + 1], m.sum(), 0)),
-                           (c[others], s[others], R[others]), table_z, gripper, cfg)
-        for k, gi in enumerate(sel[m]):
-            bits = int(res["reasons"][k])
-            out.append({"grasp": int(gi), "object_index": int(j),
-                        "category": categories[int(a["objects/class_id"][j])], "mix": attrs.get("mix") or "-",
-                        "score": float(score[gi]), "width_m": round(float(a["grasps/width"][gi]), 6),
-                        "table_z_m": round(table_z, 6), "ok": bits == 0, "reasons": reason_names(bits),
-                        "joint_margin_rad": _f(res["joint_margin_rad"][k]), "clearance_m": _f(res["clearance_m"][k]),
-                        "q_grasp": _q(res["q_grasp"][k]), "q_pregrasp": _q(res["q_pregrasp"][k])})
+    for k, gi in enumerate(sel):                       # one record per checked grasp
+        bits = int(res["reasons"][k])
+        j = int(obj[k])
+        traj = res["trajectory"][k]
+        out.append({"grasp": int(gi), "object_index": j,
+                    "category": categories[int(a["objects/class_id"][j])], "mix": attrs.get("mix") or "-",
+                    "score": float(score[gi]), "width_m": round(float(a["grasps/width"][gi]), 6),
+                    "table_z_m": round(table_z, 6), "ok": bits == 0, "reasons": reason_names(bits),
+                    "joint_margin_rad": _f(res["joint_margin_rad"][k]), "clearance_m": _f(res["clearance_m"][k]),
+                    "q_grasp": _q(res["q_grasp"][k]), "q_pregrasp": _q(res["q_pregrasp"][k]),
+                    "trajectory": [_q(q) for q in traj] if np.all(np.isfinite(traj)) else None,
+                    "twin": bool(res["twin"][k]), "max_joint_step_rad": _f(res["max_joint_step_rad"][k]),
+                    "line_dev_m": _f(res["line_dev_m"][k])})
     return out
 
 
