@@ -44,6 +44,23 @@ def test_ik_recovers_reachable_poses():
     assert np.abs(fk_tcp(qs[ok])[:, :3, 3] - T[ok, :3, 3]).max() < 2e-4
 
 
+def test_rotation_log_matches_scipy_near_zero_and_pi():
+    from scipy.spatial.transform import Rotation
+
+    from goalgrasp_data.xarm.model import _rotvec_fast, rotvec_of
+
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(600, 3))
+    axes /= np.linalg.norm(axes, axis=1)[:, None]
+    angles = np.concatenate([rng.uniform(0, np.pi, 400), np.zeros(20), np.full(60, 1e-8),
+                             np.full(60, np.pi - 1e-9), np.full(60, np.pi - 2e-3)])
+    R = Rotation.from_rotvec(axes * angles[:, None])
+    for f in (rotvec_of, _rotvec_fast):
+        r = f(R.as_matrix())
+        assert (Rotation.from_rotvec(r).inv() * R).magnitude().max() < 1e-9
+        assert np.abs(np.linalg.norm(r, axis=1) - R.magnitude()).max() < 1e-9
+
+
 def _top_down(x, y, z):
     """A grasp at (x, y, z) in the base frame approaching straight down, closing along base y."""
     G = np.eye(4)

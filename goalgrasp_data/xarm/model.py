@@ -146,11 +146,26 @@ def rotvec_of(R: np.ndarray) -> np.ndarray:
     return quat[:, 1:] * scale[:, None]
 
 
+def _rotvec_fast(R: np.ndarray) -> np.ndarray:
+    """``rotvec_of`` for rotation matrices (n, 3, 3): angle from the trace and axis from the skew
+    part, which is exact but ill-conditioned within 1e-3 rad of pi; those rows go through
+    ``rotvec_of`` (the quaternion route)."""
+    cos = np.clip((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)   # 2 sin(a) axis
+    sin = np.sin(angle)
+    out = v * np.where(angle > 1e-6, angle / np.maximum(2 * sin, 1e-300), 0.5)[:, None]
+    near_pi = angle > np.pi - 1e-3
+    if near_pi.any():
+        out[near_pi] = rotvec_of(R[near_pi])
+    return out
+
+
 def pose_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(n, 6) [position error (m), rotation error (axis * angle, rad)] of target vs current, base frame."""
     dp = target[:, :3, 3] - current[:, :3, 3]
     dR = target[:, :3, :3] @ current[:, :3, :3].transpose(0, 2, 1)
-    return np.concatenate([dp, rotvec_of(dR)], axis=1)
+    return np.concatenate([dp, _rotvec_fast(dR)], axis=1)
 
 
 def ik(target: np.ndarray, seeds: np.ndarray, iters: int = 80, damping: float = 0.05,
@@ -160,7 +175,7 @@ def ik(target: np.ndarray, seeds: np.ndarray, iters: int = 80, damping: float = 
     target : (n, 4, 4) ``base_from_tcp``. seeds : (n, 7) radians, one start per target.
     Returns (q (n, 7), converged (n,) bool): within ``tol_pos`` m and ``tol_rot`` rad, and
     within the joint limits (the iterate is clipped to them every step). A target whose error is
-    already 100 times below the tolerances stops iterating (the others go on), so a batch costs
+    already 10 times below the tolerances stops iterating (the others go on), so a batch costs
     what its slowest members need, not ``iters`` for all.
     """
     target = np.asarray(target, np.float64)
@@ -171,7 +186,8 @@ def ik(target: np.ndarray, seeds: np.ndarray, iters: int = 80, damping: float = 
     for _ in range(iters):                        # iterations, each vectorised over the unconverged targets
         tcp, J = jacobian_tcp(q[active])
         e = pose_error(tcp, target[active])
-        done = (np.linalg.norm(e[:, :3], axis=1) < tol_pos / 100) & (np.linalg.norm(e[:, 3:], axis=1) < tol_rot / 100)
+        e2 = e * e
+        done = (e2[:, :3].sum(axis=1) < (tol_pos / 10) ** 2) & (e2[:, 3:].sum(axis=1) < (tol_rot / 10) ** 2)
         if done.any():
             keep = ~done
             active, J, e = active[keep], J[keep], e[keep]
