@@ -13,7 +13,8 @@ L = [f"# Dataset layout v{spec['schema_version']} (HDF5)", "",
      "Generated from `hdf5.v1.json` by `docs/figures/dataset_layout.py`; the writer and "
      "`gg-data validate` check every scene against that file. The guide is `docs/dataset.md`.", "",
      spec["doc"], "", "Folder: `manifest.json` (schema `manifest.v1.schema.json`), `shards/shard-NNNNN.h5`, "
-     "`staging/` (scenes of an unfinished build).", "", "## Root attributes (every shard)", "",
+     "`staging/` (scenes of an unfinished build), `.lock` (held by the one process writing the folder: pid, host, "
+     "command), `damaged/` (damaged files a build moved aside).", "", "## Root attributes (every shard)", "",
      "| attribute | meaning |", "|---|---|"]
 L += [f"| `{k}` | {v} |" for k, v in spec["root_attrs"].items()]
 L += ["", "## Root datasets", "", "| dataset | dtype | shape | meaning |", "|---|---|---|---|"]

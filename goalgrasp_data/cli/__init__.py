@@ -27,9 +27,26 @@ def main():
     """
 
 
+#: exit status of a command that finished everything it could but left scenes out: a build with
+#: failed scenes, or info / export / review that met damaged or unreadable scenes (2 is an error
+#: that stopped the command, 1 a validate that found problems)
+EXIT_PARTIAL = 3
+
+
 def _fail(e: Exception):
     click.echo(f"error: {e}", err=True)
     sys.exit(2)
+
+
+def _report_damaged(damaged: dict, what: str):
+    """List the scenes a reader skipped (file and scene in each message) and exit EXIT_PARTIAL."""
+    if not damaged:
+        return
+    for sid, why in sorted(damaged.items()):
+        click.echo(f"damaged {sid}: {why}", err=True)
+    click.echo(f"{len(damaged)} damaged or unreadable scenes left out of the {what}: "
+               f"{', '.join(sorted(damaged))}", err=True)
+    sys.exit(EXIT_PARTIAL)
 
 
 @main.command("synth")
@@ -380,7 +397,10 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
     """Build the HDF5 dataset of a pipeline: scenes, 3D boxes and dense grasp labels.
 
     Rerunning the same command after an interruption (even kill -9) resumes and ends with
-    the arrays an uninterrupted run writes. Scenes that fail are recorded and skipped.
+    the arrays an uninterrupted run writes; it also rebuilds a lost manifest from the shards and
+    exactly the scenes of a damaged shard. One build per --out at a time (a lock). Scenes that
+    fail are recorded and skipped; the command then exits with status 3 after building all the
+    others and lists the failed scene ids (2: an error stopped the build).
 
     \b
     Example:
@@ -396,10 +416,18 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
                             ray_address=ray_address)
     except GGDataError as e:
         _fail(e)
+    for note in rep.notes:
+        click.echo(f"note: {note}", err=True)
     click.echo(f"{out}: built {len(rep.built)} scenes, {len(rep.failed)} failed, {rep.already} already there, "
                f"of {rep.planned} ({rep.seconds:.1f} s)")
+    if rep.rebuilt:
+        click.echo(f"  rebuilt {len(rep.rebuilt)} damaged or lost scenes: {', '.join(sorted(rep.rebuilt))}")
     for sid, why in sorted(rep.failed.items()):
         click.echo(f"  failed {sid}: {why}")
+    if rep.failed:
+        click.echo(f"{out}: {len(rep.failed)} scenes failed: {', '.join(sorted(rep.failed))}; fix them and rerun "
+                   "to retry them", err=True)
+        sys.exit(EXIT_PARTIAL)
 
 
 @main.command("validate")
@@ -432,6 +460,8 @@ def validate_cmd(dataset):
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def info_cmd(dataset, as_json):
     """Counts per category, shape class and split, grasps per object, failures, size on disk.
+    Failed scenes are listed by id; scenes that cannot be read are listed with their shard, and
+    then the exit status is 3.
 
     \b
     Example:
@@ -445,6 +475,8 @@ def info_cmd(dataset, as_json):
         _fail(e)
     if as_json:
         click.echo(json.dumps(info, indent=1))
+        if info["unreadable"]:
+            sys.exit(EXIT_PARTIAL)
         return
     s, g = info["scenes"], info["grasps"]
     click.echo(f"{info['dataset']}: pipeline {info['pipeline']}, schema {info['schema_version']}, "
@@ -467,8 +499,14 @@ def info_cmd(dataset, as_json):
     click.echo(line)
     for reason, n in info["failure_reasons"].items():
         click.echo(f"failed  {n} x {reason}")
+    if info["failures"]:
+        click.echo("failed scenes: " + ", ".join(info["failures"]))
+    for sid, why in info["unreadable"].items():
+        click.echo(f"unreadable {sid}: {why}")
     if "note" in info:
         click.echo(f"note    {info['note']}")
+    if info["unreadable"]:
+        sys.exit(EXIT_PARTIAL)
 
 
 @main.group("export")
@@ -485,7 +523,8 @@ def export_group():
 def export_graspnet_cmd(dataset, out, camera, rejected, split):
     """GraspNet-1Billion-style per-view grasps: OUT/<scene>/<camera>/0000.npy of (n, 17) rows
     [score, width, height, depth, R (9), t (3), object_id] in the camera frame (graspnetAPI
-    GraspGroup().from_npy), plus rgb/depth PNGs and camK.npy.
+    GraspGroup().from_npy), plus rgb/depth PNGs and camK.npy. Each scene is checked against
+    its content hash first; damaged ones are skipped, listed, and the exit status is 3.
 
     \b
     Example:
@@ -498,6 +537,7 @@ def export_graspnet_cmd(dataset, out, camera, rejected, split):
     except GGDataError as e:
         _fail(e)
     click.echo(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")
+    _report_damaged(n["damaged"], "export")
 
 
 @main.command("review")
@@ -550,6 +590,10 @@ def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps
         kib = Path(save).stat().st_size / 1024
         msg += f"; {save}: {kib:.0f} KiB ({kib / max(n['scenes'], 1):.0f} KiB per scene)"
     click.echo(msg)
+    damaged = n.get("damaged", {})
+    if damaged and serve:
+        for sid, why in sorted(damaged.items()):
+            click.echo(f"damaged {sid}: {why}", err=True)
     if serve:
         click.echo("serving; press Ctrl-C to stop")
         import time
@@ -559,6 +603,7 @@ def review_cmd(source, scenes, grasps_npz, save, spawn, serve, top_k, all_grasps
                 time.sleep(1)
         except KeyboardInterrupt:
             pass
+    _report_damaged(damaged, "recording")
 
 
 @main.command("check-xarm")

@@ -3,6 +3,10 @@
 the array graspnetAPI's ``GraspGroup().from_npy`` loads; ``rgb/0000.png``, ``depth/0000.png``
 (uint16 millimetres, as GraspNet's) and ``camK.npy`` beside it. ``object_id`` is the class id
 (the index into ``categories.json``), since GraspNet's object ids name object models.
+
+Each scene is checked against its content hash before anything of it is written; a damaged
+or unreadable one is skipped and reported (file and scene), and the others are exported. The
+output folder is locked (``store.DatasetLock``) while the export writes it.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.dataset.reader import DatasetReader
-from goalgrasp_data.dataset.store import atomic_write_bytes
+from goalgrasp_data.dataset.store import DatasetLock, atomic_write_bytes
 from goalgrasp_data.errors import ConfigError
 
 
@@ -57,33 +61,39 @@ def _png_bytes(img: np.ndarray) -> bytes:
 
 def export_graspnet(dataset: str | Path, out: str | Path, camera: str = "kinect", rejected: bool = False,
                     split: str | None = None, progress: bool = True) -> dict:
-    """Write the GraspNet layout for every scene (of ``split``). Returns counts."""
+    """Write the GraspNet layout for every scene (of ``split``). Returns counts and
+    ``damaged``: {scene id: why} of the scenes skipped because they failed their hash or could
+    not be read. Raises ``DatasetError`` while another process writes ``out``."""
     from tqdm import tqdm
 
     r = DatasetReader(dataset)
     out = Path(out)
     if not camera.replace("_", "").isalnum():
         raise ConfigError(f"--camera {camera!r}: use a plain folder name such as kinect")
-    height = json.loads(r.root_attrs.get("gripper", "{}")).get("height_m", 0.02)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "categories.json", json.dumps(r.categories(), indent=1).encode())
-    n_scenes = n_grasps = 0
-    for sid in tqdm(r.scene_ids, desc="export graspnet", unit="scene", disable=not progress):
-        attrs, a = r.scene(sid)
-        if split is not None and attrs.get("split") != split:
-            continue
-        d = out / sid / camera
-        for sub in ("", "rgb", "depth"):
-            (d / sub).mkdir(parents=True, exist_ok=True)
-        rows = graspnet_rows(a, height, rejected)
-        atomic_write_bytes(d / "0000.npy", _npy_bytes(rows))
-        atomic_write_bytes(d / "camK.npy", _npy_bytes(a["camera/K"]))
-        if "rgb" in a:
-            atomic_write_bytes(d / "rgb" / "0000.png", _png_bytes(a["rgb"][:, :, ::-1]))
-        if "depth" in a:
-            mm = np.clip(np.round(a["depth"] * 1000.0), 0, 65535).astype(np.uint16)
-            atomic_write_bytes(d / "depth" / "0000.png", _png_bytes(mm))
-        n_scenes += 1
-        n_grasps += len(rows)
+    with DatasetLock(out, "gg-data export graspnet"):
+        height = json.loads(r.root_attrs.get("gripper", "{}")).get("height_m", 0.02)
+        atomic_write_bytes(out / "categories.json", json.dumps(r.categories(), indent=1).encode())
+        n_scenes = n_grasps = 0
+        damaged: dict[str, str] = {}
+        bar = tqdm(total=len(r.scene_ids), desc="export graspnet", unit="scene", disable=not progress)
+        for sid, attrs, a in r.scenes(problems=damaged):
+            bar.update(1)
+            if split is not None and attrs.get("split") != split:
+                continue
+            d = out / sid / camera
+            for sub in ("", "rgb", "depth"):
+                (d / sub).mkdir(parents=True, exist_ok=True)
+            rows = graspnet_rows(a, height, rejected)
+            atomic_write_bytes(d / "0000.npy", _npy_bytes(rows))
+            atomic_write_bytes(d / "camK.npy", _npy_bytes(a["camera/K"]))
+            if "rgb" in a:
+                atomic_write_bytes(d / "rgb" / "0000.png", _png_bytes(a["rgb"][:, :, ::-1]))
+            if "depth" in a:
+                mm = np.clip(np.round(a["depth"] * 1000.0), 0, 65535).astype(np.uint16)
+                atomic_write_bytes(d / "depth" / "0000.png", _png_bytes(mm))
+            n_scenes += 1
+            n_grasps += len(rows)
+        bar.close()
     r.close()
-    return {"scenes": n_scenes, "grasps": n_grasps}
+    return {"scenes": n_scenes, "grasps": n_grasps, "damaged": damaged}

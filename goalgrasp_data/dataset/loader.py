@@ -5,6 +5,12 @@ box, class and grasps (and optionally a fixed-size sample of its points). Nothin
 front: the index comes from ``manifest.json``; each process (each ``DataLoader`` worker) opens
 its own read-only h5py handles on first use, so no handle crosses a fork. Frames: grasp poses
 are ``cam_from_grasp`` (OpenCV camera frame), boxes and points are in the table frame, metres.
+
+With ``verify`` (the default) a scene is checked against its content hash (every array and
+attribute, ``DatasetReader.scene``) before anything of it is served: ``SceneDataset`` on every
+item, ``ObjectDataset`` on the first item of each scene in each process. A damaged or unreadable
+scene raises ``DatasetError`` naming the shard file and the scene, never serves wrong data.
+The cost is measured in ``benchmarks/bench_dataset.py`` (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -24,8 +30,9 @@ GRASP_FIELDS = ("pose", "width", "depth", "score", "stability", "filter_bits", "
 
 
 class _Base(torch.utils.data.Dataset):
-    def __init__(self, root, split: str | tuple[str, ...] | None = None):
+    def __init__(self, root, split: str | tuple[str, ...] | None = None, verify: bool = True):
         self.root = root
+        self.verify = verify
         idx = DatasetReader(root)                      # the manifest only; closed at once
         splits = (split,) if isinstance(split, str) else split
         sc = idx.manifest["scenes"]
@@ -34,17 +41,26 @@ class _Base(torch.utils.data.Dataset):
         idx.close()
         self._reader = None
         self._pid = None
+        self._verified: set[str] = set()
 
     @property
     def reader(self) -> DatasetReader:
         if self._reader is None or self._pid != os.getpid():   # first use in this process
             self._reader = DatasetReader(self.root)
             self._pid = os.getpid()
+            self._verified = set()
         return self._reader
+
+    def _check_once(self, sid: str):
+        """Verify scene ``sid`` against its hash the first time this process touches it."""
+        if self.verify and sid not in self._verified:
+            self.reader.scene(sid, verify=True)
+            self._verified.add(sid)
 
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_reader"] = None
+        d["_verified"] = set()
         return d
 
 
@@ -53,8 +69,8 @@ class SceneDataset(_Base):
     ``SCENE_FIELDS``; missing optional ones are left out) plus ``scene_id`` (str).
     ``accepted_only`` drops rejected candidates and fixes ``objects/grasp_offsets``."""
 
-    def __init__(self, root, split=None, fields=SCENE_FIELDS, accepted_only: bool = False):
-        super().__init__(root, split)
+    def __init__(self, root, split=None, fields=SCENE_FIELDS, accepted_only: bool = False, verify: bool = True):
+        super().__init__(root, split, verify)
         self.fields = tuple(fields)
         self.accepted_only = accepted_only
 
@@ -63,10 +79,15 @@ class SceneDataset(_Base):
 
     def __getitem__(self, i):
         sid = self.scene_ids[i]
-        g = self.reader.group(sid)
-        out = read_datasets(g, self.fields)
+        if self.verify:                         # the whole scene is read to check its hash
+            _, arrays = self.reader.scene(sid, verify=True)
+            out = {f: arrays[f] for f in self.fields if f in arrays}
+            fb = arrays["grasps/filter_bits"]
+        else:
+            g = self.reader.group(sid)
+            out = read_datasets(g, self.fields)
+            fb = g["grasps/filter_bits"][()] if self.accepted_only else None
         if self.accepted_only:
-            fb = g["grasps/filter_bits"][()]
             keep = fb == 0
             for f in [f for f in out if f.startswith("grasps/")]:
                 out[f] = out[f][keep]
@@ -87,8 +108,8 @@ class ObjectDataset(_Base):
     ``scene_id`` / ``object_index``."""
 
     def __init__(self, root, split=None, accepted_only: bool = True, max_grasps: int | None = None,
-                 points: int = 0, seed: int = 0):
-        super().__init__(root, split)
+                 points: int = 0, seed: int = 0, verify: bool = True):
+        super().__init__(root, split, verify)
         counts = np.array(self._objects_per_scene, np.int64)
         self._scene_of = np.repeat(np.arange(len(counts)), counts)
         self._first = np.concatenate([[0], np.cumsum(counts)])
@@ -104,6 +125,7 @@ class ObjectDataset(_Base):
         s = int(self._scene_of[i])
         j = int(i - self._first[s])
         sid = self.scene_ids[s]
+        self._check_once(sid)
         g = self.reader.group(sid)
         off = g["objects/grasp_offsets"][j:j + 2]
         sl = slice(int(off[0]), int(off[1]))

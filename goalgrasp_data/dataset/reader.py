@@ -1,7 +1,11 @@
 """Reading a dataset folder: scenes by id, ``validate`` (schema and invariants) and ``info``.
 
 Readers look scenes up through ``manifest.json`` and open shards read-only; only scenes with
-status ``done`` are visible (staged ones belong to an unfinished build).
+status ``done`` are visible (staged ones belong to an unfinished build). ``scene`` checks each
+scene against its content hash (arrays and attributes) before handing it out; a shard that
+cannot be opened, or a scene that cannot be read or fails its hash, raises ``DatasetError``
+naming the shard file and the scene, and ``scenes`` skips such scenes and records why, so
+commands go on with the others.
 """
 
 from __future__ import annotations
@@ -14,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from goalgrasp_data.dataset.record import check_arrays, content_hash
-from goalgrasp_data.dataset.store import MANIFEST, SHARDS, STAGING, DatasetError, check_schema_version, read_scene_group
+from goalgrasp_data.dataset.record import check_arrays
+from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, SHARD_RECORD, SHARDS, STAGING,
+                                          DatasetError, check_schema_version, read_scene_group, scene_hash,
+                                          verified_scene)
 
 
 @lru_cache(maxsize=1)
@@ -39,16 +45,26 @@ class DatasetReader:
         self.root = Path(root)
         path = self.root / MANIFEST
         if not path.is_file():
+            shards = sorted((self.root / SHARDS).glob("shard-*.h5")) if (self.root / SHARDS).is_dir() else []
+            if shards:
+                raise DatasetError(f"{self.root}: {MANIFEST} is missing, but {SHARDS}/ holds {len(shards)} shards: "
+                                   "rerun the `gg-data build-dataset` command that made it (same --pipeline and --out; "
+                                   "--limit 0 builds nothing new): it rebuilds the manifest from the shards")
             raise DatasetError(f"{self.root}: not a dataset folder (no {MANIFEST}); build one with "
                                "`gg-data build-dataset --pipeline smoke --out DIR`")
         try:
             self.manifest = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{path}: corrupt manifest ({e})") from None
-        check_schema_version(self.manifest.get("schema_version", "0"), str(path))
+            if not isinstance(self.manifest.get("scenes"), dict) or not isinstance(self.manifest.get("shards"), list):
+                raise ValueError("no scenes or shards")
+        except (ValueError, UnicodeDecodeError, AttributeError) as e:
+            raise DatasetError(f"{path}: corrupt manifest ({e}); rerun the `gg-data build-dataset` command that "
+                               "made it: it rebuilds the manifest from the shards") from None
+        self.schema_version = str(self.manifest.get("schema_version", "0"))
+        check_schema_version(self.schema_version, str(path))
         sc = self.manifest["scenes"]
         self.scene_ids = [s for s in self.manifest.get("order", sorted(sc)) if sc.get(s, {}).get("status") == "done"]
         self._files = {}
+        self._broken: dict[Path, str] = {}
 
     def shard_of(self, scene_id: str) -> Path:
         e = self.manifest["scenes"].get(scene_id)
@@ -58,38 +74,94 @@ class DatasetReader:
                                f"{e.get('status') if e else 'unknown'}); scenes are e.g. {have}")
         return self.root / e["shard"]
 
+    def where(self, scene_id: str) -> str:
+        """'<dataset>/shards/shard-NNNNN.h5: scene <id>', for messages."""
+        return f"{self.shard_of(scene_id)}: scene {scene_id}"
+
     def _h5(self, path: Path):
         import h5py
 
         f = self._files.get(path)
         if f is None:
+            if path in self._broken:
+                raise DatasetError(self._broken[path])
             if not path.is_file():
-                raise DatasetError(f"{path}: shard listed in the manifest is missing")
-            f = self._files[path] = h5py.File(path, "r")
+                self._broken[path] = f"{path}: shard listed in the manifest is missing; {REBUILD_HINT}"
+                raise DatasetError(self._broken[path])
+            try:
+                f = h5py.File(path, "r")
+            except READ_ERRORS as e:
+                self._broken[path] = f"{path}: cannot open the shard ({type(e).__name__}: {e}); {REBUILD_HINT}"
+                raise DatasetError(self._broken[path]) from None
             check_schema_version(f.attrs.get("schema_version", "0"), str(path))
+            self._files[path] = f
         return f
 
     def group(self, scene_id: str):
-        return self._h5(self.shard_of(scene_id))["scenes"][scene_id]
+        f = self._h5(self.shard_of(scene_id))
+        try:
+            return f["scenes"][scene_id]
+        except READ_ERRORS as e:
+            raise DatasetError(f"{self.where(scene_id)}: missing or unreadable ({type(e).__name__}: {e}); "
+                               f"{REBUILD_HINT}") from None
 
-    def scene(self, scene_id: str) -> tuple[dict, dict[str, np.ndarray]]:
-        return read_scene_group(self.group(scene_id))
+    def _version_of(self, f) -> str:
+        v = f.attrs.get("schema_version", self.schema_version)
+        return str(v.decode() if isinstance(v, bytes) else v)
+
+    def scene(self, scene_id: str, verify: bool = True) -> tuple[dict, dict[str, np.ndarray]]:
+        """(attrs, arrays) of a scene; with ``verify`` (default) checked against its content hash.
+        Raises ``DatasetError`` naming the shard and scene when it cannot be read or was changed."""
+        g = self.group(scene_id)
+        if verify:
+            return verified_scene(g, self.manifest["scenes"][scene_id].get("sha256"), self._version_of(g.file),
+                                  self.where(scene_id))
+        try:
+            return read_scene_group(g)
+        except READ_ERRORS as e:
+            raise DatasetError(f"{self.where(scene_id)}: unreadable ({type(e).__name__}: {e}); {REBUILD_HINT}") from None
+
+    def scenes(self, ids=None, verify: bool = True, problems: dict | None = None):
+        """Yield (scene id, attrs, arrays) of ``ids`` (default all); a scene that cannot be read or
+        fails its hash is skipped and its message stored in ``problems[scene_id]``."""
+        for sid in self.scene_ids if ids is None else ids:
+            try:
+                attrs, arrays = self.scene(sid, verify)
+            except DatasetError as e:
+                if problems is None:
+                    raise
+                problems[sid] = str(e)
+                continue
+            yield sid, attrs, arrays
 
     @property
     def shards(self) -> list[Path]:
         return [self.root / SHARDS / s["name"] for s in self.manifest["shards"]]
 
+    def _first_shard(self):
+        """The first shard that opens (the root attributes are the same on every shard)."""
+        errors = []
+        for p in self.shards:
+            try:
+                return self._h5(p)
+            except DatasetError as e:
+                errors.append(str(e))
+        if errors:
+            raise DatasetError(f"{self.root}: no shard can be opened: " + "; ".join(errors[:3]))
+        return None
+
     @property
     def root_attrs(self) -> dict:
-        if not self.shards:
+        f = self._first_shard()
+        if f is None:
             return {}
-        f = self._h5(self.shards[0])
         return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
 
     def categories(self) -> list[str]:
-        if not self.shards:
+        f = self._first_shard()
+        if f is None:
             return []
-        return [c.decode() for c in self._h5(self.shards[0])["categories/name"][()]]
+        return [c.decode() for c in f["categories/name"][()]]
 
     def close(self):
         for f in self._files.values():
@@ -103,8 +175,9 @@ class DatasetReader:
 
 
 def validate_dataset(root: str | Path) -> list[str]:
-    """Every problem found in a dataset: manifest <-> shards, the layout spec, the invariants
-    of every scene (``record.check_arrays``) and each scene's content hash. [] = valid."""
+    """Every problem found in a dataset: manifest <-> shards (and each shard's own record),
+    the layout spec, the invariants of every scene (``record.check_arrays``) and each scene's
+    content hash (arrays and, from layout 1.1, attributes). [] = valid."""
     from goalgrasp_data.schemas import validate_json
 
     r = DatasetReader(root)
@@ -116,36 +189,51 @@ def validate_dataset(root: str | Path) -> list[str]:
     for sid, e in r.manifest["scenes"].items():
         if e["status"] == "done" and listed.get(sid) != e["shard"]:
             out.append(f"manifest: scene {sid} says shard {e['shard']}, shard list says {listed.get(sid)}")
-    for path in r.shards:
+    for path, entry in zip(r.shards, r.manifest["shards"], strict=True):
         try:
             f = r._h5(path)
-        except (OSError, DatasetError) as e:
+        except DatasetError as e:
             out.append(f"{path.name}: cannot open ({e})")
             continue
-        for key in ("schema_version", "generator", "pipeline", "gripper", "seed"):
-            if key not in f.attrs:
-                out.append(f"{path.name}: root attribute {key!r} missing")
-        want = {sid for sid, sh in listed.items() if sh == f"{SHARDS}/{path.name}"}
-        have = set(f["scenes"].keys()) if "scenes" in f else set()
-        if have != want:
-            out.append(f"{path.name}: holds scenes {sorted(have - want)[:5]} not in the manifest and lacks "
-                       f"{sorted(want - have)[:5]} (an interrupted build: rerun it)")
+        try:
+            for key in ("schema_version", "generator", "pipeline", "gripper", "seed"):
+                if key not in f.attrs:
+                    out.append(f"{path.name}: root attribute {key!r} missing")
+            want = {sid for sid, sh in listed.items() if sh == f"{SHARDS}/{path.name}"}
+            have = set(f["scenes"].keys()) if "scenes" in f else set()
+            if have != want:
+                out.append(f"{path.name}: holds scenes {sorted(have - want)[:5]} not in the manifest and lacks "
+                           f"{sorted(want - have)[:5]} (an interrupted build: rerun it)")
+            if SHARD_RECORD in f:
+                rec = json.loads(bytes(f[SHARD_RECORD][()]).decode())
+                if rec.get("shard", {}).get("scenes") != entry["scenes"] or any(
+                        rec["scenes"].get(sid, {}).get("sha256") != r.manifest["scenes"].get(sid, {}).get("sha256")
+                        for sid in entry["scenes"]):
+                    out.append(f"{path.name}: its shard record disagrees with manifest.json (a stale manifest: "
+                               "rerun the build to rebuild it from the shards)")
+            elif r._version_of(f) != "1.0.0":
+                out.append(f"{path.name}: no {SHARD_RECORD} (required from layout 1.1)")
+        except READ_ERRORS as e:
+            out.append(f"{path.name}: unreadable ({type(e).__name__}: {e})")
     stroke = (0.0, 0.1)
     try:
         stroke = tuple(json.loads(r.root_attrs.get("gripper", "{}")).get("stroke_m", stroke))
+        n_cat = len(r.categories())
     except (ValueError, DatasetError):
-        pass
-    n_cat = len(r.categories())
+        n_cat = 0
     for sid in r.scene_ids:
         try:
-            attrs, arrays = r.scene(sid)
-        except (OSError, KeyError, DatasetError) as e:
+            g = r.group(sid)
+            attrs, arrays = r.scene(sid, verify=False)
+            version = r._version_of(g.file)
+        except DatasetError as e:
             out.append(f"{sid}: cannot read ({e})")
             continue
         out += check_arrays(arrays, sid, stroke)
-        h = content_hash(arrays)
+        h = scene_hash(attrs, arrays, version)
         if attrs.get("sha256") != h or r.manifest["scenes"][sid].get("sha256") != h:
-            out.append(f"{sid}: content hash does not match the one recorded at build time (data changed on disk)")
+            out.append(f"{sid}: content hash does not match the one recorded at build time (data or attributes "
+                       f"changed on disk, in {r.shard_of(sid).name})")
         for key in ("objects/class_id", "gt_objects/class_id"):
             c = arrays.get(key)
             if c is not None and len(c) and (c.min() < 0 or c.max() >= n_cat):
@@ -162,26 +250,27 @@ def dataset_info(root: str | Path) -> dict:
     cat_gt = Counter()
     per_obj, acc_obj, succ = [], [], []
     n_grasps = n_acc = 0
+    unreadable = {}
     for sid in r.scene_ids:
-        g = r.group(sid)
-        split[g.attrs["split"]] += 1
-        mix[g.attrs["mix"] or "-"] += 1
-        for c, s in zip(g["objects/category"][()], g["objects/shape_class"][()], strict=True):
-            cat[c.decode()] += 1
-            shape[s.decode()] += 1
-        if "gt_objects/category" in g:
-            cat_gt.update(c.decode() for c in g["gt_objects/category"][()])
-        off = g["objects/grasp_offsets"][()]
-        fb = g["grasps/filter_bits"][()]
-        acc = (fb == 0).astype(np.int64)
+        try:
+            counts = _scene_counts(r.group(sid))
+        except (DatasetError, *READ_ERRORS) as e:
+            msg = str(e) if isinstance(e, DatasetError) else f"{r.where(sid)}: unreadable ({type(e).__name__}: {e})"
+            unreadable[sid] = msg
+            continue
+        g_split, g_mix, cats_, shapes_, gt_cats, off, acc, succ_ = counts
+        split[g_split] += 1
+        mix[g_mix] += 1
+        cat.update(cats_)
+        shape.update(shapes_)
+        cat_gt.update(gt_cats)
         cs = np.concatenate([[0], np.cumsum(acc)])
         per_obj += np.diff(off).tolist()
         acc_obj += (cs[off[1:]] - cs[off[:-1]]).tolist()
-        n_grasps += len(fb)
+        n_grasps += len(acc)
         n_acc += int(acc.sum())
-        if "grasps/quality/success" in g:
-            q = g["grasps/quality/success"][()]
-            succ.append((int((q & (fb == 0)).sum()), int(acc.sum())))
+        if succ_ is not None:
+            succ.append(succ_)
     failed = {s: e.get("reason", "") for s, e in sc.items() if e["status"] == "failed"}
     staged = [s for s, e in sc.items() if e["status"] == "staged"]
     size = sum(p.stat().st_size for p in r.root.rglob("*") if p.is_file())
@@ -204,6 +293,7 @@ def dataset_info(root: str | Path) -> dict:
                    "objects_without_accepted": int((ao == 0).sum())},
         "failures": dict(sorted(failed.items())),
         "failure_reasons": dict(Counter(_reason_kind(v) for v in failed.values()).most_common()),
+        "unreadable": dict(sorted(unreadable.items())),
     }
     if succ:
         s, a = np.sum(succ, axis=0)
@@ -212,6 +302,23 @@ def dataset_info(root: str | Path) -> dict:
         info["note"] = f"{len(staged)} scenes are staged but not packed: the build was interrupted; rerun it"
     r.close()
     return info
+
+
+def _scene_counts(g):
+    """What ``info`` counts of one scene group (reads its small arrays only, not the images)."""
+    cats = [c.decode() for c in g["objects/category"][()]]
+    shapes = [c.decode() for c in g["objects/shape_class"][()]]
+    gt = [c.decode() for c in g["gt_objects/category"][()]] if "gt_objects/category" in g else []
+    off = g["objects/grasp_offsets"][()]
+    fb = g["grasps/filter_bits"][()]
+    acc = (fb == 0).astype(np.int64)
+    succ = None
+    if "grasps/quality/success" in g:
+        q = g["grasps/quality/success"][()]
+        succ = (int((q & (fb == 0)).sum()), int(acc.sum()))
+    if len(cats) != len(shapes) or len(off) != len(cats) + 1 or (len(off) and off[-1] != len(fb)):
+        raise ValueError("objects and grasps arrays disagree in length")
+    return g.attrs["split"], g.attrs["mix"] or "-", cats, shapes, gt, off, acc, succ
 
 
 def _reason_kind(reason: str) -> str:

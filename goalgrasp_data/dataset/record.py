@@ -16,7 +16,9 @@ from goalgrasp_data.geometry.box3d import box_iou_3d, stack_boxes
 from goalgrasp_data.resources import data_dir
 
 SPEC_PATH = data_dir("schemas") / "dataset" / "hdf5.v1.json"
-SCHEMA_VERSION = "1.0.0"
+SCHEMA_VERSION = "1.1.0"
+#: the first layout whose scene hash covers the scene attributes too (1.0.x hashed the arrays only)
+ATTRS_HASHED_FROM = (1, 1)
 MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
 
 
@@ -38,16 +40,44 @@ class SceneRecord:
     timings: dict = field(default_factory=dict)
 
     def content_hash(self) -> str:
-        return content_hash(self.arrays)
+        return content_hash(self.arrays, self.attrs)
 
     @property
     def nbytes(self) -> int:
         return int(sum(a.nbytes for a in self.arrays.values()))
 
 
-def content_hash(arrays: dict[str, np.ndarray]) -> str:
-    """sha256 over every array's name, dtype, shape and bytes, in name order."""
+def _plain(v):
+    """An attribute value as plain JSON (h5py hands back numpy scalars, bytes and arrays)."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, bytes):
+        return v.decode("utf-8", "replace")
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
+
+
+def canonical_attrs(attrs: dict) -> bytes:
+    """The scene attributes (all but ``sha256`` itself) as sorted JSON: what the hash covers."""
+    return json.dumps({k: _plain(v) for k, v in attrs.items() if k != "sha256"}, sort_keys=True).encode()
+
+
+def hashes_attrs(schema_version: str) -> bool:
+    """Whether scenes of layout ``schema_version`` have their attributes in the hash (>= 1.1)."""
+    try:
+        major, minor = (int(x) for x in str(schema_version).split(".")[:2])
+    except ValueError:
+        return True
+    return (major, minor) >= ATTRS_HASHED_FROM
+
+
+def content_hash(arrays: dict[str, np.ndarray], attrs: dict | None = None) -> str:
+    """sha256 over the scene attributes (``canonical_attrs``; layout >= 1.1, None = the 1.0
+    definition without them), then every array's name, dtype, shape and bytes, in name order."""
     h = hashlib.sha256()
+    if attrs is not None:
+        h.update(b"attrs|" + canonical_attrs(attrs) + b"|")
     for k in sorted(arrays):
         a = np.ascontiguousarray(arrays[k])
         h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())

@@ -1,6 +1,8 @@
 """``gg-data build-dataset``: run a pipeline into a dataset folder, serially, on a local process
-pool or on Ray. Workers compute scene records; only this (driver) process writes files, so the
-crash-safety rules of ``store`` hold for every executor and workers need no shared disk.
+pool or on Ray. Workers compute scene records and return them; only this (driver) process
+writes files, while it holds the folder's lock, so the crash-safety rules of ``store`` hold for
+every executor, workers need no shared disk, and a worker that outlives a killed driver has
+nothing it could write.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from goalgrasp_data import __version__
 from goalgrasp_data.dataset.build import Failure, process_block, process_item, scene_items
 from goalgrasp_data.dataset.pipeline import Pipeline, config_json
 from goalgrasp_data.dataset.record import SCHEMA_VERSION
-from goalgrasp_data.dataset.store import DatasetStore
+from goalgrasp_data.dataset.store import DatasetStore, lock_folder
 from goalgrasp_data.errors import ConfigError
 
 EXECUTORS = ("local", "ray")
@@ -32,6 +34,8 @@ class BuildReport:
     built: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     already: int = 0
+    rebuilt: dict[str, str] = field(default_factory=dict)   # damaged or lost scenes built again: why
+    notes: list[str] = field(default_factory=list)          # what opening the folder repaired
     seconds: float = 0.0
     timings: dict = field(default_factory=dict)    # summed seconds per stage, over built scenes
     write_s: float = 0.0
@@ -131,10 +135,9 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
     limit : build at most this many of the missing scenes, then stop (rerun to continue).
     Returns a BuildReport; scenes that fail are recorded in the manifest and skipped.
     Raises ``ConfigError`` for bad arguments or an ``out`` built with other settings, and
-    ``DatasetError`` when writing fails (the scenes already written are kept).
+    ``DatasetError`` when another process is writing ``out`` or writing fails (the scenes
+    already written are kept).
     """
-    from tqdm import tqdm
-
     if executor not in EXECUTORS:
         raise ConfigError(f"--executor {executor!r}: use one of {EXECUTORS}")
     if workers < 1:
@@ -142,13 +145,24 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
     if limit is not None and limit < 0:
         raise ConfigError(f"--limit must be >= 0, got {limit}")
     t_start = time.perf_counter()
-    items = scene_items(p)
-    attrs, cats = _root_attrs(p)
-    store = DatasetStore.open(out, p.identity(), attrs, cats, [it.scene_id for it in items],
-                              int(p.store["shard_mb"] * 1e6), p.store["compression"], p.store["image_compression"])
+    lock = lock_folder(out, "gg-data build-dataset")      # first: a second build refuses at once
+    try:
+        items = scene_items(p)
+        attrs, cats = _root_attrs(p)
+        store = DatasetStore.open(out, p.identity(), attrs, cats, [it.scene_id for it in items],
+                                  int(p.store["shard_mb"] * 1e6), p.store["compression"],
+                                  p.store["image_compression"], lock=lock)
+        return _run(p, out, store, items, workers, executor, limit, progress, ray_address, t_start)
+    finally:
+        lock.release()
+
+
+def _run(p, out, store, items, workers, executor, limit, progress, ray_address, t_start) -> BuildReport:
+    from tqdm import tqdm
+
     todo_ids = set(store.todo())
     todo = [it for it in items if it.scene_id in todo_ids]
-    report = BuildReport(Path(out), len(items), already=len(items) - len(todo))
+    report = BuildReport(Path(out), len(items), already=len(items) - len(todo), notes=list(store.notes))
     if limit is not None:
         todo = todo[:limit]
     raw, base = p.raw, str(p.base)
@@ -169,6 +183,8 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
                 store.stage(rec)
                 store.pack()
                 report.built.append(rec.scene_id)
+                if rec.scene_id in store.rebuilt:
+                    report.rebuilt[rec.scene_id] = store.rebuilt[rec.scene_id]
                 for k, v in rec.timings.items():
                     report.timings[k] = report.timings.get(k, 0.0) + v
             report.write_s += time.perf_counter() - t0

@@ -3,35 +3,54 @@
 ::
 
     DATASET/manifest.json          scene id -> status (done | staged | failed), shard, sha256, reason
-    DATASET/shards/shard-00000.h5  /scenes/<scene_id>/ groups (schemas/dataset/hdf5.v1.json)
+    DATASET/shards/shard-00000.h5  /scenes/<scene_id>/ groups (schemas/dataset/hdf5.v1.json) and
+                                   /shard_record: this shard's manifest entries (its own truth)
     DATASET/staging/<scene_id>.h5  a finished scene waiting for its shard
+    DATASET/.lock                  flock'ed by the one process writing the folder (pid, host)
+    DATASET/damaged/               damaged files moved aside by a build (never deleted)
+
+One writer: ``DatasetStore.open`` takes an exclusive ``fcntl.flock`` on ``DATASET/.lock`` and
+refuses, naming the holder, while another process holds it. The kernel releases the lock when
+its holder dies (even by ``kill -9``), so a stale lock file is taken over; its text (pid, host,
+command) is informational.
 
 Crash safety: every file is written under a temporary name and renamed into place
-(``os.replace``); the manifest is rewritten the same way after every change and is the only
-truth. A finished scene is first staged (its own small file), then packed with its neighbours
-into a shard once the scenes before it are resolved and they reach ``shard_mb``; the last shard
-stays open and is rewritten when a later run adds scenes. After ``kill -9`` at any moment,
-``DatasetStore.open`` removes temporary files, shards the manifest does not list and staged files
-of packed scenes; a rerun then redoes only the missing scenes. Shards hold scenes in pipeline
-order, so the final layout equals that of an uninterrupted run.
+(``os.replace``); the manifest is rewritten the same way after every change. A finished scene is
+first staged (its own small file), then packed with its neighbours into a shard once the scenes
+before it are resolved and they reach ``shard_mb``; the last shard stays open and is rewritten
+when a later run adds scenes. Shards are the truth: each carries the manifest entries of its
+scenes, so ``DatasetStore.open`` rebuilds a missing, corrupt or stale manifest from the shards
+and staged files (a shard renamed into place before its manifest update is adopted). Every scene
+of every shard is checked against its hash on open; a shard that is missing, unreadable or holds a
+damaged scene is repaired: its good scenes (and those of the later shards) go back to staging,
+damaged files are moved to ``damaged/``, and the rerun rebuilds exactly the damaged scenes. A
+shard of other settings, or one it cannot account for, makes ``open`` refuse; it deletes no shard
+whose every scene is not safely elsewhere. Shards hold scenes in pipeline order, so the final
+layout equals that of an uninterrupted run.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
 
 from goalgrasp_data import __version__
-from goalgrasp_data.dataset.record import SCHEMA_VERSION, SceneRecord
+from goalgrasp_data.dataset.record import SCHEMA_VERSION, SceneRecord, content_hash, hashes_attrs
 from goalgrasp_data.errors import ConfigError, GGDataError
 
 MANIFEST = "manifest.json"
 SHARDS = "shards"
 STAGING = "staging"
+DAMAGED = "damaged"
+LOCK = ".lock"
+SHARD_RECORD = "shard_record"
+SHARD_NAME = re.compile(r"^shard-(\d{5})\.h5$")
 LIBVER = ("earliest", "v110")          # readable by Debian's h5dump too (STACK.md)
 ROW_CHUNK = 8192
 
@@ -118,8 +137,135 @@ def read_scene_group(h5group) -> tuple[dict, dict[str, np.ndarray]]:
     return attrs, read_datasets(h5group, names)
 
 
+#: what h5py raises for a truncated, damaged or inconsistent file
+READ_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)
+REBUILD_HINT = "rerun the same `gg-data build-dataset` command (same --pipeline and --out) to rebuild it"
+
+
+def scene_hash(attrs: dict, arrays: dict, schema_version: str) -> str:
+    """The content hash of a stored scene under the definition of its layout version."""
+    return content_hash(arrays, attrs if hashes_attrs(schema_version) else None)
+
+
+def verified_scene(h5group, expected: str | None, schema_version: str, where: str) -> tuple[dict, dict]:
+    """Read a scene group and check it against its hash (the ``sha256`` attribute and
+    ``expected``, the manifest's, when given). Raises ``DatasetError`` naming ``where`` (the
+    shard file and scene) when it cannot be read or its content changed since the build."""
+    try:
+        attrs, arrays = read_scene_group(h5group)
+    except READ_ERRORS as e:
+        raise DatasetError(f"{where}: unreadable ({type(e).__name__}: {e}); {REBUILD_HINT}") from None
+    h = scene_hash(attrs, arrays, schema_version)
+    if attrs.get("sha256") != h or (expected is not None and expected != h):
+        raise DatasetError(f"{where}: content hash does not match the one recorded at build time (data or "
+                           f"attributes changed on disk); {REBUILD_HINT}")
+    return attrs, arrays
+
+
+def read_shard_record(path: Path) -> dict:
+    """The root attributes that identify a shard (schema_version, generator, identity) and its
+    record (``{"shard": manifest shard entry, "scenes": {scene id: manifest entry}}``; None in
+    layout 1.0 shards). Raises ``DatasetError`` when the file cannot be opened."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            out = {k: (f.attrs[k].item() if isinstance(f.attrs[k], np.generic) else f.attrs[k])
+                   for k in ("schema_version", "generator", "identity") if k in f.attrs}
+            out["record"] = None
+            if SHARD_RECORD in f:
+                out["record"] = json.loads(bytes(f[SHARD_RECORD][()]).decode())
+            out["groups"] = sorted(f["scenes"].keys()) if "scenes" in f else []
+    except READ_ERRORS as e:
+        raise DatasetError(f"{path}: cannot open the shard ({type(e).__name__}: {e})") from None
+    return out
+
+
+def _holder(fd: int) -> str:
+    try:
+        d = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+    except (OSError, ValueError):
+        d = {}
+    if not d:
+        return "another process"
+    return f"pid {d.get('pid')} on {d.get('host')} ({d.get('command')}, since {d.get('since')})"
+
+
+class DatasetLock:
+    """Exclusive ``fcntl.flock`` on ``<folder>/.lock``: one writer per dataset folder. The file
+    holds the holder's pid, host, command and start time as JSON; it is emptied on release. The
+    kernel drops the lock when its holder dies, so a file left by a killed process is taken over
+    (``previous`` is the text it held)."""
+
+    def __init__(self, folder: str | Path, command: str):
+        self.folder = Path(folder)
+        self.command = command
+        self.fd: int | None = None
+        self.previous = ""
+
+    def acquire(self) -> "DatasetLock":
+        import fcntl
+        import socket
+
+        path = self.folder / LOCK
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise DatasetError(f"{path}: cannot create the lock file ({e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(fd)
+            os.close(fd)
+            raise DatasetError(f"{self.folder}: is being written by {holder}; one writer per dataset folder: "
+                               "wait for it to finish (or stop it), then rerun") from None
+        except OSError as e:
+            os.close(fd)
+            raise DatasetError(f"{path}: cannot lock ({e})") from None
+        self.previous = _holder(fd) if os.fstat(fd).st_size else ""
+        text = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "command": self.command,
+                           "since": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, text.encode(), 0)
+        except OSError:                    # a full disk: the lock holds anyway, the text is informational
+            pass
+        self.fd = fd
+        return self
+
+    def release(self):
+        import fcntl
+
+        if self.fd is None:
+            return
+        fd, self.fd = self.fd, None
+        try:
+            os.ftruncate(fd, 0)
+        except OSError:
+            pass
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+    def __enter__(self):
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+def lock_folder(root: str | Path, command: str) -> DatasetLock:
+    """Create ``root`` if needed and take its lock (``DatasetError`` naming the holder if held)."""
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise ConfigError(f"--out {root}: exists and is not a folder")
+    root.mkdir(parents=True, exist_ok=True)
+    return DatasetLock(root, command).acquire()
+
+
 class DatasetStore:
-    """Owns one dataset folder while a build runs (one writer process: the build's driver)."""
+    """Owns one dataset folder while a build runs (one writer process, the build's driver, which
+    holds the folder's lock until ``close``)."""
 
     def __init__(self, root: Path, manifest: dict, root_attrs: dict, categories: list[tuple[str, str]],
                  shard_bytes: int, compression: str, image_compression: str = "none"):
@@ -130,63 +276,244 @@ class DatasetStore:
         self.shard_bytes = int(shard_bytes)
         self.compression = compression
         self.image_compression = image_compression
+        self.lock: DatasetLock | None = None
+        self.notes: list[str] = []                 # what opening repaired, for the build's report
+        self.rebuilt: dict[str, str] = {}          # scene id -> why it must be built again
 
     # -- opening -------------------------------------------------------------------------------
     @classmethod
     def open(cls, root: str | Path, identity: dict, root_attrs: dict, categories: list[tuple[str, str]],
              order: list[str], shard_bytes: int, compression: str,
-             image_compression: str = "none") -> "DatasetStore":
-        """Open (or create) ``root`` for a build with ``identity``; clean up after a crash.
-        ``root_attrs`` go on every shard; ``categories`` are (name, shape class) in class-id
-        order; ``order`` is the pipeline's scene ids in build order."""
+             image_compression: str = "none", command: str = "gg-data build-dataset",
+             lock: "DatasetLock | None" = None) -> "DatasetStore":
+        """Lock ``root`` (or create it) for a build with ``identity``; reconcile the manifest
+        with the shards and staged files after a crash, a lost manifest or damage. ``root_attrs``
+        go on every shard; ``categories`` are (name, shape class) in class-id order; ``order``
+        is the pipeline's scene ids in build order. ``lock``: the folder's lock, already held by
+        the caller (who releases it); else ``open`` takes it and ``close`` releases it."""
         root = Path(root)
-        if root.exists() and not root.is_dir():
-            raise ConfigError(f"--out {root}: exists and is not a folder")
-        root.mkdir(parents=True, exist_ok=True)
-        (root / SHARDS).mkdir(exist_ok=True)
-        (root / STAGING).mkdir(exist_ok=True)
-        path = root / MANIFEST
-        if path.exists():
-            try:
-                m = json.loads(path.read_text())
-            except json.JSONDecodeError as e:
-                raise DatasetError(f"{path}: corrupt manifest ({e}); move the folder aside and rebuild") from None
-            check_schema_version(m.get("schema_version", "0"), str(path))
-            if m.get("identity") != identity or m.get("generator") != f"goalgrasp-data {__version__}":
-                diff = _identity_diff(m.get("identity") or {}, identity)
-                if m.get("generator") != f"goalgrasp-data {__version__}":
-                    diff.append(f"generator {m.get('generator')!r} vs goalgrasp-data {__version__}")
-                raise ConfigError(f"--out {root}: holds a dataset built with other settings ({'; '.join(diff)}); "
-                                  "use another --out or the same pipeline")
-        else:
-            m = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
-                 "identity": identity, "scenes": {}, "shards": []}
-        m["order"] = list(order)
-        store = cls(root, m, root_attrs, categories, shard_bytes, compression, image_compression)
-        store._recover()
-        store._save()
-        return store
+        own = lock is None
+        if own:
+            lock = lock_folder(root, command)
+        try:
+            (root / SHARDS).mkdir(exist_ok=True)
+            (root / STAGING).mkdir(exist_ok=True)
+            notes = []
+            path = root / MANIFEST
+            m = None
+            if path.exists():
+                try:
+                    m = json.loads(path.read_text())
+                    if not isinstance(m, dict) or not isinstance(m.get("scenes"), dict) or \
+                            not isinstance(m.get("shards"), list):
+                        raise ValueError("not a manifest object")
+                except (ValueError, UnicodeDecodeError) as e:
+                    aside = path.with_name(f"{MANIFEST}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
+                    os.replace(path, aside)
+                    notes.append(f"{path.name} was corrupt ({e}); kept as {aside.name}, rebuilt from the shards")
+                    m = None
+            if m is not None:
+                _check_writable_version(m.get("schema_version", "0"), str(path))
+                if m.get("identity") != identity or m.get("generator") != f"goalgrasp-data {__version__}":
+                    raise ConfigError(f"--out {root}: holds a dataset built with other settings "
+                                      f"({'; '.join(_settings_diff(m, identity))}); use another --out or the same pipeline")
+            elif path.exists() is False and any((root / SHARDS).glob("shard-*.h5")):
+                notes.append(f"{MANIFEST} was missing; rebuilt from the shards")
+            fresh = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
+                     "identity": identity, "scenes": {}, "shards": []}
+            store = cls(root, m if m is not None else fresh, root_attrs, categories, shard_bytes, compression,
+                        image_compression)
+            store.m["order"] = list(order)
+            store.lock = lock if own else None
+            store.notes = notes
+            store._reconcile()
+            store._save()
+            return store
+        except BaseException:
+            if own:
+                lock.release()
+            raise
 
-    def _recover(self):
-        """Bring the folder in line with the manifest after an interruption."""
-        for tmp in list(self.root.rglob(".*.partial-*")):
-            tmp.unlink(missing_ok=True)
-        listed = {s["name"] for s in self.m["shards"]}
-        for f in (self.root / SHARDS).glob("*.h5"):
-            if f.name not in listed:                   # renamed into place, manifest not yet updated
-                f.unlink()
-        for s in list(self.m["shards"]):
-            if not (self.root / SHARDS / s["name"]).is_file():
-                raise DatasetError(f"{self.root / SHARDS / s['name']}: listed in the manifest but missing; "
-                                   "the dataset lost a shard: rebuild into a new folder")
-        scenes = self.m["scenes"]
-        for f in (self.root / STAGING).glob("*.h5"):
-            st = scenes.get(f.stem, {}).get("status")
-            if st != "staged":                          # packed already, or never recorded
-                f.unlink()
-        for sid, e in list(scenes.items()):
-            if e["status"] == "staged" and not (self.root / STAGING / f"{sid}.h5").is_file():
+    def close(self):
+        """Release the folder's lock."""
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+
+    def _check_shard(self, path: Path) -> tuple[dict | None, dict[str, str]]:
+        """(record, {scene id: problem}) of shard file ``path``; record None
+        when the whole file is unusable. Raises ``ConfigError`` for a shard of other settings
+        or of an older layout (those are left alone)."""
+        import h5py
+
+        try:
+            info = read_shard_record(path)
+        except DatasetError as e:
+            return None, {"*": str(e)}
+        where = f"{SHARDS}/{path.name}"
+        ver = str(info.get("schema_version", ""))
+        if ver and ver != SCHEMA_VERSION and info["record"] is None:
+            raise DatasetError(f"{where}: a shard of dataset layout {ver}, which carries no shard record; this "
+                               f"tool writes {SCHEMA_VERSION}: build into a new folder (validate, info, export and "
+                               "the loaders still read the old one)")
+        want = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
+                "identity": json.dumps(self.m["identity"], sort_keys=True)}
+        for k, v in want.items():
+            got = info.get(k)
+            if k == "identity" and got is not None:
+                try:
+                    same = json.loads(got) == self.m["identity"]
+                except ValueError:
+                    same = False
+            else:
+                same = got == v
+            if not same and got is not None:
+                diff = (_identity_diff(_loads(got), self.m["identity"]) if k == "identity"
+                        else [f"{k} {got!r} vs {v!r}"])
+                raise ConfigError(f"--out {self.root}: {where} was built with other settings ({'; '.join(diff)}); "
+                                  "use another --out or the same pipeline (nothing was changed)")
+        rec = info["record"]
+        if not isinstance(rec, dict) or not isinstance(rec.get("shard"), dict) or rec["shard"].get("name") != path.name:
+            return None, {"*": f"{where}: no valid shard record (damaged file)"}
+        bad = {}
+        try:
+            with h5py.File(path, "r") as f:
+                for sid in rec["shard"]["scenes"]:
+                    w = f"{where}: scene {sid}"
+                    try:
+                        g = f["scenes"][sid]
+                    except READ_ERRORS:
+                        bad[sid] = f"{w}: missing from the shard"
+                        continue
+                    try:
+                        verified_scene(g, rec["scenes"].get(sid, {}).get("sha256"), SCHEMA_VERSION, w)
+                    except DatasetError as e:
+                        bad[sid] = str(e)
+        except READ_ERRORS as e:
+            return None, {"*": f"{where}: cannot open the shard ({e})"}
+        return rec, bad
+
+    def _reconcile(self):
+        """Bring manifest, shards and staged files in line after an interruption, a lost or
+        stale manifest, or damage (see the module docstring). Checks first, then changes."""
+        import h5py
+
+        root, old = self.root, self.m
+        for d in (root, root / SHARDS, root / STAGING):          # temporary files of dead writers
+            for tmp in d.glob(".*.partial-*"):
+                tmp.unlink(missing_ok=True)
+        files = {int(SHARD_NAME.match(f.name).group(1)): f for f in (root / SHARDS).glob("shard-*.h5")
+                 if SHARD_NAME.match(f.name)}
+        n = max([len(old["shards"])] + [k + 1 for k in files])
+        kept, repair_from, checked = [], None, {}
+        for i in range(n):
+            f = files.get(i)
+            listed = old["shards"][i] if i < len(old["shards"]) else None
+            if f is None:
+                if repair_from is None:
+                    repair_from = i
+                    if listed:
+                        self.notes.append(f"{SHARDS}/{listed['name']} is listed in the manifest but missing; "
+                                          "its scenes are rebuilt")
+                continue
+            rec, bad = self._check_shard(f)          # every file: refuse early on alien shards
+            checked[i] = (rec, bad, listed)
+            if repair_from is None and (rec is None or bad):
+                repair_from = i
+            if repair_from is None:
+                kept.append(rec)
+        scenes = {}
+        for sid, e in old["scenes"].items():            # failed and staged; done ones come from records
+            if e["status"] in ("failed", "staged"):
+                scenes[sid] = e
+        where_done = {}
+        for rec in kept:
+            for sid in rec["shard"]["scenes"]:
+                if sid in where_done:
+                    raise DatasetError(f"{root}: scene {sid} is in both {where_done[sid]} and {rec['shard']['name']}; "
+                                       "move one of the two shards out of the folder and rerun")
+                where_done[sid] = rec["shard"]["name"]
+                scenes[sid] = dict(rec["scenes"][sid], status="done", shard=f"{SHARDS}/{rec['shard']['name']}")
+        # shards from the first damaged or missing one on: good scenes back to staging
+        unpack, aside = [], []
+        for i in sorted(k for k in checked if repair_from is not None and k >= repair_from):
+            rec, bad, listed = checked[i]
+            f = files[i]
+            if rec is None:
+                lost = listed["scenes"] if listed else []
+                why = bad["*"]
+                self.notes.append(f"{why}: moved to {DAMAGED}/; {len(lost) or 'its'} scenes rebuilt")
+                for sid in lost:
+                    self.rebuilt[sid] = why
+                aside.append(f)
+                continue
+            for sid, why in bad.items():
+                self.rebuilt[sid] = why
+                self.notes.append(why)
+            if bad:
+                aside.append(f)
+            unpack.append((f, rec, [s for s in rec["shard"]["scenes"] if s not in bad]))
+        for sid in self.rebuilt:
+            if scenes.get(sid, {}).get("status") == "done":
                 del scenes[sid]
+        # staged files: keep the good ones (adopt those the manifest does not know)
+        stale_staged = []
+        staged_files = {f.stem: f for f in (root / STAGING).glob("*.h5")}
+        unpacked = {sid for _, _, good in unpack for sid in good}
+        for sid, f in staged_files.items():
+            if sid in unpacked:                           # about to be overwritten by the shard's copy
+                continue
+            if sid in where_done:
+                stale_staged.append(f)                    # a copy of a scene a good shard holds
+                continue
+            e = scenes.get(sid)
+            try:
+                with h5py.File(f, "r") as h:
+                    attrs, arrays = verified_scene(h["scenes"][sid],
+                                                   e.get("sha256") if e and e["status"] == "staged" else None,
+                                                   SCHEMA_VERSION, f"{STAGING}/{f.name}")
+            except (DatasetError, *READ_ERRORS) as err:
+                self.notes.append(f"{err}: moved to {DAMAGED}/")
+                aside.append(f)
+                if e and e["status"] == "staged":
+                    del scenes[sid]
+                continue
+            if not (e and e["status"] == "staged"):
+                scenes[sid] = {"index": int(attrs["index"]), "status": "staged", "shard": None,
+                               "sha256": attrs["sha256"], "bytes": f.stat().st_size, "split": attrs["split"],
+                               "objects": int(len(arrays["objects/object_id"])),
+                               "grasps": int(len(arrays["grasps/width"]))}
+        for sid, e in list(scenes.items()):
+            if e["status"] == "staged" and sid not in staged_files and sid not in unpacked:
+                del scenes[sid]                           # staged, file never renamed into place
+        # changes, in an order that a kill at any point leaves repairable the same way
+        for f, rec, good in unpack:
+            with h5py.File(f, "r") as src:
+                for sid in good:
+                    dst_path = root / STAGING / f"{sid}.h5"
+                    tmp = dst_path.with_name(f".{dst_path.name}.partial-{os.getpid()}")
+                    try:
+                        with h5py.File(tmp, "w", libver=LIBVER) as dst:
+                            src.copy(src["scenes"][sid], dst.create_group("scenes"), name=sid)
+                        os.replace(tmp, dst_path)
+                    except (OSError, RuntimeError) as e:
+                        tmp.unlink(missing_ok=True)
+                        raise _disk_error(dst_path, e) from None
+                    scenes[sid] = dict(rec["scenes"][sid], status="staged", shard=None)
+        if aside:
+            (root / DAMAGED).mkdir(exist_ok=True)
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            for f in aside:
+                os.replace(f, root / DAMAGED / f"{f.parent.name}-{f.name}.{stamp}")
+        self.m["scenes"] = scenes
+        self.m["shards"] = [rec["shard"] for rec in kept]
+        self._save()
+        aside_set = set(aside)
+        for f, _, _ in unpack:                            # every scene of it is staged now
+            if f not in aside_set:
+                f.unlink(missing_ok=True)
+        for f in stale_staged:
+            f.unlink(missing_ok=True)
 
     def _save(self):
         path = self.root / MANIFEST
@@ -279,14 +606,21 @@ class DatasetStore:
         path = self.root / SHARDS / name
         tmp = path.with_name(f".{name}.partial-{os.getpid()}")
         self._check_space(total, path)
+        entry = {"name": name, "scenes": (open_shard["scenes"] if open_shard else []) + take,
+                 "bytes": int(total), "closed": bool(closes)}
+        # the shard's own record: its manifest entries, from which a lost manifest is rebuilt
+        record = {"shard": entry, "scenes": {sid: dict(self.m["scenes"][sid], status="done", shard=f"{SHARDS}/{name}")
+                                             for sid in entry["scenes"]}}
         try:
             with h5py.File(tmp, "w", libver=LIBVER) as dst:
                 for k, v in self.root_attrs.items():
                     dst.attrs[k] = v
+                dst.attrs["identity"] = json.dumps(self.m["identity"], sort_keys=True)
                 dst.attrs["git_commit"] = git_commit()
                 cats = self.categories
                 dst["categories/name"] = np.array([c.encode() for c, _ in cats], "S32")
                 dst["categories/shape_class"] = np.array([s.encode() for _, s in cats], "S16")
+                dst[SHARD_RECORD] = np.frombuffer(json.dumps(record, sort_keys=True).encode(), np.uint8)
                 sg = dst.create_group("scenes")
                 if open_shard:
                     with h5py.File(path, "r") as old:
@@ -301,8 +635,6 @@ class DatasetStore:
         except (OSError, RuntimeError) as e:      # h5py reports some failed writes as RuntimeError
             tmp.unlink(missing_ok=True)
             raise _disk_error(path, e) from None
-        entry = {"name": name, "scenes": (open_shard["scenes"] if open_shard else []) + take,
-                 "bytes": int(total), "closed": bool(closes)}
         if open_shard:
             self.m["shards"][-1] = entry
         else:
@@ -322,6 +654,30 @@ def _disk_error(path: Path, e: OSError) -> DatasetError:
     what = "disk full (or file size limit reached)" if full else f"write failed ({e})"
     return DatasetError(f"{path}: {what}; the scenes already written are safe: free space and rerun the "
                         "same command to resume")
+
+
+def _check_writable_version(version: str, where: str):
+    """A build only adds to a dataset of exactly this layout version (readers accept the major)."""
+    check_schema_version(version, where)
+    if str(version) != SCHEMA_VERSION:
+        raise DatasetError(f"{where}: dataset layout {version}; this tool writes {SCHEMA_VERSION} (the scene hash "
+                           "now covers the scene attributes): build into a new folder (validate, info, export and "
+                           "the loaders still read the old one)")
+
+
+def _settings_diff(m: dict, identity: dict) -> list[str]:
+    diff = _identity_diff(m.get("identity") or {}, identity) if m.get("identity") != identity else []
+    if m.get("generator") != f"goalgrasp-data {__version__}":
+        diff.append(f"generator {m.get('generator')!r} vs goalgrasp-data {__version__}")
+    return diff or ["identity differs"]
+
+
+def _loads(text) -> dict:
+    try:
+        d = json.loads(text)
+    except (TypeError, ValueError):
+        return {}
+    return d if isinstance(d, dict) else {}
 
 
 def _identity_diff(old: dict, new: dict) -> list[str]:

@@ -204,7 +204,8 @@ def review_dataset(dataset: str | Path, scene_ids: list[str] | None = None, save
                    spawn: bool = False, serve: bool = False, top_k: int = 5, all_grasps: bool = False,
                    points_stride: int = 6, progress: bool = True, xarm_report: str | Path | None = None) -> dict:
     """Write (or stream) a recording of a dataset's scenes (all, or ``scene_ids``), with the
-    results of a ``check-xarm`` report where one is given."""
+    results of a ``check-xarm`` report where one is given. Scenes that fail their content hash
+    or cannot be read are left out and listed in the returned ``damaged`` ({scene id: why})."""
     from tqdm import tqdm
 
     from goalgrasp_data.dataset.reader import DatasetReader
@@ -232,14 +233,16 @@ def review_dataset(dataset: str | Path, scene_ids: list[str] | None = None, save
     rec = _recording(save, spawn, serve)
     _static(rec, filter_names)
     counts = {"scenes": 0, "top": 0, "rejected": 0, "xarm": 0}
-    for sid in tqdm(ids, desc="review", unit="scene", disable=not progress):
-        attrs, a = r.scene(sid)
+    damaged: dict[str, str] = {}                 # scenes that fail their hash or cannot be read: skipped
+    for sid, attrs, a in tqdm(r.scenes(ids, problems=damaged), total=len(ids), desc="review", unit="scene",
+                              disable=not progress):
         c = log_scene(rec, int(attrs["index"]), sid, attrs, a, gripper, cats, filter_names, top_k, all_grasps,
                       points_stride=points_stride, xarm=None if xarm is None else xarm.get(sid, []))
         for k in counts:
             counts[k] += 1 if k == "scenes" else c[k]
     rec.flush()
     r.close()
+    counts["damaged"] = damaged
     return counts
 
 
