@@ -11,6 +11,11 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
    Throughput counts the uncompressed array bytes in both.
 3. Loading: ``SceneDataset`` items per second (every array of the scene) against ``np.load`` of
    the same arrays saved as one ``.npy`` per array, in the same run, warm page cache for both.
+   The loader checks each scene's content hash on read (its default, the path training runs);
+   the same loader with ``verify=False`` is measured in the same run, for the cost of the check,
+   with all the scene's arrays and with the default ``SCENE_FIELDS``.
+
+``--dataset DIR`` skips 1 and 2 and measures 3 on an existing dataset.
 """
 
 from __future__ import annotations
@@ -96,6 +101,17 @@ def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: s
             "pack_mb_s": nbytes / 1e6 / (ours - t_stage), "raw_mb_s": nbytes / 1e6 / raw, "ratio": raw / ours}
 
 
+def _items_per_s(ds_, reps: int) -> float:
+    n = len(ds_)
+    for i in range(n):                    # warm the page cache
+        ds_[i]
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        for i in range(n):
+            ds_[i]
+    return n * reps / (time.perf_counter() - t0)
+
+
 def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
     from goalgrasp_data.dataset.loader import SceneDataset
     from goalgrasp_data.dataset.reader import DatasetReader
@@ -110,23 +126,23 @@ def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
             p.parent.mkdir(parents=True, exist_ok=True)
             np.save(p, v)
     r.close()
-    ds_ = SceneDataset(ds, fields=fields)
+    ds_ = SceneDataset(ds, fields=fields)             # verify=True: the default path
     n = len(ds_)
-    for i in range(n):                    # warm both caches
-        ds_[i]
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        for i in range(n):
-            ds_[i]
-    ours = time.perf_counter() - t0
+    ours = _items_per_s(ds_, reps)
+    unverified = _items_per_s(SceneDataset(ds, fields=fields, verify=False), reps)
+    default_fields = _items_per_s(SceneDataset(ds), reps)
+    default_unverified = _items_per_s(SceneDataset(ds, verify=False), reps)
     t0 = time.perf_counter()
     for _ in range(reps):
         for sid in ds_.scene_ids:
             {p.name: np.load(p) for p in (npy / sid).iterdir()}
-    raw = time.perf_counter() - t0
+    raw = n * reps / (time.perf_counter() - t0)
     shutil.rmtree(npy)
-    return {"samples": n * reps, "ours_per_s": n * reps / ours, "npy_per_s": n * reps / raw,
-            "slowdown": ours / raw}
+    return {"samples": n * reps, "ours_per_s": ours, "npy_per_s": raw, "slowdown": raw / ours,
+            "all_fields": {"verified_per_s": ours, "unverified_per_s": unverified,
+                           "hash_check_cost": unverified / ours},
+            "default_fields": {"verified_per_s": default_fields, "unverified_per_s": default_unverified,
+                               "hash_check_cost": default_unverified / default_fields}}
 
 
 def main():
@@ -134,12 +150,16 @@ def main():
     ap.add_argument("--scenes", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--dataset", default=None, help="an existing dataset: measure loading only")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(dir=os.environ.get("GG_BENCH_TMP")) as t:
         tmp = Path(t)
-        e2e, ds = end_to_end(tmp, args.scenes, args.workers)
-        writes = [write_throughput(ds, tmp, c, i) for c, i in
-                  (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
+        if args.dataset:
+            e2e, writes, ds = None, None, Path(args.dataset)
+        else:
+            e2e, ds = end_to_end(tmp, args.scenes, args.workers)
+            writes = [write_throughput(ds, tmp, c, i) for c, i in
+                      (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
         load = load_throughput(ds, tmp)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
            "end_to_end": e2e, "write": writes, "load": load}

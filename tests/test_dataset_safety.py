@@ -66,15 +66,16 @@ def test_missing_manifest_is_rebuilt_from_the_shards(ref, tmp_path, limit):
     pipe, _ = ref
     ds = copy_of(ref, tmp_path)
     (ds / "manifest.json").unlink()
-    res = gg("info", ds)                          # readers say what to do
-    assert res.returncode == 2 and "manifest.json is missing" in res.stderr and "build-dataset" in res.stderr
     res = gg("build-dataset", "--pipeline", pipe, "--out", ds, "--quiet", *limit)
     assert res.returncode == 0, res.stderr[-2000:]
+    assert len(list((ds / "shards").glob("*.h5"))) == 2
     assert "built 0 scenes" in res.stdout and "3 already there" in res.stdout
     assert "rebuilt from the shards" in res.stderr
-    assert len(list((ds / "shards").glob("*.h5"))) == 2
     assert validate_dataset(ds) == []
     assert_same_dataset(ref[1], ds)
+    (ds / "manifest.json").unlink()
+    res = gg("info", ds)                          # readers say what to do
+    assert res.returncode == 2 and "manifest.json is missing" in res.stderr and "build-dataset" in res.stderr
 
 
 def test_stale_or_corrupt_manifest_is_rebuilt_from_the_shards(ref, tmp_path):
@@ -326,3 +327,57 @@ def test_a_build_with_failed_scenes_exits_3_and_info_names_them(tmp_path, catalo
     info = gg("info", tmp_path / "ds")
     assert info.returncode == 0 and "failed scenes: cap_1" in info.stdout
     assert np.array_equal(DatasetReader(tmp_path / "ds").scene("cap_0")[1]["camera/K"], scene.camera.K)
+
+
+def test_ray_workers_of_a_killed_driver_stop_and_write_nothing(ref, tmp_path):
+    """kill -9 of the driver of an --executor ray build: its Ray task workers (and raylet, GCS)
+    exit; they never write (only the driver does, under the lock), and the next build takes the
+    lock over and ends with the reference arrays."""
+    pytest.importorskip("ray")
+    psutil = pytest.importorskip("psutil")
+    pipe, _ = ref
+    ds = tmp_path / "ds"
+    a = subprocess.Popen(GG + ["build-dataset", "--pipeline", str(pipe), "--out", str(ds), "--executor", "ray",
+                               "--workers", "2", "--quiet"], cwd=REPO, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, env=ENV, start_new_session=True)
+    seen: dict[int, str] = {}
+
+    def descendants():
+        try:
+            for c in psutil.Process(a.pid).children(recursive=True):
+                try:
+                    seen[c.pid] = " ".join(c.cmdline()[:2]) or seen.get(c.pid, "")
+                except psutil.Error:
+                    pass
+        except psutil.Error:
+            pass
+
+    try:
+        end = time.time() + 300
+        while time.time() < end and a.poll() is None:
+            descendants()
+            if any(cmd.startswith("ray::") and "Agent" not in cmd for cmd in seen.values()):
+                break
+            time.sleep(0.2)
+        time.sleep(2)
+        descendants()
+        assert a.poll() is None, "the Ray build finished before it could be killed"
+        workers = {p for p, cmd in seen.items() if "Agent" not in cmd}     # task workers, raylet, GCS
+        assert any(seen[p].startswith("ray::") for p in workers)
+        os.kill(a.pid, signal.SIGKILL)                                      # the driver only
+        a.wait()
+        end = time.time() + 120
+        alive = workers
+        while alive and time.time() < end:
+            alive = {p for p in alive if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE}
+            time.sleep(0.5)
+        assert not alive, {p: seen[p] for p in alive}
+    finally:
+        for p in seen:                       # Ray's node agents may linger: end exactly those we saw
+            try:
+                psutil.Process(p).kill()
+            except psutil.Error:
+                pass
+    rep = build_dataset(load_pipeline(pipe), ds, progress=False)
+    assert len(rep.built) + rep.already == 3
+    assert_same_dataset(ref[1], ds)
