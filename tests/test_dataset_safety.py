@@ -243,7 +243,9 @@ def test_flipped_bytes_are_never_served_and_exactly_that_scene_is_rebuilt(ref, t
     pipe, _ = ref
     ds = copy_of(ref, tmp_path)
     flip_bytes(ds / "shards" / "shard-00000.h5", "scene_000001", "depth")
-    readers_report(ds, tmp_path, ["scene_000001"], "shard-00000.h5: scene scene_000001: content hash")
+    readers_report(ds, tmp_path, ["scene_000001"], "shard-00000.h5: scene scene_000001")
+    v = validate_dataset(ds)
+    assert any("crc32 of depth" in p for p in v) and any("content hash" in p for p in v)
     rep = build_dataset(load_pipeline(pipe), ds, progress=False)
     assert rep.built == ["scene_000001"] and list(rep.rebuilt) == ["scene_000001"]
     assert_same_dataset(ref[1], ds)
@@ -292,18 +294,27 @@ def test_a_layout_1_0_dataset_still_validates_and_reads(ref, tmp_path):
                 names = []
                 g.visititems(lambda n, o, names=names: names.append(n) if isinstance(o, h5py.Dataset) else None)
                 h = content_hash({n: g[n][()] for n in names})                 # the 1.0 definition
+                for n in names:
+                    del g[n].attrs["crc32"]                                   # 1.0 had no per-array crc32
                 g.attrs["sha256"] = h
                 m["scenes"][sid]["sha256"] = h
     (ds / "manifest.json").write_text(json.dumps(m))
     assert validate_dataset(ds) == []
     A = all_arrays(ds)
     assert sorted(A) == ["scene_000000", "scene_000001", "scene_000002"]
+    from goalgrasp_data.dataset.loader import SceneDataset
+
+    sd = SceneDataset(ds)
+    assert np.array_equal(sd[0]["depth"].numpy(), A["scene_000000"][1]["depth"])
+    flip_bytes(ds / "shards" / "shard-00000.h5", "scene_000000", "depth")
+    with pytest.raises(DatasetError, match="shard-00000.h5: scene scene_000000: content hash"):
+        SceneDataset(ds)[0]                      # the 1.0 scene hash still guards the loader
     with pytest.raises(DatasetError, match=f"layout 1.0.0; this tool writes {SCHEMA_VERSION}.*new folder"):
         build_dataset(load_pipeline(pipe), ds, progress=False)
-    with h5py.File(ds / "shards" / "shard-00000.h5", "r+") as f:
-        f["scenes"]["scene_000000"].attrs["split"] = "test" if f["scenes"]["scene_000000"].attrs["split"] != "test" \
-            else "train"
-    assert validate_dataset(ds) == []           # 1.0 hashes do not cover attributes: documented
+    with h5py.File(ds / "shards" / "shard-00001.h5", "r+") as f:
+        g = f["scenes"]["scene_000002"]
+        g.attrs["target_id"] = 99
+    assert not [p for p in validate_dataset(ds) if "scene_000002" in p]   # 1.0 did not hash attributes
 
 
 # -- 4. exit codes -----------------------------------------------------------------------------------

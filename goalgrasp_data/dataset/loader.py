@@ -6,11 +6,13 @@ front: the index comes from ``manifest.json``; each process (each ``DataLoader``
 its own read-only h5py handles on first use, so no handle crosses a fork. Frames: grasp poses
 are ``cam_from_grasp`` (OpenCV camera frame), boxes and points are in the table frame, metres.
 
-With ``verify`` (the default) a scene is checked against its content hash (every array and
-attribute, ``DatasetReader.scene``) before anything of it is served: ``SceneDataset`` on every
-item, ``ObjectDataset`` on the first item of each scene in each process. A damaged or unreadable
-scene raises ``DatasetError`` naming the shard file and the scene, never serves wrong data.
-The cost is measured in ``benchmarks/bench_dataset.py`` (docs/benchmarks.md).
+With ``verify`` (the default) nothing damaged is served. ``SceneDataset`` checks every array it
+serves against that array's crc32 (stored on each dataset at build time; the cheap check: it
+costs one crc32 pass over the bytes read, measured in ``benchmarks/bench_dataset.py``); for
+layout 1.0 datasets, without those checksums, it checks the scene's sha256. ``ObjectDataset``
+checks the whole scene's sha256 (every array and attribute, ``DatasetReader.scene``) on the
+first item of each scene in each process. A damaged or unreadable scene raises
+``DatasetError`` naming the shard file and the scene. ``gg-data validate`` checks everything.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 import torch
 
 from goalgrasp_data.dataset.reader import DatasetReader
-from goalgrasp_data.dataset.store import read_datasets
+from goalgrasp_data.dataset.store import READ_ERRORS, REBUILD_HINT, ChecksumMismatch, DatasetError, read_datasets
 
 SCENE_FIELDS = ("camera/K", "camera/table_from_cam", "rgb", "depth", "objects/class_id", "objects/confidence",
                 "objects/box_center", "objects/box_size", "objects/box_R", "objects/grasp_offsets",
@@ -79,14 +81,20 @@ class SceneDataset(_Base):
 
     def __getitem__(self, i):
         sid = self.scene_ids[i]
-        if self.verify:                         # the whole scene is read to check its hash
+        g = self.reader.group(sid)
+        names = tuple(self.fields) + (("grasps/filter_bits",) if self.accepted_only else ())
+        try:
+            out = read_datasets(g, names, check=self.verify)
+        except ChecksumMismatch as e:
+            raise DatasetError(f"{self.reader.where(sid)}: {e} (data changed on disk); {REBUILD_HINT}") from None
+        except READ_ERRORS as e:
+            raise DatasetError(f"{self.reader.where(sid)}: unreadable ({type(e).__name__}: {e}); "
+                               f"{REBUILD_HINT}") from None
+        if out is None:                         # layout 1.0: no per-array checksums, the scene hash
             _, arrays = self.reader.scene(sid, verify=True)
-            out = {f: arrays[f] for f in self.fields if f in arrays}
-            fb = arrays["grasps/filter_bits"]
-        else:
-            g = self.reader.group(sid)
-            out = read_datasets(g, self.fields)
-            fb = g["grasps/filter_bits"][()] if self.accepted_only else None
+            out = {f: arrays[f] for f in names if f in arrays}
+        fb = out.pop("grasps/filter_bits") if self.accepted_only and "grasps/filter_bits" not in self.fields \
+            else out.get("grasps/filter_bits")
         if self.accepted_only:
             keep = fb == 0
             for f in [f for f in out if f.startswith("grasps/")]:

@@ -20,8 +20,8 @@ import numpy as np
 
 from goalgrasp_data.dataset.record import check_arrays
 from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, SHARD_RECORD, SHARDS, STAGING,
-                                          DatasetError, check_schema_version, read_scene_group, scene_hash,
-                                          verified_scene)
+                                          ChecksumMismatch, DatasetError, check_schema_version, read_datasets,
+                                          read_scene_group, scene_hash, verified_scene)
 
 
 @lru_cache(maxsize=1)
@@ -230,6 +230,12 @@ def validate_dataset(root: str | Path) -> list[str]:
             out.append(f"{sid}: cannot read ({e})")
             continue
         out += check_arrays(arrays, sid, stroke)
+        try:
+            read_datasets(g, sorted(arrays), check=True)
+        except ChecksumMismatch as e:
+            out.append(f"{sid}: {e} (in {r.shard_of(sid).name})")
+        except READ_ERRORS:
+            pass
         h = scene_hash(attrs, arrays, version)
         if attrs.get("sha256") != h or r.manifest["scenes"][sid].get("sha256") != h:
             out.append(f"{sid}: content hash does not match the one recorded at build time (data or attributes "

@@ -105,15 +105,38 @@ def write_scene_group(h5group, rec: SceneRecord, compression: str, image_compres
             chunks = (a.shape if a.ndim >= 2 and name in ("rgb", "depth", "instance_mask")
                       else (min(a.shape[0], ROW_CHUNK),) + a.shape[1:])
             kw = dict(comp, chunks=chunks)
-        h5group.create_dataset(name, data=a, **kw)
+        h5group.create_dataset(name, data=a, **kw).attrs[CRC_ATTR] = np.uint32(array_crc32(a))
 
 
-def read_datasets(h5group, names) -> dict[str, np.ndarray]:
+CRC_ATTR = "crc32"
+
+
+def array_crc32(a: np.ndarray) -> int:
+    """zlib.crc32 of an array's bytes (C order): the cheap per-dataset check the loaders use."""
+    import zlib
+
+    a = np.ascontiguousarray(a)
+    return zlib.crc32(a.data) if a.size else 0
+
+
+class ChecksumMismatch(ValueError):
+    """A dataset's bytes do not match its stored crc32 (``names`` lists them)."""
+
+    def __init__(self, names: list[str]):
+        self.names = names
+        super().__init__(f"crc32 of {', '.join(names)} does not match the one recorded at build time")
+
+
+def read_datasets(h5group, names, check: bool = False) -> dict[str, np.ndarray] | None:
     """Read the datasets ``names`` (paths relative to ``h5group``) that exist, through h5py's
-    low-level API: a third of the time of ``group[name][()]`` for a scene's many small arrays."""
+    low-level API: a third of the time of ``group[name][()]`` for a scene's many small arrays.
+    With ``check``, each array's crc32 is compared with its ``crc32`` attribute (layout >= 1.1):
+    ``ChecksumMismatch`` on a difference; None when a dataset has no such attribute (older
+    layouts: the caller checks the scene hash instead)."""
     import h5py
 
     out = {}
+    bad = []
     gid = h5group.id
     for name in names:
         try:
@@ -123,7 +146,16 @@ def read_datasets(h5group, names) -> dict[str, np.ndarray]:
         x = np.empty(d.shape, d.dtype)
         if x.size:
             d.read(h5py.h5s.ALL, h5py.h5s.ALL, x)
+        if check:
+            if not h5py.h5a.exists(d, CRC_ATTR.encode()):
+                return None
+            want = np.empty((), np.uint32)
+            h5py.h5a.open(d, CRC_ATTR.encode()).read(want)
+            if array_crc32(x) != int(want):
+                bad.append(name)
         out[name] = x
+    if bad:
+        raise ChecksumMismatch(bad)
     return out
 
 
