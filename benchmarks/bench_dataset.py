@@ -11,9 +11,11 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
    Throughput counts the uncompressed array bytes in both.
 3. Loading: ``SceneDataset`` items per second (every array of the scene) against ``np.load`` of
    the same arrays saved as one ``.npy`` per array, in the same run, warm page cache for both.
-   The loader checks each scene's content hash on read (its default, the path training runs);
+   The loader checks the crc32 of every array it serves (its default, the path training runs);
    the same loader with ``verify=False`` is measured in the same run, for the cost of the check,
-   with all the scene's arrays and with the default ``SCENE_FIELDS``.
+   with all the scene's arrays and with the default ``SCENE_FIELDS``. Also, in the same run,
+   ``DatasetReader.scene`` with and without its sha256 check of the whole scene (the path of
+   ``ObjectDataset``'s first item per scene, ``export`` and ``review``).
 
 ``--dataset DIR`` skips 1 and 2 and measures 3 on an existing dataset.
 """
@@ -112,7 +114,7 @@ def _items_per_s(ds_, reps: int) -> float:
     return n * reps / (time.perf_counter() - t0)
 
 
-def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
+def load_throughput(ds: Path, tmp: Path, reps: int = 10) -> dict:
     from goalgrasp_data.dataset.loader import SceneDataset
     from goalgrasp_data.dataset.reader import DatasetReader
 
@@ -132,6 +134,17 @@ def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
     unverified = _items_per_s(SceneDataset(ds, fields=fields, verify=False), reps)
     default_fields = _items_per_s(SceneDataset(ds), reps)
     default_unverified = _items_per_s(SceneDataset(ds, verify=False), reps)
+    r = DatasetReader(ds)
+    sha = {}
+    for verify in (True, False):
+        for sid in r.scene_ids:
+            r.scene(sid, verify=verify)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            for sid in r.scene_ids:
+                r.scene(sid, verify=verify)
+        sha[verify] = n * reps / (time.perf_counter() - t0)
+    r.close()
     t0 = time.perf_counter()
     for _ in range(reps):
         for sid in ds_.scene_ids:
@@ -142,7 +155,9 @@ def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
             "all_fields": {"verified_per_s": ours, "unverified_per_s": unverified,
                            "hash_check_cost": unverified / ours},
             "default_fields": {"verified_per_s": default_fields, "unverified_per_s": default_unverified,
-                               "hash_check_cost": default_unverified / default_fields}}
+                               "hash_check_cost": default_unverified / default_fields},
+            "scene_sha256": {"verified_per_s": sha[True], "unverified_per_s": sha[False],
+                             "hash_check_cost": sha[False] / sha[True]}}
 
 
 def main():
