@@ -11,6 +11,13 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
    Throughput counts the uncompressed array bytes in both.
 3. Loading: ``SceneDataset`` items per second (every array of the scene) against ``np.load`` of
    the same arrays saved as one ``.npy`` per array, in the same run, warm page cache for both.
+   The loader checks the crc32 of every array it serves (its default, the path training runs);
+   the same loader with ``verify=False`` is measured in the same run, for the cost of the check,
+   with all the scene's arrays and with the default ``SCENE_FIELDS``. Also, in the same run,
+   ``DatasetReader.scene`` with and without its sha256 check of the whole scene (the path of
+   ``ObjectDataset``'s first item per scene, ``export`` and ``review``).
+
+``--dataset DIR`` skips 1 and 2 and measures 3 on an existing dataset.
 """
 
 from __future__ import annotations
@@ -96,7 +103,18 @@ def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: s
             "pack_mb_s": nbytes / 1e6 / (ours - t_stage), "raw_mb_s": nbytes / 1e6 / raw, "ratio": raw / ours}
 
 
-def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
+def _items_per_s(ds_, reps: int) -> float:
+    n = len(ds_)
+    for i in range(n):                    # warm the page cache
+        ds_[i]
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        for i in range(n):
+            ds_[i]
+    return n * reps / (time.perf_counter() - t0)
+
+
+def load_throughput(ds: Path, tmp: Path, reps: int = 10) -> dict:
     from goalgrasp_data.dataset.loader import SceneDataset
     from goalgrasp_data.dataset.reader import DatasetReader
 
@@ -110,23 +128,36 @@ def load_throughput(ds: Path, tmp: Path, reps: int = 3) -> dict:
             p.parent.mkdir(parents=True, exist_ok=True)
             np.save(p, v)
     r.close()
-    ds_ = SceneDataset(ds, fields=fields)
+    ds_ = SceneDataset(ds, fields=fields)             # verify=True: the default path
     n = len(ds_)
-    for i in range(n):                    # warm both caches
-        ds_[i]
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        for i in range(n):
-            ds_[i]
-    ours = time.perf_counter() - t0
+    ours = _items_per_s(ds_, reps)
+    unverified = _items_per_s(SceneDataset(ds, fields=fields, verify=False), reps)
+    default_fields = _items_per_s(SceneDataset(ds), reps)
+    default_unverified = _items_per_s(SceneDataset(ds, verify=False), reps)
+    r = DatasetReader(ds)
+    sha = {}
+    for verify in (True, False):
+        for sid in r.scene_ids:
+            r.scene(sid, verify=verify)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            for sid in r.scene_ids:
+                r.scene(sid, verify=verify)
+        sha[verify] = n * reps / (time.perf_counter() - t0)
+    r.close()
     t0 = time.perf_counter()
     for _ in range(reps):
         for sid in ds_.scene_ids:
             {p.name: np.load(p) for p in (npy / sid).iterdir()}
-    raw = time.perf_counter() - t0
+    raw = n * reps / (time.perf_counter() - t0)
     shutil.rmtree(npy)
-    return {"samples": n * reps, "ours_per_s": n * reps / ours, "npy_per_s": n * reps / raw,
-            "slowdown": ours / raw}
+    return {"samples": n * reps, "ours_per_s": ours, "npy_per_s": raw, "slowdown": raw / ours,
+            "all_fields": {"verified_per_s": ours, "unverified_per_s": unverified,
+                           "hash_check_cost": unverified / ours},
+            "default_fields": {"verified_per_s": default_fields, "unverified_per_s": default_unverified,
+                               "hash_check_cost": default_unverified / default_fields},
+            "scene_sha256": {"verified_per_s": sha[True], "unverified_per_s": sha[False],
+                             "hash_check_cost": sha[False] / sha[True]}}
 
 
 def object_points(ds: Path, points: int = 1024) -> dict:
@@ -170,17 +201,16 @@ def main():
     ap.add_argument("--scenes", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None)
-    ap.add_argument("--objects-only", default=None, metavar="DATASET",
-                    help="Only the ObjectDataset points figure, on this built dataset.")
+    ap.add_argument("--dataset", default=None, help="an existing dataset: measure loading only")
     args = ap.parse_args()
-    if args.objects_only:
-        print(json.dumps(object_points(Path(args.objects_only)), indent=1))
-        return
     with tempfile.TemporaryDirectory(dir=os.environ.get("GG_BENCH_TMP")) as t:
         tmp = Path(t)
-        e2e, ds = end_to_end(tmp, args.scenes, args.workers)
-        writes = [write_throughput(ds, tmp, c, i) for c, i in
-                  (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
+        if args.dataset:
+            e2e, writes, ds = None, None, Path(args.dataset)
+        else:
+            e2e, ds = end_to_end(tmp, args.scenes, args.workers)
+            writes = [write_throughput(ds, tmp, c, i) for c, i in
+                      (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
         load = load_throughput(ds, tmp)
         objects = object_points(ds)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",

@@ -24,7 +24,9 @@ from goalgrasp_data.errors import GGDataError
 
 #: the version in which the deprecated spellings go
 REMOVED_IN = "0.3.0"
-#: a command that finished what it could while some scenes / items failed
+#: exit status of a command that finished everything it could but left scenes out: a build with
+#: failed scenes, or info / export / review that met damaged or unreadable scenes (2 is an error
+#: that stopped the command, 1 a validate that found problems)
 EXIT_PARTIAL = 3
 
 
@@ -143,3 +145,14 @@ def json_or_out(json_arg: str | None, out: str | None) -> tuple[str | None, bool
     if out is not None:
         fail("give the results file once: --out FILE")
     return json_arg, False
+
+
+def report_damaged(damaged: dict, what: str) -> None:
+    """List the scenes a reader skipped (file and scene in each message) and exit ``EXIT_PARTIAL``."""
+    if not damaged:
+        return
+    for sid, why in sorted(damaged.items()):
+        click.echo(f"damaged {sid}: {why}", err=True)
+    click.echo(f"{len(damaged)} damaged or unreadable scenes left out of the {what}: "
+               f"{', '.join(sorted(damaged))}", err=True)
+    sys.exit(EXIT_PARTIAL)

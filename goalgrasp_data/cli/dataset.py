@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import Echo, fail, json_option, print_json, quiet_option, refuse_existing
+from goalgrasp_data.cli._common import (EXIT_PARTIAL, Echo, fail, json_option, print_json, quiet_option,
+                                        refuse_existing, report_damaged)
 from goalgrasp_data.errors import GGDataError
 
 
@@ -23,7 +24,10 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
     """Build the HDF5 dataset of a pipeline: scenes, 3D boxes and dense grasp labels.
 
     Rerunning the same command after an interruption (even kill -9) resumes and ends with
-    the arrays an uninterrupted run writes. Scenes that fail are recorded and skipped.
+    the arrays an uninterrupted run writes; it also rebuilds a lost manifest from the shards and
+    exactly the scenes of a damaged shard. One build per --out at a time (a lock). Scenes that
+    fail are recorded and skipped; the command then exits with status 3 after building all the
+    others and lists the failed scene ids (2: an error stopped the build).
 
     \b
     Example:
@@ -40,10 +44,18 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
     except GGDataError as e:
         fail(e)
     echo = Echo(quiet)
+    for note in rep.notes:
+        Echo.err(f"note: {note}")
     echo(f"{out}: built {len(rep.built)} scenes, {len(rep.failed)} failed, {rep.already} already there, "
          f"of {rep.planned} ({rep.seconds:.1f} s)")
+    if rep.rebuilt:
+        echo(f"  rebuilt {len(rep.rebuilt)} damaged or lost scenes: {', '.join(sorted(rep.rebuilt))}")
     for sid, why in sorted(rep.failed.items()):
         echo(f"  failed {sid}: {why}")
+    if rep.failed:
+        Echo.err(f"{out}: {len(rep.failed)} scenes failed: {', '.join(sorted(rep.failed))}; fix them and rerun "
+                 "to retry them")
+        raise SystemExit(EXIT_PARTIAL)
 
 
 @click.command("validate")
@@ -84,6 +96,8 @@ def validate_cmd(dataset, as_json, quiet):
 @quiet_option
 def info_cmd(dataset, as_json, quiet):
     """Counts per category, shape class and split, grasps per object, failures, size on disk.
+    Failed scenes are listed by id; scenes that cannot be read are listed with their shard, and
+    then the exit status is 3.
 
     \b
     Example:
@@ -97,6 +111,8 @@ def info_cmd(dataset, as_json, quiet):
         fail(e)
     if as_json:
         print_json(info)
+        if info["unreadable"]:
+            raise SystemExit(EXIT_PARTIAL)
         return
     echo = Echo(quiet)
     s, g = info["scenes"], info["grasps"]
@@ -119,8 +135,14 @@ def info_cmd(dataset, as_json, quiet):
     echo(line)
     for reason, n in info["failure_reasons"].items():
         echo(f"failed  {n} x {reason}")
+    if info["failures"]:
+        echo("failed scenes: " + ", ".join(info["failures"]))
+    for sid, why in info["unreadable"].items():
+        Echo.err(f"unreadable {sid}: {why}")
     if "note" in info:
         echo(f"note    {info['note']}")
+    if info["unreadable"]:
+        raise SystemExit(EXIT_PARTIAL)
 
 
 @click.group("export")
@@ -139,7 +161,8 @@ def export_group():
 def export_graspnet_cmd(dataset, out, camera, rejected, split, overwrite, quiet):
     """GraspNet-1Billion-style per-view grasps: OUT/<scene>/<camera>/0000.npy of (n, 17) rows
     [score, width, height, depth, R (9), t (3), object_id] in the camera frame (graspnetAPI
-    GraspGroup().from_npy), plus rgb/depth PNGs and camK.npy.
+    GraspGroup().from_npy), plus rgb/depth PNGs and camK.npy. Each scene is checked against
+    its content hash first; damaged ones are skipped, listed, and the exit status is 3.
 
     \b
     Example:
@@ -153,3 +176,4 @@ def export_graspnet_cmd(dataset, out, camera, rejected, split, overwrite, quiet)
     except GGDataError as e:
         fail(e)
     Echo(quiet)(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")
+    report_damaged(n["damaged"], "export")

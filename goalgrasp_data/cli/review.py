@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import Echo, deprecated_option, fail, from_deprecated, quiet_option
+from goalgrasp_data.cli._common import Echo, deprecated_option, fail, from_deprecated, quiet_option, report_damaged
 from goalgrasp_data.errors import GGDataError
 
 
@@ -62,6 +62,10 @@ def review_cmd(source, scenes, grasps_npz, out, spawn, serve, top_k, all_grasps,
         msg += f"; {out}: {kib:.0f} KiB ({kib / max(n['scenes'], 1):.0f} KiB per scene)"
     echo = Echo(quiet)
     echo(msg)
+    damaged = n.get("damaged", {})
+    if damaged and serve:
+        for sid, why in sorted(damaged.items()):
+            Echo.err(f"damaged {sid}: {why}")
     if serve:
         echo("serving; press Ctrl-C to stop")
         import time
@@ -71,3 +75,4 @@ def review_cmd(source, scenes, grasps_npz, out, spawn, serve, top_k, all_grasps,
                 time.sleep(1)
         except KeyboardInterrupt:
             pass
+    report_damaged(damaged, "recording")
