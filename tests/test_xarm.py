@@ -225,10 +225,17 @@ def test_bad_extrinsic_and_empty_scenes(ds, tmp_path):
     sids = list(r.scene_ids)
     shards = {s: r.shard_of(s) for s in sids}
     r.close()
+    from goalgrasp_data.dataset.store import CRC_ATTR, array_crc32, read_scene_group, scene_hash
+
+    man = json.loads((other / "manifest.json").read_text())
     for sid in sids:
         with h5py.File(shards[sid], "r+") as f:
             fb = f["scenes"][sid]["grasps/filter_bits"]
             fb[...] = np.full(fb.shape, 1, np.uint8)
+            fb.attrs[CRC_ATTR] = np.uint32(array_crc32(fb[()]))
+            attrs, arrays = read_scene_group(f["scenes"][sid])         # record the edit as built
+            man["scenes"][sid]["sha256"] = f["scenes"][sid].attrs["sha256"] = scene_hash(attrs, arrays, "1.1.0")
+    (other / "manifest.json").write_text(json.dumps(man))
     rep = check_dataset(other, 3, progress=False)
     assert rep["summary"]["grasps"] == 0
     assert all(s["note"] == "no accepted grasps in this scene" for s in rep["scenes"])
