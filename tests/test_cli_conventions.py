@@ -14,8 +14,8 @@ from goalgrasp_data.cli import main
 from goalgrasp_data.cli._common import REMOVED_IN, deprecated_option, from_deprecated
 
 REPO = Path(__file__).resolve().parents[1]
-#: commands without --quiet, and why: replay-xarm's output is the plan it sends, never hidden
-NO_QUIET = {"replay-xarm"}
+#: commands that draw a progress bar (tqdm over scenes): each takes --quiet, and no other does
+BAR_COMMANDS = {"synth", "eval-grasps", "build-dataset", "export graspnet", "review", "check-xarm"}
 #: commands that print a summary worth parsing: they offer --json (stdout holds only the JSON)
 JSON_COMMANDS = {"info", "info-scenes", "validate", "eval-grasps", "rcv eval", "rcv detect", "check-xarm"}
 #: option names that used to mean "write a file here" or were ambiguous, now only hidden aliases
@@ -50,8 +50,8 @@ def test_command_follows_the_conventions(name):
     opts = {o: p for p in _visible(cmd) for o in p.opts}
     # every visible option says what it does
     assert all((p.help or "").strip() for p in _visible(cmd)), [p.name for p in _visible(cmd) if not p.help]
-    # --quiet everywhere (but where its output is the point)
-    assert ("--quiet" in opts) == (name not in NO_QUIET)
+    # --quiet on every command with a bar
+    assert ("--quiet" in opts) == (name in BAR_COMMANDS)
     # --json: machine-readable stdout, on the commands that print a summary
     assert ("--json" in opts) == (name in JSON_COMMANDS)
     if "--json" in opts:

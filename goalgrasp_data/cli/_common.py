@@ -2,7 +2,8 @@
 
 * ``--out PATH`` names what a command writes (a file or a folder), ``--json`` prints a
   machine-readable summary on stdout (and nothing else there), ``--quiet`` turns progress bars
-  and summaries off (errors still go to stderr), ``--device`` is a torch device,
+  off on the commands that draw one (the summary is the command's result and stays),
+  ``--device`` is a torch device,
   ``--pipeline`` a build pipeline YAML, ``--grasp-config`` a grasp config YAML (gripper, grasp).
 * Exit codes: 0 done; 1 the command ran and found problems (``validate``); 2 bad input or a
   failure before any work was kept; ``EXIT_PARTIAL`` (3) the command finished what it could
@@ -37,9 +38,8 @@ def fail(e: Exception | str, code: int = 2):
 
 
 def quiet_option(f):
-    """``--quiet``: no progress bars or summaries; errors still go to stderr, ``--json`` to stdout."""
-    return click.option("--quiet", "-q", is_flag=True,
-                        help="No progress bars or summaries (errors still go to stderr, --json output to stdout).")(f)
+    """``--quiet``: no progress bars (the summary stays: it is the command's result)."""
+    return click.option("--quiet", "-q", is_flag=True, help="No progress bars (the summary is still printed).")(f)
 
 
 def json_option(f):
@@ -48,11 +48,11 @@ def json_option(f):
 
 
 class Echo:
-    """``echo(msg)`` that respects ``--quiet`` and ``--json`` (text summaries go nowhere then);
-    ``echo.err(msg)`` always prints on stderr."""
+    """``echo(msg)`` for a command's text summary: silent under ``--json`` (stdout then holds the
+    JSON only); ``echo.err(msg)`` always prints on stderr."""
 
-    def __init__(self, quiet: bool = False, as_json: bool = False):
-        self.silent = quiet or as_json
+    def __init__(self, as_json: bool = False):
+        self.silent = as_json
 
     def __call__(self, msg: str = "") -> None:
         if not self.silent:

@@ -43,7 +43,7 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
                             ray_address=ray_address)
     except GGDataError as e:
         fail(e)
-    echo = Echo(quiet)
+    echo = Echo()
     for note in rep.notes:
         Echo.err(f"note: {note}")
     echo(f"{out}: built {len(rep.built)} scenes, {len(rep.failed)} failed, {rep.already} already there, "
@@ -61,8 +61,7 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
 @click.command("validate")
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True))
 @json_option
-@quiet_option
-def validate_cmd(dataset, as_json, quiet):
+def validate_cmd(dataset, as_json):
     """Check a dataset: manifest and shards agree, every dataset has the layout's dtype and
     shape, rotations are orthonormal, widths within the stroke, CSR offsets consistent, no
     NaN, content hashes unchanged. Exit status 1 when a problem is found.
@@ -80,7 +79,7 @@ def validate_cmd(dataset, as_json, quiet):
         fail(e)
     if as_json:
         print_json({"dataset": str(dataset), "valid": not problems, "problems": problems})
-    echo = Echo(quiet, as_json)
+    echo = Echo(as_json)
     for p in problems:
         echo(p)
     if problems:
@@ -93,8 +92,7 @@ def validate_cmd(dataset, as_json, quiet):
 @click.command("info")
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True))
 @json_option
-@quiet_option
-def info_cmd(dataset, as_json, quiet):
+def info_cmd(dataset, as_json):
     """Counts per category, shape class and split, grasps per object, failures, size on disk.
     Failed scenes are listed by id; scenes that cannot be read are listed with their shard, and
     then the exit status is 3.
@@ -114,7 +112,7 @@ def info_cmd(dataset, as_json, quiet):
         if info["unreadable"]:
             raise SystemExit(EXIT_PARTIAL)
         return
-    echo = Echo(quiet)
+    echo = Echo()
     s, g = info["scenes"], info["grasps"]
     echo(f"{info['dataset']}: pipeline {info['pipeline']}, schema {info['schema_version']}, {info['generator']}")
     echo(f"scenes  {s['done']} of {s['planned']} built, {s['failed']} failed, {s['staged']} staged; "
@@ -175,5 +173,5 @@ def export_graspnet_cmd(dataset, out, camera, rejected, split, overwrite, quiet)
         n = export_graspnet(dataset, out, camera=camera, rejected=rejected, split=split, progress=not quiet)
     except GGDataError as e:
         fail(e)
-    Echo(quiet)(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")
+    Echo()(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")
     report_damaged(n["damaged"], "export")

@@ -24,8 +24,7 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
 @click.option("--grasp-config", "grasp_config", type=click.Path(dir_okay=False, exists=True), default=None,
               help=GRASP_CONFIG_HELP)
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
-@quiet_option
-def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, quiet):
+def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
     """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
 
     Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
@@ -44,7 +43,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, qui
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     grasp_config = from_deprecated("--grasp-config", grasp_config)
-    echo = Echo(quiet)
+    echo = Echo()
     try:
         gripper, cfg = load_grasp_config(grasp_config)
         scene = read_capture(scene_dir)
@@ -130,7 +129,7 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
         write_json_atomic(out, {"summary": summary, "objects": records_to_json(records)})
     if as_json:
         print_json(summary)
-    echo = Echo(quiet, as_json)
+    echo = Echo(as_json)
     echo(f"{'split':<18}{'objects':>8}{'top-5 M x beta':>16}{'top-5 success':>15}   paper")
     paper = summary["paper_table_1"]
     for k in ("overall", "single", "multi", "occluded", "occluded_targets", "graspable_objects"):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import Echo, fail, quiet_option, refuse_existing
+from goalgrasp_data.cli._common import Echo, fail, refuse_existing
 from goalgrasp_data.errors import GGDataError
 
 
@@ -17,8 +17,7 @@ from goalgrasp_data.errors import GGDataError
               help="Address to bind. The default serves this machine only; 0.0.0.0 exposes the labels to the network.")
 @click.option("--keys", "keys_file", type=click.Path(dir_okay=False, exists=True), default=None,
               help="YAML 'action: key' overriding the keyboard shortcuts (see docs/labelling.md).")
-@quiet_option
-def label_cmd(captures_dir, model_dir, port, host, keys_file, quiet):
+def label_cmd(captures_dir, model_dir, port, host, keys_file):
     """Label 2D boxes in the browser: RGB image, then the top and side projections of each box's
     frustum, level by level (the paper's Sec. IV). Writes CAPTURE/labels.json, which
     `gg-data rcv labels` turns into RCV training sets.
@@ -36,7 +35,7 @@ def label_cmd(captures_dir, model_dir, port, host, keys_file, quiet):
         fail(e)
     import uvicorn
 
-    Echo(quiet)(f"labelling {captures_dir}: open http://{host}:{port}  (Ctrl-C to stop)")
+    Echo()(f"labelling {captures_dir}: open http://{host}:{port}  (Ctrl-C to stop)")
     uvicorn.run(app, host=host, port=port, log_level="warning")
 
 
@@ -46,8 +45,7 @@ def label_cmd(captures_dir, model_dir, port, host, keys_file, quiet):
 @click.option("--out", "out", required=True, type=click.Path(), help="Folder (yolo) or .json file (coco) to write.")
 @click.option("--val-fraction", type=float, default=0.2, show_default=True, help="YOLO: share of images in val (by name hash).")
 @click.option("--overwrite", is_flag=True, help="Write over an existing --out.")
-@quiet_option
-def label_export_cmd(captures_dir, fmt, out, val_fraction, overwrite, quiet):
+def label_export_cmd(captures_dir, fmt, out, val_fraction, overwrite):
     """Export the RGB labels as a YOLO dataset (ultralytics data.yaml layout) or a COCO file.
 
     \b
@@ -62,7 +60,7 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, overwrite, quiet):
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     refuse_existing(out, overwrite)
-    echo = Echo(quiet)
+    echo = Echo()
     try:
         store = LabelStore(captures_dir)
         if not store.captures():
@@ -88,8 +86,7 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, overwrite, quiet):
 @click.argument("source", type=click.Path(exists=True))
 @click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True,
               help="yolo: a folder with data.yaml and labels/*.txt; coco: a .json file.")
-@quiet_option
-def label_import_cmd(captures_dir, source, fmt, quiet):
+def label_import_cmd(captures_dir, source, fmt):
     """Bring in RGB boxes labelled elsewhere (CVAT, Label Studio, X-AnyLabeling): YOLO or COCO.
     Images match captures by name (<capture>.png or <capture>/rgb.png); boxes already on an image
     (same class, IoU >= 0.7) are skipped; the rest are added without cross-view levels.
@@ -117,6 +114,6 @@ def label_import_cmd(captures_dir, source, fmt, quiet):
         r = interchange.apply_import(store, boxes, unmatched)
     except GGDataError as e:
         fail(e)
-    Echo(quiet)(f"added {r['added']} boxes to {r['images']} images, skipped {r['skipped']} already there"
+    Echo()(f"added {r['added']} boxes to {r['images']} images, skipped {r['skipped']} already there"
                 + (f"; no capture for {len(r['unmatched'])} files: {', '.join(r['unmatched'][:5])}"
                    if r["unmatched"] else ""))

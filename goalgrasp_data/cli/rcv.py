@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from goalgrasp_data.cli._common import (Echo, fail, json_option, json_or_out, json_or_out_option, print_json,
-                                        quiet_option, scene_dirs, write_json_atomic)
+                                        scene_dirs, write_json_atomic)
 from goalgrasp_data.errors import GGDataError
 
 MODEL_HELP = "RCV model folder (default: the shipped goalgrasp_data/models/rcv_default)."
@@ -28,8 +28,7 @@ def rcv_group():
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Label set folder to write.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the train/val split and box jitter.")
 @click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Share of scenes kept for validation.")
-@quiet_option
-def rcv_labels_cmd(scenes_dir, out, seed, val_fraction, quiet):
+def rcv_labels_cmd(scenes_dir, out, seed, val_fraction):
     """Write RCV training labels from synthetic scenes' ground truth (ultralytics layout).
 
     One dataset per view under OUT/{front,top,side}/ with data.yaml: front = the RGB image with
@@ -48,7 +47,7 @@ def rcv_labels_cmd(scenes_dir, out, seed, val_fraction, quiet):
         m = write_label_set(dirs, out, load_catalogue().names(), seed=seed, val_fraction=val_fraction)
     except (GGDataError, ValueError) as e:
         fail(e)
-    Echo(quiet)(f"wrote label set {out}: " + ", ".join(f"{v} {c['train']} train / {c['val']} val"
+    Echo()(f"wrote label set {out}: " + ", ".join(f"{v} {c['train']} train / {c['val']} val"
                                                       for v, c in sorted(m["images"].items())))
 
 
@@ -62,8 +61,7 @@ def rcv_labels_cmd(scenes_dir, out, seed, val_fraction, quiet):
 @click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, or a CUDA device index such as 0.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Training seed.")
 @click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True, help="Batch size.")
-@quiet_option
-def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch, quiet):
+def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
     """Train the per-view YOLO detectors (from model yamls, offline) on a label set, and the crop
     classifier of the front boxes when the label set holds its crops.
 
@@ -80,7 +78,7 @@ def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch, quiet):
         m = train_rcv(labels_dir, out, epochs=epochs, imgsz=imgsz, device=device, seed=seed, batch=batch)
     except (GGDataError, ValueError) as e:
         fail(e)
-    Echo(quiet)(f"wrote {out}: " + ", ".join(
+    Echo()(f"wrote {out}: " + ", ".join(
         f"{v} top-1 {m['metrics'][v].get('metrics/accuracy_top1', 0):.3f}" if v == "classify"
         else f"{v} mAP50 {m['metrics'][v].get('metrics/mAP50(B)', 0):.3f}" for v in m["views"]))
 
@@ -91,8 +89,7 @@ def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch, quiet):
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="boxes.json to write.")
 @click.option("--conf", type=float, default=None, help="Front-view detection threshold (default: the model's).")
 @json_option
-@quiet_option
-def rcv_detect_cmd(capture, model_dir, out, conf, as_json, quiet):
+def rcv_detect_cmd(capture, model_dir, out, conf, as_json):
     """3D boxes of the objects in one capture (recursive cross-view inference).
 
     \b
@@ -114,7 +111,7 @@ def rcv_detect_cmd(capture, model_dir, out, conf, as_json, quiet):
     write_json_atomic(out, data)
     if as_json:
         print_json(data)
-    echo = Echo(quiet, as_json)
+    echo = Echo(as_json)
     if not dets:
         echo("no objects detected in the front view")
     for o in data["objects"]:
@@ -133,8 +130,7 @@ def _fmt(x):
               help="Write the results (bins, per-class AP, per-object matches) as JSON here.")
 @json_or_out_option
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N scenes.")
-@quiet_option
-def rcv_eval_cmd(scenes_dir, model_dir, out, json_arg, limit, quiet):
+def rcv_eval_cmd(scenes_dir, model_dir, out, json_arg, limit):
     """RCV against ground truth on synthetic scenes: oriented 3D IoU, AP@0.25 / AP@0.5 per class,
     split by visible fraction, with the visible-points box as the baseline.
 
@@ -156,7 +152,7 @@ def rcv_eval_cmd(scenes_dir, model_dir, out, json_arg, limit, quiet):
         write_json_atomic(out, res)
     if as_json:
         print_json(res)
-    echo = Echo(quiet, as_json)
+    echo = Echo(as_json)
     echo(f"{'objects':<18}{'n':>5}{'RCV IoU':>10}{'visible-box IoU':>17}{'AP@0.25':>9}{'AP@0.5':>8}")
     for k, v in res["bins"].items():
         echo(f"{k:<18}{v['objects']:>5}{_fmt(v['rcv_mean_iou']):>10}{_fmt(v['baseline_mean_iou']):>17}"

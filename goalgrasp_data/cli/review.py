@@ -60,7 +60,7 @@ def review_cmd(source, scenes, grasps_npz, out, spawn, serve, top_k, all_grasps,
     if out:
         kib = Path(out).stat().st_size / 1024
         msg += f"; {out}: {kib:.0f} KiB ({kib / max(n['scenes'], 1):.0f} KiB per scene)"
-    echo = Echo(quiet)
+    echo = Echo()
     echo(msg)
     damaged = n.get("damaged", {})
     if damaged and serve:

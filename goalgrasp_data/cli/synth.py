@@ -31,7 +31,7 @@ def synth_cmd(out, scenes, seed, mix, catalogue, quiet):
     from goalgrasp_data.cli._common import EXIT_PARTIAL
     from goalgrasp_data.synth.runner import parse_mix, run_synth
 
-    echo = Echo(quiet)
+    echo = Echo()
     try:
         rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet)
     except GGDataError as e:
@@ -49,8 +49,7 @@ def synth_cmd(out, scenes, seed, mix, catalogue, quiet):
 @click.command("info-scenes")
 @click.argument("folder", type=click.Path(file_okay=False, exists=True))
 @json_option
-@quiet_option
-def info_scenes_cmd(folder, as_json, quiet):
+def info_scenes_cmd(folder, as_json):
     """Summarise a folder of synthetic scenes: counts per scene type and category, visibility.
 
     \b
@@ -66,7 +65,7 @@ def info_scenes_cmd(folder, as_json, quiet):
     if as_json:
         print_json(s)
         return
-    echo = Echo(quiet)
+    echo = Echo()
     echo(f"{s['scenes']} scenes, {s['objects']} objects in {s['folder']}")
     echo("scene types: " + ", ".join(f"{k} {v}" for k, v in sorted(s["per_mix"].items())))
     echo("categories:  " + ", ".join(f"{k} {v}" for k, v in s["per_category"].items()))

@@ -56,7 +56,7 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
     s = rep["summary"]
     if as_json:
         print_json(s)
-    echo = Echo(quiet, as_json)
+    echo = Echo(as_json)
     echo(f"{s['grasps']} grasps in {rep['sample']} scenes: {s['ok']} executable ({s['ok_rate']})")
     echo(f"{'failure':<28}{'grasps':>7}")
     for k, v in s["per_reason"].items():
@@ -80,7 +80,7 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
 def replay_xarm_cmd(report, grasp_id, robot, move):
     """Execute one checked grasp on an xArm7 in joint space from our IK, at reduced speed.
     A dry run unless --move; before any motion the controller's FK is checked against ours.
-    It has no --quiet: the plan it prints is its output, and always the plan it sends.
+    The plan it prints is the plan it sends.
 
     \b
     Example:
