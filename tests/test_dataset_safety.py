@@ -136,7 +136,7 @@ def test_a_second_build_or_export_into_a_folder_being_built_refuses(ref, tmp_pat
         holder = wait_for_lock_holder(ds, a, a.pid)
         assert holder["command"] == "gg-data build-dataset" and holder["host"]
         b = gg("build-dataset", "--pipeline", pipe, "--out", ds, "--quiet", timeout=120)
-        e = gg("export", "graspnet", ref[1], "--out", ds, timeout=120)
+        e = gg("export", "graspnet", ref[1], "--out", ds, "--overwrite", timeout=120)   # past the non-empty check
         running = a.poll() is None
     finally:
         out, err = a.communicate(timeout=600)
