@@ -16,7 +16,9 @@ from goalgrasp_data.scene.model import ShapeClass
 from goalgrasp_data.synth.meshes import MESH_BUILDERS
 
 DEFAULT_CATALOGUE = data_dir("pipelines") / "categories.yaml"
-_KEYS = {"shape_class", "mesh", "size", "rest", "colours", "grasp"}
+_KEYS = {"shape_class", "mesh", "size", "rest", "colours", "grasp", "mass"}
+#: density (kg/m^3) of a category whose catalogue entry gives no mass: a light household object
+DEFAULT_DENSITY_KG_M3 = 500.0
 _REST = ("upright", "any")
 
 
@@ -31,6 +33,25 @@ class Category:
     rest: str
     colours: tuple[tuple[float, float, float], ...]
     grasp: dict = None          # grasp-generator parameters of this category (open_top, handle, ...)
+    mass: dict = None           # {"kg": at the mid-range size} or {"density_kg_m3": ...}, and "source"
+
+    def mid_params(self) -> dict[str, float]:
+        """The mesh parameters at the middle of every range."""
+        return {k: 0.5 * (lo + hi) for k, (lo, hi) in self.size.items()}
+
+    def density_kg_m3(self) -> tuple[float, str]:
+        """(density in kg/m^3 of the solid the mesh bounds, where the figure comes from). A mass
+        ``kg`` is spread over the mid-range mesh's volume (so a mid-sized object weighs exactly
+        that, and a larger one more in proportion); without a mass, ``DEFAULT_DENSITY_KG_M3``."""
+        m = self.mass or {}
+        if "density_kg_m3" in m:
+            return float(m["density_kg_m3"]), str(m.get("source", "catalogue density"))
+        if "kg" in m:
+            from goalgrasp_data.synth.meshes import build_mesh
+
+            vol = abs(float(build_mesh(self.mesh, self.mid_params()).volume))
+            return float(m["kg"]) / vol, str(m.get("source", "catalogue mass"))
+        return DEFAULT_DENSITY_KG_M3, "default density (the catalogue gives no mass)"
 
     def draw_params(self, rng: np.random.Generator) -> dict[str, float]:
         """Draw one set of mesh parameters uniformly from the ranges."""
@@ -84,7 +105,16 @@ def _parse_category(name: str, d, where: str) -> Category:
     grasp = d.get("grasp") or {}
     if not isinstance(grasp, dict):
         raise ConfigError(f"{where}: categories.{name}.grasp must be a mapping of generator parameters")
-    return Category(name, sc, d["mesh"], size, rest, colours, dict(grasp))
+    mass = d.get("mass")
+    if mass is not None:
+        ok = isinstance(mass, dict) and len({"kg", "density_kg_m3"} & set(mass)) == 1 and not (
+            set(mass) - {"kg", "density_kg_m3", "source"})
+        val = next((mass[k] for k in ("kg", "density_kg_m3") if ok and k in mass), None)
+        if not ok or isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0:
+            raise ConfigError(f"{where}: categories.{name}.mass must be {{kg: <mass in kg > 0>}} or "
+                              f"{{density_kg_m3: <kg/m^3 > 0>}}, with an optional source, got {mass!r}")
+        mass = dict(mass)
+    return Category(name, sc, d["mesh"], size, rest, colours, dict(grasp), mass)
 
 
 def load_catalogue(path: str | Path | None = None) -> Catalogue:

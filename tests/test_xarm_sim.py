@@ -1,0 +1,172 @@
+"""The physics replay's model, part by part, each measured in a real MuJoCo episode
+(``goalgrasp_data.xarm.sim``): grip force, closing speed, friction, mass, shape, settle."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.xarm import convex
+from goalgrasp_data.xarm.sim import GraspSim, SimConfig
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("GG_DATA_CACHE", str(tmp_path / "cache"))
+
+
+def _top_down(x, y, z, closing=(0, 1, 0)):
+    """Hand frame at the fingertips (x, y, z), table frame: approach straight down, closing along ``closing``."""
+    H = np.eye(4)
+    H[:3, 0] = [0, 0, -1]
+    H[:3, 1] = closing
+    H[:3, 2] = np.cross(H[:3, 0], H[:3, 1])
+    H[:3, 3] = [x, y, z]
+    return H
+
+
+def _block(size=(0.05, 0.05, 0.06)):
+    m = trimesh.creation.box(extents=size)
+    P = np.eye(4)
+    P[2, 3] = size[2] / 2
+    return (np.asarray(m.vertices), np.asarray(m.faces)), P
+
+
+def _block_sim(cfg, kg=0.075, size=(0.05, 0.05, 0.06)):
+    mesh, P = _block(size)
+    rho = kg / np.prod(size)
+    return GraspSim([mesh], [P], GripperSpec(), cfg, densities=[(rho, "test")])
+
+
+def test_grip_delivers_the_stated_force_on_a_block():
+    """The pads' normal forces on a rigid block (MuJoCo's contact forces, mj_contactForce: the load
+    cell) settle at the stated 15 N each; the old position servo (kp 300 towards closed) gave half."""
+    for F in (15.0, 25.0):
+        res = _block_sim(SimConfig(grip_force_n=F)).run(_top_down(0, 0, 0.045), 0.05, 0, trace=True)
+        tr = res["trace"]
+        closed = (tr["phase"] == 1) & (tr["t"] > tr["t"][tr["phase"] == 1].max() - 0.15)
+        f = tr["pad_force"][closed]
+        assert res["held"]
+        assert np.allclose(f, F, rtol=0.02), f"pad forces {f.min():.2f}-{f.max():.2f} N, stated {F} N"
+    old = _block_sim(SimConfig.legacy()).run(_top_down(0, 0, 0.045), 0.05, 0)
+    assert old["grip_force_n"] < 0.7 * 15.0
+
+
+def test_fingers_close_at_the_stated_speed():
+    """Closing on nothing, each finger moves at the stated speed (the damper), never faster; the
+    old servo's 10 g fingers reached metres per second."""
+    for v in (0.04, 0.02):
+        res = _block_sim(SimConfig(close_speed_m_s=v)).run(_top_down(0, 0.2, 0.045), 0.05, 0, trace=True)
+        tr = res["trace"]
+        closing = tr["finger_v"][(tr["phase"] == 1) & (tr["t"] < tr["t"][tr["phase"] == 1].min() + 0.3)]
+        assert np.abs(closing[3:] - v).max() < 0.03 * v, closing
+        assert closing.max() <= 1.03 * v
+    old = _block_sim(SimConfig.legacy()).run(_top_down(0, 0.2, 0.045), 0.05, 0, trace=True)
+    assert old["trace"]["finger_v"].max() > 0.5
+
+
+def test_grip_holds_what_friction_and_force_allow():
+    """Pad friction (0.7, Menagerie's xArm pad) times the pad force bounds the weight held:
+    2 mu F = 21 N, so a 1.8 kg block holds and a 2.6 kg block slips out."""
+    cfg = SimConfig()
+    assert cfg.pad_friction == 0.7
+    cap_kg = 2 * cfg.pad_friction * cfg.grip_force_n / 9.81
+    held = _block_sim(cfg, kg=0.85 * cap_kg).run(_top_down(0, 0, 0.045), 0.05, 0)
+    heavy = _block_sim(cfg, kg=1.25 * cap_kg).run(_top_down(0, 0, 0.045), 0.05, 0)
+    assert held["held"], held
+    assert not heavy["held"] and heavy["outcome"] in ("grip_below_weight", "slipped"), heavy
+    lo = _block_sim(cfg.with_(pad_friction=0.4), kg=0.85 * cap_kg).run(_top_down(0, 0, 0.045), 0.05, 0)
+    assert not lo["held"]
+
+
+def test_masses_come_from_the_catalogue(catalogue):
+    """A mid-sized YCB category weighs its YCB mass; an object's mass is its true volume times its
+    category's density (a bowl is not its hull full of material, as MuJoCo's default gave)."""
+    from goalgrasp_data.synth.meshes import build_mesh
+
+    for name, kg in (("large_box", 0.411), ("bowl", 0.147), ("mug", 0.118), ("banana", 0.066)):
+        c = catalogue[name]
+        rho, src = c.density_kg_m3()
+        assert rho * abs(build_mesh(c.mesh, c.mid_params()).volume) == pytest.approx(kg, rel=1e-6)
+        assert "YCB" in src
+    bowl = build_mesh("bowl", catalogue["bowl"].mid_params())
+    mesh = (np.asarray(bowl.vertices), np.asarray(bowl.faces))
+    P = np.eye(4)
+    P[2, 3] = -bowl.vertices[:, 2].min()
+    new = GraspSim([mesh], [P], GripperSpec(), SimConfig(settle_s=0.0), densities=[catalogue["bowl"].density_kg_m3()])
+    old = GraspSim([mesh], [P], GripperSpec(), SimConfig.legacy())
+    assert new.masses[0] == pytest.approx(0.147, rel=1e-3)
+    assert old.masses[0] > 3 * new.masses[0]
+
+
+def test_catalogue_rejects_a_bad_mass(tmp_path):
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    p = tmp_path / "c.yaml"
+    p.write_text("categories:\n  thing:\n    shape_class: box\n    mesh: box\n"
+                 "    size: {x: [0.05, 0.05], y: [0.05, 0.05], z: [0.05, 0.05]}\n    mass: {kg: -1}\n")
+    with pytest.raises(ConfigError, match=r"categories.thing.mass"):
+        load_catalogue(p)
+    p.write_text(p.read_text().replace("{kg: -1}", "{density_kg_m3: 700, source: x}"))
+    assert load_catalogue(p)["thing"].density_kg_m3() == (700.0, "x")
+
+
+def _tape():
+    ring = trimesh.creation.annulus(0.038, 0.0525, 0.048, sections=48)
+    P = np.eye(4)
+    P[2, 3] = 0.024
+    return (np.asarray(ring.vertices), np.asarray(ring.faces)), P
+
+
+def test_concave_objects_are_convex_parts_and_a_finger_fits_in_the_hole():
+    """A grasp across a tape roll's wall puts one finger in the hole: it holds with CoACD's
+    convex parts; on the one convex hull that fills the hole, the finger rests on the hull."""
+    mesh, P = _tape()
+    parts = convex.convex_parts(*mesh)
+    assert len(parts) > 4
+    centre = np.zeros(3)
+    assert all(not trimesh.convex.convex_hull(p).contains([centre])[0] for p in parts)
+    H = _top_down(0.04525, 0, 0.048 - 0.02, closing=(1, 0, 0))
+    dens = [(900.0, "test")]
+    new = GraspSim([mesh], [P], GripperSpec(), SimConfig(), densities=dens).run(H, 0.0145, 0)
+    hull = GraspSim([mesh], [P], GripperSpec(), SimConfig(decompose=False), densities=dens).run(H, 0.0145, 0)
+    assert new["held"], new
+    assert not hull["held"] and hull["outcome"] in ("finger_on_hull", "pushed_on_approach", "missed"), hull
+
+
+def test_decompositions_are_cached_per_mesh_up_to_scale():
+    mesh, _ = _tape()
+    stats = {}
+    a = convex.convex_parts(*mesh, stats=stats)
+    files = list(convex.cache_dir().glob("*.npz"))
+    assert len(files) == 1 and stats == {"misses": 1}
+    b = convex.convex_parts(mesh[0] * 1.3, mesh[1], stats=stats)          # the same mesh, scaled
+    assert stats == {"misses": 1, "hits": 1}
+    assert len(a) == len(b) and all(np.allclose(pa * 1.3, pb, atol=1e-6) for pa, pb in zip(a, b, strict=True))
+    files[0].write_bytes(b"not an npz")                                   # damaged: recomputed
+    c = convex.convex_parts(*mesh, stats=stats)
+    assert stats["misses"] == 2 and len(c) == len(a)
+    assert not list(convex.cache_dir().glob("*.tmp"))
+
+
+def test_objects_settle_before_the_approach_and_untouched_ones_stay():
+    """An object dropped from 5 mm comes to rest before the gripper arrives: the settle moved it,
+    the episode starts from rest, and the object beside the target does not move."""
+    mesh, P = _block()
+    high = P.copy()
+    high[2, 3] += 0.005
+    beside = P.copy()
+    beside[0, 3] = 0.12
+    sim = GraspSim([mesh, mesh], [high, beside], GripperSpec(), SimConfig(), densities=[(500.0, ""), (500.0, "")])
+    assert 0.004 < sim.settle_move_m[0] < 0.006 and sim.settle_move_m[1] < 1e-3
+    res = sim.run(_top_down(0, 0, 0.045), 0.05, 0)
+    assert res["held"] and res["untouched_move_m"] < 1e-3
+    assert abs(res["rise_m"] - 0.10) < 0.01                 # measured from the settled height
+
+
+def test_outcomes_name_the_failure():
+    sim = _block_sim(SimConfig())
+    assert sim.run(_top_down(0, 0.15, 0.045), 0.05, 0)["outcome"] == "missed"
+    narrow = sim.run(_top_down(0, 0.0, 0.045), 0.02, 0)      # fingers open 36 mm onto a 5 cm block
+    assert not narrow["held"] and narrow["outcome"] == "missed"     # fingertips on its top: no pinch
