@@ -22,7 +22,7 @@ from goalgrasp_data.dataset import runner as runner_mod
 from goalgrasp_data.dataset.build import Item, scene_split
 from goalgrasp_data.dataset.pipeline import load_pipeline, pipeline_from_dict
 from goalgrasp_data.dataset.reader import DatasetReader, dataset_info, validate_dataset
-from goalgrasp_data.dataset.record import SceneRecord, check_arrays
+from goalgrasp_data.dataset.record import SCHEMA_VERSION, SceneRecord, check_arrays
 from goalgrasp_data.dataset.runner import build_dataset
 from goalgrasp_data.dataset.store import DatasetError
 from goalgrasp_data.errors import ConfigError
@@ -147,7 +147,7 @@ def test_build_writes_layout_and_validates(tiny):
     assert not list((out / "staging").glob("*.h5"))
     r = DatasetReader(out)
     root = r.root_attrs
-    assert root["schema_version"] == "1.0.0" and root["generator"].startswith("goalgrasp-data ")
+    assert root["schema_version"] == SCHEMA_VERSION == "1.1.0" and root["generator"].startswith("goalgrasp-data ")
     assert json.loads(root["pipeline"])["name"] == "test-tiny" and root["seed"] == 3
     assert json.loads(root["gripper"])["stroke_m"] == [0.0, 0.084]
     assert str(REPO) not in json.dumps({k: str(v) for k, v in root.items()})      # no absolute paths

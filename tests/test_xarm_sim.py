@@ -170,3 +170,76 @@ def test_outcomes_name_the_failure():
     assert sim.run(_top_down(0, 0.15, 0.045), 0.05, 0)["outcome"] == "missed"
     narrow = sim.run(_top_down(0, 0.0, 0.045), 0.02, 0)      # fingers open 36 mm onto a 5 cm block
     assert not narrow["held"] and narrow["outcome"] == "missed"     # fingertips on its top: no pinch
+
+
+def _rec(scene, obj, grasp, score, ok, held, task="visible", analytic=None, outcome=None):
+    sim = {"held": held, "outcome": outcome or ("held" if held else "slipped"), "target": obj, "task": task}
+    if analytic is not None:
+        sim["analytic_success"] = analytic
+    return {"id": f"{scene}/{grasp}", "grasp": grasp, "object_index": obj, "score": score, "ok": ok,
+            "mix": "occluded" if task == "occluded" else "multi", "sim": sim}
+
+
+def test_paper_protocol_takes_the_best_executable_grasp_once():
+    from goalgrasp_data.xarm.sim_eval import confusion, paper_protocol, sim_summary
+
+    recs = [_rec("s0", 0, 1, 0.9, False, True), _rec("s0", 0, 2, 0.8, True, False), _rec("s0", 0, 3, 0.7, True, True),
+            _rec("s0", 1, 4, 0.5, True, True), _rec("s0", 2, 5, 0.9, False, True),            # no executable grasp
+            _rec("s1", 0, 1, 0.6, True, True, task="occluded"), _rec("s1", 1, 2, 0.9, True, False, task=None)]
+    p = paper_protocol(recs)
+    # target 0: the best executable grasp (score 0.8) dropped; target 1 held; target 2 has none
+    assert {k: p["visible"][k] for k in ("tasks", "attempted", "held", "success_rate", "success_rate_attempted")} == \
+        {"tasks": 3, "attempted": 2, "held": 1, "success_rate": 0.333, "success_rate_attempted": 0.5}
+    assert p["visible"]["per_outcome"] == {"held": 1, "no_executable_grasp": 1, "slipped": 1}
+    assert p["occluded"]["tasks"] == 1 and p["occluded"]["held"] == 1          # the non-target object is no task
+    assert p["all"]["tasks"] == 4 and p["all"]["held"] == 2
+    c = confusion([_rec("s", 0, i, 0.5, True, h, analytic=a) for i, (a, h) in
+                   enumerate([(True, True), (True, True), (True, False), (False, True), (False, False)])])
+    assert c["analytic_success"] == {"held": 2, "dropped": 1} and c["analytic_failure"] == {"held": 1, "dropped": 1}
+    assert c["analytic_success_held_rate"] == 0.667
+    s = sim_summary(recs, settle=[{"move_m": 0.0}, {"move_m": 0.02}])
+    assert s["grasps"] == 7 and s["held"] == 5 and s["executable"] == 5 and s["settle"]["moved_over_10mm"] == 1
+
+
+def test_sim_verify_stage_stores_outcomes_and_resumes(tmp_path):
+    """The optional pipeline stage replays the top-k accepted grasps per object and stores their
+    outcome; validate and info know the array; an interrupted build resumes."""
+    import json
+
+    import yaml
+
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.reader import DatasetReader, dataset_info, validate_dataset
+    from goalgrasp_data.dataset.runner import build_dataset
+    from goalgrasp_data.xarm.sim import OUTCOMES
+
+    raw = {"schema_version": "1.0", "name": "simv", "seed": 3,
+           "source": {"kind": "synth", "scenes": 2, "mix": {"single": 1}},
+           "boxes": "gt", "sim_verify": {"top_k": 2}, "store": {"images": False, "shard_mb": 50}}
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(raw))
+    p = load_pipeline(tmp_path / "p.yaml")
+    first = build_dataset(p, tmp_path / "ds", limit=1, progress=False)
+    assert len(first.built) == 1
+    rest = build_dataset(p, tmp_path / "ds", progress=False)
+    assert rest.already == 1 and len(rest.built) == 1
+    r = DatasetReader(tmp_path / "ds")
+    assert json.loads(r.root_attrs["sim_outcomes"]) == list(OUTCOMES)
+    replayed = 0
+    for sid in r.scene_ids:
+        _, a = r.scene(sid)
+        so = a["grasps/sim/outcome"]
+        fb, off = a["grasps/filter_bits"], a["objects/grasp_offsets"]
+        assert so.dtype == np.int8 and len(so) == len(fb)
+        assert np.all(so[fb != 0] == -1)                                   # only accepted grasps replayed
+        for j in range(len(off) - 1):
+            assert (so[off[j]:off[j + 1]] >= 0).sum() == min(2, int((fb[off[j]:off[j + 1]] == 0).sum()))
+        replayed += int((so >= 0).sum())
+    r.close()
+    assert replayed > 0
+    assert validate_dataset(tmp_path / "ds") == []
+    info = dataset_info(tmp_path / "ds")
+    assert info["grasps"]["sim_replayed"] == replayed and 0 <= info["grasps"]["sim_held"] <= 1
+    bad = dict(raw, source={"kind": "captures", "path": "."})
+    (tmp_path / "q.yaml").write_text(yaml.safe_dump(bad))
+    with pytest.raises(ConfigError, match="sim_verify"):
+        load_pipeline(tmp_path / "q.yaml")

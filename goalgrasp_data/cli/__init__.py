@@ -464,6 +464,8 @@ def info_cmd(dataset, as_json):
             f"{g['objects_without_accepted']} objects without an accepted grasp")
     if "accepted_analytic_success" in g:
         line += f"; analytic success of accepted {g['accepted_analytic_success']:.3f}"
+    if "sim_replayed" in g:
+        line += f"; physics replay (sim_verify) held {g['sim_held']:.3f} of {g['sim_replayed']} replayed"
     click.echo(line)
     for reason, n in info["failure_reasons"].items():
         click.echo(f"failed  {n} x {reason}")
@@ -608,8 +610,17 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, device, ou
     for k, v in s["per_mix"].items():
         click.echo(f"mix {k:<12}{v['grasps']:>7}{v['ok_rate']:>9.3f}")
     if "sim" in s:
-        click.echo(f"physics replay: {s['sim']['held']} of {s['sim']['grasps']} held ({s['sim']['success_rate']}); "
-                   + ", ".join(f"{k} {v}" for k, v in s["sim"]["per_mix"].items()))
+        sm = s["sim"]
+        click.echo(f"physics replay, label view (top {per_object} per object): {sm['held']} of {sm['grasps']} held "
+                   f"({sm['success_rate']}); " + ", ".join(f"{k} {v}" for k, v in sm["per_mix"].items()))
+        for k in ("visible", "occluded"):
+            p = sm["paper_protocol"][k]
+            click.echo(f"paper protocol, {k} targets (best executable grasp, one trial): {p['held']} of {p['tasks']} "
+                       f"held ({p['success_rate']}; {p['attempted']} attempted)")
+        c = sm["confusion"]
+        click.echo(f"analytic success held {c['analytic_success']['held']} / dropped {c['analytic_success']['dropped']}"
+                   f", analytic failure held {c['analytic_failure']['held']} / dropped {c['analytic_failure']['dropped']}")
+        click.echo("outcomes: " + ", ".join(f"{k} {v}" for k, v in sm["per_outcome"].items()))
     click.echo(f"wrote {out}")
 
 

@@ -117,6 +117,10 @@ class Worker:
             from goalgrasp_data.synth.compose import make_scene
 
             scene, meshes = make_scene(self.catalogue, self.synth_config(), self.p.seed, item.index)
+            # object-frame meshes and poses for the physics replay (sim_verify)
+            self._sim_scene = ([(np.asarray(meshes[o.mesh].vertices), np.asarray(meshes[o.mesh].faces))
+                                for o in scene.gt.objects], [o.table_from_obj for o in scene.gt.objects],
+                               [o.category for o in scene.gt.objects])
             tab = []
             for o in scene.gt.objects:
                 m, P = meshes[o.mesh], np.asarray(o.table_from_obj, float)
@@ -168,6 +172,10 @@ class Worker:
                  "seed": scene_seed, "mix": (gt.mix or "") if gt else "", "box_source": src, "split": split,
                  "target_id": int(gt.target_id) if gt is not None and gt.target_id is not None else -1,
                  "skipped_detections": "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items()))}
+        if self.p.raw.get("sim_verify") is not None and self.p.source["kind"] == "synth":
+            t0 = time.perf_counter()
+            arrays["grasps/sim/outcome"] = self._sim_verify(arrays)
+            t["sim_s"] = time.perf_counter() - t0
         from goalgrasp_data.dataset.record import check_arrays
 
         problems = check_arrays(arrays, item.scene_id, self.gripper.stroke_m)
@@ -204,6 +212,36 @@ class Worker:
                 M[s] = stability(g.select(s), scene.gt.objects[j].box_table.transformed(cam_from_table),
                                  self.cfg.alpha)[0]
         return q, M
+
+
+    def _sim_verify(self, a: dict) -> np.ndarray:
+        """Physics-verified labels: replay the ``sim_verify.top_k`` best accepted grasps of each
+        object matched to a ground-truth object (``xarm.sim``, its stated model) and return the
+        outcome per stored grasp (int8: -1 not replayed, else an index into ``sim.OUTCOMES``)."""
+        from goalgrasp_data.xarm.sim import OUTCOMES, GraspSim, hand_pose
+
+        k = int((self.p.raw["sim_verify"] or {}).get("top_k", 5))
+        n = len(a["grasps/score"])
+        out = np.full(n, -1, np.int8)
+        off, fb, score, gi = a["objects/grasp_offsets"], a["grasps/filter_bits"], a["grasps/score"], a["objects/gt_index"]
+        sel, tgt = [], []
+        for j in range(len(off) - 1):                  # per object: its best accepted grasps
+            if gi[j] < 0:
+                continue
+            idx = np.arange(off[j], off[j + 1])
+            idx = idx[fb[idx] == 0]
+            idx = idx[np.argsort(-score[idx], kind="stable")][:k]
+            sel.extend(idx.tolist())
+            tgt.extend([int(gi[j])] * len(idx))
+        if not sel:
+            return out
+        meshes, poses, cats = self._sim_scene
+        sim = GraspSim(meshes, poses, self.gripper, densities=[self.catalogue[c].density_kg_m3() for c in cats])
+        T = a["camera/table_from_cam"]
+        for i, j in zip(sel, tgt, strict=True):        # one physics episode per grasp
+            r = sim.run(hand_pose(T, a["grasps/pose"][i], a["grasps/depth"][i]), float(a["grasps/width"][i]), j)
+            out[i] = OUTCOMES.index(r["outcome"])
+        return out
 
 
 def _with_table(scene, T):

@@ -96,6 +96,9 @@ def pipeline_from_dict(raw: dict, base: str | Path, where: str = "pipeline") -> 
         mo = src.get("multi_objects")
         if mo is not None and mo[0] > mo[1]:
             raise ConfigError(f"{where}: source.multi_objects must be [low, high] with low <= high, got {mo}")
+    if raw.get("sim_verify") is not None and src["kind"] != "synth":
+        raise ConfigError(f"{where}: sim_verify replays grasps on known meshes: it needs source.kind synth, "
+                          f"got {src['kind']!r}; remove sim_verify")
     p = Pipeline(dict(raw), Path(base), None, store, splits)
     for key in ("grasp_config",):
         q = p.resolve(raw.get(key))

@@ -160,7 +160,7 @@ def dataset_info(root: str | Path) -> dict:
     sc = r.manifest["scenes"]
     cat, shape, split, mix = Counter(), Counter(), Counter(), Counter()
     cat_gt = Counter()
-    per_obj, acc_obj, succ = [], [], []
+    per_obj, acc_obj, succ, sim_n = [], [], [], []
     n_grasps = n_acc = 0
     for sid in r.scene_ids:
         g = r.group(sid)
@@ -182,6 +182,9 @@ def dataset_info(root: str | Path) -> dict:
         if "grasps/quality/success" in g:
             q = g["grasps/quality/success"][()]
             succ.append((int((q & (fb == 0)).sum()), int(acc.sum())))
+        if "grasps/sim/outcome" in g:
+            so = g["grasps/sim/outcome"][()]
+            sim_n.append((int((so >= 0).sum()), int((so == 0).sum())))
     failed = {s: e.get("reason", "") for s, e in sc.items() if e["status"] == "failed"}
     staged = [s for s, e in sc.items() if e["status"] == "staged"]
     size = sum(p.stat().st_size for p in r.root.rglob("*") if p.is_file())
@@ -208,6 +211,10 @@ def dataset_info(root: str | Path) -> dict:
     if succ:
         s, a = np.sum(succ, axis=0)
         info["grasps"]["accepted_analytic_success"] = round(float(s / max(a, 1)), 3)
+    if sim_n:
+        rep, held = np.sum(sim_n, axis=0)
+        info["grasps"]["sim_replayed"] = int(rep)
+        info["grasps"]["sim_held"] = round(float(held / max(rep, 1)), 3)
     if staged:
         info["note"] = f"{len(staged)} scenes are staged but not packed: the build was interrupted; rerun it"
     r.close()

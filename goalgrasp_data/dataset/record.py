@@ -16,7 +16,7 @@ from goalgrasp_data.geometry.box3d import box_iou_3d, stack_boxes
 from goalgrasp_data.resources import data_dir
 
 SPEC_PATH = data_dir("schemas") / "dataset" / "hdf5.v1.json"
-SCHEMA_VERSION = "1.0.0"
+SCHEMA_VERSION = "1.1.0"        # 1.1: grasps/sim/outcome (physics-verified labels, optional)
 MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
 
 
@@ -234,4 +234,11 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(
     ng = len(arrays.get("gt_objects/object_id", []))
     if gi is not None and len(gi) and (gi.max() >= ng or gi.min() < -1):
         out.append(f"{where}/objects/gt_index: values must be in [-1, {ng - 1}], got {gi.min()}..{gi.max()}")
+    so = arrays.get("grasps/sim/outcome")
+    if so is not None and len(so):
+        from goalgrasp_data.xarm.sim import OUTCOMES
+
+        if so.min() < -1 or so.max() >= len(OUTCOMES):
+            out.append(f"{where}/grasps/sim/outcome: values must be -1 (not replayed) or an outcome index "
+                       f"0..{len(OUTCOMES) - 1}, got {so.min()}..{so.max()}")
     return out

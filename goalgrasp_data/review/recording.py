@@ -83,6 +83,11 @@ def summary_markdown(scene_id: str, attrs: dict, a: dict, categories: list[str],
         q = a["grasps/quality/success"][fb == 0]
         if len(q):
             lines += ["", f"Analytic success of accepted grasps: {q.mean():.2f} ({int(q.sum())}/{len(q)})"]
+    if "grasps/sim/outcome" in a:
+        so = a["grasps/sim/outcome"]
+        rep = so[so >= 0]
+        if len(rep):
+            lines += ["", f"Physics replay (sim_verify): {int((rep == 0).sum())} of {len(rep)} replayed grasps held"]
     if attrs.get("skipped_detections"):
         lines += ["", f"Detections without a box: {attrs['skipped_detections']}"]
     return "\n".join(lines)

@@ -120,12 +120,10 @@ def summarise(records: list[dict]) -> dict:
     out = {"grasps": n, "ok": ok, "ok_rate": round(ok / n, 3) if n else None,
            "per_reason": {name: per_reason.get(name, 0) for name in REASONS.values()},
            "per_category": by("category"), "per_mix": by("mix")}
-    sims = [r for r in records if r.get("sim") is not None]
-    if sims:
-        out["sim"] = {"grasps": len(sims), "held": sum(r["sim"]["held"] for r in sims),
-                      "success_rate": round(sum(r["sim"]["held"] for r in sims) / len(sims), 3),
-                      "per_mix": {k: round(sum(r["sim"]["held"] for r in v) / len(v), 3)
-                                  for k, v in sorted(_group(sims, "mix").items())}}
+    if any(r.get("sim") is not None for r in records):
+        from goalgrasp_data.xarm.sim_eval import sim_summary
+
+        out["sim"] = sim_summary(records)
     return out
 
 
@@ -138,8 +136,9 @@ def _group(records, key):
 
 def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: str | Path | None = None,
                   sim: bool = False, max_per_object: int | None = 20, cfg: CheckConfig | None = None,
-                  progress: bool = True, device: str = "xarm7") -> dict:
-    """Check ``sample`` scenes drawn (with ``seed``) from a dataset; returns the report dict."""
+                  progress: bool = True, device: str = "xarm7", sim_config=None) -> dict:
+    """Check ``sample`` scenes drawn (with ``seed``) from a dataset; returns the report dict.
+    ``sim_config``: the physics replay's ``sim.SimConfig`` (default: its stated model)."""
     if device not in DEVICES:
         raise ConfigError(f"--device {device!r}: unknown device type; supported: {', '.join(DEVICES)} "
                           "(with the xArm Gripper)")
@@ -165,7 +164,7 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
     if sim:
         from goalgrasp_data.xarm.sim import SceneReplayer
 
-        replay = SceneReplayer(r)
+        replay = SceneReplayer(r, sim_config)
     for sid in tqdm(ids, desc="check-xarm", unit="scene", disable=not progress):
         attrs, a = r.scene(sid)
         recs = check_scene(attrs, a, B, cfg, gripper, cats, max_per_object)
@@ -180,7 +179,12 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
         scenes.append({"scene_id": sid, "mix": attrs.get("mix") or "-", "grasps": recs})
     r.close()
     records = [g for s in scenes for g in s["grasps"]]
+    summary = summarise(records)
+    if replay is not None and "sim" in summary:
+        from goalgrasp_data.xarm.sim_eval import sim_summary
+
+        summary["sim"] = sim_summary(records, replay.settle, replay.config())
     return {"schema_version": SCHEMA_VERSION, "device": device, "dataset": Path(dataset).name, "sample": len(ids), "seed": seed,
             "extrinsic": "file" if extrinsic else "default_base_from_table",
             "config": {k: (float(v) if isinstance(v, float) else v) for k, v in cfg.__dict__.items()},
-            "scenes": scenes, "summary": summarise(records)}
+            "scenes": scenes, "summary": summary}

@@ -490,6 +490,10 @@ class SceneReplayer:
                            for o, mv in zip(objs, sim.settle_move_m, strict=True))
         T = a["camera/table_from_cam"]
         gi = a["objects/gt_index"]
+        # the paper protocol's tasks: every object of single / multi scenes, the hidden target of occluded ones
+        is_t = np.asarray(a.get("gt_objects/is_target", np.zeros(len(objs), bool)), bool)
+        occluded = attrs.get("mix") == "occluded"
+        task = ["occluded" if is_t[k] else None for k in range(len(objs))] if occluded else ["visible"] * len(objs)
         for r in records:                              # one physics episode per checked grasp
             j = int(gi[r["object_index"]])
             if j < 0:
@@ -497,6 +501,10 @@ class SceneReplayer:
                 continue
             r["sim"] = sim.run(hand_pose(T, a["grasps/pose"][r["grasp"]], a["grasps/depth"][r["grasp"]]),
                                float(a["grasps/width"][r["grasp"]]), j)
+            r["sim"]["target"] = j
+            r["sim"]["task"] = task[j]
+            if "grasps/quality/success" in a:
+                r["sim"]["analytic_success"] = bool(a["grasps/quality/success"][r["grasp"]])
 
     def config(self) -> dict:
         return asdict(self.cfg)
