@@ -130,6 +130,8 @@ def info_cmd(dataset, as_json):
             f"{g['objects_without_accepted']} objects without an accepted grasp")
     if "accepted_analytic_success" in g:
         line += f"; analytic success of accepted {g['accepted_analytic_success']:.3f}"
+    if "sim_replayed" in g:
+        line += f"; physics replay (sim_verify) held {g['sim_held']:.3f} of {g['sim_replayed']} replayed"
     echo(line)
     for reason, n in info["failure_reasons"].items():
         echo(f"failed  {n} x {reason}")

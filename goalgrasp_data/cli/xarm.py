@@ -67,8 +67,17 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
     for k, v in s["per_mix"].items():
         echo(f"mix {k:<12}{v['grasps']:>7}{v['ok_rate']:>9.3f}")
     if "sim" in s:
-        echo(f"physics replay: {s['sim']['held']} of {s['sim']['grasps']} held ({s['sim']['success_rate']}); "
-             + ", ".join(f"{k} {v}" for k, v in s["sim"]["per_mix"].items()))
+        sm = s["sim"]
+        echo(f"physics replay, label view (top {per_object} per object): {sm['held']} of {sm['grasps']} held "
+             f"({sm['success_rate']}); " + ", ".join(f"{k} {v}" for k, v in sm["per_mix"].items()))
+        for k in ("visible", "occluded"):
+            p = sm["paper_protocol"][k]
+            echo(f"paper protocol, {k} targets (best executable grasp, one trial): {p['held']} of {p['tasks']} "
+                 f"held ({p['success_rate']}; {p['attempted']} attempted)")
+        c = sm["confusion"]
+        echo(f"analytic success held {c['analytic_success']['held']} / dropped {c['analytic_success']['dropped']}"
+             f", analytic failure held {c['analytic_failure']['held']} / dropped {c['analytic_failure']['dropped']}")
+        echo("outcomes: " + ", ".join(f"{k} {v}" for k, v in sm["per_outcome"].items()))
     echo(f"wrote {out}")
 
 

@@ -241,7 +241,7 @@ def dataset_info(root: str | Path) -> dict:
     sc = r.manifest["scenes"]
     cat, shape, split, mix = Counter(), Counter(), Counter(), Counter()
     cat_gt = Counter()
-    per_obj, acc_obj, succ = [], [], []
+    per_obj, acc_obj, succ, sim_n = [], [], [], []
     n_grasps = n_acc = 0
     unreadable = {}
     for sid in r.scene_ids:
@@ -251,7 +251,7 @@ def dataset_info(root: str | Path) -> dict:
             msg = str(e) if isinstance(e, DatasetError) else f"{r.where(sid)}: unreadable ({type(e).__name__}: {e})"
             unreadable[sid] = msg
             continue
-        g_split, g_mix, cats_, shapes_, gt_cats, off, acc, succ_ = counts
+        g_split, g_mix, cats_, shapes_, gt_cats, off, acc, succ_, sim_ = counts
         split[g_split] += 1
         mix[g_mix] += 1
         cat.update(cats_)
@@ -264,6 +264,8 @@ def dataset_info(root: str | Path) -> dict:
         n_acc += int(acc.sum())
         if succ_ is not None:
             succ.append(succ_)
+        if sim_ is not None:
+            sim_n.append(sim_)
     failed = {s: e.get("reason", "") for s, e in sc.items() if e["status"] == "failed"}
     staged = [s for s, e in sc.items() if e["status"] == "staged"]
     size = sum(p.stat().st_size for p in r.root.rglob("*") if p.is_file())
@@ -291,6 +293,10 @@ def dataset_info(root: str | Path) -> dict:
     if succ:
         s, a = np.sum(succ, axis=0)
         info["grasps"]["accepted_analytic_success"] = round(float(s / max(a, 1)), 3)
+    if sim_n:
+        rep, held = np.sum(sim_n, axis=0)
+        info["grasps"]["sim_replayed"] = int(rep)
+        info["grasps"]["sim_held"] = round(float(held / max(rep, 1)), 3)
     if staged:
         info["note"] = f"{len(staged)} scenes are staged but not packed: the build was interrupted; rerun it"
     r.close()
@@ -298,7 +304,9 @@ def dataset_info(root: str | Path) -> dict:
 
 
 def _scene_counts(g):
-    """What ``info`` counts of one scene group (reads its small arrays only, not the images)."""
+    """What ``info`` counts of one scene group (reads its small arrays only, not the images):
+    split, mix, categories, shape classes, gt categories, grasp offsets, accepted (0/1), analytic
+    success of the accepted (or None) and physics replay (replayed, held) (or None)."""
     cats = [c.decode() for c in g["objects/category"][()]]
     shapes = [c.decode() for c in g["objects/shape_class"][()]]
     gt = [c.decode() for c in g["gt_objects/category"][()]] if "gt_objects/category" in g else []
@@ -309,9 +317,13 @@ def _scene_counts(g):
     if "grasps/quality/success" in g:
         q = g["grasps/quality/success"][()]
         succ = (int((q & (fb == 0)).sum()), int(acc.sum()))
+    sim = None
+    if "grasps/sim/outcome" in g:
+        so = g["grasps/sim/outcome"][()]
+        sim = (int((so >= 0).sum()), int((so == 0).sum()))
     if len(cats) != len(shapes) or len(off) != len(cats) + 1 or (len(off) and off[-1] != len(fb)):
         raise ValueError("objects and grasps arrays disagree in length")
-    return g.attrs["split"], g.attrs["mix"] or "-", cats, shapes, gt, off, acc, succ
+    return g.attrs["split"], g.attrs["mix"] or "-", cats, shapes, gt, off, acc, succ, sim
 
 
 def _reason_kind(reason: str) -> str:
