@@ -24,7 +24,7 @@ def test_wheel_ships_data_and_finds_it(tmp_path):
               "goalgrasp_data/_shipped/pipelines/categories.yaml", "goalgrasp_data/_shipped/pipelines/smoke.yaml",
               "goalgrasp_data/_shipped/schemas/labels/rcv_labels.v1.schema.json",
               "goalgrasp_data/_shipped/schemas/dataset/hdf5.v1.json",
-              "goalgrasp_data/models/rcv_default/front.pt", "goalgrasp_data/models/rcv_default/manifest.json"):
+              "goalgrasp_data/models/rcv_default/front.npz", "goalgrasp_data/models/rcv_default/manifest.json"):
         assert f in names, f
     site = tmp_path / "site"
     zipfile.ZipFile(whl).extractall(site)

@@ -79,10 +79,15 @@ def test_label_set_and_one_epoch_training(tmp_path):
     m = json.loads((tmp_path / "model" / "manifest.json").read_text())
     assert m["views"] == ["front", "top", "side", "classify"] and m["classes"] == man["classes"]
     assert m["imgsz"]["classify"] == 96 and "metrics/accuracy_top1" in m["metrics"]["classify"]
+    assert m["weights_format"] == "npz-state-dict.v1"
+    assert sorted(p.name for p in (tmp_path / "model").iterdir()) == sorted(
+        [f"{v}.npz" for v in m["views"]] + ["manifest.json"])      # tensors only: no pickled .pt, no run folder
     for v in m["views"]:
-        w = tmp_path / "model" / f"{v}.pt"
+        w = tmp_path / "model" / f"{v}.npz"
         assert w.is_file() and w.stat().st_size > 1e6              # real weights, a nano model
         assert str(tmp_path).encode() not in w.read_bytes()        # no machine paths inside
+        with np.load(w, allow_pickle=False) as z:                  # numbers only, nothing to unpickle
+            assert all(z[k].dtype.kind in "fi" for k in z.files)
     assert len(m["data_sha256"]) == 64
     # the crop classifier of the 1-epoch model gives a distribution over the model's classes
     from goalgrasp_data.rcv.detect import RCVModel
@@ -129,7 +134,7 @@ def test_recipe_with_scenes_per_view(tmp_path):
     assert f2["scenes"] == 2 and f3["scenes"] == 3
     assert m["data_sha256"]["top"] == m["data_sha256"]["side"] != m["data_sha256"]["front"]
     model = RCVModel(tmp_path / "model")                    # loads as a model folder
-    assert model.detect_conf == 0.07 and all((tmp_path / "model" / f"{v}.pt").is_file() for v in m["views"])
+    assert model.detect_conf == 0.07 and all((tmp_path / "model" / f"{v}.npz").is_file() for v in m["views"])
 
 
 def test_data_hash_is_the_same_wherever_the_labels_are(tmp_path):

@@ -1,11 +1,22 @@
 """Bad model folders give clear errors before anything is loaded."""
 
 import json
+import shutil
 
 import pytest
 
 from goalgrasp_data.errors import ConfigError
-from goalgrasp_data.rcv.detect import RCVModel
+from goalgrasp_data.rcv.detect import DEFAULT_MODEL, RCVModel
+
+
+def folder(tmp_path, views, classes=("mug",), files=None):
+    """A model folder in the tensors-only format with the shipped weights of ``files`` views."""
+    shipped = json.loads((DEFAULT_MODEL / "manifest.json").read_text())
+    for v in files if files is not None else views:
+        shutil.copyfile(DEFAULT_MODEL / f"{v}.npz", tmp_path / f"{v}.npz")
+    m = {"views": list(views), "classes": list(classes), "weights_format": shipped["weights_format"],
+         "weights": {v: shipped["weights"][v] for v in views}}
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
 
 
 def test_not_a_model_folder(tmp_path):
@@ -14,28 +25,26 @@ def test_not_a_model_folder(tmp_path):
 
 
 def test_missing_view(tmp_path):
-    (tmp_path / "manifest.json").write_text(json.dumps({"views": ["front", "top", "side"], "classes": ["mug"]}))
-    (tmp_path / "front.pt").write_bytes(b"x")
-    (tmp_path / "top.pt").write_bytes(b"x")
+    folder(tmp_path, ["front", "top"])
     with pytest.raises(ConfigError, match=r"lacks the \['side'\] view"):
+        RCVModel(tmp_path)
+    folder(tmp_path, ["front", "top", "side"], files=["front", "top"])
+    (tmp_path / "side.npz").unlink(missing_ok=True)
+    with pytest.raises(ConfigError, match=r"lacks the \['side'\] view\(s\) \(\['side.npz'\] missing\)"):
         RCVModel(tmp_path)
 
 
 def test_listed_classifier_missing(tmp_path):
-    (tmp_path / "manifest.json").write_text(json.dumps({"views": ["front", "top", "side", "classify"], "classes": ["mug"]}))
-    for v in ("front", "top", "side"):
-        (tmp_path / f"{v}.pt").write_bytes(b"x")
-    with pytest.raises(ConfigError, match="classify.pt is missing"):
+    folder(tmp_path, ["front", "top", "side", "classify"], files=["front", "top", "side"])
+    with pytest.raises(ConfigError, match="classify.npz is missing"):
         RCVModel(tmp_path)
-    (tmp_path / "manifest.json").write_text(json.dumps({"views": ["front", "top", "side"], "classes": ["mug"]}))
+    folder(tmp_path, ["front", "top", "side"])
     m = RCVModel(tmp_path)                    # a model without the classifier: the detectors vote alone
     assert not m.has_classifier and m.classify(None, [[0, 0, 1, 1]]) is None
 
 
 def test_classes_not_in_catalogue(tmp_path, catalogue):
-    (tmp_path / "manifest.json").write_text(json.dumps({"views": ["front", "top", "side"], "classes": ["mug", "teapot"]}))
-    for v in ("front", "top", "side"):
-        (tmp_path / f"{v}.pt").write_bytes(b"x")
+    folder(tmp_path, ["front", "top", "side"], classes=["mug", "teapot"])
     m = RCVModel(tmp_path)
     with pytest.raises(ConfigError, match=r"\['teapot'\] are not in the catalogue"):
         m.check_classes(catalogue.names())

@@ -272,8 +272,9 @@ def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
     """Train the per-view YOLO detectors (from model yamls, offline) on a label set, and the crop
     classifier of the front boxes when the label set holds its crops.
 
-    Writes OUT/front.pt, OUT/top.pt (oriented boxes), OUT/side.pt, OUT/classify.pt and
-    OUT/manifest.json (views, classes, image sizes, data hash, metrics).
+    Writes OUT/front.npz, OUT/top.npz (oriented boxes), OUT/side.npz, OUT/classify.npz (tensors
+    only: loading them runs no code) and OUT/manifest.json (views, classes, image sizes, data
+    hash, metrics, the weights' architecture and sha256).
 
     \b
     Example:
@@ -288,6 +289,39 @@ def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
     click.echo(f"wrote {out}: " + ", ".join(
         f"{v} top-1 {m['metrics'][v].get('metrics/accuracy_top1', 0):.3f}" if v == "classify"
         else f"{v} mAP50 {m['metrics'][v].get('metrics/mAP50(B)', 0):.3f}" for v in m["views"]))
+
+
+@rcv_group.command("convert-model")
+@click.argument("model_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="New model folder to write.")
+@click.option("--i-trust-this-model", "trusted", is_flag=True,
+              help="Confirm that the folder comes from a source you trust (needed without a terminal to ask).")
+def rcv_convert_cmd(model_dir, out, trusted):
+    """Convert a model folder of pickled ultralytics checkpoints (front.pt, top.pt, side.pt,
+    classify.pt) into tensors-only weights (front.npz ...), the only format `rcv detect`,
+    `build-dataset`, `grasps` and `label` load.
+
+    WARNING: this unpickles the .pt files, and unpickling runs any code hidden in them. Run it
+    only on a folder from a source you trust; the converted folder is then safe to load and share.
+
+    \b
+    Example:
+      gg-data rcv convert-model old_model --out model
+    """
+    from goalgrasp_data.rcv.weights import convert_model_folder
+
+    click.echo(f"WARNING: converting {model_dir} unpickles its .pt files; a malicious file runs its code now.", err=True)
+    if not trusted:
+        if not sys.stdin.isatty():
+            _fail(GGDataError("refusing to unpickle without confirmation: pass --i-trust-this-model "
+                              "if the folder comes from a source you trust"))
+        if not click.confirm(f"Do you trust the source of {model_dir}?", default=False, err=True):
+            _fail(GGDataError("not converted"))
+    try:
+        m = convert_model_folder(model_dir, out)
+    except (GGDataError, ValueError) as e:
+        _fail(e)
+    click.echo(f"wrote {out}: " + ", ".join(f"{v}.npz" for v in m["weights"]) + " and manifest.json")
 
 
 @rcv_group.command("detect")

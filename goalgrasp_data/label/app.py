@@ -42,14 +42,10 @@ def load_keys(path: str | Path | None) -> dict:
     keys = dict(DEFAULT_KEYS)
     if path is None:
         return keys
-    import yaml
-
+    from goalgrasp_data.config_io import load_yaml_file
     from goalgrasp_data.errors import ConfigError
 
-    try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-    except (OSError, yaml.YAMLError) as e:
-        raise ConfigError(f"{path}: cannot read the shortcuts file ({e})") from None
+    data = load_yaml_file(path) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping 'action: key', got {type(data).__name__}")
     unknown = sorted(set(data) - set(DEFAULT_KEYS))
@@ -120,6 +116,9 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
                 raise CaptureError(model_dir or "the shipped model", f"model classes {missing} are not label classes")
             state["model"] = m
         return state["model"]
+
+    if model_dir is not None:           # a bad or pickled (legacy) model folder is refused before serving;
+        model()                         # its weights load on the first suggestion
 
     @app.get("/api/config")
     def config():

@@ -26,7 +26,6 @@ stopped. Objects that cannot be lifted are reported with their reason, never sil
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,7 +36,7 @@ from goalgrasp_data.geometry.box3d import Box3D, box_iou_3d, points_in_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.rcv.crossview import lift_box, lift_boxes
 from goalgrasp_data.rcv.labels import TABLE_SNAP_M, frustum_points, level_views
-from goalgrasp_data.rcv.train import VIEWS, setup_ultralytics
+from goalgrasp_data.rcv.train import VIEWS
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"
 #: recursion levels. Measured on 16 held-out scenes (seed 999, shipped model): mean best IoU
@@ -66,20 +65,36 @@ class Detection:
 
 
 class RCVModel:
-    """A model folder: ``manifest.json``, ``{front,top,side}.pt`` and optionally ``classify.pt``, loaded lazily."""
+    """A model folder: ``manifest.json``, ``{front,top,side}.npz`` and optionally ``classify.npz``
+    (tensors only, ``rcv.weights``; a folder of pickled ``.pt`` checkpoints is refused), loaded lazily."""
 
     def __init__(self, model_dir: str | Path | None = None):
+        from goalgrasp_data.config_io import load_json_file
+        from goalgrasp_data.rcv.train import ALL_VIEWS
+        from goalgrasp_data.rcv.weights import check_folder, verify_weights, weights_file
+
         self.dir = Path(model_dir) if model_dir else DEFAULT_MODEL
         man = self.dir / "manifest.json"
         if not man.is_file():
             raise ConfigError(f"{self.dir}: not an RCV model folder (no manifest.json); train one with `gg-data rcv train`")
-        self.manifest = json.loads(man.read_text())
-        missing = [v for v in VIEWS if v not in self.manifest.get("views", []) or not (self.dir / f"{v}.pt").is_file()]
+        self.manifest = load_json_file(man)
+        if not isinstance(self.manifest, dict) or not isinstance(self.manifest.get("views", []), list) \
+                or not isinstance(self.manifest.get("classes"), list):
+            raise ConfigError(f"{man}: needs 'views' and 'classes' lists; is this a model manifest?")
+        listed = self.manifest.get("views", [])
+        missing = [v for v in VIEWS if v not in listed]
         if missing:
             raise ConfigError(f"{self.dir}: the model lacks the {missing} view(s); it needs {list(VIEWS)}")
-        if "classify" in self.manifest.get("views", []) and not (self.dir / "classify.pt").is_file():
-            raise ConfigError(f"{self.dir}: the manifest lists the crop classifier but classify.pt is missing; "
-                              "copy it back, or remove \"classify\" from the manifest's views to run without it")
+        self.views = [v for v in ALL_VIEWS if v in listed]
+        check_folder(self.dir, self.manifest, self.views)     # refuses pickled (legacy) weights, reads none
+        absent = [v for v in self.views if not (self.dir / weights_file(v)).is_file()]
+        if "classify" in absent:
+            raise ConfigError(f"{self.dir}: the manifest lists the crop classifier but {weights_file('classify')} is "
+                              "missing; copy it back, or remove \"classify\" from the manifest's views to run without it")
+        if absent:
+            raise ConfigError(f"{self.dir}: the model lacks the {absent} view(s) ({[weights_file(v) for v in absent]} "
+                              f"missing); it needs {list(VIEWS)}")
+        verify_weights(self.dir, self.manifest, self.views)   # numeric arrays only, hashes as recorded
         self.classes = list(self.manifest["classes"])
         #: the front-view confidence threshold the model was validated with (manifest "detect_conf")
         self.detect_conf = float(self.manifest.get("detect_conf", 0.25))
@@ -95,16 +110,15 @@ class RCVModel:
 
     def _model(self, view: str):
         if view not in self._models:
-            setup_ultralytics()
-            from ultralytics import YOLO
+            from goalgrasp_data.rcv.weights import load_yolo
 
-            self._models[view] = YOLO(str(self.dir / f"{view}.pt"))
+            self._models[view] = load_yolo(self.dir, view, self.manifest["weights"][view])
         return self._models[view]
 
     @property
     def has_classifier(self) -> bool:
-        """Whether the model folder has the crop classifier (``classify.pt``, optional)."""
-        return "classify" in self.manifest.get("views", []) and (self.dir / "classify.pt").is_file()
+        """Whether the model folder has the crop classifier (``classify.npz``, optional)."""
+        return "classify" in self.views
 
     def classify(self, rgb: np.ndarray, boxes: np.ndarray, timings: dict | None = None) -> np.ndarray | None:
         """Class probabilities ``(k, n_classes)``, in the model's class order, of the front boxes
@@ -126,7 +140,7 @@ class RCVModel:
         names = res[0].names
         unknown = [n for n in names.values() if n not in self.classes]
         if unknown:
-            raise ConfigError(f"{self.dir / 'classify.pt'}: classifier classes {unknown} are not the model's "
+            raise ConfigError(f"{self.dir / 'classify.npz'}: classifier classes {unknown} are not the model's "
                               f"{self.classes}; retrain it on this model's label set")
         probs = np.zeros((len(res), len(self.classes)))
         cols = [self.classes.index(n) for _, n in sorted(names.items())]

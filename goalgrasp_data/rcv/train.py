@@ -1,7 +1,8 @@
 """``gg-data rcv train``: one YOLO detector per view (front RGB, top, side), and a crop classifier
 of the front boxes (``classify``, optional), trained with ultralytics from model yamls (no
 downloaded weights), offline (STACK.md), on a label set written by ``rcv.labels``. Writes
-``MODEL_DIR/{view}.pt`` and ``MODEL_DIR/manifest.json``.
+``MODEL_DIR/{view}.npz`` (tensors only, ``rcv.weights``: loading a model never unpickles) and
+``MODEL_DIR/manifest.json``.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import shutil
 from pathlib import Path
 
 from goalgrasp_data import __version__
+from goalgrasp_data.config_io import load_json_file
 from goalgrasp_data.errors import ConfigError
 
 #: model yaml per view: the top view predicts oriented boxes (its yaw), the others axis-aligned ones
@@ -64,26 +66,6 @@ def setup_ultralytics(config_dir: str | Path | None = None) -> None:
     torch_utils.NUM_THREADS = torch.get_num_threads()
 
 
-def strip_machine_paths(weights: Path) -> None:
-    """Remove this machine's paths from an ultralytics checkpoint (its training arguments and git
-    record name the label set, run folder and checkout); the weights are untouched."""
-    import torch
-
-    def clean(v):
-        return v.rsplit("/", 1)[-1] if isinstance(v, str) and v.startswith("/") else v
-
-    ck = torch.load(weights, map_location="cpu", weights_only=False)   # our own fresh checkpoint
-    ck["git"] = {}
-    for holder in (ck.get("train_args"), getattr(ck.get("model"), "args", None), getattr(ck.get("ema"), "args", None)):
-        if isinstance(holder, dict):
-            for k in list(holder):
-                holder[k] = clean(holder[k])
-        elif holder is not None:
-            for k in list(vars(holder)):
-                setattr(holder, k, clean(getattr(holder, k)))
-    torch.save(ck, weights)
-
-
 def data_hash(labels_dir: Path) -> str:
     """sha256 over the label set's label files and manifest (names and contents, sorted). The
     ``path:`` line of each ``data.yaml`` (the set's absolute location, which ultralytics needs) is
@@ -109,7 +91,7 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     man_path = labels_dir / "labels.json"
     if not man_path.is_file():
         raise ConfigError(f"{labels_dir}: not a label set (no labels.json); write one with `gg-data rcv labels`")
-    labels = json.loads(man_path.read_text())
+    labels = load_json_file(man_path)
     if views is None:
         views = VIEWS + tuple(v for v in OPTIONAL_VIEWS if _has_view(labels_dir, v))
     missing = [v for v in views if not _has_view(labels_dir, v)]
@@ -129,28 +111,31 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     setup_ultralytics()
     from ultralytics import YOLO
 
+    from goalgrasp_data.rcv.weights import ALLOWED_ARCHS, WEIGHTS_FORMAT, bundled_yaml, save_weights, weights_file
+
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    metrics = {}
+    metrics, entries = {}, {}
     for v in views:
-        model = YOLO(MODEL_YAMLS[v])
+        model = YOLO(str(bundled_yaml(MODEL_YAMLS[v], None, tmp / "runs")))
         data = labels_dir / v if v == "classify" else labels_dir / v / "data.yaml"
         res = model.train(data=str(data.resolve()), epochs=epochs[v], imgsz=sizes[v],
                           device=device, seed=seed, deterministic=True, workers=0, batch=batches[v], plots=False,
                           project=str(tmp / "runs"), name=v, exist_ok=True, verbose=False, amp=False)
-        best = Path(res.save_dir) / "weights" / "best.pt"
-        if not best.is_file():
-            best = Path(res.save_dir) / "weights" / "last.pt"
-        shutil.copyfile(best, tmp / f"{v}.pt")
-        strip_machine_paths(tmp / f"{v}.pt")
+        # ultralytics has loaded its best (else last) checkpoint of this run back into model.model;
+        # only its tensors are kept (the run folder with the pickled .pt is deleted below)
+        names = model.model.names
+        entries[v] = save_weights(model.model, [names[i] for i in sorted(names)], MODEL_YAMLS[v],
+                                  ALLOWED_ARCHS[MODEL_YAMLS[v]], sizes[v], tmp / weights_file(v))
         rd = getattr(res, "results_dict", {}) or {}
         metrics[v] = {k: float(val) for k, val in rd.items() if isinstance(val, (int, float))}
     manifest = {"schema_version": "1.0.0", "generator": f"goalgrasp-data {__version__}", "views": list(views),
                 "model_yamls": {v: MODEL_YAMLS[v] for v in views}, "classes": labels["classes"],
                 "imgsz": {v: sizes[v] for v in views}, "epochs": epochs, "seed": seed,
                 "labels": {k: labels[k] for k in ("levels", "view_scale_m", "view_size_px", "table_clear_m", "grow_m")},
-                "data_sha256": data_hash(labels_dir), "metrics": metrics}
+                "data_sha256": data_hash(labels_dir), "metrics": metrics,
+                "weights_format": WEIGHTS_FORMAT, "weights": entries}
     if labels.get("size_prior"):
         manifest["size_prior"] = labels["size_prior"]
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
@@ -167,7 +152,8 @@ def merge_manifests(parts: list[tuple[tuple[str, ...], dict]]) -> dict:
     first = parts[0][1]
     out = {k: first[k] for k in ("schema_version", "generator", "classes", "seed", "labels")}
     out["views"] = [v for v in ALL_VIEWS if any(v in vs for vs, _ in parts)]
-    for key in ("model_yamls", "imgsz", "epochs", "metrics"):
+    out["weights_format"] = first.get("weights_format")
+    for key in ("model_yamls", "imgsz", "epochs", "metrics", "weights"):
         out[key] = {v: m[key][v] for vs, m in parts for v in vs}
     out["data_sha256"] = {v: m["data_sha256"] if isinstance(m["data_sha256"], str) else m["data_sha256"][v]
                           for vs, m in parts for v in vs}
@@ -184,13 +170,15 @@ def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path
     seed of its own, their label sets, then training. ``scenes`` is one count for every view or a
     {view: count} mapping (a view trains on the first ``count`` scenes; views with the same count
     share a label set). ``work`` holds the scenes, labels and per-group models."""
-    import yaml
-
+    from goalgrasp_data.config_io import load_yaml_file
     from goalgrasp_data.rcv.labels import write_label_set
+    from goalgrasp_data.rcv.weights import weights_file
     from goalgrasp_data.synth.catalogue import load_catalogue
     from goalgrasp_data.synth.runner import parse_mix, run_synth
 
-    r = yaml.safe_load(Path(recipe_path).read_text())
+    r = load_yaml_file(recipe_path)
+    if not isinstance(r, dict):
+        raise ConfigError(f"{recipe_path}: a recipe must be a YAML mapping, got {type(r).__name__}")
     work, out = Path(work), Path(out)
     sc = r["scenes"]
     views_in = [v for v in ALL_VIEWS if not isinstance(sc, dict) or v in sc]
@@ -218,7 +206,7 @@ def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path
         tmp.mkdir(parents=True)
         for n, views in groups.items():
             for v in views:
-                shutil.copyfile(work / f"model_{n}" / f"{v}.pt", tmp / f"{v}.pt")
+                shutil.copyfile(work / f"model_{n}" / weights_file(v), tmp / weights_file(v))
         (tmp / "manifest.json").write_text(json.dumps(m, indent=1))
         if out.exists():
             shutil.rmtree(out)
