@@ -24,6 +24,8 @@ from goalgrasp_data.errors import ConfigError
 MAX_YAML_BYTES = 1 << 20
 #: largest JSON file read (label documents, manifests and reports; a large label file is ~1 MB)
 MAX_JSON_BYTES = 64 << 20
+#: largest report read back (``check-xarm`` writes one entry per checked grasp; our own output)
+REPORT_MAX_BYTES = 1 << 30
 #: values (scalars, lists, mappings) a YAML document may expand to through its aliases
 MAX_YAML_NODES = 200_000
 #: characters of scalar text a YAML document may expand to through its aliases

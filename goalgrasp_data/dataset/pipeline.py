@@ -113,8 +113,9 @@ def pipeline_from_dict(raw: dict, base: str | Path, where: str = "pipeline") -> 
 
 
 def load_pipeline(path: str | Path) -> Pipeline:
-    """Read and validate ``path`` (YAML). A bare name like ``smoke`` means ``pipelines/smoke.yaml``."""
-    import yaml
+    """Read (``config_io.load_yaml_file``: bounded, aliases capped) and validate ``path`` (YAML).
+    A bare name like ``smoke`` means ``pipelines/smoke.yaml``."""
+    from goalgrasp_data.config_io import load_yaml_file
 
     path = Path(path)
     if not path.exists() and not path.suffix and (PIPELINES_DIR / f"{path}.yaml").is_file():
@@ -122,10 +123,7 @@ def load_pipeline(path: str | Path) -> Pipeline:
     if not path.is_file():
         raise ConfigError(f"{path}: pipeline file not found; shipped ones are "
                           f"{sorted(p.stem for p in PIPELINES_DIR.glob('*.yaml') if _is_pipeline(p))}")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    raw = load_yaml_file(path)
     p = pipeline_from_dict(raw, path.resolve().parent, where=str(path))
     return Pipeline(p.raw, p.base, path, p.store, p.splits)
 

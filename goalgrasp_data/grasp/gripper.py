@@ -8,7 +8,7 @@ All lengths in metres.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -59,24 +59,27 @@ class GripperSpec:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "gripper") -> "GripperSpec":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
-        d = dict(d)
-        if "stroke_m" in d:
-            d["stroke_m"] = tuple(float(x) for x in d["stroke_m"])
-        return cls(**d)
+        """A spec from a config mapping; ``where`` ("FILE: gripper") starts every error, which
+        names the field: unknown keys, wrong types and out-of-range values alike."""
+        from goalgrasp_data.config_io import dataclass_kwargs
+
+        kwargs = dataclass_kwargs(cls, d, where)
+        try:
+            return cls(**kwargs)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {str(e).removeprefix('gripper: ')}") from None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "GripperSpec":
-        import yaml
+        from goalgrasp_data.config_io import load_yaml_file
 
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"{path}: gripper file is missing")
-        data = yaml.safe_load(path.read_text()) or {}
-        return cls.from_dict(data.get("gripper", data), where=str(path))
+        data = load_yaml_file(path) or {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping with a 'gripper' section")
+        return cls.from_dict(data.get("gripper", data), where=f"{path}: gripper")
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -17,26 +16,25 @@ DEFAULT_GRASP_YAML = data_dir("pipelines") / "grasp.yaml"
 
 
 def load_grasp_config(path: str | Path | None = None) -> tuple[GripperSpec, GraspConfig]:
-    """Read ``gripper`` and ``grasp`` sections; unknown keys are errors naming the field."""
-    import yaml
+    """Read ``gripper`` and ``grasp`` sections (``config_io.load_yaml_file``); unknown keys, values
+    of the wrong type and out-of-range values are ``ConfigError`` naming the file and the field."""
+    from goalgrasp_data.config_io import dataclass_kwargs, load_yaml_file
 
     path = Path(path) if path else DEFAULT_GRASP_YAML
     if not path.is_file():
         raise ConfigError(f"{path}: grasp config file is missing")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    data = load_yaml_file(path) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping with gripper and grasp sections, got {type(data).__name__}")
     unknown = set(data) - {"gripper", "grasp"}
     if unknown:
-        raise ConfigError(f"{path}: unknown sections {sorted(unknown)}; expected gripper, grasp")
+        raise ConfigError(f"{path}: unknown sections {sorted(map(str, unknown))}; expected gripper, grasp")
     gripper = GripperSpec.from_dict(data.get("gripper") or {}, where=f"{path}: gripper")
-    g = data.get("grasp") or {}
-    known = {f.name for f in fields(GraspConfig)}
-    bad = set(g) - known
-    if bad:
-        raise ConfigError(f"{path}: grasp: unknown keys {sorted(bad)}; known: {sorted(known)}")
-    return gripper, GraspConfig(**g)
+    kwargs = dataclass_kwargs(GraspConfig, data.get("grasp") or {}, where=f"{path}: grasp")
+    try:
+        return gripper, GraspConfig(**kwargs)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def write_grasps_npz(path: str | Path, res, camera, source: str) -> Path:

@@ -23,7 +23,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from goalgrasp_data.errors import GGDataError
+from goalgrasp_data.config_io import load_json_text
+from goalgrasp_data.errors import ConfigError, GGDataError
 from goalgrasp_data.label.document import next_id
 from goalgrasp_data.rcv.detect import iou_xyxy
 
@@ -177,15 +178,17 @@ def parse_yolo(files: dict[str, str], classes: list[str], sizes: dict[str, tuple
     [(category, box px)]}`` and the names that match no capture. Detection lines ``cls cx cy w h``;
     polygon lines (segmentation or OBB exports) become their bounding box. ``sizes`` maps each
     capture to its image ``(W, H)``."""
-    import yaml
+    from goalgrasp_data.config_io import load_yaml_text
 
     yamls = [n for n in files if PurePosixPath(n).name in ("data.yaml", "dataset.yaml", "data.yml")]
     if not yamls:
         raise LabelImportError("YOLO import: no data.yaml among the files; it names the classes (ultralytics layout)")
     try:
-        data = yaml.safe_load(files[yamls[0]])
+        data = load_yaml_text(files[yamls[0]], where=yamls[0])
         names = data["names"]
-    except (yaml.YAMLError, KeyError, TypeError) as e:
+    except ConfigError as e:
+        raise LabelImportError(str(e)) from None
+    except (KeyError, TypeError) as e:
         raise LabelImportError(f"{yamls[0]}: not an ultralytics data.yaml with 'names' ({e})") from None
     cmap = class_map(names, classes, yamls[0])
     cmap = {int(k): v for k, v in cmap.items()}
@@ -228,11 +231,13 @@ def parse_coco(text: str, classes: list[str], captures: set[str], source: str = 
     """A COCO detection file -> ``{capture: [(category, box px)]}`` and the image names that match
     no capture. ``bbox = [x, y, w, h]`` pixels (module docstring)."""
     try:
-        data = json.loads(text)
+        data = load_json_text(text, where=source)
         cats = {c["id"]: c["name"] for c in data["categories"]}
         images = {im["id"]: im["file_name"] for im in data["images"]}
         anns = data.get("annotations", [])
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+    except ConfigError as e:
+        raise LabelImportError(str(e)) from None
+    except (KeyError, TypeError) as e:
         raise LabelImportError(f"{source}: not a COCO detection file ({type(e).__name__}: {e}); it needs images, "
                            f"categories and annotations") from None
     cmap = class_map(cats, classes, source)

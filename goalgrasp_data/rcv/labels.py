@@ -41,14 +41,15 @@ def read_labels_json(path: str | Path) -> dict:
     """Read and check a capture's ``labels.json`` (schema ``labels/rcv_labels.v1``); a file that does
     not parse, does not match the schema or has another major version raises ``CaptureError``
     naming the file and the field."""
-    from goalgrasp_data.errors import CaptureError
+    from goalgrasp_data.config_io import load_json_file
+    from goalgrasp_data.errors import CaptureError, ConfigError
     from goalgrasp_data.schemas import validate_json
 
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CaptureError(path, f"not readable JSON ({e}); fix the file or move it away to start again") from e
+        doc = load_json_file(path)
+    except ConfigError as e:
+        raise CaptureError(path, f"{str(e).removeprefix(f'{path}: ')}; fix the file or move it away to start again") from e
     problems = validate_json(doc, "labels/rcv_labels.v1")
     if problems:
         raise CaptureError(path, "; ".join(problems[:3]))

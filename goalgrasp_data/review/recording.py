@@ -221,10 +221,12 @@ def review_dataset(dataset: str | Path, scene_ids: list[str] | None = None, save
     cats = r.categories()
     xarm = None
     if xarm_report is not None:
+        from goalgrasp_data.config_io import REPORT_MAX_BYTES, load_json_file
+
         try:
-            rep = json.loads(Path(xarm_report).read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ConfigError(f"{xarm_report}: cannot read the check-xarm report ({e})") from None
+            rep = load_json_file(xarm_report, limit=REPORT_MAX_BYTES)
+        except ConfigError as e:
+            raise ConfigError(f"cannot read the check-xarm report: {e}") from None
         if rep.get("dataset") != Path(dataset).name:
             raise ConfigError(f"{xarm_report}: the report is for dataset {rep.get('dataset')!r}, not "
                               f"{Path(dataset).name!r}")

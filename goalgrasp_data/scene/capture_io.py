@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from goalgrasp_data.errors import CaptureError
+from goalgrasp_data.errors import CaptureError, ConfigError
 from goalgrasp_data.geometry.box3d import Box3D
 from goalgrasp_data.scene.model import Camera, ObjectGT, Scene, SceneGT, ShapeClass
 from goalgrasp_data.schemas import validate_json
@@ -72,10 +72,12 @@ def read_depth(path: str | Path, depth_scale: float, size: tuple[int, int] | Non
 def _read_json(path: Path, schema: str | None) -> dict:
     if not path.is_file():
         raise CaptureError(path, "file is missing")
+    from goalgrasp_data.config_io import load_json_file
+
     try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CaptureError(path, f"is not valid JSON: {e}") from None
+        data = load_json_file(path)
+    except ConfigError as e:
+        raise CaptureError(path, str(e).removeprefix(f"{path}: ")) from None
     if schema is not None:
         problems = validate_json(data, schema)
         if problems:

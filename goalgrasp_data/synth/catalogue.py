@@ -88,16 +88,14 @@ def _parse_category(name: str, d, where: str) -> Category:
 
 
 def load_catalogue(path: str | Path | None = None) -> Catalogue:
-    """Load and check a catalogue YAML (default: ``pipelines/categories.yaml``)."""
-    import yaml
+    """Load (``config_io.load_yaml_file``) and check a catalogue YAML (default:
+    ``pipelines/categories.yaml``)."""
+    from goalgrasp_data.config_io import load_yaml_file
 
     path = Path(path) if path is not None else DEFAULT_CATALOGUE
     if not path.is_file():
         raise ConfigError(f"{path}: catalogue file is missing")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    data = load_yaml_file(path)
     if not isinstance(data, dict) or not isinstance(data.get("categories"), dict) or not data["categories"]:
         raise ConfigError(f"{path}: needs a non-empty 'categories' mapping")
     cats = {n: _parse_category(n, d, str(path)) for n, d in data["categories"].items()}

@@ -97,10 +97,12 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     man_path = out / MANIFEST
     manifest = {}
     if man_path.exists():
+        from goalgrasp_data.config_io import load_json_file
+
         try:
-            manifest = json.loads(man_path.read_text())
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"{man_path}: corrupt manifest ({e}); move the folder aside or delete {MANIFEST}") from None
+            manifest = load_json_file(man_path)
+        except ConfigError as e:
+            raise ConfigError(f"corrupt manifest: {e}; move the folder aside or delete {MANIFEST}") from None
         old = {k: manifest.get(k) for k in ident}
         if old != ident:
             diff = [k for k in ident if old.get(k) != ident[k]]

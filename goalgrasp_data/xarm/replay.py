@@ -12,7 +12,6 @@ Units at the SDK edge: degrees and millimetres (``is_radian=False``), gripper po
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -88,10 +87,12 @@ def replay(report_path: str | Path, grasp_id: str, robot: str | None, move: bool
     """Dry run (default): print the plan. ``move``: connect to ``robot`` through ``api_factory``
     (default ``xarm.wrapper.XArmAPI``), check FK, then send the plan. Returns the plan."""
     path = Path(report_path)
+    from goalgrasp_data.config_io import REPORT_MAX_BYTES, load_json_file
+
     try:
-        report = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read the report ({e})") from None
+        report = load_json_file(path, limit=REPORT_MAX_BYTES)
+    except ConfigError as e:
+        raise ConfigError(f"cannot read the report: {e}") from None
     scene, g = find_grasp(report, grasp_id)
     steps = plan(report, grasp_id, float(g["width_m"]), float(g.get("table_z_m", 0.0)))
     for name, kw in steps:

@@ -36,10 +36,12 @@ def default_base_from_table() -> np.ndarray:
 def read_extrinsic(path: str | Path) -> np.ndarray:
     """``base_from_cam`` from a JSON file ({"base_from_cam": 4x4} or a bare 4x4 list), metres."""
     path = Path(path)
+    from goalgrasp_data.config_io import load_json_file
+
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read the extrinsic ({e})") from None
+        data = load_json_file(path)
+    except ConfigError as e:
+        raise ConfigError(f"cannot read the extrinsic: {e}") from None
     M = np.asarray(data.get("base_from_cam") if isinstance(data, dict) else data, dtype=float)
     if M.shape != (4, 4) or not np.all(np.isfinite(M)):
         raise ConfigError(f"{path}: base_from_cam must be a 4x4 matrix of numbers, got shape {M.shape}")
