@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import logging
 import os
 import re
 import tempfile
@@ -220,8 +221,15 @@ def load_yolo(model_dir: Path, view: str, meta: dict):
     path = Path(model_dir) / meta["file"]
     arrays = read_arrays(path, meta.get("sha256"))
     names = list(meta["names"])
-    with tempfile.TemporaryDirectory() as tmp:
-        y = YOLO(str(bundled_yaml(meta["arch"], len(names), Path(tmp))), task=meta["task"])
+    from ultralytics.utils import LOGGER
+
+    level = LOGGER.level
+    LOGGER.setLevel(logging.WARNING)                 # the classifier prints its summary when built
+    try:
+        with tempfile.TemporaryDirectory() as tmp, torch.no_grad():   # its stride pass needs no graph
+            y = YOLO(str(bundled_yaml(meta["arch"], len(names), Path(tmp))), task=meta["task"])
+    finally:
+        LOGGER.setLevel(level)
     net = y.model
     state = net.state_dict()
     missing = sorted(set(state) - set(arrays))
