@@ -103,7 +103,7 @@ def test_checks_on_hand_made_grasps():
 
 
 def test_physics_replay_holds_a_box_and_misses_in_air():
-    from goalgrasp_data.xarm.sim import GraspSim
+    from goalgrasp_data.physics.sim import GraspSim
 
     cube = trimesh.creation.box(extents=[0.05, 0.05, 0.06])
     P = np.eye(4)

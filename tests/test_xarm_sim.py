@@ -1,5 +1,5 @@
 """The physics replay's model, part by part, each measured in a real MuJoCo episode
-(``goalgrasp_data.xarm.sim``): grip force, closing speed, friction, mass, shape, settle."""
+(``goalgrasp_data.physics.sim``): grip force, closing speed, friction, mass, shape, settle."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ import trimesh
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.grasp.gripper import GripperSpec
 from goalgrasp_data.xarm import convex
-from goalgrasp_data.xarm.sim import GraspSim, SimConfig
+from goalgrasp_data.physics.sim import GraspSim, SimConfig
 
 
 @pytest.fixture(autouse=True)
@@ -211,7 +211,7 @@ def test_sim_verify_stage_stores_outcomes_and_resumes(tmp_path):
     from goalgrasp_data.dataset.pipeline import load_pipeline
     from goalgrasp_data.dataset.reader import DatasetReader, dataset_info, validate_dataset
     from goalgrasp_data.dataset.runner import build_dataset
-    from goalgrasp_data.xarm.sim import OUTCOMES
+    from goalgrasp_data.physics.sim import OUTCOMES
 
     raw = {"schema_version": "1.0", "name": "simv", "seed": 3,
            "source": {"kind": "synth", "scenes": 2, "mix": {"single": 1}},

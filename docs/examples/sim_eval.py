@@ -13,7 +13,7 @@ import sys
 import time
 
 from goalgrasp_data.xarm.report import check_dataset
-from goalgrasp_data.xarm.sim import SimConfig
+from goalgrasp_data.physics.sim import SimConfig
 
 ds, which, out = sys.argv[1], sys.argv[2], sys.argv[3]
 cfg = {"new": SimConfig(), "legacy": SimConfig.legacy()}[which]

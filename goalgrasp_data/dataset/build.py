@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from goalgrasp_data.synth.source import synth_config_of
 from goalgrasp_data.dataset.pipeline import SPLITS, Pipeline, pipeline_from_dict
 from goalgrasp_data.dataset.record import SceneRecord, scene_arrays
 from goalgrasp_data.errors import GGDataError
@@ -57,20 +58,6 @@ def scene_split(seed: int, scene_id: str, fractions: dict) -> str:
     w = np.array([float(fractions[k]) for k in names])
     u = zlib.crc32(f"{seed}:{scene_id}".encode()) / 2**32
     return names[int(np.searchsorted(np.cumsum(w / w.sum()), u, side="right").clip(0, len(names) - 1))]
-
-
-def synth_config_of(src: dict):
-    """The ``SynthConfig`` of a synthetic source. The mix is put in the generator's own order
-    (single, multi, occluded) whatever the order of the keys in the file, so a config read back
-    from a dataset (stored with sorted keys) regenerates the same scenes."""
-    from goalgrasp_data.synth.compose import MIXES, SynthConfig
-
-    kw = {}
-    if src.get("mix"):
-        kw["mix"] = tuple((k, float(src["mix"][k])) for k in MIXES if k in src["mix"])
-    if src.get("multi_objects"):
-        kw["multi_objects"] = tuple(int(x) for x in src["multi_objects"])
-    return SynthConfig(**kw)
 
 
 class Worker:
@@ -216,9 +203,9 @@ class Worker:
 
     def _sim_verify(self, a: dict) -> np.ndarray:
         """Physics-verified labels: replay the ``sim_verify.top_k`` best accepted grasps of each
-        object matched to a ground-truth object (``xarm.sim``, its stated model) and return the
+        object matched to a ground-truth object (``physics.sim``, its stated model) and return the
         outcome per stored grasp (int8: -1 not replayed, else an index into ``sim.OUTCOMES``)."""
-        from goalgrasp_data.xarm.sim import OUTCOMES, GraspSim, hand_pose
+        from goalgrasp_data.physics.sim import OUTCOMES, GraspSim, hand_pose
 
         k = int((self.p.raw["sim_verify"] or {}).get("top_k", 5))
         n = len(a["grasps/score"])

@@ -268,7 +268,7 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(
         out.append(f"{where}/objects/gt_index: values must be in [-1, {ng - 1}], got {gi.min()}..{gi.max()}")
     so = arrays.get("grasps/sim/outcome")
     if so is not None and len(so):
-        from goalgrasp_data.xarm.sim import OUTCOMES
+        from goalgrasp_data.physics.sim import OUTCOMES
 
         if so.min() < -1 or so.max() >= len(OUTCOMES):
             out.append(f"{where}/grasps/sim/outcome: values must be -1 (not replayed) or an outcome index "

@@ -63,7 +63,7 @@ def _root_attrs(p: Pipeline) -> tuple[dict, list[tuple[str, str]]]:
              "filter_bits": json.dumps({str(k): v for k, v in FILTER_NAMES.items()}),
              "rcv_model": json.dumps(rcv, sort_keys=True)}
     if p.raw.get("sim_verify") is not None:
-        from goalgrasp_data.xarm.sim import OUTCOMES, SimConfig
+        from goalgrasp_data.physics.sim import OUTCOMES, SimConfig
 
         attrs["sim_outcomes"] = json.dumps(list(OUTCOMES))
         attrs["sim_config"] = json.dumps(asdict(SimConfig()), sort_keys=True)

@@ -36,7 +36,7 @@ from goalgrasp_data.geometry.box3d import Box3D, box_iou_3d, points_in_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.rcv.crossview import lift_box, lift_boxes
 from goalgrasp_data.rcv.labels import TABLE_SNAP_M, frustum_points, level_views
-from goalgrasp_data.rcv.train import VIEWS
+from goalgrasp_data.rcv.yolo_env import VIEWS
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"
 #: recursion levels. Measured on 16 held-out scenes (seed 999, shipped model): mean best IoU
@@ -70,7 +70,7 @@ class RCVModel:
 
     def __init__(self, model_dir: str | Path | None = None):
         from goalgrasp_data.config_io import load_json_file
-        from goalgrasp_data.rcv.train import ALL_VIEWS
+        from goalgrasp_data.rcv.yolo_env import ALL_VIEWS
         from goalgrasp_data.rcv.weights import check_folder, verify_weights, weights_file
 
         self.dir = Path(model_dir) if model_dir else DEFAULT_MODEL

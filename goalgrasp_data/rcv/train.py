@@ -17,53 +17,14 @@ from goalgrasp_data import __version__
 from goalgrasp_data.config_io import load_json_file
 from goalgrasp_data.errors import ConfigError
 
-#: model yaml per view: the top view predicts oriented boxes (its yaw), the others axis-aligned ones
-#: and the crop classifier a classification model
-MODEL_YAMLS = {"front": "yolov8n.yaml", "top": "yolov8n-obb.yaml", "side": "yolov8n.yaml",
-               "classify": "yolov8n-cls.yaml"}
-#: the views every model has
-VIEWS = ("front", "top", "side")
-#: the crop classifier: models without it vote on the class with the detectors alone
-OPTIONAL_VIEWS = ("classify",)
-ALL_VIEWS = VIEWS + OPTIONAL_VIEWS
+# the views, the model yamls and the offline set-up live in rcv.yolo_env (rcv.weights uses them
+# too); re-exported here, where scripts have imported them from
+from goalgrasp_data.rcv.yolo_env import (ALL_VIEWS, MODEL_YAMLS, OPTIONAL_VIEWS, VIEWS, cache_dir,  # noqa: F401
+                                         setup_ultralytics)
 
 
 def _has_view(labels_dir: Path, v: str) -> bool:
     return (labels_dir / v / "train").is_dir() if v == "classify" else (labels_dir / v / "data.yaml").is_file()
-
-
-def cache_dir() -> Path:
-    """Where ultralytics keeps its settings for us: ``$GG_DATA_CACHE`` or ``~/.cache/goalgrasp-data``
-    (never inside the package or a model folder)."""
-    return Path(os.environ.get("GG_DATA_CACHE", Path.home() / ".cache" / "goalgrasp-data")) / "ultralytics"
-
-
-def setup_ultralytics(config_dir: str | Path | None = None) -> None:
-    """Make ultralytics work offline before it is imported: no network, no auto-install, settings
-    in ``config_dir``, and a local font where it would download Arial.ttf (STACK.md)."""
-    config_dir = Path(config_dir) if config_dir is not None else cache_dir()
-    (config_dir / "Ultralytics").mkdir(parents=True, exist_ok=True)
-    os.environ["YOLO_OFFLINE"] = "1"
-    os.environ["YOLO_AUTOINSTALL"] = "0"
-    os.environ["YOLO_CONFIG_DIR"] = str(config_dir)
-    os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
-    import matplotlib
-
-    font = Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf"
-    for name in ("Arial.ttf", "Arial.Unicode.ttf"):
-        dst = config_dir / "Ultralytics" / name
-        if not dst.exists():
-            shutil.copyfile(font, dst)
-    from ultralytics import settings
-    from ultralytics.utils import torch_utils
-
-    settings.update({"sync": False})
-    # ultralytics resets torch to NUM_THREADS whenever it picks the CPU device: keep the count
-    # the process chose (all cores for training; 1 in a build worker, where two processes with
-    # two threads each on 2 cores made YOLO 10x slower)
-    import torch
-
-    torch_utils.NUM_THREADS = torch.get_num_threads()
 
 
 def data_hash(labels_dir: Path) -> str:

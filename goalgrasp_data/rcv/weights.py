@@ -213,7 +213,7 @@ def load_yolo(model_dir: Path, view: str, meta: dict):
     load would leave it (float32, eval mode; ultralytics fuses it at predict time)."""
     import torch
 
-    from goalgrasp_data.rcv.train import setup_ultralytics
+    from goalgrasp_data.rcv.yolo_env import setup_ultralytics
 
     setup_ultralytics()
     from ultralytics import YOLO
@@ -293,7 +293,7 @@ def convert_model_folder(src: str | Path, out: str | Path) -> dict:
     import torch
 
     from goalgrasp_data.config_io import load_json_file
-    from goalgrasp_data.rcv.train import ALL_VIEWS, setup_ultralytics
+    from goalgrasp_data.rcv.yolo_env import ALL_VIEWS, setup_ultralytics
 
     src, out = Path(src), Path(out)
     if src.resolve() == out.resolve():

@@ -169,7 +169,7 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
     scenes = []
     replay = None
     if sim:
-        from goalgrasp_data.xarm.sim import SceneReplayer
+        from goalgrasp_data.physics.sim import SceneReplayer
 
         replay = SceneReplayer(r, sim_config)
     for sid in tqdm(ids, desc="check-xarm", unit="scene", disable=not progress):

@@ -110,7 +110,7 @@ def make_objects(meshes_obj: list[tuple[np.ndarray, np.ndarray]], densities: lis
     """``SimObject``s from meshes (object frame, metres) and (density kg/m^3, source) per object."""
     import trimesh
 
-    from goalgrasp_data.xarm.convex import convex_parts
+    from goalgrasp_data.physics.convex import convex_parts
 
     out = []
     for i, (V, F) in enumerate(meshes_obj):          # per object: its own mesh and mass
@@ -454,7 +454,7 @@ class SceneReplayer:
         self.settle: list[dict] = []
 
     def _meshes(self, index: int):
-        from goalgrasp_data.dataset.build import synth_config_of
+        from goalgrasp_data.synth.source import synth_config_of
         from goalgrasp_data.synth.compose import make_scene
 
         return make_scene(self.catalogue, synth_config_of(self.raw["source"]), int(self.raw["seed"]), index)
