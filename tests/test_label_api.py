@@ -31,9 +31,14 @@ def caps(captures_src, tmp_path):
     return d
 
 
+def make_client(app, **kw):
+    """A client of the app as the tool's own page is: Host 127.0.0.1, the run's token on writes."""
+    return TestClient(app, base_url="http://127.0.0.1:8765", headers={"x-gg-token": app.state.token}, **kw)
+
+
 @pytest.fixture
 def client(caps):
-    return TestClient(create_app(caps))
+    return make_client(create_app(caps))
 
 
 def gt_doc(caps, cid):
@@ -66,13 +71,15 @@ def test_workflow_over_the_api(client, caps):
     doc = {"schema_version": "1.1.0", "image": "rgb.png", "objects": [dict(o, source="human")]}
     s = put(client, cid, doc, 0)
     assert s.status_code == 200, s.text
-    assert s.json()["doc"]["revision"] == 1 and s.json()["status"] == "labelled"
+    # a complete box does not make the image done: the user says when it is
+    assert s.json()["doc"]["revision"] == 1 and s.json()["status"] == "in progress"
     on_disk = read_labels_json(caps / cid / "labels.json")
     assert on_disk["objects"][0]["box_table"]["size"] == pytest.approx(b["size"], abs=1e-6)
+    assert put(client, cid, dict(doc, reviewed=True), 1).json()["status"] == "done"
     lst = client.get("/api/captures").json()
-    assert lst["progress"]["labelled"] == 1 and lst["progress"]["total"] == 3
+    assert lst["progress"]["done"] == 1 and lst["progress"]["total"] == 3
     assert lst["progress"]["per_class"] == {o["category"]: 1}
-    assert [c["status"] for c in lst["captures"]] == ["labelled", "empty", "empty"]
+    assert [c["status"] for c in lst["captures"]] == ["done", "empty", "empty"]
 
 
 def test_second_tab_cannot_overwrite(client, caps):
@@ -180,12 +187,13 @@ def test_atomic_write_leaves_no_partial_file(client, caps, monkeypatch):
 def test_export_import_round_trips(client, caps, tmp_path):
     for cid in ("scene_000000", "scene_000001"):
         d = gt_doc(caps, cid)
-        assert put(client, cid, {"schema_version": "1.1.0", "image": "rgb.png", "objects": d["objects"]}, 0).status_code == 200
+        assert put(client, cid, {"schema_version": "1.1.0", "image": "rgb.png", "reviewed": True,
+                                 "objects": d["objects"]}, 0).status_code == 200
     y = client.post("/api/export", json={"format": "yolo", "val_fraction": 0.0}).json()
     c = client.post("/api/export", json={"format": "coco"}).json()
     ydir, cfile = caps.parent / y["path"], caps.parent / c["path"]
     assert ydir.is_relative_to(caps / "exports") and (ydir / "data.yaml").is_file()
-    assert y["counts"]["train"] == 2 and c["counts"]["images"] == 3
+    assert y["counts"]["train"] == 2 and c["counts"]["images"] == 2 and y["skipped"] == {}
     coco = json.loads(cfile.read_text())
     assert {a["category_id"] for a in coco["annotations"]} <= set(range(1, 16))
 
@@ -234,7 +242,7 @@ def test_cvat_style_polygon_lines_become_boxes(client, caps):
 
 
 def test_model_suggestions_are_marked_as_model(client, caps):
-    r = client.post("/api/captures/scene_000000/suggest")
+    r = client.post("/api/captures/scene_000000/suggest", json={})
     assert r.status_code == 200, r.text
     sug = r.json()["suggestions"]
     assert sug, "the shipped model finds something in a multi-object scene"
@@ -266,9 +274,10 @@ def test_labelled_captures_become_rcv_training_sets(caps, tmp_path):
     from goalgrasp_data.rcv.labels import write_label_set
     from goalgrasp_data.synth.catalogue import load_catalogue
 
-    client = TestClient(create_app(caps))
+    client = make_client(create_app(caps))
     d = gt_doc(caps, "scene_000000")
-    assert put(client, "scene_000000", {"schema_version": "1.1.0", "image": "rgb.png", "objects": d["objects"]}, 0).status_code == 200
+    assert put(client, "scene_000000", {"schema_version": "1.1.0", "image": "rgb.png", "reviewed": True,
+                                        "objects": d["objects"]}, 0).status_code == 200
     for cid in ("scene_000001", "scene_000002"):                 # unlabelled real-style captures
         (caps / cid / "gt.json").unlink()
     out = tmp_path / "labels"
@@ -282,7 +291,7 @@ def test_labelled_captures_become_rcv_training_sets(caps, tmp_path):
     lines = (out / "front" / "labels" / "train" / "scene_000000.txt").read_text().split("\n")
     assert len([x for x in lines if x]) == n
     r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(tmp_path / "c.json")])
-    assert r.exit_code == 0 and "1 images" not in r.output and f"{n} boxes" in r.output
+    assert r.exit_code == 0 and f"1 images, {n} boxes" in r.output   # the done image only
 
 
 def test_label_command_serves_on_localhost(caps, tmp_path):
@@ -319,9 +328,10 @@ def test_label_command_serves_on_localhost(caps, tmp_path):
 
 
 def test_label_import_export_commands(caps, tmp_path):
-    client = TestClient(create_app(caps))
+    client = make_client(create_app(caps))
     d = gt_doc(caps, "scene_000001")
-    assert put(client, "scene_000001", {"schema_version": "1.1.0", "image": "rgb.png", "objects": d["objects"]}, 0).status_code == 200
+    assert put(client, "scene_000001", {"schema_version": "1.1.0", "image": "rgb.png", "reviewed": True,
+                                        "objects": d["objects"]}, 0).status_code == 200
     r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "yolo", "--out", str(tmp_path / "y")])
     assert r.exit_code == 0, r.output
     (caps / "scene_000001" / "labels.json").unlink()
@@ -329,3 +339,229 @@ def test_label_import_export_commands(caps, tmp_path):
     assert r.exit_code == 0 and f"added {len(d['objects'])} boxes to 1 images" in r.output, r.output
     r = CliRunner().invoke(main, ["label-import", str(caps), str(tmp_path / "y" / "data.yaml"), "--format", "yolo"])
     assert r.exit_code != 0 and "folder" in r.output
+
+
+# ---------- data integrity ----------
+
+def _level_doc(caps, cid):
+    """A one-object document with its levels, as the tool saves it."""
+    o = gt_doc(caps, cid)["objects"][0]
+    return {"schema_version": "1.1.0", "image": "rgb.png", "objects": [dict(o, source="human")]}
+
+
+@pytest.mark.parametrize("path, value, field", [
+    (("levels", 0, "top", 0), float("nan"), "levels/0/top/0"),            # the top box's centre
+    (("levels", 0, "top", 2), float("inf"), "levels/0/top/2"),            # its width
+    (("levels", 1, "top", 4), float("-inf"), "levels/1/top/4"),           # its angle
+    (("front", 1), float("nan"), "front/1"),
+    (("levels", 0, "view", "scale_m"), 1e308, "levels/0/view/scale_m"),   # finite, but lifts to inf
+    (("levels", 0, "view", "center_table", 2), 1e300, "levels/0/view/center_table"),
+])
+def test_non_finite_numbers_are_refused_before_anything_is_written(client, caps, path, value, field):
+    cid = "scene_000000"
+    good = _level_doc(caps, cid)
+    assert put(client, cid, good, 0).status_code == 200
+    before = (caps / cid / "labels.json").read_bytes()
+    doc = json.loads(json.dumps(good))
+    x = doc["objects"][0]
+    for k in path[:-1]:
+        x = x[k]
+    x[path[-1]] = value
+    # json.dumps writes NaN / Infinity literals (and 1e308 as it is), as a buggy or hostile page can
+    r = client.put(f"/api/captures/{cid}/labels", content=json.dumps({"base_revision": 1, "doc": doc}),
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert field in r.json()["detail"], r.json()["detail"]
+    assert (caps / cid / "labels.json").read_bytes() == before
+    got = client.get(f"/api/captures/{cid}/labels")
+    assert got.status_code == 200 and got.json()["doc"]["revision"] == 1
+
+
+def test_a_labels_file_holding_nan_is_named_not_a_500(client, caps):
+    cid = "scene_000001"
+    doc = _level_doc(caps, cid)
+    doc["objects"][0]["levels"][0]["top"][0] = float("nan")
+    (caps / cid / "labels.json").write_text(json.dumps(doc))      # e.g. written by an older version
+    before = (caps / cid / "labels.json").read_bytes()
+    r = client.get(f"/api/captures/{cid}/labels")
+    assert r.status_code == 422
+    d = r.json()["detail"]
+    assert f"{cid}/labels.json" in d and "objects/0/levels/0/top/0" in d and "move the file away" in d
+    assert put(client, cid, _level_doc(caps, cid), 0).status_code == 422
+    assert (caps / cid / "labels.json").read_bytes() == before
+    st = {c["id"]: c for c in client.get("/api/captures").json()["captures"]}[cid]
+    assert st["status"] == "error" and "NaN" in st["error"].replace("nan", "NaN")
+
+
+def test_the_store_never_writes_nan(caps):
+    from goalgrasp_data.errors import CaptureError
+    from goalgrasp_data.label.store import LabelStore
+
+    store = LabelStore(caps)
+    with pytest.raises(CaptureError, match="not saved"):
+        store.write("scene_000000", {"schema_version": "1.1.0", "image": "rgb.png", "objects": [], "x": float("inf")}, 0)
+    assert not (caps / "scene_000000" / "labels.json").exists()
+
+
+def test_body_and_object_limits_give_413(caps):
+    client = make_client(create_app(caps, max_body_bytes=100_000, max_objects=20))
+    cid = "scene_000000"
+    obj = lambda i: {"id": i, "category": "apple", "front": [1, 1, 9, 9], "levels": []}   # noqa: E731
+    big = {"schema_version": "1.1.0", "image": "rgb.png", "objects": [obj(i) for i in range(1, 3001)]}
+    r = put(client, cid, big, 0)
+    assert r.status_code == 413 and "limit" in r.json()["detail"] and "--max-body-mb" in r.json()["detail"]
+    # a body without Content-Length (chunked) is counted as it arrives
+    data = json.dumps({"base_revision": 0, "doc": big}).encode()
+    r = client.put(f"/api/captures/{cid}/labels", content=iter([data[i:i + 4096] for i in range(0, len(data), 4096)]),
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    many = {"schema_version": "1.1.0", "image": "rgb.png", "objects": [obj(i) for i in range(1, 22)]}
+    r = put(client, cid, many, 0)
+    assert r.status_code == 413 and "21 objects" in r.json()["detail"] and "--max-objects" in r.json()["detail"]
+    files = {"data.yaml": "names: [apple]", "labels/scene_000000.txt": "".join(
+        f"0 {0.02 + 0.03 * i:.3f} 0.5 0.02 0.02\n" for i in range(25))}
+    r = client.post("/api/import", json={"format": "yolo", "files": files})
+    assert r.status_code == 413 and "25 objects" in r.json()["detail"]
+    assert not (caps / cid / "labels.json").exists()
+    many["objects"] = many["objects"][:20]
+    assert put(client, cid, many, 0).status_code == 200                  # at the limit: saved
+
+
+# ---------- security ----------
+
+@pytest.mark.parametrize("host", ["evil.example", "evil.example:8765", "127.0.0.1.evil.example", "[::2]:8765"])
+def test_requests_for_another_host_are_refused(client, caps, host):
+    cid = "scene_000000"
+    r = client.get(f"/api/captures/{cid}/labels", headers={"host": host})
+    assert r.status_code == 400 and "--allow-host" in r.json()["detail"]
+    r = client.put(f"/api/captures/{cid}/labels", json={"base_revision": 0, "doc": _level_doc(caps, cid)},
+                   headers={"host": host})
+    assert r.status_code == 400
+    assert client.get("/", headers={"host": host}).status_code == 400
+    assert not (caps / cid / "labels.json").exists()
+
+
+def test_the_bound_hosts_are_accepted(caps):
+    app = create_app(caps, host="10.1.2.3", allow_hosts=["labeller.lan"])
+    c = make_client(app)
+    for h in ("127.0.0.1:8765", "localhost", "LOCALHOST:1", "[::1]:8765", "10.1.2.3:8765", "labeller.lan"):
+        assert c.get("/api/config", headers={"host": h}).status_code == 200, h
+    assert c.get("/api/config", headers={"host": "10.1.2.4"}).status_code == 400
+
+
+def test_writes_need_json_the_token_and_our_origin(client, caps):
+    cid = "scene_000000"
+    url = f"/api/captures/{cid}/labels"
+    body = json.dumps({"base_revision": 0, "doc": _level_doc(caps, cid)})
+    token = client.app.state.token
+    cases = [  # (headers, status): what a page of another origin can send without a preflight, and more
+        ({"content-type": "text/plain", "x-gg-token": token}, 415),
+        ({"content-type": "application/x-www-form-urlencoded", "x-gg-token": token}, 415),
+        ({"content-type": "application/json", "x-gg-token": ""}, 403),
+        ({"content-type": "application/json", "x-gg-token": "guessed"}, 403),
+        ({"content-type": "application/json", "x-gg-token": token, "origin": "http://evil.example"}, 403),
+        ({"content-type": "application/json", "x-gg-token": token, "origin": "http://127.0.0.1:9999"}, 403),
+        ({"content-type": "application/json", "x-gg-token": token, "origin": "null"}, 403),
+    ]
+    bare = TestClient(client.app, base_url="http://127.0.0.1:8765")        # no default token header
+    for headers, status in cases:
+        for method, path in (("PUT", url), ("POST", "/api/import"), ("POST", f"/api/captures/{cid}/suggest"),
+                             ("POST", "/api/export")):
+            r = bare.request(method, path, content=body, headers=headers)
+            assert r.status_code == status, (headers, path, r.text)
+    assert not (caps / cid / "labels.json").exists() and not (caps / "exports").exists()
+    ok = bare.put(url, content=body, headers={"content-type": "application/json; charset=utf-8", "x-gg-token": token,
+                                              "origin": "http://127.0.0.1:8765"})
+    assert ok.status_code == 200, ok.text
+    # GET needs no token (it changes nothing); the page learns the token from the config
+    assert bare.get("/api/config").json()["token"] == token
+    assert create_app(caps).state.token != token                          # minted per server run
+
+
+def test_links_out_of_the_captures_folder_are_refused(client, caps, tmp_path):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    shutil.copyfile(caps / "scene_000000" / "rgb.png", outside / "secret.png")
+    for cid in ("scene_000000", "scene_000001"):
+        assert put(client, cid, dict(_level_doc(caps, cid), reviewed=True), 0).status_code == 200
+    (caps / "scene_000000" / "rgb.png").unlink()
+    (caps / "scene_000000" / "rgb.png").symlink_to(outside / "secret.png")
+    before = (caps / "scene_000000" / "labels.json").read_bytes()
+    cid = "scene_000000"
+    for r in (client.get(f"/api/captures/{cid}/image"), client.get(f"/api/captures/{cid}/labels"),
+              client.post(f"/api/captures/{cid}/views", json={"front": [10, 10, 100, 100], "levels": []}),
+              put(client, cid, _level_doc(caps, cid), 1)):
+        assert r.status_code == 403, r.text
+        assert "scene_000000/rgb.png" in r.json()["detail"] and "outside" in r.json()["detail"]
+    assert (caps / cid / "labels.json").read_bytes() == before
+    # a link that stays inside the folder is fine
+    (caps / "scene_000001" / "rgb.png").rename(caps / "scene_000001" / "rgb_orig.png")
+    (caps / "scene_000001" / "rgb.png").symlink_to("rgb_orig.png")
+    assert client.get("/api/captures/scene_000001/image").status_code == 200
+    # a labels.json linked out of the folder is not written through
+    (caps / "scene_000002" / "labels.json").symlink_to(outside / "labels.json")
+    assert put(client, "scene_000002", {"schema_version": "1.1.0", "image": "rgb.png", "objects": []}, 0).status_code == 403
+    assert not (outside / "labels.json").exists()
+    # one refused capture: the exports skip it, say so, and export the rest
+    for fmt in ("yolo", "coco"):
+        r = client.post("/api/export", json={"format": fmt})
+        assert r.status_code == 200, r.text
+        assert set(r.json()["skipped"]) == {"scene_000000", "scene_000002"} and r.json()["counts"]["images"] == 1
+    r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(tmp_path / "c.json")])
+    assert r.exit_code == 0 and "warning: skipped scene_000000" in r.output and "1 images" in r.output, r.output
+    assert [im["file_name"] for im in json.loads((tmp_path / "c.json").read_text())["images"]] == ["scene_000001/rgb.png"]
+
+
+# ---------- semantics ----------
+
+def test_done_is_what_the_user_says_and_both_exports_agree(client, caps, tmp_path):
+    full = gt_doc(caps, "scene_000000")
+    assert len(full["objects"]) >= 2
+    one = {"schema_version": "1.1.0", "image": "rgb.png", "objects": full["objects"][:1]}    # 1 of N labelled
+    assert put(client, "scene_000000", one, 0).json()["status"] == "in progress"
+    assert put(client, "scene_000001", {"schema_version": "1.1.0", "image": "rgb.png", "reviewed": True,
+                                        "objects": []}, 0).json()["status"] == "done"     # nothing on it: a negative
+    # scene_000002 never touched
+    lst = client.get("/api/captures").json()
+    assert [c["status"] for c in lst["captures"]] == ["in progress", "done", "empty"]
+    assert lst["progress"]["done"] == 1
+
+    def exported(include):
+        y = client.post("/api/export", json={"format": "yolo", "include": include, "val_fraction": 0.0}).json()
+        c = client.post("/api/export", json={"format": "coco", "include": include}).json()
+        ydir, coco = caps.parent / y["path"], json.loads((caps.parent / c["path"]).read_text())
+        y_ids = sorted(p.stem for p in ydir.glob("labels/*/*.txt"))
+        c_ids = sorted(im["file_name"].split("/")[0] for im in coco["images"])
+        assert y_ids == c_ids                                                 # the same images in both
+        assert y["counts"]["objects"] == c["counts"]["objects"] == len(coco["annotations"])
+        return y_ids, len(coco["annotations"])
+
+    assert exported("done") == (["scene_000001"], 0)
+    assert exported("all") == (["scene_000000", "scene_000001"], 1)
+    assert client.post("/api/export", json={"format": "coco", "include": "some"}).status_code == 422
+    r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(tmp_path / "a.json"),
+                                  "--include", "all"])
+    assert r.exit_code == 0 and "2 images, 1 boxes" in r.output, r.output
+
+
+def test_suggestions_take_a_score_threshold(client):
+    lo = client.post("/api/captures/scene_000000/suggest", json={"min_score": 0.0}).json()
+    hi = client.post("/api/captures/scene_000000/suggest", json={"min_score": 0.6}).json()
+    assert lo["suggestions"] and all(s["score"] >= 0.6 for s in hi["suggestions"])
+    assert len(hi["suggestions"]) < len(lo["suggestions"])
+    assert any(s["score"] < 0.1 for s in lo["suggestions"])            # the point proposals, at 0.02
+    assert client.post("/api/captures/scene_000000/suggest", json={"min_score": 2}).status_code == 422
+    st = client.get("/api/model").json()
+    assert st["phase"] == "ready" and st["load_s"] > 0
+
+
+def test_views_carry_the_side_view_cues(client, caps):
+    from goalgrasp_data.rcv.labels import VIEW_SCALE_M
+
+    o = gt_doc(caps, "scene_000000")["objects"][0]
+    v = client.post("/api/captures/scene_000000/views", json={"front": o["front"], "levels": []}).json()
+    cues = v["cues"]
+    assert cues["camera"] == {"top": "bottom", "side": "left"}
+    assert cues["bar_px"] == pytest.approx(0.05 / VIEW_SCALE_M)
+    # the ground line is the side box's bottom for an object standing on the table (z = 0)
+    assert cues["ground_v"] == pytest.approx(o["levels"][0]["side"][3], abs=3)

@@ -642,13 +642,22 @@ if __name__ == "__main__":
 @main.command("label")
 @click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
 @click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
-              help="RCV model folder for pre-labels (default: the shipped model).")
+              help="RCV model folder for pre-labels (default: the shipped model). Loaded once, at start.")
 @click.option("--port", type=click.IntRange(1, 65535), default=8765, show_default=True)
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to bind. The default serves this machine only; 0.0.0.0 exposes the labels to the network.")
+@click.option("--allow-host", "allow_hosts", multiple=True, metavar="NAME",
+              help="Another host name the page may be opened at (besides 127.0.0.1, localhost, [::1] and --host); "
+                   "repeatable. Requests naming any other host are refused (DNS rebinding).")
 @click.option("--keys", "keys_file", type=click.Path(dir_okay=False, exists=True), default=None,
               help="YAML 'action: key' overriding the keyboard shortcuts (see docs/labelling.md).")
-def label_cmd(captures_dir, model_dir, port, host, keys_file):
+@click.option("--max-body-mb", type=click.FloatRange(0.01, 4096), default=16.0, show_default=True,
+              help="Largest request body (a save, an import) in MB; larger ones get HTTP 413.")
+@click.option("--max-objects", type=click.IntRange(1, 10 ** 6), default=500, show_default=True,
+              help="Most objects one image may hold; a save or import beyond gets HTTP 413.")
+@click.option("--model-threads", type=click.IntRange(0, 256), default=1, show_default=True,
+              help="torch threads of the model thread (0: torch's default). 1 is fastest on a busy 2-core machine.")
+def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_body_mb, max_objects, model_threads):
     """Label 2D boxes in the browser: RGB image, then the top and side projections of each box's
     frustum, level by level (the paper's Sec. IV). Writes CAPTURE/labels.json, which
     `gg-data rcv labels` turns into RCV training sets.
@@ -661,12 +670,15 @@ def label_cmd(captures_dir, model_dir, port, host, keys_file):
     from goalgrasp_data.label.app import create_app, load_keys
 
     try:
-        app = create_app(captures_dir, model_dir, load_keys(keys_file))
+        app = create_app(captures_dir, model_dir, load_keys(keys_file), host=host, allow_hosts=allow_hosts,
+                         max_body_bytes=int(max_body_mb * 1e6), max_objects=max_objects, preload_model=True,
+                         model_threads=model_threads)
     except GGDataError as e:
         _fail(e)
     import uvicorn
 
-    click.echo(f"labelling {captures_dir}: open http://{host}:{port}  (Ctrl-C to stop)")
+    shown = f"[{host}]" if ":" in host else ("127.0.0.1" if host in ("0.0.0.0", "::") else host)
+    click.echo(f"labelling {captures_dir}: open http://{shown}:{port}  (Ctrl-C to stop; the model loads in the background)")
     uvicorn.run(app, host=host, port=port, log_level="warning")
 
 
@@ -674,9 +686,14 @@ def label_cmd(captures_dir, model_dir, port, host, keys_file):
 @click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
 @click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True)
 @click.option("--out", "out", required=True, type=click.Path(), help="Folder (yolo) or .json file (coco) to write.")
-@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="YOLO: share of images in val (by name hash).")
-def label_export_cmd(captures_dir, fmt, out, val_fraction):
+@click.option("--val-fraction", type=click.FloatRange(0, 1), default=0.2, show_default=True,
+              help="YOLO: share of images in val (by name hash).")
+@click.option("--include", type=click.Choice(["done", "all"]), default="done", show_default=True,
+              help="done: the images marked done (key r); all: also images with boxes that are not done yet.")
+def label_export_cmd(captures_dir, fmt, out, val_fraction, include):
     """Export the RGB labels as a YOLO dataset (ultralytics data.yaml layout) or a COCO file.
+    Both take the same images: those marked done, unless --include all. A capture that cannot be
+    read is skipped with a warning; the others are exported.
 
     \b
     Example:
@@ -684,21 +701,24 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction):
       gg-data label-export captures/ --format coco --out rgb.json
     """
     from goalgrasp_data.label import interchange
+    from goalgrasp_data.label.document import export_docs
     from goalgrasp_data.label.store import LabelStore
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     try:
         store = LabelStore(captures_dir)
         docs, bad = store.read_all()
-        if bad:
-            raise GGDataError("unreadable labels, fix them first: " + "; ".join(bad.values()))
         classes = load_catalogue().names()
+        docs = export_docs(docs, include)
         if fmt == "yolo":
             c = interchange.export_yolo(store, docs, classes, out, val_fraction)
-            click.echo(f"wrote {out}: {c['train']} train / {c['val']} val images, {c['objects']} boxes")
+            msg = f"wrote {out}: {c['train']} train / {c['val']} val images, {c['objects']} boxes"
         else:
             c = interchange.export_coco(store, docs, classes, out)
-            click.echo(f"wrote {out}: {c['images']} images, {c['objects']} boxes")
+            msg = f"wrote {out}: {c['images']} images, {c['objects']} boxes"
+        for cid, why in sorted({**bad, **c["skipped"]}.items()):
+            click.echo(f"warning: skipped {cid}: {why}", err=True)
+        click.echo(msg + ("" if include == "all" else " (images marked done; --include all for the rest)"))
     except GGDataError as e:
         _fail(e)
 

@@ -2,27 +2,39 @@
 
 Endpoints (all JSON; a capture id is a folder name under the captures root):
 
-* ``GET /api/config`` classes, recursion levels, keyboard shortcuts, whether a model is loaded.
-* ``GET /api/captures`` every capture with its status, reviewed flag and object count, and progress.
+* ``GET /api/config`` classes, recursion levels, keyboard shortcuts, the model, limits, and the
+  write token of this server run.
+* ``GET /api/captures`` every capture with its status (``empty``, ``in progress``, ``done``),
+  object count, and progress.  ``GET /api/model`` the model's phase (loading, running...).
 * ``GET /api/captures/{id}/image`` the RGB image.  ``GET /api/captures/{id}/labels`` its labels.
 * ``PUT /api/captures/{id}/labels`` ``{"base_revision": n, "doc": {...}}``: checked, then saved
   atomically; 409 if the file moved on past ``n`` (another tab saved), 422 if the document is bad.
 * ``POST /api/captures/{id}/views`` ``{"front": [u0, v0, u1, v1], "levels": [...]}``: the next
   level's top and side projections (or the final box), ``views.next_level``.
-* ``POST /api/captures/{id}/suggest`` model pre-labels (``views.suggestions``).
-* ``POST /api/export`` ``{"format": "yolo" | "coco"}``: writes under ``ROOT/exports/``.
+* ``POST /api/captures/{id}/suggest`` ``{"min_score": s}``: model pre-labels (``views.suggestions``).
+* ``POST /api/export`` ``{"format": "yolo" | "coco", "include": "done" | "all"}``: writes under
+  ``ROOT/exports/``; captures that cannot be read are skipped and listed.
 * ``POST /api/import`` ``{"format": ..., "files": {name: text}}``: merges RGB boxes (interchange).
 
-Errors: 400 a bad capture name (a path), 404 no such capture, 409 a stale save, 422 bad input
-(corrupt image, missing depth, bad JSON), each with ``detail`` naming the file or field; nothing is
-written on an error.
+A local server is still a server: any web page the user opens may send requests to 127.0.0.1.
+So (``Guard``) every request must name one of the hosts the server is bound for in its ``Host``
+header (DNS rebinding), every write (any method but GET / HEAD) must be ``application/json``
+and carry this run's token in ``X-GG-Token`` (a header no other origin can send without a CORS
+preflight, which the server never grants), a write with an ``Origin`` must come from the
+server's own origin, and a body is at most ``max_body_bytes``.
+
+Errors: 400 a bad capture name (a path) or host, 403 a refused write or a link out of the
+captures folder, 404 no such capture, 409 a stale save, 413 a body or document over the limits,
+415 a write that is not JSON, 422 bad input (corrupt image, missing depth, bad JSON, NaN), each
+with ``detail`` naming the file or field; nothing is written on an error.
 """
 
 from __future__ import annotations
 
+import json
+import secrets
 import time
 from pathlib import Path
-
 
 from goalgrasp_data.errors import CaptureError, GGDataError
 from goalgrasp_data.resources import data_dir
@@ -33,8 +45,14 @@ DEFAULT_KEYS = {
     "draw": "b", "next": "n", "previous": "p", "next_unlabelled": "u", "save": "ctrl+s",
     "undo": "ctrl+z", "redo": "ctrl+y", "delete": "Delete", "accept_suggestion": "a",
     "suggest": "m", "reviewed": "r", "rotate_left": "[", "rotate_right": "]", "reset_zoom": "0",
-    "next_object": "Tab", "cancel": "Escape",
+    "next_object": "Tab", "cancel": "Escape", "class_picker": "c",
 }
+#: hosts every server accepts (loopback); the ``--host`` it binds and ``--allow-host`` add to them
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+TOKEN_HEADER = "x-gg-token"
+#: limits of one request (configurable: ``gg-data label --max-body-mb / --max-objects``)
+DEFAULT_MAX_BODY_BYTES = 16 * 1024 * 1024
+DEFAULT_MAX_OBJECTS = 500
 
 
 def load_keys(path: str | Path | None) -> dict:
@@ -62,18 +80,117 @@ def load_keys(path: str | Path | None) -> dict:
     return keys
 
 
+def host_of(value: str) -> str:
+    """The host name of a ``Host`` or ``Origin`` value, lower case, without port or brackets
+    (``[::1]:8765`` -> ``::1``, ``LocalHost:80`` -> ``localhost``, ``http://a:1`` -> ``a``)."""
+    v = value.strip().lower()
+    if "://" in v:
+        v = v.split("://", 1)[1].split("/", 1)[0]
+    if v.startswith("["):
+        return v[1:v.index("]")] if "]" in v else v
+    return v.rsplit(":", 1)[0] if v.count(":") == 1 else v
+
+
+class Guard:
+    """ASGI middleware in front of the app (module docstring): the Host check, the body limit,
+    and, for writes, the JSON content type, the token, the Origin, and no NaN / Infinity in the
+    body (422 naming the field, before any handler runs). Refusals are counted in ``refused``
+    (reason -> count) so a test can see that a request arrived and was turned away."""
+
+    def __init__(self, app, hosts: set[str], token: str, max_body_bytes: int):
+        self.app, self.hosts, self.token, self.max_body = app, hosts, token, int(max_body_bytes)
+        self.refused: dict[str, int] = {}
+
+    async def _refuse(self, send, status: int, reason: str, detail: str):
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        host = headers.get("host", "")
+        if host_of(host) not in self.hosts:
+            return await self._refuse(send, 400, "host", f"Host {host!r} is not one this server is bound for "
+                                      f"({', '.join(sorted(self.hosts))}); open the tool at one of those, or start it "
+                                      f"with --allow-host NAME")
+        if scope["method"] in ("GET", "HEAD"):
+            return await self.app(scope, receive, send)
+        origin = headers.get("origin")
+        if origin is not None and (origin == "null" or host_of(origin) != host_of(host)
+                                   or origin.split("://", 1)[-1].rstrip("/") != host.lower()):
+            return await self._refuse(send, 403, "origin", f"a write from {origin} was refused: only the tool's own page "
+                                      f"(http://{host}) may change labels")
+        ctype = headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype != "application/json":
+            return await self._refuse(send, 415, "content-type", f"writes must be application/json, got {ctype or 'none'!r}")
+        if not secrets.compare_digest(headers.get(TOKEN_HEADER, ""), self.token):
+            return await self._refuse(send, 403, "token", "this write lacks the token of this server run "
+                                      f"({TOKEN_HEADER} header, given by GET /api/config to the tool's page); reload the page")
+        n = headers.get("content-length")
+        if n is not None and n.isdigit() and int(n) > self.max_body:
+            return await self._refuse(send, 413, "size", _too_big(int(n), self.max_body))
+        chunks, size = [], 0
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            chunks.append(msg.get("body", b""))
+            size += len(chunks[-1])
+            if size > self.max_body:
+                return await self._refuse(send, 413, "size", _too_big(size, self.max_body, "at least "))
+            if not msg.get("more_body"):
+                break
+        body = b"".join(chunks)
+        try:
+            parsed = json.loads(body) if body else None
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+            return await self._refuse(send, 422, "json", f"the body is not JSON ({e}); nothing was written")
+        from goalgrasp_data.label.document import first_non_finite
+
+        bad = first_non_finite(parsed)
+        if bad:
+            return await self._refuse(send, 422, "non-finite", f"{bad[0]}: {bad[1]} is not a finite number (JSON has no "
+                                      "NaN or Infinity); nothing was written")
+        sent = False
+
+        async def replay():
+            nonlocal sent
+            if sent:
+                return await receive()
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        return await self.app(scope, replay, send)
+
+
+def _too_big(n: int, limit: int, pre: str = "") -> str:
+    return (f"the request is {pre}{n / 1e6:.1f} MB, over this server's limit of {limit / 1e6:.1f} MB; nothing was "
+            f"written (start the tool with a larger --max-body-mb, or split the import)")
+
+
 def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, keys: dict | None = None,
-               classes: list[str] | None = None):
-    """The FastAPI app over ``captures_dir``. ``model_dir``: an RCV model for pre-labels (None: the
-    shipped model if its classes match, loaded on first use)."""
+               classes: list[str] | None = None, *, host: str = "127.0.0.1", allow_hosts=(),
+               max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, max_objects: int = DEFAULT_MAX_OBJECTS,
+               preload_model: bool = False, model_threads: int = 1):
+    """The app over ``captures_dir`` (an ASGI app: ``Guard`` around FastAPI). ``model_dir``: an
+    RCV model for pre-labels (None: the shipped model if its classes match), loaded at start when
+    ``preload_model``, else on first use, and run on one thread of ``model_threads`` torch threads
+    (``label.model``). ``host`` is the address the server binds; it, the loopback names and
+    ``allow_hosts`` are the hosts accepted. ``max_body_bytes`` bounds a request body and
+    ``max_objects`` the objects of one image (413 beyond)."""
     from fastapi import Body, FastAPI, HTTPException, Request
     from fastapi.responses import FileResponse, JSONResponse
     from fastapi.staticfiles import StaticFiles
 
     from goalgrasp_data.label import interchange
-    from goalgrasp_data.label.document import check_doc, doc_status, progress
-    from goalgrasp_data.label.store import Conflict, Forbidden, LabelStore, NotFound
-    from goalgrasp_data.label.views import SceneCache, box_json, final_box, next_level, suggestions
+    from goalgrasp_data.label.document import check_doc, doc_status, export_docs, incomplete, progress
+    from goalgrasp_data.label.model import ModelRunner
+    from goalgrasp_data.label.store import Conflict, Forbidden, LabelStore, NotFound, Outside
+    from goalgrasp_data.label.views import SceneCache, box_json, final_box, next_level
     from goalgrasp_data.rcv.labels import LEVELS
     from goalgrasp_data.synth.catalogue import load_catalogue
 
@@ -81,10 +198,17 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     cache = SceneCache()
     classes = list(classes or load_catalogue().names())
     keys = dict(keys or DEFAULT_KEYS)
-    state: dict = {"model": None}
+    runner = ModelRunner(model_dir, classes, model_threads)
+    if preload_model:
+        runner.load()
+    token = secrets.token_urlsafe(24)
     app = FastAPI(title="gg-data label", docs_url="/api/docs", openapi_url="/api/openapi.json")
 
     def status_of(e: Exception) -> int:
+        if isinstance(e, interchange.LabelTooLarge):
+            return 413
+        if isinstance(e, Outside):
+            return 403
         if isinstance(e, Forbidden):
             return 400
         if isinstance(e, NotFound):
@@ -93,10 +217,12 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             return 409
         return 422
 
+    def clean(msg: str) -> str:
+        return msg.replace(str(store.root.parent) + "/", "")
+
     @app.exception_handler(GGDataError)
     async def _gg_error(request: Request, e: GGDataError):
-        msg = str(e).replace(str(store.root.parent) + "/", "")
-        body = {"detail": msg}
+        body = {"detail": clean(str(e))}
         if isinstance(e, Conflict):
             body["current"] = e.current
         return JSONResponse(body, status_code=status_of(e))
@@ -110,38 +236,36 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         except ValueError as e:
             raise CaptureError(f"{cid}/", str(e)) from None
 
-    def model():
-        if state["model"] is None:
-            from goalgrasp_data.rcv.detect import RCVModel
-
-            m = RCVModel(model_dir)
-            missing = sorted(set(m.classes) - set(classes))
-            if missing:
-                raise CaptureError(model_dir or "the shipped model", f"model classes {missing} are not label classes")
-            state["model"] = m
-        return state["model"]
-
     @app.get("/api/config")
     def config():
         return {"classes": classes, "levels": LEVELS, "keys": keys, "root": store.root.name,
-                "model": str(model_dir) if model_dir else "shipped RCV model"}
+                "model": str(model_dir) if model_dir else "shipped RCV model", "token": token,
+                "token_header": TOKEN_HEADER, "min_score": runner.detect_conf,
+                "limits": {"max_body_bytes": max_body_bytes, "max_objects": max_objects}}
+
+    @app.get("/api/model")
+    def model_status():
+        return runner.status()
+
+    def item(cid: str, d: dict) -> dict:
+        return {"id": cid, "status": doc_status(d), "reviewed": bool(d.get("reviewed")),
+                "objects": len(d.get("objects", [])), "incomplete": incomplete(d)}
 
     @app.get("/api/captures")
     def captures():
         docs, bad = store.read_all()
-        items = [{"id": cid, "status": doc_status(d), "reviewed": bool(d.get("reviewed")),
-                  "objects": len(d.get("objects", []))} for cid, d in docs.items()]
-        items += [{"id": cid, "status": "error", "error": msg.replace(str(store.root.parent) + "/", ""),
-                   "reviewed": False, "objects": 0} for cid, msg in bad.items()]
+        items = [item(cid, d) for cid, d in docs.items()]
+        items += [{"id": cid, "status": "error", "error": clean(msg), "reviewed": False, "objects": 0, "incomplete": 0}
+                  for cid, msg in bad.items()]
         items.sort(key=lambda x: x["id"])
         return {"captures": items, "progress": progress(docs), "unreadable": len(bad)}
 
     @app.get("/api/captures/{cid}/image")
     def image(cid: str):
-        scene, _ = scene_of(cid)                      # refuses a corrupt capture with a 422
+        scene_of(cid)                                   # refuses a corrupt capture with a 422
         from goalgrasp_data.scene.capture_io import find_rgb
 
-        p = find_rgb(store.folder(cid))
+        p = store.file(cid, find_rgb(store.folder(cid)).name)
         return FileResponse(p, media_type="image/png" if p.suffix == ".png" else "image/jpeg",
                             headers={"Cache-Control": "no-cache"})
 
@@ -169,16 +293,25 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         doc = body["doc"]
         if not isinstance(doc, dict):
             raise HTTPException(422, "doc must be a labels.json object")
+        n = len(doc.get("objects") or [])
+        if n > max_objects:
+            raise HTTPException(413, f"{cid}/labels.json not saved: {n} objects, over this server's limit of "
+                                f"{max_objects} per image (start the tool with a larger --max-objects)")
         doc = dict(doc)
         doc.pop("revision", None)
         doc.setdefault("schema_version", "1.1.0")
         problems = check_doc(doc, classes, scene.camera.width, scene.camera.height)
         if problems:
             raise HTTPException(422, f"{cid}/labels.json not saved: " + "; ".join(problems[:5]))
-        for o in doc["objects"]:                       # the lifted box is derived: recompute it
+        import numpy as np
+
+        for i, o in enumerate(doc["objects"]):         # the lifted box is derived: recompute it
             b = final_box(T, o)
             if b is None:
                 o.pop("box_table", None)
+            elif not all(np.isfinite(a).all() for a in (b.center, b.size, b.R)):
+                raise HTTPException(422, f"{cid}/labels.json not saved: objects/{i}/levels/{len(o['levels']) - 1} "
+                                    "lifts to a box with non-finite numbers (check its view's scale_m and center_table)")
             else:
                 o["box_table"] = box_json(b)
         saved = store.write(cid, doc, body["base_revision"])
@@ -203,32 +336,44 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         return out
 
     @app.post("/api/captures/{cid}/suggest")
-    def suggest(cid: str):
+    def suggest(cid: str, body: dict = Body(default={})):
         scene, T = scene_of(cid)
+        t = (body or {}).get("min_score")
+        if t is not None and (not isinstance(t, (int, float)) or not 0 <= t <= 1):
+            raise HTTPException(422, f"min_score must be a number in [0, 1], got {t!r}")
         t0 = time.perf_counter()
-        sug = suggestions(scene, T, model())
+        sug = runner.suggest(scene, T, t)
         for s in sug:
             s["feedback"] = _box_feedback(scene, T, s)
-        return {"suggestions": sug, "server_ms": round(1000 * (time.perf_counter() - t0), 1)}
+        st = runner.status()
+        return {"suggestions": sug, "server_ms": round(1000 * (time.perf_counter() - t0), 1),
+                "min_score": runner.detect_conf if t is None else t, "model_load_s": st["load_s"]}
 
     @app.post("/api/export")
     def export(body: dict = Body(...)):
-        fmt = body.get("format")
+        fmt, include = body.get("format"), body.get("include", "done")
+        if fmt not in ("yolo", "coco"):
+            raise HTTPException(422, f"format must be 'yolo' or 'coco', got {fmt!r}")
+        if include not in ("done", "all"):
+            raise HTTPException(422, f"include must be 'done' or 'all', got {include!r}")
+        vf = body.get("val_fraction", 0.2)
+        if not isinstance(vf, (int, float)) or not 0 <= vf <= 1:
+            raise HTTPException(422, f"val_fraction must be a number in [0, 1], got {vf!r}")
         docs, bad = store.read_all()
-        if bad:
-            raise HTTPException(422, "cannot export while labels are unreadable: " + "; ".join(bad.values()))
-        stamp = time.strftime("%Y%m%d-%H%M%S")
         out_dir = store.root / "exports"
+        if out_dir.is_symlink() or (out_dir.exists() and not store.inside(out_dir)):
+            raise Outside(f"{store.root.name}/exports is a link; exports are written only inside the captures folder")
         out_dir.mkdir(exist_ok=True)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        docs = export_docs(docs, include)
         if fmt == "yolo":
             out = out_dir / f"yolo-{stamp}"
-            counts = interchange.export_yolo(store, docs, classes, out, float(body.get("val_fraction", 0.2)))
-        elif fmt == "coco":
+            counts = interchange.export_yolo(store, docs, classes, out, float(vf))
+        else:
             out = out_dir / f"coco-{stamp}.json"
             counts = interchange.export_coco(store, docs, classes, out)
-        else:
-            raise HTTPException(422, f"format must be 'yolo' or 'coco', got {fmt!r}")
-        return {"path": store.rel(out), "counts": counts}
+        skipped = {cid: clean(m) for cid, m in bad.items()} | counts.pop("skipped", {})
+        return {"path": store.rel(out), "counts": counts, "include": include, "skipped": dict(sorted(skipped.items()))}
 
     @app.post("/api/import")
     def import_(body: dict = Body(...)):
@@ -245,16 +390,21 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             boxes, unmatched = interchange.parse_coco(text, classes, set(ids), name)
         else:
             raise HTTPException(422, f"format must be 'yolo' or 'coco', got {fmt!r}")
-        return interchange.apply_import(store, boxes, unmatched)
+        return interchange.apply_import(store, boxes, unmatched, max_objects)
 
     app.state.store = store
+    app.state.runner = runner
+    app.state.token = token
     app.mount("/", StaticFiles(directory=str(ANNOTATE_DIR), html=True), name="annotate")
-    return app
+    guard = Guard(app, {h.lower().strip("[]") for h in (*LOOPBACK_HOSTS, host, *allow_hosts)}, token, max_body_bytes)
+    guard.state = app.state
+    return guard
 
 
-def serve(captures_dir, host: str = "127.0.0.1", port: int = 8765, model_dir=None, keys_file=None, log_level="warning"):
-    """Run the app with uvicorn (blocking)."""
+def serve(captures_dir, host: str = "127.0.0.1", port: int = 8765, model_dir=None, keys_file=None, log_level="warning",
+          **kw):
+    """Run the app with uvicorn (blocking); ``kw`` goes to ``create_app``."""
     import uvicorn
 
-    app = create_app(captures_dir, model_dir, load_keys(keys_file))
+    app = create_app(captures_dir, model_dir, load_keys(keys_file), host=host, preload_model=True, **kw)
     uvicorn.run(app, host=host, port=port, log_level=log_level)

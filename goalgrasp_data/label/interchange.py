@@ -34,6 +34,10 @@ class LabelImportError(GGDataError, ValueError):
     """An import file that cannot be read; the message names the file (and line) and the fix."""
 
 
+class LabelTooLarge(LabelImportError):
+    """An import over the per-image object limit (HTTP 413)."""
+
+
 def _norm(name: str) -> str:
     return str(name).strip().lower().replace(" ", "_").replace("-", "_")
 
@@ -66,30 +70,46 @@ def _atomic_dir(out: Path):
     return tmp
 
 
-def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val_fraction: float = 0.2) -> dict:
-    """Write an ultralytics detection dataset of the RGB labels: ``images/{train,val}/<capture>.<ext>``,
-    ``labels/{train,val}/<capture>.txt`` (``cls cx cy w h``, normalised) and ``data.yaml`` (absolute
-    ``path``, as ultralytics resolves it). Images with no objects are exported only when reviewed
-    (as true negatives). When no image falls in val, ``val`` points at the train images. Atomic:
-    the folder appears whole."""
+def _export_image(store, cid: str, doc: dict, skipped: dict):
+    """The resolved image file of an exported capture and its decoded array, or None after
+    noting in ``skipped`` why it cannot be exported (a link out of the root, an image that does
+    not decode): one bad capture never stops the export of the others."""
     import cv2
+
+    try:
+        src = store.file(cid, doc.get("image", "rgb.png"))
+    except GGDataError as e:
+        skipped[cid] = str(e)
+        return None, None
+    img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        skipped[cid] = f"{store.rel(src)}: image does not decode"
+        return None, None
+    return src, img
+
+
+def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val_fraction: float = 0.2) -> dict:
+    """Write an ultralytics detection dataset of the RGB labels of ``docs`` (the caller picks
+    them: ``document.export_docs``): ``images/{train,val}/<capture>.<ext>``, ``labels/{train,val}/
+    <capture>.txt`` (``cls cx cy w h``, normalised) and ``data.yaml`` (absolute ``path``, as
+    ultralytics resolves it). An image with no objects is a true negative (an empty label file).
+    When no image falls in val, ``val`` points at the train images. Atomic: the folder appears
+    whole. Returns counts and ``skipped`` {capture: why} for images that could not be exported."""
     import yaml
 
     out = Path(out)
     tmp = _atomic_dir(out)
     counts = {"train": 0, "val": 0, "objects": 0}
+    skipped: dict[str, str] = {}
     for cid, doc in sorted(docs.items()):
-        if not doc.get("objects") and not doc.get("reviewed"):
+        src, img = _export_image(store, cid, doc, skipped)
+        if src is None:
             continue
         split = split_of(cid, val_fraction)
-        src = store.folder(cid) / doc.get("image", "rgb.png")
-        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise LabelImportError(f"{store.rel(src)}: image does not decode")
         H, W = img.shape[:2]
         (tmp / "images" / split).mkdir(parents=True, exist_ok=True)
         (tmp / "labels" / split).mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(src, tmp / "images" / split / f"{cid}{src.suffix}")
+        shutil.copyfile(src, tmp / "images" / split / f"{cid}{Path(doc.get('image', 'rgb.png')).suffix}")
         lines = []
         for o in doc.get("objects", []):
             u0, v0, u1, v1 = np.clip(np.asarray(o["front"], float), 0, [W, H, W, H])
@@ -105,21 +125,21 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
-    return counts
+    return {**counts, "images": counts["train"] + counts["val"], "skipped": skipped}
 
 
 def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path) -> dict:
-    """Write a COCO detection file of the RGB labels (``file_name = <capture>/<image>``, category
-    ids 1..K in catalogue order, ``bbox = [u0, v0, w, h]`` pixels). Atomic."""
-    import cv2
-
+    """Write a COCO detection file of the RGB labels of ``docs`` (the same images as
+    ``export_yolo`` takes; ``file_name = <capture>/<image>``, category ids 1..K in catalogue
+    order, ``bbox = [u0, v0, w, h]`` pixels). Atomic. Returns counts and ``skipped``."""
     images, anns = [], []
-    for i, (cid, doc) in enumerate(sorted(docs.items()), start=1):
-        src = store.folder(cid) / doc.get("image", "rgb.png")
-        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise LabelImportError(f"{store.rel(src)}: image does not decode")
-        images.append({"id": i, "file_name": f"{cid}/{src.name}", "width": int(img.shape[1]), "height": int(img.shape[0])})
+    skipped: dict[str, str] = {}
+    for cid, doc in sorted(docs.items()):
+        src, img = _export_image(store, cid, doc, skipped)
+        if src is None:
+            continue
+        i = len(images) + 1
+        images.append({"id": i, "file_name": f"{cid}/{doc.get('image', 'rgb.png')}", "width": int(img.shape[1]), "height": int(img.shape[0])})
         for o in doc.get("objects", []):
             u0, v0, u1, v1 = [float(x) for x in o["front"]]
             anns.append({"id": len(anns) + 1, "image_id": i, "category_id": classes.index(o["category"]) + 1,
@@ -132,7 +152,7 @@ def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path) -> 
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=1))
     os.replace(tmp, out)
-    return {"images": len(images), "objects": len(anns)}
+    return {"images": len(images), "objects": len(anns), "skipped": skipped}
 
 
 def merge_boxes(doc: dict, boxes: list[tuple[str, list[float]]]) -> tuple[dict, int, int]:
@@ -262,13 +282,20 @@ def read_yolo_folder(folder: Path) -> dict[str, str]:
     return files
 
 
-def apply_import(store, boxes: dict, unmatched: list[str]) -> dict:
+def apply_import(store, boxes: dict, unmatched: list[str], max_objects: int | None = None) -> dict:
     """Merge parsed boxes ``{capture: [(category, box px)]}`` into the store's label files (each
-    a revision-checked atomic save); returns counts and the files that matched no capture."""
-    added = skipped = 0
+    a revision-checked atomic save); returns counts and the files that matched no capture. An
+    image that would hold more than ``max_objects`` refuses the import before anything is written."""
+    merged = {}
     for cid, bs in sorted(boxes.items()):
         doc = store.read(cid)
         new, a, s = merge_boxes(doc, bs)
+        if max_objects is not None and len(new["objects"]) > max_objects:
+            raise LabelTooLarge(f"{cid}: the import would give it {len(new['objects'])} objects, over the limit of "
+                                f"{max_objects} per image; nothing was imported")
+        merged[cid] = (doc, new, a, s)
+    added = skipped = 0
+    for cid, (doc, new, a, s) in merged.items():
         if a:
             store.write(cid, new, doc.get("revision", 0))
         added, skipped = added + a, skipped + s

@@ -5,6 +5,9 @@ Rules (docs/labelling.md):
 * A capture id is the name of a direct sub-folder of the root that holds ``camera.json``; any
   other name (``..``, a slash, a hidden or missing folder) is refused, so nothing outside the
   root is read or written.
+* Every file is resolved before it is read or written: a capture folder, or any file in it
+  (``rgb.png``, ``depth.png``, ``camera.json``, ``labels.json``...), that is a symbolic link
+  leading outside the root refuses the whole capture (``Outside``, HTTP 403).
 * Writes are atomic: a temporary file in the capture folder, flushed and fsynced, then
   ``os.replace``; a crash leaves the old file or the new one, never half of one.
 * Every save names the revision it was based on; the store refuses a save whose base is not the
@@ -25,7 +28,7 @@ import threading
 from pathlib import Path
 
 from goalgrasp_data.errors import CaptureError, GGDataError
-from goalgrasp_data.label.document import empty_doc
+from goalgrasp_data.label.document import empty_doc, first_non_finite
 from goalgrasp_data.rcv.labels import LABEL_SCHEMA_VERSION, read_labels_json
 
 LABELS = "labels.json"
@@ -38,6 +41,10 @@ class NotFound(GGDataError, LookupError):
 
 class Forbidden(GGDataError, PermissionError):
     """A capture id that would reach outside the root."""
+
+
+class Outside(Forbidden):
+    """A capture whose folder or one of its files is a link that leaves the captures folder."""
 
 
 class Conflict(GGDataError):
@@ -74,7 +81,27 @@ class LabelStore:
             raise Forbidden(f"{cid!r} leads outside the captures folder")
         if not (p / "camera.json").is_file():
             raise NotFound(f"{cid!r}: no such capture in {self.root.name}/ (a capture folder holds camera.json)")
+        for f in p.iterdir():                        # a link inside the capture must stay inside the root
+            if f.is_symlink() and not self.inside(f):
+                raise Outside(f"{cid}/{f.name} is a link to a file outside {self.root.name}/; the tool reads and "
+                              f"writes only inside the captures folder: copy the file in instead of linking it")
         return p
+
+    def inside(self, path: Path) -> bool:
+        """Whether ``path``, with every link resolved, is inside the root."""
+        try:
+            return Path(path).resolve().is_relative_to(self.root)
+        except (OSError, RuntimeError):               # a link loop
+            return False
+
+    def file(self, cid: str, name: str) -> Path:
+        """A file of capture ``cid`` (``folder`` checks), resolved; ``Outside`` if it is not in the root."""
+        if "/" in name or "\\" in name or name.startswith("."):
+            raise Forbidden(f"{name!r} is not a file name of a capture")
+        p = self.folder(cid) / name
+        if not self.inside(p):
+            raise Outside(f"{cid}/{name} leads outside {self.root.name}/")
+        return p.resolve()
 
     def rel(self, path: Path) -> str:
         """A path as the user sees it: relative to the root's parent."""
@@ -96,6 +123,10 @@ class LabelStore:
             doc = read_labels_json(p)
         except CaptureError as e:
             raise CaptureError(self.rel(p), e.problem) from None
+        bad = first_non_finite(doc)
+        if bad:
+            raise CaptureError(self.rel(p), f"{bad[0]} is {bad[1]}, which is not JSON (no NaN or Infinity); fix "
+                                            f"that number, or move the file away to label the image again, then reload")
         doc.setdefault("revision", 0)
         doc.setdefault("reviewed", False)
         return doc
@@ -124,8 +155,12 @@ class LabelStore:
             out["revision"] = int(base_revision) + 1
             tmp = f / f".{LABELS}.partial-{os.getpid()}-{threading.get_ident()}"
             try:
+                try:
+                    text = json.dumps(out, indent=1, allow_nan=False)
+                except ValueError as e:                 # the last guard: never write NaN / Infinity
+                    raise CaptureError(f"{cid}/{LABELS}", f"not saved: {e}") from None
                 with open(tmp, "w") as fh:
-                    json.dump(out, fh, indent=1)
+                    fh.write(text)
                     fh.flush()
                     os.fsync(fh.fileno())
                 os.replace(tmp, f / LABELS)

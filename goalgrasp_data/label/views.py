@@ -78,10 +78,29 @@ def next_level(scene, table_from_cam: np.ndarray, front, levels: list[dict]) -> 
     out["view"] = view_record(views, prev)
     out["images"] = {k: png_data_url(v.image) for k, v in views.items()}
     out["extent"] = {k: _extent(v.index >= 0) for k, v in views.items()}
+    out["cues"] = view_cues(views["side"].view)
     if prev is not None:
         out["guess"] = {"top": np.round(box_to_view_obb(prev, views["top"].view), 3).tolist(),
                         "side": np.round(box_to_view_aabb(prev, views["side"].view), 3).tolist()}
     return out
+
+
+#: length of the scale bar drawn in both cross views, metres
+SCALE_BAR_M = 0.05
+
+
+def view_cues(side_view) -> dict:
+    """What the page draws over the cross views so the hidden extent is not guesswork: the
+    table plane's line in the side view (``ground_v``, pixel row of table z = 0), where the
+    camera is (``crossview``: the top view has far at the top, so the camera is below it; the
+    side view has far to the right, so the camera is on its left), and a ``SCALE_BAR_M`` bar
+    (``bar_px`` pixels at the views' ``scale_m`` metres per pixel; both views share the scale)."""
+    c = np.asarray(side_view.center_table, float).copy()
+    c[2] = 0.0
+    uv, _ = side_view.table_to_px(c[None])
+    return {"ground_v": round(float(uv[0, 1]), 3), "camera": {"top": "bottom", "side": "left"},
+            "scale_m": float(side_view.scale_m), "bar_m": SCALE_BAR_M,
+            "bar_px": round(SCALE_BAR_M / float(side_view.scale_m), 3)}
 
 
 def _extent(filled: np.ndarray) -> list[int]:
@@ -97,16 +116,21 @@ def final_box(table_from_cam: np.ndarray, obj: dict) -> Box3D | None:
     return lift_level(obj["levels"][-1], table_from_cam) if obj.get("levels") else None
 
 
-def suggestions(scene, table_from_cam: np.ndarray, model) -> list[dict]:
-    """Model pre-labels: RCV on the capture; each lifted detection becomes an object record with
-    ``source = model``, its score (the front detection's confidence), class, front box, and the
-    levels a person would draw if they agreed with the model's box (``levels_for_box``)."""
-    from goalgrasp_data.rcv.detect import detect_scene
+def suggestions(scene, table_from_cam: np.ndarray, model, min_score: float | None = None, progress=None) -> list[dict]:
+    """Model pre-labels: RCV on the capture; each lifted detection scoring at least ``min_score``
+    (default: the model's ``detect_conf``) becomes an object record with ``source = model``, its
+    score (the front detection's confidence), class, front box, and the levels a person would draw
+    if they agreed with the model's box (``levels_for_box``). Below the model's own proposal
+    confidence (``PROPOSAL_CONF``) the point proposals run too. ``progress(step)`` is told what runs."""
+    from goalgrasp_data.rcv.detect import PROPOSAL_CONF, detect_scene
 
+    t = model.detect_conf if min_score is None else float(min_score)
+    dets = [d for d in detect_scene(scene, model, table_from_cam, conf=max(t, 1e-3), proposals=t <= PROPOSAL_CONF)
+            if d.box_table is not None and d.confidence >= t]
     out = []
-    for d in detect_scene(scene, model, table_from_cam):
-        if d.box_table is None:
-            continue
+    for i, d in enumerate(dets):
+        if progress:
+            progress(f"levels of box {i + 1} of {len(dets)}")
         pts, cols = frustum_points(scene, d.front_box, table_from_cam)
         out.append({"category": d.category, "source": "model", "score": round(float(d.confidence), 4),
                     "front": np.round(d.front_box, 2).tolist(),
