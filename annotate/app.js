@@ -18,43 +18,51 @@ const COLOURS = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0
 const HANDLE = 7;
 
 // ---------- API ----------
+// every write is JSON and carries this server run's token (goalgrasp_data/label/app.py, Guard)
 async function api(method, path, body) {
-  const r = await fetch(path, { method, headers: body ? { "Content-Type": "application/json" } : {},
-    body: body ? JSON.stringify(body) : undefined });
+  const write = method !== "GET" && method !== "HEAD";
+  const headers = write ? { "Content-Type": "application/json", [S.config.token_header]: S.config.token } : {};
+  const r = await fetch(path, { method, headers, body: write ? JSON.stringify(body || {}) : undefined });
   let data = null;
   try { data = await r.json(); } catch (e) { data = { detail: r.statusText }; }
   if (!r.ok) { const err = new Error(data.detail || r.statusText); err.status = r.status; err.data = data; throw err; }
   return data;
 }
-function message(text, info) {
+function message(text, info, sticky) {
   const m = $("message");
+  clearTimeout(message.t);
   if (!text) { m.hidden = true; return; }
   m.textContent = text; m.className = info ? "info" : ""; m.hidden = false;
-  clearTimeout(message.t); message.t = setTimeout(() => { m.hidden = true; }, info ? 4000 : 9000);
+  if (!sticky) message.t = setTimeout(() => { m.hidden = true; }, info ? 4000 : 9000);
 }
+$("message").onclick = () => { $("message").hidden = true; };
 const clone = (x) => JSON.parse(JSON.stringify(x));
 
 // ---------- loading ----------
 async function init() {
-  S.config = await api("GET", "/api/config");
+  const r0 = await fetch("/api/config");
+  S.config = await r0.json();
   const sel = $("class");
   S.config.classes.forEach((c, i) => { const o = document.createElement("option"); o.value = i; o.textContent = `${i < 9 ? i + 1 + " " : ""}${c}`; sel.appendChild(o); });
   sel.onchange = () => { setClass(+sel.value); sel.blur(); };
+  const ms = localStorage.getItem("gg.minScore");
+  $("min-score").value = ms !== null ? ms : S.config.min_score;
   const kl = $("keys");
   const labels = { draw: "draw a new box with the next drag (even over a box)", next: "next image", previous: "previous image",
-    next_unlabelled: "next unlabelled image", save: "save now", undo: "undo", redo: "redo",
+    next_unlabelled: "next image not done", save: "save now", undo: "undo", redo: "redo (also Ctrl+Shift+Z)",
     delete: "delete the selected box", accept_suggestion: "accept the selected (or best) suggestion",
-    suggest: "model suggestions", reviewed: "toggle reviewed", rotate_left: "rotate top box -5° (shift: 1°)",
+    suggest: "model suggestions", reviewed: "mark the image done (or not)", class_picker: "pick a class by typing its name", rotate_left: "rotate top box -5° (shift: 1°)",
     rotate_right: "rotate top box +5° (shift: 1°)", reset_zoom: "reset zoom", next_object: "select the next object",
     cancel: "deselect" };
   for (const [a, k] of Object.entries(S.config.keys)) {
     const dt = document.createElement("dt"); dt.textContent = k; const dd = document.createElement("dd"); dd.textContent = labels[a] || a;
     dt.dataset.action = a; kl.append(dt, dd);
   }
-  kl.insertAdjacentHTML("beforeend", "<dt>1-9</dt><dd>class (of the selected box, and of new boxes)</dd><dt>Enter</dt><dd>confirm this level's top and side boxes</dd>");
+  kl.insertAdjacentHTML("beforeend", "<dt>1-9</dt><dd>class (of the selected box, and of new boxes); every class: " +
+    `${S.config.keys.class_picker} and type its name</dd><dt>Enter</dt><dd>confirm this level's top and side boxes</dd>`);
   await refreshList();
   const want = decodeURIComponent(location.hash.slice(1));
-  const first = S.captures.find((c) => c.id === want) || S.captures.find((c) => c.status !== "labelled") || S.captures[0];
+  const first = S.captures.find((c) => c.id === want) || S.captures.find((c) => c.status !== "done") || S.captures[0];
   if (first) await openCapture(first.id);
   window.gg.ready = true;
 }
@@ -66,38 +74,53 @@ async function refreshList() {
   sel.innerHTML = "";
   for (const c of S.captures) {
     const o = document.createElement("option"); o.value = c.id;
-    o.textContent = `${c.id} · ${c.status}${c.reviewed ? " ✓" : ""}`; sel.appendChild(o);
+    o.textContent = `${c.id} · ${c.status}${c.status === "done" ? " ✓" : ""}${c.incomplete ? ` · ${c.incomplete} without levels` : ""}`; sel.appendChild(o);
   }
   if (cur) sel.value = cur;
   const p = S.progress;
-  $("progress").textContent = `labelled ${p.labelled} / ${p.total} · partial ${p.status.partial} · reviewed ${p.reviewed}`;
+  $("progress").textContent = `done ${p.done} / ${p.total} · in progress ${p.status["in progress"]}`;
   $("counts").innerHTML = Object.entries(p.per_class).map(([c, n]) => `<li>${c}: ${n}</li>`).join("") || "<li>none yet</li>";
 }
 
 async function openCapture(cid) {
   await S.chain;
-  let r;
-  try { r = await api("GET", `/api/captures/${encodeURIComponent(cid)}/labels`); }
-  catch (e) { message(e.message); S.cid = cid; $("capture").value = cid; S.doc = null; S.img = null; drawFront(); return; }
-  const img = new Image();
-  await new Promise((ok, bad) => { img.onload = ok; img.onerror = () => bad(new Error("image failed to load")); img.src = `/api/captures/${encodeURIComponent(cid)}/image?r=${Date.now()}`; });
-  Object.assign(S, { cid, img, W: r.width, H: r.height, doc: r.doc, rev: r.doc.revision, saved: JSON.stringify(r.doc),
-    boxes: r.boxes, sel: null, history: [], future: [], suggestions: [], selSug: null, cross: null });
-  history.replaceState(null, "", "#" + encodeURIComponent(cid));
-  $("capture").value = cid; $("reviewed").checked = !!S.doc.reviewed;
+  // the undo history belongs to one image: it goes as soon as another image is asked for,
+  // whether or not that one opens
+  // and no edit can reach the file of this id until its own labels are here
+  Object.assign(S, { cid, doc: null, saved: null, boxes: {}, sel: null, history: [], future: [], suggestions: [], selSug: null,
+    cross: null, openError: null });
+  S.openToken = (S.openToken || 0) + 1; const token = S.openToken;
+  if (location.hash !== "#" + encodeURIComponent(cid)) history.replaceState(null, "", "#" + encodeURIComponent(cid));
+  $("capture").value = cid;
+  let r, img;
+  try {
+    r = await api("GET", `/api/captures/${encodeURIComponent(cid)}/labels`);
+    img = new Image();
+    await new Promise((ok, bad) => { img.onload = ok; img.onerror = () => bad(new Error(`${cid}: the image failed to load; check ${cid}/rgb.png, then reload`)); img.src = `/api/captures/${encodeURIComponent(cid)}/image?r=${Date.now()}`; });
+  } catch (e) {
+    if (token !== S.openToken) return;
+    Object.assign(S, { doc: null, img: null, saved: null, boxes: {}, openError: e.message });
+    message(`This image cannot be opened: ${e.message}`, false, true);
+    setSaveState("not opened", "err"); renderAll(); return;
+  }
+  if (token !== S.openToken) return;
+  Object.assign(S, { img, W: r.width, H: r.height, doc: r.doc, rev: r.doc.revision, saved: JSON.stringify(r.doc), boxes: r.boxes });
+  if (!$("message").className) message("");
+  $("reviewed").checked = !!S.doc.reviewed;
   fitView(); renderAll(); setSaveState(`rev ${S.rev}`, "ok");
 }
 
 // ---------- editing: every change goes through commit (undo history + autosave) ----------
 function commit(mutate) {
+  if (!S.doc) return;
   const before = JSON.stringify(S.doc);
   mutate(S.doc);
   if (JSON.stringify(S.doc) === before) return;
   S.history.push(before); S.future = [];
   save(); renderAll();
 }
-function undo() { if (!S.history.length) return; S.future.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.history.pop()); afterHistory(); }
-function redo() { if (!S.future.length) return; S.history.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.future.pop()); afterHistory(); }
+function undo() { if (!S.doc || !S.history.length) return; S.future.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.history.pop()); afterHistory(); }
+function redo() { if (!S.doc || !S.future.length) return; S.history.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.future.pop()); afterHistory(); }
 function afterHistory() {
   if (S.sel && !objById(S.sel)) S.sel = null;
   S.cross = null; $("reviewed").checked = !!S.doc.reviewed; save(); renderAll();
@@ -122,11 +145,13 @@ function save() {
         S.history = []; S.future = []; S.cross = null; S.sel = null;
         const r = await api("GET", `/api/captures/${encodeURIComponent(cid)}/labels`); S.boxes = r.boxes;
         refreshList();
+        setSaveState(`reloaded rev ${S.rev}`, "ok");        // in sync with the file again
       } else {
         message(`Not saved: ${e.message}`);
         S.doc = JSON.parse(S.saved);
+        setSaveState("not saved", "err");
       }
-      setSaveState("not saved", "err"); renderAll();
+      renderAll();
     } finally { S.pending--; }
   });
   return S.chain;
@@ -157,7 +182,13 @@ function classColour(cat) { return COLOURS[Math.max(0, S.config.classes.indexOf(
 function drawFront() {
   if (front.width !== front.clientWidth || front.height !== front.clientHeight) fitView();
   fctx.setTransform(1, 0, 0, 1, 0, 0); fctx.fillStyle = "#000"; fctx.fillRect(0, 0, front.width, front.height);
-  if (!S.img || !S.doc) return;
+  if (!S.img || !S.doc) {
+    if (S.openError) {                           // say on the canvas too why there is no image
+      fctx.fillStyle = "#f77"; fctx.font = "14px sans-serif";
+      wrapText(fctx, `This image cannot be opened: ${S.openError}`, 20, 40, front.width - 40, 20);
+    }
+    return;
+  }
   fctx.imageSmoothingEnabled = S.view.s < 2;
   fctx.drawImage(S.img, S.view.ox, S.view.oy, S.W * S.view.s, S.H * S.view.s);
   for (const o of S.doc.objects) {
@@ -170,6 +201,15 @@ function drawFront() {
     if (i === S.selSug && sg.feedback && sg.feedback.wireframe) drawWire(sg.feedback.wireframe, "rgba(232,197,71,.8)");
   });
   if (S.drag && S.drag.kind === "new") drawRect(S.drag.box, classColour(S.config.classes[S.cls]), true, "", false);
+  if (S.pendingBox) drawRect(S.pendingBox, classColour(S.config.classes[S.cls]), true, "…", true);
+}
+function wrapText(ctx, text, x, y, w, lh) {
+  let line = "";
+  for (const word of text.split(" ")) {
+    if (line && ctx.measureText(line + " " + word).width > w) { ctx.fillText(line, x, y); y += lh; line = word; }
+    else line = line ? line + " " + word : word;
+  }
+  if (line) ctx.fillText(line, x, y);
 }
 function drawRect(b, colour, selected, label, dashed) {
   const [x0, y0] = toCanvas(b[0], b[1]), [x1, y1] = toCanvas(b[2], b[3]);
@@ -231,23 +271,35 @@ window.addEventListener("mousemove", (e) => {
   if (d.kind !== "new") { const o = objById(d.id); o.front = d.box; }
   drawFront();
 });
-window.addEventListener("mouseup", () => {
+window.addEventListener("mouseup", async () => {
   const d = S.drag; S.drag = null; if (!d || d.kind === "pan") return;
   const round = (b) => b.map((a) => Math.round(a * 100) / 100);
+  // a box is kept only when its frustum has points to label: the views are asked for first,
+  // and a box on bare table (or off the objects) is dropped with the server's reason
   if (d.kind === "new") {
     const b = round(d.box);
     if (b[2] - b[0] < 3 || b[3] - b[1] < 3) { S.sel = null; S.cross = null; renderAll(); return; }
+    const cid = S.cid; S.t0 = performance.now(); S.pendingBox = b; drawFront();
+    let r = null;
+    try { r = await (S.pendingViews = fetchViews(b, [])); } catch (e) { message(`No box drawn: ${e.message}`); }
+    S.pendingBox = null;
+    if (!r || cid !== S.cid) { S.t0 = null; renderAll(); return; }
     const id = nextId();
+    S.sel = id; S.selSug = null;
     commit((doc) => doc.objects.push({ id, category: S.config.classes[S.cls], source: "human", front: b, levels: [] }));
-    S.sel = id; S.t0 = performance.now(); openCross(id);
+    openCross(id, 1, r);
   } else {
     const o = objById(d.id); const nb = round(d.box);
     o.front = d.orig;                            // restore, then change through commit
     if (nb.some((a, k) => Math.abs(a - d.orig[k]) > 0.01)) {
+      const cid = S.cid; S.t0 = performance.now();
+      let r = null;
+      try { r = await (S.pendingViews = fetchViews(nb, [])); } catch (e) { message(`The box was put back: ${e.message}`); }
+      if (!r || cid !== S.cid) { S.t0 = null; renderAll(); return; }
       const hadLevels = o.levels.length > 0;
       commit(() => { o.front = nb; o.levels = []; o.source = "human"; delete o.score; delete o.box_table; });
       if (hadLevels) message("The front box changed, so its frustum did: label its cross views again.", true);
-      S.t0 = performance.now(); openCross(d.id);
+      openCross(d.id, 1, r);
     }
     renderAll();
   }
@@ -260,14 +312,18 @@ window.addEventListener("resize", () => { fitView(); drawFront(); });
 
 // ---------- cross views: top (oriented box) and side, one recursion level at a time ----------
 const vcan = { top: $("top"), side: $("side") };
-async function openCross(id, level) {
+const fetchViews = (front, levels) => api("POST", `/api/captures/${encodeURIComponent(S.cid)}/views`, { front, levels });
+// a top box turned by pi is the same box: angles are shown and started in (-90°, 90°]
+const wrapAngle = (a) => { let x = a - Math.PI * Math.round(a / Math.PI); if (x <= -Math.PI / 2 + 1e-9) x += Math.PI; return x; };
+async function openCross(id, level, pre) {
   const o = objById(id); if (!o) return;
   const k = level || Math.min(o.levels.length + 1, S.config.levels);      // 1-based level to show
-  const req = { front: o.front, levels: o.levels.slice(0, k - 1) };
   const token = (S.crossToken = (S.crossToken || 0) + 1);
-  let r;
-  try { r = await api("POST", `/api/captures/${encodeURIComponent(S.cid)}/views`, req); }
-  catch (e) { if (token === S.crossToken) { S.cross = null; message(e.message); renderSide(); } return; }
+  let r = pre;
+  if (!r) {
+    try { r = await fetchViews(o.front, o.levels.slice(0, k - 1)); }
+    catch (e) { if (token === S.crossToken) { S.cross = null; message(e.message); renderSide(); } return; }
+  }
   if (token !== S.crossToken) return;
   const imgs = {};
   await Promise.all(["top", "side"].map((n) => new Promise((ok) => { const im = new Image(); im.onload = ok; im.src = r.images[n]; imgs[n] = im; })));
@@ -276,7 +332,9 @@ async function openCross(id, level) {
   for (const n of ["top", "side"]) vt[n] = fitContent(r.extent[n], vcan[n]);
   const stored = o.levels[k - 1];
   const same = stored && JSON.stringify(stored.view) === JSON.stringify(r.view);
-  S.cross = { id, level: k, data: r, imgs, top: same ? stored.top.slice() : (r.guess ? r.guess.top.slice() : null),
+  const guessTop = r.guess ? r.guess.top.slice() : null;
+  if (guessTop) guessTop[4] = wrapAngle(guessTop[4]);
+  S.cross = { id, level: k, data: r, imgs, top: same ? stored.top.slice() : guessTop,
     side: same ? stored.side.slice() : (r.guess ? r.guess.side.slice() : null), edited: !same && !!r.guess, sel: null, vt };
   if (S.t0) { S.lastViewsMs = performance.now() - S.t0; window.gg.viewsMs.push(S.lastViewsMs); S.t0 = null; }
   renderSide();
@@ -300,6 +358,8 @@ function drawViews() {
     const t = S.cross.vt[n];
     ctx.setTransform(t.s, 0, 0, t.s, t.ox, t.oy); ctx.imageSmoothingEnabled = false;
     ctx.drawImage(S.cross.imgs[n], 0, 0);
+    drawCues(ctx, n, t, cv);
+    ctx.setTransform(t.s, 0, 0, t.s, t.ox, t.oy);
     const b = S.cross[n]; if (!b) continue;
     const o = objById(S.cross.id); ctx.strokeStyle = o ? classColour(o.category) : "#fff"; ctx.lineWidth = 1.5 / t.s;
     const pts = n === "top" ? obbCorners(b) : [[b[0], b[1]], [b[2], b[1]], [b[2], b[3]], [b[0], b[3]]];
@@ -307,6 +367,32 @@ function drawViews() {
     ctx.fillStyle = ctx.strokeStyle; const hs = 3 / t.s; for (const [u, v] of pts) ctx.fillRect(u + 0.5 - hs, v + 0.5 - hs, 2 * hs, 2 * hs);
     if (n === "top") { const [p, q] = [pts[0], pts[3]]; ctx.beginPath(); ctx.moveTo((p[0] + q[0]) / 2 + .5, (p[1] + q[1]) / 2 + .5); ctx.lineTo(b[0] + .5, b[1] + .5); ctx.stroke(); }
   }
+}
+// what makes the hidden extent readable: the table's line in the side view, which side the
+// camera is on (top view: below; side view: left), and a scale bar (views.view_cues)
+function drawCues(ctx, n, t, cv) {
+  const q = S.cross.data.cues; if (!q) return;
+  if (n === "side") {
+    const y = t.oy + (q.ground_v + 0.5) * t.s;
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.save(); ctx.strokeStyle = "rgba(214,170,96,.95)"; ctx.setLineDash([6, 4]); ctx.lineWidth = 1.5;
+    ctx.beginPath(); ctx.moveTo(0, y); ctx.lineTo(cv.width, y); ctx.stroke(); ctx.restore();
+    ctx.fillStyle = "rgba(214,170,96,.95)"; ctx.font = "11px sans-serif"; ctx.fillText("table", cv.width - 34, y - 4);
+  }
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
+  ctx.font = "11px sans-serif"; ctx.fillStyle = "#8fd3ff";
+  if (n === "top") { const w = ctx.measureText("camera ▼").width; ctx.fillText("camera ▼", (cv.width - w) / 2, cv.height - 6); }
+  else { ctx.save(); ctx.translate(12, cv.height / 2); ctx.rotate(-Math.PI / 2); ctx.fillText("◀ camera", -24, 0); ctx.restore(); }
+  // a bar of a round length between 30 and 120 canvas pixels at the current zoom
+  const pxPerM = t.s / q.scale_m;
+  const m = [0.005, 0.01, 0.02, 0.05, 0.1, 0.2].find((x) => x * pxPerM >= 30) || 0.2, L = m * pxPerM;
+  const x0 = cv.width - 10 - L, y0 = 14;
+  ctx.fillStyle = "rgba(0,0,0,.55)"; ctx.fillRect(x0 - 4, 2, L + 8, 18);
+  ctx.strokeStyle = "#fff"; ctx.lineWidth = 2; ctx.beginPath();
+  ctx.moveTo(x0, y0 - 4); ctx.lineTo(x0, y0); ctx.lineTo(x0 + L, y0); ctx.lineTo(x0 + L, y0 - 4); ctx.stroke();
+  ctx.fillStyle = "#fff"; ctx.font = "10px sans-serif";
+  const lab = m < 0.01 ? `${m * 1000} mm` : `${m * 100} cm`; ctx.fillText(lab, x0 + L / 2 - ctx.measureText(lab).width / 2, y0 - 4);
+  S.cross.scaleBar = S.cross.scaleBar || {}; S.cross.scaleBar[n] = { m, px: L };
 }
 function viewPos(n, e) {
   const r = vcan[n].getBoundingClientRect(), t = S.cross.vt[n];
@@ -366,7 +452,7 @@ window.addEventListener("mousemove", (e) => {
   S.cross.edited = true; drawViews(); renderCrossControls();
 });
 window.addEventListener("mouseup", () => { if (S.vdrag) { const pan = S.vdrag.kind === "pan"; S.vdrag = null; if (!pan) renderCrossControls(); } });
-function rotateTop(deg) { if (!S.cross || !S.cross.top) return; S.cross.top[4] += deg * Math.PI / 180; S.cross.edited = true; drawViews(); renderCrossControls(); }
+function rotateTop(deg) { if (!S.cross || !S.cross.top) return; S.cross.top[4] = wrapAngle(S.cross.top[4] + deg * Math.PI / 180); S.cross.edited = true; drawViews(); renderCrossControls(); }
 const valid = (c) => c && c.top && c.side && c.top[2] >= 1 && c.top[3] >= 1 && c.side[2] - c.side[0] >= 1 && c.side[3] - c.side[1] >= 1;
 async function confirmLevel() {
   const c = S.cross; if (!valid(c)) return;
@@ -384,7 +470,7 @@ async function confirmLevel() {
 function renderCrossControls() {
   $("confirm-level").disabled = !valid(S.cross);
   const c = S.cross;
-  $("box-info").textContent = c ? `top ${c.top ? c.top.slice(0, 4).map((x) => x.toFixed(1)).join(", ") + ", " + (c.top[4] * 180 / Math.PI).toFixed(1) + "°" : "-"} · side ${c.side ? c.side.map((x) => x.toFixed(1)).join(", ") : "-"} · ${c.data.n_points} points` : "";
+  $("box-info").textContent = c ? `top ${c.top ? c.top.slice(0, 4).map((x) => x.toFixed(1)).join(", ") + ", " + (wrapAngle(c.top[4]) * 180 / Math.PI).toFixed(1) + "°" : "-"} · side ${c.side ? c.side.map((x) => x.toFixed(1)).join(", ") : "-"} · ${c.data.n_points} points` : "";
 }
 function renderSide() {
   const o = objById(S.sel), tabs = $("level-tabs");
@@ -428,20 +514,40 @@ function renderAll() {
 
 // ---------- suggestions, navigation, import / export ----------
 async function suggest() {
-  if (!S.doc) return; setSaveState("model running…", "");
+  if (!S.doc || S.suggesting) return;
+  const cid = S.cid, t = Math.max(0, Math.min(1, +$("min-score").value || 0)), t0 = performance.now();
+  S.suggesting = true; $("suggest").disabled = true;
+  const prog = $("model-progress"); prog.hidden = false; prog.textContent = "model: starting…";
+  // the page shows what the model is doing while it runs (GET /api/model)
+  const poll = setInterval(async () => {
+    try {
+      const st = await api("GET", "/api/model");
+      prog.textContent = `model: ${st.step || st.phase} · ${((performance.now() - t0) / 1000).toFixed(1)} s`;
+    } catch (e) { /* the answer comes with the suggestions */ }
+  }, 250);
   try {
-    const r = await api("POST", `/api/captures/${encodeURIComponent(S.cid)}/suggest`);
-    S.suggestions = r.suggestions.sort((a, b) => b.score - a.score); S.selSug = S.suggestions.length ? 0 : null;
-    message(`${S.suggestions.length} suggestions from the model (${Math.round(r.server_ms)} ms)`, true);
+    const r = await api("POST", `/api/captures/${encodeURIComponent(cid)}/suggest`, { min_score: t });
+    if (cid === S.cid) {
+      S.suggestions = r.suggestions.filter((sg) => sg.score >= t).sort((a, b) => b.score - a.score);
+      S.selSug = S.suggestions.length ? 0 : null; S.suggestMs = performance.now() - t0;
+      message(`${S.suggestions.length} suggestions scoring ${t.toFixed(2)} or more (${(S.suggestMs / 1000).toFixed(1)} s)`, true);
+    }
   } catch (e) { message(e.message); }
-  setSaveState(`rev ${S.rev}`, "ok"); renderAll();
+  finally { clearInterval(poll); prog.hidden = true; S.suggesting = false; $("suggest").disabled = false; }
+  renderAll();
 }
+$("min-score").addEventListener("change", (e) => {
+  const t = Math.max(0, Math.min(1, +e.target.value || 0)); e.target.value = t; localStorage.setItem("gg.minScore", String(t));
+  S.suggestions = S.suggestions.filter((sg) => sg.score >= t); if (S.selSug != null && S.selSug >= S.suggestions.length) S.selSug = null;
+  renderAll(); e.target.blur();
+});
 function acceptSuggestion() {
   if (!S.suggestions.length) return;
   const i = S.selSug != null ? S.selSug : 0, sg = S.suggestions[i], id = nextId();
-  S.suggestions.splice(i, 1); S.selSug = S.suggestions.length ? 0 : null;
+  S.suggestions.splice(i, 1); S.selSug = null;
+  S.sel = id;                                    // selected before the render, so the class list shows its class
   commit((doc) => doc.objects.push({ id, category: sg.category, source: "model", score: sg.score, front: sg.front, levels: sg.levels }));
-  S.sel = id; openCross(id);
+  openCross(id);
 }
 function deleteSelected() {
   if (S.sel) { const id = S.sel; S.sel = null; S.cross = null; commit((doc) => { doc.objects = doc.objects.filter((o) => o.id !== id); }); }
@@ -454,12 +560,17 @@ function go(step) {
 async function nextUnlabelled() {
   await S.chain; await refreshList();
   const i = S.captures.findIndex((c) => c.id === S.cid), n = S.captures.length;
-  for (let k = 1; k <= n; k++) { const c = S.captures[(i + k) % n]; if (c.status !== "labelled" && c.status !== "error") return openCapture(c.id); }
-  message("Every image is labelled.", true);
+  for (let k = 1; k <= n; k++) { const c = S.captures[(i + k) % n]; if (c.status !== "done" && c.status !== "error") return openCapture(c.id); }
+  message("Every image is done.", true);
 }
 async function exportAs(format) {
   await S.chain;
-  try { const r = await api("POST", "/api/export", { format }); message(`exported ${format.toUpperCase()} to ${r.path}`, true); window.gg.lastExport = r; }
+  try {
+    const r = await api("POST", "/api/export", { format }), sk = Object.keys(r.skipped);
+    message(`exported ${format.toUpperCase()} of the ${r.counts.images} images marked done to ${r.path}` +
+      (sk.length ? `; skipped ${sk.length} that cannot be read: ${sk.map((k) => `${k} (${r.skipped[k]})`).join("; ")}` : ""), !sk.length);
+    window.gg.lastExport = r;
+  }
   catch (e) { message(e.message); }
 }
 $("import").addEventListener("change", async (e) => {
@@ -468,6 +579,35 @@ $("import").addEventListener("change", async (e) => {
   try { const r = await api("POST", "/api/import", { format, files }); message(`imported ${r.added} boxes into ${r.images} images (${r.skipped} already there${r.unmatched.length ? ", no capture for " + r.unmatched.join(", ") : ""})`, true); await refreshList(); await openCapture(S.cid); }
   catch (err) { message(err.message); }
   e.target.value = "";
+});
+// the class picker: type part of a name, Enter takes the first match (arrows move), Escape closes
+function normName(x) { return x.toLowerCase().replace(/[\s_-]+/g, ""); }
+function pickerMatches() {
+  const q = normName($("class-filter").value);
+  return S.config.classes.map((c, i) => ({ c, i })).filter(({ c }) => normName(c).includes(q));
+}
+function renderPicker() {
+  const ul = $("class-matches"), ms = pickerMatches(); ul.innerHTML = "";
+  S.pickIdx = Math.max(0, Math.min(S.pickIdx || 0, ms.length - 1));
+  ms.forEach(({ c, i }, k) => {
+    const li = document.createElement("li"); li.textContent = c; li.dataset.index = i; if (k === S.pickIdx) li.className = "sel";
+    li.onmousedown = (e) => { e.preventDefault(); closePicker(); setClass(i); }; ul.appendChild(li);
+  });
+}
+function openPicker() { const f = $("class-filter"); f.value = ""; f.hidden = false; $("class-matches").hidden = false; S.pickIdx = 0; renderPicker(); f.focus(); }
+function closePicker() { $("class-filter").hidden = true; $("class-matches").hidden = true; $("class-filter").blur(); }
+$("class-filter").addEventListener("input", () => { S.pickIdx = 0; renderPicker(); });
+$("class-filter").addEventListener("blur", () => setTimeout(closePicker, 0));
+$("class-filter").addEventListener("keydown", (e) => {
+  const ms = pickerMatches();
+  if (e.key === "Escape") { e.preventDefault(); closePicker(); }
+  else if (e.key === "ArrowDown" || e.key === "ArrowUp") { e.preventDefault(); S.pickIdx += e.key === "ArrowDown" ? 1 : -1; renderPicker(); }
+  else if (e.key === "Enter") { e.preventDefault(); const m = ms[S.pickIdx || 0]; closePicker(); if (m) setClass(m.i); }
+  e.stopPropagation();
+});
+window.addEventListener("hashchange", () => {        // a link or a typed #scene_id switches the image
+  const want = decodeURIComponent(location.hash.slice(1));
+  if (want && want !== S.cid && S.captures.some((c) => c.id === want)) openCapture(want);
 });
 $("prev").onclick = () => go(-1); $("next").onclick = () => go(1); $("next-unlabelled").onclick = nextUnlabelled;
 $("capture").onchange = (e) => { openCapture(e.target.value); e.target.blur(); };
@@ -478,17 +618,19 @@ $("confirm-level").onclick = confirmLevel;
 
 document.addEventListener("keydown", (e) => {
   if (!S.config || e.target.tagName === "INPUT") return;
-  const name = (e.ctrlKey || e.metaKey ? "ctrl+" : "") + (e.altKey ? "alt+" : "") + e.key;
+  const ctrl = e.ctrlKey || e.metaKey;
+  // Shift is part of a Ctrl chord's name, so Ctrl+Shift+Z ("ctrl+shift+z") is never Ctrl+Z
+  const name = (ctrl ? "ctrl+" : "") + (e.altKey ? "alt+" : "") + (ctrl && e.shiftKey ? "shift+" : "") + e.key;
   const keys = S.config.keys, act = Object.keys(keys).find((a) => keys[a] === name || keys[a] === name.toLowerCase());
   if (!act && !e.ctrlKey && !e.metaKey && /^[1-9]$/.test(e.key)) { const i = +e.key - 1; if (i < S.config.classes.length) setClass(i); return; }
   if (!act && (e.key === "{" || e.key === "}")) { rotateTop(e.key === "{" ? -1 : 1); e.preventDefault(); return; }
   if (!act && e.key === "Enter") { confirmLevel(); e.preventDefault(); return; }
-  if (!act && (e.ctrlKey || e.metaKey) && e.key.toLowerCase() === "z" && e.shiftKey) { redo(); e.preventDefault(); return; }
+  if (!act && ctrl && e.shiftKey && e.key.toLowerCase() === "z") { redo(); e.preventDefault(); return; }
   if (!act) return;
   e.preventDefault();
   ({ draw: () => { S.drawForce = true; }, next: () => go(1), previous: () => go(-1), next_unlabelled: nextUnlabelled,
     save: () => save(), undo, redo, delete: deleteSelected, accept_suggestion: acceptSuggestion, suggest,
-    reviewed: () => commit((doc) => { doc.reviewed = !doc.reviewed; }),
+    reviewed: () => commit((doc) => { doc.reviewed = !doc.reviewed; }), class_picker: openPicker,
     rotate_left: () => rotateTop(-5), rotate_right: () => rotateTop(5), reset_zoom: () => { fitView(); drawFront(); },
     next_object: () => { if (!S.doc.objects.length) return; const i = S.doc.objects.findIndex((o) => o.id === S.sel); S.sel = S.doc.objects[(i + 1) % S.doc.objects.length].id; openCross(S.sel); renderAll(); },
     cancel: () => { S.sel = null; S.selSug = null; S.cross = null; renderAll(); } })[act]();
@@ -497,7 +639,11 @@ document.addEventListener("keydown", (e) => {
 // test and scripting hooks: coordinates of image pixels on screen, state, timings
 window.gg = {
   ready: false, viewsMs: [], lastExport: null,
-  state: () => S, doc: () => S.doc, idle: async () => { await S.chain; return S.pending === 0; },
+  state: () => S, doc: () => S.doc,
+  idle: async () => {                             // the box being checked, then every save, have finished
+    try { await S.pendingViews; } catch (e) { /* reported on the page */ }
+    await new Promise((ok) => setTimeout(ok, 0)); await S.chain; return S.pending === 0;
+  },
   imageToClient: (u, v) => { const r = front.getBoundingClientRect(), [x, y] = toCanvas(u, v); return [r.left + x, r.top + y]; },
   viewToClient: (n, u, v) => {
     const r = vcan[n].getBoundingClientRect(), t = S.cross.vt[n];
