@@ -299,6 +299,7 @@ def test_label_command_serves_on_localhost(caps, tmp_path):
     import subprocess
     import sys
     import time
+    import urllib.error
     import urllib.request
 
     sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
@@ -306,18 +307,26 @@ def test_label_command_serves_on_localhost(caps, tmp_path):
 
     port = free_port()
     exe = os.path.join(os.path.dirname(sys.executable), "gg-data")
-    p = subprocess.Popen([exe, "label", str(caps), "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    p = subprocess.Popen([exe, "label", str(caps), "--port", str(port), "--max-objects", "7", "--max-body-mb", "2",
+                          "--allow-host", "labeller.lan"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         cfg = None
-        for _ in range(200):
+        for _ in range(300):
             try:
                 cfg = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/api/config", timeout=1).read())
                 break
             except OSError:
                 time.sleep(0.1)
         assert cfg is not None and cfg["levels"] == LEVELS and cfg["keys"]["undo"] == "ctrl+z"
+        assert cfg["limits"] == {"max_body_bytes": 2_000_000, "max_objects": 7}
         page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2).read().decode()
         assert "gg-data label" in page and "app.js" in page
+        for host, ok in (("labeller.lan", True), ("evil.example", False)):
+            req = urllib.request.Request(f"http://127.0.0.1:{port}/api/config", headers={"Host": host})
+            try:
+                assert urllib.request.urlopen(req, timeout=2).status == 200 and ok
+            except urllib.error.HTTPError as e:
+                assert e.code == 400 and not ok
     finally:
         p.terminate()
         p.wait(10)

@@ -1,8 +1,10 @@
 """Screenshots of gg-data label for docs/labelling.md: every screen of the workflow, taken in
-Debian's Chromium (headless) on synthetic captures. Run: .venv/bin/python docs/figures/label_screens.py"""
+Debian's Chromium (headless, 1400x900) on synthetic captures, through the server as
+`gg-data label` runs it (model loaded at start). Run: .venv/bin/python docs/figures/label_screens.py"""
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 import tempfile
@@ -38,8 +40,10 @@ def main():
         page.screenshot(path=str(OUT / f"label_{name}.png"))
         shots.append(name)
 
-    with serve_app(create_app(caps)) as url, browser(tmp / "chromium") as ctx:
+    app = create_app(caps, preload_model=True)
+    with serve_app(app) as url, browser(tmp / "chromium") as ctx:
         page = ctx.new_page()
+        page.set_viewport_size({"width": 1400, "height": 900})
         page.goto(f"{url}/#{cid}")
         page.wait_for_function("window.gg && window.gg.ready")
         shot(page, "1_start")
@@ -65,10 +69,17 @@ def main():
         page.click("#level-tabs button:nth-child(2)")
         page.wait_for_function("gg.state().cross && gg.state().cross.level === 2")
         shot(page, "3_level2_and_wireframes")
+        # the class picker: every class by a few letters of its name
+        page.keyboard.press("c")
+        page.keyboard.type("cyl")
+        shot(page, "6_class_picker")
+        page.keyboard.press("Escape")
         page.keyboard.press("n")
-        page.wait_for_function("gg.state().cid === 'scene_000001'")
+        page.wait_for_function("gg.state().cid === 'scene_000001' && gg.doc() !== null")
         page.keyboard.press("m")
-        page.wait_for_function("gg.state().suggestions.length > 0", timeout=120000)
+        page.wait_for_function("!document.getElementById('model-progress').hidden")
+        shot(page, "4a_model_running")
+        page.wait_for_function("gg.state().suggestions.length > 0 && !gg.state().suggesting", timeout=120000)
         shot(page, "4_model_suggestions")
         page.keyboard.press("a")
         page.wait_for_function("gg.doc().objects.length === 1")
@@ -81,6 +92,14 @@ def main():
         b.keyboard.press("r")                     # tab b is behind: its save is refused, it reloads
         b.evaluate("gg.idle()")
         shot(b, "5_two_tabs_conflict")
+        b.close()
+        # an image whose labels.json holds NaN: the banner and the canvas say which file and what to do
+        doc = labels_json_from_gt(read_capture(caps / "scene_000002"), np.random.default_rng(0))
+        doc["objects"][0]["levels"][0]["top"][2] = float("nan")
+        (caps / "scene_000002" / "labels.json").write_text(json.dumps(doc))
+        page.evaluate("location.hash = '#scene_000002'")
+        page.wait_for_function("gg.state().cid === 'scene_000002' && gg.state().openError")
+        shot(page, "7_unreadable_labels")
     shutil.rmtree(tmp, ignore_errors=True)
     print("wrote " + ", ".join(f"docs/img/label_{s}.png" for s in shots))
 

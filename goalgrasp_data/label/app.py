@@ -167,6 +167,18 @@ class Guard:
         return await self.app(scope, replay, send)
 
 
+def _machine_names() -> set[str]:
+    """This machine's host name, full name and IPv4 addresses (lower case), as far as it knows them."""
+    import socket
+
+    names = {socket.gethostname(), socket.getfqdn()}
+    try:
+        names |= set(socket.gethostbyname_ex(socket.gethostname())[2])
+    except OSError:
+        pass
+    return {n.lower() for n in names if n}
+
+
 def _too_big(n: int, limit: int, pre: str = "") -> str:
     return (f"the request is {pre}{n / 1e6:.1f} MB, over this server's limit of {limit / 1e6:.1f} MB; nothing was "
             f"written (start the tool with a larger --max-body-mb, or split the import)")
@@ -396,7 +408,10 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     app.state.runner = runner
     app.state.token = token
     app.mount("/", StaticFiles(directory=str(ANNOTATE_DIR), html=True), name="annotate")
-    guard = Guard(app, {h.lower().strip("[]") for h in (*LOOPBACK_HOSTS, host, *allow_hosts)}, token, max_body_bytes)
+    hosts = {h.lower().strip("[]") for h in (*LOOPBACK_HOSTS, host, *allow_hosts)}
+    if host in ("0.0.0.0", "::", ""):                   # every interface: the machine's own names and addresses
+        hosts |= _machine_names()
+    guard = Guard(app, hosts, token, max_body_bytes)
     guard.state = app.state
     return guard
 

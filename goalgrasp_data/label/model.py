@@ -1,13 +1,21 @@
 """Model pre-labels for the labelling tool: the RCV model loaded once, run on one thread.
 
-Where a suggestion's time went (measured on the 2-core machine, `benchmarks/bench_label.py`): not
-in RCV itself (about 0.5 s per scene, `benchmarks/bench_rcv.py`) but in the threads around it.
-The server answers each request on a worker thread of its pool, and torch's intra-op threads
-(two on this machine) spin-wait for each other on cores that the other request threads and
-processes also want; under load one `detect_scene` took 2-10 s instead of 0.5 s, and the first
-request also paid for loading the four YOLO models. So the model lives on **one dedicated
-thread** with a fixed torch thread count (``threads``, default 1, `gg-data label
---model-threads`), is loaded when the server starts (``load``), and requests queue for it.
+Where a suggestion's time went (the 2-core machine under load, load average about 10):
+not in RCV itself (about 0.5 s per scene on one idle core) but in the threads around it. The
+server ran each suggest request on whichever worker thread of its pool was free, and each such
+thread drove its own set of torch (OpenMP) threads, whose idle workers spin while waiting for
+work; the model's four YOLO files were also read on the first request. The code before this
+module took 38 s for the first suggestion and 12-16 s for each one after (same captures, same
+load, FastAPI's test client); with the model loaded at start on **one dedicated thread** with
+one torch thread, 1.5-1.7 s each. ``benchmarks/bench_label.py`` times the path ``gg-data label``
+runs, against ``benchmarks/bench_rcv.py`` in the same run (docs/benchmarks.md).
+
+So the model lives on one thread with a fixed torch thread count (``threads``, default 1,
+``gg-data label --model-threads``), is loaded when the server starts (``load``), and requests
+queue for it. Not changed here (``rcv/detect.py`` is shared with ``gg-data rcv detect``): a
+public ``RCVModel.load()`` reading every view's weights (``_load`` calls the per-view loader
+itself), and one place in ``rcv.detect`` that sets torch's thread count for inference rather
+than leaving it to the process default.
 
 ``status()`` is what the page polls to show progress: the phase (``loading``, ``ready``,
 ``running``, ``error``), what the running request is doing, and for how long.
