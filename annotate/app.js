@@ -74,11 +74,13 @@ async function refreshList() {
   sel.innerHTML = "";
   for (const c of S.captures) {
     const o = document.createElement("option"); o.value = c.id;
-    o.textContent = `${c.id} · ${c.status}${c.status === "done" ? " ✓" : ""}${c.incomplete ? ` · ${c.incomplete} without levels` : ""}`; sel.appendChild(o);
+    o.textContent = `${c.id} · ${c.status}${c.status === "done" ? " ✓" : ""}`;
+    o.title = c.error || (c.incomplete ? `${c.incomplete} objects without all their levels` : ""); sel.appendChild(o);
   }
   if (cur) sel.value = cur;
   const p = S.progress;
-  $("progress").textContent = `done ${p.done} / ${p.total} · in progress ${p.status["in progress"]}`;
+  $("progress").textContent = `done ${p.done} / ${p.total} · in progress ${p.status["in progress"]}` +
+    (p.incomplete_objects ? ` · ${p.incomplete_objects} objects lack levels` : "");
   $("counts").innerHTML = Object.entries(p.per_class).map(([c, n]) => `<li>${c}: ${n}</li>`).join("") || "<li>none yet</li>";
 }
 
@@ -101,7 +103,7 @@ async function openCapture(cid) {
     if (token !== S.openToken) return;
     Object.assign(S, { doc: null, img: null, saved: null, boxes: {}, openError: e.message });
     message(`This image cannot be opened: ${e.message}`, false, true);
-    setSaveState("not opened", "err"); renderAll(); return;
+    setSaveState("not opened", "err"); renderAll(); refreshList().catch(() => {}); return;
   }
   if (token !== S.openToken) return;
   Object.assign(S, { img, W: r.width, H: r.height, doc: r.doc, rev: r.doc.revision, saved: JSON.stringify(r.doc), boxes: r.boxes });
@@ -185,7 +187,7 @@ function drawFront() {
   if (!S.img || !S.doc) {
     if (S.openError) {                           // say on the canvas too why there is no image
       fctx.fillStyle = "#f77"; fctx.font = "14px sans-serif";
-      wrapText(fctx, `This image cannot be opened: ${S.openError}`, 20, 40, front.width - 40, 20);
+      wrapText(fctx, `This image cannot be opened: ${S.openError}`, 40, front.height / 2 - 30, front.width - 80, 20);
     }
     return;
   }
@@ -382,7 +384,7 @@ function drawCues(ctx, n, t, cv) {
   ctx.setTransform(1, 0, 0, 1, 0, 0);
   ctx.font = "11px sans-serif"; ctx.fillStyle = "#8fd3ff";
   if (n === "top") { const w = ctx.measureText("camera ▼").width; ctx.fillText("camera ▼", (cv.width - w) / 2, cv.height - 6); }
-  else { ctx.save(); ctx.translate(12, cv.height / 2); ctx.rotate(-Math.PI / 2); ctx.fillText("◀ camera", -24, 0); ctx.restore(); }
+  else ctx.fillText("◀ camera", 4, cv.height - 6);
   // a bar of a round length between 30 and 120 canvas pixels at the current zoom
   const pxPerM = t.s / q.scale_m;
   const m = [0.005, 0.01, 0.02, 0.05, 0.1, 0.2].find((x) => x * pxPerM >= 30) || 0.2, L = m * pxPerM;

@@ -39,6 +39,13 @@ class ModelRunner:
         self._ex = ThreadPoolExecutor(1, thread_name_prefix="gg-label-model", initializer=self._init_thread)
         self._model = None
         self._lock = threading.Lock()
+        self._detect_conf = 0.25
+        try:                                           # the manifest only; the weights load in ``load``
+            from goalgrasp_data.rcv.detect import RCVModel
+
+            self._detect_conf = RCVModel(model_dir).detect_conf
+        except Exception:                              # noqa: BLE001 - reported by ``load`` / ``suggest``
+            pass
         self._status = {"phase": "not loaded", "step": "", "since": time.time(), "queued": 0, "load_s": None}
 
     def _init_thread(self):
@@ -84,7 +91,8 @@ class ModelRunner:
 
     @property
     def detect_conf(self) -> float:
-        return self._model.detect_conf if self._model is not None else 0.25
+        """The model's validated front-view threshold (manifest ``detect_conf``): the default score threshold."""
+        return self._model.detect_conf if self._model is not None else self._detect_conf
 
     def suggest(self, scene, table_from_cam, min_score: float | None = None) -> list[dict]:
         """Pre-labels of one capture (``views.suggestions``), run on the model thread; blocks the
