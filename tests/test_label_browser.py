@@ -213,7 +213,9 @@ def test_export_yolo_and_train_a_detector_on_it(session, tmp_path):
     page.close()
     assert out.parent == s["caps"] / "exports" and (out / "data.yaml").is_file()
     n_labels = sum(len([ln for ln in p.read_text().splitlines() if ln]) for p in out.glob("labels/*/*.txt"))
-    assert n_labels == sum(len(on_disk(s, c)["objects"]) for c in ("scene_000000", "scene_000001", "scene_000002"))
+    docs = [on_disk(s, c) for c in ("scene_000000", "scene_000001", "scene_000002")]
+    assert n_labels == sum(len(d["objects"]) for d in docs if d and d.get("reviewed"))     # the images marked done
+    assert n_labels > 0
 
     from goalgrasp_data.rcv.train import setup_ultralytics
 
