@@ -1,0 +1,120 @@
+"""Model pre-labels for the labelling tool: the RCV model loaded once, run on one thread.
+
+Where a suggestion's time went (the 2-core machine under load, load average about 10):
+not in RCV itself (about 0.5 s per scene on one idle core) but in the threads around it. The
+server ran each suggest request on whichever worker thread of its pool was free, and each such
+thread drove its own set of torch (OpenMP) threads, whose idle workers spin while waiting for
+work; the model's four YOLO files were also read on the first request. The code before this
+module took 38 s for the first suggestion and 12-16 s for each one after (same captures, same
+load, FastAPI's test client); with the model loaded at start on **one dedicated thread** with
+one torch thread, 1.5-1.7 s each. ``benchmarks/bench_label.py`` times the path ``gg-data label``
+runs, against ``benchmarks/bench_rcv.py`` in the same run (docs/benchmarks.md).
+
+So the model lives on one thread with a fixed torch thread count (``threads``, default 1,
+``gg-data label --model-threads``), is loaded when the server starts (``load``), and requests
+queue for it. Not changed here (``rcv/detect.py`` is shared with ``gg-data rcv detect``): a
+public ``RCVModel.load()`` reading every view's weights (``_load`` calls the per-view loader
+itself), and one place in ``rcv.detect`` that sets torch's thread count for inference rather
+than leaving it to the process default.
+
+``status()`` is what the page polls to show progress: the phase (``loading``, ``ready``,
+``running``, ``error``), what the running request is doing, and for how long.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+from goalgrasp_data.errors import CaptureError
+
+
+class ModelRunner:
+    """The RCV model of ``model_dir`` (None: the shipped model) on one thread with ``threads``
+    torch threads (0: leave torch's default). Its classes must be label ``classes``."""
+
+    def __init__(self, model_dir, classes: list[str], threads: int = 1):
+        self.model_dir, self.classes, self.threads = model_dir, list(classes), int(threads)
+        self._ex = ThreadPoolExecutor(1, thread_name_prefix="gg-label-model", initializer=self._init_thread)
+        self._model = None
+        self._lock = threading.Lock()
+        self._detect_conf = 0.25
+        try:                                           # the manifest only; the weights load in ``load``
+            from goalgrasp_data.rcv.detect import RCVModel
+
+            self._detect_conf = RCVModel(model_dir).detect_conf
+        except Exception:                              # noqa: BLE001 - reported by ``load`` / ``suggest``
+            pass
+        self._status = {"phase": "not loaded", "step": "", "since": time.time(), "queued": 0, "load_s": None}
+
+    def _init_thread(self):
+        if self.threads > 0:
+            import torch
+
+            torch.set_num_threads(self.threads)
+
+    def _set(self, **kw):
+        with self._lock:
+            self._status.update(kw)
+
+    def status(self) -> dict:
+        with self._lock:
+            s = dict(self._status)
+        s["elapsed_s"] = round(time.time() - s.pop("since"), 2)
+        return s
+
+    def _load(self):
+        if self._model is not None:
+            return self._model
+        from goalgrasp_data.rcv.detect import RCVModel
+
+        self._set(phase="loading", step="loading the model", since=time.time())
+        t0 = time.perf_counter()
+        try:
+            m = RCVModel(self.model_dir)
+            missing = sorted(set(m.classes) - set(self.classes))
+            if missing:
+                raise CaptureError(self.model_dir or "the shipped model", f"model classes {missing} are not label classes")
+            for v in ("front", "top", "side") + (("classify",) if m.has_classifier else ()):
+                m._model(v)                            # every YOLO file read now, not on the first request
+        except Exception as e:
+            self._set(phase="error", step=str(e), since=time.time())
+            raise
+        self._model = m
+        self._set(phase="ready", step="", since=time.time(), load_s=round(time.perf_counter() - t0, 2))
+        return m
+
+    def load(self):
+        """Start loading the model on its thread (returns at once; a Future)."""
+        return self._ex.submit(self._load)
+
+    @property
+    def detect_conf(self) -> float:
+        """The model's validated front-view threshold (manifest ``detect_conf``): the default score threshold."""
+        return self._model.detect_conf if self._model is not None else self._detect_conf
+
+    def suggest(self, scene, table_from_cam, min_score: float | None = None) -> list[dict]:
+        """Pre-labels of one capture (``views.suggestions``), run on the model thread; blocks the
+        calling request thread until they are ready. Scores below ``min_score`` (default: the
+        model's ``detect_conf``) are not lifted at all."""
+        with self._lock:
+            self._status["queued"] += 1
+
+        def job():
+            with self._lock:
+                self._status["queued"] -= 1
+            m = self._load()
+            from goalgrasp_data.label.views import suggestions
+
+            self._set(phase="running", step="detecting", since=time.time())
+            try:
+                return suggestions(scene, table_from_cam, m, min_score,
+                                   progress=lambda step: self._set(step=step))
+            finally:
+                self._set(phase="ready", step="", since=time.time())
+
+        return self._ex.submit(job).result()
+
+    def close(self):
+        self._ex.shutdown(wait=False, cancel_futures=True)
