@@ -138,7 +138,7 @@ def info_cmd(dataset, as_json):
     if info["failures"]:
         echo("failed scenes: " + ", ".join(info["failures"]))
     for sid, why in info["unreadable"].items():
-        Echo.err(f"unreadable {sid}: {why}")
+        echo(f"unreadable {sid}: {why}")
     if "note" in info:
         echo(f"note    {info['note']}")
     if info["unreadable"]:
