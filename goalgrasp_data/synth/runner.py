@@ -157,7 +157,9 @@ def summarise_scenes(folder: str | Path) -> dict:
             elif gt.mix in ("single", "multi"):
                 vis[gt.mix].append(o.visible_fraction)
     mean = {k: (sum(v) / len(v) if v else None) for k, v in vis.items()}
-    manifest = json.loads((folder / MANIFEST).read_text()) if (folder / MANIFEST).exists() else {}
+    from goalgrasp_data.config_io import load_json_file
+
+    manifest = load_json_file(folder / MANIFEST) if (folder / MANIFEST).exists() else {}
     return {"folder": str(folder), "scenes": len(dirs), "objects": n_obj, "per_mix": mixes,
             "per_category": dict(sorted(cats.items())), "mean_visible_fraction": mean,
             "failed": manifest.get("failed", {})}
