@@ -7,7 +7,9 @@ thread drove its own set of torch (OpenMP) threads, whose idle workers spin whil
 work; the model's four YOLO files were also read on the first request. The code before this
 module took 38 s for the first suggestion and 12-16 s for each one after (same captures, same
 load, FastAPI's test client); with the model loaded at start on **one dedicated thread** with
-one torch thread, 1.5-1.7 s each. ``benchmarks/bench_label.py`` times the path ``gg-data label``
+one torch thread, 1.5-1.7 s each. Measured beside it: one ``detect_scene`` took 2-9 s on the
+process's main thread with torch's two threads, 0.5 s with one, and 0.5-0.9 s on a fresh thread
+with either; on the model's own thread one or two torch threads give about the same. ``benchmarks/bench_label.py`` times the path ``gg-data label``
 runs, against ``benchmarks/bench_rcv.py`` in the same run (docs/benchmarks.md).
 
 So the model lives on one thread with a fixed torch thread count (``threads``, default 1,
