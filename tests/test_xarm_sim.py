@@ -7,7 +7,7 @@ import trimesh
 
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.grasp.gripper import GripperSpec
-from goalgrasp_data.xarm import convex
+from goalgrasp_data.physics import convex
 from goalgrasp_data.physics.sim import GraspSim, SimConfig
 
 
