@@ -4,6 +4,7 @@ a source checkout (editable installs, the README's set-up), or their copies insi
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 _PKG = Path(__file__).resolve().parent
@@ -19,3 +20,9 @@ def data_dir(name: str) -> Path:
     if checkout.is_dir() and (_PKG.parent / "pyproject.toml").is_file():
         return checkout
     return _PKG / "_shipped" / name
+
+
+def cache_root() -> Path:
+    """The project's cache folder: ``$GG_DATA_CACHE`` or ``~/.cache/goalgrasp-data`` (never inside
+    the package or a model folder). Stages keep their own subfolder (``ultralytics/``, ``templates/``)."""
+    return Path(os.environ.get("GG_DATA_CACHE", Path.home() / ".cache" / "goalgrasp-data"))

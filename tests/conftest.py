@@ -5,6 +5,16 @@ from goalgrasp_data.synth.catalogue import load_catalogue
 from goalgrasp_data.synth.compose import SynthConfig, make_scene
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _temp_data_cache(tmp_path_factory):
+    """The tests (and the CLI subprocesses they start) keep the project's cache (template cache,
+    ultralytics settings) in a temporary folder, never in the user's ``~/.cache``."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("GG_DATA_CACHE", str(tmp_path_factory.mktemp("gg-data-cache")))
+    yield
+    mp.undo()
+
+
 @pytest.fixture(scope="session")
 def catalogue():
     return load_catalogue()

@@ -33,7 +33,9 @@ def _has_view(labels_dir: Path, v: str) -> bool:
 def cache_dir() -> Path:
     """Where ultralytics keeps its settings for us: ``$GG_DATA_CACHE`` or ``~/.cache/goalgrasp-data``
     (never inside the package or a model folder)."""
-    return Path(os.environ.get("GG_DATA_CACHE", Path.home() / ".cache" / "goalgrasp-data")) / "ultralytics"
+    from goalgrasp_data.resources import cache_root
+
+    return cache_root() / "ultralytics"
 
 
 def setup_ultralytics(config_dir: str | Path | None = None) -> None:

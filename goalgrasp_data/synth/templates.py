@@ -5,22 +5,52 @@ the variant index only) from the catalogue ranges. An object is a template times
 scale kept inside the ranges: uniform scaling leaves the quasi-static stable poses and their
 probabilities unchanged, so they are computed once per template (trimesh
 ``compute_stable_poses``: the convex hull's resting faces whose support holds the centre of mass).
+
+Templates are built only when a scene draws them, and kept on disk (``disk cache`` below) so
+that later processes (build workers, the next ``gg-data synth``) load them in milliseconds
+instead of recomputing the stable poses (0.01-1.6 s per template).
+
+Disk cache: one ``.npz`` per template in ``cache_root()/templates`` (``$GG_DATA_CACHE`` or
+``~/.cache/goalgrasp-data``), named by the SHA-256 of what the template depends on (the
+catalogue entry's name, mesh kind, size ranges and rest mode, the variant, and the template
+code's version: ``TEMPLATE_VERSION`` plus the source of this module and ``meshes``, and
+trimesh's version). Plain arrays only (read with ``allow_pickle=False``), written to a
+temporary file in the same folder and renamed into place, so concurrent writers (build workers
+sharing the folder) never leave a half-written entry and the last rename wins with the same
+bytes. Each entry carries its key and a SHA-256 of its arrays; an entry that fails to read, has
+another key, fails the checksum or has arrays of the wrong shape is rebuilt and replaced, never
+used. ``GG_DATA_TEMPLATE_CACHE=off`` turns the disk cache off (templates are then built in
+memory per process, as before); an unwritable cache folder only costs the rebuild.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import time
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from goalgrasp_data.resources import cache_root
+from goalgrasp_data.synth import meshes as _meshes
 from goalgrasp_data.synth.catalogue import Category
 from goalgrasp_data.synth.meshes import build_mesh
+
+log = logging.getLogger(__name__)
 
 N_VARIANTS = 8
 UPRIGHT_COS = np.cos(np.deg2rad(10.0))
 _SCALE_FREE = ("bend_deg", "taper")      # parameters that do not scale with size
+#: bump when a template's content changes without a change to this module's or meshes' source
+TEMPLATE_VERSION = 1
+CACHE_ENV = "GG_DATA_TEMPLATE_CACHE"
 
 
 @dataclass(frozen=True)
@@ -76,20 +106,171 @@ def _make_template(category: Category, variant: int) -> Template:
     return Template(category, variant, tuple(sorted(params.items())), mesh, poses, probs, (s_lo, s_hi))
 
 
+#: this process's template work: templates built (and seconds), loaded from disk (and seconds),
+#: cache entries found bad and rebuilt. Benchmarks and build timings read it.
+STATS = {"built": 0, "build_s": 0.0, "loaded": 0, "load_s": 0.0, "rejected": 0}
+
+
+def _code_version() -> str:
+    """SHA-256 of what the template code is: ``TEMPLATE_VERSION``, the source of this module and
+    of ``meshes``, and trimesh's version (its stable poses are the cached arrays)."""
+    h = hashlib.sha256(f"{TEMPLATE_VERSION}|{trimesh.__version__}".encode())
+    for f in (__file__, _meshes.__file__):
+        try:
+            h.update(Path(f).read_bytes())
+        except OSError:                      # no source file (a frozen install): the constants decide
+            h.update(str(f).encode())
+    return h.hexdigest()
+
+
+_CODE_VERSION = _code_version()
+
+
+def cache_key(category: Category, variant: int) -> str:
+    """The disk cache key (hex SHA-256) of template ``variant`` of ``category``: the catalogue
+    entry's fields a template depends on (name, which seeds its sizes; mesh kind; size ranges;
+    rest mode), the variant and the code version (colours and grasp parameters do not enter)."""
+    entry = {"name": category.name, "mesh": category.mesh, "rest": category.rest, "variant": int(variant),
+             "size": {k: [float(a), float(b)] for k, (a, b) in sorted(category.size.items())},
+             "n_variants": N_VARIANTS, "code": _CODE_VERSION}
+    return hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()
+
+
+def template_cache_dir() -> Path | None:
+    """The template cache folder, or None when ``GG_DATA_TEMPLATE_CACHE`` is ``off`` (or 0/no/false)."""
+    if os.environ.get(CACHE_ENV, "").strip().lower() in ("off", "0", "no", "false"):
+        return None
+    return cache_root() / "templates"
+
+
+def _entry_path(folder: Path, category: Category, variant: int, key: str) -> Path:
+    slug = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in category.name)[:40]
+    return folder / f"{slug}-v{int(variant)}-{key[:24]}.npz"
+
+
+_ARRAYS = ("vertices", "faces", "rest_from_obj", "rest_probs", "scale_range", "param_values")
+
+
+def _checksum(arrays: dict) -> str:
+    h = hashlib.sha256()
+    for k in _ARRAYS + ("param_names",):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _to_arrays(t: Template, key: str) -> dict:
+    names = [k for k, _ in t.params]
+    arrays = {"vertices": np.asarray(t.mesh.vertices, np.float64), "faces": np.asarray(t.mesh.faces, np.int64),
+              "rest_from_obj": np.asarray(t.rest_from_obj, np.float64), "rest_probs": np.asarray(t.rest_probs, np.float64),
+              "scale_range": np.asarray(t.scale_range, np.float64),
+              "param_values": np.array([v for _, v in t.params], np.float64),
+              "param_names": np.array(names, dtype=f"<U{max([len(n) for n in names] + [1])}")}
+    arrays["key"] = np.array(key)
+    arrays["sha256"] = np.array(_checksum(arrays))
+    return arrays
+
+
+def _from_arrays(z, category: Category, variant: int, key: str) -> Template:
+    """The Template of a cache entry's arrays; raises ``ValueError`` saying what is wrong with them."""
+    missing = [k for k in _ARRAYS + ("param_names", "key", "sha256") if k not in z]
+    if missing:
+        raise ValueError(f"lacks {missing}")
+    a = {k: z[k] for k in _ARRAYS + ("param_names", "key", "sha256")}
+    if str(a["key"]) != key:
+        raise ValueError("holds another template (key mismatch)")
+    if str(a["sha256"]) != _checksum(a):
+        raise ValueError("checksum mismatch")
+    V, F, P, p = a["vertices"], a["faces"], a["rest_from_obj"], a["rest_probs"]
+    k = len(p)
+    shapes_ok = (V.ndim == 2 and V.shape[1] == 3 and len(V) >= 4 and F.ndim == 2 and F.shape[1] == 3 and len(F) >= 4
+                 and P.shape == (k, 4, 4) and p.shape == (k,) and k >= 1 and a["scale_range"].shape == (2,)
+                 and a["param_values"].shape == a["param_names"].shape and F.dtype.kind == "i")
+    if not shapes_ok:
+        raise ValueError("arrays of the wrong shape")
+    if not (np.isfinite(V).all() and np.isfinite(P).all() and F.min() >= 0 and F.max() < len(V)
+            and np.all(p >= 0) and abs(p.sum() - 1.0) < 1e-9):
+        raise ValueError("values out of range")
+    params = tuple((str(n), float(v)) for n, v in zip(a["param_names"], a["param_values"], strict=True))
+    mesh = trimesh.Trimesh(V, F, process=False)
+    return Template(category, int(variant), params, mesh, P, p, (float(a["scale_range"][0]), float(a["scale_range"][1])))
+
+
+def _write_atomic(path: Path, arrays: dict) -> None:
+    """Write ``arrays`` as an .npz at ``path``: a temporary file in the same folder, fsync, then
+    rename over ``path`` (atomic on POSIX), so a reader sees the old entry, the new one or none."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _load_or_build(category: Category, variant: int) -> Template:
+    folder = template_cache_dir()
+    if folder is None:
+        return _timed_build(category, variant)
+    key = cache_key(category, variant)
+    path = _entry_path(folder, category, variant, key)
+    if path.is_file():
+        t0 = time.perf_counter()
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                tpl = _from_arrays(z, category, variant, key)
+            STATS["loaded"] += 1
+            STATS["load_s"] += time.perf_counter() - t0
+            return tpl
+        except Exception as e:               # truncated, not a zip, pickled, wrong content: never trusted
+            STATS["rejected"] += 1
+            log.warning("template cache entry %s is unusable (%s: %s); rebuilding it", path, type(e).__name__, e)
+    tpl = _timed_build(category, variant)
+    try:
+        _write_atomic(path, _to_arrays(tpl, key))
+    except OSError as e:                     # a read-only or full cache folder costs only the rebuild
+        log.warning("cannot write the template cache entry %s (%s); set GG_DATA_CACHE to a writable folder "
+                    "or GG_DATA_TEMPLATE_CACHE=off", path, e)
+    return tpl
+
+
+def _timed_build(category: Category, variant: int) -> Template:
+    t0 = time.perf_counter()
+    tpl = _make_template(category, variant)
+    STATS["built"] += 1
+    STATS["build_s"] += time.perf_counter() - t0
+    return tpl
+
+
 def template(category: Category, variant: int) -> Template:
-    """The (cached) template ``variant`` of ``category``; deterministic across runs and processes."""
+    """The template ``variant`` of ``category``; deterministic across runs and processes. Kept in
+    memory for this process and on disk for the next (see the module docstring)."""
     variant = int(variant) % N_VARIANTS
     key = (category.name, category.mesh, tuple(sorted(category.size.items())), category.rest, variant)
     if key not in _CACHE:
-        _CACHE[key] = _make_template(category, variant)
+        _CACHE[key] = _load_or_build(category, variant)
     return _CACHE[key]
 
 
-def warm_up(catalogue) -> None:
-    """Build every template of every category now (they are otherwise built on first use)."""
+def clear_memory_cache() -> None:
+    """Forget this process's templates (the disk cache stays): the next use loads or builds them."""
+    _CACHE.clear()
+
+
+def warm_up(catalogue, names=None) -> None:
+    """Build (or load) every template of the categories ``names`` (default: all of the
+    catalogue's) and the table textures now, instead of on first use."""
     from goalgrasp_data.synth.render import N_TEXTURES, table_texture_lookup
 
-    for name in catalogue.names():
+    for name in (catalogue.names() if names is None else names):
         for v in range(N_VARIANTS):
             template(catalogue[name], v)
     for k in range(N_TEXTURES):
