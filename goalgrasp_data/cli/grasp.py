@@ -48,7 +48,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, qui
     try:
         gripper, cfg = load_grasp_config(grasp_config)
         scene = read_capture(scene_dir)
-        objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir)
+        objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir, target=target)
         res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
         write_grasps_npz(out, res, scene.camera, boxes)
     except (GGDataError, ValueError) as e:

@@ -42,6 +42,9 @@ class ObjectInput:
     category : catalogue name. confidence : detection confidence in [0, 1] (1 for ground truth).
     points_table : (n, 3) metres, table frame, the object's points (RCV's obj_pcs), or None.
     object_id : the id to report grasps under.
+    neighbour : a box known only by the extent of the points no target holds (RCV mode 2,
+    ``rcv.detect.neighbour_boxes``): it takes part in the other objects' Eq. 5 and gripper
+    filters, is never a target and gets no grasps; its category is not used ("" is fine).
     """
 
     box_table: Box3D
@@ -49,6 +52,7 @@ class ObjectInput:
     confidence: float = 1.0
     points_table: np.ndarray | None = None
     object_id: int = 0
+    neighbour: bool = False
 
     def __post_init__(self):
         if not np.all(self.box_table.size > 0):
@@ -192,16 +196,17 @@ def object_grasps(obj: ObjectInput, others: list[ObjectInput], table_from_cam: n
 
 def select_targets(objects: list[ObjectInput], target=None) -> list[int]:
     """Mode 1 (``target`` None): all objects. Mode 2: the objects of a category name, or the one
-    with an integer object id. Raises ``ConfigError`` when nothing matches."""
+    with an integer object id. Neighbour boxes (``ObjectInput.neighbour``) are never targets.
+    Raises ``ConfigError`` when nothing matches."""
     if target is None:
-        return list(range(len(objects)))
+        return [i for i, o in enumerate(objects) if not o.neighbour]
     if isinstance(target, (int, np.integer)) or (isinstance(target, str) and target.isdigit()):
-        idx = [i for i, o in enumerate(objects) if o.object_id == int(target)]
+        idx = [i for i, o in enumerate(objects) if o.object_id == int(target) and not o.neighbour]
     else:
-        idx = [i for i, o in enumerate(objects) if o.category == target]
+        idx = [i for i, o in enumerate(objects) if o.category == target and not o.neighbour]
     if not idx:
         raise ConfigError(f"target {target!r} matches no object; the scene has "
-                          f"{sorted({(o.object_id, o.category) for o in objects})}")
+                          f"{sorted({(o.object_id, o.category) for o in objects if not o.neighbour})}")
     return idx
 
 
@@ -214,7 +219,8 @@ def scene_grasps(objects: list[ObjectInput], table_from_cam: np.ndarray, catalog
     cfg = cfg or GraspConfig()
     registry = registry or default_registry()
     for o in objects:
-        catalogue[o.category]                                  # unknown category: clear error
+        if not o.neighbour:
+            catalogue[o.category]                              # unknown category: clear error
     sets, objs = [], []
     for i in select_targets(objects, target):                  # per object, not per grasp
         others = [o for j, o in enumerate(objects) if j != i]

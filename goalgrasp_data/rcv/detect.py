@@ -479,6 +479,99 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     return dets
 
 
+#: mode 2: a front box whose class vote before lifting (front detector + crop classifier) ranks
+#: the target's class among its best ``TARGET_TOPK`` gets the full recursion (see ``detect_target``)
+TARGET_TOPK = 2
+
+
+def target_front_indices(target, classes: list[str], fvotes: np.ndarray) -> np.ndarray:
+    """Indices of the front boxes mode 2 lifts for ``target``: an integer object id picks box
+    ``id - 1`` (ids are 1-based, in ``detect_scene``'s order); a class name picks the boxes whose
+    vote ``fvotes`` (k, n_classes) ranks it among the best ``TARGET_TOPK``. Raises ``ConfigError``
+    for a class the model does not know."""
+    k = len(fvotes)
+    if isinstance(target, (int, np.integer)) or (isinstance(target, str) and target.isdigit()):
+        i = int(target) - 1
+        return np.array([i] if 0 <= i < k else [], int)
+    if target not in classes:
+        raise ConfigError(f"target {target!r} is not one of the model's classes {classes}")
+    if k == 0:
+        return np.zeros(0, int)
+    c = classes.index(target)
+    rank = (fvotes > fvotes[:, c:c + 1]).sum(axis=1)          # classes voted above the target's
+    return np.flatnonzero(rank < TARGET_TOPK)
+
+
+def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, conf: float | None = None,
+                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
+                  refine: bool = True, use_size_prior: bool = True,
+                  complete: bool = True) -> tuple[list[Detection], list[Box3D]]:
+    """Mode 2 of RCV (one target): lift only what the target's grasps need. ``table_from_cam``
+    (4, 4) metres; ``target`` a class name or a 1-based object id (as ``detect_scene`` numbers them).
+
+    The front detector and the crop classifier run on the whole image as in ``detect_scene`` (the
+    same calls, so the same outputs); the front boxes the target may be (``target_front_indices``)
+    get the full recursion, refinement and completion; the other objects get only their points'
+    extent (``neighbour_boxes``) for Eq. 5 and the gripper filters. Returns ``(detections,
+    neighbours)``: one Detection per front box, in ``detect_scene``'s order (so ids agree), the
+    boxes not lifted with ``stop`` "not lifted: mode 2 ...", and the neighbours' boxes (table
+    frame). A class target also gets the blobs of points no lifted box holds that the crop
+    classifier ranks as the target (``TARGET_TOPK``) lifted as point proposals (one level,
+    appended after the front boxes); the other blobs stay neighbours. An id beyond the front
+    boxes (a point proposal of mode 1) runs ``detect_scene`` in full.
+
+    Against ``detect_scene``: a lifted box equals mode 1's up to the cross-view detectors'
+    float32 noise between batch sizes (~1e-5 px), except where mode 1 suppresses it as a
+    duplicate of another object, and an object whose class reaches the target only at a later
+    level is a neighbour here; a point proposal is lifted from its blob here, which mode 1 cuts
+    by all the lifted boxes, so its box may differ (docs/rcv.md)."""
+    front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
+    boxes, cls, confs, fvotes = group_front(front, len(model.classes))
+    probs = model.classify(scene.rgb, boxes, timings)             # the same batch as mode 1's
+    votes = fvotes + CLS_WEIGHT * probs if probs is not None else fvotes
+    idx = target_front_indices(target, model.classes, votes)
+    is_id = not (isinstance(target, str) and not target.isdigit())
+    if is_id and len(idx) == 0 and int(target) > len(boxes):     # a point proposal: only mode 1 knows it
+        dets = detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
+                            use_size_prior, True, complete)
+        return dets, []
+    dets = [Detection(model.classes[int(c)], float(s), b, stop="not lifted: mode 2 lifts only the target's boxes")
+            for b, c, s in zip(boxes, cls, confs, strict=True)]
+    lifted = _lift_front_boxes(scene, model, table_from_cam, boxes[idx], cls[idx], confs[idx], fvotes[idx],
+                               max_levels, iou_stop, timings, refine, use_size_prior,
+                               None if probs is None else probs[idx])
+    lifted = suppress_duplicates(lifted)
+    if complete:
+        for d in lifted:
+            if d.box_table is not None and d.category in model.size_prior:
+                d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
+                                              scene, table_from_cam)
+    for i, d in zip(idx, lifted, strict=True):
+        dets[int(i)] = d
+    held = [d.box_table for d in lifted if d.box_table is not None]
+    nb, pb = _neighbour_blobs(scene, held, table_from_cam)
+    if not is_id and len(pb):
+        # blobs the crop classifier may call the target are lifted as mode 1 lifts point proposals
+        pprobs = model.classify(scene.rgb, pb, timings)
+        pv = CLS_WEIGHT * pprobs if pprobs is not None else np.zeros((len(pb), len(model.classes)))
+        pick = target_front_indices(target, model.classes, pv)
+        extra = _lift_front_boxes(scene, model, table_from_cam, pb[pick], np.zeros(len(pick), int),
+                                  np.full(len(pick), PROPOSAL_CONF), np.zeros((len(pick), len(model.classes))),
+                                  min(max_levels, PROPOSAL_LEVELS), iou_stop, timings, refine, use_size_prior,
+                                  None if pprobs is None else pprobs[pick])
+        for d in extra:
+            d.source = "points"
+        suppress_duplicates(lifted + extra)
+        for j, d in zip(pick, extra, strict=True):
+            if d.box_table is not None:
+                if complete and d.category in model.size_prior:
+                    d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
+                                                  scene, table_from_cam)
+                nb[int(j)] = None                       # lifted: its own box stands for the blob
+        dets += extra
+    return dets, [b for b in nb if b is not None]
+
+
 #: second pass (measured on three held-out sets, shipped model; docs/decisions.md): half-hidden
 #: objects found 66 % -> 79 % (seed 997), mean IoU 0.421 -> 0.504; objects >= 90 % visible
 #: unchanged or better. Below the front detector's own confidences, so a proposal never
@@ -496,13 +589,13 @@ PROPOSAL_MIN_PIXELS = 150
 PROPOSAL_STRIDE = 2
 
 
-def point_proposals(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray) -> np.ndarray:
-    """Front boxes (k, 4) xyxy pixels around the blobs of pixels whose points (table frame,
-    metres) are above the table and in none of ``boxes_table`` (grown by ``PROPOSAL_MARGIN_M``):
-    a 3 x 3 opening of that pixel mask (on every ``PROPOSAL_STRIDE``-th pixel), its 8-connected
-    components (OpenCV) of at least
-    ``PROPOSAL_MIN_PIXELS``, each bounding box grown by 15 % and 3 px. The cross views then lift
-    them like front boxes, and the crop classifier and the cross views give their class."""
+def _free_blobs(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray):
+    """The blobs of pixels whose points (table frame, metres) are above the table and in none of
+    ``boxes_table`` (grown by ``PROPOSAL_MARGIN_M``), on every ``PROPOSAL_STRIDE``-th pixel: a
+    3 x 3 opening of that mask and its 8-connected components (OpenCV) of at least
+    ``PROPOSAL_MIN_PIXELS`` (full-resolution count). Returns ``(pts (n, 3), label (n,), stats
+    (k, 5), ids (k,))``: the free points, each one's component label in the opened mask (0: none),
+    and the OpenCV stats and labels of the components kept."""
     import cv2
 
     from goalgrasp_data.geometry.pointcloud import backproject
@@ -521,8 +614,30 @@ def point_proposals(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray)
     mask = np.zeros(((H + S - 1) // S, (W + S - 1) // S), np.uint8)
     mask[px[free, 1], px[free, 0]] = 1
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    st = stats[1:][stats[1:, cv2.CC_STAT_AREA] * S * S >= PROPOSAL_MIN_PIXELS].astype(np.float64)
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] * S * S >= PROPOSAL_MIN_PIXELS)
+    big = big[big > 0]
+    return pts[free], lab[px[free, 1], px[free, 0]], stats[big], big
+
+
+def point_proposals(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray) -> np.ndarray:
+    """Front boxes (k, 4) xyxy pixels around the blobs of pixels whose points (table frame,
+    metres) are above the table and in none of ``boxes_table`` (grown by ``PROPOSAL_MARGIN_M``):
+    a 3 x 3 opening of that pixel mask (on every ``PROPOSAL_STRIDE``-th pixel), its 8-connected
+    components (OpenCV) of at least
+    ``PROPOSAL_MIN_PIXELS``, each bounding box grown by 15 % and 3 px (``_free_blobs``). The cross
+    views then lift them like front boxes, and the crop classifier and the cross views give their class."""
+    _, _, st, _ = _free_blobs(scene, boxes_table, table_from_cam)
+    return _blob_front_boxes(st, scene.depth.shape[:2])
+
+
+def _blob_front_boxes(stats: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Front boxes (k, 4) xyxy pixels of ``_free_blobs``' component stats (grown by 15 % and 3 px)."""
+    import cv2
+
+    H, W = hw
+    S = PROPOSAL_STRIDE
+    st = np.asarray(stats, np.float64)
     if len(st) == 0:
         return np.zeros((0, 4))
     lo = S * st[:, [cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP]]
@@ -531,12 +646,45 @@ def point_proposals(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray)
     return np.concatenate([np.maximum(lo - pad, 0), np.minimum(hi + pad, [W - 1, H - 1])], 1)
 
 
+def neighbour_boxes(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray) -> list[Box3D]:
+    """Mode 2's other objects, from their points' extent alone (no cross-view detection): one
+    yaw box (table frame, metres; ``yaw_box_from_points``, down to the table) around each blob of
+    above-table points that none of ``boxes_table`` holds (``_free_blobs``, the blobs
+    ``point_proposals`` would lift). Objects that touch merge into one box. Enough for the
+    target's Eq. 5 clearance and gripper filters; a box covers what the camera saw of its
+    objects, not what hides behind them. Vectorised over points; one box per blob."""
+    boxes, _ = _neighbour_blobs(scene, boxes_table, table_from_cam)
+    return [b for b in boxes if b is not None]
+
+
+def _neighbour_blobs(scene, boxes_table, table_from_cam):
+    """``neighbour_boxes`` per blob (None for a blob of fewer than 3 points) and the blobs' front
+    boxes (k, 4) pixels (``_blob_front_boxes``)."""
+    from goalgrasp_data.geometry.box3d import yaw_box_from_points
+
+    pts, lab, st, ids = _free_blobs(scene, boxes_table, table_from_cam)
+    fb = _blob_front_boxes(st, scene.depth.shape[:2])
+    if len(ids) == 0:
+        return [], fb
+    keep = np.isin(lab, ids)
+    pts, lab = pts[keep], lab[keep]
+    order = np.argsort(lab, kind="stable")
+    pts, lab = pts[order], lab[order]
+    starts = np.searchsorted(lab, ids, side="left")
+    ends = np.searchsorted(lab, ids, side="right")
+    return [yaw_box_from_points(pts[a:b], z_min=0.0) if b - a >= 3 else None
+            for a, b in zip(starts, ends, strict=True)], fb
+
+
 def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, max_levels, iou_stop, timings,
-                      refine, use_size_prior) -> list[Detection]:
+                      refine, use_size_prior, probs=False) -> list[Detection]:
     """The recursion of ``detect_scene`` for a set of front boxes (k, 4) pixels with their
     classes, confidences and class votes (k, n_classes): one Detection per box, duplicates
-    among them stopped between levels (not yet against other sets)."""
-    probs = model.classify(scene.rgb, boxes, timings)
+    among them stopped between levels (not yet against other sets). ``probs``: the crop
+    classifier's probabilities of these boxes when the caller has them (``detect_target``), else
+    they are computed here."""
+    if probs is False:
+        probs = model.classify(scene.rgb, boxes, timings)
     if probs is not None:
         fvotes = fvotes + CLS_WEIGHT * probs
     cam_from_table = invert_rigid(table_from_cam)
