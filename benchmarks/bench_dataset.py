@@ -11,6 +11,13 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
    Throughput counts the uncompressed array bytes in both.
 3. Loading: ``SceneDataset`` items per second (every array of the scene) against ``np.load`` of
    the same arrays saved as one ``.npy`` per array, in the same run, warm page cache for both.
+4. Warm-up apart from the steady state (``steady_state``, keys in ``end_to_end`` and
+   ``template_cache``): a worker's first scene carries its start (imports, RCV model, templates),
+   so the rate is read after each worker's first scene, and 1000 scenes are extrapolated as the
+   warm-up plus 1000 scenes at that rate. ``template_cache`` builds the same scenes twice more in
+   the same run: with the template disk cache off (templates built in every worker, as before it
+   existed) and with the cache the first build filled (``--no-cache-figures`` skips them). The
+   first build starts from an empty cache folder (``GG_DATA_CACHE``, a temporary one).
 """
 
 from __future__ import annotations
@@ -42,7 +49,8 @@ def end_to_end(tmp: Path, scenes: int, workers: int) -> tuple[dict, Path]:
     raw["grasp_config"] = str(Path(__file__).resolve().parents[1] / "pipelines" / "grasp.yaml")
     (tmp / "bench.yaml").write_text(yaml.safe_dump(raw))
     p = load_pipeline(tmp / "bench.yaml")
-    # the wall time includes each worker's start (imports, RCV model, template cache: ~15 s)
+    # the wall time includes each worker's start (imports, RCV model, templates); steady_state
+    # reads the rate after it
     t0 = time.perf_counter()
     rep = build_dataset(p, tmp / "ds", workers=workers, progress=False)
     wall = time.perf_counter() - t0
@@ -50,7 +58,59 @@ def end_to_end(tmp: Path, scenes: int, workers: int) -> tuple[dict, Path]:
     per = {k: v / max(n, 1) for k, v in rep.timings.items()}
     return {"scenes": n, "failed": len(rep.failed), "workers": workers, "wall_s": wall,
             "scenes_per_s": n / wall, "per_scene_s": {**per, "write_s": rep.write_s / max(n, 1)},
-            "extrapolated_1000_min": 1000 / (n / wall) / 60}, tmp / "ds"
+            "extrapolated_1000_min": 1000 / (n / wall) / 60, **steady_state(rep, workers)}, tmp / "ds"
+
+
+def steady_state(rep, workers: int) -> dict:
+    """Warm-up and steady state of a build from its ``BuildReport`` (``arrival_s``, when each
+    record reached the driver; ``scene_timings``). The first ``workers`` records carry the
+    workers' starts; the steady rate is ``(n - workers) / (t_last - t_workers)`` (scenes per second,
+    all workers together), the warm-up the wall time until the ``workers``-th record less what
+    those scenes take at that rate, and ``steady_1000_min`` the warm-up plus 1000 scenes at that
+    rate. ``steady_per_scene_s``: mean stage seconds (per worker) of the scenes after the warm-up."""
+    t = np.asarray(rep.arrival_s, float)
+    n, w = len(t), max(int(workers), 1)
+    if n <= w + 1:
+        return {"steady_note": f"{n} scenes: too few for a steady state with {w} workers"}
+    rate = (n - w) / max(t[-1] - t[w - 1], 1e-9)
+    warm = max(t[w - 1] - w / rate, 0.0)
+    later = rep.scene_timings[w:]
+    keys = sorted({k for d in later for k in d})
+    first = rep.scene_timings[:w]
+    return {"warmup_s": warm, "steady_scenes_per_s": rate, "steady_1000_min": (warm + 1000 / rate) / 60,
+            "steady_per_scene_s": {k: float(np.mean([d.get(k, 0.0) for d in later])) for k in keys},
+            "first_scenes_s": {k: float(np.mean([d.get(k, 0.0) for d in first])) for k in keys},
+            "templates_s_total": float(sum(d.get("templates_s", 0.0) for d in rep.scene_timings))}
+
+
+def template_cache(tmp: Path, scenes: int, workers: int) -> dict:
+    """The same build twice more, in the same run as ``end_to_end`` (which filled the cache): with
+    the template disk cache off (``GG_DATA_TEMPLATE_CACHE=off``: each worker builds every template
+    it draws, the path before the cache) and warm. Wall time and ``steady_state`` of each."""
+    import yaml
+
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.runner import build_dataset
+
+    raw = yaml.safe_load((Path(__file__).resolve().parents[1] / "pipelines" / "tabletop-1000.yaml").read_text())
+    raw["source"]["scenes"] = scenes
+    raw["name"] = "bench"
+    raw["grasp_config"] = str(Path(__file__).resolve().parents[1] / "pipelines" / "grasp.yaml")
+    (tmp / "bench_tc.yaml").write_text(yaml.safe_dump(raw))
+    p = load_pipeline(tmp / "bench_tc.yaml")
+    out = {}
+    for name, env in (("cache_off", "off"), ("warm_cache", None)):
+        if env:
+            os.environ["GG_DATA_TEMPLATE_CACHE"] = env
+        try:
+            t0 = time.perf_counter()
+            rep = build_dataset(p, tmp / f"ds_{name}", workers=workers, progress=False)
+            wall = time.perf_counter() - t0
+        finally:
+            os.environ.pop("GG_DATA_TEMPLATE_CACHE", None)
+        shutil.rmtree(tmp / f"ds_{name}")
+        out[name] = {"scenes": len(rep.built), "wall_s": wall, **steady_state(rep, workers)}
+    return out
 
 
 def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: str) -> dict:
@@ -172,19 +232,24 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--objects-only", default=None, metavar="DATASET",
                     help="Only the ObjectDataset points figure, on this built dataset.")
+    ap.add_argument("--no-cache-figures", action="store_true",
+                    help="Skip the two extra builds (template cache off, warm) of the template_cache figures.")
     args = ap.parse_args()
     if args.objects_only:
         print(json.dumps(object_points(Path(args.objects_only)), indent=1))
         return
     with tempfile.TemporaryDirectory(dir=os.environ.get("GG_BENCH_TMP")) as t:
         tmp = Path(t)
+        os.environ["GG_DATA_CACHE"] = str(tmp / "cache")        # an empty cache: the first build is cold
+        os.environ.pop("GG_DATA_TEMPLATE_CACHE", None)
         e2e, ds = end_to_end(tmp, args.scenes, args.workers)
+        tcache = None if args.no_cache_figures else template_cache(tmp, args.scenes, args.workers)
         writes = [write_throughput(ds, tmp, c, i) for c, i in
                   (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
         load = load_throughput(ds, tmp)
         objects = object_points(ds)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
-           "end_to_end": e2e, "write": writes, "load": load, "object_points": objects}
+           "end_to_end": e2e, "write": writes, "load": load, "object_points": objects, "template_cache": tcache}
     print(json.dumps(res, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

@@ -136,11 +136,14 @@ class Worker:
         """Build one scene's record. Raises ``GGDataError`` / ``ValueError`` for a bad scene."""
         from goalgrasp_data.grasp.scene import scene_grasps
         from goalgrasp_data.grasp.sources import objects_from_scene
+        from goalgrasp_data.synth.templates import template_seconds
 
         t = {}
         t0 = time.perf_counter()
+        tpl0 = template_seconds()
         scene, meshes, scene_seed = self.load_scene(item)
         t["scene_s"] = time.perf_counter() - t0
+        t["templates_s"] = template_seconds() - tpl0            # part of scene_s: templates built or loaded
         t0 = time.perf_counter()
         src = self.p.boxes
         objects, T, skipped = objects_from_scene(scene, src, self.model if src == "rcv" else None)

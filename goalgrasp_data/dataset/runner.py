@@ -35,6 +35,10 @@ class BuildReport:
     seconds: float = 0.0
     timings: dict = field(default_factory=dict)    # summed seconds per stage, over built scenes
     write_s: float = 0.0
+    #: per built scene, in arrival order: seconds since the build started when its record reached
+    #: the driver, and its stage timings (the steady state is read from these, benchmarks/bench_dataset.py)
+    arrival_s: list = field(default_factory=list)
+    scene_timings: list = field(default_factory=list)
 
 
 def _root_attrs(p: Pipeline) -> tuple[dict, list[tuple[str, str]]]:
@@ -169,6 +173,8 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
                 store.stage(rec)
                 store.pack()
                 report.built.append(rec.scene_id)
+                report.arrival_s.append(t0 - t_start)
+                report.scene_timings.append(dict(rec.timings))
                 for k, v in rec.timings.items():
                     report.timings[k] = report.timings.get(k, 0.0) + v
             report.write_s += time.perf_counter() - t0

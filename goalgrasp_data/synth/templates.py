@@ -107,8 +107,13 @@ def _make_template(category: Category, variant: int) -> Template:
 
 
 #: this process's template work: templates built (and seconds), loaded from disk (and seconds),
-#: cache entries found bad and rebuilt. Benchmarks and build timings read it.
-STATS = {"built": 0, "build_s": 0.0, "loaded": 0, "load_s": 0.0, "rejected": 0}
+#: seconds spent writing entries, cache entries found bad and rebuilt. Benchmarks and build timings read it.
+STATS = {"built": 0, "build_s": 0.0, "loaded": 0, "load_s": 0.0, "write_s": 0.0, "rejected": 0}
+
+
+def template_seconds() -> float:
+    """Seconds this process has spent on templates so far (building, loading, writing)."""
+    return STATS["build_s"] + STATS["load_s"] + STATS["write_s"]
 
 
 def _code_version() -> str:
@@ -234,8 +239,10 @@ def _load_or_build(category: Category, variant: int) -> Template:
             STATS["rejected"] += 1
             log.warning("template cache entry %s is unusable (%s: %s); rebuilding it", path, type(e).__name__, e)
     tpl = _timed_build(category, variant)
+    t0 = time.perf_counter()
     try:
         _write_atomic(path, _to_arrays(tpl, key))
+        STATS["write_s"] += time.perf_counter() - t0
     except OSError as e:                     # a read-only or full cache folder costs only the rebuild
         log.warning("cannot write the template cache entry %s (%s); set GG_DATA_CACHE to a writable folder "
                     "or GG_DATA_TEMPLATE_CACHE=off", path, e)
