@@ -115,3 +115,25 @@ def test_target_front_indices():
     assert target_front_indices("7", classes, v).tolist() == []
     with pytest.raises(ConfigError, match="not one of the model's classes"):
         target_front_indices("spoon", classes, v)
+
+
+def test_cli_grasps_target_runs_mode2(tmp_path, catalogue, monkeypatch):
+    from click.testing import CliRunner
+
+    from goalgrasp_data.cli import main
+    from goalgrasp_data.rcv import detect
+    from goalgrasp_data.scene.capture_io import write_capture
+
+    scene, meshes = make_scene(catalogue, SynthConfig(), SEED, 2)
+    write_capture(scene, tmp_path / "s", meshes=meshes)
+    calls = []
+    real = detect.detect_target
+    monkeypatch.setattr(detect, "detect_target", lambda *a, **k: calls.append(a[3]) or real(*a, **k))
+    out = tmp_path / "g.npz"
+    r = CliRunner().invoke(main, ["grasps", str(tmp_path / "s"), "--target", "screw", "--out", str(out), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert calls == ["screw"]
+    z = np.load(out, allow_pickle=False)
+    assert set(z["objects_category"].tolist()) == {"screw"} and len(z["poses"]) > 0
+    r = CliRunner().invoke(main, ["grasps", str(tmp_path / "s"), "--target", "spoon", "--out", str(out)])
+    assert r.exit_code != 0 and "spoon" in r.output and "model's classes" in r.output
