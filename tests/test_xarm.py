@@ -153,10 +153,19 @@ def test_check_xarm_report(ds, tmp_path):
 
 class FakeXArm:
     """Stands in for xarm.wrapper.XArmAPI (no robot here): records every call; FK from our model
-    plus an optional error, in the SDK's units (degrees, millimetres)."""
+    plus an optional error, in the SDK's units (degrees, millimetres); ``get_servo_angle`` reports
+    ``angles_deg`` (default: the ready pose) as the SDK does, (code, 7 angles in degrees)."""
 
-    def __init__(self, ip, fk_error_mm=0.0):
+    def __init__(self, ip, fk_error_mm=0.0, angles_deg=None, angle_code=0):
+        from goalgrasp_data.xarm.model import Q_READY
+
         self.ip, self.calls, self.err = ip, [], fk_error_mm
+        self.angles = [float(f"{x:.6f}") for x in (np.rad2deg(Q_READY) if angles_deg is None else angles_deg)]
+        self.angle_code = angle_code
+
+    def get_servo_angle(self, servo_id=None, is_radian=None, is_real=False):
+        self.calls.append(("get_servo_angle", {"is_radian": is_radian}))
+        return self.angle_code, list(self.angles)
 
     def get_forward_kinematics(self, angles, input_is_radian=None, return_is_radian=None):
         self.calls.append(("get_forward_kinematics", {}))
@@ -192,24 +201,27 @@ def test_replay_dry_run_and_recorded_motion(ds, tmp_path):
     assert not made and printed[-1].startswith("dry run")
     assert any("set_servo_angle" in p for p in printed)
     sent = replay(path, gid, "10.0.0.1", move=True, api_factory=factory, echo=lambda *_: None)
-    moves = [c for c in made[0].calls if c[0] not in ("get_forward_kinematics", "disconnect")]
+    assert made[0].calls[0] == ("get_servo_angle", {"is_radian": False})     # where the arm is, before anything else
+    moves = [c for c in made[0].calls if c[0] not in ("get_servo_angle", "get_forward_kinematics", "disconnect")]
     assert moves == plan == sent
     speeds = [kw["speed"] for n, kw in moves if n == "set_servo_angle"]
     assert speeds and max(speeds) <= 15.0                              # reduced speed
     g = next(g for s in rep["scenes"] for g in s["grasps"] if g["id"] == gid)
     angles = [kw["angle"] for n, kw in moves if n == "set_servo_angle"]
     w = len(g["trajectory"])
-    # ready, the waypoints pre-grasp -> grasp, then back along them to the pre-grasp, ready
-    assert len(angles) == 2 * w + 1
-    assert np.allclose(angles[1:w + 1], np.rad2deg(g["trajectory"]), atol=1e-3)   # joint space, from our IK
-    assert np.allclose(angles[w], np.rad2deg(g["q_grasp"]), atol=1e-3)
-    assert np.allclose(angles[w + 1:2 * w], np.rad2deg(g["trajectory"][-2::-1]), atol=1e-3)
+    v = len(g["transfer"]["path"]) - 2                                  # 1 where the lift-first via pose is used
+    # ready, (via), the waypoints pre-grasp -> grasp, then back along them to the pre-grasp, (via), ready
+    assert len(angles) == 2 * (w + v) + 1
+    assert np.allclose(angles[0], np.rad2deg(g["transfer"]["path"][0]), atol=1e-3)
+    assert np.allclose(angles[1 + v:w + v + 1], np.rad2deg(g["trajectory"]), atol=1e-3)   # joint space, from our IK
+    assert np.allclose(angles[w + v], np.rad2deg(g["q_grasp"]), atol=1e-3)
+    assert np.allclose(angles[w + v + 1:2 * w + v], np.rad2deg(g["trajectory"][-2::-1]), atol=1e-3)
     # the printed plan is the plan that is sent: the dry run's lines are the recorded calls
     from goalgrasp_data.xarm.replay import format_call
 
     assert printed[:-1] == [format_call(n, kw) for n, kw in moves]
     fk_checked = [c for c in made[0].calls if c[0] == "get_forward_kinematics"]
-    assert len(fk_checked) == w                                           # every waypoint's FK, before moving
+    assert len(fk_checked) == w + v                                       # every target's FK but ready's, before moving
     with pytest.raises(GGDataError, match="FK differs"):
         replay(path, gid, "10.0.0.1", move=True, api_factory=lambda ip: factory(ip, 5.0), echo=lambda *_: None)
     assert not [c for c in made[1].calls if c[0] == "set_servo_angle"]    # nothing moved
@@ -357,7 +369,8 @@ def test_gripper_is_checked_at_every_waypoint():
     assert C.check_grasps(G, w, d, box, NONE)["reasons"][0] == 0
     post = _box([0.45, 0.048, 0.16], [0.01, 0.004, 0.02])        # fingers at the pre-grasp: y 40-50 mm, z 140-190 mm
     hit = C.check_grasps(G, w, d, box, post)
-    assert C.reason_names(int(hit["reasons"][0])) == ["collision_objects"]
+    # the transfer from the ready pose ends at the pre-grasp, where the fingers meet the post too
+    assert C.reason_names(int(hit["reasons"][0])) == ["collision_objects", "transfer_collision"]
     assert hit["clearance_m"][0] > 0.02                          # not the arm spheres: the gripper boxes
     # the same post masked out for this grasp (as the grasp's own object is): no collision
     masked = C.check_grasps(G, w, d, box, post, obstacle_mask=np.zeros((1, 1), bool))
@@ -405,12 +418,20 @@ def test_replay_refuses_reports_before_the_one_branch_approach(ds, tmp_path):
     from goalgrasp_data.xarm.replay import replay
 
     rep, gid = _report_with(ds, tmp_path)
+    path = tmp_path / "old.json"
+    # 1.1.0: one branch, but the move ready -> pre-grasp was never checked
     old = json.loads(json.dumps(rep))
+    old["schema_version"] = "1.1.0"
+    for s in old["scenes"]:
+        for g in s["grasps"]:
+            g.pop("transfer", None)
+    path.write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match="1.2.0 or later.*no collision check covered"):
+        replay(path, gid, None, echo=lambda *_: None)
     old["schema_version"] = "1.0.0"
     for s in old["scenes"]:
         for g in s["grasps"]:
             g.pop("trajectory", None)
-    path = tmp_path / "old.json"
     path.write_text(json.dumps(old))
     with pytest.raises(ConfigError, match="Rerun check-xarm"):
         replay(path, gid, None, echo=lambda *_: None)
@@ -440,3 +461,214 @@ def test_replay_refuses_an_edited_trajectory(ds, tmp_path):
     path.write_text(json.dumps(bad))
     with pytest.raises(ConfigError, match="leaves the straight approach"):
         replay(path, gid, None, echo=lambda *_: None)
+
+
+# --- the transfer ready <-> pre-grasp: checked, certified between samples, and what is sent ----
+
+def _pregrasp_gripper(G, w, d, cfg=None):
+    """Gripper boxes (n, 4, ...) at the pre-grasp of grasps G (n, 4, 4) base frame, open at the approach width."""
+    cfg = cfg or C.CheckConfig()
+    Gp = np.array(G, float)
+    Gp[:, :3, 3] -= Gp[:, :3, 0] * cfg.pregrasp_m
+    w_open = np.minimum(np.asarray(w) + cfg.open_extra_m, 0.084)
+    return C._gripper_boxes_base(Gp, w_open, np.asarray(d, float), GripperSpec())
+
+
+def _dense_move(q_from, q_to, gripper_pre, q_pre, plate, samples):
+    """Reference, brute force: at ``samples`` configurations of the linear joint move, the arm
+    spheres' smallest clearance to ``plate`` and whether a gripper box overlaps it."""
+    from goalgrasp_data.geometry.box3d import boxes_overlap, point_box_distance
+    from goalgrasp_data.xarm.model import joint_frames
+
+    Q = q_from + np.linspace(0, 1, samples)[:, None] * (q_to - q_from)
+    F = joint_frames(Q)
+    S = C._spheres_from_frames(F)
+    d = point_box_distance(S.reshape(-1, 3), *plate).reshape(samples, 7, -1) - C.LINK_RADII_M[None, :, None]
+    F7 = joint_frames(q_pre[None])[0, -1]
+    gc, gs, gR = gripper_pre
+    loc_c = (gc - F7[:3, 3]) @ F7[:3, :3]                                  # flange frame
+    loc_R = np.einsum("ji,kjl->kil", F7[:3, :3], gR)
+    c = F[:, -1, None, :3, 3] + np.einsum("sij,kj->ski", F[:, -1, :3, :3], loc_c)
+    R = np.einsum("sij,kjl->skil", F[:, -1, :3, :3], loc_R)
+    hit = boxes_overlap((c.reshape(-1, 3), np.tile(gs, (samples, 1)), R.reshape(-1, 3, 3)), plate).reshape(samples, -1)
+    return d.min(axis=(1, 2)), hit.any(axis=1)
+
+
+def test_transfer_sweep_catches_thin_plates_between_samples():
+    """Thin plates (0.5 x 6 x 6 mm) placed where the arm or the open gripper passes on the joint move from
+    the ready pose to the pre-grasp. Brute force (2001 configurations per move) says which the
+    move touches; the transfer check must refuse every one of those (its acceptance is
+    continuous, not per sample), while a fixed sampling at 8 steps (the approach's density)
+    misses some of them, and plates off the path are accepted."""
+    from scipy.spatial.transform import Rotation
+
+    from goalgrasp_data.xarm.model import Q_READY, joint_frames
+
+    cfg = C.CheckConfig()
+    G = np.stack([_grasp(0.45, 0.0, 0.06, y) for y in YAWS])
+    box = tuple(np.repeat(x, len(G), 0) for x in _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06]))
+    res = C.check_grasps(G, np.full(len(G), 0.05), np.full(len(G), 0.02), box, NONE, table_z=0.0)
+    assert (res["reasons"] == 0).all()
+    q_pre = res["q_pregrasp"]
+    gc, gs, gR = _pregrasp_gripper(G, np.full(len(G), 0.05), np.full(len(G), 0.02))
+    rng = np.random.default_rng(7)
+    n = 120
+    which = rng.integers(0, len(G), n)
+    t = rng.uniform(0.05, 0.95, n)
+    F = joint_frames(Q_READY + t[:, None] * (q_pre[which] - Q_READY))
+    S = C._spheres_from_frames(F)                                            # (n, 7, 4, 3)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    on_arm = rng.random(n) < 0.5
+    link = rng.integers(3, 7, n)
+    sph = rng.integers(0, C.SPHERES_PER_LINK, n)
+    p_arm = S[np.arange(n), link, sph] + u * (C.LINK_RADII_M[link] + rng.uniform(-0.004, 0.08, n))[:, None]
+    # a gripper point: a corner of one of its boxes at that configuration, jittered
+    F7p = joint_frames(q_pre[which])[:, -1]
+    k = rng.integers(0, 4, n)
+    from goalgrasp_data.geometry.box3d import box_corners
+
+    corner = box_corners(gc[which, k], gs[which, k], gR[which, k])[np.arange(n), rng.integers(0, 8, n)]
+    loc = np.einsum("nji,nj->ni", F7p[:, :3, :3], corner - F7p[:, :3, 3])
+    p_grip = F[:, -1, :3, 3] + np.einsum("nij,nj->ni", F[:, -1, :3, :3], loc) + u * rng.uniform(-0.005, 0.08, n)[:, None]
+    centre = np.where(on_arm[:, None], p_arm, p_grip)
+    sizes = np.tile([0.0005, 0.006, 0.006], (n, 1))
+    Rs = Rotation.random(n, random_state=3).as_matrix()
+    out = C.check_transfer(q_pre[which], (gc[which], gs[which], gR[which]), (centre, sizes, Rs), np.eye(n, dtype=bool),
+                           -1.0, cfg)
+    direct_ok = out["ok"] & np.isnan(out["via"][:, 0])
+    floor = cfg.clearance_m - cfg.transfer_sweep_m / 2
+    touched, coarse_clear = np.zeros(n, bool), np.zeros(n, bool)
+    for i in range(n):                                  # the brute-force reference, one plate at a time
+        plate = (centre[i:i + 1], sizes[i:i + 1], Rs[i:i + 1])
+        g = (gc[which[i]], gs[which[i]], gR[which[i]])
+        d, hit = _dense_move(Q_READY, q_pre[which[i]], g, q_pre[which[i]], plate, 2001)
+        touched[i] = (d < floor).any() or hit.any()
+        dc, hc = _dense_move(Q_READY, q_pre[which[i]], g, q_pre[which[i]], plate, 9)
+        coarse_clear[i] = (dc >= cfg.clearance_m).all() and not hc.any()
+    counts = (touched.sum(), (touched & coarse_clear).sum(), (~touched).sum(), direct_ok[~touched].sum())
+    assert touched.sum() >= 15 and (~touched).sum() >= 10, counts
+    assert not (touched & direct_ok).any(), np.flatnonzero(touched & direct_ok)       # never accepts a touch
+    assert (touched & coarse_clear).sum() >= 3, counts  # 8 steps let these through between samples
+    assert direct_ok[~touched].mean() > 0.5, counts     # not refusing everything
+
+
+def test_transfer_collision_at_the_ready_pose_alone():
+    """A small box where the flange is at the ready pose: the approach never comes near it, but
+    every path from the ready pose starts in it (the via pose does not help)."""
+    from goalgrasp_data.xarm.model import Q_READY, joint_frames
+
+    G = _grasp(0.45, 0.0, 0.06, 0)[None]
+    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    w, d = np.array([0.05]), np.array([0.02])
+    flange = joint_frames(Q_READY[None])[0, -1, :3, 3]
+    res = C.check_grasps(G, w, d, box, _box(flange, [0.01, 0.01, 0.01]))
+    assert C.reason_names(int(res["reasons"][0])) == ["transfer_collision"]
+    assert res["transfer_samples"][0] >= 2 and np.isnan(res["transfer_via"][0]).all()
+    assert C.check_grasps(G, w, d, box, _box(flange + [0, 0.3, 0], [0.01, 0.01, 0.01]))["reasons"][0] == 0
+
+
+def test_approach_gripper_is_checked_open_at_the_replay_width():
+    """replay-xarm opens the gripper to width + 20 mm before the approach; a post 5 mm outside the
+    fingers at the grasp width is inside them at that opening. The approach checked the grasp
+    width and let it through."""
+    G = _grasp(0.45, 0.0, 0.06, 0)[None]
+    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    w, d = np.array([0.05]), np.array([0.02])
+    post = _box([0.45, 0.025 + 0.01 + 0.005, 0.05], [0.01, 0.004, 0.02])   # y 38-42 mm: fingers span 35-45 mm open 20 mm wider
+    res = C.check_grasps(G, w, d, box, post)
+    assert res["reasons"][0] & C.COLLISION_OBJECTS
+    narrow = C.check_grasps(G, w, d, box, post, cfg=C.CheckConfig(open_extra_m=0.0))
+    assert not narrow["reasons"][0] & C.COLLISION_OBJECTS
+
+
+def test_nearest_turn_keeps_the_path_and_shortens_the_transfer():
+    from goalgrasp_data.xarm.model import Q_READY
+
+    res = _check_twins()
+    traj = res["trajectory"]
+    turned = traj.copy()
+    turned[:, :, 6] += 2 * np.pi                        # J7 one turn off: the same pose
+    turned[:, :, 0] -= 2 * np.pi
+    back = C.nearest_turn(turned, Q_READY, C.CheckConfig().joint_margin_rad)
+    assert np.allclose(back, traj)
+    assert np.allclose(fk_tcp(back.reshape(-1, 7)), fk_tcp(turned.reshape(-1, 7)))
+    j2 = traj.copy()
+    j2[:, :, 1] += 2 * np.pi                            # J2 has no second turn: left alone
+    assert np.allclose(C.nearest_turn(j2, Q_READY, 0.0)[:, :, 1], j2[:, :, 1])
+
+
+def test_executable_grasps_have_a_checked_transfer(ds):
+    from goalgrasp_data.xarm.model import Q_READY
+
+    rep, _ = _report_with(ds, None)
+    ok = [g for s in rep["scenes"] for g in s["grasps"] if g["ok"]]
+    assert ok
+    for g in ok:
+        tr = g["transfer"]
+        assert tr["ok"] and tr["samples"] >= 2 and tr["clearance_m"] >= C.CheckConfig().clearance_m - 0.002
+        assert np.allclose(tr["path"][0], Q_READY, atol=1e-6) and np.allclose(tr["path"][-1], g["q_pregrasp"])
+        assert tr["via"] == (len(tr["path"]) == 3)
+        d = np.abs(np.asarray(g["q_pregrasp"]) - Q_READY)[C.WRAPPING_JOINTS]
+        assert d.max() <= np.pi + 1e-6, g["id"]                                  # the short way round
+    refused = [g for s in rep["scenes"] for g in s["grasps"] if "transfer_collision" in g["reasons"]]
+    assert all(g["transfer"] and not g["transfer"]["ok"] for g in refused)
+
+
+def _walk(fake, rep, gid, tol_deg):
+    """Walk the joint moves the fake robot was sent, from the angles it reported: each consecutive
+    pair of targets must be a move of the report's transfer path or trajectory (either way)."""
+    g = _grasp_rec(rep, gid)
+    chain = np.rad2deg(np.concatenate([np.asarray(g["transfer"]["path"]), np.asarray(g["trajectory"])[1:]]))
+    covered = [(a, b) for a, b in zip(chain[:-1], chain[1:], strict=True)]
+    covered += [(b, a) for a, b in covered]
+    start = next(np.asarray(fake.angles) for c in fake.calls if c[0] == "get_servo_angle")
+    targets = [np.asarray(kw["angle"]) for n, kw in fake.calls if n == "set_servo_angle"]
+    assert np.abs(targets[0] - start).max() <= tol_deg                    # the first move: within the read tolerance
+    for a, b in zip(targets[:-1], targets[1:], strict=True):
+        assert any(np.abs(a - x).max() < 1e-3 and np.abs(b - y).max() < 1e-3 for x, y in covered), (a, b)
+    return len(targets)
+
+
+def test_every_joint_move_sent_is_one_the_checks_covered(ds, tmp_path):
+    from goalgrasp_data.xarm.replay import READY_TOL_DEG, replay
+    from goalgrasp_data.xarm.report import check_dataset
+
+    rep = check_dataset(ds, 3, max_per_object=20, progress=False)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(rep))
+    ok = [g for s in rep["scenes"] for g in s["grasps"] if g["ok"]]
+    picks = [next((g for g in ok if g["transfer"]["via"]), None), next(g for g in ok if not g["transfer"]["via"])]
+    assert picks[0] is not None, "no executable grasp with a via pose in the fixture"
+    from goalgrasp_data.xarm.model import Q_READY
+
+    for g in picks:
+        fake = FakeXArm("10.0.0.1", angles_deg=np.rad2deg(Q_READY) + 0.1)          # a little off, within tolerance
+        replay(path, g["id"], "10.0.0.1", move=True, api_factory=lambda ip, f=fake: f, echo=lambda *_: None)
+        n = _walk(fake, rep, g["id"], READY_TOL_DEG)
+        assert n == 2 * (len(g["trajectory"]) + len(g["transfer"]["path"]) - 2) + 1
+    # an edited report whose transfer skips the via pose is refused before anything is printed
+    bad = json.loads(json.dumps(rep))
+    b = _grasp_rec(bad, picks[0]["id"])
+    b["transfer"]["path"] = [b["transfer"]["path"][0], b["transfer"]["path"][2][:6] + [b["transfer"]["path"][2][6] + 0.1]]
+    path.write_text(json.dumps(bad))
+    printed = []
+    with pytest.raises(ConfigError, match="does not end at the trajectory"):
+        replay(path, picks[0]["id"], None, echo=printed.append)
+    assert not printed
+
+
+def test_move_refused_unless_the_arm_is_at_the_ready_pose(ds, tmp_path):
+    from goalgrasp_data.xarm.model import Q_READY
+    from goalgrasp_data.xarm.replay import replay
+
+    rep, gid = _report_with(ds, tmp_path)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(rep))
+    off = np.rad2deg(Q_READY)
+    off[3] += 5.0
+    for fake, msg in ((FakeXArm("ip", angles_deg=off), "Jog the arm to the ready pose first"),
+                      (FakeXArm("ip", angle_code=1), "get_servo_angle failed")):
+        with pytest.raises(GGDataError, match=msg):
+            replay(path, gid, "ip", move=True, api_factory=lambda ip, f=fake: f, echo=lambda *_: None)
+        assert [c[0] for c in fake.calls] == ["get_servo_angle", "disconnect"]      # read, nothing sent

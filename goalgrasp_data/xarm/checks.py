@@ -18,8 +18,8 @@ import numpy as np
 
 from goalgrasp_data.geometry.box3d import boxes_overlap, point_box_distance
 from goalgrasp_data.grasp.gripper import GripperSpec, gripper_boxes
-from goalgrasp_data.xarm.model import (N_JOINTS, Q_MAX, Q_MIN, Q_READY, STROKE_M, base_from_tcp_of_grasps, ik,
-                                       joint_frames, roll_twin, tcp_from_flange)
+from goalgrasp_data.xarm.model import (DH_A, DH_D, N_JOINTS, Q_MAX, Q_MIN, Q_READY, STROKE_M, base_from_tcp_of_grasps,
+                                       fk_tcp, ik, joint_frames, roll_twin, tcp_from_flange)
 
 WIDTH = 1
 REACH = 2
@@ -32,11 +32,12 @@ COLLISION_OBJECTS = 128
 TARGET_NOT_IN_GAP = 256
 SELF_COLLISION = 512
 APPROACH_OFF_LINE = 1024
+TRANSFER_COLLISION = 2048
 REASONS = {WIDTH: "width_beyond_stroke", REACH: "out_of_reach", IK_GRASP: "no_ik_grasp",
            JOINT_LIMITS: "joint_limit_margin", IK_PREGRASP: "no_ik_pregrasp", APPROACH_PATH: "approach_joint_jump",
            COLLISION_TABLE: "collision_table", COLLISION_OBJECTS: "collision_objects",
            TARGET_NOT_IN_GAP: "target_not_in_finger_gap", SELF_COLLISION: "self_collision",
-           APPROACH_OFF_LINE: "approach_off_line"}
+           APPROACH_OFF_LINE: "approach_off_line", TRANSFER_COLLISION: "transfer_collision"}
 
 #: sphere radius per link (link i joins DH frame i to frame i+1), metres
 LINK_RADII_M = np.array([0.06, 0.06, 0.055, 0.055, 0.05, 0.05, 0.045])
@@ -57,6 +58,9 @@ class CheckConfig:
     joint_margin_rad: float = np.deg2rad(2.0)
     clearance_m: float = 0.005          # arm and gripper to table and other objects
     ik_seeds: int = 3                   # starts per pose (ready pose, then random), each with the roll twin
+    open_extra_m: float = 0.02          # the gripper opens to width + this (capped at the stroke) before the approach
+    transfer_sweep_m: float = 0.004     # the most any point of the arm or gripper moves between transfer samples
+    via_rise_m: float = 0.15            # the lift-first via pose: the pre-grasp TCP this much higher (base z)
     seed: int = 0
 
 
@@ -155,6 +159,252 @@ def line_deviation(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarr
     return np.linalg.norm(points - foot, axis=-1)
 
 
+#: joints whose range spans more than one turn (J1, J3, J5, J7: +-360 deg), so q and q -+ 2 pi
+#: are the same pose and both reachable
+WRAPPING_JOINTS = (Q_MAX - Q_MIN) > 2 * np.pi + 1e-9
+#: distance between consecutive DH frame origins (link k joins frame k to frame k + 1), metres
+LINK_LENGTHS_M = np.hypot(DH_A, DH_D)
+
+
+def nearest_turn(traj: np.ndarray, q_ref: np.ndarray, margin: float) -> np.ndarray:
+    """Joint trajectories ``traj`` (n, w, 7) radians shifted by whole turns on the joints that
+    allow it (``WRAPPING_JOINTS``), so their first waypoint lies within pi of ``q_ref`` (7,)
+    radians: the same physical path, and the shortest joint move from ``q_ref`` to it. A joint
+    keeps its values where the shifted ones would come within ``margin`` radians of a limit."""
+    k = np.where(WRAPPING_JOINTS, np.round((traj[:, :1] - q_ref) / (2 * np.pi)), 0.0)
+    shifted = traj - 2 * np.pi * k
+    fits = ((shifted >= Q_MIN + margin) & (shifted <= Q_MAX - margin)).all(axis=1, keepdims=True)
+    return np.where(fits, shifted, traj)
+
+
+def lever_arms(extent_m: np.ndarray) -> np.ndarray:
+    """Per move (n, 7) metres: a bound on the distance of any point of the arm's collision
+    spheres' centres and of the gripper from joint i's axis: the links from joint i's origin to
+    the flange (triangle inequality along the chain) plus ``extent_m`` (n,), the farthest gripper
+    point from the flange origin. A joint turning by dq moves no point more than dq times it."""
+    return np.cumsum(LINK_LENGTHS_M[::-1])[::-1][None] + np.asarray(extent_m, float)[:, None]
+
+
+def boxes_gap(a: tuple, b: tuple, near_m: float = 0.05) -> np.ndarray:
+    """A lower bound (p, k) metres on the distance between each of the oriented boxes ``a``
+    (centres (p, 3), sizes (p, 3), Rs (p, 3, 3)) and each of ``b`` (k boxes), one frame: the gap
+    between their bounding spheres, and for pairs closer than ``near_m`` the largest gap between
+    their projections on the 15 separating-axis candidates (a projection never lengthens a
+    distance). Zero or negative where they may touch; positive exactly where the separating-axis
+    test finds them apart."""
+    ca, sa, Ra = (np.asarray(x, float) for x in a)
+    cb, sb, Rb = (np.asarray(x, float) for x in b)
+    ra, rb = 0.5 * np.linalg.norm(sa, axis=1), 0.5 * np.linalg.norm(sb, axis=1)
+    out = np.linalg.norm(ca[:, None] - cb[None], axis=-1) - ra[:, None] - rb[None]
+    i, j = np.nonzero(out < near_m)
+    if len(i):
+        A, B = np.swapaxes(Ra[i], 1, 2), np.swapaxes(Rb[j], 1, 2)              # (p, 3 axes, 3)
+        cross = np.cross(A[:, :, None, :], B[:, None, :, :]).reshape(len(i), 9, 3)
+        norm = np.linalg.norm(cross, axis=-1, keepdims=True)
+        cross = np.where(norm > 1e-9, cross / np.maximum(norm, 1e-300), 0.0)      # parallel edges: no axis
+        L = np.concatenate([A, B, cross], axis=1)                                # (p, 15, 3) unit or zero
+        sep = np.abs(np.einsum("pkc,pc->pk", L, cb[j] - ca[i]))
+        r = (np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(A, 1, 2)), 0.5 * sa[i])
+             + np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(B, 1, 2)), 0.5 * sb[j]))
+        gap = np.where(np.linalg.norm(L, axis=-1) > 0.5, sep - r, -np.inf).max(axis=1)
+        out[i, j] = np.maximum(out[i, j], gap)
+    return out
+
+
+def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4096) -> dict[str, np.ndarray]:
+    """Distances metres at configurations ``Q`` (N, 7) radians, sample i belonging to move
+    ``move[i]``: ``sphere`` (N, 7 * S) each arm sphere's distance to the table plane (links 2-7)
+    or the nearest box that counts for the move (``mask`` (m, k)); and (N,): ``self`` the smallest gap
+    between spheres of links at least 3 apart; ``gripper_z`` the gripper boxes' lowest point
+    above the table; ``gripper_gap`` a lower bound on the gripper boxes' distance to the boxes
+    that count (``boxes_gap``). ``flange_boxes`` (centres (m, 4, 3), sizes, Rs (m, 4, 3, 3)) are
+    each move's gripper boxes in the flange frame; ``boxes`` and ``table_z`` (m,) base frame."""
+    fc, fs, fR = flange_boxes
+    bc, bs, bR = boxes
+    out = {k: np.empty(len(Q)) for k in ("self", "gripper_z", "gripper_gap")}
+    out["sphere"] = np.empty((len(Q), N_JOINTS * SPHERES_PER_LINK))
+    r = LINK_RADII_M[None, :, None]
+    i, j = np.triu_indices(N_JOINTS, 3)
+    rr = (LINK_RADII_M[i] + LINK_RADII_M[j])[None, :, None, None]
+    for a in range(0, len(Q), chunk):                   # chunks of configurations, not grasps
+        q, mv = Q[a:a + chunk], move[a:a + chunk]
+        c = len(q)
+        F = joint_frames(q)
+        S = _spheres_from_frames(F)                                          # (c, 7, S, 3)
+        clear = S[..., 2] - table_z[mv, None, None] - r
+        clear[:, :2] = np.inf                                                # links 0-1 stand on the table
+        R7, o7 = F[:, -1, :3, :3], F[:, -1, :3, 3]
+        gc = (o7[:, None] + np.einsum("cij,ckj->cki", R7, fc[mv])).reshape(-1, 3)      # the gripper rides on the flange
+        gR = np.einsum("cij,ckjl->ckil", R7, fR[mv]).reshape(-1, 3, 3)
+        gs = fs[mv].reshape(-1, 3)
+        gap = np.full(c, np.inf)
+        if len(bc):
+            d = point_box_distance(S.reshape(-1, 3), bc, bs, bR).reshape(c, N_JOINTS, SPHERES_PER_LINK, -1)
+            d = np.where(mask[mv][:, None, None], d - r[..., None], np.inf)
+            clear = np.minimum(clear, d.min(axis=3))
+            g = boxes_gap((gc, gs, gR), (bc, bs, bR)).reshape(c, -1, len(bc))
+            gap = np.where(mask[mv][:, None], g, np.inf).min(axis=(1, 2))
+        out["sphere"][a:a + c] = clear.reshape(c, -1)
+        out["self"][a:a + c] = (np.linalg.norm(S[:, i, :, None] - S[:, j, None], axis=-1) - rr).min(axis=(1, 2, 3))
+        out["gripper_z"][a:a + c] = _box_min_z(gc, gs, gR).reshape(c, -1).min(axis=1) - table_z[mv]
+        out["gripper_gap"][a:a + c] = gap
+    return out
+
+
+def _sphere_levers() -> np.ndarray:
+    """(7 * S, 7) metres: for each arm sphere centre (link k, sphere s, as ``_spheres_from_frames``
+    orders them), a bound on its distance from joint i's axis, by the chain from joint i's origin
+    (DH frame i) along the links to it; 0 for the joints after its link (they do not move it)."""
+    t = (np.arange(SPHERES_PER_LINK) + 0.5) / SPHERES_PER_LINK
+    out = np.zeros((N_JOINTS, SPHERES_PER_LINK, N_JOINTS))
+    for k in range(N_JOINTS):                           # link k joins frames k and k + 1; joints 0..k move it
+        for i in range(k + 1):
+            out[k, :, i] = LINK_LENGTHS_M[i:k].sum() + t * LINK_LENGTHS_M[k]
+    return out.reshape(-1, N_JOINTS)
+
+
+SPHERE_LEVERS_M = _sphere_levers()
+
+
+def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_boxes: tuple, boxes: tuple,
+                mask: np.ndarray, table_z: np.ndarray, cfg: CheckConfig) -> dict[str, np.ndarray]:
+    """Is the linear joint move ``q_from`` -> ``q_to`` (m, 7) radians (what a controller joint
+    move does) clear everywhere, not only at samples? Geometry as in ``_sample_measures``.
+
+    The bound that makes it continuous: a point of the arm or gripper moves at most
+    sum_i |dq_i| * ``lever`` (m, 7) (``lever_arms``) over a part of the move where the joints
+    change by dq, so over a segment whose bound is D, every configuration lies within D / 2 of
+    one of the segment's end samples, point for point (each arm sphere within D_s / 2, its own
+    bound from ``SPHERE_LEVERS_M``). A segment is certified when, at its two ends, each arm
+    sphere keeps ``clearance_m`` - ``transfer_sweep_m`` / 2 + D_s / 2 from the table and the
+    counted boxes, sphere pairs of links at least 3 apart keep D, and the gripper boxes
+    keep D / 2 from the table and the counted boxes. Segments start at most 0.1 m (bound) long
+    and are halved until certified; a move is refused when a segment no longer than
+    ``transfer_sweep_m`` still fails, which needs a sampled configuration whose arm spheres come
+    within ``clearance_m``, or a sphere pair, the gripper and the table, or the gripper and a box
+    within ``transfer_sweep_m`` of touching; a sample closer than the guarantee below ends its
+    move at once. So an accepted move keeps at least ``clearance_m``
+    - ``transfer_sweep_m`` / 2 (arm spheres) and never touches (self, gripper) anywhere between
+    its samples; the samples are dense only where the arm is near something.
+
+    Returns per move: ``ok`` (m,), ``samples`` (m,) configurations evaluated, ``clearance_m`` (m,)
+    the arm spheres' certified smallest clearance over the whole move (accepted moves; refused
+    ones: the smallest at a sample)."""
+    m = len(q_from)
+    dq = q_to - q_from
+    bound = np.einsum("mi,mi->m", np.abs(dq), lever)
+    sbound = np.abs(dq) @ SPHERE_LEVERS_M.T                                  # (m, 7 S) per sphere
+    seg0 = np.maximum(1, np.ceil(bound / 0.1)).astype(np.int64)
+    move = np.repeat(np.arange(m), seg0 + 1)
+    first = np.cumsum(seg0 + 1) - (seg0 + 1)
+    t = (np.arange(len(move)) - first[move]) / seg0[move]
+    ia = np.flatnonzero(np.diff(move, append=-1) == 0)                     # segment k joins samples ia, ia + 1
+    seg_move, seg_a, seg_b = move[ia], ia, ia + 1
+    seg_t = t[seg_b] - t[seg_a]
+    Qs = q_from[move] + t[:, None] * dq[move]
+    meas = _sample_measures(Qs, move, flange_boxes, boxes, mask, table_z)
+    samples_t, samples_move = [t], [move]
+    failed = np.zeros(m, bool)
+    lower = np.full(m, np.inf)                          # certified sphere clearance
+    floor = cfg.clearance_m - cfg.transfer_sweep_m / 2
+
+    def hard(ms, mv):                                   # a sample already past the guarantee
+        bad = (ms["sphere"].min(axis=1) < floor) | (ms["self"] < 0) | (ms["gripper_z"] < 0) | (ms["gripper_gap"] <= 0)
+        failed[mv[bad]] = True
+
+    hard(meas, move)
+    while len(seg_a):                                   # halvings, each vectorised over all open segments
+        keep = ~failed[seg_move]
+        seg_move, seg_a, seg_b, seg_t = seg_move[keep], seg_a[keep], seg_b[keep], seg_t[keep]
+        D = bound[seg_move] * seg_t
+        lo = {k: np.minimum(v[seg_a], v[seg_b]) for k, v in meas.items()}    # the worse end of each segment
+        sph = (lo["sphere"] - sbound[seg_move] * seg_t[:, None] / 2).min(axis=1)
+        good = (sph >= floor) & (lo["self"] >= D) & (lo["gripper_z"] >= D / 2) & (lo["gripper_gap"] > D / 2)
+        np.minimum.at(lower, seg_move[good], sph[good])
+        failed[seg_move[~good & (D <= cfg.transfer_sweep_m + 1e-12)]] = True
+        keep = ~good & ~failed[seg_move]
+        seg_move, seg_a, seg_b, seg_t = seg_move[keep], seg_a[keep], seg_b[keep], seg_t[keep]
+        if not len(seg_a):
+            break
+        tm = np.concatenate(samples_t)
+        t_mid = (tm[seg_a] + tm[seg_b]) / 2
+        new = _sample_measures(q_from[seg_move] + t_mid[:, None] * dq[seg_move], seg_move, flange_boxes, boxes,
+                               mask, table_z)
+        hard(new, seg_move)
+        base = sum(len(x) for x in samples_t)
+        idx = base + np.arange(len(seg_a))
+        meas = {k: np.concatenate([meas[k], new[k]]) for k in meas}
+        samples_t.append(t_mid)
+        samples_move.append(seg_move)
+        seg_move = np.concatenate([seg_move, seg_move])
+        seg_a, seg_b = np.concatenate([seg_a, idx]), np.concatenate([idx, seg_b])
+        seg_t = np.concatenate([seg_t, seg_t]) / 2
+    allmove = np.concatenate(samples_move)
+    counts = np.bincount(allmove, minlength=m)
+    sampled = np.full(m, np.inf)
+    np.minimum.at(sampled, allmove, meas["sphere"].min(axis=1))
+    return {"ok": ~failed, "samples": counts, "clearance_m": np.where(failed, sampled, lower)}
+
+
+def check_transfer(q_pregrasp: np.ndarray, gripper_at_pregrasp: tuple, boxes: tuple, mask: np.ndarray,
+                   table_z, cfg: CheckConfig, q_ready: np.ndarray = Q_READY) -> dict[str, np.ndarray]:
+    """The transfer between the ready pose ``q_ready`` (7,) radians and each pre-grasp
+    ``q_pregrasp`` (n, 7) radians, as the controller moves it: linearly in joint space, there and
+    (after the grasp) back along the same joint path. ``gripper_at_pregrasp`` (centres (n, 4, 3),
+    sizes (n, 4, 3), Rs (n, 4, 3, 3)) the gripper's boxes at the pre-grasp, open at the approach
+    width, base frame, metres; ``boxes`` (centres (k, 3), sizes, Rs) base frame, ``mask`` (n, k)
+    bool which count for which grasp (the other objects and the grasp's own target: nothing may
+    touch it before the approach); ``table_z`` the table plane (base frame z), metres.
+
+    Each move goes through ``sweep_check`` (arm spheres vs table and boxes, self-collision, the
+    gripper's boxes riding on the flange vs table and boxes, certified between samples). Where
+    the direct move is not clear, a lift-first path is tried: ``q_ready`` -> a via pose (the
+    pre-grasp TCP raised ``cfg.via_rise_m`` along base z, IK seeded from the pre-grasp, so on its
+    branch) -> the pre-grasp, both legs checked the same way. Returns ``ok`` (n,), ``via`` (n, 7)
+    radians (NaN where the direct move is used or none is clear), ``samples`` (n,) configurations
+    evaluated, ``clearance_m`` (n,) the arm spheres' clearance (``sweep_check``) on the path
+    used, or on the direct move where none is clear."""
+    from goalgrasp_data.geometry.box3d import box_corners
+
+    q_pregrasp = np.asarray(q_pregrasp, float)
+    n = len(q_pregrasp)
+    gc, gs, gR = gripper_at_pregrasp
+    F7 = joint_frames(q_pregrasp)[:, -1]
+    R7, o7 = F7[:, :3, :3], F7[:, :3, 3]
+    flange = (np.einsum("nji,nkj->nki", R7, gc - o7[:, None]), gs, np.einsum("nji,nkjl->nkil", R7, gR))
+    corners = box_corners(gc.reshape(-1, 3), gs.reshape(-1, 3), gR.reshape(-1, 3, 3)).reshape(n, -1, 3)
+    lever = lever_arms(np.linalg.norm(corners - o7[:, None], axis=-1).max(axis=1))
+    bc, bs, bR = (np.asarray(x, float).reshape(shape) for x, shape in zip(boxes, ((-1, 3), (-1, 3), (-1, 3, 3)),
+                                                                          strict=True))
+    mask = np.asarray(mask, bool).reshape(n, len(bc))
+    tz = np.broadcast_to(np.asarray(table_z, float), (n,)).copy()
+
+    def legs(q_from, q_to, rows):
+        sub = tuple(x[rows] for x in flange)
+        return sweep_check(q_from, q_to, lever[rows], sub, (bc, bs, bR), mask[rows], tz[rows], cfg)
+
+    ready = np.tile(np.asarray(q_ready, float), (n, 1))
+    res = legs(ready, q_pregrasp, np.arange(n))
+    ok, samples, clearance = res["ok"], res["samples"], res["clearance_m"]
+    via = np.full((n, N_JOINTS), np.nan)
+    redo = np.flatnonzero(~ok)
+    if len(redo):
+        T = fk_tcp(q_pregrasp[redo])
+        T[:, 2, 3] += cfg.via_rise_m
+        qv, ik_ok = ik(T, q_pregrasp[redo], iters=60)
+        ik_ok &= np.minimum(qv - Q_MIN, Q_MAX - qv).min(axis=1) >= cfg.joint_margin_rad
+        rows, qv = redo[ik_ok], qv[ik_ok]
+        if len(rows):
+            up = legs(ready[rows], qv, rows)
+            down = legs(qv, q_pregrasp[rows], rows)
+            good = up["ok"] & down["ok"]
+            g = rows[good]
+            ok[g], via[g] = True, qv[good]
+            samples[rows] += up["samples"] + down["samples"]
+            clearance[g] = np.minimum(up["clearance_m"], down["clearance_m"])[good]
+    return {"ok": ok, "via": via, "samples": samples, "clearance_m": clearance}
+
+
 def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarray, target_box: tuple,
                  other_boxes: tuple, table_z: float = 0.0, gripper: GripperSpec | None = None,
                  cfg: CheckConfig | None = None, obstacle_mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -216,6 +466,9 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
     clearance = np.full(n, np.nan)
     if len(act):
         traj[act], wp_ok[act] = solve_approach(tcp_branch[act], q_g[act], cfg)
+        # whole turns off the joints that allow it: the same path, the shortest transfer from ready
+        traj[act] = nearest_turn(traj[act], Q_READY, cfg.joint_margin_rad)
+        q_g[act] = traj[act, -1]
         ta = traj[act]
         solved = wp_ok[act].all(axis=1)                  # jump and line tests mean something where IK held
         bits[act[~wp_ok[act, 0]]] |= IK_PREGRASP
@@ -248,11 +501,13 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         Sf = S.reshape(-1, N_JOINTS, SPHERES_PER_LINK, 3)
         dd = np.linalg.norm(Sf[:, i, :, None] - Sf[:, j, None], axis=-1) - (LINK_RADII_M[i] + LINK_RADII_M[j])[None, :, None, None]
         bits[act[dd.reshape(len(act), -1).min(axis=1) < 0]] |= SELF_COLLISION
-    # the gripper's boxes at every waypoint of the approach (the grasp's own orientation, the
-    # TCP on the line) against the table and the other objects
+    # the gripper's boxes, open at the approach width (the width replay-xarm opens to), at every
+    # waypoint of the approach (the grasp's own orientation, the TCP on the line) against the
+    # table and the other objects
+    w_open = np.minimum(w + cfg.open_extra_m, STROKE_M[1])
     Gw = np.repeat(G[:, None], P, axis=1)
     Gw[:, :, :3, 3] -= G[:, None, :3, 0] * (cfg.pregrasp_m * (1.0 - np.linspace(0.0, 1.0, P)))[None, :, None]
-    gc, gs, gR = _gripper_boxes_base(Gw.reshape(-1, 4, 4), np.repeat(w, P), np.repeat(d, P), gripper)
+    gc, gs, gR = _gripper_boxes_base(Gw.reshape(-1, 4, 4), np.repeat(w_open, P), np.repeat(d, P), gripper)
     corners_z = _box_min_z(gc.reshape(-1, 3), gs.reshape(-1, 3), gR.reshape(-1, 3, 3)).reshape(n, -1)
     bits[corners_z.min(axis=1) < table_z - 1e-4] |= COLLISION_TABLE
     if len(oc):
@@ -264,8 +519,23 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
                   zip(target_box, ((n, 3), (n, 3), (n, 3, 3)), strict=True))
     gap_c = G[:, :3, 3] + G[:, :3, 0] * (d - gripper.finger_length_m / 2)[:, None]
     gap_s = np.stack([np.full(n, gripper.finger_length_m), np.maximum(w, 1e-4), np.full(n, gripper.finger_width_m)], 1)
-    _, which = np.unique(np.round(np.concatenate([tc, ts], 1), 9), axis=0, return_inverse=True)
+    _, first, which = np.unique(np.round(np.concatenate([tc, ts], 1), 9), axis=0, return_index=True,
+                                return_inverse=True)
     which = which.reshape(-1)
+    # the transfer ready <-> pre-grasp (a joint move, there and back) where the approach is solved:
+    # against the table, the other objects and the grasp's own target (untouched until the approach)
+    full = ok_g & wp_ok.all(axis=1)
+    tr = {"via": np.full((n, N_JOINTS), np.nan), "samples": np.zeros(n, np.int64),
+          "clearance_m": np.full(n, np.nan)}
+    rows = np.flatnonzero(full)
+    if len(rows):
+        boxes = (np.concatenate([oc, tc[first]]), np.concatenate([os_, ts[first]]), np.concatenate([oR, tR[first]]))
+        tmask = np.concatenate([mask[rows], which[rows, None] == np.arange(len(first))[None]], axis=1)
+        at_pre = tuple(x.reshape((n, P) + x.shape[1:])[rows, 0] for x in (gc, gs, gR))
+        res = check_transfer(traj[rows, 0], at_pre, boxes, tmask, table_z, cfg)
+        bits[rows[~res["ok"]]] |= TRANSFER_COLLISION
+        for k in tr:
+            tr[k][rows] = res[k]
     for u in np.unique(which):                          # per target object, not per grasp
         sel = np.flatnonzero(which == u)
         inside = boxes_overlap((gap_c[sel], gap_s[sel], G[sel, :3, :3]), (tc[sel[:1]], ts[sel[:1]], tR[sel[:1]]))
@@ -276,7 +546,8 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
             "q_pregrasp": np.where((ok_g & wp_ok[:, 0])[:, None], traj[:, 0], nan),
             "trajectory": np.where(full[:, None, None], traj, np.nan), "twin": twin & ok_g,
             "joint_margin_rad": np.where(ok_g, margin, np.nan), "max_joint_step_rad": step, "line_dev_m": dev,
-            "clearance_m": clearance}
+            "clearance_m": clearance, "transfer_via": tr["via"], "transfer_samples": tr["samples"],
+            "transfer_clearance_m": tr["clearance_m"]}
 
 
 def _spheres_from_frames(F: np.ndarray) -> np.ndarray:

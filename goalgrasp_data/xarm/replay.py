@@ -1,18 +1,25 @@
 """``gg-data replay-xarm``: execute one checked grasp on a real xArm7 through ``xarm-python-sdk``.
 
-Joint space from our IK (the report's ``trajectory``: joint waypoints on one branch from the
-pre-grasp to the grasp), never Cartesian moves the controller would solve differently. The
-default is a dry run: the exact command sequence is printed and nothing is sent; with ``--move``
-the same sequence is printed and sent. ``--move`` connects, checks the controller's FK of every
-waypoint against ours (refuses on a mismatch over ``FK_TOL_MM``), and moves at reduced speed:
-ready -> pre-grasp (gripper open) -> each waypoint to the grasp -> close -> the waypoints back
-to the pre-grasp (lift) -> ready. Each waypoint is one joint move (the controller interpolates
-linearly in joint space, the motion the checks measured) that ends before the next starts.
+Joint space from our IK, never Cartesian moves the controller would solve differently: the
+report's ``transfer`` path (the ready pose, a lift-first via pose where the check needed one, the
+pre-grasp) and its ``trajectory`` (joint waypoints on one branch from the pre-grasp to the
+grasp). The default is a dry run: the exact command sequence is printed and nothing is sent;
+with ``--move`` the same sequence is printed and sent. ``--move`` connects, first reads the
+controller's joint angles and refuses unless the arm stands within ``READY_TOL_DEG`` of the
+ready pose on every joint (so the first move, to the ready pose, is one no check needs), checks
+the controller's FK of every configuration against ours (refuses on a mismatch over
+``FK_TOL_MM``), and moves at reduced speed: ready (gripper open) -> (via) -> pre-grasp -> each
+waypoint to the grasp -> close -> the waypoints back to the pre-grasp (lift) -> (via) -> ready.
+Each is one joint move (the controller interpolates linearly in joint space, the motion the
+checks swept) that ends before the next starts; every consecutive pair of targets is a move of
+the report's ``transfer`` path or ``trajectory``, forward or reversed (``covered_moves``).
 
-Refused before anything is printed or sent: reports older than schema 1.1.0 (their pre-grasp and
-grasp may lie on opposite roll twins), grasps that failed a check, and trajectories that break
-the report's own limits: a joint change over ``max_joint_step_rad`` between consecutive
-waypoints, a TCP off the straight approach by more than ``max_line_dev_m``, or a TCP less than
+Refused before anything is printed or sent: reports older than schema 1.2.0 (1.0: the pre-grasp
+and grasp may lie on opposite roll twins; 1.1: the transfer ready <-> pre-grasp was never
+checked), grasps that failed a check, a transfer path that does not start at this version's
+ready pose or does not end at the trajectory's first waypoint, and trajectories that break the
+report's own limits: a joint change over ``max_joint_step_rad`` between consecutive waypoints, a
+TCP off the straight approach by more than ``max_line_dev_m``, or a TCP less than
 ``MIN_TCP_Z_M`` above the table.
 
 Units at the SDK edge: degrees and millimetres (``is_radian=False``), gripper positions 0-850.
@@ -26,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.errors import ConfigError, GGDataError
+from goalgrasp_data.xarm.checks import CheckConfig
 from goalgrasp_data.xarm.model import Q_READY, STROKE_M, fk_tcp
 
 SPEED_DEG_S = 15.0            # reduced joint speed
@@ -33,6 +41,9 @@ MVACC_DEG_S2 = 200.0
 FK_TOL_MM = 1.0               # controller FK vs ours
 MIN_TCP_Z_M = 0.01            # safety boundary above the table plane (base frame z of the table + this)
 GRIPPER_OPEN = 850            # SDK range -10..850 maps the 0-84 mm stroke (STACK.md)
+#: the arm must stand this close to the ready pose, every joint, before --move sends anything;
+#: at the ready pose 0.2 deg on every joint moves the TCP at most 5 mm (FK over that box's corners)
+READY_TOL_DEG = 0.2
 
 
 def gripper_command(width_m: float) -> int:
@@ -41,7 +52,8 @@ def gripper_command(width_m: float) -> int:
 
 
 def check_report_version(report: dict, where: str = "report"):
-    """Refuse reports older than ``report.MIN_REPLAY_VERSION``: their approach may flip the wrist."""
+    """Refuse reports older than ``report.MIN_REPLAY_VERSION``: before 1.1.0 their approach may
+    flip the wrist, before 1.2.0 the move from the ready pose to the pre-grasp was never checked."""
     from goalgrasp_data.xarm.report import MIN_REPLAY_VERSION, SCHEMA_VERSION
 
     v = str(report.get("schema_version", "0.0.0"))
@@ -52,8 +64,10 @@ def check_report_version(report: dict, where: str = "report"):
     if parts < MIN_REPLAY_VERSION or parts[:1] != MIN_REPLAY_VERSION[:1]:
         raise ConfigError(f"{where}: check-xarm report schema {v}, replay-xarm needs "
                           f"{'.'.join(map(str, MIN_REPLAY_VERSION))} or later (this version writes {SCHEMA_VERSION}): "
-                          "reports before it hold a pre-grasp and a grasp that may lie on opposite roll twins "
-                          "(a wrist flip on the approach). Rerun check-xarm on the dataset and replay from the new report.")
+                          "reports before 1.1.0 hold a pre-grasp and a grasp that may lie on opposite roll twins "
+                          "(a wrist flip on the approach), reports before 1.2.0 a move from the ready pose to the "
+                          "pre-grasp that no collision check covered. Rerun check-xarm on the dataset and replay "
+                          "from the new report.")
 
 
 def find_grasp(report: dict, grasp_id: str) -> tuple[dict, dict]:
@@ -92,6 +106,33 @@ def approach_trajectory(report: dict, g: dict) -> np.ndarray:
     return W
 
 
+def transfer_path(g: dict, W: np.ndarray) -> np.ndarray:
+    """The grasp's checked transfer (p, 7) radians: the ready pose, the via pose if any, the
+    pre-grasp. Raises ConfigError unless it starts at ``Q_READY`` and ends at the trajectory's
+    first waypoint ``W[0]`` (the moves the checks swept are the moves sent)."""
+    gid = g.get("id")
+    tr = g.get("transfer") or {}
+    P = np.asarray(tr.get("path") or [], float)
+    if not tr.get("ok") or P.ndim != 2 or not 2 <= len(P) <= 3 or P.shape[1] != 7 or not np.all(np.isfinite(P)):
+        raise ConfigError(f"grasp {gid}: no checked transfer from the ready pose in the report; rerun check-xarm")
+    if np.abs(P[0] - Q_READY).max() > 1e-5:
+        raise ConfigError(f"grasp {gid}: the report's transfer starts at {np.rad2deg(P[0]).round(3).tolist()} deg, "
+                          f"not this version's ready pose {np.rad2deg(Q_READY).round(3).tolist()} deg; rerun check-xarm")
+    if np.abs(P[-1] - W[0]).max() > 1e-5:
+        raise ConfigError(f"grasp {gid}: the transfer does not end at the trajectory's pre-grasp; the report was "
+                          "edited, rerun check-xarm")
+    return P
+
+
+def covered_moves(report: dict, g: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The joint moves (from, to) radians the report's checks swept for grasp ``g``: each
+    consecutive pair of its transfer path and trajectory, in both directions."""
+    W = approach_trajectory(report, g)
+    chain = np.concatenate([transfer_path(g, W), W[1:]])
+    fwd = list(zip(chain[:-1], chain[1:], strict=True))
+    return fwd + [(b, a) for a, b in fwd]
+
+
 def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) -> list[tuple]:
     """The command sequence for one grasp: [(sdk method, kwargs)], degrees / SDK units."""
     check_report_version(report)
@@ -100,6 +141,7 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
         raise ConfigError(f"grasp {grasp_id} failed the checks ({', '.join(g['reasons'])}); only executable "
                           "grasps are replayed")
     W = approach_trajectory(report, g)
+    P = transfer_path(g, W)
     z = fk_tcp(W)[:, 2, 3]
     low = int(np.argmin(z))
     if z[low] < table_z_m + MIN_TCP_Z_M:
@@ -108,24 +150,45 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
                           f"{1000 * MIN_TCP_Z_M:.0f} mm safety boundary")
     deg = lambda q: [round(float(x), 4) for x in np.rad2deg(q)]      # noqa: E731
     mv = {"speed": SPEED_DEG_S, "mvacc": MVACC_DEG_S2, "is_radian": False, "wait": True}
-    approach = [("set_servo_angle", {"angle": deg(q), **mv}) for q in W]          # pre-grasp ... grasp
-    lift = [("set_servo_angle", {"angle": deg(q), **mv}) for q in W[-2::-1]]      # back along the same line
+    cfg = {**CheckConfig().__dict__, **report.get("config", {})}
+    opened = gripper_command(min(width_m + float(cfg["open_extra_m"]), STROKE_M[1]))   # the width the checks used
+    go = lambda Q: [("set_servo_angle", {"angle": deg(q), **mv}) for q in Q]  # noqa: E731
+    approach = go(P[1:-1]) + go(W)                   # (via), pre-grasp ... grasp
+    lift = go(W[-2::-1]) + go(P[-2:0:-1])            # back along the same line to the pre-grasp, (via)
     return [("clean_error", {}), ("motion_enable", {"enable": True}), ("set_mode", {"mode": 0}),
             ("set_state", {"state": 0}), ("set_reduced_mode", {"on": True}),
             ("set_reduced_max_joint_speed", {"speed": SPEED_DEG_S, "is_radian": False}),
             ("set_tcp_offset", {"offset": [0, 0, 172, 0, 0, 0]}),
             ("set_gripper_mode", {"mode": 0}), ("set_gripper_enable", {"enable": True}),
-            ("set_servo_angle", {"angle": deg(Q_READY), **mv}),
-            ("set_gripper_position", {"pos": gripper_command(min(width_m + 0.02, STROKE_M[1])), "wait": True}),
+            ("set_servo_angle", {"angle": deg(P[0]), **mv}),
+            ("set_gripper_position", {"pos": opened, "wait": True}),
             *approach,
             ("set_gripper_position", {"pos": 0, "wait": True}),
             *lift,
-            ("set_servo_angle", {"angle": deg(Q_READY), **mv})]
+            ("set_servo_angle", {"angle": deg(P[0]), **mv})]
 
 
 def format_call(name: str, kw: dict) -> str:
     """One command as the dry run prints it: ``arm.<method>(<key>=<value>, ...)``."""
     return f"arm.{name}({', '.join(f'{k}={v!r}' for k, v in kw.items())})"
+
+
+def check_at_ready(arm):
+    """Refuse to move unless the controller reports the arm within ``READY_TOL_DEG`` of ``Q_READY``
+    on every joint (``get_servo_angle(is_radian=False)``: code, 7 angles in degrees)."""
+    ret = arm.get_servo_angle(is_radian=False)
+    code, angles = (ret[0], ret[1]) if isinstance(ret, (tuple, list)) and len(ret) == 2 else (ret, None)
+    a = np.asarray(angles if angles is not None else [], float).reshape(-1)
+    if code != 0 or len(a) < 7 or not np.all(np.isfinite(a[:7])):
+        raise GGDataError(f"the controller's get_servo_angle failed (code {code}, angles {angles}); not moving")
+    ready = np.rad2deg(Q_READY)
+    off = np.abs(a[:7] - ready)
+    if off.max() > READY_TOL_DEG:
+        j = int(off.argmax())
+        raise GGDataError(f"the arm is not at the ready pose: joint {j + 1} reads {a[j]:.2f} deg, ready is "
+                          f"{ready[j]:.2f} deg ({off.max():.2f} deg off, tolerance {READY_TOL_DEG} deg). Jog the arm "
+                          f"to the ready pose first ({[round(float(x), 2) for x in ready]} deg); not moving")
+    return a[:7]
 
 
 def check_controller_fk(arm, q_list: list[np.ndarray]):
@@ -165,7 +228,9 @@ def replay(report_path: str | Path, grasp_id: str, robot: str | None, move: bool
         from xarm.wrapper import XArmAPI as api_factory
     arm = api_factory(robot)
     try:
-        check_controller_fk(arm, list(approach_trajectory(report, g)))
+        check_at_ready(arm)                              # before anything else: where is the arm?
+        W = approach_trajectory(report, g)
+        check_controller_fk(arm, list(transfer_path(g, W)[1:]) + list(W[1:]))
         for name, kw in steps:
             code = getattr(arm, name)(**kw)
             code = code[0] if isinstance(code, tuple) else code

@@ -16,13 +16,17 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.errors import ConfigError
-from goalgrasp_data.xarm.checks import REASONS, CheckConfig, check_grasps, reason_names
+from goalgrasp_data.xarm.checks import REASONS, TRANSFER_COLLISION, CheckConfig, check_grasps, reason_names
+from goalgrasp_data.xarm.model import Q_READY
 
 #: 1.1.0: the approach is one joint trajectory on one branch (``trajectory``); reports before it
-#: hold a pre-grasp and a grasp solution that may lie on opposite roll twins (a wrist flip)
-SCHEMA_VERSION = "1.1.0"
+#: hold a pre-grasp and a grasp solution that may lie on opposite roll twins (a wrist flip).
+#: 1.2.0: the transfer ready <-> pre-grasp is checked (``transfer``: its joint path, samples,
+#: clearance; reason ``transfer_collision``), and the approach's gripper boxes are open at the
+#: width replay-xarm opens to; reports before it hold joint moves no check covered
+SCHEMA_VERSION = "1.2.0"
 #: the oldest report version ``replay-xarm`` executes
-MIN_REPLAY_VERSION = (1, 1, 0)
+MIN_REPLAY_VERSION = (1, 2, 0)
 #: robot + gripper models this module has (checks, MuJoCo model, SDK replay)
 DEVICES = ("xarm7",)
 #: robot base 0.45 m behind the table origin on the table top, x towards the table centre
@@ -103,8 +107,21 @@ def check_scene(attrs: dict, a: dict, base_from_cam: np.ndarray | None, cfg: Che
                     "q_grasp": _q(res["q_grasp"][k]), "q_pregrasp": _q(res["q_pregrasp"][k]),
                     "trajectory": [_q(q) for q in traj] if np.all(np.isfinite(traj)) else None,
                     "twin": bool(res["twin"][k]), "max_joint_step_rad": _f(res["max_joint_step_rad"][k]),
-                    "line_dev_m": _f(res["line_dev_m"][k])})
+                    "line_dev_m": _f(res["line_dev_m"][k]), "transfer": _transfer(res, k)})
     return out
+
+
+def _transfer(res: dict, k: int) -> dict | None:
+    """The transfer record of grasp k (radians, metres): the joint path ready -> (via) -> pre-grasp
+    that was checked and is sent (there, and reversed after the grasp), or None where no
+    trajectory was solved (nothing checked)."""
+    n = int(res["transfer_samples"][k])
+    if n == 0:
+        return None
+    via = res["transfer_via"][k]
+    path = [Q_READY, *([via] if np.all(np.isfinite(via)) else []), res["q_pregrasp"][k]]
+    return {"ok": not (int(res["reasons"][k]) & TRANSFER_COLLISION), "path": [_q(q) for q in path],
+            "via": bool(np.all(np.isfinite(via))), "samples": n, "clearance_m": _f(res["transfer_clearance_m"][k])}
 
 
 def _f(x):
