@@ -431,6 +431,15 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
     (n,) the largest joint change between consecutive waypoints, ``line_dev_m`` (n,) the TCP's
     largest distance from the approach line, and ``clearance_m`` (n,) the smallest distance of
     the arm spheres to the table and obstacles along the path.
+
+    The gripper's boxes are open at the approach width (width + ``open_extra_m``, capped at the
+    stroke: what replay-xarm opens to). The trajectory is moved by whole turns on the joints that
+    allow it (``nearest_turn``) so the transfer from ``Q_READY`` takes the short way round. Where
+    the trajectory is solved, the transfer ``Q_READY`` <-> pre-grasp is checked (``check_transfer``,
+    against the table, the other objects and the grasp's own target; reason
+    ``transfer_collision``): ``transfer_via`` (n, 7) radians the lift-first via pose where one is
+    used (else NaN), ``transfer_samples`` (n,) the configurations checked (0: not checked),
+    ``transfer_clearance_m`` (n,) the arm spheres' clearance on it.
     """
     gripper = gripper or GripperSpec()
     cfg = cfg or CheckConfig()
