@@ -155,7 +155,7 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
     go = lambda Q: [("set_servo_angle", {"angle": deg(q), **mv}) for q in Q]  # noqa: E731
     approach = go(P[1:-1]) + go(W)                   # (via), pre-grasp ... grasp
     lift = go(W[-2::-1]) + go(P[-2:0:-1])            # back along the same line to the pre-grasp, (via)
-    return [("clean_error", {}), ("motion_enable", {"enable": True}), ("set_mode", {"mode": 0}),
+    steps = [("clean_error", {}), ("motion_enable", {"enable": True}), ("set_mode", {"mode": 0}),
             ("set_state", {"state": 0}), ("set_reduced_mode", {"on": True}),
             ("set_reduced_max_joint_speed", {"speed": SPEED_DEG_S, "is_radian": False}),
             ("set_tcp_offset", {"offset": [0, 0, 172, 0, 0, 0]}),
@@ -166,6 +166,13 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
             ("set_gripper_position", {"pos": 0, "wait": True}),
             *lift,
             ("set_servo_angle", {"angle": deg(P[0]), **mv})]
+    # every joint move after the first (to the ready pose, where --move finds the arm) is one the checks swept
+    targets = [np.deg2rad(kw["angle"]) for name, kw in steps if name == "set_servo_angle"]
+    moves = covered_moves(report, g)
+    for a, b in zip(targets[:-1], targets[1:], strict=True):
+        if not any(np.abs(a - x).max() < 1e-5 and np.abs(b - y).max() < 1e-5 for x, y in moves):
+            raise GGDataError(f"grasp {grasp_id}: the plan holds a joint move no check covered; not moving")
+    return steps
 
 
 def format_call(name: str, kw: dict) -> str:
