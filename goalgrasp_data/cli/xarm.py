@@ -88,7 +88,10 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
 @click.option("--move", is_flag=True, help="Really move the robot. Without it: a dry run that prints the commands.")
 def replay_xarm_cmd(report, grasp_id, robot, move):
     """Execute one checked grasp on an xArm7 in joint space from our IK, at reduced speed.
-    A dry run unless --move; before any motion the controller's FK is checked against ours.
+    A dry run unless --move. With --move the arm must already stand at the ready pose (read from
+    the controller, within 0.2 degrees per joint; jog it there first), and the controller's FK is
+    checked against ours at every waypoint before any motion. Every joint move sent is one the
+    checks covered: ready -> [via] -> pre-grasp, the approach waypoints, and back.
     The plan it prints is the plan it sends.
 
     \b
