@@ -5,9 +5,11 @@ Below every stage: it imports nothing of the package."""
 from __future__ import annotations
 
 import subprocess
+from functools import lru_cache
 from pathlib import Path
 
 
+@lru_cache(maxsize=1)
 def git_commit() -> str:
     """The commit of this checkout, '' when not in a git checkout (an installed wheel)."""
     here = Path(__file__).resolve().parents[1]

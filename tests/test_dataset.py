@@ -171,6 +171,7 @@ def test_build_writes_layout_and_validates(tiny):
 
 def test_info_counts(tiny):
     _, out, rep = tiny
+    assert DatasetReader(out) is not DatasetReader(out)     # every reader reads the manifest as it is now
     info = dataset_info(out)
     assert info["scenes"]["done"] == len(rep.built) and info["scenes"]["failed"] == len(rep.failed)
     assert sum(info["splits"].values()) == len(rep.built)

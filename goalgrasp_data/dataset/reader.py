@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +22,6 @@ from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, S
                                           read_scene_group, scene_hash, verified_scene)
 
 
-@lru_cache(maxsize=1)
 class DatasetReader:
     """A built dataset. ``scene_ids`` (done scenes, build order), ``scene(id)`` -> (attrs, arrays),
     ``root_attrs``. Shard handles are opened lazily and cached (one reader per process)."""
