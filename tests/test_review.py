@@ -190,3 +190,41 @@ def test_xarm_report_is_drawn(ds, tmp_path):
     path.write_text(json.dumps(bad))
     with pytest.raises(ConfigError, match="not 'ds'"):
         review_dataset(ds, save=tmp_path / "y.rrd", progress=False, xarm_report=path)
+
+
+def test_capture_without_table_from_cam_boxes_stay_on_their_objects(tmp_path, catalogue):
+    """A capture with no table_from_cam (the plane is estimated): grasps.npz holds its boxes in the
+    camera frame, and review maps them back onto the object's points (they used to be stored in the
+    table frame under the camera-frame names and drawn ~0.8 m away)."""
+    import dataclasses
+
+    from goalgrasp_data.geometry.box3d import points_in_boxes
+    from goalgrasp_data.geometry.transforms import transform_points
+    from goalgrasp_data.review.recording import arrays_from_capture
+    from goalgrasp_data.scene.capture_io import read_capture, write_capture
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.synth.compose import SynthConfig, make_scene
+
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=8, index=0, mix="multi")
+    scene = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, table_from_cam=None))
+    cap = tmp_path / "cap"
+    write_capture(scene, cap)
+    assert read_capture(cap).camera.table_from_cam is None
+    npz = tmp_path / "g.npz"
+    res = subprocess.run([str(BIN / "gg-data"), "grasps", str(cap), "--boxes", "visible", "--out", str(npz)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    d = np.load(npz)
+    assert len(d["objects_id"]) >= 2
+    a, _, _ = arrays_from_capture(cap, npz)
+    T = a["camera/table_from_cam"]
+    for j, oid in enumerate(d["objects_id"]):
+        pts_cam, _ = backproject(scene.depth, scene.camera.K, mask=scene.instance_mask == oid)
+        # the npz's camera-frame box holds the object's camera-frame points
+        inside = points_in_boxes(pts_cam, d["objects_box_center_cam"][j:j + 1], d["objects_box_size"][j:j + 1],
+                                 d["objects_box_R_cam"][j:j + 1], margin=0.005)[:, 0]
+        assert inside.mean() > 0.95, (oid, inside.mean())
+        # and review's table-frame box, with review's table_from_cam, holds them too
+        inside = points_in_boxes(transform_points(T, pts_cam), a["objects/box_center"][j:j + 1],
+                                 a["objects/box_size"][j:j + 1], a["objects/box_R"][j:j + 1], margin=0.005)[:, 0]
+        assert inside.mean() > 0.95, (oid, inside.mean())

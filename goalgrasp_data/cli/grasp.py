@@ -49,7 +49,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
         scene = read_capture(scene_dir)
         objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir)
         res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
-        write_grasps_npz(out, res, scene.camera, boxes)
+        write_grasps_npz(out, res, scene.camera, boxes, table_from_cam)
     except (GGDataError, ValueError) as e:
         fail(e)
     echo(f"{'id':>3} {'category':<15} {'candidates':>10} {'surviving':>9} {'best score':>10}")

@@ -37,12 +37,26 @@ def load_grasp_config(path: str | Path | None = None) -> tuple[GripperSpec, Gras
         raise ConfigError(f"{path}: {e}") from None
 
 
-def write_grasps_npz(path: str | Path, res, camera, source: str) -> Path:
-    """Write a ``SceneGrasps`` atomically. Poses are ``cam_from_grasp`` (N, 4, 4), metres."""
+def write_grasps_npz(path: str | Path, res, camera, source: str, table_from_cam: np.ndarray | None = None) -> Path:
+    """Write a ``SceneGrasps`` atomically. Poses are ``cam_from_grasp`` (N, 4, 4), metres.
+
+    The objects' boxes (``res.objects[j].box_table``, table frame) are stored in the OpenCV camera
+    frame (``objects_box_center_cam`` metres, ``objects_box_R_cam`` cam_from_box rotation) through
+    ``table_from_cam`` (4, 4, metres: the transform the grasps were generated with; default the
+    calibrated ``camera.table_from_cam``), which is stored too (``table_from_cam``), so a reader
+    maps the boxes back to the same table frame even when that transform was estimated.
+    """
+    from goalgrasp_data.geometry.transforms import invert_rigid
+
     path = Path(path)
     g = res.grasps
-    boxes = [o.box_table.transformed(camera.cam_from_table) if camera.table_from_cam is not None else o.box_table
-             for o in res.objects]
+    T = table_from_cam if table_from_cam is not None else camera.table_from_cam
+    if T is None:
+        raise ValueError(f"{path}: no table_from_cam to store the boxes in the camera frame with; pass the "
+                         "transform the grasps were generated with")
+    T = np.asarray(T, float)
+    cam_from_table = invert_rigid(T)
+    boxes = [o.box_table.transformed(cam_from_table) for o in res.objects]
     arrays = dict(
         poses=g.poses, width=g.width, depth=g.depth, kind=g.kind,
         score=g.extra.get("score", np.zeros(len(g))), stability=g.extra.get("stability", np.zeros(len(g))),
@@ -56,7 +70,7 @@ def write_grasps_npz(path: str | Path, res, camera, source: str) -> Path:
         objects_box_center_cam=np.array([b.center for b in boxes]).reshape(-1, 3),
         objects_box_size=np.array([b.size for b in boxes]).reshape(-1, 3),
         objects_box_R_cam=np.array([b.R for b in boxes]).reshape(-1, 3, 3),
-        box_source=np.array(source), frame=np.array("cam"),
+        table_from_cam=T, box_source=np.array(source), frame=np.array("cam"),
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}.npz")

@@ -270,7 +270,11 @@ def arrays_from_capture(capture: str | Path, grasps_npz: str | Path) -> tuple[di
             "objects_confidence", "objects_box_center_cam", "objects_box_size", "objects_box_R_cam"}
     if need - set(d.files):
         raise GGDataError(f"{p}: not a `gg-data grasps` file (missing {sorted(need - set(d.files))})")
-    T = table_from_cam_of(scene)
+    # the boxes are in the camera frame; back to the table frame the grasps were made in (stored
+    # since the grasps file holds table_from_cam; older files: the capture's own or estimated one)
+    T = np.asarray(d["table_from_cam"], float) if "table_from_cam" in d.files else table_from_cam_of(scene)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise GGDataError(f"{p}: table_from_cam must be a finite 4x4 matrix, got shape {T.shape}")
     cats = load_catalogue().names()
     boxes = [Box3D(c, s, R).transformed(T) for c, s, R in
              zip(d["objects_box_center_cam"], d["objects_box_size"], d["objects_box_R_cam"], strict=True)]
