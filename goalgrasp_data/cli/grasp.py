@@ -13,9 +13,11 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
 
 @click.command("grasps")
 @click.argument("scene_dir", type=click.Path(file_okay=False, exists=True))
-@click.option("--boxes", type=click.Choice(["rcv", "gt", "visible"]), default="rcv", show_default=True,
-              help="Box source: RCV (the shipped model unless --model), ground truth, or the box around "
-                   "each object's visible points.")
+@click.option("--boxes", default="rcv", show_default=True, metavar="rcv|gt|visible|labels|FILE.json",
+              help="Box source: RCV (the shipped model unless --model), ground truth, the box around each "
+                   "object's visible points, the capture's labels.json (its lifted 3D boxes), or a boxes file: "
+                   "the boxes.json of `gg-data rcv detect` (box_cam, camera frame; or box_table with its "
+                   "table_from_cam), fixed by hand if need be, or a labels.json. Detect once, generate often.")
 @click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
               help="RCV model folder for --boxes rcv (default: the shipped one).")
 @click.option("--target", default=None, help="Mode 2: only this category (or object id); default all objects.")
@@ -35,6 +37,8 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
     Example:
       gg-data grasps scenes/scene_000003 --out grasps.npz
       gg-data grasps scenes/scene_000003 --boxes gt --target mug --out mug.npz
+      gg-data rcv detect captures/desk --out boxes.json     # detect once, fix boxes.json by hand
+      gg-data grasps captures/desk --boxes boxes.json --out grasps.npz
     """
     from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
     from goalgrasp_data.grasp.scene import scene_grasps
@@ -47,9 +51,11 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
     try:
         gripper, cfg = load_grasp_config(grasp_config)
         scene = read_capture(scene_dir)
-        objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir)
-        res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
-        write_grasps_npz(out, res, scene.camera, boxes, table_from_cam)
+        catalogue = load_catalogue()
+        source, boxes_file = _box_source(boxes, scene_dir)
+        objects, table_from_cam, skipped = objects_from_scene(scene, source, model_dir, boxes_file, catalogue.names())
+        res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, target=target)
+        write_grasps_npz(out, res, scene.camera, source, table_from_cam)
     except (GGDataError, ValueError) as e:
         fail(e)
     echo(f"{'id':>3} {'category':<15} {'candidates':>10} {'surviving':>9} {'best score':>10}")
@@ -60,7 +66,27 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
         echo(f"{o.object_id:>3} {o.category:<15} {len(g):>10} {int(ok.sum()):>9} {best:>10}")
     for oid, why in sorted(skipped.items()):
         echo(f"{oid:>3} no {boxes} box: {why}")
+    if source in ("labels", "file"):
+        echo(f"boxes from {boxes_file}")
     echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")
+
+
+def _box_source(boxes: str, scene_dir) -> tuple[str, object]:
+    """(source, boxes file or None) of ``--boxes``: a named source, ``labels`` (the capture's
+    labels.json) or a file path."""
+    from pathlib import Path
+
+    from goalgrasp_data.grasp.sources import BOX_SOURCES
+
+    if boxes in BOX_SOURCES:
+        return boxes, None
+    if boxes == "labels":
+        return "labels", Path(scene_dir) / "labels.json"
+    p = Path(boxes)
+    if not p.is_file():
+        raise GGDataError(f"--boxes {boxes}: not one of {', '.join(BOX_SOURCES)}, labels and not a file; give a "
+                          "box source or the boxes.json of `gg-data rcv detect`")
+    return "file", p
 
 
 def _fmt(x):

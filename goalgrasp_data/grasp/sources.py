@@ -3,7 +3,9 @@
 ``rcv`` (default): the RCV detector (``goalgrasp_data.rcv``), from the RGB-D capture alone.
 ``gt``: the synthetic ground truth (isolates grasp quality from detection). ``visible``: the
 non-learned baseline, the smallest yaw box around the object's visible points extended down to
-the table (what occlusion costs without RCV).
+the table (what occlusion costs without RCV). ``labels`` / ``file``: the boxes of a file, a
+labeller's ``labels.json`` or the ``boxes.json`` of ``gg-data rcv detect`` (detect once, fix by
+hand, generate).
 All boxes and points are in the table frame (z up), metres.
 """
 
@@ -19,8 +21,12 @@ from goalgrasp_data.scene.model import Scene
 from goalgrasp_data.scene.points import MIN_VISIBLE_POINTS, object_points_table, table_from_cam_of
 
 BOX_SOURCES = ("rcv", "gt", "visible")
-__all__ = ["BOX_SOURCES", "MIN_VISIBLE_POINTS", "object_points_table", "objects_from_rcv", "objects_from_scene",
-           "table_from_cam_of"]
+#: box sources read from a file: a labels.json, or any boxes file (``objects_from_boxes_file``)
+FILE_SOURCES = ("labels", "file")
+__all__ = ["BOX_SOURCES", "FILE_SOURCES", "MIN_VISIBLE_POINTS", "object_points_table", "objects_from_boxes_file",
+           "objects_from_rcv", "objects_from_scene", "read_boxes_file", "table_from_cam_of"]
+
+
 def objects_from_rcv(scene: Scene, model=None, conf: float | None = None) -> tuple[list[ObjectInput], np.ndarray, dict]:
     """Objects from RCV (the default source): boxes, classes, confidences and points from the
     model folder ``model`` (an ``RCVModel``, a path, or None for the shipped default). Detections
@@ -38,15 +44,24 @@ def objects_from_rcv(scene: Scene, model=None, conf: float | None = None) -> tup
     return out, T, skipped
 
 
-def objects_from_scene(scene: Scene, source: str = "gt", model=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
+def objects_from_scene(scene: Scene, source: str = "gt", model=None, boxes_file=None,
+                       categories=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
     """The scene's objects as ``ObjectInput`` from box source ``source``; also ``table_from_cam``.
+
+    ``source`` ``labels`` or ``file`` reads the boxes of ``boxes_file`` (a labels.json or the
+    boxes.json of ``gg-data rcv detect``: ``objects_from_boxes_file``; ``categories`` the known
+    class names).
 
     Both sources need the instance mask (points per object); ``gt`` needs ``gt.json``. Objects
     with fewer than ``MIN_VISIBLE_POINTS`` visible points get no ``visible`` box (they are left out
     and listed in the returned ``skipped`` {object_id: reason}, as a detector would miss them).
     """
+    if source in FILE_SOURCES:
+        if boxes_file is None:
+            raise ValueError(f"box source {source!r} needs a boxes file")
+        return objects_from_boxes_file(scene, boxes_file, categories)
     if source not in BOX_SOURCES:
-        raise ValueError(f"unknown box source {source!r}; use one of {BOX_SOURCES}")
+        raise ValueError(f"unknown box source {source!r}; use one of {BOX_SOURCES + FILE_SOURCES}")
     if source == "rcv":
         return objects_from_rcv(scene, model)
     if scene.gt is None or scene.instance_mask is None:
@@ -63,3 +78,146 @@ def objects_from_scene(scene: Scene, source: str = "gt", model=None) -> tuple[li
         else:
             skipped[o.object_id] = f"{o.category}: only {len(pts)} visible points (< {MIN_VISIBLE_POINTS})"
     return out, table_from_cam, skipped
+
+
+#: box-file kinds ``objects_from_boxes_file`` reads
+BOXES_FILE_KINDS = ("rcv-detect", "labels")
+#: a box's points are the scene points within this margin (metres) of it, as RCV takes them
+BOX_POINTS_MARGIN = 0.005
+
+
+def _box_of(path, i: int, oid, d, key: str):
+    from goalgrasp_data.geometry.box3d import Box3D
+
+    if not isinstance(d, dict) or not {"center", "size", "R"} <= set(d):
+        raise CaptureError(path, f"objects[{i}] (id {oid}): {key} must be an object with center (3), size (3) "
+                                 "and R (3x3) in metres")
+    try:
+        b = Box3D(d["center"], d["size"], d["R"])
+    except (ValueError, TypeError) as e:
+        raise CaptureError(path, f"objects[{i}] (id {oid}): {key}: {e}") from None
+    if not np.all(b.size > 0):
+        raise CaptureError(path, f"objects[{i}] (id {oid}): {key} size must be > 0 metres, got {b.size.tolist()}")
+    return b
+
+
+def read_boxes_file(path, table_from_cam: np.ndarray, categories=None) -> tuple[list[tuple], dict, str]:
+    """The 3D boxes of a boxes file, in the table frame of ``table_from_cam`` (4, 4, metres, the
+    transform the grasps are made with). Returns ``([(object_id, category, confidence, Box3D table
+    frame)], skipped {object_id: reason}, kind)``.
+
+    Two kinds, told apart by their content:
+
+    * ``rcv-detect``: the ``boxes.json`` of ``gg-data rcv detect`` (``rcv.detect.detections_to_json``):
+      per object ``box_cam`` (OpenCV camera frame) and/or ``box_table`` (the file's own
+      ``table_from_cam`` frame), ``category``, ``confidence``. ``box_cam`` is taken into our table
+      frame; a ``box_table`` alone goes through the file's ``table_from_cam``. When both are given
+      they must agree (within 1 mm / 0.1 degree): after a hand edit of one, delete the other. Objects
+      without a box (RCV could not lift them) are skipped with their ``stop`` reason.
+    * ``labels``: a labeller's ``labels.json`` (``rcv.labels.read_labels_json``): per object its lifted
+      ``box_table`` (the labeller's table frame, which is the capture's ``table_from_cam`` or the
+      same plane estimate, ``scene.points.table_from_cam_of``), confidence 1 (``score`` for a
+      model pre-label). Objects not lifted to 3D yet are skipped.
+
+    ``categories``, if given, is the list of known class names: another category is an error.
+    Every problem is a ``CaptureError`` naming the file and the object.
+    """
+    from pathlib import Path
+
+    from goalgrasp_data.config_io import load_json_file
+    from goalgrasp_data.errors import ConfigError
+    from goalgrasp_data.geometry.transforms import invert_rigid
+
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(path, "boxes file is missing")
+    try:
+        doc = load_json_file(path)
+    except ConfigError as e:
+        raise CaptureError(path, str(e).removeprefix(f"{path}: ")) from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("objects"), list):
+        raise CaptureError(path, "not a boxes file: expected the boxes.json of `gg-data rcv detect` or a labels.json "
+                                 "of `gg-data label` (a JSON object with an objects list)")
+    T = np.asarray(table_from_cam, float)
+    if "image" in doc:                                          # a labeller's labels.json
+        from goalgrasp_data.rcv.labels import read_labels_json
+
+        doc, kind = read_labels_json(path), "labels"
+    else:
+        kind = "rcv-detect"
+        file_T = doc.get("table_from_cam")
+        if file_T is not None:
+            try:
+                file_T = np.asarray(file_T, float)
+                ok = file_T.shape == (4, 4) and np.all(np.isfinite(file_T))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise CaptureError(path, "table_from_cam must be a finite 4x4 matrix (metres)")
+    out, skipped, seen = [], {}, set()
+    for i, o in enumerate(doc["objects"]):
+        if not isinstance(o, dict):
+            raise CaptureError(path, f"objects[{i}] must be an object, got {type(o).__name__}")
+        oid = o.get("id", i + 1)
+        if isinstance(oid, bool) or not isinstance(oid, int) or oid < 1:
+            raise CaptureError(path, f"objects[{i}]: id must be a positive integer, got {oid!r}")
+        if oid in seen:
+            raise CaptureError(path, f"objects[{i}]: id {oid} is used twice")
+        seen.add(oid)
+        cat = o.get("category")
+        if not isinstance(cat, str) or not cat:
+            raise CaptureError(path, f"objects[{i}] (id {oid}): category must be a class name, got {cat!r}")
+        if categories is not None and cat not in categories:
+            raise CaptureError(path, f"objects[{i}] (id {oid}): category {cat!r} is not in the catalogue "
+                                     f"({', '.join(categories)})")
+        conf = o.get("confidence", o.get("score", 1.0)) if kind == "rcv-detect" else \
+            (o.get("score", 1.0) if o.get("source") == "model" else 1.0)
+        if isinstance(conf, bool) or not isinstance(conf, (int, float)) or not 0.0 <= conf <= 1.0:
+            raise CaptureError(path, f"objects[{i}] (id {oid}): confidence must be a number in [0, 1], got {conf!r}")
+        if kind == "labels":
+            if "box_table" not in o:
+                skipped[oid] = f"{cat}: no lifted 3D box in the labels (draw its top and side views in gg-data label)"
+                continue
+            box = _box_of(path, i, oid, o["box_table"], "box_table")
+        else:
+            cam = _box_of(path, i, oid, o["box_cam"], "box_cam") if "box_cam" in o else None
+            tab = _box_of(path, i, oid, o["box_table"], "box_table") if "box_table" in o else None
+            if tab is not None and file_T is None and cam is None:
+                raise CaptureError(path, f"objects[{i}] (id {oid}): box_table needs the file's table_from_cam; "
+                                         "give it, or give box_cam (camera frame)")
+            tab_cam = tab.transformed(invert_rigid(file_T)) if tab is not None and file_T is not None else None
+            if cam is not None and tab_cam is not None:
+                dc = float(np.abs(cam.center - tab_cam.center).max())
+                dR = float(np.degrees(np.arccos(np.clip((np.trace(cam.R.T @ tab_cam.R) - 1) / 2, -1, 1))))
+                if dc > 1e-3 or dR > 0.1 or np.abs(cam.size - tab_cam.size).max() > 1e-3:
+                    raise CaptureError(path, f"objects[{i}] (id {oid}): box_cam and box_table disagree (centres "
+                                             f"{dc * 1000:.1f} mm, rotations {dR:.2f} deg apart); after editing one, "
+                                             "delete the other")
+            cam = cam if cam is not None else tab_cam
+            if cam is None:
+                skipped[oid] = f"{cat}: {o.get('stop') or 'no box'}"
+                continue
+            box = cam.transformed(T)
+        out.append((oid, cat, float(conf), box))
+    return out, skipped, kind
+
+
+def objects_from_boxes_file(scene: Scene, path, categories=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
+    """Objects from a boxes file (``read_boxes_file``: ``gg-data rcv detect``'s ``boxes.json``, or a
+    ``labels.json``), with each box's points: the capture's depth points (table frame, metres)
+    within ``BOX_POINTS_MARGIN`` of the box, as RCV takes them. Also ``table_from_cam`` (4, 4:
+    the capture's, else the plane estimate of ``table_from_cam_of``) and ``skipped``
+    {object_id: reason} for the file's objects that have no box."""
+    from goalgrasp_data.geometry.box3d import points_in_boxes, stack_boxes
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    T = table_from_cam_of(scene)
+    rows, skipped, _ = read_boxes_file(path, T, categories)
+    if not rows:
+        return [], T, skipped
+    pts, _ = backproject(scene.depth, scene.camera.K)
+    pts = transform_points(T, pts)
+    inside = points_in_boxes(pts, *stack_boxes([r[3] for r in rows]), margin=BOX_POINTS_MARGIN)   # (n, m)
+    out = [ObjectInput(box, cat, conf, pts[inside[:, j]], oid) for j, (oid, cat, conf, box) in enumerate(rows)]
+    return out, T, skipped
