@@ -152,3 +152,48 @@ def test_labels_json_lifted_boxes(cap, tmp_path, catalogue):
         assert np.allclose(d["objects_box_center_cam"][0], want, atol=1e-9)
     finally:
         (cap / "labels.json").unlink()
+
+
+def test_pipeline_boxes_file_and_labels(tmp_path, catalogue):
+    """`boxes: file` reads boxes_file in each capture folder, `boxes: labels` each labels.json; a
+    capture whose file is missing fails alone, naming the file."""
+    import yaml
+
+    from goalgrasp_data.dataset.pipeline import load_pipeline, pipeline_from_dict
+    from goalgrasp_data.dataset.reader import DatasetReader, validate_dataset
+    from goalgrasp_data.dataset.runner import build_dataset
+    from goalgrasp_data.errors import ConfigError
+    from goalgrasp_data.synth.compose import SynthConfig, make_scene
+
+    caps = tmp_path / "captures"
+    for i in range(2):
+        scene, meshes = make_scene(catalogue, SynthConfig(), seed=21, index=i, mix="multi")
+        write_capture(scene, caps / f"cap_{i}", meshes=meshes)
+    scene0 = read_capture(caps / "cap_0")
+    (caps / "cap_0" / "mine.json").write_text(json.dumps(_detect_json(scene0, drop_last=False)))
+    lab = labels_json_from_gt(scene0, np.random.default_rng(0))
+    for o in lab["objects"]:
+        o["box_table"] = next(g for g in scene0.gt.objects if g.object_id == o["id"]).box_table.to_dict()
+    (caps / "cap_0" / "labels.json").write_text(json.dumps(lab))
+    base = {"schema_version": "1.0", "name": "boxes-file", "seed": 3,
+            "source": {"kind": "captures", "path": "captures"},
+            "store": {"quality": False, "images": False}}
+    for boxes, extra in (("file", {"boxes_file": "mine.json"}), ("labels", {})):
+        pf = tmp_path / f"{boxes}.yaml"
+        pf.write_text(yaml.safe_dump(dict(base, boxes=boxes, **extra)))
+        out = tmp_path / f"ds_{boxes}"
+        rep = build_dataset(load_pipeline(pf), out, progress=False)
+        assert sorted(rep.built) == ["cap_0"], rep.failed
+        want = "mine.json" if boxes == "file" else "labels.json"
+        assert list(rep.failed) == ["cap_1"] and want in rep.failed["cap_1"]
+        attrs, a = DatasetReader(out).scene("cap_0")
+        assert attrs["box_source"] == boxes
+        assert np.allclose(np.sort(a["objects/box_center"][:, 0]),
+                           np.sort([o.box_table.center[0] for o in scene0.gt.objects]), atol=1e-6)
+        assert validate_dataset(out) == []
+    with pytest.raises(ConfigError, match="needs source.kind captures"):
+        pipeline_from_dict(dict(base, source={"kind": "synth", "scenes": 2}, boxes="file"), tmp_path)
+    with pytest.raises(ConfigError, match="boxes_file is read only with boxes: file"):
+        pipeline_from_dict(dict(base, boxes="gt", boxes_file="x.json"), tmp_path)
+    with pytest.raises(ConfigError, match="boxes_file"):
+        pipeline_from_dict(dict(base, boxes="file", boxes_file="../x.json"), tmp_path)

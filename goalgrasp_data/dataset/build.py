@@ -123,6 +123,12 @@ class Worker:
             meshes = load_scene_meshes(folder, scene)
         return scene, meshes, -1
 
+    def _boxes_file(self, item: Item):
+        """The capture's boxes file for ``boxes: labels | file`` (``Pipeline.boxes_file_of``), else None."""
+        if self.p.source["kind"] != "captures":
+            return None
+        return self.p.boxes_file_of(self.p.resolve(self.p.source["path"]) / item.folder)
+
     def process(self, item: Item) -> SceneRecord:
         """Build one scene's record. Raises ``GGDataError`` / ``ValueError`` for a bad scene."""
         from goalgrasp_data.grasp.scene import scene_grasps
@@ -134,7 +140,8 @@ class Worker:
         t["scene_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         src = self.p.boxes
-        objects, T, skipped = objects_from_scene(scene, src, self.model if src == "rcv" else None)
+        objects, T, skipped = objects_from_scene(scene, src, self.model if src == "rcv" else None,
+                                                 self._boxes_file(item), self.catalogue.names())
         scene = _with_table(scene, T)
         t["boxes_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()

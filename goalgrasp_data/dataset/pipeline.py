@@ -52,6 +52,15 @@ class Pipeline:
     def boxes(self) -> str:
         return self.raw.get("boxes", "rcv")
 
+    def boxes_file_of(self, capture: Path) -> Path | None:
+        """The boxes file of one capture folder for ``boxes: labels`` (its ``labels.json``) or
+        ``boxes: file`` (``boxes_file``, default ``boxes.json``); None for the other sources."""
+        if self.boxes == "labels":
+            return Path(capture) / "labels.json"
+        if self.boxes == "file":
+            return Path(capture) / self.raw.get("boxes_file", "boxes.json")
+        return None
+
     def resolve(self, rel: str | None) -> Path | None:
         """A path from the pipeline, resolved against the pipeline file's folder."""
         if rel is None:
@@ -96,6 +105,11 @@ def pipeline_from_dict(raw: dict, base: str | Path, where: str = "pipeline") -> 
         mo = src.get("multi_objects")
         if mo is not None and mo[0] > mo[1]:
             raise ConfigError(f"{where}: source.multi_objects must be [low, high] with low <= high, got {mo}")
+    if raw.get("boxes") in ("labels", "file") and src["kind"] != "captures":
+        raise ConfigError(f"{where}: boxes: {raw['boxes']} reads a file in each capture folder: it needs "
+                          f"source.kind captures, got {src['kind']!r}")
+    if "boxes_file" in raw and raw.get("boxes") != "file":
+        raise ConfigError(f"{where}: boxes_file is read only with boxes: file (boxes is {raw.get('boxes', 'rcv')!r})")
     if raw.get("sim_verify") is not None and src["kind"] != "synth":
         raise ConfigError(f"{where}: sim_verify replays grasps on known meshes: it needs source.kind synth, "
                           f"got {src['kind']!r}; remove sim_verify")
