@@ -303,8 +303,9 @@ def test_graspnet_missing_inputs(tmp_path):
     assert "0000, 0001" in str(e)
     _raises(scene, read_graspnet_view, scene, ann_id=-1, match="ann_id")
     cam = scene / "kinect"
-    (cam / "label" / "0001.png").unlink()
-    _raises(cam / "label" / "0001.png", read_graspnet_view, scene, ann_id=1, match="missing")
+    (cam / "label" / "0001.png").unlink()           # optional (GraspNet's own example view has none)
+    s = read_graspnet_view(scene, ann_id=1)
+    assert s.instance_mask is None and s.camera.table_from_cam is not None
     (cam / "meta" / "0000.mat").unlink()
     _raises(cam / "meta" / "0000.mat", read_graspnet_view, scene, ann_id=0, match="missing")
 

@@ -1,6 +1,7 @@
 """Read RGB-D captures in other tools' folder layouts, as they come, into a ``Scene``.
 
-Two layouts (``schemas/capture/README.md``, "Foreign layouts"):
+Three layouts (``schemas/capture/README.md``, "Foreign layouts" and "gg-data import"), and
+``import_capture`` that writes any of them, or a capture of ours verified, as a capture folder:
 
 * **Open3D Azure Kinect** -- what ``examples/python/reconstruction_system/sensors/
   azure_kinect_mkv_reader.py`` (Open3D) writes from a recorded ``.mkv``::
@@ -15,10 +16,14 @@ Two layouts (``schemas/capture/README.md``, "Foreign layouts"):
 
       scene_XXXX/<camera>/rgb/NNNN.png      colour, 8-bit (camera: "kinect" or "realsense")
       scene_XXXX/<camera>/depth/NNNN.png    uint16 depth in 1/factor_depth m (mm)
-      scene_XXXX/<camera>/label/NNNN.png    instance mask: object id + 1, 0 background
+      scene_XXXX/<camera>/label/NNNN.png    instance mask: object id + 1, 0 background (optional)
       scene_XXXX/<camera>/meta/NNNN.mat     intrinsic_matrix (3x3), factor_depth, cls_indexes, poses
       scene_XXXX/<camera>/camera_poses.npy  (256, 4, 4): cam0_from_cam of each view
       scene_XXXX/<camera>/cam0_wrt_table.npy (4, 4): table_from_cam0
+
+* **generic**: one colour image, one depth file (uint16 PNG or integer ``.npy`` in 1/depth_scale m,
+  mm by default; float32 ``.npy`` / 32-bit ``.tiff`` in metres; ``.exr`` where the installed OpenCV
+  reads it), registered to the colour image, and intrinsics (a JSON file or a camK-style 3x3 ``.npy``).
 
 Frames and units, as everywhere in goalgrasp_data: the camera frame is OpenCV's (x right, y down,
 z forward); lengths in metres; transforms ``a_from_b`` with ``p_a = a_from_b @ p_b``. Depth is
@@ -262,14 +267,14 @@ def read_graspnet_view(scene_dir: str | Path, camera: str = "kinect", ann_id: in
 
     ``scene_dir`` is ``<graspnet_root>/scenes/scene_XXXX``; files are read from
     ``scene_dir/<camera>/``: ``rgb/NNNN.png``, ``depth/NNNN.png`` (uint16), ``label/NNNN.png``
-    (instance mask), ``meta/NNNN.mat`` (``intrinsic_matrix`` 3x3 and ``factor_depth``, read with
+    (instance mask; optional: without it the Scene has no instance mask), ``meta/NNNN.mat`` (``intrinsic_matrix`` 3x3 and ``factor_depth``, read with
     scipy.io.loadmat) and, when both are present, ``camera_poses.npy`` and ``cam0_wrt_table.npy``.
     ``camK.npy`` is not read: the per-view ``meta`` intrinsics are used (as graspnet-baseline does).
 
     Returns a Scene in the OpenCV camera frame (x right, y down, z forward) of that camera:
     rgb (H, W, 3) uint8 RGB; depth (H, W) float32 z-depth in metres (file / factor_depth, 0 = no
     reading); camera.K in pixels with ``depth_scale = factor_depth``; instance_mask (H, W) int32
-    with GraspNet's values kept (0 background, k = GraspNet object id k - 1, i.e. the label PNG's
+    (None without a label image) with GraspNet's values kept (0 background, k = GraspNet object id k - 1, i.e. the label PNG's
     ``obj_idx + 1``, which is also what ``cls_indexes`` holds). Name: ``"scene_XXXX/<camera>/NNNN"``.
 
     ``camera.table_from_cam`` (p_table = table_from_cam @ p_cam, metres) is
@@ -309,6 +314,8 @@ def read_graspnet_view(scene_dir: str | Path, camera: str = "kinect", ann_id: in
     import cv2
 
     label_path = cam_dir / "label" / f"{stem}.png"
+    if not label_path.exists():       # optional: GraspNet's own example view has no label/
+        return Scene(rgb=rgb, depth=depth, camera=cam, name=f"{scene_dir.name}/{camera}/{stem}")
     m = _imread(label_path, cv2.IMREAD_UNCHANGED)
     if m.ndim != 2 or m.dtype not in (np.uint8, np.uint16):
         raise CaptureError(label_path, f"instance label must be a single-channel uint8/uint16 PNG, "
@@ -319,4 +326,239 @@ def read_graspnet_view(scene_dir: str | Path, camera: str = "kinect", ann_id: in
                  name=f"{scene_dir.name}/{camera}/{stem}")
 
 
-__all__ = ["list_azure_kinect_frames", "read_azure_kinect", "read_graspnet_view"]
+__all__ = ["DEPTH_EXTS", "IMPORT_KINDS", "check_depth_units", "import_capture", "list_azure_kinect_frames",
+           "read_azure_kinect", "read_depth_file", "read_generic", "read_graspnet_view", "read_intrinsics_file"]
+
+
+# ----------------------------------------------------------------------------------------------
+# generic colour + depth + intrinsics
+
+#: depth files the generic importer reads
+DEPTH_EXTS = (".png", ".npy", ".tif", ".tiff", ".exr")
+#: a capture's median valid depth (metres) outside this range is taken for a depth in the wrong
+#: unit (RGB-D cameras read from ~0.1 m, e.g. RealSense D405 at 7 cm, to ~10 m)
+PLAUSIBLE_MEDIAN_DEPTH_M = (0.05, 15.0)
+
+
+def read_depth_file(path: str | Path, depth_scale: float | None,
+                    size: tuple[int, int]) -> tuple[np.ndarray, float, bool]:
+    """Read a depth file of any ``DEPTH_EXTS`` kind as (H, W) float32 z-depth in metres (0 = no
+    reading), registered to a colour image of ``size`` (width, height). Returns (depth, scale used,
+    whether the file held float depth).
+
+    ``depth_scale`` is the file's units per metre; None means 1000 (mm) for integer depth (uint16
+    PNG, integer ``.npy``) and 1 (metres) for float depth (float ``.npy``, 32-bit ``.tiff``, ``.exr``).
+    NaN and inf in float depth are no reading (0); a negative depth is an error.
+    """
+    import cv2
+
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in DEPTH_EXTS:
+        raise CaptureError(path, f"depth file must be one of {', '.join(DEPTH_EXTS)}, got {ext or 'no extension'!r}")
+    if not path.is_file():
+        raise CaptureError(path, "depth file is missing")
+    if ext == ".npy":
+        raw = _load_npy(path)
+    else:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            if ext == ".exr":
+                raise CaptureError(path, "cannot be read: the installed OpenCV reads no OpenEXR; save the depth as a "
+                                         "float32 .npy (metres) or 32-bit .tiff instead")
+            raise CaptureError(path, "cannot be decoded as a depth image (corrupt, or not PNG/TIFF)")
+    raw = np.asarray(raw)
+    if raw.ndim != 2:
+        raise CaptureError(path, f"depth must be single-channel (H, W), got shape {raw.shape}")
+    if (raw.shape[1], raw.shape[0]) != tuple(size):
+        raise CaptureError(path, f"depth is {raw.shape[1]}x{raw.shape[0]} but the colour image is "
+                                 f"{size[0]}x{size[1]}: register depth to the colour camera first")
+    if raw.dtype.kind in "ui" and raw.dtype.itemsize >= 2:
+        scale = 1000.0 if depth_scale is None else float(depth_scale)
+        if raw.dtype.kind == "i" and (raw < 0).any():
+            raise CaptureError(path, f"depth holds negative values (min {int(raw.min())}): not a depth image")
+        d = raw.astype(np.float64)
+    elif raw.dtype.kind == "f":
+        scale = 1.0 if depth_scale is None else float(depth_scale)
+        d = np.where(np.isfinite(raw), raw, 0.0).astype(np.float64)
+        if (d < 0).any():
+            raise CaptureError(path, f"depth holds negative values (min {float(d.min()):g}): not a z-depth image")
+    else:
+        raise CaptureError(path, f"depth must be uint16 (or another integer of 16+ bits) or float, got {raw.dtype}; "
+                                 "an 8-bit image is a visualisation, not depth")
+    if not (math.isfinite(scale) and scale > 0):
+        raise CaptureError(path, f"depth scale must be a positive number of units per metre, got {scale}")
+    if not d.any():
+        raise CaptureError(path, "depth is zero everywhere: no valid readings (check the sensor or the file)")
+    return (d / scale).astype(np.float32), scale, raw.dtype.kind == "f"
+
+
+def check_depth_units(path: str | Path, depth: np.ndarray, scale: float) -> None:
+    """Refuse depth whose median valid reading (metres) lies outside ``PLAUSIBLE_MEDIAN_DEPTH_M``:
+    it is in another unit than the scale says (``path`` named, with the scale that would fit)."""
+    v = depth[depth > 0]
+    med = float(np.median(v))
+    lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
+    if lo <= med <= hi:
+        return
+    fit = scale * med            # units per metre that would put the median at 1 m
+    guess = min((1.0, 1000.0, 10000.0, 100.0), key=lambda c: abs(math.log10(fit / c)))
+    raise CaptureError(path, f"median depth {med:g} m with {scale:g} units per metre is not a tabletop "
+                             f"distance ({lo}-{hi} m): the file is in another unit; pass --depth-scale {guess:g} "
+                             "(1 = metres, 1000 = millimetres, 10000 = 0.1 mm)")
+
+
+def _k_from(path: Path, m, what: str) -> np.ndarray:
+    try:
+        K = np.asarray(m, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CaptureError(path, f"{what} must be numbers, got {m!r}") from None
+    if K.shape == (9,):
+        K = K.reshape(3, 3)
+    if K.shape != (3, 3):
+        raise CaptureError(path, f"{what} must be a 3x3 matrix, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise CaptureError(path, f"{what} holds NaN or inf: {K.tolist()}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
+        raise CaptureError(path, f"{what} {K.tolist()} is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                                 "(row-major; transpose it if it was written column-major)")
+    return K
+
+
+def read_intrinsics_file(path: str | Path, width: int, height: int) -> np.ndarray:
+    """K (3, 3, pixels) from an intrinsics file for a ``width`` x ``height`` colour image.
+
+    ``.npy``: a 3x3 array (GraspNet's ``camK.npy``). ``.json``: an object with ``K`` (3x3, or 9
+    numbers row-major; our ``camera.json`` too), or Open3D's ``intrinsic_matrix`` (9 numbers
+    column-major, ``o3d.io.write_pinhole_camera_intrinsic``), or ``fx``, ``fy``, ``cx``, ``cy``;
+    optional ``width`` / ``height`` must match the image.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".npy":
+        if not path.is_file():
+            raise CaptureError(path, "intrinsics file is missing")
+        return _k_from(path, _load_npy(path), "the intrinsics array")
+    if ext != ".json":
+        raise CaptureError(path, f"intrinsics must be a .json file or a 3x3 .npy (camK), got {ext or 'no extension'!r}")
+    d = _read_json_object(path)
+    if "K" in d:
+        K = _k_from(path, d["K"], "K")
+    elif "intrinsic_matrix" in d:
+        m = d["intrinsic_matrix"]
+        if isinstance(m, list) and len(m) == 9 and not any(isinstance(v, list) for v in m):
+            # Open3D writes Eigen's storage order: nine numbers, column-major
+            K = _k_from(path, np.asarray(m, dtype=object).reshape(3, 3, order="F").tolist(),
+                        "intrinsic_matrix (Open3D: 9 numbers, column-major)")
+        else:
+            K = _k_from(path, m, "intrinsic_matrix")
+    elif all(k in d for k in ("fx", "fy", "cx", "cy")):
+        vals = [d[k] for k in ("fx", "fy", "cx", "cy")]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+            raise CaptureError(path, f"fx, fy, cx, cy must be numbers, got {vals}")
+        fx, fy, cx, cy = vals
+        K = _k_from(path, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "fx, fy, cx, cy")
+    else:
+        raise CaptureError(path, "no intrinsics: expected K (3x3), Open3D's intrinsic_matrix, or fx, fy, cx, cy "
+                                 f"(has: {', '.join(sorted(d)) or 'nothing'})")
+    for key, n in (("width", width), ("height", height)):
+        if key in d and d[key] != n:
+            raise CaptureError(path, f"{key} is {d[key]!r} but the colour image's is {n}: intrinsics for another "
+                                     "resolution (scale fx, fy, cx, cy, or use the matching image)")
+    return K
+
+
+def read_generic(rgb_path: str | Path, depth_path: str | Path, intrinsics_path: str | Path,
+                 depth_scale: float | None = None) -> Scene:
+    """A Scene from one colour image, one depth file registered to it (``read_depth_file``) and an
+    intrinsics file (``read_intrinsics_file``). Depth: (H, W) float32 z-depth in metres in the
+    OpenCV camera frame of the colour camera; ``camera.depth_scale`` is the integer file's scale,
+    or 1000 (mm, the precision our uint16 ``depth.png`` keeps) for float depth;
+    ``table_from_cam`` None (estimated later); no instance mask."""
+    rgb_path, depth_path = Path(rgb_path), Path(depth_path)
+    rgb = read_rgb(rgb_path)
+    H, W = rgb.shape[:2]
+    K = read_intrinsics_file(intrinsics_path, W, H)
+    depth, scale, is_float = read_depth_file(depth_path, depth_scale, (W, H))
+    # stored as uint16 depth.png: the file's own scale where it fits, else millimetres
+    fits = not is_float and float(depth.max()) * scale <= 65535
+    cam = _make_camera(Path(intrinsics_path), K=K, width=W, height=H, depth_scale=scale if fits else 1000.0)
+    check_depth_units(depth_path, depth, scale)
+    return Scene(rgb=rgb, depth=depth, camera=cam, name=rgb_path.stem)
+
+
+# ----------------------------------------------------------------------------------------------
+# gg-data import
+
+#: the layouts ``import_capture`` reads
+IMPORT_KINDS = ("ours", "graspnet", "azure-kinect", "generic")
+
+
+def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool = False, **opts) -> Scene:
+    """Bring one capture in as a capture folder of ours (``schemas/capture/README.md``) at ``out``,
+    atomically (a hidden temporary sibling renamed into place). Returns the Scene written.
+
+    ``kind``: ``ours`` (``src`` a capture folder: read and checked, then copied file for file,
+    meshes and labels included), ``graspnet`` (``src`` a scene folder; opts ``camera``,
+    ``ann_id``), ``azure-kinect`` (``src`` the recorder folder; opt ``frame``), ``generic``
+    (``src`` the colour image; opts ``depth``, ``intrinsics``, ``depth_scale``). Depth in every
+    kind must be plausible in metres (``check_depth_units``). Every bad input is a
+    ``CaptureError`` naming the file.
+    """
+    import os
+    import shutil
+    import uuid
+
+    from goalgrasp_data.scene.capture_io import read_capture, write_capture
+
+    if kind not in IMPORT_KINDS:
+        raise ValueError(f"unknown capture layout {kind!r}; use one of {', '.join(IMPORT_KINDS)}")
+    src, out = Path(src), Path(out)
+    if out.exists() and not overwrite and not (out.is_dir() and not any(out.iterdir())):
+        raise CaptureError(out, "already exists and is not empty; choose another --out or pass --overwrite")
+    if kind == "ours":
+        scene = read_capture(src)
+        check_depth_units(src / "depth.png", scene.depth, scene.camera.depth_scale)
+        if out.resolve() == src.resolve() or src.resolve() in out.resolve().parents:
+            raise CaptureError(out, f"is inside the capture {src} being imported; choose another --out")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
+        try:
+            shutil.copytree(src, tmp, symlinks=False)
+            copied = read_capture(tmp)                 # the copy reads back as the original did
+            if not (np.array_equal(copied.depth, scene.depth) and np.array_equal(copied.rgb, scene.rgb)):
+                raise CaptureError(tmp, "the copy does not read back as the original; disk problem?")
+            if out.exists():
+                trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+                os.replace(out, trash)
+                os.replace(tmp, out)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.replace(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return scene
+    if kind == "graspnet":
+        scene = read_graspnet_view(src, opts.get("camera") or "kinect", opts.get("ann_id") or 0)
+        stem = f"{int(opts.get('ann_id') or 0):04d}"
+        check_depth_units(src / (opts.get("camera") or "kinect") / "depth" / f"{stem}.png", scene.depth,
+                          scene.camera.depth_scale)
+    elif kind == "azure-kinect":
+        frame = opts.get("frame")
+        if frame is None:
+            frame = 0
+        elif isinstance(frame, str) and frame.isdigit() and frame not in list_azure_kinect_frames(src):
+            frame = int(frame)                         # an index; a frame name (file stem) wins
+        scene = read_azure_kinect(src, frame)
+        check_depth_units(src / "depth" / f"{scene.name.rsplit('/', 1)[-1]}.png", scene.depth,
+                          scene.camera.depth_scale)
+    else:
+        if opts.get("depth") is None or opts.get("intrinsics") is None:
+            raise CaptureError(src, "a generic import needs the depth file and the intrinsics file "
+                                    "(--depth, --intrinsics)")
+        scene = read_generic(src, opts["depth"], opts["intrinsics"], opts.get("depth_scale"))
+    if out.exists() and not any(out.iterdir()):
+        out.rmdir()
+    write_capture(scene, out, overwrite=overwrite)
+    return scene
