@@ -73,6 +73,7 @@ def test_hand_fixed_box_and_cli(cap, tmp_path, catalogue):
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert f"boxes from {f}" in res.stdout
+    assert "no file box: " in res.stdout and "too few points" in res.stdout     # the object RCV did not lift
     d = np.load(out)
     assert str(d["box_source"]) == "file"
     assert d["objects_id"].tolist() == [x["id"] for x in doc["objects"] if "box_cam" in x]

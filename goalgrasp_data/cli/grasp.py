@@ -65,7 +65,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
         best = f"{g.extra['score'][ok].max():.3f}" if ok.any() else "-"
         echo(f"{o.object_id:>3} {o.category:<15} {len(g):>10} {int(ok.sum()):>9} {best:>10}")
     for oid, why in sorted(skipped.items()):
-        echo(f"{oid:>3} no {boxes} box: {why}")
+        echo(f"{oid:>3} no {source} box: {why}")
     if source in ("labels", "file"):
         echo(f"boxes from {boxes_file}")
     echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")
