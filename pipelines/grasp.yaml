@@ -27,3 +27,10 @@ grasp:
   gripper_filters: true     # beyond the paper: the gripper model vs the table and other boxes
   table_clearance_m: 0.001
   line_tilt_rad: 0.4        # curved / tool grasps: tilt about the centreline
+  # beyond the paper, with the depth image (grasp.observed; docs/grasp_generators.md)
+  observed_filters: true    # observed_collision (bit 64) and observed_empty (bit 128)
+  observed_margin_m: 0.002  # gripper parts vs observed points above the table
+  approach_sweep_m: 0.05    # pre-grasp distance: the fingers and palm sweep this far along the approach
+  empty_min_points: 5       # target points needed between the pads
+  unseen_tol_m: 0.005       # finger samples this far in front of the observed depth are known free
+  refine_openings: true     # widen openings to the target points between the pads (+ clearance_m)

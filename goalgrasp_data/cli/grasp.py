@@ -48,7 +48,11 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
         gripper, cfg = load_grasp_config(grasp_config)
         scene = read_capture(scene_dir)
         objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir)
-        res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
+        from goalgrasp_data.grasp.observed import observation_from_scene
+
+        obs = observation_from_scene(scene, table_from_cam) if cfg.observed_filters else None
+        res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target,
+                           observation=obs)
         write_grasps_npz(out, res, scene.camera, boxes)
     except (GGDataError, ValueError) as e:
         fail(e)
@@ -141,6 +145,12 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
         f"{k} {v['success_share']:.2f}" for k, v in summary["per_shape_class"].items()))
     for name, why in failed.items():
         Echo.err(f"{name} failed: {why}")
+    if summary["missing_grasp_files"]:
+        Echo.err(f"{len(summary['missing_grasp_files'])} scenes have no grasp file in {grasps_dir} and count 0 "
+                 f"for all their objects: {', '.join(summary['missing_grasp_files'])}")
+    for name, off in summary["origin_offsets_m"].items():
+        Echo.err(f"{name}: most grasps meet no object, but would {off * 100:.0f} cm further along the approach: "
+                 "grasp origins must be the grasp point (GraspNet convention), not a hand-base or flange frame")
     if failed:
         raise SystemExit(EXIT_PARTIAL)
 

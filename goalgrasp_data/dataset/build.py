@@ -139,7 +139,10 @@ class Worker:
         t["boxes_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         gseed = zlib.crc32(f"{self.p.seed}:{item.scene_id}".encode())
-        res = scene_grasps(objects, T, self.catalogue, self.gripper, self.cfg, seed=gseed)
+        from goalgrasp_data.grasp.observed import observation_from_scene
+
+        obs = observation_from_scene(scene, T) if self.cfg.observed_filters else None
+        res = scene_grasps(objects, T, self.catalogue, self.gripper, self.cfg, seed=gseed, observation=obs)
         keep = None if self.p.store["rejected"] else res.grasps.extra["filter_bits"] == 0
         t["grasps_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -104,16 +104,67 @@ def read_external_grasps(path: Path) -> GraspSet:
     raise CaptureError(path, "grasp file must be .npy (GraspNet rows) or .npz (poses + widths)")
 
 
-def assign_to_objects(grasps_cam: GraspSet, scene, table_from_cam, margin_m: float = 0.005) -> np.ndarray:
-    """Object id (n,) whose ground-truth box (grown by ``margin_m``) holds each grasp point; 0 when
-    none does (those count as failures for no object); the nearest box centre breaks ties."""
-    T_table = grasps_cam.T @ table_from_cam[:3, :3].T + table_from_cam[:3, 3]
+def _closing_samples(grasps_cam: GraspSet, gripper, ny: int = 9):
+    """Points the closing fingers sweep, camera frame, metres: (n, S, 3) and their |y| (S,) in the
+    grasp frame. X from the grasp point to the fingertips, Z across the pad, Y from each finger's
+    open position inwards; |y| is how early in the closing a sample is reached (largest first)."""
+    fw = gripper.finger_width_m if gripper is not None else 0.02
+    ax = np.linspace(0.0, 1.0, 4)
+    az = np.array([-0.25, 0.0, 0.25]) * fw
+    ay = np.linspace(-1.0, 1.0, ny)                                  # fraction of w / 2
+    X, Y, Z = np.meshgrid(ax, ay, az, indexing="ij")
+    X, Y, Z = X.ravel(), Y.ravel(), Z.ravel()
+    loc = np.stack([X[None] * grasps_cam.depth[:, None], Y[None] * 0.5 * grasps_cam.width[:, None],
+                    np.broadcast_to(Z[None], (len(grasps_cam), len(Z)))], -1)   # (n, S, 3)
+    P = grasps_cam.T[:, None] + np.einsum("nij,nsj->nsi", grasps_cam.R, loc)
+    return P, np.abs(Y)
+
+
+def assign_to_objects(grasps_cam: GraspSet, scene, table_from_cam, margin_m: float = 0.005,
+                      gripper=None) -> np.ndarray:
+    """Object id (n,) each grasp (camera frame) would hold: the object whose ground-truth box
+    (grown by ``margin_m``) the closing fingers meet first, sampling the volume between the pads
+    from the open fingers inwards (``_closing_samples``); 0 when the closing fingers meet no box
+    (those count as failures for no object). The origin alone misses thin objects when it sits
+    beside them. Ties (both at the same closing stage) go to the nearer box centre."""
+    n = len(grasps_cam)
     boxes = [o.box_table for o in scene.gt.objects]
-    inside = points_in_boxes(T_table, *stack_boxes(boxes), margin=margin_m)
-    dist = np.linalg.norm(T_table[:, None] - np.stack([b.center for b in boxes])[None], axis=-1)
-    dist = np.where(inside, dist, np.inf)
     ids = np.array([o.object_id for o in scene.gt.objects])
-    return np.where(inside.any(1), ids[np.argmin(dist, axis=1)], 0)
+    if n == 0 or not boxes:
+        return np.zeros(n, int)
+    P, ay = _closing_samples(grasps_cam, gripper)
+    S = P.shape[1]
+    Pt = P.reshape(-1, 3) @ table_from_cam[:3, :3].T + table_from_cam[:3, 3]
+    inside = points_in_boxes(Pt, *stack_boxes(boxes), margin=margin_m).reshape(n, S, -1)   # (n, S, m)
+    stage = np.where(inside, ay[None, :, None], -1.0).max(axis=1)                        # (n, m)
+    T_table = grasps_cam.T @ table_from_cam[:3, :3].T + table_from_cam[:3, 3]
+    dist = np.linalg.norm(T_table[:, None] - np.stack([b.center for b in boxes])[None], axis=-1)
+    best = stage.max(axis=1, keepdims=True)
+    cand = (stage == best) & (stage >= 0)
+    j = np.argmin(np.where(cand, dist, np.inf), axis=1)
+    return np.where(cand.any(1), ids[j], 0)
+
+
+def origin_offset(grasps_cam: GraspSet, scene, table_from_cam, gripper=None, max_m: float = 0.2,
+                  step_m: float = 0.01) -> float | None:
+    """A pose convention check for external grasps (camera frame): when most grasps meet no
+    object but would if their origins moved forward along the approach X by one common offset
+    (a hand-base or flange frame instead of the grasp point), that offset in metres; else None.
+    The protocol does not correct it: the file's origins must be the grasp points."""
+    n = len(grasps_cam)
+    if n == 0:
+        return None
+    base = assign_to_objects(grasps_cam, scene, table_from_cam, gripper=gripper) > 0
+    if base.mean() >= 0.5:
+        return None
+    best, best_share = None, base.mean()
+    for s in np.arange(step_m, max_m + 1e-9, step_m):                  # ~20 offsets, each vectorised
+        g = GraspSet(grasps_cam.R, grasps_cam.T + s * grasps_cam.approach, grasps_cam.width, grasps_cam.depth,
+                     grasps_cam.kind, grasps_cam.frame)
+        share = (assign_to_objects(g, scene, table_from_cam, gripper=gripper) > 0).mean()
+        if share > best_share + 1e-9:
+            best, best_share = float(s), share
+    return best if best is not None and best_share >= 0.5 else None
 
 
 def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt", external: Path | None = None,
@@ -126,19 +177,30 @@ def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt",
     meshes = load_scene_meshes(scene_dir, scene)
     index_of = {o.object_id: i for i, o in enumerate(scene.gt.objects)}
     cam_from_table = invert_rigid(table_from_cam)
-    extra = {"unassigned": 0, "external": 0}
+    extra = {"unassigned": 0, "external": 0, "missing_file": False, "origin_offset_m": None, "scene": scene.name}
     if external is None:
-        res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed)
+        obs = None
+        if cfg.observed_filters:
+            from goalgrasp_data.grasp.observed import observation_from_scene
+
+            obs = observation_from_scene(scene, table_from_cam)
+        res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, observation=obs)
         g = res.grasps
         keep = g.extra["filter_bits"] == 0
         if source == "rcv":                       # detections carry their own ids: assign to gt
-            g.extra["object_id"] = assign_to_objects(g, scene, table_from_cam)
+            g.extra["object_id"] = assign_to_objects(g, scene, table_from_cam, gripper=gripper)
             keep &= g.extra["object_id"] > 0
     else:
-        g = read_external_grasps(external)
-        oid = assign_to_objects(g, scene, table_from_cam)
+        if Path(external).is_file():
+            g = read_external_grasps(external)
+        else:                                     # a detector that wrote nothing scores 0 here
+            g = GraspSet.empty("cam")
+            g.extra["score"] = np.zeros(0)
+            extra["missing_file"] = True
+        oid = assign_to_objects(g, scene, table_from_cam, gripper=gripper)
         g.extra["object_id"] = oid
-        extra.update(unassigned=int((oid == 0).sum()), external=len(g))
+        extra.update(unassigned=int((oid == 0).sum()), external=len(g),
+                     origin_offset_m=origin_offset(g, scene, table_from_cam, gripper))
         keep = oid > 0
     g_ok = g.select(np.flatnonzero(keep))
     oid = g_ok.extra["object_id"]
@@ -204,6 +266,11 @@ def aggregate(records: list[ObjectRecord], extras: list[dict]) -> dict:
         "per_category": share("category"),
         "external_grasps": sum(e["external"] for e in extras),
         "unassigned_external_grasps": sum(e["unassigned"] for e in extras),
+        # protocol rules (docs/eval_grasps.md): a scene without a grasp file counts 0 for all its
+        # objects and is listed; origins that look offset along the approach are listed too
+        "missing_grasp_files": sorted(e.get("scene", "") for e in extras if e.get("missing_file")),
+        "origin_offsets_m": {e.get("scene", ""): e["origin_offset_m"] for e in extras
+                             if e.get("origin_offset_m") is not None},
         "paper_table_1": {"mean": 0.856, "single": 0.857, "multi": 0.866, "occluded": 0.846},
     }
 

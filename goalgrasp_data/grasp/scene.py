@@ -28,10 +28,13 @@ EQ5_CLEARANCE = 8     # within TH2 of another object's box
 # (GraspConfig.gripper_filters): the gripper model itself against the table and the other boxes
 TABLE_CLEARANCE = 16  # a finger or the palm would reach below the supporting plane
 BOX_COLLISION = 32    # a finger or the palm overlaps another object's box
+# beyond the paper, with the depth image (GraspConfig.observed_filters; grasp.observed)
+OBS_COLLISION = 64    # fingers, palm or approach sweep within observed_margin_m of an observed point
+OBS_EMPTY = 128       # fewer than empty_min_points of the target's observed points between the pads
 POINT_MARGIN_M = 0.005   # object points kept within this distance outside their box
 FILTER_NAMES = {EQ2_APPROACH: "eq2_approach", EQ3_HEIGHT: "eq3_height", EQ4_WIDTH: "eq4_width",
                 EQ5_CLEARANCE: "eq5_clearance", TABLE_CLEARANCE: "table_clearance",
-                BOX_COLLISION: "box_collision"}
+                BOX_COLLISION: "box_collision", OBS_COLLISION: "observed_collision", OBS_EMPTY: "observed_empty"}
 
 
 @dataclass(frozen=True)
@@ -164,9 +167,43 @@ def object_rng(seed: int, object_id: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), 0x6772, int(object_id)]))
 
 
+def observed_checks(g_cam: GraspSet, obj: ObjectInput, cam_from_table: np.ndarray, observation,
+                    eq_args: tuple, gripper: GripperSpec, cfg: GraspConfig) -> tuple[GraspSet, np.ndarray]:
+    """Refinement, then Eq. 2-5 (``filter_bits(g, *eq_args)``) and the observed-geometry bits
+    (``grasp.observed``) of one object's grasps, camera frame. Returns the (refined) grasps with
+    extras ``refined``, ``points_between_pads``, ``unknown_share``, and their filter bits."""
+    from goalgrasp_data.grasp import observed as ob
+
+    n = len(g_cam)
+    pts = None if obj.points_table is None or not len(obj.points_table) else \
+        np.asarray(obj.points_table, float) @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    tree = None
+    if pts is not None:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(pts)
+    refined = np.zeros(n, bool)
+    if cfg.refine_openings and pts is not None:
+        T, w, refined = ob.refine_openings(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, cfg,
+                                           cfg.empty_min_points, tree)
+        g_cam = GraspSet(g_cam.R, T, w, g_cam.depth, g_cam.kind, g_cam.frame, dict(g_cam.extra))
+    bits = filter_bits(g_cam, *eq_args, gripper, cfg)
+    hit = ob.collision_hits(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, observation,
+                            cfg.observed_margin_m, cfg.approach_sweep_m)
+    inside = ob.points_between_pads(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, tree)
+    bits |= np.where(hit, OBS_COLLISION, 0).astype(np.uint8)
+    bits |= np.where(inside < cfg.empty_min_points, OBS_EMPTY, 0).astype(np.uint8)
+    g_cam.extra.update(refined=refined, points_between_pads=inside,
+                       unknown_share=ob.unknown_share(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper,
+                                                      observation, cfg.unseen_tol_m))
+    return g_cam, bits
+
+
 def object_grasps(obj: ObjectInput, others: list[ObjectInput], table_from_cam: np.ndarray, catalogue,
-                  gripper: GripperSpec, cfg: GraspConfig, registry: GraspRegistry, rng) -> GraspSet:
-    """Generate, filter and score the grasps of one object; returns them in the camera frame."""
+                  gripper: GripperSpec, cfg: GraspConfig, registry: GraspRegistry, rng,
+                  observation=None) -> GraspSet:
+    """Generate, filter and score the grasps of one object; returns them in the camera frame.
+    ``observation`` (``grasp.observed.Observation``, camera frame) adds the observed checks."""
     cat = catalogue[obj.category]
     table_from_obj = obj.box_table.frame_from_obj
     obj_from_table = invert_rigid(table_from_obj)
@@ -183,7 +220,11 @@ def object_grasps(obj: ObjectInput, others: list[ObjectInput], table_from_cam: n
     box_cam = obj.box_table.transformed(cam_from_table)
     others_cam = [o.box_table.transformed(cam_from_table) for o in others]
     gravity_cam = cam_from_table[:3, :3] @ np.array([0.0, 0.0, -1.0])
-    bits = filter_bits(g_cam, box_cam, others_cam, gravity_cam, gripper, cfg)
+    if observation is not None and cfg.observed_filters and len(g_cam):
+        g_cam, bits = observed_checks(g_cam, obj, cam_from_table, observation,
+                                      (box_cam, others_cam, gravity_cam), gripper, cfg)
+    else:
+        bits = filter_bits(g_cam, box_cam, others_cam, gravity_cam, gripper, cfg)
     M, d1, d2 = stability(g_cam, box_cam, cfg.alpha)
     g_cam.extra.update(filter_bits=bits, stability=M, d1=d1, d2=d2, score=M * float(obj.confidence),
                        object_id=np.full(len(g_cam), obj.object_id, np.int32))
@@ -207,9 +248,12 @@ def select_targets(objects: list[ObjectInput], target=None) -> list[int]:
 
 def scene_grasps(objects: list[ObjectInput], table_from_cam: np.ndarray, catalogue,
                  gripper: GripperSpec | None = None, cfg: GraspConfig | None = None,
-                 registry: GraspRegistry | None = None, seed: int = 0, target=None) -> SceneGrasps:
+                 registry: GraspRegistry | None = None, seed: int = 0, target=None,
+                 observation=None) -> SceneGrasps:
     """Algorithm 2 over a scene. Every object's grasps are filtered against all the others' boxes;
-    ``target`` picks mode 2 (see ``select_targets``). Object j's rng derives from (seed, id)."""
+    ``target`` picks mode 2 (see ``select_targets``). Object j's rng derives from (seed, id).
+    ``observation`` (``grasp.observed.observation_from_scene``, camera frame): the depth image's
+    points and camera for the observed-geometry checks; None keeps the box-only filters."""
     gripper = gripper or GripperSpec()
     cfg = cfg or GraspConfig()
     registry = registry or default_registry()
@@ -219,7 +263,7 @@ def scene_grasps(objects: list[ObjectInput], table_from_cam: np.ndarray, catalog
     for i in select_targets(objects, target):                  # per object, not per grasp
         others = [o for j, o in enumerate(objects) if j != i]
         sets.append(object_grasps(objects[i], others, table_from_cam, catalogue, gripper, cfg, registry,
-                                  object_rng(seed, objects[i].object_id)))
+                                  object_rng(seed, objects[i].object_id), observation))
         objs.append(objects[i])
     offsets = np.concatenate([[0], np.cumsum([len(s) for s in sets])]).astype(np.int64)
     if sets:
