@@ -46,7 +46,10 @@ def test_external_graspnet_rows_score_like_ours(scene_dirs, catalogue, tmp_path)
     d = scene_dirs[1]
     scene = read_capture(d)
     objs, table_from_cam, _ = objects_from_scene(scene, "gt")
-    res = scene_grasps(objs, table_from_cam, catalogue, gripper, cfg)
+    from goalgrasp_data.grasp.observed import observation_from_scene
+
+    res = scene_grasps(objs, table_from_cam, catalogue, gripper, cfg,
+                       observation=observation_from_scene(scene, table_from_cam))
     g = res.grasps.select(np.flatnonzero(res.survivors))
     rows = to_graspnet_rows(g)
     air = rows[:3].copy()
@@ -54,7 +57,8 @@ def test_external_graspnet_rows_score_like_ours(scene_dirs, catalogue, tmp_path)
     np.save(tmp_path / f"{d.name}.npy", np.concatenate([rows, air]).astype(np.float64))
     ours, _ = evaluate_scene(d, catalogue, gripper, cfg, "gt")
     theirs, extra = evaluate_scene(d, catalogue, gripper, cfg, "gt", tmp_path / f"{d.name}.npy")
-    assert extra == {"unassigned": 3, "external": len(rows) + 3}
+    assert extra["unassigned"] == 3 and extra["external"] == len(rows) + 3
+    assert not extra["missing_file"] and extra["origin_offset_m"] is None
     for a, b in zip(ours, theirs, strict=True):
         assert a.object_id == b.object_id
         assert b.surviving == a.surviving                     # every grasp went to its own object

@@ -33,7 +33,7 @@ from goalgrasp_data.review.drawing import first_bit, gripper_wireframes, quatern
 
 APP_ID = "goalgrasp-data review"
 FILTER_COLOURS = {1: (230, 25, 75), 2: (245, 130, 48), 4: (255, 225, 25), 8: (145, 30, 180),
-                  16: (70, 240, 240), 32: (240, 50, 230)}
+                  16: (70, 240, 240), 32: (240, 50, 230), 64: (128, 0, 0), 128: (170, 255, 195)}
 
 
 def blueprint():
