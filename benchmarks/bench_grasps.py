@@ -65,10 +65,57 @@ def loop_reference(size, box_cam_center, gravity, others, gripper, cfg, rng):
     return out
 
 
+def observed_figures(scene_dir, cat, gripper, reps):
+    """The path ``eval-grasps`` / ``dataset build`` run on a synthetic multi-object scene (visible
+    boxes, default config): ``scene_grasps`` without the observation (the previous code) and with
+    it (refinement + observed collision, empty and unseen checks, plus building the observation
+    from the depth image), in the same run; ms per object."""
+    import tempfile
+
+    from goalgrasp_data.grasp import scene_grasps
+    from goalgrasp_data.grasp.io import load_grasp_config
+    from goalgrasp_data.grasp.observed import observation_from_scene
+    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.scene.capture_io import read_capture
+
+    _, cfg = load_grasp_config()
+    with tempfile.TemporaryDirectory() as tmp:
+        if scene_dir is None:
+            from goalgrasp_data.synth.runner import run_synth
+
+            run_synth(Path(tmp), 1, seed=101, mix=(("multi", 1.0),), progress=False)
+            scene_dir = sorted(Path(tmp).glob("scene_*"))[0]
+        scene = read_capture(scene_dir)
+    objs, T, _ = objects_from_scene(scene, "visible")
+
+    def best(fn):
+        fn()
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            r = fn()
+            ts.append(time.perf_counter() - t0)
+        return min(ts), r
+
+    t_old, r_old = best(lambda: scene_grasps(objs, T, cat, gripper, cfg, seed=0))
+    t_new, r_new = best(lambda: scene_grasps(objs, T, cat, gripper, cfg, seed=0,
+                                             observation=observation_from_scene(scene, T)))
+    t_obs, obs = best(lambda: observation_from_scene(scene, T))
+    k = max(len(objs), 1)
+    return {"objects": len(objs), "candidates": len(r_new.grasps), "observed_points": len(obs.points_cam),
+            "box_filters_only_ms_per_object": round(1e3 * t_old / k, 2),
+            "with_observation_ms_per_object": round(1e3 * t_new / k, 2),
+            "observation_build_ms_per_scene": round(1e3 * t_obs, 2),
+            "ratio_with_vs_without": round(t_new / t_old, 2),
+            "accepted_without": int(r_old.survivors.sum()), "accepted_with": int(r_new.survivors.sum())}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--scene", type=Path, default=None,
+                    help="a synthetic scene folder for the observed-geometry figures (default: synthesise one)")
     args = ap.parse_args()
 
     from goalgrasp_data.geometry import Box3D, look_at_cam, rot_z
@@ -116,6 +163,7 @@ def main():
         "scene_4_objects": {"candidates": len(res.grasps), "ms": round(1e3 * t_scene, 3),
                             "candidates_per_s": round(len(res.grasps) / t_scene)},
         "threads": os.environ.get("OMP_NUM_THREADS"),
+        "observed_scene": observed_figures(args.scene, cat, gripper, max(3, args.repeats // 5)),
     }
     print(json.dumps(out, indent=1))
     if args.json:

@@ -105,11 +105,12 @@ def test_refinement_widens_a_too_narrow_opening():
     R = np.repeat(np.eye(3)[None], 2, axis=0)        # X = +x approach, Y = +y closing
     T = np.array([[-0.01, 0, 0.6], [-0.01, 0, 0.6]])
     width, depth = np.array([0.03, 0.075]), np.array([0.02, 0.02])
-    T2, w2, refined = refine_openings(R, T, width, depth, GR, pts, cfg, 5)
+    T2, w2, refined, between = refine_openings(R, T, width, depth, GR, pts, cfg, 5)
     assert refined.tolist() == [True, False]
     assert w2[0] == pytest.approx(0.05 + cfg.clearance_m, abs=1e-3) and w2[0] < GR.w_max_m
     assert T2[0, 1] == pytest.approx(0.005, abs=1e-3)
     assert w2[1] == width[1] and np.all(T2[1] == T[1])
+    np.testing.assert_array_equal(between, points_between_pads(R, T2, w2, depth, GR, pts))
     # after refinement no target point lies in a finger any more
     obs = Observation(pts, np.zeros((240, 320), np.float32), K)
     assert collision_hits(R, T, width, depth, GR, obs, 0.0, 0.0)[0]

@@ -24,6 +24,11 @@ import numpy as np
 from goalgrasp_data.geometry.pointcloud import backproject
 
 
+#: observed points are thinned to one per cube of this size (metres) before any check, so
+#: ``empty_min_points`` counts occupied 3 mm cubes; the gaps it leaves are far under a finger's 10 mm
+VOXEL_M = 0.003
+
+
 @dataclass(frozen=True)
 class Observation:
     """What the camera saw of a scene.
@@ -49,14 +54,25 @@ class Observation:
         return self._tree
 
 
+def thin_points(P: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One point per ``voxel_m`` cube (the first of each, unmoved): (m, 3), same frame. The
+    gaps it leaves are under a voxel's diagonal, far thinner than a finger (10 mm)."""
+    if voxel_m <= 0 or len(P) == 0:
+        return P
+    key = np.floor(P / voxel_m).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return P[np.sort(first)]
+
+
 def observation_from_depth(depth: np.ndarray, K: np.ndarray, table_from_cam: np.ndarray,
-                           above_table_m: float = 0.004, stride: int = 1) -> Observation:
+                           above_table_m: float = 0.004, voxel_m: float = VOXEL_M) -> Observation:
     """An ``Observation`` from a z-depth image (H, W, metres) and intrinsics ``K``: the points
     more than ``above_table_m`` above the table plane (``table_from_cam`` (4, 4), the table frame
-    z up, origin on the plane), kept in the camera frame."""
-    P, _ = backproject(depth, K, stride=stride)
+    z up, origin on the plane), thinned to one per ``voxel_m`` cube, kept in the camera frame."""
+    P, _ = backproject(depth, K)
     z = P @ table_from_cam[2, :3] + table_from_cam[2, 3]
-    return Observation(P[z > above_table_m], np.asarray(depth, np.float32), np.asarray(K, float))
+    return Observation(thin_points(P[z > above_table_m], voxel_m), np.asarray(depth, np.float32),
+                       np.asarray(K, float))
 
 
 def observation_from_scene(scene, table_from_cam: np.ndarray, above_table_m: float = 0.004) -> Observation:
@@ -67,11 +83,11 @@ def observation_from_scene(scene, table_from_cam: np.ndarray, above_table_m: flo
 def _split(centers, sizes, Rs, cell_m: float):
     """Split boxes (m, 3) / (m, 3) / (m, 3, 3) into a fixed grid of equal sub-boxes no longer than
     ``cell_m`` along any axis (the grid from the largest box): returns sub-centres (m, c, 3),
-    sub-sizes (m, 3)."""
+    sub-sizes (m, 3) and the grid's cells per axis (3,), cells ordered row-major."""
     k = np.maximum(np.ceil(sizes.max(axis=0) / cell_m), 1).astype(int)          # (3,) cells per axis
     grid = np.stack(np.meshgrid(*[(np.arange(n) + 0.5) / n - 0.5 for n in k], indexing="ij"), -1).reshape(-1, 3)
     local = grid[None] * sizes[:, None]                                            # (m, c, 3)
-    return centers[:, None] + np.einsum("mij,mcj->mci", Rs, local), sizes / k
+    return centers[:, None] + np.einsum("mij,mcj->mci", Rs, local), sizes / k, k
 
 
 def _pairs_in_boxes(tree, points: np.ndarray, centers, sizes, Rs, cell_m: float = 0.02):
@@ -81,21 +97,26 @@ def _pairs_in_boxes(tree, points: np.ndarray, centers, sizes, Rs, cell_m: float 
     ball query per cell gathers the candidates, an exact test in the box frame decides."""
     from scipy.spatial import cKDTree
 
-    sub_c, sub_s = _split(centers, sizes, Rs, cell_m)
+    sub_c, sub_s, k = _split(centers, sizes, Rs, cell_m)
     c = sub_c.shape[1]
     radius = 0.5 * float(np.linalg.norm(sub_s, axis=1).max()) + 1e-9
     # all (cell, point) pairs within the radius in one call, as arrays (no per-cell lists)
     pairs = cKDTree(sub_c.reshape(-1, 3)).sparse_distance_matrix(tree, radius, output_type="ndarray")
     if len(pairs) == 0:
         return np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3))
-    box = pairs["i"].astype(np.int64) // c
+    cell = pairs["i"].astype(np.int64)
+    box = cell // c
     idx = pairs["j"].astype(np.int64)
-    q = np.einsum("nji,nj->ni", Rs[box], points[idx] - centers[box])
-    inside = np.all(np.abs(q) <= 0.5 * sizes[box] + 1e-12, axis=1)
-    box, idx, q = box[inside], idx[inside], q[inside]
-    # a point near a cell boundary can be gathered by two cells: keep unique (box, point) pairs
-    _, first = np.unique(box.astype(np.int64) * (len(points) + 1) + idx, return_index=True)
-    return box[first], idx[first], q[first]
+    d = points[idx] - centers[box]
+    Rb = Rs[box]
+    q = d[:, 0, None] * Rb[:, 0, :] + d[:, 1, None] * Rb[:, 1, :] + d[:, 2, None] * Rb[:, 2, :]   # R^T d
+    half = 0.5 * sizes[box]
+    inside = np.all(np.abs(q) <= half + 1e-12, axis=1)
+    # a point gathered by several cells of its box is kept by the one cell it lies in
+    ijk = np.clip(np.floor((q / (2 * half) + 0.5) * k), 0, k - 1).astype(np.int64)
+    own = (ijk[:, 0] * k[1] + ijk[:, 1]) * k[2] + ijk[:, 2] == cell % c
+    keep = inside & own
+    return box[keep], idx[keep], q[keep]
 
 
 def points_in_boxes_any(tree, points: np.ndarray, centers, sizes, Rs, margin_m: float = 0.0,
@@ -210,15 +231,17 @@ def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, mi
     ``cfg.clearance_m`` (``generators.opening_for``), and the grasp point moves along Y to its
     middle. Openings only grow (one-sided views hide the far side) and never past what Eq. 4
     lets through; grasps that would need more stay as they are.
-    Returns ``(T (n, 3), width (n,), refined (n,) bool)``, camera frame, metres."""
+    Returns ``(T (n, 3), width (n,), refined (n,) bool, between (n,) int)``, camera frame,
+    metres; ``between`` counts the target points between the pads of the returned grasps (those
+    within the largest usable opening's region, the one queried)."""
     from goalgrasp_data.grasp.generators import OPENING_SPARE_M
 
     n = len(T)
     T = np.array(T, float, copy=True)
     width = np.array(width, float, copy=True)
     refined = np.zeros(n, bool)
-    if n == 0 or points_cam is None or len(points_cam) < min_points:
-        return T, width, refined
+    if n == 0 or points_cam is None or len(points_cam) == 0:
+        return T, width, refined, np.zeros(n, int)
     if tree is None:
         from scipy.spatial import cKDTree
 
@@ -241,4 +264,6 @@ def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, mi
     T[ok] += mid[ok, None] * R[ok, :, 1]
     width[ok] = new_w[ok]
     refined[ok] = True
-    return T, width, refined
+    y0 = np.where(ok, mid, 0.0)[box]                     # the points' Y about the returned grasp point
+    between = np.bincount(box[np.abs(q[:, 1] - y0) <= 0.5 * width[box]], minlength=n)
+    return T, width, refined, between

@@ -175,8 +175,8 @@ def observed_checks(g_cam: GraspSet, obj: ObjectInput, cam_from_table: np.ndarra
     from goalgrasp_data.grasp import observed as ob
 
     n = len(g_cam)
-    pts = None if obj.points_table is None or not len(obj.points_table) else \
-        np.asarray(obj.points_table, float) @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    pts = None if obj.points_table is None or not len(obj.points_table) else ob.thin_points(
+        np.asarray(obj.points_table, float) @ cam_from_table[:3, :3].T + cam_from_table[:3, 3], ob.VOXEL_M)
     tree = None
     if pts is not None:
         from scipy.spatial import cKDTree
@@ -184,13 +184,14 @@ def observed_checks(g_cam: GraspSet, obj: ObjectInput, cam_from_table: np.ndarra
         tree = cKDTree(pts)
     refined = np.zeros(n, bool)
     if cfg.refine_openings and pts is not None:
-        T, w, refined = ob.refine_openings(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, cfg,
-                                           cfg.empty_min_points, tree)
+        T, w, refined, inside = ob.refine_openings(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts,
+                                                   cfg, cfg.empty_min_points, tree)
         g_cam = GraspSet(g_cam.R, T, w, g_cam.depth, g_cam.kind, g_cam.frame, dict(g_cam.extra))
+    else:
+        inside = ob.points_between_pads(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, tree)
     bits = filter_bits(g_cam, *eq_args, gripper, cfg)
     hit = ob.collision_hits(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, observation,
                             cfg.observed_margin_m, cfg.approach_sweep_m)
-    inside = ob.points_between_pads(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, tree)
     bits |= np.where(hit, OBS_COLLISION, 0).astype(np.uint8)
     bits |= np.where(inside < cfg.empty_min_points, OBS_EMPTY, 0).astype(np.uint8)
     g_cam.extra.update(refined=refined, points_between_pads=inside,
