@@ -59,8 +59,11 @@ def thin_points(P: np.ndarray, voxel_m: float) -> np.ndarray:
     gaps it leaves are under a voxel's diagonal, far thinner than a finger (10 mm)."""
     if voxel_m <= 0 or len(P) == 0:
         return P
-    key = np.floor(P / voxel_m).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
+    v = np.floor(P / voxel_m).astype(np.int64)
+    v -= v.min(axis=0)
+    span = v.max(axis=0) + 1
+    key = (v[:, 0] * span[1] + v[:, 1]) * span[2] + v[:, 2]              # one int64 per cube
+    _, first = np.unique(key, return_index=True)
     return P[np.sort(first)]
 
 
