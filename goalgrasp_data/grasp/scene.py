@@ -193,7 +193,8 @@ def observed_checks(g_cam: GraspSet, obj: ObjectInput, cam_from_table: np.ndarra
     hit = ob.collision_hits(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, observation,
                             cfg.observed_margin_m, cfg.approach_sweep_m)
     bits |= np.where(hit, OBS_COLLISION, 0).astype(np.uint8)
-    bits |= np.where(inside < cfg.empty_min_points, OBS_EMPTY, 0).astype(np.uint8)
+    if obj.points_table is not None:              # an object given without points is not judged empty
+        bits |= np.where(inside < cfg.empty_min_points, OBS_EMPTY, 0).astype(np.uint8)
     g_cam.extra.update(refined=refined, points_between_pads=inside,
                        unknown_share=ob.unknown_share(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper,
                                                       observation, cfg.unseen_tol_m))
@@ -221,7 +222,7 @@ def object_grasps(obj: ObjectInput, others: list[ObjectInput], table_from_cam: n
     box_cam = obj.box_table.transformed(cam_from_table)
     others_cam = [o.box_table.transformed(cam_from_table) for o in others]
     gravity_cam = cam_from_table[:3, :3] @ np.array([0.0, 0.0, -1.0])
-    if observation is not None and cfg.observed_filters and len(g_cam):
+    if observation is not None and cfg.observed_filters:
         g_cam, bits = observed_checks(g_cam, obj, cam_from_table, observation,
                                       (box_cam, others_cam, gravity_cam), gripper, cfg)
     else:
