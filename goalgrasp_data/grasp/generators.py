@@ -45,7 +45,8 @@ class GraspConfig:
     ``table_clearance_m`` to the table or overlaps another object's box (beyond the paper).
     observed_filters : where the depth image is given (``scene_grasps(observation=...)``), also
     reject grasps whose gripper (fingers, palm, approach sweep of ``approach_sweep_m`` from the
-    pre-grasp pose) comes within ``observed_margin_m`` of an observed point above the table, and
+    pre-grasp pose) comes within ``observed_margin_m`` of ``observed_min_points`` observed points
+    above the table (a few, as depth noise at grazing incidence scatters single points), and
     grasps with fewer than ``empty_min_points`` of the target's points between the pads
     (``grasp.observed``); the fingers' share of volume the camera did not see as free (samples
     behind the surface by more than ``unseen_tol_m``) is stored as ``unknown_share``.
@@ -70,6 +71,7 @@ class GraspConfig:
     table_clearance_m: float = 0.001
     observed_filters: bool = True
     observed_margin_m: float = 0.002
+    observed_min_points: int = 1
     approach_sweep_m: float = 0.05
     empty_min_points: int = 5
     unseen_tol_m: float = 0.005
@@ -81,7 +83,7 @@ class GraspConfig:
         if not 0 <= self.alpha <= 1:
             raise ConfigError(f"grasp.alpha must be in [0, 1], got {self.alpha}")
         for f in ("th1_m", "th2_m", "clearance_m", "box_clearance_m", "rim_width_m", "tilt_rad", "table_clearance_m",
-                  "observed_margin_m", "approach_sweep_m", "empty_min_points", "unseen_tol_m"):
+                  "observed_margin_m", "observed_min_points", "approach_sweep_m", "empty_min_points", "unseen_tol_m"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"grasp.{f} must be >= 0, got {getattr(self, f)}")
 

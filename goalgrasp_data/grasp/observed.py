@@ -153,9 +153,11 @@ def gripper_sweep_boxes(width, depth, gripper, sweep_m: float):
     return c, s
 
 
-def collision_hits(R, T, width, depth, gripper, obs: Observation, margin_m: float, sweep_m: float) -> np.ndarray:
+def collision_hits(R, T, width, depth, gripper, obs: Observation, margin_m: float, sweep_m: float,
+                   min_points: int = 1) -> np.ndarray:
     """(n,) bool: grasps (``R`` (n, 3, 3) columns X, Y, Z; ``T`` (n, 3) camera frame, metres) whose
-    fingers, palm or approach sweep come within ``margin_m`` of an observed point."""
+    fingers, palm or approach sweep hold at least ``min_points`` observed points (counted over
+    the three parts, each grown by ``margin_m``)."""
     n = len(T)
     if n == 0 or len(obs.points_cam) == 0:
         return np.zeros(n, bool)
@@ -164,9 +166,9 @@ def collision_hits(R, T, width, depth, gripper, obs: Observation, margin_m: floa
     Rs = np.repeat(R[:, None], 3, axis=1)
     # fingers and palm apart: each group's sub-cell grid follows its own size
     fing = points_in_boxes_any(obs.tree, obs.points_cam, centers[:, :2].reshape(-1, 3), s_loc[:, :2].reshape(-1, 3),
-                               Rs[:, :2].reshape(-1, 3, 3), margin_m)
-    palm = points_in_boxes_any(obs.tree, obs.points_cam, centers[:, 2], s_loc[:, 2], R, margin_m)
-    return fing.reshape(n, 2).any(axis=1) | palm
+                               Rs[:, :2].reshape(-1, 3, 3), margin_m, count=True)
+    palm = points_in_boxes_any(obs.tree, obs.points_cam, centers[:, 2], s_loc[:, 2], R, margin_m, count=True)
+    return fing.reshape(n, 2).sum(axis=1) + palm >= max(int(min_points), 1)
 
 
 def closing_region(width, depth, gripper):

@@ -191,7 +191,7 @@ def observed_checks(g_cam: GraspSet, obj: ObjectInput, cam_from_table: np.ndarra
         inside = ob.points_between_pads(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, tree)
     bits = filter_bits(g_cam, *eq_args, gripper, cfg)
     hit = ob.collision_hits(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, observation,
-                            cfg.observed_margin_m, cfg.approach_sweep_m)
+                            cfg.observed_margin_m, cfg.approach_sweep_m, cfg.observed_min_points)
     bits |= np.where(hit, OBS_COLLISION, 0).astype(np.uint8)
     if obj.points_table is not None:              # an object given without points is not judged empty
         bits |= np.where(inside < cfg.empty_min_points, OBS_EMPTY, 0).astype(np.uint8)
