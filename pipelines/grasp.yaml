@@ -29,7 +29,8 @@ grasp:
   line_tilt_rad: 0.4        # curved / tool grasps: tilt about the centreline
   # beyond the paper, with the depth image (grasp.observed; docs/grasp_generators.md)
   observed_filters: true    # observed_collision (bit 64) and observed_empty (bit 128)
-  observed_margin_m: 0.002  # gripper parts vs observed points above the table
+  observed_margin_m: 0.0    # gripper parts vs observed points above the table (measured: 2 mm refused good rim grasps)
+  observed_min_points: 5    # points (3 mm cubes) in the parts to refuse: grazing-angle depth noise scatters single points
   approach_sweep_m: 0.05    # pre-grasp distance: the fingers and palm sweep this far along the approach
   empty_min_points: 5       # target points needed between the pads
   unseen_tol_m: 0.005       # finger samples this far in front of the observed depth are known free

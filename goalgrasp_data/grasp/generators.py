@@ -70,8 +70,8 @@ class GraspConfig:
     gripper_filters: bool = True
     table_clearance_m: float = 0.001
     observed_filters: bool = True
-    observed_margin_m: float = 0.002
-    observed_min_points: int = 1
+    observed_margin_m: float = 0.0
+    observed_min_points: int = 5
     approach_sweep_m: float = 0.05
     empty_min_points: int = 5
     unseen_tol_m: float = 0.005
