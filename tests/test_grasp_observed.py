@@ -85,6 +85,9 @@ def test_finger_entering_a_seen_face_is_refused_and_one_in_front_is_kept():
     # approaching the face head-on, grasp point on the surface: the fingers push into the face
     R, T, w, d = _grasp_along([0, 0, 1], [0.0, 0.0, 0.5])
     assert collision_hits(R, T, w, d, GR, obs, 0.002, 0.05)[0]
+    cfg = GraspConfig()                                          # and with the configured defaults
+    assert collision_hits(R, T, w, d, GR, obs, cfg.observed_margin_m, cfg.approach_sweep_m,
+                          cfg.observed_min_points)[0]
     assert unknown_share(R, T, w, d, GR, obs)[0] >= 0.5          # the fingertips are behind the surface
     # the same gripper stopped 4 cm in front of the face: free space the camera looked through
     R, T, w, d = _grasp_along([0, 0, 1], [0.0, 0.0, 0.5 - 0.04 - 0.02 - 0.003])
