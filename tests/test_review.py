@@ -70,7 +70,7 @@ def test_recording_holds_every_entity_with_the_right_counts(ds, tmp_path):
         assert len(top) == 4 * sum(min(3, x) for x in acc)            # fingers, palm, stem per grasp
         assert all(len(s) == 16 for s in top)
         rej = got["/world/grasps/rejected"][step]
-        assert set(rej["LineStrips3D:class_ids"]) <= {1, 2, 4, 8, 16, 32}
+        assert set(rej["LineStrips3D:class_ids"]) <= {1, 2, 4, 8, 16, 32, 64, 128}        # grasp.scene.FILTER_NAMES
         assert set(rej["LineStrips3D:class_ids"]) <= set(first_bit(fb[fb != 0]).tolist())
         assert len(got["/world/boxes/detected"][step]["Boxes3D:centers"]) == len(a["objects/object_id"])
         labels = got["/world/boxes/gt"][step]["Boxes3D:labels"]
