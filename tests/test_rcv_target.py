@@ -130,7 +130,7 @@ def test_cli_grasps_target_runs_mode2(tmp_path, catalogue, monkeypatch):
     real = detect.detect_target
     monkeypatch.setattr(detect, "detect_target", lambda *a, **k: calls.append(a[3]) or real(*a, **k))
     out = tmp_path / "g.npz"
-    r = CliRunner().invoke(main, ["grasps", str(tmp_path / "s"), "--target", "screw", "--out", str(out), "--quiet"])
+    r = CliRunner().invoke(main, ["grasps", str(tmp_path / "s"), "--target", "screw", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert calls == ["screw"]
     z = np.load(out, allow_pickle=False)
