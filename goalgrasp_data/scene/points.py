@@ -17,13 +17,22 @@ from goalgrasp_data.scene.model import Scene
 MIN_VISIBLE_POINTS = 30
 
 
-def table_from_cam_of(scene: Scene, seed: int = 0) -> np.ndarray:
-    """The scene's ``table_from_cam`` (4, 4, metres): from the camera if calibrated, else a RANSAC
-    plane fit of the depth image's points (camera frame)."""
+def table_from_cam_of(scene: Scene, seed: int = 0, crop=None) -> np.ndarray:
+    """The scene's ``table_from_cam`` (4, 4, metres): the camera's own if it has one (a given
+    plane always wins; refused when it puts the camera under its table), else the supporting
+    plane fitted to the depth image's points (camera frame; ``crop`` = (lo (3,), hi (3,))
+    camera-frame metres keeps only the workspace's points), see ``estimate_table_from_cam``."""
+    from goalgrasp_data.errors import GeometryError
+    from goalgrasp_data.scene.plane_view import check_camera_above
+
+    where = scene.name or "capture"
     if scene.camera.table_from_cam is not None:
-        return scene.camera.table_from_cam
+        return check_camera_above(scene.camera.table_from_cam, f"{where}: table_from_cam")
     pts, _ = backproject(scene.depth, scene.camera.K, stride=2)
-    return estimate_table_from_cam(pts, np.random.default_rng(seed))
+    try:
+        return estimate_table_from_cam(pts, np.random.default_rng(seed), crop=crop)
+    except GeometryError as e:
+        raise GeometryError(f"{where}: {e}") from None
 
 
 def object_points_table(scene: Scene, object_id: int, table_from_cam: np.ndarray) -> np.ndarray:
