@@ -414,6 +414,27 @@ def test_check_arrays_invariants(tiny):
     assert any("dtype" in p for p in check_arrays(b, sid))
 
 
+def test_validate_refuses_a_camera_below_its_table(tiny, tmp_path):
+    # an upside-down table_from_cam (the camera 0.46 m under its table) was accepted
+    out = _copy(tiny, tmp_path)
+    r = DatasetReader(out)
+    sid = r.scene_ids[0]
+    _, a = r.scene(sid)
+    shard = r.shard_of(sid)
+    r.close()
+    assert check_arrays(a, sid) == []
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])                  # the table turned over: z points away
+    T = flip @ a["camera/table_from_cam"]
+    assert T[2, 3] < 0
+    assert any(sid in p and "below its table" in p for p in check_arrays(dict(a, **{"camera/table_from_cam": T}), sid))
+    with h5py.File(shard, "r+") as f:
+        f["scenes"][sid]["camera/table_from_cam"][...] = T
+    problems = validate_dataset(out)
+    assert any(p.startswith(f"{sid}/camera/table_from_cam") and "below its table" in p for p in problems)
+    res = subprocess.run(GG + ["validate", str(out)], cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 1 and sid in res.stdout + res.stderr and "below its table" in res.stdout + res.stderr
+
+
 @pytest.mark.parametrize("version, words", [("2.0.0", "newer"), ("0.9.0", "older")])
 def test_other_schema_versions_are_refused(tiny, tmp_path, version, words):
     out = _copy(tiny, tmp_path)

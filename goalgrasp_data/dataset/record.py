@@ -207,7 +207,8 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(
     """Problems of one scene's arrays against the layout spec and the invariants: every required
     dataset present with its dtype and shape, dimensions consistent (K, G, N, H, W), rotations
     orthonormal, widths within the gripper stroke ``stroke_m`` (metres; only candidates rejected
-    by Eq. 4 may lie outside), CSR offsets consistent, no NaN. Empty list = valid."""
+    by Eq. 4 may lie outside), CSR offsets consistent, no NaN, the camera above its table (its centre's height in the table
+    frame, ``camera/table_from_cam[2, 3]``, > 0). Empty list = valid."""
     from goalgrasp_data.grasp.scene import EQ4_WIDTH
 
     spec = layout_spec()["datasets"]
@@ -266,6 +267,12 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(
     ng = len(arrays.get("gt_objects/object_id", []))
     if gi is not None and len(gi) and (gi.max() >= ng or gi.min() < -1):
         out.append(f"{where}/objects/gt_index: values must be in [-1, {ng - 1}], got {gi.min()}..{gi.max()}")
+    T = arrays.get("camera/table_from_cam")
+    if T is not None and np.shape(T) == (4, 4) and not float(T[2, 3]) > 0:
+        out.append(f"{where}/camera/table_from_cam: the camera centre is {abs(float(T[2, 3])):.3f} m "
+                   f"{'below' if T[2, 3] < 0 else 'on'} its table (height {float(T[2, 3]):.3f} m in the table frame, "
+                   "must be > 0): the table plane is upside down; fix the capture's table_from_cam "
+                   "(gg-data plane CAPTURE) and rebuild the scene")
     so = arrays.get("grasps/sim/outcome")
     if so is not None and len(so):
         from goalgrasp_data.physics.sim import OUTCOMES

@@ -1,0 +1,125 @@
+"""The table plane of a capture, where the stages need it given or estimated, and its picture.
+
+``table_from_cam`` (4, 4) maps the OpenCV camera frame to the gravity-aligned table frame (z up,
+origin on the table plane), metres. A plane given (the capture's ``camera.json`` or a file named
+on the command line) always wins over an estimate.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from goalgrasp_data.errors import CaptureError, ConfigError, GeometryError
+from goalgrasp_data.geometry.transforms import check_rigid
+
+
+def camera_height(table_from_cam: np.ndarray) -> float:
+    """Height (metres) of the camera centre above the table plane: z of the camera's origin in
+    the table frame (``table_from_cam[2, 3]``); > 0 for a camera above its table."""
+    return float(np.asarray(table_from_cam, dtype=np.float64)[2, 3])
+
+
+def check_camera_above(table_from_cam: np.ndarray, where: str) -> np.ndarray:
+    """``table_from_cam`` if the camera is above its table, else ``GeometryError`` naming ``where``
+    (the table is upside down or the camera is under it)."""
+    h = camera_height(table_from_cam)
+    if not h > 0:
+        raise GeometryError(f"{where}: the camera centre is {abs(h):.3f} m {'below' if h < 0 else 'on'} its table "
+                            f"(height {h:.3f} m in the table frame; the table's z must point towards the camera); "
+                            "fix table_from_cam (gg-data plane CAPTURE shows the fit)")
+    return table_from_cam
+
+
+def read_table_from_cam(path: str | Path) -> np.ndarray:
+    """``table_from_cam`` (4, 4) from a JSON file: a 4x4 list, or an object with a
+    ``table_from_cam`` key (a ``camera.json``). Errors name the file and what is wrong."""
+    from goalgrasp_data.config_io import load_json_file
+
+    path = Path(path)
+    try:
+        d = load_json_file(path)
+    except ConfigError as e:
+        raise CaptureError(path, str(e).removeprefix(f"{path}: ")) from None
+    T = d.get("table_from_cam") if isinstance(d, dict) else d
+    if T is None:
+        raise CaptureError(path, "no table_from_cam: give a 4x4 list, or an object with a 4x4 'table_from_cam'")
+    try:
+        T = check_rigid(np.asarray(T, dtype=np.float64), "table_from_cam")
+    except (GeometryError, ValueError, TypeError) as e:
+        raise CaptureError(path, str(e)) from None
+    try:
+        return check_camera_above(T, str(path))
+    except GeometryError as e:
+        raise CaptureError(path, str(e).removeprefix(f"{path}: ")) from None
+
+
+def with_given_table(scene, table_from_cam_file: str | Path | None):
+    """``scene`` with the plane of ``table_from_cam_file`` (which wins over the capture's own), or
+    unchanged when no file is named."""
+    from dataclasses import replace
+
+    if table_from_cam_file is None:
+        return scene
+    return replace(scene, camera=scene.camera.with_table(read_table_from_cam(table_from_cam_file)))
+
+
+def plane_picture(scene, table_from_cam: np.ndarray, inliers_px: np.ndarray | None, path: str | Path,
+                  max_height_m: float = 0.3) -> None:
+    """Write a PNG of the fit: left, the colour image with the plane's inliers in green and the
+    points more than 2 cm below the plane in red; right, the height above the plane of every depth
+    pixel (metres, 0 .. ``max_height_m`` coloured, below the plane red, no reading black).
+    ``inliers_px`` (H, W) bool or None."""
+    import cv2
+
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    H, W = scene.depth.shape
+    pts, pix = backproject(scene.depth, scene.camera.K)
+    h = np.full((H, W), np.nan, dtype=np.float64)
+    h[pix[:, 1], pix[:, 0]] = transform_points(table_from_cam, pts)[:, 2]
+    left = scene.rgb[..., ::-1].astype(np.float32).copy()
+    below = np.nan_to_num(h, nan=0.0) < -0.02
+    if inliers_px is not None:
+        left[inliers_px] = 0.5 * left[inliers_px] + 0.5 * np.array([60, 220, 60], np.float32)
+    left[below] = 0.4 * left[below] + 0.6 * np.array([40, 40, 230], np.float32)
+    scaled = np.clip(np.nan_to_num(h, nan=0.0) / max_height_m, 0, 1)
+    right = cv2.applyColorMap((255 * scaled).astype(np.uint8), cv2.COLORMAP_VIRIDIS).astype(np.float32)
+    right[below] = (40, 40, 230)
+    right[np.isnan(h)] = 0
+    img = np.concatenate([left, right], axis=1).astype(np.uint8)
+    cv2.putText(img, "inliers (green), below the plane (red)", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(img, f"height above the plane, 0 .. {max_height_m:.2f} m", (W + 8, 20), cv2.FONT_HERSHEY_SIMPLEX,
+                0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial.png")
+    if not cv2.imwrite(str(tmp), img):
+        raise CaptureError(path, "could not be written")
+    tmp.replace(path)
+
+
+def write_table_into_capture(folder: str | Path, table_from_cam: np.ndarray) -> Path:
+    """Write ``table_from_cam`` into ``folder/camera.json`` atomically (temporary file, then
+    rename), keeping every other field; the result is read back and checked first."""
+    import json
+    import os
+
+    from goalgrasp_data.scene.capture_io import read_camera
+
+    path = Path(folder) / "camera.json"
+    read_camera(path)                                   # refuses a damaged file before any write
+    d = json.loads(path.read_text())
+    d["table_from_cam"] = np.asarray(table_from_cam, dtype=np.float64).tolist()
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    tmp.write_text(json.dumps(d, indent=1))
+    try:
+        read_camera(tmp)
+    except CaptureError:
+        tmp.unlink()
+        raise
+    os.replace(tmp, path)
+    return path
