@@ -7,17 +7,24 @@ import click
 from goalgrasp_data.cli._common import Echo, fail, json_option, print_json, quiet_option
 from goalgrasp_data.errors import GGDataError
 
+#: the camera poses of ``synth.compose.CAMERAS`` (spelt here so ``gg-data --help`` stays instant)
+CAMERAS = ("stand", "down", "rolled", "steep", "any")
+
 
 @click.command("synth")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write scene_NNNNNN/ capture folders into.")
 @click.option("--scenes", type=click.IntRange(min=0), required=True, help="Number of scenes (indices 0..N-1).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Dataset seed; scene i depends only on (seed, i).")
 @click.option("--mix", default="single=0.3,multi=0.4,occluded=0.3", show_default=True,
-              help="Scene types and weights: single (1 object), multi (2-8), occluded (a target about half hidden).")
+              help="Scene types and weights: single (1 object), multi (2-8), occluded (a target about half hidden), "
+                   "bin (1-8 objects in a tray with walls).")
 @click.option("--catalogue", type=click.Path(dir_okay=False, exists=True), default=None,
               help="Category catalogue YAML (default: pipelines/categories.yaml).")
+@click.option("--camera", type=click.Choice(CAMERAS), default="stand", show_default=True,
+              help="Camera pose: stand (45-75 deg above the horizon), down (straight down), rolled (a stand pose "
+                   "rolled 180 deg), steep (75-89 deg), any (one of the four per scene).")
 @quiet_option
-def synth_cmd(out, scenes, seed, mix, catalogue, quiet):
+def synth_cmd(out, scenes, seed, mix, catalogue, camera, quiet):
     """Render synthetic tabletop RGB-D scenes with ground truth.
 
     Each scene is a capture folder (rgb.png, depth.png in mm, camera.json, mask.png, gt.json,
@@ -27,13 +34,14 @@ def synth_cmd(out, scenes, seed, mix, catalogue, quiet):
     \b
     Example:
       gg-data synth --out scenes --scenes 100 --seed 7 --mix single=0.3,multi=0.4,occluded=0.3
+      gg-data synth --out bins --scenes 20 --mix bin=1 --camera down
     """
     from goalgrasp_data.cli._common import EXIT_PARTIAL
     from goalgrasp_data.synth.runner import parse_mix, run_synth
 
     echo = Echo()
     try:
-        rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet)
+        rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet, camera=camera)
     except GGDataError as e:
         fail(e)
     if not rep.written and not rep.failed:

@@ -29,7 +29,12 @@ from goalgrasp_data.synth.catalogue import Catalogue, Category
 from goalgrasp_data.synth.render import Light, NoiseModel, render_scene, visible_fraction_candidates
 from goalgrasp_data.synth.templates import N_VARIANTS, template
 
-MIXES = ("single", "multi", "occluded")
+MIXES = ("single", "multi", "occluded", "bin")
+#: camera poses: ``stand`` (the default: a camera on a stand 45-75 deg above the horizon, rolled
+#: +-4 deg), ``down`` (straight down, the usual bin-picking mount), ``rolled`` (a stand pose
+#: rolled 180 deg about the optical axis: the image is upside down), ``steep`` (75-89 deg), and
+#: ``any`` (one of the four, drawn per scene)
+CAMERAS = ("stand", "down", "rolled", "steep", "any")
 
 
 @dataclass(frozen=True)
@@ -56,11 +61,17 @@ class SynthConfig:
     footprint_margin_m: float = 0.006
     image_margin_px: int = 4
     noise: NoiseModel = field(default_factory=NoiseModel)
+    camera_pose: str = "stand"                         # one of CAMERAS
+    bin_inner_m: tuple[float, float] = (0.26, 0.40)    # bin scenes: inner side lengths drawn here
+    bin_wall_height_m: tuple[float, float] = (0.06, 0.14)
+    bin_wall_thickness_m: float = 0.012
 
     def __post_init__(self):
         names = [m for m, _ in self.mix]
         if set(names) - set(MIXES) or not names:
             raise ValueError(f"mix names must be among {MIXES}, got {names}")
+        if self.camera_pose not in CAMERAS:
+            raise ValueError(f"camera_pose must be one of {CAMERAS}, got {self.camera_pose!r}")
         if any(w < 0 for _, w in self.mix) or sum(w for _, w in self.mix) <= 0:
             raise ValueError(f"mix weights must be >= 0 and not all 0, got {dict(self.mix)}")
         lo, hi = self.multi_objects
@@ -92,9 +103,12 @@ def scene_rng(seed: int, index: int) -> np.random.Generator:
 
 def sample_camera(cfg: SynthConfig, rng: np.random.Generator, target=(0.0, 0.0, 0.0),
                   low_half: bool = False) -> np.ndarray:
-    """``table_from_cam`` (4, 4): a camera on a stand looking down at ``target`` (table frame).
-    ``low_half`` keeps the elevation in the lower half of its range (occluded scenes: from a
-    steep view an object in front hides little of what stands behind it)."""
+    """``table_from_cam`` (4, 4, metres): a camera looking down at ``target`` (table frame), posed
+    as ``cfg.camera_pose`` says (``CAMERAS``). ``low_half`` keeps the elevation of a stand camera
+    in the lower half of its range (occluded scenes: from a steep view an object in front hides
+    little of what stands behind it). The default ``stand`` draws exactly what it always drew."""
+    if cfg.camera_pose != "stand":
+        return _sample_other_camera(cfg, rng, target, low_half)
     r = rng.uniform(*cfg.distance_m)
     e0, e1 = cfg.elevation_deg
     el = np.deg2rad(rng.uniform(e0, 0.5 * (e0 + e1) if low_half else e1))
@@ -103,6 +117,31 @@ def sample_camera(cfg: SynthConfig, rng: np.random.Generator, target=(0.0, 0.0, 
     T = look_at_cam(eye, target)
     roll = np.eye(4)
     roll[:3, :3] = rot_z(np.deg2rad(rng.uniform(-cfg.roll_deg, cfg.roll_deg)))
+    return T @ roll
+
+
+def _sample_other_camera(cfg: SynthConfig, rng, target, low_half: bool) -> np.ndarray:
+    """``table_from_cam`` of the opt-in poses (``down``, ``rolled``, ``steep``, ``any``)."""
+    kind = cfg.camera_pose
+    if kind == "any":
+        kind = ("stand", "down", "rolled", "steep")[int(rng.integers(4))]
+    r = rng.uniform(*cfg.distance_m)
+    az = rng.uniform(0, 2 * np.pi)
+    if kind == "down":
+        el = np.pi / 2
+    elif kind == "steep":
+        el = np.deg2rad(rng.uniform(75.0, 89.0))
+    else:                                              # stand or rolled: the stand's elevations
+        e0, e1 = cfg.elevation_deg
+        el = np.deg2rad(rng.uniform(e0, 0.5 * (e0 + e1) if low_half else e1))
+    horiz = np.array([np.cos(az), np.sin(az), 0.0])
+    eye = np.asarray(target) + r * np.array([np.cos(el) * horiz[0], np.cos(el) * horiz[1], np.sin(el)])
+    # the image's up is the horizontal direction towards the camera's foot, so a vertical axis
+    # stays well defined (straight down: any yaw, drawn by ``az``)
+    T = look_at_cam(eye, target, up=(0.0, 0.0, 1.0) if el < np.deg2rad(89.5) else -horiz)
+    roll_deg = rng.uniform(-cfg.roll_deg, cfg.roll_deg) + (180.0 if kind == "rolled" else 0.0)
+    roll = np.eye(4)
+    roll[:3, :3] = rot_z(np.deg2rad(roll_deg))
     return T @ roll
 
 
@@ -267,6 +306,8 @@ def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings):
             if p is not None:
                 placed.append(p)
         return (placed, None) if len(placed) >= min(2, k) else (None, None)
+    if mix == "bin":
+        return _compose_bin(catalogue, cfg, rng, cam, cam_from_table, radius)
     # occluded: a target, an occluder in front of it, and up to two distractors behind or beside
     tgt = place_random(pick(), rng, [], cam, cam_from_table, cfg, 0.3 * radius)
     if tgt is None:
@@ -281,6 +322,62 @@ def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings):
         if p is not None and cfg.occluded_visible[0] <= _vf(tgt, placed[1:] + [p], cam, table_from_cam, timings):
             placed.append(p)
     return placed, target_idx
+
+
+@dataclass(frozen=True)
+class Bin:
+    """A tray standing on the table around the look-at point (table frame, metres): inner side
+    lengths ``inner`` (2,), wall ``height`` and ``thickness``, turned by ``yaw`` (radians) about
+    the table's z axis. Its floor is the table; its walls are rendered (depth, colour) but are not
+    objects (no mask id, no ground-truth box)."""
+
+    inner: np.ndarray
+    height: float
+    thickness: float
+    yaw: float
+
+    def walls_mesh(self) -> trimesh.Trimesh:
+        """The four walls as one mesh, table frame."""
+        a, b = 0.5 * self.inner
+        t, h = self.thickness, self.height
+        parts = []
+        for ext, xy in (((2 * a + 2 * t, t, h), (0.0, b + t / 2)), ((2 * a + 2 * t, t, h), (0.0, -b - t / 2)),
+                        ((t, 2 * b, h), (a + t / 2, 0.0)), ((t, 2 * b, h), (-a - t / 2, 0.0))):
+            w = trimesh.creation.box(extents=ext)
+            w.apply_translation([xy[0], xy[1], h / 2])
+            parts.append(w)
+        m = trimesh.util.concatenate(parts)
+        T = np.eye(4)
+        T[:3, :3] = rot_z(self.yaw)
+        m.apply_transform(T)
+        return m
+
+    def holds(self, box: Box3D, margin: float) -> bool:
+        """Whether ``box``'s footprint lies inside the walls with ``margin`` metres to spare."""
+        c = box_corners(box.center[None], box.size[None], box.R[None])[0][:, :2]
+        local = c @ rot_z(self.yaw)[:2, :2]             # table xy -> bin xy
+        return bool(np.all(np.abs(local) <= 0.5 * self.inner - margin))
+
+
+def _compose_bin(catalogue, cfg, rng, cam, cam_from_table, radius):
+    """A ``bin`` scene: a tray around the look-at point and 1..``multi_objects[1]`` objects inside."""
+    lo, hi = cfg.bin_inner_m
+    tray = Bin(np.sort(rng.uniform(lo, hi, 2))[::-1].copy(), float(rng.uniform(*cfg.bin_wall_height_m)),
+               cfg.bin_wall_thickness_m, float(rng.uniform(-np.pi, np.pi)))
+    names = catalogue.names()
+    k = int(rng.integers(1, cfg.multi_objects[1] + 1))
+    placed: list[Placed] = []
+    for _ in range(k):
+        for _ in range(40):
+            cat = catalogue[names[int(rng.integers(len(names)))]]
+            xy = (rng.random(2) - 0.5) * tray.inner
+            xy = rot_z(tray.yaw)[:2, :2] @ xy
+            p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
+            if (tray.holds(p.box, cfg.footprint_margin_m) and _in_view(p.box, cam, cam_from_table, cfg.image_margin_px)
+                    and not _rects_overlap(p.box, [q.box for q in placed], cfg.footprint_margin_m)):
+                placed.append(p)
+                break
+    return (placed, None, tray) if placed else (None, None, None)
 
 
 def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
@@ -300,23 +397,26 @@ def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
     for _ in range(12):
         table_from_cam = sample_camera(cfg, rng, low_half=(mix == "occluded"))
         cam = cfg.camera(table_from_cam)
-        placed, target_idx = _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings)
+        placed, target_idx, *tray = _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings)
         if placed:
             break
     else:
         raise GGDataError(f"scene {index} (seed {seed}, mix {mix}): no valid layout found in 12 tries")
     t1 = time.perf_counter()
-    out = _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings)
+    out = _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings,
+                  tray[0] if tray else None)
     if timings is not None:
         timings["compose_s"] = timings.get("compose_s", 0.0) + t1 - t0
         timings["render_s"] = timings.get("render_s", 0.0) + time.perf_counter() - t1
     return out
 
 
-def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings):
+def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings, tray=None):
     tw, tl = cfg.table_size_m
     table = trimesh.creation.box(extents=[tw, tl, 0.03])
     table.apply_translation([0, 0, -0.015])
+    if tray is not None:                               # the walls render with the table (mask 0)
+        table = trimesh.util.concatenate([table, tray.walls_mesh()])
     colours = np.stack([np.clip(np.asarray(p.category.colours[int(rng.integers(len(p.category.colours)))])
                                 + rng.uniform(-0.05, 0.05, 3), 0, 1) for p in placed])
     table_rgb = np.array([0.62, 0.45, 0.30]) * rng.uniform(0.8, 1.15) + rng.uniform(-0.04, 0.04, 3)
@@ -333,7 +433,10 @@ def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index,
         meshes[rel] = p.mesh
         objects.append(ObjectGT(oid, p.category.name, p.category.shape_class, p.box, p.table_from_obj, rel,
                                 float(vis / amo) if amo else 0.0, vis, amo))
-    gt = SceneGT(tuple(objects), mix, int(seed), int(index), None if target_idx is None else target_idx + 1,
-                 {"light_direction_table": light.direction_table.tolist()})
+    extra = {"light_direction_table": light.direction_table.tolist()}
+    if tray is not None:
+        extra["bin"] = {"inner_m": tray.inner.tolist(), "wall_height_m": tray.height,
+                        "wall_thickness_m": tray.thickness, "yaw_rad": tray.yaw}
+    gt = SceneGT(tuple(objects), mix, int(seed), int(index), None if target_idx is None else target_idx + 1, extra)
     scene = Scene(out.rgb, out.depth, cam, out.mask, gt, name=f"scene_{index:06d}")
     return scene, meshes

@@ -1,6 +1,7 @@
 """``gg-data synth``: write N synthetic scenes into a folder, resumably and atomically.
 
-Layout: ``OUT/synth.json`` (what was asked: seed, mix, generator version, catalogue hash) and
+Layout: ``OUT/synth.json`` (what was asked: seed, mix, camera pose unless the default, generator
+version, catalogue hash) and
 ``OUT/scene_000000/`` ... (capture folders, ``schemas/capture/README.md``). A scene folder is
 renamed into place only when complete, so after an interruption rerunning the same command
 writes only the missing scenes; scene i depends only on (seed, i), so the result equals an
@@ -68,13 +69,16 @@ def _atomic_write_json(path: Path, data: dict):
     os.replace(tmp, path)
 
 
-def _identity(seed: int, mix, catalogue_path: Path) -> dict:
-    return {"seed": int(seed), "mix": dict(mix),
-            "catalogue_sha256": hashlib.sha256(Path(catalogue_path).read_bytes()).hexdigest()}
+def _identity(seed: int, mix, catalogue_path: Path, camera: str = "stand") -> dict:
+    ident = {"seed": int(seed), "mix": dict(mix),
+             "catalogue_sha256": hashlib.sha256(Path(catalogue_path).read_bytes()).hexdigest()}
+    if camera != "stand":                              # folders of the default pose read as before
+        ident["camera"] = camera
+    return ident
 
 
 def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_path=None,
-              progress: bool = True, limit: int | None = None) -> SynthReport:
+              progress: bool = True, limit: int | None = None, camera: str = "stand") -> SynthReport:
     """Generate scenes ``0 .. scenes-1`` into ``out``; existing complete scenes are kept.
 
     Raises ``ConfigError`` if ``out`` already holds scenes made with another seed, mix or
@@ -91,8 +95,11 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     out = Path(out)
     catalogue_path = Path(catalogue_path) if catalogue_path else DEFAULT_CATALOGUE
     catalogue = load_catalogue(catalogue_path)
-    cfg = SynthConfig(mix=tuple(mix)) if mix else SynthConfig()
-    ident = _identity(seed, cfg.mix, catalogue_path)
+    try:
+        cfg = SynthConfig(mix=tuple(mix), camera_pose=camera) if mix else SynthConfig(camera_pose=camera)
+    except ValueError as e:
+        raise ConfigError(f"--camera / --mix: {e}") from None
+    ident = _identity(seed, cfg.mix, catalogue_path, cfg.camera_pose)
     out.mkdir(parents=True, exist_ok=True)
     man_path = out / MANIFEST
     manifest = {}
@@ -103,9 +110,9 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
             manifest = load_json_file(man_path)
         except ConfigError as e:
             raise ConfigError(f"corrupt manifest: {e}; move the folder aside or delete {MANIFEST}") from None
-        old = {k: manifest.get(k) for k in ident}
+        old = {k: manifest.get(k) for k in set(ident) | ({"camera"} & set(manifest))}
         if old != ident:
-            diff = [k for k in ident if old.get(k) != ident[k]]
+            diff = [k for k in old if old.get(k) != ident.get(k)]
             raise ConfigError(f"{out} holds scenes made with other settings ({', '.join(diff)}: "
                               f"{[old[k] for k in diff]}); use another --out or the same settings")
     for stale in out.glob(".scene_*.partial-*"):           # leftovers of an interrupted write

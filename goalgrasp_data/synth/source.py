@@ -6,7 +6,7 @@ from __future__ import annotations
 
 def synth_config_of(src: dict):
     """The ``SynthConfig`` of a synthetic source. The mix is put in the generator's own order
-    (single, multi, occluded) whatever the order of the keys in the file, so a config read back
+    (single, multi, occluded, bin) whatever the order of the keys in the file, so a config read back
     from a dataset (stored with sorted keys) regenerates the same scenes."""
     from goalgrasp_data.synth.compose import MIXES, SynthConfig
 
@@ -15,4 +15,6 @@ def synth_config_of(src: dict):
         kw["mix"] = tuple((k, float(src["mix"][k])) for k in MIXES if k in src["mix"])
     if src.get("multi_objects"):
         kw["multi_objects"] = tuple(int(x) for x in src["multi_objects"])
+    if src.get("camera"):
+        kw["camera_pose"] = str(src["camera"])
     return SynthConfig(**kw)
