@@ -15,6 +15,7 @@ import pytest
 from goalgrasp_data.geometry.box3d import box_corners
 from goalgrasp_data.geometry.pointcloud import backproject
 from goalgrasp_data.geometry.transforms import rot_z, transform_points
+from goalgrasp_data.scene.capture_io import read_capture
 from goalgrasp_data.scene.points import table_from_cam_of
 from goalgrasp_data.synth.compose import SynthConfig, make_scene
 
@@ -95,7 +96,8 @@ def test_synth_cli_camera_and_bin(tmp_path):
     cam = json.loads((out / "scene_000000" / "camera.json").read_text())
     assert np.asarray(cam["table_from_cam"])[2, 2] == pytest.approx(-1.0)   # looking straight down
     assert json.loads((out / "synth.json").read_text())["camera"] == "down"
-    assert json.loads((out / "scene_000000" / "gt.json").read_text())["mix"] == "bin"
+    scene = read_capture(out / "scene_000000")            # the capture schemas know bins
+    assert scene.gt.mix == "bin" and "bin" in scene.gt.extra
     res = subprocess.run(GG + ["synth", "--out", str(out), "--scenes", "1", "--mix", "bin=1", "--quiet"],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "camera" in res.stderr
