@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 #: commands that draw a progress bar (tqdm over scenes): each takes --quiet, and no other does
 BAR_COMMANDS = {"synth", "eval-grasps", "build-dataset", "export graspnet", "review", "check-xarm"}
 #: commands that print a summary worth parsing: they offer --json (stdout holds only the JSON)
-JSON_COMMANDS = {"info", "info-scenes", "validate", "eval-grasps", "rcv eval", "rcv detect", "check-xarm"}
+JSON_COMMANDS = {"info", "info-scenes", "validate", "eval-grasps", "rcv eval", "rcv detect", "check-xarm", "plane"}
 #: option names that used to mean "write a file here" or were ambiguous, now only hidden aliases
 OLD_NAMES = {"--save", "--config", "--device"}
 
@@ -41,7 +41,7 @@ def _visible(cmd):
 def test_the_tree_has_every_command():
     assert {"synth", "info-scenes", "grasps", "eval-grasps", "rcv labels", "rcv train", "rcv detect", "rcv eval",
             "build-dataset", "validate", "info", "export graspnet", "review", "check-xarm", "replay-xarm",
-            "label", "label-export", "label-import"} <= set(LEAVES)
+            "label", "label-export", "label-import", "plane"} <= set(LEAVES)
 
 
 @pytest.mark.parametrize("name", sorted(LEAVES))

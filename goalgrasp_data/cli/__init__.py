@@ -1,6 +1,6 @@
 """The ``gg-data`` command line. Bodies stay short: parse, call the core, print or write.
 
-One module per stage (``synth``, ``rcv``, ``grasp``, ``dataset``, ``review``, ``xarm``,
+One module per stage (``synth``, ``plane``, ``rcv``, ``grasp``, ``dataset``, ``review``, ``xarm``,
 ``label``), each command registered on the group here; ``_common`` holds the conventions every
 command follows (the README's "Conventions": ``--out``, ``--json``, ``--quiet``, exit codes,
 deprecated spellings). Heavy libraries (open3d, trimesh, torch) are imported inside the
@@ -12,7 +12,7 @@ from __future__ import annotations
 import click
 
 from goalgrasp_data import __version__
-from goalgrasp_data.cli import dataset, grasp, label, rcv, review, synth, xarm
+from goalgrasp_data.cli import dataset, grasp, label, plane, rcv, review, synth, xarm
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -31,7 +31,7 @@ def main():
 for _cmd in (synth.synth_cmd, synth.info_scenes_cmd, grasp.grasps_cmd, grasp.eval_grasps_cmd, rcv.rcv_group,
              dataset.build_dataset_cmd, dataset.validate_cmd, dataset.info_cmd, dataset.export_group,
              review.review_cmd, xarm.check_xarm_cmd, xarm.replay_xarm_cmd, label.label_cmd,
-             label.label_export_cmd, label.label_import_cmd):
+             label.label_export_cmd, label.label_import_cmd, plane.plane_cmd):
     main.add_command(_cmd)
 
 

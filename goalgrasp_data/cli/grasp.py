@@ -6,6 +6,7 @@ import click
 
 from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, json_or_out, json_or_out_option,
                                         print_json, quiet_option, scene_dirs, write_json_atomic)
+from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP
 from goalgrasp_data.errors import GGDataError
 
 GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pipelines/grasp.yaml."
@@ -23,8 +24,10 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
 @click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
 @click.option("--grasp-config", "grasp_config", type=click.Path(dir_okay=False, exists=True), default=None,
               help=GRASP_CONFIG_HELP)
+@click.option("--table-from-cam", "table_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help=TABLE_FROM_CAM_HELP)
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
-def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
+def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, table_file):
     """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
 
     Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
@@ -40,13 +43,14 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config):
     from goalgrasp_data.grasp.scene import scene_grasps
     from goalgrasp_data.grasp.sources import objects_from_scene
     from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.scene.plane_view import with_given_table
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     grasp_config = from_deprecated("--grasp-config", grasp_config)
     echo = Echo()
     try:
         gripper, cfg = load_grasp_config(grasp_config)
-        scene = read_capture(scene_dir)
+        scene = with_given_table(read_capture(scene_dir), table_file)
         objects, table_from_cam, skipped = objects_from_scene(scene, boxes, model_dir)
         res = scene_grasps(objects, table_from_cam, load_catalogue(), gripper, cfg, seed=seed, target=target)
         write_grasps_npz(out, res, scene.camera, boxes)

@@ -6,6 +6,7 @@ import click
 
 from goalgrasp_data.cli._common import (Echo, fail, json_option, json_or_out, json_or_out_option, print_json,
                                         scene_dirs, write_json_atomic)
+from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP
 from goalgrasp_data.errors import GGDataError
 
 MODEL_HELP = "RCV model folder (default: the shipped goalgrasp_data/models/rcv_default)."
@@ -124,8 +125,10 @@ def rcv_convert_cmd(model_dir, out, trusted):
 @click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None, help=MODEL_HELP)
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="boxes.json to write.")
 @click.option("--conf", type=float, default=None, help="Front-view detection threshold (default: the model's).")
+@click.option("--table-from-cam", "table_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help=TABLE_FROM_CAM_HELP)
 @json_option
-def rcv_detect_cmd(capture, model_dir, out, conf, as_json):
+def rcv_detect_cmd(capture, model_dir, out, conf, table_file, as_json):
     """3D boxes of the objects in one capture (recursive cross-view inference).
 
     \b
@@ -134,12 +137,13 @@ def rcv_detect_cmd(capture, model_dir, out, conf, as_json):
     """
     from goalgrasp_data.rcv.detect import RCVModel, detect_scene, detections_to_json
     from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.scene.plane_view import with_given_table
     from goalgrasp_data.scene.points import table_from_cam_of
 
     try:
-        model = RCVModel(model_dir)
-        scene = read_capture(capture)
+        scene = with_given_table(read_capture(capture), table_file)
         T = table_from_cam_of(scene)
+        model = RCVModel(model_dir)
         dets = detect_scene(scene, model, T, conf=conf)
     except (GGDataError, ValueError) as e:
         fail(e)

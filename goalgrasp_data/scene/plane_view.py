@@ -66,11 +66,11 @@ def with_given_table(scene, table_from_cam_file: str | Path | None):
 
 
 def plane_picture(scene, table_from_cam: np.ndarray, inliers_px: np.ndarray | None, path: str | Path,
-                  max_height_m: float = 0.3) -> None:
+                  max_height_m: float | None = None) -> None:
     """Write a PNG of the fit: left, the colour image with the plane's inliers in green and the
     points more than 2 cm below the plane in red; right, the height above the plane of every depth
-    pixel (metres, 0 .. ``max_height_m`` coloured, below the plane red, no reading black).
-    ``inliers_px`` (H, W) bool or None."""
+    pixel (metres, 0 .. ``max_height_m`` coloured, by default the 99th percentile of the heights
+    within 5-50 cm; below the plane red, no reading black). ``inliers_px`` (H, W) bool or None."""
     import cv2
 
     from goalgrasp_data.geometry.pointcloud import backproject
@@ -85,6 +85,9 @@ def plane_picture(scene, table_from_cam: np.ndarray, inliers_px: np.ndarray | No
     if inliers_px is not None:
         left[inliers_px] = 0.5 * left[inliers_px] + 0.5 * np.array([60, 220, 60], np.float32)
     left[below] = 0.4 * left[below] + 0.6 * np.array([40, 40, 230], np.float32)
+    if max_height_m is None:
+        up = h[np.nan_to_num(h, nan=0.0) > 0.005]
+        max_height_m = float(np.clip(np.percentile(up, 99) if len(up) else 0.3, 0.05, 0.5))
     scaled = np.clip(np.nan_to_num(h, nan=0.0) / max_height_m, 0, 1)
     right = cv2.applyColorMap((255 * scaled).astype(np.uint8), cv2.COLORMAP_VIRIDIS).astype(np.float32)
     right[below] = (40, 40, 230)

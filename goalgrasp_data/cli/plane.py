@@ -1,0 +1,102 @@
+"""``gg-data plane``: the table plane of a capture, shown and written."""
+
+from __future__ import annotations
+
+import click
+
+from goalgrasp_data.cli._common import Echo, fail, json_option, print_json
+from goalgrasp_data.errors import GGDataError
+
+TABLE_FROM_CAM_HELP = ("JSON file with the table plane to use (a 4x4 table_from_cam list, or a camera.json "
+                       "holding one); it wins over the capture's own and over any estimate.")
+
+
+def parse_crop(text: str | None):
+    """``--crop XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX`` (camera frame, metres) as ``(lo, hi)`` or None."""
+    if text is None:
+        return None
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        fail(GGDataError(f"--crop {text!r}: give six numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX (camera frame, metres)"))
+    if len(v) != 6 or not all(lo < hi for lo, hi in zip(v[:3], v[3:], strict=True)):
+        fail(GGDataError(f"--crop {text!r}: give six numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX with each minimum "
+                         "below its maximum (camera frame, metres)"))
+    return v[:3], v[3:]
+
+
+@click.command("plane")
+@click.argument("capture", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="PNG to write: the inliers over the colour image and the height map above the plane.")
+@click.option("--write", "write", is_flag=True,
+              help="Write the estimated table_from_cam into the capture's camera.json (atomically).")
+@click.option("--overwrite", is_flag=True, help="With --write: replace a table_from_cam the capture already has.")
+@click.option("--crop", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+              help="Workspace crop for the fit: only depth points inside this camera-frame box (metres) count.")
+@click.option("--seed", type=int, default=0, show_default=True, help="RANSAC seed.")
+@json_option
+def plane_cmd(capture, out, write, overwrite, crop, seed, as_json):
+    """Fit the table plane of a capture from its depth, show the fit, and optionally keep it.
+
+    The table is the supporting plane among the large planes of the depth image: the camera is
+    above it (the normal faces the camera centre, whatever the camera's roll), at most 5% of the
+    points lie below it and the camera looks down onto it. Prints the camera height, the plane's
+    share of points and, when the capture has a table_from_cam, the angle between the two.
+    A capture's own table_from_cam always wins where a command needs the plane: --write stores
+    the fit there (refused over an existing one without --overwrite).
+
+    \b
+    Example:
+      gg-data plane capture --out plane.png
+      gg-data plane capture --write
+    """
+    import numpy as np
+
+    from goalgrasp_data.geometry.plane import estimate_table_plane
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.scene.plane_view import camera_height, plane_picture, write_table_into_capture
+
+    box = parse_crop(crop)
+    try:
+        scene = read_capture(capture)
+        if write and scene.camera.table_from_cam is not None and not overwrite:
+            raise GGDataError(f"{capture}/camera.json already holds a table_from_cam; pass --overwrite to "
+                              "replace it with the fit")
+        pts, pix = backproject(scene.depth, scene.camera.K, stride=2)
+        T, best, cands = estimate_table_plane(pts, np.random.default_rng(seed), crop=box)
+    except GGDataError as e:
+        fail(e)
+    given = scene.camera.table_from_cam
+    res = {"capture": str(capture), "table_from_cam": T.tolist(), "camera_height_m": camera_height(T),
+           "inlier_fraction": float(best.inliers.mean()), "points": int(len(pts)),
+           "optical_axis_onto_plane_deg": best.facing_deg, "planes_seen": len(cands),
+           "angle_to_capture_table_deg": None if given is None else
+           float(np.rad2deg(np.arccos(np.clip(T[2, :3] @ given[2, :3], -1.0, 1.0)))),
+           "written": None, "picture": out}
+    try:
+        if out:
+            inl = np.zeros(scene.depth.shape, dtype=bool)
+            p = pix[best.inliers]
+            inl[p[:, 1], p[:, 0]] = True
+            inl = np.maximum.reduce([np.roll(np.roll(inl, dy, 0), dx, 1) for dy in (0, 1) for dx in (0, 1)])
+            plane_picture(scene, T, inl, out)
+        if write:
+            res["written"] = str(write_table_into_capture(capture, T))
+    except GGDataError as e:
+        fail(e)
+    if as_json:
+        print_json(res)
+        return
+    echo = Echo()
+    echo(f"table plane of {capture}: camera {res['camera_height_m']:.3f} m above it, optical axis "
+         f"{res['optical_axis_onto_plane_deg']:.1f} deg onto it, {100 * res['inlier_fraction']:.0f}% of "
+         f"{res['points']} points on it ({res['planes_seen']} large planes seen)")
+    if res["angle_to_capture_table_deg"] is not None:
+        echo(f"the capture's own table_from_cam (which commands use) is {res['angle_to_capture_table_deg']:.2f} deg "
+             "from this fit")
+    if out:
+        echo(f"wrote {out}")
+    if write:
+        echo(f"wrote table_from_cam into {res['written']}")
