@@ -210,10 +210,12 @@ def estimate_table_plane(points_cam: np.ndarray, rng: np.random.Generator, thres
     (n, 3) metres; see ``estimate_table_from_cam``."""
     P = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
     cands = plane_candidates(P, rng, threshold=threshold, crop=crop)
-    n = int((np.all(np.isfinite(P), axis=1)).sum())
+    finite = np.all(np.isfinite(P), axis=1)
+    n = int((finite & _crop(np.where(finite[:, None], P, 0.0), crop)).sum())
     if not cands:
-        raise GeometryError(f"no table plane found: no plane holds {100 * MIN_PLANE_FRACTION:.0f}% of the {n} "
-                            "valid points (is the table in view and the depth valid?); " + HOW_TO_GIVE)
+        where = " within the workspace crop" if crop is not None else ""
+        raise GeometryError(f"no table plane found: no plane holds {100 * MIN_PLANE_FRACTION:.0f}% (and 300) of the "
+                            f"{n} valid points{where} (is the table in view and the depth valid?); " + HOW_TO_GIVE)
     best = choose_support(cands, n)
     return table_from_cam_of_plane(best.normal, best.offset, P, best.inliers), best, cands
 
