@@ -104,3 +104,18 @@ def test_synth_cli_camera_and_bin(tmp_path):
     res = subprocess.run(GG + ["synth", "--out", str(tmp_path / "x"), "--scenes", "1", "--camera", "sideways"],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "sideways" in res.stderr
+
+
+def test_pipeline_source_names_the_camera_and_the_bin(tmp_path):
+    from goalgrasp_data.dataset.pipeline import pipeline_from_dict
+    from goalgrasp_data.errors import ConfigError
+    from goalgrasp_data.synth.source import synth_config_of
+
+    raw = {"schema_version": "1.0", "name": "bins", "seed": 0, "source": {"kind": "synth", "scenes": 2, "mix": {"bin": 1.0}, "camera": "down"},
+           "boxes": "gt"}
+    p = pipeline_from_dict(raw, tmp_path)
+    cfg = synth_config_of(p.raw["source"])
+    assert cfg.camera_pose == "down" and cfg.mix == (("bin", 1.0),)
+    assert synth_config_of({"kind": "synth", "scenes": 1}).camera_pose == "stand"
+    with pytest.raises(ConfigError, match="camera"):
+        pipeline_from_dict(dict(raw, source=dict(raw["source"], camera="sideways")), tmp_path)
