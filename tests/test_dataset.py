@@ -561,3 +561,25 @@ def test_object_points_read_only_the_box_window(tiny):
         np.testing.assert_allclose(item["points"].numpy(), pts[pick].astype(np.float32), atol=1e-6)
         compared += 1
     assert compared >= len(objs) // 2
+
+
+def test_validate_knows_the_filter_bits(tiny, tmp_path):
+    """A filter bit the shards do not name (root attribute filter_bits) is a problem ``validate``
+    reports; the bits the build writes (Eq. 2-5, gripper, observed geometry) are all named."""
+    out = _copy(tiny, tmp_path)
+    r = DatasetReader(out)
+    names = json.loads(r.root_attrs["filter_bits"])
+    assert {"eq2_approach", "observed_collision", "observed_empty"} <= set(names.values())
+    sid = next(s for s in r.scene_ids if len(r.scene(s)[1]["grasps/filter_bits"]))
+    shards = r.shards
+    r.close()
+    assert validate_dataset(out) == []
+    del names["128"]
+    for path in shards:
+        with h5py.File(path, "r+") as f:
+            f.attrs["filter_bits"] = json.dumps(names)
+    with h5py.File(DatasetReader(out).shard_of(sid), "r+") as f:
+        fb = f["scenes"][sid]["grasps/filter_bits"]
+        fb[0] = fb[0] | 128                             # the undeclared bit is used (hash problems follow too)
+    problems = validate_dataset(out)
+    assert any(p.startswith(f"{sid}/grasps/filter_bits: bits 128 are not named") for p in problems), problems

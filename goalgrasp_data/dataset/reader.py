@@ -206,6 +206,10 @@ def validate_dataset(root: str | Path) -> list[str]:
         n_cat = len(r.categories())
     except (ValueError, DatasetError):
         n_cat = 0
+    try:                                   # the filter bits the shards declare (root attribute filter_bits)
+        known = sum(int(k) for k in json.loads(r.root_attrs.get("filter_bits", "{}")))
+    except (ValueError, TypeError, DatasetError):
+        known = None
     for sid in r.scene_ids:
         try:
             g = r.group(sid)
@@ -225,6 +229,12 @@ def validate_dataset(root: str | Path) -> list[str]:
         if attrs.get("sha256") != h or r.manifest["scenes"][sid].get("sha256") != h:
             out.append(f"{sid}: content hash does not match the one recorded at build time (data or attributes "
                        f"changed on disk, in {r.shard_of(sid).name})")
+        fb = arrays.get("grasps/filter_bits")
+        if known is not None and fb is not None and len(fb):
+            stray = int(np.bitwise_or.reduce(fb.astype(np.int64))) & ~known
+            if stray:
+                out.append(f"{sid}/grasps/filter_bits: bits {stray} are not named in the root attribute filter_bits "
+                           f"(known: {known})")
         for key in ("objects/class_id", "gt_objects/class_id"):
             c = arrays.get(key)
             if c is not None and len(c) and (c.min() < 0 or c.max() >= n_cat):
