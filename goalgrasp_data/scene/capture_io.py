@@ -217,14 +217,21 @@ def write_capture(scene: Scene, folder: str | Path, meshes: dict[str, object] | 
         for rel, mesh in (meshes or {}).items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             mesh.export(tmp / rel)
-        if folder.exists():
-            trash = folder.parent / f".{folder.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(folder, trash)
-            os.replace(tmp, folder)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, folder)
+        replace_folder(tmp, folder)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
+
+
+def replace_folder(tmp: Path, folder: Path) -> None:
+    """Put the finished folder ``tmp`` in the place of ``folder`` (renames only, same file
+    system): an existing ``folder`` is moved aside first and removed after, so a crash leaves
+    either the old or the new folder under its name, never a half-written one."""
+    if folder.exists():
+        trash = folder.parent / f".{folder.name}.old-{uuid.uuid4().hex[:8]}"
+        os.replace(folder, trash)
+        os.replace(tmp, folder)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, folder)

@@ -505,11 +505,10 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
     kind must be plausible in metres (``check_depth_units``). Every bad input is a
     ``CaptureError`` naming the file.
     """
-    import os
     import shutil
     import uuid
 
-    from goalgrasp_data.scene.capture_io import read_capture, write_capture
+    from goalgrasp_data.scene.capture_io import read_capture, replace_folder, write_capture
 
     if kind not in IMPORT_KINDS:
         raise ValueError(f"unknown capture layout {kind!r}; use one of {', '.join(IMPORT_KINDS)}")
@@ -528,13 +527,7 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
             copied = read_capture(tmp)                 # the copy reads back as the original did
             if not (np.array_equal(copied.depth, scene.depth) and np.array_equal(copied.rgb, scene.rgb)):
                 raise CaptureError(tmp, "the copy does not read back as the original; disk problem?")
-            if out.exists():
-                trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-                os.replace(out, trash)
-                os.replace(tmp, out)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                os.replace(tmp, out)
+            replace_folder(tmp, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
