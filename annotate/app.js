@@ -92,6 +92,7 @@ async function openCapture(cid) {
   Object.assign(S, { cid, doc: null, saved: null, boxes: {}, sel: null, history: [], future: [], suggestions: [], selSug: null,
     cross: null, openError: null });
   S.openToken = (S.openToken || 0) + 1; const token = S.openToken;
+  S.crossToken = (S.crossToken || 0) + 1;             // cross views still loading belong to the last image
   if (location.hash !== "#" + encodeURIComponent(cid)) history.replaceState(null, "", "#" + encodeURIComponent(cid));
   $("capture").value = cid;
   let r, img;

@@ -273,19 +273,22 @@ def test_undo_history_never_crosses_to_another_image(fs):
     page.evaluate("gg.idle()")
     before = on_disk(s, "scene_000001")
     assert before["reviewed"] is True and len(before["objects"]) == 1
-    # the next image fails to open (here: its labels request fails once)
-    page.route("**/api/captures/scene_000002/labels", lambda route: route.abort()
-               if route.request.method == "GET" else route.continue_())
-    page.keyboard.press("n")
-    page.wait_for_function("gg.state().cid === 'scene_000002' && gg.state().openError")
-    assert "cannot be opened" in page.locator("#message").inner_text()
-    for key in ("Control+z", "Control+z", "Control+y", "Control+Shift+Z"):
-        page.keyboard.press(key)
-    page.click("#undo", force=True)
-    page.evaluate("gg.idle()")
-    assert on_disk(s, "scene_000002") is None                        # nothing of scene_000001 landed here
-    assert on_disk(s, "scene_000001") == before
-    page.unroute("**/api/captures/scene_000002/labels")
+    # the next image fails to open (here: its colour image is gone, so the server refuses it; a
+    # file moved on disk fails the same way every time, where a routed request depends on timing)
+    rgb = s["caps"] / "scene_000002" / "rgb.png"
+    rgb.rename(rgb.with_name("rgb.png.away"))
+    try:
+        page.keyboard.press("n")
+        page.wait_for_function("gg.state().cid === 'scene_000002' && gg.state().openError", polling=100)
+        assert "cannot be opened" in page.locator("#message").inner_text()
+        for key in ("Control+z", "Control+z", "Control+y", "Control+Shift+Z"):
+            page.keyboard.press(key)
+        page.click("#undo", force=True)
+        page.evaluate("gg.idle()")
+        assert on_disk(s, "scene_000002") is None                    # nothing of scene_000001 landed here
+        assert on_disk(s, "scene_000001") == before
+    finally:
+        rgb.with_name("rgb.png.away").rename(rgb)
     # and an image that opens starts with an empty history
     page.keyboard.press("n")
     page.wait_for_function("gg.state().cid === 'scene_000003' && gg.doc() !== null")
