@@ -75,6 +75,19 @@ class Catalogue:
             raise ConfigError(f"unknown category {name!r}; the catalogue has {self.names()}")
         return self.categories[name]
 
+    def record(self) -> dict:
+        """What a model folder or a dataset records of the catalogue it was made with: the class
+        names (sorted, the class index order), each class's shape class, and a sha256 over those
+        two (so a renamed class, an added one or a changed shape class gives another hash; sizes,
+        colours and grasp parameters do not change what a detector predicts)."""
+        import hashlib
+        import json
+
+        shapes = {n: str(self.categories[n].shape_class) for n in self.names()}
+        h = hashlib.sha256(json.dumps({"classes": self.names(), "shape_classes": shapes},
+                                      sort_keys=True).encode()).hexdigest()
+        return {"classes": self.names(), "shape_classes": shapes, "sha256": h}
+
 
 def _parse_category(name: str, d, where: str) -> Category:
     if not isinstance(d, dict):
