@@ -433,7 +433,7 @@ def test_replay_refuses_reports_before_the_one_branch_approach(ds, tmp_path):
         for g in s["grasps"]:
             g.pop("transfer", None)
     path.write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match="1.2.0 or later.*no collision check covered"):
+    with pytest.raises(ConfigError, match="1.3.0 or later.*no collision check covered"):
         replay(path, gid, None, echo=lambda *_: None)
     old["schema_version"] = "1.0.0"
     for s in old["scenes"]:
@@ -679,3 +679,97 @@ def test_move_refused_unless_the_arm_is_at_the_ready_pose(ds, tmp_path):
         with pytest.raises(GGDataError, match=msg):
             replay(path, gid, "ip", move=True, api_factory=lambda ip, f=fake: f, echo=lambda *_: None)
         assert [c[0] for c in fake.calls] == ["get_servo_angle", "disconnect"]      # read, nothing sent
+
+
+def _object_at(q_grasp, q, box):
+    """The held box (base frame) at configuration q, attached to the flange at q_grasp."""
+    from goalgrasp_data.xarm.model import joint_frames
+
+    Fg, Fq = joint_frames(np.stack([q_grasp, q]))[:, -1]
+    T = Fq @ np.linalg.inv(Fg)
+    return T[:3, :3] @ box[0][0] + T[:3, 3], T[:3, :3] @ box[2][0]
+
+
+def test_the_way_back_is_checked_with_the_object_in_the_gripper():
+    """A 1 cm cube where the held object's bottom passes halfway on the direct move back to the
+    ready pose: 4 cm below the fingertips, far from the arm and the gripper, so the way there is
+    clear. Carried back, the object would run into it: the way back takes the lift-first path
+    (pre-grasp -> via -> ready) instead. A second cube on that path too: refused, as
+    held_object_collision alone. And a shelf over the object's overhang (beyond the fingers)
+    that the retreat lifts the object into: refused; moved 8 cm aside, accepted."""
+    from goalgrasp_data.xarm.model import Q_READY
+
+    G = _grasp(0.45, 0.0, 0.06, 0)[None]
+    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    w, d = np.array([0.05]), np.array([0.02])
+    free = C.check_grasps(G, w, d, box, NONE)
+    assert free["reasons"][0] == 0 and free["held_samples"][0] >= 2
+    assert np.isnan(free["transfer_via"][0]).all() and np.isnan(free["held_via"][0]).all()
+    q_g, q_pre = free["q_grasp"][0], free["q_pregrasp"][0]
+
+    def under_object(q):                               # inside the object's box, 5 mm above its bottom face
+        c, R = _object_at(q_g, q, box)
+        return c - R[:, 2] * 0.025
+
+    b1 = under_object(Q_READY + 0.5 * (q_pre - Q_READY))
+    res = C.check_grasps(G, w, d, box, _box(b1, [0.01, 0.01, 0.01]))
+    assert res["reasons"][0] == 0 and np.isnan(res["transfer_via"][0]).all()
+    qv = res["held_via"][0]
+    assert np.isfinite(qv).all()                       # the way back lifts first
+    b2 = under_object(qv + 0.5 * (Q_READY - qv))
+    cubes = (np.stack([b1, b2]), np.full((2, 3), 0.01), np.stack([np.eye(3)] * 2))
+    res = C.check_grasps(G, w, d, box, cubes)
+    assert C.reason_names(int(res["reasons"][0])) == ["held_object_collision"], C.reason_names(int(res["reasons"][0]))
+    aside = C.check_grasps(G, w, d, box, _box(b1 + [0.0, 0.0, -0.08], [0.01, 0.01, 0.01]))
+    assert aside["reasons"][0] == 0 and np.isnan(aside["held_via"][0]).all()
+    # the retreat: a thin shelf 2 cm above the object, over its part beyond the fingers (x > 0.47:
+    # the fingers are 2 cm wide about x = 0.45), reached only by the lifted object
+    shelf = _box([0.4725, 0.0, 0.08], [0.005, 0.05, 0.004])
+    res = C.check_grasps(G, w, d, box, shelf)
+    assert C.reason_names(int(res["reasons"][0])) == ["held_object_collision"], C.reason_names(int(res["reasons"][0]))
+    assert res["held_retreat_gap_m"][0] <= 0
+    assert C.check_grasps(G, w, d, box, _box([0.5525, 0.0, 0.08], [0.005, 0.05, 0.004]))["reasons"][0] == 0
+
+
+def test_replay_refuses_a_grasp_whose_way_back_is_not_checked(ds, tmp_path):
+    from goalgrasp_data.xarm.replay import replay
+
+    rep, gid = _report_with(ds, tmp_path)
+    path = tmp_path / "old.json"
+    old = json.loads(json.dumps(rep))
+    old["schema_version"] = "1.2.0"
+    path.write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match="1.3.0 or later.*object in the gripper"):
+        replay(path, gid, None, echo=lambda *_: None)
+    cur = json.loads(json.dumps(rep))
+    _grasp_rec(cur, gid)["held"] = None                   # a current report edited: no held record
+    path.write_text(json.dumps(cur))
+    with pytest.raises(ConfigError, match="way back with the object"):
+        replay(path, gid, None, echo=lambda *_: None)
+
+
+def test_the_plan_goes_back_along_the_checked_way_back(ds, tmp_path):
+    """After the close, the plan sends the trajectory back to the pre-grasp, then the report's
+    held path (here with a via pose written into it): nothing else, and never the way there
+    reversed unless that is the held path. A held path that does not start at the pre-grasp is
+    refused before anything is printed."""
+    from goalgrasp_data.xarm.replay import plan
+
+    rep, gid = _report_with(ds, tmp_path)
+    g = _grasp_rec(rep, gid)
+    W = np.asarray(g["trajectory"])
+    targets = lambda steps: [np.deg2rad(kw["angle"]) for n, kw in steps if n == "set_servo_angle"]  # noqa: E731
+    closed = lambda steps: next(i for i, (n, kw) in enumerate(steps) if n == "set_gripper_position" and kw["pos"] == 0)  # noqa: E731
+    steps = plan(rep, gid, g["width_m"], g["table_z_m"])
+    after = targets(steps[closed(steps):])
+    expect = list(W[-2::-1]) + [np.asarray(q) for q in g["held"]["path"][1:]]
+    assert len(after) == len(expect) and all(np.allclose(a, b, atol=1e-6) for a, b in zip(after, expect, strict=True))
+    # a via on the way back (a checked one would come from check-xarm; written in here)
+    via = (np.asarray(g["held"]["path"][0]) + np.asarray(g["held"]["path"][-1])) / 2
+    g["held"]["path"] = [g["held"]["path"][0], via.tolist(), g["held"]["path"][-1]]
+    steps = plan(rep, gid, g["width_m"], g["table_z_m"])
+    after = targets(steps[closed(steps):])
+    assert np.allclose(after[len(W) - 1], via, atol=1e-6) and len(after) == len(W) + 1
+    g["held"]["path"][0] = (np.asarray(g["held"]["path"][0]) + 0.01).tolist()
+    with pytest.raises(ConfigError, match="way back does not run from the trajectory's pre-grasp"):
+        plan(rep, gid, g["width_m"], g["table_z_m"])

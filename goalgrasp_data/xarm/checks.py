@@ -33,11 +33,13 @@ TARGET_NOT_IN_GAP = 256
 SELF_COLLISION = 512
 APPROACH_OFF_LINE = 1024
 TRANSFER_COLLISION = 2048
+HELD_COLLISION = 4096
 REASONS = {WIDTH: "width_beyond_stroke", REACH: "out_of_reach", IK_GRASP: "no_ik_grasp",
            JOINT_LIMITS: "joint_limit_margin", IK_PREGRASP: "no_ik_pregrasp", APPROACH_PATH: "approach_joint_jump",
            COLLISION_TABLE: "collision_table", COLLISION_OBJECTS: "collision_objects",
            TARGET_NOT_IN_GAP: "target_not_in_finger_gap", SELF_COLLISION: "self_collision",
-           APPROACH_OFF_LINE: "approach_off_line", TRANSFER_COLLISION: "transfer_collision"}
+           APPROACH_OFF_LINE: "approach_off_line", TRANSFER_COLLISION: "transfer_collision",
+           HELD_COLLISION: "held_object_collision"}
 
 #: sphere radius per link (link i joins DH frame i to frame i+1), metres
 LINK_RADII_M = np.array([0.06, 0.06, 0.055, 0.055, 0.05, 0.05, 0.045])
@@ -61,6 +63,7 @@ class CheckConfig:
     open_extra_m: float = 0.02          # the gripper opens to width + this (capped at the stroke) before the approach
     transfer_sweep_m: float = 0.004     # the most any point of the arm or gripper moves between transfer samples
     via_rise_m: float = 0.15            # the lift-first via pose: the pre-grasp TCP this much higher (base z)
+    held_table_allow_m: float = 0.003   # the held object (its box) may stay this close to / touch the table on the way back
     seed: int = 0
 
 
@@ -211,15 +214,19 @@ def boxes_gap(a: tuple, b: tuple, near_m: float = 0.05) -> np.ndarray:
     return out
 
 
-def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4096) -> dict[str, np.ndarray]:
+def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4096,
+                     z_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Distances metres at configurations ``Q`` (N, 7) radians, sample i belonging to move
     ``move[i]``: ``sphere`` (N, 7 * S) each arm sphere's distance to the table plane (links 2-7)
     or the nearest box that counts for the move (``mask`` (m, k)); and (N,): ``self`` the smallest gap
     between spheres of links at least 3 apart; ``gripper_z`` the gripper boxes' lowest point
     above the table; ``gripper_gap`` a lower bound on the gripper boxes' distance to the boxes
     that count (``boxes_gap``). ``flange_boxes`` (centres (m, 4, 3), sizes, Rs (m, 4, 3, 3)) are
-    each move's gripper boxes in the flange frame; ``boxes`` and ``table_z`` (m,) base frame."""
+    each move's gripper boxes in the flange frame; ``boxes`` and ``table_z`` (m,) base frame.
+    ``z_allow`` (m, B) metres, optional: added to each flange box's lowest point before the table
+    test (the held object may graze the table it was lifted from; 0 for the gripper's own boxes)."""
     fc, fs, fR = flange_boxes
+    za = np.zeros(fc.shape[:2]) if z_allow is None else np.asarray(z_allow, float)
     bc, bs, bR = boxes
     out = {k: np.empty(len(Q)) for k in ("self", "gripper_z", "gripper_gap")}
     out["sphere"] = np.empty((len(Q), N_JOINTS * SPHERES_PER_LINK))
@@ -246,7 +253,7 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
             gap = np.where(mask[mv][:, None], g, np.inf).min(axis=(1, 2))
         out["sphere"][a:a + c] = clear.reshape(c, -1)
         out["self"][a:a + c] = (np.linalg.norm(S[:, i, :, None] - S[:, j, None], axis=-1) - rr).min(axis=(1, 2, 3))
-        out["gripper_z"][a:a + c] = _box_min_z(gc, gs, gR).reshape(c, -1).min(axis=1) - table_z[mv]
+        out["gripper_z"][a:a + c] = (_box_min_z(gc, gs, gR).reshape(c, -1) + za[mv]).min(axis=1) - table_z[mv]
         out["gripper_gap"][a:a + c] = gap
     return out
 
@@ -267,7 +274,8 @@ SPHERE_LEVERS_M = _sphere_levers()
 
 
 def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_boxes: tuple, boxes: tuple,
-                mask: np.ndarray, table_z: np.ndarray, cfg: CheckConfig) -> dict[str, np.ndarray]:
+                mask: np.ndarray, table_z: np.ndarray, cfg: CheckConfig,
+                z_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Is the linear joint move ``q_from`` -> ``q_to`` (m, 7) radians (what a controller joint
     move does) clear everywhere, not only at samples? Geometry as in ``_sample_measures``.
 
@@ -302,7 +310,7 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
     seg_move, seg_a, seg_b = move[ia], ia, ia + 1
     seg_t = t[seg_b] - t[seg_a]
     Qs = q_from[move] + t[:, None] * dq[move]
-    meas = _sample_measures(Qs, move, flange_boxes, boxes, mask, table_z)
+    meas = _sample_measures(Qs, move, flange_boxes, boxes, mask, table_z, z_allow=z_allow)
     samples_t, samples_move = [t], [move]
     failed = np.zeros(m, bool)
     lower = np.full(m, np.inf)                          # certified sphere clearance
@@ -329,7 +337,7 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
         tm = np.concatenate(samples_t)
         t_mid = (tm[seg_a] + tm[seg_b]) / 2
         new = _sample_measures(q_from[seg_move] + t_mid[:, None] * dq[seg_move], seg_move, flange_boxes, boxes,
-                               mask, table_z)
+                               mask, table_z, z_allow=z_allow)
         hard(new, seg_move)
         base = sum(len(x) for x in samples_t)
         idx = base + np.arange(len(seg_a))
@@ -405,6 +413,86 @@ def check_transfer(q_pregrasp: np.ndarray, gripper_at_pregrasp: tuple, boxes: tu
     return {"ok": ok, "via": via, "samples": samples, "clearance_m": clearance}
 
 
+def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.ndarray, via: np.ndarray,
+               gripper_at_pregrasp: tuple, held_box: tuple, boxes: tuple, mask: np.ndarray, table_z,
+               cfg: CheckConfig, q_ready: np.ndarray = Q_READY) -> dict[str, np.ndarray]:
+    """The way back with the object in the gripper, as replay-xarm moves it: the retreat from the
+    grasp back along the approach line to the pre-grasp (``cfg.pregrasp_m``, the orientation
+    held), then the transfer path reversed, pre-grasp -> (``via``) -> ``q_ready``. The object is
+    its box ``held_box`` (centres (n, 3), sizes, Rs, base frame, metres, where it stands before
+    the grasp), rigidly attached to the flange at the grasp configuration ``q_grasp`` (n, 7)
+    radians. ``base_from_grasp`` (n, 4, 4) base frame, metres (its x axis is the approach);
+    ``q_pregrasp`` (n, 7) radians; ``via`` (n, 7) radians or NaN (the transfer's lift-first via
+    pose); ``gripper_at_pregrasp`` the gripper's boxes at the pre-grasp (as ``check_transfer``);
+    ``boxes`` (k) the obstacles, base frame; ``mask`` (n, k) which count for which grasp (the
+    other objects: never the held one); ``table_z`` the table plane, base frame z, metres.
+
+    Retreat: the object box translated along the line at samples at most ``transfer_sweep_m``
+    apart, each box grown by that spacing (every point of the swept box lies inside a grown one)
+    must be apart from every counted box (``boxes_gap`` > 0); its lowest point, linear along the
+    line, may not go below the table by more than ``held_table_allow_m`` at either end. Transfer:
+    ``sweep_check`` with the object's box riding on the flange next to the gripper's boxes (the
+    gripper's open at the approach width, a bound on the closed fingers that hold the object), the
+    same table allowance for the object's box only. Returns ``ok`` (n,), ``retreat_gap_m`` (n,) the
+    smallest gap of the grown retreat boxes to the counted boxes (inf: none), ``samples`` (n,)
+    configurations the transfer back evaluated, ``clearance_m`` (n,) the arm spheres' clearance on it."""
+    from goalgrasp_data.geometry.box3d import box_corners
+
+    G = np.asarray(base_from_grasp, float).reshape(-1, 4, 4)
+    n = len(G)
+    hc, hs, hR = (np.asarray(x, float).reshape(shape) for x, shape in
+                  zip(held_box, ((n, 3), (n, 3), (n, 3, 3)), strict=True))
+    bc, bs, bR = (np.asarray(x, float).reshape(shape) for x, shape in zip(boxes, ((-1, 3), (-1, 3), (-1, 3, 3)),
+                                                                          strict=True))
+    mask = np.asarray(mask, bool).reshape(n, len(bc))
+    tz = np.broadcast_to(np.asarray(table_z, float), (n,)).copy()
+    ok = np.ones(n, bool)
+    # the retreat: a pure translation by -pregrasp_m along the approach axis
+    K = int(np.ceil(cfg.pregrasp_m / cfg.transfer_sweep_m)) + 1
+    t = np.linspace(0.0, 1.0, K)
+    spacing = cfg.pregrasp_m / (K - 1)
+    rc = hc[:, None] - G[:, None, :3, 0] * (cfg.pregrasp_m * t)[None, :, None]         # (n, K, 3)
+    gap = np.full(n, np.inf)
+    if len(bc):
+        g = boxes_gap((rc.reshape(-1, 3), np.repeat(hs + spacing, K, 0), np.repeat(hR, K, 0)), (bc, bs, bR))
+        gap = np.where(mask[:, None], g.reshape(n, K, -1), np.inf).min(axis=(1, 2))
+    low = np.minimum(_box_min_z(rc[:, 0], hs, hR), _box_min_z(rc[:, -1], hs, hR)) - tz
+    ok &= (gap > 0) & (low >= -cfg.held_table_allow_m)
+    # the transfer back, the object on the flange (attached at the grasp configuration)
+    Fg = joint_frames(np.asarray(q_grasp, float))[:, -1]
+    Rg, og = Fg[:, :3, :3], Fg[:, :3, 3]
+    obj_f = (np.einsum("nji,nj->ni", Rg, hc - og)[:, None], hs[:, None], np.einsum("nji,njl->nil", Rg, hR)[:, None])
+    gc, gs, gR = gripper_at_pregrasp
+    F7 = joint_frames(np.asarray(q_pregrasp, float))[:, -1]
+    R7, o7 = F7[:, :3, :3], F7[:, :3, 3]
+    grip_f = (np.einsum("nji,nkj->nki", R7, gc - o7[:, None]), gs, np.einsum("nji,nkjl->nkil", R7, gR))
+    flange = tuple(np.concatenate([a, b], axis=1) for a, b in zip(grip_f, obj_f, strict=True))
+    z_allow = np.zeros(flange[0].shape[:2])
+    z_allow[:, -1] = cfg.held_table_allow_m
+    # the farthest point of the gripper and the object from the flange origin (the sweep's lever)
+    corners = box_corners(flange[0].reshape(-1, 3), flange[1].reshape(-1, 3), flange[2].reshape(-1, 3, 3))
+    lever = lever_arms(np.linalg.norm(corners.reshape(n, -1, 3), axis=-1).max(axis=1))
+    ready = np.tile(np.asarray(q_ready, float), (n, 1))
+    via = np.asarray(via, float).reshape(n, N_JOINTS)
+    direct = ~np.isfinite(via).all(axis=1)
+    samples = np.zeros(n, np.int64)
+    clearance = np.full(n, np.inf)
+    legs = [(np.flatnonzero(direct), None, None)]
+    v = np.flatnonzero(~direct)
+    legs += [(v, "pre", "via"), (v, "via", "ready")] if len(v) else []
+    at = {"pre": np.asarray(q_pregrasp, float), "via": via, "ready": ready}
+    for rows, a, b in legs:
+        if not len(rows):
+            continue
+        qa, qb = (at["pre"][rows], ready[rows]) if a is None else (at[a][rows], at[b][rows])
+        sub = tuple(x[rows] for x in flange)
+        res = sweep_check(qa, qb, lever[rows], sub, (bc, bs, bR), mask[rows], tz[rows], cfg, z_allow=z_allow[rows])
+        ok[rows] &= res["ok"]
+        samples[rows] += res["samples"]
+        clearance[rows] = np.minimum(clearance[rows], res["clearance_m"])
+    return {"ok": ok, "retreat_gap_m": gap, "samples": samples, "clearance_m": clearance}
+
+
 def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarray, target_box: tuple,
                  other_boxes: tuple, table_z: float = 0.0, gripper: GripperSpec | None = None,
                  cfg: CheckConfig | None = None, obstacle_mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -439,7 +527,16 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
     against the table, the other objects and the grasp's own target; reason
     ``transfer_collision``): ``transfer_via`` (n, 7) radians the lift-first via pose where one is
     used (else NaN), ``transfer_samples`` (n,) the configurations checked (0: not checked),
-    ``transfer_clearance_m`` (n,) the arm spheres' clearance on it.
+    ``transfer_clearance_m`` (n,) the arm spheres' clearance on it. Where the transfer is clear,
+    the way back with the object in the gripper is checked (``check_held``: the retreat along the
+    approach line and the transfer reversed, the target's box riding on the flange, against the
+    table and the other objects; reason ``held_object_collision``): ``held_samples`` (n,) the
+    configurations its transfer evaluated (0: not checked), ``held_retreat_gap_m`` (n,) the
+    retreat's smallest gap to the other objects, ``held_clearance_m`` (n,) the arm spheres'
+    clearance on the transfer back, ``held_via`` (n, 7) radians the via pose of the way back
+    (NaN: straight back to the ready pose). The way back is the transfer path reversed; where
+    that is not clear with the object and the way there was the direct move, the lift-first path
+    back (pre-grasp -> via -> ready, the via as ``check_transfer`` makes it) is tried.
     """
     gripper = gripper or GripperSpec()
     cfg = cfg or CheckConfig()
@@ -545,6 +642,41 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         bits[rows[~res["ok"]]] |= TRANSFER_COLLISION
         for k in tr:
             tr[k][rows] = res[k]
+    # the way back, the target in the gripper, where the way there is clear
+    # (the transfer path reversed; where that is not clear and the way there was direct, the
+    # lift-first path back through the via pose, as check_transfer builds it)
+    held = {"samples": np.zeros(n, np.int64), "retreat_gap_m": np.full(n, np.nan), "clearance_m": np.full(n, np.nan),
+            "via": tr["via"].copy()}
+    hrows = np.flatnonzero(full & ~(bits & TRANSFER_COLLISION).astype(bool))
+    if len(hrows):
+        at_pre = tuple(x.reshape((n, P) + x.shape[1:])[hrows, 0] for x in (gc, gs, gR))
+
+        def back(sub, via):
+            return check_held(G[hrows[sub]], traj[hrows[sub], -1], traj[hrows[sub], 0], via,
+                              tuple(x[sub] for x in at_pre), (tc[hrows[sub]], ts[hrows[sub]], tR[hrows[sub]]),
+                              (oc, os_, oR), mask[hrows[sub]], table_z, cfg)
+
+        every = np.arange(len(hrows))
+        res = back(every, tr["via"][hrows])
+        ok_h = res["ok"].copy()
+        for k in ("samples", "retreat_gap_m", "clearance_m"):
+            held[k][hrows] = res[k]
+        redo = np.flatnonzero(~ok_h & ~np.isfinite(tr["via"][hrows]).all(axis=1)
+                              & (res["retreat_gap_m"] > 0))
+        if len(redo):
+            T = fk_tcp(traj[hrows[redo], 0])
+            T[:, 2, 3] += cfg.via_rise_m
+            qv, ik_ok = ik(T, traj[hrows[redo], 0], iters=60)
+            ik_ok &= np.minimum(qv - Q_MIN, Q_MAX - qv).min(axis=1) >= cfg.joint_margin_rad
+            redo, qv = redo[ik_ok], qv[ik_ok]
+            if len(redo):
+                r2 = back(redo, qv)
+                good = redo[r2["ok"]]
+                ok_h[good] = True
+                held["via"][hrows[good]] = qv[r2["ok"]]
+                held["samples"][hrows[redo]] += r2["samples"]
+                held["clearance_m"][hrows[good]] = r2["clearance_m"][r2["ok"]]
+        bits[hrows[~ok_h]] |= HELD_COLLISION
     for u in np.unique(which):                          # per target object, not per grasp
         sel = np.flatnonzero(which == u)
         inside = boxes_overlap((gap_c[sel], gap_s[sel], G[sel, :3, :3]), (tc[sel[:1]], ts[sel[:1]], tR[sel[:1]]))
@@ -556,7 +688,9 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
             "trajectory": np.where(full[:, None, None], traj, np.nan), "twin": twin & ok_g,
             "joint_margin_rad": np.where(ok_g, margin, np.nan), "max_joint_step_rad": step, "line_dev_m": dev,
             "clearance_m": clearance, "transfer_via": tr["via"], "transfer_samples": tr["samples"],
-            "transfer_clearance_m": tr["clearance_m"]}
+            "transfer_clearance_m": tr["clearance_m"], "held_samples": held["samples"],
+            "held_retreat_gap_m": held["retreat_gap_m"], "held_clearance_m": held["clearance_m"],
+            "held_via": held["via"]}
 
 
 def _spheres_from_frames(F: np.ndarray) -> np.ndarray:

@@ -9,14 +9,15 @@ controller's joint angles and refuses unless the arm stands within ``READY_TOL_D
 ready pose on every joint (so the first move, to the ready pose, is one no check needs), checks
 the controller's FK of every configuration against ours (refuses on a mismatch over
 ``FK_TOL_MM``), and moves at reduced speed: ready (gripper open) -> (via) -> pre-grasp -> each
-waypoint to the grasp -> close -> the waypoints back to the pre-grasp (lift) -> (via) -> ready.
-Each is one joint move (the controller interpolates linearly in joint space, the motion the
-checks swept) that ends before the next starts; every consecutive pair of targets is a move of
-the report's ``transfer`` path or ``trajectory``, forward or reversed (``covered_moves``).
+waypoint to the grasp -> close -> the waypoints back to the pre-grasp (lift) -> (the way back's
+via) -> ready. Each is one joint move (the controller interpolates linearly in joint space, the
+motion the checks swept) that ends before the next starts; every consecutive pair of targets is
+a move the checks swept in that direction with what the gripper then holds: the ``transfer``
+path and ``trajectory`` forward, the trajectory back, the ``held`` path (``covered_moves``).
 
-Refused before anything is printed or sent: reports older than schema 1.2.0 (1.0: the pre-grasp
+Refused before anything is printed or sent: reports older than schema 1.3.0 (1.0: the pre-grasp
 and grasp may lie on opposite roll twins; 1.1: the transfer ready <-> pre-grasp was never
-checked), grasps that failed a check, a transfer path that does not start at this version's
+checked; 1.2: the way back with the object in the gripper was never checked), grasps that failed a check, a transfer path that does not start at this version's
 ready pose or does not end at the trajectory's first waypoint, and trajectories that break the
 report's own limits: a joint change over ``max_joint_step_rad`` between consecutive waypoints, a
 TCP off the straight approach by more than ``max_line_dev_m``, or a TCP less than
@@ -52,7 +53,8 @@ def gripper_command(width_m: float) -> int:
 
 def check_report_version(report: dict, where: str = "report"):
     """Refuse reports older than ``report.MIN_REPLAY_VERSION``: before 1.1.0 their approach may
-    flip the wrist, before 1.2.0 the move from the ready pose to the pre-grasp was never checked."""
+    flip the wrist, before 1.2.0 the move from the ready pose to the pre-grasp was never checked,
+    before 1.3.0 the way back with the object in the gripper was never checked."""
     from goalgrasp_data.xarm.report import MIN_REPLAY_VERSION, SCHEMA_VERSION
 
     v = str(report.get("schema_version", "0.0.0"))
@@ -65,7 +67,8 @@ def check_report_version(report: dict, where: str = "report"):
                           f"{'.'.join(map(str, MIN_REPLAY_VERSION))} or later (this version writes {SCHEMA_VERSION}): "
                           "reports before 1.1.0 hold a pre-grasp and a grasp that may lie on opposite roll twins "
                           "(a wrist flip on the approach), reports before 1.2.0 a move from the ready pose to the "
-                          "pre-grasp that no collision check covered. Rerun check-xarm on the dataset and replay "
+                          "pre-grasp that no collision check covered, reports before 1.3.0 a way back with the "
+                          "object in the gripper that no collision check covered. Rerun check-xarm on the dataset and replay "
                           "from the new report.")
 
 
@@ -123,13 +126,32 @@ def transfer_path(g: dict, W: np.ndarray) -> np.ndarray:
     return P
 
 
+def held_path(g: dict, W: np.ndarray) -> np.ndarray:
+    """The grasp's checked way back with the object (p, 7) radians: the pre-grasp, the via pose
+    if any, the ready pose. Raises ConfigError unless ``held`` is ok and the path starts at the
+    trajectory's first waypoint ``W[0]`` and ends at ``Q_READY``."""
+    gid = g.get("id")
+    h = g.get("held") or {}
+    H = np.asarray(h.get("path") or [], float)
+    if not h.get("ok") or H.ndim != 2 or not 2 <= len(H) <= 3 or H.shape[1] != 7 or not np.all(np.isfinite(H)):
+        raise ConfigError(f"grasp {gid}: the way back with the object in the gripper is not checked clear in the "
+                          "report (held); pick another grasp or rerun check-xarm")
+    if np.abs(H[0] - W[0]).max() > 1e-5 or np.abs(H[-1] - Q_READY).max() > 1e-5:
+        raise ConfigError(f"grasp {gid}: the way back does not run from the trajectory's pre-grasp to this version's "
+                          "ready pose; the report was edited or is from another version, rerun check-xarm")
+    return H
+
+
 def covered_moves(report: dict, g: dict) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The joint moves (from, to) radians the report's checks swept for grasp ``g``: each
-    consecutive pair of its transfer path and trajectory, in both directions."""
+    """The joint moves (from, to) radians the report's checks swept for grasp ``g``, each in the
+    direction it was checked with what the gripper holds then: the transfer path and the
+    trajectory forward (empty gripper), the trajectory backward (the retreat, with the object)
+    and the way back ``held.path`` (with the object)."""
     W = approach_trajectory(report, g)
-    chain = np.concatenate([transfer_path(g, W), W[1:]])
-    fwd = list(zip(chain[:-1], chain[1:], strict=True))
-    return fwd + [(b, a) for a, b in fwd]
+    there = np.concatenate([transfer_path(g, W), W[1:]])
+    H = held_path(g, W)
+    pairs = lambda Q: list(zip(Q[:-1], Q[1:], strict=True))      # noqa: E731
+    return pairs(there) + pairs(W[::-1]) + pairs(H)
 
 
 def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) -> list[tuple]:
@@ -141,6 +163,7 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
                           "grasps are replayed")
     W = approach_trajectory(report, g)
     P = transfer_path(g, W)
+    H = held_path(g, W)
     z = fk_tcp(W)[:, 2, 3]
     low = int(np.argmin(z))
     if z[low] < table_z_m + MIN_TCP_Z_M:
@@ -153,7 +176,7 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
     opened = gripper_command(min(width_m + float(cfg["open_extra_m"]), STROKE_M[1]))   # the width the checks used
     go = lambda Q: [("set_servo_angle", {"angle": deg(q), **mv}) for q in Q]  # noqa: E731
     approach = go(P[1:-1]) + go(W)                   # (via), pre-grasp ... grasp
-    lift = go(W[-2::-1]) + go(P[-2:0:-1])            # back along the same line to the pre-grasp, (via)
+    lift = go(W[-2::-1]) + go(H[1:-1])               # back along the same line to the pre-grasp, (held via)
     steps = [("clean_error", {}), ("motion_enable", {"enable": True}), ("set_mode", {"mode": 0}),
             ("set_state", {"state": 0}), ("set_reduced_mode", {"on": True}),
             ("set_reduced_max_joint_speed", {"speed": SPEED_DEG_S, "is_radian": False}),
@@ -164,7 +187,7 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
             *approach,
             ("set_gripper_position", {"pos": 0, "wait": True}),
             *lift,
-            ("set_servo_angle", {"angle": deg(P[0]), **mv})]
+            ("set_servo_angle", {"angle": deg(H[-1]), **mv})]
     # every joint move after the first (to the ready pose, where --move finds the arm) is one the checks swept
     targets = [np.deg2rad(kw["angle"]) for name, kw in steps if name == "set_servo_angle"]
     moves = covered_moves(report, g)
@@ -238,7 +261,7 @@ def replay(report_path: str | Path, grasp_id: str, robot: str | None, move: bool
     try:
         check_at_ready(arm)                              # before anything else: where is the arm?
         W = approach_trajectory(report, g)
-        check_controller_fk(arm, list(transfer_path(g, W)[1:]) + list(W[1:]))
+        check_controller_fk(arm, list(transfer_path(g, W)[1:]) + list(W[1:]) + list(held_path(g, W)[1:-1]))
         for name, kw in steps:
             code = getattr(arm, name)(**kw)
             code = code[0] if isinstance(code, tuple) else code

@@ -16,17 +16,21 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.errors import ConfigError
-from goalgrasp_data.xarm.checks import REASONS, TRANSFER_COLLISION, CheckConfig, check_grasps, reason_names
+from goalgrasp_data.xarm.checks import (HELD_COLLISION, REASONS, TRANSFER_COLLISION, CheckConfig, check_grasps,
+                                        reason_names)
 from goalgrasp_data.xarm.model import Q_READY
 
 #: 1.1.0: the approach is one joint trajectory on one branch (``trajectory``); reports before it
 #: hold a pre-grasp and a grasp solution that may lie on opposite roll twins (a wrist flip).
 #: 1.2.0: the transfer ready <-> pre-grasp is checked (``transfer``: its joint path, samples,
 #: clearance; reason ``transfer_collision``), and the approach's gripper boxes are open at the
-#: width replay-xarm opens to; reports before it hold joint moves no check covered
-SCHEMA_VERSION = "1.2.0"
+#: width replay-xarm opens to; reports before it hold joint moves no check covered.
+#: 1.3.0: the way back with the object in the gripper is checked (``held``; reason
+#: ``held_object_collision``); reports before it accepted grasps whose object hits a neighbour
+#: or the table on the retreat or the transfer back
+SCHEMA_VERSION = "1.3.0"
 #: the oldest report version ``replay-xarm`` executes
-MIN_REPLAY_VERSION = (1, 2, 0)
+MIN_REPLAY_VERSION = (1, 3, 0)
 #: robot + gripper models this module has (checks, MuJoCo model, SDK replay)
 DEVICES = ("xarm7",)
 #: robot base 0.45 m behind the table origin on the table top, x towards the table centre
@@ -109,7 +113,7 @@ def check_scene(attrs: dict, a: dict, base_from_cam: np.ndarray | None, cfg: Che
                     "q_grasp": _q(res["q_grasp"][k]), "q_pregrasp": _q(res["q_pregrasp"][k]),
                     "trajectory": [_q(q) for q in traj] if np.all(np.isfinite(traj)) else None,
                     "twin": bool(res["twin"][k]), "max_joint_step_rad": _f(res["max_joint_step_rad"][k]),
-                    "line_dev_m": _f(res["line_dev_m"][k]), "transfer": _transfer(res, k)})
+                    "line_dev_m": _f(res["line_dev_m"][k]), "transfer": _transfer(res, k), "held": _held(res, k)})
     return out
 
 
@@ -124,6 +128,19 @@ def _transfer(res: dict, k: int) -> dict | None:
     path = [Q_READY, *([via] if np.all(np.isfinite(via)) else []), res["q_pregrasp"][k]]
     return {"ok": not (int(res["reasons"][k]) & TRANSFER_COLLISION), "path": [_q(q) for q in path],
             "via": bool(np.all(np.isfinite(via))), "samples": n, "clearance_m": _f(res["transfer_clearance_m"][k])}
+
+
+def _held(res: dict, k: int) -> dict | None:
+    """The record of the way back with the object (radians, metres): its joint path pre-grasp ->
+    (via) -> ready, sent after the retreat, or None where it was not checked."""
+    n = int(res["held_samples"][k])
+    if n == 0:
+        return None
+    via = res["held_via"][k]
+    path = [res["q_pregrasp"][k], *([via] if np.all(np.isfinite(via)) else []), Q_READY]
+    return {"ok": not (int(res["reasons"][k]) & HELD_COLLISION), "samples": n, "path": [_q(q) for q in path],
+            "retreat_gap_m": _f(res["held_retreat_gap_m"][k]),
+            "clearance_m": _f(res["held_clearance_m"][k])}
 
 
 def _f(x):
