@@ -773,3 +773,31 @@ def test_the_plan_goes_back_along_the_checked_way_back(ds, tmp_path):
     g["held"]["path"][0] = (np.asarray(g["held"]["path"][0]) + 0.01).tolist()
     with pytest.raises(ConfigError, match="way back does not run from the trajectory's pre-grasp"):
         plan(rep, gid, g["width_m"], g["table_z_m"])
+
+
+def test_the_gripper_is_checked_against_the_arms_own_links():
+    """A box riding on the flange where a sphere of link 1 is (at the ready pose) touches the arm:
+    the self measure of every check is negative there, and a transfer starting at the ready pose
+    is refused. The same box at the wrist's own link (6, the gripper's mount) is not counted, and
+    30 cm out along the tool axis it is clear."""
+    from goalgrasp_data.xarm.model import Q_READY, joint_frames
+
+    F = joint_frames(Q_READY[None])
+    S = C._spheres_from_frames(F)
+    R7, o7 = F[0, -1, :3, :3], F[0, -1, :3, 3]
+    at = lambda p: (R7.T @ (p - o7))[None, None]                     # noqa: E731  a base point in the flange frame
+    size, rot = np.full((1, 1, 3), 0.02), np.eye(3)[None, None]
+    assert C.flange_boxes_link_gap(F, S, (at(S[0, 1, 2]), size, rot))[0] < 0
+    assert C.flange_boxes_link_gap(F, S, (at(S[0, 6, 1]), size, rot))[0] > 0
+    out = R7.T @ (o7 + R7[:, 2] * 0.3 - o7)
+    assert C.flange_boxes_link_gap(F, S, (out[None, None], size, rot))[0] > 0.05
+    m = C._sample_measures(Q_READY[None], np.zeros(1, int), (at(S[0, 1, 2]), size, rot), NONE,
+                           np.zeros((1, 0), bool), np.array([-1.0]))
+    assert m["self"][0] < 0
+    q_to = (Q_READY + 0.1)[None]
+    res = C.sweep_check(Q_READY[None], q_to, C.lever_arms(np.array([0.5])), (at(S[0, 1, 2]), size, rot), NONE,
+                        np.zeros((1, 0), bool), np.array([-1.0]), C.CheckConfig())
+    assert not res["ok"][0]
+    clear = C.sweep_check(Q_READY[None], q_to, C.lever_arms(np.array([0.5])), (out[None, None], size, rot), NONE,
+                          np.zeros((1, 0), bool), np.array([-1.0]), C.CheckConfig())
+    assert clear["ok"][0]

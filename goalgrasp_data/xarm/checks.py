@@ -44,6 +44,9 @@ REASONS = {WIDTH: "width_beyond_stroke", REACH: "out_of_reach", IK_GRASP: "no_ik
 #: sphere radius per link (link i joins DH frame i to frame i+1), metres
 LINK_RADII_M = np.array([0.06, 0.06, 0.055, 0.055, 0.05, 0.05, 0.045])
 SPHERES_PER_LINK = 4
+#: the links the gripper (and what it holds) is tested against: all but the two next to the
+#: flange (links 5 and 6 carry the wrist the gripper is mounted on)
+GRIPPER_VS_LINKS = 5
 #: shoulder (joint 2 axis) to TCP at full stretch: d3 + d5 + d7 + TCP + the a offsets, rounded up
 MAX_REACH_M = 0.293 + 0.3425 + 0.097 + 0.172 + 0.0775 + 0.076 + 0.0525
 
@@ -65,6 +68,23 @@ class CheckConfig:
     via_rise_m: float = 0.15            # the lift-first via pose: the pre-grasp TCP this much higher (base z)
     held_table_allow_m: float = 0.003   # the held object (its box) may stay this close to / touch the table on the way back
     seed: int = 0
+
+
+def flange_boxes_link_gap(F: np.ndarray, S: np.ndarray, flange_boxes: tuple) -> np.ndarray:
+    """The gripper against the arm's own links: (c,) metres, the smallest distance between the
+    spheres of links 0 .. ``GRIPPER_VS_LINKS`` - 1 and the boxes riding on the flange, at c
+    configurations. ``F`` (c, 8, 4, 4) the joint frames, ``S`` (c, 7, S, 3) the sphere centres
+    (base frame); ``flange_boxes`` (centres (c, B, 3), sizes (c, B, 3), Rs (c, B, 3, 3)) each
+    configuration's boxes in the flange frame (metres). Negative where a sphere reaches into a
+    box (by at most its radius)."""
+    fc, fs, fR = flange_boxes
+    R7, o7 = F[:, -1, :3, :3], F[:, -1, :3, 3]
+    P = S[:, :GRIPPER_VS_LINKS].reshape(len(S), -1, 3)                           # (c, L S, 3)
+    local = np.einsum("cji,cpj->cpi", R7, P - o7[:, None])                      # flange frame
+    q = np.abs(np.einsum("cbji,cpbj->cpbi", fR, local[:, :, None] - fc[:, None])) - 0.5 * fs[:, None]
+    d = np.linalg.norm(np.maximum(q, 0.0), axis=-1)                              # (c, L S, B)
+    r = np.repeat(LINK_RADII_M[:GRIPPER_VS_LINKS], SPHERES_PER_LINK)
+    return (d - r[None, :, None]).min(axis=(1, 2))
 
 
 def link_spheres(q: np.ndarray) -> np.ndarray:
@@ -219,7 +239,8 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
     """Distances metres at configurations ``Q`` (N, 7) radians, sample i belonging to move
     ``move[i]``: ``sphere`` (N, 7 * S) each arm sphere's distance to the table plane (links 2-7)
     or the nearest box that counts for the move (``mask`` (m, k)); and (N,): ``self`` the smallest gap
-    between spheres of links at least 3 apart; ``gripper_z`` the gripper boxes' lowest point
+    between spheres of links at least 3 apart, and between the gripper boxes and the spheres of
+    the links away from the wrist (``flange_boxes_link_gap``); ``gripper_z`` the gripper boxes' lowest point
     above the table; ``gripper_gap`` a lower bound on the gripper boxes' distance to the boxes
     that count (``boxes_gap``). ``flange_boxes`` (centres (m, 4, 3), sizes, Rs (m, 4, 3, 3)) are
     each move's gripper boxes in the flange frame; ``boxes`` and ``table_z`` (m,) base frame.
@@ -252,7 +273,9 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
             g = boxes_gap((gc, gs, gR), (bc, bs, bR)).reshape(c, -1, len(bc))
             gap = np.where(mask[mv][:, None], g, np.inf).min(axis=(1, 2))
         out["sphere"][a:a + c] = clear.reshape(c, -1)
-        out["self"][a:a + c] = (np.linalg.norm(S[:, i, :, None] - S[:, j, None], axis=-1) - rr).min(axis=(1, 2, 3))
+        own = flange_boxes_link_gap(F, S, (fc[mv], fs[mv], fR[mv]))
+        out["self"][a:a + c] = np.minimum((np.linalg.norm(S[:, i, :, None] - S[:, j, None], axis=-1) - rr).min(axis=(1, 2, 3)),
+                                          own)
         out["gripper_z"][a:a + c] = (_box_min_z(gc, gs, gR).reshape(c, -1) + za[mv]).min(axis=1) - table_z[mv]
         out["gripper_gap"][a:a + c] = gap
     return out
@@ -607,6 +630,14 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         Sf = S.reshape(-1, N_JOINTS, SPHERES_PER_LINK, 3)
         dd = np.linalg.norm(Sf[:, i, :, None] - Sf[:, j, None], axis=-1) - (LINK_RADII_M[i] + LINK_RADII_M[j])[None, :, None, None]
         bits[act[dd.reshape(len(act), -1).min(axis=1) < 0]] |= SELF_COLLISION
+        # and the gripper (open at the approach width, rigid on the flange) against the links away from the wrist
+        w_app = np.minimum(w[act] + cfg.open_extra_m, STROKE_M[1])
+        bc_, bs_, bR_ = _gripper_boxes_base(G[act], w_app, d[act], gripper)
+        Fg = joint_frames(traj[act, -1])[:, -1]
+        Rg, og = Fg[:, :3, :3], Fg[:, :3, 3]
+        fl = (np.einsum("aji,akj->aki", Rg, bc_ - og[:, None]), bs_, np.einsum("aji,akjl->akil", Rg, bR_))
+        own = flange_boxes_link_gap(F, Sf, tuple(np.repeat(x, c, axis=0) for x in fl)).reshape(len(act), c)
+        bits[act[own.min(axis=1) < 0]] |= SELF_COLLISION
     # the gripper's boxes, open at the approach width (the width replay-xarm opens to), at every
     # waypoint of the approach (the grasp's own orientation, the TCP on the line) against the
     # table and the other objects
