@@ -6,7 +6,7 @@ import click
 
 from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, json_or_out, json_or_out_option,
                                         print_json, quiet_option, scene_dirs, write_json_atomic)
-from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP
+from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP, workspace_option
 from goalgrasp_data.errors import GGDataError
 
 GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pipelines/grasp.yaml."
@@ -28,8 +28,9 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
               help=GRASP_CONFIG_HELP)
 @click.option("--table-from-cam", "table_file", type=click.Path(dir_okay=False, exists=True), default=None,
               help=TABLE_FROM_CAM_HELP)
+@workspace_option
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
-def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, table_file):
+def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, table_file, workspace):
     """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
 
     Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
@@ -42,10 +43,12 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
       gg-data grasps scenes/scene_000003 --boxes gt --target mug --out mug.npz
       gg-data rcv detect captures/desk --out boxes.json     # detect once, fix boxes.json by hand
       gg-data grasps captures/desk --boxes boxes.json --out grasps.npz
+      gg-data grasps captures/desk --workspace bin_inside.json --out grasps.npz
     """
     from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
     from goalgrasp_data.grasp.scene import scene_grasps
-    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.grasp.workspace import grasps_in_workspace, objects_in_workspace
+    from goalgrasp_data.scene.workspace import resolve_workspace
     from goalgrasp_data.scene.capture_io import read_capture
     from goalgrasp_data.scene.plane_view import with_given_table
     from goalgrasp_data.synth.catalogue import load_catalogue
@@ -57,13 +60,15 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
         scene = with_given_table(read_capture(scene_dir), table_file)
         catalogue = load_catalogue()
         source, boxes_file = _box_source(boxes, scene_dir)
-        objects, table_from_cam, skipped = objects_from_scene(scene, source, model_dir, boxes_file, catalogue.names(),
-                                                              target=target)
+        ws = resolve_workspace(scene, workspace)
+        objects, table_from_cam, skipped = objects_in_workspace(scene, ws, source, model_dir, boxes_file,
+                                                                catalogue.names(), target=target)
         from goalgrasp_data.grasp.observed import observation_from_scene
 
         obs = observation_from_scene(scene, table_from_cam) if cfg.observed_filters else None
         res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, target=target,
                            observation=obs)
+        res, n_out = grasps_in_workspace(res, ws, table_from_cam, scene.camera.K)
         write_grasps_npz(out, res, scene.camera, source, table_from_cam)
     except (GGDataError, ValueError) as e:
         fail(e)
@@ -75,6 +80,8 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
         echo(f"{o.object_id:>3} {o.category:<15} {len(g):>10} {int(ok.sum()):>9} {best:>10}")
     for oid, why in sorted(skipped.items()):
         echo(f"{oid:>3} no {source} box: {why}")
+    if ws is not None:
+        echo(f"workspace {ws.to_record()['origin'] or '(given)'}: {n_out} grasps with their point outside it removed")
     if source in ("labels", "file"):
         echo(f"boxes from {boxes_file}")
     echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")

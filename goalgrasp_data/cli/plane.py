@@ -10,6 +10,25 @@ from goalgrasp_data.errors import GGDataError
 TABLE_FROM_CAM_HELP = ("JSON file with the table plane to use (a 4x4 table_from_cam list, or a camera.json "
                        "holding one); it wins over the capture's own and over any estimate.")
 
+WORKSPACE_HELP = ("Workspace: a workspace.json (crop box in the table frame, metres, and/or a mask PNG) or a mask "
+                  "PNG (nonzero = inside), or 'none'. Wins over the pipeline's and the capture's own "
+                  "(workspace.json / workspace_mask.png); 'none' ignores them. Objects, boxes and grasps outside it "
+                  "are left out; its outside still counts as an obstacle.")
+
+
+def workspace_option(f):
+    """``--workspace FILE|none`` (see ``WORKSPACE_HELP``)."""
+    return click.option("--workspace", "workspace", default=None, metavar="FILE|none", callback=_check_workspace,
+                        help=WORKSPACE_HELP)(f)
+
+
+def _check_workspace(ctx, param, value):
+    from pathlib import Path
+
+    if value is None or value == "none" or Path(value).is_file():
+        return value
+    raise click.BadParameter(f"{value!r}: no such file; give a workspace.json, a mask PNG or 'none'")
+
 
 def parse_crop(text: str | None):
     """``--crop XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX`` (camera frame, metres) as ``(lo, hi)`` or None."""

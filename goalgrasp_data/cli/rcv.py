@@ -6,7 +6,7 @@ import click
 
 from goalgrasp_data.cli._common import (Echo, fail, json_option, json_or_out, json_or_out_option, print_json,
                                         scene_dirs, write_json_atomic)
-from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP
+from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP, workspace_option
 from goalgrasp_data.errors import GGDataError
 
 MODEL_HELP = "RCV model folder (default: the shipped goalgrasp_data/models/rcv_default)."
@@ -127,15 +127,19 @@ def rcv_convert_cmd(model_dir, out, trusted):
 @click.option("--conf", type=float, default=None, help="Front-view detection threshold (default: the model's).")
 @click.option("--table-from-cam", "table_file", type=click.Path(dir_okay=False, exists=True), default=None,
               help=TABLE_FROM_CAM_HELP)
+@workspace_option
 @json_option
-def rcv_detect_cmd(capture, model_dir, out, conf, table_file, as_json):
+def rcv_detect_cmd(capture, model_dir, out, conf, table_file, workspace, as_json):
     """3D boxes of the objects in one capture (recursive cross-view inference).
 
     \b
     Example:
       gg-data rcv detect scenes/scene_000003 --out boxes.json
+      gg-data rcv detect captures/desk --workspace table_only.json --out boxes.json
     """
-    from goalgrasp_data.rcv.detect import RCVModel, detect_scene, detections_to_json
+    from goalgrasp_data.rcv.detect import RCVModel, detections_to_json
+    from goalgrasp_data.rcv.workspace import detect_in_workspace
+    from goalgrasp_data.scene.workspace import resolve_workspace
     from goalgrasp_data.scene.capture_io import read_capture
     from goalgrasp_data.scene.plane_view import with_given_table
     from goalgrasp_data.scene.points import table_from_cam_of
@@ -144,10 +148,12 @@ def rcv_detect_cmd(capture, model_dir, out, conf, table_file, as_json):
         scene = with_given_table(read_capture(capture), table_file)
         T = table_from_cam_of(scene)
         model = RCVModel(model_dir)
-        dets = detect_scene(scene, model, T, conf=conf)
+        ws = resolve_workspace(scene, workspace)
+        dets, _ = detect_in_workspace(scene, model, T, ws, conf=conf)
     except (GGDataError, ValueError) as e:
         fail(e)
     data = detections_to_json(dets, T)
+    data["workspace"] = None if ws is None else ws.to_record()
     write_json_atomic(out, data)
     if as_json:
         print_json(data)

@@ -23,8 +23,12 @@ CAMERAS = ("stand", "down", "rolled", "steep", "any")
 @click.option("--camera", type=click.Choice(CAMERAS), default="stand", show_default=True,
               help="Camera pose: stand (45-75 deg above the horizon), down (straight down), rolled (a stand pose "
                    "rolled 180 deg), steep (75-89 deg), any (one of the four per scene).")
+@click.option("--clutter", is_flag=True,
+              help="Clutter outside a workspace: each scene's objects define a crop box (written as the capture's "
+                   "workspace.json); a tall arm-like cylinder stands beyond its far side and one or two more "
+                   "objects lie outside it.")
 @quiet_option
-def synth_cmd(out, scenes, seed, mix, catalogue, camera, quiet):
+def synth_cmd(out, scenes, seed, mix, catalogue, camera, clutter, quiet):
     """Render synthetic tabletop RGB-D scenes with ground truth.
 
     Each scene is a capture folder (rgb.png, depth.png in mm, camera.json, mask.png, gt.json,
@@ -35,13 +39,15 @@ def synth_cmd(out, scenes, seed, mix, catalogue, camera, quiet):
     Example:
       gg-data synth --out scenes --scenes 100 --seed 7 --mix single=0.3,multi=0.4,occluded=0.3
       gg-data synth --out bins --scenes 20 --mix bin=1 --camera down
+      gg-data synth --out cluttered --scenes 10 --mix multi=1 --clutter
     """
     from goalgrasp_data.cli._common import EXIT_PARTIAL
     from goalgrasp_data.synth.runner import parse_mix, run_synth
 
     echo = Echo()
     try:
-        rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet, camera=camera)
+        rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet, camera=camera,
+                       clutter=clutter)
     except GGDataError as e:
         fail(e)
     if not rep.written and not rep.failed:

@@ -28,22 +28,21 @@ __all__ = ["BOX_SOURCES", "FILE_SOURCES", "MIN_VISIBLE_POINTS", "object_points_t
 
 
 def objects_from_rcv(scene: Scene, model=None, conf: float | None = None,
-                     target=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
+                     target=None, workspace=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
     """Objects from RCV (the default source): boxes, classes, confidences and points from the
     model folder ``model`` (an ``RCVModel``, a path, or None for the shipped default). Detections
     that could not be lifted to 3D are listed in ``skipped`` with their reason.
     ``target`` (a class name or an object id) runs RCV's mode 2 (``rcv.detect.detect_target``):
     only the target's front boxes are lifted; the other objects come as neighbour boxes
     (``ObjectInput.neighbour``, ids after the front boxes') for its filters, and the front boxes
-    mode 2 leaves alone are not listed in ``skipped``."""
-    from goalgrasp_data.rcv.detect import RCVModel, detect_scene, detect_target
+    mode 2 leaves alone are not listed in ``skipped``. ``workspace`` (``scene.workspace.Workspace``):
+    boxes only from the points inside it, detections outside skipped (``rcv.workspace``)."""
+    from goalgrasp_data.rcv.detect import RCVModel
+    from goalgrasp_data.rcv.workspace import detect_in_workspace
 
     model = model if isinstance(model, RCVModel) else RCVModel(model)
     T = table_from_cam_of(scene)
-    if target is None:
-        dets, neighbours = detect_scene(scene, model, T, conf=conf), []
-    else:
-        dets, neighbours = detect_target(scene, model, T, target, conf=conf)
+    dets, neighbours = detect_in_workspace(scene, model, T, workspace, target=target, conf=conf)
     out, skipped = [], {}
     for i, d in enumerate(dets):
         if d.stop.startswith("not lifted: mode 2"):

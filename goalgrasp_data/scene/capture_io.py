@@ -173,7 +173,10 @@ def read_capture(folder: str | Path) -> Scene:
                                                     f"uint8/uint16, got {m.shape} {m.dtype}")
         mask = m.astype(np.int32)
     gt = read_gt(folder / "gt.json") if (folder / "gt.json").exists() else None
-    return Scene(rgb=rgb, depth=depth, camera=cam, instance_mask=mask, gt=gt, name=folder.name)
+    from goalgrasp_data.scene.workspace import capture_workspace
+
+    ws = capture_workspace(folder, (cam.width, cam.height))
+    return Scene(rgb=rgb, depth=depth, camera=cam, instance_mask=mask, gt=gt, name=folder.name, workspace=ws)
 
 
 def _write_png(path: Path, img: np.ndarray):
@@ -214,6 +217,12 @@ def write_capture(scene: Scene, folder: str | Path, meshes: dict[str, object] | 
         (tmp / "camera.json").write_text(json.dumps(camera_to_json(cam), indent=1))
         if scene.gt is not None:
             (tmp / "gt.json").write_text(json.dumps(gt_to_json(scene.gt), indent=1))
+        if scene.workspace is not None:
+            from goalgrasp_data.scene.workspace import WORKSPACE_JSON, WORKSPACE_MASK, workspace_to_json
+
+            (tmp / WORKSPACE_JSON).write_text(json.dumps(workspace_to_json(scene.workspace), indent=1))
+            if scene.workspace.mask is not None:
+                _write_png(tmp / WORKSPACE_MASK, scene.workspace.mask.astype(np.uint8) * 255)
         for rel, mesh in (meshes or {}).items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             mesh.export(tmp / rel)

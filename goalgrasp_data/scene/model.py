@@ -138,6 +138,8 @@ class Scene:
     rgb : (H, W, 3) uint8. depth : (H, W) float32 z-depth in metres, 0 = no reading.
     camera : Camera. instance_mask : optional (H, W) int32, 0 = background, k = object id k.
     gt : optional SceneGT. name : a label for messages (usually the folder name).
+    workspace : optional ``scene.workspace.Workspace``, the capture's own (``workspace.json`` /
+    ``workspace_mask.png``, or a synthetic scene's); None = the whole scene.
     """
 
     rgb: np.ndarray
@@ -146,6 +148,7 @@ class Scene:
     instance_mask: np.ndarray | None = None
     gt: SceneGT | None = None
     name: str = ""
+    workspace: object | None = None
 
     def __post_init__(self):
         H, W = self.camera.height, self.camera.width

@@ -21,7 +21,7 @@ import trimesh
 
 from goalgrasp_data.errors import GGDataError
 from goalgrasp_data.geometry.box3d import (
-    Box3D, box_corners, boxes_overlap, stack_boxes, yaw_box_at, yaw_box_from_points,
+    Box3D, box_corners, boxes_overlap, canonical_yaw_box, stack_boxes, yaw_box_at, yaw_box_from_points,
 )
 from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_z
 from goalgrasp_data.scene.model import Camera, ObjectGT, Scene, SceneGT
@@ -65,6 +65,14 @@ class SynthConfig:
     bin_inner_m: tuple[float, float] = (0.26, 0.40)    # bin scenes: inner side lengths drawn here
     bin_wall_height_m: tuple[float, float] = (0.06, 0.14)
     bin_wall_thickness_m: float = 0.012
+    #: clutter outside a workspace (``add_clutter``): the scene's objects define the workspace (a
+    #: crop box, ``Scene.workspace``); a tall "robot arm" cylinder stands just beyond its far side
+    #: and one or two more objects lie outside it
+    clutter: bool = False
+    arm_radius_m: float = 0.045
+    arm_height_m: tuple[float, float] = (0.45, 0.65)
+    arm_gap_m: tuple[float, float] = (0.03, 0.05)      # arm surface to the workspace's edge
+    workspace_margin_m: float = 0.04                   # workspace box around the objects' footprints
 
     def __post_init__(self):
         names = [m for m, _ in self.mix]
@@ -380,6 +388,69 @@ def _compose_bin(catalogue, cfg, rng, cam, cam_from_table, radius):
     return (placed, None, tray) if placed else (None, None, None)
 
 
+@dataclass(frozen=True)
+class Arm:
+    """A "robot arm": an upright cylinder standing on the table at ``xy`` (table frame, metres),
+    rendered like the table (no mask id, no ground-truth box), an obstacle outside the workspace."""
+
+    xy: np.ndarray
+    radius: float
+    height: float
+
+    def mesh(self) -> trimesh.Trimesh:
+        m = trimesh.creation.cylinder(radius=self.radius, height=self.height, sections=32)
+        m.apply_translation([self.xy[0], self.xy[1], self.height / 2])
+        return m
+
+
+def _footprint(boxes: list[Box3D]) -> tuple[np.ndarray, np.ndarray]:
+    c = np.concatenate([box_corners(b.center[None], b.size[None], b.R[None])[0][:, :2] for b in boxes])
+    return c.min(0), c.max(0)
+
+
+def add_clutter(placed: list[Placed], catalogue, cfg: SynthConfig, rng, cam, table_from_cam):
+    """Clutter outside a workspace (``SynthConfig.clutter``). The workspace is the axis-aligned
+    box (table frame, metres) around the footprints of ``placed`` grown by ``workspace_margin_m``,
+    z from -0.05 to 0.5 m. Returns ``(workspace (lo (3,), hi (3,)), arm or None, outside objects)``:
+    an ``Arm`` standing ``arm_gap_m`` beyond the workspace side farthest from the camera (the
+    nearest other side in view if not), and up to two catalogue objects placed wholly outside the
+    workspace box, in view, free of the others."""
+    cam_from_table = invert_rigid(table_from_cam)
+    lo, hi = _footprint([p.box for p in placed])
+    lo, hi = lo - cfg.workspace_margin_m, hi + cfg.workspace_margin_m
+    ws = (np.r_[lo, -0.05], np.r_[hi, 0.5])
+    mid = 0.5 * (lo + hi)
+    away = mid - table_from_cam[:2, 3]               # from the camera's foot towards the objects
+    sides = sorted([(0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)], key=lambda t: -t[1] * away[t[0]])
+    r, height = cfg.arm_radius_m, float(rng.uniform(*cfg.arm_height_m))
+    gap = float(rng.uniform(*cfg.arm_gap_m))
+    arm = None
+    for ax, sign in sides:
+        xy = mid.copy()
+        xy[ax] = (hi[ax] if sign > 0 else lo[ax]) + sign * (r + gap)
+        base = canonical_yaw_box(np.r_[xy, 0.05], (2 * r, 2 * r), 0.1, 0.0)
+        if _in_view(base, cam, cam_from_table, cfg.image_margin_px):
+            arm = Arm(xy, r, height)
+            break
+    outside: list[Placed] = []
+    arm_box = [canonical_yaw_box(np.r_[arm.xy, height / 2], (2 * r, 2 * r), height, 0.0)] if arm is not None else []
+    names = catalogue.names()
+    for _ in range(2):
+        for _ in range(40):
+            cat = catalogue[names[int(rng.integers(len(names)))]]
+            ax, sign = sides[1 + int(rng.integers(3))]
+            xy = np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1])])
+            xy[ax] = (hi[ax] if sign > 0 else lo[ax]) + sign * rng.uniform(0.08, 0.2)
+            p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
+            plo, phi = _footprint([p.box])
+            clear = np.any(plo > hi) or np.any(phi < lo)            # wholly outside the workspace
+            if clear and _in_view(p.box, cam, cam_from_table, cfg.image_margin_px) and not _rects_overlap(
+                    p.box, [q.box for q in placed + outside] + arm_box, cfg.footprint_margin_m):
+                outside.append(p)
+                break
+    return ws, arm, outside
+
+
 def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
                timings: dict | None = None, mix: str | None = None) -> tuple[Scene, dict[str, trimesh.Trimesh]]:
     """Generate scene ``index`` of the synthetic set with ``seed``.
@@ -402,21 +473,29 @@ def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
             break
     else:
         raise GGDataError(f"scene {index} (seed {seed}, mix {mix}): no valid layout found in 12 tries")
+    clutter = None
+    if cfg.clutter:
+        ws, arm, outside = add_clutter(placed, catalogue, cfg, rng, cam, table_from_cam)
+        clutter = (ws, arm, len(placed), len(outside))
+        placed = placed + outside
     t1 = time.perf_counter()
     out = _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings,
-                  tray[0] if tray else None)
+                  tray[0] if tray else None, clutter)
     if timings is not None:
         timings["compose_s"] = timings.get("compose_s", 0.0) + t1 - t0
         timings["render_s"] = timings.get("render_s", 0.0) + time.perf_counter() - t1
     return out
 
 
-def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings, tray=None):
+def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings, tray=None,
+            clutter=None):
     tw, tl = cfg.table_size_m
     table = trimesh.creation.box(extents=[tw, tl, 0.03])
     table.apply_translation([0, 0, -0.015])
     if tray is not None:                               # the walls render with the table (mask 0)
         table = trimesh.util.concatenate([table, tray.walls_mesh()])
+    if clutter is not None and clutter[1] is not None:  # so does the arm
+        table = trimesh.util.concatenate([table, clutter[1].mesh()])
     colours = np.stack([np.clip(np.asarray(p.category.colours[int(rng.integers(len(p.category.colours)))])
                                 + rng.uniform(-0.05, 0.05, 3), 0, 1) for p in placed])
     table_rgb = np.array([0.62, 0.45, 0.30]) * rng.uniform(0.8, 1.15) + rng.uniform(-0.04, 0.04, 3)
@@ -437,6 +516,16 @@ def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index,
     if tray is not None:
         extra["bin"] = {"inner_m": tray.inner.tolist(), "wall_height_m": tray.height,
                         "wall_thickness_m": tray.thickness, "yaw_rad": tray.yaw}
+    workspace = None
+    if clutter is not None:
+        from goalgrasp_data.scene.workspace import Workspace
+
+        (lo, hi), arm, n_in, n_out = clutter
+        workspace = Workspace(lo, hi, None, "synthetic clutter")
+        extra["clutter"] = {"workspace_box_table": {"min": lo.tolist(), "max": hi.tolist()},
+                            "arm": None if arm is None else {"xy_m": arm.xy.tolist(), "radius_m": arm.radius,
+                                                             "height_m": arm.height},
+                            "outside_ids": list(range(n_in + 1, n_in + n_out + 1))}
     gt = SceneGT(tuple(objects), mix, int(seed), int(index), None if target_idx is None else target_idx + 1, extra)
-    scene = Scene(out.rgb, out.depth, cam, out.mask, gt, name=f"scene_{index:06d}")
+    scene = Scene(out.rgb, out.depth, cam, out.mask, gt, name=f"scene_{index:06d}", workspace=workspace)
     return scene, meshes

@@ -69,16 +69,19 @@ def _atomic_write_json(path: Path, data: dict):
     os.replace(tmp, path)
 
 
-def _identity(seed: int, mix, catalogue_path: Path, camera: str = "stand") -> dict:
+def _identity(seed: int, mix, catalogue_path: Path, camera: str = "stand", clutter: bool = False) -> dict:
     ident = {"seed": int(seed), "mix": dict(mix),
              "catalogue_sha256": hashlib.sha256(Path(catalogue_path).read_bytes()).hexdigest()}
     if camera != "stand":                              # folders of the default pose read as before
         ident["camera"] = camera
+    if clutter:
+        ident["clutter"] = True
     return ident
 
 
 def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_path=None,
-              progress: bool = True, limit: int | None = None, camera: str = "stand") -> SynthReport:
+              progress: bool = True, limit: int | None = None, camera: str = "stand",
+              clutter: bool = False) -> SynthReport:
     """Generate scenes ``0 .. scenes-1`` into ``out``; existing complete scenes are kept.
 
     Raises ``ConfigError`` if ``out`` already holds scenes made with another seed, mix or
@@ -96,10 +99,11 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     catalogue_path = Path(catalogue_path) if catalogue_path else DEFAULT_CATALOGUE
     catalogue = load_catalogue(catalogue_path)
     try:
-        cfg = SynthConfig(mix=tuple(mix), camera_pose=camera) if mix else SynthConfig(camera_pose=camera)
+        kw = {"mix": tuple(mix)} if mix else {}
+        cfg = SynthConfig(camera_pose=camera, clutter=bool(clutter), **kw)
     except ValueError as e:
         raise ConfigError(f"--camera / --mix: {e}") from None
-    ident = _identity(seed, cfg.mix, catalogue_path, cfg.camera_pose)
+    ident = _identity(seed, cfg.mix, catalogue_path, cfg.camera_pose, cfg.clutter)
     out.mkdir(parents=True, exist_ok=True)
     man_path = out / MANIFEST
     manifest = {}
@@ -110,7 +114,7 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
             manifest = load_json_file(man_path)
         except ConfigError as e:
             raise ConfigError(f"corrupt manifest: {e}; move the folder aside or delete {MANIFEST}") from None
-        old = {k: manifest.get(k) for k in set(ident) | ({"camera"} & set(manifest))}
+        old = {k: manifest.get(k) for k in set(ident) | ({"camera", "clutter"} & set(manifest))}
         if old != ident:
             diff = [k for k in old if old.get(k) != ident.get(k)]
             raise ConfigError(f"{out} holds scenes made with other settings ({', '.join(diff)}: "

@@ -17,4 +17,6 @@ def synth_config_of(src: dict):
         kw["multi_objects"] = tuple(int(x) for x in src["multi_objects"])
     if src.get("camera"):
         kw["camera_pose"] = str(src["camera"])
+    if src.get("clutter"):
+        kw["clutter"] = True
     return SynthConfig(**kw)
