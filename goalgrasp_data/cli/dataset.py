@@ -6,6 +6,7 @@ import click
 
 from goalgrasp_data.cli._common import (EXIT_PARTIAL, Echo, fail, json_option, print_json, quiet_option,
                                         refuse_existing, report_damaged)
+from goalgrasp_data.cli.plane import workspace_option
 from goalgrasp_data.errors import GGDataError
 
 
@@ -19,8 +20,9 @@ from goalgrasp_data.errors import GGDataError
               help="local: a process pool on this machine; ray: Ray tasks (pip install 'goalgrasp-data[ray]').")
 @click.option("--ray-address", default=None, help="Connect to this Ray cluster instead of starting a local one.")
 @click.option("--limit", type=click.IntRange(min=0), default=None, help="Build at most N missing scenes, then stop.")
+@workspace_option
 @quiet_option
-def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quiet):
+def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, workspace, quiet):
     """Build the HDF5 dataset of a pipeline: scenes, 3D boxes and dense grasp labels.
 
     Rerunning the same command after an interruption (even kill -9) resumes and ends with
@@ -33,12 +35,15 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
     Example:
       gg-data build-dataset --pipeline smoke --out smoke_ds
       gg-data build-dataset --pipeline pipelines/tabletop-1000.yaml --out tabletop-1000 --workers 2
+      gg-data build-dataset --pipeline mine.yaml --out mine_ds --workspace table_only.json
     """
-    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.pipeline import load_pipeline, with_workspace
     from goalgrasp_data.dataset.runner import build_dataset
 
     try:
         p = load_pipeline(pipeline)
+        if workspace is not None:                  # wins over the pipeline's workspace: key
+            p = with_workspace(p, workspace)
         rep = build_dataset(p, out, workers=workers, executor=executor, limit=limit, progress=not quiet,
                             ray_address=ray_address)
     except GGDataError as e:

@@ -53,9 +53,13 @@ def parse_crop(text: str | None):
 @click.option("--overwrite", is_flag=True, help="With --write: replace a table_from_cam the capture already has.")
 @click.option("--crop", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
               help="Workspace crop for the fit: only depth points inside this camera-frame box (metres) count.")
+@click.option("--workspace", "workspace", default=None, metavar="FILE|none", callback=_check_workspace,
+              help="Workspace for the fit (a workspace.json or mask PNG; default the capture's own): only depth "
+                   "pixels inside its mask count. Its crop box is in the table frame, which is what is being "
+                   "fitted, so it is not used here (use --crop).")
 @click.option("--seed", type=int, default=0, show_default=True, help="RANSAC seed.")
 @json_option
-def plane_cmd(capture, out, write, overwrite, crop, seed, as_json):
+def plane_cmd(capture, out, write, overwrite, crop, workspace, seed, as_json):
     """Fit the table plane of a capture from its depth, show the fit, and optionally keep it.
 
     The table is the supporting plane among the large planes of the depth image: the camera is
@@ -76,6 +80,7 @@ def plane_cmd(capture, out, write, overwrite, crop, seed, as_json):
     from goalgrasp_data.geometry.pointcloud import backproject
     from goalgrasp_data.scene.capture_io import read_capture
     from goalgrasp_data.scene.plane_view import camera_height, plane_picture, write_table_into_capture
+    from goalgrasp_data.scene.workspace import resolve_workspace
 
     box = parse_crop(crop)
     try:
@@ -84,6 +89,10 @@ def plane_cmd(capture, out, write, overwrite, crop, seed, as_json):
             raise GGDataError(f"{capture}/camera.json already holds a table_from_cam; pass --overwrite to "
                               "replace it with the fit")
         pts, pix = backproject(scene.depth, scene.camera.K, stride=2)
+        ws = resolve_workspace(scene, workspace)
+        if ws is not None and ws.mask is not None:           # the mask's pixels only
+            keep = ws.mask[pix[:, 1], pix[:, 0]]
+            pts, pix = pts[keep], pix[keep]
         T, best, cands = estimate_table_plane(pts, np.random.default_rng(seed), crop=box)
     except GGDataError as e:
         fail(e)
@@ -93,7 +102,8 @@ def plane_cmd(capture, out, write, overwrite, crop, seed, as_json):
            "optical_axis_onto_plane_deg": best.facing_deg, "planes_seen": len(cands),
            "angle_to_capture_table_deg": None if given is None else
            float(np.rad2deg(np.arccos(np.clip(T[2, :3] @ given[2, :3], -1.0, 1.0)))),
-           "written": None, "picture": out}
+           "written": None, "picture": out,
+           "workspace_mask": bool(ws is not None and ws.mask is not None)}
     try:
         if out:
             inl = np.zeros(scene.depth.shape, dtype=bool)

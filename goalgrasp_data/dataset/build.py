@@ -9,6 +9,7 @@ records. Heavy state (catalogue, RCV model) is built once per process (``Worker`
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 import zlib
 from dataclasses import dataclass
@@ -74,6 +75,8 @@ class Worker:
         self.shape_of = {n: str(self.catalogue[n].shape_class) for n in self.catalogue.names()}
         self._model = None
         self._synth_cfg = None
+        #: the pipeline's workspace (None: each scene's own; "none": no workspace)
+        self.workspace = self.p.workspace()
 
     def relative(self, text: str) -> str:
         """A message with this machine's folders cut off (the manifest holds no absolute paths)."""
@@ -132,7 +135,8 @@ class Worker:
     def process(self, item: Item) -> SceneRecord:
         """Build one scene's record. Raises ``GGDataError`` / ``ValueError`` for a bad scene."""
         from goalgrasp_data.grasp.scene import scene_grasps
-        from goalgrasp_data.grasp.sources import objects_from_scene
+        from goalgrasp_data.grasp.workspace import grasps_in_workspace, objects_in_workspace
+        from goalgrasp_data.scene.workspace import resolve_workspace
         from goalgrasp_data.synth.templates import template_seconds
 
         t = {}
@@ -143,8 +147,9 @@ class Worker:
         t["templates_s"] = template_seconds() - tpl0            # part of scene_s: templates built or loaded
         t0 = time.perf_counter()
         src = self.p.boxes
-        objects, T, skipped = objects_from_scene(scene, src, self.model if src == "rcv" else None,
-                                                 self._boxes_file(item), self.catalogue.names())
+        ws = resolve_workspace(scene, None, self.workspace)       # the pipeline's, else the scene's own
+        objects, T, skipped = objects_in_workspace(scene, ws, src, self.model if src == "rcv" else None,
+                                                   self._boxes_file(item), self.catalogue.names())
         scene = _with_table(scene, T)
         t["boxes_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -153,6 +158,7 @@ class Worker:
 
         obs = observation_from_scene(scene, T) if self.cfg.observed_filters else None
         res = scene_grasps(objects, T, self.catalogue, self.gripper, self.cfg, seed=gseed, observation=obs)
+        res, n_out = grasps_in_workspace(res, ws, T, scene.camera.K)
         keep = None if self.p.store["rejected"] else res.grasps.extra["filter_bits"] == 0
         t["grasps_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -171,7 +177,9 @@ class Worker:
                  "source": "synth" if self.p.source["kind"] == "synth" else "capture",
                  "seed": scene_seed, "mix": (gt.mix or "") if gt else "", "box_source": src, "split": split,
                  "target_id": int(gt.target_id) if gt is not None and gt.target_id is not None else -1,
-                 "skipped_detections": "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items()))}
+                 "skipped_detections": "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items())),
+                 "workspace": "" if ws is None else json.dumps(dict(ws.to_record(), grasps_removed=n_out),
+                                                               sort_keys=True)}
         if self.p.raw.get("sim_verify") is not None and self.p.source["kind"] == "synth":
             t0 = time.perf_counter()
             arrays["grasps/sim/outcome"] = self._sim_verify(arrays)

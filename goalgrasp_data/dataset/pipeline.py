@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.errors import ConfigError, GGDataError
 from goalgrasp_data.resources import data_dir
 from goalgrasp_data.schemas import validate_json
 
@@ -48,6 +48,19 @@ class Pipeline:
     def source(self) -> dict:
         return self.raw["source"]
 
+    def workspace(self):
+        """The pipeline's ``workspace:`` (``scene.workspace``): None (absent: each scene's own),
+        ``"none"``, or a ``Workspace`` read from its file or inline mapping (paths relative to the
+        pipeline file)."""
+        w = self.raw.get("workspace")
+        if w is None or w == "none":
+            return w
+        from goalgrasp_data.scene.workspace import read_workspace, workspace_from_dict
+
+        if isinstance(w, dict):
+            return workspace_from_dict(w, self.base / ((self.path.name if self.path else "pipeline") + ":workspace"))
+        return read_workspace(self.resolve(w))
+
     @property
     def boxes(self) -> str:
         return self.raw.get("boxes", "rcv")
@@ -70,12 +83,15 @@ class Pipeline:
 
     def identity(self) -> dict:
         """What defines the dataset's content: the normalised config and the hashes of the files it
-        names (grasp config, catalogue, RCV model manifest). A resume must match it exactly."""
+        names (grasp config, catalogue, RCV model manifest, the workspace's box and mask). A resume must match it exactly."""
         files = {}
         for key, p in (("grasp_config", self.resolve(self.raw.get("grasp_config"))),
                        ("catalogue", self.resolve(self.source.get("catalogue")))):
             if p is not None and p.is_file():
                 files[key] = hashlib.sha256(p.read_bytes()).hexdigest()
+        ws = self.workspace()
+        if ws is not None and ws != "none":                  # its content (box, mask), not its file name
+            files["workspace"] = hashlib.sha256(json.dumps(ws.to_record(), sort_keys=True).encode()).hexdigest()
         cfg = {k: v for k, v in self.raw.items() if k != "description"}
         return {"config": cfg, "files": files}
 
@@ -121,6 +137,11 @@ def pipeline_from_dict(raw: dict, base: str | Path, where: str = "pipeline") -> 
     for key, q in (("source.catalogue", p.resolve(src.get("catalogue"))), ("model", p.resolve(raw.get("model")))):
         if q is not None and not q.exists():
             raise ConfigError(f"{where}: {key}: {q.name!r} not found; paths are relative to the pipeline file")
+    if raw.get("workspace") is not None:
+        try:
+            p.workspace()
+        except GGDataError as e:
+            raise ConfigError(f"{where}: workspace: {e}") from None
     if src["kind"] == "captures":
         q = p.resolve(src["path"])
         if not q.is_dir():
@@ -143,6 +164,16 @@ def load_pipeline(path: str | Path) -> Pipeline:
     raw = load_yaml_file(path)
     p = pipeline_from_dict(raw, path.resolve().parent, where=str(path))
     return Pipeline(p.raw, p.base, path, p.store, p.splits)
+
+
+def with_workspace(p: Pipeline, workspace: str) -> Pipeline:
+    """``p`` with its ``workspace:`` replaced by ``workspace`` (``--workspace FILE|none``), the file
+    stored relative to the pipeline's folder (a dataset holds no absolute paths)."""
+    import os
+
+    value = workspace if workspace == "none" else os.path.relpath(Path(workspace).resolve(), p.base)
+    q = pipeline_from_dict(dict(p.raw, workspace=value), p.base, where=f"--workspace {workspace}")
+    return Pipeline(q.raw, q.base, p.path, q.store, q.splits)
 
 
 def _is_pipeline(p: Path) -> bool:

@@ -171,6 +171,8 @@ def workspace_from_dict(d, path, size: tuple[int, int] | None = None) -> Workspa
         lo, hi = _box_from(d["box_table"], path)          # first: its messages name the coordinate
     else:
         lo = hi = None
+    if lo is None and not d.get("mask"):
+        raise CaptureError(path, "a workspace needs box_table (table frame, metres) and/or mask (a PNG beside it)")
     problems = validate_json(d, "capture/workspace.v1")
     if problems:
         raise CaptureError(path, "does not match schema capture/workspace.v1: " + "; ".join(problems))
@@ -178,8 +180,6 @@ def workspace_from_dict(d, path, size: tuple[int, int] | None = None) -> Workspa
     if d.get("mask"):
         mp = Path(d["mask"])
         mask = read_mask(mp if mp.is_absolute() else path.parent / mp, size)
-    if lo is None and mask is None:
-        raise CaptureError(path, "a workspace needs box_table (table frame, metres) and/or mask (a PNG beside it)")
     return Workspace(lo, hi, mask, str(path))
 
 
