@@ -156,3 +156,14 @@ def report_damaged(damaged: dict, what: str) -> None:
     click.echo(f"{len(damaged)} damaged or unreadable scenes left out of the {what}: "
                f"{', '.join(sorted(damaged))}", err=True)
     sys.exit(EXIT_PARTIAL)
+
+
+CATALOGUE_HELP = ("Catalogue YAML of the object classes: each class's shape class, grasp parameters and size "
+                  "range (docs/catalogue.md; e.g. pipelines/examples/my_objects.yaml). Default: "
+                  "pipelines/categories.yaml, the synthetic categories.")
+
+
+def catalogue_option(f):
+    """``--catalogue FILE``: the class catalogue (``synth.catalogue.load_catalogue``; None: the default)."""
+    return click.option("--catalogue", "catalogue_file", type=click.Path(dir_okay=False, exists=True), default=None,
+                        help=CATALOGUE_HELP)(f)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import (EXIT_PARTIAL, Echo, fail, json_option, print_json, quiet_option,
-                                        refuse_existing, report_damaged)
+from goalgrasp_data.cli._common import (EXIT_PARTIAL, Echo, catalogue_option, fail, json_option, print_json,
+                                        quiet_option, refuse_existing, report_damaged)
 from goalgrasp_data.errors import GGDataError
 
 
@@ -19,8 +19,9 @@ from goalgrasp_data.errors import GGDataError
               help="local: a process pool on this machine; ray: Ray tasks (pip install 'goalgrasp-data[ray]').")
 @click.option("--ray-address", default=None, help="Connect to this Ray cluster instead of starting a local one.")
 @click.option("--limit", type=click.IntRange(min=0), default=None, help="Build at most N missing scenes, then stop.")
+@catalogue_option
 @quiet_option
-def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quiet):
+def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, catalogue_file, quiet):
     """Build the HDF5 dataset of a pipeline: scenes, 3D boxes and dense grasp labels.
 
     Rerunning the same command after an interruption (even kill -9) resumes and ends with
@@ -33,12 +34,18 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, quie
     Example:
       gg-data build-dataset --pipeline smoke --out smoke_ds
       gg-data build-dataset --pipeline pipelines/tabletop-1000.yaml --out tabletop-1000 --workers 2
+      gg-data build-dataset --pipeline my_captures.yaml --catalogue my_objects.yaml --out my_ds
+
+    --catalogue wins over the pipeline's source.catalogue (which wins over the default); the
+    dataset records the catalogue it was built with (root attribute catalogue).
     """
-    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.pipeline import load_pipeline, with_catalogue
     from goalgrasp_data.dataset.runner import build_dataset
 
     try:
         p = load_pipeline(pipeline)
+        if catalogue_file is not None:
+            p = with_catalogue(p, catalogue_file)
         rep = build_dataset(p, out, workers=workers, executor=executor, limit=limit, progress=not quiet,
                             ray_address=ray_address)
     except GGDataError as e:
@@ -121,6 +128,9 @@ def info_cmd(dataset, as_json):
     echo("mix     " + ", ".join(f"{k} {v}" for k, v in info["mix"].items()))
     echo(f"objects {info['objects']} detected, per shape class: "
          + ", ".join(f"{k} {v}" for k, v in info["objects_per_shape_class"].items()))
+    cat = info.get("catalogue")
+    if cat and "classes" in cat:
+        echo(f"catalogue {len(cat['classes'])} classes, sha256 {str(cat['sha256'])[:12]}: " + ", ".join(cat["classes"]))
     echo(f"{'category':<16}{'detected':>9}{'ground truth':>14}")
     cats = sorted(set(info["objects_per_category"]) | set(info["gt_objects_per_category"]))
     for c in cats:

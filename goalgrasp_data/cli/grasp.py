@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, json_or_out, json_or_out_option,
-                                        print_json, quiet_option, scene_dirs, write_json_atomic)
+from goalgrasp_data.cli._common import (Echo, catalogue_option, deprecated_option, fail, from_deprecated, json_or_out,
+                                        json_or_out_option, print_json, quiet_option, scene_dirs, write_json_atomic)
 from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP
 from goalgrasp_data.errors import GGDataError
 
@@ -28,8 +28,9 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
               help=GRASP_CONFIG_HELP)
 @click.option("--table-from-cam", "table_file", type=click.Path(dir_okay=False, exists=True), default=None,
               help=TABLE_FROM_CAM_HELP)
+@catalogue_option
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
-def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, table_file):
+def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, table_file, catalogue_file):
     """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
 
     Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
@@ -42,6 +43,10 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
       gg-data grasps scenes/scene_000003 --boxes gt --target mug --out mug.npz
       gg-data rcv detect captures/desk --out boxes.json     # detect once, fix boxes.json by hand
       gg-data grasps captures/desk --boxes boxes.json --out grasps.npz
+      gg-data grasps captures/desk --boxes boxes.json --catalogue my_objects.yaml --out grasps.npz
+
+    Each box's class names its catalogue entry (--catalogue), whose shape class picks the grasp
+    generator and whose grasp parameters it takes.
     """
     from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
     from goalgrasp_data.grasp.scene import scene_grasps
@@ -55,9 +60,10 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
     try:
         gripper, cfg = load_grasp_config(grasp_config)
         scene = with_given_table(read_capture(scene_dir), table_file)
-        catalogue = load_catalogue()
+        catalogue = load_catalogue(catalogue_file)
         source, boxes_file = _box_source(boxes, scene_dir)
-        objects, table_from_cam, skipped = objects_from_scene(scene, source, model_dir, boxes_file, catalogue.names(),
+        model = _rcv_model(model_dir, catalogue) if source == "rcv" else model_dir
+        objects, table_from_cam, skipped = objects_from_scene(scene, source, model, boxes_file, catalogue.names(),
                                                               target=target)
         from goalgrasp_data.grasp.observed import observation_from_scene
 
@@ -78,6 +84,16 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
     if source in ("labels", "file"):
         echo(f"boxes from {boxes_file}")
     echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")
+
+
+def _rcv_model(model_dir, catalogue):
+    """The RCV model of ``model_dir`` (None: the shipped one) checked against ``catalogue``, whose
+    size ranges it takes (``RCVModel.use_catalogue``)."""
+    from goalgrasp_data.rcv.detect import RCVModel
+
+    model = RCVModel(model_dir)
+    model.use_catalogue(catalogue)
+    return model
 
 
 def _box_source(boxes: str, scene_dir) -> tuple[str, object]:
@@ -115,9 +131,10 @@ def _fmt(x):
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N scenes.")
 @click.option("--grasp-config", "grasp_config", type=click.Path(dir_okay=False, exists=True), default=None,
               help=GRASP_CONFIG_HELP)
+@catalogue_option
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
 @quiet_option
-def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_config, quiet):
+def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_config, catalogue_file, quiet):
     """Score grasps on synthetic scenes with the paper's Table I protocol.
 
     Top-5 grasps per object, mean of M x beta, with beta the analytic success on the true meshes
@@ -143,7 +160,8 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
     dirs = scene_dirs(scenes_dir, limit)
     try:
         gripper, cfg = load_grasp_config(grasp_config)
-        catalogue = load_catalogue()
+        catalogue = load_catalogue(catalogue_file)
+        model = _rcv_model(None, catalogue) if boxes == "rcv" and not grasps_dir else None
     except GGDataError as e:
         fail(e)
     records, extras, failed = [], [], {}
@@ -153,7 +171,7 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
             cands = [Path(grasps_dir) / f"{d.name}{s}" for s in (".npy", ".npz")]
             ext = next((c for c in cands if c.is_file()), cands[0])
         try:
-            r, e = evaluate_scene(d, catalogue, gripper, cfg, boxes, ext)
+            r, e = evaluate_scene(d, catalogue, gripper, cfg, boxes, ext, model=model)
             records += r
             extras.append(e)
         except (GGDataError, ValueError) as err:

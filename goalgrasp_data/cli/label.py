@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import Echo, fail, refuse_existing
+from goalgrasp_data.cli._common import Echo, catalogue_option, fail, refuse_existing
 from goalgrasp_data.errors import GGDataError
 
 
@@ -26,7 +26,9 @@ from goalgrasp_data.errors import GGDataError
               help="Most objects one image may hold; a save or import beyond gets HTTP 413.")
 @click.option("--model-threads", type=click.IntRange(0, 256), default=1, show_default=True,
               help="torch threads of the model thread (0: torch's default). 1 is fastest on a busy 2-core machine.")
-def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_body_mb, max_objects, model_threads):
+@catalogue_option
+def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_body_mb, max_objects, model_threads,
+              catalogue_file):
     """Label 2D boxes in the browser: RGB image, then the top and side projections of each box's
     frustum, level by level (the paper's Sec. IV). Writes CAPTURE/labels.json, which
     `gg-data rcv labels` turns into RCV training sets.
@@ -34,12 +36,18 @@ def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_b
     \b
     Example:
       gg-data label captures/            # then open http://127.0.0.1:8765
+      gg-data label captures/ --catalogue my_objects.yaml    # your own classes
       gg-data rcv labels captures/ --out labels && gg-data rcv train labels --out model
+
+    The class picker lists the catalogue's classes (--catalogue); pre-labels need a model whose
+    classes are all among them.
     """
     from goalgrasp_data.label.app import create_app, load_keys
+    from goalgrasp_data.synth.catalogue import load_catalogue
 
     try:
-        app = create_app(captures_dir, model_dir, load_keys(keys_file), host=host, allow_hosts=allow_hosts,
+        classes = load_catalogue(catalogue_file).names()
+        app = create_app(captures_dir, model_dir, load_keys(keys_file), classes, host=host, allow_hosts=allow_hosts,
                          max_body_bytes=int(max_body_mb * 1e6), max_objects=max_objects, preload_model=True,
                          model_threads=model_threads)
     except GGDataError as e:
@@ -60,7 +68,8 @@ def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_b
 @click.option("--include", type=click.Choice(["done", "all"]), default="done", show_default=True,
               help="done: the images marked done (key r); all: also images with boxes that are not done yet.")
 @click.option("--overwrite", is_flag=True, help="Write over an existing --out.")
-def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite):
+@catalogue_option
+def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, catalogue_file):
     """Export the RGB labels as a YOLO dataset (ultralytics data.yaml layout) or a COCO file.
     Both take the same images: those marked done, unless --include all. A capture that cannot be
     read is skipped with a warning; the others are exported.
@@ -84,7 +93,7 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite):
             raise GGDataError(f"{captures_dir}: no captures (sub-folders with camera.json) to export; "
                               "give the folder that holds the capture folders")
         docs, bad = store.read_all()
-        classes = load_catalogue().names()
+        classes = load_catalogue(catalogue_file).names()
         docs = export_docs(docs, include)
         if fmt == "yolo":
             c = interchange.export_yolo(store, docs, classes, out, val_fraction)
@@ -105,7 +114,8 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite):
 @click.argument("source", type=click.Path(exists=True))
 @click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True,
               help="yolo: a folder with data.yaml and labels/*.txt; coco: a .json file.")
-def label_import_cmd(captures_dir, source, fmt):
+@catalogue_option
+def label_import_cmd(captures_dir, source, fmt, catalogue_file):
     """Bring in RGB boxes labelled elsewhere (CVAT, Label Studio, X-AnyLabeling): YOLO or COCO.
     Images match captures by name (<capture>.png or <capture>/rgb.png); boxes already on an image
     (same class, IoU >= 0.7) are skipped; the rest are added without cross-view levels.
@@ -122,7 +132,7 @@ def label_import_cmd(captures_dir, source, fmt):
 
     try:
         store = LabelStore(captures_dir)
-        classes = load_catalogue().names()
+        classes = load_catalogue(catalogue_file).names()
         if fmt == "yolo":
             if not Path(source).is_dir():
                 raise GGDataError(f"{source}: a YOLO import is a folder with data.yaml and labels/")

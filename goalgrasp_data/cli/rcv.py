@@ -6,6 +6,7 @@ import click
 
 from goalgrasp_data.cli._common import (Echo, fail, json_option, json_or_out, json_or_out_option, print_json,
                                         scene_dirs, write_json_atomic)
+from goalgrasp_data.cli._common import catalogue_option
 from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP
 from goalgrasp_data.errors import GGDataError
 
@@ -127,23 +128,31 @@ def rcv_convert_cmd(model_dir, out, trusted):
 @click.option("--conf", type=float, default=None, help="Front-view detection threshold (default: the model's).")
 @click.option("--table-from-cam", "table_file", type=click.Path(dir_okay=False, exists=True), default=None,
               help=TABLE_FROM_CAM_HELP)
+@catalogue_option
 @json_option
-def rcv_detect_cmd(capture, model_dir, out, conf, table_file, as_json):
+def rcv_detect_cmd(capture, model_dir, out, conf, table_file, catalogue_file, as_json):
     """3D boxes of the objects in one capture (recursive cross-view inference).
+
+    The model must fit the catalogue (--catalogue): the one recorded in its folder at training,
+    or (a model without that record) one holding all its classes. A class's box_size_m range in
+    the catalogue replaces its training labels' sizes in the class vote.
 
     \b
     Example:
       gg-data rcv detect scenes/scene_000003 --out boxes.json
+      gg-data rcv detect captures/desk --model my_model --catalogue my_objects.yaml --out boxes.json
     """
     from goalgrasp_data.rcv.detect import RCVModel, detect_scene, detections_to_json
     from goalgrasp_data.scene.capture_io import read_capture
     from goalgrasp_data.scene.plane_view import with_given_table
     from goalgrasp_data.scene.points import table_from_cam_of
+    from goalgrasp_data.synth.catalogue import load_catalogue
 
     try:
         scene = with_given_table(read_capture(capture), table_file)
         T = table_from_cam_of(scene)
         model = RCVModel(model_dir)
+        model.use_catalogue(load_catalogue(catalogue_file))
         dets = detect_scene(scene, model, T, conf=conf)
     except (GGDataError, ValueError) as e:
         fail(e)

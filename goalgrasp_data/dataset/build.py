@@ -90,7 +90,7 @@ class Worker:
             from goalgrasp_data.rcv.detect import RCVModel
 
             self._model = RCVModel(self.p.resolve(self.p.raw.get("model")))
-            self._model.check_classes(self.catalogue.names())
+            self._model.use_catalogue(self.catalogue)
         return self._model
 
     def synth_config(self):

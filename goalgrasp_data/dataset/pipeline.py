@@ -129,6 +129,21 @@ def pipeline_from_dict(raw: dict, base: str | Path, where: str = "pipeline") -> 
     return p
 
 
+def with_catalogue(p: Pipeline, catalogue: str | Path) -> Pipeline:
+    """``p`` with ``source.catalogue`` replaced by the file ``catalogue`` (``build-dataset
+    --catalogue``: the command line wins over the pipeline file). The path is stored relative to
+    the pipeline's folder (a dataset records no absolute paths); the catalogue's sha256 joins the
+    identity, so a resume with another catalogue is refused."""
+    import os
+
+    q = Path(catalogue)
+    if not q.is_file():
+        raise ConfigError(f"--catalogue {catalogue}: file not found")
+    raw = dict(p.raw, source=dict(p.source, catalogue=os.path.relpath(q.resolve(), Path(p.base).resolve())))
+    q = pipeline_from_dict(raw, p.base, str(p.path or "pipeline"))
+    return Pipeline(q.raw, q.base, p.path, q.store, q.splits)
+
+
 def load_pipeline(path: str | Path) -> Pipeline:
     """Read (``config_io.load_yaml_file``: bounded, aliases capped) and validate ``path`` (YAML).
     A bare name like ``smoke`` means ``pipelines/smoke.yaml``."""

@@ -142,6 +142,18 @@ class DatasetReader:
             return {}
         return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
 
+    def catalogue(self) -> dict | None:
+        """The record (``synth.catalogue.Catalogue.record()``: classes, shape classes, sha256) of
+        the catalogue the dataset was built with (root attribute ``catalogue``), or None for a
+        dataset built before it was recorded."""
+        v = self.root_attrs.get("catalogue")
+        if v is None:
+            return None
+        try:
+            return json.loads(v)
+        except ValueError as e:
+            raise DatasetError(f"{self.root}: root attribute catalogue is not JSON ({e})") from None
+
     def categories(self) -> list[str]:
         f = self._first_shard()
         if f is None:
@@ -157,6 +169,32 @@ class DatasetReader:
         d = dict(self.__dict__)
         d["_files"] = {}
         return d
+
+
+def _check_catalogue_attr(f, name: str) -> list[str]:
+    """Problems of a shard's root attribute ``catalogue`` (a ``Catalogue.record()``): its classes
+    and shape classes must be the shard's ``categories/name`` / ``shape_class`` (class-id order)
+    and its sha256 theirs. A shard without it (built before it was recorded) is not a problem."""
+    import hashlib
+
+    if "catalogue" not in f.attrs:
+        return []
+    try:
+        rec = json.loads(f.attrs["catalogue"])
+        classes, shapes = list(rec["classes"]), dict(rec["shape_classes"])
+    except (ValueError, KeyError, TypeError) as e:
+        return [f"{name}: root attribute catalogue is not a catalogue record ({type(e).__name__}: {e})"]
+    out = []
+    names = [c.decode() for c in f["categories/name"][()]] if "categories/name" in f else []
+    sc = [c.decode() for c in f["categories/shape_class"][()]] if "categories/shape_class" in f else []
+    if classes != names or [shapes.get(c) for c in classes] != sc:
+        out.append(f"{name}: root attribute catalogue (classes {classes}) disagrees with categories/name {names} "
+                   "and categories/shape_class")
+    h = hashlib.sha256(json.dumps({"classes": classes, "shape_classes": shapes}, sort_keys=True).encode()).hexdigest()
+    if rec.get("sha256") != h:
+        out.append(f"{name}: root attribute catalogue's sha256 is not that of its classes and shape classes "
+                   "(edited after the build)")
+    return out
 
 
 def validate_dataset(root: str | Path) -> list[str]:
@@ -189,6 +227,7 @@ def validate_dataset(root: str | Path) -> list[str]:
             if have != want:
                 out.append(f"{path.name}: holds scenes {sorted(have - want)[:5]} not in the manifest and lacks "
                            f"{sorted(want - have)[:5]} (an interrupted build: rerun it)")
+            out += _check_catalogue_attr(f, path.name)
             if SHARD_RECORD in f:
                 rec = json.loads(bytes(f[SHARD_RECORD][()]).decode())
                 if rec.get("shard", {}).get("scenes") != entry["scenes"] or any(
@@ -297,6 +336,7 @@ def dataset_info(root: str | Path) -> dict:
         "failures": dict(sorted(failed.items())),
         "failure_reasons": dict(Counter(_reason_kind(v) for v in failed.values()).most_common()),
         "unreadable": dict(sorted(unreadable.items())),
+        "catalogue": _catalogue_info(r),
     }
     if succ:
         s, a = np.sum(succ, axis=0)
@@ -309,6 +349,15 @@ def dataset_info(root: str | Path) -> dict:
         info["note"] = f"{len(staged)} scenes are staged but not packed: the build was interrupted; rerun it"
     r.close()
     return info
+
+
+def _catalogue_info(r) -> dict | None:
+    """What ``info`` says of the catalogue the dataset was built with: classes, shape classes, sha256."""
+    try:
+        rec = r.catalogue()
+    except DatasetError as e:
+        return {"error": str(e)}
+    return None if rec is None else {k: rec.get(k) for k in ("classes", "shape_classes", "sha256")}
 
 
 def _scene_counts(g):

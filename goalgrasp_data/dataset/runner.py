@@ -52,20 +52,22 @@ def _root_attrs(p: Pipeline) -> tuple[dict, list[tuple[str, str]]]:
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     cat = load_catalogue(p.resolve(p.source.get("catalogue")))
+    if p.source["kind"] == "synth":
+        cat.require_meshes("a pipeline with a synthetic source (source.kind: synth)")
     gripper, cfg = load_grasp_config(p.resolve(p.raw.get("grasp_config")))
     rcv = None
     if p.boxes == "rcv":
         from goalgrasp_data.rcv.detect import RCVModel
 
         m = RCVModel(p.resolve(p.raw.get("model")))
-        m.check_classes(cat.names())
+        m.use_catalogue(cat)
         rcv = {k: m.manifest.get(k) for k in ("classes", "detect_conf", "views", "recipe") if k in m.manifest}
     attrs = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
              "pipeline": config_json(p), "identity": json.dumps(p.identity(), sort_keys=True),
              "seed": p.seed, "gripper": json.dumps(gripper.to_dict(), sort_keys=True),
              "grasp_config": json.dumps(asdict(cfg), sort_keys=True), "grasp_kinds": json.dumps(list(KINDS)),
              "filter_bits": json.dumps({str(k): v for k, v in FILTER_NAMES.items()}),
-             "rcv_model": json.dumps(rcv, sort_keys=True)}
+             "rcv_model": json.dumps(rcv, sort_keys=True), "catalogue": json.dumps(cat.record(), sort_keys=True)}
     if p.raw.get("sim_verify") is not None:
         from goalgrasp_data.physics.sim import OUTCOMES, SimConfig
 

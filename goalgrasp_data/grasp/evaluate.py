@@ -168,12 +168,13 @@ def origin_offset(grasps_cam: GraspSet, scene, table_from_cam, gripper=None, max
 
 
 def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt", external: Path | None = None,
-                   seed: int = 0) -> tuple[list[ObjectRecord], dict]:
-    """Records per object of one synthetic scene, plus counts of unassigned external grasps."""
+                   seed: int = 0, model=None) -> tuple[list[ObjectRecord], dict]:
+    """Records per object of one synthetic scene, plus counts of unassigned external grasps.
+    ``model``: the ``RCVModel`` for ``source`` rcv (None: the shipped one, loaded here)."""
     from goalgrasp_data.scene.capture_io import read_capture
 
     scene = read_capture(scene_dir)
-    objects, table_from_cam, skipped = objects_from_scene(scene, source)
+    objects, table_from_cam, skipped = objects_from_scene(scene, source, model)
     meshes = load_scene_meshes(scene_dir, scene)
     index_of = {o.object_id: i for i, o in enumerate(scene.gt.objects)}
     cam_from_table = invert_rigid(table_from_cam)

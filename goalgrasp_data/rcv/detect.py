@@ -100,13 +100,41 @@ class RCVModel:
         self.detect_conf = float(self.manifest.get("detect_conf", 0.25))
         #: per-class box size statistics of the training labels (``rcv.labels.size_prior``), or {}
         self.size_prior = dict(self.manifest.get("size_prior", {}))
+        self.size_prior_source = {c: "labels" for c in self.size_prior}
         self._models = {}
 
-    def check_classes(self, catalogue_names: list[str]) -> None:
+    def check_classes(self, catalogue_names: list[str], catalogue_path=None) -> None:
+        """Refuse a catalogue that lacks some of the model's classes (a model folder without a
+        ``catalogue`` record; ``use_catalogue`` checks the record where there is one)."""
         unknown = [c for c in self.classes if c not in catalogue_names]
         if unknown:
-            raise ConfigError(f"{self.dir}: model classes {unknown} are not in the catalogue; "
-                              "add them to pipelines/categories.yaml or retrain")
+            cat = catalogue_path or "pipelines/categories.yaml"
+            raise ConfigError(f"{self.dir}: model classes {unknown} are not in the catalogue {cat}; "
+                              f"add them to {cat}, pass the catalogue the model was trained with (--catalogue), "
+                              "or retrain")
+
+    def use_catalogue(self, catalogue) -> None:
+        """Check the model against ``catalogue`` (a ``synth.catalogue.Catalogue``) and take its
+        size ranges. A model folder whose manifest records the catalogue it was trained with
+        (``catalogue``: ``Catalogue.record()``) is refused (``ConfigError`` naming the folder, the
+        file and every difference) unless the record is the same; one without a record only needs
+        its classes in the catalogue (``check_classes``). Classes are matched by name. Then the
+        catalogue's ``box_size_m`` ranges (``Catalogue.size_prior``) replace the training labels'
+        ``size_prior`` of those classes; the other classes keep the labels' prior."""
+        rec = self.manifest.get("catalogue")
+        if rec is None:
+            self.check_classes(catalogue.names(), catalogue.path)
+        else:
+            diff = catalogue_difference(rec, catalogue.record())
+            if diff:
+                raise ConfigError(
+                    f"{self.dir}: the model was trained with another catalogue than {catalogue.path or 'the one given'} "
+                    f"({'; '.join(diff)}); pass the catalogue it was trained with (--catalogue FILE), or retrain "
+                    f"the model on this one (gg-data rcv train --catalogue {catalogue.path or 'FILE'})")
+        ranges = {c: p for c, p in catalogue.size_prior().items() if c in self.classes}
+        self.size_prior = {**dict(self.manifest.get("size_prior", {})), **ranges}
+        #: per class with a prior, where it comes from: "catalogue" (box_size_m) or "labels"
+        self.size_prior_source = {c: ("catalogue" if c in ranges else "labels") for c in self.size_prior}
 
     def _model(self, view: str):
         if view not in self._models:
@@ -317,6 +345,25 @@ SIZE_SIGMA = 0.1
 #: 200 mm. Measured on 60 held-out scenes of seed 998 (objects >= 90 % visible, IoU / AP@0.25,
 #: with ``pick_pair``): 0 mm 0.720 / 0.922; 5 mm 0.724 / 0.935
 SIZE_ABS_M = 0.005
+def catalogue_difference(trained: dict, given: dict) -> list[str]:
+    """What differs between the catalogue record a model was trained with (``trained``, its
+    manifest's ``catalogue``) and ``given`` (``Catalogue.record()``): classes only in one, and
+    classes whose shape class changed. [] = the same. A malformed record is one difference."""
+    if not isinstance(trained, dict) or not isinstance(trained.get("classes"), list):
+        return ["its manifest's 'catalogue' record has no 'classes' list"]
+    a, b = set(trained["classes"]), set(given["classes"])
+    out = []
+    if a - b:
+        out.append(f"classes {sorted(a - b)} are missing from the catalogue")
+    if b - a:
+        out.append(f"classes {sorted(b - a)} are not in the model")
+    sa, sb = trained.get("shape_classes") or {}, given["shape_classes"]
+    changed = [f"{c}: {sa[c]} -> {sb[c]}" for c in sorted(a & b) if c in sa and sa[c] != sb[c]]
+    if changed:
+        out.append(f"shape classes differ ({', '.join(changed)})")
+    return out
+
+
 #: the spread of sides shorter than the class's mean is this many times wider: a box lifted from
 #: partly hidden points falls short of the object more often than it overshoots it. Measured
 #: (seed 998 / 999 / 997, IoU / AP@0.25 of objects >= 90 % visible; half hidden): 1: 0.715 / 0.928,

@@ -386,8 +386,10 @@ def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
 
     Returns the Scene (rgb, depth in metres, camera with exact ``table_from_cam``, instance mask,
     ground truth with amodal yaw boxes in the table frame and visible fractions) and its meshes
-    (``{"meshes/<id>.ply": mesh in the obj frame}``). Raises ``GGDataError`` if no layout is found.
+    (``{"meshes/<id>.ply": mesh in the obj frame}``). Raises ``GGDataError`` if no layout is found,
+    ``ConfigError`` if a category of the catalogue has no mesh (``Catalogue.require_meshes``).
     """
+    catalogue.require_meshes()
     rng = scene_rng(seed, index)
     names = [m for m, _ in cfg.mix]
     w = np.array([x for _, x in cfg.mix], dtype=float)

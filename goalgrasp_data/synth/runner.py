@@ -95,6 +95,7 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     out = Path(out)
     catalogue_path = Path(catalogue_path) if catalogue_path else DEFAULT_CATALOGUE
     catalogue = load_catalogue(catalogue_path)
+    catalogue.require_meshes("gg-data synth's scenes")
     try:
         cfg = SynthConfig(mix=tuple(mix), camera_pose=camera) if mix else SynthConfig(camera_pose=camera)
     except ValueError as e:
