@@ -185,7 +185,7 @@ def read_boxes_file(path, table_from_cam: np.ndarray, categories=None) -> tuple[
             raise CaptureError(path, f"objects[{i}] (id {oid}): category must be a class name, got {cat!r}")
         if categories is not None and cat not in categories:
             raise CaptureError(path, f"objects[{i}] (id {oid}): category {cat!r} is not in the catalogue "
-                                     f"({', '.join(categories)})")
+                                     f"({', '.join(categories)}); pass the catalogue that has it (--catalogue FILE)")
         conf = o.get("confidence", o.get("score", 1.0)) if kind == "rcv-detect" else \
             (o.get("score", 1.0) if o.get("source") == "model" else 1.0)
         if isinstance(conf, bool) or not isinstance(conf, (int, float)) or not 0.0 <= conf <= 1.0:
