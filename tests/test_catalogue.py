@@ -235,3 +235,42 @@ def test_grasps_from_a_boxes_file_with_a_user_catalogue(tmp_path):
     res = subprocess.run([str(BIN / "gg-data"), "grasps", str(cap), "--boxes", str(f), "--out", str(tmp_path / "x.npz")],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "is not in the catalogue" in res.stderr and "--catalogue" in res.stderr
+
+
+def test_dataset_records_the_catalogue_and_the_flag_wins(tmp_path):
+    """`build-dataset --catalogue` wins over the pipeline's source.catalogue; the dataset records
+    the catalogue (root attribute catalogue), `info` reports it and `validate` checks it."""
+    import h5py
+
+    from goalgrasp_data.dataset.reader import DatasetReader, validate_dataset
+
+    pipe = tmp_path / "p.yaml"
+    default = data_dir("pipelines") / "categories.yaml"
+    pipe.write_text(f"schema_version: '1.0'\nname: mine\nseed: 2\nboxes: gt\n"
+                    f"source: {{kind: synth, scenes: 2, catalogue: {default}}}\n"
+                    "store: {quality: false, images: false}\n")
+    out = tmp_path / "ds"
+    cmd = [str(BIN / "gg-data"), "build-dataset", "--pipeline", str(pipe), "--out", str(out), "--quiet"]
+    res = subprocess.run(cmd + ["--catalogue", str(MY_OBJECTS)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    mine = load_catalogue(MY_OBJECTS)
+    r = DatasetReader(out)
+    assert r.catalogue() == mine.record() and r.categories() == mine.names()
+    assert str(tmp_path) not in r.root_attrs["pipeline"]           # the override is stored relative
+    cats = {c for sid in r.scene_ids for c in r.scene(sid)[1]["gt_objects/category"].astype(str)}
+    assert cats and cats <= set(mine.names())
+    r.close()
+    assert validate_dataset(out) == []
+    info = subprocess.run([str(BIN / "gg-data"), "info", str(out), "--json"], capture_output=True, text=True)
+    assert json.loads(info.stdout)["catalogue"]["sha256"] == mine.record()["sha256"]
+    # a resume with the pipeline's own catalogue is another dataset: refused
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 2 and "other settings" in res.stderr
+    # a record edited after the build is reported
+    shard = sorted((out / "shards").glob("shard-*.h5"))[0]
+    with h5py.File(shard, "a") as f:
+        rec = json.loads(f.attrs["catalogue"])
+        rec["shape_classes"]["orange"] = "box"
+        f.attrs["catalogue"] = json.dumps(rec)
+    problems = validate_dataset(out)
+    assert any("root attribute catalogue" in p and shard.name in p for p in problems), problems

@@ -19,6 +19,10 @@ BAR_COMMANDS = {"synth", "eval-grasps", "build-dataset", "export graspnet", "rev
 #: commands that print a summary worth parsing: they offer --json (stdout holds only the JSON)
 JSON_COMMANDS = {"import", "info", "info-scenes", "validate", "eval-grasps", "rcv eval", "rcv detect", "check-xarm",
                  "plane"}
+#: commands that take --catalogue (the class catalogue YAML, README "Conventions"); "rcv labels" and
+#: "rcv train" take it too
+CATALOGUE_COMMANDS = {"synth", "label", "label-export", "label-import", "grasps", "eval-grasps", "rcv detect",
+                      "build-dataset"}
 #: option names that used to mean "write a file here" or were ambiguous, now only hidden aliases
 OLD_NAMES = {"--save", "--config", "--device"}
 
@@ -70,10 +74,19 @@ def test_command_follows_the_conventions(name):
     assert all(p.opts == ["--out"] for p in writes)
 
 
+def test_commands_that_need_classes_take_a_catalogue():
+    have = {n for n, c in LEAVES.items() if any("--catalogue" in p.opts for p in _visible(c))}
+    assert CATALOGUE_COMMANDS <= have, CATALOGUE_COMMANDS - have
+    for n in have:
+        p = next(p for p in _visible(LEAVES[n]) if "--catalogue" in p.opts)
+        assert "catalogue" in p.help.lower() and "categories.yaml" in p.help, n
+
+
 def test_readme_states_the_conventions():
     text = (REPO / "README.md").read_text()
     sec = text[text.index("## Conventions"):]
-    for word in ("--out", "--json", "--quiet", "--device", "--pipeline", "--grasp-config", "Exit codes", REMOVED_IN):
+    for word in ("--out", "--json", "--quiet", "--device", "--pipeline", "--grasp-config", "--catalogue", "Exit codes",
+                 REMOVED_IN):
         assert word in sec
 
 
