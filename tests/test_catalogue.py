@@ -235,6 +235,23 @@ def test_grasps_from_a_boxes_file_with_a_user_catalogue(tmp_path):
     res = subprocess.run([str(BIN / "gg-data"), "grasps", str(cap), "--boxes", str(f), "--out", str(tmp_path / "x.npz")],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "is not in the catalogue" in res.stderr and "--catalogue" in res.stderr
+    # a catalogue of real objects (shape classes only, no meshes) gives the same grasps
+    import yaml
+
+    bare = {"categories": {n: {"shape_class": str(mine[n].shape_class)} for n in mine.names()}}
+    (tmp_path / "bare.yaml").write_text(yaml.safe_dump(bare))
+    res = subprocess.run([str(BIN / "gg-data"), "grasps", str(cap), "--boxes", str(f), "--catalogue",
+                          str(tmp_path / "bare.yaml"), "--out", str(tmp_path / "bare.npz")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    b = np.load(tmp_path / "bare.npz")
+    assert np.array_equal(b["kind"], d["kind"]) and np.allclose(b["poses"], d["poses"])
+
+
+def test_label_refuses_a_bad_catalogue_before_serving(tmp_path):
+    p = _write(tmp_path, "  drill:\n    shape_class: hammer\n")
+    res = subprocess.run([str(BIN / "gg-data"), "label", str(tmp_path), "--catalogue", str(p), "--port", "1"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and str(p) in res.stderr and "categories.drill.shape_class" in res.stderr
 
 
 def test_dataset_records_the_catalogue_and_the_flag_wins(tmp_path):

@@ -1,0 +1,70 @@
+"""gg-data label with a user catalogue (pipelines/examples/my_objects.yaml) in a real browser
+(Debian's Chromium, headless, Playwright): the class list is the catalogue's, a number key and the
+type-to-filter picker set its classes, and labels.json holds them."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from browser import browser, chromium_path, drag, img, serve_app  # noqa: E402
+
+from goalgrasp_data.label.app import create_app  # noqa: E402
+from goalgrasp_data.rcv.labels import labels_json_from_gt  # noqa: E402
+from goalgrasp_data.resources import data_dir  # noqa: E402
+from goalgrasp_data.scene.capture_io import read_capture  # noqa: E402
+from goalgrasp_data.synth.catalogue import load_catalogue  # noqa: E402
+from goalgrasp_data.synth.runner import run_synth  # noqa: E402
+
+pytestmark = pytest.mark.slow
+if chromium_path() is None:
+    pytest.fail("Debian's chromium is needed for the browser tests: run `make system-deps` (as root) or "
+                "`sudo apt-get install chromium`", pytrace=False)
+
+MY_OBJECTS = data_dir("pipelines") / "examples" / "my_objects.yaml"
+
+
+def test_label_with_the_classes_of_a_user_catalogue(tmp_path):
+    caps = tmp_path / "caps"
+    run_synth(caps, 1, seed=5, mix=(("multi", 1.0),), catalogue_path=MY_OBJECTS, progress=False)
+    cid = "scene_000000"
+    gt = labels_json_from_gt(read_capture(caps / cid), np.random.default_rng(0))
+    (caps / cid / "gt.json").rename(tmp_path / "gt.json")          # an unlabelled capture to the tool
+    mine = load_catalogue(MY_OBJECTS).names()
+    app = create_app(caps, classes=mine)                           # what `gg-data label --catalogue` serves
+    with browser(tmp_path / "chromium") as ctx, serve_app(app) as url:
+        page = ctx.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{url}/#{cid}")
+        page.wait_for_function("window.gg && window.gg.ready")
+        assert page.evaluate("gg.state().config.classes") == mine
+        o = gt["objects"][0]
+        drag(page, img(page, *o["front"][:2]), img(page, *o["front"][2:]))
+        page.wait_for_function("gg.state().cross && gg.state().cross.level === 1")
+        page.evaluate("gg.idle()")
+
+        def saved():
+            return [x["category"] for x in json.loads((caps / cid / "labels.json").read_text())["objects"]]
+
+        assert saved() == [mine[0]]
+        page.click("#objects li")
+        page.keyboard.press(str(mine.index("tuna_can") + 1))          # a number key picks a class
+        page.evaluate("gg.idle()")
+        assert saved() == ["tuna_can"]
+        page.keyboard.press("c")                                       # type part of the name, Enter
+        page.keyboard.type("must")
+        assert page.locator("#class-matches li").all_inner_texts() == ["mustard_bottle"]
+        page.keyboard.press("Enter")
+        page.evaluate("gg.idle()")
+        assert saved() == ["mustard_bottle"]
+        # a class of the synthetic catalogue is not offered
+        page.keyboard.press("c")
+        page.keyboard.type("small_cyl")
+        assert page.locator("#class-matches li").all_inner_texts() == []
+        page.keyboard.press("Escape")
+        assert errors == []
+        page.close()
