@@ -75,6 +75,7 @@ def test_a_class_needs_only_its_shape_class(tmp_path):
     ("  drill:\n    shape_class: tool\n    grasp: [open_top]\n", r"categories\.drill\.grasp must be a mapping"),
     ("  drill:\n    shape_class: tool\n    mass: {kg: 0}\n", r"categories\.drill\.mass must be"),
     ("  power drill:\n    shape_class: tool\n", r"category name 'power drill' must be a word"),
+    ("  " + "d" * 33 + ":\n    shape_class: tool\n", r"category name 'd{33}' must be a word of at most 32"),
     ("  drill: tool\n", r"categories\.drill must be a mapping"),
 ])
 def test_bad_entries_name_file_category_and_field(tmp_path, body, match):

@@ -225,8 +225,10 @@ def load_catalogue(path: str | Path | None = None) -> Catalogue:
     if not isinstance(data, dict) or not isinstance(data.get("categories"), dict) or not data["categories"]:
         raise ConfigError(f"{path}: needs a non-empty 'categories' mapping of class name to entry")
     for n in data["categories"]:
-        if not isinstance(n, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]*", n):
-            raise ConfigError(f"{path}: category name {n!r} must be a word of letters, digits, '_', '-' or '.'")
+        # at most 32 characters: datasets store class names as S32 (dataset.store)
+        if not isinstance(n, str) or len(n) > 32 or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]*", n):
+            raise ConfigError(f"{path}: category name {n!r} must be a word of at most 32 letters, digits, "
+                              "'_', '-' or '.'")
     cats = {n: _parse_category(n, d, str(path)) for n, d in data["categories"].items()}
     # a mesh builder must accept the sizes given: build each once at its mid-range to check
     from goalgrasp_data.synth.meshes import build_mesh
