@@ -98,6 +98,7 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     out = Path(out)
     catalogue_path = Path(catalogue_path) if catalogue_path else DEFAULT_CATALOGUE
     catalogue = load_catalogue(catalogue_path)
+    catalogue.require_meshes("gg-data synth's scenes")
     try:
         kw = {"mix": tuple(mix)} if mix else {}
         cfg = SynthConfig(camera_pose=camera, clutter=bool(clutter), **kw)
