@@ -801,3 +801,49 @@ def test_the_gripper_is_checked_against_the_arms_own_links():
     clear = C.sweep_check(Q_READY[None], q_to, C.lever_arms(np.array([0.5])), (out[None, None], size, rot), NONE,
                           np.zeros((1, 0), bool), np.array([-1.0]), C.CheckConfig())
     assert clear["ok"][0]
+
+
+def test_the_search_goes_down_the_ranking_until_a_grasp_is_executable(ds):
+    """The scores of a scene re-ranked so that, for each object with both kinds, its grasps that
+    fail the checks come first. With one grasp per object and the search, each such object's
+    records run down the ranking until its first executable grasp, the search records flagged;
+    objects whose best is executable get no search; the summary leaves the search out. Without
+    the search the records are the plain top one."""
+    import collections
+
+    from goalgrasp_data.dataset.reader import DatasetReader
+    from goalgrasp_data.xarm.checks import CheckConfig
+    from goalgrasp_data.xarm.report import check_scene, summarise
+
+    r = DatasetReader(ds)
+    gripper = GripperSpec.from_dict(json.loads(r.root_attrs.get("gripper", "{}")))
+    cfg, cats = CheckConfig(), r.categories()
+    searched_objects = 0
+    for sid in r.scene_ids:
+        attrs, a = r.scene(sid)
+        every = check_scene(attrs, a, None, cfg, gripper, cats, None)
+        ok = {x["grasp"]: x["ok"] for x in every}
+        a = dict(a)
+        score = np.array(a["grasps/score"], float)
+        bad = np.array([g for g, v in ok.items() if not v], int)
+        score[bad] += 10.0                                 # the failing ones first
+        a["grasps/score"] = score
+        plain = check_scene(attrs, a, None, cfg, gripper, cats, 1)
+        recs = check_scene(attrs, a, None, cfg, gripper, cats, 1, until_executable=True)
+        assert [x["grasp"] for x in recs if not x.get("search")] == [x["grasp"] for x in plain]
+        by = collections.defaultdict(list)
+        for x in recs:
+            by[x["object_index"]].append(x)
+        for v in by.values():
+            if v[0]["ok"]:
+                assert len(v) == 1                          # no search where the best one is executable
+                continue
+            n_acc = sum(1 for x in every if x["object_index"] == v[0]["object_index"])
+            searched_objects += len(v) > 1
+            assert all(x.get("search") for x in v[1:]) and [x["score"] for x in v] == sorted((x["score"] for x in v), reverse=True)
+            # it ends on the first executable one, or when the object's accepted grasps run out
+            # (IK starts are random per batch, so a verdict may differ from the all-at-once check)
+            assert not any(x["ok"] for x in v[:-1]) and (v[-1]["ok"] or len(v) == n_acc)
+        assert summarise(recs)["grasps"] == len(plain)
+    r.close()
+    assert searched_objects >= 1

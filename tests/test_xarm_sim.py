@@ -201,6 +201,21 @@ def test_paper_protocol_takes_the_best_executable_grasp_once():
     assert s["grasps"] == 7 and s["held"] == 5 and s["executable"] == 5 and s["settle"]["moved_over_10mm"] == 1
 
 
+def test_a_searched_grasp_counts_for_the_paper_protocol_only():
+    """Target 2's per-object grasp is not executable; the search found an executable one (held):
+    the task is attempted and held, while the label view and the confusion matrix still hold
+    only the per-object grasps."""
+    from goalgrasp_data.xarm.sim_eval import confusion, label_view, paper_protocol
+
+    found = _rec("s0", 2, 9, 0.4, True, True, analytic=True)
+    found["search"] = True
+    recs = [_rec("s0", 0, 1, 0.9, True, True, analytic=True), _rec("s0", 2, 5, 0.9, False, False, analytic=True), found]
+    p = paper_protocol(recs)
+    assert p["visible"]["tasks"] == 2 and p["visible"]["attempted"] == 2 and p["visible"]["held"] == 2
+    assert label_view(recs)["grasps"] == 2 and label_view(recs)["held"] == 1
+    assert confusion(recs)["analytic_success"] == {"held": 1, "dropped": 1}
+
+
 def test_sim_verify_stage_stores_outcomes_and_resumes(tmp_path):
     """The optional pipeline stage replays the top-k accepted grasps per object and stores their
     outcome; validate and info know the array; an interrupted build resumes."""

@@ -3,8 +3,9 @@
     python docs/examples/sim_eval.py DATASET new out.json                  # the stated model
     python docs/examples/sim_eval.py DATASET legacy out.json               # the model before it
     python docs/examples/sim_eval.py DATASET new out.json pad_friction=0.4 # one parameter changed
+    python docs/examples/sim_eval.py DATASET new out.json scenes=100       # sample 100 scenes
 
-Samples 16 scenes (seed 0), checks and replays the 5 best accepted grasps per object and prints
+Samples 16 scenes (seed 0; ``scenes=N`` for another count), checks and replays the 5 best accepted grasps per object and prints
 the label view, the paper protocol and the confusion matrix of the report's ``summary.sim``.
 """
 
@@ -17,11 +18,15 @@ from goalgrasp_data.physics.sim import SimConfig
 
 ds, which, out = sys.argv[1], sys.argv[2], sys.argv[3]
 cfg = {"new": SimConfig(), "legacy": SimConfig.legacy()}[which]
+scenes = 16
 for kv in sys.argv[4:]:
     k, v = kv.split("=")
+    if k == "scenes":                                   # how many scenes to sample (default 16)
+        scenes = int(v)
+        continue
     cfg = cfg.with_(**{k: type(getattr(cfg, k))(v)})
 t = time.time()
-rep = check_dataset(ds, 16, seed=0, sim=True, max_per_object=5, progress=False, sim_config=cfg)
+rep = check_dataset(ds, scenes, seed=0, sim=True, max_per_object=5, progress=False, sim_config=cfg)
 rep["wall_s"] = round(time.time() - t, 1)
 with open(out, "w") as fh:
     json.dump(rep, fh, indent=1)

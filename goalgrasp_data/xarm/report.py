@@ -73,24 +73,58 @@ def _boxes(a, prefix, T):
     return c, a[f"{prefix}/box_size"], R
 
 
+#: the most accepted grasps per object ``check_scene(..., until_executable=True)`` goes through
+MAX_SEARCH_PER_OBJECT = 200
+
+
 def check_scene(attrs: dict, a: dict, base_from_cam: np.ndarray | None, cfg: CheckConfig, gripper,
-                categories: list[str], max_per_object: int | None = None) -> list[dict]:
+                categories: list[str], max_per_object: int | None = None, until_executable: bool = False) -> list[dict]:
     """Records (one per checked grasp: the ``max_per_object`` best accepted ones of each object) of
     one dataset scene. ``a`` holds the scene's arrays (grasp poses ``cam_from_grasp``, boxes in the
     table frame, metres); ``base_from_cam`` (4, 4) metres places the robot, or None for
-    ``default_base_from_table() @ table_from_cam``. Joint solutions in the records are radians."""
+    ``default_base_from_table() @ table_from_cam``. Joint solutions in the records are radians.
+
+    ``until_executable``: an object none of whose ``max_per_object`` best accepted grasps is
+    executable gets its next ones checked, ``max_per_object`` at a time in score order (at most
+    ``MAX_SEARCH_PER_OBJECT`` in all), until one is: what a robot that takes the best executable
+    grasp of a target does (the paper protocol). Those records carry ``"search": true``."""
     T_tc = a["camera/table_from_cam"]
     B = base_from_cam if base_from_cam is not None else default_base_from_table() @ T_tc
     base_from_table = B @ np.linalg.inv(T_tc)
     table_z = float(base_from_table[2, 3])             # table plane height in the base frame
     off, fb, score = a["objects/grasp_offsets"], a["grasps/filter_bits"], a["grasps/score"]
-    sel, obj = [], []
+    ranked = []
     for j in range(len(off) - 1):                      # per object, not per grasp
         idx = np.arange(off[j], off[j + 1])
         idx = idx[fb[idx] == 0]
-        idx = idx[np.argsort(-score[idx], kind="stable")][:max_per_object]
-        sel.append(idx)
-        obj.append(np.full(len(idx), j))
+        ranked.append(idx[np.argsort(-score[idx], kind="stable")])
+    k = max_per_object
+    out = _check_ranks(a, attrs, B, base_from_table, table_z, cfg, gripper, categories, ranked,
+                       range(len(ranked)), 0, k)
+    if not until_executable or k is None:
+        return out
+    start = k
+    todo = [j for j in range(len(ranked)) if not any(r["ok"] for r in out if r["object_index"] == j)]
+    while todo and start < MAX_SEARCH_PER_OBJECT:
+        todo = [j for j in todo if len(ranked[j]) > start]
+        stop = min(start + k, MAX_SEARCH_PER_OBJECT)
+        more = _check_ranks(a, attrs, B, base_from_table, table_z, cfg, gripper, categories, ranked, todo, start, stop)
+        for r in more:
+            r["search"] = True
+        out += more
+        found = {r["object_index"] for r in more if r["ok"]}
+        todo = [j for j in todo if j not in found]
+        start = stop
+    return out
+
+
+def _check_ranks(a, attrs, B, base_from_table, table_z, cfg, gripper, categories, ranked, objects, start, stop):
+    """The records of ranks ``start``:``stop`` of ``ranked`` (each object's accepted grasps, best
+    first) for ``objects``: one ``check_grasps`` batch, every other object of the scene an
+    obstacle. Frames as ``check_scene``."""
+    score = a["grasps/score"]
+    sel = [ranked[j][start:stop] for j in objects]
+    obj = [np.full(len(x), j) for j, x in zip(objects, sel, strict=True)]
     sel = np.concatenate(sel).astype(int) if sel else np.zeros(0, int)
     obj = np.concatenate(obj).astype(int) if obj else np.zeros(0, int)
     if len(sel) == 0:
@@ -152,6 +186,10 @@ def _q(q):
 
 
 def summarise(records: list[dict]) -> dict:
+    """Counts per reason, category and mix over the ``--per-object`` grasps (the records of the
+    search for an executable grasp, ``"search": true``, are counted apart: ``searched``)."""
+    searched = [r for r in records if r.get("search")]
+    records = [r for r in records if not r.get("search")]
     n = len(records)
     ok = sum(r["ok"] for r in records)
     per_reason = Counter(x for r in records for x in r["reasons"])
@@ -161,6 +199,8 @@ def summarise(records: list[dict]) -> dict:
     out = {"grasps": n, "ok": ok, "ok_rate": round(ok / n, 3) if n else None,
            "per_reason": {name: per_reason.get(name, 0) for name in REASONS.values()},
            "per_category": by("category"), "per_mix": by("mix")}
+    if searched:
+        out["searched"] = {"grasps": len(searched), "ok": sum(r["ok"] for r in searched)}
     if any(r.get("sim") is not None for r in records):
         from goalgrasp_data.xarm.sim_eval import sim_summary
 
@@ -208,13 +248,20 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
         replay = SceneReplayer(r, sim_config)
     for sid in tqdm(ids, desc="check-xarm", unit="scene", disable=not progress):
         attrs, a = r.scene(sid)
-        recs = check_scene(attrs, a, B, cfg, gripper, cats, max_per_object)
+        recs = check_scene(attrs, a, B, cfg, gripper, cats, max_per_object, until_executable=sim)
         if not recs:
             scenes.append({"scene_id": sid, "mix": attrs.get("mix") or "-", "grasps": [],
                            "note": "no accepted grasps in this scene"})
             continue
         if replay is not None:
-            replay.run(sid, attrs, a, recs, gripper)
+            # the replay runs the per-object grasps and, of a search, only the best executable one
+            best = {}
+            for rec in recs:
+                if rec.get("search") and rec["ok"] and (rec["object_index"] not in best
+                                                        or rec["score"] > best[rec["object_index"]]["score"]):
+                    best[rec["object_index"]] = rec
+            keep = {id(x) for x in best.values()}
+            replay.run(sid, attrs, a, [rec for rec in recs if not rec.get("search") or id(rec) in keep], gripper)
         for rec in recs:
             rec["id"] = f"{sid}/{rec['grasp']}"
         scenes.append({"scene_id": sid, "mix": attrs.get("mix") or "-", "grasps": recs})

@@ -4,10 +4,14 @@
   task is one target object; the robot makes one trial with the best-scored grasp that passed every
   kinematic check. Targets: every object of single and multi scenes that matches a ground-truth
   object, and the designated (about half hidden) target of occluded scenes, reported apart. A task
-  with no executable grasp among the checked ones is a failed task (``no_executable_grasp``);
-  ``success_rate`` counts it, ``success_rate_attempted`` does not.
-- **Label view**: every replayed grasp (the ``--per-object`` best accepted grasps of each object),
-  as the dataset's labels stand, and the executable ones among them.
+  with no executable grasp is a failed task (``no_executable_grasp``); ``success_rate`` counts
+  it, ``success_rate_attempted`` does not. A target none of whose ``--per-object`` best grasps is
+  executable has its next accepted grasps checked, in score order, until one is
+  (``report.check_scene(until_executable=True)``; those records carry ``search``), as a robot
+  taking the best executable grasp would.
+- **Label view**: every replayed grasp of the ``--per-object`` best accepted grasps of each
+  object, as the dataset's labels stand, and the executable ones among them (the search's
+  records are not in it).
 - **Confusion matrix**: the replay's outcome (held or not) against the dataset's analytic label
   (``grasps/quality/success``: force closure at mu 0.4 on the true mesh, ``grasp.quality``), over
   the replayed grasps that carry one.
@@ -22,8 +26,10 @@ def _rate(k: int, n: int):
     return round(k / n, 3) if n else None
 
 
-def _sims(records: list[dict]) -> list[dict]:
-    return [r for r in records if r.get("sim") is not None and "skipped" not in r["sim"]]
+def _sims(records: list[dict], search: bool = False) -> list[dict]:
+    """The replayed records; with ``search`` those of the search for an executable grasp too."""
+    return [r for r in records if r.get("sim") is not None and "skipped" not in r["sim"]
+            and (search or not r.get("search"))]
 
 
 def label_view(records: list[dict]) -> dict:
@@ -43,7 +49,7 @@ def label_view(records: list[dict]) -> dict:
 def paper_protocol(records: list[dict]) -> dict:
     """One trial per target with its best-scored executable grasp (module docstring)."""
     tasks = defaultdict(list)
-    for r in _sims(records):
+    for r in _sims(records, search=True):
         s = r["sim"]
         if s.get("task") is None:
             continue
