@@ -24,37 +24,70 @@ def rcv_group():
     """
 
 
+CATALOGUE_HELP = ("Category catalogue YAML: its classes, in its order (sorted names), are the model's "
+                  "(default: pipelines/categories.yaml, the synthetic one).")
+
+
+def _catalogue(path):
+    from goalgrasp_data.synth.catalogue import DEFAULT_CATALOGUE, load_catalogue
+
+    path = path or DEFAULT_CATALOGUE
+    return load_catalogue(path), path
+
+
 @rcv_group.command("labels")
-@click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
+@click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Label set folder to write.")
+@click.option("--catalogue", type=click.Path(dir_okay=False, exists=True), default=None, help=CATALOGUE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the train/val split and box jitter.")
-@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Share of scenes kept for validation.")
-def rcv_labels_cmd(scenes_dir, out, seed, val_fraction):
-    """Write RCV training labels from synthetic scenes' ground truth (ultralytics layout).
+@click.option("--val-fraction", type=float, default=0.2, show_default=True,
+              help="Share of captures kept for validation (at least one capture always goes to each split).")
+def rcv_labels_cmd(captures_dir, out, catalogue, seed, val_fraction):
+    """Write RCV training labels from a folder of captures (ultralytics layout).
+
+    Every sub-folder of CAPTURES_DIR that is a capture (holds camera.json), whatever its name, is
+    used when it has labels: labels.json from `gg-data label`, or gt.json of a synthetic scene
+    (labels.json wins where both are). Captures without labels are skipped and counted. The split
+    is by capture; neither split is ever empty (one capture alone is refused), and fewer than 10
+    labelled captures give a warning.
 
     One dataset per view under OUT/{front,top,side}/ with data.yaml: front = the RGB image with
     every object's amodal 2D box; top / side = the orthographic projections of each object's
-    frustum at each recursion level, with the projected 3D box (oriented in the top view).
+    frustum at each recursion level, with the projected 3D box (oriented in the top view); and
+    OUT/classify/, the crop classifier's crops.
 
     \b
     Example:
-      gg-data rcv labels scenes --out labels
+      gg-data rcv labels captures --out labels --catalogue my_objects.yaml
     """
-    from goalgrasp_data.rcv.labels import write_label_set
-    from goalgrasp_data.synth.catalogue import load_catalogue
+    from goalgrasp_data.rcv.labels import labelled_captures, write_label_set
 
-    dirs = scene_dirs(scenes_dir, hint=f"; run `gg-data synth --out {scenes_dir}` first")
     try:
-        m = write_label_set(dirs, out, load_catalogue().names(), seed=seed, val_fraction=val_fraction)
+        cat, cat_path = _catalogue(catalogue)
+        dirs, unlabelled = labelled_captures(captures_dir)
+        m = write_label_set(dirs, out, cat.names(), seed=seed, val_fraction=val_fraction, catalogue=cat,
+                            catalogue_file=cat_path)
     except (GGDataError, ValueError) as e:
         fail(e)
-    Echo()(f"wrote label set {out}: " + ", ".join(f"{v} {c['train']} train / {c['val']} val"
+    if unlabelled:
+        names = ", ".join(p.name for p in unlabelled[:5]) + (", ..." if len(unlabelled) > 5 else "")
+        Echo.err(f"note: skipped {len(unlabelled)} capture(s) without labels.json or gt.json: {names}")
+    for w in m["warnings"]:
+        Echo.err(f"warning: {w}")
+    Echo()(f"wrote label set {out} from {m['scenes']} captures ({m['splits']['train']} train / "
+           f"{m['splits']['val']} val): " + ", ".join(f"{v} {c['train']} train / {c['val']} val"
                                                       for v, c in sorted(m["images"].items())))
 
 
 @rcv_group.command("train")
 @click.argument("labels_dir", type=click.Path(file_okay=False, exists=True))
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Model folder to write.")
+@click.option("--from", "from_model", default=None, metavar="MODEL",
+              help="Fine-tune from this model folder (one `rcv train` wrote, or `shipped` for the shipped "
+                   "goalgrasp_data/models/rcv_default): every tensor that fits is loaded (backbone, neck), heads "
+                   "for another class count start fresh. Default: train from scratch.")
+@click.option("--catalogue", type=click.Path(dir_okay=False, exists=True), default=None,
+              help=CATALOGUE_HELP + " The label set must have been written with the same one.")
 @click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Training epochs per detector.")
 @click.option("--imgsz", type=click.IntRange(min=32), default=None,
               help="One image size for every detector (default: 320 front, 256 top/side; the crop classifier "
@@ -62,22 +95,28 @@ def rcv_labels_cmd(scenes_dir, out, seed, val_fraction):
 @click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, or a CUDA device index such as 0.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Training seed.")
 @click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True, help="Batch size.")
-def rcv_train_cmd(labels_dir, out, epochs, imgsz, device, seed, batch):
+def rcv_train_cmd(labels_dir, out, from_model, catalogue, epochs, imgsz, device, seed, batch):
     """Train the per-view YOLO detectors (from model yamls, offline) on a label set, and the crop
-    classifier of the front boxes when the label set holds its crops.
+    classifier of the front boxes when the label set holds its crops; from scratch, or
+    fine-tuned from a model with --from.
 
     Writes OUT/front.npz, OUT/top.npz (oriented boxes), OUT/side.npz, OUT/classify.npz (tensors
-    only: loading them runs no code) and OUT/manifest.json (views, classes, image sizes, data
-    hash, metrics, the weights' architecture and sha256).
+    only: loading them runs no code) and OUT/manifest.json (views, classes, the catalogue's
+    record, image sizes, data hash, metrics, the weights' architecture and sha256, and under
+    `from` the model it started from). ultralytics' run folders stay inside OUT's temporary
+    folder and are deleted; nothing is written elsewhere.
 
     \b
     Example:
       gg-data rcv train labels --out model --epochs 50
+      gg-data rcv train labels --out my_model --from shipped --catalogue my_objects.yaml --epochs 30
     """
     from goalgrasp_data.rcv.train import train_rcv
 
     try:
-        m = train_rcv(labels_dir, out, epochs=epochs, imgsz=imgsz, device=device, seed=seed, batch=batch)
+        cat, cat_path = _catalogue(catalogue)
+        m = train_rcv(labels_dir, out, epochs=epochs, imgsz=imgsz, device=device, seed=seed, batch=batch,
+                      catalogue=cat, catalogue_file=cat_path, from_model=from_model)
     except (GGDataError, ValueError) as e:
         fail(e)
     Echo()(f"wrote {out}: " + ", ".join(

@@ -337,45 +337,135 @@ def size_prior(sizes: dict[str, list]) -> dict:
     return out
 
 
+#: fewer labelled captures than this and ``write_label_set`` warns: the validation split (at least
+#: one capture, ``val_fraction`` of them) is too small for its metrics to say much
+FEW_CAPTURES = 10
+
+
+def capture_folders(folder: str | Path) -> list[Path]:
+    """The capture folders of ``folder`` (sorted): its direct sub-folders holding ``camera.json``
+    (our layout, ``schemas/capture/README.md``), whatever their names; hidden ones skipped. The
+    labelling tool lists the same folders."""
+    folder = Path(folder)
+    return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and (p / "camera.json").is_file())
+
+
+def is_labelled(capture: Path) -> bool:
+    """Whether a capture has labels RCV training reads: ``labels.json`` (the labelling tool's)
+    or ``gt.json`` (a synthetic scene's ground truth)."""
+    return (Path(capture) / "labels.json").is_file() or (Path(capture) / "gt.json").is_file()
+
+
+def labelled_captures(folder: str | Path) -> tuple[list[Path], list[Path]]:
+    """(labelled, unlabelled) capture folders of ``folder`` (``capture_folders``, ``is_labelled``).
+    Raises ``ConfigError`` naming the folder when it holds no capture, or no labelled one."""
+    from goalgrasp_data.errors import ConfigError
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: not a folder of captures")
+    caps = capture_folders(folder)
+    if not caps:
+        hint = (" (it is itself a capture: give the folder that holds it)" if (folder / "camera.json").is_file()
+                else "")
+        raise ConfigError(f"{folder}: no capture folders (sub-folders holding camera.json, see "
+                          f"schemas/capture/README.md){hint}; import captures with `gg-data import` or make "
+                          "scenes with `gg-data synth`")
+    lab = [c for c in caps if is_labelled(c)]
+    if not lab:
+        raise ConfigError(f"{folder}: none of its {len(caps)} captures is labelled (no labels.json or gt.json); "
+                          f"label them with `gg-data label {folder}`")
+    return lab, [c for c in caps if c not in lab]
+
+
+def split_captures(n: int, seed: int, val_fraction: float) -> tuple[list[str], list[str]]:
+    """The split (``"train"`` / ``"val"``) of n labelled captures, and warnings. Each capture goes
+    to val with probability ``val_fraction`` (seeded by (seed, index)); then, so that neither
+    split is empty, one capture (picked by the seed) moves to val when none went there, or to
+    train when all did. Fewer than ``FEW_CAPTURES`` captures give a warning. One capture is an
+    error: it cannot be both the training and the validation data."""
+    from goalgrasp_data.errors import ConfigError
+
+    if not 0.0 <= val_fraction < 1.0:
+        raise ConfigError(f"--val-fraction {val_fraction} must be in [0, 1)")
+    if n < 2:
+        raise ConfigError(f"{n} labelled capture(s): training needs at least 2, one of them for validation "
+                          "(the split is by capture); label another capture")
+    split = ["val" if np.random.default_rng([seed, i]).random() < val_fraction else "train" for i in range(n)]
+    pick = int(np.random.default_rng([seed, n]).integers(n))
+    if "val" not in split:
+        split[pick] = "val"
+    elif "train" not in split:
+        split[pick] = "train"
+    warnings = []
+    if n < FEW_CAPTURES:
+        n_val = split.count("val")
+        warnings.append(f"only {n} labelled captures: {n - n_val} for training, {n_val} for validation; the "
+                        f"validation metrics rest on {n_val} capture(s). Label {FEW_CAPTURES} or more")
+    return split, warnings
+
+
 def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[str], seed: int = 0,
-                    val_fraction: float = 0.2) -> dict:
+                    val_fraction: float = 0.2, catalogue=None, catalogue_file: str | Path | None = None) -> dict:
     """Write one ultralytics dataset per view under ``out/{front,top,side}/`` (``images/{train,val}``,
     ``labels/{train,val}``, ``data.yaml`` with absolute paths) from synthetic scenes' ground truth
-    or each capture's ``labels.json``, and the crop classifier's set of front-box crops under
-    ``out/classify/`` (``write_crop``, ``finish_crop_set``).
-    Scenes are split by a hash of their name. Returns the manifest (also ``out/labels.json``)."""
+    or each capture's ``labels.json`` (which wins where a capture has both), and the crop
+    classifier's set of front-box crops under ``out/classify/`` (``write_crop``, ``finish_crop_set``).
+    ``categories`` are the class names in index order (``Catalogue.names()``); ``catalogue``
+    (a ``Catalogue``, optional) is recorded in the manifest and ``catalogue_file`` named in errors.
+    Captures without labels are skipped and counted (``unlabelled``). Captures are split by
+    ``split_captures`` (neither split empty); a view whose images all landed in one split
+    validates on its training images, with a warning. A label whose category is not in
+    ``categories`` raises ``ConfigError`` naming the capture, the object and the catalogue.
+    Returns the manifest (also ``out/labels.json``), with its ``warnings``."""
     import cv2
     import yaml
 
     from goalgrasp_data.scene.capture_io import read_capture
 
+    from goalgrasp_data.errors import ConfigError
+
     out = Path(out)
+    categories = list(categories)
+    where = str(catalogue_file) if catalogue_file is not None else "the catalogue"
+    dirs = sorted(Path(d) for d in scene_dirs)
+    labelled = [d for d in dirs if is_labelled(d)]
+    unlabelled = len(dirs) - len(labelled)
+    splits, warnings = split_captures(len(labelled), seed, val_fraction)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     counts: dict = {}
     sizes: dict[str, list] = {}
     crops: list[str] = []
-    unlabelled = 0
-    for i, d in enumerate(sorted(scene_dirs)):
+    for i, (d, split) in enumerate(zip(labelled, splits, strict=True)):
         scene = read_capture(d)
-        split = "val" if (np.random.default_rng([seed, i]).random() < val_fraction) else "train"
         rng = np.random.default_rng([seed, i, 1])
         by_image: dict = {}
-        lab = Path(d) / "labels.json"
+        lab = d / "labels.json"
         if lab.is_file():
             doc = read_labels_json(lab)
+            objs = [(o["id"], o["category"]) for o in doc.get("objects", [])]
+            src = lab
+        else:
+            objs = [(o.object_id, o.category) for o in scene.gt.objects if o.visible_fraction >= 0.1]
+            src = d / "gt.json"
+        for oid, cat in objs:
+            if cat not in categories:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise ConfigError(f"{src}: object {oid} has category {cat!r}, which is not in {where} "
+                                  f"(its classes: {', '.join(categories)}); add the class to the catalogue and "
+                                  "pass it with --catalogue, or fix the label")
+        if lab.is_file():
             samples = samples_from_labels(scene, doc, categories, str(lab))
             for o in doc["objects"]:
                 if "box_table" in o:
                     sizes.setdefault(o["category"], []).append(o["box_table"]["size"])
-        elif scene.gt is not None:
+        else:
             samples = gt_samples(scene, categories, rng)
             for o in scene.gt.objects:
                 if o.visible_fraction >= 0.1:
                     sizes.setdefault(o.category, []).append(o.box_table.size.tolist())
-        else:
-            unlabelled += 1
-            continue
         crop_rng = np.random.default_rng([seed, i, 2])
         for k, s in enumerate(samples):
             by_image.setdefault((s.view, s.name), []).append(s)
@@ -393,13 +483,22 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     if crops:
         counts["classify"] = finish_crop_set(tmp / "classify", crops)
     for view in [v for v in counts if v != "classify"]:
-        data = {"path": str((out / view).resolve()), "train": "images/train", "val": "images/val",
-                "names": dict(enumerate(categories))}
+        c = counts[view]
+        parts = {sp: f"images/{sp}" for sp in ("train", "val")}
+        if not c["val"] or not c["train"]:
+            have = "train" if c["train"] else "val"
+            parts = {"train": f"images/{have}", "val": f"images/{have}"}
+            warnings.append(f"the {view} view has {c[have]} image(s), all in the {have} split (the captures of the "
+                            f"other split have no {view} labels); it validates on the images it trains on")
+        data = {"path": str((out / view).resolve()), **parts, "names": dict(enumerate(categories))}
         (tmp / view / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     manifest = {"schema_version": LABEL_SCHEMA_VERSION, "views": sorted(counts), "classes": categories,
                 "images": counts, "levels": LEVELS, "view_scale_m": VIEW_SCALE_M, "view_size_px": VIEW_SIZE_PX,
-                "table_clear_m": TABLE_CLEAR_M, "grow_m": GROW_M, "seed": seed, "scenes": len(scene_dirs),
-                "unlabelled": unlabelled, "size_prior": size_prior(sizes)}
+                "table_clear_m": TABLE_CLEAR_M, "grow_m": GROW_M, "seed": seed, "scenes": len(labelled),
+                "unlabelled": unlabelled, "splits": {"train": splits.count("train"), "val": splits.count("val")},
+                "size_prior": size_prior(sizes), "warnings": warnings}
+    if catalogue is not None:
+        manifest["catalogue"] = catalogue.record()
     (tmp / "labels.json").write_text(json.dumps(manifest, indent=1))
     if out.exists():
         shutil.rmtree(out)

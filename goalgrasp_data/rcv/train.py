@@ -1,8 +1,11 @@
 """``gg-data rcv train``: one YOLO detector per view (front RGB, top, side), and a crop classifier
 of the front boxes (``classify``, optional), trained with ultralytics from model yamls (no
-downloaded weights), offline (STACK.md), on a label set written by ``rcv.labels``. Writes
-``MODEL_DIR/{view}.npz`` (tensors only, ``rcv.weights``: loading a model never unpickles) and
-``MODEL_DIR/manifest.json``.
+downloaded weights), offline (STACK.md), on a label set written by ``rcv.labels``; from scratch,
+or fine-tuned from another model folder (``from_model``: every tensor whose name and shape fit is
+loaded, so the backbone and neck start trained and heads for another class count start fresh).
+Writes ``MODEL_DIR/{view}.npz`` (tensors only, ``rcv.weights``: loading a model never unpickles)
+and ``MODEL_DIR/manifest.json``. ultralytics' run folders live inside the model's own temporary
+folder (an absolute path, so its shared ``runs_dir`` setting is never used) and are deleted.
 """
 
 from __future__ import annotations
@@ -42,22 +45,112 @@ def data_hash(labels_dir: Path) -> str:
     return h.hexdigest()
 
 
+#: the name ``--from`` takes for the shipped model (goalgrasp_data/models/rcv_default)
+SHIPPED = "shipped"
+
+
+def resolve_from(from_model: str | Path) -> Path:
+    """The model folder ``--from`` names: a folder, or ``shipped`` for the shipped model."""
+    from goalgrasp_data.rcv.detect import DEFAULT_MODEL
+
+    p = Path(from_model)
+    if str(from_model) == SHIPPED and not p.exists():
+        return DEFAULT_MODEL
+    if not p.is_dir():
+        raise ConfigError(f"--from {from_model}: no such model folder (give a folder `gg-data rcv train` wrote, "
+                          f"or `{SHIPPED}` for the shipped model)")
+    return p
+
+
+def load_matching(net, arrays: dict) -> dict:
+    """Load into ``net`` (a torch module) every array of ``arrays`` (name -> numpy array) whose
+    name and shape match one of its tensors; the others keep their fresh initialisation.
+    Returns ``{"loaded": n, "fresh": [names not loaded]}``."""
+    import numpy as np
+    import torch
+
+    state = net.state_dict()
+    fit = {k: torch.from_numpy(np.ascontiguousarray(a)).to(state[k].dtype) for k, a in arrays.items()
+           if k in state and tuple(a.shape) == tuple(state[k].shape)}
+    net.load_state_dict(fit, strict=False)
+    return {"loaded": len(fit), "fresh": sorted(set(state) - set(fit))}
+
+
+def _starting_trainer(model, arrays: dict, report: dict):
+    """The task's ultralytics trainer, building its network as usual (from the yaml, for the
+    label set's class count) and then loading ``arrays`` into it (``load_matching``); the
+    counts go into ``report``."""
+    base = model._smart_load("trainer")
+
+    class FromWeights(base):
+        def get_model(self, cfg=None, weights=None, verbose=True):
+            net = super().get_model(cfg=cfg, weights=None, verbose=verbose)
+            report.update(load_matching(net, arrays))
+            return net
+
+    return FromWeights
+
+
+def _from_record(src: Path, man: dict) -> dict:
+    """What a model manifest records of the model it was fine-tuned from."""
+    from goalgrasp_data.rcv.detect import DEFAULT_MODEL
+
+    shipped = src.resolve() == DEFAULT_MODEL.resolve()
+    rec = {"model": "goalgrasp_data/models/rcv_default (shipped)" if shipped else str(src),
+           "data_sha256": man.get("data_sha256"),
+           "weights_sha256": {v: e.get("sha256") for v, e in (man.get("weights") or {}).items()},
+           "classes": man.get("classes")}
+    if isinstance(man.get("catalogue"), dict):
+        rec["catalogue_sha256"] = man["catalogue"].get("sha256")
+    return rec
+
+
 def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, imgsz: dict | int | None = None,
-              device: str = "cpu", seed: int = 0, batch: dict | int = 16, views=None) -> dict:
+              device: str = "cpu", seed: int = 0, batch: dict | int = 16, views=None, catalogue=None,
+              catalogue_file: str | Path | None = None, from_model: str | Path | None = None) -> dict:
     """Train the per-view detectors and, where the label set has its crops, the crop classifier;
     returns the manifest written to ``out/manifest.json``. ``epochs``, ``imgsz`` and ``batch`` are
     one number for every view or a {view: number} mapping. ``views`` defaults to the three
-    detectors plus ``classify`` when the label set holds it."""
+    detectors plus ``classify`` when the label set holds it. ``catalogue`` (default: the
+    synthetic one, ``pipelines/categories.yaml``; ``catalogue_file`` names it in errors) gives
+    the class order; the label set must have been written with the same classes. ``from_model``:
+    a model folder (or ``shipped``) to fine-tune from (``load_matching`` per view; a view the
+    folder lacks trains from scratch); the manifest records it under ``from``."""
+    from goalgrasp_data.synth.catalogue import DEFAULT_CATALOGUE, load_catalogue
+
     labels_dir, out = Path(labels_dir), Path(out)
     man_path = labels_dir / "labels.json"
     if not man_path.is_file():
         raise ConfigError(f"{labels_dir}: not a label set (no labels.json); write one with `gg-data rcv labels`")
     labels = load_json_file(man_path)
+    if catalogue is None:
+        catalogue_file = catalogue_file or DEFAULT_CATALOGUE
+        catalogue = load_catalogue(catalogue_file)
+    where = str(catalogue_file) if catalogue_file is not None else "the catalogue"
+    if list(labels["classes"]) != catalogue.names():
+        raise ConfigError(f"{labels_dir}: the label set was written for the classes {labels['classes']}, but {where} "
+                          f"has {catalogue.names()}; pass the catalogue it was written with (--catalogue FILE) or "
+                          "write the label set again with `gg-data rcv labels CAPTURES --catalogue FILE`")
     if views is None:
         views = VIEWS + tuple(v for v in OPTIONAL_VIEWS if _has_view(labels_dir, v))
     missing = [v for v in views if not _has_view(labels_dir, v)]
     if missing:
         raise ConfigError(f"{labels_dir}: the label set has no {missing} view(s); it holds {labels['views']}")
+    start, from_rec = {}, None
+    if from_model is not None:
+        from goalgrasp_data.rcv.detect import RCVModel
+        from goalgrasp_data.rcv.weights import read_arrays
+
+        src = resolve_from(from_model)
+        base = RCVModel(src)                      # refuses a folder that is not a complete, safe model
+        for v in views:
+            meta = base.manifest["weights"].get(v) if v in base.views else None
+            if meta is None:
+                continue
+            if meta["arch"] != MODEL_YAMLS[v]:
+                raise ConfigError(f"{src}: its {v} view is a {meta['arch']} model; this version trains {MODEL_YAMLS[v]}")
+            start[v] = read_arrays(src / meta["file"], meta.get("sha256"))
+        from_rec = _from_record(src, base.manifest)
     from goalgrasp_data.rcv.labels import CROP_PX
 
     sizes = {"front": 320, "top": labels["view_size_px"], "side": labels["view_size_px"], "classify": CROP_PX}
@@ -74,33 +167,47 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
 
     from goalgrasp_data.rcv.weights import ALLOWED_ARCHS, WEIGHTS_FORMAT, bundled_yaml, save_weights, weights_file
 
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}").resolve()
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    metrics, entries = {}, {}
-    for v in views:
-        model = YOLO(str(bundled_yaml(MODEL_YAMLS[v], None, tmp / "runs")))
-        data = labels_dir / v if v == "classify" else labels_dir / v / "data.yaml"
-        res = model.train(data=str(data.resolve()), epochs=epochs[v], imgsz=sizes[v],
-                          device=device, seed=seed, deterministic=True, workers=0, batch=batches[v], plots=False,
-                          project=str(tmp / "runs"), name=v, exist_ok=True, verbose=False, amp=False)
-        # ultralytics has loaded its best (else last) checkpoint of this run back into model.model;
-        # only its tensors are kept (the run folder with the pickled .pt is deleted below)
-        names = model.model.names
-        entries[v] = save_weights(model.model, [names[i] for i in sorted(names)], MODEL_YAMLS[v],
-                                  ALLOWED_ARCHS[MODEL_YAMLS[v]], sizes[v], tmp / weights_file(v))
-        rd = getattr(res, "results_dict", {}) or {}
-        metrics[v] = {k: float(val) for k, val in rd.items() if isinstance(val, (int, float))}
+    runs = tmp / "runs"                             # absolute: ultralytics puts a relative project under its runs_dir
+    metrics, entries, loaded = {}, {}, {}
+    try:
+        for v in views:
+            model = YOLO(str(bundled_yaml(MODEL_YAMLS[v], None, runs)))
+            data = labels_dir / v if v == "classify" else labels_dir / v / "data.yaml"
+            report: dict = {}
+            trainer = _starting_trainer(model, start[v], report) if v in start else None
+            res = model.train(data=str(data.resolve()), epochs=epochs[v], imgsz=sizes[v], trainer=trainer,
+                              device=device, seed=seed, deterministic=True, workers=0, batch=batches[v], plots=False,
+                              project=str(runs), name=v, exist_ok=True, verbose=False, amp=False)
+            if v in start:
+                if not report.get("loaded"):
+                    raise ConfigError(f"{from_model}: no tensor of its {v} view fits the network being trained")
+                loaded[v] = {"tensors_loaded": report["loaded"], "tensors_fresh": len(report["fresh"])}
+            # ultralytics has loaded its best (else last) checkpoint of this run back into model.model;
+            # only its tensors are kept (the run folder with the pickled .pt is deleted below)
+            names = model.model.names
+            entries[v] = save_weights(model.model, [names[i] for i in sorted(names)], MODEL_YAMLS[v],
+                                      ALLOWED_ARCHS[MODEL_YAMLS[v]], sizes[v], tmp / weights_file(v))
+            rd = getattr(res, "results_dict", {}) or {}
+            metrics[v] = {k: float(val) for k, val in rd.items() if isinstance(val, (int, float))}
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     manifest = {"schema_version": "1.0.0", "generator": f"goalgrasp-data {__version__}", "views": list(views),
                 "model_yamls": {v: MODEL_YAMLS[v] for v in views}, "classes": labels["classes"],
+                "catalogue": catalogue.record(),
                 "imgsz": {v: sizes[v] for v in views}, "epochs": epochs, "seed": seed,
                 "labels": {k: labels[k] for k in ("levels", "view_scale_m", "view_size_px", "table_clear_m", "grow_m")},
                 "data_sha256": data_hash(labels_dir), "metrics": metrics,
                 "weights_format": WEIGHTS_FORMAT, "weights": entries}
+    if from_rec is not None:
+        manifest["from"] = {**from_rec, "views": loaded, "scratch": [v for v in views if v not in start]}
     if labels.get("size_prior"):
         manifest["size_prior"] = labels["size_prior"]
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    shutil.rmtree(tmp / "runs", ignore_errors=True)
+    shutil.rmtree(runs, ignore_errors=True)
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
@@ -114,6 +221,8 @@ def merge_manifests(parts: list[tuple[tuple[str, ...], dict]]) -> dict:
     out = {k: first[k] for k in ("schema_version", "generator", "classes", "seed", "labels")}
     out["views"] = [v for v in ALL_VIEWS if any(v in vs for vs, _ in parts)]
     out["weights_format"] = first.get("weights_format")
+    if "catalogue" in first:
+        out["catalogue"] = first["catalogue"]
     for key in ("model_yamls", "imgsz", "epochs", "metrics", "weights"):
         out[key] = {v: m[key][v] for vs, m in parts for v in vs}
     out["data_sha256"] = {v: m["data_sha256"] if isinstance(m["data_sha256"], str) else m["data_sha256"][v]
@@ -152,8 +261,9 @@ def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path
     parts = []
     for n, views in sorted(groups.items()):
         labels = work / ("labels" if len(groups) == 1 else f"labels_{n}")
-        write_label_set(dirs[:n], labels, load_catalogue().names(), seed=int(r["seed"]),
-                        val_fraction=float(r["val_fraction"]))
+        cat = load_catalogue()
+        write_label_set(dirs[:n], labels, cat.names(), seed=int(r["seed"]),
+                        val_fraction=float(r["val_fraction"]), catalogue=cat)
         dest = out if len(groups) == 1 else work / f"model_{n}"
         m = train_rcv(labels, dest, epochs=r["epochs"], imgsz=r["imgsz"], device=device, seed=int(r["seed"]),
                       batch=r["batch"], views=tuple(views))

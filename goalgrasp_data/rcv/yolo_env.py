@@ -46,7 +46,15 @@ def setup_ultralytics(config_dir: str | Path | None = None) -> None:
     from ultralytics import settings
     from ultralytics.utils import torch_utils
 
-    settings.update({"sync": False})
+    # ultralytics keeps absolute folders in its settings file, written once by the first process
+    # that imports it (a checkout's own runs/, weights/, datasets/ beside it): point them into the
+    # cache, so that no run or download of a later process lands in another checkout (rcv.train
+    # also gives every run an absolute project folder inside the model's temporary folder)
+    want = {"sync": False, "runs_dir": str((config_dir / "runs").resolve()),
+            "weights_dir": str((config_dir / "weights").resolve()),
+            "datasets_dir": str((config_dir / "datasets").resolve())}
+    if any(settings.get(k) != v for k, v in want.items()):
+        settings.update(want)
     # ultralytics resets torch to NUM_THREADS whenever it picks the CPU device: keep the count
     # the process chose (all cores for training; 1 in a build worker, where two processes with
     # two threads each on 2 cores made YOLO 10x slower)
