@@ -275,23 +275,26 @@ def test_labelled_captures_become_rcv_training_sets(caps, tmp_path):
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     client = make_client(create_app(caps))
-    d = gt_doc(caps, "scene_000000")
-    assert put(client, "scene_000000", {"schema_version": "1.1.0", "image": "rgb.png", "reviewed": True,
-                                        "objects": d["objects"]}, 0).status_code == 200
-    for cid in ("scene_000001", "scene_000002"):                 # unlabelled real-style captures
-        (caps / cid / "gt.json").unlink()
+    docs = {cid: gt_doc(caps, cid) for cid in ("scene_000000", "scene_000001")}
+    for cid, d in docs.items():                                  # two captures labelled in the tool
+        assert put(client, cid, {"schema_version": "1.1.0", "image": "rgb.png", "reviewed": True,
+                                 "objects": d["objects"]}, 0).status_code == 200
+        (caps / cid / "gt.json").unlink()                        # real-style captures: no ground truth
+    (caps / "scene_000002" / "gt.json").unlink()                 # and one not labelled
     out = tmp_path / "labels"
     m = write_label_set(sorted(caps.glob("scene_*")), out, load_catalogue().names(), val_fraction=0.0)
-    assert m["unlabelled"] == 2
+    assert m["unlabelled"] == 1 and m["splits"] == {"train": 1, "val": 1}
+    objs = [o for d in docs.values() for o in d["objects"]]
     # the tool's lifted boxes give the label set its per-class size prior
     assert {c: v["n"] for c, v in m["size_prior"].items()} == {
-        c: sum(o["category"] == c for o in d["objects"]) for c in {o["category"] for o in d["objects"]}}
-    n = len(d["objects"])
-    assert m["images"]["front"]["train"] == 1 and m["images"]["top"]["train"] == n * LEVELS
-    lines = (out / "front" / "labels" / "train" / "scene_000000.txt").read_text().split("\n")
+        c: sum(o["category"] == c for o in objs) for c in {o["category"] for o in objs}}
+    assert m["images"]["front"] == {"train": 1, "val": 1}
+    assert sum(m["images"]["top"].values()) == len(objs) * LEVELS
+    n = len(docs["scene_000000"]["objects"])
+    lines = next((out / "front" / "labels").rglob("scene_000000.txt")).read_text().split("\n")
     assert len([x for x in lines if x]) == n
     r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(tmp_path / "c.json")])
-    assert r.exit_code == 0 and f"1 images, {n} boxes" in r.output   # the done image only
+    assert r.exit_code == 0 and f"2 images, {len(objs)} boxes" in r.output   # the done images only
 
 
 def test_label_command_serves_on_localhost(caps, tmp_path):

@@ -65,7 +65,7 @@ def rcv_labels_cmd(captures_dir, out, catalogue, seed, val_fraction):
     try:
         cat, cat_path = _catalogue(catalogue)
         dirs, unlabelled = labelled_captures(captures_dir)
-        m = write_label_set(dirs, out, cat.names(), seed=seed, val_fraction=val_fraction, catalogue=cat,
+        m = write_label_set(dirs + unlabelled, out, cat.names(), seed=seed, val_fraction=val_fraction, catalogue=cat,
                             catalogue_file=cat_path)
     except (GGDataError, ValueError) as e:
         fail(e)
