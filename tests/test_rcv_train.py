@@ -158,10 +158,15 @@ def test_two_captures_train_with_a_relative_out_and_write_only_there(my_scenes, 
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     after = _files(tmp_path)
     changed = {p for p in after if before.get(p) != after[p]} | (set(before) - set(after))
-    outside = {p for p in changed if not p.startswith("work/model/")}
-    # ultralytics' own settings and fonts in the cache may be (re)written; nothing else
-    assert outside <= {"cache/ultralytics/Ultralytics/settings.json"}, sorted(outside)
-    assert not any(other.rglob("*")) and not list(work.glob(".model.partial-*"))
+    # besides the model: ultralytics' settings and fonts in the cache, and its label index
+    # (``*.cache``) beside the label set's labels; nothing else, nowhere else
+    outside = {p for p in changed if not p.startswith("work/model/")
+               and not (p.startswith("work/labels/") and p.endswith(".cache"))}
+    assert outside <= {f"cache/ultralytics/Ultralytics/{n}" for n in ("settings.json", "Arial.ttf", "Arial.Unicode.ttf")}, \
+        sorted(outside)
+    assert any(p.startswith("work/model/") for p in changed)
+    assert not any((other / "runs").iterdir()) and sorted(p.name for p in other.iterdir()) == ["runs"]
+    assert not list(work.glob(".model.partial-*"))
     assert sorted(p.name for p in (work / "model").iterdir()) == [
         "classify.npz", "front.npz", "manifest.json", "side.npz", "top.npz"]
     s = json.loads(settings.read_text())
