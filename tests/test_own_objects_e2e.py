@@ -87,7 +87,8 @@ def test_own_objects_from_import_to_a_validated_dataset(tmp_path):
             page.goto(f"{url}/#{n}")
             page.wait_for_function(f"window.gg && window.gg.ready && gg.state().cid === '{n}' && gg.doc() !== null")
             for o in want[n]["objects"]:
-                page.keyboard.press(str(mine.index(o["category"]) + 1))     # the class for the next box
+                page.keyboard.press("Escape")               # nothing selected: the key sets the next box's class
+                page.keyboard.press(str(mine.index(o["category"]) + 1))
                 draw_object(page, o, LEVELS)
                 classes_seen.add(o["category"])
             page.keyboard.press("r")                        # reviewed: done
