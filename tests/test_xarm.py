@@ -847,3 +847,19 @@ def test_the_search_goes_down_the_ranking_until_a_grasp_is_executable(ds):
         assert summarise(recs)["grasps"] == len(plain)
     r.close()
     assert searched_objects >= 1
+
+
+def test_a_neighbour_box_overlapping_at_rest_is_no_collision_unless_the_object_goes_deeper():
+    """Detected boxes of touching objects overlap. A neighbour overlapping the target's box by 5 mm
+    at its side: lifting the object out goes no deeper, accepted (the strict rule refused it). A
+    thin plate overlapping the top of the object's overhang (beyond the fingers) by 5 mm: lifting
+    pushes into it, refused."""
+    G = _grasp(0.45, 0.0, 0.06, 0)[None]
+    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    w, d = np.array([0.05]), np.array([0.02])
+    side = _box([0.45 + 0.025 + 0.02 - 0.005, 0.0, 0.03], [0.04, 0.05, 0.06])     # x 0.470 .. 0.510
+    res = C.check_grasps(G, w, d, box, side)
+    assert res["reasons"][0] == 0 and res["held_retreat_gap_m"][0] < 0
+    lid = _box([0.4725, 0.0, 0.06 - 0.005 + 0.002], [0.005, 0.05, 0.004])          # its bottom 5 mm into the top
+    res = C.check_grasps(G, w, d, box, lid)
+    assert C.reason_names(int(res["reasons"][0])) == ["held_object_collision"], C.reason_names(int(res["reasons"][0]))

@@ -216,6 +216,30 @@ def test_a_searched_grasp_counts_for_the_paper_protocol_only():
     assert confusion(recs)["analytic_success"] == {"held": 1, "dropped": 1}
 
 
+def test_every_target_is_a_task_even_without_a_grasp():
+    """Scene s0 has three targets: one with a held grasp, one detected but with no accepted grasp
+    (no record), one no detection matched; the occluded scene s1's hidden target has no record
+    either. All are tasks; the rates over all tasks, over those with an accepted grasp and over
+    those tried differ accordingly."""
+    import numpy as np
+
+    from goalgrasp_data.xarm.sim_eval import paper_protocol, scene_tasks
+
+    a0 = {"gt_objects/object_id": np.array([1, 2, 3]), "objects/gt_index": np.array([0, 1])}
+    a1 = {"gt_objects/object_id": np.array([1, 2]), "gt_objects/is_target": np.array([False, True]),
+          "objects/gt_index": np.array([0, 1])}
+    tasks = scene_tasks("s0", {"mix": "multi"}, a0) + scene_tasks("s1", {"mix": "occluded"}, a1)
+    assert [(t["task"], t["target"], t["detected"]) for t in tasks] == [
+        ("visible", 0, True), ("visible", 1, True), ("visible", 2, False), ("occluded", 1, True)]
+    p = paper_protocol([_rec("s0", 0, 1, 0.9, True, True)], tasks)
+    v = p["visible"]
+    assert (v["tasks"], v["with_accepted_grasp"], v["attempted"], v["held"]) == (3, 1, 1, 1)
+    assert v["success_rate"] == 0.333 and v["success_rate_accepted"] == 1.0 and v["success_rate_attempted"] == 1.0
+    assert v["per_outcome"] == {"held": 1, "no_accepted_grasp": 1, "not_detected": 1}
+    assert p["occluded"]["tasks"] == 1 and p["occluded"]["held"] == 0
+    assert p["all"]["tasks"] == 4 and p["all"]["success_rate"] == 0.25
+
+
 def test_sim_verify_stage_stores_outcomes_and_resumes(tmp_path):
     """The optional pipeline stage replays the top-k accepted grasps per object and stores their
     outcome; validate and info know the array; an interrupted build resumes."""

@@ -44,6 +44,9 @@ REASONS = {WIDTH: "width_beyond_stroke", REACH: "out_of_reach", IK_GRASP: "no_ik
 #: sphere radius per link (link i joins DH frame i to frame i+1), metres
 LINK_RADII_M = np.array([0.06, 0.06, 0.055, 0.055, 0.05, 0.05, 0.045])
 SPHERES_PER_LINK = 4
+#: a retreat direction whose cosine with the contact normal towards an overlapping neighbour is
+#: above this (about 84 deg or less between them) moves the object into it
+HELD_INTO_COS = 0.1
 #: the links the gripper (and what it holds) is tested against: all but the two next to the
 #: flange (links 5 and 6 carry the wrist the gripper is mounted on)
 GRIPPER_VS_LINKS = 5
@@ -234,8 +237,29 @@ def boxes_gap(a: tuple, b: tuple, near_m: float = 0.05) -> np.ndarray:
     return out
 
 
+def contact_normals(a: tuple, b: tuple) -> np.ndarray:
+    """For pairs of overlapping oriented boxes ``a`` and ``b`` (centres (p, 3), sizes (p, 3), Rs
+    (p, 3, 3), one frame, metres): the unit separating-axis candidate along which they overlap
+    least (the direction of the contact), oriented from a's centre towards b's: (p, 3)."""
+    ca, sa, Ra = (np.asarray(x, float) for x in a)
+    cb, sb, Rb = (np.asarray(x, float) for x in b)
+    A, B = np.swapaxes(Ra, 1, 2), np.swapaxes(Rb, 1, 2)
+    cross = np.cross(A[:, :, None, :], B[:, None, :, :]).reshape(len(ca), 9, 3)
+    norm = np.linalg.norm(cross, axis=-1, keepdims=True)
+    cross = np.where(norm > 1e-9, cross / np.maximum(norm, 1e-300), 0.0)
+    L = np.concatenate([A, B, cross], axis=1)                                    # (p, 15, 3)
+    d = cb - ca
+    sep = np.einsum("pkc,pc->pk", L, d)
+    r = (np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(A, 1, 2)), 0.5 * sa)
+         + np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(B, 1, 2)), 0.5 * sb))
+    score = np.where(np.linalg.norm(L, axis=-1) > 0.5, np.abs(sep) - r, -np.inf)
+    k = np.argmax(score, axis=1)
+    n = L[np.arange(len(ca)), k]
+    return n * np.where(sep[np.arange(len(ca)), k] < 0, -1.0, 1.0)[:, None]
+
+
 def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4096,
-                     z_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                     z_allow: np.ndarray | None = None, gap_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Distances metres at configurations ``Q`` (N, 7) radians, sample i belonging to move
     ``move[i]``: ``sphere`` (N, 7 * S) each arm sphere's distance to the table plane (links 2-7)
     or the nearest box that counts for the move (``mask`` (m, k)); and (N,): ``self`` the smallest gap
@@ -245,7 +269,9 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
     that count (``boxes_gap``). ``flange_boxes`` (centres (m, 4, 3), sizes, Rs (m, 4, 3, 3)) are
     each move's gripper boxes in the flange frame; ``boxes`` and ``table_z`` (m,) base frame.
     ``z_allow`` (m, B) metres, optional: added to each flange box's lowest point before the table
-    test (the held object may graze the table it was lifted from; 0 for the gripper's own boxes)."""
+    test (the held object may graze the table it was lifted from; 0 for the gripper's own boxes).
+    ``gap_allow`` (m, B, k) metres, optional: added to each flange box's gap to each box (the held
+    object's allowance for a neighbour its box already overlaps, ``check_held``; else 0)."""
     fc, fs, fR = flange_boxes
     za = np.zeros(fc.shape[:2]) if z_allow is None else np.asarray(z_allow, float)
     bc, bs, bR = boxes
@@ -271,6 +297,8 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
             d = np.where(mask[mv][:, None, None], d - r[..., None], np.inf)
             clear = np.minimum(clear, d.min(axis=3))
             g = boxes_gap((gc, gs, gR), (bc, bs, bR)).reshape(c, -1, len(bc))
+            if gap_allow is not None:
+                g = g + gap_allow[mv]
             gap = np.where(mask[mv][:, None], g, np.inf).min(axis=(1, 2))
         out["sphere"][a:a + c] = clear.reshape(c, -1)
         own = flange_boxes_link_gap(F, S, (fc[mv], fs[mv], fR[mv]))
@@ -298,7 +326,7 @@ SPHERE_LEVERS_M = _sphere_levers()
 
 def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_boxes: tuple, boxes: tuple,
                 mask: np.ndarray, table_z: np.ndarray, cfg: CheckConfig,
-                z_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                z_allow: np.ndarray | None = None, gap_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Is the linear joint move ``q_from`` -> ``q_to`` (m, 7) radians (what a controller joint
     move does) clear everywhere, not only at samples? Geometry as in ``_sample_measures``.
 
@@ -333,7 +361,7 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
     seg_move, seg_a, seg_b = move[ia], ia, ia + 1
     seg_t = t[seg_b] - t[seg_a]
     Qs = q_from[move] + t[:, None] * dq[move]
-    meas = _sample_measures(Qs, move, flange_boxes, boxes, mask, table_z, z_allow=z_allow)
+    meas = _sample_measures(Qs, move, flange_boxes, boxes, mask, table_z, z_allow=z_allow, gap_allow=gap_allow)
     samples_t, samples_move = [t], [move]
     failed = np.zeros(m, bool)
     lower = np.full(m, np.inf)                          # certified sphere clearance
@@ -360,7 +388,7 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
         tm = np.concatenate(samples_t)
         t_mid = (tm[seg_a] + tm[seg_b]) / 2
         new = _sample_measures(q_from[seg_move] + t_mid[:, None] * dq[seg_move], seg_move, flange_boxes, boxes,
-                               mask, table_z, z_allow=z_allow)
+                               mask, table_z, z_allow=z_allow, gap_allow=gap_allow)
         hard(new, seg_move)
         base = sum(len(x) for x in samples_t)
         idx = base + np.arange(len(seg_a))
@@ -456,8 +484,17 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
     line, may not go below the table by more than ``held_table_allow_m`` at either end. Transfer:
     ``sweep_check`` with the object's box riding on the flange next to the gripper's boxes (the
     gripper's open at the approach width, a bound on the closed fingers that hold the object), the
-    same table allowance for the object's box only. Returns ``ok`` (n,), ``retreat_gap_m`` (n,) the
-    smallest gap of the grown retreat boxes to the counted boxes (inf: none), ``samples`` (n,)
+    same table allowance for the object's box only.
+
+    A neighbour whose box the object's box already overlaps at rest (a box error: objects do not
+    interpenetrate; detected boxes of touching objects do it) is not hit by being there: the
+    retreat may slide along the contact or leave it (its direction within about 84 deg of the
+    contact's normal towards the neighbour is refused, ``HELD_INTO_COS``, ``contact_normals``), and
+    may not go deeper into it than at rest (its grown gap never below its value at the grasp); the
+    transfer back no deeper than at the pre-grasp plus ``transfer_sweep_m`` (the certified sweep
+    needs a margin over its finest step). Apart neighbours keep the strict rule.
+    Returns ``ok`` (n,), ``retreat_gap_m`` (n,) the smallest gap of the grown retreat boxes to
+    the counted boxes (inf: none; negative where a neighbour overlapped at rest), ``samples`` (n,)
     configurations the transfer back evaluated, ``clearance_m`` (n,) the arm spheres' clearance on it."""
     from goalgrasp_data.geometry.box3d import box_corners
 
@@ -476,11 +513,23 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
     spacing = cfg.pregrasp_m / (K - 1)
     rc = hc[:, None] - G[:, None, :3, 0] * (cfg.pregrasp_m * t)[None, :, None]         # (n, K, 3)
     gap = np.full(n, np.inf)
+    at_pre = np.full((n, len(bc)), np.inf)               # the object's gap to each box at the pre-grasp
     if len(bc):
-        g = boxes_gap((rc.reshape(-1, 3), np.repeat(hs + spacing, K, 0), np.repeat(hR, K, 0)), (bc, bs, bR))
-        gap = np.where(mask[:, None], g.reshape(n, K, -1), np.inf).min(axis=(1, 2))
+        g = boxes_gap((rc.reshape(-1, 3), np.repeat(hs + spacing, K, 0), np.repeat(hR, K, 0)),
+                      (bc, bs, bR)).reshape(n, K, -1)
+        floor = np.minimum(g[:, :1], 0.0)                # 0, or how deep a neighbour overlaps at rest
+        bad = np.where(mask[:, None], g < floor - 1e-9, False) | np.where(mask[:, None], (floor == 0) & (g <= 0), False)
+        # an overlapping neighbour the retreat moves towards (along the contact's normal) is hit
+        i, j = np.nonzero(mask & (floor[:, 0] < 0))
+        if len(i):
+            nrm = contact_normals((hc[i], hs[i], hR[i]), (bc[j], bs[j], bR[j]))
+            into = np.einsum("pc,pc->p", nrm, -G[i, :3, 0]) > HELD_INTO_COS
+            bad[i[into], 0, j[into]] = True
+        ok &= ~bad.any(axis=(1, 2))
+        gap = np.where(mask[:, None], g, np.inf).min(axis=(1, 2))
+        at_pre = boxes_gap((rc[:, -1], hs, hR), (bc, bs, bR))
     low = np.minimum(_box_min_z(rc[:, 0], hs, hR), _box_min_z(rc[:, -1], hs, hR)) - tz
-    ok &= (gap > 0) & (low >= -cfg.held_table_allow_m)
+    ok &= low >= -cfg.held_table_allow_m
     # the transfer back, the object on the flange (attached at the grasp configuration)
     Fg = joint_frames(np.asarray(q_grasp, float))[:, -1]
     Rg, og = Fg[:, :3, :3], Fg[:, :3, 3]
@@ -492,6 +541,9 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
     flange = tuple(np.concatenate([a, b], axis=1) for a, b in zip(grip_f, obj_f, strict=True))
     z_allow = np.zeros(flange[0].shape[:2])
     z_allow[:, -1] = cfg.held_table_allow_m
+    # a neighbour the object's box still overlaps at the pre-grasp: no deeper than there (+ margin)
+    gap_allow = np.zeros(flange[0].shape[:2] + (len(bc),))
+    gap_allow[:, -1] = np.where(at_pre < 0, -at_pre + cfg.transfer_sweep_m, 0.0)
     # the farthest point of the gripper and the object from the flange origin (the sweep's lever)
     corners = box_corners(flange[0].reshape(-1, 3), flange[1].reshape(-1, 3), flange[2].reshape(-1, 3, 3))
     lever = lever_arms(np.linalg.norm(corners.reshape(n, -1, 3), axis=-1).max(axis=1))
@@ -509,7 +561,8 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
             continue
         qa, qb = (at["pre"][rows], ready[rows]) if a is None else (at[a][rows], at[b][rows])
         sub = tuple(x[rows] for x in flange)
-        res = sweep_check(qa, qb, lever[rows], sub, (bc, bs, bR), mask[rows], tz[rows], cfg, z_allow=z_allow[rows])
+        res = sweep_check(qa, qb, lever[rows], sub, (bc, bs, bR), mask[rows], tz[rows], cfg, z_allow=z_allow[rows],
+                          gap_allow=gap_allow[rows])
         ok[rows] &= res["ok"]
         samples[rows] += res["samples"]
         clearance[rows] = np.minimum(clearance[rows], res["clearance_m"])

@@ -242,12 +242,17 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
                  key=r.scene_ids.index)
     scenes = []
     replay = None
+    tasks = []
     if sim:
         from goalgrasp_data.physics.sim import SceneReplayer
 
         replay = SceneReplayer(r, sim_config)
     for sid in tqdm(ids, desc="check-xarm", unit="scene", disable=not progress):
         attrs, a = r.scene(sid)
+        if sim:
+            from goalgrasp_data.xarm.sim_eval import scene_tasks
+
+            tasks += scene_tasks(sid, attrs, a)          # every target, with or without a grasp
         recs = check_scene(attrs, a, B, cfg, gripper, cats, max_per_object, until_executable=sim)
         if not recs:
             scenes.append({"scene_id": sid, "mix": attrs.get("mix") or "-", "grasps": [],
@@ -271,7 +276,7 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
     if replay is not None and "sim" in summary:
         from goalgrasp_data.xarm.sim_eval import sim_summary
 
-        summary["sim"] = sim_summary(records, replay.settle, replay.config())
+        summary["sim"] = sim_summary(records, replay.settle, replay.config(), tasks)
     return {"schema_version": SCHEMA_VERSION, "device": device, "dataset": Path(dataset).name, "sample": len(ids), "seed": seed,
             "extrinsic": "file" if extrinsic else "default_base_from_table",
             "config": {k: (float(v) if isinstance(v, float) else v) for k, v in cfg.__dict__.items()},

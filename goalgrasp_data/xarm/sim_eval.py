@@ -4,8 +4,11 @@
   task is one target object; the robot makes one trial with the best-scored grasp that passed every
   kinematic check. Targets: every object of single and multi scenes that matches a ground-truth
   object, and the designated (about half hidden) target of occluded scenes, reported apart. A task
-  with no executable grasp is a failed task (``no_executable_grasp``); ``success_rate`` counts
-  it, ``success_rate_attempted`` does not. A target none of whose ``--per-object`` best grasps is
+  with no executable grasp is a failed task (``no_executable_grasp``), and so is one with no
+  accepted grasp at all (``no_accepted_grasp``) or, with detected boxes, no detection
+  (``not_detected``): every target of the sampled scenes is a task (``scene_tasks``).
+  ``success_rate`` counts every task, ``success_rate_accepted`` the targets that have an accepted
+  grasp, ``success_rate_attempted`` only those tried. A target none of whose ``--per-object`` best grasps is
   executable has its next accepted grasps checked, in score order, until one is
   (``report.check_scene(until_executable=True)``; those records carry ``search``), as a robot
   taking the best executable grasp would.
@@ -46,20 +49,42 @@ def label_view(records: list[dict]) -> dict:
             "per_outcome": dict(sorted(Counter(r["sim"].get("outcome", "-") for r in sims).items()))}
 
 
-def paper_protocol(records: list[dict]) -> dict:
-    """One trial per target with its best-scored executable grasp (module docstring)."""
-    tasks = defaultdict(list)
+def scene_tasks(scene_id: str, attrs: dict, a: dict) -> list[dict]:
+    """The paper protocol's tasks of one dataset scene: every ground-truth object of a single or
+    multi scene (``visible``), the designated target of an occluded one (``occluded``), each with
+    whether a detection matches it (``objects/gt_index``)."""
+    import numpy as np
+
+    n = len(a.get("gt_objects/object_id", ()))
+    is_t = np.asarray(a.get("gt_objects/is_target", np.zeros(n, bool)), bool)
+    gi = set(np.asarray(a.get("objects/gt_index", ()), int).tolist())
+    occluded = attrs.get("mix") == "occluded"
+    return [{"scene_id": scene_id, "target": j, "task": "occluded" if occluded else "visible", "detected": j in gi}
+            for j in range(n) if not occluded or is_t[j]]
+
+
+def paper_protocol(records: list[dict], tasks: list[dict] | None = None) -> dict:
+    """One trial per target with its best-scored executable grasp (module docstring). ``tasks``
+    (``scene_tasks`` of every sampled scene): the targets that have no record count as failed
+    tasks too; without it only targets with a checked grasp are tasks."""
+    by = defaultdict(list)
     for r in _sims(records, search=True):
         s = r["sim"]
         if s.get("task") is None:
             continue
-        tasks[(r["id"].rsplit("/", 1)[0], s["task"], s["target"])].append(r)
+        by[(r["id"].rsplit("/", 1)[0], s["task"], s["target"])].append(r)
+    none = {}
+    for t in tasks or ():
+        key = (t["scene_id"], t["task"], t["target"])
+        if key not in by:
+            none[key] = "no_accepted_grasp" if t["detected"] else "not_detected"
     out = {}
     for group in ("visible", "occluded"):
-        rows = [v for (_, kind, _), v in tasks.items() if kind == group]
-        n = len(rows)
+        rows = [v for (_, kind, _), v in by.items() if kind == group]
+        lost = Counter(why for (_, kind, _), why in none.items() if kind == group)
+        n = len(rows) + sum(lost.values())
         tried, held = 0, 0
-        outcomes = Counter()
+        outcomes = Counter(lost)
         for recs in rows:                               # per task: its checked grasps
             ex = [r for r in recs if r["ok"]]
             if not ex:
@@ -69,12 +94,15 @@ def paper_protocol(records: list[dict]) -> dict:
             tried += 1
             held += best["sim"]["held"]
             outcomes[best["sim"].get("outcome", "-")] += 1
-        out[group] = {"tasks": n, "attempted": tried, "held": held, "success_rate": _rate(held, n),
+        out[group] = {"tasks": n, "with_accepted_grasp": len(rows), "attempted": tried, "held": held,
+                      "success_rate": _rate(held, n), "success_rate_accepted": _rate(held, len(rows)),
                       "success_rate_attempted": _rate(held, tried), "per_outcome": dict(sorted(outcomes.items()))}
     n = sum(v["tasks"] for v in out.values())
     h = sum(v["held"] for v in out.values())
     t = sum(v["attempted"] for v in out.values())
-    out["all"] = {"tasks": n, "attempted": t, "held": h, "success_rate": _rate(h, n), "success_rate_attempted": _rate(h, t)}
+    w = sum(v["with_accepted_grasp"] for v in out.values())
+    out["all"] = {"tasks": n, "with_accepted_grasp": w, "attempted": t, "held": h, "success_rate": _rate(h, n),
+                  "success_rate_accepted": _rate(h, w), "success_rate_attempted": _rate(h, t)}
     return out
 
 
@@ -94,11 +122,13 @@ def confusion(records: list[dict]) -> dict:
             "analytic_failure_held_rate": _rate(c[(False, True)], neg)}
 
 
-def sim_summary(records: list[dict], settle: list[dict] | None = None, config: dict | None = None) -> dict:
-    """The report's ``summary.sim``: label view (its top-level keys, as before), paper protocol,
-    confusion matrix, settle movements (metres) and the physics configuration."""
+def sim_summary(records: list[dict], settle: list[dict] | None = None, config: dict | None = None,
+                tasks: list[dict] | None = None) -> dict:
+    """The report's ``summary.sim``: label view (its top-level keys, as before), paper protocol
+    (over ``tasks``, see ``paper_protocol``), confusion matrix, settle movements (metres) and the
+    physics configuration."""
     out = label_view(records)
-    out["paper_protocol"] = paper_protocol(records)
+    out["paper_protocol"] = paper_protocol(records, tasks)
     out["confusion"] = confusion(records)
     if settle:
         mv = sorted(s["move_m"] for s in settle)
