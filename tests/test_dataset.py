@@ -583,3 +583,34 @@ def test_validate_knows_the_filter_bits(tiny, tmp_path):
         fb[0] = fb[0] | 128                             # the undeclared bit is used (hash problems follow too)
     problems = validate_dataset(out)
     assert any(p.startswith(f"{sid}/grasps/filter_bits: bits 128 are not named") for p in problems), problems
+
+
+def test_a_last_object_without_grasps_is_stored(tmp_path, catalogue):
+    """An object that gets no candidates (e.g. a detected box its generator cannot grasp) at the
+    end of a scene's object list: the scene is stored with 0 grasps for it, not lost to an
+    IndexError (np.add.reduceat on an offset equal to the grasp count)."""
+    from dataclasses import replace as dc_replace
+
+    from goalgrasp_data.dataset.record import check_arrays, scene_arrays
+    from goalgrasp_data.grasp import GripperSpec, scene_grasps
+    from goalgrasp_data.grasp.io import load_grasp_config
+    from goalgrasp_data.grasp.scene import SceneGrasps
+    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.synth.runner import run_synth
+
+    run_synth(tmp_path / "s", 1, seed=3, mix=(("multi", 1.0),), progress=False)
+    scene = read_capture(sorted((tmp_path / "s").glob("scene_*"))[0])
+    objs, T, _ = objects_from_scene(scene, "gt")
+    _, cfg = load_grasp_config()
+    res = scene_grasps(objs, T, catalogue, GripperSpec(), cfg, seed=0)
+    extra = dc_replace(res.objects[0], object_id=99)                     # a last object, no grasps
+    sg = SceneGrasps(res.grasps, np.append(res.offsets, res.offsets[-1]), [*res.objects, extra])
+    names = catalogue.names()
+    shape_of = {n: str(catalogue[n].shape_class) for n in names}
+    for keep in (None, np.asarray(res.grasps.extra["filter_bits"]) == 0):
+        a = scene_arrays(dc_replace(scene, camera=scene.camera.with_table(T)), sg.objects, sg,
+                         {n: i for i, n in enumerate(names)}, shape_of, keep=keep)
+        off = a["objects/grasp_offsets"]
+        assert len(off) == len(sg.objects) + 1 and off[-1] == off[-2] == len(a["grasps/pose"])
+        assert check_arrays(a) == []

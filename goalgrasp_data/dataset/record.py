@@ -148,8 +148,9 @@ def scene_arrays(scene, objects, grasps, class_index: dict[str, int], shape_of: 
                                                                        np.zeros((0, 3, 3)))
     n_all = len(grasps.grasps)
     keep = np.ones(n_all, bool) if keep is None else np.asarray(keep, bool)
-    counts = np.add.reduceat(keep.astype(np.int64), grasps.offsets[:-1]) if n_all and k else np.zeros(k, np.int64)
-    counts = np.where(np.diff(grasps.offsets) > 0, counts, 0)    # reduceat quirk on empty segments
+    # kept grasps per object (an object may have none, the last one too: no reduceat on its offset)
+    owner = np.repeat(np.arange(k), np.diff(np.asarray(grasps.offsets, np.int64)))
+    counts = np.bincount(owner[keep], minlength=k).astype(np.int64) if n_all and k else np.zeros(k, np.int64)
     a.update({
         "objects/object_id": np.array([o.object_id for o in objects], np.int32),
         "objects/class_id": np.array([class_index[x] for x in cats], np.int16),
