@@ -16,7 +16,7 @@ from goalgrasp_data.geometry.box3d import points_in_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.grasp.sources import objects_from_boxes_file, objects_from_scene, read_boxes_file
 from goalgrasp_data.rcv.detect import Detection, detections_to_json
-from goalgrasp_data.rcv.labels import labels_json_from_gt
+from goalgrasp_data.rcv.labels import TABLE_CLEAR_M, labels_json_from_gt
 from goalgrasp_data.scene.capture_io import read_capture, write_capture
 
 BIN = Path(sys.executable).parent
@@ -55,8 +55,10 @@ def test_detect_json_boxes_land_where_gt_does(cap, tmp_path, catalogue):
     for o, g in zip(objs, gt[:-1], strict=False):
         assert np.allclose(o.box_table.center, g.box_table.center, atol=1e-9)
         assert o.confidence == pytest.approx(0.9)
-        # the box's points are the capture's points inside it, most of them the object's own
+        # the box's points are the capture's points inside it, most of them the object's own,
+        # none of the table's (as RCV takes them: at least TABLE_CLEAR_M above it)
         assert len(o.points_table) >= 0.9 * len(g.points_table)
+        assert o.points_table[:, 2].min() >= TABLE_CLEAR_M
 
 
 def test_hand_fixed_box_and_cli(cap, tmp_path, catalogue):

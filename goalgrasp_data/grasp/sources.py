@@ -220,7 +220,8 @@ def read_boxes_file(path, table_from_cam: np.ndarray, categories=None) -> tuple[
 def objects_from_boxes_file(scene: Scene, path, categories=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
     """Objects from a boxes file (``read_boxes_file``: ``gg-data rcv detect``'s ``boxes.json``, or a
     ``labels.json``), with each box's points: the capture's depth points (table frame, metres)
-    within ``BOX_POINTS_MARGIN`` of the box, as RCV takes them. Also ``table_from_cam`` (4, 4:
+    within ``BOX_POINTS_MARGIN`` of the box and at least ``rcv.labels.TABLE_CLEAR_M`` above the
+    table, as RCV takes them. Also ``table_from_cam`` (4, 4:
     the capture's, else the plane estimate of ``table_from_cam_of``) and ``skipped``
     {object_id: reason} for the file's objects that have no box."""
     from goalgrasp_data.geometry.box3d import points_in_boxes, stack_boxes
@@ -231,8 +232,11 @@ def objects_from_boxes_file(scene: Scene, path, categories=None) -> tuple[list[O
     rows, skipped, _ = read_boxes_file(path, T, categories)
     if not rows:
         return [], T, skipped
+    from goalgrasp_data.rcv.labels import TABLE_CLEAR_M
+
     pts, _ = backproject(scene.depth, scene.camera.K)
     pts = transform_points(T, pts)
+    pts = pts[pts[:, 2] >= TABLE_CLEAR_M]              # as RCV: the table's own points are no object's
     inside = points_in_boxes(pts, *stack_boxes([r[3] for r in rows]), margin=BOX_POINTS_MARGIN)   # (n, m)
     out = [ObjectInput(box, cat, conf, pts[inside[:, j]], oid) for j, (oid, cat, conf, box) in enumerate(rows)]
     return out, T, skipped
