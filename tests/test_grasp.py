@@ -154,6 +154,20 @@ def test_tool_grasps_close_square_to_the_axis(rng):
     assert len(g) >= 60 and np.all(g.depth >= PAST_AXIS * 0.006 - 1e-12)
 
 
+def test_a_tool_with_a_wide_head_is_grasped_by_its_handle(rng):
+    """A drill-like tool lying down: a 44 mm handle (0.13 m) under a 66 mm head (0.05 m), box
+    0.18 x 0.066 x 0.066 m. The box's height is the head's; the handle is as thick as it stands
+    high, so grasps land on it (the head, 66 mm + clearance, is past the stroke), every opening
+    within the stroke. Taking the box height as every slice's thickness gave none."""
+    size = np.array([0.18, 0.066, 0.066])
+    handle = _lying_bar_points(rng, 0.13, 0.044, 0.0) + [-0.025, 0, -0.011]       # resting on the table
+    head = _lying_bar_points(rng, 0.05, 0.066, 0.0) + [0.065, 0, 0.0]
+    g = default_registry()["tool"](ShapeInput(size, np.concatenate([handle, head]), "drill"), GRIPPER, CFG, rng)
+    assert len(g) >= 20
+    assert np.all(g.width <= GRIPPER.w_max_m) and np.all(g.width < 0.066)
+    assert g.T[:, 0].max() < 0.04                                   # on the handle, not the head (x >= 0.04)
+
+
 def test_curved_centreline_stays_inside_the_box(rng):
     """Seen from one side, a bar's silhouette middle leans towards the camera; a body as thick as
     its box is wide has its middle on the box's axis, so both fingers clear it."""

@@ -454,8 +454,11 @@ def _centreline(shape: ShapeInput, cfg, bins: int = 12, degree: int = 2):
     c[:, :2] = mean + al[:, None] * u + ac[:, None] * v
     tan = np.concatenate([u[None] + slope[:, None] * v[None], np.zeros((len(c), 1))], 1)
     tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-9)
-    # visible points see only the near side: the body is at least as thick as its height
-    thick = np.maximum(thick, np.minimum(s[2], s[1]))
+    # visible points see only the near side: the body is at least as thick as it stands high
+    # there (each slice's top above the table, the box bottom: a tool's handle under a wider
+    # head is as thick as the handle stands, not as the head)
+    height = np.clip(c[:, 2] + s[2] / 2, 0.0, s[2])
+    thick = np.maximum(thick, np.minimum(height, s[1]))
     # the visible silhouette leans towards the camera; a body of this thickness lies inside the
     # box, so its middle is at most (box width - thickness) / 2 off the box's axis across the line
     k = int(np.argmax(np.abs(v)))
