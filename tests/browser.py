@@ -48,6 +48,10 @@ def serve_app(app):
         t.join(10)
 
 
+#: how long a browser action or wait may take before the test fails (milliseconds)
+BROWSER_TIMEOUT_MS = 120_000
+
+
 @contextmanager
 def browser(user_data_dir):
     """A headless Chromium (Debian's) driven by Playwright."""
@@ -57,6 +61,9 @@ def browser(user_data_dir):
         ctx = p.chromium.launch_persistent_context(
             str(user_data_dir), executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS,
             viewport={"width": 1500, "height": 860}, env={**os.environ, "HOME": str(user_data_dir)})
+        # a wait that fails fails at the same point however long it waits; a loaded CI machine
+        # (model inference in the server, other jobs) can take more than Playwright's 30 s default
+        ctx.set_default_timeout(BROWSER_TIMEOUT_MS)
         try:
             yield ctx
         finally:
