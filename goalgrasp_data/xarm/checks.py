@@ -211,6 +211,22 @@ def lever_arms(extent_m: np.ndarray) -> np.ndarray:
     return np.cumsum(LINK_LENGTHS_M[::-1])[::-1][None] + np.asarray(extent_m, float)[:, None]
 
 
+def _sat_pairs(ca, sa, Ra, cb, sb, Rb):
+    """The separating-axis test of paired oriented boxes (p of each, one frame, metres):
+    ``L`` (p, 15, 3) the candidate axes (both boxes' axes and their cross products; zero where
+    edges are parallel), ``sep`` (p, 15) the signed projection of b's centre minus a's on each,
+    ``r`` (p, 15) the two boxes' projected half-extents summed, ``valid`` (p, 15) the non-zero axes."""
+    A, B = np.swapaxes(Ra, 1, 2), np.swapaxes(Rb, 1, 2)                          # (p, 3 axes, 3)
+    cross = np.cross(A[:, :, None, :], B[:, None, :, :]).reshape(len(ca), 9, 3)
+    norm = np.linalg.norm(cross, axis=-1, keepdims=True)
+    cross = np.where(norm > 1e-9, cross / np.maximum(norm, 1e-300), 0.0)          # parallel edges: no axis
+    L = np.concatenate([A, B, cross], axis=1)                                    # (p, 15, 3) unit or zero
+    sep = np.einsum("pkc,pc->pk", L, cb - ca)
+    r = (np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(A, 1, 2)), 0.5 * sa)
+         + np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(B, 1, 2)), 0.5 * sb))
+    return L, sep, r, np.linalg.norm(L, axis=-1) > 0.5
+
+
 def boxes_gap(a: tuple, b: tuple, near_m: float = 0.05) -> np.ndarray:
     """A lower bound (p, k) metres on the distance between each of the oriented boxes ``a``
     (centres (p, 3), sizes (p, 3), Rs (p, 3, 3)) and each of ``b`` (k boxes), one frame: the gap
@@ -224,17 +240,20 @@ def boxes_gap(a: tuple, b: tuple, near_m: float = 0.05) -> np.ndarray:
     out = np.linalg.norm(ca[:, None] - cb[None], axis=-1) - ra[:, None] - rb[None]
     i, j = np.nonzero(out < near_m)
     if len(i):
-        A, B = np.swapaxes(Ra[i], 1, 2), np.swapaxes(Rb[j], 1, 2)              # (p, 3 axes, 3)
-        cross = np.cross(A[:, :, None, :], B[:, None, :, :]).reshape(len(i), 9, 3)
-        norm = np.linalg.norm(cross, axis=-1, keepdims=True)
-        cross = np.where(norm > 1e-9, cross / np.maximum(norm, 1e-300), 0.0)      # parallel edges: no axis
-        L = np.concatenate([A, B, cross], axis=1)                                # (p, 15, 3) unit or zero
-        sep = np.abs(np.einsum("pkc,pc->pk", L, cb[j] - ca[i]))
-        r = (np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(A, 1, 2)), 0.5 * sa[i])
-             + np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(B, 1, 2)), 0.5 * sb[j]))
-        gap = np.where(np.linalg.norm(L, axis=-1) > 0.5, sep - r, -np.inf).max(axis=1)
+        _, sep, r, valid = _sat_pairs(ca[i], sa[i], Ra[i], cb[j], sb[j], Rb[j])
+        gap = np.where(valid, np.abs(sep) - r, -np.inf).max(axis=1)
         out[i, j] = np.maximum(out[i, j], gap)
     return out
+
+
+def boxes_in_flange(q: np.ndarray, boxes: tuple) -> tuple:
+    """Boxes given in the base frame at configurations ``q`` (n, 7) radians: centres (n, B, 3),
+    sizes (n, B, 3), Rs (n, B, 3, 3), metres, one set per configuration, expressed in that
+    configuration's flange frame (what rides on the flange from there on)."""
+    c, s, R = boxes
+    F = joint_frames(np.asarray(q, float))[:, -1]
+    R7, o7 = F[:, :3, :3], F[:, :3, 3]
+    return np.einsum("nji,nkj->nki", R7, c - o7[:, None]), s, np.einsum("nji,nkjl->nkil", R7, R)
 
 
 def contact_normals(a: tuple, b: tuple) -> np.ndarray:
@@ -243,19 +262,10 @@ def contact_normals(a: tuple, b: tuple) -> np.ndarray:
     least (the direction of the contact), oriented from a's centre towards b's: (p, 3)."""
     ca, sa, Ra = (np.asarray(x, float) for x in a)
     cb, sb, Rb = (np.asarray(x, float) for x in b)
-    A, B = np.swapaxes(Ra, 1, 2), np.swapaxes(Rb, 1, 2)
-    cross = np.cross(A[:, :, None, :], B[:, None, :, :]).reshape(len(ca), 9, 3)
-    norm = np.linalg.norm(cross, axis=-1, keepdims=True)
-    cross = np.where(norm > 1e-9, cross / np.maximum(norm, 1e-300), 0.0)
-    L = np.concatenate([A, B, cross], axis=1)                                    # (p, 15, 3)
-    d = cb - ca
-    sep = np.einsum("pkc,pc->pk", L, d)
-    r = (np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(A, 1, 2)), 0.5 * sa)
-         + np.einsum("pkj,pj->pk", np.abs(L @ np.swapaxes(B, 1, 2)), 0.5 * sb))
-    score = np.where(np.linalg.norm(L, axis=-1) > 0.5, np.abs(sep) - r, -np.inf)
-    k = np.argmax(score, axis=1)
-    n = L[np.arange(len(ca)), k]
-    return n * np.where(sep[np.arange(len(ca)), k] < 0, -1.0, 1.0)[:, None]
+    L, sep, r, valid = _sat_pairs(ca, sa, Ra, cb, sb, Rb)
+    rows = np.arange(len(ca))
+    k = np.argmax(np.where(valid, np.abs(sep) - r, -np.inf), axis=1)
+    return L[rows, k] * np.where(sep[rows, k] < 0, -1.0, 1.0)[:, None]
 
 
 def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4096,
@@ -428,11 +438,9 @@ def check_transfer(q_pregrasp: np.ndarray, gripper_at_pregrasp: tuple, boxes: tu
     q_pregrasp = np.asarray(q_pregrasp, float)
     n = len(q_pregrasp)
     gc, gs, gR = gripper_at_pregrasp
-    F7 = joint_frames(q_pregrasp)[:, -1]
-    R7, o7 = F7[:, :3, :3], F7[:, :3, 3]
-    flange = (np.einsum("nji,nkj->nki", R7, gc - o7[:, None]), gs, np.einsum("nji,nkjl->nkil", R7, gR))
-    corners = box_corners(gc.reshape(-1, 3), gs.reshape(-1, 3), gR.reshape(-1, 3, 3)).reshape(n, -1, 3)
-    lever = lever_arms(np.linalg.norm(corners - o7[:, None], axis=-1).max(axis=1))
+    flange = boxes_in_flange(q_pregrasp, (gc, gs, gR))
+    corners = box_corners(*(x.reshape((-1,) + x.shape[2:]) for x in flange)).reshape(n, -1, 3)
+    lever = lever_arms(np.linalg.norm(corners, axis=-1).max(axis=1))
     bc, bs, bR = (np.asarray(x, float).reshape(shape) for x, shape in zip(boxes, ((-1, 3), (-1, 3), (-1, 3, 3)),
                                                                           strict=True))
     mask = np.asarray(mask, bool).reshape(n, len(bc))
@@ -531,13 +539,8 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
     low = np.minimum(_box_min_z(rc[:, 0], hs, hR), _box_min_z(rc[:, -1], hs, hR)) - tz
     ok &= low >= -cfg.held_table_allow_m
     # the transfer back, the object on the flange (attached at the grasp configuration)
-    Fg = joint_frames(np.asarray(q_grasp, float))[:, -1]
-    Rg, og = Fg[:, :3, :3], Fg[:, :3, 3]
-    obj_f = (np.einsum("nji,nj->ni", Rg, hc - og)[:, None], hs[:, None], np.einsum("nji,njl->nil", Rg, hR)[:, None])
-    gc, gs, gR = gripper_at_pregrasp
-    F7 = joint_frames(np.asarray(q_pregrasp, float))[:, -1]
-    R7, o7 = F7[:, :3, :3], F7[:, :3, 3]
-    grip_f = (np.einsum("nji,nkj->nki", R7, gc - o7[:, None]), gs, np.einsum("nji,nkjl->nkil", R7, gR))
+    obj_f = boxes_in_flange(q_grasp, (hc[:, None], hs[:, None], hR[:, None]))
+    grip_f = boxes_in_flange(q_pregrasp, gripper_at_pregrasp)
     flange = tuple(np.concatenate([a, b], axis=1) for a, b in zip(grip_f, obj_f, strict=True))
     z_allow = np.zeros(flange[0].shape[:2])
     z_allow[:, -1] = cfg.held_table_allow_m
@@ -685,10 +688,7 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         bits[act[dd.reshape(len(act), -1).min(axis=1) < 0]] |= SELF_COLLISION
         # and the gripper (open at the approach width, rigid on the flange) against the links away from the wrist
         w_app = np.minimum(w[act] + cfg.open_extra_m, STROKE_M[1])
-        bc_, bs_, bR_ = _gripper_boxes_base(G[act], w_app, d[act], gripper)
-        Fg = joint_frames(traj[act, -1])[:, -1]
-        Rg, og = Fg[:, :3, :3], Fg[:, :3, 3]
-        fl = (np.einsum("aji,akj->aki", Rg, bc_ - og[:, None]), bs_, np.einsum("aji,akjl->akil", Rg, bR_))
+        fl = boxes_in_flange(traj[act, -1], _gripper_boxes_base(G[act], w_app, d[act], gripper))
         own = flange_boxes_link_gap(F, Sf, tuple(np.repeat(x, c, axis=0) for x in fl)).reshape(len(act), c)
         bits[act[own.min(axis=1) < 0]] |= SELF_COLLISION
     # the gripper's boxes, open at the approach width (the width replay-xarm opens to), at every
