@@ -2,6 +2,7 @@
 per second on one core, the time per object for about 1000 candidates, and a 4-object scene.
 
 Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_grasps.py [--json out.json]
+     [--previous DIR]   # DIR: a checkout of the code to compare with (git worktree add DIR REV)
 
 Reference in the same run: the same box pipeline (Alg. 1 + Eq. 2-6) written as a plain Python
 loop over grasps, the way a direct transcription of the paper's pseudo-code would run. The
@@ -19,7 +20,9 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# GG_BENCH_CODE: the checkout whose goalgrasp_data is measured (``--previous`` runs this script on
+# another checkout's code in a subprocess, with the same scene)
+sys.path.insert(0, os.environ.get("GG_BENCH_CODE", str(Path(__file__).resolve().parents[1])))
 
 import numpy as np  # noqa: E402
 
@@ -110,13 +113,54 @@ def observed_figures(scene_dir, cat, gripper, reps):
             "accepted_without": int(r_old.survivors.sum()), "accepted_with": int(r_new.survivors.sum())}
 
 
+def observed_in(code: Path, scene_dir: Path, reps: int) -> dict:
+    """``observed_figures`` with the goalgrasp_data of checkout ``code``, in a subprocess (one thread)."""
+    import subprocess
+
+    env = dict(os.environ, GG_BENCH_CODE=str(Path(code).resolve()), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, __file__, "--observed-only", "--scene", str(scene_dir), "--repeats", str(reps)],
+                       env=env, capture_output=True, text=True, check=True)
+    return json.loads(r.stdout)
+
+
+def compare_previous(previous: Path, scene_dir: Path | None, reps: int, rounds: int = 3) -> dict:
+    """The observed-geometry figures of this checkout and of ``previous`` on the same scene,
+    alternating ``rounds`` times in one run; the best of each, and their ratio."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if scene_dir is None:
+            from goalgrasp_data.synth.runner import run_synth
+
+            run_synth(Path(tmp), 1, seed=101, mix=(("multi", 1.0),), progress=False)
+            scene_dir = sorted(Path(tmp).glob("scene_*"))[0]
+        here = Path(__file__).resolve().parents[1]
+        runs = {"current": [], "previous": []}
+        for _ in range(rounds):
+            runs["current"].append(observed_in(here, scene_dir, reps))
+            runs["previous"].append(observed_in(previous, scene_dir, reps))
+    best = {k: min(v, key=lambda r: r["with_observation_ms_per_object"]) for k, v in runs.items()}
+    return {"previous_code": str(previous), "rounds": rounds, "current": best["current"], "previous": best["previous"],
+            "previous_over_current": round(best["previous"]["with_observation_ms_per_object"]
+                                           / best["current"]["with_observation_ms_per_object"], 2)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--scene", type=Path, default=None,
                     help="a synthetic scene folder for the observed-geometry figures (default: synthesise one)")
+    ap.add_argument("--previous", type=Path, default=None,
+                    help="a checkout of earlier code: its observed-geometry figures beside this code's, same scene, same run")
+    ap.add_argument("--observed-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.observed_only:
+        from goalgrasp_data.grasp import GripperSpec
+        from goalgrasp_data.synth.catalogue import load_catalogue
+
+        print(json.dumps(observed_figures(args.scene, load_catalogue(), GripperSpec(), args.repeats)))
+        return
 
     from goalgrasp_data.geometry import Box3D, look_at_cam, rot_z
     from goalgrasp_data.grasp import GraspConfig, GripperSpec, ObjectInput, scene_grasps
@@ -165,6 +209,8 @@ def main():
         "threads": os.environ.get("OMP_NUM_THREADS"),
         "observed_scene": observed_figures(args.scene, cat, gripper, max(3, args.repeats // 5)),
     }
+    if args.previous is not None:
+        out["observed_vs_previous"] = compare_previous(args.previous, args.scene, max(3, args.repeats // 5))
     print(json.dumps(out, indent=1))
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))

@@ -147,7 +147,7 @@ def test_build_writes_layout_and_validates(tiny):
     assert not list((out / "staging").glob("*.h5"))
     r = DatasetReader(out)
     root = r.root_attrs
-    assert root["schema_version"] == SCHEMA_VERSION == "1.1.0" and root["generator"].startswith("goalgrasp-data ")
+    assert root["schema_version"] == SCHEMA_VERSION == "1.2.0" and root["generator"].startswith("goalgrasp-data ")
     assert json.loads(root["pipeline"])["name"] == "test-tiny" and root["seed"] == 3
     assert json.loads(root["gripper"])["stroke_m"] == [0.0, 0.084]
     assert str(REPO) not in json.dumps({k: str(v) for k, v in root.items()})      # no absolute paths
@@ -583,6 +583,28 @@ def test_validate_knows_the_filter_bits(tiny, tmp_path):
         fb[0] = fb[0] | 128                             # the undeclared bit is used (hash problems follow too)
     problems = validate_dataset(out)
     assert any(p.startswith(f"{sid}/grasps/filter_bits: bits 128 are not named") for p in problems), problems
+
+
+def test_validate_refuses_observed_bits_beside_box_bits(tiny, tmp_path):
+    """From layout 1.2 the observed checks run only on box-filter survivors: the build never writes
+    an observed bit beside a box bit, and ``validate`` reports a shard that does."""
+    from goalgrasp_data.dataset.record import BOX_BITS, OBSERVED_BITS
+    from goalgrasp_data.grasp.scene import FILTER_NAMES, OBS_COLLISION, OBS_EMPTY
+
+    assert OBSERVED_BITS == OBS_COLLISION | OBS_EMPTY and BOX_BITS | OBSERVED_BITS == sum(FILTER_NAMES)
+    out = _copy(tiny, tmp_path)
+    r = DatasetReader(out)
+    fbs = {s: r.scene(s)[1]["grasps/filter_bits"] for s in r.scene_ids}
+    r.close()
+    every = np.concatenate(list(fbs.values()))
+    assert np.any(every & BOX_BITS) and not np.any((every & BOX_BITS != 0) & (every & OBSERVED_BITS != 0))
+    sid = next(s for s, fb in fbs.items() if np.any(fb & BOX_BITS))
+    k = int(np.flatnonzero(fbs[sid] & BOX_BITS)[0])
+    with h5py.File(DatasetReader(out).shard_of(sid), "r+") as f:
+        fb = f["scenes"][sid]["grasps/filter_bits"]
+        fb[k] = fb[k] | OBS_COLLISION
+    problems = validate_dataset(out)
+    assert any(p.startswith(f"{sid}/grasps/filter_bits: 1 candidates carry an observed bit") for p in problems), problems
 
 
 def test_a_last_object_without_grasps_is_stored(tmp_path, catalogue):

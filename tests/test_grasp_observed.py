@@ -145,6 +145,57 @@ def test_scene_grasps_mark_observed_collisions(scene_dirs, catalogue):
     assert "unknown_share" in seen.grasps.extra and "refined" in seen.grasps.extra
 
 
+def _every_check_on_every_grasp(g_cam, obj, cam_from_table, observation, eq_args, gripper, cfg):
+    """Reference for ``scene.observed_checks``: refinement, Eq. 2-5 and both observed bits on
+    every candidate, none skipped (what the code did before the checks were staged)."""
+    from goalgrasp_data.grasp import observed as ob
+    from goalgrasp_data.grasp.graspset import GraspSet
+    from goalgrasp_data.grasp.scene import OBS_EMPTY, filter_bits
+
+    pts = ob.thin_points(np.asarray(obj.points_table, float) @ cam_from_table[:3, :3].T + cam_from_table[:3, 3],
+                         ob.VOXEL_M)
+    T, w, _, inside = ob.refine_openings(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, cfg,
+                                         cfg.empty_min_points)
+    g = GraspSet(g_cam.R, T, w, g_cam.depth, g_cam.kind, g_cam.frame, dict(g_cam.extra))
+    bits = filter_bits(g, *eq_args, gripper, cfg)
+    hit = ob.collision_hits(g.R, g.T, g.width, g.depth, gripper, observation, cfg.observed_margin_m,
+                            cfg.approach_sweep_m, cfg.observed_min_points)
+    bits |= np.where(hit, OBS_COLLISION, 0).astype(np.uint8)
+    bits |= np.where(inside < cfg.empty_min_points, OBS_EMPTY, 0).astype(np.uint8)
+    return g, bits
+
+
+def test_staged_checks_accept_what_every_check_on_every_grasp_accepts(scene_dirs, catalogue, monkeypatch):
+    """Skipping the checks a grasp's earlier failure makes moot changes nothing that matters: the
+    same grasps survive, with the same poses and widths, and every rejected grasp keeps its first
+    failing reason; only the observed bits of grasps a box filter already refused are not set."""
+    from goalgrasp_data.geometry.box3d import Box3D
+    from goalgrasp_data.grasp import scene as sc
+
+    gripper, cfg = load_grasp_config()
+    for d in scene_dirs:
+        scene = read_capture(d)
+        objs, tfc, _ = objects_from_scene(scene, "gt")
+        # boxes 1 cm short of the truth, as a detector's error: observed hits and refinements occur
+        objs = [sc.ObjectInput(Box3D(o.box_table.center, np.maximum(o.box_table.size - 0.01, 0.005), o.box_table.R),
+                               o.category, 1.0, o.points_table, o.object_id) for o in objs]
+        obs = observation_from_scene(scene, tfc)
+        staged = scene_grasps(objs, tfc, catalogue, gripper, cfg, observation=obs)
+        with monkeypatch.context() as m:
+            m.setattr(sc, "observed_checks", _every_check_on_every_grasp)
+            full = scene_grasps(objs, tfc, catalogue, gripper, cfg, observation=obs)
+        a, b = staged.grasps.extra["filter_bits"], full.grasps.extra["filter_bits"]
+        np.testing.assert_array_equal(a == 0, b == 0)
+        ok = a == 0
+        assert ok.sum() > 20 and np.any(b & OBS_COLLISION) and np.any(staged.grasps.extra["refined"])
+        np.testing.assert_allclose(staged.grasps.T[ok], full.grasps.T[ok], atol=1e-12)
+        np.testing.assert_allclose(staged.grasps.width[ok], full.grasps.width[ok], atol=1e-12)
+        np.testing.assert_array_equal(a & -a, b & -b)                                # the lowest set bit
+        box_bits = 63
+        np.testing.assert_array_equal(a[(a & box_bits) == 0], b[(a & box_bits) == 0])
+        assert np.all((a & ~np.uint8(box_bits))[(a & box_bits) != 0] == 0)
+
+
 def test_missing_peer_file_counts_zero(scene_dirs, catalogue, tmp_path):
     gripper, cfg = load_grasp_config()
     recs, extra = evaluate_scene(scene_dirs[0], catalogue, gripper, cfg, "gt", tmp_path / "nothing.npy")

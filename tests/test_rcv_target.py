@@ -88,6 +88,23 @@ def test_mode2_target_is_mode1s_with_fewer_crops(model, catalogue, monkeypatch, 
     np.testing.assert_allclose(r3.grasps.poses, r1.grasps.poses, atol=1e-6)
 
 
+def test_mode2_finds_a_target_that_mode1_finds_only_with_every_object_lifted(model, catalogue):
+    """Seed 997 scene 4: the jar is found by mode 1's point-proposal pass, once its neighbours'
+    lifted boxes cut its blob out; mode 2's cheap path sees the blob merged with a neighbour and
+    no box of it is a jar, so mode 2 lifts the whole scene and returns mode 1's boxes."""
+    scene, _ = make_scene(catalogue, SynthConfig(), SEED, 4)
+    tgt = _target_of(scene)
+    assert tgt == "jar"
+    o1, T, _ = objects_from_scene(scene, "rcv", model)
+    o2, _, _ = objects_from_scene(scene, "rcv", model, target=tgt)
+    jars1 = [o for o in o1 if o.category == tgt]
+    jars2 = [o for o in o2 if o.category == tgt and not o.neighbour]
+    assert jars1 and len(jars2) == len(jars1)
+    for a, b in zip(jars1, jars2, strict=True):
+        np.testing.assert_allclose(a.box_table.center, b.box_table.center, atol=1e-6)
+        np.testing.assert_allclose(a.box_table.size, b.box_table.size, atol=1e-6)
+
+
 def test_neighbour_boxes_hold_every_object_the_camera_sees(catalogue):
     scene, _ = make_scene(catalogue, SynthConfig(), SEED, 5)            # 7 objects, some touching
     T = table_from_cam_of(scene)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from goalgrasp_data.dataset.record import check_arrays
+from goalgrasp_data.dataset.record import BOX_BITS, OBSERVED_BITS, check_arrays, observed_bits_staged
 from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, SHARD_RECORD, SHARDS, STAGING,
                                           ChecksumMismatch, DatasetError, check_schema_version, read_datasets,
                                           read_scene_group, scene_hash, verified_scene)
@@ -274,6 +274,10 @@ def validate_dataset(root: str | Path) -> list[str]:
             if stray:
                 out.append(f"{sid}/grasps/filter_bits: bits {stray} are not named in the root attribute filter_bits "
                            f"(known: {known})")
+            both = int(np.count_nonzero(((fb & OBSERVED_BITS) != 0) & ((fb & BOX_BITS) != 0)))
+            if both and observed_bits_staged(version):
+                out.append(f"{sid}/grasps/filter_bits: {both} candidates carry an observed bit (64/128) beside a box "
+                           "bit (1-32); from layout 1.2 the observed checks run only where every box filter passed")
         for key in ("objects/class_id", "gt_objects/class_id"):
             c = arrays.get(key)
             if c is not None and len(c) and (c.min() < 0 or c.max() >= n_cat):

@@ -17,10 +17,16 @@ from goalgrasp_data.resources import data_dir
 
 SPEC_PATH = data_dir("schemas") / "dataset" / "hdf5.v1.json"
 #: 1.1: the scene hash covers the scene attributes, every dataset carries its crc32, and the
-#: optional grasps/sim/outcome (physics-verified labels)
-SCHEMA_VERSION = "1.1.0"
+#: optional grasps/sim/outcome (physics-verified labels). 1.2: the observed bits (64, 128) are
+#: evaluated only for candidates that pass bits 1-32 (a rejected grasp keeps its first reason)
+SCHEMA_VERSION = "1.2.0"
 #: the first layout whose scene hash covers the scene attributes too (1.0.x hashed the arrays only)
 ATTRS_HASHED_FROM = (1, 1)
+#: grasps/filter_bits groups (grasp.scene): the box filters (Eq. 2-5, table, box collision) and the
+#: observed-geometry bits, which from layout 1.2 are evaluated only where every box filter passed
+BOX_BITS = 1 | 2 | 4 | 8 | 16 | 32
+OBSERVED_BITS = 64 | 128
+OBSERVED_STAGED_FROM = (1, 2)
 MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
 
 
@@ -65,13 +71,24 @@ def canonical_attrs(attrs: dict) -> bytes:
     return json.dumps({k: _plain(v) for k, v in attrs.items() if k != "sha256"}, sort_keys=True).encode()
 
 
-def hashes_attrs(schema_version: str) -> bool:
-    """Whether scenes of layout ``schema_version`` have their attributes in the hash (>= 1.1)."""
+def layout_at_least(schema_version: str, major_minor: tuple[int, int]) -> bool:
+    """Whether layout ``schema_version`` ("1.2.0") is at least ``major_minor``; an unparsable
+    version counts as the current layout."""
     try:
         major, minor = (int(x) for x in str(schema_version).split(".")[:2])
     except ValueError:
         return True
-    return (major, minor) >= ATTRS_HASHED_FROM
+    return (major, minor) >= tuple(major_minor)
+
+
+def observed_bits_staged(schema_version: str) -> bool:
+    """Whether layout ``schema_version`` sets observed bits only on box-filter survivors (>= 1.2)."""
+    return layout_at_least(schema_version, OBSERVED_STAGED_FROM)
+
+
+def hashes_attrs(schema_version: str) -> bool:
+    """Whether scenes of layout ``schema_version`` have their attributes in the hash (>= 1.1)."""
+    return layout_at_least(schema_version, ATTRS_HASHED_FROM)
 
 
 def content_hash(arrays: dict[str, np.ndarray], attrs: dict | None = None) -> str:

@@ -692,9 +692,9 @@ def _check_writable_version(version: str, where: str):
     """A build only adds to a dataset of exactly this layout version (readers accept the major)."""
     check_schema_version(version, where)
     if str(version) != SCHEMA_VERSION:
-        raise DatasetError(f"{where}: dataset layout {version}; this tool writes {SCHEMA_VERSION} (the scene hash "
-                           "now covers the scene attributes): build into a new folder (validate, info, export and "
-                           "the loaders still read the old one)")
+        raise DatasetError(f"{where}: dataset layout {version}; this tool writes {SCHEMA_VERSION} (what changed "
+                           "between layouts: docs/dataset.md, 'Layout versions'): build into a new folder "
+                           "(validate, info, export and the loaders still read the old one)")
 
 
 def _settings_diff(m: dict, identity: dict) -> list[str]:

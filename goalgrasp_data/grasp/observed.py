@@ -4,8 +4,9 @@ Pure array functions over all grasps of an object at once (no loop per grasp or 
 
 * ``collision_hits``: the gripper model (both fingers at the opening, the palm, and the
   volume both sweep on the approach from the pre-grasp pose ``T - sweep * X``) against every
-  observed point above the table, grown by a stated margin. A cKDTree over the points answers
-  ball queries around fixed sub-cells of each part; an exact oriented-box test decides.
+  observed point above the table, grown by a stated margin. The points inside the bounding box
+  of a block of grasps are put in every grasp's frame with one matrix product per axis (BLAS),
+  where the exact test against the axis-aligned parts is a few comparisons (``_frame_blocks``).
 * ``points_between_pads``: how many of the target's observed points lie in the closing region.
 * ``unknown_share``: finger volumes sampled on a grid and projected into the depth image; a
   sample in front of the observed surface is known free space (the camera looked through it),
@@ -42,17 +43,6 @@ class Observation:
     depth: np.ndarray
     K: np.ndarray
 
-    _tree = None
-
-    @property
-    def tree(self):
-        """A cKDTree over ``points_cam``, built once."""
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            object.__setattr__(self, "_tree", cKDTree(self.points_cam))
-        return self._tree
-
 
 def thin_points(P: np.ndarray, voxel_m: float) -> np.ndarray:
     """One point per ``voxel_m`` cube (the first of each, unmoved): (m, 3), same frame. The
@@ -72,10 +62,17 @@ def observation_from_depth(depth: np.ndarray, K: np.ndarray, table_from_cam: np.
     """An ``Observation`` from a z-depth image (H, W, metres) and intrinsics ``K``: the points
     more than ``above_table_m`` above the table plane (``table_from_cam`` (4, 4), the table frame
     z up, origin on the plane), thinned to one per ``voxel_m`` cube, kept in the camera frame."""
-    P, _ = backproject(depth, K)
-    z = P @ table_from_cam[2, :3] + table_from_cam[2, 3]
-    return Observation(thin_points(P[z > above_table_m], voxel_m), np.asarray(depth, np.float32),
-                       np.asarray(K, float))
+    D = np.asarray(depth)
+    K = np.asarray(K, float)
+    a, a0 = np.asarray(table_from_cam, float)[2, :3], float(table_from_cam[2, 3])
+    # the height over the table of pixel (u, v)'s point is z * ray(u, v) + a0 (the back-projection
+    # is linear in z): only the pixels above the table are back-projected
+    H, W = D.shape
+    ray = (a[1] * (np.arange(H) - K[1, 2]) / K[1, 1])[:, None] + (a[0] * (np.arange(W) - K[0, 2]) / K[0, 0]) + a[2]
+    with np.errstate(invalid="ignore"):
+        above = np.isfinite(D) & (D > 0) & (D * ray + a0 > above_table_m)
+    P, _ = backproject(D, K, mask=above)
+    return Observation(thin_points(P, voxel_m), np.asarray(depth, np.float32), K)
 
 
 def observation_from_scene(scene, table_from_cam: np.ndarray, above_table_m: float = 0.004) -> Observation:
@@ -83,58 +80,67 @@ def observation_from_scene(scene, table_from_cam: np.ndarray, above_table_m: flo
     return observation_from_depth(scene.depth, scene.camera.K, table_from_cam, above_table_m)
 
 
-def _split(centers, sizes, Rs, cell_m: float):
-    """Split boxes (m, 3) / (m, 3) / (m, 3, 3) into a fixed grid of equal sub-boxes no longer than
-    ``cell_m`` along any axis (the grid from the largest box): returns sub-centres (m, c, 3),
-    sub-sizes (m, 3) and the grid's cells per axis (3,), cells ordered row-major."""
-    k = np.maximum(np.ceil(sizes.max(axis=0) / cell_m), 1).astype(int)          # (3,) cells per axis
-    grid = np.stack(np.meshgrid(*[(np.arange(n) + 0.5) / n - 0.5 for n in k], indexing="ij"), -1).reshape(-1, 3)
-    local = grid[None] * sizes[:, None]                                            # (m, c, 3)
-    return centers[:, None] + np.einsum("mij,mcj->mci", Rs, local), sizes / k, k
+#: frames x points per block of the dense box test (three float64 arrays of this many entries)
+BLOCK_ENTRIES = 1 << 20
 
 
-def _pairs_in_boxes(tree, points: np.ndarray, centers, sizes, Rs, cell_m: float = 0.02):
-    """(box index, point index, point in the box frame) for every point inside every oriented box
-    (``centers`` (m, 3), ``sizes`` (m, 3), ``Rs`` (m, 3, 3) box axes as columns, frame of
-    ``points``), each pair once. Each box is cut into sub-cells no longer than ``cell_m``, one
-    ball query per cell gathers the candidates, an exact test in the box frame decides."""
-    from scipy.spatial import cKDTree
+def _frame_blocks(points: np.ndarray, origins, Rs, lo_loc, hi_loc):
+    """The points each block of frames may hold, rotated into those frames.
 
-    sub_c, sub_s, k = _split(centers, sizes, Rs, cell_m)
-    c = sub_c.shape[1]
-    radius = 0.5 * float(np.linalg.norm(sub_s, axis=1).max()) + 1e-9
-    # all (cell, point) pairs within the radius in one call, as arrays (no per-cell lists)
-    pairs = cKDTree(sub_c.reshape(-1, 3)).sparse_distance_matrix(tree, radius, output_type="ndarray")
-    if len(pairs) == 0:
-        return np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3))
-    cell = pairs["i"].astype(np.int64)
-    box = cell // c
-    idx = pairs["j"].astype(np.int64)
-    d = points[idx] - centers[box]
-    Rb = Rs[box]
-    q = d[:, 0, None] * Rb[:, 0, :] + d[:, 1, None] * Rb[:, 1, :] + d[:, 2, None] * Rb[:, 2, :]   # R^T d
-    half = 0.5 * sizes[box]
-    inside = np.all(np.abs(q) <= half + 1e-12, axis=1)
-    # a point gathered by several cells of its box is kept by the one cell it lies in
-    ijk = np.clip(np.floor((q / (2 * half) + 0.5) * k), 0, k - 1).astype(np.int64)
-    own = (ijk[:, 0] * k[1] + ijk[:, 1]) * k[2] + ijk[:, 2] == cell % c
-    keep = inside & own
-    return box[keep], idx[keep], q[keep]
+    points (p, 3); frames ``origins`` (m, 3) and ``Rs`` (m, 3, 3) (axes as columns), in the frame
+    of ``points``, metres; ``lo_loc``, ``hi_loc`` (m, k, 3): k axis-aligned boxes per frame, in
+    frame coordinates. Yields ``(sl, Q, off, idx)`` per block of frames: ``Q`` (3, mb, pb) the
+    block's candidate points rotated into each of its frames (``Q[a] = R[:, a] . p``, one BLAS
+    product per axis; the frame coordinates are ``Q - off[..., None]``), ``off`` (mb, 3) ``R^T o``,
+    ``idx`` (pb,) the candidates' indices into ``points``. Candidates are the points inside the
+    block's boxes' axis-aligned bounding box, so none inside a box is left out."""
+    m = len(origins)
+    if m == 0 or len(points) == 0:
+        return
+    c_loc = 0.5 * (lo_loc + hi_loc)
+    h_loc = 0.5 * (hi_loc - lo_loc)
+    centers = origins[:, None] + np.einsum("mij,mkj->mki", Rs, c_loc)
+    ext = np.einsum("mij,mkj->mki", np.abs(Rs), h_loc) + 1e-9
+    box_lo, box_hi = (centers - ext).min(axis=1), (centers + ext).max(axis=1)            # (m, 3)
+    near = np.flatnonzero(np.all((points >= box_lo.min(axis=0)) & (points <= box_hi.max(axis=0)), axis=1))
+    if len(near) == 0:
+        return
+    P = points[near]
+    off = np.einsum("mia,mi->ma", Rs, origins)                                          # (m, 3): R^T o
+    step = max(1, BLOCK_ENTRIES // len(P))
+    for s0 in range(0, m, step):
+        sl = slice(s0, min(s0 + step, m))
+        sel = np.all((P >= box_lo[sl].min(axis=0)) & (P <= box_hi[sl].max(axis=0)), axis=1)
+        PT = np.ascontiguousarray(P[sel].T)                                             # (3, pb)
+        Q = np.empty((3, sl.stop - sl.start, PT.shape[1]))
+        for a in range(3):
+            np.matmul(Rs[sl, :, a], PT, out=Q[a])
+        yield sl, Q, off[sl], near[sel]
 
 
-def points_in_boxes_any(tree, points: np.ndarray, centers, sizes, Rs, margin_m: float = 0.0,
-                        cell_m: float = 0.02, count: bool = False) -> np.ndarray:
+def _inside(Q, lo, hi, off) -> np.ndarray:
+    """(mb, pb) bool: rotated points ``Q`` (3, mb, pb) whose frame coordinates ``Q - off`` lie
+    within [lo, hi] (mb, 3), closed, with 1e-12 m of slack (as ``geometry.box3d.points_in_boxes``)."""
+    lo = lo + off - 1e-12
+    hi = hi + off + 1e-12
+    ok = (Q[0] >= lo[:, 0, None]) & (Q[0] <= hi[:, 0, None])
+    for a in (1, 2):
+        ok &= (Q[a] >= lo[:, a, None]) & (Q[a] <= hi[:, a, None])
+    return ok
+
+
+def points_in_boxes_any(points: np.ndarray, centers, sizes, Rs, margin_m: float = 0.0,
+                        count: bool = False) -> np.ndarray:
     """For oriented boxes (m, 3) centres, (m, 3) sizes, (m, 3, 3) rotations (box axes as columns),
     in the frame of ``points`` (n, 3) metres: whether (or with ``count`` how many) points lie
-    within the box grown by ``margin_m`` on every side. ``tree`` is a cKDTree over ``points``."""
+    within the box grown by ``margin_m`` on every side (dense test in blocks, ``_frame_blocks``)."""
     centers = np.asarray(centers, float).reshape(-1, 3)
     m = len(centers)
-    if m == 0 or len(points) == 0:
-        return np.zeros(m, int if count else bool)
-    sizes = np.asarray(sizes, float).reshape(-1, 3) + 2 * margin_m
+    n_in = np.zeros(m, int)
+    h = 0.5 * np.asarray(sizes, float).reshape(-1, 3) + margin_m
     Rs = np.asarray(Rs, float).reshape(-1, 3, 3)
-    box, _, _ = _pairs_in_boxes(tree, points, centers, sizes, Rs, cell_m)
-    n_in = np.bincount(box, minlength=m)
+    for sl, Q, off, _ in _frame_blocks(np.asarray(points, float), centers, Rs, -h[:, None], h[:, None]):
+        n_in[sl] = _inside(Q, -h[sl], h[sl], off).sum(axis=1)
     return n_in if count else n_in > 0
 
 
@@ -157,18 +163,18 @@ def collision_hits(R, T, width, depth, gripper, obs: Observation, margin_m: floa
                    min_points: int = 1) -> np.ndarray:
     """(n,) bool: grasps (``R`` (n, 3, 3) columns X, Y, Z; ``T`` (n, 3) camera frame, metres) whose
     fingers, palm or approach sweep hold at least ``min_points`` observed points (counted over
-    the three parts, each grown by ``margin_m``)."""
+    the three parts, each grown by ``margin_m``; a point in two parts counts twice). Each
+    candidate point is put in the grasp frame once and tested against the three parts there."""
     n = len(T)
     if n == 0 or len(obs.points_cam) == 0:
         return np.zeros(n, bool)
-    c_loc, s_loc = gripper_sweep_boxes(width, depth, gripper, sweep_m)
-    centers = T[:, None] + np.einsum("nij,nkj->nki", R, c_loc)
-    Rs = np.repeat(R[:, None], 3, axis=1)
-    # fingers and palm apart: each group's sub-cell grid follows its own size
-    fing = points_in_boxes_any(obs.tree, obs.points_cam, centers[:, :2].reshape(-1, 3), s_loc[:, :2].reshape(-1, 3),
-                               Rs[:, :2].reshape(-1, 3, 3), margin_m, count=True)
-    palm = points_in_boxes_any(obs.tree, obs.points_cam, centers[:, 2], s_loc[:, 2], R, margin_m, count=True)
-    return fing.reshape(n, 2).sum(axis=1) + palm >= max(int(min_points), 1)
+    c_loc, s_loc = gripper_sweep_boxes(width, depth, gripper, sweep_m)              # (n, 3, 3) grasp frame
+    lo, hi = c_loc - 0.5 * s_loc - margin_m, c_loc + 0.5 * s_loc + margin_m
+    total = np.zeros(n, int)
+    for sl, Q, off, _ in _frame_blocks(obs.points_cam, np.asarray(T, float), np.asarray(R, float), lo, hi):
+        for k in range(3):
+            total[sl] += _inside(Q, lo[sl, k], hi[sl, k], off).sum(axis=1)
+    return total >= max(int(min_points), 1)
 
 
 def closing_region(width, depth, gripper):
@@ -182,19 +188,15 @@ def closing_region(width, depth, gripper):
     return c, s
 
 
-def points_between_pads(R, T, width, depth, gripper, points_cam: np.ndarray, tree=None) -> np.ndarray:
-    """(n,) int: how many of ``points_cam`` (the target's observed points, camera frame) lie
-    between the pads of each grasp (``closing_region``)."""
+def points_between_pads(R, T, width, depth, gripper, points_cam: np.ndarray) -> np.ndarray:
+    """(n,) int: how many of ``points_cam`` (the target's observed points, camera frame, metres)
+    lie between the pads of each grasp (``closing_region``; ``R`` (n, 3, 3), ``T`` (n, 3) camera frame)."""
     n = len(T)
     if n == 0 or points_cam is None or len(points_cam) == 0:
         return np.zeros(n, int)
-    if tree is None:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(points_cam)
     c_loc, s_loc = closing_region(width, depth, gripper)
     centers = T + np.einsum("nij,nj->ni", R, c_loc)
-    return points_in_boxes_any(tree, points_cam, centers, s_loc, R, 0.0, count=True)
+    return points_in_boxes_any(points_cam, centers, s_loc, R, 0.0, count=True)
 
 
 def unknown_share(R, T, width, depth, gripper, obs: Observation, tol_m: float = 0.005,
@@ -227,7 +229,7 @@ def unknown_share(R, T, width, depth, gripper, obs: Observation, tol_m: float = 
     return (1.0 - free.mean(axis=2)).max(axis=1)
 
 
-def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, min_points: int, tree=None):
+def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, min_points: int):
     """Widen openings to the target's observed points (before filtering).
 
     Where at least ``min_points`` of the target's points (camera frame, metres) lie in the
@@ -245,30 +247,30 @@ def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, mi
     T = np.array(T, float, copy=True)
     width = np.array(width, float, copy=True)
     refined = np.zeros(n, bool)
+    between = np.zeros(n, int)
     if n == 0 or points_cam is None or len(points_cam) == 0:
-        return T, width, refined, np.zeros(n, int)
-    if tree is None:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(points_cam)
+        return T, width, refined, between
     w_lim = gripper.w_max_m - OPENING_SPARE_M
-    c_loc, s_loc = closing_region(np.full(n, w_lim), depth, gripper)
-    centers = T + np.einsum("nij,nj->ni", R, c_loc)
-    box, _, q = _pairs_in_boxes(tree, points_cam, centers, s_loc, R)
-    cnt = np.bincount(box, minlength=n)
-    lo = np.full(n, np.inf)
-    hi = np.full(n, -np.inf)
-    np.minimum.at(lo, box, q[:, 1])
-    np.maximum.at(hi, box, q[:, 1])
+    c_loc, s_loc = closing_region(np.full(n, w_lim), depth, gripper)              # grasp frame
+    lo_box, hi_box = c_loc - 0.5 * s_loc, c_loc + 0.5 * s_loc
     half_c = 0.5 * cfg.clearance_m
-    new_lo = np.minimum(-0.5 * width, lo - half_c)
-    new_hi = np.maximum(0.5 * width, hi + half_c)
-    new_w = new_hi - new_lo
-    ok = (cnt >= min_points) & (new_w > width + 1e-6) & (new_w <= w_lim)
-    mid = 0.5 * (new_lo + new_hi)
-    T[ok] += mid[ok, None] * R[ok, :, 1]
-    width[ok] = new_w[ok]
-    refined[ok] = True
-    y0 = np.where(ok, mid, 0.0)[box]                     # the points' Y about the returned grasp point
-    between = np.bincount(box[np.abs(q[:, 1] - y0) <= 0.5 * width[box]], minlength=n)
+    for sl, Q, off, _ in _frame_blocks(np.asarray(points_cam, float), T, np.asarray(R, float),
+                                       lo_box[:, None], hi_box[:, None]):
+        inside = _inside(Q, lo_box[sl], hi_box[sl], off)
+        cnt = inside.sum(axis=1)
+        qy = Q[1]                                           # Y about the grasp point: qy - off[:, 1]
+        oy = off[:, 1]
+        lo = np.where(inside, qy, np.inf).min(axis=1) - oy
+        hi = np.where(inside, qy, -np.inf).max(axis=1) - oy
+        w = width[sl]
+        new_lo = np.minimum(-0.5 * w, lo - half_c)
+        new_hi = np.maximum(0.5 * w, hi + half_c)
+        new_w = new_hi - new_lo
+        ok = (cnt >= min_points) & (new_w > w + 1e-6) & (new_w <= w_lim)
+        mid = np.where(ok, 0.5 * (new_lo + new_hi), 0.0)
+        w_out = np.where(ok, new_w, w)
+        between[sl] = (inside & (np.abs(qy - (oy + mid)[:, None]) <= 0.5 * w_out[:, None])).sum(axis=1)
+        T[sl] += mid[:, None] * R[sl, :, 1]
+        width[sl] = w_out
+        refined[sl] = ok
     return T, width, refined, between

@@ -84,21 +84,30 @@ def filter_bits(grasps_cam: GraspSet, box_cam: Box3D, others_cam: list[Box3D], g
     """
     g = np.asarray(gravity_cam, float)
     g = g / np.linalg.norm(g)
-    X = grasps_cam.approach
-    bits = np.zeros(len(grasps_cam), np.uint8)
-    dcos = 1.0 - X @ g / np.linalg.norm(X, axis=1)
-    bits |= np.where(dcos >= cfg.th0, EQ2_APPROACH, 0).astype(np.uint8)
+    bits = rotation_width_bits(grasps_cam, g, gripper, cfg)
     lowest = (box_corners(box_cam.center[None], box_cam.size[None], box_cam.R[None])[0] @ g).max()
     height = lowest - grasps_cam.T @ g
     tall = lowest - (box_corners(box_cam.center[None], box_cam.size[None], box_cam.R[None])[0] @ g).min()
     th1 = min(cfg.th1_m, 0.5 * tall)
     bits |= np.where(height <= th1, EQ3_HEIGHT, 0).astype(np.uint8)
-    bits |= np.where(grasps_cam.width >= gripper.w_max_m, EQ4_WIDTH, 0).astype(np.uint8)
     if others_cam:
         dist = point_box_distance(grasps_cam.T, *stack_boxes(others_cam)).min(axis=1)
         bits |= np.where(dist <= cfg.th2_m, EQ5_CLEARANCE, 0).astype(np.uint8)
     if cfg.gripper_filters and len(grasps_cam):
         bits |= gripper_bits(grasps_cam, lowest, others_cam, g, gripper, cfg)
+    return bits
+
+
+def rotation_width_bits(grasps_cam: GraspSet, gravity_unit: np.ndarray, gripper: GripperSpec,
+                        cfg: GraspConfig) -> np.ndarray:
+    """Eq. 2 (``1 - cos(X, g) >= TH0``, the rotation alone) and Eq. 4 (``w >= w_max``, the width
+    alone) of grasps in the camera frame, ``gravity_unit`` (3,) a unit vector in that frame:
+    (n,) uint8 bits. Refinement never changes R and only widens, so a grasp failing either fails
+    whatever refinement does (``observed_checks`` does not refine it)."""
+    X = grasps_cam.approach
+    dcos = 1.0 - X @ gravity_unit / np.linalg.norm(X, axis=1)
+    bits = np.where(dcos >= cfg.th0, EQ2_APPROACH, 0).astype(np.uint8)
+    bits |= np.where(grasps_cam.width >= gripper.w_max_m, EQ4_WIDTH, 0).astype(np.uint8)
     return bits
 
 
@@ -175,33 +184,42 @@ def observed_checks(g_cam: GraspSet, obj: ObjectInput, cam_from_table: np.ndarra
                     eq_args: tuple, gripper: GripperSpec, cfg: GraspConfig) -> tuple[GraspSet, np.ndarray]:
     """Refinement, then Eq. 2-5 (``filter_bits(g, *eq_args)``) and the observed-geometry bits
     (``grasp.observed``) of one object's grasps, camera frame. Returns the (refined) grasps with
-    extras ``refined``, ``points_between_pads``, ``unknown_share``, and their filter bits."""
+    extras ``refined``, ``points_between_pads`` (-1 where not counted), ``unknown_share`` (NaN
+    where not evaluated), and their filter bits.
+
+    Each stage runs on the grasps the earlier ones leave in play, so a rejected grasp keeps its
+    first failing reason and its earlier-stage bits: a grasp failing Eq. 2 or Eq. 4 is not refined
+    (neither can change by refinement), and ``observed_empty``, ``observed_collision`` and
+    ``unknown_share`` are evaluated for the grasps that pass every box filter (bits 1-32) only."""
     from goalgrasp_data.grasp import observed as ob
 
     n = len(g_cam)
     pts = None if obj.points_table is None or not len(obj.points_table) else ob.thin_points(
         np.asarray(obj.points_table, float) @ cam_from_table[:3, :3].T + cam_from_table[:3, 3], ob.VOXEL_M)
-    tree = None
-    if pts is not None:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(pts)
+    g_unit = np.asarray(eq_args[2], float) / np.linalg.norm(eq_args[2])
+    live = np.flatnonzero(rotation_width_bits(g_cam, g_unit, gripper, cfg) == 0)
     refined = np.zeros(n, bool)
+    inside = np.full(n, -1, np.int64)
+    R, T, w, d = g_cam.R, g_cam.T, g_cam.width, g_cam.depth
     if cfg.refine_openings and pts is not None:
-        T, w, refined, inside = ob.refine_openings(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts,
-                                                   cfg, cfg.empty_min_points, tree)
-        g_cam = GraspSet(g_cam.R, T, w, g_cam.depth, g_cam.kind, g_cam.frame, dict(g_cam.extra))
+        T_r, w_r, refined[live], inside[live] = ob.refine_openings(R[live], T[live], w[live], d[live], gripper, pts,
+                                                                   cfg, cfg.empty_min_points)
+        T, w = T.copy(), w.copy()
+        T[live], w[live] = T_r, w_r
+        g_cam = GraspSet(R, T, w, d, g_cam.kind, g_cam.frame, dict(g_cam.extra))
     else:
-        inside = ob.points_between_pads(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, pts, tree)
+        inside[live] = ob.points_between_pads(R[live], T[live], w[live], d[live], gripper, pts)
     bits = filter_bits(g_cam, *eq_args, gripper, cfg)
-    hit = ob.collision_hits(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper, observation,
+    live = np.flatnonzero(bits == 0)
+    hit = ob.collision_hits(R[live], T[live], w[live], d[live], gripper, observation,
                             cfg.observed_margin_m, cfg.approach_sweep_m, cfg.observed_min_points)
-    bits |= np.where(hit, OBS_COLLISION, 0).astype(np.uint8)
+    bits[live[hit]] |= OBS_COLLISION
     if obj.points_table is not None:              # an object given without points is not judged empty
-        bits |= np.where(inside < cfg.empty_min_points, OBS_EMPTY, 0).astype(np.uint8)
-    g_cam.extra.update(refined=refined, points_between_pads=inside,
-                       unknown_share=ob.unknown_share(g_cam.R, g_cam.T, g_cam.width, g_cam.depth, gripper,
-                                                      observation, cfg.unseen_tol_m))
+        empty = live[inside[live] < cfg.empty_min_points]
+        bits[empty] |= OBS_EMPTY
+    unknown = np.full(n, np.nan)
+    unknown[live] = ob.unknown_share(R[live], T[live], w[live], d[live], gripper, observation, cfg.unseen_tol_m)
+    g_cam.extra.update(refined=refined, points_between_pads=inside, unknown_share=unknown)
     return g_cam, bits
 
 

@@ -579,7 +579,9 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     frame). A class target also gets the blobs of points no lifted box holds that the crop
     classifier ranks as the target (``TARGET_TOPK``) lifted as point proposals (one level,
     appended after the front boxes); the other blobs stay neighbours. An id beyond the front
-    boxes (a point proposal of mode 1) runs ``detect_scene`` in full.
+    boxes (a point proposal of mode 1) runs ``detect_scene`` in full, and so does a class target
+    that none of these boxes turns out to be (mode 2 never finds less than mode 1; a scene
+    without the target pays for both).
 
     Against ``detect_scene``: a lifted box equals mode 1's up to the cross-view detectors'
     float32 noise between batch sizes (~1e-5 px), except where mode 1 suppresses it as a
@@ -630,6 +632,11 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
                                                   scene, table_from_cam)
                 nb[int(j)] = None                       # lifted: its own box stands for the blob
         dets += extra
+    if not is_id and not any(d.category == target and d.box_table is not None for d in dets):
+        # none of the cheap path's boxes is the target: what mode 1 finds only with every object
+        # lifted (a blob that is the target once its neighbours' boxes cut it out) it finds here too
+        return detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
+                            use_size_prior, True, complete), []
     return dets, [b for b in nb if b is not None]
 
 
