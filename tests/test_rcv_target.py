@@ -88,21 +88,26 @@ def test_mode2_target_is_mode1s_with_fewer_crops(model, catalogue, monkeypatch, 
     np.testing.assert_allclose(r3.grasps.poses, r1.grasps.poses, atol=1e-6)
 
 
-def test_mode2_finds_a_target_that_mode1_finds_only_with_every_object_lifted(model, catalogue):
-    """Seed 997 scene 4: the jar is found by mode 1's point-proposal pass, once its neighbours'
-    lifted boxes cut its blob out; mode 2's cheap path sees the blob merged with a neighbour and
-    no box of it is a jar, so mode 2 lifts the whole scene and returns mode 1's boxes."""
-    scene, _ = make_scene(catalogue, SynthConfig(), SEED, 4)
+def test_mode2_lifts_the_whole_scene_when_no_cheap_box_is_the_target(model, catalogue, monkeypatch):
+    """When none of the boxes mode 2 lifts turns out to be the target (on seed 997 scene 4 a jar
+    that mode 1 finds only once its neighbours' lifted boxes cut its blob out; here forced by a
+    front vote that ranks no box as the target), mode 2 runs mode 1's full lift and returns its
+    detections: it never finds less than mode 1."""
+    from goalgrasp_data.rcv import detect
+
+    scene, _ = make_scene(catalogue, SynthConfig(), SEED, SCENES[0])
     tgt = _target_of(scene)
-    assert tgt == "jar"
-    o1, T, _ = objects_from_scene(scene, "rcv", model)
-    o2, _, _ = objects_from_scene(scene, "rcv", model, target=tgt)
-    jars1 = [o for o in o1 if o.category == tgt]
-    jars2 = [o for o in o2 if o.category == tgt and not o.neighbour]
-    assert jars1 and len(jars2) == len(jars1)
-    for a, b in zip(jars1, jars2, strict=True):
-        np.testing.assert_allclose(a.box_table.center, b.box_table.center, atol=1e-6)
-        np.testing.assert_allclose(a.box_table.size, b.box_table.size, atol=1e-6)
+    T = table_from_cam_of(scene)
+    full = detect.detect_scene(scene, model, T)
+    assert any(d.category == tgt and d.box_table is not None for d in full)
+    monkeypatch.setattr(detect, "target_front_indices", lambda *a, **k: np.zeros(0, int))
+    dets, neighbours = detect.detect_target(scene, model, T, tgt)
+    assert neighbours == [] and len(dets) == len(full)
+    for a, b in zip(full, dets, strict=True):
+        assert a.category == b.category and (a.box_table is None) == (b.box_table is None)
+        if a.box_table is not None:
+            np.testing.assert_allclose(a.box_table.center, b.box_table.center, atol=1e-6)
+            np.testing.assert_allclose(a.box_table.size, b.box_table.size, atol=1e-6)
 
 
 def test_neighbour_boxes_hold_every_object_the_camera_sees(catalogue):

@@ -32,9 +32,30 @@ def _fit_angle(scene) -> tuple[float, np.ndarray]:
     return float(np.rad2deg(np.arccos(np.clip(T[2, :3] @ true[2, :3], -1, 1)))), T
 
 
+def _openblas_core() -> str | None:
+    """The kernel family OpenBLAS picked for this CPU (``Haswell``, ``SkylakeX``, ...), or None."""
+    import ctypes
+    import glob
+    import os
+
+    for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), "..", "numpy.libs", "*openblas*")):
+        for fn in ("scipy_openblas_get_corename64_", "openblas_get_corename64_", "openblas_get_corename"):
+            f = getattr(ctypes.CDLL(lib), fn, None)
+            if f is not None:
+                f.restype = ctypes.c_char_p
+                return f().decode()
+    return None
+
+
 def test_default_scenes_are_what_they_were(catalogue):
-    # seed 0, scenes 0 and 5 as drawn before the new poses and the bin kind existed
-    want = {0: ("multi", ["small_cylinder", "tape", "bowl", "banana", "jar"], [0.418274766, 0.043593059, 0.438983064]),
+    # seed 0, scenes 0 and 5 as drawn before the new poses and the bin kind existed. Scene 0's
+    # objects after the bowl depend on the last bits of the templates' stable poses (trimesh's
+    # matrix products go through OpenBLAS, whose kernels round differently per CPU family: a
+    # banana fits beside the bowl or does not); recorded with OpenBLAS's Haswell kernels and on
+    # the machine this test was written on (AVX-512)
+    scene0 = (["small_cylinder", "tape", "bowl", "small_box"] if _openblas_core() == "Haswell"
+              else ["small_cylinder", "tape", "bowl", "banana", "jar"])
+    want = {0: ("multi", scene0, [0.418274766, 0.043593059, 0.438983064]),
             5: ("multi", ["mug", "large_box", "screw", "small_cylinder", "small_cylinder", "jar", "small_cylinder"],
                 [-0.263669874, 0.284686013, 0.605422449])}
     for i, (mix, cats, eye) in want.items():

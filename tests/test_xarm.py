@@ -210,18 +210,20 @@ def test_replay_dry_run_and_recorded_motion(ds, tmp_path):
     angles = [kw["angle"] for n, kw in moves if n == "set_servo_angle"]
     w = len(g["trajectory"])
     v = len(g["transfer"]["path"]) - 2                                  # 1 where the lift-first via pose is used
+    vb = len(g["held"]["path"]) - 2                                     # the same on the way back with the object
     # ready, (via), the waypoints pre-grasp -> grasp, then back along them to the pre-grasp, (via), ready
-    assert len(angles) == 2 * (w + v) + 1
+    assert len(angles) == 2 * w + v + vb + 1
     assert np.allclose(angles[0], np.rad2deg(g["transfer"]["path"][0]), atol=1e-3)
     assert np.allclose(angles[1 + v:w + v + 1], np.rad2deg(g["trajectory"]), atol=1e-3)   # joint space, from our IK
     assert np.allclose(angles[w + v], np.rad2deg(g["q_grasp"]), atol=1e-3)
     assert np.allclose(angles[w + v + 1:2 * w + v], np.rad2deg(g["trajectory"][-2::-1]), atol=1e-3)
+    assert np.allclose(angles[2 * w + v:], np.rad2deg(g["held"]["path"][1:]), atol=1e-3)   # the checked way back
     # the printed plan is the plan that is sent: the dry run's lines are the recorded calls
     from goalgrasp_data.xarm.replay import format_call
 
     assert printed[:-1] == [format_call(n, kw) for n, kw in moves]
     fk_checked = [c for c in made[0].calls if c[0] == "get_forward_kinematics"]
-    assert len(fk_checked) == w + v                                       # every target's FK but ready's, before moving
+    assert len(fk_checked) == w + v + vb                                  # every target's FK but ready's, before moving
     with pytest.raises(GGDataError, match="FK differs"):
         replay(path, gid, "10.0.0.1", move=True, api_factory=lambda ip: factory(ip, 5.0), echo=lambda *_: None)
     assert not [c for c in made[1].calls if c[0] == "set_servo_angle"]    # nothing moved
@@ -624,11 +626,14 @@ def test_executable_grasps_have_a_checked_transfer(ds):
 
 def _walk(fake, rep, gid, tol_deg):
     """Walk the joint moves the fake robot was sent, from the angles it reported: each consecutive
-    pair of targets must be a move of the report's transfer path or trajectory (either way)."""
+    pair of targets must be a move of the report's transfer path or trajectory (either way) or of
+    its checked way back with the object (``held.path``, in its direction)."""
     g = _grasp_rec(rep, gid)
     chain = np.rad2deg(np.concatenate([np.asarray(g["transfer"]["path"]), np.asarray(g["trajectory"])[1:]]))
     covered = [(a, b) for a, b in zip(chain[:-1], chain[1:], strict=True)]
     covered += [(b, a) for a, b in covered]
+    back = np.rad2deg(np.asarray(g["held"]["path"]))
+    covered += list(zip(back[:-1], back[1:], strict=True))
     start = next(np.asarray(fake.angles) for c in fake.calls if c[0] == "get_servo_angle")
     targets = [np.asarray(kw["angle"]) for n, kw in fake.calls if n == "set_servo_angle"]
     assert np.abs(targets[0] - start).max() <= tol_deg                    # the first move: within the read tolerance
@@ -653,7 +658,7 @@ def test_every_joint_move_sent_is_one_the_checks_covered(ds, tmp_path):
         fake = FakeXArm("10.0.0.1", angles_deg=np.rad2deg(Q_READY) + 0.1)          # a little off, within tolerance
         replay(path, g["id"], "10.0.0.1", move=True, api_factory=lambda ip, f=fake: f, echo=lambda *_: None)
         n = _walk(fake, rep, g["id"], READY_TOL_DEG)
-        assert n == 2 * (len(g["trajectory"]) + len(g["transfer"]["path"]) - 2) + 1
+        assert n == 2 * len(g["trajectory"]) + len(g["transfer"]["path"]) - 2 + len(g["held"]["path"]) - 2 + 1
     # an edited report whose transfer skips the via pose is refused before anything is printed
     bad = json.loads(json.dumps(rep))
     b = _grasp_rec(bad, picks[0]["id"])
