@@ -406,3 +406,36 @@ def test_box_clearance_is_off_by_default_and_opens_alg1_widths(rng):
     assert (g1.width > e).any() and np.all(g1.width >= e)
     with pytest.raises(ConfigError, match="box_clearance_m"):
         GraspConfig(box_clearance_m=-0.01)
+
+
+def test_mug_and_tape_grasps_succeed_on_true_meshes(catalogue):
+    """Ground-truth boxes, the real pipeline (observed filters on), the analytic check on the true
+    meshes: accepted mug rim, handle and body grasps and tape rim grasps succeed. Seed 3's scenes
+    2 (a flat tape), 3 (handle grasps whose fingers came down on the mug's wall), 32 and 45 (the
+    handle's side misread from the points' median, so rims straddled the air) gave 0.65, 0.55,
+    0.04 and 0.07 before."""
+    from goalgrasp_data.grasp.io import load_grasp_config
+    from goalgrasp_data.grasp.observed import observation_from_scene
+    from goalgrasp_data.grasp.quality import analytic_quality
+    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.synth.catalogue import Catalogue
+    from goalgrasp_data.synth.compose import SynthConfig, make_scene
+
+    cat = Catalogue({k: catalogue[k] for k in ("bowl", "mug", "tape")})
+    gripper, cfg = load_grasp_config()
+    succ = {}
+    for i in (2, 3, 32, 45):
+        scene, meshes = make_scene(cat, SynthConfig(mix=(("single", 1.0),)), seed=3, index=i)
+        objs, T, _ = objects_from_scene(scene, "gt")
+        g = scene_grasps(objs, T, cat, gripper, cfg, observation=observation_from_scene(scene, T)).grasps
+        g = g.select(np.flatnonzero(g.extra["filter_bits"] == 0)).transformed(T, "table")
+        world = []
+        for o in scene.gt.objects:
+            m, P = meshes[o.mesh], np.asarray(o.table_from_obj)
+            world.append((np.asarray(m.vertices) @ P[:3, :3].T + P[:3, 3], np.asarray(m.faces)))
+        ok = analytic_quality(g.poses, g.width, g.depth, np.zeros(len(g), int), world, gripper)["success_mu04"]
+        for k in np.unique(g.kind):
+            succ.setdefault(int(k), []).extend(ok[g.kind == k])
+    shares = {kind: float(np.mean(succ.get(kind_code(kind), [np.nan])))
+              for kind in ("container_rim", "container_handle", "container_body", "ring_rim")}
+    assert all(s >= 0.95 for s in shares.values()), shares

@@ -332,8 +332,12 @@ def cylinder_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, r
 def _body_axis_xy(shape: ShapeInput, cfg) -> tuple[np.ndarray, float, np.ndarray | None]:
     """Centre (3,) of a round container's body in the box frame, its radius, and the unit
     direction of its handle (or None). A handle makes the box longer along x; the body sits at
-    the end away from it, found from the points (their median x leans to the body), else +x is
-    taken for the handle."""
+    the end away from it. Which end, from the points: the slab of the box's length beyond the
+    body (``s_x - 2 r`` from either end) holds only the thin handle on the handle's side, but the
+    body's far cap, points wide of the axis (``|y| > r / 2``), on the body's side; the end with
+    clearly more wide points is the body. Without a clear count the points' median x leans to the
+    body (a weak cue: a view from the handle's side sees the handle and the body's near half,
+    which put the median near 0); without points +x is taken for the handle."""
     s = np.asarray(shape.size, float)
     radius = s[1] / 2
     centre = np.zeros(3)
@@ -341,13 +345,60 @@ def _body_axis_xy(shape: ShapeInput, cfg) -> tuple[np.ndarray, float, np.ndarray
     if shape.params.get("handle") and s[0] > 1.12 * s[1]:
         sign = 1.0
         pts = shape.usable_points(cfg)
-        if pts is not None and np.median(pts[:, 0]) > 0:
-            sign = -1.0
+        if pts is not None:
+            end = s[0] / 2 - (s[0] - 2 * radius)          # where the slab beyond the body starts
+            wide = np.abs(pts[:, 1]) > 0.5 * radius
+            plus = int(np.count_nonzero(wide & (pts[:, 0] > end)))
+            minus = int(np.count_nonzero(wide & (pts[:, 0] < -end)))
+            if max(plus, minus) >= 2 * min(plus, minus) + HANDLE_SIDE_MIN_POINTS:
+                sign = -1.0 if plus > minus else 1.0
+            elif np.median(pts[:, 0]) > 0:
+                sign = -1.0
         handle = np.array([sign, 0.0, 0.0])
         centre = -handle * (s[0] / 2 - radius)
     else:
         radius = min(s[0], s[1]) / 2
     return centre, radius, handle
+
+
+#: wide points (body, not handle) one end of a mug's box needs beyond twice the other's to tell
+#: the body's end (``_body_axis_xy``)
+HANDLE_SIDE_MIN_POINTS = 10
+#: a rim grasp's tilt about Y swings its fingertips along the wall by depth x sin(tilt); on a
+#: curved wall a swing past this (m) makes the pad inside the ring touch at one end only, far
+#: along the wall from the outer finger's contact (tape rims, 30 mm deep, at 0.2 rad: 6 mm)
+RIM_SWAY_M = 0.003
+
+
+def rim_tilt(depth: float, cfg: GraspConfig) -> float:
+    """The largest tilt about Y (rad) of rim grasps ``depth`` (m) deep: ``cfg.rim_tilt_rad``, less
+    where the fingertips would swing more than ``RIM_SWAY_M`` along the wall."""
+    return float(min(cfg.rim_tilt_rad, np.arcsin(min(1.0, RIM_SWAY_M / max(depth, 1e-9)))))
+
+
+#: margin (m) around a mug handle's box that body grasps' fingers and palm keep clear of
+HANDLE_MARGIN_M = 0.002
+
+
+def _meets_handle(g: GraspSet, size, centre, radius, handle, params, gripper: GripperSpec) -> np.ndarray:
+    """(n,) bool: grasp i's gripper (fingers, palm; ``gripper_boxes``, sampled every 4 mm) meets the
+    box around a mug's handle (box frame): from the body's wall out to the box's end along the
+    handle, the bar's thickness across it, the loop's height (about its span) about mid-height,
+    grown by ``HANDLE_MARGIN_M``. Body grasps beside the handle (X 40-90 degrees off it) close
+    along it, and one finger came down on the handle's root."""
+    from goalgrasp_data.grasp.quality import gripper_samples
+
+    if len(g) == 0:
+        return np.zeros(0, bool)
+    span = size[0] - 2 * radius
+    bar = float(params.get("handle_bar_m", 0.012))
+    lo = np.array([radius - float(params.get("wall_m", 0.005)), -bar / 2, -(span + bar) / 2]) - HANDLE_MARGIN_M
+    hi = np.array([radius + span, bar / 2, (span + bar) / 2]) + HANDLE_MARGIN_M
+    pts = np.einsum("nij,nmj->nmi", g.R, gripper_samples(g.width, g.depth, gripper, 0.004, 0.0)) + g.T[:, None]
+    u = (pts - centre) @ handle                                   # along the handle, from the body's axis
+    v = (pts - centre) @ np.cross([0, 0, 1.0], handle)
+    q = np.stack([u, v, pts[..., 2]], -1)
+    return np.any(np.all((q >= lo) & (q <= hi), axis=-1), axis=1)
 
 
 def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
@@ -370,12 +421,16 @@ def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, 
         T = centre + (radius - wall / 2) * radial + np.array([0, 0, H / 2])
         X = np.repeat(np.array([[0, 0, -1.0]]), len(T), 0)
         R = frames_from_xy(X, radial)
-        R = rotate_about_closing(R, rng.uniform(-cfg.rim_tilt_rad, cfg.rim_tilt_rad, len(R)))
         # shallow: the fingers pinch the rim band, not the sloping wall below it
-        sets.append(_make(R, T, cfg.rim_width_m, min(gripper.finger_depth_m, cfg.rim_depth_m, 0.8 * H), "container_rim"))
+        d_rim = min(gripper.finger_depth_m, cfg.rim_depth_m, 0.8 * H)
+        tilt = rim_tilt(d_rim, cfg)
+        R = rotate_about_closing(R, rng.uniform(-tilt, tilt, len(R)))
+        sets.append(_make(R, T, cfg.rim_width_m, d_rim, "container_rim"))
     pos = np.linspace(-0.2, 0.2, 3) * H
-    sets.append(_ring_grasps(2, radius, H, centre, gripper, cfg, rng, pos, "container_body", 2 * radius,
-                             skip_dir=handle))
+    body = _ring_grasps(2, radius, H, centre, gripper, cfg, rng, pos, "container_body", 2 * radius, skip_dir=handle)
+    if handle is not None:
+        body = body.select(np.flatnonzero(~_meets_handle(body, s, centre, radius, handle, shape.params, gripper)))
+    sets.append(body)
     if not shape.params.get("open_top", False):
         X = np.repeat(np.array([[0, 0, -1.0]]), cfg.samples, 0)
         R = frames_from_xy(X, _perpendicular(X, rng))
@@ -387,9 +442,14 @@ def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, 
         bar = float(shape.params.get("handle_bar_m", 0.012))
         # a loop of about the span's height centred at mid-height: its top bar sits half a span
         # above the middle, half a span out from the body wall
-        top = centre + handle * (radius + 0.5 * span - 0.5 * bar) + np.array([0, 0, 0.5 * span + 0.5 * bar])
-        n = cfg.samples
-        T = np.repeat(top[None], n, 0) + rng.uniform(-0.25, 0.25, (n, 1)) * span * handle
+        top = radius + 0.5 * span - 0.5 * bar                      # out from the body's axis
+        # along the handle over +-span / 4 about the loop's top, but the fingers, finger_width
+        # wide along the handle, stay off the body's wall (nearer, they pinched the wall)
+        lo = max(top - 0.25 * span, radius + 0.5 * gripper.finger_width_m)
+        hi = top + 0.25 * span
+        n = cfg.samples if hi > lo else 0
+        out = lo + rng.uniform(0.0, 1.0, (n, 1)) * (hi - lo)
+        T = centre + out * handle + np.array([0, 0, 0.5 * span + 0.5 * bar])
         X = np.repeat(np.array([[0, 0, -1.0]]), n, 0)
         Y = np.repeat(np.cross([0, 0, 1.0], handle)[None], n, 0)
         # no tilt about Y here: it would swing the fingers along the handle into the body
@@ -555,8 +615,10 @@ def ring_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) 
         T = 0.5 * (R_in + R_out) * radial + [0, 0, s[2] / 2]
         X = np.repeat(np.array([[0, 0, -1.0]]), m, 0)
         R = frames_from_xy(X, radial)
-        R = rotate_about_closing(R, rng.uniform(-cfg.rim_tilt_rad, cfg.rim_tilt_rad, m))
-        return _make(R, T, (R_out - R_in) + cfg.clearance_m + 0.004, min(gripper.finger_depth_m, s[2]), "ring_rim")
+        d = min(gripper.finger_depth_m, s[2])
+        tilt = rim_tilt(d, cfg)
+        R = rotate_about_closing(R, rng.uniform(-tilt, tilt, m))
+        return _make(R, T, (R_out - R_in) + cfg.clearance_m + 0.004, d, "ring_rim")
     axis = 1 if s[1] < s[0] else 0                                # the ring's axis: its thin side
     other = 1 - axis
     E = np.eye(3)
