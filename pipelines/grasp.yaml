@@ -35,3 +35,4 @@ grasp:
   empty_min_points: 5       # target points needed between the pads
   unseen_tol_m: 0.005       # finger samples this far in front of the observed depth are known free
   refine_openings: true     # widen openings to the target points between the pads (+ clearance_m)
+  fingertip_max_mu: 0.4     # round bodies wider than w_max: fingertip grasps only where the contacts hold at this friction

@@ -1,5 +1,6 @@
 """Heuristic grasp generation (Alg. 1, the other six classes), filters Eq. 2-5, score Eq. 6, Alg. 2."""
 
+import dataclasses
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -86,8 +87,9 @@ def test_box_algorithm_1(rng):
 
 
 def test_sphere_grasps_pass_through_centre(rng):
+    slippery = dataclasses.replace(CFG, fingertip_max_mu=100.0)   # every fingertip grasp, to check the geometry
     for d in (0.075, 0.12):                                     # an apple and a grapefruit
-        g = sphere_grasps(ShapeInput(np.full(3, d)), GRIPPER, CFG, rng)
+        g = sphere_grasps(ShapeInput(np.full(3, d)), GRIPPER, slippery, rng)
         check_frames(g)
         # distance from the centre to the approach line T + t X is 0
         proj = g.T - np.einsum("ij,ij->i", g.T, g.approach)[:, None] * g.approach
@@ -106,13 +108,44 @@ def test_sphere_grasps_pass_through_centre(rng):
     # a flattened body (an ellipsoid, 0.12 x 0.12 x 0.10): the fingertips still clear it, where a
     # sphere of the grasp point's radius would put them into it
     a = np.array([0.06, 0.06, 0.05])
-    g = sphere_grasps(ShapeInput(2 * a), GRIPPER, CFG, rng)
+    g = sphere_grasps(ShapeInput(2 * a), GRIPPER, slippery, rng)
     tip = (g.T + g.depth[:, None] * g.approach)[g.kind == kind_code("sphere_fingertip")]
     h = (g.width / 2 - FINGERTIP_MARGIN_M)[g.kind == kind_code("sphere_fingertip")][:, None]
     Y = g.closing[g.kind == kind_code("sphere_fingertip")]
     e = np.stack([(((tip + s * h * Y) / a) ** 2).sum(1) for s in (-1, 1)], 1)   # 1 on the surface
     assert len(tip) > 100 and np.all(e >= 1 - 1e-9)             # both fingers at least the margin clear
     np.testing.assert_allclose(e.min(1), 1.0, atol=1e-6)        # and one exactly there
+
+
+def test_fingertip_grasps_only_where_their_contacts_hold(rng):
+    """A chord of a ball wider than w_max meets its surface obliquely: on a grapefruit (0.12 m)
+    the fingertips' chord (60 mm apart) meets the surface at 60 deg to the closing line, so the
+    contacts need mu >= tan 60 = 1.73. At the default 0.4 (and at 1.5) every candidate is the
+    paper's grasp through the centre at the ball's width, which Eq. 4 rejects; with pads of mu 2
+    the fingertip grasps return, and the true mesh confirms their contacts hold at 2 and not at
+    0.4 (``grasp.quality``, an independent ray-cast check)."""
+    import trimesh
+
+    from goalgrasp_data.grasp.quality import analytic_quality
+
+    d = 0.12
+    for mu in (CFG.fingertip_max_mu, 1.5):
+        g = sphere_grasps(ShapeInput(np.full(3, d)), GRIPPER, dataclasses.replace(CFG, fingertip_max_mu=mu), rng)
+        assert np.all(g.kind == kind_code("sphere"))
+        np.testing.assert_allclose(g.width, d, atol=1e-9)       # the body's width: fails Eq. 4
+        assert np.all(g.width >= GRIPPER.w_max_m)
+    assert CFG.fingertip_max_mu == 0.4
+    g = sphere_grasps(ShapeInput(np.full(3, d)), GRIPPER, dataclasses.replace(CFG, fingertip_max_mu=2.0), rng)
+    assert np.all(g.kind == kind_code("sphere_fingertip"))
+    ball = trimesh.creation.icosphere(subdivisions=5, radius=d / 2)
+    ball.apply_translation([0, 0, 1.0])                          # clear of the (absent) table
+    poses = g.poses.copy()
+    poses[:, 2, 3] += 1.0
+    q = analytic_quality(poses, g.width, g.depth, np.zeros(len(g), int),
+                         [(np.asarray(ball.vertices), np.asarray(ball.faces))], GRIPPER, table_z=None,
+                         mus=(0.4, 1.5, 2.0))
+    assert np.mean(q["contact_both"] & (q["min_mu"] <= 2.0)) > 0.9
+    assert not np.any(q["min_mu"] <= 1.5)                        # and none holds at 1.5 (nor at 0.4)
 
 
 def test_curved_uses_points_and_falls_back_to_box(rng):

@@ -52,6 +52,10 @@ class GraspConfig:
     behind the surface by more than ``unseen_tol_m``) is stored as ``unknown_share``.
     refine_openings : before filtering, widen openings to the target's observed points between
     the pads plus ``clearance_m`` (never past Eq. 4) and mark them ``refined``.
+    fingertip_max_mu : the friction coefficient the fingertip grasps of round bodies wider than
+    ``w_max`` may rely on: where their two contacts are not in force closure at it, the candidate
+    stays the paper's grasp through the centre at the body's width, which Eq. 4 rejects (0.4,
+    the value ``grasp.quality`` judges success at; set it to your pads).
     """
 
     samples: int = 20
@@ -76,6 +80,7 @@ class GraspConfig:
     empty_min_points: int = 5
     unseen_tol_m: float = 0.005
     refine_openings: bool = True
+    fingertip_max_mu: float = 0.4
 
     def __post_init__(self):
         if self.samples < 1:
@@ -83,7 +88,8 @@ class GraspConfig:
         if not 0 <= self.alpha <= 1:
             raise ConfigError(f"grasp.alpha must be in [0, 1], got {self.alpha}")
         for f in ("th1_m", "th2_m", "clearance_m", "box_clearance_m", "rim_width_m", "tilt_rad", "table_clearance_m",
-                  "observed_margin_m", "observed_min_points", "approach_sweep_m", "empty_min_points", "unseen_tol_m"):
+                  "observed_margin_m", "observed_min_points", "approach_sweep_m", "empty_min_points", "unseen_tol_m",
+                  "fingertip_max_mu"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"grasp.{f} must be >= 0, got {getattr(self, f)}")
 
@@ -225,7 +231,11 @@ def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng
     2 sqrt(sum (a_i Y_i)^2), opened by ``opening_for``; depth
     min(|p|, gd). Where that width exceeds w_max, a fingertip
     grasp instead: opening 0.9 w_max, the fingertips at the depth where the ellipsoid's
-    half-width along Y is ``FINGERTIP_MARGIN_M`` less than half the opening."""
+    half-width along Y is ``FINGERTIP_MARGIN_M`` less than half the opening; but only where the
+    ellipsoid's normals at the two fingertip contacts lie within the friction cone of
+    ``cfg.fingertip_max_mu`` about the closing line (a chord of a large ball meets its surface
+    obliquely: a grapefruit of 0.105 m needs mu >= 0.84, docs/eval_grasps.md). Elsewhere the
+    candidate keeps the centre grasp at the body's width (rejected by Eq. 4, as in the paper)."""
     a = np.asarray(shape.size, float) / 2
     n = 12 * cfg.samples
     u = rng.normal(size=(n, 3))
@@ -253,10 +263,25 @@ def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng
         q = (p + side * h * R[:, :, 1]) / a
         B, C = 2 * (q * Xa).sum(1), (q ** 2).sum(1) - 1
         delta = np.minimum(delta, (-B - np.sqrt(np.maximum(B ** 2 - 4 * A * C, 0.0))) / (2 * A))
-    w = np.where(wide, opening, w)
-    d = np.where(wide, np.clip(delta, 1e-3, gripper.finger_depth_m), d)
+    d_tip = np.clip(delta, 1e-3, gripper.finger_depth_m)
+    # the contacts where the closing fingertips meet the body: on the ellipsoid at that depth, its
+    # half-width along Y (at least the margin short of h); force closure needs each normal within
+    # atan(mu) of the closing line (an antipodal pair, grasp.quality.antipodal_min_mu)
+    c0 = p + d_tip[:, None] * R[:, :, 0]
+    Ya = R[:, :, 1] / a
+    qa, qb = (Ya ** 2).sum(1), 2 * ((c0 / a) * Ya).sum(1)
+    qc = ((c0 / a) ** 2).sum(1) - 1
+    disc = np.sqrt(np.maximum(qb ** 2 - 4 * qa * qc, 0.0))
+    cos_min = np.ones(n)
+    for t in ((-qb + disc) / (2 * qa), (-qb - disc) / (2 * qa)):
+        nrm = (c0 + t[:, None] * R[:, :, 1]) / a ** 2
+        cos_min = np.minimum(cos_min, np.abs((nrm * R[:, :, 1]).sum(1)) / np.linalg.norm(nrm, axis=1))
+    holds = cos_min >= np.cos(np.arctan(cfg.fingertip_max_mu))
+    tip = wide & holds
+    w = np.where(tip, opening, w)
+    d = np.where(tip, d_tip, d)
     out = _make(R, p, w, d, "sphere")
-    out.kind[wide] = kind_code("sphere_fingertip")
+    out.kind[tip] = kind_code("sphere_fingertip")
     return out
 
 
