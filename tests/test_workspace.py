@@ -30,12 +30,12 @@ def _gg(*args, check=True):
 
 @pytest.fixture(scope="module")
 def cluttered(tmp_path_factory, catalogue):
-    """Two synthetic scenes with clutter (an arm, objects outside), written as captures with
+    """Three synthetic scenes with clutter (an arm, objects outside), written as captures with
     their workspace.json."""
     from goalgrasp_data.synth.compose import SynthConfig, make_scene
 
     root = tmp_path_factory.mktemp("ws")
-    for i in range(2):
+    for i in range(3):
         scene, meshes = make_scene(catalogue, SynthConfig(clutter=True, mix=(("multi", 1.0),)), SEED, i)
         write_capture(scene, root / f"cap_{i}", meshes=meshes)
     return root
@@ -97,11 +97,12 @@ def test_grasps_respect_the_workspace(cluttered, tmp_path, boxes):
 
 
 def test_outside_obstacles_still_reject_grasps(cluttered, tmp_path):
-    """The arm and the objects outside still count for the observed-geometry filter: grasps that
-    only the outside points reject are rejected in the workspace's run too."""
+    """The arm and the objects outside still count for the observed-geometry filter: `gg-data
+    grasps` on a capture with a workspace gives the filter bits of a run that sees every point
+    the camera saw, and those outside the workspace alone put some candidates' gripper into matter."""
     from goalgrasp_data.grasp.io import load_grasp_config
-    from goalgrasp_data.grasp.observed import observation_from_scene
-    from goalgrasp_data.grasp.scene import OBS_COLLISION, scene_grasps
+    from goalgrasp_data.grasp.observed import collision_hits, observation_from_scene
+    from goalgrasp_data.grasp.scene import scene_grasps
     from goalgrasp_data.grasp.workspace import objects_in_workspace
     from goalgrasp_data.synth.catalogue import load_catalogue
 
@@ -110,17 +111,27 @@ def test_outside_obstacles_still_reject_grasps(cluttered, tmp_path):
     ws = scene.workspace
     objs, T, _ = objects_in_workspace(scene, ws, "gt")
     gripper, cfg = load_grasp_config(None)
-    blind = scene_grasps(objs, T, load_catalogue(), gripper, cfg,
-                         observation=observation_from_scene(restrict_scene(scene, ws, T), T))
+    seen, blind = observation_from_scene(scene, T), observation_from_scene(restrict_scene(scene, ws, T), T)
+    full = scene_grasps(objs, T, load_catalogue(), gripper, cfg, observation=seen)
     _gg("grasps", cap, "--boxes", "gt", "--out", tmp_path / "g.npz")
     d, pts = _grasps(tmp_path / "g.npz")
-    keep = ws.points_inside(transform_points(T, blind.grasps.T), T, scene.camera.K)
-    blind_bits = blind.grasps.extra["filter_bits"][keep]
-    assert len(blind_bits) == len(d["filter_bits"])
-    assert np.allclose(blind.grasps.T[keep], pts, atol=1e-9)
-    only_outside = ((d["filter_bits"] & OBS_COLLISION) > 0) & ((blind_bits & OBS_COLLISION) == 0)
-    assert only_outside.sum() >= 5, "the clutter outside should reject some grasps inside"
-    assert not (((blind_bits & OBS_COLLISION) > 0) & ((d["filter_bits"] & OBS_COLLISION) == 0)).any()
+    keep = ws.points_inside(transform_points(T, full.grasps.T), T, scene.camera.K)
+    assert keep.sum() == len(d["filter_bits"]) > 0
+    np.testing.assert_allclose(full.grasps.T[keep], pts, atol=1e-9)
+    np.testing.assert_array_equal(full.grasps.extra["filter_bits"][keep], d["filter_bits"])
+    # every candidate of the three captures (the filter sets observed bits only on box survivors)
+    only_outside = 0
+    for c in sorted(cluttered.glob("cap_*")):
+        sc = read_capture(c)
+        objs, T, _ = objects_in_workspace(sc, sc.workspace, "gt")
+        seen, blind = observation_from_scene(sc, T), observation_from_scene(restrict_scene(sc, sc.workspace, T), T)
+        g = scene_grasps(objs, T, load_catalogue(), gripper, cfg, observation=seen).grasps
+        args = (g.R, g.T, g.width, g.depth, gripper)
+        rest = (cfg.observed_margin_m, cfg.approach_sweep_m, cfg.observed_min_points)
+        hit_seen, hit_blind = collision_hits(*args, seen, *rest), collision_hits(*args, blind, *rest)
+        assert not (hit_blind & ~hit_seen).any()
+        only_outside += int((hit_seen & ~hit_blind).sum())
+    assert only_outside >= 5, "the clutter outside should put some grippers into matter"
 
 
 def test_rcv_respects_the_workspace(cluttered, tmp_path):
