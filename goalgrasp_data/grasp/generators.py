@@ -406,24 +406,28 @@ HANDLE_MARGIN_M = 0.002
 
 
 def _meets_handle(g: GraspSet, size, centre, radius, handle, params, gripper: GripperSpec) -> np.ndarray:
-    """(n,) bool: grasp i's gripper (fingers, palm; ``gripper_boxes``, sampled every 4 mm) meets the
-    box around a mug's handle (box frame): from the body's wall out to the box's end along the
-    handle, the bar's thickness across it, the loop's height (about its span) about mid-height,
-    grown by ``HANDLE_MARGIN_M``. Body grasps beside the handle (X 40-90 degrees off it) close
-    along it, and one finger came down on the handle's root."""
-    from goalgrasp_data.grasp.quality import gripper_samples
+    """(n,) bool: grasp i's gripper (fingers, palm; ``gripper_boxes``, exact separating-axis test)
+    meets the box around a mug's handle (box frame): from the body's wall out to the box's end
+    along the handle, the bar's thickness across it, the loop's height (about its span) about
+    mid-height, grown by ``HANDLE_MARGIN_M``. Body grasps beside the handle (X 40-90 degrees off
+    it) close along it, and one finger came down on the handle's root."""
+    from goalgrasp_data.geometry.box3d import boxes_overlap
+    from goalgrasp_data.grasp.gripper import gripper_boxes
 
-    if len(g) == 0:
+    n = len(g)
+    if n == 0:
         return np.zeros(0, bool)
     span = size[0] - 2 * radius
     bar = float(params.get("handle_bar_m", 0.012))
     lo = np.array([radius - float(params.get("wall_m", 0.005)), -bar / 2, -(span + bar) / 2]) - HANDLE_MARGIN_M
     hi = np.array([radius + span, bar / 2, (span + bar) / 2]) + HANDLE_MARGIN_M
-    pts = np.einsum("nij,nmj->nmi", g.R, gripper_samples(g.width, g.depth, gripper, 0.004, 0.0)) + g.T[:, None]
-    u = (pts - centre) @ handle                                   # along the handle, from the body's axis
-    v = (pts - centre) @ np.cross([0, 0, 1.0], handle)
-    q = np.stack([u, v, pts[..., 2]], -1)
-    return np.any(np.all((q >= lo) & (q <= hi), axis=-1), axis=1)
+    axes = np.stack([handle, np.cross([0, 0, 1.0], handle), [0, 0, 1.0]], 1)      # (u, v, z) as columns
+    hbox = (centre + axes @ (0.5 * (lo + hi)))[None], (hi - lo)[None], axes[None]
+    c_loc, s_loc = gripper_boxes(g.width, g.depth, gripper)
+    c = g.T[:, None] + np.einsum("nij,nkj->nki", g.R, c_loc)
+    Rs = np.repeat(g.R[:, None], 3, axis=1)
+    hit = boxes_overlap((c.reshape(-1, 3), s_loc.reshape(-1, 3), Rs.reshape(-1, 3, 3)), hbox)
+    return hit.reshape(n, 3).any(axis=1)
 
 
 def container_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng) -> GraspSet:
