@@ -227,7 +227,8 @@ def test_convert_model_asks_before_unpickling(tmp_path):
 def test_convert_model_gives_the_same_network(tmp_path):
     """A legacy folder of real ultralytics checkpoints (random weights, saved as ultralytics saves
     them: the module in float16 plus train_args), converted with the command: each view's network
-    gives bit-identical outputs to ultralytics' own load of its ``.pt``, and predictions match."""
+    gives bit-identical outputs to ultralytics' own load of its ``.pt`` (fused and channels-last as
+    ``load_yolo`` leaves ours), and predictions match."""
     import copy
 
     import torch
@@ -261,6 +262,8 @@ def test_convert_model_gives_the_same_network(tmp_path):
     rng = np.random.default_rng(3)
     for v in VIEWS:
         old = YOLO(str(src / f"{v}.pt"))
+        old.model.fuse(verbose=False)                   # as ultralytics' predict would, and load_yolo does
+        old.model.to(memory_format=torch.channels_last)
         new = model._model(v)
         x = torch.rand(2, 3, sizes[v], sizes[v], generator=torch.Generator().manual_seed(1))
         with torch.no_grad():

@@ -210,7 +210,7 @@ def load_yolo(model_dir: Path, view: str, meta: dict):
     """An ``ultralytics.YOLO`` for one view of a model folder in ``WEIGHTS_FORMAT``: the network
     rebuilt from ``meta["arch"]`` (``arch_dict``), its tensors loaded strictly from ``meta["file"]``
     (``read_arrays``), class names and training image size from ``meta``, set up as a ``.pt``
-    load would leave it (float32, eval mode; ultralytics fuses it at predict time)."""
+    load would leave it (float32, eval mode), with Conv+BN fused and the weights channels-last."""
     import torch
 
     from goalgrasp_data.rcv.yolo_env import setup_ultralytics
@@ -241,6 +241,10 @@ def load_yolo(model_dir: Path, view: str, meta: dict):
                           "the manifest and the weights are from different models")
     net.load_state_dict({k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in arrays.items()}, strict=True)
     net.float().eval()
+    # fused now (ultralytics would at the first predict, the same way) and channels-last: the CPU
+    # convolutions run about a quarter faster (benchmarks/bench_rcv.py), outputs within float32 noise
+    net = net.fuse(verbose=False)
+    net.to(memory_format=torch.channels_last)
     net.names = dict(enumerate(names))
     net.task = meta["task"]
     net.args = {"imgsz": int(meta["imgsz"]), "task": meta["task"], "single_cls": False}
