@@ -279,8 +279,6 @@ def gripper_collision(poses, width, depth, meshes, spec: GripperSpec, table_z: f
     (vertices (v, 3) in W, faces (f, 3)); the table fills ``z < table_z`` (None: no table). The
     table test is exact (box corners), the mesh test sampled (module docstring).
     """
-    import open3d as o3d
-
     n = len(poses)
     hit = np.zeros(n, bool) if table_z is None else table_collision(poses, width, depth, spec, table_z, tol_m)
     scenes = _occupancy_scenes(meshes)
@@ -288,7 +286,25 @@ def gripper_collision(poses, width, depth, meshes, spec: GripperSpec, table_z: f
     todo = np.flatnonzero(near.any(axis=1))
     if len(todo) == 0:
         return hit
-    local = gripper_samples(width[todo], depth[todo], spec, spacing_m, tol_m).astype(np.float32)
+    # the palm's sample grid is sized for the widest grasp of a call: grasps wider than the stroke
+    # (Eq. 4's rejects, a ball's centre grasps) are sampled apart, so the rest keep a small grid
+    wide = width[todo] > spec.stroke_m[1]
+    for group in (todo[~wide], todo[wide]):
+        if len(group):
+            hit[group] |= _sampled_collision(poses[group], width[group], depth[group], scenes, near[group],
+                                             spec, spacing_m, tol_m)
+    return hit
+
+
+def _sampled_collision(poses, width, depth, scenes, near, spec: GripperSpec, spacing_m: float,
+                       tol_m: float) -> np.ndarray:
+    """(n,) bool: sampled points of the gripper boxes (``gripper_samples``, frame W via ``poses``
+    (n, 4, 4), metres) inside an occupancy scene that ``near`` (n, s) pairs them with."""
+    import open3d as o3d
+
+    hit = np.zeros(len(poses), bool)
+    todo = np.arange(len(poses))
+    local = gripper_samples(width, depth, spec, spacing_m, tol_m).astype(np.float32)
     step = max(1, _POINTS_PER_CHUNK // max(1, local.shape[1]))
     for s in range(0, len(todo), step):
         idx = todo[s:s + step]
