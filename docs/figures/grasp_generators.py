@@ -24,7 +24,7 @@ from goalgrasp_data.grasp import GraspConfig, GripperSpec, ShapeInput, default_r
 from goalgrasp_data.synth.catalogue import load_catalogue  # noqa: E402
 from goalgrasp_data.synth.templates import template  # noqa: E402
 
-PANELS = [("large_box", "box (Alg. 1)"), ("apple", "sphere"), ("grapefruit", "sphere, fingertip (pads mu 2)"),
+PANELS = [("large_box", "box (Alg. 1)"), ("apple", "sphere"), ("grapefruit", "sphere, fingertip (pads mu 3)"),
           ("small_cylinder", "cylinder"), ("mug", "container"), ("bowl", "container, rim"),
           ("banana", "curved"), ("pen", "tool"), ("tape", "ring")]
 
@@ -57,7 +57,7 @@ def main(out=ROOT / "docs" / "img" / "grasp_generators.png"):
         box = yaw_box_from_points(verts, z_min=0.0)
         # a grapefruit's fingertip grasps hold only with grippy pads (fingertip_max_mu; at the default
         # 0.4 its candidates are centre grasps as wide as the ball, which Eq. 4 rejects)
-        c_cfg = dataclasses.replace(cfg, fingertip_max_mu=2.0) if name == "grapefruit" else cfg
+        c_cfg = dataclasses.replace(cfg, fingertip_max_mu=3.0) if name == "grapefruit" else cfg
         g = reg[c.shape_class](ShapeInput(box.size, None, name, c.grasp or {}), gripper, c_cfg, rng)
         g = g.transformed(box.frame_from_obj, "table")
         ax = fig.add_subplot(3, 3, k + 1, projection="3d")
