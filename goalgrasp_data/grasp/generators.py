@@ -423,8 +423,8 @@ def _meets_handle(g: GraspSet, size, centre, radius, handle, params, gripper: Gr
     hi = np.array([radius + span, bar / 2, (span + bar) / 2]) + HANDLE_MARGIN_M
     axes = np.stack([handle, np.cross([0, 0, 1.0], handle), [0, 0, 1.0]], 1)      # (u, v, z) as columns
     hbox = (centre + axes @ (0.5 * (lo + hi)))[None], (hi - lo)[None], axes[None]
-    c_loc, s_loc = gripper_boxes(g.width, g.depth, gripper)
-    c = g.T[:, None] + np.einsum("nij,nkj->nki", g.R, c_loc)
+    c_loc, s_loc = gripper_boxes(g.width, g.depth, gripper)     # grasp frame; scene.gripper_parts would be an import cycle
+    c = g.T[:, None] + np.einsum("nij,nkj->nki", g.R, c_loc)     # box frame
     Rs = np.repeat(g.R[:, None], 3, axis=1)
     hit = boxes_overlap((c.reshape(-1, 3), s_loc.reshape(-1, 3), Rs.reshape(-1, 3, 3)), hbox)
     return hit.reshape(n, 3).any(axis=1)

@@ -89,11 +89,11 @@ def _frame_blocks(points: np.ndarray, origins, Rs, lo_loc, hi_loc):
 
     points (p, 3); frames ``origins`` (m, 3) and ``Rs`` (m, 3, 3) (axes as columns), in the frame
     of ``points``, metres; ``lo_loc``, ``hi_loc`` (m, k, 3): k axis-aligned boxes per frame, in
-    frame coordinates. Yields ``(sl, Q, off, idx)`` per block of frames: ``Q`` (3, mb, pb) the
-    block's candidate points rotated into each of its frames (``Q[a] = R[:, a] . p``, one BLAS
-    product per axis; the frame coordinates are ``Q - off[..., None]``), ``off`` (mb, 3) ``R^T o``,
-    ``idx`` (pb,) the candidates' indices into ``points``. Candidates are the points inside the
-    block's boxes' axis-aligned bounding box, so none inside a box is left out."""
+    frame coordinates. Yields ``(sl, Q, off)`` per block of frames: ``Q`` (3, mb, pb) the block's
+    candidate points rotated into each of its frames (``Q[a] = R[:, a] . p``, one BLAS product
+    per axis; the frame coordinates are ``Q - off[..., None]``), ``off`` (mb, 3) ``R^T o``.
+    Candidates are the points inside the block's boxes' axis-aligned bounding box, so none inside
+    a box is left out."""
     m = len(origins)
     if m == 0 or len(points) == 0:
         return
@@ -115,7 +115,7 @@ def _frame_blocks(points: np.ndarray, origins, Rs, lo_loc, hi_loc):
         Q = np.empty((3, sl.stop - sl.start, PT.shape[1]))
         for a in range(3):
             np.matmul(Rs[sl, :, a], PT, out=Q[a])
-        yield sl, Q, off[sl], near[sel]
+        yield sl, Q, off[sl]
 
 
 def _inside(Q, lo, hi, off) -> np.ndarray:
@@ -139,7 +139,7 @@ def points_in_boxes_any(points: np.ndarray, centers, sizes, Rs, margin_m: float 
     n_in = np.zeros(m, int)
     h = 0.5 * np.asarray(sizes, float).reshape(-1, 3) + margin_m
     Rs = np.asarray(Rs, float).reshape(-1, 3, 3)
-    for sl, Q, off, _ in _frame_blocks(np.asarray(points, float), centers, Rs, -h[:, None], h[:, None]):
+    for sl, Q, off in _frame_blocks(np.asarray(points, float), centers, Rs, -h[:, None], h[:, None]):
         n_in[sl] = _inside(Q, -h[sl], h[sl], off).sum(axis=1)
     return n_in if count else n_in > 0
 
@@ -171,7 +171,7 @@ def collision_hits(R, T, width, depth, gripper, obs: Observation, margin_m: floa
     c_loc, s_loc = gripper_sweep_boxes(width, depth, gripper, sweep_m)              # (n, 3, 3) grasp frame
     lo, hi = c_loc - 0.5 * s_loc - margin_m, c_loc + 0.5 * s_loc + margin_m
     total = np.zeros(n, int)
-    for sl, Q, off, _ in _frame_blocks(obs.points_cam, np.asarray(T, float), np.asarray(R, float), lo, hi):
+    for sl, Q, off in _frame_blocks(obs.points_cam, np.asarray(T, float), np.asarray(R, float), lo, hi):
         for k in range(3):
             total[sl] += _inside(Q, lo[sl, k], hi[sl, k], off).sum(axis=1)
     return total >= max(int(min_points), 1)
@@ -254,8 +254,8 @@ def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, mi
     c_loc, s_loc = closing_region(np.full(n, w_lim), depth, gripper)              # grasp frame
     lo_box, hi_box = c_loc - 0.5 * s_loc, c_loc + 0.5 * s_loc
     half_c = 0.5 * cfg.clearance_m
-    for sl, Q, off, _ in _frame_blocks(np.asarray(points_cam, float), T, np.asarray(R, float),
-                                       lo_box[:, None], hi_box[:, None]):
+    for sl, Q, off in _frame_blocks(np.asarray(points_cam, float), T, np.asarray(R, float),
+                                    lo_box[:, None], hi_box[:, None]):
         inside = _inside(Q, lo_box[sl], hi_box[sl], off)
         cnt = inside.sum(axis=1)
         qy = Q[1]                                           # Y about the grasp point: qy - off[:, 1]
