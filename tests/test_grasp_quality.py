@@ -183,6 +183,46 @@ def test_sampled_collision_matches_exact_box_overlap(rng):
     assert not np.any(exact(2e-3) & ~sampled)                              # ...and shallower than 2 mm
 
 
+def test_culled_sampling_matches_sampling_every_box(rng):
+    # the collision test samples only the gripper boxes that meet a component's bounds; the
+    # reference samples every box of every grasp against every component (``gripper_samples``)
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from goalgrasp_data.grasp.quality import _boxes_meet_aabb, _occupancy_scenes, _shrunk_boxes, gripper_samples
+
+    meshes = [on_table(trimesh.creation.box(extents=[0.05, 0.07, 0.1]), (0.0, 0.0)),
+              on_table(trimesh.creation.icosphere(subdivisions=3, radius=0.035), (0.09, 0.02)),
+              on_table(trimesh.creation.cylinder(radius=0.02, height=0.15, sections=24), (-0.02, 0.09))]
+    n = 1500
+    P = np.tile(np.eye(4), (n, 1, 1))
+    P[:, :3, :3] = Rotation.random(n, random_state=5).as_matrix()
+    P[:, :3, 3] = rng.uniform([-0.1, -0.08, 0.0], [0.16, 0.16, 0.2], (n, 3))
+    width, depth = rng.uniform(0.0, 0.12, n), rng.uniform(0.0, 0.03, n)   # some wider than the stroke
+    got = analytic_quality(P, width, depth, np.zeros(n, np.int64), meshes, GRIPPER, table_z=None)["collision"]
+
+    ref = np.zeros(n, bool)
+    wide = width > GRIPPER.stroke_m[1]                # the same two grids as the code under test
+    for group in (np.flatnonzero(~wide), np.flatnonzero(wide)):
+        local = gripper_samples(width[group], depth[group], GRIPPER)                  # (g, m, 3)
+        pts = (np.einsum("nij,nmj->nmi", P[group, :3, :3], local) + P[group, None, :3, 3]).astype(np.float32)
+        for sc, _, _ in _occupancy_scenes([(v.astype(float), f) for v, f in meshes]):
+            occ = sc.compute_occupancy(o3d.core.Tensor(pts.reshape(-1, 3)), nsamples=3).numpy()
+            ref[group] |= (occ.reshape(len(group), -1) > 0.5).any(axis=1)
+    assert 0.1 < ref.mean() < 0.7
+    assert np.array_equal(got, ref)
+
+    # the cull itself: a box it calls apart from the bounds has no sample inside them
+    c, s = _shrunk_boxes(width, depth, GRIPPER, 5e-4)
+    lo, hi = np.array([-0.025, -0.035, 0.0]), np.array([0.025, 0.035, 0.1])
+    meet = _boxes_meet_aabb(P, c, s, lo, hi)
+    local = gripper_samples(width[~wide], depth[~wide], GRIPPER)
+    pts = np.einsum("nij,nmj->nmi", P[~wide, :3, :3], local) + P[~wide, None, :3, 3]
+    inside = np.all((pts >= lo) & (pts <= hi), axis=-1).any(axis=1)
+    assert inside.any() and not np.any(inside & ~meet[~wide].any(axis=1))
+    assert meet.any(axis=1).mean() < 0.9                                           # it does cull
+
+
 def test_antipodal_min_mu():
     c1, c2 = np.array([[0.0, 0.02, 0.0]] * 4), np.array([[0.0, -0.02, 0.0]] * 4)
     th = np.deg2rad(30)                                                    # tan 30 = 0.577 -> 0.6

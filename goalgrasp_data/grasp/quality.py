@@ -296,32 +296,59 @@ def gripper_collision(poses, width, depth, meshes, spec: GripperSpec, table_z: f
     return hit
 
 
+def _boxes_meet_aabb(poses, centers, sizes, lo, hi, margin_m: float = 1e-5) -> np.ndarray:
+    """(n, b) bool, conservative: box b of grasp i (``centers``/``sizes`` (n, b, 3) metres in the
+    grasp frame, placed in W by ``poses`` (n, 4, 4)) is not separated from the axis-aligned box
+    ``lo``..``hi`` (3,) of W, grown by ``margin_m``, along W's axes or the box's own (6 of the 15
+    separating axes: a False is exact, a True may be a near miss)."""
+    R = poses[:, :3, :3]
+    c = np.einsum("nij,nbj->nbi", R, centers) + poses[:, None, :3, 3]            # (n, b, 3) in W
+    h = sizes / 2                                                               # (n, b, 3)
+    a_mid, a_half = (np.asarray(lo, np.float64) + hi) / 2, (np.asarray(hi, np.float64) - lo) / 2 + margin_m
+    d = c - a_mid                                                               # (n, b, 3)
+    absR = np.abs(R)                                                            # W axis i vs box axis j
+    # W's axes: the box's extent along W axis i is sum_j |R_ij| h_j
+    sep_w = np.abs(d) > a_half + np.einsum("nij,nbj->nbi", absR, h)
+    # the box's axes: along box axis j, the AABB's extent is sum_i |R_ij| a_half_i
+    sep_b = np.abs(np.einsum("nij,nbi->nbj", R, d)) > h + np.einsum("nij,i->nj", absR, a_half)[:, None]
+    return ~(sep_w.any(-1) | sep_b.any(-1))
+
+
 def _sampled_collision(poses, width, depth, scenes, near, spec: GripperSpec, spacing_m: float,
                        tol_m: float) -> np.ndarray:
-    """(n,) bool: sampled points of the gripper boxes (``gripper_samples``, frame W via ``poses``
-    (n, 4, 4), metres) inside an occupancy scene that ``near`` (n, s) pairs them with."""
+    """(n,) bool: sampled points of the gripper boxes (``gripper_samples``' grids, frame W via
+    ``poses`` (n, 4, 4), metres) inside an occupancy scene that ``near`` (n, s) pairs them with.
+
+    Only the boxes (fingers, palm) that meet a scene's bounds are sampled against it
+    (``_boxes_meet_aabb``): a sample of any other box lies outside those bounds, where the
+    occupancy is empty, so the verdicts are those of sampling every box."""
     import open3d as o3d
 
-    hit = np.zeros(len(poses), bool)
-    todo = np.arange(len(poses))
-    local = gripper_samples(width, depth, spec, spacing_m, tol_m).astype(np.float32)
-    step = max(1, _POINTS_PER_CHUNK // max(1, local.shape[1]))
-    for s in range(0, len(todo), step):
-        idx = todo[s:s + step]
-        R, t = poses[idx, :3, :3].astype(np.float32), poses[idx, :3, 3].astype(np.float32)
-        pts = np.matmul(local[s:s + step], R.transpose(0, 2, 1)) + t[:, None]       # (c, m, 3) in W
-        h = np.zeros(len(idx), dtype=bool)
-        for k, (sc, lo, hi) in enumerate(scenes):
-            rows = np.flatnonzero(near[idx, k] & ~h)
-            if len(rows) == 0:
-                continue
-            p = pts[rows]
-            inside_box = np.all((p >= lo) & (p <= hi), axis=-1)
-            if not inside_box.any():
-                continue
-            occ = sc.compute_occupancy(o3d.core.Tensor(np.ascontiguousarray(p[inside_box])), nsamples=3)
-            h[rows] |= np.bincount(np.nonzero(inside_box)[0], occ.numpy() > 0.5, len(rows)) > 0
-        hit[idx] |= h
+    n = len(poses)
+    hit = np.zeros(n, bool)
+    centers, sizes = _shrunk_boxes(width, depth, spec, tol_m)                 # (n, 3, 3) grasp frame
+    grids = (_unit_box_samples(sizes[:, 0].max(0), spacing_m),) * 2 + (_unit_box_samples(sizes[:, 2].max(0), spacing_m),)
+    R, t = poses[:, :3, :3].astype(np.float32), poses[:, :3, 3].astype(np.float32)
+    for k, (sc, lo, hi) in enumerate(scenes):
+        cand = np.flatnonzero(near[:, k])
+        if len(cand) == 0:
+            continue
+        meet = _boxes_meet_aabb(poses[cand], centers[cand], sizes[cand], lo, hi)    # (c, 3)
+        for b, u in enumerate(grids):
+            rows_all = cand[meet[:, b]]
+            step = max(1, _POINTS_PER_CHUNK // len(u))
+            for s in range(0, len(rows_all), step):
+                rows = rows_all[s:s + step]
+                rows = rows[~hit[rows]]
+                if len(rows) == 0:
+                    continue
+                local = (centers[rows, b, None] + u[None] * sizes[rows, b, None]).astype(np.float32)   # (r, m, 3)
+                p = np.matmul(local, R[rows].transpose(0, 2, 1)) + t[rows, None]                    # in W
+                inside_box = np.all((p >= lo) & (p <= hi), axis=-1)
+                if not inside_box.any():
+                    continue
+                occ = sc.compute_occupancy(o3d.core.Tensor(np.ascontiguousarray(p[inside_box])), nsamples=3)
+                hit[rows] |= np.bincount(np.nonzero(inside_box)[0], occ.numpy() > 0.5, len(rows)) > 0
     return hit
 
 
