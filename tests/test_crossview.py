@@ -53,6 +53,35 @@ def test_zbuffer_keeps_the_nearest_and_ignores_order(rng):
     np.testing.assert_array_equal(again.depth, out.depth)
 
 
+def test_zbuffer_matches_a_sorted_reference(rng):
+    # reference: sort every (point, pixel) entry by pixel, depth, coordinates, colour; the first
+    # entry of each pixel wins. Half the points share depths exactly (ties broken by coordinates)
+    T = look_at_cam([0.45, -0.2, 0.5], [0, 0, 0])
+    n = 4000
+    pts = rng.uniform(-0.06, 0.06, (n, 3))
+    pts[: n // 2, 2] = rng.choice([0.0, 0.02, 0.04], n // 2)           # layers: exact depth ties
+    cols = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    for name, v in views_for_points(pts, T, size_px=96).items():
+        out = render_view(pts, cols, v)
+        uv, d = v.table_to_px(pts)
+        base = np.floor(uv + 0.5 - 0.5).astype(np.int64)
+        U = (base[:, :1] + np.array([0, 0, 1, 1])).ravel()
+        V = (base[:, 1:] + np.array([0, 1, 0, 1])).ravel()
+        pid = np.repeat(np.arange(n), 4)
+        ok = (U >= 0) & (U < v.width) & (V >= 0) & (V < v.height)
+        px, q = (V * v.width + U)[ok], pid[ok]
+        o = np.lexsort((cols[q, 2], cols[q, 1], cols[q, 0], pts[q, 2], pts[q, 1], pts[q, 0], d[q], px))
+        first = np.ones(len(o), bool)
+        first[1:] = px[o][1:] != px[o][:-1]
+        ref = np.full(v.width * v.height, -1)
+        ref[px[o][first]] = q[o][first]
+        assert (ref >= 0).sum() > 1000, name
+        np.testing.assert_array_equal(out.index.ravel(), ref, err_msg=name)
+        if name == "top":                  # looking straight down, the layers tie at many pixels
+            nxt = np.r_[~first[1:], False]
+            assert np.sum(first & nxt & (d[q[o]] == np.r_[d[q[o]][1:], np.nan])) > 100
+
+
 def test_rendered_points_lie_inside_the_projected_box(scenes):
     scene, _ = scenes["single"][0]
     o = scene.gt.objects[0]

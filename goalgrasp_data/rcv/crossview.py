@@ -110,7 +110,8 @@ class CrossView:
 def render_view(points_table: np.ndarray, colours: np.ndarray, view: OrthoView, splat: int = 2) -> CrossView:
     """Z-buffer render of points (n, 3) metres (table frame) with colours (n, 3) uint8 into
     ``view``. Each point covers a ``splat x splat`` block of pixels; the nearest point along the
-    viewing direction wins each pixel. Vectorised: one sort over all (point, pixel) pairs."""
+    viewing direction wins each pixel (exact ties: the least coordinates, then colour). Vectorised:
+    one ``np.minimum.at`` over all (point, pixel) pairs."""
     P = np.asarray(points_table, dtype=np.float64).reshape(-1, 3)
     C = np.asarray(colours).reshape(-1, 3)
     if len(C) != len(P):
@@ -125,31 +126,26 @@ def render_view(points_table: np.ndarray, colours: np.ndarray, view: OrthoView, 
     base = np.floor(uv + 0.5 - (splat - 1) / 2.0).astype(np.int64)          # top-left of each splat
     U = base[:, :1] + np.repeat(np.arange(splat), splat)[None]               # (n, s^2) pixel columns
     V = base[:, 1:] + np.tile(np.arange(splat), splat)[None]                 # (n, s^2) pixel rows
-    ok = (U >= 0) & (U < W) & (V >= 0) & (V < H)
+    ok = (U >= 0) & (U < W) & (V >= 0) & (V < H) & np.isfinite(d)[:, None]
     flat = (V * W + U)[ok]
     pid = np.broadcast_to(np.arange(len(P))[:, None], U.shape)[ok]
-    # nearest first (one sort on an int64 key); exact depth ties at a pixel, rare, are then broken by the
-    # points' own coordinates and colour, so the image does not depend on the order of the points
-    _, d_rank = np.unique(d, return_inverse=True)                # equal depths share a rank
-    key = flat * len(P) + d_rank.reshape(-1)[pid]               # one int64 key: pixel, then depth
-    order = np.argsort(key)
-    flat_sorted, d_sorted = flat[order], key[order]
-    first = np.ones(len(order), bool)
-    first[1:] = flat_sorted[1:] != flat_sorted[:-1]
-    tie = np.zeros(len(order), bool)
-    tie[1:] = ~first[1:] & (d_sorted[1:] == d_sorted[:-1])
-    if tie.any():
-        grp = np.cumsum(first) - 1                                 # pixel group of each entry
-        tied_grp = np.unique(grp[tie])
-        sel = np.flatnonzero(np.isin(grp, tied_grp))
-        sel = sel[d_sorted[sel] == d_sorted[np.flatnonzero(first)][grp[sel]]]   # entries at their pixel's min depth
-        q = pid[order][sel]
-        sub = np.lexsort((C[q, 2], C[q, 1], C[q, 0], P[q, 2], P[q, 1], P[q, 0], grp[sel]))
-        sub_first = np.ones(len(sub), bool)
-        sub_first[1:] = grp[sel][sub][1:] != grp[sel][sub][:-1]
-        order = order.copy()
-        order[np.flatnonzero(first)[grp[sel][sub][sub_first]]] = order[sel[sub][sub_first]]
-    win_px, win_pt = flat_sorted[first], pid[order][first]
+    # nearest first: each pixel's least depth by one unbuffered minimum (no sort); exact depth ties
+    # at a pixel, rare, are then broken by the points' own coordinates and colour, so the image
+    # does not depend on the order of the points
+    dp = d[pid]
+    least = np.full(H * W, np.inf)
+    np.minimum.at(least, flat, dp)
+    at = np.flatnonzero(dp == least[flat])                      # entries at their pixel's least depth
+    n_at = np.bincount(flat[at], minlength=H * W)
+    one = n_at[flat[at]] == 1
+    win_px, win_pt = flat[at[one]], pid[at[one]]
+    if not one.all():
+        tie = at[~one]
+        q, px = pid[tie], flat[tie]
+        sub = np.lexsort((C[q, 2], C[q, 1], C[q, 0], P[q, 2], P[q, 1], P[q, 0], px))
+        head = np.ones(len(sub), bool)
+        head[1:] = px[sub][1:] != px[sub][:-1]
+        win_px, win_pt = np.concatenate([win_px, px[sub][head]]), np.concatenate([win_pt, q[sub][head]])
     if len(d) > 1 and np.ptp(d) > 0:
         s = (d - d.min()) / np.ptp(d)
     else:
