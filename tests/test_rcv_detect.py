@@ -409,3 +409,36 @@ def test_complete_hidden_grows_short_boxes_of_hidden_objects_only(model, catalog
     assert (hidden[:, 1] < hidden[:, 0] - 1e-6).sum() == 0
     np.testing.assert_allclose(visible[:, 1], visible[:, 0])
     assert far_changed == 0
+
+
+def test_round_bodies_bring_rcv_boxes_nearer_the_objects(model, catalogue):
+    """RCV's boxes of round classes move onto the bodies their points show: over six scenes the
+    horizontal centre error of the objects they match falls, and ``detect_scene`` applies it."""
+    import copy
+
+    from goalgrasp_data.rcv.detect import fit_round_bodies
+
+    assert model.round_kinds["apple"] == "ellipsoid" and model.round_kinds["bowl"] == "rim"
+    assert "mug" not in model.round_kinds and "large_box" not in model.round_kinds
+    before, after = [], []
+    for i in range(6):
+        scene, _ = make_scene(catalogue, SynthConfig(), seed=4243, index=i, mix="multi")
+        T = scene.camera.table_from_cam
+        plain = [d for d in detect_scene(scene, model, T, fit_round=False) if d.box_table is not None]
+        fitted = copy.deepcopy(plain)
+        fit_round_bodies(fitted, model)
+        if i == 0:
+            full = [d for d in detect_scene(scene, model, T) if d.box_table is not None]
+            assert [d.box_table.center.tolist() for d in full] == [d.box_table.center.tolist() for d in fitted]
+        for d0, d1 in zip(plain, fitted, strict=True):
+            if d0.category not in model.round_kinds:
+                continue
+            iou, obj = best_iou(d0, scene.gt.objects)
+            if iou < 0.3 or obj.category != d0.category:
+                continue
+            before.append(np.linalg.norm((d0.box_table.center - obj.box_table.center)[:2]))
+            after.append(np.linalg.norm((d1.box_table.center - obj.box_table.center)[:2]))
+    assert len(before) >= 6
+    moved = np.abs(np.array(after) - np.array(before)) > 1e-9
+    assert moved.mean() >= 0.5
+    assert np.median(after) < 0.8 * np.median(before)

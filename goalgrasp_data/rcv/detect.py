@@ -101,6 +101,9 @@ class RCVModel:
         #: per-class box size statistics of the training labels (``rcv.labels.size_prior``), or {}
         self.size_prior = dict(self.manifest.get("size_prior", {}))
         self.size_prior_source = {c: "labels" for c in self.size_prior}
+        #: per class, the round body its box is fitted to (``round_kind``): from the default
+        #: catalogue until ``use_catalogue`` gives the one in use; a class without one is not fitted
+        self.round_kinds = _default_round_kinds(self.classes)
         self._models = {}
 
     def check_classes(self, catalogue_names: list[str], catalogue_path=None) -> None:
@@ -135,6 +138,8 @@ class RCVModel:
         self.size_prior = {**dict(self.manifest.get("size_prior", {})), **ranges}
         #: per class with a prior, where it comes from: "catalogue" (box_size_m) or "labels"
         self.size_prior_source = {c: ("catalogue" if c in ranges else "labels") for c in self.size_prior}
+        self.round_kinds = {c: k for c in self.classes if c in catalogue.names()
+                            and (k := round_kind(catalogue[c])) is not None}
 
     def _model(self, view: str):
         if view not in self._models:
@@ -510,7 +515,7 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
                  refine: bool = True, use_size_prior: bool = True, proposals: bool = True,
-                 complete: bool = True) -> list[Detection]:
+                 complete: bool = True, fit_round: bool = True) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
     ``conf`` is the front-view threshold (default: the model's ``detect_conf``). ``refine``
     corrects the final boxes with ``refine_with_points``; ``use_size_prior`` weighs the class vote
@@ -518,7 +523,8 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     lifts boxes around the points no detection explained (``point_proposals``), with
     confidence ``PROPOSAL_CONF``, for objects the front detector missed. ``complete``: boxes
     short of their class's mean size grow where the camera cannot see (``complete_hidden``);
-    ``points_table`` stays the points of the box before it grew."""
+    ``points_table`` stays the points of the box before it grew. ``fit_round``: then boxes of
+    round classes move onto the body their points show (``fit_round_bodies``)."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     boxes, cls, confs, fvotes = group_front(front, len(model.classes))
     args = (max_levels, iou_stop, timings, refine, use_size_prior)
@@ -537,7 +543,50 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
             if d.box_table is not None and d.category in model.size_prior:
                 d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
                                               scene, table_from_cam)
+    if fit_round:
+        fit_round_bodies(dets, model)
     return dets
+
+
+def round_kind(category) -> str | None:
+    """The round body (``geometry.round_fit.ROUND_KINDS``) a catalogue entry's box is fitted to,
+    or None: spheres an ellipsoid; cylinders a cylinder; a container a cylinder, or its rim when
+    it is open at the top. None for a container with a handle (the box holds the handle, not a
+    body of revolution), curved bodies, tools, boxes, and rings: a roll of tape shows its inner
+    wall through the hole, which pulled its circle inwards (seed 303: tape top-5 M x beta 0.47
+    -> 0.43 with the fit, docs/rcv.md)."""
+    shape = str(category.shape_class)
+    params = category.grasp if isinstance(getattr(category, "grasp", None), dict) else {}
+    if shape == "sphere":
+        return "ellipsoid"
+    if shape == "cylinder":
+        return "cylinder"
+    if shape == "container" and not params.get("handle"):
+        return "rim" if params.get("open_top") else "cylinder"
+    return None
+
+
+def _default_round_kinds(classes: list[str]) -> dict:
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    try:
+        cat = load_catalogue()
+    except ConfigError:                              # pragma: no cover - the shipped catalogue
+        return {}
+    return {c: k for c in classes if c in cat.names() and (k := round_kind(cat[c])) is not None}
+
+
+def fit_round_bodies(dets: list[Detection], model: RCVModel) -> None:
+    """Fit each lifted box of a round class (``model.round_kinds``) to the body its points show
+    (``geometry.round_fit.fit_round_box``, table frame, metres), in place; a box whose fit is not
+    trusted stays. Measured on 3 x 40 scenes (seeds 101 / 202 / 303, docs/rcv.md): RCV-box top-5
+    M x beta 0.448 / 0.521 / 0.541 without, with it the figures in docs/eval_grasps.md."""
+    from goalgrasp_data.geometry.round_fit import fit_round_box
+
+    for d in dets:
+        kind = model.round_kinds.get(d.category)
+        if kind and d.box_table is not None and d.points_table is not None:
+            d.box_table, _ = fit_round_box(d.box_table, d.points_table, kind)
 
 
 #: mode 2: a front box whose class vote before lifting (front detector + crop classifier) ranks
@@ -566,7 +615,7 @@ def target_front_indices(target, classes: list[str], fvotes: np.ndarray) -> np.n
 def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, conf: float | None = None,
                   max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
                   refine: bool = True, use_size_prior: bool = True,
-                  complete: bool = True) -> tuple[list[Detection], list[Box3D]]:
+                  complete: bool = True, fit_round: bool = True) -> tuple[list[Detection], list[Box3D]]:
     """Mode 2 of RCV (one target): lift only what the target's grasps need. ``table_from_cam``
     (4, 4) metres; ``target`` a class name or a 1-based object id (as ``detect_scene`` numbers them).
 
@@ -596,7 +645,7 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     is_id = not (isinstance(target, str) and not target.isdigit())
     if is_id and len(idx) == 0 and int(target) > len(boxes):     # a point proposal: only mode 1 knows it
         dets = detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
-                            use_size_prior, True, complete)
+                            use_size_prior, True, complete, fit_round)
         return dets, []
     dets = [Detection(model.classes[int(c)], float(s), b, stop="not lifted: mode 2 lifts only the target's boxes")
             for b, c, s in zip(boxes, cls, confs, strict=True)]
@@ -636,7 +685,9 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
         # none of the cheap path's boxes is the target: what mode 1 finds only with every object
         # lifted (a blob that is the target once its neighbours' boxes cut it out) it finds here too
         return detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
-                            use_size_prior, True, complete), []
+                            use_size_prior, True, complete, fit_round), []
+    if fit_round:                                 # as mode 1: after completion, on every lifted box
+        fit_round_bodies(dets, model)
     return dets, [b for b in nb if b is not None]
 
 

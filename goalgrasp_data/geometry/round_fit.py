@@ -1,0 +1,172 @@
+"""A detected box corrected by the round body its points show (pure array functions).
+
+A box from a detector is a few millimetres off where the camera sees only one side of an object:
+on the 40 scenes of seed 101, RCV's box centres of round objects sit 2-5 mm too near the camera
+(median), and a top-down grasp on an apple that just fits the gripper then puts a finger into
+it. The points the camera saw lie on the body's surface; for a body of revolution that surface
+is known up to its centre and radius, so the points fix both even from one side.
+
+``fit_round_box`` moves the box onto the body its points show: an ellipsoid inscribed in the box
+(spheres), a vertical cylinder (an upright can, a jar, a bowl, a roll of tape lying flat) or a
+horizontal one (a can on its side). It solves for the horizontal centre and one scale of the
+round cross-section by Gauss-Newton over all points at once (a weak prior holds them near the
+detected box, trimmed so that a lid, a rim or a neighbour's stray points do not pull), and keeps
+the box where the fit is not trusted. Frames: the box and the points in the table frame
+(z up, the table at z = 0), metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from goalgrasp_data.geometry.box3d import Box3D, canonical_yaw_box
+
+#: kinds of round body ``fit_round_box`` fits
+ROUND_KINDS = ("ellipsoid", "cylinder", "rim")
+#: an open container's rim: the points this far below the highest ones (metres) are its rim
+RIM_DEPTH_M = 0.008
+#: fewer surface points than this leave the box as it is
+MIN_POINTS = 40
+#: the depth noise the fit expects on a surface point (metres); with ``PRIOR_M`` it weighs the
+#: points against the detected box
+POINT_SIGMA_M = 0.0015
+#: how far the detected box's centre and radius are trusted (metres, one sigma)
+PRIOR_M = 0.006
+#: after each Gauss-Newton step, points farther than this from the fitted surface (metres) are
+#: not the body's (a lid, a handle, an inner wall, a neighbour); the last value holds thereafter
+TRIM_SCHEDULE_M = (0.02, 0.01, 0.006, 0.004, 0.003)
+#: a fit is kept only when its inliers are this share of the points at least ...
+MIN_INLIER_SHARE = 0.5
+#: ... they lie this close to the surface (RMS, metres) ...
+MAX_RMS_M = 0.0025
+#: ... the centre moves at most this share of the radius and the radius scales within these bounds
+MAX_SHIFT_SHARE = 0.4
+SCALE_RANGE = (0.85, 1.2)
+#: side-wall points only: this far from a cylinder's flat ends (metres), the ends where its points
+#: stop (1st / 99th percentile along the axis; an upright body's bottom is the table)
+END_MARGIN_M = 0.006
+
+
+def round_axis(size) -> int:
+    """The box axis along a cylinder of box ``size`` (3,): the one whose two other extents are most
+    alike (its round cross-section); ties within 5 % go to z (upright)."""
+    s = np.asarray(size, float)
+    diff = np.array([abs(s[i] - s[j]) / max(s[i], s[j], 1e-9) for i, j in ((1, 2), (0, 2), (0, 1))])
+    return 2 if diff[2] <= diff.min() + 0.05 else int(np.argmin(diff))
+
+
+def _residuals(params: np.ndarray, q: np.ndarray, kind: str, half: np.ndarray, axis: int) -> np.ndarray:
+    """Signed distances (metres, approximately) of the points ``q`` (n, 3), box frame, to the
+    body with ``params`` (k, 4) rows [d0, d1, s, sz] (shift of the centre across the round
+    section, scale of its radius, and for an ellipsoid the scale of its vertical semi-axis, its
+    centre following so it rests on the table), for each of the k rows at once: (k, n).
+    ``axis``: a cylinder's axis (2 upright, a rim's too; 0 or 1 lying, its section then (the other
+    horizontal axis, z) and its centre height following the radius, since it rests on the table)."""
+    d0, d1, s, sz = params[:, 0:1], params[:, 1:2], params[:, 2:3], params[:, 3:4]
+    if kind == "ellipsoid":
+        ax, ay, az = s * half[0], s * half[1], sz * half[2]
+        u = (q[None, :, 0] - d0) / ax
+        v = (q[None, :, 1] - d1) / ay
+        w = (q[None, :, 2] + half[2] - az) / az
+        mean_r = (ax + ay + az) / 3
+        return (np.sqrt(u * u + v * v + w * w) - 1.0) * mean_r
+    if axis == 2:
+        r0 = 0.5 * (half[0] + half[1])
+        return np.hypot(q[None, :, 0] - d0, q[None, :, 1] - d1) - s * r0
+    lat = 1 - axis                                   # lying: the round section is (lat, z)
+    r0 = 0.5 * (half[lat] + half[2])
+    cz = s * r0 - half[2]                            # on the table: the centre s r0 above the bottom
+    return np.hypot(q[None, :, lat] - d0, q[None, :, 2] - cz) - s * r0
+
+
+def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 10) -> tuple[Box3D, dict]:
+    """The yaw box ``box`` (table frame, metres, resting on the table) moved and rescaled onto the
+    round body its points ``points_table`` (n, 3) table frame show, or ``box`` itself where the fit
+    is not trusted. ``kind``: ``ellipsoid`` (the ellipsoid inscribed in the box; its horizontal
+    centre and the scale of its horizontal semi-axes are fitted, the height stands) or
+    ``cylinder`` along ``round_axis(box.size)``: upright, its horizontal centre and radius from the
+    side-wall points (not the top or bottom face); lying, its lateral centre and radius from the
+    points off its end caps, the centre height following the radius so it stays on the table.
+
+    Returns ``(box, info)``: ``info`` has ``fitted`` (bool), ``reason`` (why not, or "ok"),
+    ``shift_m`` (3,) the centre's move in the table frame, ``scale``, ``rms_m`` and ``inliers``."""
+    if kind not in ROUND_KINDS:
+        raise ValueError(f"kind must be one of {ROUND_KINDS}, got {kind!r}")
+    info = {"fitted": False, "reason": "", "shift_m": np.zeros(3), "scale": 1.0, "rms_m": float("nan"), "inliers": 0}
+    P = np.asarray(points_table, float).reshape(-1, 3)
+    half = 0.5 * np.asarray(box.size, float)
+    q = (P - box.center) @ box.R                      # box frame
+    axis = round_axis(box.size) if kind == "cylinder" else 2
+    if kind == "rim":
+        kind_r = "cylinder"                           # a circle through the rim's points
+    else:
+        kind_r = kind
+    if kind == "rim" and len(q):
+        q = q[q[:, 2] > np.percentile(q[:, 2], 99) - RIM_DEPTH_M]
+    if kind == "cylinder" and len(q):
+        # side-wall points only: off the flat ends the points themselves show (a detected box
+        # a few millimetres taller than the can would keep its top face, which lies inside the
+        # circle and shrinks it); an upright body's bottom is the table
+        a = q[:, axis]
+        lo, hi = np.percentile(a, 1), np.percentile(a, 99)
+        if axis == 2:
+            lo = -half[2]
+        q = q[(a > lo + END_MARGIN_M) & (a < hi - END_MARGIN_M)]
+    if len(q) < MIN_POINTS:
+        info["reason"] = f"{len(q)} surface points (need {MIN_POINTS})"
+        return box, info
+    r0 = float(np.mean(half[:2])) if axis == 2 else 0.5 * float(half[1 - axis] + half[2])
+    x = np.array([0.0, 0.0, 1.0, 1.0])
+    keep = np.ones(len(q), bool)
+    eps = np.array([1e-5, 1e-5, 1e-4, 1e-4])
+    for it in range(iters):
+        n = int(keep.sum())
+        if n < MIN_POINTS:
+            break
+        # prior rows: the detected centre and radius, weighed as PRIOR_M against POINT_SIGMA_M per point
+        wp = POINT_SIGMA_M / PRIOR_M
+        probe = np.vstack([x, x + np.diag(eps)])                     # value and numeric Jacobian
+        res = _residuals(probe, q[keep], kind_r, half, axis)
+        J = (res[1:] - res[:1]).T / eps                              # (n, 3)
+        J = np.vstack([J, wp * np.diag([1.0, 1.0, r0, half[2]])])
+        f = np.concatenate([res[0], wp * np.array([x[0], x[1], (x[2] - 1.0) * r0, (x[3] - 1.0) * half[2]])])
+        step = np.linalg.lstsq(J, -f, rcond=None)[0]
+        x = x + step
+        # graduated trimming: the points far from the body drop out step by step, so a lid,
+        # an inner wall or a neighbour's stray points cannot hold the fit where they are
+        r_all = _residuals(x[None], q, kind_r, half, axis)[0]
+        keep = np.abs(r_all) <= TRIM_SCHEDULE_M[min(it, len(TRIM_SCHEDULE_M) - 1)]
+    r_in = _residuals(x[None], q[keep], kind_r, half, axis)[0]
+    rms = float(np.sqrt(np.mean(r_in ** 2))) if len(r_in) else float("inf")
+    info.update(rms_m=rms, inliers=int(keep.sum()), scale=float(x[2]))
+    shift = np.hypot(x[0], x[1])
+    if keep.mean() < MIN_INLIER_SHARE:
+        info["reason"] = f"{keep.mean():.2f} of the points fit (need {MIN_INLIER_SHARE})"
+    elif rms > MAX_RMS_M:
+        info["reason"] = f"points {rms * 1000:.1f} mm RMS from the body (at most {MAX_RMS_M * 1000:.1f})"
+    elif shift > MAX_SHIFT_SHARE * r0:
+        info["reason"] = f"centre would move {shift * 1000:.1f} mm (at most {MAX_SHIFT_SHARE} x radius)"
+    elif not (SCALE_RANGE[0] <= x[2] <= SCALE_RANGE[1] and SCALE_RANGE[0] <= x[3] <= SCALE_RANGE[1]):
+        info["reason"] = f"radius would scale by {x[2]:.2f}, height by {x[3]:.2f} (outside {SCALE_RANGE})"
+    if info["reason"]:
+        return box, info
+    loc = np.zeros(3)
+    size = np.asarray(box.size, float).copy()
+    if kind == "ellipsoid":
+        loc[:2] = x[:2]
+        size[:2] *= x[2]
+        size[2] *= x[3]
+    elif kind == "rim":                               # the rim places the body; its size stands
+        loc[:2] = x[:2]
+    elif axis == 2:
+        loc[:2] = x[:2]
+        size[:2] = 2 * x[2] * r0
+    else:
+        lat = 1 - axis
+        loc[lat] = x[0]
+        size[lat] = size[2] = 2 * x[2] * r0
+    center = box.center + box.R @ loc
+    center[2] = (box.center[2] - half[2]) + 0.5 * size[2]             # the bottom stays where it was
+    out = canonical_yaw_box(center, size[:2], size[2], box.yaw)
+    info.update(fitted=True, reason="ok", shift_m=out.center - box.center)
+    return out, info

@@ -1,0 +1,131 @@
+"""Round-body fits of detected boxes (geometry.round_fit): points as a camera sees them, one
+side of the body only, with depth noise; the box a detector gave a few millimetres off."""
+
+import numpy as np
+import pytest
+
+from goalgrasp_data.geometry.box3d import canonical_yaw_box
+from goalgrasp_data.geometry.round_fit import fit_round_box, round_axis
+
+CAM = np.array([0.0, -0.45, 0.45])            # table frame, metres: a camera in front, 45 deg down
+
+
+def _seen(P, N, rng, noise=0.001):
+    """The surface samples P (n, 3) whose normals N face the camera, with noise along the ray."""
+    ray = P - CAM
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    front = (N * ray).sum(1) < -0.05
+    return P[front] + rng.normal(0, noise, (front.sum(), 1)) * ray[front]
+
+
+def _cylinder_points(c, r, h, rng, n=6000, lid=None):
+    """Visible side wall and top face of an upright cylinder of radius r (m), height h, axis at c (x, y)."""
+    phi = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(0, h, n)
+    rad = np.full(n, r)
+    if lid is not None:                        # a jar's lid: the top ``lid`` metres are 0.9 r
+        rad[z > h - lid] = 0.9 * r
+    side = np.stack([c[0] + rad * np.cos(phi), c[1] + rad * np.sin(phi), z], 1)
+    ns = np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], 1)
+    rr = (0.9 * r if lid is not None else r) * np.sqrt(rng.uniform(0, 1, n // 2))
+    ph2 = rng.uniform(0, 2 * np.pi, n // 2)
+    top = np.stack([c[0] + rr * np.cos(ph2), c[1] + rr * np.sin(ph2), np.full(n // 2, h)], 1)
+    nt = np.tile([0.0, 0.0, 1.0], (n // 2, 1))
+    return _seen(np.vstack([side, top]), np.vstack([ns, nt]), rng)
+
+
+def test_upright_cylinder_moves_to_the_wall_its_points_show():
+    rng = np.random.default_rng(0)
+    c, r, h = np.array([0.05, 0.02]), 0.035, 0.11
+    pts = _cylinder_points(c, r, h, rng)
+    # the detector's box: 4 mm too near the camera, 3 mm too narrow, 10 mm too tall (so the top
+    # face lies well below the box's top and must not count as wall)
+    box = canonical_yaw_box(np.array([c[0], c[1] - 0.004, (h + 0.01) / 2]), [2 * r - 0.003] * 2, h + 0.01, 0.3)
+    out, info = fit_round_box(box, pts, "cylinder")
+    assert info["fitted"], info["reason"]
+    assert np.linalg.norm(out.center[:2] - c) < 0.001
+    assert abs(out.size[0] / 2 - r) < 0.001 and abs(out.size[1] / 2 - r) < 0.001
+    assert out.center[2] - out.size[2] / 2 == pytest.approx(0.0, abs=1e-9)      # still on the table
+    assert out.size[2] == pytest.approx(box.size[2])                             # the height stands
+
+
+def test_a_lid_and_stray_points_do_not_pull_the_fit():
+    rng = np.random.default_rng(1)
+    c, r, h = np.array([-0.02, 0.01]), 0.037, 0.12
+    pts = _cylinder_points(c, r, h, rng, lid=0.02)
+    stray = np.column_stack([rng.uniform(-0.06, 0.02, 800), rng.uniform(0.02, 0.05, 800), rng.uniform(0, 0.05, 800)])
+    box = canonical_yaw_box(np.array([c[0] + 0.003, c[1] - 0.003, h / 2]), [2 * r, 2 * r], h, 0.0)
+    out, info = fit_round_box(box, np.vstack([pts, stray]), "cylinder")
+    assert info["fitted"], info["reason"]
+    assert np.linalg.norm(out.center[:2] - c) < 0.0015
+    assert abs(out.size[0] / 2 - r) < 0.0015
+
+
+def test_ellipsoid_centre_radius_and_height_from_one_side():
+    rng = np.random.default_rng(2)
+    a = np.array([0.04, 0.038, 0.034])                       # an apple-sized ellipsoid on the table
+    c = np.array([0.03, -0.01, a[2]])
+    u = rng.normal(size=(8000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    P = c + u * a
+    N = u / a
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    pts = _seen(P, N, rng)
+    box = canonical_yaw_box(np.array([c[0] + 0.001, c[1] - 0.003, (2 * a[2] - 0.003) / 2]),
+                            2 * a[:2] - 0.003, 2 * a[2] - 0.003, 0.0)
+    out, info = fit_round_box(box, pts, "ellipsoid")
+    assert info["fitted"], info["reason"]
+    assert np.linalg.norm(out.center[:2] - c[:2]) < 0.001
+    assert np.allclose(np.sort(out.size[:2]), np.sort(2 * a[:2]), atol=0.0015)
+    assert out.size[2] == pytest.approx(2 * a[2], abs=0.0015)
+    assert out.center[2] - out.size[2] / 2 == pytest.approx(0.0, abs=1e-9)
+
+
+def test_lying_cylinder_lateral_centre_and_radius():
+    rng = np.random.default_rng(3)
+    r, L, yaw = 0.033, 0.24, 0.4
+    axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    lat = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    c = np.array([0.0, 0.05, r])
+    t = rng.uniform(-L / 2, L / 2, 8000)
+    phi = rng.uniform(0, 2 * np.pi, 8000)
+    radial = np.cos(phi)[:, None] * lat + np.sin(phi)[:, None] * np.array([0, 0, 1.0])
+    pts = _seen(c + t[:, None] * axis + r * radial, radial, rng)
+    pts = pts[pts[:, 2] > 0.002]
+    box = canonical_yaw_box(c - 0.004 * lat + np.array([0, 0, -0.002]), [L, 2 * r - 0.004], 2 * r - 0.004, yaw)
+    assert round_axis(box.size) in (0, 1)
+    out, info = fit_round_box(box, pts, "cylinder")
+    assert info["fitted"], info["reason"]
+    assert np.linalg.norm(out.center - c) < 0.0015
+    assert sorted(out.size)[:2] == pytest.approx([2 * r, 2 * r], abs=0.002)
+    assert out.center[2] - out.size[2] / 2 == pytest.approx(0.0, abs=1e-9)
+
+
+def test_rim_places_an_open_bowl_and_keeps_its_size():
+    rng = np.random.default_rng(4)
+    c, R, h = np.array([0.01, 0.0]), 0.08, 0.05
+    phi = rng.uniform(0, 2 * np.pi, 4000)
+    rr = rng.uniform(R - 0.004, R, 4000)                      # the rim's flat top, 4 mm wide
+    rim = np.column_stack([c[0] + rr * np.cos(phi), c[1] + rr * np.sin(phi), np.full(4000, h)])
+    inside = np.column_stack([c[0] + rng.uniform(-0.04, 0.04, 3000), c[1] + rng.uniform(-0.04, 0.04, 3000),
+                              rng.uniform(0.005, 0.02, 3000)])      # the bowl's floor, far below the rim
+    box = canonical_yaw_box(np.array([c[0], c[1] - 0.005, h / 2]), [2 * R - 0.004, 2 * R - 0.004], h, 0.0)
+    out, info = fit_round_box(box, np.vstack([rim, inside]), "rim")
+    assert info["fitted"], info["reason"]
+    assert np.linalg.norm(out.center[:2] - c) < 0.001
+    assert np.allclose(out.size, box.size)
+
+
+def test_a_box_shaped_body_or_too_few_points_leave_the_box():
+    rng = np.random.default_rng(5)
+    box = canonical_yaw_box(np.array([0.0, 0.0, 0.05]), [0.08, 0.08, 0.1], 0.1, 0.0)
+    # a cube's visible faces: not a cylinder
+    f1 = np.column_stack([rng.uniform(-0.04, 0.04, 3000), np.full(3000, -0.04), rng.uniform(0, 0.1, 3000)])
+    f2 = np.column_stack([np.full(3000, 0.04), rng.uniform(-0.04, 0.04, 3000), rng.uniform(0, 0.1, 3000)])
+    out, info = fit_round_box(box, np.vstack([f1, f2]), "cylinder")
+    assert not info["fitted"] and info["reason"]
+    assert out is box
+    out, info = fit_round_box(box, f1[:10], "ellipsoid")
+    assert not info["fitted"] and "points" in info["reason"] and out is box
+    with pytest.raises(ValueError, match="kind"):
+        fit_round_box(box, f1, "cone")
