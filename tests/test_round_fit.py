@@ -129,3 +129,30 @@ def test_a_box_shaped_body_or_too_few_points_leave_the_box():
     assert not info["fitted"] and "points" in info["reason"] and out is box
     with pytest.raises(ValueError, match="kind"):
         fit_round_box(box, f1, "cone")
+
+
+def test_handle_rim_moves_a_mug_box_onto_its_body():
+    rng = np.random.default_rng(6)
+    c, R, h, handle = np.array([0.02, -0.01]), 0.04, 0.09, 0.035      # body centre, radius, height, handle reach
+    phi = rng.uniform(0, 2 * np.pi, 3000)
+    rr = rng.uniform(R - 0.005, R, 3000)
+    rim = np.column_stack([c[0] + rr * np.cos(phi), c[1] + rr * np.sin(phi), np.full(3000, h)])
+    t = rng.uniform(0, 1, 600)                                      # the handle, at +x, below the rim
+    hand = np.column_stack([c[0] + R + handle * np.sin(np.pi * t), c[1] + rng.uniform(-0.005, 0.005, 600),
+                            0.02 + 0.055 * t])
+    wall = np.column_stack([c[0] + R * np.cos(phi[:1500]), c[1] + R * np.sin(phi[:1500]),
+                            rng.uniform(0.0, h - 0.012, 1500)])
+    L = 2 * R + handle
+    true_centre = np.array([c[0] - R + L / 2, c[1], h / 2])
+    box = canonical_yaw_box(true_centre + np.array([0.004, -0.004, 0.0]), [L, 2 * R], h, 0.0)
+    out, info = fit_round_box(box, np.vstack([rim, hand, wall]), "handle_rim")
+    assert info["fitted"], info["reason"]
+    assert np.linalg.norm(out.center[:2] - true_centre[:2]) < 0.0015
+    assert np.allclose(out.size, box.size)
+    # with the handle to the -x side the body is at the other end: the same box turned half a turn
+    flip = canonical_yaw_box(2 * np.array([c[0], c[1], 0]) - true_centre * [1, 1, -1] + [0.004, -0.004, 0.0],
+                             [L, 2 * R], h, 0.0)
+    mirrored = np.vstack([rim, hand, wall]) * [-1, -1, 1] + [2 * c[0], 2 * c[1], 0]
+    out2, info2 = fit_round_box(flip, mirrored, "handle_rim")
+    assert info2["fitted"], info2["reason"]
+    assert np.linalg.norm(out2.center[:2] - (2 * c - true_centre[:2])) < 0.0015

@@ -22,7 +22,7 @@ import numpy as np
 from goalgrasp_data.geometry.box3d import Box3D, canonical_yaw_box
 
 #: kinds of round body ``fit_round_box`` fits
-ROUND_KINDS = ("ellipsoid", "cylinder", "rim")
+ROUND_KINDS = ("ellipsoid", "cylinder", "rim", "handle_rim")
 #: an open container's rim: the points this far below the highest ones (metres) are its rim
 RIM_DEPTH_M = 0.008
 #: fewer surface points than this leave the box as it is
@@ -88,10 +88,18 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     side-wall points (not the top or bottom face); lying, its lateral centre and radius from the
     points off its end caps, the centre height following the radius so it stays on the table.
 
+    ``rim``: an open container, its rim's circle (the points within ``RIM_DEPTH_M`` of the highest)
+    places the box, whose size stands. ``handle_rim``: the same for a container with a handle
+    along the box's x axis (a mug: the body of diameter ``size[1]`` at one end, the handle
+    beyond it): the rim is fitted from each end's body position, the end whose circle holds more
+    points is the body's, and the box moves so that its body sits on that circle.
+
     Returns ``(box, info)``: ``info`` has ``fitted`` (bool), ``reason`` (why not, or "ok"),
     ``shift_m`` (3,) the centre's move in the table frame, ``scale``, ``rms_m`` and ``inliers``."""
     if kind not in ROUND_KINDS:
         raise ValueError(f"kind must be one of {ROUND_KINDS}, got {kind!r}")
+    if kind == "handle_rim":
+        return _fit_handle_rim(box, points_table, iters)
     info = {"fitted": False, "reason": "", "shift_m": np.zeros(3), "scale": 1.0, "rms_m": float("nan"), "inliers": 0}
     P = np.asarray(points_table, float).reshape(-1, 3)
     half = 0.5 * np.asarray(box.size, float)
@@ -170,3 +178,24 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     out = canonical_yaw_box(center, size[:2], size[2], box.yaw)
     info.update(fitted=True, reason="ok", shift_m=out.center - box.center)
     return out, info
+
+
+def _fit_handle_rim(box: Box3D, points_table: np.ndarray, iters: int) -> tuple[Box3D, dict]:
+    """``fit_round_box``'s ``handle_rim``: the rim fit of a body box (the mug's body alone, of
+    diameter ``size[1]``) at either end of ``box``'s x axis; the end whose fit keeps more points
+    wins, and ``box`` moves by that fit's shift (table frame, metres)."""
+    half = 0.5 * np.asarray(box.size, float)
+    r = half[1]
+    if half[0] < 1.05 * r:                          # no room for a handle: the box is the body
+        return fit_round_box(box, points_table, "rim", iters)
+    best = None
+    for sign in (-1.0, 1.0):
+        c = box.center + box.R @ np.array([sign * (half[0] - r), 0.0, 0.0])
+        body = canonical_yaw_box(c, [2 * r, 2 * r], box.size[2], box.yaw)
+        out, info = fit_round_box(body, points_table, "rim", iters)
+        if info["fitted"] and (best is None or info["inliers"] > best[1]["inliers"]):
+            best = (out, info)
+    if best is None:
+        info["reason"] = f"no end of the box holds a rim ({info['reason']})"
+        return box, info
+    return canonical_yaw_box(box.center + best[1]["shift_m"], box.size[:2], box.size[2], box.yaw), best[1]
