@@ -156,3 +156,16 @@ def test_handle_rim_moves_a_mug_box_onto_its_body():
     out2, info2 = fit_round_box(flip, mirrored, "handle_rim")
     assert info2["fitted"], info2["reason"]
     assert np.linalg.norm(out2.center[:2] - (2 * c - true_centre[:2])) < 0.0015
+
+
+def test_a_jar_lid_and_shoulder_do_not_shrink_the_body():
+    """A third of the wall is the lid and shoulder, 3.5-5 mm inside the body's radius (the
+    catalogue's jar: lid at 0.9 r): the fitted radius is the body's, per height bin."""
+    rng = np.random.default_rng(7)
+    c, r, h = np.array([0.0, 0.03]), 0.04, 0.1
+    pts = _cylinder_points(c, r, h, rng, lid=0.033)
+    box = canonical_yaw_box(np.array([c[0], c[1] - 0.003, h / 2]), [2 * r - 0.004] * 2, h, 0.0)
+    out, info = fit_round_box(box, pts, "cylinder")
+    assert info["fitted"], info["reason"]
+    assert abs(out.size[0] / 2 - r) < 0.0006
+    assert np.linalg.norm(out.center[:2] - c) < 0.0008

@@ -23,6 +23,10 @@ from goalgrasp_data.geometry.box3d import Box3D, canonical_yaw_box
 
 #: kinds of round body ``fit_round_box`` fits
 ROUND_KINDS = ("ellipsoid", "cylinder", "rim", "handle_rim")
+#: an upright cylinder's radius is fitted per height bin of this size (metres); the body's is
+#: the widest bin holding at least PROFILE_MIN_SHARE of the wall's points
+PROFILE_BIN_M = 0.01
+PROFILE_MIN_SHARE = 0.08
 #: an open container's rim: the points this far below the highest ones (metres) are its rim
 RIM_DEPTH_M = 0.008
 #: fewer surface points than this leave the box as it is
@@ -55,13 +59,17 @@ def round_axis(size) -> int:
     return 2 if diff[2] <= diff.min() + 0.05 else int(np.argmin(diff))
 
 
-def _residuals(params: np.ndarray, q: np.ndarray, kind: str, half: np.ndarray, axis: int) -> np.ndarray:
+def _residuals(params: np.ndarray, q: np.ndarray, kind: str, half: np.ndarray, axis: int,
+               bins: np.ndarray | None = None) -> np.ndarray:
     """Signed distances (metres, approximately) of the points ``q`` (n, 3), box frame, to the
     body with ``params`` (k, 4) rows [d0, d1, s, sz] (shift of the centre across the round
     section, scale of its radius, and for an ellipsoid the scale of its vertical semi-axis, its
     centre following so it rests on the table), for each of the k rows at once: (k, n).
     ``axis``: a cylinder's axis (2 upright, a rim's too; 0 or 1 lying, its section then (the other
-    horizontal axis, z) and its centre height following the radius, since it rests on the table)."""
+    horizontal axis, z) and its centre height following the radius, since it rests on the table).
+    ``bins`` (n,) int: an upright cylinder's radius is then each height bin's own (the points' mean
+    distance from the axis in that bin, so a lid or a shoulder narrower than the body fits too),
+    and ``s`` is not used."""
     d0, d1, s, sz = params[:, 0:1], params[:, 1:2], params[:, 2:3], params[:, 3:4]
     if kind == "ellipsoid":
         ax, ay, az = s * half[0], s * half[1], sz * half[2]
@@ -72,7 +80,13 @@ def _residuals(params: np.ndarray, q: np.ndarray, kind: str, half: np.ndarray, a
         return (np.sqrt(u * u + v * v + w * w) - 1.0) * mean_r
     if axis == 2:
         r0 = 0.5 * (half[0] + half[1])
-        return np.hypot(q[None, :, 0] - d0, q[None, :, 1] - d1) - s * r0
+        dist = np.hypot(q[None, :, 0] - d0, q[None, :, 1] - d1)
+        if bins is None:
+            return dist - s * r0
+        nb = int(bins.max()) + 1
+        cnt = np.maximum(np.bincount(bins, minlength=nb), 1)
+        means = np.stack([np.bincount(bins, weights=row, minlength=nb) / cnt for row in dist])   # k rows
+        return dist - means[:, bins]
     lat = 1 - axis                                   # lying: the round section is (lat, z)
     r0 = 0.5 * (half[lat] + half[2])
     cz = s * r0 - half[2]                            # on the table: the centre s r0 above the bottom
@@ -123,6 +137,11 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     if len(q) < MIN_POINTS:
         info["reason"] = f"{len(q)} surface points (need {MIN_POINTS})"
         return box, info
+    bins = None
+    if kind == "cylinder" and axis == 2:              # the radius profile, in bins of PROFILE_BIN_M
+        z = q[:, 2]
+        nb = max(1, int((z.max() - z.min()) / PROFILE_BIN_M))
+        bins = np.minimum(((z - z.min()) / max(z.max() - z.min(), 1e-9) * nb).astype(int), nb - 1)
     r0 = float(np.mean(half[:2])) if axis == 2 else 0.5 * float(half[1 - axis] + half[2])
     x = np.array([0.0, 0.0, 1.0, 1.0])
     keep = np.ones(len(q), bool)
@@ -134,7 +153,7 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         # prior rows: the detected centre and radius, weighed as PRIOR_M against POINT_SIGMA_M per point
         wp = POINT_SIGMA_M / PRIOR_M
         probe = np.vstack([x, x + np.diag(eps)])                     # value and numeric Jacobian
-        res = _residuals(probe, q[keep], kind_r, half, axis)
+        res = _residuals(probe, q[keep], kind_r, half, axis, None if bins is None else bins[keep])
         J = (res[1:] - res[:1]).T / eps                              # (n, 3)
         J = np.vstack([J, wp * np.diag([1.0, 1.0, r0, half[2]])])
         f = np.concatenate([res[0], wp * np.array([x[0], x[1], (x[2] - 1.0) * r0, (x[3] - 1.0) * half[2]])])
@@ -142,9 +161,17 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         x = x + step
         # graduated trimming: the points far from the body drop out step by step, so a lid,
         # an inner wall or a neighbour's stray points cannot hold the fit where they are
-        r_all = _residuals(x[None], q, kind_r, half, axis)[0]
+        r_all = _residuals(x[None], q, kind_r, half, axis, bins)[0]
         keep = np.abs(r_all) <= TRIM_SCHEDULE_M[min(it, len(TRIM_SCHEDULE_M) - 1)]
-    r_in = _residuals(x[None], q[keep], kind_r, half, axis)[0]
+    r_in = _residuals(x[None], q[keep], kind_r, half, axis, None if bins is None else bins[keep])[0]
+    if bins is not None and keep.any():
+        # the body's radius: the widest height bin that holds a fair share of the wall's points
+        d = np.hypot(q[keep, 0] - x[0], q[keep, 1] - x[1])
+        b = bins[keep]
+        cnt = np.bincount(b)
+        means = np.bincount(b, weights=d) / np.maximum(cnt, 1)
+        fair = cnt >= PROFILE_MIN_SHARE * keep.sum()
+        x[2] = float(means[fair].max() if fair.any() else means[np.argmax(cnt)]) / r0
     rms = float(np.sqrt(np.mean(r_in ** 2))) if len(r_in) else float("inf")
     info.update(rms_m=rms, inliers=int(keep.sum()), scale=float(x[2]))
     shift = np.hypot(x[0], x[1])
