@@ -420,7 +420,7 @@ def test_round_bodies_bring_rcv_boxes_nearer_the_objects(model, catalogue):
 
     assert model.round_kinds["apple"] == "ellipsoid" and model.round_kinds["bowl"] == "rim"
     assert model.round_kinds["mug"] == "handle_rim"
-    assert "tape" not in model.round_kinds and "large_box" not in model.round_kinds
+    assert model.round_kinds["tape"] == "ring" and "large_box" not in model.round_kinds
     before, after = [], []
     for i in range(6):
         scene, _ = make_scene(catalogue, SynthConfig(), seed=4243, index=i, mix="multi")

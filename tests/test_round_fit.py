@@ -169,3 +169,23 @@ def test_a_jar_lid_and_shoulder_do_not_shrink_the_body():
     assert info["fitted"], info["reason"]
     assert abs(out.size[0] / 2 - r) < 0.0006
     assert np.linalg.norm(out.center[:2] - c) < 0.0008
+
+
+def test_ring_fits_the_outer_wall_not_the_inner_one_seen_through_the_hole():
+    rng = np.random.default_rng(8)
+    c, R, ri, w = np.array([0.03, 0.0]), 0.05, 0.036, 0.048         # a roll of tape lying flat
+    n = 6000
+    phi = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(0, w, n)
+    outer = np.column_stack([c[0] + R * np.cos(phi), c[1] + R * np.sin(phi), z])
+    n_out = np.column_stack([np.cos(phi), np.sin(phi), np.zeros(n)])
+    inner = np.column_stack([c[0] + ri * np.cos(phi), c[1] + ri * np.sin(phi), z])
+    n_in = -n_out                                                   # faces the axis
+    rr = np.sqrt(rng.uniform(ri ** 2, R ** 2, n))
+    top = np.column_stack([c[0] + rr * np.cos(phi), c[1] + rr * np.sin(phi), np.full(n, w)])
+    pts = _seen(np.vstack([outer, inner, top]), np.vstack([n_out, n_in, np.tile([0, 0, 1.0], (n, 1))]), rng)
+    box = canonical_yaw_box(np.array([c[0] + 0.002, c[1] - 0.004, w / 2]), [2 * R - 0.004] * 2, w, 0.0)
+    out, info = fit_round_box(box, pts, "ring")
+    assert info["fitted"], info["reason"]
+    assert np.linalg.norm(out.center[:2] - c) < 0.001
+    assert abs(out.size[0] / 2 - R) < 0.001

@@ -22,7 +22,10 @@ import numpy as np
 from goalgrasp_data.geometry.box3d import Box3D, canonical_yaw_box
 
 #: kinds of round body ``fit_round_box`` fits
-ROUND_KINDS = ("ellipsoid", "cylinder", "rim", "handle_rim")
+ROUND_KINDS = ("ellipsoid", "cylinder", "ring", "rim", "handle_rim")
+#: a ring's (a roll of tape's) outer wall: the points farther than this share of the box's radius
+#: from its axis (the inner wall, seen through the hole, is nearer: the catalogue's tape 0.72)
+RING_OUTER_SHARE = 0.86
 #: an upright cylinder's radius is fitted per height bin of this size (metres); the body's is
 #: the widest bin holding at least PROFILE_MIN_SHARE of the wall's points
 PROFILE_BIN_M = 0.01
@@ -102,6 +105,7 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     side-wall points (not the top or bottom face); lying, its lateral centre and radius from the
     points off its end caps, the centre height following the radius so it stays on the table.
 
+    ``ring``: a cylinder fitted to the outer wall's points alone (``RING_OUTER_SHARE``).
     ``rim``: an open container, its rim's circle (the points within ``RIM_DEPTH_M`` of the highest)
     places the box, whose size stands. ``handle_rim``: the same for a container with a handle
     along the box's x axis (a mug: the body of diameter ``size[1]`` at one end, the handle
@@ -114,6 +118,9 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         raise ValueError(f"kind must be one of {ROUND_KINDS}, got {kind!r}")
     if kind == "handle_rim":
         return _fit_handle_rim(box, points_table, iters)
+    ring = kind == "ring"
+    if ring:                                          # a cylinder fitted to the outer wall alone
+        kind = "cylinder"
     info = {"fitted": False, "reason": "", "shift_m": np.zeros(3), "scale": 1.0, "rms_m": float("nan"), "inliers": 0}
     P = np.asarray(points_table, float).reshape(-1, 3)
     half = 0.5 * np.asarray(box.size, float)
@@ -134,6 +141,13 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         if axis == 2:
             lo = -half[2]
         q = q[(a > lo + END_MARGIN_M) & (a < hi - END_MARGIN_M)]
+        if ring:
+            sec = [i for i in range(3) if i != axis]
+            rr = 0.5 * (half[sec[0]] + half[sec[1]])
+            off = np.zeros(3)
+            if axis != 2:
+                off[2] = rr - half[2]                 # a standing ring's axis is rr above its bottom
+            q = q[np.hypot(*(q - off)[:, sec].T) > RING_OUTER_SHARE * rr]
     if len(q) < MIN_POINTS:
         info["reason"] = f"{len(q)} surface points (need {MIN_POINTS})"
         return box, info

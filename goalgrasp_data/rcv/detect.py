@@ -551,16 +551,18 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
 def round_kind(category) -> str | None:
     """The round body (``geometry.round_fit.ROUND_KINDS``) a catalogue entry's box is fitted to,
     or None: spheres an ellipsoid; cylinders a cylinder; a container a cylinder, or its rim when
-    it is open at the top (with a handle, the rim at the box's body end). None for a closed
-    container with a handle, curved bodies, tools, boxes, and rings: a roll of tape shows its
-    inner wall through the hole, which pulled its circle inwards (seed 303: tape top-5 M x beta
-    0.47 -> 0.43 with the fit, docs/rcv.md)."""
+    it is open at the top (with a handle, the rim at the box's body end); rings their outer wall
+    (the inner one, seen through the hole, pulled a plain cylinder's circle inwards: seed 303
+    tape top-5 M x beta 0.47 -> 0.43). None for a closed container with a handle, curved
+    bodies, tools and boxes."""
     shape = str(category.shape_class)
     params = category.grasp if isinstance(getattr(category, "grasp", None), dict) else {}
     if shape == "sphere":
         return "ellipsoid"
     if shape == "cylinder":
         return "cylinder"
+    if shape == "ring":
+        return "ring"
     if shape == "container":
         if params.get("handle"):
             return "handle_rim" if params.get("open_top") else None
