@@ -48,7 +48,7 @@ MIN_INLIER_SHARE = 0.5
 MAX_RMS_M = 0.0025
 #: ... the centre moves at most this share of the radius and the radius scales within these bounds
 MAX_SHIFT_SHARE = 0.4
-SCALE_RANGE = (0.85, 1.2)
+SCALE_RANGE = (0.8, 1.3)
 #: side-wall points only: this far from a cylinder's flat ends (metres), the ends where its points
 #: stop (1st / 99th percentile along the axis; an upright body's bottom is the table)
 END_MARGIN_M = 0.006
