@@ -34,6 +34,9 @@ PROFILE_MIN_SHARE = 0.08
 RIM_DEPTH_M = 0.008
 #: fewer surface points than this leave the box as it is
 MIN_POINTS = 40
+#: more points than this are thinned to every k-th (a fit from 1500 depth points is as good as
+#: from 5000: the noise averages out long before; it costs a third of the time)
+MAX_POINTS = 1500
 #: the depth noise the fit expects on a surface point (metres); with ``PRIOR_M`` it weighs the
 #: points against the detected box
 POINT_SIGMA_M = 0.0015
@@ -123,6 +126,8 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         kind = "cylinder"
     info = {"fitted": False, "reason": "", "shift_m": np.zeros(3), "scale": 1.0, "rms_m": float("nan"), "inliers": 0}
     P = np.asarray(points_table, float).reshape(-1, 3)
+    if len(P) > MAX_POINTS:                           # every k-th point: the same fit, a third of the time
+        P = P[::-(-len(P) // MAX_POINTS)]
     half = 0.5 * np.asarray(box.size, float)
     q = (P - box.center) @ box.R                      # box frame
     axis = round_axis(box.size) if kind == "cylinder" else 2
@@ -173,10 +178,13 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         f = np.concatenate([res[0], wp * np.array([x[0], x[1], (x[2] - 1.0) * r0, (x[3] - 1.0) * half[2]])])
         step = np.linalg.lstsq(J, -f, rcond=None)[0]
         x = x + step
+        done = it >= len(TRIM_SCHEDULE_M) and np.abs(step[:2]).max() < 1e-5 and np.abs(step[2:]).max() < 1e-4
         # graduated trimming: the points far from the body drop out step by step, so a lid,
         # an inner wall or a neighbour's stray points cannot hold the fit where they are
         r_all = _residuals(x[None], q, kind_r, half, axis, bins)[0]
         keep = np.abs(r_all) <= TRIM_SCHEDULE_M[min(it, len(TRIM_SCHEDULE_M) - 1)]
+        if done:                                      # converged once the trimming has settled
+            break
     r_in = _residuals(x[None], q[keep], kind_r, half, axis, None if bins is None else bins[keep])[0]
     if bins is not None and keep.any():
         # the body's radius: the widest height bin that holds a fair share of the wall's points
