@@ -584,7 +584,7 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel) -> None:
     """Fit each lifted box of a round class (``model.round_kinds``) to the body its points show
     (``geometry.round_fit.fit_round_box``, table frame, metres), in place; a box whose fit is not
     trusted stays. Measured on 3 x 40 scenes (seeds 101 / 202 / 303, docs/rcv.md): RCV-box top-5
-    M x beta 0.448 / 0.521 / 0.541 without, with it the figures in docs/eval_grasps.md."""
+    M x beta 0.448 / 0.521 / 0.541 without, 0.533 / 0.579 / 0.584 with it."""
     from goalgrasp_data.geometry.round_fit import fit_round_box
 
     for d in dets:
