@@ -7,12 +7,13 @@ it. The points the camera saw lie on the body's surface; for a body of revolutio
 is known up to its centre and radius, so the points fix both even from one side.
 
 ``fit_round_box`` moves the box onto the body its points show: an ellipsoid inscribed in the box
-(spheres), a vertical cylinder (an upright can, a jar, a bowl, a roll of tape lying flat) or a
-horizontal one (a can on its side). It solves for the horizontal centre and one scale of the
-round cross-section by Gauss-Newton over all points at once (a weak prior holds them near the
-detected box, trimmed so that a lid, a rim or a neighbour's stray points do not pull), and keeps
-the box where the fit is not trusted. Frames: the box and the points in the table frame
-(z up, the table at z = 0), metres.
+(spheres), a vertical cylinder (an upright can or jar), a horizontal one (a can on its side), a
+ring's outer wall (a roll of tape), or an open container's rim (a bowl; a mug's at the end of its
+box away from the handle). It solves for the centre across the round section and its radius (per
+height bin for an upright cylinder; an ellipsoid's height too) by Gauss-Newton over all points at
+once, with a weak prior holding them near the detected box and graduated trimming so that a lid,
+an inner wall or a neighbour's stray points do not pull, and keeps the box where the fit is not
+trusted. Frames: the box and the points in the table frame (z up, the table at z = 0), metres.
 """
 
 from __future__ import annotations
