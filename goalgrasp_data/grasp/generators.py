@@ -291,14 +291,11 @@ def sphere_grasps(shape: ShapeInput, gripper: GripperSpec, cfg: GraspConfig, rng
 
 def cylinder_axis(size: np.ndarray) -> int:
     """The box axis along a cylinder: the one whose two other extents are most alike (the round
-    cross-section). Ties go to z (an upright can)."""
-    s = np.asarray(size, float)
-    diff = []
-    for k in range(3):
-        i, j = [a for a in range(3) if a != k]
-        diff.append(abs(s[i] - s[j]) / max(s[i], s[j], 1e-9))
-    diff = np.array(diff)
-    return 2 if diff[2] <= diff.min() + 0.05 else int(np.argmin(diff))
+    cross-section). Ties go to z (an upright can). The same rule RCV's round fit uses
+    (``geometry.round_fit.round_axis``), so a fitted box and its grasps agree on the axis."""
+    from goalgrasp_data.geometry.round_fit import round_axis
+
+    return round_axis(size)
 
 
 def _ring_grasps(axis: int, radius: float, length: float, centre_shift, gripper, cfg, rng,
