@@ -132,10 +132,7 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     half = 0.5 * np.asarray(box.size, float)
     q = (P - box.center) @ box.R                      # box frame
     axis = round_axis(box.size) if kind == "cylinder" else 2
-    if kind == "rim":
-        kind_r = "cylinder"                           # a circle through the rim's points
-    else:
-        kind_r = kind
+    kind_r = "cylinder" if kind == "rim" else kind    # a rim: a circle through its points
     if kind == "rim" and len(q):
         q = q[q[:, 2] > np.percentile(q[:, 2], 99) - RIM_DEPTH_M]
     if kind == "cylinder" and len(q):
@@ -166,15 +163,13 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     x = np.array([0.0, 0.0, 1.0, 1.0])
     keep = np.ones(len(q), bool)
     eps = np.array([1e-5, 1e-5, 1e-4, 1e-4])
+    wp = POINT_SIGMA_M / PRIOR_M       # prior rows: the detected centre and radius, PRIOR_M against POINT_SIGMA_M
     for it in range(iters):
-        n = int(keep.sum())
-        if n < MIN_POINTS:
+        if keep.sum() < MIN_POINTS:
             break
-        # prior rows: the detected centre and radius, weighed as PRIOR_M against POINT_SIGMA_M per point
-        wp = POINT_SIGMA_M / PRIOR_M
         probe = np.vstack([x, x + np.diag(eps)])                     # value and numeric Jacobian
         res = _residuals(probe, q[keep], kind_r, half, axis, None if bins is None else bins[keep])
-        J = (res[1:] - res[:1]).T / eps                              # (n, 3)
+        J = (res[1:] - res[:1]).T / eps                              # (n, 4)
         J = np.vstack([J, wp * np.diag([1.0, 1.0, r0, half[2]])])
         f = np.concatenate([res[0], wp * np.array([x[0], x[1], (x[2] - 1.0) * r0, (x[3] - 1.0) * half[2]])])
         step = np.linalg.lstsq(J, -f, rcond=None)[0]

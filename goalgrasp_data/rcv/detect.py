@@ -138,8 +138,7 @@ class RCVModel:
         self.size_prior = {**dict(self.manifest.get("size_prior", {})), **ranges}
         #: per class with a prior, where it comes from: "catalogue" (box_size_m) or "labels"
         self.size_prior_source = {c: ("catalogue" if c in ranges else "labels") for c in self.size_prior}
-        self.round_kinds = {c: k for c in self.classes if c in catalogue.names()
-                            and (k := round_kind(catalogue[c])) is not None}
+        self.round_kinds = _round_kinds(self.classes, catalogue)
 
     def _model(self, view: str):
         if view not in self._models:
@@ -570,14 +569,18 @@ def round_kind(category) -> str | None:
     return None
 
 
+def _round_kinds(classes: list[str], catalogue) -> dict:
+    """{class: ``round_kind``} for the model's ``classes`` that ``catalogue`` has and that are round."""
+    return {c: k for c in classes if c in catalogue.names() and (k := round_kind(catalogue[c])) is not None}
+
+
 def _default_round_kinds(classes: list[str]) -> dict:
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     try:
-        cat = load_catalogue()
+        return _round_kinds(classes, load_catalogue())
     except ConfigError:                              # pragma: no cover - the shipped catalogue
         return {}
-    return {c: k for c in classes if c in cat.names() and (k := round_kind(cat[c])) is not None}
 
 
 def fit_round_bodies(dets: list[Detection], model: RCVModel) -> None:
