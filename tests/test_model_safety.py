@@ -224,12 +224,15 @@ def test_convert_model_asks_before_unpickling(tmp_path):
     assert not marker.exists() and not (tmp_path / "new").exists()
 
 
-def test_convert_model_gives_the_same_network(tmp_path):
+def test_convert_model_gives_the_same_network(tmp_path, monkeypatch):
     """A legacy folder of real ultralytics checkpoints (random weights, saved as ultralytics saves
     them: the module in float16 plus train_args), converted with the command: each view's network
     gives bit-identical outputs to ultralytics' own load of its ``.pt`` (fused and channels-last as
-    ``load_yolo`` leaves ours), and predictions match."""
+    ``load_yolo`` leaves ours), and predictions match. On the PyTorch forward: the ONNX Runtime
+    one agrees to float32 noise, not bits (tests/test_rcv_runtime.py)."""
     import copy
+
+    monkeypatch.setenv("GG_DATA_RCV_BACKEND", "torch")
 
     import torch
 

@@ -144,7 +144,11 @@ class RCVModel:
         if view not in self._models:
             from goalgrasp_data.rcv.weights import load_yolo
 
-            self._models[view] = load_yolo(self.dir, view, self.manifest["weights"][view])
+            from goalgrasp_data.rcv.runtime import use_onnx
+
+            y = load_yolo(self.dir, view, self.manifest["weights"][view])
+            use_onnx(y.model, view, self.manifest["weights"][view])   # the forward on ONNX Runtime (rcv.runtime)
+            self._models[view] = y
         return self._models[view]
 
     @property
