@@ -62,3 +62,30 @@ def test_duplicates_are_suppressed_in_3d():
     out = suppress_duplicates([b, a, c])
     assert out[1].box_table is not None and out[2].box_table is not None      # the mug and the apple stay
     assert out[0].box_table is None and "duplicate of detection 2" in out[0].stop
+
+
+def test_a_thin_object_lifted_twice_at_two_yaws_is_suppressed_by_its_points():
+    """A pen's two lifted boxes at perpendicular yaws overlap by a small 3D IoU, but the weaker
+    one's points all lie in the stronger one's box: same class -> suppressed; another class with
+    the same points keeps its box (a small box on a large one is two objects)."""
+    import numpy as np
+
+    from goalgrasp_data.geometry import Box3D, box_iou_3d
+    from goalgrasp_data.geometry.box3d import stack_boxes
+    from goalgrasp_data.rcv.detect import Detection, suppress_duplicates
+
+    rng = np.random.default_rng(0)
+    pen_pts = np.c_[rng.uniform(-0.07, 0.07, 200), rng.uniform(-0.004, 0.004, 200), rng.uniform(0.001, 0.011, 200)]
+    Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    strong = Box3D([0, 0, 0.006], [0.15, 0.012, 0.012], np.eye(3))
+    weak_box = Box3D([0.0, 0, 0.006], [0.15, 0.03, 0.012], Rz)      # long side across the pen
+    iou = box_iou_3d(stack_boxes([strong]), stack_boxes([weak_box]))[0, 0]
+    assert iou < 0.25                                                 # the IoU test alone misses it
+    for cls, suppressed in (("pen", True), ("screwdriver", False)):
+        a = Detection("pen", 0.9, np.zeros(4), strong, pen_pts)
+        b = Detection(cls, 0.6, np.zeros(4), weak_box, pen_pts[np.abs(pen_pts[:, 0]) < 0.015])
+        out = suppress_duplicates([a, b])
+        assert out[0].box_table is not None
+        assert (out[1].box_table is None) == suppressed, cls
+        if suppressed:
+            assert "100% of its points in that box" in out[1].stop

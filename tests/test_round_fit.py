@@ -189,3 +189,49 @@ def test_ring_fits_the_outer_wall_not_the_inner_one_seen_through_the_hole():
     assert info["fitted"], info["reason"]
     assert np.linalg.norm(out.center[:2] - c) < 0.001
     assert abs(out.size[0] / 2 - R) < 0.001
+
+
+def _tube_points(c, yaw, length, r, bend, rng, n=8000):
+    """Visible surface of a tube of radius r (m) lying on the table, its centreline bent in the
+    table plane (lateral offset ``bend`` (a^2 - 1/3) at a = -1..1 along ``length``), centred at c."""
+    a = rng.uniform(-1, 1, n)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    u = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    v = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    t = u + (2 * bend * a / (length / 2))[:, None] * v            # tangent, then the section's normal
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    side = np.cross(np.array([0.0, 0.0, 1.0]), t)
+    axis = c + (a * length / 2)[:, None] * u + (bend * (a * a - 1 / 3))[:, None] * v + np.array([0, 0, r])
+    N = np.cos(phi)[:, None] * side + np.sin(phi)[:, None] * np.array([0.0, 0.0, 1.0])
+    return _seen(axis + r * N, N, rng), axis
+
+
+def test_tube_fits_a_bent_body_the_box_cut_too_narrow():
+    """A cucumber lying across the view, bent by 6 mm: the detector's box is 7 mm too narrow and
+    3 mm off towards the camera (as RCV's cucumber boxes on seed 101); the fit widens the box to
+    the swept section and centres it on the body."""
+    rng = np.random.default_rng(5)
+    c, yaw, L, r, bend = np.array([0.02, 0.01, 0.0]), 0.2, 0.24, 0.022, 0.006
+    pts, axis = _tube_points(c, yaw, L, r, bend, rng)
+    true_lo = (axis[:, :2] - c[:2]) @ np.array([-np.sin(yaw), np.cos(yaw)])
+    width_true = true_lo.max() - true_lo.min() + 2 * r
+    mid_true = 0.5 * (true_lo.max() + true_lo.min())
+    v = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    box = canonical_yaw_box(c + v * (mid_true - 0.003) + np.array([0, 0, r]), [L, width_true - 0.007], 2 * r, yaw)
+    out, info = fit_round_box(box, pts, "tube")
+    assert info["fitted"], info["reason"]
+    assert abs(out.size[1] - width_true) < 0.002                   # was 7 mm short
+    assert abs((out.center - c) @ v - mid_true) < 0.0015            # was 3 mm off
+    assert abs(out.size[2] - 2 * r) < 0.002
+    assert out.size[0] == pytest.approx(L)                          # the length stands
+    assert out.center[2] - out.size[2] / 2 == pytest.approx(0.0, abs=1e-9)
+
+
+def test_tube_refuses_a_bend_a_quadratic_cannot_hold():
+    rng = np.random.default_rng(6)
+    c, yaw, L, r = np.array([0.0, 0.0, 0.0]), 0.0, 0.18, 0.016
+    pts, _ = _tube_points(c, yaw, L, r, 0.05, rng)                  # 50 mm: a banana's arc
+    box = canonical_yaw_box(c + np.array([0, 0, r]), [L, 0.07], 2 * r, yaw)
+    out, info = fit_round_box(box, pts, "tube")
+    assert not info["fitted"] and "bend" in info["reason"]
+    assert out is box

@@ -23,7 +23,13 @@ import numpy as np
 from goalgrasp_data.geometry.box3d import Box3D, canonical_yaw_box
 
 #: kinds of round body ``fit_round_box`` fits
-ROUND_KINDS = ("ellipsoid", "cylinder", "ring", "rim", "handle_rim")
+ROUND_KINDS = ("ellipsoid", "cylinder", "ring", "rim", "handle_rim", "tube")
+#: a tube (a curved body lying on the table: a cucumber, a banana) is fitted on the points of
+#: this central share of its length (its ends taper)
+TUBE_CENTRAL = 0.7
+#: a tube's bend (the centreline's quadratic term, metres at the box's ends) is trusted up to
+#: this many radii
+TUBE_MAX_BEND_R = 2.0
 #: a ring's (a roll of tape's) outer wall: the points farther than this share of the box's radius
 #: from its axis (the inner wall, seen through the hole, is nearer: the catalogue's tape 0.72)
 RING_OUTER_SHARE = 0.86
@@ -72,12 +78,20 @@ def _residuals(params: np.ndarray, q: np.ndarray, kind: str, half: np.ndarray, a
     body with ``params`` (k, 4) rows [d0, d1, s, sz] (shift of the centre across the round
     section, scale of its radius, and for an ellipsoid the scale of its vertical semi-axis, its
     centre following so it rests on the table), for each of the k rows at once: (k, n).
-    ``axis``: a cylinder's axis (2 upright, a rim's too; 0 or 1 lying, its section then (the other
+    ``tube``: [d0, d1, s, sz] are the centreline's lateral offset, slope and bend (metres: d0 + d1
+    a + sz (a^2 - 1/3) at a = -1..1 along the box) and the scale of the radius, half the box's height.
+    ``axis``: a cylinder's or a tube's axis (2 upright, a rim's too; 0 or 1 lying, its section then (the other
     horizontal axis, z) and its centre height following the radius, since it rests on the table).
     ``bins`` (n,) int: an upright cylinder's radius is then each height bin's own (the points' mean
     distance from the axis in that bin, so a lid or a shoulder narrower than the body fits too),
     and ``s`` is not used."""
     d0, d1, s, sz = params[:, 0:1], params[:, 1:2], params[:, 2:3], params[:, 3:4]
+    if kind == "tube":                               # lying along ``axis``, bent in the table plane
+        lat = 1 - axis
+        a = q[None, :, axis] / half[axis]            # -1 .. 1 along the box
+        mid = d0 + d1 * a + sz * (a * a - 1.0 / 3.0)  # the centreline's lateral offset (metres)
+        r = s * half[2]                              # radius: half the height ...
+        return np.hypot(q[None, :, lat] - mid, q[None, :, 2] - (r - half[2])) - r   # ... resting on the table
     if kind == "ellipsoid":
         ax, ay, az = s * half[0], s * half[1], sz * half[2]
         u = (q[None, :, 0] - d0) / ax
@@ -116,6 +130,11 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     beyond it): the rim is fitted from each end's body position, the end whose circle holds more
     points is the body's, and the box moves so that its body sits on that circle.
 
+    ``tube``: a curved body lying along the box's longer horizontal axis (a cucumber, a banana):
+    a round section of radius about half the box's height, its centreline a quadratic in the table
+    plane, fitted on the central ``TUBE_CENTRAL`` of its length; the box's width becomes the
+    swept section's (bend + diameter) and its height the diameter, its length stands.
+
     Returns ``(box, info)``: ``info`` has ``fitted`` (bool), ``reason`` (why not, or "ok"),
     ``shift_m`` (3,) the centre's move in the table frame, ``scale``, ``rms_m`` and ``inliers``."""
     if kind not in ROUND_KINDS:
@@ -131,7 +150,10 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         P = P[::-(-len(P) // MAX_POINTS)]
     half = 0.5 * np.asarray(box.size, float)
     q = (P - box.center) @ box.R                      # box frame
-    axis = round_axis(box.size) if kind == "cylinder" else 2
+    tube = kind == "tube"
+    axis = round_axis(box.size) if kind == "cylinder" else (int(box.size[1] > box.size[0]) if tube else 2)
+    if tube and len(q):
+        q = q[np.abs(q[:, axis]) <= TUBE_CENTRAL * half[axis]]
     kind_r = "cylinder" if kind == "rim" else kind    # a rim: a circle through its points
     if kind == "rim" and len(q):
         q = q[q[:, 2] > np.percentile(q[:, 2], 99) - RIM_DEPTH_M]
@@ -160,21 +182,28 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         nb = max(1, int((z.max() - z.min()) / PROFILE_BIN_M))
         bins = np.minimum(((z - z.min()) / max(z.max() - z.min(), 1e-9) * nb).astype(int), nb - 1)
     r0 = float(np.mean(half[:2])) if axis == 2 else 0.5 * float(half[1 - axis] + half[2])
-    x = np.array([0.0, 0.0, 1.0, 1.0])
+    x0 = np.array([0.0, 0.0, 1.0, 1.0])
+    # prior rows: the detected centre and radius, PRIOR_M against POINT_SIGMA_M, in metres
+    prior_scale = np.array([1.0, 1.0, r0, half[2]])
+    if tube:                                          # no bend, the lateral offset and slope 0
+        r0 = float(half[2])
+        x0 = np.array([0.0, 0.0, 1.0, 0.0])
+        prior_scale = np.array([1.0, 1.0, r0, 1.0])
+    x = x0.copy()
     keep = np.ones(len(q), bool)
-    eps = np.array([1e-5, 1e-5, 1e-4, 1e-4])
-    wp = POINT_SIGMA_M / PRIOR_M       # prior rows: the detected centre and radius, PRIOR_M against POINT_SIGMA_M
+    eps = np.array([1e-5, 1e-5, 1e-4, 1e-5 if tube else 1e-4])
+    wp = POINT_SIGMA_M / PRIOR_M
     for it in range(iters):
         if keep.sum() < MIN_POINTS:
             break
         probe = np.vstack([x, x + np.diag(eps)])                     # value and numeric Jacobian
         res = _residuals(probe, q[keep], kind_r, half, axis, None if bins is None else bins[keep])
         J = (res[1:] - res[:1]).T / eps                              # (n, 4)
-        J = np.vstack([J, wp * np.diag([1.0, 1.0, r0, half[2]])])
-        f = np.concatenate([res[0], wp * np.array([x[0], x[1], (x[2] - 1.0) * r0, (x[3] - 1.0) * half[2]])])
+        J = np.vstack([J, wp * np.diag(prior_scale)])
+        f = np.concatenate([res[0], wp * (x - x0) * prior_scale])
         step = np.linalg.lstsq(J, -f, rcond=None)[0]
         x = x + step
-        done = it >= len(TRIM_SCHEDULE_M) and np.abs(step[:2]).max() < 1e-5 and np.abs(step[2:]).max() < 1e-4
+        done = it >= len(TRIM_SCHEDULE_M) and np.abs(step[:2]).max() < 1e-5 and np.abs(step[2:]).max() < eps[2:].max()
         # graduated trimming: the points far from the body drop out step by step, so a lid,
         # an inner wall or a neighbour's stray points cannot hold the fit where they are
         r_all = _residuals(x[None], q, kind_r, half, axis, bins)[0]
@@ -192,14 +221,16 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         x[2] = float(means[fair].max() if fair.any() else means[np.argmax(cnt)]) / r0
     rms = float(np.sqrt(np.mean(r_in ** 2))) if len(r_in) else float("inf")
     info.update(rms_m=rms, inliers=int(keep.sum()), scale=float(x[2]))
-    shift = np.hypot(x[0], x[1])
+    shift = abs(x[0]) if tube else np.hypot(x[0], x[1])
     if keep.mean() < MIN_INLIER_SHARE:
         info["reason"] = f"{keep.mean():.2f} of the points fit (need {MIN_INLIER_SHARE})"
     elif rms > MAX_RMS_M:
         info["reason"] = f"points {rms * 1000:.1f} mm RMS from the body (at most {MAX_RMS_M * 1000:.1f})"
     elif shift > MAX_SHIFT_SHARE * r0:
         info["reason"] = f"centre would move {shift * 1000:.1f} mm (at most {MAX_SHIFT_SHARE} x radius)"
-    elif not (SCALE_RANGE[0] <= x[2] <= SCALE_RANGE[1] and SCALE_RANGE[0] <= x[3] <= SCALE_RANGE[1]):
+    elif tube and abs(x[3]) > TUBE_MAX_BEND_R * x[2] * r0:
+        info["reason"] = f"bend {x[3] * 1000:.1f} mm (at most {TUBE_MAX_BEND_R} radii)"
+    elif not (SCALE_RANGE[0] <= x[2] <= SCALE_RANGE[1] and (tube or SCALE_RANGE[0] <= x[3] <= SCALE_RANGE[1])):
         info["reason"] = f"radius would scale by {x[2]:.2f}, height by {x[3]:.2f} (outside {SCALE_RANGE})"
     if info["reason"]:
         return box, info
@@ -209,6 +240,15 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         loc[:2] = x[:2]
         size[:2] *= x[2]
         size[2] *= x[3]
+    elif tube:                                        # the swept section over the box's length
+        lat = 1 - axis
+        a = np.linspace(-1.0, 1.0, 41)
+        mid = x[0] + x[1] * a + x[3] * (a * a - 1.0 / 3.0)
+        r = x[2] * r0
+        lo_l, hi_l = mid.min() - r, mid.max() + r
+        loc[lat] = 0.5 * (lo_l + hi_l)
+        size[lat] = hi_l - lo_l
+        size[2] = 2 * r
     elif kind == "rim":                               # the rim places the body; its size stands
         loc[:2] = x[:2]
     elif axis == 2:

@@ -556,8 +556,9 @@ def round_kind(category) -> str | None:
     or None: spheres an ellipsoid; cylinders a cylinder; a container a cylinder, or its rim when
     it is open at the top (with a handle, the rim at the box's body end); rings their outer wall
     (the inner one, seen through the hole, pulled a plain cylinder's circle inwards: seed 303
-    tape top-5 M x beta 0.47 -> 0.43). None for a closed container with a handle, curved
-    bodies, tools and boxes."""
+    tape top-5 M x beta 0.47 -> 0.43); curved bodies a bent tube (seed 101 cucumbers 0.41 ->
+    0.84; a banana's arc is refused as too bent and keeps its box). None for a closed container
+    with a handle, tools and boxes."""
     shape = str(category.shape_class)
     params = category.grasp if isinstance(getattr(category, "grasp", None), dict) else {}
     if shape == "sphere":
@@ -566,6 +567,8 @@ def round_kind(category) -> str | None:
         return "cylinder"
     if shape == "ring":
         return "ring"
+    if shape == "curved":
+        return "tube"
     if shape == "container":
         if params.get("handle"):
             return "handle_rim" if params.get("open_top") else None
@@ -900,13 +903,21 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
 
 #: 3D boxes overlapping a more confident detection by more than this IoU are the same object
 NMS_IOU_3D = 0.25
+#: ... and so is a detection of the same class whose points lie at least this share inside a more
+#: confident one's box (grown by ``NMS_POINT_MARGIN_M``): a thin object lifted twice at two yaws
+#: overlaps itself by a small IoU (a pen's two boxes on seed 101: 0.2; its grasps then all
+#: failed Eq. 5 and box collision against its own twin; top-5 M x beta 0.533 -> 0.540)
+NMS_POINT_SHARE = 0.8
+NMS_POINT_MARGIN_M = 0.005
 
 
 def suppress_duplicates(dets: list[Detection], iou_thr: float = NMS_IOU_3D,
                         among: list[int] | None = None) -> list[Detection]:
     """3D non-maximum suppression: a lifted box (table frame) that overlaps a more confident
-    lifted box by more than ``iou_thr`` loses its box (kept in the list, ``stop`` says which
-    detection it duplicates), so one object does not crowd out its own grasps through Eq. 5.
+    lifted box by more than ``iou_thr``, or of the same class with ``NMS_POINT_SHARE`` of its
+    points (``points_table``, where it has them) inside that box, loses its box (kept in the
+    list, ``stop`` says which detection it duplicates), so one object does not crowd out its own
+    grasps through Eq. 5.
     ``among``: only these indices of ``dets`` take part (``detect_scene`` uses it between levels,
     so a duplicate stops before it costs the next level's crops)."""
     idx = range(len(dets)) if among is None else among
@@ -916,14 +927,25 @@ def suppress_duplicates(dets: list[Detection], iou_thr: float = NMS_IOU_3D,
     from goalgrasp_data.geometry.box3d import stack_boxes
 
     order = sorted(lifted, key=lambda i: -dets[i].confidence)
-    iou = box_iou_3d(stack_boxes([dets[i].box_table for i in order]), stack_boxes([dets[i].box_table for i in order]))
+    boxes = stack_boxes([dets[i].box_table for i in order])
+    iou = box_iou_3d(boxes, boxes)
+    # share[a, b]: of detection a's points, the share inside b's box, where a and b are one class
+    share = np.zeros_like(iou)
+    cats = np.array([dets[i].category for i in order])
+    for a, i in enumerate(order):
+        same = np.flatnonzero((cats == cats[a]) & (np.arange(len(order)) != a))
+        P = dets[i].points_table
+        if len(same) and P is not None and len(P):
+            share[a, same] = points_in_boxes(P, boxes[0][same], boxes[1][same], boxes[2][same],
+                                             margin=NMS_POINT_MARGIN_M).mean(axis=0)
     kept: list[int] = []
     for a, i in enumerate(order):
-        dup = next((b for b in kept if iou[a, b] > iou_thr), None)
+        dup = next((b for b in kept if iou[a, b] > iou_thr or share[a, b] >= NMS_POINT_SHARE), None)
         if dup is None:
             kept.append(a)
         else:
-            dets[i].stop = f"duplicate of detection {order[dup] + 1} (3D IoU {iou[a, dup]:.2f})"
+            dets[i].stop = (f"duplicate of detection {order[dup] + 1} (3D IoU {iou[a, dup]:.2f}, "
+                            f"{share[a, dup]:.0%} of its points in that box)")
             dets[i].box_table = None
             dets[i].points_table = None
     return dets
