@@ -101,6 +101,32 @@ def test_lying_cylinder_lateral_centre_and_radius():
     assert out.center[2] - out.size[2] / 2 == pytest.approx(0.0, abs=1e-9)
 
 
+def test_lying_cylinder_boxed_short_and_turned_gets_its_axis_back():
+    """A can (r 33 mm, 90 mm long, half of it hidden) whose detected box is 66 x 60 mm and 23
+    degrees off its axis (seed 101, scene 10): the fit along both box axes finds the one it lies
+    along and turns it onto the body's axis; ``info['axis']`` names that axis of the output box."""
+    rng = np.random.default_rng(7)
+    r, yaw = 0.033, np.deg2rad(-64)
+    axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    lat = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    c = np.array([0.03, 0.01, r])
+    t = rng.uniform(-0.045, 0.005, 6000)                         # the far half hidden
+    phi = rng.uniform(0, 2 * np.pi, 6000)
+    radial = np.cos(phi)[:, None] * lat + np.sin(phi)[:, None] * np.array([0, 0, 1.0])
+    pts = _seen(c + t[:, None] * axis + r * radial, radial, rng)
+    pts = pts[pts[:, 2] > 0.002]
+    box = canonical_yaw_box(c + 0.008 * axis - 0.004 * lat - np.array([0, 0, 0.0]), [0.066, 0.06], 2 * r, yaw + np.deg2rad(23))
+    out, info = fit_round_box(box, pts, "cylinder")
+    assert info["fitted"], info["reason"]
+    a = info["axis"]
+    along = out.R[:, a]
+    assert abs(along @ axis) > np.cos(np.deg2rad(3))             # the body's axis, within 3 degrees
+    assert abs(info["axis_turn_deg"]) == pytest.approx(23, abs=3)
+    assert out.size[1 - a] == pytest.approx(2 * r, abs=0.003) and out.size[2] == pytest.approx(2 * r, abs=0.003)
+    d = out.center - c
+    assert abs(d @ lat) < 0.002                                   # across the axis it sits on the body
+
+
 def test_rim_places_an_open_bowl_and_keeps_its_size():
     rng = np.random.default_rng(4)
     c, R, h = np.array([0.01, 0.0]), 0.08, 0.05

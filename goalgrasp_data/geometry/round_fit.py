@@ -30,6 +30,9 @@ TUBE_CENTRAL = 0.7
 #: a tube's bend (the centreline's quadratic term, metres at the box's ends) is trusted up to
 #: this many radii
 TUBE_MAX_BEND_R = 2.0
+#: a lying cylinder's axis may turn this far from the box axis it is fitted along (degrees); the
+#: fit is tried along both horizontal box axes (a can boxed short and 23 degrees off on seed 101)
+LYING_MAX_TURN_DEG = 40.0
 #: a ring's (a roll of tape's) outer wall: the points farther than this share of the box's radius
 #: from its axis (the inner wall, seen through the hole, is nearer: the catalogue's tape 0.72)
 RING_OUTER_SHARE = 0.86
@@ -114,14 +117,17 @@ def _residuals(params: np.ndarray, q: np.ndarray, kind: str, half: np.ndarray, a
     return np.hypot(q[None, :, lat] - d0, q[None, :, 2] - cz) - s * r0
 
 
-def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 10) -> tuple[Box3D, dict]:
+def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 10,
+                  _axis: int | None = None) -> tuple[Box3D, dict]:
     """The yaw box ``box`` (table frame, metres, resting on the table) moved and rescaled onto the
     round body its points ``points_table`` (n, 3) table frame show, or ``box`` itself where the fit
     is not trusted. ``kind``: ``ellipsoid`` (the ellipsoid inscribed in the box; its horizontal
     centre and the scale of its horizontal semi-axes are fitted, the height stands) or
     ``cylinder`` along ``round_axis(box.size)``: upright, its horizontal centre and radius from the
     side-wall points (not the top or bottom face); lying, its lateral centre and radius from the
-    points off its end caps, the centre height following the radius so it stays on the table.
+    points off its end caps, the centre height following the radius so it stays on the table;
+    a lying cylinder is fitted as a straight tube along each horizontal box axis, its axis's
+    direction fitted too (up to ``LYING_MAX_TURN_DEG``), and the fit nearer its points is kept.
 
     ``ring``: a cylinder fitted to the outer wall's points alone (``RING_OUTER_SHARE``).
     ``rim``: an open container, its rim's circle (the points within ``RIM_DEPTH_M`` of the highest)
@@ -136,11 +142,17 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     swept section's (bend + diameter) and its height the diameter, its length stands.
 
     Returns ``(box, info)``: ``info`` has ``fitted`` (bool), ``reason`` (why not, or "ok"),
-    ``shift_m`` (3,) the centre's move in the table frame, ``scale``, ``rms_m`` and ``inliers``."""
-    if kind not in ROUND_KINDS:
+    ``shift_m`` (3,) the centre's move in the table frame, ``scale``, ``rms_m`` and ``inliers``;
+    a fitted lying cylinder also ``axis`` (the output box's axis it lies along, 0 or 1) and
+    ``axis_turn_deg``."""
+    if kind not in ROUND_KINDS and kind != "line":
         raise ValueError(f"kind must be one of {ROUND_KINDS}, got {kind!r}")
     if kind == "handle_rim":
         return _fit_handle_rim(box, points_table, iters)
+    if kind == "cylinder" and _axis is None and round_axis(box.size) != 2:
+        fits = [_fit_lying(box, points_table, a, iters) for a in (0, 1)]
+        ok = [f for f in fits if f[1]["fitted"]]
+        return min(ok, key=lambda f: f[1]["rms_m"]) if ok else fits[int(round_axis(box.size))]
     ring = kind == "ring"
     if ring:                                          # a cylinder fitted to the outer wall alone
         kind = "cylinder"
@@ -150,8 +162,13 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         P = P[::-(-len(P) // MAX_POINTS)]
     half = 0.5 * np.asarray(box.size, float)
     q = (P - box.center) @ box.R                      # box frame
+    line = kind == "line"                             # a straight tube: a lying cylinder along _axis
+    if line:
+        kind = "tube"
     tube = kind == "tube"
     axis = round_axis(box.size) if kind == "cylinder" else (int(box.size[1] > box.size[0]) if tube else 2)
+    if _axis is not None:
+        axis = int(_axis)
     if tube and len(q):
         q = q[np.abs(q[:, axis]) <= TUBE_CENTRAL * half[axis]]
     kind_r = "cylinder" if kind == "rim" else kind    # a rim: a circle through its points
@@ -202,6 +219,8 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         J = np.vstack([J, wp * np.diag(prior_scale)])
         f = np.concatenate([res[0], wp * (x - x0) * prior_scale])
         step = np.linalg.lstsq(J, -f, rcond=None)[0]
+        if line:
+            step[3] = 0.0                             # no bend
         x = x + step
         done = it >= len(TRIM_SCHEDULE_M) and np.abs(step[:2]).max() < 1e-5 and np.abs(step[2:]).max() < eps[2:].max()
         # graduated trimming: the points far from the body drop out step by step, so a lid,
@@ -228,6 +247,8 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         info["reason"] = f"points {rms * 1000:.1f} mm RMS from the body (at most {MAX_RMS_M * 1000:.1f})"
     elif shift > MAX_SHIFT_SHARE * r0:
         info["reason"] = f"centre would move {shift * 1000:.1f} mm (at most {MAX_SHIFT_SHARE} x radius)"
+    elif line and np.degrees(np.arctan2(abs(x[1]), half[axis])) > LYING_MAX_TURN_DEG:
+        info["reason"] = f"axis would turn {np.degrees(np.arctan2(abs(x[1]), half[axis])):.0f} deg (at most {LYING_MAX_TURN_DEG:.0f})"
     elif tube and abs(x[3]) > TUBE_MAX_BEND_R * x[2] * r0:
         info["reason"] = f"bend {x[3] * 1000:.1f} mm (at most {TUBE_MAX_BEND_R} radii)"
     elif not (SCALE_RANGE[0] <= x[2] <= SCALE_RANGE[1] and (tube or SCALE_RANGE[0] <= x[3] <= SCALE_RANGE[1])):
@@ -236,7 +257,14 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         return box, info
     loc = np.zeros(3)
     size = np.asarray(box.size, float).copy()
-    if kind == "ellipsoid":
+    yaw = box.yaw
+    if line:                                          # the axis turns onto the fitted line
+        lat = 1 - axis
+        loc[lat] = x[0]
+        size[lat] = size[2] = 2 * x[2] * r0
+        turn = np.arctan2(x[1], half[axis])
+        yaw = yaw + (turn if axis == 0 else -turn)
+    elif kind == "ellipsoid":
         loc[:2] = x[:2]
         size[:2] *= x[2]
         size[2] *= x[3]
@@ -260,8 +288,32 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         size[lat] = size[2] = 2 * x[2] * r0
     center = box.center + box.R @ loc
     center[2] = (box.center[2] - half[2]) + 0.5 * size[2]             # the bottom stays where it was
-    out = canonical_yaw_box(center, size[:2], size[2], box.yaw)
+    out = canonical_yaw_box(center, size[:2], size[2], yaw)
     info.update(fitted=True, reason="ok", shift_m=out.center - box.center)
+    if line:                                          # which axis of the output box the body lies along
+        along = yaw + (0.0 if axis == 0 else np.pi / 2)
+        info["axis"] = int(abs(np.cos(out.yaw - along)) < np.cos(np.pi / 4))
+        info["axis_turn_deg"] = float(np.degrees((yaw - box.yaw + np.pi / 2) % np.pi - np.pi / 2))
+    return out, info
+
+
+def _fit_lying(box: Box3D, points_table: np.ndarray, axis: int, iters: int, passes: int = 3) -> tuple[Box3D, dict]:
+    """A lying cylinder fitted as a straight tube along ``box``'s horizontal ``axis`` (table frame,
+    metres). The tube's slope is a shear of the box frame, which falls short of a large turn, so
+    the fit is repeated from the turned box (``passes`` at most, until it turns by under a degree);
+    the turns add up, within ``LYING_MAX_TURN_DEG``."""
+    out, info = fit_round_box(box, points_table, "line", iters, _axis=axis)
+    last = info.get("axis_turn_deg", 0.0)
+    for _ in range(passes - 1):
+        if not info["fitted"] or abs(last) < 1.0:
+            break
+        nxt, more = fit_round_box(out, points_table, "line", iters, _axis=info["axis"])
+        last = more.get("axis_turn_deg", 0.0)
+        total = info["axis_turn_deg"] + last
+        if not more["fitted"] or abs(total) > LYING_MAX_TURN_DEG:
+            break
+        more.update(axis_turn_deg=total, shift_m=nxt.center - box.center)
+        out, info = nxt, more
     return out, info
 
 

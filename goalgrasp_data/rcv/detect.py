@@ -474,7 +474,8 @@ COMPLETE_DEPTH_M = 0.01
 COMPLETE_GAIN = 1.0
 
 
-def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_cam: np.ndarray) -> Box3D:
+def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_cam: np.ndarray,
+                    order=None) -> Box3D:
     """Grow a lifted box (table frame, metres) towards its class's mean size where the growth
     would be out of the camera's sight. For each horizontal box axis whose side is shorter than
     ``COMPLETE_SHORT`` × the class's mean for that rank (``mean_size_sorted`` (3,) metres, large
@@ -484,13 +485,15 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
     pixel without depth), the object could continue there unseen. The side grows by
     ``COMPLETE_GAIN`` × the shortfall, on its hidden face (split between them when both are
     hidden). A face the camera sees past (the table or background beyond it) stays: the object
-    ends there. Vectorised over the samples of all faces (one projection)."""
+    ends there. Vectorised over the samples of all faces (one projection). ``order`` (3,): the
+    box axes from the one that should be longest to the shortest, where the box's own sizes do not
+    tell (a lying can fitted along an axis as short as its diameter); default by size."""
     from goalgrasp_data.geometry.box3d import canonical_yaw_box
     from goalgrasp_data.geometry.pointcloud import project_points
     from goalgrasp_data.geometry.transforms import transform_points
 
     size = np.asarray(box.size, float)
-    rank = np.argsort(-size, kind="stable")                  # box axis -> rank of its side
+    rank = np.argsort(-size, kind="stable") if order is None else np.asarray(order, int)   # longest first
     target = np.empty(3)
     target[rank] = np.asarray(mean_size_sorted, float)
     grow = COMPLETE_GAIN * np.maximum(target - size, 0.0)
@@ -560,7 +563,7 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
                 d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
                                               scene, table_from_cam)
     if fit_round:
-        fit_round_bodies(dets, model)
+        fit_round_bodies(dets, model, scene, table_from_cam)
     return dets
 
 
@@ -603,17 +606,32 @@ def _default_round_kinds(classes: list[str]) -> dict:
         return {}
 
 
-def fit_round_bodies(dets: list[Detection], model: RCVModel) -> None:
+#: a lying cylinder's class is elongated when its mean length is this many times its diameter:
+#: its fitted box then completes its length along the fitted axis (``fit_round_bodies``)
+LYING_ELONGATED = 1.15
+
+
+def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None) -> None:
     """Fit each lifted box of a round class (``model.round_kinds``) to the body its points show
     (``geometry.round_fit.fit_round_box``, table frame, metres), in place; a box whose fit is not
     trusted stays. Measured on 3 x 40 scenes (seeds 101 / 202 / 303, docs/rcv.md): RCV-box top-5
-    M x beta 0.448 / 0.521 / 0.541 without, 0.533 / 0.579 / 0.584 with it."""
+    M x beta 0.448 / 0.521 / 0.541 without, 0.533 / 0.579 / 0.584 with it. With ``scene`` and
+    ``table_from_cam`` (4, 4), a lying cylinder of an elongated class (``LYING_ELONGATED``) whose
+    fitted length falls short of its class's grows along its fitted axis where the camera cannot
+    see (``complete_hidden``): a box as long as it is wide reads as an upright can to the grasp
+    generator."""
     from goalgrasp_data.geometry.round_fit import fit_round_box
 
     for d in dets:
         kind = model.round_kinds.get(d.category)
         if kind and d.box_table is not None and d.points_table is not None:
-            d.box_table, _ = fit_round_box(d.box_table, d.points_table, kind)
+            d.box_table, info = fit_round_box(d.box_table, d.points_table, kind)
+            prior = model.size_prior.get(d.category) if scene is not None else None
+            if info.get("axis") is not None and prior is not None:
+                mean = np.sort(np.exp(np.asarray(prior["log_mean"], float)))[::-1]
+                if mean[0] >= LYING_ELONGATED * mean[1]:
+                    a = info["axis"]
+                    d.box_table = complete_hidden(d.box_table, mean, scene, table_from_cam, order=[a, 1 - a, 2])
 
 
 #: mode 2: a front box whose class vote before lifting (front detector + crop classifier) ranks
@@ -714,7 +732,7 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
         return detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
                             use_size_prior, True, complete, fit_round), []
     if fit_round:                                 # as mode 1: after completion, on every lifted box
-        fit_round_bodies(dets, model)
+        fit_round_bodies(dets, model, scene, table_from_cam)
     return dets, [b for b in nb if b is not None]
 
 
