@@ -91,26 +91,6 @@ def test_refine_turns_an_elongated_box_to_its_points():
     assert refine_with_points(det, pts[:5]) is det               # too few points: unchanged
 
 
-def test_refine_turns_a_box_lifted_across_its_object():
-    """A pen (150 x 8 mm) boxed 150 x 30 mm across itself: its points inside the box run past the
-    box's short sides, so the long side turns onto the pen. Points that stay within the short
-    side (a box's end face seen alone) do not turn it."""
-    from goalgrasp_data.geometry import Box3D
-    from goalgrasp_data.rcv.detect import refine_with_points
-
-    rng = np.random.default_rng(2)
-    pen = rng.uniform([-0.075, -0.004, 0.0], [0.075, 0.004, 0.008], (3000, 3))
-    det = Box3D.from_yaw([0, 0, 0.004], [0.15, 0.03, 0.008], np.pi / 2)
-    out = refine_with_points(det, pen)
-    d = (out.yaw + np.pi / 2) % np.pi - np.pi / 2
-    assert abs(d) < np.deg2rad(2) and out.size[0] > 0.12 and out.size[1] < 0.02
-    end_face = rng.uniform([-0.012, -0.074, 0.0], [0.012, -0.072, 0.02], (500, 3))
-    det = Box3D.from_yaw([0, 0, 0.01], [0.15, 0.03, 0.02], np.pi / 2)
-    out = refine_with_points(det, end_face)
-    assert abs(abs(out.yaw) - np.pi / 2) < np.deg2rad(2)          # not turned
-    assert out.size[0] > 0.12                                    # the detector's length stands
-
-
 def test_lift_boxes_equals_lift_box():
     from goalgrasp_data.geometry import Box3D, box_iou_3d
     from goalgrasp_data.rcv.crossview import lift_box, lift_boxes, views_for_points

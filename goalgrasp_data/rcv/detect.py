@@ -404,19 +404,13 @@ REFINE_ELONGATED = 1.4
 REFINE_MARGIN_M = 0.01
 #: a face whose points reach within this of it is seen: it moves half-way to the points
 REFINE_SEEN_M = 0.02
-#: an elongated box lifted across its object turns its long side to the points' axis when their
-#: footprint is at least this elongated and runs past the box's short sides (into the margin) by
-#: REFINE_MARGIN_M in all: a pen on seed 101 was boxed 150 x 30 mm across itself
-REFINE_TURN_RATIO = 3.0
 
 
 def refine_with_points(box: Box3D, points_table: np.ndarray) -> Box3D:
     """The lifted box corrected by the frustum points it holds (table frame, metres; docs/rcv.md).
 
     1. Yaw: an elongated footprint (ratio >= ``REFINE_ELONGATED``) turns to the principal axis of
-       its points' footprint, taken as the symmetric direction nearest the detected yaw; a box
-       lifted across its object (its points elongated by ``REFINE_TURN_RATIO`` across the box and
-       running past its short sides) turns its long side onto the points' axis.
+       its points' footprint, taken as the symmetric direction nearest the detected yaw.
     2. Extents: along each box axis, a face whose points come within ``REFINE_SEEN_M`` of it
        (or pass it) is seen, and moves half-way to the points' extent (1st / 99th percentile). A
        face the points stop short of is hidden, and the detector's amodal extent stands. The
@@ -431,14 +425,7 @@ def refine_with_points(box: Box3D, points_table: np.ndarray) -> Box3D:
     yaw = box.yaw
     if box.size[0] >= REFINE_ELONGATED * box.size[1]:
         q = P[inside, :2] - P[inside, :2].mean(0)
-        ev, vecs = np.linalg.eigh(q.T @ q)
-        ax = vecs[:, -1]
-        spread = np.ptp(np.percentile(q @ ax, [1, 99]))
-        across = abs(np.cos(np.arctan2(ax[1], ax[0]) - yaw)) < np.cos(np.pi / 4)
-        if (across and ev[-1] >= REFINE_TURN_RATIO ** 2 * max(ev[0], 1e-12)
-                and spread >= box.size[1] + REFINE_MARGIN_M):
-            # the box's long side goes onto the points' axis: candidates 180 degrees apart only
-            yaw = yaw + np.pi / 2
+        ax = np.linalg.eigh(q.T @ q)[1][:, -1]
         cand = np.arctan2(ax[1], ax[0]) + np.arange(4) * np.pi / 2
         d = (cand - yaw + np.pi) % (2 * np.pi) - np.pi
         box = canonical_yaw_box(box.center, box.size[:2], box.size[2], yaw + d[np.argmin(np.abs(d))])
