@@ -4,6 +4,10 @@ grasps --target`` runs) against mode 1 (the whole scene lifted, then the target'
 the same run on the same scenes, and what mode 2 changes in the target's boxes and grasps.
 
 Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_target.py [--scenes 10] [--json out.json]
+     [--reference-backend torch]
+With ``--reference-backend torch``, mode 2 also runs on a second copy of the model whose networks
+stay on PyTorch (``GG_DATA_RCV_BACKEND=torch`` while it loads), per scene right after the first:
+the ONNX Runtime forward against PyTorch in the same run, and their boxes' largest difference.
 Scenes: synthetic, seed 997, the generator's mix; the target is each scene's ground-truth target's
 category (occluded scenes) or its first object's. Goal: <= 0.3 s per target (the paper's mode 2:
 0.203 s on an RTX 3090).
@@ -31,6 +35,8 @@ def main():
     ap.add_argument("--scenes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=997)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--reference-backend", choices=("torch",), default=None,
+                    help="also time mode 2 on a copy of the model whose networks stay on this backend")
     args = ap.parse_args()
 
     import torch
@@ -49,6 +55,23 @@ def main():
     model = RCVModel(args.model)
     scenes = [make_scene(cat, SynthConfig(), args.seed, i)[0] for i in range(args.scenes)]
     objects_from_scene(scenes[0], "rcv", model)                        # load the models once
+    from goalgrasp_data.rcv.runtime import STATUS
+
+    backends = {"model": dict(STATUS)}
+    ref = None
+    if args.reference_backend:
+        from goalgrasp_data.rcv.runtime import BACKEND_ENV
+
+        old = os.environ.get(BACKEND_ENV)
+        os.environ[BACKEND_ENV] = args.reference_backend
+        ref = RCVModel(args.model)
+        objects_from_scene(scenes[0], "rcv", ref)                      # its views load on that backend
+        backends["reference"] = dict(STATUS)
+        if old is None:
+            os.environ.pop(BACKEND_ENV)
+        else:
+            os.environ[BACKEND_ENV] = old
+    t_ref, ref_diff = [], 0.0
     t1, t2, rows = [], [], []
     for sc in scenes:
         gt = sc.gt
@@ -67,6 +90,20 @@ def main():
         except Exception:
             r2 = None
         t2.append(time.perf_counter() - t0)
+        if ref is not None:
+            t0 = time.perf_counter()
+            o3, T3, _ = objects_from_scene(sc, "rcv", ref, target=tgt)
+            try:
+                scene_grasps(o3, T3, cat, gripper, cfg, seed=1, target=tgt)
+            except Exception:
+                pass
+            t_ref.append(time.perf_counter() - t0)
+            if len(o3) == len(o2):
+                for a, b in zip(o2, o3, strict=True):
+                    ref_diff = max(ref_diff, float(np.abs(a.box_table.center - b.box_table.center).max()),
+                                   float(np.abs(a.box_table.size - b.box_table.size).max()))
+            else:
+                ref_diff = float("inf")                                 # a different set of objects
         row = {"scene": sc.name, "target": tgt, "mode1_objects": len(o1),
                "mode2_lifted": sum(not o.neighbour for o in o2), "mode2_neighbours": sum(o.neighbour for o in o2),
                "mode1_targets": 0 if r1 is None else len(r1.objects),
@@ -97,7 +134,10 @@ def main():
                        grasps=n_g, survival_flips=flips,
                        survivors_mode1=int(r1.survivors.sum()), survivors_mode2=int(r2.survivors.sum()))
         rows.append(row)
-        print(json.dumps({**row, "mode1_s": round(t1[-1], 3), "mode2_s": round(t2[-1], 3)}), flush=True)
+        ts = {"mode1_s": round(t1[-1], 3), "mode2_s": round(t2[-1], 3)}
+        if ref is not None:
+            ts[f"mode2_{args.reference_backend}_s"] = round(t_ref[-1], 3)
+        print(json.dumps({**row, **ts}), flush=True)
     t1, t2 = np.array(t1), np.array(t2)
     n1 = sum(r["mode1_targets"] for r in rows)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
@@ -114,6 +154,13 @@ def main():
            "grasp_T_max_diff_m": max([r.get("grasp_T_max_diff_m", 0.0) for r in rows]),
            "survivors_mode1": sum(r.get("survivors_mode1", 0) for r in rows),
            "survivors_mode2": sum(r.get("survivors_mode2", 0) for r in rows)}
+    res["backends"] = backends
+    if ref is not None:
+        tr = np.array(t_ref)
+        b = args.reference_backend
+        res.update({f"mode2_{b}_s_per_target_median": round(float(np.median(tr)), 3),
+                    f"mode2_over_mode2_{b}_median": round(float(np.median(t2 / tr)), 3),
+                    f"mode2_vs_{b}_box_max_diff_m": ref_diff})
     print(json.dumps(res, indent=1))
     if args.json:
         args.json.write_text(json.dumps({"summary": res, "scenes": rows}, indent=1))
