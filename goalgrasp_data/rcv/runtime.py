@@ -127,6 +127,10 @@ def session(graph: bytes, threads: int | None = None):
     so.intra_op_num_threads = int(threads or torch.get_num_threads())
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
+    # no spin-waiting between runs: a spinning pool thread takes the core our own code runs on
+    # next (bench_rcv.py, 2 threads, 8 scenes: inside YOLO 0.95 s per scene spinning against
+    # 0.79-0.89 s on PyTorch; 0.69-0.77 s without spinning, docs/benchmarks.md)
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(graph, so, providers=["CPUExecutionProvider"])
 
 
