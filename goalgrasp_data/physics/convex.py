@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -77,15 +76,9 @@ def _run_coacd(V: np.ndarray, F: np.ndarray) -> list[tuple[np.ndarray, np.ndarra
 
 
 def _write_atomic(path: Path, arrays: dict):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from goalgrasp_data.atomic_io import write_npz_atomic
+
+    write_npz_atomic(path, arrays)
 
 
 def convex_parts(V: np.ndarray, F: np.ndarray, stats: dict | None = None) -> list[np.ndarray]:

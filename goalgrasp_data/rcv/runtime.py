@@ -27,7 +27,6 @@ import io
 import json
 import logging
 import os
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -169,22 +168,11 @@ def _read_entry(path: Path, key: str) -> bytes:
 
 
 def _write_entry(path: Path, key: str, graph: bytes) -> None:
-    """Write the entry atomically: a temporary file in the same folder, fsync, rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, graph=np.frombuffer(graph, np.uint8), key=np.array(key),
-                     sha256=np.array(hashlib.sha256(graph).hexdigest()))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """Write the entry atomically (``atomic_io.write_npz_atomic``)."""
+    from goalgrasp_data.atomic_io import write_npz_atomic
+
+    write_npz_atomic(path, {"graph": np.frombuffer(graph, np.uint8), "key": np.array(key),
+                            "sha256": np.array(hashlib.sha256(graph).hexdigest())})
 
 
 class OnnxForward:

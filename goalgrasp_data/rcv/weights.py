@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from goalgrasp_data.atomic_io import write_npz_atomic
 from goalgrasp_data.errors import ConfigError
 
 #: the manifest's ``weights_format`` of a folder this module wrote
@@ -151,10 +152,7 @@ def save_weights(net, names, arch: str, task: str, imgsz: int, path: Path) -> di
         raise ConfigError(f"{path}: architecture {arch} is a {ALLOWED_ARCHS[arch]} model, not {task}")
     arrays = _state_arrays(net.state_dict())
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    write_npz_atomic(path, arrays)
     return {"file": path.name, "arch": arch, "task": task, "names": [str(n) for n in names],
             "imgsz": int(imgsz), "sha256": _sha256(path)}
 

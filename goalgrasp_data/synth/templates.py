@@ -29,7 +29,6 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass
@@ -203,22 +202,11 @@ def _from_arrays(z, category: Category, variant: int, key: str) -> Template:
 
 
 def _write_atomic(path: Path, arrays: dict) -> None:
-    """Write ``arrays`` as an .npz at ``path``: a temporary file in the same folder, fsync, then
-    rename over ``path`` (atomic on POSIX), so a reader sees the old entry, the new one or none."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """Write ``arrays`` as an .npz at ``path`` atomically (``atomic_io.write_npz_atomic``), so a
+    reader sees the old entry, the new one or none."""
+    from goalgrasp_data.atomic_io import write_npz_atomic
+
+    write_npz_atomic(path, arrays)
 
 
 def _load_or_build(category: Category, variant: int) -> Template:
