@@ -35,6 +35,9 @@ def test_onnx_detections_are_the_pytorch_ones(cache, catalogue, monkeypatch):
     for v in m_o.views:                               # every view runs on ONNX Runtime, from a cache entry
         assert isinstance(m_o._model(v).model.forward, runtime.OnnxForward), runtime.STATUS[v]
         assert len(list(cache.glob(f"{v}-*.npz"))) == 1
+        # no spin-waiting pool threads: they took the core our own code needed (docs/benchmarks.md)
+        opts = m_o._model(v).model.forward.sess.get_session_options()
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
     n = 0
     for i in (0, 2, 5):                               # seed 997: 10, 6 and 7 objects
         scene, _ = make_scene(catalogue, SynthConfig(), 997, i)
