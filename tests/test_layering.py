@@ -12,7 +12,7 @@ PKG = Path(__file__).resolve().parents[1] / "goalgrasp_data"
 #: stages from the bottom up: each may import those before it, never those after it. ``review``,
 #: ``xarm`` and ``label`` are side by side (none imports another); ``cli`` sits on top.
 ORDER = [
-    ["errors", "resources", "provenance"], ["config_io"], ["schemas"], ["geometry"], ["scene"], ["synth"],
+    ["errors", "resources", "provenance", "atomic_io"], ["config_io"], ["schemas"], ["geometry"], ["scene"], ["synth"],
     ["rcv"], ["grasp"], ["physics"], ["dataset"], ["review", "xarm", "label"], ["cli"],
 ]
 LEVEL = {stage: i for i, group in enumerate(ORDER) for stage in group}
