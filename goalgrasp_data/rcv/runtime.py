@@ -16,7 +16,8 @@ view on PyTorch with a warning. Exports are cached under ``cache_root()/onnx`` a
 torch / ultralytics / onnx versions, written atomically; an entry that does not check out is
 rebuilt, never trusted.
 
-``GG_DATA_RCV_BACKEND=torch`` keeps every view on PyTorch (as does a device other than the CPU).
+``GG_DATA_RCV_BACKEND=torch`` keeps every view on PyTorch. RCV's inference runs on the CPU (its
+predictors are called with ``device="cpu"``); training (``rcv train --device``) stays PyTorch's.
 """
 
 from __future__ import annotations
