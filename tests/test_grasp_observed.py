@@ -120,6 +120,33 @@ def test_refinement_widens_a_too_narrow_opening():
     assert not collision_hits(R, T2, w2, depth, GR, obs, 0.0, 0.0)[0]
 
 
+def test_refinement_opens_as_far_as_eq4_allows_when_the_full_clearance_does_not_fit():
+    """A standing box 70 mm thick, its points 3 mm off the grasp point, between pads 67 mm apart
+    (a box fitted to its points): extent plus clearance (82 mm) is more than Eq. 4 lets through,
+    so the opening is the widest that passes, centred on the points, and no point is in a
+    finger any more. A body wider than that cannot be cleared: whatever the refinement does
+    (it sees only the points within the widest opening's reach), the fingers still meet it."""
+    from goalgrasp_data.grasp.generators import OPENING_SPARE_M
+
+    cfg = GraspConfig()
+    rng = np.random.default_rng(3)
+    R = np.eye(3)[None]
+    T = np.array([[-0.01, 0, 0.6]])
+    width, depth = np.array([0.067]), np.array([0.02])
+    for extent, clears in ((0.070, True), (0.0795, False)):
+        pts = np.stack([rng.uniform(-0.01, 0.01, 800), 0.003 + rng.uniform(-0.5, 0.5, 800) * extent,
+                        rng.uniform(-0.005, 0.005, 800)], 1) + [0, 0, 0.6]
+        pts[:2, 1] = 0.003 + np.array([-0.5, 0.5]) * extent                 # the extremes are seen
+        T2, w2, refined, _ = refine_openings(R, T, width, depth, GR, pts, cfg, 5)
+        obs = Observation(pts, np.zeros((240, 320), np.float32), K)
+        assert collision_hits(R, T, width, depth, GR, obs, 0.0, 0.0)[0]
+        assert w2[0] <= GR.w_max_m - OPENING_SPARE_M + 1e-9
+        assert collision_hits(R, T2, w2, depth, GR, obs, 0.0, 0.0)[0] != clears, extent
+        if clears:
+            assert refined[0] and w2[0] == pytest.approx(GR.w_max_m - OPENING_SPARE_M, abs=1e-6)
+            assert T2[0, 1] == pytest.approx(0.003, abs=1e-4)
+
+
 @pytest.fixture(scope="module")
 def scene_dirs(tmp_path_factory):
     out = tmp_path_factory.mktemp("obsscenes")

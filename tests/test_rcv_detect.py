@@ -416,26 +416,28 @@ def test_round_bodies_bring_rcv_boxes_nearer_the_objects(model, catalogue):
     horizontal centre error of the objects they match falls, and ``detect_scene`` applies it."""
     import copy
 
-    from goalgrasp_data.rcv.detect import fit_round_bodies
+    from goalgrasp_data.rcv.detect import fit_round_bodies, suppress_explained
 
     assert model.round_kinds["apple"] == "ellipsoid" and model.round_kinds["bowl"] == "rim"
     assert model.round_kinds["mug"] == "handle_rim"
     assert model.round_kinds["tape"] == "ring" and "large_box" not in model.round_kinds
+    assert {"small_box", "large_box"} <= model.footprint_classes and "tape" not in model.footprint_classes
     before, after = [], []
     for i in range(6):
         scene, _ = make_scene(catalogue, SynthConfig(), seed=4243, index=i, mix="multi")
         T = scene.camera.table_from_cam
         plain = [d for d in detect_scene(scene, model, T, fit_round=False) if d.box_table is not None]
         fitted = copy.deepcopy(plain)
-        fit_round_bodies(fitted, model)
+        fit_round_bodies(fitted, model, scene, T)
         if i == 0:
             full = [d for d in detect_scene(scene, model, T) if d.box_table is not None]
-            assert [d.box_table.center.tolist() for d in full] == [d.box_table.center.tolist() for d in fitted]
+            kept = [d for d in suppress_explained(copy.deepcopy(fitted)) if d.box_table is not None]
+            assert [d.box_table.center.tolist() for d in full] == [d.box_table.center.tolist() for d in kept]
         for d0, d1 in zip(plain, fitted, strict=True):
-            if d0.category not in model.round_kinds:
-                continue
             iou, obj = best_iou(d0, scene.gt.objects)
             if iou < 0.3 or obj.category != d0.category:
+                continue
+            if d0.category not in model.round_kinds:
                 continue
             before.append(np.linalg.norm((d0.box_table.center - obj.box_table.center)[:2]))
             after.append(np.linalg.norm((d1.box_table.center - obj.box_table.center)[:2]))
@@ -443,3 +445,27 @@ def test_round_bodies_bring_rcv_boxes_nearer_the_objects(model, catalogue):
     moved = np.abs(np.array(after) - np.array(before)) > 1e-9
     assert moved.mean() >= 0.5
     assert np.median(after) < 0.8 * np.median(before)
+
+
+def test_box_class_boxes_turn_to_the_rectangle_their_points_show(model, catalogue):
+    """RCV's boxes of box classes turn to their upper points' rectangle (``geometry.box_fit``,
+    inside ``fit_round_bodies``): over scenes of boxes among other objects, the mean 3D IoU of
+    the box-class boxes with the objects they match rises, and none falls by more than 0.05."""
+    from goalgrasp_data.synth.catalogue import Catalogue
+
+    cat = Catalogue({k: catalogue[k] for k in ("small_box", "large_box", "pen", "apple")})
+    before, after = [], []
+    for i in range(4):
+        scene, _ = make_scene(cat, SynthConfig(), seed=4251, index=i, mix="multi")
+        T = scene.camera.table_from_cam
+        for fit, out in ((False, before), (True, after)):
+            for d in detect_scene(scene, model, T, fit_round=fit):
+                if d.box_table is not None and d.category in model.footprint_classes:
+                    iou, obj = best_iou(d, scene.gt.objects)
+                    if obj.category == d.category:
+                        out.append((i, obj.object_id, iou))
+    b, a = dict(((i, o), v) for i, o, v in before), dict(((i, o), v) for i, o, v in after)
+    both = sorted(set(b) & set(a))
+    assert len(both) >= 4, (before, after)
+    gain = np.array([a[k] - b[k] for k in both])
+    assert gain.mean() > 0.03 and gain.min() > -0.05, dict(zip(both, gain.round(3)))

@@ -64,6 +64,45 @@ def test_duplicates_are_suppressed_in_3d():
     assert out[0].box_table is None and "duplicate of detection 2" in out[0].stop
 
 
+def test_a_box_lifted_over_a_pen_and_its_neighbour_is_explained_and_suppressed():
+    """Seed 101 scene 36: a false small box lifted across a pen and the edge of the real small box
+    beside it overlaps neither by a 3D IoU NMS sees; its points all lie inside the two more
+    confident boxes, so it loses its box. An object beside them (its points outside) keeps its box,
+    and so does the more confident pen when a weaker box holds its points."""
+    import numpy as np
+
+    from goalgrasp_data.geometry import Box3D, box_iou_3d
+    from goalgrasp_data.geometry.box3d import stack_boxes
+    from goalgrasp_data.rcv.detect import Detection, suppress_duplicates, suppress_explained
+
+    rng = np.random.default_rng(1)
+    pen_pts = np.c_[rng.uniform(-0.08, 0.08, 300), rng.uniform(-0.005, 0.005, 300), rng.uniform(0.001, 0.011, 300)]
+    box_pts = np.c_[rng.uniform(-0.06, 0.06, 600), rng.uniform(0.02, 0.11, 600), rng.uniform(0.0, 0.03, 600)]
+    pen = Box3D([0, 0, 0.006], [0.162, 0.012, 0.012], np.eye(3))
+    small_box = Box3D([0, 0.065, 0.015], [0.125, 0.09, 0.031], np.eye(3))
+    false_box = Box3D([0.02, 0.02, 0.016], [0.088, 0.075, 0.032], np.eye(3))
+    false_pts = np.r_[pen_pts[np.abs(pen_pts[:, 0] - 0.02) < 0.04], box_pts[box_pts[:, 1] < 0.055]]
+    apple_pts = rng.normal([0.2, 0.0, 0.035], 0.01, (200, 3))
+    iou = box_iou_3d(stack_boxes([false_box]), stack_boxes([pen, small_box]))[0]
+    assert iou.max() < 0.25                                          # the IoU NMS keeps it
+
+    def dets():
+        return [Detection("small_box", 0.53, np.zeros(4), small_box, box_pts),
+                Detection("pen", 0.40, np.zeros(4), pen, pen_pts),
+                Detection("small_box", 0.27, np.zeros(4), false_box, false_pts),
+                Detection("apple", 0.2, np.zeros(4), Box3D([0.2, 0, 0.035], [0.07, 0.07, 0.07], np.eye(3)), apple_pts)]
+
+    assert all(d.box_table is not None for d in suppress_duplicates(dets()))
+    out = suppress_explained(dets())
+    assert [d.box_table is None for d in out] == [False, False, True, False]
+    assert out[2].stop.startswith("explained by more confident boxes (100%")
+    # the weaker box never takes the stronger one's box: the pen, now less confident, stays
+    d = dets()
+    d[1].confidence, d[2].confidence = 0.1, 0.45
+    out = suppress_explained(d)
+    assert out[1].box_table is not None and out[2].box_table is not None
+
+
 def test_a_thin_object_lifted_twice_at_two_yaws_is_suppressed_by_its_points():
     """A pen's two lifted boxes at perpendicular yaws overlap by a small 3D IoU, but the weaker
     one's points all lie in the stronger one's box: same class -> suppressed; another class with

@@ -234,14 +234,17 @@ def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, mi
 
     Where at least ``min_points`` of the target's points (camera frame, metres) lie in the
     volume the open fingers could close on (the closing region at the largest usable opening),
-    the finger interval along Y becomes the union of the current one and the points' extent plus
-    ``cfg.clearance_m`` (``generators.opening_for``), and the grasp point moves along Y to its
-    middle. Openings only grow (one-sided views hide the far side) and never past what Eq. 4
-    lets through; grasps that would need more stay as they are.
+    the finger interval along Y becomes the union of the current one and the points' extent
+    opened by ``generators.opening_for`` (plus ``cfg.clearance_m``, but no wider than Eq. 4
+    lets through), and the grasp point moves along Y to its middle. Where that union is too wide
+    but the points' own opening fits, the interval is the points' opening alone (a standing box
+    66 mm thick, boxed at 67 mm: its fingers were left at 67 mm and touched it). Openings only
+    grow (one-sided views hide the far side); grasps whose points need more than Eq. 4 allows
+    stay as they are.
     Returns ``(T (n, 3), width (n,), refined (n,) bool, between (n,) int)``, camera frame,
     metres; ``between`` counts the target points between the pads of the returned grasps (those
     within the largest usable opening's region, the one queried)."""
-    from goalgrasp_data.grasp.generators import OPENING_SPARE_M
+    from goalgrasp_data.grasp.generators import OPENING_SPARE_M, opening_for
 
     n = len(T)
     T = np.array(T, float, copy=True)
@@ -253,7 +256,6 @@ def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, mi
     w_lim = gripper.w_max_m - OPENING_SPARE_M
     c_loc, s_loc = closing_region(np.full(n, w_lim), depth, gripper)              # grasp frame
     lo_box, hi_box = c_loc - 0.5 * s_loc, c_loc + 0.5 * s_loc
-    half_c = 0.5 * cfg.clearance_m
     for sl, Q, off in _frame_blocks(np.asarray(points_cam, float), T, np.asarray(R, float),
                                     lo_box[:, None], hi_box[:, None]):
         inside = _inside(Q, lo_box[sl], hi_box[sl], off)
@@ -263,10 +265,15 @@ def refine_openings(R, T, width, depth, gripper, points_cam: np.ndarray, cfg, mi
         lo = np.where(inside, qy, np.inf).min(axis=1) - oy
         hi = np.where(inside, qy, -np.inf).max(axis=1) - oy
         w = width[sl]
-        new_lo = np.minimum(-0.5 * w, lo - half_c)
-        new_hi = np.maximum(0.5 * w, hi + half_c)
+        with np.errstate(invalid="ignore"):                # no points inside: inf - inf
+            op = opening_for(hi - lo, gripper, cfg)
+            need_lo, need_hi = 0.5 * (lo + hi) - 0.5 * op, 0.5 * (lo + hi) + 0.5 * op
+        new_lo = np.minimum(-0.5 * w, need_lo)
+        new_hi = np.maximum(0.5 * w, need_hi)
+        alone = new_hi - new_lo > w_lim + 1e-9              # the union does not fit: the points' opening
+        new_lo, new_hi = np.where(alone, need_lo, new_lo), np.where(alone, need_hi, new_hi)
         new_w = new_hi - new_lo
-        ok = (cnt >= min_points) & (new_w > w + 1e-6) & (new_w <= w_lim)
+        ok = (cnt >= min_points) & (new_w > w + 1e-6) & (new_w <= w_lim + 1e-9)
         mid = np.where(ok, 0.5 * (new_lo + new_hi), 0.0)
         w_out = np.where(ok, new_w, w)
         between[sl] = (inside & (np.abs(qy - (oy + mid)[:, None]) <= 0.5 * w_out[:, None])).sum(axis=1)

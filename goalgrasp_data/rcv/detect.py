@@ -13,7 +13,8 @@ All crops of a level go to the detectors in one batched call per view.
    (``point_proposals``: connected blobs of those pixels), for one level, with a confidence below
    the front detector's, so objects the front detector missed (thin, or mostly hidden) are found.
 Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same object and lose their
-box (``suppress_duplicates``).
+box (``suppress_duplicates``); so do, on the final boxes, those whose points lie inside more
+confident boxes (``suppress_explained``).
 5. Amodal completion (ours, ``complete_hidden``): a box short of its class's mean size grows
    towards it on a face the camera cannot see past (the slab behind a nearer surface), so a
    partly hidden object's box reaches behind its occluder.
@@ -104,6 +105,9 @@ class RCVModel:
         #: per class, the round body its box is fitted to (``round_kind``): from the default
         #: catalogue until ``use_catalogue`` gives the one in use; a class without one is not fitted
         self.round_kinds = _default_round_kinds(self.classes)
+        #: the classes of shape class box, whose boxes turn to their top points' rectangle
+        #: (``geometry.box_fit.fit_footprint``); from the catalogue as ``round_kinds``
+        self.footprint_classes = _default_footprint_classes(self.classes)
         self._models = {}
 
     def check_classes(self, catalogue_names: list[str], catalogue_path=None) -> None:
@@ -139,6 +143,7 @@ class RCVModel:
         #: per class with a prior, where it comes from: "catalogue" (box_size_m) or "labels"
         self.size_prior_source = {c: ("catalogue" if c in ranges else "labels") for c in self.size_prior}
         self.round_kinds = _round_kinds(self.classes, catalogue)
+        self.footprint_classes = _footprint_classes(self.classes, catalogue)
 
     def _model(self, view: str):
         if view not in self._models:
@@ -551,7 +556,7 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
                                               scene, table_from_cam)
     if fit_round:
         fit_round_bodies(dets, model, scene, table_from_cam)
-    return dets
+    return suppress_explained(dets)
 
 
 def round_kind(category) -> str | None:
@@ -593,6 +598,20 @@ def _default_round_kinds(classes: list[str]) -> dict:
         return {}
 
 
+def _footprint_classes(classes: list[str], catalogue) -> set:
+    """The model's ``classes`` that ``catalogue`` has with shape class box."""
+    return {c for c in classes if c in catalogue.names() and str(catalogue[c].shape_class) == "box"}
+
+
+def _default_footprint_classes(classes: list[str]) -> set:
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    try:
+        return _footprint_classes(classes, load_catalogue())
+    except ConfigError:                              # pragma: no cover - the shipped catalogue
+        return set()
+
+
 #: a lying cylinder's class is elongated when its mean length is this many times its diameter:
 #: its fitted box then completes its length along the fitted axis (``fit_round_bodies``)
 LYING_ELONGATED = 1.15
@@ -606,11 +625,20 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
     ``table_from_cam`` (4, 4), a lying cylinder of an elongated class (``LYING_ELONGATED``) whose
     fitted length falls short of its class's grows along its fitted axis where the camera cannot
     see (``complete_hidden``): a box as long as it is wide reads as an upright can to the grasp
-    generator."""
+    generator. A box of a box class (``model.footprint_classes``) turns to the rectangle of its
+    upper points (``geometry.box_fit.fit_footprint``) and then completes its hidden sides again
+    with ``scene``."""
+    from goalgrasp_data.geometry.box_fit import fit_footprint
     from goalgrasp_data.geometry.round_fit import fit_round_box
 
     for d in dets:
         kind = model.round_kinds.get(d.category)
+        if (d.category in model.footprint_classes and d.box_table is not None
+                and d.points_table is not None):
+            d.box_table, info = fit_footprint(d.box_table, d.points_table)
+            prior = model.size_prior.get(d.category) if scene is not None else None
+            if info["fitted"] and prior is not None:
+                d.box_table = complete_hidden(d.box_table, np.exp(prior["log_mean"]), scene, table_from_cam)
         if kind and d.box_table is not None and d.points_table is not None:
             d.box_table, info = fit_round_box(d.box_table, d.points_table, kind)
             prior = model.size_prior.get(d.category) if scene is not None else None
@@ -966,6 +994,36 @@ def suppress_duplicates(dets: list[Detection], iou_thr: float = NMS_IOU_3D,
                             f"{share[a, dup]:.0%} of its points in that box)")
             dets[i].box_table = None
             dets[i].points_table = None
+    return dets
+
+
+def suppress_explained(dets: list[Detection], share: float = NMS_POINT_SHARE,
+                       margin_m: float = NMS_POINT_MARGIN_M) -> list[Detection]:
+    """Cross-class duplicates by points: a lifted detection whose points (``points_table``, table
+    frame) lie at least ``share`` inside the union of the more confident kept boxes (any class,
+    grown by ``margin_m`` metres) explains nothing those boxes do not, and loses its box (kept in
+    the list, ``stop`` says why). ``detect_scene`` runs it on the final boxes: a small box lifted
+    over a pen and the edge of its neighbour overlaps neither by a 3D IoU NMS would see, and
+    its box failed every grasp of the pen through Eq. 5 (seed 101 scene 36; on seeds 101 / 202
+    every detection this rule drops matches no object a more confident box had not already)."""
+    lifted = sorted((i for i, d in enumerate(dets) if d.box_table is not None), key=lambda i: -dets[i].confidence)
+    if len(lifted) < 2:
+        return dets
+    from goalgrasp_data.geometry.box3d import stack_boxes
+
+    C, S, R = stack_boxes([dets[i].box_table for i in lifted])
+    kept: list[int] = [0]
+    for a in range(1, len(lifted)):                  # per detection; its points are one call
+        P = dets[lifted[a]].points_table
+        if P is not None and len(P):
+            k = np.asarray(kept)
+            inside = points_in_boxes(P, C[k], S[k], R[k], margin=margin_m).any(axis=1).mean()
+            if inside >= share:
+                d = dets[lifted[a]]
+                d.stop = f"explained by more confident boxes ({inside:.0%} of its points inside them)"
+                d.box_table, d.points_table = None, None
+                continue
+        kept.append(a)
     return dets
 
 
