@@ -468,4 +468,4 @@ def test_box_class_boxes_turn_to_the_rectangle_their_points_show(model, catalogu
     both = sorted(set(b) & set(a))
     assert len(both) >= 4, (before, after)
     gain = np.array([a[k] - b[k] for k in both])
-    assert gain.mean() > 0.03 and gain.min() > -0.05, dict(zip(both, gain.round(3)))
+    assert gain.mean() > 0.03 and gain.min() > -0.05, dict(zip(both, gain.round(3), strict=True))
