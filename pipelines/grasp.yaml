@@ -20,7 +20,7 @@ grasp:
   alpha: 0.5                # Eq. 6
   min_points: 60
   clearance_m: 0.012
-  box_clearance_m: 0.0      # Alg. 1's width is the box's exact extent; ~0.012 suits detected boxes
+  box_clearance_m: 0.012    # beyond the paper (0: Alg. 1's width, the box's exact extent): room for a box fitted to seen faces
   rim_width_m: 0.022
   rim_depth_m: 0.012
   rim_tilt_rad: 0.2

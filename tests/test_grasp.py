@@ -57,7 +57,7 @@ def test_every_class_gives_valid_frames(sc, rng):
 def test_box_algorithm_1(rng):
     size = np.array([0.06, 0.158, 0.21])
     N = 15
-    cfg = GraspConfig(samples=N)
+    cfg = GraspConfig(samples=N, box_clearance_m=0.0)       # Alg. 1 as the paper writes it
     g = box_grasps(ShapeInput(size), GRIPPER, cfg, rng)
     assert len(g) == 12 * N * 2                                  # 12 trajectories, N points, + tilted copy
     half = size / 2
@@ -426,14 +426,18 @@ def test_round_bodies_open_by_the_clearance_up_to_w_max(rng):
         assert opening_for(diam, GRIPPER, CFG) == pytest.approx(want)
 
 
-def test_box_clearance_is_off_by_default_and_opens_alg1_widths(rng):
-    """Alg. 1's width is the box's extent along Y unless box_clearance_m asks for room."""
+def test_box_clearance_opens_alg1_widths_by_default_and_zero_keeps_the_papers(rng):
+    """Alg. 1's width is the box's extent along Y with box_clearance_m 0; the default (0.012 m,
+    pipelines/grasp.yaml too) opens it like the round bodies' openings, short of w_max."""
     from dataclasses import replace
 
+    from goalgrasp_data.grasp.io import load_grasp_config
+
+    assert CFG.box_clearance_m == 0.012 and load_grasp_config(None)[1].box_clearance_m == 0.012
     size = np.array([0.05, 0.07, 0.2])
-    g0 = box_grasps(ShapeInput(size), GRIPPER, CFG, rng)
+    g0 = box_grasps(ShapeInput(size), GRIPPER, replace(CFG, box_clearance_m=0.0), rng)
     np.testing.assert_allclose(g0.width, extent_along(size, g0.closing))
-    g1 = box_grasps(ShapeInput(size), GRIPPER, replace(CFG, box_clearance_m=0.012), rng)
+    g1 = box_grasps(ShapeInput(size), GRIPPER, CFG, rng)
     e = extent_along(size, g1.closing)
     np.testing.assert_allclose(g1.width, np.minimum(e + 0.012, np.maximum(e, GRIPPER.w_max_m - OPENING_SPARE_M)))
     assert (g1.width > e).any() and np.all(g1.width >= e)

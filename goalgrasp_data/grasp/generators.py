@@ -34,9 +34,10 @@ class GraspConfig:
     min_points : object points needed to use them instead of the box alone.
     clearance_m : extra opening beyond an object's extent for grasps sized from points or from
     round bodies' boxes (``opening_for``).
-    box_clearance_m : the same for Alg. 1's box grasps; 0 (the default) keeps the paper's width,
-    the box's exact extent along Y. With detected boxes, which run a few millimetres short, a
-    clearance keeps the fingers out of the body (docs/grasp_generators.md).
+    box_clearance_m : the same for Alg. 1's box grasps (default 0.012, beyond the paper); 0 keeps
+    the paper's width, the box's exact extent along Y. A detected box fitted to the faces the
+    camera saw is within a few millimetres of the body either way, and the exact width then puts
+    a finger into it (docs/grasp_generators.md).
     rim_width_m : finger opening for rim and handle grasps (straddles a wall or bar).
     rim_depth_m : how far the fingers reach over a container's rim.
     rim_tilt_rad : random tilt about Y of rim grasps (containers, rings), in [-r, r].
@@ -66,7 +67,7 @@ class GraspConfig:
     alpha: float = 0.5
     min_points: int = 60
     clearance_m: float = 0.012
-    box_clearance_m: float = 0.0
+    box_clearance_m: float = 0.012
     rim_width_m: float = 0.022
     rim_depth_m: float = 0.012
     rim_tilt_rad: float = 0.2
