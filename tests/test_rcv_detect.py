@@ -469,3 +469,32 @@ def test_box_class_boxes_turn_to_the_rectangle_their_points_show(model, catalogu
     assert len(both) >= 4, (before, after)
     gain = np.array([a[k] - b[k] for k in both])
     assert gain.mean() > 0.03 and gain.min() > -0.05, dict(zip(both, gain.round(3), strict=True))
+
+
+def test_a_standing_small_box_classed_as_a_jar_is_voted_again_by_its_footprint(model):
+    """Seed 101 scene 19: a small box standing on its end (0.085 x 0.039 x 0.116 m) was boxed
+    0.086 x 0.064 m and its views voted jar over small box (1.55 against 0.77). Its upper points
+    fill a 0.085 x 0.039 rectangle; voted again with that size it is the small box, and its box
+    turns to the rectangle. A jar with the same votes, whose points show a round body, stays a jar."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.rcv.detect import Detection, fit_round_bodies
+    from tests.test_box_fit import _cuboid_points
+    from tests.test_round_fit import _cylinder_points
+
+    rng = np.random.default_rng(5)
+    votes = np.zeros(len(model.classes))
+    votes[model.classes.index("jar")], votes[model.classes.index("small_box")] = 1.55, 0.77
+    yaw, c = np.radians(-9.0), np.array([0.04, 0.19])
+    truth = canonical_yaw_box(np.r_[c, 0.058], [0.085, 0.039], 0.116, yaw)
+    box_pts = _cuboid_points(c, [0.085, 0.039, 0.116], yaw, rng)
+    jar_pts = _cylinder_points(c, 0.039, 0.116, rng)
+    det_box = canonical_yaw_box(np.r_[c, 0.059], [0.086, 0.064], 0.118, yaw)
+    a = Detection("jar", 0.15, np.zeros(4), det_box, box_pts, votes=votes.copy())
+    b = Detection("jar", 0.15, np.zeros(4), canonical_yaw_box(np.r_[c, 0.059], [0.08, 0.078], 0.118, yaw),
+                  jar_pts, votes=votes.copy())
+    fit_round_bodies([a, b], model)
+    assert a.category == "small_box" and b.category == "jar"
+    iou = box_iou_3d(([a.box_table.center], [a.box_table.size], [a.box_table.R]),
+                     ([truth.center], [truth.size], [truth.R]))[0, 0]
+    assert iou > 0.85
+    assert b.box_table.size[0] < 1.2 * b.box_table.size[1]            # the jar's box stays round

@@ -52,7 +52,8 @@ class Detection:
     points_table : (n, 3) the frustum points inside the box. front_box : [u0, v0, u1, v1] px.
     levels : recursion levels run. stop : "converged" | "max_levels" | a failure reason
     (then box_table is None). source : "front" (the front detector's box) or "points" (a box
-    around points no front detection explained, ``point_proposals``)."""
+    around points no front detection explained, ``point_proposals``). votes : (n_classes,) the
+    class votes summed over the views (``class_scores``' input), or None."""
 
     category: str
     confidence: float
@@ -63,6 +64,7 @@ class Detection:
     stop: str = ""
     view_conf: dict = field(default_factory=dict)
     source: str = "front"
+    votes: np.ndarray | None = None
 
 
 class RCVModel:
@@ -612,6 +614,22 @@ def _default_footprint_classes(classes: list[str]) -> set:
         return set()
 
 
+def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
+    """A detection of a class that is not a box whose upper points fill a rectangle
+    (``fit_footprint``) is voted again with that rectangle's size (``class_scores``); where a box
+    class then wins, it takes that class (the footprint fit follows in ``fit_round_bodies``).
+    A small box standing on its end, 0.085 x 0.039 m, boxed 0.086 x 0.064 and classed as a jar,
+    reads as the small box it is once its footprint is measured."""
+    from goalgrasp_data.geometry.box_fit import fit_footprint
+
+    fit, info = fit_footprint(d.box_table, d.points_table)
+    if not info["fitted"]:
+        return
+    best = model.classes[int(np.argmax(class_scores(d.votes, fit.size, model.size_prior, model.classes)))]
+    if best in model.footprint_classes:
+        d.category = best
+
+
 #: a lying cylinder's class is elongated when its mean length is this many times its diameter:
 #: its fitted box then completes its length along the fitted axis (``fit_round_bodies``)
 LYING_ELONGATED = 1.15
@@ -632,14 +650,17 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
     from goalgrasp_data.geometry.round_fit import fit_round_box
 
     for d in dets:
-        kind = model.round_kinds.get(d.category)
-        if (d.category in model.footprint_classes and d.box_table is not None
-                and d.points_table is not None):
+        if d.box_table is None or d.points_table is None:
+            continue
+        if d.category not in model.footprint_classes and d.votes is not None and model.size_prior:
+            _revote_by_footprint(d, model)
+        if d.category in model.footprint_classes:
             d.box_table, info = fit_footprint(d.box_table, d.points_table)
             prior = model.size_prior.get(d.category) if scene is not None else None
             if info["fitted"] and prior is not None:
                 d.box_table = complete_hidden(d.box_table, np.exp(prior["log_mean"]), scene, table_from_cam)
-        if kind and d.box_table is not None and d.points_table is not None:
+        kind = model.round_kinds.get(d.category)
+        if kind:
             d.box_table, info = fit_round_box(d.box_table, d.points_table, kind)
             prior = model.size_prior.get(d.category) if scene is not None else None
             if info.get("axis") is not None and prior is not None:
@@ -935,6 +956,7 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
         prior = model.size_prior if use_size_prior else {}
         d.category = model.classes[int(np.argmax(class_scores(votes, box.size if box is not None else None,
                                                               prior, model.classes)))]
+        d.votes = np.asarray(votes, float).copy()
         if box is not None:
             d.box_table = box
             keep = points_in_boxes(pts, [box.center], [box.size], [box.R], margin=0.005)[:, 0]
