@@ -498,3 +498,37 @@ def test_a_standing_small_box_classed_as_a_jar_is_voted_again_by_its_footprint(m
                      ([truth.center], [truth.size], [truth.R]))[0, 0]
     assert iou > 0.85
     assert b.box_table.size[0] < 1.2 * b.box_table.size[1]            # the jar's box stays round
+
+
+def test_a_ring_standing_on_its_edge_gets_its_yaw_from_its_footprint(model):
+    """Seed 303 scene 22: a roll of tape standing on its edge (outer diameter 0.111 m, 0.053 m
+    thick) was boxed 22 degrees off, and its fingers met the flat faces outside the friction cone.
+    Its upper points fill the rectangle of its footprint: the box turns back to within 3 degrees
+    and the ring fit keeps its axis across the roll."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.rcv.detect import Detection, fit_round_bodies
+    from tests.test_round_fit import _seen
+
+    rng = np.random.default_rng(6)
+    R, ri, w, yaw, c = 0.0555, 0.04, 0.053, np.radians(1.0), np.array([0.058, -0.017])
+    u = np.array([np.cos(yaw), np.sin(yaw), 0.0])                 # in the ring's plane, horizontal
+    a = np.array([-np.sin(yaw), np.cos(yaw), 0.0])                # the ring's axis
+    z = np.array([0.0, 0.0, 1.0])
+    n = 8000
+    phi, t = rng.uniform(0, 2 * np.pi, n), rng.uniform(-0.5, 0.5, n) * w
+    radial = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * z
+    centre = np.r_[c, R]
+    outer = centre + R * radial + t[:, None] * a
+    rr = np.sqrt(rng.uniform(ri ** 2, R ** 2, n))
+    s = np.where(rng.random(n) < 0.5, -0.5, 0.5) * w
+    faces = centre + rr[:, None] * radial + s[:, None] * a
+    pts = _seen(np.vstack([outer, faces]), np.vstack([radial, np.sign(s)[:, None] * a]), rng)
+    truth = canonical_yaw_box(np.r_[c, R], [2 * R, w], 2 * R, yaw)
+    det = Detection("tape", 0.09, np.zeros(4), canonical_yaw_box(np.r_[c, R], [0.112, 0.054], 0.112, yaw - np.radians(22)),
+                    pts, votes=None)
+    fit_round_bodies([det], model)
+    err = abs((np.degrees(det.box_table.yaw - yaw) + 90) % 180 - 90)
+    assert err < 3.0, err
+    iou = box_iou_3d(([det.box_table.center], [det.box_table.size], [det.box_table.R]),
+                     ([truth.center], [truth.size], [truth.R]))[0, 0]
+    assert iou > 0.8, iou
