@@ -83,3 +83,6 @@ def test_points_that_do_not_fill_a_rectangle_or_are_too_few_leave_the_box():
     assert not info["fitted"] and "fill" in info["reason"] and fit is det
     fit, info = fit_footprint(det, a[:30])
     assert not info["fitted"] and "upper points" in info["reason"] and fit is det
+    line = np.c_[np.linspace(-0.05, 0.05, 200), np.zeros(200), np.full(200, 0.035)]   # a ridge seen edge-on
+    fit, info = fit_footprint(det, line)
+    assert not info["fitted"] and "across" in info["reason"] and fit is det

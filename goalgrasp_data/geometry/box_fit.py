@@ -24,13 +24,16 @@ from goalgrasp_data.geometry.box3d import Box3D, canonical_yaw_box
 UPPER_SHARE = 0.6
 #: the fewest upper points a fit needs
 MIN_POINTS = 60
-#: at most this many points enter the yaw search (an even subsample; the extents use all)
-MAX_POINTS = 3000
+#: at most this many upper points are used (every k-th), and of them at most this many enter
+#: the coarse and the fine yaw search (even subsamples): 3-5 ms per box on one core
+MAX_POINTS = 4000
+SEARCH_POINTS = (1000, 1500)
 #: extents are these percentiles of the points along each axis (depth noise at the edges)
 EDGE_PERCENTILES = (0.5, 99.5)
 #: the coarse yaw search's step over the 90 degrees a rectangle repeats in, then a fine step
-COARSE_STEP_DEG = 1.0
-FINE_STEP_DEG = 0.1
+#: over one coarse step either side
+COARSE_STEP_DEG = 3.0
+FINE_STEP_DEG = 0.25
 #: cells of this size on the fitted rectangle; the share of them holding a point must reach
 #: ``MIN_FILL`` (two objects' points, or an L of a half-hidden face, do not fill a rectangle)
 FILL_CELL_M = 0.01
@@ -41,8 +44,12 @@ AREA_RANGE = (0.4, 1.2)
 
 
 def _extents(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = np.percentile(uv, EDGE_PERCENTILES, axis=-1)
-    return lo, hi
+    """The ``EDGE_PERCENTILES`` of ``uv`` (..., n) along its last axis (order statistics, no
+    interpolation: one partition for both)."""
+    n = uv.shape[-1]
+    k = np.clip(np.round(np.asarray(EDGE_PERCENTILES) / 100.0 * (n - 1)).astype(int), 0, n - 1)
+    part = np.partition(uv, k, axis=-1)
+    return part[..., k[0]], part[..., k[1]]
 
 
 def fit_footprint(box: Box3D, points_table: np.ndarray) -> tuple[Box3D, dict]:
@@ -57,26 +64,33 @@ def fit_footprint(box: Box3D, points_table: np.ndarray) -> tuple[Box3D, dict]:
     up = P[P[:, 2] >= bottom + UPPER_SHARE * box.size[2], :2]
     if len(up) < MIN_POINTS:
         return box, {"fitted": False, "reason": f"{len(up)} upper points (< {MIN_POINTS})"}
+    up = up[::-(-len(up) // MAX_POINTS)]
     c0 = up.mean(axis=0)
     q = up - c0
-    qs = q[np.linspace(0, len(q) - 1, min(len(q), MAX_POINTS)).astype(int)]
 
-    def areas(yaws):
-        c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
-        u = qs[:, 0] * c + qs[:, 1] * s                              # (k, n) along the yaw
-        v = -qs[:, 0] * s + qs[:, 1] * c
-        lo_u, hi_u = _extents(u)
-        lo_v, hi_v = _extents(v)
-        return (hi_u - lo_u) * (hi_v - lo_v)
+    def project(qs, yaws):
+        c, s = np.cos(yaws), np.sin(yaws)
+        Q = np.ascontiguousarray(qs.T)
+        return np.stack([c, s], 1) @ Q, np.stack([-s, c], 1) @ Q               # (k, n) each
 
+    # coarse: robust extents (order statistics) of a subsample at every COARSE_STEP_DEG
+    qs = q[np.linspace(0, len(q) - 1, min(len(q), SEARCH_POINTS[0])).astype(int)]
     coarse = box.yaw + np.radians(np.arange(-45.0, 45.0, COARSE_STEP_DEG))
-    y0 = coarse[int(np.argmin(areas(coarse)))]
+    u, v = project(qs, coarse)
+    (lo_u, hi_u), (lo_v, hi_v) = _extents(u), _extents(v)
+    y0 = coarse[int(np.argmin((hi_u - lo_u) * (hi_v - lo_v)))]
+    # fine: the same on a larger subsample at every FINE_STEP_DEG within a coarse step
+    qf = q[np.linspace(0, len(q) - 1, min(len(q), SEARCH_POINTS[1])).astype(int)]
     fine = y0 + np.radians(np.arange(-COARSE_STEP_DEG, COARSE_STEP_DEG + 1e-9, FINE_STEP_DEG))
-    yaw = fine[int(np.argmin(areas(fine)))]
+    u, v = project(qf, fine)
+    (lo_u, hi_u), (lo_v, hi_v) = _extents(u), _extents(v)
+    yaw = fine[int(np.argmin((hi_u - lo_u) * (hi_v - lo_v)))]
     c, s = np.cos(yaw), np.sin(yaw)
     uv = np.stack([q[:, 0] * c + q[:, 1] * s, -q[:, 0] * s + q[:, 1] * c])
     lo, hi = _extents(uv)
     size = hi - lo
+    if np.any(size < FILL_CELL_M):                    # a line or a sliver of points: no rectangle
+        return box, {"fitted": False, "reason": f"the upper points span {size.min() * 1e3:.1f} mm across"}
     area0 = float(box.size[0] * box.size[1])
     ratio = float(size[0] * size[1]) / area0
     # fill: the share of FILL_CELL_M cells over the rectangle that hold an upper point

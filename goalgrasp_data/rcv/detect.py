@@ -721,7 +721,7 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
 
     Against ``detect_scene``: a lifted box equals mode 1's up to the cross-view detectors'
     float32 noise between batch sizes (~1e-5 px), except where mode 1 suppresses it as a
-    duplicate of another object, and an object whose class reaches the target only at a later
+    duplicate of another object (``suppress_duplicates``, ``suppress_explained``), and an object whose class reaches the target only at a later
     level is a neighbour here; a point proposal is lifted from its blob here, which mode 1 cuts
     by all the lifted boxes, so its box may differ (docs/rcv.md)."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
