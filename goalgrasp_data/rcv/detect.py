@@ -110,6 +110,9 @@ class RCVModel:
         #: the classes of shape class box, whose boxes turn to their top points' rectangle
         #: (``geometry.box_fit.fit_footprint``); from the catalogue as ``round_kinds``
         self.footprint_classes = _default_footprint_classes(self.classes)
+        #: the classes of shape class tool (pens, screws), whose boxes lying on the table turn to
+        #: the line their points show (``geometry.box_fit.fit_bar``); from the catalogue as above
+        self.bar_classes = _default_bar_classes(self.classes)
         self._models = {}
 
     def check_classes(self, catalogue_names: list[str], catalogue_path=None) -> None:
@@ -146,6 +149,7 @@ class RCVModel:
         self.size_prior_source = {c: ("catalogue" if c in ranges else "labels") for c in self.size_prior}
         self.round_kinds = _round_kinds(self.classes, catalogue)
         self.footprint_classes = _footprint_classes(self.classes, catalogue)
+        self.bar_classes = _bar_classes(self.classes, catalogue)
 
     def _model(self, view: str):
         if view not in self._models:
@@ -614,6 +618,88 @@ def _default_footprint_classes(classes: list[str]) -> set:
         return set()
 
 
+def _bar_classes(classes: list[str], catalogue) -> set:
+    """The model's ``classes`` that ``catalogue`` has with shape class tool."""
+    return {c for c in classes if c in catalogue.names() and str(catalogue[c].shape_class) == "tool"}
+
+
+def _default_bar_classes(classes: list[str]) -> set:
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    try:
+        return _bar_classes(classes, load_catalogue())
+    except ConfigError:                              # pragma: no cover - the shipped catalogue
+        return set()
+
+
+#: a bar's fit may be this many standard deviations of its class's log size longer or wider
+#: than the class's mean (plus ``BAR_WIDTH_NOISE_M`` across: depth noise at a pen's edges)
+BAR_SIZE_STD = 2.0
+BAR_WIDTH_NOISE_M = 0.004
+
+
+def _bar_limits(prior: dict) -> tuple[float, float]:
+    """(max_length, max_width) metres of a bar class's fitted box from its size prior."""
+    m, sd = np.asarray(prior["log_mean"], float), np.asarray(prior.get("log_std", [0.0] * 3), float)
+    top = np.exp(m + BAR_SIZE_STD * sd)
+    return float(top[0]), float(top[1] + BAR_WIDTH_NOISE_M)
+
+
+def _scene_points_above_table(scene, table_from_cam: np.ndarray) -> np.ndarray:
+    """Every valid depth point of ``scene`` (table frame, metres) higher than the table's fringe
+    (``rcv.labels.TABLE_CLEAR_M``), as the detections' own points are taken."""
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.geometry.transforms import transform_points
+    from goalgrasp_data.rcv.labels import TABLE_CLEAR_M
+
+    pts = transform_points(table_from_cam, backproject(scene.depth, scene.camera.K)[0])
+    return pts[pts[:, 2] >= TABLE_CLEAR_M]
+
+
+def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None) -> None:
+    """Box each detection that is a thin object lying on the table along the line its points show
+    (``geometry.box_fit.fit_bar``; table frame, metres), in place. A detection of a bar class
+    (``model.bar_classes``) whose points make a bar within its class's limits (``_bar_limits``)
+    takes the bar's box; one of another class whose points make a bar as thin as a bar class
+    allows is voted again with the bar's size (``class_scores``) and, where a bar class wins,
+    takes that class and the box. With ``scene`` and ``table_from_cam`` (4, 4) the bar grows along
+    its line over the scene's points to its class's length (a pen boxed 0.10 m long of its 0.16 m),
+    and the detection's points become the scene's points in the new box (5 mm margin, as
+    ``_lift_front_boxes`` takes them). Seed 101 (RCV-box top-5 M x beta): docs/rcv.md."""
+    from goalgrasp_data.geometry.box_fit import fit_bar
+    from goalgrasp_data.geometry.round_fit import fit_round_box
+
+    limits = {c: _bar_limits(model.size_prior[c]) for c in model.bar_classes if c in model.size_prior}
+    if not limits:
+        return
+    widest = max(w for _, w in limits.values())
+    scene_pts = None
+    for d in dets:
+        if d.box_table is None or d.points_table is None:
+            continue
+        is_bar = d.category in limits
+        if not is_bar and (d.votes is None or not model.size_prior):
+            continue
+        if scene is not None and scene_pts is None:
+            scene_pts = _scene_points_above_table(scene, table_from_cam)
+        length, width = limits[d.category] if is_bar else (max(v for v, _ in limits.values()), widest)
+        fit, info = fit_bar(d.box_table, d.points_table, scene_pts, length, width)
+        if not info["fitted"]:
+            continue
+        if not is_bar:
+            best = model.classes[int(np.argmax(class_scores(d.votes, fit.size, model.size_prior, model.classes)))]
+            if best not in limits or fit.size[1] > limits[best][1] or fit.size[0] > limits[best][0]:
+                continue
+            d.category = best
+        if scene_pts is not None:
+            keep = points_in_boxes(scene_pts, [fit.center], [fit.size], [fit.R], margin=0.005)[:, 0]
+            d.points_table = scene_pts[keep]
+        # a round bar (a pen) then takes its cross-section from a lying cylinder's fit: its seen
+        # points lean to the camera's side, 1-2 mm off its axis; a screw's head makes the fit refuse
+        cyl, cinfo = fit_round_box(fit, d.points_table, "cylinder")
+        d.box_table = cyl if cinfo["fitted"] and cinfo.get("axis") == 0 else fit
+
+
 def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
     """A detection of a class that is not a box whose upper points fill a rectangle
     (``fit_footprint``) is voted again with that rectangle's size (``class_scores``); where a box
@@ -650,10 +736,12 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
     from goalgrasp_data.geometry.box_fit import fit_footprint
     from goalgrasp_data.geometry.round_fit import fit_round_box, round_axis
 
+    fit_bars(dets, model, scene, table_from_cam)
     for d in dets:
         if d.box_table is None or d.points_table is None:
             continue
-        if d.category not in model.footprint_classes and d.votes is not None and model.size_prior:
+        if (d.category not in model.footprint_classes and d.category not in model.bar_classes
+                and d.votes is not None and model.size_prior):
             _revote_by_footprint(d, model)
         if d.category in model.footprint_classes:
             d.box_table, info = fit_footprint(d.box_table, d.points_table)
