@@ -86,3 +86,83 @@ def test_points_that_do_not_fill_a_rectangle_or_are_too_few_leave_the_box():
     line = np.c_[np.linspace(-0.05, 0.05, 200), np.zeros(200), np.full(200, 0.035)]   # a ridge seen edge-on
     fit, info = fit_footprint(det, line)
     assert not info["fitted"] and "across" in info["reason"] and fit is det
+
+
+# --- bars (fit_bar): pens and screws lying on the table ---------------------------------------
+
+def _bar_points(c, length, diameter, yaw, rng, n=6000, noise=0.0007, head=None):
+    """Surface samples of a round bar lying on the table along ``yaw`` (centre c (x, y), table
+    frame, metres) that face the camera, with noise along the ray. ``head`` (diameter, length):
+    a screw's head at the +x end, the screw resting on its head and its tip."""
+    r = 0.5 * diameter
+    t = rng.uniform(-0.5, 0.5, n) * length
+    # a screw rests on its head and its tip: its axis rises from r at the tip to the head's radius
+    axis_z = r + (0.5 * head[0] - r) * (t / length + 0.5) if head else np.full(n, r)
+    rad = np.full(n, r)
+    if head:
+        on_head = t > 0.5 * length - head[1]
+        rad[on_head] = 0.5 * head[0]
+    th = rng.uniform(0, 2 * np.pi, n)
+    u, v = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    nrm = np.cos(th)[:, None] * v + np.sin(th)[:, None] * np.array([0, 0, 1.0])
+    P = np.c_[np.tile(c, (n, 1)), axis_z] + t[:, None] * u + rad[:, None] * nrm
+    ray = P - CAM
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    front = ((nrm * ray).sum(1) < -0.05) & (P[:, 2] > 0.0)
+    return P[front] + rng.normal(0, noise, (front.sum(), 1)) * ray[front]
+
+
+def _in_box(P, box, margin=0.005):
+    from goalgrasp_data.geometry.box3d import points_in_boxes
+
+    return P[points_in_boxes(P, [box.center], [box.size], [box.R], margin=margin)[:, 0]]
+
+
+def test_a_pen_boxed_short_and_across_itself_is_boxed_along_its_line():
+    """Seed 101 scene 8: a pen 0.150 x 0.011 m was boxed 0.148 x 0.053 m across itself (90
+    degrees off), its box holding a 5 cm piece of it; scene 36: one boxed 0.102 m of its 0.162.
+    The points in the box give the line, the scene's points along it give the length back; the
+    bar stands on the table, as high as its points and as wide as it is high."""
+    from goalgrasp_data.geometry.box_fit import fit_bar
+
+    rng = np.random.default_rng(11)
+    c, yaw, L, D = np.array([0.05, 0.10]), np.radians(30.0), 0.150, 0.012
+    pen = _bar_points(c, L, D, yaw, rng)
+    neighbour = _cuboid_points(c + [0.0, -0.09], [0.06, 0.04, 0.05], 0.3, rng)   # not on the line
+    scene = np.vstack([pen, neighbour])
+    across = canonical_yaw_box(np.r_[c + [0.004, -0.004], 0.007], [0.148, 0.053], 0.014, yaw + np.pi / 2)
+    pts = _in_box(scene, across)
+    fit, info = fit_bar(across, pts, scene, max_length=0.173, max_width=0.018)
+    assert info["fitted"], info
+    assert _yaw_err_deg(fit.yaw, yaw) < 1.0
+    assert abs(fit.size[0] - L) < 0.005 and info["grown_m"] > 0.08
+    assert abs(fit.size[1] - D) < 0.002 and abs(fit.size[2] - D) < 0.002
+    assert abs(fit.center[2] - 0.5 * fit.size[2]) < 1e-9                  # on the table
+    assert np.linalg.norm(fit.center[:2] - c) < 0.003
+    # without the scene's points the bar is only what its box held
+    short, info = fit_bar(across, pts)
+    assert info["fitted"] and short.size[0] < 0.07
+    # a second pen in line 2 cm past the tip is not part of this one
+    other = _bar_points(c + (0.5 * L + 0.02 + 0.07) * np.array([np.cos(yaw), np.sin(yaw)]), 0.14, D, yaw, rng)
+    fit2, info2 = fit_bar(across, pts, np.vstack([scene, other]), max_length=0.4, max_width=0.018)
+    assert info2["fitted"] and abs(fit2.size[0] - L) < 0.005
+
+
+def test_bar_fit_refuses_what_is_not_one_thin_line():
+    """A small box lying flat, two pieces of a pen with a 3 cm gap between them, a bar wider than
+    the class allows and a handful of points all keep the box they came with."""
+    from goalgrasp_data.geometry.box_fit import fit_bar
+
+    rng = np.random.default_rng(12)
+    c, yaw = np.array([0.0, 0.1]), np.radians(-20.0)
+    box = canonical_yaw_box(np.r_[c, 0.01], [0.12, 0.03], 0.02, yaw)
+    flat = _cuboid_points(c, [0.11, 0.089, 0.035], yaw, rng)
+    u = np.array([np.cos(yaw), np.sin(yaw)])
+    pieces = np.vstack([_bar_points(c - 0.035 * u, 0.04, 0.012, yaw, rng),
+                        _bar_points(c + 0.035 * u, 0.04, 0.012, yaw, rng)])
+    wide = _bar_points(c, 0.15, 0.03, yaw, rng)
+    for pts, kw, why in ((flat, {}, "near one line"), (pieces, {}, "of the line"), (wide, {"max_width": 0.018}, "wide"),
+                         (pieces[:20], {}, "points")):
+        out, info = fit_bar(box, pts, **kw)
+        assert not info["fitted"] and why in info["reason"], (why, info)
+        assert out is box

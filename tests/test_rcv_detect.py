@@ -532,3 +532,36 @@ def test_a_ring_standing_on_its_edge_gets_its_yaw_from_its_footprint(model):
     iou = box_iou_3d(([det.box_table.center], [det.box_table.size], [det.box_table.R]),
                      ([truth.center], [truth.size], [truth.R]))[0, 0]
     assert iou > 0.8, iou
+
+
+def test_a_screw_classed_as_a_small_box_is_voted_again_as_the_bar_it_is(model):
+    """Seed 101 scene 4: a screw lying on the table (0.100 m, head 0.020 m across) was boxed
+    0.110 x 0.054 x 0.030 m, 20 degrees off, and that size made its class a small box although its
+    views voted screw (top-5 M x beta 0 against 0.96 with its true box). Its points make a bar a
+    screw's size: voted again with the bar's size it is the screw, boxed along its line and as wide
+    as its head. A pen's box takes a lying cylinder's cross-section: within 1 mm of its axis,
+    though the camera sees only the near side of it."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.rcv.detect import Detection, fit_round_bodies
+    from tests.test_box_fit import _bar_points, _in_box
+
+    rng = np.random.default_rng(13)
+    votes = np.zeros(len(model.classes))
+    votes[model.classes.index("screw")], votes[model.classes.index("grapefruit")] = 0.83, 0.34
+    c, yaw = np.array([-0.031, 0.010]), np.radians(-69.3)
+    screw = _bar_points(c, 0.100, 0.012, yaw, rng, head=(0.020, 0.008))
+    det = canonical_yaw_box(np.r_[c + [0.011, 0.001], 0.015], [0.110, 0.054], 0.030, yaw + np.radians(19.6))
+    a = Detection("small_box", 0.11, np.zeros(4), det, _in_box(screw, det), votes=votes.copy())
+    pen_c, pen_yaw, D = np.array([0.06, 0.12]), np.radians(-34.6), 0.0113
+    pen = _bar_points(pen_c, 0.150, D, pen_yaw, rng)
+    pbox = canonical_yaw_box(np.r_[pen_c, 0.0065], [0.150, 0.012], 0.013, pen_yaw + np.radians(2.0))
+    pv = np.zeros(len(model.classes))
+    pv[model.classes.index("pen")] = 1.0
+    b = Detection("pen", 0.5, np.zeros(4), pbox, _in_box(pen, pbox), votes=pv)
+    fit_round_bodies([a, b], model)
+    assert a.category == "screw"
+    assert abs((np.degrees(a.box_table.yaw - yaw) + 90) % 180 - 90) < 1.5
+    assert abs(a.box_table.size[0] - 0.100) < 0.006 and abs(a.box_table.size[1] - 0.020) < 0.003
+    n = np.array([-np.sin(pen_yaw), np.cos(pen_yaw)])
+    assert abs((b.box_table.center[:2] - pen_c) @ n) < 0.001
+    assert abs(b.box_table.size[1] - D) < 0.001 and abs(b.box_table.center[2] - 0.5 * D) < 0.001

@@ -127,6 +127,9 @@ BAR_MIN_FILL = 0.8
 #: the width and the length are these percentiles of the band's points (depth noise at the edges)
 BAR_WIDTH_PERCENTILES = (0.5, 99.5)
 BAR_LENGTH_PERCENTILES = (0.5, 99.5)
+#: the top is this height percentile: a pen's 99.5th reads 3 mm above its 10 mm (the lying
+#: cylinder's fit then refuses the radius), a screw resting on its head and tip rises to it
+BAR_TOP_PERCENTILE = 98.0
 #: growing along the line with the scene's points: the line goes on while the next point is
 #: nearer than this gap, within the bar's width plus ``BAR_GROW_ACROSS_M`` either side and no
 #: higher than its top plus ``BAR_GROW_ABOVE_M``
@@ -163,7 +166,8 @@ def fit_bar(box: Box3D, points_table: np.ndarray, scene_points: np.ndarray | Non
     ``box`` and ``points_table`` (n, 3) in the table frame (z up, the table at z = 0), metres.
     The points above ``BAR_MIN_Z_M`` give the principal line in the table plane (twice: the second
     time from the band of ``BAR_BAND_M`` around the first line only); the band's percentiles give
-    the width and the length, its 98th height percentile the top; the box stands on the table.
+    the length and the width, its ``BAR_TOP_PERCENTILE`` height percentile the top, the width is
+    at least the top (a round bar lying on the table), and the box stands on the table.
     With ``scene_points`` (m, 3, table frame: every observed point above the table), each end then
     grows along the line over the scene's points within the bar's cross-section, gap by gap
     (``BAR_GROW_*``), up to ``max_length`` in all: a box the detector cut short of a pen reaches
@@ -192,7 +196,7 @@ def fit_bar(box: Box3D, points_table: np.ndarray, scene_points: np.ndarray | Non
     t, s, z = t[band], s[band], P[band, 2]
     lo_t, hi_t = np.percentile(t, BAR_LENGTH_PERCENTILES)
     lo_s, hi_s = np.percentile(s, BAR_WIDTH_PERCENTILES)
-    top = float(np.percentile(z, 98.0))
+    top = float(np.percentile(z, BAR_TOP_PERCENTILE))
     # a round bar lying on the table is as wide as it is high, and the camera sees only its near
     # side across: a screw's head 20 mm across reads 16 mm wide, never 20 mm high
     width = max(hi_s - lo_s, top)

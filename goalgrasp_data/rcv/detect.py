@@ -665,7 +665,10 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
     takes that class and the box. With ``scene`` and ``table_from_cam`` (4, 4) the bar grows along
     its line over the scene's points to its class's length (a pen boxed 0.10 m long of its 0.16 m),
     and the detection's points become the scene's points in the new box (5 mm margin, as
-    ``_lift_front_boxes`` takes them). Seed 101 (RCV-box top-5 M x beta): docs/rcv.md."""
+    ``_lift_front_boxes`` takes them); a round bar then takes a lying cylinder's cross-section
+    (``fit_round_box``, refused by a screw's head), and a hidden end grows by the class's length
+    (``complete_hidden``). Measured (docs/rcv.md, step 11 *Bars*): held-out objects >= 90 %
+    visible 0.727 -> 0.782 mean IoU (seed 999), 0.771 -> 0.802 (seed 996)."""
     from goalgrasp_data.geometry.box_fit import fit_bar
     from goalgrasp_data.geometry.round_fit import fit_round_box
 
@@ -698,6 +701,11 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
         # points lean to the camera's side, 1-2 mm off its axis; a screw's head makes the fit refuse
         cyl, cinfo = fit_round_box(fit, d.points_table, "cylinder")
         d.box_table = cyl if cinfo["fitted"] and cinfo.get("axis") == 0 else fit
+        if scene is not None:
+            # a bar cut by an occluder grows by its class's length where the camera cannot see,
+            # as the detector's amodal box had (a half-hidden screw: 0.056 m of its 0.097 seen)
+            mean = np.sort(np.exp(np.asarray(model.size_prior[d.category]["log_mean"], float)))[::-1]
+            d.box_table = complete_hidden(d.box_table, mean, scene, table_from_cam, order=[0, 1, 2])
 
 
 def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
@@ -732,7 +740,9 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
     generator. A box of a box class (``model.footprint_classes``) turns to the rectangle of its
     upper points (``geometry.box_fit.fit_footprint``) and then completes its hidden sides again
     with ``scene``; so does a ring standing on its edge before its ring fit (its yaw; seeds 101 /
-    202 / 303 RCV-box top-5 M x beta 0.592 / 0.603 / 0.613 -> 0.592 / 0.611 / 0.619)."""
+    202 / 303 RCV-box top-5 M x beta 0.592 / 0.603 / 0.613 -> 0.592 / 0.611 / 0.619). Tools
+    lying on the table are boxed along their line first (``fit_bars``; 0.592 / 0.610 / 0.619 ->
+    0.613 / 0.619 / 0.634)."""
     from goalgrasp_data.geometry.box_fit import fit_footprint
     from goalgrasp_data.geometry.round_fit import fit_round_box, round_axis
 
