@@ -565,3 +565,32 @@ def test_a_screw_classed_as_a_small_box_is_voted_again_as_the_bar_it_is(model):
     n = np.array([-np.sin(pen_yaw), np.cos(pen_yaw)])
     assert abs((b.box_table.center[:2] - pen_c) @ n) < 0.001
     assert abs(b.box_table.size[1] - D) < 0.001 and abs(b.box_table.center[2] - 0.5 * D) < 0.001
+
+
+def test_a_half_hidden_lying_can_boxed_as_a_cube_lies_along_its_ridge(model):
+    """Seed 303 scene 33: a small can lying on the table (0.099 m long, 0.063 m across), a third
+    of it hidden, was boxed 0.066 x 0.061 x 0.063 m at 55 degrees to its axis; a box that square
+    read as an upright can and kept its yaw (IoU 0.53, top-5 M x beta 0.29 against 0.85). A box
+    of an elongated class as high as the class's diameter lies; its ridge (the points near its
+    top) runs along its axis, and the lying fit along it brings the yaw back."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.rcv.detect import Detection, fit_round_bodies
+    from tests.test_box_fit import _bar_points
+
+    rng = np.random.default_rng(14)
+    c, yaw, L, D = np.array([-0.012, 0.017]), np.radians(-23.9), 0.099, 0.063
+    u = np.array([np.cos(yaw), np.sin(yaw)])
+    pts = _bar_points(c, L, D, yaw, rng, n=12000)
+    pts = pts[(pts[:, :2] - c) @ u < L / 2 - 0.033]                   # the far third hidden
+    seen_c = c - 0.0165 * u
+    box = canonical_yaw_box(np.r_[seen_c + [0.0, 0.003], 0.0315], [0.066, 0.061], 0.063, yaw + np.radians(54.8))
+    votes = np.zeros(len(model.classes))
+    votes[model.classes.index("small_cylinder")] = 1.0
+    d = Detection("small_cylinder", 0.02, np.zeros(4), box, pts, votes=votes)
+    fit_round_bodies([d], model)
+    b = d.box_table
+    along = b.yaw if b.size[0] >= b.size[1] else b.yaw + np.pi / 2
+    assert abs((np.degrees(along - yaw) + 90) % 180 - 90) < 3.0
+    n = np.array([-np.sin(yaw), np.cos(yaw)])
+    assert abs((b.center[:2] - c) @ n) < 0.003
+    assert abs(b.size[2] - D) < 0.004

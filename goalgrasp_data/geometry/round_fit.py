@@ -118,7 +118,7 @@ def _residuals(params: np.ndarray, q: np.ndarray, kind: str, half: np.ndarray, a
 
 
 def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 10,
-                  _axis: int | None = None) -> tuple[Box3D, dict]:
+                  _axis: int | None = None, lying: bool | None = None) -> tuple[Box3D, dict]:
     """The yaw box ``box`` (table frame, metres, resting on the table) moved and rescaled onto the
     round body its points ``points_table`` (n, 3) table frame show, or ``box`` itself where the fit
     is not trusted. ``kind``: ``ellipsoid`` (the ellipsoid inscribed in the box; its horizontal
@@ -127,7 +127,10 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
     side-wall points (not the top or bottom face); lying, its lateral centre and radius from the
     points off its end caps, the centre height following the radius so it stays on the table;
     a lying cylinder is fitted as a straight tube along each horizontal box axis, its axis's
-    direction fitted too (up to ``LYING_MAX_TURN_DEG``), and the fit nearer its points is kept.
+    direction fitted too (up to ``LYING_MAX_TURN_DEG``), and along its ridge's direction
+    (``ridge_yaw``), and the fit nearer its points is kept. ``lying`` (cylinders): True fits a
+    lying cylinder whatever the box's proportions (a half-hidden one boxed as a cube), False an
+    upright one; None decides by ``round_axis``.
 
     ``ring``: a cylinder fitted to the outer wall's points alone (``RING_OUTER_SHARE``).
     ``rim``: an open container, its rim's circle (the points within ``RIM_DEPTH_M`` of the highest)
@@ -149,10 +152,16 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         raise ValueError(f"kind must be one of {ROUND_KINDS}, got {kind!r}")
     if kind == "handle_rim":
         return _fit_handle_rim(box, points_table, iters)
-    if kind == "cylinder" and _axis is None and round_axis(box.size) != 2:
+    if kind == "cylinder" and _axis is None and (round_axis(box.size) != 2 if lying is None else lying):
         fits = [_fit_lying(box, points_table, a, iters) for a in (0, 1)]
+        yaw = ridge_yaw(points_table)
+        if yaw is not None:                           # and along its ridge, the box turned onto it
+            turned = canonical_yaw_box(box.center, [max(box.size[:2]), min(box.size[:2])], box.size[2], yaw)
+            fits.append(_fit_lying(turned, points_table, 0, iters))
         ok = [f for f in fits if f[1]["fitted"]]
-        return min(ok, key=lambda f: f[1]["rms_m"]) if ok else fits[int(round_axis(box.size))]
+        # none fits: the box as it came (the first two fits return it unturned), with the info of
+        # the axis its proportions suggest
+        return min(ok, key=lambda f: f[1]["rms_m"]) if ok else fits[min(int(round_axis(box.size)), 1)]
     ring = kind == "ring"
     if ring:                                          # a cylinder fitted to the outer wall alone
         kind = "cylinder"
@@ -295,6 +304,32 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         info["axis"] = int(abs(np.cos(out.yaw - along)) < np.cos(np.pi / 4))
         info["axis_turn_deg"] = float(np.degrees((yaw - box.yaw + np.pi / 2) % np.pi - np.pi / 2))
     return out, info
+
+
+#: a lying cylinder's ridge: its points within this of its top (metres) lie along its axis
+RIDGE_DEPTH_M = 0.003
+#: the ridge gives a direction where its footprint is at least this many times as long as wide
+RIDGE_MIN_RATIO = 1.8
+
+
+def ridge_yaw(points_table: np.ndarray) -> float | None:
+    """The yaw (radians about table +z) of the ridge of a body lying on the table: the principal
+    axis in the table plane of its points (n, 3, table frame, metres) within ``RIDGE_DEPTH_M`` of
+    the highest (99th percentile). A lying cylinder's ridge runs along its axis however much of
+    its length is hidden or its footprint looks square. None where the ridge has fewer than
+    ``MIN_POINTS`` points or is not ``RIDGE_MIN_RATIO`` times as long as wide."""
+    P = np.asarray(points_table, float).reshape(-1, 3)
+    if len(P) < MIN_POINTS:
+        return None
+    top = np.percentile(P[:, 2], 99)
+    q = P[np.abs(P[:, 2] - top) <= RIDGE_DEPTH_M, :2]
+    if len(q) < MIN_POINTS:
+        return None
+    q = q - q.mean(axis=0)
+    w, v = np.linalg.eigh(q.T @ q)
+    if w[1] < RIDGE_MIN_RATIO ** 2 * max(w[0], 1e-12):
+        return None
+    return float(np.arctan2(v[1, 1], v[0, 1]))
 
 
 def _fit_lying(box: Box3D, points_table: np.ndarray, axis: int, iters: int, passes: int = 3) -> tuple[Box3D, dict]:

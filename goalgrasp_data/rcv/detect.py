@@ -764,8 +764,16 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
             # a ring standing on its edge: its upper points' rectangle gives the yaw the ring fit
             # keeps, and its axis stays the thinner horizontal side (a cut footprint can look round)
             d.box_table, axis = fit_footprint(d.box_table, d.points_table)[0], 1
+        lying = None
+        if kind == "cylinder" and d.category in model.size_prior:
+            # an elongated class's box as high as the class's diameter lies, however square its
+            # footprint looks (a small can half hidden, boxed 0.066 x 0.061 of its 0.099 x 0.063)
+            mean = np.sort(np.exp(np.asarray(model.size_prior[d.category]["log_mean"], float)))[::-1]
+            h = d.box_table.size[2]
+            if mean[0] >= LYING_ELONGATED * mean[1] and abs(h - mean[1]) < abs(h - mean[0]):
+                lying = True
         if kind:
-            d.box_table, info = fit_round_box(d.box_table, d.points_table, kind, _axis=axis)
+            d.box_table, info = fit_round_box(d.box_table, d.points_table, kind, _axis=axis, lying=lying)
             prior = model.size_prior.get(d.category) if scene is not None else None
             if info.get("axis") is not None and prior is not None:
                 mean = np.sort(np.exp(np.asarray(prior["log_mean"], float)))[::-1]
