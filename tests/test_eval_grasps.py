@@ -99,3 +99,62 @@ def test_cli_eval_grasps(scene_dirs, tmp_path):
     data = json.loads(out.read_text())
     assert data["summary"]["scenes"] == 3 and data["summary"]["boxes"] == "visible"
     assert len(data["objects"]) >= 3 and TOP_K == 5
+
+
+def test_a_scene_whose_grasps_fail_counts_zero_and_the_run_goes_on(scene_dirs, tmp_path, monkeypatch):
+    """One scene's grasps raise (an error in our pipeline; a peer's unreadable grasp file) and
+    another's ground truth is unreadable (a mesh gone): the run scores the rest, the first
+    scene's objects count 0 in the average (a detector that fails on hard scenes must not gain),
+    the second is listed as not scored, and the exit code says the run is partial (3)."""
+    import shutil
+
+    import goalgrasp_data.grasp.evaluate as ev
+
+    root = tmp_path / "scenes"
+    for d in scene_dirs:
+        shutil.copytree(d, root / d.name)
+    dirs = sorted(root.glob("scene_*"))
+    bad_scene, gone_mesh = dirs[0].name, dirs[2]
+    mesh = next(p for p in gone_mesh.rglob("*") if p.suffix in (".obj", ".ply", ".stl", ".glb"))
+    mesh.unlink()
+    real = ev.scene_grasps
+
+    def crashes_on_one(objects, *a, **k):                           # a fault in our own pipeline
+        if crashes_on_one.scene == bad_scene:
+            raise IndexError("index 2 is out of bounds for axis 0 with size 2")
+        return real(objects, *a, **k)
+
+    real_objects = ev.objects_from_scene
+
+    def objects(scene, *a, **k):
+        crashes_on_one.scene = scene.name
+        return real_objects(scene, *a, **k)
+
+    monkeypatch.setattr(ev, "scene_grasps", crashes_on_one)
+    monkeypatch.setattr(ev, "objects_from_scene", objects)
+    out = tmp_path / "eval.json"
+    res = CliRunner().invoke(main, ["eval-grasps", str(root), "--boxes", "gt", "--out", str(out), "-q"])
+    assert res.exit_code == 3, res.output
+    data = json.loads(out.read_text())
+    s = data["summary"]
+    assert list(s["failed"]) == [gone_mesh.name] and "mesh file is missing" in s["failed"][gone_mesh.name]
+    assert list(s["grasp_errors"]) == [bad_scene] and s["grasp_errors"][bad_scene].startswith("IndexError")
+    assert s["scenes"] == 2
+    n_bad = len(read_capture(dirs[0]).gt.objects)
+    bad = [r for r in data["objects"] if r["scene"] == bad_scene]
+    good = [r for r in data["objects"] if r["scene"] == dirs[1].name]
+    assert len(bad) == n_bad and all(r["top5_m_beta"] == 0 and r["candidates"] == 0 for r in bad)
+    assert any(r["top5_m_beta"] > 0 for r in good)
+    assert s["overall"]["objects"] == n_bad + len(good)
+    assert s["overall"]["top5_m_beta"] == pytest.approx(np.mean([r["top5_m_beta"] for r in bad + good]))
+    assert "its objects count 0" in res.output and "not scored" in res.output
+
+
+def test_an_unreadable_peer_grasp_file_counts_zero(scene_dirs, catalogue, tmp_path):
+    gripper, cfg = load_grasp_config()
+    f = tmp_path / f"{scene_dirs[0].name}.npy"
+    np.save(f, np.zeros((4, 12)))                                  # not GraspNet's (n, 17)
+    recs, extra = evaluate_scene(scene_dirs[0], catalogue, gripper, cfg, "gt", f)
+    assert "(n, 17)" in extra["grasp_error"] and not extra["missing_file"]
+    assert recs and all(r.top5_m_beta == 0 and r.candidates == 0 for r in recs)
+    assert aggregate(recs, [extra])["grasp_errors"] == {read_capture(scene_dirs[0]).name: extra["grasp_error"]}

@@ -146,7 +146,10 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
 
     Top-5 grasps per object, mean of M x beta, with beta the analytic success on the true meshes
     (collision-free, two-sided contact, force closure at mu = 0.4). Split single / multi /
-    occluded; success shares per shape class and category. Exit 3 when some scenes failed.
+    occluded; success shares per shape class and category. A scene whose grasps fail (our
+    pipeline raises, or a --grasps file is missing or unreadable) counts 0 for all its objects.
+    Exit 3 when some scenes could not be scored or their grasps failed (a missing --grasps file
+    alone is listed, exit 0).
 
     \b
     Example:
@@ -181,8 +184,8 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
             r, e = evaluate_scene(d, catalogue, gripper, cfg, boxes, ext, model=model)
             records += r
             extras.append(e)
-        except (GGDataError, ValueError) as err:
-            failed[d.name] = str(err)
+        except Exception as err:  # noqa: BLE001 - a scene whose ground truth cannot be read: the rest goes on
+            failed[d.name] = str(err) if isinstance(err, (GGDataError, ValueError)) else f"{type(err).__name__}: {err}"
     summary = aggregate(records, extras)
     summary.update(scenes=len(dirs) - len(failed), failed=failed, boxes=boxes if not grasps_dir else "external")
     if out:
@@ -200,13 +203,15 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
     echo("success share of surviving grasps per shape class: " + ", ".join(
         f"{k} {v['success_share']:.2f}" for k, v in summary["per_shape_class"].items()))
     for name, why in failed.items():
-        Echo.err(f"{name} failed: {why}")
+        Echo.err(f"{name} failed (ground truth unreadable, not scored): {why}")
+    for name, why in summary["grasp_errors"].items():
+        Echo.err(f"{name}: no grasps ({why}); its objects count 0")
     if summary["missing_grasp_files"]:
         Echo.err(f"{len(summary['missing_grasp_files'])} scenes have no grasp file in {grasps_dir} and count 0 "
                  f"for all their objects: {', '.join(summary['missing_grasp_files'])}")
     for name, off in summary["origin_offsets_m"].items():
         Echo.err(f"{name}: most grasps meet no object, but would {off * 100:.0f} cm further along the approach: "
                  "grasp origins must be the grasp point (GraspNet convention), not a hand-base or flange frame")
-    if failed:
+    if failed or summary["grasp_errors"]:
         raise SystemExit(EXIT_PARTIAL)
 

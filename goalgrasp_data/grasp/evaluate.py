@@ -167,42 +167,67 @@ def origin_offset(grasps_cam: GraspSet, scene, table_from_cam, gripper=None, max
     return best if best is not None and best_share >= 0.5 else None
 
 
+def _our_grasps(scene, source, model, catalogue, gripper, cfg, seed):
+    """Our labels for ``scene`` from box source ``source``: the grasps (camera frame, metres),
+    which of them to score (they survive every filter and, for RCV's boxes, touch a ground-truth
+    object) and ``table_from_cam`` (4, 4) the boxes were made in."""
+    objects, table_from_cam, _ = objects_from_scene(scene, source, model)
+    obs = None
+    if cfg.observed_filters:
+        from goalgrasp_data.grasp.observed import observation_from_scene
+
+        obs = observation_from_scene(scene, table_from_cam)
+    g = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, observation=obs).grasps
+    keep = g.extra["filter_bits"] == 0
+    if source == "rcv":                           # detections carry their own ids: assign to gt
+        g.extra["object_id"] = assign_to_objects(g, scene, table_from_cam, gripper=gripper)
+        keep &= g.extra["object_id"] > 0
+    return g, keep, table_from_cam
+
+
 def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt", external: Path | None = None,
                    seed: int = 0, model=None) -> tuple[list[ObjectRecord], dict]:
     """Records per object of one synthetic scene, plus counts of unassigned external grasps.
-    ``model``: the ``RCVModel`` for ``source`` rcv (None: the shipped one, loaded here)."""
+    ``model``: the ``RCVModel`` for ``source`` rcv (None: the shipped one, loaded here).
+
+    The ground truth (capture, ``gt.json``, meshes) is read first; where it cannot be, the scene
+    cannot be scored and the error propagates. Where the grasps cannot be had (our pipeline raises
+    on the scene, or an external grasp file is missing or unreadable), every object of the scene
+    counts 0 and ``extra`` says why (``grasp_error``, ``missing_file``): a detector that fails on
+    the hard scenes does not gain by dropping them from the average."""
     from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.scene.points import table_from_cam_of
 
     scene = read_capture(scene_dir)
-    objects, table_from_cam, skipped = objects_from_scene(scene, source, model)
+    if scene.gt is None:
+        raise CaptureError(Path(scene_dir) / "gt.json", "the evaluation needs the ground truth of a synthetic scene")
     meshes = load_scene_meshes(scene_dir, scene)
     index_of = {o.object_id: i for i, o in enumerate(scene.gt.objects)}
+    extra = {"unassigned": 0, "external": 0, "missing_file": False, "origin_offset_m": None, "scene": scene.name,
+             "grasp_error": None}
+    table_from_cam = table_from_cam_of(scene)         # table frame, metres: the scene's own plane
+    try:
+        if external is None:
+            g, keep, table_from_cam = _our_grasps(scene, source, model, catalogue, gripper, cfg, seed)
+        else:
+            if Path(external).is_file():
+                g = read_external_grasps(external)
+            else:                                 # a detector that wrote nothing scores 0 here
+                g = GraspSet.empty("cam")
+                g.extra["score"] = np.zeros(0)
+                extra["missing_file"] = True
+            oid = assign_to_objects(g, scene, table_from_cam, gripper=gripper)
+            g.extra["object_id"] = oid
+            extra.update(unassigned=int((oid == 0).sum()), external=len(g),
+                         origin_offset_m=origin_offset(g, scene, table_from_cam, gripper))
+            keep = oid > 0
+    except Exception as err:  # noqa: BLE001 - whatever made the grasps fail, the scene scores 0, said
+        extra["grasp_error"] = f"{type(err).__name__}: {err}"
+        g = GraspSet.empty("cam")
+        g.extra["score"] = np.zeros(0)
+        g.extra["object_id"] = np.zeros(0, int)
+        keep = np.zeros(0, bool)
     cam_from_table = invert_rigid(table_from_cam)
-    extra = {"unassigned": 0, "external": 0, "missing_file": False, "origin_offset_m": None, "scene": scene.name}
-    if external is None:
-        obs = None
-        if cfg.observed_filters:
-            from goalgrasp_data.grasp.observed import observation_from_scene
-
-            obs = observation_from_scene(scene, table_from_cam)
-        res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, observation=obs)
-        g = res.grasps
-        keep = g.extra["filter_bits"] == 0
-        if source == "rcv":                       # detections carry their own ids: assign to gt
-            g.extra["object_id"] = assign_to_objects(g, scene, table_from_cam, gripper=gripper)
-            keep &= g.extra["object_id"] > 0
-    else:
-        if Path(external).is_file():
-            g = read_external_grasps(external)
-        else:                                     # a detector that wrote nothing scores 0 here
-            g = GraspSet.empty("cam")
-            g.extra["score"] = np.zeros(0)
-            extra["missing_file"] = True
-        oid = assign_to_objects(g, scene, table_from_cam, gripper=gripper)
-        g.extra["object_id"] = oid
-        extra.update(unassigned=int((oid == 0).sum()), external=len(g),
-                     origin_offset_m=origin_offset(g, scene, table_from_cam, gripper))
-        keep = oid > 0
     g_ok = g.select(np.flatnonzero(keep))
     oid = g_ok.extra["object_id"]
     # Eq. 6 on the ground-truth box of the assigned object, for every grasp
@@ -270,6 +295,9 @@ def aggregate(records: list[ObjectRecord], extras: list[dict]) -> dict:
         # protocol rules (docs/eval_grasps.md): a scene without a grasp file counts 0 for all its
         # objects and is listed; origins that look offset along the approach are listed too
         "missing_grasp_files": sorted(e.get("scene", "") for e in extras if e.get("missing_file")),
+        # scenes whose grasps could not be had (our pipeline or an external file failed on them):
+        # their objects count 0 in every figure above
+        "grasp_errors": {e.get("scene", ""): e["grasp_error"] for e in extras if e.get("grasp_error")},
         "origin_offsets_m": {e.get("scene", ""): e["origin_offset_m"] for e in extras
                              if e.get("origin_offset_m") is not None},
         "paper_table_1": {"mean": 0.856, "single": 0.857, "multi": 0.866, "occluded": 0.846},
