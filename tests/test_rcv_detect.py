@@ -594,3 +594,59 @@ def test_a_half_hidden_lying_can_boxed_as_a_cube_lies_along_its_ridge(model):
     n = np.array([-np.sin(yaw), np.cos(yaw)])
     assert abs((b.center[:2] - c) @ n) < 0.003
     assert abs(b.size[2] - D) < 0.004
+
+
+def test_a_box_floating_over_hidden_space_reaches_down_to_the_table(model, catalogue):
+    """``ground_hidden_bottoms``: the ground-truth boxes of half-hidden objects cut to their upper
+    half (what a side view sees above a nearer object) reach down to the table again, and a
+    ring's top arc boxed flat is voted a ring once it stands; a gap the camera sees through (the
+    depth image pushed far away) or one another box fills (a support) stays as it is."""
+    import copy
+    import dataclasses
+
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.rcv.detect import Detection, class_scores, ground_hidden_bottoms
+
+    def cut(b, keep):
+        top = b.center[2] + 0.5 * b.size[2]
+        h = keep * b.size[2]
+        return canonical_yaw_box(np.r_[b.center[:2], top - 0.5 * h], b.size[:2], h, b.yaw)
+
+    grounded = stayed_far = stayed_support = n = 0
+    for i in range(10):
+        scene, _ = make_scene(catalogue, SynthConfig(), seed=4244, index=i, mix="occluded")
+        T = scene.camera.table_from_cam
+        far = dataclasses.replace(scene, depth=np.full_like(scene.depth, 50.0))
+        for o in scene.gt.objects:
+            if o.visible_fraction > 0.8 or o.box_table.size[2] < 0.05:
+                continue
+            n += 1
+            dets = [Detection(o.category, 0.9, np.zeros(4), cut(o.box_table, 0.5))]
+            ground_hidden_bottoms(dets, model, scene, T)
+            b = dets[0].box_table
+            if abs(b.center[2] - 0.5 * b.size[2]) < 1e-9:
+                grounded += 1
+                np.testing.assert_allclose(b.center[:2], o.box_table.center[:2], atol=1e-12)
+                np.testing.assert_allclose(b.size, o.box_table.size, atol=1e-9)    # top, footprint kept
+            dets = [Detection(o.category, 0.9, np.zeros(4), cut(o.box_table, 0.5))]
+            ground_hidden_bottoms(dets, model, far, T)
+            stayed_far += dets[0].box_table.center[2] - 0.5 * dets[0].box_table.size[2] > 0.01
+            support = canonical_yaw_box(np.r_[o.box_table.center[:2], 0.1 * o.box_table.size[2]],
+                                        o.box_table.size[:2] * 1.2, 0.2 * o.box_table.size[2], o.box_table.yaw)
+            dets = [Detection(o.category, 0.9, np.zeros(4), cut(o.box_table, 0.5)),
+                    Detection("large_box", 0.5, np.zeros(4), support)]
+            ground_hidden_bottoms(dets, model, scene, T)
+            stayed_support += dets[0].box_table.center[2] - 0.5 * dets[0].box_table.size[2] > 0.01
+    assert n >= 5
+    assert grounded == n
+    assert stayed_far == n and stayed_support == n
+    # a roll of tape standing on its edge, seen only above a box in front: its top arc
+    tape = canonical_yaw_box(np.array([0.0, 0.0, 0.092]), np.array([0.106, 0.053]), 0.03, 0.3)
+    votes = np.full(len(model.classes), 0.5)
+    flat = model.classes[int(np.argmax(class_scores(votes, tape.size, model.size_prior, model.classes)))]
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=4244, index=0, mix="occluded")
+    near = dataclasses.replace(scene, depth=np.full_like(scene.depth, 0.05))   # everything hides it
+    d = Detection(flat, 0.9, np.zeros(4), copy.deepcopy(tape), votes=votes)
+    ground_hidden_bottoms([d], model, near, scene.camera.table_from_cam)
+    assert flat != "tape" and d.category == "tape"
+    assert d.box_table.size[2] == pytest.approx(0.107)

@@ -17,7 +17,9 @@ box (``suppress_duplicates``); so do, on the final boxes, those whose points lie
 confident boxes (``suppress_explained``).
 5. Amodal completion (ours, ``complete_hidden``): a box short of its class's mean size grows
    towards it on a face the camera cannot see past (the slab behind a nearer surface), so a
-   partly hidden object's box reaches behind its occluder.
+   partly hidden object's box reaches behind its occluder. Before it, a box floating over hidden
+   space reaches down to the table (``ground_hidden_bottoms``: the side view saw only what stood
+   above a nearer object).
 Outputs per object: Box3D in the table frame and in the camera frame,
 class (the one with the most confidence summed over the front view, the crop classifier and every
 level's top and side views, weighed by how the box's size fits each class), confidence
@@ -487,8 +489,6 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
     box axes from the one that should be longest to the shortest, where the box's own sizes do not
     tell (a lying can fitted along an axis as short as its diameter); default by size."""
     from goalgrasp_data.geometry.box3d import canonical_yaw_box
-    from goalgrasp_data.geometry.pointcloud import project_points
-    from goalgrasp_data.geometry.transforms import transform_points
 
     size = np.asarray(box.size, float)
     rank = np.argsort(-size, kind="stable") if order is None else np.asarray(order, int)   # longest first
@@ -499,7 +499,6 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
     todo = [a for a in (0, 1) if size[a] < COMPLETE_SHORT * target[a] and grow[a] > 0.005]
     if not todo:
         return box
-    H, W = scene.depth.shape[:2]
     g = np.linspace(0.15, 0.85, 3)
     t, u, w = (x.ravel() for x in np.meshgrid(g, g, g, indexing="ij"))
     faces = [(a, sign) for a in todo for sign in (-1.0, 1.0)]             # at most 4 faces
@@ -508,17 +507,8 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
         loc[f, :, a] = sign * (0.5 * size[a] + t * grow[a])
         loc[f, :, 1 - a] = (u - 0.5) * size[1 - a]
         loc[f, :, 2] = (w - 0.5) * size[2]
-    pts_cam = transform_points(invert_rigid(table_from_cam), box.center + loc.reshape(-1, 3) @ box.R.T)
-    uv, z = project_points(pts_cam, scene.camera.K)
-    px = np.round(np.nan_to_num(uv, nan=-1.0)).astype(int)
-    seen = np.isfinite(uv).all(1) & (z > 0)
-    inside = seen & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
-    d = np.zeros(len(z))
-    d[inside] = scene.depth[px[inside, 1], px[inside, 0]]
-    behind = ((d <= 0) | ~np.isfinite(d) | (d < z - COMPLETE_DEPTH_M)) & seen
-    n_seen = seen.reshape(len(faces), -1).sum(1)
-    share = behind.reshape(len(faces), -1).sum(1) / np.maximum(n_seen, 1)
-    hidden = dict(zip(faces, (n_seen > 0) & (share >= COMPLETE_HIDDEN_SHARE), strict=True))
+    share = _hidden_share(box.center + loc @ box.R.T, scene, table_from_cam)
+    hidden = dict(zip(faces, share >= COMPLETE_HIDDEN_SHARE, strict=True))
     lo, hi = -0.5 * size, 0.5 * size
     for a in todo:
         part = 0.5 if hidden[(a, -1.0)] and hidden[(a, 1.0)] else 1.0
@@ -527,6 +517,76 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
     center = box.center + box.R @ (0.5 * (lo + hi))         # only x, y move: z and height stand
     size = hi - lo
     return canonical_yaw_box(center, size[:2], size[2], box.yaw)
+
+
+#: a lifted box whose bottom is this far above the table (metres) may stand on hidden ground
+GROUND_MIN_GAP_M = 0.015
+#: share of the gap's samples that must lie behind a nearer surface: lower than
+#: ``COMPLETE_HIDDEN_SHARE``, as the object's own front face hides its body only ``COMPLETE_DEPTH_M``
+#: behind it (the gap under a half-hidden box's cut top half: 0.63-1.0 of its samples behind,
+#: tests/test_rcv_detect.py; a gap over the seen table: none)
+GROUND_HIDDEN_SHARE = 0.6
+
+
+def _hidden_share(samples_table: np.ndarray, scene, table_from_cam: np.ndarray) -> np.ndarray:
+    """Per row of ``samples_table`` (f, s, 3) (table frame, metres): the share of its samples in
+    front of which the depth image shows a nearer surface by ``COMPLETE_DEPTH_M`` (or no depth),
+    among those the camera's image holds; 0 where none projects in front of the camera."""
+    from goalgrasp_data.geometry.pointcloud import project_points
+    from goalgrasp_data.geometry.transforms import transform_points
+
+    f = samples_table.shape[0]
+    H, W = scene.depth.shape[:2]
+    pts_cam = transform_points(invert_rigid(table_from_cam), samples_table.reshape(-1, 3))
+    uv, z = project_points(pts_cam, scene.camera.K)
+    px = np.round(np.nan_to_num(uv, nan=-1.0)).astype(int)
+    seen = np.isfinite(uv).all(1) & (z > 0)
+    inside = seen & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+    d = np.zeros(len(z))
+    d[inside] = scene.depth[px[inside, 1], px[inside, 0]]
+    behind = ((d <= 0) | ~np.isfinite(d) | (d < z - COMPLETE_DEPTH_M)) & seen
+    return behind.reshape(f, -1).sum(1) / np.maximum(seen.reshape(f, -1).sum(1), 1)
+
+
+def ground_hidden_bottoms(dets: list[Detection], model: RCVModel, scene, table_from_cam: np.ndarray) -> None:
+    """Lower to the table (in place) the bottom of a lifted box (table frame, metres) that floats
+    more than ``GROUND_MIN_GAP_M`` above it over space the camera cannot see: the side view saw
+    only what stood above a nearer object (a roll of tape behind a box, boxed as its top arc; a
+    tall can whose foot is hidden). The gap under the box is sampled (3 x 3 x 3 over its
+    footprint and height); where at least ``GROUND_HIDDEN_SHARE`` of the samples lie behind a
+    nearer surface and none lies inside another lifted box (a support: a stacked object, a bin
+    around it), the box reaches down to the table and its class is voted again with the new size
+    (``class_scores``). A gap the camera sees through (the table beyond it) stays: something the
+    boxes do not hold carries the object. Vectorised over the boxes (one projection)."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box, stack_boxes
+
+    live = [d for d in dets if d.box_table is not None]
+    if not live:
+        return
+    bottom = np.array([d.box_table.center[2] - 0.5 * d.box_table.size[2] for d in live])
+    todo = np.flatnonzero(bottom > GROUND_MIN_GAP_M)
+    if not len(todo):
+        return
+    g = np.linspace(0.15, 0.85, 3)
+    u, v, t = (x.ravel() for x in np.meshgrid(g, g, g, indexing="ij"))
+    c, sz, R = stack_boxes([d.box_table for d in live])
+    loc = np.zeros((len(todo), u.size, 3))                    # box frame, metres
+    loc[:, :, 0] = (u - 0.5) * sz[todo, 0:1]
+    loc[:, :, 1] = (v - 0.5) * sz[todo, 1:2]
+    samples = c[todo, None, :] + np.einsum("kij,ksj->ksi", R[todo], loc)
+    samples[:, :, 2] = t * bottom[todo, None]                 # between the table and the bottom
+    share = _hidden_share(samples, scene, table_from_cam)
+    occupied = points_in_boxes(samples.reshape(-1, 3), c, sz, R).reshape(len(todo), u.size, len(live))
+    occupied[np.arange(len(todo)), :, todo] = False           # its own box does not reach there
+    ground = (share >= GROUND_HIDDEN_SHARE) & ~occupied.any(axis=(1, 2))
+    for i in todo[ground]:
+        d = live[i]
+        b = d.box_table
+        top = b.center[2] + 0.5 * b.size[2]
+        d.box_table = canonical_yaw_box(np.array([b.center[0], b.center[1], 0.5 * top]), b.size[:2], top, b.yaw)
+        if d.votes is not None and model.size_prior:
+            d.category = model.classes[int(np.argmax(class_scores(d.votes, d.box_table.size, model.size_prior,
+                                                                  model.classes)))]
 
 
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
@@ -556,6 +616,7 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         dets += extra
     dets = suppress_duplicates(dets)
     if complete:
+        ground_hidden_bottoms(dets, model, scene, table_from_cam)
         for d in dets:
             if d.box_table is not None and d.category in model.size_prior:
                 d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
@@ -847,6 +908,7 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
                                None if probs is None else probs[idx])
     lifted = suppress_duplicates(lifted)
     if complete:
+        ground_hidden_bottoms(lifted, model, scene, table_from_cam)
         for d in lifted:
             if d.box_table is not None and d.category in model.size_prior:
                 d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
