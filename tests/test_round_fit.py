@@ -127,7 +127,9 @@ def test_lying_cylinder_boxed_short_and_turned_gets_its_axis_back():
     assert abs(d @ lat) < 0.002                                   # across the axis it sits on the body
 
 
-def test_rim_places_an_open_bowl_and_keeps_its_size():
+def test_rim_places_an_open_bowl_and_takes_its_outer_diameter():
+    """A bowl boxed 4 mm narrow and 5 mm off: the rim's circle places it and its rim points'
+    ``RIM_OUTER_PCT`` percentile gives the outer diameter; the height stands."""
     rng = np.random.default_rng(4)
     c, R, h = np.array([0.01, 0.0]), 0.08, 0.05
     phi = rng.uniform(0, 2 * np.pi, 4000)
@@ -139,7 +141,8 @@ def test_rim_places_an_open_bowl_and_keeps_its_size():
     out, info = fit_round_box(box, np.vstack([rim, inside]), "rim")
     assert info["fitted"], info["reason"]
     assert np.linalg.norm(out.center[:2] - c) < 0.001
-    assert np.allclose(out.size, box.size)
+    assert out.size[:2] == pytest.approx([2 * R, 2 * R], abs=0.0015)
+    assert info["diameter_m"] == pytest.approx(2 * R, abs=0.0015) and out.size[2] == box.size[2]
 
 
 def test_a_box_shaped_body_or_too_few_points_leave_the_box():
@@ -174,7 +177,14 @@ def test_handle_rim_moves_a_mug_box_onto_its_body():
     out, info = fit_round_box(box, np.vstack([rim, hand, wall]), "handle_rim")
     assert info["fitted"], info["reason"]
     assert np.linalg.norm(out.center[:2] - true_centre[:2]) < 0.0015
-    assert np.allclose(out.size, box.size)
+    assert np.allclose(out.size, box.size, atol=0.0015)
+    # boxed 4 mm narrow (its body 76 mm of 80, what made grasps across it open 79 mm and touch
+    # it): the body's width comes from its rim, and the handle's reach stands
+    narrow = canonical_yaw_box(box.center, [L - 0.004, 2 * R - 0.004], h, 0.0)
+    out_n, info_n = fit_round_box(narrow, np.vstack([rim, hand, wall]), "handle_rim")
+    assert info_n["fitted"], info_n["reason"]
+    assert out_n.size[1] == pytest.approx(2 * R, abs=0.0015)
+    assert out_n.size[0] - out_n.size[1] == pytest.approx(narrow.size[0] - narrow.size[1], abs=1e-9)
     # with the handle to the -x side the body is at the other end: the same box turned half a turn
     flip = canonical_yaw_box(2 * np.array([c[0], c[1], 0]) - true_centre * [1, 1, -1] + [0.004, -0.004, 0.0],
                              [L, 2 * R], h, 0.0)

@@ -42,6 +42,14 @@ PROFILE_BIN_M = 0.01
 PROFILE_MIN_SHARE = 0.08
 #: an open container's rim: the points this far below the highest ones (metres) are its rim
 RIM_DEPTH_M = 0.008
+#: an open container's outer diameter: this percentile of its rim points' distances from the
+#: fitted axis, twice (the circle through the rim's points runs mid-wall, 5-6 mm inside the outer
+#: wall of the catalogue's mugs and bowls). Measured on the RCV boxes of 26 mugs and 23 bowls
+#: (seeds 101 / 202 / 303): outer diameter error median 0.3 / 0.2 mm, at most 1.2 / 1.4 mm,
+#: against 1.9 / 2.6 mm, at most 8.7 / 20.4 mm, for the lifted box
+RIM_OUTER_PCT = 94.0
+#: rim points farther than this share of the box's radius from the fitted axis are not the rim's
+RIM_NEAR_SHARE = 1.2
 #: fewer surface points than this leave the box as it is
 MIN_POINTS = 40
 #: more points than this are thinned to every k-th (a fit from 1500 depth points is as good as
@@ -134,7 +142,9 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
 
     ``ring``: a cylinder fitted to the outer wall's points alone (``RING_OUTER_SHARE``).
     ``rim``: an open container, its rim's circle (the points within ``RIM_DEPTH_M`` of the highest)
-    places the box, whose size stands. ``handle_rim``: the same for a container with a handle
+    places the box, and the ``RIM_OUTER_PCT`` percentile of those points' distances from its axis
+    gives the box's width (the outer diameter; ``info["diameter_m"]``), where it is within
+    ``SCALE_RANGE`` of the box's; the height stands. ``handle_rim``: the same for a container with a handle
     along the box's x axis (a mug: the body of diameter ``size[1]`` at one end, the handle
     beyond it): the rim is fitted from each end's body position, the end whose circle holds more
     points is the body's, and the box moves so that its body sits on that circle.
@@ -286,8 +296,14 @@ def fit_round_box(box: Box3D, points_table: np.ndarray, kind: str, iters: int = 
         loc[lat] = 0.5 * (lo_l + hi_l)
         size[lat] = hi_l - lo_l
         size[2] = 2 * r
-    elif kind == "rim":                               # the rim places the body; its size stands
+    elif kind == "rim":                               # the rim places the body and gives its width
         loc[:2] = x[:2]
+        dist = np.hypot(q[:, 0] - x[0], q[:, 1] - x[1])
+        dist = dist[dist < RIM_NEAR_SHARE * r0]        # not a handle's or a neighbour's points
+        diameter = 2.0 * float(np.percentile(dist, RIM_OUTER_PCT)) if len(dist) >= MIN_POINTS else 0.0
+        if SCALE_RANGE[0] <= diameter / (2 * r0) <= SCALE_RANGE[1]:
+            size[:2] = diameter
+            info["diameter_m"] = diameter
     elif axis == 2:
         loc[:2] = x[:2]
         size[:2] = 2 * x[2] * r0
@@ -370,4 +386,8 @@ def _fit_handle_rim(box: Box3D, points_table: np.ndarray, iters: int) -> tuple[B
     if best is None:
         info["reason"] = f"no end of the box holds a rim ({info['reason']})"
         return box, info
-    return canonical_yaw_box(box.center + best[1]["shift_m"], box.size[:2], box.size[2], box.yaw), best[1]
+    size = np.asarray(box.size, float).copy()
+    if "diameter_m" in best[1]:                     # the body's width from its rim; the handle stands
+        grow = best[1]["diameter_m"] - size[1]
+        size[:2] = size[0] + grow, best[1]["diameter_m"]
+    return canonical_yaw_box(box.center + best[1]["shift_m"], size[:2], box.size[2], box.yaw), best[1]
