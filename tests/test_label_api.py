@@ -561,10 +561,29 @@ def test_suggestions_take_a_score_threshold(client):
     hi = client.post("/api/captures/scene_000000/suggest", json={"min_score": 0.6}).json()
     assert lo["suggestions"] and all(s["score"] >= 0.6 for s in hi["suggestions"])
     assert len(hi["suggestions"]) < len(lo["suggestions"])
-    assert any(s["score"] < 0.1 for s in lo["suggestions"])            # the point proposals, at 0.02
     assert client.post("/api/captures/scene_000000/suggest", json={"min_score": 2}).status_code == 422
     st = client.get("/api/model").json()
     assert st["phase"] == "ready" and st["load_s"] > 0
+
+
+def test_suggestions_at_the_lowest_threshold_hold_the_point_proposals(caps):
+    """An object the front detector cannot see (its pixels painted the table's colour, its
+    depth kept) is suggested from its points below the proposals' confidence, and not above it."""
+    import dataclasses
+
+    from goalgrasp_data.rcv.detect import PROPOSAL_CONF
+    from goalgrasp_data.scene.capture_io import write_capture
+
+    sc = read_capture(caps / "scene_000001")
+    o = max(sc.gt.objects, key=lambda o: (sc.instance_mask == o.object_id).sum())   # the most pixels
+    rgb = sc.rgb.copy()
+    rgb[sc.instance_mask == o.object_id] = np.median(sc.rgb[sc.instance_mask == 0], axis=0).astype(rgb.dtype)
+    write_capture(dataclasses.replace(sc, rgb=rgb), caps / "painted")
+    client = make_client(create_app(caps))
+    lo = client.post("/api/captures/painted/suggest", json={"min_score": 0.0}).json()["suggestions"]
+    hi = client.post("/api/captures/painted/suggest", json={"min_score": 0.05}).json()["suggestions"]
+    assert any(s["score"] == pytest.approx(PROPOSAL_CONF) for s in lo)
+    assert all(s["score"] >= 0.05 for s in hi)
 
 
 def test_views_carry_the_side_view_cues(client, caps):
