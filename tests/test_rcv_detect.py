@@ -650,3 +650,23 @@ def test_a_box_floating_over_hidden_space_reaches_down_to_the_table(model, catal
     ground_hidden_bottoms([d], model, near, scene.camera.table_from_cam)
     assert flat != "tape" and d.category == "tape"
     assert d.box_table.size[2] == pytest.approx(0.107)
+
+
+def test_a_point_proposal_that_fits_no_class_s_size_loses_its_box(model):
+    """``drop_unsized_proposals``: a proposal boxed like a mug's handle left outside its box
+    (0.099 x 0.015 x 0.061 m, classed a screw) loses its box and says why; a proposal with a
+    screw's size keeps it, and so does a front detection of the handle's shape (the front
+    detector saw it)."""
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box
+    from goalgrasp_data.rcv.detect import PROPOSAL_MIN_SIZE_LL, Detection, drop_unsized_proposals, size_log_likelihood
+
+    handle = canonical_yaw_box(np.array([0.0, 0.0, 0.0305]), [0.099, 0.015], 0.061, 0.2)
+    screw = canonical_yaw_box(np.array([0.1, 0.0, 0.007]), [0.093, 0.014], 0.014, 0.2)
+    ll = size_log_likelihood(handle.size, model.size_prior, ["screw"])[0]
+    assert ll < PROPOSAL_MIN_SIZE_LL < size_log_likelihood(screw.size, model.size_prior, ["screw"])[0]
+    dets = [Detection("screw", 0.02, np.zeros(4), handle, np.zeros((5, 3)), source="points"),
+            Detection("screw", 0.02, np.zeros(4), screw, np.zeros((5, 3)), source="points"),
+            Detection("screw", 0.4, np.zeros(4), handle, np.zeros((5, 3)))]
+    drop_unsized_proposals(dets, model)
+    assert dets[0].box_table is None and dets[0].points_table is None and "fits no screw's size" in dets[0].stop
+    assert dets[1].box_table is screw and dets[2].box_table is handle

@@ -623,6 +623,8 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
                                               scene, table_from_cam)
     if fit_round:
         fit_round_bodies(dets, model, scene, table_from_cam)
+    if proposals:
+        drop_unsized_proposals(dets, model)
     return suppress_explained(dets)
 
 
@@ -943,6 +945,7 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
                             use_size_prior, True, complete, fit_round), []
     if fit_round:                                 # as mode 1: after completion, on every lifted box
         fit_round_bodies(dets, model, scene, table_from_cam)
+    drop_unsized_proposals(dets, model)
     return dets, [b for b in nb if b is not None]
 
 
@@ -957,8 +960,16 @@ PROPOSAL_LEVELS = 1
 PROPOSAL_MIN_Z_M = 0.008
 #: points within this of a detected box are explained by it
 PROPOSAL_MARGIN_M = 0.01
-#: the smallest blob of such pixels (full-resolution count, after a 3 x 3 opening) that becomes a proposal
-PROPOSAL_MIN_PIXELS = 150
+#: the smallest blob of such pixels (full-resolution count, after a 3 x 3 opening) that becomes a
+#: proposal: 80 finds half-hidden lying screws (88-140 pixels after the opening; seed 303's two
+#: occluded targets), with ``PROPOSAL_MIN_SIZE_LL`` refusing what it adds that no class fits
+PROPOSAL_MIN_PIXELS = 80
+#: a proposal's final box must fit its class's sizes at least this well (``size_log_likelihood``):
+#: a proposal has no front detection behind it, and what fits no class is a piece of something
+#: (a mug's handle left outside its box, boxed 0.099 x 0.015 x 0.061 and classed a screw). On
+#: seeds 101 / 202 / 303 every proposal matching no object (IoU < 0.1; 11) scored -6.0 or less,
+#: every one matching its object (IoU >= 0.25; 16) -1.8 or more
+PROPOSAL_MIN_SIZE_LL = -4.0
 #: the mask is built on every PROPOSAL_STRIDE-th row and column (a proposal only needs a blob's extent)
 PROPOSAL_STRIDE = 2
 
@@ -992,6 +1003,23 @@ def _free_blobs(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray):
     big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] * S * S >= PROPOSAL_MIN_PIXELS)
     big = big[big > 0]
     return pts[free], lab[px[free, 1], px[free, 0]], stats[big], big
+
+
+def drop_unsized_proposals(dets: list[Detection], model: RCVModel) -> None:
+    """Take the box (in place; ``stop`` says why) of each point proposal (``source`` "points")
+    whose final box fits its class's sizes worse than ``PROPOSAL_MIN_SIZE_LL``
+    (``size_log_likelihood``; table frame, metres). Front detections keep theirs: the front
+    detector saw them. Without a size prior nothing changes."""
+    if not model.size_prior:
+        return
+    for d in dets:
+        if d.source != "points" or d.box_table is None or d.category not in model.size_prior:
+            continue
+        ll = float(size_log_likelihood(d.box_table.size, model.size_prior, [d.category])[0])
+        if ll < PROPOSAL_MIN_SIZE_LL:
+            d.box_table, d.points_table = None, None
+            d.stop = (f"a point proposal whose box fits no {d.category}'s size (log-likelihood {ll:.1f} < "
+                      f"{PROPOSAL_MIN_SIZE_LL})")
 
 
 def point_proposals(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray) -> np.ndarray:
