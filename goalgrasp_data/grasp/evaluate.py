@@ -167,6 +167,13 @@ def origin_offset(grasps_cam: GraspSet, scene, table_from_cam, gripper=None, max
     return best if best is not None and best_share >= 0.5 else None
 
 
+def _no_grasps() -> GraspSet:
+    """An empty grasp set (camera frame) with the extras the scoring reads."""
+    g = GraspSet.empty("cam")
+    g.extra.update(score=np.zeros(0), object_id=np.zeros(0, int))
+    return g
+
+
 def _our_grasps(scene, source, model, catalogue, gripper, cfg, seed):
     """Our labels for ``scene`` from box source ``source``: the grasps (camera frame, metres),
     which of them to score (they survive every filter and, for RCV's boxes, touch a ground-truth
@@ -213,8 +220,7 @@ def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt",
             if Path(external).is_file():
                 g = read_external_grasps(external)
             else:                                 # a detector that wrote nothing scores 0 here
-                g = GraspSet.empty("cam")
-                g.extra["score"] = np.zeros(0)
+                g = _no_grasps()
                 extra["missing_file"] = True
             oid = assign_to_objects(g, scene, table_from_cam, gripper=gripper)
             g.extra["object_id"] = oid
@@ -223,10 +229,7 @@ def evaluate_scene(scene_dir: Path, catalogue, gripper, cfg, source: str = "gt",
             keep = oid > 0
     except Exception as err:  # noqa: BLE001 - whatever made the grasps fail, the scene scores 0, said
         extra["grasp_error"] = f"{type(err).__name__}: {err}"
-        g = GraspSet.empty("cam")
-        g.extra["score"] = np.zeros(0)
-        g.extra["object_id"] = np.zeros(0, int)
-        keep = np.zeros(0, bool)
+        g, keep = _no_grasps(), np.zeros(0, bool)
     cam_from_table = invert_rigid(table_from_cam)
     g_ok = g.select(np.flatnonzero(keep))
     oid = g_ok.extra["object_id"]

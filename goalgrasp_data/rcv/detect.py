@@ -106,16 +106,21 @@ class RCVModel:
         #: per-class box size statistics of the training labels (``rcv.labels.size_prior``), or {}
         self.size_prior = dict(self.manifest.get("size_prior", {}))
         self.size_prior_source = {c: "labels" for c in self.size_prior}
-        #: per class, the round body its box is fitted to (``round_kind``): from the default
-        #: catalogue until ``use_catalogue`` gives the one in use; a class without one is not fitted
-        self.round_kinds = _default_round_kinds(self.classes)
-        #: the classes of shape class box, whose boxes turn to their top points' rectangle
-        #: (``geometry.box_fit.fit_footprint``); from the catalogue as ``round_kinds``
-        self.footprint_classes = _default_footprint_classes(self.classes)
-        #: the classes of shape class tool (pens, screws), whose boxes lying on the table turn to
-        #: the line their points show (``geometry.box_fit.fit_bar``); from the catalogue as above
-        self.bar_classes = _default_bar_classes(self.classes)
+        self._take_shapes(_default_catalogue())
         self._models = {}
+
+    def _take_shapes(self, catalogue) -> None:
+        """The box fits each class gets, from ``catalogue`` (the default one until
+        ``use_catalogue`` gives the one in use; None: no fits)."""
+        #: per class, the round body its box is fitted to (``round_kind``); a class without one
+        #: is not fitted
+        self.round_kinds = _round_kinds(self.classes, catalogue)
+        #: the classes of shape class box, whose boxes turn to their top points' rectangle
+        #: (``geometry.box_fit.fit_footprint``)
+        self.footprint_classes = _shape_classes(self.classes, catalogue, "box")
+        #: the classes of shape class tool (pens, screws), whose boxes lying on the table turn to
+        #: the line their points show (``geometry.box_fit.fit_bar``)
+        self.bar_classes = _shape_classes(self.classes, catalogue, "tool")
 
     def check_classes(self, catalogue_names: list[str], catalogue_path=None) -> None:
         """Refuse a catalogue that lacks some of the model's classes (a model folder without a
@@ -149,9 +154,7 @@ class RCVModel:
         self.size_prior = {**dict(self.manifest.get("size_prior", {})), **ranges}
         #: per class with a prior, where it comes from: "catalogue" (box_size_m) or "labels"
         self.size_prior_source = {c: ("catalogue" if c in ranges else "labels") for c in self.size_prior}
-        self.round_kinds = _round_kinds(self.classes, catalogue)
-        self.footprint_classes = _footprint_classes(self.classes, catalogue)
-        self.bar_classes = _bar_classes(self.classes, catalogue)
+        self._take_shapes(catalogue)
 
     def _model(self, view: str):
         if view not in self._models:
@@ -249,6 +252,18 @@ def class_scores(votes: np.ndarray, size: np.ndarray | None, prior: dict, classe
     if size is not None and prior:
         score = score + SIZE_WEIGHT * size_log_likelihood(size, prior, classes)
     return score
+
+
+def voted_class(model: "RCVModel", votes: np.ndarray, size: np.ndarray | None, prior: dict | None = None) -> str:
+    """The class name ``class_scores`` ranks first for ``votes`` and a box of ``size`` (3,)
+    metres, with ``model``'s size prior (or ``prior``)."""
+    prior = model.size_prior if prior is None else prior
+    return model.classes[int(np.argmax(class_scores(votes, size, prior, model.classes)))]
+
+
+def class_mean_sorted(model: "RCVModel", category: str) -> np.ndarray:
+    """The mean box size (3,) metres of ``category`` in ``model``'s size prior, large to small."""
+    return np.sort(np.exp(np.asarray(model.size_prior[category]["log_mean"], float)))[::-1]
 
 
 def iou_xyxy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -585,8 +600,7 @@ def ground_hidden_bottoms(dets: list[Detection], model: RCVModel, scene, table_f
         top = b.center[2] + 0.5 * b.size[2]
         d.box_table = canonical_yaw_box(np.array([b.center[0], b.center[1], 0.5 * top]), b.size[:2], top, b.yaw)
         if d.votes is not None and model.size_prior:
-            d.category = model.classes[int(np.argmax(class_scores(d.votes, d.box_table.size, model.size_prior,
-                                                                  model.classes)))]
+            d.category = voted_class(model, d.votes, d.box_table.size)
 
 
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
@@ -654,45 +668,29 @@ def round_kind(category) -> str | None:
 
 
 def _round_kinds(classes: list[str], catalogue) -> dict:
-    """{class: ``round_kind``} for the model's ``classes`` that ``catalogue`` has and that are round."""
+    """{class: ``round_kind``} for the model's ``classes`` that ``catalogue`` has and that are
+    round ({} without a catalogue)."""
+    if catalogue is None:
+        return {}
     return {c: k for c in classes if c in catalogue.names() and (k := round_kind(catalogue[c])) is not None}
 
 
-def _default_round_kinds(classes: list[str]) -> dict:
-    from goalgrasp_data.synth.catalogue import load_catalogue
-
-    try:
-        return _round_kinds(classes, load_catalogue())
-    except ConfigError:                              # pragma: no cover - the shipped catalogue
-        return {}
-
-
-def _footprint_classes(classes: list[str], catalogue) -> set:
-    """The model's ``classes`` that ``catalogue`` has with shape class box."""
-    return {c for c in classes if c in catalogue.names() and str(catalogue[c].shape_class) == "box"}
-
-
-def _default_footprint_classes(classes: list[str]) -> set:
-    from goalgrasp_data.synth.catalogue import load_catalogue
-
-    try:
-        return _footprint_classes(classes, load_catalogue())
-    except ConfigError:                              # pragma: no cover - the shipped catalogue
+def _shape_classes(classes: list[str], catalogue, shape: str) -> set:
+    """The model's ``classes`` that ``catalogue`` has with shape class ``shape`` (none without a
+    catalogue)."""
+    if catalogue is None:
         return set()
+    return {c for c in classes if c in catalogue.names() and str(catalogue[c].shape_class) == shape}
 
 
-def _bar_classes(classes: list[str], catalogue) -> set:
-    """The model's ``classes`` that ``catalogue`` has with shape class tool."""
-    return {c for c in classes if c in catalogue.names() and str(catalogue[c].shape_class) == "tool"}
-
-
-def _default_bar_classes(classes: list[str]) -> set:
+def _default_catalogue():
+    """The shipped catalogue, or None where it cannot be read."""
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     try:
-        return _bar_classes(classes, load_catalogue())
+        return load_catalogue()
     except ConfigError:                              # pragma: no cover - the shipped catalogue
-        return set()
+        return None
 
 
 #: a bar's fit may be this many standard deviations of its class's log size longer or wider
@@ -753,7 +751,7 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
         if not info["fitted"]:
             continue
         if not is_bar:
-            best = model.classes[int(np.argmax(class_scores(d.votes, fit.size, model.size_prior, model.classes)))]
+            best = voted_class(model, d.votes, fit.size)
             if best not in limits or fit.size[1] > limits[best][1] or fit.size[0] > limits[best][0]:
                 continue
             d.category = best
@@ -767,8 +765,8 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
         if scene is not None:
             # a bar cut by an occluder grows by its class's length where the camera cannot see,
             # as the detector's amodal box had (a half-hidden screw: 0.056 m of its 0.097 seen)
-            mean = np.sort(np.exp(np.asarray(model.size_prior[d.category]["log_mean"], float)))[::-1]
-            d.box_table = complete_hidden(d.box_table, mean, scene, table_from_cam, order=[0, 1, 2])
+            d.box_table = complete_hidden(d.box_table, class_mean_sorted(model, d.category), scene, table_from_cam,
+                                          order=[0, 1, 2])
 
 
 def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
@@ -782,7 +780,7 @@ def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
     fit, info = fit_footprint(d.box_table, d.points_table)
     if not info["fitted"]:
         return
-    best = model.classes[int(np.argmax(class_scores(d.votes, fit.size, model.size_prior, model.classes)))]
+    best = voted_class(model, d.votes, fit.size)
     if best in model.footprint_classes:
         d.category = best
 
@@ -831,7 +829,7 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
         if kind == "cylinder" and d.category in model.size_prior:
             # an elongated class's box as high as the class's diameter lies, however square its
             # footprint looks (a small can half hidden, boxed 0.066 x 0.061 of its 0.099 x 0.063)
-            mean = np.sort(np.exp(np.asarray(model.size_prior[d.category]["log_mean"], float)))[::-1]
+            mean = class_mean_sorted(model, d.category)
             h = d.box_table.size[2]
             if mean[0] >= LYING_ELONGATED * mean[1] and abs(h - mean[1]) < abs(h - mean[0]):
                 lying = True
@@ -839,7 +837,7 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
             d.box_table, info = fit_round_box(d.box_table, d.points_table, kind, _axis=axis, lying=lying)
             prior = model.size_prior.get(d.category) if scene is not None else None
             if info.get("axis") is not None and prior is not None:
-                mean = np.sort(np.exp(np.asarray(prior["log_mean"], float)))[::-1]
+                mean = class_mean_sorted(model, d.category)
                 if mean[0] >= LYING_ELONGATED * mean[1]:
                     a = info["axis"]
                     d.box_table = complete_hidden(d.box_table, mean, scene, table_from_cam, order=[a, 1 - a, 2])
@@ -1156,8 +1154,7 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
         # level's top and side views (the cross views see shape, the front view colour), weighed
         # by how well the box's metric size fits each class's training sizes
         prior = model.size_prior if use_size_prior else {}
-        d.category = model.classes[int(np.argmax(class_scores(votes, box.size if box is not None else None,
-                                                              prior, model.classes)))]
+        d.category = voted_class(model, votes, box.size if box is not None else None, prior)
         d.votes = np.asarray(votes, float).copy()
         if box is not None:
             d.box_table = box
