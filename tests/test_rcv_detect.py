@@ -670,3 +670,53 @@ def test_a_point_proposal_that_fits_no_class_s_size_loses_its_box(model):
     drop_unsized_proposals(dets, model)
     assert dets[0].box_table is None and dets[0].points_table is None and "fits no screw's size" in dets[0].stop
     assert dets[1].box_table is screw and dets[2].box_table is handle
+
+
+def test_a_bar_seen_in_two_parts_behind_an_occluder_is_boxed_once(model, catalogue):
+    """``merge_split_bars``: seed 202 scene 14's screw, its middle hidden by a jar, was lifted as
+    two short screws 22 degrees apart, one grown 26 mm past the tip (top-5 M x beta 0.45 against
+    0.63 with its true box). Two boxes of a pen whose middle 4 cm the camera cannot see become one
+    box along the whole pen; the same two parts stay apart where the camera sees the table between
+    them, and so do two pens lying end to end (longer together than a pen can be)."""
+    import dataclasses
+
+    from goalgrasp_data.geometry.box3d import canonical_yaw_box, yaw_box_at
+    from goalgrasp_data.rcv.detect import Detection, _bar_limits, merge_split_bars
+    from tests.test_box_fit import _bar_points
+
+    rng = np.random.default_rng(21)
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=4244, index=0, mix="occluded")
+    T = scene.camera.table_from_cam
+    hidden = dataclasses.replace(scene, depth=np.full_like(scene.depth, 0.05))   # a surface before all
+    seen = dataclasses.replace(scene, depth=np.full_like(scene.depth, 50.0))     # the camera sees through
+    limits = {c: _bar_limits(model.size_prior[c]) for c in model.bar_classes}
+    L, D, yaw, c = 0.148, 0.0118, np.radians(31.0), np.array([0.02, -0.03])      # the pen class's mean size
+    u = np.array([np.cos(yaw), np.sin(yaw)])
+    pen = _bar_points(c, L, D, yaw, rng)
+    t = (pen[:, :2] - c) @ u
+    a_pts, b_pts = pen[t < -0.014], pen[t > 0.026]                # 60 and 48 mm seen, 40 mm hidden
+
+    def dets():
+        a = Detection("pen", 0.6, np.zeros(4), yaw_box_at(a_pts, yaw, z_min=0.0), a_pts)
+        b = Detection("pen", 0.4, np.zeros(4), yaw_box_at(b_pts, yaw + np.radians(20.0), z_min=0.0), b_pts)
+        return [a, b]
+
+    truth = canonical_yaw_box(np.r_[c, 0.5 * D], [L, D], D, yaw)
+    ds = dets()
+    merge_split_bars(ds, model, limits, hidden, T, pen)
+    a, b = ds
+    assert b.box_table is None and "merged into detection 0" in b.stop
+    assert abs((np.degrees(a.box_table.yaw - yaw) + 90) % 180 - 90) < 1.5
+    iou = box_iou_3d(([a.box_table.center], [a.box_table.size], [a.box_table.R]),
+                     ([truth.center], [truth.size], [truth.R]))[0, 0]
+    assert iou > 0.7, iou
+    assert abs(a.box_table.size[0] - L) < 0.005
+    ds = dets()
+    merge_split_bars(ds, model, limits, seen, T, pen)
+    assert all(d.box_table is not None for d in ds)           # the table was seen between them
+    # two whole pens end to end: each part alone is a pen, together longer than one can be
+    pen2 = _bar_points(c + (L + 0.01) * u, L, D, yaw, rng)
+    ds = [Detection("pen", 0.6, np.zeros(4), yaw_box_at(pen, yaw, z_min=0.0), pen),
+          Detection("pen", 0.5, np.zeros(4), yaw_box_at(pen2, yaw, z_min=0.0), pen2)]
+    merge_split_bars(ds, model, limits, hidden, T, np.vstack([pen, pen2]))
+    assert all(d.box_table is not None for d in ds)

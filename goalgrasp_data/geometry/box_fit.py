@@ -160,7 +160,8 @@ def _grow_end(t: np.ndarray, end: float, sign: float, limit: float) -> float:
 
 
 def fit_bar(box: Box3D, points_table: np.ndarray, scene_points: np.ndarray | None = None,
-            max_length: float | None = None, max_width: float | None = None) -> tuple[Box3D, dict]:
+            max_length: float | None = None, max_width: float | None = None,
+            min_fill: float = BAR_MIN_FILL) -> tuple[Box3D, dict]:
     """A thin object lying on the table (a pen, a screw) boxed along the line its points show.
 
     ``box`` and ``points_table`` (n, 3) in the table frame (z up, the table at z = 0), metres.
@@ -173,7 +174,8 @@ def fit_bar(box: Box3D, points_table: np.ndarray, scene_points: np.ndarray | Non
     (``BAR_GROW_*``), up to ``max_length`` in all: a box the detector cut short of a pen reaches
     its tip. Refused (``box`` returned, ``info['fitted']`` False with a ``reason``): too few
     points, a band holding under ``BAR_MIN_SHARE`` of them, a bar wider than ``max_width`` or not
-    ``BAR_MIN_RATIO`` times as long as wide, or a line with gaps (``BAR_MIN_FILL``). Vectorised over
+    ``BAR_MIN_RATIO`` times as long as wide, or a line with gaps (its 5 mm cells under ``min_fill``
+    occupied; a caller that has checked the gaps are hidden space passes less). Vectorised over
     points; returns ``(box, info)`` with ``yaw_change_deg``, ``grown_m`` (length added by the
     scene's points)."""
     P = np.asarray(points_table, np.float64).reshape(-1, 3)
@@ -213,8 +215,8 @@ def fit_bar(box: Box3D, points_table: np.ndarray, scene_points: np.ndarray | Non
     cells = np.floor((t - lo_t) / (hi_t - lo_t) * n_cells).astype(int)
     fill = len(np.unique(cells[(cells >= 0) & (cells < n_cells)])) / n_cells
     info["fill"] = fill
-    if fill < BAR_MIN_FILL:
-        return box, {**info, "fitted": False, "reason": f"points fill {fill:.0%} of the line (< {BAR_MIN_FILL:.0%})"}
+    if fill < min_fill:
+        return box, {**info, "fitted": False, "reason": f"points fill {fill:.0%} of the line (< {min_fill:.0%})"}
     if scene_points is not None and (max_length is None or hi_t - lo_t < max_length):
         S = np.asarray(scene_points, np.float64).reshape(-1, 3)
         ts, ss = (S[:, :2] - c0) @ ax, (S[:, :2] - c0) @ nrm

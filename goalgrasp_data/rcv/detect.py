@@ -731,7 +731,6 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
     (``complete_hidden``). Measured (docs/rcv.md, step 11 *Bars*): held-out objects >= 90 %
     visible 0.727 -> 0.782 mean IoU (seed 999), 0.771 -> 0.802 (seed 996)."""
     from goalgrasp_data.geometry.box_fit import fit_bar
-    from goalgrasp_data.geometry.round_fit import fit_round_box
 
     limits = {c: _bar_limits(model.size_prior[c]) for c in model.bar_classes if c in model.size_prior}
     if not limits:
@@ -755,18 +754,109 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
             if best not in limits or fit.size[1] > limits[best][1] or fit.size[0] > limits[best][0]:
                 continue
             d.category = best
-        if scene_pts is not None:
-            keep = points_in_boxes(scene_pts, [fit.center], [fit.size], [fit.R], margin=0.005)[:, 0]
-            d.points_table = scene_pts[keep]
-        # a round bar (a pen) then takes its cross-section from a lying cylinder's fit: its seen
-        # points lean to the camera's side, 1-2 mm off its axis; a screw's head makes the fit refuse
-        cyl, cinfo = fit_round_box(fit, d.points_table, "cylinder")
-        d.box_table = cyl if cinfo["fitted"] and cinfo.get("axis") == 0 else fit
-        if scene is not None:
-            # a bar cut by an occluder grows by its class's length where the camera cannot see,
-            # as the detector's amodal box had (a half-hidden screw: 0.056 m of its 0.097 seen)
-            d.box_table = complete_hidden(d.box_table, class_mean_sorted(model, d.category), scene, table_from_cam,
-                                          order=[0, 1, 2])
+        _take_bar(d, fit, scene_pts, model, scene, table_from_cam)
+    if scene is not None:
+        merge_split_bars(dets, model, limits, scene, table_from_cam, scene_pts)
+
+
+def _take_bar(d: Detection, fit: Box3D, scene_pts, model: RCVModel, scene, table_from_cam) -> None:
+    """Detection ``d`` takes the bar box ``fit`` (table frame, metres), in place: its points become
+    the scene's points ``scene_pts`` (table frame) in the box (5 mm margin, as
+    ``_lift_front_boxes`` takes them), a round bar takes a lying cylinder's cross-section, and with
+    ``scene`` and ``table_from_cam`` (4, 4) a hidden end grows by the class's length."""
+    from goalgrasp_data.geometry.round_fit import fit_round_box
+
+    if scene_pts is not None:
+        keep = points_in_boxes(scene_pts, [fit.center], [fit.size], [fit.R], margin=0.005)[:, 0]
+        d.points_table = scene_pts[keep]
+    # a round bar (a pen) then takes its cross-section from a lying cylinder's fit: its seen
+    # points lean to the camera's side, 1-2 mm off its axis; a screw's head makes the fit refuse
+    cyl, cinfo = fit_round_box(fit, d.points_table, "cylinder")
+    d.box_table = cyl if cinfo["fitted"] and cinfo.get("axis") == 0 else fit
+    if scene is not None:
+        # a bar cut by an occluder grows by its class's length where the camera cannot see,
+        # as the detector's amodal box had (a half-hidden screw: 0.056 m of its 0.097 seen)
+        d.box_table = complete_hidden(d.box_table, class_mean_sorted(model, d.category), scene, table_from_cam,
+                                      order=[0, 1, 2])
+
+
+#: two bar boxes of one class are one bar split by an occluder when their axes differ by at most
+#: this many degrees (a short part's axis is uncertain: a part 2.5 times as long as wide, the least
+#: a bar fit takes, leaves 22 degrees), the shorter's centre lies within the class's width of the
+#: longer's line, they reach no longer than the class's length together, and the gap between them
+#: is hidden
+MERGE_BAR_ANGLE_DEG = 30.0
+#: percentiles of a part's points along the line that give its seen ends
+MERGE_EXTENT_PCT = (1.0, 99.0)
+#: samples per centimetre along the gap between two parts of a bar (``merge_split_bars``)
+MERGE_GAP_SAMPLES_PER_CM = 4
+
+
+def _bar_axis(b: Box3D) -> np.ndarray:
+    """The unit long axis (2,) in the table plane of a lying bar's box (table frame)."""
+    a = b.R[:2, int(np.argmax(b.size[:2]))]
+    return a / max(np.linalg.norm(a), 1e-12)
+
+
+def merge_split_bars(dets: list[Detection], model: RCVModel, limits: dict, scene, table_from_cam: np.ndarray,
+                     scene_pts: np.ndarray | None = None) -> None:
+    """One bar seen in two parts is boxed as one (in place; table frame, metres). A pen or screw
+    lying behind a narrower object shows its two ends, and RCV lifts each as a short bar of the
+    same class (seed 202 scene 14: a screw 86 mm long, its middle hidden by a jar, boxed twice,
+    21 degrees apart, one box grown 26 mm past the tip). Two boxes of one bar class (``limits``:
+    class -> (max length, max width), ``_bar_limits``) are merged when their axes are within
+    ``MERGE_BAR_ANGLE_DEG``, the shorter's centre lies within the class's width of the longer's line, their
+    seen points span no more than the class's length along it, and the gap between them along the line, sampled at
+    half the bars' height, is hidden by a nearer surface (``_hidden_share`` at least
+    ``COMPLETE_HIDDEN_SHARE``; no gap: they overlap). The union of their points is boxed again
+    along its line (``fit_bar``, gaps allowed), the more confident detection takes the box
+    (``_take_bar``) and the other loses its box (``stop`` says into which it merged).
+    ``scene_pts``: the scene's points above the table (table frame), taken here when None."""
+    from goalgrasp_data.geometry.box_fit import fit_bar
+
+    bars = [i for i, d in enumerate(dets) if d.box_table is not None and d.points_table is not None
+            and d.category in limits and d.box_table.size[2] < min(d.box_table.size[:2].max(), limits[d.category][1])]
+    cos_max = np.cos(np.radians(MERGE_BAR_ANGLE_DEG))
+    for a, i in enumerate(bars):
+        for j in bars[a + 1:]:
+            di, dj = dets[i], dets[j]
+            if di.box_table is None or dj.box_table is None or di.category != dj.category:
+                continue
+            length, width = limits[di.category]
+            bi, bj, pi, pj = di.box_table, dj.box_table, di.points_table, dj.points_table
+            if bj.size.max() > bi.size.max():            # the longer part's line is the bar's
+                bi, bj, pi, pj = bj, bi, pj, pi
+            ax, aj = _bar_axis(bi), _bar_axis(bj)
+            if abs(ax @ aj) < cos_max:
+                continue
+            nrm = np.array([-ax[1], ax[0]])
+            if abs((bj.center[:2] - bi.center[:2]) @ nrm) > width:
+                continue
+            # each part's seen extent along the line (its box may have grown into hidden space)
+            lo_i, hi_i = np.percentile((pi[:, :2] - bi.center[:2]) @ ax, MERGE_EXTENT_PCT)
+            lo_j, hi_j = np.percentile((pj[:, :2] - bi.center[:2]) @ ax, MERGE_EXTENT_PCT)
+            if max(hi_i, hi_j) - min(lo_i, lo_j) > length:
+                continue
+            gap0, gap1 = (hi_i, lo_j) if lo_j > hi_i else (hi_j, lo_i)
+            if gap1 > gap0:                           # a gap: it must be hidden space
+                n = max(int(np.ceil((gap1 - gap0) * 100 * MERGE_GAP_SAMPLES_PER_CM)), 2)
+                t = np.linspace(gap0, gap1, n)
+                side = (0.5 * (bi.center[:2] + bj.center[:2]) - bi.center[:2]) @ nrm
+                xy = bi.center[:2] + np.outer(t, ax) + side * nrm
+                z = 0.25 * (bi.size[2] + bj.size[2])
+                samples = np.c_[xy, np.full(n, z)][None]
+                if _hidden_share(samples, scene, table_from_cam)[0] < COMPLETE_HIDDEN_SHARE:
+                    continue
+            keep, drop = (i, j) if di.confidence >= dj.confidence else (j, i)
+            if scene_pts is None:
+                scene_pts = _scene_points_above_table(scene, table_from_cam)
+            union = np.concatenate([di.points_table, dj.points_table])
+            fit, info = fit_bar(dets[keep].box_table, union, scene_pts, length, width, min_fill=0.0)
+            if not info["fitted"] or fit.size.max() > length:
+                continue
+            _take_bar(dets[keep], fit, scene_pts, model, scene, table_from_cam)
+            dets[drop].box_table, dets[drop].points_table = None, None
+            dets[drop].stop = f"merged into detection {keep} (one bar split by an occluder)"
 
 
 def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
