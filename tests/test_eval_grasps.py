@@ -90,14 +90,16 @@ def test_npz_conventions(tmp_path, scene_dirs, catalogue):
         read_external_grasps(tmp_path / "e.npz")
 
 
-def test_cli_eval_grasps(scene_dirs, tmp_path):
+@pytest.mark.parametrize("boxes", ["visible", "visible-fit"])
+def test_cli_eval_grasps(scene_dirs, tmp_path, boxes):
     out = tmp_path / "eval.json"
-    res = CliRunner().invoke(main, ["eval-grasps", str(scene_dirs[0].parent), "--boxes", "visible",
+    res = CliRunner().invoke(main, ["eval-grasps", str(scene_dirs[0].parent), "--boxes", boxes,
                                     "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert "top-5 M x beta" in res.output and "multi" in res.output
     data = json.loads(out.read_text())
-    assert data["summary"]["scenes"] == 3 and data["summary"]["boxes"] == "visible"
+    assert data["summary"]["scenes"] == 3 and data["summary"]["boxes"] == boxes
+    assert not data["summary"]["grasp_errors"]
     assert len(data["objects"]) >= 3 and TOP_K == 5
 
 

@@ -476,3 +476,39 @@ def test_mug_and_tape_grasps_succeed_on_true_meshes(catalogue):
     shares = {kind: float(np.mean(succ.get(kind_code(kind), [np.nan])))
               for kind in ("container_rim", "container_handle", "container_body", "ring_rim")}
     assert all(s >= 0.95 for s in shares.values()), shares
+
+
+def test_visible_fit_boxes_complete_what_the_visible_points_miss(catalogue):
+    """``--boxes visible-fit``: the visible-points box of each object completed by RCV's geometry
+    with its own class (no network). On six occluded scenes (seed 4244) its boxes overlap the
+    true ones more than the plain visible-points boxes do (mean IoU 0.722 -> 0.799 when written;
+    objects under 80 % visible 0.692 -> 0.831), it keeps every object and the ground truth's ids,
+    and the half-hidden upright cans, which the plain box cuts to their seen front, come back
+    whole (0.715 / 0.876 -> 0.990 / 0.983)."""
+    from goalgrasp_data.geometry.box3d import box_iou_3d
+    from goalgrasp_data.grasp.sources import objects_from_scene
+    from goalgrasp_data.rcv.detect import RCVModel
+    from goalgrasp_data.synth.compose import SynthConfig, make_scene
+
+    model = RCVModel()
+    iou = {"visible": [], "visible-fit": []}
+    vis, cans = [], []
+    for i in range(6):
+        scene, _ = make_scene(catalogue, SynthConfig(), seed=4244, index=i, mix="occluded")
+        gt = {o.object_id: o for o in scene.gt.objects}
+        for src, out in iou.items():
+            objs, _, skipped = objects_from_scene(scene, src, model)
+            assert sorted([o.object_id for o in objs] + list(skipped)) == sorted(gt)
+            for o in objs:
+                g = gt[o.object_id].box_table
+                out.append(box_iou_3d(([o.box_table.center], [o.box_table.size], [o.box_table.R]),
+                                      ([g.center], [g.size], [g.R]))[0, 0])
+                if src == "visible":
+                    vis.append(gt[o.object_id].visible_fraction)
+                    cans.append(gt[o.object_id].category == "large_cylinder" and vis[-1] < 0.8)
+    a, b, vis, cans = np.array(iou["visible"]), np.array(iou["visible-fit"]), np.array(vis), np.array(cans)
+    assert len(a) == len(b) >= 20
+    assert b.mean() > a.mean() + 0.05
+    half = vis < 0.8
+    assert half.sum() >= 5 and b[half].mean() > a[half].mean() + 0.1
+    assert cans.sum() >= 2 and (b[cans] > 0.95).all() and (a[cans] < 0.9).all()

@@ -14,13 +14,14 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
 
 @click.command("grasps")
 @click.argument("scene_dir", type=click.Path(file_okay=False, exists=True))
-@click.option("--boxes", default="rcv", show_default=True, metavar="rcv|gt|visible|labels|FILE.json",
+@click.option("--boxes", default="rcv", show_default=True, metavar="rcv|gt|visible|visible-fit|labels|FILE.json",
               help="Box source: RCV (the shipped model unless --model), ground truth, the box around each "
-                   "object's visible points, the capture's labels.json (its lifted 3D boxes), or a boxes file: "
+                   "object's visible points (visible-fit: completed by RCV's geometry with the object's class, "
+                   "no network), the capture's labels.json (its lifted 3D boxes), or a boxes file: "
                    "the boxes.json of `gg-data rcv detect` (box_cam, camera frame; or box_table with its "
                    "table_from_cam), fixed by hand if need be, or a labels.json. Detect once, generate often.")
 @click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None,
-              help="RCV model folder for --boxes rcv (default: the shipped one).")
+              help="RCV model folder for --boxes rcv and visible-fit (default: the shipped one).")
 @click.option("--target", default=None, help="Mode 2: only this category (or object id); default all objects.")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output .npz file.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
@@ -66,7 +67,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
         catalogue = load_catalogue(catalogue_file)
         source, boxes_file = _box_source(boxes, scene_dir)
         ws = resolve_workspace(scene, workspace)
-        model = _rcv_model(model_dir, catalogue) if source == "rcv" else model_dir
+        model = _rcv_model(model_dir, catalogue) if source in ("rcv", "visible-fit") else model_dir
         objects, table_from_cam, skipped = objects_in_workspace(scene, ws, source, model, boxes_file,
                                                                 catalogue.names(), target=target)
         from goalgrasp_data.grasp.observed import observation_from_scene
@@ -127,7 +128,7 @@ def _fmt(x):
 
 @click.command("eval-grasps")
 @click.argument("scenes_dir", type=click.Path(file_okay=False, exists=True))
-@click.option("--boxes", type=click.Choice(["gt", "visible", "rcv"]), default="gt", show_default=True,
+@click.option("--boxes", type=click.Choice(["gt", "visible", "visible-fit", "rcv"]), default="gt", show_default=True,
               help="Box source for our grasps (rcv: the shipped model).")
 @click.option("--grasps", "grasps_dir", type=click.Path(file_okay=False, exists=True), default=None,
               help="Score another detector instead: a folder of <scene_name>.npy (GraspNet 17-float rows) "
@@ -171,7 +172,7 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
     try:
         gripper, cfg = load_grasp_config(grasp_config)
         catalogue = load_catalogue(catalogue_file)
-        model = _rcv_model(None, catalogue) if boxes == "rcv" and not grasps_dir else None
+        model = _rcv_model(None, catalogue) if boxes in ("rcv", "visible-fit") and not grasps_dir else None
     except GGDataError as e:
         fail(e)
     records, extras, failed = [], [], {}

@@ -148,7 +148,7 @@ class Worker:
         t0 = time.perf_counter()
         src = self.p.boxes
         ws = resolve_workspace(scene, None, self.workspace)       # the pipeline's, else the scene's own
-        objects, T, skipped = objects_in_workspace(scene, ws, src, self.model if src == "rcv" else None,
+        objects, T, skipped = objects_in_workspace(scene, ws, src, self.model if src in ("rcv", "visible-fit") else None,
                                                    self._boxes_file(item), self.catalogue.names())
         scene = _with_table(scene, T)
         t["boxes_s"] = time.perf_counter() - t0

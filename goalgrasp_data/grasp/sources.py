@@ -3,7 +3,9 @@
 ``rcv`` (default): the RCV detector (``goalgrasp_data.rcv``), from the RGB-D capture alone.
 ``gt``: the synthetic ground truth (isolates grasp quality from detection). ``visible``: the
 non-learned baseline, the smallest yaw box around the object's visible points extended down to
-the table (what occlusion costs without RCV). ``labels`` / ``file``: the boxes of a file, a
+the table (what occlusion costs without RCV). ``visible-fit``: the same box completed by RCV's
+geometry, no network (``objects_from_visible``): what perfect instance masks and classes give
+without RCV's cross views. ``labels`` / ``file``: the boxes of a file, a
 labeller's ``labels.json`` or the ``boxes.json`` of ``gg-data rcv detect`` (detect once, fix by
 hand, generate).
 All boxes and points are in the table frame (z up), metres.
@@ -20,11 +22,11 @@ from goalgrasp_data.scene.model import Scene
 # re-exported: they live below both this stage and RCV
 from goalgrasp_data.scene.points import MIN_VISIBLE_POINTS, object_points_table, table_from_cam_of
 
-BOX_SOURCES = ("rcv", "gt", "visible")
+BOX_SOURCES = ("rcv", "gt", "visible", "visible-fit")
 #: box sources read from a file: a labels.json, or any boxes file (``objects_from_boxes_file``)
 FILE_SOURCES = ("labels", "file")
 __all__ = ["BOX_SOURCES", "FILE_SOURCES", "MIN_VISIBLE_POINTS", "object_points_table", "objects_from_boxes_file",
-           "objects_from_rcv", "objects_from_scene", "read_boxes_file", "table_from_cam_of"]
+           "objects_from_rcv", "objects_from_scene", "objects_from_visible", "read_boxes_file", "table_from_cam_of"]
 
 
 def objects_from_rcv(scene: Scene, model=None, conf: float | None = None,
@@ -67,8 +69,9 @@ def objects_from_scene(scene: Scene, source: str = "gt", model=None, boxes_file=
     boxes.json of ``gg-data rcv detect``: ``objects_from_boxes_file``; ``categories`` the known
     class names).
 
-    Both sources need the instance mask (points per object); ``gt`` needs ``gt.json``. Objects
-    with fewer than ``MIN_VISIBLE_POINTS`` visible points get no ``visible`` box (they are left out
+    ``gt``, ``visible`` and ``visible-fit`` need ``gt.json`` and the instance mask (points per
+    object; ``visible-fit`` also ``model``, see ``objects_from_visible``). Objects with fewer than
+    ``MIN_VISIBLE_POINTS`` visible points get no ``visible`` box (they are left out
     and listed in the returned ``skipped`` {object_id: reason}, as a detector would miss them).
     """
     if source in FILE_SOURCES:
@@ -82,6 +85,8 @@ def objects_from_scene(scene: Scene, source: str = "gt", model=None, boxes_file=
     if scene.gt is None or scene.instance_mask is None:
         raise CaptureError(scene.name or "scene", f"--boxes {source} needs gt.json and mask.png (a synthetic "
                            "scene or a labelled capture)")
+    if source == "visible-fit":
+        return objects_from_visible(scene, model)
     table_from_cam = table_from_cam_of(scene)
     out, skipped = [], {}
     for o in scene.gt.objects:
@@ -92,6 +97,37 @@ def objects_from_scene(scene: Scene, source: str = "gt", model=None, boxes_file=
             out.append(ObjectInput(yaw_box_from_points(pts, z_min=0.0), o.category, 1.0, pts, o.object_id))
         else:
             skipped[o.object_id] = f"{o.category}: only {len(pts)} visible points (< {MIN_VISIBLE_POINTS})"
+    return out, table_from_cam, skipped
+
+
+def objects_from_visible(scene: Scene, model=None) -> tuple[list[ObjectInput], np.ndarray, dict]:
+    """Box source ``visible-fit``: each ground-truth object's visible points (the instance mask)
+    boxed as ``visible`` does (the smallest yaw box, down to the table), then completed by the
+    geometry RCV's boxes get after lifting, with the object's own class: a side shorter than the
+    class's mean grows where the camera cannot see (``rcv.detect.complete_hidden``), and bars,
+    box footprints and round bodies are fitted to the points (``rcv.detect.fit_round_bodies``).
+    No network runs; ``model`` (an ``RCVModel``, a path, or None for the shipped one) gives the
+    class priors (sizes, shape kinds). Boxes and points in the table frame (z up), metres; also
+    ``table_from_cam`` (4, 4) and ``skipped`` {object_id: reason} as ``objects_from_scene``.
+    On seeds 101 / 202 / 303 (docs/eval_grasps.md) it scores below RCV's boxes: the cross views
+    see more of a half-hidden object than its visible points do."""
+    from goalgrasp_data.rcv.detect import Detection, RCVModel, complete_hidden, fit_round_bodies
+
+    model = model if isinstance(model, RCVModel) else RCVModel(model)
+    table_from_cam = table_from_cam_of(scene)
+    dets, ids, skipped = [], [], {}
+    for o in scene.gt.objects:
+        pts = object_points_table(scene, o.object_id, table_from_cam)
+        if len(pts) < MIN_VISIBLE_POINTS:
+            skipped[o.object_id] = f"{o.category}: only {len(pts)} visible points (< {MIN_VISIBLE_POINTS})"
+            continue
+        box = yaw_box_from_points(pts, z_min=0.0)
+        if o.category in model.size_prior:
+            box = complete_hidden(box, np.exp(model.size_prior[o.category]["log_mean"]), scene, table_from_cam)
+        dets.append(Detection(o.category, 1.0, np.zeros(4), box, pts))
+        ids.append(o.object_id)
+    fit_round_bodies(dets, model, scene, table_from_cam, merge_bars=False)   # the masks tell the objects apart
+    out = [ObjectInput(d.box_table, d.category, 1.0, d.points_table, oid) for d, oid in zip(dets, ids, strict=True)]
     return out, table_from_cam, skipped
 
 

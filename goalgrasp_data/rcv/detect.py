@@ -717,7 +717,7 @@ def _scene_points_above_table(scene, table_from_cam: np.ndarray) -> np.ndarray:
     return pts[pts[:, 2] >= TABLE_CLEAR_M]
 
 
-def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None) -> None:
+def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None, merge: bool = True) -> None:
     """Box each detection that is a thin object lying on the table along the line its points show
     (``geometry.box_fit.fit_bar``; table frame, metres), in place. A detection of a bar class
     (``model.bar_classes``) whose points make a bar within its class's limits (``_bar_limits``)
@@ -729,7 +729,9 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
     ``_lift_front_boxes`` takes them); a round bar then takes a lying cylinder's cross-section
     (``fit_round_box``, refused by a screw's head), and a hidden end grows by the class's length
     (``complete_hidden``). Measured (docs/rcv.md, step 11 *Bars*): held-out objects >= 90 %
-    visible 0.727 -> 0.782 mean IoU (seed 999), 0.771 -> 0.802 (seed 996)."""
+    visible 0.727 -> 0.782 mean IoU (seed 999), 0.771 -> 0.802 (seed 996). Then, with ``scene`` and
+    ``merge``, two boxes of one bar seen in two parts become one (``merge_split_bars``): a caller
+    whose detections are known to be distinct objects (instance masks) passes ``merge=False``."""
     from goalgrasp_data.geometry.box_fit import fit_bar
 
     limits = {c: _bar_limits(model.size_prior[c]) for c in model.bar_classes if c in model.size_prior}
@@ -755,7 +757,7 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
                 continue
             d.category = best
         _take_bar(d, fit, scene_pts, model, scene, table_from_cam)
-    if scene is not None:
+    if scene is not None and merge:
         merge_split_bars(dets, model, limits, scene, table_from_cam, scene_pts)
 
 
@@ -880,7 +882,8 @@ def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
 LYING_ELONGATED = 1.15
 
 
-def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None) -> None:
+def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None,
+                     merge_bars: bool = True) -> None:
     """Fit each lifted box of a round class (``model.round_kinds``) to the body its points show
     (``geometry.round_fit.fit_round_box``, table frame, metres), in place; a box whose fit is not
     trusted stays. Measured on 3 x 40 scenes (seeds 101 / 202 / 303, docs/rcv.md): RCV-box top-5
@@ -893,11 +896,11 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
     with ``scene``; so does a ring standing on its edge before its ring fit (its yaw; seeds 101 /
     202 / 303 RCV-box top-5 M x beta 0.592 / 0.603 / 0.613 -> 0.592 / 0.611 / 0.619). Tools
     lying on the table are boxed along their line first (``fit_bars``; 0.592 / 0.610 / 0.619 ->
-    0.613 / 0.619 / 0.634)."""
+    0.613 / 0.619 / 0.634). ``merge_bars``: as ``fit_bars``' ``merge``."""
     from goalgrasp_data.geometry.box_fit import fit_footprint
     from goalgrasp_data.geometry.round_fit import fit_round_box, round_axis
 
-    fit_bars(dets, model, scene, table_from_cam)
+    fit_bars(dets, model, scene, table_from_cam, merge=merge_bars)
     for d in dets:
         if d.box_table is None or d.points_table is None:
             continue
