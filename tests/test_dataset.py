@@ -636,3 +636,22 @@ def test_a_last_object_without_grasps_is_stored(tmp_path, catalogue):
         off = a["objects/grasp_offsets"]
         assert len(off) == len(sg.objects) + 1 and off[-1] == off[-2] == len(a["grasps/pose"])
         assert check_arrays(a) == []
+
+
+def test_a_pipeline_builds_with_the_completed_visible_points_boxes(tmp_path):
+    """``boxes: visible-fit`` in a pipeline: every scene builds, its objects are the ground truth's
+    (ids and classes), its attrs name the source, and the dataset validates."""
+    pipe = write_pipeline(tmp_path / "cfg", boxes="visible-fit",
+                          source={"kind": "synth", "scenes": 2, "mix": {"occluded": 1}})
+    out = tmp_path / "ds"
+    rep = build_dataset(load_pipeline(pipe), out, progress=False)
+    assert len(rep.built) == 2 and not rep.failed, rep.failed
+    r = DatasetReader(out)
+    for sid in r.scene_ids:
+        attrs, a = r.scene(sid)
+        assert attrs["box_source"] == "visible-fit"
+        gt = dict(zip(a["gt_objects/object_id"].tolist(), a["gt_objects/category"].tolist(), strict=True))
+        ours = dict(zip(a["objects/object_id"].tolist(), a["objects/category"].tolist(), strict=True))
+        assert len(ours) >= 2 and all(gt[k] == c for k, c in ours.items())
+    r.close()
+    assert validate_dataset(out) == []
