@@ -705,7 +705,7 @@ def test_a_bar_seen_in_two_parts_behind_an_occluder_is_boxed_once(model, catalog
     ds = dets()
     merge_split_bars(ds, model, limits, hidden, T, pen)
     a, b = ds
-    assert b.box_table is None and "merged into detection 0" in b.stop
+    assert b.box_table is None and "merged into the more confident pen box" in b.stop
     assert abs((np.degrees(a.box_table.yaw - yaw) + 90) % 180 - 90) < 1.5
     iou = box_iou_3d(([a.box_table.center], [a.box_table.size], [a.box_table.R]),
                      ([truth.center], [truth.size], [truth.R]))[0, 0]

@@ -812,7 +812,7 @@ def merge_split_bars(dets: list[Detection], model: RCVModel, limits: dict, scene
     half the bars' height, is hidden by a nearer surface (``_hidden_share`` at least
     ``COMPLETE_HIDDEN_SHARE``; no gap: they overlap). The union of their points is boxed again
     along its line (``fit_bar``, gaps allowed), the more confident detection takes the box
-    (``_take_bar``) and the other loses its box (``stop`` says into which it merged).
+    (``_take_bar``) and the other loses its box (``stop`` says where the box it joined lies).
     ``scene_pts``: the scene's points above the table (table frame), taken here when None."""
     from goalgrasp_data.geometry.box_fit import fit_bar
 
@@ -858,7 +858,9 @@ def merge_split_bars(dets: list[Detection], model: RCVModel, limits: dict, scene
                 continue
             _take_bar(dets[keep], fit, scene_pts, model, scene, table_from_cam)
             dets[drop].box_table, dets[drop].points_table = None, None
-            dets[drop].stop = f"merged into detection {keep} (one bar split by an occluder)"
+            x, y = dets[keep].box_table.center[:2]
+            dets[drop].stop = (f"merged into the more confident {dets[keep].category} box at ({x:.3f}, {y:.3f}) m "
+                               "(table frame): one bar seen in two parts")
 
 
 def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
