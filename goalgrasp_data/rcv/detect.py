@@ -805,12 +805,12 @@ def merge_split_bars(dets: list[Detection], model: RCVModel, limits: dict, scene
     """One bar seen in two parts is boxed as one (in place; table frame, metres). A pen or screw
     lying behind a narrower object shows its two ends, and RCV lifts each as a short bar of the
     same class (seed 202 scene 14: a screw 86 mm long, its middle hidden by a jar, boxed twice,
-    21 degrees apart, one box grown 26 mm past the tip). Two boxes of one bar class (``limits``:
+    26 degrees apart, one box grown 26 mm past the tip). Two boxes of one bar class (``limits``:
     class -> (max length, max width), ``_bar_limits``) are merged when their axes are within
-    ``MERGE_BAR_ANGLE_DEG``, the shorter's centre lies within the class's width of the longer's line, their
-    seen points span no more than the class's length along it, and the gap between them along the line, sampled at
-    half the bars' height, is hidden by a nearer surface (``_hidden_share`` at least
-    ``COMPLETE_HIDDEN_SHARE``; no gap: they overlap). The union of their points is boxed again
+    ``MERGE_BAR_ANGLE_DEG``, the shorter's centre lies within the class's width of the longer's
+    line, their seen points span no more than the class's length along it, and the gap between
+    them along the line, sampled at half the bars' height, is hidden by a nearer surface
+    (``_hidden_share`` at least ``COMPLETE_HIDDEN_SHARE``; no gap: they overlap). The union of their points is boxed again
     along its line (``fit_bar``, gaps allowed), the more confident detection takes the box
     (``_take_bar``) and the other loses its box (``stop`` says where the box it joined lies).
     ``scene_pts``: the scene's points above the table (table frame), taken here when None."""
