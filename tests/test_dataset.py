@@ -655,3 +655,13 @@ def test_a_pipeline_builds_with_the_completed_visible_points_boxes(tmp_path):
         assert len(ours) >= 2 and all(gt[k] == c for k, c in ours.items())
     r.close()
     assert validate_dataset(out) == []
+
+
+def test_the_layout_readme_is_the_one_its_spec_writes():
+    """schemas/dataset/README.md is generated from hdf5.v1.json (docs/figures/dataset_layout.py); a
+    spec edited without rerunning the script left the README naming layout 1.1.0 for a 1.2.0 writer."""
+    import runpy
+
+    text = runpy.run_path(str(REPO / "docs" / "figures" / "dataset_layout.py"))["TEXT"]
+    assert (REPO / "schemas" / "dataset" / "README.md").read_text() == text, \
+        "run .venv/bin/python docs/figures/dataset_layout.py"

@@ -1,7 +1,8 @@
 """Write schemas/dataset/README.md (the HDF5 layout as tables) from schemas/dataset/hdf5.v1.json,
 the spec the writer and `gg-data validate` check against, so the two cannot drift apart.
 
-Run: .venv/bin/python docs/figures/dataset_layout.py
+Run: .venv/bin/python docs/figures/dataset_layout.py (imported, it only builds ``TEXT``:
+tests/test_layout.py checks the README is what it writes)
 """
 
 import json
@@ -47,5 +48,8 @@ for k, v in spec["datasets"].items():
     opt = " (optional)" if v.get("optional") else ""
     shape = "(" + ", ".join(str(s) for s in v["shape"]) + ")"
     L.append(f"| `{k}`{opt} | {v['dtype']} | {shape} | {v['units']} | {v['frame']} | {v['doc']} |")
-(ROOT / "schemas/dataset/README.md").write_text("\n".join(L) + "\n")
-print("wrote schemas/dataset/README.md")
+TEXT = "\n".join(L) + "\n"
+
+if __name__ == "__main__":
+    (ROOT / "schemas/dataset/README.md").write_text(TEXT)
+    print("wrote schemas/dataset/README.md")
