@@ -147,7 +147,7 @@ def test_build_writes_layout_and_validates(tiny):
     assert not list((out / "staging").glob("*.h5"))
     r = DatasetReader(out)
     root = r.root_attrs
-    assert root["schema_version"] == SCHEMA_VERSION == "1.2.0" and root["generator"].startswith("goalgrasp-data ")
+    assert root["schema_version"] == SCHEMA_VERSION == "1.3.0" and root["generator"].startswith("goalgrasp-data ")
     assert json.loads(root["pipeline"])["name"] == "test-tiny" and root["seed"] == 3
     assert json.loads(root["gripper"])["stroke_m"] == [0.0, 0.084]
     assert str(REPO) not in json.dumps({k: str(v) for k, v in root.items()})      # no absolute paths

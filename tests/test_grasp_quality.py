@@ -51,6 +51,18 @@ def test_top_down_box_grasp_is_a_success(box_mesh):
     assert 0.08 <= q["contact_left"][0, 2] <= 0.1                          # on the pad, below the top
 
 
+def test_an_opening_wider_than_the_stroke_is_no_success():
+    """A box 80 mm across closed on from 101 mm meets its faces like any grasp does, but the xArm
+    Gripper opens to 84 mm (UFactory datasheet; ``GripperSpec.stroke_m``): such a candidate (an
+    Eq. 4 reject kept in a dataset) is no analytic success, whatever its contacts. From the
+    stroke itself the same grasp is one."""
+    box = on_table(trimesh.creation.box(extents=[0.080, 0.05, 0.1]))
+    q = run(np.stack([pose([0, 0, 0.1], DOWN, [1.0, 0.0, 0.0])] * 2), np.array([0.101, 0.084]), 0.02, [box])
+    assert q["contact_both"].all() and not q["collision"].any() and (q["min_mu"] <= 0.4).all()
+    assert q["within_stroke"].tolist() == [False, True]
+    assert q["success_mu04"].tolist() == [False, True]
+
+
 def test_too_narrow_width_collides(box_mesh):
     q = run(pose([0, 0, 0.1], DOWN, Y_AXIS), 0.04, 0.02, [box_mesh])
     assert q["collision"][0]

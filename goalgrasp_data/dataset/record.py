@@ -18,8 +18,10 @@ from goalgrasp_data.resources import data_dir
 SPEC_PATH = data_dir("schemas") / "dataset" / "hdf5.v1.json"
 #: 1.1: the scene hash covers the scene attributes, every dataset carries its crc32, and the
 #: optional grasps/sim/outcome (physics-verified labels). 1.2: the observed bits (64, 128) are
-#: evaluated only for candidates that pass bits 1-32 (a rejected grasp keeps its first reason)
-SCHEMA_VERSION = "1.2.0"
+#: evaluated only for candidates that pass bits 1-32 (a rejected grasp keeps its first reason).
+#: 1.3: grasps/quality/success also needs the opening within the gripper's stroke (a rejected
+#: candidate wider than the stroke was labelled a success where the fingers, that far apart, held)
+SCHEMA_VERSION = "1.3.0"
 #: the first layout whose scene hash covers the scene attributes too (1.0.x hashed the arrays only)
 ATTRS_HASHED_FROM = (1, 1)
 #: grasps/filter_bits groups (grasp.scene): the box filters (Eq. 2-5, table, box collision) and the

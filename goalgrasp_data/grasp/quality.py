@@ -72,8 +72,10 @@ def analytic_quality(poses: np.ndarray, width: np.ndarray, depth: np.ndarray, ta
     the contacts are antipodal force closure; inf if none or not ``contact_both``),
     ``contact_left`` / ``contact_right`` (n, 3) float64 metres in W (the +Y / -Y finger's
     contact; NaN where that finger does not touch the target first), ``contact_width`` float64
-    metres (contact separation along Y; NaN unless ``contact_both``), ``success_mu04`` bool
-    (``~collision & contact_both & (min_mu <= 0.4)``).
+    metres (contact separation along Y; NaN unless ``contact_both``), ``within_stroke`` bool
+    (``width`` at most the gripper's largest opening, ``gripper.stroke_m[1]``: a grasp that needs
+    the fingers further apart cannot be opened to), ``success_mu04`` bool (``within_stroke &
+    ~collision & contact_both & (min_mu <= 0.4)``).
     Raises ValueError listing every malformed input.
     """
     P, w, d, tgt, mus_sorted = _validate(poses, width, depth, target, meshes, gripper, table_z, mus,
@@ -90,15 +92,19 @@ def analytic_quality(poses: np.ndarray, width: np.ndarray, depth: np.ndarray, ta
     left = np.where(con["ok_left"][:, None], con["left"], nan3)
     right = np.where(con["ok_right"][:, None], con["right"], nan3)
     c_w = np.abs(np.einsum("ni,ni->n", left - right, P[:, :3, 1]))
+    # a 101 mm opening closes on an 89 mm box as well as any, but the xArm Gripper opens to 84 mm:
+    # 708 of 35,267 analytic successes of a 200-scene build were such rejected candidates
+    within = w <= gripper.stroke_m[1] + 1e-9
     return {"collision": collision, "contact_both": both, "min_mu": min_mu, "contact_left": left,
-            "contact_right": right, "contact_width": np.where(both, c_w, np.nan),
-            "success_mu04": ~collision & both & (min_mu <= 0.4)}
+            "contact_right": right, "contact_width": np.where(both, c_w, np.nan), "within_stroke": within,
+            "success_mu04": within & ~collision & both & (min_mu <= 0.4)}
 
 
 def _empty_result() -> dict[str, np.ndarray]:
     z, z3 = np.zeros(0), np.zeros((0, 3))
     return {"collision": z.astype(bool), "contact_both": z.astype(bool), "min_mu": z, "contact_left": z3,
-            "contact_right": z3.copy(), "contact_width": z.copy(), "success_mu04": z.astype(bool)}
+            "contact_right": z3.copy(), "contact_width": z.copy(), "within_stroke": z.astype(bool),
+            "success_mu04": z.astype(bool)}
 
 
 # ---------------------------------------------------------------------------------------------
