@@ -607,6 +607,27 @@ def test_validate_refuses_observed_bits_beside_box_bits(tiny, tmp_path):
     assert any(p.startswith(f"{sid}/grasps/filter_bits: 1 candidates carry an observed bit") for p in problems), problems
 
 
+def test_no_grasp_wider_than_the_stroke_is_a_success_and_validate_says_so(tiny, tmp_path):
+    """From layout 1.3 ``grasps/quality/success`` needs an opening within the gripper's stroke
+    (84 mm, the root attribute ``gripper``): the build writes none wider as a success, and
+    ``validate`` reports a shard that does."""
+    out = _copy(tiny, tmp_path)
+    r = DatasetReader(out)
+    stroke = json.loads(r.root_attrs["gripper"])["stroke_m"][1]
+    arrays = {s: r.scene(s)[1] for s in r.scene_ids}
+    r.close()
+    w = np.concatenate([a["grasps/width"] for a in arrays.values()])
+    ok = np.concatenate([a["grasps/quality/success"] for a in arrays.values()])
+    assert (w > stroke).any() and ok.any() and not (ok & (w > stroke)).any()
+    sid = next(s for s, a in arrays.items() if np.any(a["grasps/width"] > stroke))
+    k = int(np.flatnonzero(arrays[sid]["grasps/width"] > stroke)[0])
+    with h5py.File(DatasetReader(out).shard_of(sid), "r+") as f:
+        f["scenes"][sid]["grasps/quality/success"][k] = True
+    problems = validate_dataset(out)
+    assert any(p.startswith(f"{sid}/grasps/quality/success: 1 grasps wider than the gripper's stroke")
+               for p in problems), problems
+
+
 def test_a_last_object_without_grasps_is_stored(tmp_path, catalogue):
     """An object that gets no candidates (e.g. a detected box its generator cannot grasp) at the
     end of a scene's object list: the scene is stored with 0 grasps for it, not lost to an

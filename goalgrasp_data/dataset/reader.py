@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from goalgrasp_data.dataset.record import BOX_BITS, OBSERVED_BITS, check_arrays, observed_bits_staged
+from goalgrasp_data.dataset.record import (BOX_BITS, OBSERVED_BITS, check_arrays, observed_bits_staged,
+                                           success_within_stroke)
 from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, SHARD_RECORD, SHARDS, STAGING,
                                           ChecksumMismatch, DatasetError, check_schema_version, read_datasets,
                                           read_scene_group, scene_hash, verified_scene)
@@ -278,6 +279,12 @@ def validate_dataset(root: str | Path) -> list[str]:
             if both and observed_bits_staged(version):
                 out.append(f"{sid}/grasps/filter_bits: {both} candidates carry an observed bit (64/128) beside a box "
                            "bit (1-32); from layout 1.2 the observed checks run only where every box filter passed")
+        ok, w = arrays.get("grasps/quality/success"), arrays.get("grasps/width")
+        if ok is not None and w is not None and len(ok) == len(w) and success_within_stroke(version):
+            wide = int(np.count_nonzero(ok & (w > stroke[1] + 1e-6)))
+            if wide:
+                out.append(f"{sid}/grasps/quality/success: {wide} grasps wider than the gripper's stroke "
+                           f"({stroke[1] * 1e3:.0f} mm) are marked successful; from layout 1.3 they are not")
         for key in ("objects/class_id", "gt_objects/class_id"):
             c = arrays.get(key)
             if c is not None and len(c) and (c.min() < 0 or c.max() >= n_cat):

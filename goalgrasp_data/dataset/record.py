@@ -29,6 +29,8 @@ ATTRS_HASHED_FROM = (1, 1)
 BOX_BITS = 1 | 2 | 4 | 8 | 16 | 32
 OBSERVED_BITS = 64 | 128
 OBSERVED_STAGED_FROM = (1, 2)
+#: the first layout whose grasps/quality/success needs the opening within the gripper's stroke
+SUCCESS_IN_STROKE_FROM = (1, 3)
 MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
 
 
@@ -86,6 +88,11 @@ def layout_at_least(schema_version: str, major_minor: tuple[int, int]) -> bool:
 def observed_bits_staged(schema_version: str) -> bool:
     """Whether layout ``schema_version`` sets observed bits only on box-filter survivors (>= 1.2)."""
     return layout_at_least(schema_version, OBSERVED_STAGED_FROM)
+
+
+def success_within_stroke(schema_version: str) -> bool:
+    """Whether layout ``schema_version`` counts no grasp wider than the stroke a success (>= 1.3)."""
+    return layout_at_least(schema_version, SUCCESS_IN_STROKE_FROM)
 
 
 def hashes_attrs(schema_version: str) -> bool:
