@@ -179,12 +179,27 @@ def test_handle_rim_moves_a_mug_box_onto_its_body():
     assert np.linalg.norm(out.center[:2] - true_centre[:2]) < 0.0015
     assert np.allclose(out.size, box.size, atol=0.0015)
     # boxed 4 mm narrow (its body 76 mm of 80, what made grasps across it open 79 mm and touch
-    # it): the body's width comes from its rim, and the handle's reach stands
+    # it): the body's width comes from its rim, and the handle's reach from its points
     narrow = canonical_yaw_box(box.center, [L - 0.004, 2 * R - 0.004], h, 0.0)
     out_n, info_n = fit_round_box(narrow, np.vstack([rim, hand, wall]), "handle_rim")
     assert info_n["fitted"], info_n["reason"]
     assert out_n.size[1] == pytest.approx(2 * R, abs=0.0015)
-    assert out_n.size[0] - out_n.size[1] == pytest.approx(narrow.size[0] - narrow.size[1], abs=1e-9)
+    assert out_n.size[0] == pytest.approx(L, abs=0.0015)
+    # RCV's mug boxes held the body where it is but the handle 10-20 mm short and up to 90
+    # degrees off (seed 303): the handle's points turn the box onto it and give its reach
+    for turn, short in ((25.0, 0.015), (80.0, 0.02)):
+        u = np.array([np.cos(np.radians(turn)), np.sin(np.radians(turn)), 0.0])
+        body_end = np.r_[c + [0.002, 0.003], h / 2]
+        off = canonical_yaw_box(body_end + u * ((L - short) / 2 - R), [L - short, 2 * R], h, np.radians(turn))
+        out_t, info_t = fit_round_box(off, np.vstack([rim, hand, wall]), "handle_rim")
+        assert info_t["fitted"], info_t["reason"]
+        assert abs((np.degrees(out_t.yaw) + 90) % 180 - 90) < 3.0, np.degrees(out_t.yaw)
+        assert np.linalg.norm(out_t.center[:2] - true_centre[:2]) < 0.002
+        assert out_t.size[:2] == pytest.approx([L, 2 * R], abs=0.002)
+    # the handle hidden (no points beyond the wall): the box keeps its yaw and reach
+    out_h, info_h = fit_round_box(off, np.vstack([rim, wall]), "handle_rim")
+    assert info_h["fitted"] and out_h.yaw == pytest.approx(off.yaw) and out_h.size[0] - out_h.size[1] == \
+        pytest.approx(off.size[0] - off.size[1], abs=1e-9)
     # with the handle to the -x side the body is at the other end: the same box turned half a turn
     flip = canonical_yaw_box(2 * np.array([c[0], c[1], 0]) - true_centre * [1, 1, -1] + [0.004, -0.004, 0.0],
                              [L, 2 * R], h, 0.0)

@@ -390,4 +390,46 @@ def _fit_handle_rim(box: Box3D, points_table: np.ndarray, iters: int) -> tuple[B
     if "diameter_m" in best[1]:                     # the body's width from its rim; the handle stands
         grow = best[1]["diameter_m"] - size[1]
         size[:2] = size[0] + grow, best[1]["diameter_m"]
-    return canonical_yaw_box(box.center + best[1]["shift_m"], size[:2], box.size[2], box.yaw), best[1]
+    fitted = canonical_yaw_box(box.center + best[1]["shift_m"], size[:2], box.size[2], box.yaw)
+    return _handle_from_points(fitted, best[0].center, 0.5 * size[1], points_table), best[1]
+
+
+#: a mug's handle points lie this far (m) beyond its body's wall, at most ``HANDLE_MAX_REACH_M``
+HANDLE_GAP_M = 0.004
+HANDLE_MAX_REACH_M = 0.06
+#: handle points needed to take the handle's direction and reach from them, and how closely their
+#: directions from the body's axis must agree (mean resultant length: 0.9 is a spread of ~26 deg)
+HANDLE_MIN_POINTS = 20
+HANDLE_MIN_AGREEMENT = 0.9
+#: the percentile of the handle points' reach along its direction that gives the box's end
+HANDLE_REACH_PCT = 98.0
+
+
+def _handle_from_points(box: Box3D, body_centre: np.ndarray, radius: float, points_table: np.ndarray) -> Box3D:
+    """A mug's box (table frame, metres: the body of ``radius`` about ``body_centre`` at one end
+    of its x axis) turned and stretched onto the handle its points show. The points between
+    ``HANDLE_GAP_M`` beyond the body's wall and ``HANDLE_MAX_REACH_M``, over the box's height,
+    are the handle's; where at least ``HANDLE_MIN_POINTS`` of them agree on a direction from the
+    body's axis (``HANDLE_MIN_AGREEMENT``), the box's x axis points there and reaches their
+    ``HANDLE_REACH_PCT`` percentile. RCV's lifted boxes held the handle 10-20 mm short and up to
+    90 degrees off (seed 303's mugs), and the handle grasps placed on them all failed. Otherwise
+    (the handle hidden, a neighbour's points) the box stays."""
+    P = np.asarray(points_table, float).reshape(-1, 3)
+    d = P[:, :2] - np.asarray(body_centre, float)[:2]
+    dist = np.linalg.norm(d, axis=1)
+    top = box.center[2] + 0.5 * box.size[2]
+    near = ((dist > radius + HANDLE_GAP_M) & (dist < radius + HANDLE_MAX_REACH_M)
+            & (P[:, 2] > top - box.size[2]) & (P[:, 2] < top))
+    if near.sum() < HANDLE_MIN_POINTS:
+        return box
+    unit = d[near] / dist[near, None]
+    mean = unit.mean(axis=0)
+    if np.linalg.norm(mean) < HANDLE_MIN_AGREEMENT:
+        return box
+    u = mean / np.linalg.norm(mean)
+    reach = float(np.percentile(d[near] @ u, HANDLE_REACH_PCT))
+    if reach < radius + HANDLE_GAP_M:                # no handle beyond the body along u
+        return box
+    length = reach + radius
+    centre = np.r_[np.asarray(body_centre, float)[:2] + u * 0.5 * (reach - radius), box.center[2]]
+    return canonical_yaw_box(centre, [length, 2 * radius], box.size[2], float(np.arctan2(u[1], u[0])))
