@@ -515,8 +515,37 @@ def test_done_is_what_the_user_says(fs):
     page.close()
 
 
+def _paint_largest_object(folder: Path) -> bytes:
+    """Paint the capture's largest object the table's colour in its rgb.png (its depth kept), so
+    that the front detector misses it and only a point proposal (``PROPOSAL_CONF``) finds it;
+    returns the file's bytes before."""
+    from PIL import Image
+
+    before = (folder / "rgb.png").read_bytes()
+    rgb = np.asarray(Image.open(folder / "rgb.png").convert("RGB")).copy()
+    mask = np.asarray(Image.open(folder / "mask.png"))
+    ids, counts = np.unique(mask[mask > 0], return_counts=True)
+    rgb[mask == ids[np.argmax(counts)]] = np.median(rgb[mask == 0], axis=0).astype(rgb.dtype)
+    Image.fromarray(rgb).save(folder / "rgb.png")
+    return before
+
+
 def test_suggestions_show_progress_and_take_a_threshold(fs):
+    """Suggestions at threshold 0 hold the low-scoring ones (for an object whose pixels are painted
+    the table's colour: a point proposal or a weak front box, at most ``PROPOSAL_CONF``; the
+    scene's own spurious low detections come and go as RCV's boxes improve), a threshold hides
+    them, and a new run asks for no less."""
+    from goalgrasp_data.rcv.detect import PROPOSAL_CONF
+
     s, cid = fs, "scene_000002"
+    before = _paint_largest_object(s["caps"] / cid)
+    try:
+        _suggestions_at_thresholds(s, cid, PROPOSAL_CONF)
+    finally:
+        (s["caps"] / cid / "rgb.png").write_bytes(before)
+
+
+def _suggestions_at_thresholds(s, cid, proposal_conf):
     page = open_page(s, cid)
     page.fill("#min-score", "0")
     page.locator("#min-score").dispatch_event("change")
@@ -527,7 +556,8 @@ def test_suggestions_show_progress_and_take_a_threshold(fs):
     page.wait_for_function("gg.state().suggestions.length > 0 && !gg.state().suggesting", timeout=120000)
     assert page.locator("#model-progress").is_hidden()
     all_scores = page.evaluate("gg.state().suggestions.map(x => x.score)")
-    assert min(all_scores) < 0.1                                      # the low ones are there at 0
+    # the low ones are there at 0: the painted object, found by a point proposal or a weak front box
+    assert min(all_scores) <= proposal_conf, all_scores
     page.fill("#min-score", "0.5")
     page.locator("#min-score").dispatch_event("change")
     kept = page.evaluate("gg.state().suggestions.map(x => x.score)")
