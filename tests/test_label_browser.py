@@ -517,8 +517,8 @@ def test_done_is_what_the_user_says(fs):
 
 def _paint_largest_object(folder: Path) -> bytes:
     """Paint the capture's largest object the table's colour in its rgb.png (its depth kept), so
-    that the front detector misses it and only a point proposal (``PROPOSAL_CONF``) finds it;
-    returns the file's bytes before."""
+    that the front detector sees it weakly or not at all and a point proposal (``PROPOSAL_CONF``)
+    may find it; returns the file's bytes before."""
     from PIL import Image
 
     before = (folder / "rgb.png").read_bytes()
