@@ -53,6 +53,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
     """
     from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
     from goalgrasp_data.grasp.scene import scene_grasps
+    from goalgrasp_data.grasp.sources import MODEL_SOURCES
     from goalgrasp_data.grasp.workspace import grasps_in_workspace, objects_in_workspace
     from goalgrasp_data.scene.workspace import resolve_workspace
     from goalgrasp_data.scene.capture_io import read_capture
@@ -67,7 +68,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
         catalogue = load_catalogue(catalogue_file)
         source, boxes_file = _box_source(boxes, scene_dir)
         ws = resolve_workspace(scene, workspace)
-        model = _rcv_model(model_dir, catalogue) if source in ("rcv", "visible-fit") else model_dir
+        model = _rcv_model(model_dir, catalogue) if source in MODEL_SOURCES else model_dir
         objects, table_from_cam, skipped = objects_in_workspace(scene, ws, source, model, boxes_file,
                                                                 catalogue.names(), target=target)
         from goalgrasp_data.grasp.observed import observation_from_scene
@@ -164,6 +165,7 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
     from goalgrasp_data.cli._common import EXIT_PARTIAL
     from goalgrasp_data.grasp.evaluate import aggregate, evaluate_scene, records_to_json
     from goalgrasp_data.grasp.io import load_grasp_config
+    from goalgrasp_data.grasp.sources import MODEL_SOURCES
     from goalgrasp_data.synth.catalogue import load_catalogue
 
     out, as_json = json_or_out(json_arg, out)
@@ -172,7 +174,7 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
     try:
         gripper, cfg = load_grasp_config(grasp_config)
         catalogue = load_catalogue(catalogue_file)
-        model = _rcv_model(None, catalogue) if boxes in ("rcv", "visible-fit") and not grasps_dir else None
+        model = _rcv_model(None, catalogue) if boxes in MODEL_SOURCES and not grasps_dir else None
     except GGDataError as e:
         fail(e)
     records, extras, failed = [], [], {}

@@ -135,6 +135,7 @@ class Worker:
     def process(self, item: Item) -> SceneRecord:
         """Build one scene's record. Raises ``GGDataError`` / ``ValueError`` for a bad scene."""
         from goalgrasp_data.grasp.scene import scene_grasps
+        from goalgrasp_data.grasp.sources import MODEL_SOURCES
         from goalgrasp_data.grasp.workspace import grasps_in_workspace, objects_in_workspace
         from goalgrasp_data.scene.workspace import resolve_workspace
         from goalgrasp_data.synth.templates import template_seconds
@@ -148,7 +149,7 @@ class Worker:
         t0 = time.perf_counter()
         src = self.p.boxes
         ws = resolve_workspace(scene, None, self.workspace)       # the pipeline's, else the scene's own
-        objects, T, skipped = objects_in_workspace(scene, ws, src, self.model if src in ("rcv", "visible-fit") else None,
+        objects, T, skipped = objects_in_workspace(scene, ws, src, self.model if src in MODEL_SOURCES else None,
                                                    self._boxes_file(item), self.catalogue.names())
         scene = _with_table(scene, T)
         t["boxes_s"] = time.perf_counter() - t0

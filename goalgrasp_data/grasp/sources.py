@@ -23,10 +23,13 @@ from goalgrasp_data.scene.model import Scene
 from goalgrasp_data.scene.points import MIN_VISIBLE_POINTS, object_points_table, table_from_cam_of
 
 BOX_SOURCES = ("rcv", "gt", "visible", "visible-fit")
+#: box sources that need an RCV model (``rcv``: the detector; ``visible-fit``: its class priors)
+MODEL_SOURCES = ("rcv", "visible-fit")
 #: box sources read from a file: a labels.json, or any boxes file (``objects_from_boxes_file``)
 FILE_SOURCES = ("labels", "file")
-__all__ = ["BOX_SOURCES", "FILE_SOURCES", "MIN_VISIBLE_POINTS", "object_points_table", "objects_from_boxes_file",
-           "objects_from_rcv", "objects_from_scene", "objects_from_visible", "read_boxes_file", "table_from_cam_of"]
+__all__ = ["BOX_SOURCES", "FILE_SOURCES", "MIN_VISIBLE_POINTS", "MODEL_SOURCES", "object_points_table",
+           "objects_from_boxes_file", "objects_from_rcv", "objects_from_scene", "objects_from_visible",
+           "read_boxes_file", "table_from_cam_of"]
 
 
 def objects_from_rcv(scene: Scene, model=None, conf: float | None = None,
@@ -104,14 +107,14 @@ def objects_from_visible(scene: Scene, model=None) -> tuple[list[ObjectInput], n
     """Box source ``visible-fit``: each ground-truth object's visible points (the instance mask)
     boxed as ``visible`` does (the smallest yaw box, down to the table), then completed by the
     geometry RCV's boxes get after lifting, with the object's own class: a side shorter than the
-    class's mean grows where the camera cannot see (``rcv.detect.complete_hidden``), and bars,
+    class's mean grows where the camera cannot see (``rcv.detect.complete_to_class``), and bars,
     box footprints and round bodies are fitted to the points (``rcv.detect.fit_round_bodies``).
     No network runs; ``model`` (an ``RCVModel``, a path, or None for the shipped one) gives the
     class priors (sizes, shape kinds). Boxes and points in the table frame (z up), metres; also
     ``table_from_cam`` (4, 4) and ``skipped`` {object_id: reason} as ``objects_from_scene``.
     On seeds 101 / 202 / 303 (docs/eval_grasps.md) it scores below RCV's boxes: the cross views
     see more of a half-hidden object than its visible points do."""
-    from goalgrasp_data.rcv.detect import Detection, RCVModel, complete_hidden, fit_round_bodies
+    from goalgrasp_data.rcv.detect import Detection, RCVModel, complete_to_class, fit_round_bodies
 
     model = model if isinstance(model, RCVModel) else RCVModel(model)
     table_from_cam = table_from_cam_of(scene)
@@ -121,9 +124,7 @@ def objects_from_visible(scene: Scene, model=None) -> tuple[list[ObjectInput], n
         if len(pts) < MIN_VISIBLE_POINTS:
             skipped[o.object_id] = f"{o.category}: only {len(pts)} visible points (< {MIN_VISIBLE_POINTS})"
             continue
-        box = yaw_box_from_points(pts, z_min=0.0)
-        if o.category in model.size_prior:
-            box = complete_hidden(box, np.exp(model.size_prior[o.category]["log_mean"]), scene, table_from_cam)
+        box = complete_to_class(yaw_box_from_points(pts, z_min=0.0), o.category, model, scene, table_from_cam)
         dets.append(Detection(o.category, 1.0, np.zeros(4), box, pts))
         ids.append(o.object_id)
     fit_round_bodies(dets, model, scene, table_from_cam, merge_bars=False)   # the masks tell the objects apart

@@ -534,6 +534,14 @@ def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_
     return canonical_yaw_box(center, size[:2], size[2], box.yaw)
 
 
+def complete_to_class(box: Box3D, category: str, model: "RCVModel", scene, table_from_cam: np.ndarray) -> Box3D:
+    """``complete_hidden`` of ``box`` (table frame, metres; ``table_from_cam`` (4, 4)) towards the
+    mean size of ``category`` in ``model``'s size prior; the box as it is for a class without one."""
+    if category not in model.size_prior:
+        return box
+    return complete_hidden(box, np.exp(model.size_prior[category]["log_mean"]), scene, table_from_cam)
+
+
 #: a lifted box whose bottom is this far above the table (metres) may stand on hidden ground
 GROUND_MIN_GAP_M = 0.015
 #: share of the gap's samples that must lie behind a nearer surface: lower than
@@ -632,9 +640,8 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     if complete:
         ground_hidden_bottoms(dets, model, scene, table_from_cam)
         for d in dets:
-            if d.box_table is not None and d.category in model.size_prior:
-                d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
-                                              scene, table_from_cam)
+            if d.box_table is not None:
+                d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
     if fit_round:
         fit_round_bodies(dets, model, scene, table_from_cam)
     if proposals:
@@ -810,9 +817,10 @@ def merge_split_bars(dets: list[Detection], model: RCVModel, limits: dict, scene
     ``MERGE_BAR_ANGLE_DEG``, the shorter's centre lies within the class's width of the longer's
     line, their seen points span no more than the class's length along it, and the gap between
     them along the line, sampled at half the bars' height, is hidden by a nearer surface
-    (``_hidden_share`` at least ``COMPLETE_HIDDEN_SHARE``; no gap: they overlap). The union of their points is boxed again
-    along its line (``fit_bar``, gaps allowed), the more confident detection takes the box
-    (``_take_bar``) and the other loses its box (``stop`` says where the box it joined lies).
+    (``_hidden_share`` at least ``COMPLETE_HIDDEN_SHARE``; no gap: they overlap). The union of
+    their points is boxed again along its line (``fit_bar``, gaps allowed), the more confident
+    detection takes the box (``_take_bar``) and the other loses its box (``stop`` says where the
+    box it joined lies).
     ``scene_pts``: the scene's points above the table (table frame), taken here when None."""
     from goalgrasp_data.geometry.box_fit import fit_bar
 
@@ -911,9 +919,8 @@ def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_f
             _revote_by_footprint(d, model)
         if d.category in model.footprint_classes:
             d.box_table, info = fit_footprint(d.box_table, d.points_table)
-            prior = model.size_prior.get(d.category) if scene is not None else None
-            if info["fitted"] and prior is not None:
-                d.box_table = complete_hidden(d.box_table, np.exp(prior["log_mean"]), scene, table_from_cam)
+            if info["fitted"] and scene is not None:
+                d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
         kind = model.round_kinds.get(d.category)
         axis = None
         if kind == "ring" and round_axis(d.box_table.size) != 2:
@@ -1005,9 +1012,8 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     if complete:
         ground_hidden_bottoms(lifted, model, scene, table_from_cam)
         for d in lifted:
-            if d.box_table is not None and d.category in model.size_prior:
-                d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
-                                              scene, table_from_cam)
+            if d.box_table is not None:
+                d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
     for i, d in zip(idx, lifted, strict=True):
         dets[int(i)] = d
     held = [d.box_table for d in lifted if d.box_table is not None]
@@ -1026,9 +1032,8 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
         suppress_duplicates(lifted + extra)
         for j, d in zip(pick, extra, strict=True):
             if d.box_table is not None:
-                if complete and d.category in model.size_prior:
-                    d.box_table = complete_hidden(d.box_table, np.exp(model.size_prior[d.category]["log_mean"]),
-                                                  scene, table_from_cam)
+                if complete:
+                    d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
                 nb[int(j)] = None                       # lifted: its own box stands for the blob
         dets += extra
     if not is_id and not any(d.category == target and d.box_table is not None for d in dets):
