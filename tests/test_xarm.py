@@ -868,3 +868,32 @@ def test_a_neighbour_box_overlapping_at_rest_is_no_collision_unless_the_object_g
     lid = _box([0.4725, 0.0, 0.06 - 0.005 + 0.002], [0.005, 0.05, 0.004])          # its bottom 5 mm into the top
     res = C.check_grasps(G, w, d, box, lid)
     assert C.reason_names(int(res["reasons"][0])) == ["held_object_collision"], C.reason_names(int(res["reasons"][0]))
+
+
+def test_observed_points_and_keepout_boxes_block_the_hand_and_the_arm():
+    """Points where no box is (a missed object) block the approach as
+    collision_observed_points; a point of the grasp's own target (its owner masked out) does
+    not; a keep-out box over the ready pose's arm blocks every grasp as collision_keepout."""
+    G = _grasp(0.45, 0.0, 0.06, 0)[None]
+    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    w, d = np.array([0.05]), np.array([0.02])
+    assert C.check_grasps(G, w, d, box, NONE)["reasons"][0] == 0
+    # a column of points on the approach line, 6 cm above the grasp point (where the palm passes)
+    col = np.array([[0.45, 0.0, z] for z in np.linspace(0.10, 0.14, 9)])
+    res = C.check_grasps(G, w, d, box, NONE, obstacle_points=col)
+    assert res["reasons"][0] & C.COLLISION_POINTS, C.reason_names(int(res["reasons"][0]))
+    # the same points owned by the target (obstacle 0, masked out for this grasp): not counted
+    res = C.check_grasps(G, w, d, box, box, obstacle_mask=np.zeros((1, 1), bool), obstacle_points=col,
+                         point_owner=np.zeros(len(col), int))
+    assert res["reasons"][0] == 0, C.reason_names(int(res["reasons"][0]))
+    # points 20 cm aside: clear
+    assert C.check_grasps(G, w, d, box, NONE, obstacle_points=col + [0.0, 0.2, 0.0])["reasons"][0] == 0
+    # a keep-out box where the arm stands at the ready pose: every move starts there
+    from goalgrasp_data.xarm.model import Q_READY, joint_frames
+
+    elbow = joint_frames(Q_READY[None])[0, 4, :3, 3]
+    res = C.check_grasps(G, w, d, box, NONE, keepout=_box(elbow, [0.05, 0.05, 0.05]))
+    assert res["reasons"][0] & C.COLLISION_KEEPOUT, C.reason_names(int(res["reasons"][0]))
+    assert C.check_grasps(G, w, d, box, NONE, keepout=_box([-0.5, 0.5, 0.5], [0.05] * 3))["reasons"][0] == 0
+    with pytest.raises(ValueError, match="obstacle_points"):
+        C.check_grasps(G, w, d, box, NONE, obstacle_points=np.zeros((3, 2)))

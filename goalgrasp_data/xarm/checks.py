@@ -34,12 +34,17 @@ SELF_COLLISION = 512
 APPROACH_OFF_LINE = 1024
 TRANSFER_COLLISION = 2048
 HELD_COLLISION = 4096
+COLLISION_POINTS = 8192
+COLLISION_KEEPOUT = 16384
 REASONS = {WIDTH: "width_beyond_stroke", REACH: "out_of_reach", IK_GRASP: "no_ik_grasp",
            JOINT_LIMITS: "joint_limit_margin", IK_PREGRASP: "no_ik_pregrasp", APPROACH_PATH: "approach_joint_jump",
            COLLISION_TABLE: "collision_table", COLLISION_OBJECTS: "collision_objects",
            TARGET_NOT_IN_GAP: "target_not_in_finger_gap", SELF_COLLISION: "self_collision",
            APPROACH_OFF_LINE: "approach_off_line", TRANSFER_COLLISION: "transfer_collision",
-           HELD_COLLISION: "held_object_collision"}
+           HELD_COLLISION: "held_object_collision", COLLISION_POINTS: "collision_observed_points",
+           COLLISION_KEEPOUT: "collision_keepout"}
+#: what made a swept move fail (``sweep_check``'s ``cause``): observed points, keep-out boxes, the rest
+CAUSE_POINTS, CAUSE_KEEPOUT, CAUSE_OTHER = 1, 2, 4
 
 #: sphere radius per link (link i joins DH frame i to frame i+1), metres
 LINK_RADII_M = np.array([0.06, 0.06, 0.055, 0.055, 0.05, 0.05, 0.045])
@@ -269,7 +274,8 @@ def contact_normals(a: tuple, b: tuple) -> np.ndarray:
 
 
 def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4096,
-                     z_allow: np.ndarray | None = None, gap_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                     z_allow: np.ndarray | None = None, gap_allow: np.ndarray | None = None,
+                     world: dict | None = None) -> dict[str, np.ndarray]:
     """Distances metres at configurations ``Q`` (N, 7) radians, sample i belonging to move
     ``move[i]``: ``sphere`` (N, 7 * S) each arm sphere's distance to the table plane (links 2-7)
     or the nearest box that counts for the move (``mask`` (m, k)); and (N,): ``self`` the smallest gap
@@ -281,11 +287,18 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
     ``z_allow`` (m, B) metres, optional: added to each flange box's lowest point before the table
     test (the held object may graze the table it was lifted from; 0 for the gripper's own boxes).
     ``gap_allow`` (m, B, k) metres, optional: added to each flange box's gap to each box (the held
-    object's allowance for a neighbour its box already overlaps, ``check_held``; else 0)."""
+    object's allowance for a neighbour its box already overlaps, ``check_held``; else 0).
+    ``world`` (optional, ``_world``): ``points`` (``PointObstacles`` or None) gives ``points`` (N,)
+    a lower bound on the flange boxes' distance to the observed points that count for the move
+    (owner -1, or ``mask[move, owner]``); ``keepout`` boxes give ``keepout`` (N,) the smallest
+    distance of the arm's spheres and (a lower bound) of the flange boxes to them; inf without."""
     fc, fs, fR = flange_boxes
+    world = world or {}
+    pts = world.get("points")
+    kc, ks, kR = world.get("keepout", (np.zeros((0, 3)),) * 3)
     za = np.zeros(fc.shape[:2]) if z_allow is None else np.asarray(z_allow, float)
     bc, bs, bR = boxes
-    out = {k: np.empty(len(Q)) for k in ("self", "gripper_z", "gripper_gap")}
+    out = {k: np.full(len(Q), np.inf) for k in ("self", "gripper_z", "gripper_gap", "points", "keepout")}
     out["sphere"] = np.empty((len(Q), N_JOINTS * SPHERES_PER_LINK))
     r = LINK_RADII_M[None, :, None]
     i, j = np.triu_indices(N_JOINTS, 3)
@@ -316,6 +329,14 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
                                           own)
         out["gripper_z"][a:a + c] = (_box_min_z(gc, gs, gR).reshape(c, -1) + za[mv]).min(axis=1) - table_z[mv]
         out["gripper_gap"][a:a + c] = gap
+        nb = fc.shape[1]
+        if pts is not None:
+            out["points"][a:a + c] = pts.boxes_gap(gc, gs, gR, np.repeat(mv, nb), mask).reshape(c, nb).min(axis=1)
+        if len(kc):
+            ks_ = (point_box_distance(S.reshape(-1, 3), kc, ks, kR).reshape(c, N_JOINTS, SPHERES_PER_LINK, -1)
+                   - r[..., None]).min(axis=(1, 2, 3))
+            kg = boxes_gap((gc, gs, gR), (kc, ks, kR)).reshape(c, -1).min(axis=1)
+            out["keepout"][a:a + c] = np.minimum(ks_, kg)
     return out
 
 
@@ -336,7 +357,8 @@ SPHERE_LEVERS_M = _sphere_levers()
 
 def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_boxes: tuple, boxes: tuple,
                 mask: np.ndarray, table_z: np.ndarray, cfg: CheckConfig,
-                z_allow: np.ndarray | None = None, gap_allow: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                z_allow: np.ndarray | None = None, gap_allow: np.ndarray | None = None,
+                world: dict | None = None) -> dict[str, np.ndarray]:
     """Is the linear joint move ``q_from`` -> ``q_to`` (m, 7) radians (what a controller joint
     move does) clear everywhere, not only at samples? Geometry as in ``_sample_measures``.
 
@@ -356,9 +378,14 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
     - ``transfer_sweep_m`` / 2 (arm spheres) and never touches (self, gripper) anywhere between
     its samples; the samples are dense only where the arm is near something.
 
+    With ``world`` (``_sample_measures``), the flange boxes keep ``clearance_m`` from the observed
+    points and the arm and flange boxes keep it from the keep-out boxes, certified the same way
+    (each end keeps ``clearance_m`` - ``transfer_sweep_m`` / 2 + D / 2).
+
     Returns per move: ``ok`` (m,), ``samples`` (m,) configurations evaluated, ``clearance_m`` (m,)
     the arm spheres' certified smallest clearance over the whole move (accepted moves; refused
-    ones: the smallest at a sample)."""
+    ones: the smallest at a sample), ``cause`` (m,) int: for refused moves the bits
+    ``CAUSE_POINTS`` / ``CAUSE_KEEPOUT`` / ``CAUSE_OTHER`` of what failed (0 where accepted)."""
     m = len(q_from)
     dq = q_to - q_from
     bound = np.einsum("mi,mi->m", np.abs(dq), lever)
@@ -371,14 +398,23 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
     seg_move, seg_a, seg_b = move[ia], ia, ia + 1
     seg_t = t[seg_b] - t[seg_a]
     Qs = q_from[move] + t[:, None] * dq[move]
-    meas = _sample_measures(Qs, move, flange_boxes, boxes, mask, table_z, z_allow=z_allow, gap_allow=gap_allow)
+    meas = _sample_measures(Qs, move, flange_boxes, boxes, mask, table_z, z_allow=z_allow, gap_allow=gap_allow,
+                            world=world)
     samples_t, samples_move = [t], [move]
     failed = np.zeros(m, bool)
+    cause = np.zeros(m, np.int64)
     lower = np.full(m, np.inf)                          # certified sphere clearance
     floor = cfg.clearance_m - cfg.transfer_sweep_m / 2
 
+    def blame(mv, bad_pts, bad_ko, bad_other):
+        for bit, bad in ((CAUSE_POINTS, bad_pts), (CAUSE_KEEPOUT, bad_ko), (CAUSE_OTHER, bad_other)):
+            np.bitwise_or.at(cause, mv[bad], bit)
+
     def hard(ms, mv):                                   # a sample already past the guarantee
-        bad = (ms["sphere"].min(axis=1) < floor) | (ms["self"] < 0) | (ms["gripper_z"] < 0) | (ms["gripper_gap"] <= 0)
+        other = (ms["sphere"].min(axis=1) < floor) | (ms["self"] < 0) | (ms["gripper_z"] < 0) | (ms["gripper_gap"] <= 0)
+        bp, bk = ms["points"] < floor, ms["keepout"] < floor
+        bad = other | bp | bk
+        blame(mv, bp, bk, other)
         failed[mv[bad]] = True
 
     hard(meas, move)
@@ -388,9 +424,13 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
         D = bound[seg_move] * seg_t
         lo = {k: np.minimum(v[seg_a], v[seg_b]) for k, v in meas.items()}    # the worse end of each segment
         sph = (lo["sphere"] - sbound[seg_move] * seg_t[:, None] / 2).min(axis=1)
-        good = (sph >= floor) & (lo["self"] >= D) & (lo["gripper_z"] >= D / 2) & (lo["gripper_gap"] > D / 2)
+        g_other = (sph >= floor) & (lo["self"] >= D) & (lo["gripper_z"] >= D / 2) & (lo["gripper_gap"] > D / 2)
+        g_pts, g_ko = lo["points"] >= floor + D / 2, lo["keepout"] >= floor + D / 2
+        good = g_other & g_pts & g_ko
         np.minimum.at(lower, seg_move[good], sph[good])
-        failed[seg_move[~good & (D <= cfg.transfer_sweep_m + 1e-12)]] = True
+        fine = D <= cfg.transfer_sweep_m + 1e-12
+        blame(seg_move, ~g_pts & fine, ~g_ko & fine, ~g_other & fine)
+        failed[seg_move[~good & fine]] = True
         keep = ~good & ~failed[seg_move]
         seg_move, seg_a, seg_b, seg_t = seg_move[keep], seg_a[keep], seg_b[keep], seg_t[keep]
         if not len(seg_a):
@@ -398,7 +438,7 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
         tm = np.concatenate(samples_t)
         t_mid = (tm[seg_a] + tm[seg_b]) / 2
         new = _sample_measures(q_from[seg_move] + t_mid[:, None] * dq[seg_move], seg_move, flange_boxes, boxes,
-                               mask, table_z, z_allow=z_allow, gap_allow=gap_allow)
+                               mask, table_z, z_allow=z_allow, gap_allow=gap_allow, world=world)
         hard(new, seg_move)
         base = sum(len(x) for x in samples_t)
         idx = base + np.arange(len(seg_a))
@@ -412,11 +452,13 @@ def sweep_check(q_from: np.ndarray, q_to: np.ndarray, lever: np.ndarray, flange_
     counts = np.bincount(allmove, minlength=m)
     sampled = np.full(m, np.inf)
     np.minimum.at(sampled, allmove, meas["sphere"].min(axis=1))
-    return {"ok": ~failed, "samples": counts, "clearance_m": np.where(failed, sampled, lower)}
+    return {"ok": ~failed, "samples": counts, "clearance_m": np.where(failed, sampled, lower),
+            "cause": np.where(failed, cause, 0)}
 
 
 def check_transfer(q_pregrasp: np.ndarray, gripper_at_pregrasp: tuple, boxes: tuple, mask: np.ndarray,
-                   table_z, cfg: CheckConfig, q_ready: np.ndarray = Q_READY) -> dict[str, np.ndarray]:
+                   table_z, cfg: CheckConfig, q_ready: np.ndarray = Q_READY,
+                   world: dict | None = None) -> dict[str, np.ndarray]:
     """The transfer between the ready pose ``q_ready`` (7,) radians and each pre-grasp
     ``q_pregrasp`` (n, 7) radians, as the controller moves it: linearly in joint space, there and
     (after the grasp) back along the same joint path. ``gripper_at_pregrasp`` (centres (n, 4, 3),
@@ -432,7 +474,9 @@ def check_transfer(q_pregrasp: np.ndarray, gripper_at_pregrasp: tuple, boxes: tu
     branch) -> the pre-grasp, both legs checked the same way. Returns ``ok`` (n,), ``via`` (n, 7)
     radians (NaN where the direct move is used or none is clear), ``samples`` (n,) configurations
     evaluated, ``clearance_m`` (n,) the arm spheres' clearance (``sweep_check``) on the path
-    used, or on the direct move where none is clear."""
+    used, or on the direct move where none is clear, ``cause`` (n,) the ``sweep_check`` cause
+    bits of the direct move and the via path where neither is clear (0 where ok). ``world``:
+    observed points and keep-out boxes (``_world``), as ``sweep_check``."""
     from goalgrasp_data.geometry.box3d import box_corners
 
     q_pregrasp = np.asarray(q_pregrasp, float)
@@ -448,11 +492,11 @@ def check_transfer(q_pregrasp: np.ndarray, gripper_at_pregrasp: tuple, boxes: tu
 
     def legs(q_from, q_to, rows):
         sub = tuple(x[rows] for x in flange)
-        return sweep_check(q_from, q_to, lever[rows], sub, (bc, bs, bR), mask[rows], tz[rows], cfg)
+        return sweep_check(q_from, q_to, lever[rows], sub, (bc, bs, bR), mask[rows], tz[rows], cfg, world=world)
 
     ready = np.tile(np.asarray(q_ready, float), (n, 1))
     res = legs(ready, q_pregrasp, np.arange(n))
-    ok, samples, clearance = res["ok"], res["samples"], res["clearance_m"]
+    ok, samples, clearance, cause = res["ok"], res["samples"], res["clearance_m"], res["cause"].copy()
     via = np.full((n, N_JOINTS), np.nan)
     redo = np.flatnonzero(~ok)
     if len(redo):
@@ -469,12 +513,13 @@ def check_transfer(q_pregrasp: np.ndarray, gripper_at_pregrasp: tuple, boxes: tu
             ok[g], via[g] = True, qv[good]
             samples[rows] += up["samples"] + down["samples"]
             clearance[g] = np.minimum(up["clearance_m"], down["clearance_m"])[good]
-    return {"ok": ok, "via": via, "samples": samples, "clearance_m": clearance}
+            cause[rows] |= up["cause"] | down["cause"]
+    return {"ok": ok, "via": via, "samples": samples, "clearance_m": clearance, "cause": np.where(ok, 0, cause)}
 
 
 def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.ndarray, via: np.ndarray,
                gripper_at_pregrasp: tuple, held_box: tuple, boxes: tuple, mask: np.ndarray, table_z,
-               cfg: CheckConfig, q_ready: np.ndarray = Q_READY) -> dict[str, np.ndarray]:
+               cfg: CheckConfig, q_ready: np.ndarray = Q_READY, world: dict | None = None) -> dict[str, np.ndarray]:
     """The way back with the object in the gripper, as replay-xarm moves it: the retreat from the
     grasp back along the approach line to the pre-grasp (``cfg.pregrasp_m``, the orientation
     held), then the transfer path reversed, pre-grasp -> (``via``) -> ``q_ready``. The object is
@@ -501,9 +546,14 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
     may not go deeper into it than at rest (its grown gap never below its value at the grasp); the
     transfer back no deeper than at the pre-grasp plus ``transfer_sweep_m`` (the certified sweep
     needs a margin over its finest step). Apart neighbours keep the strict rule.
+    With ``world`` (``_world``): the grown retreat boxes keep ``clearance_m`` from the observed
+    points that count (never the held object's: ``mask``), or, where points lie closer than
+    that at rest (a box error), come no closer than at rest; and from the keep-out boxes; the
+    transfer back as ``sweep_check``.
     Returns ``ok`` (n,), ``retreat_gap_m`` (n,) the smallest gap of the grown retreat boxes to
     the counted boxes (inf: none; negative where a neighbour overlapped at rest), ``samples`` (n,)
-    configurations the transfer back evaluated, ``clearance_m`` (n,) the arm spheres' clearance on it."""
+    configurations the transfer back evaluated, ``clearance_m`` (n,) the arm spheres' clearance on
+    it, ``cause`` (n,) the cause bits (``sweep_check``; the retreat's included) where refused."""
     from goalgrasp_data.geometry.box3d import box_corners
 
     G = np.asarray(base_from_grasp, float).reshape(-1, 4, 4)
@@ -538,6 +588,19 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
         at_pre = boxes_gap((rc[:, -1], hs, hR), (bc, bs, bR))
     low = np.minimum(_box_min_z(rc[:, 0], hs, hR), _box_min_z(rc[:, -1], hs, hR)) - tz
     ok &= low >= -cfg.held_table_allow_m
+    cause = np.where(ok, 0, CAUSE_OTHER)
+    world = world or {}
+    grown = (rc.reshape(-1, 3), np.repeat(hs + spacing, K, 0), np.repeat(hR, K, 0))
+    if world.get("points") is not None:
+        pg = world["points"].boxes_gap(*grown, np.repeat(np.arange(n), K), mask).reshape(n, K)
+        bad = (pg[:, 1:] < np.minimum(cfg.clearance_m, pg[:, :1]) - 1e-9).any(axis=1)
+        ok &= ~bad
+        cause[bad] |= CAUSE_POINTS
+    kc, ks, kR = world.get("keepout", (np.zeros((0, 3)),) * 3)
+    if len(kc):
+        bad = (boxes_gap(grown, (kc, ks, kR)).reshape(n, -1) < cfg.clearance_m).any(axis=1)
+        ok &= ~bad
+        cause[bad] |= CAUSE_KEEPOUT
     # the transfer back, the object on the flange (attached at the grasp configuration)
     obj_f = boxes_in_flange(q_grasp, (hc[:, None], hs[:, None], hR[:, None]))
     grip_f = boxes_in_flange(q_pregrasp, gripper_at_pregrasp)
@@ -565,16 +628,20 @@ def check_held(base_from_grasp: np.ndarray, q_grasp: np.ndarray, q_pregrasp: np.
         qa, qb = (at["pre"][rows], ready[rows]) if a is None else (at[a][rows], at[b][rows])
         sub = tuple(x[rows] for x in flange)
         res = sweep_check(qa, qb, lever[rows], sub, (bc, bs, bR), mask[rows], tz[rows], cfg, z_allow=z_allow[rows],
-                          gap_allow=gap_allow[rows])
+                          gap_allow=gap_allow[rows], world=world)
         ok[rows] &= res["ok"]
+        cause[rows] |= res["cause"]
         samples[rows] += res["samples"]
         clearance[rows] = np.minimum(clearance[rows], res["clearance_m"])
-    return {"ok": ok, "retreat_gap_m": gap, "samples": samples, "clearance_m": clearance}
+    return {"ok": ok, "retreat_gap_m": gap, "samples": samples, "clearance_m": clearance,
+            "cause": np.where(ok, 0, cause)}
 
 
 def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarray, target_box: tuple,
                  other_boxes: tuple, table_z: float = 0.0, gripper: GripperSpec | None = None,
-                 cfg: CheckConfig | None = None, obstacle_mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                 cfg: CheckConfig | None = None, obstacle_mask: np.ndarray | None = None,
+                 obstacle_points: np.ndarray | None = None, point_owner: np.ndarray | None = None,
+                 keepout: tuple | None = None) -> dict[str, np.ndarray]:
     """Check n grasps ``base_from_grasp`` (n, 4, 4), base frame, metres. target_box : (center
     (n,3), size (n,3), R (n,3,3)) each grasp's own object box (base frame); other_boxes :
     (centers (m,3), sizes (m,3), Rs (m,3,3)) obstacles; ``obstacle_mask`` (n, m) bool says which
@@ -616,6 +683,20 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
     (NaN: straight back to the ready pose). The way back is the transfer path reversed; where
     that is not clear with the object and the way there was the direct move, the lift-first path
     back (pre-grasp -> via -> ready, the via as ``check_transfer`` makes it) is tried.
+
+    ``obstacle_points`` (k, 3) base frame, metres: the capture's observed points above the table
+    that are not the target's (the caller picks them; thinned to ``points.POINT_VOXEL_M``
+    voxels). The gripper (its boxes on the flange, open at the approach width) keeps
+    ``cfg.clearance_m`` from them at every configuration of the approach and of both transfers,
+    and the held object's box on the retreat and the transfer back (reason
+    ``collision_observed_points``). ``point_owner`` (k,) int, optional: the index into
+    ``other_boxes`` of the object each point belongs to (-1: none); a point counts for a grasp
+    where its owner is -1 or ``obstacle_mask`` counts that object, so one scene batch leaves
+    each grasp's own target's points out. ``keepout`` (centres (b, 3), sizes (b, 3), Rs (b, 3,
+    3)) base frame, metres: boxes nothing may come within ``cfg.clearance_m`` of (a camera, its
+    stand, walls): the arm, the gripper and the held object on every move (reason
+    ``collision_keepout``). A move of the transfers refused only for points or keep-out boxes
+    carries those reasons, not ``transfer_collision`` / ``held_object_collision``.
     """
     gripper = gripper or GripperSpec()
     cfg = cfg or CheckConfig()
@@ -626,6 +707,7 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
     oc, os_, oR = (np.asarray(x, float) for x in other_boxes)
     oc, os_, oR = oc.reshape(-1, 3), os_.reshape(-1, 3), oR.reshape(-1, 3, 3)
     mask = np.ones((n, len(oc)), bool) if obstacle_mask is None else np.asarray(obstacle_mask, bool).reshape(n, len(oc))
+    world = _world(obstacle_points, point_owner, keepout, len(oc))
     bits = np.zeros(n, np.int64)
     bits[(w < STROKE_M[0]) | (w > STROKE_M[1])] |= WIDTH
     tcp = base_from_tcp_of_grasps(G, d)
@@ -691,6 +773,22 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         fl = boxes_in_flange(traj[act, -1], _gripper_boxes_base(G[act], w_app, d[act], gripper))
         own = flange_boxes_link_gap(F, Sf, tuple(np.repeat(x, c, axis=0) for x in fl)).reshape(len(act), c)
         bits[act[own.min(axis=1) < 0]] |= SELF_COLLISION
+        # observed points and keep-out boxes at every configuration of the approach
+        R7, o7 = F[:, -1, :3, :3], F[:, -1, :3, 3]
+        fc = np.repeat(fl[0], c, axis=0)
+        gcq = (o7[:, None] + np.einsum("cij,ckj->cki", R7, fc)).reshape(-1, 3)
+        gRq = np.einsum("cij,ckjl->ckil", R7, np.repeat(fl[2], c, axis=0)).reshape(-1, 3, 3)
+        gsq = np.repeat(fl[1], c, axis=0).reshape(-1, 3)
+        nb = fl[0].shape[1]
+        if world.get("points") is not None:
+            pg = world["points"].boxes_gap(gcq, gsq, gRq, np.repeat(act, c * nb), mask).reshape(len(act), -1)
+            bits[act[pg.min(axis=1) < cfg.clearance_m]] |= COLLISION_POINTS
+        kc, ks, kR = world["keepout"]
+        if len(kc):
+            kd = (point_box_distance(S.reshape(-1, 3), kc, ks, kR).reshape(len(act), c, N_JOINTS, SPHERES_PER_LINK, -1)
+                  - r[..., None]).min(axis=(1, 2, 3, 4))
+            kg = boxes_gap((gcq, gsq, gRq), (kc, ks, kR)).reshape(len(act), -1).min(axis=1)
+            bits[act[np.minimum(kd, kg) < cfg.clearance_m]] |= COLLISION_KEEPOUT
     # the gripper's boxes, open at the approach width (the width replay-xarm opens to), at every
     # waypoint of the approach (the grasp's own orientation, the TCP on the line) against the
     # table and the other objects
@@ -718,12 +816,14 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
     tr = {"via": np.full((n, N_JOINTS), np.nan), "samples": np.zeros(n, np.int64),
           "clearance_m": np.full(n, np.nan)}
     rows = np.flatnonzero(full)
+    tr_ok = np.zeros(n, bool)
     if len(rows):
         boxes = (np.concatenate([oc, tc[first]]), np.concatenate([os_, ts[first]]), np.concatenate([oR, tR[first]]))
         tmask = np.concatenate([mask[rows], which[rows, None] == np.arange(len(first))[None]], axis=1)
         at_pre = tuple(x.reshape((n, P) + x.shape[1:])[rows, 0] for x in (gc, gs, gR))
-        res = check_transfer(traj[rows, 0], at_pre, boxes, tmask, table_z, cfg)
-        bits[rows[~res["ok"]]] |= TRANSFER_COLLISION
+        res = check_transfer(traj[rows, 0], at_pre, boxes, tmask, table_z, cfg, world=world)
+        bits[rows] |= _cause_bits(res["cause"], TRANSFER_COLLISION)
+        tr_ok[rows] = res["ok"]
         for k in tr:
             tr[k][rows] = res[k]
     # the way back, the target in the gripper, where the way there is clear
@@ -731,18 +831,19 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
     # lift-first path back through the via pose, as check_transfer builds it)
     held = {"samples": np.zeros(n, np.int64), "retreat_gap_m": np.full(n, np.nan), "clearance_m": np.full(n, np.nan),
             "via": tr["via"].copy()}
-    hrows = np.flatnonzero(full & ~(bits & TRANSFER_COLLISION).astype(bool))
+    hrows = np.flatnonzero(full & tr_ok)
     if len(hrows):
         at_pre = tuple(x.reshape((n, P) + x.shape[1:])[hrows, 0] for x in (gc, gs, gR))
 
         def back(sub, via):
             return check_held(G[hrows[sub]], traj[hrows[sub], -1], traj[hrows[sub], 0], via,
                               tuple(x[sub] for x in at_pre), (tc[hrows[sub]], ts[hrows[sub]], tR[hrows[sub]]),
-                              (oc, os_, oR), mask[hrows[sub]], table_z, cfg)
+                              (oc, os_, oR), mask[hrows[sub]], table_z, cfg, world=world)
 
         every = np.arange(len(hrows))
         res = back(every, tr["via"][hrows])
         ok_h = res["ok"].copy()
+        cause_h = res["cause"].copy()
         for k in ("samples", "retreat_gap_m", "clearance_m"):
             held[k][hrows] = res[k]
         redo = np.flatnonzero(~ok_h & ~np.isfinite(tr["via"][hrows]).all(axis=1)
@@ -760,7 +861,8 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
                 held["via"][hrows[good]] = qv[r2["ok"]]
                 held["samples"][hrows[redo]] += r2["samples"]
                 held["clearance_m"][hrows[good]] = r2["clearance_m"][r2["ok"]]
-        bits[hrows[~ok_h]] |= HELD_COLLISION
+                cause_h[redo] |= r2["cause"]
+        bits[hrows] |= _cause_bits(np.where(ok_h, 0, cause_h), HELD_COLLISION)
     for u in np.unique(which):                          # per target object, not per grasp
         sel = np.flatnonzero(which == u)
         inside = boxes_overlap((gap_c[sel], gap_s[sel], G[sel, :3, :3]), (tc[sel[:1]], ts[sel[:1]], tR[sel[:1]]))
@@ -775,6 +877,27 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
             "transfer_clearance_m": tr["clearance_m"], "held_samples": held["samples"],
             "held_retreat_gap_m": held["retreat_gap_m"], "held_clearance_m": held["clearance_m"],
             "held_via": held["via"]}
+
+
+def _world(points, owner, keepout, n_boxes: int) -> dict:
+    """The obstacles beyond the object boxes, for the checks: ``points`` a ``PointObstacles``
+    (or None) from observed points (k, 3) base frame, metres, and their ``owner`` (k,) indices
+    into the ``n_boxes`` obstacle boxes (-1: none); ``keepout`` boxes (base frame, metres)."""
+    from goalgrasp_data.xarm.points import PointObstacles, as_boxes
+
+    pts = None
+    if points is not None:
+        pts = PointObstacles.build(points, owner)
+        if (pts.owner >= n_boxes).any():
+            raise ValueError(f"point_owner indexes {n_boxes} obstacle boxes, got up to {int(pts.owner.max())}")
+    return {"points": pts, "keepout": as_boxes(keepout, "keepout")}
+
+
+def _cause_bits(cause: np.ndarray, other_bit: int) -> np.ndarray:
+    """Reason bits (n,) from ``sweep_check`` cause bits (n,): points, keep-out, and ``other_bit``."""
+    cause = np.asarray(cause, np.int64)
+    return (np.where(cause & CAUSE_POINTS, COLLISION_POINTS, 0) | np.where(cause & CAUSE_KEEPOUT, COLLISION_KEEPOUT, 0)
+            | np.where(cause & CAUSE_OTHER, other_bit, 0))
 
 
 def _spheres_from_frames(F: np.ndarray) -> np.ndarray:
