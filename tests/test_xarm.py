@@ -475,7 +475,7 @@ def test_replay_refuses_an_edited_trajectory(ds, tmp_path):
 # --- the transfer ready <-> pre-grasp: checked, certified between samples, and what is sent ----
 
 def _pregrasp_gripper(G, w, d, cfg=None):
-    """Gripper boxes (n, 4, ...) at the pre-grasp of grasps G (n, 4, 4) base frame, open at the approach width."""
+    """Gripper boxes (n, 7, ...) at the pre-grasp of grasps G (n, 4, 4) base frame, open at the approach width."""
     cfg = cfg or C.CheckConfig()
     Gp = np.array(G, float)
     Gp[:, :3, 3] -= Gp[:, :3, 0] * cfg.pregrasp_m
@@ -492,7 +492,7 @@ def _dense_move(q_from, q_to, gripper_pre, q_pre, plate, samples):
     Q = q_from + np.linspace(0, 1, samples)[:, None] * (q_to - q_from)
     F = joint_frames(Q)
     S = C._spheres_from_frames(F)
-    d = point_box_distance(S.reshape(-1, 3), *plate).reshape(samples, 7, -1) - C.LINK_RADII_M[None, :, None]
+    d = point_box_distance(S.reshape(-1, 3), *plate).reshape(samples, C.N_SPHERES, -1) - C.SPHERE_R[None, :, None]
     F7 = joint_frames(q_pre[None])[0, -1]
     gc, gs, gR = gripper_pre
     loc_c = (gc - F7[:3, 3]) @ F7[:3, :3]                                  # flange frame
@@ -525,16 +525,15 @@ def test_transfer_sweep_catches_thin_plates_between_samples():
     which = rng.integers(0, len(G), n)
     t = rng.uniform(0.05, 0.95, n)
     F = joint_frames(Q_READY + t[:, None] * (q_pre[which] - Q_READY))
-    S = C._spheres_from_frames(F)                                            # (n, 7, 4, 3)
+    S = C._spheres_from_frames(F)                                            # (n, N, 3)
     u = rng.normal(size=(n, 3))
     u /= np.linalg.norm(u, axis=1)[:, None]
     on_arm = rng.random(n) < 0.5
-    link = rng.integers(3, 7, n)
-    sph = rng.integers(0, C.SPHERES_PER_LINK, n)
-    p_arm = S[np.arange(n), link, sph] + u * (C.LINK_RADII_M[link] + rng.uniform(-0.004, 0.08, n))[:, None]
+    sph = rng.choice(np.flatnonzero(C.SPHERE_FRAME >= 3), n)
+    p_arm = S[np.arange(n), sph] + u * (C.SPHERE_R[sph] + rng.uniform(-0.004, 0.08, n))[:, None]
     # a gripper point: a corner of one of its boxes at that configuration, jittered
     F7p = joint_frames(q_pre[which])[:, -1]
-    k = rng.integers(0, 4, n)
+    k = rng.integers(0, gc.shape[1], n)
     from goalgrasp_data.geometry.box3d import box_corners
 
     corner = box_corners(gc[which, k], gs[which, k], gR[which, k])[np.arange(n), rng.integers(0, 8, n)]
@@ -572,7 +571,8 @@ def test_transfer_collision_at_the_ready_pose_alone():
     w, d = np.array([0.05]), np.array([0.02])
     flange = joint_frames(Q_READY[None])[0, -1, :3, 3]
     res = C.check_grasps(G, w, d, box, _box(flange, [0.01, 0.01, 0.01]))
-    assert C.reason_names(int(res["reasons"][0])) == ["transfer_collision"]
+    # (the forearm's envelope, 77 mm at the wrist housing, also reaches the box on the approach)
+    assert "transfer_collision" in C.reason_names(int(res["reasons"][0]))
     assert res["transfer_samples"][0] >= 2 and np.isnan(res["transfer_via"][0]).all()
     assert C.check_grasps(G, w, d, box, _box(flange + [0, 0.3, 0], [0.01, 0.01, 0.01]))["reasons"][0] == 0
 
@@ -783,7 +783,7 @@ def test_the_plan_goes_back_along_the_checked_way_back(ds, tmp_path):
 def test_the_gripper_is_checked_against_the_arms_own_links():
     """A box riding on the flange where a sphere of link 1 is (at the ready pose) touches the arm:
     the self measure of every check is negative there, and a transfer starting at the ready pose
-    is refused. The same box at the wrist's own link (6, the gripper's mount) is not counted, and
+    is refused. The same box at the flange's own sphere (frame 7, the gripper's mount) is not counted, and
     30 cm out along the tool axis it is clear."""
     from goalgrasp_data.xarm.model import Q_READY, joint_frames
 
@@ -792,15 +792,16 @@ def test_the_gripper_is_checked_against_the_arms_own_links():
     R7, o7 = F[0, -1, :3, :3], F[0, -1, :3, 3]
     at = lambda p: (R7.T @ (p - o7))[None, None]                     # noqa: E731  a base point in the flange frame
     size, rot = np.full((1, 1, 3), 0.02), np.eye(3)[None, None]
-    assert C.flange_boxes_link_gap(F, S, (at(S[0, 1, 2]), size, rot))[0] < 0
-    assert C.flange_boxes_link_gap(F, S, (at(S[0, 6, 1]), size, rot))[0] > 0
+    s_up, s_wr = np.flatnonzero(C.SPHERE_FRAME == 2)[0], np.flatnonzero(C.SPHERE_FRAME == 7)[0]
+    assert C.flange_boxes_link_gap(F, S, (at(S[0, s_up]), size, rot))[0] < 0
+    assert C.flange_boxes_link_gap(F, S, (at(S[0, s_wr]), size, rot))[0] > 0
     out = R7.T @ (o7 + R7[:, 2] * 0.3 - o7)
     assert C.flange_boxes_link_gap(F, S, (out[None, None], size, rot))[0] > 0.05
-    m = C._sample_measures(Q_READY[None], np.zeros(1, int), (at(S[0, 1, 2]), size, rot), NONE,
+    m = C._sample_measures(Q_READY[None], np.zeros(1, int), (at(S[0, s_up]), size, rot), NONE,
                            np.zeros((1, 0), bool), np.array([-1.0]))
     assert m["self"][0] < 0
     q_to = (Q_READY + 0.1)[None]
-    res = C.sweep_check(Q_READY[None], q_to, C.lever_arms(np.array([0.5])), (at(S[0, 1, 2]), size, rot), NONE,
+    res = C.sweep_check(Q_READY[None], q_to, C.lever_arms(np.array([0.5])), (at(S[0, s_up]), size, rot), NONE,
                         np.zeros((1, 0), bool), np.array([-1.0]), C.CheckConfig())
     assert not res["ok"][0]
     clear = C.sweep_check(Q_READY[None], q_to, C.lever_arms(np.array([0.5])), (out[None, None], size, rot), NONE,

@@ -4,10 +4,11 @@ cheapest first, every failure recorded as a bit (``REASONS``). Vectorised over g
 Frames: ``base`` (robot base, z up), grasps given ``base_from_grasp`` (n, 4, 4), metres; the table
 top is the plane z = ``table_z`` in the base frame; obstacle boxes are in the base frame.
 
-Collision model (ours, from the xArm7 drawings, rounded up): each link between consecutive DH
-frame origins is a chain of spheres of radius ``LINK_RADII_M``; the gripper is its finger and palm
-boxes (``grasp.gripper.gripper_boxes``) plus a box for the gripper's body up to the flange. The
-base links (0-1) stand on the table and are not tested against it. Obstacles are boxes.
+Collision model (``envelope.py``, from UFACTORY's meshes): each link is covered by capsules fitted
+to its mesh, each capsule by a chain of spheres (``envelope.SPHERE_R``, no waist below the
+capsule's radius); the gripper is its housing, knuckles and fingers as boxes placed by the
+linkage at the opening (``envelope.gripper_boxes_grasp``). The base and link 1 stand on the
+table and are not tested against it. Obstacles are boxes, observed points and keep-out boxes.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from goalgrasp_data.geometry.box3d import boxes_overlap, point_box_distance
-from goalgrasp_data.grasp.gripper import GripperSpec, gripper_boxes
+from goalgrasp_data.xarm import envelope as E
+from goalgrasp_data.grasp.gripper import GripperSpec
 from goalgrasp_data.xarm.model import (DH_A, DH_D, N_JOINTS, Q_MAX, Q_MIN, Q_READY, STROKE_M, base_from_tcp_of_grasps,
                                        fk_tcp, ik, joint_frames, roll_twin, tcp_from_flange)
 
@@ -46,15 +48,20 @@ REASONS = {WIDTH: "width_beyond_stroke", REACH: "out_of_reach", IK_GRASP: "no_ik
 #: what made a swept move fail (``sweep_check``'s ``cause``): observed points, keep-out boxes, the rest
 CAUSE_POINTS, CAUSE_KEEPOUT, CAUSE_OTHER = 1, 2, 4
 
-#: sphere radius per link (link i joins DH frame i to frame i+1), metres
-LINK_RADII_M = np.array([0.06, 0.06, 0.055, 0.055, 0.05, 0.05, 0.045])
-SPHERES_PER_LINK = 4
+#: the arm's collision spheres (``envelope``): DH frame, radius (N,) metres
+SPHERE_FRAME, SPHERE_R = E.SPHERE_FRAME, E.SPHERE_R
+N_SPHERES = len(SPHERE_R)
+#: sphere pairs of the self-collision test: links at least two DH frames apart (neighbours
+#: share their joint's housing); none of these pairs overlaps at the ready pose
+SELF_I, SELF_J = E.self_pairs(2)
 #: a retreat direction whose cosine with the contact normal towards an overlapping neighbour is
 #: above this (about 84 deg or less between them) moves the object into it
 HELD_INTO_COS = 0.1
-#: the links the gripper (and what it holds) is tested against: all but the two next to the
-#: flange (links 5 and 6 carry the wrist the gripper is mounted on)
-GRIPPER_VS_LINKS = 5
+#: the gripper's boxes are tested against the spheres of DH frames below this (frames 0-5: all but
+#: frame 6, whose pose to the flange only joint 7 turns, and which the housing is mounted against,
+#: and the flange's own frame 7); the held object's box against frames below ``HELD_VS_FRAMES``
+GRIPPER_VS_FRAMES = 6
+HELD_VS_FRAMES = 7
 #: shoulder (joint 2 axis) to TCP at full stretch: d3 + d5 + d7 + TCP + the a offsets, rounded up
 MAX_REACH_M = 0.293 + 0.3425 + 0.097 + 0.172 + 0.0775 + 0.076 + 0.0525
 
@@ -80,50 +87,38 @@ class CheckConfig:
 
 def flange_boxes_link_gap(F: np.ndarray, S: np.ndarray, flange_boxes: tuple) -> np.ndarray:
     """The gripper against the arm's own links: (c,) metres, the smallest distance between the
-    spheres of links 0 .. ``GRIPPER_VS_LINKS`` - 1 and the boxes riding on the flange, at c
-    configurations. ``F`` (c, 8, 4, 4) the joint frames, ``S`` (c, 7, S, 3) the sphere centres
-    (base frame); ``flange_boxes`` (centres (c, B, 3), sizes (c, B, 3), Rs (c, B, 3, 3)) each
-    configuration's boxes in the flange frame (metres). Negative where a sphere reaches into a
-    box (by at most its radius)."""
+    spheres of DH frames below ``GRIPPER_VS_FRAMES`` and the gripper's boxes riding on the flange
+    (all B boxes where B is ``envelope.N_GRIPPER_BOXES``, else the first B - 1), and between the
+    spheres below ``HELD_VS_FRAMES`` and the last box where B is larger (the held object, after
+    the gripper open and closed), at c configurations. ``F`` (c, 8, 4, 4) the joint
+    frames, ``S`` (c, N, 3) the sphere centres (base frame); ``flange_boxes`` (centres (c, B, 3),
+    sizes (c, B, 3), Rs (c, B, 3, 3)) each configuration's boxes in the flange frame (metres).
+    Negative where a sphere reaches into a box (by at most its radius)."""
     fc, fs, fR = flange_boxes
     R7, o7 = F[:, -1, :3, :3], F[:, -1, :3, 3]
-    P = S[:, :GRIPPER_VS_LINKS].reshape(len(S), -1, 3)                           # (c, L S, 3)
-    local = np.einsum("cji,cpj->cpi", R7, P - o7[:, None])                      # flange frame
+    use = SPHERE_FRAME < HELD_VS_FRAMES
+    local = np.einsum("cji,cpj->cpi", R7, S[:, use] - o7[:, None])                 # flange frame
     q = np.abs(np.einsum("cbji,cpbj->cpbi", fR, local[:, :, None] - fc[:, None])) - 0.5 * fs[:, None]
-    d = np.linalg.norm(np.maximum(q, 0.0), axis=-1)                              # (c, L S, B)
-    r = np.repeat(LINK_RADII_M[:GRIPPER_VS_LINKS], SPHERES_PER_LINK)
-    return (d - r[None, :, None]).min(axis=(1, 2))
+    d = np.linalg.norm(np.maximum(q, 0.0), axis=-1) - SPHERE_R[use][None, :, None]   # (c, N', B)
+    B = fc.shape[1]
+    grip = np.arange(B) < (B if B <= E.N_GRIPPER_BOXES else B - 1)
+    d = np.where(grip[None, None] & (SPHERE_FRAME[use] >= GRIPPER_VS_FRAMES)[None, :, None], np.inf, d)
+    return d.min(axis=(1, 2))
 
 
 def link_spheres(q: np.ndarray) -> np.ndarray:
-    """Sphere centres (n, 7, S, 3) along each link for joint vectors q (n, 7) radians, base frame, metres."""
+    """Sphere centres (n, N, 3) of the arm's envelope for joint vectors q (n, 7) radians, base frame, metres."""
     return _spheres_from_frames(joint_frames(q))
 
 
-#: the gripper's body between the palm and the flange, extents across (Y, Z), metres: our estimate
-#: from the xArm Gripper drawing, rounded up
-GRIPPER_BODY_YZ_M = (0.09, 0.06)
-
-
 def _gripper_boxes_base(grasps_G: np.ndarray, width, depth, gripper):
-    """Finger, palm and gripper-body boxes (n, 4) in the base frame at each grasp pose
-    ``grasps_G`` (n, 4, 4), base frame, metres.
-    The body fills the grasp-frame X range from the flange (``TCP_OFFSET_M`` behind the TCP) to
-    the palm's back face."""
-    from goalgrasp_data.xarm.model import PAD_CENTRE_M, TCP_OFFSET_M
-
-    c_loc, s_loc = gripper_boxes(width, depth, gripper)
-    d = np.asarray(depth, float)
-    back = d - gripper.finger_length_m - gripper.palm_depth_m
-    flange = d - PAD_CENTRE_M - TCP_OFFSET_M
-    n = len(d)
-    cb = np.stack([(back + flange) / 2, np.zeros(n), np.zeros(n)], 1)[:, None]
-    sb = np.stack([np.maximum(back - flange, 1e-4), np.full(n, GRIPPER_BODY_YZ_M[0]),
-                   np.full(n, GRIPPER_BODY_YZ_M[1])], 1)[:, None]
-    c_loc, s_loc = np.concatenate([c_loc, cb], 1), np.concatenate([s_loc, sb], 1)
+    """The gripper's envelope boxes (``envelope.gripper_boxes_grasp``: housing, knuckles and
+    fingers, the pads ``width`` (n,) metres apart) at each grasp pose ``grasps_G`` (n, 4, 4),
+    base frame, metres: centres (n, 7, 3), sizes (n, 7, 3), Rs (n, 7, 3, 3), base frame."""
+    c_loc, s_loc, R_loc = E.gripper_boxes_grasp(width, depth, gripper.finger_length_m)
     R = grasps_G[:, :3, :3]
     centers = grasps_G[:, None, :3, 3] + np.einsum("nij,nkj->nki", R, c_loc)
-    return centers, s_loc, np.repeat(R[:, None], 4, axis=1)
+    return centers, s_loc, np.einsum("nij,nkjl->nkil", R, R_loc)
 
 
 def _solve(targets: np.ndarray, cfg: CheckConfig, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -299,57 +294,57 @@ def _sample_measures(Q, move, flange_boxes, boxes, mask, table_z, chunk: int = 4
     za = np.zeros(fc.shape[:2]) if z_allow is None else np.asarray(z_allow, float)
     bc, bs, bR = boxes
     out = {k: np.full(len(Q), np.inf) for k in ("self", "gripper_z", "gripper_gap", "points", "keepout")}
-    out["sphere"] = np.empty((len(Q), N_JOINTS * SPHERES_PER_LINK))
-    r = LINK_RADII_M[None, :, None]
-    i, j = np.triu_indices(N_JOINTS, 3)
-    rr = (LINK_RADII_M[i] + LINK_RADII_M[j])[None, :, None, None]
+    out["sphere"] = np.empty((len(Q), N_SPHERES))
+    r = SPHERE_R[None]
+    rr = (SPHERE_R[SELF_I] + SPHERE_R[SELF_J])[None]
     for a in range(0, len(Q), chunk):                   # chunks of configurations, not grasps
         q, mv = Q[a:a + chunk], move[a:a + chunk]
         c = len(q)
         F = joint_frames(q)
-        S = _spheres_from_frames(F)                                          # (c, 7, S, 3)
-        clear = S[..., 2] - table_z[mv, None, None] - r
-        clear[:, :2] = np.inf                                                # links 0-1 stand on the table
+        S = _spheres_from_frames(F)                                          # (c, N, 3)
+        clear = S[..., 2] - table_z[mv, None] - r
+        clear[:, ~E.SPHERE_VS_TABLE] = np.inf                                # the base and link 1 stand on the table
         R7, o7 = F[:, -1, :3, :3], F[:, -1, :3, 3]
         gc = (o7[:, None] + np.einsum("cij,ckj->cki", R7, fc[mv])).reshape(-1, 3)      # the gripper rides on the flange
         gR = np.einsum("cij,ckjl->ckil", R7, fR[mv]).reshape(-1, 3, 3)
         gs = fs[mv].reshape(-1, 3)
         gap = np.full(c, np.inf)
         if len(bc):
-            d = point_box_distance(S.reshape(-1, 3), bc, bs, bR).reshape(c, N_JOINTS, SPHERES_PER_LINK, -1)
-            d = np.where(mask[mv][:, None, None], d - r[..., None], np.inf)
-            clear = np.minimum(clear, d.min(axis=3))
+            d = point_box_distance(S.reshape(-1, 3), bc, bs, bR).reshape(c, N_SPHERES, -1)
+            d = np.where(mask[mv][:, None], d - r[..., None], np.inf)
+            clear = np.minimum(clear, d.min(axis=2))
             g = boxes_gap((gc, gs, gR), (bc, bs, bR)).reshape(c, -1, len(bc))
             if gap_allow is not None:
                 g = g + gap_allow[mv]
             gap = np.where(mask[mv][:, None], g, np.inf).min(axis=(1, 2))
         out["sphere"][a:a + c] = clear.reshape(c, -1)
         own = flange_boxes_link_gap(F, S, (fc[mv], fs[mv], fR[mv]))
-        out["self"][a:a + c] = np.minimum((np.linalg.norm(S[:, i, :, None] - S[:, j, None], axis=-1) - rr).min(axis=(1, 2, 3)),
-                                          own)
+        out["self"][a:a + c] = np.minimum((np.linalg.norm(S[:, SELF_I] - S[:, SELF_J], axis=-1) - rr).min(axis=1), own)
         out["gripper_z"][a:a + c] = (_box_min_z(gc, gs, gR).reshape(c, -1) + za[mv]).min(axis=1) - table_z[mv]
         out["gripper_gap"][a:a + c] = gap
         nb = fc.shape[1]
         if pts is not None:
             out["points"][a:a + c] = pts.boxes_gap(gc, gs, gR, np.repeat(mv, nb), mask).reshape(c, nb).min(axis=1)
         if len(kc):
-            ks_ = (point_box_distance(S.reshape(-1, 3), kc, ks, kR).reshape(c, N_JOINTS, SPHERES_PER_LINK, -1)
-                   - r[..., None]).min(axis=(1, 2, 3))
+            ks_ = (point_box_distance(S.reshape(-1, 3), kc, ks, kR).reshape(c, N_SPHERES, -1)
+                   - r[..., None]).min(axis=(1, 2))
             kg = boxes_gap((gc, gs, gR), (kc, ks, kR)).reshape(c, -1).min(axis=1)
             out["keepout"][a:a + c] = np.minimum(ks_, kg)
     return out
 
 
 def _sphere_levers() -> np.ndarray:
-    """(7 * S, 7) metres: for each arm sphere centre (link k, sphere s, as ``_spheres_from_frames``
-    orders them), a bound on its distance from joint i's axis, by the chain from joint i's origin
-    (DH frame i) along the links to it; 0 for the joints after its link (they do not move it)."""
-    t = (np.arange(SPHERES_PER_LINK) + 0.5) / SPHERES_PER_LINK
-    out = np.zeros((N_JOINTS, SPHERES_PER_LINK, N_JOINTS))
-    for k in range(N_JOINTS):                           # link k joins frames k and k + 1; joints 0..k move it
-        for i in range(k + 1):
-            out[k, :, i] = LINK_LENGTHS_M[i:k].sum() + t * LINK_LENGTHS_M[k]
-    return out.reshape(-1, N_JOINTS)
+    """(N, 7) metres: for each arm sphere centre, a bound on its distance from joint i's axis,
+    by the chain from joint i's origin (DH frame i) along the frame origins to the sphere's frame,
+    plus the centre's distance from that frame's origin; 0 for the joints that do not move it
+    (joint i, 0-based, moves DH frames i + 1 ..)."""
+    reach = np.linalg.norm(E.SPHERE_LOCAL, axis=1)
+    out = np.zeros((N_SPHERES, N_JOINTS))
+    for i in range(N_JOINTS):                           # 7 joints, vectorised over the spheres
+        chain = np.concatenate([[0.0], np.cumsum(LINK_LENGTHS_M[i:])])      # frame i -> frame i + k
+        moved = SPHERE_FRAME > i
+        out[moved, i] = chain[SPHERE_FRAME[moved] - i] + reach[moved]
+    return out
 
 
 SPHERE_LEVERS_M = _sphere_levers()
@@ -752,21 +747,20 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
         dev[act] = line_deviation(p_tcp, W[:, 0, :3, 3], W[:, -1, :3, 3]).max(axis=1)
         bits[act[solved & (dev[act] > cfg.max_line_dev_m)]] |= APPROACH_OFF_LINE
         # collisions of the arm spheres along the path
-        S = _spheres_from_frames(F).reshape(len(act), c, N_JOINTS, SPHERES_PER_LINK, 3)
-        r = LINK_RADII_M[None, None, :, None]
-        z_clear = (S[..., 2] - table_z - r)[:, :, 2:].min(axis=(1, 2, 3))        # links 2.. vs table
+        S = _spheres_from_frames(F).reshape(len(act), c, N_SPHERES, 3)
+        r = SPHERE_R[None, None]
+        z_clear = (S[..., 2] - table_z - r)[:, :, E.SPHERE_VS_TABLE].min(axis=(1, 2))   # links 2.. vs table
         clearance[act] = z_clear
         bits[act[z_clear < cfg.clearance_m]] |= COLLISION_TABLE
         if len(oc):
             dist = point_box_distance(S.reshape(-1, 3), oc, os_, oR).reshape(len(act), -1, len(oc))
-            dist = np.where(mask[act][:, None, :], dist, np.inf).reshape(len(act), c, N_JOINTS, SPHERES_PER_LINK, -1)
-            obj_clear = (dist - r[..., None]).min(axis=(1, 2, 3, 4))
+            dist = np.where(mask[act][:, None, :], dist, np.inf).reshape(len(act), c, N_SPHERES, -1)
+            obj_clear = (dist - r[..., None]).min(axis=(1, 2, 3))
             clearance[act] = np.minimum(clearance[act], obj_clear)
             bits[act[obj_clear < cfg.clearance_m]] |= COLLISION_OBJECTS
-        # self-collision: spheres of links at least 3 apart, anywhere on the path
-        i, j = np.triu_indices(N_JOINTS, 3)
-        Sf = S.reshape(-1, N_JOINTS, SPHERES_PER_LINK, 3)
-        dd = np.linalg.norm(Sf[:, i, :, None] - Sf[:, j, None], axis=-1) - (LINK_RADII_M[i] + LINK_RADII_M[j])[None, :, None, None]
+        # self-collision: spheres of links at least two frames apart, anywhere on the path
+        Sf = S.reshape(-1, N_SPHERES, 3)
+        dd = np.linalg.norm(Sf[:, SELF_I] - Sf[:, SELF_J], axis=-1) - (SPHERE_R[SELF_I] + SPHERE_R[SELF_J])[None]
         bits[act[dd.reshape(len(act), -1).min(axis=1) < 0]] |= SELF_COLLISION
         # and the gripper (open at the approach width, rigid on the flange) against the links away from the wrist
         w_app = np.minimum(w[act] + cfg.open_extra_m, STROKE_M[1])
@@ -785,8 +779,8 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
             bits[act[pg.min(axis=1) < cfg.clearance_m]] |= COLLISION_POINTS
         kc, ks, kR = world["keepout"]
         if len(kc):
-            kd = (point_box_distance(S.reshape(-1, 3), kc, ks, kR).reshape(len(act), c, N_JOINTS, SPHERES_PER_LINK, -1)
-                  - r[..., None]).min(axis=(1, 2, 3, 4))
+            kd = (point_box_distance(S.reshape(-1, 3), kc, ks, kR).reshape(len(act), c, N_SPHERES, -1)
+                  - r[..., None]).min(axis=(1, 2, 3))
             kg = boxes_gap((gcq, gsq, gRq), (kc, ks, kR)).reshape(len(act), -1).min(axis=1)
             bits[act[np.minimum(kd, kg) < cfg.clearance_m]] |= COLLISION_KEEPOUT
     # the gripper's boxes, open at the approach width (the width replay-xarm opens to), at every
@@ -833,7 +827,10 @@ def check_grasps(base_from_grasp: np.ndarray, width: np.ndarray, depth: np.ndarr
             "via": tr["via"].copy()}
     hrows = np.flatnonzero(full & tr_ok)
     if len(hrows):
-        at_pre = tuple(x.reshape((n, P) + x.shape[1:])[hrows, 0] for x in (gc, gs, gR))
+        # the gripper open at the approach width and closed to the grasp width (its linkage turns in)
+        closed = _gripper_boxes_base(Gw[hrows, 0], w[hrows], d[hrows], gripper)
+        at_pre = tuple(np.concatenate([x.reshape((n, P) + x.shape[1:])[hrows, 0], y[:, 1:]], axis=1)
+                       for x, y in zip((gc, gs, gR), closed, strict=True))
 
         def back(sub, via):
             return check_held(G[hrows[sub]], traj[hrows[sub], -1], traj[hrows[sub], 0], via,
@@ -901,11 +898,8 @@ def _cause_bits(cause: np.ndarray, other_bit: int) -> np.ndarray:
 
 
 def _spheres_from_frames(F: np.ndarray) -> np.ndarray:
-    """Sphere centres (k, 7, S, 3) along each link from joint frames F (k, 8, 4, 4), base frame, metres."""
-    P = F[:, :, :3, 3]
-    t = (np.arange(SPHERES_PER_LINK) + 0.5) / SPHERES_PER_LINK
-    a, b = P[:, :-1], P[:, 1:]
-    return a[:, :, None] + (b - a)[:, :, None] * t[None, None, :, None]
+    """Sphere centres (k, N, 3) of the arm's envelope from joint frames F (k, 8, 4, 4), base frame, metres."""
+    return E.sphere_centres(F)
 
 
 def _box_min_z(c, s, R):
