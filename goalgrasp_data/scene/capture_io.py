@@ -24,14 +24,11 @@ RGB_NAMES = ("rgb.png", "rgb.jpg", "rgb.jpeg")
 
 
 def _imread(path: Path, flags: int) -> np.ndarray:
-    import cv2
+    """``safe_read.read_image``: OpenCV decodes the file's bytes and never sees the path (any
+    bytes in a folder name are fine); the size is checked from the header first."""
+    from goalgrasp_data.safe_read import read_image
 
-    if not path.is_file():
-        raise CaptureError(path, "file is missing")
-    img = cv2.imread(str(path), flags)
-    if img is None:
-        raise CaptureError(path, "cannot be decoded as an image (corrupt or not PNG/JPEG)")
-    return img
+    return read_image(path, flags)
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
@@ -182,8 +179,9 @@ def read_capture(folder: str | Path) -> Scene:
 def _write_png(path: Path, img: np.ndarray):
     import cv2
 
-    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-        raise CaptureError(path, "could not be written")
+    from goalgrasp_data.safe_read import write_image
+
+    write_image(path, img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
 
 
 def write_capture(scene: Scene, folder: str | Path, meshes: dict[str, object] | None = None,
@@ -208,7 +206,9 @@ def write_capture(scene: Scene, folder: str | Path, meshes: dict[str, object] | 
         if jpeg_quality is None:
             _write_png(tmp / "rgb.png", scene.rgb[..., ::-1])
         else:
-            cv2.imwrite(str(tmp / "rgb.jpg"), scene.rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+            from goalgrasp_data.safe_read import write_image
+
+            write_image(tmp / "rgb.jpg", scene.rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
         d = np.rint(np.nan_to_num(scene.depth, nan=0.0) * cam.depth_scale)
         d = np.where((d > 0) & (d <= 65535), d, 0).astype(np.uint16)
         _write_png(tmp / "depth.png", d)

@@ -34,6 +34,7 @@ reading). Every bad input raises ``CaptureError`` naming the file and the proble
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -190,10 +191,11 @@ def read_azure_kinect(folder: str | Path, frame: int | str = 0) -> Scene:
 # GraspNet-1Billion
 
 def _load_npy(path: Path) -> np.ndarray:
-    try:
-        return np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise CaptureError(path, f"cannot be read as a .npy array: {e}") from None
+    """``safe_read.load_npy``: plain numbers only (no pickle), the size checked from the header
+    before anything is allocated."""
+    from goalgrasp_data.safe_read import load_npy
+
+    return load_npy(path)
 
 
 def _nearest_rigid(T: np.ndarray, path: Path, what: str, tol: float = 1e-3) -> np.ndarray:
@@ -233,18 +235,37 @@ def _graspnet_table_from_cam(cam_dir: Path, ann_id: int) -> np.ndarray | None:
     return table_from_cam0 @ cam0_from_cam
 
 
+#: what a GraspNet meta file must hold (graspnetAPI reads both); a few KB per view, so a file
+#: beyond META_MAX_BYTES is not one
+META_KEYS = ("intrinsic_matrix", "factor_depth")
+META_MAX_BYTES = 16 << 20
+
+
 def _read_graspnet_meta(path: Path) -> tuple[np.ndarray, float]:
-    if not path.is_file():
-        raise CaptureError(path, "file is missing")
+    import io
+
     import scipy.io
 
+    from goalgrasp_data.safe_read import read_file_bytes
+
+    data = read_file_bytes(path, META_MAX_BYTES, "meta file")
     try:
-        meta = scipy.io.loadmat(str(path))
+        # only the two variables read, after their shapes in the headers (whosmat) are checked:
+        # a compressed variable declaring a huge array is never inflated
+        shapes = {name: shape for name, shape, _ in scipy.io.whosmat(io.BytesIO(data))}
+        big = {k: v for k, v in shapes.items() if k in META_KEYS and math.prod(v) > 16}
+        if big:
+            raise CaptureError(path, f"declares {', '.join(f'{k} of shape {v}' for k, v in big.items())}; "
+                                     "intrinsic_matrix is 3x3 and factor_depth one number")
+        meta = scipy.io.loadmat(io.BytesIO(data), variable_names=list(META_KEYS))
+        meta.update({k: None for k in shapes if k not in meta})      # named in the error below
+    except CaptureError:
+        raise
     except NotImplementedError as e:   # MATLAB v7.3 (HDF5) files
         raise CaptureError(path, f"cannot be read by scipy.io.loadmat ({e}); save it as a v5/v7 .mat") from None
     except Exception as e:  # noqa: BLE001 - scipy raises ValueError, TypeError, OSError, ... on bad files
         raise CaptureError(path, f"cannot be read as a MATLAB .mat file: {type(e).__name__}: {e}") from None
-    missing = [k for k in ("intrinsic_matrix", "factor_depth") if k not in meta]
+    missing = [k for k in META_KEYS if k not in meta]
     if missing:
         have = sorted(k for k in meta if not k.startswith("__"))
         raise CaptureError(path, f"missing key(s) {', '.join(missing)} (has: {', '.join(have) or 'none'}); "
@@ -361,12 +382,15 @@ def read_depth_file(path: str | Path, depth_scale: float | None,
     if ext == ".npy":
         raw = _load_npy(path)
     else:
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            if ext == ".exr":
+        from goalgrasp_data.safe_read import read_image
+
+        try:
+            raw = read_image(path, cv2.IMREAD_UNCHANGED, what="depth image")
+        except CaptureError as e:
+            if ext == ".exr" and "size limit" not in e.problem:
                 raise CaptureError(path, "cannot be read: the installed OpenCV reads no OpenEXR; save the depth as a "
-                                         "float32 .npy (metres) or 32-bit .tiff instead")
-            raise CaptureError(path, "cannot be decoded as a depth image (corrupt, or not PNG/TIFF)")
+                                         "float32 .npy (metres) or 32-bit .tiff instead") from None
+            raise
     raw = np.asarray(raw)
     if raw.ndim != 2:
         raise CaptureError(path, f"depth must be single-channel (H, W), got shape {raw.shape}")
@@ -490,6 +514,47 @@ def read_generic(rgb_path: str | Path, depth_path: str | Path, intrinsics_path: 
 # ----------------------------------------------------------------------------------------------
 # gg-data import
 
+def _capture_tree(src: Path) -> tuple[list[tuple[Path, str]], list[Path]]:
+    """What importing the capture folder ``src`` copies: ([(relative path, file to read)],
+    [relative folders]), walked without following links. A link is followed only to a regular
+    file inside ``src`` (copied as that file); a link that leaves ``src``, a link to a folder
+    (``self -> .`` would copy the capture into itself), a FIFO, socket or device is refused,
+    named, before anything is read or written."""
+    import stat
+
+    root = Path(os.path.realpath(src))
+    if not root.is_dir():
+        raise CaptureError(src, "capture folder does not exist")
+    files, dirs, todo = [], [], [Path()]
+    while todo:
+        rel = todo.pop()
+        with os.scandir(src / rel) as it:
+            entries = sorted(it, key=lambda e: e.name)
+        for e in entries:
+            r, p = rel / e.name, src / rel / e.name
+            if e.is_symlink():
+                real = os.path.realpath(p)
+                if not Path(real).is_relative_to(root):
+                    raise CaptureError(p, f"is a symbolic link to {real}, outside the capture {src}; a link out of "
+                                          "the capture is never followed: copy the file into the capture (or "
+                                          "remove the link) and import again")
+                if not os.path.isfile(real):
+                    raise CaptureError(p, f"is a symbolic link to {'a folder' if os.path.isdir(real) else 'no regular file'} "
+                                          f"({real}); only links to files inside the capture are copied: remove it")
+                files.append((r, real))
+            elif e.is_dir(follow_symlinks=False):
+                dirs.append(r)
+                todo.append(r)
+            elif e.is_file(follow_symlinks=False):
+                files.append((r, str(p)))
+            else:
+                mode = e.stat(follow_symlinks=False).st_mode
+                kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+                raise CaptureError(p, f"is {kind}, not a regular file; a capture holds files and folders only: "
+                                      "remove it")
+    return files, sorted(dirs)
+
+
 #: the layouts ``import_capture`` reads
 IMPORT_KINDS = ("ours", "graspnet", "azure-kinect", "generic")
 
@@ -520,10 +585,15 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
         check_depth_units(src / "depth.png", scene.depth, scene.camera.depth_scale)
         if out.resolve() == src.resolve() or src.resolve() in out.resolve().parents:
             raise CaptureError(out, f"is inside the capture {src} being imported; choose another --out")
+        files, dirs = _capture_tree(src)              # refuses links out of the capture first
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
         try:
-            shutil.copytree(src, tmp, symlinks=False)
+            tmp.mkdir()
+            for rel in dirs:
+                (tmp / rel).mkdir()
+            for rel, real in files:
+                shutil.copyfile(real, tmp / rel)
             copied = read_capture(tmp)                 # the copy reads back as the original did
             if not (np.array_equal(copied.depth, scene.depth) and np.array_equal(copied.rgb, scene.rgb)):
                 raise CaptureError(tmp, "the copy does not read back as the original; disk problem?")
