@@ -158,10 +158,9 @@ def test_two_captures_train_with_a_relative_out_and_write_only_there(my_scenes, 
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     after = _files(tmp_path)
     changed = {p for p in after if before.get(p) != after[p]} | (set(before) - set(after))
-    # besides the model: ultralytics' settings and fonts in the cache, and its label index
-    # (``*.cache``) beside the label set's labels; nothing else, nowhere else
-    outside = {p for p in changed if not p.startswith("work/model/")
-               and not (p.startswith("work/labels/") and p.endswith(".cache"))}
+    # besides the model: ultralytics' settings and fonts in the cache; nothing else, nowhere
+    # else (its label index, ``*.cache``, is written in the model's temporary folder)
+    outside = {p for p in changed if not p.startswith("work/model/")}
     assert outside <= {f"cache/ultralytics/Ultralytics/{n}" for n in ("settings.json", "Arial.ttf", "Arial.Unicode.ttf")}, \
         sorted(outside)
     assert any(p.startswith("work/model/") for p in changed)
@@ -254,3 +253,92 @@ def test_train_errors(my_scenes, tmp_path):
                              "--from", str(tmp_path / "notamodel"), *TINY])
     assert r.exit_code == 2 and "not an RCV model folder" in r.output
     assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.partial-*"))
+
+
+# ------------------------------------------------------------------------------------------------
+# what ultralytics is handed: a data.yaml of ours and links, never the label set's own files
+
+def _label_set(my_scenes, dst: Path) -> Path:
+    r = CliRunner().invoke(main, ["rcv", "labels", str(my_scenes), "--out", str(dst), "--catalogue", str(MY_OBJECTS)])
+    assert r.exit_code == 0, r.output
+    return dst
+
+
+class _Marker:
+    """Pickles to ``open(path, "w")``: unpickling it creates the file (code from a file ran)."""
+
+    def __init__(self, path: Path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+@pytest.fixture(scope="module")
+def label_set(my_scenes, tmp_path_factory):
+    return _label_set(my_scenes, tmp_path_factory.mktemp("ls") / "labels3")
+
+
+def test_a_download_string_in_data_yaml_never_runs(label_set, tmp_path):
+    """ultralytics executes a data.yaml's `download:` as Python when `val` is missing; `rcv
+    train` handed it the label set's own data.yaml, so a label set someone sent ran its code."""
+    evil = tmp_path / "evil"
+    shutil.copytree(label_set, evil)
+    marker = tmp_path / "MARKER"
+    y = evil / "front" / "data.yaml"
+    y.write_text(y.read_text().replace("val: images/val", "val: images/missing")
+                 + f"download: \"open({str(marker)!r}, 'w').write('ran')\"\n")
+    r = CliRunner().invoke(main, ["rcv", "train", str(evil), "--out", str(tmp_path / "m"), "--catalogue",
+                                  str(MY_OBJECTS), *TINY])
+    assert not marker.exists(), "the label set's download: string ran"
+    assert r.exit_code == 2 and f"{y}: key(s) download are not read by gg-data" in r.output, r.output
+    assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.partial-*"))
+    # without the download key, a val folder outside the label set is refused too
+    y.write_text(y.read_text().split("download:")[0].replace("val: images/missing", f"val: {tmp_path}"))
+    r = CliRunner().invoke(main, ["rcv", "train", str(evil), "--out", str(tmp_path / "m"), "--catalogue",
+                                  str(MY_OBJECTS), *TINY])
+    assert r.exit_code == 2 and f"val: {tmp_path}: resolves to {tmp_path}, outside the label set" in r.output, r.output
+
+
+def test_a_copied_label_set_trains_on_the_copy_and_is_never_written(label_set, tmp_path):
+    """`cp -r labels3 moved && rcv train moved` read labels3 (data.yaml's absolute path:) and
+    wrote ultralytics' *.cache files into it: a copy, its original deleted, trains; nothing in
+    the copy changes; a pickled *.cache planted in it (ultralytics unpickles its label index)
+    is never read."""
+    orig = tmp_path / "labels3"
+    shutil.copytree(label_set, orig)
+    moved = tmp_path / "moved"
+    shutil.copytree(orig, moved)
+    shutil.rmtree(orig)
+    marker = tmp_path / "MARKER"
+    for rel in ("front/labels/train.cache", "front/labels/val.cache", "top/labels/train.cache",
+                "classify/train.cache"):
+        with open(moved / rel, "wb") as f:
+            np.save(f, np.array(_Marker(marker), dtype=object), allow_pickle=True)
+    before = _files(moved)
+    from goalgrasp_data.rcv.train import train_rcv
+
+    m = train_rcv(moved, tmp_path / "m", epochs=1, imgsz=64, batch=8, views=("front", "classify"),
+                  catalogue=load_catalogue(MY_OBJECTS), catalogue_file=MY_OBJECTS)
+    assert not marker.exists(), "a *.cache planted in the label set was unpickled"
+    assert _files(moved) == before and not orig.exists()
+    assert m["views"] == ["front", "classify"] and {"front.npz", "classify.npz"} <= {
+        p.name for p in (tmp_path / "m").iterdir()}
+
+
+def test_links_out_of_the_label_set_are_refused(label_set, tmp_path):
+    from goalgrasp_data.rcv.yolo_env import training_data
+
+    ls = tmp_path / "ls"
+    shutil.copytree(label_set, ls)
+    img = next((ls / "side" / "images" / "train").iterdir())
+    img.unlink()
+    img.symlink_to(REPO / "goalgrasp_data" / "models" / "rcv_default" / "manifest.json")
+    classes = load_catalogue(MY_OBJECTS).names()
+    with pytest.raises(Exception, match=f"{img}: a link or special file in the label set"):
+        training_data(ls, "side", classes, tmp_path / "d1")
+    d = training_data(ls, "front", classes, tmp_path / "d2")
+    import yaml
+
+    assert list(yaml.safe_load(d.read_text())) == ["path", "train", "val", "names"]
+    assert all(p.is_symlink() and p.resolve().is_relative_to(ls) for p in (d.parent / "images").rglob("*.png"))

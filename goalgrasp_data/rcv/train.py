@@ -6,6 +6,9 @@ loaded, so the backbone and neck start trained and heads for another class count
 Writes ``MODEL_DIR/{view}.npz`` (tensors only, ``rcv.weights``: loading a model never unpickles)
 and ``MODEL_DIR/manifest.json``. ultralytics' run folders live inside the model's own temporary
 folder (an absolute path, so its shared ``runs_dir`` setting is never used) and are deleted.
+ultralytics never reads a file of the label set but its images and label files: it trains on a
+``data.yaml`` written per run from validated fields and a folder of links to those files, both in
+the model's temporary folder (``yolo_env.training_data``), so it writes nothing into the label set.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from goalgrasp_data.errors import ConfigError
 # the views, the model yamls and the offline set-up live in rcv.yolo_env (rcv.weights uses them
 # too); re-exported here, where scripts have imported them from
 from goalgrasp_data.rcv.yolo_env import (ALL_VIEWS, MODEL_YAMLS, OPTIONAL_VIEWS, VIEWS, cache_dir,  # noqa: F401
-                                         setup_ultralytics)
+                                         setup_ultralytics, training_data)
 
 
 def _has_view(labels_dir: Path, v: str) -> bool:
@@ -173,12 +176,15 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     runs = tmp / "runs"                             # absolute: ultralytics puts a relative project under its runs_dir
     metrics, entries, loaded = {}, {}, {}
     try:
+        # ultralytics gets a data.yaml of ours and links to the label set's files, never the set's
+        # own data.yaml (it runs a `download:` string) or folders (it writes and unpickles *.cache
+        # there); every view's inputs are checked before the first one trains
+        datas = {v: training_data(labels_dir, v, labels["classes"], tmp / "data") for v in views}
         for v in views:
             model = YOLO(str(bundled_yaml(MODEL_YAMLS[v], None, runs)))
-            data = labels_dir / v if v == "classify" else labels_dir / v / "data.yaml"
             report: dict = {}
             trainer = _starting_trainer(model, start[v], report) if v in start else None
-            res = model.train(data=str(data.resolve()), epochs=epochs[v], imgsz=sizes[v], trainer=trainer,
+            res = model.train(data=str(datas[v]), epochs=epochs[v], imgsz=sizes[v], trainer=trainer,
                               device=device, seed=seed, deterministic=True, workers=0, batch=batches[v], plots=False,
                               project=str(runs), name=v, exist_ok=True, verbose=False, amp=False)
             if v in start:
@@ -208,6 +214,7 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
         manifest["size_prior"] = labels["size_prior"]
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     shutil.rmtree(runs, ignore_errors=True)
+    shutil.rmtree(tmp / "data", ignore_errors=True)
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
