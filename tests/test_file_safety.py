@@ -60,8 +60,16 @@ def test_a_capture_folder_named_with_any_bytes_is_read_imported_and_labelled(cap
     os.mkdir(root)
     cap = root + b"/scene\xff"
     _copy(capture, Path(os.fsdecode(cap)))
+    import cv2
+
+    s = read_capture(os.fsdecode(cap))
+    ws = np.zeros(s.depth.shape, np.uint8)
+    ws[100:-100, 100:-100] = 255
+    with open(cap + b"/workspace_mask.png", "wb") as f:             # read by scene.workspace.read_mask
+        f.write(cv2.imencode(".png", ws)[1].tobytes())
     s = read_capture(os.fsdecode(cap))
     assert s.rgb.shape == (s.camera.height, s.camera.width, 3) and s.name == os.fsdecode(b"scene\xff")
+    assert s.workspace is not None and s.workspace.mask.sum() == (ws > 0).sum()
     r = gg("import", cap, "--from", "ours", "--out", root + b"/copy\xfe")
     assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
     copy = read_capture(os.fsdecode(root + b"/copy\xfe"))

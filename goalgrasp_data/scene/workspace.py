@@ -139,12 +139,12 @@ def _box_from(d, path) -> tuple[np.ndarray, np.ndarray]:
 def read_mask(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarray:
     """A workspace mask PNG as (H, W) bool (nonzero = inside; a colour image is inside where any
     channel is nonzero). ``size`` (width, height), if given, must match."""
-    import cv2
+    from goalgrasp_data.safe_read import read_image
 
     path = Path(path)
     if not path.is_file():
         raise CaptureError(path, "workspace mask file is missing")
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    m = read_image(path, what="workspace mask")     # any bytes in the path; size checked from the header
     if m is None:
         raise CaptureError(path, "workspace mask cannot be decoded as an image (write an 8-bit PNG, nonzero = inside)")
     if m.ndim == 3:
