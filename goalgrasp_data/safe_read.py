@@ -63,8 +63,10 @@ def max_pixels() -> int:
     return n
 
 
-def _limit_hint(limit: int) -> str:
-    return f"the limit is {limit:,} pixels; to read it anyway set {MAX_PIXELS_ENV} (e.g. {MAX_PIXELS_ENV}={limit * 4})"
+def _limit_hint(limit: int, need: int | None = None) -> str:
+    """What the message says about the limit: its value, and the setting that lets the file in."""
+    to = f"{MAX_PIXELS_ENV}={need}" if need else f"{MAX_PIXELS_ENV} higher"
+    return f"the limit is {limit:,} pixels ({MAX_PIXELS_ENV}); if the file is what you meant, set {to}"
 
 
 def _open_regular(path: str | Path | bytes) -> tuple[int, int]:
@@ -216,7 +218,7 @@ def check_image_bytes(path: str | Path, data: bytes, what: str = "image") -> tup
         raise CaptureError(_shown(path), f"{what}: its {fmt} header declares {w}x{h} pixels (corrupt)")
     if w * h > limit:
         raise CaptureError(_shown(path), f"{what}: its {fmt} header declares {w}x{h} = {w * h:,} pixels, "
-                                         f"more than the size limit; {_limit_hint(limit)}")
+                                         f"more than the size limit; {_limit_hint(limit, w * h)}")
     return info
 
 
@@ -304,7 +306,7 @@ def load_npy(path: str | Path, what: str = "array") -> np.ndarray:
         if count > limit:
             raise CaptureError(_shown(path), f"{what}: its .npy header declares shape {tuple(shape)} = {count:,} values, "
                                              f"more than the size limit of {limit:,} values ({VALUES_PER_PIXEL} per "
-                                             f"pixel); {_limit_hint(max_pixels())}")
+                                             f"pixel); {_limit_hint(max_pixels(), -(-count // VALUES_PER_PIXEL))}")
         need = count * dtype.itemsize
         have = size - f.tell()
         if have < need:

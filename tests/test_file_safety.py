@@ -208,7 +208,7 @@ def test_the_limit_is_the_variable_it_names(tmp_path, monkeypatch):
     p.write_bytes(buf.tobytes())
     assert read_image(p).shape == (20, 30, 3)
     monkeypatch.setenv(MAX_PIXELS_ENV, "100")
-    with pytest.raises(CaptureError, match=rf"30x20 = 600 pixels.*the limit is 100 pixels.*{MAX_PIXELS_ENV}"):
+    with pytest.raises(CaptureError, match=rf"30x20 = 600 pixels.*the limit is 100 pixels \({MAX_PIXELS_ENV}\).*set {MAX_PIXELS_ENV}=600"):
         read_image(p)
     monkeypatch.setenv(MAX_PIXELS_ENV, "600")
     assert read_image(p).shape == (20, 30, 3)
