@@ -23,6 +23,9 @@ JSON_COMMANDS = {"import", "info", "info-scenes", "validate", "eval-grasps", "rc
 #: "rcv train" take it too
 CATALOGUE_COMMANDS = {"synth", "label", "label-export", "label-import", "grasps", "eval-grasps", "rcv detect",
                       "build-dataset"}
+#: commands with an --out that resume into it in place and never replace it (no --overwrite);
+#: every other command with an --out replaces it only with --overwrite (goalgrasp_data/outputs.py)
+IN_PLACE_COMMANDS = {"synth", "build-dataset"}
 #: option names that used to mean "write a file here" or were ambiguous, now only hidden aliases
 OLD_NAMES = {"--save", "--config", "--device"}
 
@@ -72,6 +75,8 @@ def test_command_follows_the_conventions(name):
     # an option whose value names a file or folder written is --out
     writes = [p for p in _visible(cmd) if p.name in ("out", "save", "json_out", "output")]
     assert all(p.opts == ["--out"] for p in writes)
+    if "--out" in opts:
+        assert ("--overwrite" in opts) == (name not in IN_PLACE_COMMANDS), name
 
 
 def test_commands_that_need_classes_take_a_catalogue():

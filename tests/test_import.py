@@ -129,7 +129,8 @@ def test_ours_is_verified_and_copied(tmp_path, catalogue):
     for f in src.rglob("*"):
         if f.is_file():
             assert (tmp_path / "copy" / f.relative_to(src)).read_bytes() == f.read_bytes()
-    # an existing, non-empty --out is refused; --overwrite replaces it
+    # an existing --out that is not an unchanged import is refused; --overwrite replaces it
+    (tmp_path / "copy" / "notes.txt").write_text("mine")
     bad(tmp_path / "copy", src, "--from", "ours", "--out", tmp_path / "copy", match="--overwrite")
     ok(src, "--from", "ours", "--out", tmp_path / "copy", "--overwrite")
     (src / "camera.json").write_text("{\"schema_version\": \"1.0.0\"}")

@@ -1,6 +1,9 @@
 """What every ``gg-data`` command shares: the conventions of the README's "Conventions" section.
 
-* ``--out PATH`` names what a command writes (a file or a folder), ``--json`` prints a
+* ``--out PATH`` names what a command writes (a file or a folder); a command replaces only what
+  it wrote itself: an existing ``--out`` needs ``--overwrite`` unless it is the command's own
+  unchanged output folder, and is never one that is, holds or lies in an input
+  (``goalgrasp_data.outputs``, ``out_checked``). ``--json`` prints a
   machine-readable summary on stdout (and nothing else there), ``--quiet`` turns progress bars
   off on the commands that draw one (the summary is the command's result and stays),
   ``--device`` is a torch device,
@@ -15,7 +18,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -94,28 +96,50 @@ def need(value, option: str):
 
 
 def write_json_atomic(path: str | Path, data: dict) -> None:
-    """Write ``data`` as JSON to ``path`` atomically (temporary file, then rename); the parent
-    folder is created."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    """Write ``data`` as JSON to ``path`` atomically (a staging file beside it, fsync, rename; the
+    parent folder is created). A failed write (full disk, read-only folder) exits 2 with the
+    message naming ``path``, which is then left as it was. Check ``path`` with ``out_checked`` first."""
+    from goalgrasp_data.outputs import Staged
+
+    try:
+        with Staged(Path(path).absolute(), "", "file", {"overwrite": True}) as tmp:
+            tmp.write_text(json.dumps(data, indent=1))
+    except GGDataError as e:
+        fail(e)
 
 
 def print_json(data) -> None:
     click.echo(json.dumps(data, indent=1))
 
 
-def refuse_existing(out: str | Path, overwrite: bool, what: str = "--out") -> None:
-    """An export never writes over an existing, non-empty ``out`` unless ``--overwrite``."""
-    p = Path(out)
-    if overwrite or not p.exists():
-        return
-    if p.is_dir() and not any(p.iterdir()):
-        return
-    fail(GGDataError(f"{what} {p} already exists and is not empty; choose another path, remove it, "
-                     "or pass --overwrite"))
+def overwrite_option(f):
+    """``--overwrite``: replace an existing ``--out`` that is not this command's own output
+    (atomically; never one that is, holds or lies inside an input; ``goalgrasp_data.outputs``)."""
+    return click.option("--overwrite", is_flag=True,
+                        help="Replace an existing --out (atomically; never one that is, holds or lies inside an "
+                             "input of the command).")(f)
+
+
+def given_paths(*values) -> list[str]:
+    """Those of ``values`` that name an existing file or folder (an option like ``--boxes`` takes
+    a file or a keyword): the inputs ``out_checked`` protects."""
+    import os
+
+    return [v for v in values if isinstance(v, (str, Path)) and os.path.lexists(v)]
+
+
+def out_checked(out, *, command: str, inputs=(), walks=(), overwrite: bool = False, kind: str = "dir", own=None):
+    """``outputs.check_out`` for a command: exit 2 with its message when ``out`` is refused
+    (README "Conventions": a command replaces only what it wrote itself). Returns ``out``."""
+    from goalgrasp_data.outputs import check_out
+
+    if out is None:
+        return None
+    try:
+        check_out(out, command=command, inputs=inputs, walks=walks, overwrite=overwrite, kind=kind, own=own)
+    except GGDataError as e:
+        fail(e)
+    return out
 
 
 def scene_dirs(folder: str | Path, limit: int | None = None, hint: str = "") -> list[Path]:
@@ -167,3 +191,4 @@ def catalogue_option(f):
     """``--catalogue FILE``: the class catalogue (``synth.catalogue.load_catalogue``; None: the default)."""
     return click.option("--catalogue", "catalogue_file", type=click.Path(dir_okay=False, exists=True), default=None,
                         help=CATALOGUE_HELP)(f)
+

@@ -19,9 +19,10 @@ _KIND_OPTIONS = {"graspnet": {"camera", "view"}, "azure-kinect": {"frame"},
                    "scene_XXXX folder, one view), azure-kinect (an Open3D Azure Kinect recorder folder, one frame), "
                    "generic (SRC is a colour image; give --depth and --intrinsics).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False),
-              help="Capture folder to write (schemas/capture/README.md); must not exist or be empty, unless "
-                   "--overwrite.")
-@click.option("--overwrite", is_flag=True, help="Replace an existing --out (atomically: all or nothing).")
+              help="Capture folder to write (schemas/capture/README.md), outside SRC; an existing one is replaced "
+                   "only if it is an unchanged import, or with --overwrite.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing --out (atomically; never one that is, holds or lies inside an input).")
 @click.option("--camera", type=click.Choice(["kinect", "realsense"]), default=None,
               help="graspnet: which camera's view (default kinect).")
 @click.option("--view", type=click.IntRange(min=0), default=None,

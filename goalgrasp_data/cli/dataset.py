@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import (EXIT_PARTIAL, Echo, catalogue_option, fail, json_option, print_json,
-                                        quiet_option, refuse_existing, report_damaged)
+from goalgrasp_data.cli._common import (EXIT_PARTIAL, Echo, catalogue_option, fail, given_paths, json_option,
+                                        out_checked, overwrite_option, print_json, quiet_option, report_damaged)
 from goalgrasp_data.cli.plane import workspace_option
 from goalgrasp_data.errors import GGDataError
 
@@ -13,7 +13,9 @@ from goalgrasp_data.errors import GGDataError
 @click.command("build-dataset")
 @click.option("--pipeline", "pipeline", required=True,
               help="Pipeline YAML (or a shipped name: smoke, tabletop-1000).")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset folder to write (or resume).")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False),
+              help="Dataset folder to write (or resume): new, empty or a dataset; never inside the pipeline's "
+                   "captures folder.")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="Worker processes (local) or CPUs (ray).")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
@@ -51,6 +53,7 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, work
             p = with_workspace(p, workspace)
         if catalogue_file is not None:
             p = with_catalogue(p, catalogue_file)
+        _check_dataset_out(out, p, given_paths(pipeline, workspace, catalogue_file))
         rep = build_dataset(p, out, workers=workers, executor=executor, limit=limit, progress=not quiet,
                             ray_address=ray_address)
     except GGDataError as e:
@@ -68,6 +71,25 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, work
         Echo.err(f"{out}: {len(rep.failed)} scenes failed: {', '.join(sorted(rep.failed))}; fix them and rerun "
                  "to retry them")
         raise SystemExit(EXIT_PARTIAL)
+
+
+def _is_dataset_folder(folder) -> bool:
+    """A folder ``build-dataset`` writes into in place: it holds a manifest, shards or staged scenes."""
+    from goalgrasp_data.dataset.store import MANIFEST, SHARDS, STAGING
+
+    return any((folder / n).exists() for n in (MANIFEST, SHARDS, STAGING))
+
+
+def _check_dataset_out(out, p, inputs) -> None:
+    """``outputs.check_out`` for ``build-dataset``: ``out`` is new, empty or a dataset folder (resumed
+    in place; nothing replaced), and is not, holds or lies in the pipeline's captures folder (a
+    build inside it would take its own folder for a capture) or the files the pipeline names."""
+    from goalgrasp_data.outputs import check_out
+
+    caps = p.resolve(p.source["path"]) if p.source.get("kind") == "captures" else None
+    named = [p.resolve(p.raw.get(k)) for k in ("model", "grasp_config")] + [p.resolve(p.source.get("catalogue"))]
+    check_out(out, command="build-dataset", inputs=[*inputs, caps, *given_paths(*named)], walks=[caps],
+              own=_is_dataset_folder)
 
 
 @click.command("validate")
@@ -167,11 +189,12 @@ def export_group():
 
 @export_group.command("graspnet")
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True))
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False),
+              help="Folder to write: new, empty, or an unchanged export of this command (replaced whole).")
 @click.option("--camera", default="kinect", show_default=True, help="Camera folder name in the GraspNet layout.")
 @click.option("--rejected", is_flag=True, help="Also export candidates a filter rejected.")
 @click.option("--split", default=None, help="Only scenes of this split (train, val, test, novel).")
-@click.option("--overwrite", is_flag=True, help="Write into an existing, non-empty --out (files of the same name are replaced).")
+@overwrite_option
 @quiet_option
 def export_graspnet_cmd(dataset, out, camera, rejected, split, overwrite, quiet):
     """GraspNet-1Billion-style per-view grasps: OUT/<scene>/<camera>/0000.npy of (n, 17) rows
@@ -185,9 +208,12 @@ def export_graspnet_cmd(dataset, out, camera, rejected, split, overwrite, quiet)
     """
     from goalgrasp_data.dataset.export import export_graspnet
 
-    refuse_existing(out, overwrite)
+    from goalgrasp_data.outputs import prepare_out
+
+    out_checked(out, command="export graspnet", inputs=[dataset], overwrite=overwrite)
     try:
-        n = export_graspnet(dataset, out, camera=camera, rejected=rejected, split=split, progress=not quiet)
+        with prepare_out(out, command="export graspnet", inputs=[dataset], overwrite=overwrite) as tmp:
+            n = export_graspnet(dataset, tmp, camera=camera, rejected=rejected, split=split, progress=not quiet)
     except GGDataError as e:
         fail(e)
     Echo()(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")

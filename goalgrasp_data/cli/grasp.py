@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import (Echo, catalogue_option, deprecated_option, fail, from_deprecated, json_or_out,
-                                        json_or_out_option, print_json, quiet_option, scene_dirs, write_json_atomic)
+from goalgrasp_data.cli._common import (Echo, catalogue_option, deprecated_option, fail, from_deprecated, given_paths,
+                                        json_or_out, json_or_out_option, out_checked, overwrite_option, print_json,
+                                        quiet_option, scene_dirs, write_json_atomic)
 from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP, workspace_option
 from goalgrasp_data.errors import GGDataError
 
@@ -24,6 +25,7 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
               help="RCV model folder for --boxes rcv and visible-fit (default: the shipped one).")
 @click.option("--target", default=None, help="Mode 2: only this category (or object id); default all objects.")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Output .npz file.")
+@overwrite_option
 @click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
 @click.option("--grasp-config", "grasp_config", type=click.Path(dir_okay=False, exists=True), default=None,
               help=GRASP_CONFIG_HELP)
@@ -32,7 +34,8 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
 @workspace_option
 @catalogue_option
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
-def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, table_file, workspace, catalogue_file):
+def grasps_cmd(scene_dir, boxes, model_dir, target, out, overwrite, seed, grasp_config, table_file, workspace,
+               catalogue_file):
     """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
 
     Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
@@ -60,7 +63,11 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
     from goalgrasp_data.scene.plane_view import with_given_table
     from goalgrasp_data.synth.catalogue import load_catalogue
 
+    from goalgrasp_data.outputs import writing
+
     grasp_config = from_deprecated("--grasp-config", grasp_config)
+    out_checked(out, command="grasps", kind="file", overwrite=overwrite,
+                inputs=[scene_dir, *given_paths(boxes, model_dir, grasp_config, table_file, workspace, catalogue_file)])
     echo = Echo()
     try:
         gripper, cfg = load_grasp_config(grasp_config)
@@ -77,7 +84,8 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, seed, grasp_config, tab
         res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, target=target,
                            observation=obs)
         res, n_out = grasps_in_workspace(res, ws, table_from_cam, scene.camera.K)
-        write_grasps_npz(out, res, scene.camera, source, table_from_cam)
+        with writing(out):
+            write_grasps_npz(out, res, scene.camera, source, table_from_cam)
     except (GGDataError, ValueError) as e:
         fail(e)
     echo(f"{'id':>3} {'category':<15} {'candidates':>10} {'surviving':>9} {'best score':>10}")
@@ -136,6 +144,7 @@ def _fmt(x):
                    "or <scene_name>.npz (poses + widths), camera frame.")
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
               help="Write the results (summary and per-object records) as JSON here.")
+@overwrite_option
 @json_or_out_option
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N scenes.")
 @click.option("--grasp-config", "grasp_config", type=click.Path(dir_okay=False, exists=True), default=None,
@@ -143,7 +152,8 @@ def _fmt(x):
 @catalogue_option
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
 @quiet_option
-def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_config, catalogue_file, quiet):
+def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, overwrite, json_arg, limit, grasp_config, catalogue_file,
+                    quiet):
     """Score grasps on synthetic scenes with the paper's Table I protocol.
 
     Top-5 grasps per object, mean of M x beta, with beta the analytic success on the true meshes
@@ -170,6 +180,8 @@ def eval_grasps_cmd(scenes_dir, boxes, grasps_dir, out, json_arg, limit, grasp_c
 
     out, as_json = json_or_out(json_arg, out)
     grasp_config = from_deprecated("--grasp-config", grasp_config)
+    out_checked(out, command="eval-grasps", kind="file", overwrite=overwrite,
+                inputs=[scenes_dir, *given_paths(grasps_dir, grasp_config, catalogue_file)])
     dirs = scene_dirs(scenes_dir, limit)
     try:
         gripper, cfg = load_grasp_config(grasp_config)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import Echo, catalogue_option, fail, refuse_existing
+from goalgrasp_data.cli._common import Echo, catalogue_option, fail, given_paths, out_checked, overwrite_option
 from goalgrasp_data.errors import GGDataError
 
 
@@ -62,12 +62,14 @@ def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_b
 @click.command("label-export")
 @click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
 @click.option("--format", "fmt", type=click.Choice(["yolo", "coco"]), required=True, help="Format to write.")
-@click.option("--out", "out", required=True, type=click.Path(), help="Folder (yolo) or .json file (coco) to write.")
+@click.option("--out", "out", required=True, type=click.Path(),
+              help="Folder (yolo) or .json file (coco) to write, outside CAPTURES_DIR; an existing folder is replaced "
+                   "only if it is an unchanged export of this command, or with --overwrite.")
 @click.option("--val-fraction", type=click.FloatRange(0, 1), default=0.2, show_default=True,
               help="YOLO: share of images in val (by name hash).")
 @click.option("--include", type=click.Choice(["done", "all"]), default="done", show_default=True,
               help="done: the images marked done (key r); all: also images with boxes that are not done yet.")
-@click.option("--overwrite", is_flag=True, help="Write over an existing --out.")
+@overwrite_option
 @catalogue_option
 def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, catalogue_file):
     """Export the RGB labels as a YOLO dataset (ultralytics data.yaml layout) or a COCO file.
@@ -86,7 +88,9 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, c
     from goalgrasp_data.label.store import LabelStore
     from goalgrasp_data.synth.catalogue import load_catalogue
 
-    refuse_existing(out, overwrite)
+    kind = "dir" if fmt == "yolo" else "file"
+    out_checked(out, command="label-export", inputs=[captures_dir, *given_paths(catalogue_file)], walks=[captures_dir],
+                overwrite=overwrite, kind=kind)
     try:
         store = LabelStore(captures_dir)
         if not store.captures():
@@ -96,11 +100,11 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, c
         classes = load_catalogue(catalogue_file).names()
         docs = export_docs(docs, include)
         if fmt == "yolo":
-            c = interchange.export_yolo(store, docs, classes, out, val_fraction)
+            c = interchange.export_yolo(store, docs, classes, out, val_fraction, overwrite=overwrite,
+                                        inputs=[captures_dir])
             msg = f"wrote {out}: {c['train']} train / {c['val']} val images, {c['objects']} boxes"
         else:
-            Path(out).parent.mkdir(parents=True, exist_ok=True)
-            c = interchange.export_coco(store, docs, classes, out)
+            c = interchange.export_coco(store, docs, classes, Path(out), overwrite=overwrite, inputs=[captures_dir])
             msg = f"wrote {out}: {c['images']} images, {c['objects']} boxes"
         for cid, why in sorted({**bad, **c["skipped"]}.items()):
             Echo.err(f"warning: skipped {cid}: {why}")

@@ -50,7 +50,9 @@ def parse_crop(text: str | None):
               help="PNG to write: the inliers over the colour image and the height map above the plane.")
 @click.option("--write", "write", is_flag=True,
               help="Write the estimated table_from_cam into the capture's camera.json (atomically).")
-@click.option("--overwrite", is_flag=True, help="With --write: replace a table_from_cam the capture already has.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing --out picture (atomically; never one inside the capture's folder), and with "
+                   "--write a table_from_cam the capture already has.")
 @click.option("--crop", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
               help="Workspace crop for the fit: only depth points inside this camera-frame box (metres) count.")
 @click.option("--workspace", "workspace", default=None, metavar="FILE|none", callback=_check_workspace,
@@ -82,7 +84,11 @@ def plane_cmd(capture, out, write, overwrite, crop, workspace, seed, as_json):
     from goalgrasp_data.scene.plane_view import camera_height, plane_picture, write_table_into_capture
     from goalgrasp_data.scene.workspace import resolve_workspace
 
+    from goalgrasp_data.cli._common import given_paths, out_checked
+    from goalgrasp_data.outputs import writing
+
     box = parse_crop(crop)
+    out_checked(out, command="plane", kind="file", overwrite=overwrite, inputs=[capture, *given_paths(workspace)])
     try:
         scene = read_capture(capture)
         if write and scene.camera.table_from_cam is not None and not overwrite:
@@ -110,7 +116,8 @@ def plane_cmd(capture, out, write, overwrite, crop, workspace, seed, as_json):
             p = pix[best.inliers]
             inl[p[:, 1], p[:, 0]] = True
             inl = np.maximum.reduce([np.roll(np.roll(inl, dy, 0), dx, 1) for dy in (0, 1) for dx in (0, 1)])
-            plane_picture(scene, T, inl, out)
+            with writing(out):
+                plane_picture(scene, T, inl, out)
         if write:
             res["written"] = str(write_table_into_capture(capture, T))
     except GGDataError as e:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import (Echo, fail, json_option, json_or_out, json_or_out_option, print_json,
-                                        scene_dirs, write_json_atomic)
+from goalgrasp_data.cli._common import (Echo, fail, given_paths, json_option, json_or_out, json_or_out_option,
+                                        out_checked, overwrite_option, print_json, scene_dirs, write_json_atomic)
 from goalgrasp_data.cli._common import catalogue_option
 from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP, workspace_option
 from goalgrasp_data.errors import GGDataError
@@ -38,12 +38,15 @@ def _catalogue(path):
 
 @rcv_group.command("labels")
 @click.argument("captures_dir", type=click.Path(file_okay=False, exists=True))
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Label set folder to write.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False),
+              help="Label set folder to write (outside CAPTURES_DIR); an existing one is replaced only if it is an "
+                   "unchanged label set this command wrote, or with --overwrite.")
+@overwrite_option
 @click.option("--catalogue", type=click.Path(dir_okay=False, exists=True), default=None, help=CATALOGUE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the train/val split and box jitter.")
 @click.option("--val-fraction", type=float, default=0.2, show_default=True,
               help="Share of captures kept for validation (at least one capture always goes to each split).")
-def rcv_labels_cmd(captures_dir, out, catalogue, seed, val_fraction):
+def rcv_labels_cmd(captures_dir, out, overwrite, catalogue, seed, val_fraction):
     """Write RCV training labels from a folder of captures (ultralytics layout).
 
     Every sub-folder of CAPTURES_DIR that is a capture (holds camera.json), whatever its name, is
@@ -63,11 +66,13 @@ def rcv_labels_cmd(captures_dir, out, catalogue, seed, val_fraction):
     """
     from goalgrasp_data.rcv.labels import labelled_captures, write_label_set
 
+    out_checked(out, command="rcv labels", inputs=[captures_dir, *given_paths(catalogue)], walks=[captures_dir],
+                overwrite=overwrite)
     try:
         cat, cat_path = _catalogue(catalogue)
         dirs, unlabelled = labelled_captures(captures_dir)
         m = write_label_set(dirs + unlabelled, out, cat.names(), seed=seed, val_fraction=val_fraction, catalogue=cat,
-                            catalogue_file=cat_path)
+                            catalogue_file=cat_path, overwrite=overwrite, inputs=[captures_dir])
     except (GGDataError, ValueError) as e:
         fail(e)
     if unlabelled:
@@ -82,7 +87,10 @@ def rcv_labels_cmd(captures_dir, out, catalogue, seed, val_fraction):
 
 @rcv_group.command("train")
 @click.argument("labels_dir", type=click.Path(file_okay=False, exists=True))
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Model folder to write.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False),
+              help="Model folder to write; an existing one is replaced only if it is an unchanged model this "
+                   "command wrote, or with --overwrite.")
+@overwrite_option
 @click.option("--from", "from_model", default=None, metavar="MODEL",
               help="Fine-tune from this model folder (one `rcv train` wrote, or `shipped` for the shipped "
                    "goalgrasp_data/models/rcv_default): every tensor that fits is loaded (backbone, neck), heads "
@@ -96,7 +104,7 @@ def rcv_labels_cmd(captures_dir, out, catalogue, seed, val_fraction):
 @click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, or a CUDA device index such as 0.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Training seed.")
 @click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True, help="Batch size.")
-def rcv_train_cmd(labels_dir, out, from_model, catalogue, epochs, imgsz, device, seed, batch):
+def rcv_train_cmd(labels_dir, out, overwrite, from_model, catalogue, epochs, imgsz, device, seed, batch):
     """Train the per-view YOLO detectors (from model yamls, offline) on a label set, and the crop
     classifier of the front boxes when the label set holds its crops; from scratch, or
     fine-tuned from a model with --from.
@@ -114,10 +122,12 @@ def rcv_train_cmd(labels_dir, out, from_model, catalogue, epochs, imgsz, device,
     """
     from goalgrasp_data.rcv.train import train_rcv
 
+    out_checked(out, command="rcv train", inputs=[labels_dir, *given_paths(from_model, catalogue)], walks=[labels_dir],
+                overwrite=overwrite)
     try:
         cat, cat_path = _catalogue(catalogue)
         m = train_rcv(labels_dir, out, epochs=epochs, imgsz=imgsz, device=device, seed=seed, batch=batch,
-                      catalogue=cat, catalogue_file=cat_path, from_model=from_model)
+                      catalogue=cat, catalogue_file=cat_path, from_model=from_model, overwrite=overwrite)
     except (GGDataError, ValueError) as e:
         fail(e)
     Echo()(f"wrote {out}: " + ", ".join(
@@ -128,9 +138,10 @@ def rcv_train_cmd(labels_dir, out, from_model, catalogue, epochs, imgsz, device,
 @rcv_group.command("convert-model")
 @click.argument("model_dir", type=click.Path(file_okay=False, exists=True))
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="New model folder to write.")
+@overwrite_option
 @click.option("--i-trust-this-model", "trusted", is_flag=True,
               help="Confirm that the folder comes from a source you trust (needed without a terminal to ask).")
-def rcv_convert_cmd(model_dir, out, trusted):
+def rcv_convert_cmd(model_dir, out, overwrite, trusted):
     """Convert a model folder of pickled ultralytics checkpoints (front.pt, top.pt, side.pt,
     classify.pt) into tensors-only weights (front.npz ...), the only format `rcv detect`,
     `build-dataset`, `grasps` and `label` load.
@@ -146,6 +157,7 @@ def rcv_convert_cmd(model_dir, out, trusted):
 
     from goalgrasp_data.rcv.weights import convert_model_folder
 
+    out_checked(out, command="rcv convert-model", inputs=[model_dir], overwrite=overwrite)
     Echo.err(f"WARNING: converting {model_dir} unpickles its .pt files; a malicious file runs its code now.")
     if not trusted:
         if not sys.stdin.isatty():
@@ -154,7 +166,7 @@ def rcv_convert_cmd(model_dir, out, trusted):
         if not click.confirm(f"Do you trust the source of {model_dir}?", default=False, err=True):
             fail(GGDataError("not converted"))
     try:
-        m = convert_model_folder(model_dir, out)
+        m = convert_model_folder(model_dir, out, overwrite=overwrite)
     except (GGDataError, ValueError) as e:
         fail(e)
     Echo()(f"wrote {out}: " + ", ".join(f"{v}.npz" for v in m["weights"]) + " and manifest.json")
@@ -164,13 +176,14 @@ def rcv_convert_cmd(model_dir, out, trusted):
 @click.argument("capture", type=click.Path(file_okay=False, exists=True))
 @click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None, help=MODEL_HELP)
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="boxes.json to write.")
+@overwrite_option
 @click.option("--conf", type=float, default=None, help="Front-view detection threshold (default: the model's).")
 @click.option("--table-from-cam", "table_file", type=click.Path(dir_okay=False, exists=True), default=None,
               help=TABLE_FROM_CAM_HELP)
 @workspace_option
 @catalogue_option
 @json_option
-def rcv_detect_cmd(capture, model_dir, out, conf, table_file, workspace, catalogue_file, as_json):
+def rcv_detect_cmd(capture, model_dir, out, overwrite, conf, table_file, workspace, catalogue_file, as_json):
     """3D boxes of the objects in one capture (recursive cross-view inference).
 
     The model must fit the catalogue (--catalogue): the one recorded in its folder at training,
@@ -191,6 +204,8 @@ def rcv_detect_cmd(capture, model_dir, out, conf, table_file, workspace, catalog
     from goalgrasp_data.scene.points import table_from_cam_of
     from goalgrasp_data.synth.catalogue import load_catalogue
 
+    out_checked(out, command="rcv detect", kind="file", overwrite=overwrite,
+                inputs=[capture, *given_paths(model_dir, table_file, workspace, catalogue_file)])
     try:
         scene = with_given_table(read_capture(capture), table_file)
         T = table_from_cam_of(scene)
@@ -222,9 +237,10 @@ def _fmt(x):
 @click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True), default=None, help=MODEL_HELP)
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
               help="Write the results (bins, per-class AP, per-object matches) as JSON here.")
+@overwrite_option
 @json_or_out_option
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N scenes.")
-def rcv_eval_cmd(scenes_dir, model_dir, out, json_arg, limit):
+def rcv_eval_cmd(scenes_dir, model_dir, out, overwrite, json_arg, limit):
     """RCV against ground truth on synthetic scenes: oriented 3D IoU, AP@0.25 / AP@0.5 per class,
     split by visible fraction, with the visible-points box as the baseline.
 
@@ -237,6 +253,8 @@ def rcv_eval_cmd(scenes_dir, model_dir, out, json_arg, limit):
     from goalgrasp_data.rcv.evaluate import evaluate_rcv
 
     out, as_json = json_or_out(json_arg, out)
+    out_checked(out, command="rcv eval", kind="file", overwrite=overwrite,
+                inputs=[scenes_dir, *given_paths(model_dir)])
     dirs = scene_dirs(scenes_dir, limit)
     try:
         res = evaluate_rcv(dirs, RCVModel(model_dir))

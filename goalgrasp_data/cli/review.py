@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import Echo, deprecated_option, fail, from_deprecated, quiet_option, report_damaged
+from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, given_paths, out_checked,
+                                        overwrite_option, quiet_option, report_damaged)
 from goalgrasp_data.errors import GGDataError
 
 
@@ -13,7 +14,9 @@ from goalgrasp_data.errors import GGDataError
 @click.option("--scene", "scenes", multiple=True, help="Scene id to include (repeatable; default: all).")
 @click.option("--grasps", "grasps_npz", type=click.Path(dir_okay=False, exists=True), default=None,
               help="With a single capture folder as SOURCE: the .npz of `gg-data grasps`.")
-@click.option("--out", "out", type=click.Path(dir_okay=False), default=None, help="Write a .rrd file (headless).")
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="Write a .rrd file (headless; written beside it and renamed into place when complete).")
+@overwrite_option
 @deprecated_option("--save", "--out", type=click.Path(dir_okay=False))
 @click.option("--spawn", is_flag=True, help="Stream to a native rerun viewer started now.")
 @click.option("--serve", is_flag=True, help="Serve to a web viewer on localhost.")
@@ -24,7 +27,8 @@ from goalgrasp_data.errors import GGDataError
 @click.option("--xarm", "xarm_report", type=click.Path(dir_okay=False, exists=True), default=None,
               help="A check-xarm report of this dataset: draw its checked grasps, green = executable.")
 @quiet_option
-def review_cmd(source, scenes, grasps_npz, out, spawn, serve, top_k, all_grasps, points_stride, xarm_report, quiet):
+def review_cmd(source, scenes, grasps_npz, out, overwrite, spawn, serve, top_k, all_grasps, points_stride, xarm_report,
+               quiet):
     """Look at a dataset (or one capture and its grasps) in rerun: RGB, depth, the point cloud,
     3D boxes (detected and ground truth), gripper wireframes coloured by score, rejected
     candidates coloured by filter, and a per-scene summary, on a timeline over scenes.
@@ -43,17 +47,20 @@ def review_cmd(source, scenes, grasps_npz, out, spawn, serve, top_k, all_grasps,
     out = from_deprecated("--out", out)
     if sum([out is not None, spawn, serve]) != 1:
         fail(GGDataError("give exactly one of --out FILE.rrd, --spawn or --serve"))
+    out_checked(out, command="review", kind="file", overwrite=overwrite,
+                inputs=[source, *given_paths(grasps_npz, xarm_report)])
     try:
         if (Path(source) / "manifest.json").is_file():
             if grasps_npz:
                 raise GGDataError("--grasps goes with a capture folder, not a dataset")
             n = review_dataset(source, list(scenes) or None, out, spawn, serve, top_k, all_grasps, points_stride,
-                               progress=not quiet, xarm_report=xarm_report)
+                               progress=not quiet, xarm_report=xarm_report, overwrite=overwrite)
         else:
             if not grasps_npz:
                 raise GGDataError(f"{source}: not a dataset (no manifest.json); for a capture folder give "
                                   "--grasps FILE.npz from `gg-data grasps`")
-            n = review_capture(source, grasps_npz, out, spawn, serve, top_k, all_grasps, points_stride)
+            n = review_capture(source, grasps_npz, out, spawn, serve, top_k, all_grasps, points_stride,
+                               overwrite=overwrite)
     except GGDataError as e:
         fail(e)
     msg = f"{n['scenes']} scenes, {n['top']} top grasps, {n['rejected']} rejected candidates drawn"

@@ -12,7 +12,8 @@ CAMERAS = ("stand", "down", "rolled", "steep", "any")
 
 
 @click.command("synth")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write scene_NNNNNN/ capture folders into.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False),
+              help="Folder to write scene_NNNNNN/ capture folders into: new, empty, or one synth wrote (resumed).")
 @click.option("--scenes", type=click.IntRange(min=0), required=True, help="Number of scenes (indices 0..N-1).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Dataset seed; scene i depends only on (seed, i).")
 @click.option("--mix", default="single=0.3,multi=0.4,occluded=0.3", show_default=True,
@@ -42,10 +43,11 @@ def synth_cmd(out, scenes, seed, mix, catalogue, camera, clutter, quiet):
       gg-data synth --out cluttered --scenes 10 --mix multi=1 --clutter
     """
     from goalgrasp_data.cli._common import EXIT_PARTIAL
-    from goalgrasp_data.synth.runner import parse_mix, run_synth
+    from goalgrasp_data.synth.runner import check_synth_out, parse_mix, run_synth
 
     echo = Echo()
     try:
+        check_synth_out(out, catalogue)
         rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet, camera=camera,
                        clutter=clutter)
     except GGDataError as e:

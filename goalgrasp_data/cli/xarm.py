@@ -6,8 +6,8 @@ import json
 
 import click
 
-from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, json_option, print_json,
-                                        quiet_option)
+from goalgrasp_data.cli._common import (Echo, deprecated_option, fail, from_deprecated, given_paths, json_option,
+                                        out_checked, overwrite_option, print_json, quiet_option)
 from goalgrasp_data.errors import GGDataError
 
 
@@ -24,9 +24,10 @@ from goalgrasp_data.errors import GGDataError
               help="Robot and gripper model (xarm7: xArm7 + xArm Gripper).")
 @deprecated_option("--device", "--robot-model")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Report JSON to write.")
+@overwrite_option
 @json_option
 @quiet_option
-def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_model, out, as_json, quiet):
+def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_model, out, overwrite, as_json, quiet):
     """Will the dataset's grasps execute on an xArm7 with the xArm Gripper? Kinematic and
     collision checks per grasp (every failure recorded), optional physics replay, and a summary
     per reason, category and scene mix.
@@ -43,6 +44,7 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
     from goalgrasp_data.xarm.report import check_dataset
 
     robot_model = from_deprecated("--robot-model", robot_model if robot_model != "xarm7" else None) or robot_model
+    out_checked(out, command="check-xarm", kind="file", overwrite=overwrite, inputs=[dataset, *given_paths(extrinsic)])
     try:
         rep = check_dataset(dataset, sample, seed, extrinsic, sim, per_object, progress=not (quiet or as_json),
                             device=robot_model)
@@ -51,8 +53,14 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
     problems = validate_json(rep, "reports/xarm_check.v1")
     if problems:                                       # our own output: a bug, say so loudly
         fail(GGDataError("report does not match its schema: " + "; ".join(problems[:3])))
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(Path(out), json.dumps(rep, indent=1).encode())
+    from goalgrasp_data.outputs import writing
+
+    try:
+        with writing(out):
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(Path(out), json.dumps(rep, indent=1).encode())
+    except GGDataError as e:
+        fail(e)
     s = rep["summary"]
     if as_json:
         print_json(s)

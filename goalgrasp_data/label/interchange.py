@@ -15,7 +15,6 @@ cross views are labelled in the tool). Images are matched to captures by name: a
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 import zlib
@@ -26,6 +25,7 @@ import numpy as np
 from goalgrasp_data.config_io import load_json_text
 from goalgrasp_data.errors import ConfigError, GGDataError
 from goalgrasp_data.label.document import next_id
+from goalgrasp_data.outputs import prepare_out
 from goalgrasp_data.rcv.detect import iou_xyxy
 
 SAME_IOU = 0.7
@@ -64,13 +64,6 @@ def split_of(cid: str, val_fraction: float) -> str:
     return "val" if (zlib.crc32(cid.encode()) % 10000) < val_fraction * 10000 else "train"
 
 
-def _atomic_dir(out: Path):
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    return tmp
-
-
 def _export_image(store, cid: str, doc: dict, skipped: dict):
     """The resolved image file of an exported capture and its decoded array, or None after
     noting in ``skipped`` why it cannot be exported (a link out of the root, an image that does
@@ -89,17 +82,21 @@ def _export_image(store, cid: str, doc: dict, skipped: dict):
     return src, img
 
 
-def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val_fraction: float = 0.2) -> dict:
+def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val_fraction: float = 0.2,
+                overwrite: bool = False, inputs=()) -> dict:
     """Write an ultralytics detection dataset of the RGB labels of ``docs`` (the caller picks
     them: ``document.export_docs``): ``images/{train,val}/<capture>.<ext>``, ``labels/{train,val}/
     <capture>.txt`` (``cls cx cy w h``, normalised) and ``data.yaml`` (absolute ``path``, as
     ultralytics resolves it). An image with no objects is a true negative (an empty label file).
     When no image falls in val, ``val`` points at the train images. Atomic: the folder appears
-    whole. Returns counts and ``skipped`` {capture: why} for images that could not be exported."""
+    whole (``outputs.prepare_out``: an existing ``out`` is replaced only when it is an unchanged
+    export, or with ``overwrite``; never one that is, holds or lies in one of ``inputs``). Returns
+    counts and ``skipped`` {capture: why} for images that could not be exported."""
     import yaml
 
     out = Path(out)
-    tmp = _atomic_dir(out)
+    staged = prepare_out(out, command="label-export", inputs=inputs, walks=inputs, overwrite=overwrite)
+    tmp = staged.path
     counts = {"train": 0, "val": 0, "objects": 0}
     skipped: dict[str, str] = {}
     for cid, doc in sorted(docs.items()):
@@ -123,13 +120,12 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
     val = "images/val" if counts["val"] else "images/train"
     data = {"path": str(out.resolve()), "train": "images/train", "val": val, "names": dict(enumerate(classes))}
     (tmp / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    staged.commit()
     return {**counts, "images": counts["train"] + counts["val"], "skipped": skipped}
 
 
-def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path) -> dict:
+def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path, overwrite: bool = False,
+                inputs=()) -> dict:
     """Write a COCO detection file of the RGB labels of ``docs`` (the same images as
     ``export_yolo`` takes; ``file_name = <capture>/<image>``, category ids 1..K in catalogue
     order, ``bbox = [u0, v0, w, h]`` pixels). Atomic. Returns counts and ``skipped``."""
@@ -149,10 +145,8 @@ def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path) -> 
     data = {"info": {"description": "goalgrasp-data RGB labels", "date_created": time.strftime("%Y-%m-%dT%H:%M:%S")},
             "images": images, "annotations": anns,
             "categories": [{"id": k + 1, "name": c, "supercategory": "object"} for k, c in enumerate(classes)]}
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, out)
+    with prepare_out(Path(out), command="label-export", inputs=inputs, overwrite=overwrite, kind="file") as tmp:
+        tmp.write_text(json.dumps(data, indent=1))
     return {"images": len(images), "objects": len(anns), "skipped": skipped}
 
 

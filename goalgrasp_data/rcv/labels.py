@@ -15,7 +15,6 @@ detectors learn to correct it. Real captures get the same labels from the labell
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 from goalgrasp_data.geometry.box3d import Box3D, box_corners, points_in_boxes
 from goalgrasp_data.geometry.pointcloud import backproject, project_points
 from goalgrasp_data.geometry.transforms import invert_rigid, rot_z, transform_points
+from goalgrasp_data.outputs import prepare_out
 from goalgrasp_data.rcv.crossview import box_to_view_aabb, box_to_view_obb, render_view, views_for_points
 
 TABLE_CLEAR_M = 0.004
@@ -407,7 +407,8 @@ def split_captures(n: int, seed: int, val_fraction: float) -> tuple[list[str], l
 
 
 def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[str], seed: int = 0,
-                    val_fraction: float = 0.2, catalogue=None, catalogue_file: str | Path | None = None) -> dict:
+                    val_fraction: float = 0.2, catalogue=None, catalogue_file: str | Path | None = None,
+                    overwrite: bool = False, inputs=()) -> dict:
     """Write one ultralytics dataset per view under ``out/{front,top,side}/`` (``images/{train,val}``,
     ``labels/{train,val}``, ``data.yaml`` with absolute paths) from synthetic scenes' ground truth
     or each capture's ``labels.json`` (which wins where a capture has both), and the crop
@@ -433,8 +434,9 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     labelled = [d for d in dirs if is_labelled(d)]
     unlabelled = len(dirs) - len(labelled)
     splits, warnings = split_captures(len(labelled), seed, val_fraction)
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    staged = prepare_out(out, command="rcv labels", inputs=[*dirs, *inputs, catalogue_file],
+                         walks=[*dirs, *inputs], overwrite=overwrite)
+    tmp = staged.path
     counts: dict = {}
     sizes: dict[str, list] = {}
     crops: list[str] = []
@@ -452,7 +454,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
             src = d / "gt.json"
         for oid, cat in objs:
             if cat not in categories:
-                shutil.rmtree(tmp, ignore_errors=True)
+                staged.discard()
                 raise ConfigError(f"{src}: object {oid} has category {cat!r}, which is not in {where} "
                                   f"(its classes: {', '.join(categories)}); add the class to the catalogue and "
                                   "pass it with --catalogue, or fix the label")
@@ -500,9 +502,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     if catalogue is not None:
         manifest["catalogue"] = catalogue.record()
     (tmp / "labels.json").write_text(json.dumps(manifest, indent=1))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    staged.commit()
     return manifest
 
 

@@ -178,12 +178,45 @@ def log_scene(rec, step: int, scene_id: str, attrs: dict, a: dict, gripper: Grip
     return {"top": len(top), "rejected": len(rej), "xarm": len(xarm or [])}
 
 
+def _staged(save: str | Path | None, inputs, overwrite: bool):
+    """The staging of the ``.rrd`` to write (``outputs.prepare_out``), or None when streaming: the
+    recording is written beside ``save`` and renamed over it when complete (``_finish``), so a
+    kill or a full disk leaves the previous recording whole."""
+    if save is None:
+        return None
+    from goalgrasp_data.outputs import prepare_out
+
+    return prepare_out(save, command="review", inputs=inputs, overwrite=overwrite, kind="file")
+
+
+def _finish(rec, staged) -> None:
+    """Flush ``rec``; with a staged file, close it and rename it into place. A recording that
+    could not be written whole (rerun's file writer stops on a full disk) is an ``OutputError``
+    and the staging is removed."""
+    import os
+
+    from goalgrasp_data.outputs import OutputError
+
+    try:
+        rec.flush()
+        if staged is not None:
+            rec.disconnect()                             # closes the file sink: everything is on disk
+    except RuntimeError as e:
+        if staged is None:
+            raise
+        staged.discard()
+        free = os.statvfs(staged.out.parent).f_bavail * os.statvfs(staged.out.parent).f_frsize
+        raise OutputError(f"--out {staged.out}: the recording could not be written ({e}; {free} bytes free "
+                          f"there); nothing was replaced. Free some space or choose another folder") from None
+    if staged is not None:
+        staged.commit()
+
+
 def _recording(save: str | Path | None, spawn: bool, serve: bool):
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID)
     if save is not None:
-        Path(save).parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(save))
     elif spawn:
         rec.spawn()
@@ -207,10 +240,12 @@ def _static(rec, filter_names: dict):
 
 def review_dataset(dataset: str | Path, scene_ids: list[str] | None = None, save: str | Path | None = None,
                    spawn: bool = False, serve: bool = False, top_k: int = 5, all_grasps: bool = False,
-                   points_stride: int = 6, progress: bool = True, xarm_report: str | Path | None = None) -> dict:
+                   points_stride: int = 6, progress: bool = True, xarm_report: str | Path | None = None,
+                   overwrite: bool = False) -> dict:
     """Write (or stream) a recording of a dataset's scenes (all, or ``scene_ids``), with the
     results of a ``check-xarm`` report where one is given. Scenes that fail their content hash
-    or cannot be read are left out and listed in the returned ``damaged`` ({scene id: why})."""
+    or cannot be read are left out and listed in the returned ``damaged`` ({scene id: why}).
+    ``save`` is replaced atomically (``outputs``: an existing file only with ``overwrite``)."""
     from tqdm import tqdm
 
     from goalgrasp_data.dataset.reader import DatasetReader
@@ -237,17 +272,23 @@ def review_dataset(dataset: str | Path, scene_ids: list[str] | None = None, save
             raise ConfigError(f"{xarm_report}: the report is for dataset {rep.get('dataset')!r}, not "
                               f"{Path(dataset).name!r}")
         xarm = {s["scene_id"]: s["grasps"] for s in rep.get("scenes", [])}
-    rec = _recording(save, spawn, serve)
-    _static(rec, filter_names)
-    counts = {"scenes": 0, "top": 0, "rejected": 0, "xarm": 0}
-    damaged: dict[str, str] = {}                 # scenes that fail their hash or cannot be read: skipped
-    for sid, attrs, a in tqdm(r.scenes(ids, problems=damaged), total=len(ids), desc="review", unit="scene",
-                              disable=not progress):
-        c = log_scene(rec, int(attrs["index"]), sid, attrs, a, gripper, cats, filter_names, top_k, all_grasps,
-                      points_stride=points_stride, xarm=None if xarm is None else xarm.get(sid, []))
-        for k in counts:
-            counts[k] += 1 if k == "scenes" else c[k]
-    rec.flush()
+    staged = _staged(save, [dataset, xarm_report], overwrite)
+    try:
+        rec = _recording(staged and staged.path, spawn, serve)
+        _static(rec, filter_names)
+        counts = {"scenes": 0, "top": 0, "rejected": 0, "xarm": 0}
+        damaged: dict[str, str] = {}             # scenes that fail their hash or cannot be read: skipped
+        for sid, attrs, a in tqdm(r.scenes(ids, problems=damaged), total=len(ids), desc="review", unit="scene",
+                                  disable=not progress):
+            c = log_scene(rec, int(attrs["index"]), sid, attrs, a, gripper, cats, filter_names, top_k, all_grasps,
+                          points_stride=points_stride, xarm=None if xarm is None else xarm.get(sid, []))
+            for k in counts:
+                counts[k] += 1 if k == "scenes" else c[k]
+        _finish(rec, staged)
+    except BaseException:
+        if staged is not None:
+            staged.discard()
+        raise
     r.close()
     counts["damaged"] = damaged
     return counts
@@ -301,16 +342,23 @@ def arrays_from_capture(capture: str | Path, grasps_npz: str | Path) -> tuple[di
 
 
 def review_capture(capture: str | Path, grasps_npz: str | Path, save=None, spawn=False, serve=False,
-                   top_k: int = 5, all_grasps: bool = False, points_stride: int = 6) -> dict:
-    """A recording of one capture and its grasps ``.npz`` (before a dataset exists)."""
+                   top_k: int = 5, all_grasps: bool = False, points_stride: int = 6, overwrite: bool = False) -> dict:
+    """A recording of one capture and its grasps ``.npz`` (before a dataset exists); ``save`` is
+    replaced atomically (``outputs``: an existing file only with ``overwrite``)."""
     from goalgrasp_data.grasp.io import load_grasp_config
     from goalgrasp_data.grasp.scene import FILTER_NAMES
 
     a, attrs, cats = arrays_from_capture(capture, grasps_npz)
     gripper, _ = load_grasp_config()
-    rec = _recording(save, spawn, serve)
-    _static(rec, FILTER_NAMES)
-    c = log_scene(rec, 0, Path(capture).name, attrs, a, gripper, cats, FILTER_NAMES, top_k, all_grasps,
-                  points_stride=points_stride)
-    rec.flush()
+    staged = _staged(save, [capture, grasps_npz], overwrite)
+    try:
+        rec = _recording(staged and staged.path, spawn, serve)
+        _static(rec, FILTER_NAMES)
+        c = log_scene(rec, 0, Path(capture).name, attrs, a, gripper, cats, FILTER_NAMES, top_k, all_grasps,
+                      points_stride=points_stride)
+        _finish(rec, staged)
+    except BaseException:
+        if staged is not None:
+            staged.discard()
+        raise
     return {"scenes": 1, **c}

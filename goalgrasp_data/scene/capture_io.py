@@ -7,7 +7,6 @@ and the fix. Depth is converted once, here, from the file's integer units to flo
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import uuid
 from pathlib import Path
@@ -185,7 +184,7 @@ def _write_png(path: Path, img: np.ndarray):
 
 
 def write_capture(scene: Scene, folder: str | Path, meshes: dict[str, object] | None = None,
-                  jpeg_quality: int | None = None, overwrite: bool = False) -> Path:
+                  jpeg_quality: int | None = None, overwrite: bool = False, command: str | None = None) -> Path:
     """Write a Scene as a capture folder, atomically: all files or none.
 
     Files go to a hidden temporary sibling folder that is renamed into place (``os.replace``).
@@ -226,21 +225,17 @@ def write_capture(scene: Scene, folder: str | Path, meshes: dict[str, object] | 
         for rel, mesh in (meshes or {}).items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             mesh.export(tmp / rel)
-        replace_folder(tmp, folder)
+        replace_folder(tmp, folder, command)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
 
 
-def replace_folder(tmp: Path, folder: Path) -> None:
-    """Put the finished folder ``tmp`` in the place of ``folder`` (renames only, same file
-    system): an existing ``folder`` is moved aside first and removed after, so a crash leaves
-    either the old or the new folder under its name, never a half-written one."""
-    if folder.exists():
-        trash = folder.parent / f".{folder.name}.old-{uuid.uuid4().hex[:8]}"
-        os.replace(folder, trash)
-        os.replace(tmp, folder)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, folder)
+def replace_folder(tmp: Path, folder: Path, command: str | None = None) -> None:
+    """Put the finished folder ``tmp`` in the place of ``folder`` (``outputs.swap_in``: an atomic
+    exchange, so a crash leaves either the old or the new folder under its name, never a
+    half-written one); with ``command`` the folder carries that command's output marker."""
+    from goalgrasp_data.outputs import swap_in
+
+    swap_in(tmp, folder, command)

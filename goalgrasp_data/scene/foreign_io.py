@@ -578,8 +578,12 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
     if kind not in IMPORT_KINDS:
         raise ValueError(f"unknown capture layout {kind!r}; use one of {', '.join(IMPORT_KINDS)}")
     src, out = Path(src), Path(out)
-    if out.exists() and not overwrite and not (out.is_dir() and not any(out.iterdir())):
-        raise CaptureError(out, "already exists and is not empty; choose another --out or pass --overwrite")
+    from goalgrasp_data.outputs import check_out
+
+    # an existing out is replaced only when it is an unchanged import or with --overwrite, never
+    # one that is, holds or lies in an input (README "Conventions", goalgrasp_data/outputs.py)
+    check_out(out, command="import", inputs=[src, opts.get("depth"), opts.get("intrinsics")],
+              walks=[src] if kind == "ours" else [], overwrite=overwrite)
     if kind == "ours":
         scene = read_capture(src)
         check_depth_units(src / "depth.png", scene.depth, scene.camera.depth_scale)
@@ -597,7 +601,7 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
             copied = read_capture(tmp)                 # the copy reads back as the original did
             if not (np.array_equal(copied.depth, scene.depth) and np.array_equal(copied.rgb, scene.rgb)):
                 raise CaptureError(tmp, "the copy does not read back as the original; disk problem?")
-            replace_folder(tmp, out)
+            replace_folder(tmp, out, "import")
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -623,5 +627,5 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
         scene = read_generic(src, opts["depth"], opts["intrinsics"], opts.get("depth_scale"))
     if out.exists() and not any(out.iterdir()):
         out.rmdir()
-    write_capture(scene, out, overwrite=overwrite)
+    write_capture(scene, out, overwrite=True, command="import")      # out passed check_out above
     return scene

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from goalgrasp_data import __version__
 from goalgrasp_data.errors import ConfigError, GGDataError
+from goalgrasp_data.outputs import check_out, write_error
 from goalgrasp_data.synth.catalogue import DEFAULT_CATALOGUE, load_catalogue
 
 MANIFEST = "synth.json"
@@ -79,6 +80,17 @@ def _identity(seed: int, mix, catalogue_path: Path, camera: str = "stand", clutt
     return ident
 
 
+def is_synth_folder(folder: Path) -> bool:
+    """A folder ``run_synth`` writes into: it holds ``synth.json``."""
+    return (Path(folder) / MANIFEST).is_file()
+
+
+def check_synth_out(out: str | Path, catalogue_path: str | Path | None = None) -> None:
+    """``outputs.check_out`` for ``synth``: ``out`` new, empty or a synth folder (resumed in place,
+    nothing replaced), and not the catalogue or a folder holding it (``OutputError``)."""
+    check_out(out, command="synth", inputs=[catalogue_path], own=is_synth_folder)
+
+
 def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_path=None,
               progress: bool = True, limit: int | None = None, camera: str = "stand",
               clutter: bool = False) -> SynthReport:
@@ -105,7 +117,11 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     except ValueError as e:
         raise ConfigError(f"--camera / --mix: {e}") from None
     ident = _identity(seed, cfg.mix, catalogue_path, cfg.camera_pose, cfg.clutter)
-    out.mkdir(parents=True, exist_ok=True)
+    check_synth_out(out, catalogue_path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise write_error(out, e) from None
     man_path = out / MANIFEST
     manifest = {}
     if man_path.exists():
