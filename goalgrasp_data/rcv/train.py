@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from pathlib import Path
 
 from goalgrasp_data import __version__
 from goalgrasp_data.config_io import load_json_file
 from goalgrasp_data.errors import ConfigError
+from goalgrasp_data.outputs import MARKER, prepare_out, stamp_output
 
 # the views, the model yamls and the offline set-up live in rcv.yolo_env (rcv.weights uses them
 # too); re-exported here, where scripts have imported them from
@@ -39,7 +39,7 @@ def data_hash(labels_dir: Path) -> str:
     left out, so the same labels hash the same wherever they were written."""
     h = hashlib.sha256()
     for p in sorted(Path(labels_dir).rglob("*")):
-        if p.is_file() and p.suffix in (".txt", ".json", ".yaml"):
+        if p.is_file() and p.suffix in (".txt", ".json", ".yaml") and p.name != MARKER:
             h.update(str(p.relative_to(labels_dir)).encode())
             data = p.read_bytes()
             if p.name == "data.yaml":
@@ -110,7 +110,8 @@ def _from_record(src: Path, man: dict) -> dict:
 
 def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, imgsz: dict | int | None = None,
               device: str = "cpu", seed: int = 0, batch: dict | int = 16, views=None, catalogue=None,
-              catalogue_file: str | Path | None = None, from_model: str | Path | None = None) -> dict:
+              catalogue_file: str | Path | None = None, from_model: str | Path | None = None,
+              overwrite: bool = False) -> dict:
     """Train the per-view detectors and, where the label set has its crops, the crop classifier;
     returns the manifest written to ``out/manifest.json``. ``epochs``, ``imgsz`` and ``batch`` are
     one number for every view or a {view: number} mapping. ``views`` defaults to the three
@@ -170,9 +171,9 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
 
     from goalgrasp_data.rcv.weights import ALLOWED_ARCHS, WEIGHTS_FORMAT, bundled_yaml, save_weights, weights_file
 
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}").resolve()
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    staged = prepare_out(out, command="rcv train", overwrite=overwrite, walks=[labels_dir],
+                         inputs=[labels_dir, catalogue_file, resolve_from(from_model) if from_model else None])
+    tmp = staged.path.resolve()
     runs = tmp / "runs"                             # absolute: ultralytics puts a relative project under its runs_dir
     metrics, entries, loaded = {}, {}, {}
     try:
@@ -199,7 +200,7 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
             rd = getattr(res, "results_dict", {}) or {}
             metrics[v] = {k: float(val) for k, val in rd.items() if isinstance(val, (int, float))}
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        staged.discard()
         raise
     manifest = {"schema_version": "1.0.0", "generator": f"goalgrasp-data {__version__}", "views": list(views),
                 "model_yamls": {v: MODEL_YAMLS[v] for v in views}, "classes": labels["classes"],
@@ -215,9 +216,7 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     shutil.rmtree(runs, ignore_errors=True)
     shutil.rmtree(tmp / "data", ignore_errors=True)
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    staged.commit()
     return manifest
 
 
@@ -242,7 +241,8 @@ def merge_manifests(parts: list[tuple[tuple[str, ...], dict]]) -> dict:
     return out
 
 
-def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path, device: str = "cpu") -> dict:
+def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path, device: str = "cpu",
+                      overwrite: bool = False) -> dict:
     """Make a model from a recipe YAML (``pipelines/rcv_default.yaml``): synthetic scenes with a
     seed of its own, their label sets, then training. ``scenes`` is one count for every view or a
     {view: count} mapping (a view trains on the first ``count`` scenes; views with the same count
@@ -273,24 +273,20 @@ def train_from_recipe(recipe_path: str | Path, out: str | Path, work: str | Path
                         val_fraction=float(r["val_fraction"]), catalogue=cat)
         dest = out if len(groups) == 1 else work / f"model_{n}"
         m = train_rcv(labels, dest, epochs=r["epochs"], imgsz=r["imgsz"], device=device, seed=int(r["seed"]),
-                      batch=r["batch"], views=tuple(views))
+                      batch=r["batch"], views=tuple(views), overwrite=overwrite and dest == out)
         parts.append((tuple(views), m))
     if len(groups) == 1:
         m = parts[0][1]
     else:
         m = merge_manifests(parts)
-        tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        for n, views in groups.items():
-            for v in views:
-                shutil.copyfile(work / f"model_{n}" / weights_file(v), tmp / weights_file(v))
-        (tmp / "manifest.json").write_text(json.dumps(m, indent=1))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        with prepare_out(out, command="rcv train", inputs=[recipe_path, work], overwrite=overwrite) as tmp:
+            for n, views in groups.items():
+                for v in views:
+                    shutil.copyfile(work / f"model_{n}" / weights_file(v), tmp / weights_file(v))
+            (tmp / "manifest.json").write_text(json.dumps(m, indent=1))
     if "detect_conf" in r:
         m["detect_conf"] = float(r["detect_conf"])
     m["recipe"] = r
     (out / "manifest.json").write_text(json.dumps(m, indent=1))
+    stamp_output(out, "rcv train")                  # the recipe's additions: still this command's output
     return m
