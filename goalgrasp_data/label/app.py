@@ -23,10 +23,15 @@ and carry this run's token in ``X-GG-Token`` (a header no other origin can send 
 preflight, which the server never grants), a write with an ``Origin`` must come from the
 server's own origin, and a body is at most ``max_body_bytes``.
 
-Errors: 400 a bad capture name (a path) or host, 403 a refused write or a link out of the
-captures folder, 404 no such capture, 409 a stale save, 413 a body or document over the limits,
-415 a write that is not JSON, 422 bad input (corrupt image, missing depth, bad JSON, NaN), each
-with ``detail`` naming the file or field; nothing is written on an error.
+Errors: 400 a bad capture name (a path) or host, 403 a refused write, a link out of the
+captures folder or a capture folder that is a link, 404 no such capture, 409 a stale save, 413 a
+body or document over the limits, 415 a write that is not JSON, 422 bad input (corrupt image,
+missing depth, bad JSON, NaN, a number out of range, a box with no area, a labels.json that is
+not a regular file), each with ``detail`` naming the file or field; nothing is written on an
+error. Saves and imports pass the one label validator (``rcv.label_doc``); an import is all or
+nothing. ``GET .../labels`` also serves a saved document that fails the validator (one the
+older code wrote), with its ``problems``, so the user can fix it: a save that makes it valid
+goes through.
 """
 
 from __future__ import annotations
@@ -143,14 +148,13 @@ class Guard:
         body = b"".join(chunks)
         try:
             parsed = json.loads(body) if body else None
-        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
-            return await self._refuse(send, 422, "json", f"the body is not JSON ({e}); nothing was written")
-        from goalgrasp_data.label.document import first_non_finite
+        except (ValueError, RecursionError) as e:       # also an integer of more than 4300 digits
+            return await self._refuse(send, 422, "json", f"the body is not JSON ({str(e)[:200]}); nothing was written")
+        from goalgrasp_data.rcv.label_doc import first_bad_number
 
-        bad = first_non_finite(parsed)
+        bad = first_bad_number(parsed)
         if bad:
-            return await self._refuse(send, 422, "non-finite", f"{bad[0]}: {bad[1]} is not a finite number (JSON has no "
-                                      "NaN or Infinity); nothing was written")
+            return await self._refuse(send, 422, "non-finite", f"{bad[0]}: {bad[1]}; nothing was written")
         sent = False
 
         async def replay():
@@ -199,6 +203,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     from goalgrasp_data.label.model import ModelRunner
     from goalgrasp_data.label.store import Conflict, Forbidden, LabelStore, NotFound, Outside
     from goalgrasp_data.label.views import SceneCache, box_json, final_box, next_level
+    from goalgrasp_data.rcv.label_doc import MAX_JSON_INT, check_box3d
     from goalgrasp_data.rcv.labels import LEVELS
     from goalgrasp_data.synth.catalogue import load_catalogue
 
@@ -287,8 +292,10 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     def get_labels(cid: str):
         scene, T = scene_of(cid)
         doc = store.read(cid)
+        problems = check_doc(doc, classes, scene.camera.width, scene.camera.height)
         return {"doc": doc, "width": scene.camera.width, "height": scene.camera.height, "status": doc_status(doc),
-                "boxes": {o["id"]: _box_feedback(scene, T, o) for o in doc["objects"]}}
+                "problems": problems,
+                "boxes": {o["id"]: _box_feedback(scene, T, o) for o in doc["objects"]} if not problems else {}}
 
     def _box_feedback(scene, T, o):
         b = final_box(T, o)
@@ -302,12 +309,13 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     @app.put("/api/captures/{cid}/labels")
     def put_labels(cid: str, body: dict = Body(...)):
         scene, T = scene_of(cid)
-        if not isinstance(body, dict) or "doc" not in body or not isinstance(body.get("base_revision"), int):
-            raise HTTPException(422, "body must be {\"base_revision\": int, \"doc\": {...}}")
+        base = body.get("base_revision") if isinstance(body, dict) else None
+        if not isinstance(body, dict) or "doc" not in body or isinstance(base, bool) or not isinstance(base, int) or not 0 <= base <= MAX_JSON_INT:
+            raise HTTPException(422, f"body must be {{\"base_revision\": int in [0, {MAX_JSON_INT}], \"doc\": {{...}}}}")
         doc = body["doc"]
         if not isinstance(doc, dict):
             raise HTTPException(422, "doc must be a labels.json object")
-        n = len(doc.get("objects") or [])
+        n = len(doc["objects"]) if isinstance(doc.get("objects"), list) else 0
         if n > max_objects:
             raise HTTPException(413, f"{cid}/labels.json not saved: {n} objects, over this server's limit of "
                                 f"{max_objects} per image (start the tool with a larger --max-objects)")
@@ -320,14 +328,20 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         import numpy as np
 
         for i, o in enumerate(doc["objects"]):         # the lifted box is derived: recompute it
-            b = final_box(T, o)
+            where = f"objects/{i}/levels/{len(o.get('levels', [])) - 1}"
+            try:
+                b = final_box(T, o)
+            except ValueError as e:
+                raise HTTPException(422, f"{cid}/labels.json not saved: {where} does not lift to a box ({e})") from None
             if b is None:
                 o.pop("box_table", None)
-            elif not all(np.isfinite(a).all() for a in (b.center, b.size, b.R)):
-                raise HTTPException(422, f"{cid}/labels.json not saved: objects/{i}/levels/{len(o['levels']) - 1} "
-                                    "lifts to a box with non-finite numbers (check its view's scale_m and center_table)")
-            else:
-                o["box_table"] = box_json(b)
+                continue
+            bad = (["not finite"] if not all(np.isfinite(a).all() for a in (b.center, b.size, b.R))
+                   else check_box3d(box_json(b), "box"))
+            if bad:
+                raise HTTPException(422, f"{cid}/labels.json not saved: {where} lifts to a box out of range "
+                                    f"({'; '.join(bad)}): check its top and side boxes and its view's scale_m")
+            o["box_table"] = box_json(b)
         saved = store.write(cid, doc, body["base_revision"])
         return {"doc": saved, "status": doc_status(saved),
                 "boxes": {o["id"]: _box_feedback(scene, T, o) for o in saved["objects"]}}
@@ -394,17 +408,17 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         fmt, files = body.get("format"), body.get("files")
         if not isinstance(files, dict) or not all(isinstance(v, str) for v in files.values()):
             raise HTTPException(422, "files must be {name: text}")
-        ids = store.captures()
+        sizes = interchange.image_sizes(store)         # linked capture folders left out (named in the reply)
         if fmt == "yolo":
-            boxes, unmatched = interchange.parse_yolo(files, classes, interchange.image_sizes(store))
+            boxes, unmatched = interchange.parse_yolo(files, classes, sizes)
         elif fmt == "coco":
             if len(files) != 1:
                 raise HTTPException(422, "COCO import takes one JSON file")
             (name, text), = files.items()
-            boxes, unmatched = interchange.parse_coco(text, classes, set(ids), name)
+            boxes, unmatched = interchange.parse_coco(text, classes, set(sizes), name)
         else:
             raise HTTPException(422, f"format must be 'yolo' or 'coco', got {fmt!r}")
-        return interchange.apply_import(store, boxes, unmatched, max_objects)
+        return interchange.apply_import(store, boxes, unmatched, max_objects, classes)
 
     app.state.store = store
     app.state.runner = runner

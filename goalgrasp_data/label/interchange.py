@@ -10,6 +10,15 @@ Import rule: an imported box that matches an object already on the image (same c
 >= ``SAME_IOU``) is skipped; the others are added with ``source = human`` and no levels (the
 cross views are labelled in the tool). Images are matched to captures by name: a file
 ``<capture>.png`` / ``<capture>.txt`` or a path ``.../<capture>/rgb.png``.
+
+An import is all or nothing: boxes are clipped to their image, then every imported box and
+every resulting document must pass the label validator (``rcv.label_doc``, the one saves use:
+finite, positive area, inside the image, bounded ids and counts); the first problem refuses the
+whole import, naming the file and line (or annotation), before anything is written, and the
+documents are then saved together (``LabelStore.write_many``). A capture folder that is a link
+is never followed: its files are left out and the capture is named under ``refused``; the
+other captures are imported. The exports skip (and name) a capture whose ``labels.json`` fails
+the validator.
 """
 
 from __future__ import annotations
@@ -24,9 +33,10 @@ import numpy as np
 
 from goalgrasp_data.config_io import load_json_text
 from goalgrasp_data.errors import ConfigError, GGDataError
-from goalgrasp_data.label.document import next_id
+from goalgrasp_data.label.document import check_doc, next_id
 from goalgrasp_data.outputs import prepare_out
 from goalgrasp_data.rcv.detect import iou_xyxy
+from goalgrasp_data.rcv.label_doc import check_labels_doc, read_regular_bytes
 
 SAME_IOU = 0.7
 
@@ -64,10 +74,12 @@ def split_of(cid: str, val_fraction: float) -> str:
     return "val" if (zlib.crc32(cid.encode()) % 10000) < val_fraction * 10000 else "train"
 
 
-def _export_image(store, cid: str, doc: dict, skipped: dict):
+def _export_image(store, cid: str, doc: dict, skipped: dict, classes: list[str]):
     """The resolved image file of an exported capture and its decoded array, or None after
     noting in ``skipped`` why it cannot be exported (a link out of the root, an image that does
-    not decode): one bad capture never stops the export of the others."""
+    not decode, a ``labels.json`` that fails the label validator against this image and
+    ``classes``, e.g. a hand-edited box of negative width): one bad capture never stops the
+    export of the others."""
     import cv2
 
     try:
@@ -78,6 +90,10 @@ def _export_image(store, cid: str, doc: dict, skipped: dict):
     img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
     if img is None:
         skipped[cid] = f"{store.rel(src)}: image does not decode"
+        return None, None
+    problems = check_doc(doc, classes, img.shape[1], img.shape[0])
+    if problems:
+        skipped[cid] = f"{cid}/labels.json: " + "; ".join(problems[:3]) + "; fix the labels in the tool"
         return None, None
     return src, img
 
@@ -100,7 +116,7 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
     counts = {"train": 0, "val": 0, "objects": 0}
     skipped: dict[str, str] = {}
     for cid, doc in sorted(docs.items()):
-        src, img = _export_image(store, cid, doc, skipped)
+        src, img = _export_image(store, cid, doc, skipped, classes)
         if src is None:
             continue
         split = split_of(cid, val_fraction)
@@ -132,7 +148,7 @@ def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path, ove
     images, anns = [], []
     skipped: dict[str, str] = {}
     for cid, doc in sorted(docs.items()):
-        src, img = _export_image(store, cid, doc, skipped)
+        src, img = _export_image(store, cid, doc, skipped, classes)
         if src is None:
             continue
         i = len(images) + 1
@@ -150,12 +166,12 @@ def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path, ove
     return {"images": len(images), "objects": len(anns), "skipped": skipped}
 
 
-def merge_boxes(doc: dict, boxes: list[tuple[str, list[float]]]) -> tuple[dict, int, int]:
-    """Add imported ``(category, [u0, v0, u1, v1])`` boxes to a label document by the import rule
-    (module docstring). Returns the new document, how many were added and skipped."""
+def merge_boxes(doc: dict, boxes: list[tuple]) -> tuple[dict, int, int]:
+    """Add imported ``(category, [u0, v0, u1, v1], ...)`` boxes (pixels) to a label document by the
+    import rule (module docstring). Returns the new document, how many were added and skipped."""
     doc = json.loads(json.dumps(doc))
     added = skipped = 0
-    for cat, b in boxes:
+    for cat, b, *_ in boxes:
         if any(o["category"] == cat and iou_xyxy(np.array([o["front"]], float), np.array([b], float))[0, 0] >= SAME_IOU
                for o in doc["objects"]):
             skipped += 1
@@ -176,15 +192,28 @@ def capture_of(name: str, captures: set[str]) -> str | None:
     return None
 
 
-def image_sizes(store) -> dict[str, tuple[int, int]]:
-    """``{capture: (W, H)}`` pixels of every capture, from its ``camera.json`` (no image decoding)."""
+def image_sizes(store, refused: dict | None = None) -> dict[str, tuple[int, int]]:
+    """``{capture: (W, H)}`` pixels of every capture that can be read, from its ``camera.json``
+    (no image decoding). A capture that cannot (a folder that is a link, a file linked out of
+    the root, a bad ``camera.json``) is left out and named in ``refused`` ({capture: why})."""
     from goalgrasp_data.scene.capture_io import read_camera
 
     out = {}
     for cid in store.captures():
-        cam = read_camera(store.folder(cid) / "camera.json")
+        try:
+            cam = read_camera(store.folder(cid) / "camera.json")
+        except GGDataError as e:
+            if refused is not None:
+                refused[cid] = str(e).replace(str(store.root.parent) + "/", "")
+            continue
         out[cid] = (cam.width, cam.height)
     return out
+
+
+def _finite(vals, where: str) -> None:
+    if not np.isfinite(np.asarray(vals, float)).all():
+        raise LabelImportError(f"{where}: {vals} holds a number that is not finite (NaN or infinite); nothing was "
+                               "imported")
 
 
 def parse_yolo(files: dict[str, str], classes: list[str], sizes: dict[str, tuple[int, int]]) -> tuple[dict, list[str]]:
@@ -222,7 +251,10 @@ def parse_yolo(files: dict[str, str], classes: list[str], sizes: dict[str, tuple
             try:
                 vals = [float(x) for x in parts]
             except ValueError:
-                raise LabelImportError(f"{name}:{ln}: not numbers: {line!r}") from None
+                raise LabelImportError(f"{name}:{ln}: not numbers: {line[:120]!r}") from None
+            _finite(vals, f"{name}:{ln}")
+            if vals[0] != int(vals[0]):
+                raise LabelImportError(f"{name}:{ln}: class {vals[0]} is not a whole number")
             k = int(vals[0])
             if k not in cmap:
                 raise LabelImportError(f"{name}:{ln}: class {k} is not in data.yaml names")
@@ -237,7 +269,10 @@ def parse_yolo(files: dict[str, str], classes: list[str], sizes: dict[str, tuple
                 raise LabelImportError(f"{name}:{ln}: expected 'cls cx cy w h' or a polygon, got {len(parts)} values")
             if min(c) < -0.01 or max(c) > 1.01:
                 raise LabelImportError(f"{name}:{ln}: coordinates must be normalised to [0, 1]")
-            out.setdefault(cid, []).append((cmap[k], [u0, v0, u1, v1]))
+            if not (u1 > u0 and v1 > v0):
+                raise LabelImportError(f"{name}:{ln}: the box has no area (width and height must be positive); "
+                                       "nothing was imported")
+            out.setdefault(cid, []).append((cmap[k], [u0, v0, u1, v1], f"{name}:{ln}"))
     return out, unmatched
 
 
@@ -261,13 +296,18 @@ def parse_coco(text: str, classes: list[str], captures: set[str], source: str = 
             x, y, w, h = [float(v) for v in a["bbox"]]
             fname = images[a["image_id"]]
             cat = cmap[a["category_id"]]
-        except (KeyError, TypeError, ValueError) as e:
+        except (KeyError, TypeError, ValueError, OverflowError) as e:
             raise LabelImportError(f"{source}: annotations[{i}] is malformed ({type(e).__name__}: {e})") from None
-        cid = capture_of(fname, captures)
+        where = f"{source}: annotations[{i}]"
+        _finite([x, y, w, h, x + w, y + h], f"{where}/bbox")
+        if not (w > 0 and h > 0):
+            raise LabelImportError(f"{where}/bbox: {[x, y, w, h]} has no area (width and height must be positive); "
+                                   "nothing was imported")
+        cid = capture_of(str(fname), captures)
         if cid is None:
-            unmatched.add(fname)
+            unmatched.add(str(fname))
             continue
-        out.setdefault(cid, []).append((cat, [x, y, x + w, y + h]))
+        out.setdefault(cid, []).append((cat, [x, y, x + w, y + h], where))
     return out, sorted(unmatched)
 
 
@@ -277,25 +317,68 @@ def read_yolo_folder(folder: Path) -> dict[str, str]:
     files = {}
     for p in sorted(folder.rglob("*")):
         if p.is_file() and (p.suffix == ".txt" or p.name in ("data.yaml", "dataset.yaml", "data.yml")):
-            files[str(p.relative_to(folder))] = p.read_text()
+            try:
+                files[str(p.relative_to(folder))] = read_regular_bytes(p).decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise LabelImportError(f"{p}: not UTF-8 text (byte {e.start}); save it as UTF-8") from None
+            except GGDataError as e:
+                raise LabelImportError(str(e)) from None
     return files
 
 
-def apply_import(store, boxes: dict, unmatched: list[str], max_objects: int | None = None) -> dict:
-    """Merge parsed boxes ``{capture: [(category, box px)]}`` into the store's label files (each
-    a revision-checked atomic save); returns counts and the files that matched no capture. An
-    image that would hold more than ``max_objects`` refuses the import before anything is written."""
-    merged = {}
+def _clip(boxes: list[tuple], W: int, H: int) -> list[tuple]:
+    """Imported boxes ``(category, [u0, v0, u1, v1], where)`` clipped to the ``W x H`` image (pixels)."""
+    return [(c, np.clip(np.asarray(b, float), 0, [W, H, W, H]).tolist(), *rest) for c, b, *rest in boxes]
+
+
+def _box_problems(boxes: list[tuple], W: int, H: int) -> list[str]:
+    """Problems of imported boxes by the label validator, each naming the file and line (or
+    annotation) the box came from."""
+    probe = {"schema_version": "1.1.0", "image": "rgb.png",
+             "objects": [{"id": i + 1, "category": c, "front": b} for i, (c, b, *_) in enumerate(boxes)]}
+    out = []
+    for p in check_labels_doc(probe, None, W, H):
+        field, _, why = p.partition(": ")
+        parts = field.split("/")
+        k = int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else None
+        src = boxes[k][2] if k is not None and len(boxes[k]) > 2 else field
+        out.append(f"{src}: {why}")
+    return out
+
+
+def apply_import(store, boxes: dict, unmatched: list[str], max_objects: int | None = None,
+                 classes: list[str] | None = None) -> dict:
+    """Merge parsed boxes ``{capture: [(category, box px, where)]}`` into the store's label files,
+    all or nothing (module docstring): boxes clipped to the image, then each box and each
+    resulting document checked (``classes``: the categories allowed, None: any), then every
+    changed file saved together (``LabelStore.write_many``, revision-checked). ``LabelImportError``
+    naming the box's file and line, or ``LabelTooLarge`` for an image over ``max_objects``, before
+    anything is written. Returns counts, the files that matched no capture and the captures
+    ``refused`` ({capture: why}: a linked folder, an unreadable camera.json), whose boxes are
+    left out."""
+    refused: dict[str, str] = {}
+    sizes = image_sizes(store, refused)
+    merged, problems = {}, []
     for cid, bs in sorted(boxes.items()):
+        if cid not in sizes:
+            refused.setdefault(cid, f"{cid}: not a capture that can be labelled")
+            continue
+        W, H = sizes[cid]
+        bs = _clip(bs, W, H)
+        bad = _box_problems(bs, W, H)
+        if bad:
+            problems += bad
+            continue
         doc = store.read(cid)
         new, a, s = merge_boxes(doc, bs)
         if max_objects is not None and len(new["objects"]) > max_objects:
             raise LabelTooLarge(f"{cid}: the import would give it {len(new['objects'])} objects, over the limit of "
                                 f"{max_objects} per image; nothing was imported")
+        problems += [f"{cid}/labels.json after the import: {p}" for p in check_doc(new, classes, W, H)]
         merged[cid] = (doc, new, a, s)
-    added = skipped = 0
-    for cid, (doc, new, a, s) in merged.items():
-        if a:
-            store.write(cid, new, doc.get("revision", 0))
-        added, skipped = added + a, skipped + s
-    return {"added": added, "skipped": skipped, "images": len(boxes), "unmatched": unmatched}
+    if problems:
+        raise LabelImportError("; ".join(problems[:5]) + (f" (and {len(problems) - 5} more)" if len(problems) > 5 else "")
+                               + "; nothing was imported: fix these and import again")
+    store.write_many({cid: (new, doc.get("revision", 0)) for cid, (doc, new, a, _) in merged.items() if a})
+    return {"added": sum(m[2] for m in merged.values()), "skipped": sum(m[3] for m in merged.values()),
+            "images": len(merged), "unmatched": unmatched, "refused": dict(sorted(refused.items()))}

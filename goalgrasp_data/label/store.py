@@ -5,11 +5,19 @@ Rules (docs/labelling.md):
 * A capture id is the name of a direct sub-folder of the root that holds ``camera.json``; any
   other name (``..``, a slash, a hidden or missing folder) is refused, so nothing outside the
   root is read or written.
-* Every file is resolved before it is read or written: a capture folder, or any file in it
-  (``rgb.png``, ``depth.png``, ``camera.json``, ``labels.json``...), that is a symbolic link
-  leading outside the root refuses the whole capture (``Outside``, HTTP 403).
+* Every file is resolved before it is read or written: a file in a capture (``rgb.png``,
+  ``depth.png``, ``camera.json``, ``labels.json``...) that is a symbolic link leading outside the
+  root refuses the whole capture (``Outside``, HTTP 403). A capture folder that is itself a link
+  (to a folder inside the root or not) is never followed: it is refused by name the same way,
+  listed with its message, and skipped by imports and exports; the other captures go on.
+* Only regular files are read: a ``labels.json`` that is a FIFO, socket or device is refused by
+  name without being opened for reading (``rcv.label_doc.read_regular_bytes``), so no request
+  ever waits on one.
 * Writes are atomic: a temporary file in the capture folder, flushed and fsynced, then
   ``os.replace``; a crash leaves the old file or the new one, never half of one.
+* ``write_many`` saves several captures all or nothing: every revision is checked and every
+  new file written beside its old one before the first is renamed into place; a failure before
+  that point leaves every file as it was, one after it puts the renamed ones back.
 * Every save names the revision it was based on; the store refuses a save whose base is not the
   file's current revision (``Conflict``). Two tabs on one image therefore cannot overwrite each
   other: the second one to save is told, and reloads. The check and the write happen under a
@@ -28,7 +36,7 @@ import threading
 from pathlib import Path
 
 from goalgrasp_data.errors import CaptureError, GGDataError
-from goalgrasp_data.label.document import empty_doc, first_non_finite
+from goalgrasp_data.label.document import empty_doc
 from goalgrasp_data.rcv.labels import LABEL_SCHEMA_VERSION, read_labels_json
 
 LABELS = "labels.json"
@@ -76,6 +84,9 @@ class LabelStore:
         ``NotFound`` for one that is not a capture."""
         if not isinstance(cid, str) or not _ID.match(cid) or ".." in cid:
             raise Forbidden(f"{cid!r} is not a capture name (letters, digits, '.', '_', '-'; no path)")
+        if (self.root / cid).is_symlink():
+            raise Outside(f"{cid} is a link to another folder; the tool labels only capture folders that are in "
+                          f"{self.root.name}/ themselves, never through a link: move or copy the capture in")
         p = (self.root / cid).resolve()
         if p.parent != self.root:
             raise Forbidden(f"{cid!r} leads outside the captures folder")
@@ -117,16 +128,12 @@ class LabelStore:
 
         f = self.folder(cid)
         p = f / LABELS
-        if not p.exists():
+        if not (p.exists() or p.is_symlink()):
             return empty_doc(find_rgb(f).name)
-        try:
-            doc = read_labels_json(p)
+        try:                        # schema and numbers only: a file that fails the validator stays fixable
+            doc = read_labels_json(p, check=False)
         except CaptureError as e:
             raise CaptureError(self.rel(p), e.problem) from None
-        bad = first_non_finite(doc)
-        if bad:
-            raise CaptureError(self.rel(p), f"{bad[0]} is {bad[1]}, which is not JSON (no NaN or Infinity); fix "
-                                            f"that number, or move the file away to label the image again, then reload")
         doc.setdefault("revision", 0)
         doc.setdefault("reviewed", False)
         return doc
@@ -145,28 +152,60 @@ class LabelStore:
     def write(self, cid: str, doc: dict, base_revision: int) -> dict:
         """Save ``doc`` if the file is still at ``base_revision``; returns the saved document
         (revision + 1). ``Conflict`` (nothing written) otherwise. The caller has checked ``doc``."""
-        f = self.folder(cid)
-        with self._lock(cid, f):
-            current = self.read(cid)
-            if int(current.get("revision", 0)) != int(base_revision):
-                raise Conflict(cid, base_revision, current)
-            out = dict(doc)
-            out["schema_version"] = LABEL_SCHEMA_VERSION
-            out["revision"] = int(base_revision) + 1
-            tmp = f / f".{LABELS}.partial-{os.getpid()}-{threading.get_ident()}"
-            try:
+        return self.write_many({cid: (doc, base_revision)})[cid]
+
+    def write_many(self, saves: dict[str, tuple[dict, int]]) -> dict[str, dict]:
+        """Save ``{cid: (doc, base_revision)}`` all or nothing (module docstring); returns the
+        saved documents. ``Conflict`` if any file moved on past its base (nothing written); a
+        document that cannot be JSON (NaN) is refused before anything is written. The caller has
+        checked the documents."""
+        folders = {cid: self.folder(cid) for cid in sorted(saves)}
+        tag = f"{os.getpid()}-{threading.get_ident()}"
+        with contextlib.ExitStack() as stack:
+            for cid, f in folders.items():                # sorted: two writers never wait on each other
+                stack.enter_context(self._lock(cid, f))
+            texts, out = {}, {}
+            for cid, (doc, base) in saves.items():
+                current = self.read(cid)
+                if int(current.get("revision", 0)) != int(base):
+                    raise Conflict(cid, base, current)
+                out[cid] = dict(doc, schema_version=LABEL_SCHEMA_VERSION, revision=int(base) + 1)
                 try:
-                    text = json.dumps(out, indent=1, allow_nan=False)
-                except ValueError as e:                 # the last guard: never write NaN / Infinity
+                    texts[cid] = json.dumps(out[cid], indent=1, allow_nan=False)
+                except ValueError as e:                   # the last guard: never write NaN / Infinity
                     raise CaptureError(f"{cid}/{LABELS}", f"not saved: {e}") from None
-                with open(tmp, "w") as fh:
-                    fh.write(text)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, f / LABELS)
+            tmps = {cid: folders[cid] / f".{LABELS}.partial-{tag}" for cid in saves}
+            old: dict[str, bytes | None] = {}
+            try:
+                for cid, text in texts.items():
+                    with open(tmps[cid], "w") as fh:
+                        fh.write(text)
+                        fh.flush()
+                        os.fsync(fh.fileno())
+                for cid in saves:
+                    dst = folders[cid] / LABELS
+                    old[cid] = dst.read_bytes() if dst.is_file() else None
+                    os.replace(tmps[cid], dst)
+            except BaseException:
+                self._put_back(folders, old, tmps)
+                raise
             finally:
-                tmp.unlink(missing_ok=True)
+                for t in tmps.values():
+                    t.unlink(missing_ok=True)
             return out
+
+    def _put_back(self, folders: dict[str, Path], old: dict[str, bytes | None], tmps: dict[str, Path]) -> None:
+        """Undo the renames of a ``write_many`` that failed half way: each replaced file gets its
+        old bytes back (atomically, beside it), a file that did not exist is removed."""
+        for cid, data in old.items():
+            dst = folders[cid] / LABELS
+            if not tmps[cid].exists():                    # renamed into place: put the old one back
+                if data is None:
+                    dst.unlink(missing_ok=True)
+                else:
+                    back = tmps[cid].with_suffix(".back")
+                    back.write_bytes(data)
+                    os.replace(back, dst)
 
     def read_all(self) -> tuple[dict[str, dict], dict[str, str]]:
         """Every capture's document, and the problems of those that cannot be read ({id: message})."""

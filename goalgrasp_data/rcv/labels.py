@@ -37,25 +37,73 @@ VIEW_SIZE_PX = 256
 LABEL_SCHEMA_VERSION = "1.1.0"
 
 
-def read_labels_json(path: str | Path) -> dict:
-    """Read and check a capture's ``labels.json`` (schema ``labels/rcv_labels.v1``); a file that does
-    not parse, does not match the schema or has another major version raises ``CaptureError``
-    naming the file and the field."""
-    from goalgrasp_data.config_io import load_json_file
+def read_labels_json(path: str | Path, classes=None, width: int | None = None, height: int | None = None,
+                     check: bool = True) -> dict:
+    """Read and check a capture's ``labels.json`` (schema ``labels/rcv_labels.v1``). The file is
+    opened only if it is a regular file (a FIFO or a device is refused by name, never waited on:
+    ``label_doc.read_regular_bytes``). A file that does not parse, holds a number that is not
+    finite or too large, does not match the schema, has another major version or, with
+    ``check``, fails the label validator (``label_doc.check_labels_doc``: with the ``classes``
+    and the ``width`` x ``height`` pixel image when given) raises ``CaptureError`` naming the file
+    and the field. ``check=False`` is for the labelling tool, which loads such a file so the user
+    can fix it."""
+    from goalgrasp_data.config_io import load_json_text
     from goalgrasp_data.errors import CaptureError, ConfigError
+    from goalgrasp_data.rcv.label_doc import check_labels_doc, first_bad_number, read_regular_bytes
     from goalgrasp_data.schemas import validate_json
 
     path = Path(path)
+    fix = "fix the file or move it away to start again"
+    data = read_regular_bytes(path)
     try:
-        doc = load_json_file(path)
+        doc = load_json_text(data.decode("utf-8"), where=str(path))
+    except UnicodeDecodeError as e:
+        raise CaptureError(path, f"not UTF-8 text (byte {e.start}); {fix}") from None
     except ConfigError as e:
-        raise CaptureError(path, f"{str(e).removeprefix(f'{path}: ')}; fix the file or move it away to start again") from e
+        raise CaptureError(path, f"{str(e).removeprefix(f'{path}: ')}; {fix}") from e
+    except ValueError as e:                          # an integer of more than 4300 digits
+        raise CaptureError(path, f"not valid JSON ({str(e)[:120]}); {fix}") from None
+    bad = first_bad_number(doc)
+    if bad:
+        raise CaptureError(path, f"{bad[0]}: {bad[1]}; fix that number, or move the file away to label the image again")
     problems = validate_json(doc, "labels/rcv_labels.v1")
     if problems:
         raise CaptureError(path, "; ".join(problems[:3]))
     if not str(doc["schema_version"]).startswith("1."):
         raise CaptureError(path, f"schema_version {doc['schema_version']} is not 1.x: upgrade gg-data")
+    if check:
+        problems = check_labels_doc(doc, classes, width, height)
+        if problems:
+            raise CaptureError(path, "; ".join(problems[:3]) + "; fix the labels in `gg-data label` (or in the file)")
     return doc
+
+
+def read_capture_labels(dirs) -> tuple[dict, dict]:
+    """The checked ``labels.json`` of capture folders ``dirs`` that have one (``read_labels_json``
+    against the image size in each capture's ``camera.json``), ``{folder: doc}``, and the
+    captures refused, ``{folder: why}``: a ``labels.json`` or ``gt.json`` that is not a regular
+    file (a FIFO is named, never opened), or a ``labels.json`` that fails the label validator.
+    One refused capture never stops the others."""
+    from goalgrasp_data.errors import CaptureError
+    from goalgrasp_data.rcv.label_doc import regular_or_absent
+    from goalgrasp_data.scene.capture_io import read_camera
+
+    docs, refused = {}, {}
+    for d in dirs:
+        d = Path(d)
+        try:
+            for name in ("labels.json", "gt.json"):
+                why = regular_or_absent(d / name)
+                if why:
+                    raise CaptureError(d / name, f"{why}; only regular files are read: remove it, or put the file "
+                                                 "itself in its place")
+            lab = d / "labels.json"
+            if lab.exists():
+                cam = read_camera(d / "camera.json")
+                docs[d] = read_labels_json(lab, width=cam.width, height=cam.height)
+        except CaptureError as e:
+            refused[d] = str(e)
+    return docs, refused
 
 
 def front_boxes(centers, sizes, Rs, camera, cam_from_table: np.ndarray) -> np.ndarray:
@@ -353,8 +401,9 @@ def capture_folders(folder: str | Path) -> list[Path]:
 
 def is_labelled(capture: Path) -> bool:
     """Whether a capture has labels RCV training reads: ``labels.json`` (the labelling tool's)
-    or ``gt.json`` (a synthetic scene's ground truth)."""
-    return (Path(capture) / "labels.json").is_file() or (Path(capture) / "gt.json").is_file()
+    or ``gt.json`` (a synthetic scene's ground truth). Whatever kind of file they are: a
+    ``labels.json`` that is a FIFO counts, so that ``read_capture_labels`` refuses it by name."""
+    return any((Path(capture) / n).exists() or (Path(capture) / n).is_symlink() for n in ("labels.json", "gt.json"))
 
 
 def labelled_captures(folder: str | Path) -> tuple[list[Path], list[Path]]:
@@ -433,7 +482,12 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     dirs = sorted(Path(d) for d in scene_dirs)
     labelled = [d for d in dirs if is_labelled(d)]
     unlabelled = len(dirs) - len(labelled)
+    docs, refused = read_capture_labels(labelled)         # a bad labels.json skips its capture, named
+    labelled = [d for d in labelled if d not in refused]
+    if refused and len(labelled) < 2:
+        raise ConfigError("; ".join(refused.values()) + f" ({len(labelled)} capture(s) left to train on)")
     splits, warnings = split_captures(len(labelled), seed, val_fraction)
+    warnings += [f"skipped {d.name}: {why}" for d, why in refused.items()]
     staged = prepare_out(out, command="rcv labels", inputs=[*dirs, *inputs, catalogue_file],
                          walks=[*dirs, *inputs], overwrite=overwrite)
     tmp = staged.path
@@ -445,8 +499,8 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
         rng = np.random.default_rng([seed, i, 1])
         by_image: dict = {}
         lab = d / "labels.json"
-        if lab.is_file():
-            doc = read_labels_json(lab)
+        doc = docs.get(d)
+        if doc is not None:
             objs = [(o["id"], o["category"]) for o in doc.get("objects", [])]
             src = lab
         else:
@@ -458,7 +512,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
                 raise ConfigError(f"{src}: object {oid} has category {cat!r}, which is not in {where} "
                                   f"(its classes: {', '.join(categories)}); add the class to the catalogue and "
                                   "pass it with --catalogue, or fix the label")
-        if lab.is_file():
+        if doc is not None:
             samples = samples_from_labels(scene, doc, categories, str(lab))
             for o in doc["objects"]:
                 if "box_table" in o:
