@@ -64,16 +64,30 @@ def fit_plane_ransac(points: np.ndarray, rng: np.random.Generator, threshold: fl
 HOW_TO_GIVE = ("give the table plane yourself: `gg-data plane CAPTURE --write` once its picture (--out) "
                "looks right, a table_from_cam (4x4, camera -> table) in the capture's camera.json, or "
                "--table-from-cam FILE on the command")
+#: the flags of ``gg-data plane`` that settle a plane the depth alone does not decide
+HOW_TO_SETTLE = ("settle it with `gg-data plane CAPTURE --out PICTURE.png` and then one of: `--pick N` (the "
+                 "candidate N of the picture), `--up X,Y,Z` (the up direction, against gravity, in the camera "
+                 "frame), `--crop XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX` (camera-frame metres around the table) or "
+                 "`--workspace MASK.png` (the table's pixels), each with `--write` to keep the plane")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlaneCandidate:
     """One large plane of a capture, camera frame: ``normal . p + offset = 0`` with the unit
     ``normal`` facing the camera (``offset`` > 0 is the camera centre's height above the plane,
-    metres); ``inliers`` (n,) bool over the points given; ``below`` the share of all points more
-    than ``BELOW_TOL_M`` below it (parallel planes further down, such as a floor, not counted);
-    ``facing_deg`` how far the optical axis points down onto it (90 = straight down);
-    ``objects`` how many points on no large plane stand on it (up to ``OBJECT_HEIGHT_M`` above)."""
+    metres); ``inliers`` (n,) bool over the points given; ``below`` the share of the points more
+    than ``BELOW_TOL_M`` below it (points on parallel candidates further down, such as a floor,
+    not counted); ``facing_deg`` how far the optical axis points down onto it (90 = straight down);
+    ``objects`` how many points on no candidate, or on a smaller candidate across it (more than
+    45 deg: a box's side, a tote's wall), stand on it (up to ``OBJECT_HEIGHT_M`` above);
+    ``resting`` how many of those touch it (``2 threshold`` .. ``CONTACT_M`` above: the feet of
+    what stands on it); ``up_deg`` the angle between its normal and the given up direction (None:
+    none given); ``under`` the index of a parallel candidate between it and the camera that holds
+    what rests (a table over this floor), or None; ``levelled`` whether its normal is the given up
+    direction (a support barely seen, ``WEAK_SHARE``) rather than its own fit; ``part_of`` the
+    index of a larger candidate whose plane its points lie on (``COPLANAR_M``: two patches of one
+    bowed tote floor), or None; ``share`` its inliers' share of the (cropped) points that are not
+    on a parallel candidate more than 5 cm under it (a floor under a table does not count)."""
 
     normal: np.ndarray
     offset: float
@@ -81,24 +95,97 @@ class PlaneCandidate:
     below: float
     facing_deg: float
     objects: int = 0
+    resting: int = 0
+    up_deg: float | None = None
+    under: int | None = None
+    levelled: bool = False
+    part_of: int | None = None
+    share: float = 1.0
+
+    @property
+    def gates(self) -> list[str]:
+        """Why this plane cannot be the support (empty: it can)."""
+        out = []
+        if self.below > MAX_BELOW:
+            out.append(f"{100 * self.below:.0f}% of the points below it")
+        if self.up_deg is None and self.facing_deg < MIN_FACING_DEG:
+            out.append(f"the optical axis only {self.facing_deg:.0f} deg onto it")
+        if self.up_deg is None and self.share < MIN_SUPPORT_SHARE:
+            out.append(f"only {100 * self.share:.0f}% of the points on it")
+        if self.up_deg is not None and self.up_deg > MAX_UP_DEG:
+            out.append(f"{self.up_deg:.0f} deg from up")
+        if self.under is not None:
+            out.append(f"under candidate #{self.under + 1}, which holds what rests")
+        if self.part_of is not None:
+            out.append(f"part of candidate #{self.part_of + 1}")
+        return out
 
     @property
     def supporting(self) -> bool:
-        return bool(self.below <= MAX_BELOW and self.facing_deg >= MIN_FACING_DEG)
+        return not self.gates
+
+    def describe(self, i: int) -> str:
+        """One line for messages: candidate ``i + 1``, its size, what rests on it, its gates."""
+        gates = self.gates
+        return (f"#{i + 1}: {int(self.inliers.sum())} points, {self.resting} touching it, {self.objects} standing on "
+                f"it, camera {self.offset:.2f} m above, optical axis {self.facing_deg:.0f} deg onto it"
+                + (f", {self.up_deg:.0f} deg from up" if self.up_deg is not None else "")
+                + (" (levelled to up: few of its points are seen)" if self.levelled else "")
+                + (f" (not a support: {'; '.join(gates)})" if gates else ""))
 
 
-#: a table holds up what the camera sees: at most this share of the points lies below it
-MAX_BELOW = 0.05
+class PlaneRefused(GeometryError):
+    """The depth does not decide the supporting plane. ``candidates`` (list of PlaneCandidate,
+    inliers over ``points`` (n, 3) camera-frame metres) are what a picture of the refusal shows."""
+
+    def __init__(self, message: str, candidates: list, points: np.ndarray):
+        super().__init__(message)
+        self.candidates = candidates
+        self.points = points
+
+
+#: a table holds up what the camera sees: at most this share of the points lies below it (a
+#: desk's front panel, a chair and the floor's clutter under it, the next shelf under a shelf
+#: bin, 16% in tests/data/real/apc_shelf_00, stay within it; a shelf top with a room under it
+#: does not)
+MAX_BELOW = 0.2
 #: points more than this far under a plane (metres) count as below it (depth noise and a tray's
 #: floor a few mm thick stay within it)
 BELOW_TOL_M = 0.02
 #: the camera looks down at its table: its optical axis meets the table at least this steeply
-#: (degrees); a wall seen edge-on from above does not qualify
+#: (degrees); a wall seen edge-on from above does not qualify. Not used where the up direction
+#: is known (a camera looking horizontally into a shelf sees its floor edge-on)
 MIN_FACING_DEG = 10.0
+#: with a known up direction, the support's normal is within this many degrees of it (the ARC
+#: tote's floor is 4.7 deg from its camera pose's up: tests/data/real/arc_parallel_0)
+MAX_UP_DEG = 15.0
+#: with a known up direction, a support seen by fewer than this share of the points (a shelf
+#: bin's floor edge-on under its items: 9-12% in tests/data/real/apc_shelf_*) takes its tilt from
+#: the up direction and only its height from its points
+WEAK_SHARE = 0.2
+#: without a known up direction, a support holds at least this share of the (cropped) points not
+#: on a floor under it: the top of an item in a full tote (7-14% in
+#: tests/data/real/arc_suction_tote) is no table; the tables and totes of tests/data/real hold 35-95%
+MIN_SUPPORT_SHARE = 0.2
 #: a plane candidate must hold this share of the (cropped) points
 MIN_PLANE_FRACTION = 0.05
 #: points on no large plane up to this height over a plane (metres) are objects standing on it
 OBJECT_HEIGHT_M = 0.35
+#: points on no large plane up to this height over a plane (metres) touch it: the feet of the
+#: objects resting on it (a wall behind a desk or a floor under a table has few)
+CONTACT_M = 0.04
+#: the support is clear when what touches it is this many times what touches the next candidate
+CLEAR_RATIO = 2.0
+#: ... and at least this many points touch it (with fewer, nothing is seen resting anywhere)
+MIN_RESTING = 40
+#: a support with this many points standing over it but fewer than ``MIN_RESTING`` touching it is
+#: a wall behind the objects rather than what holds them
+NO_TOUCH_OBJECTS = 400
+#: candidates within this many degrees of each other are parallel (a table and the floor under it)
+PARALLEL_DEG = 10.0
+#: a candidate whose points lie within this median distance (metres) of a larger parallel one is
+#: part of it (a tote floor bowed by 1-2 cm: tests/data/real/arc_parallel_*)
+COPLANAR_M = 0.02
 
 
 def _crop(points: np.ndarray, crop) -> np.ndarray:
@@ -111,19 +198,23 @@ def _crop(points: np.ndarray, crop) -> np.ndarray:
     return np.all((points >= lo) & (points <= hi), axis=1)
 
 
-def plane_candidates(points_cam: np.ndarray, rng: np.random.Generator, threshold: float = 0.006,
-                     max_planes: int = 4, crop=None) -> list[PlaneCandidate]:
-    """The large planes of camera-frame points (n, 3) metres, largest first, by sequential RANSAC
-    (each fit on what the earlier ones left), each oriented towards the camera (the camera is
-    above its table) and scored as a support (``PlaneCandidate``). ``crop`` limits the points to a
-    camera-frame box (lo, hi) metres first; ``inliers`` are over the points given."""
-    P = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-    finite = np.all(np.isfinite(P), axis=1)
-    keep = finite & _crop(np.where(finite[:, None], P, 0.0), crop)
-    idx = np.flatnonzero(keep)
-    Q = P[idx]
+def _unit_up(up) -> np.ndarray | None:
+    """``up`` (3,) as a unit vector, or None; a zero or non-finite vector is refused."""
+    if up is None:
+        return None
+    u = np.asarray(up, dtype=np.float64).reshape(3)
+    n = np.linalg.norm(u)
+    if not np.all(np.isfinite(u)) or n < 1e-9:
+        raise GeometryError(f"up direction {u.tolist()}: give three finite numbers, not all zero (camera frame)")
+    return u / n
+
+
+def _sequential_fits(Q: np.ndarray, rng, threshold: float, max_planes: int, need: int, up):
+    """Up to ``max_planes`` planes ``(normal, offset, inliers over Q)`` of points ``Q`` (n, 3)
+    camera metres, each fitted (RANSAC) on what the earlier ones left. Without ``up`` each faces
+    the camera; with ``up`` only planes within ``MAX_UP_DEG`` of it are sought, their normal along
+    ``up`` (a plane the camera is under, a shelf's ceiling, is fitted and then dropped)."""
     n = len(Q)
-    need = max(300, int(MIN_PLANE_FRACTION * n))
     rest = np.ones(n, dtype=bool)
     fits = []
     for _ in range(max_planes):
@@ -132,50 +223,172 @@ def plane_candidates(points_cam: np.ndarray, rng: np.random.Generator, threshold
         sub = np.flatnonzero(rest)
         try:
             normal, offset, inl = fit_plane_ransac(Q[sub], rng, threshold=threshold, min_inlier_fraction=0.0,
-                                                   min_inliers=need)
+                                                   min_inliers=need, normal_hint=up, max_angle_deg=MAX_UP_DEG)
         except GeometryError:
             break
-        if offset < 0:                                   # face the camera: it is above its table
-            normal, offset = -normal, -offset
-        if offset < 1e-3:
-            break                                        # a plane through the camera: not a table
         mask = np.zeros(n, dtype=bool)
         mask[sub[inl]] = True
-        fits.append((normal, float(offset), mask))
         rest &= ~mask
+        if up is None and offset < 0:                    # face the camera: it is above its table
+            normal, offset = -normal, -offset
+        if offset < 1e-3:
+            continue                                     # through the camera, or above it: not a table
+        fits.append((normal, float(offset), mask))
+    return fits
+
+
+def _level_weak(Q: np.ndarray, fits, up) -> tuple[list, list[bool]]:
+    """With a known ``up`` (unit, camera frame), each fit holding under ``WEAK_SHARE`` of the
+    points ``Q`` (n, 3) camera metres gets ``up`` as its normal and the median of its inliers'
+    heights along it as its offset; returns the fits and which were levelled."""
+    if up is None:
+        return fits, [False] * len(fits)
+    out, levelled = [], []
+    for normal, offset, mask in fits:
+        weak = mask.sum() < WEAK_SHARE * len(Q)
+        if weak:
+            normal, offset = up.copy(), float(-np.median(Q[mask] @ up))
+        out.append((normal, offset, mask))
+        levelled.append(bool(weak))
+    return out, levelled
+
+
+def _score(Q: np.ndarray, fits, threshold: float, up) -> list[dict]:
+    """Per fit: ``below``, ``objects``, ``resting``, ``facing_deg``, ``up_deg`` (see
+    ``PlaneCandidate``) over the points ``Q`` (n, 3) camera metres; vectorised over points."""
+    n = len(Q)
+    residual = ~np.logical_or.reduce([m for _, _, m in fits])
     out = []
-    residual = ~np.logical_or.reduce([m for _, _, m in fits]) if fits else np.ones(n, dtype=bool)
     for i, (normal, offset, mask) in enumerate(fits):
         h = Q @ normal + offset
         below = (h < -BELOW_TOL_M) & ~mask
-        objects = int((residual & (h > 2 * threshold) & (h <= OBJECT_HEIGHT_M)).sum())
-        for j, (n2, o2, m2) in enumerate(fits):         # a floor under a table is not "below" it
-            if j != i and n2 @ normal > np.cos(np.deg2rad(10.0)) and o2 > offset:
+        for j, (n2, o2, m2) in enumerate(fits):          # a floor under a table is not "below" it
+            if j != i and n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 > offset:
                 below &= ~m2
-        full = np.zeros(len(P), dtype=bool)
-        full[idx[mask]] = True
-        facing = float(np.rad2deg(np.arcsin(np.clip(-normal[2], -1.0, 1.0))))
-        out.append(PlaneCandidate(normal, offset, full, float(below.sum() / max(n, 1)), facing, objects))
+        standing = residual.copy()                       # on no plane, or on a smaller one across it (a box's side)
+        for j, (n2, _, m2) in enumerate(fits):
+            if j != i and abs(n2 @ normal) < np.cos(np.deg2rad(45.0)) and m2.sum() < mask.sum():
+                standing |= m2
+        above = standing & (h > 2 * threshold)
+        out.append({"below": float(below.sum() / max(n, 1)),
+                    "objects": int((above & (h <= OBJECT_HEIGHT_M)).sum()),
+                    "resting": int((above & (h <= CONTACT_M)).sum()),
+                    "facing_deg": float(np.rad2deg(np.arcsin(np.clip(-normal[2], -1.0, 1.0)))),
+                    "up_deg": None if up is None else float(np.rad2deg(np.arccos(np.clip(normal @ up, -1.0, 1.0))))})
     return out
 
 
-def choose_support(cands: list[PlaneCandidate], n_points: int) -> PlaneCandidate:
-    """The supporting plane among ``cands``, the one under the objects: of the supporting ones
-    (few points below, facing the camera), those with at least 90% of the most objects standing
-    on them (a table rather than the floor under it or a box top on it), and of those the one with
-    the most inliers (a bin's floor rather than its far wall). Raises ``GeometryError`` naming
-    the planes seen, and how to give one, when none supports."""
-    sup = [c for c in cands if c.supporting]
+def _under(fits, scores) -> list[int | None]:
+    """For each fit, a parallel fit at least 5 cm nearer the camera (between it and what stands
+    above it), with at most ``MAX_BELOW`` of the points below it, that holds at least
+    ``MIN_RESTING`` resting points and 30% of this one's: the table over a floor. None where there
+    is none."""
+    out = []
+    for i, (normal, offset, _) in enumerate(fits):
+        hit = None
+        for j, (n2, o2, _) in enumerate(fits):
+            if (j != i and n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 < offset - 0.05
+                    and scores[j]["below"] <= MAX_BELOW
+                    and scores[j]["resting"] >= max(MIN_RESTING, 0.3 * scores[i]["resting"])):
+                hit = j
+                break
+        out.append(hit)
+    return out
+
+
+def _part_of(Q: np.ndarray, fits) -> list[int | None]:
+    """For each fit, an earlier (larger) parallel fit that its inliers (over ``Q`` (n, 3) camera
+    metres) lie within ``COPLANAR_M`` of (median distance): the same support seen as two patches."""
+    out = []
+    for i, (normal, _, mask) in enumerate(fits):
+        hit = None
+        for j, (n2, o2, m2) in enumerate(fits[:i]):
+            if (n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and m2.sum() >= mask.sum()
+                    and np.median(np.abs(Q[mask] @ n2 + o2)) < COPLANAR_M):
+                hit = j
+                break
+        out.append(hit)
+    return out
+
+
+def _share(fits, normal: np.ndarray, offset: float, mask: np.ndarray) -> float:
+    """The share of the points (``mask`` (n,) bool, this fit's inliers) on this fit, among those
+    not on a parallel fit more than 5 cm under it."""
+    floors = [m2.sum() for n2, o2, m2 in fits
+              if n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 > offset + 0.05]
+    return float(mask.sum() / max(len(mask) - sum(floors), 1))
+
+
+def plane_candidates(points_cam: np.ndarray, rng: np.random.Generator, threshold: float = 0.006,
+                     max_planes: int = 6, crop=None, up=None) -> list[PlaneCandidate]:
+    """The large planes of camera-frame points (n, 3) metres, in the order found (largest
+    first), by sequential RANSAC (each fit on what the earlier ones left), each oriented towards
+    the camera (the camera is above its table) and scored as a support (``PlaneCandidate``).
+    ``crop`` limits the points to a camera-frame box (lo, hi) metres first; ``up`` (3,) the up
+    direction (against gravity) in the camera frame, when known (an IMU, a camera pose): then
+    only planes within ``MAX_UP_DEG`` of it are candidates. ``inliers`` are over the points given."""
+    P = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    up = _unit_up(up)
+    finite = np.all(np.isfinite(P), axis=1)
+    keep = finite & _crop(np.where(finite[:, None], P, 0.0), crop)
+    idx = np.flatnonzero(keep)
+    Q = P[idx]
+    need = max(300, int(MIN_PLANE_FRACTION * len(Q)))
+    fits, levelled = _level_weak(Q, _sequential_fits(Q, rng, threshold, max_planes, need, up), up)
+    if not fits:
+        return []
+    scores = _score(Q, fits, threshold, up)
+    under, part = _under(fits, scores), _part_of(Q, fits)
+    out = []
+    for (normal, offset, mask), sc, u, lv, pt in zip(fits, scores, under, levelled, part, strict=True):
+        full = np.zeros(len(P), dtype=bool)
+        full[idx[mask]] = True
+        out.append(PlaneCandidate(normal, offset, full, under=u, levelled=lv, part_of=pt,
+                                  share=_share(fits, normal, offset, mask), **sc))
+    return out
+
+
+def choose_support(cands: list[PlaneCandidate], n_points: int, points: np.ndarray | None = None,
+                   pick: int | None = None) -> PlaneCandidate:
+    """The supporting plane among ``cands``: the one the objects rest on. Of the candidates that
+    can support (``PlaneCandidate.gates``: few points below, the camera looking onto it or the up
+    direction agreeing, no table between it and what rests), the one most points touch
+    (``resting``); it must win clearly (``CLEAR_RATIO`` times the next, and at least
+    ``MIN_RESTING``) unless it is the only one. ``pick`` (1-based) takes that candidate whatever
+    its score. Raises ``PlaneRefused`` (a ``GeometryError`` carrying the candidates, so a caller
+    can draw them) naming each candidate and the flags that settle it, when none wins."""
+    if pick is not None:
+        if not 1 <= pick <= len(cands):
+            raise PlaneRefused(f"--pick {pick}: there are {len(cands)} plane candidates (1 .. {len(cands)}); "
+                               "see them with `gg-data plane CAPTURE --out PICTURE.png`", cands, points)
+        return cands[pick - 1]
+    sup = sorted((c for c in cands if c.supporting), key=lambda c: c.resting, reverse=True)
+    seen = "; ".join(c.describe(i) for i, c in enumerate(cands)) or "none"
     if not sup:
-        seen = "; ".join(f"{int(c.inliers.sum())} points, {100 * c.below:.0f}% of the points below it, "
-                         f"optical axis {c.facing_deg:.0f} deg onto it" for c in cands) or "none"
-        raise GeometryError(
-            f"no supporting table plane found among {n_points} points (planes seen: {seen}); a table has "
-            f"at most {100 * MAX_BELOW:.0f}% of the points below it and the camera looks down onto it at least "
-            f"{MIN_FACING_DEG:.0f} deg; crop the workspace, or " + HOW_TO_GIVE)
-    most = max(c.objects for c in sup)
-    under = [c for c in sup if c.objects >= 0.9 * most]
-    return max(under, key=lambda c: int(c.inliers.sum()))
+        raise PlaneRefused(
+            f"no supporting table plane found among {n_points} points (planes seen: {seen}); a table has at most "
+            f"{100 * MAX_BELOW:.0f}% of the points below it and the camera looks down onto it at least "
+            f"{MIN_FACING_DEG:.0f} deg (or it is within {MAX_UP_DEG:.0f} deg of the up direction given); "
+            + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE, cands, points)
+    best = sup[0]
+    # rivals: every other plane that is not a floor under a table nor part of a larger one, nor
+    # has much below it; one the camera barely faces or that is small still competes (a shelf
+    # bin's floor seen edge-on that the objects touch, against its back wall)
+    rivals = sorted((c for c in cands if c is not best and c.below <= MAX_BELOW and c.under is None
+                     and c.part_of is None), key=lambda c: c.resting, reverse=True)
+    a = cands.index(best) + 1
+    if rivals and (best.resting < MIN_RESTING or best.resting < CLEAR_RATIO * rivals[0].resting):
+        b = cands.index(rivals[0]) + 1
+        raise PlaneRefused(
+            f"the table plane is not clear among {n_points} points: candidates #{a} and #{b} could both hold the "
+            f"objects ({best.resting} and {rivals[0].resting} points touching them; planes seen: {seen}); "
+            + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE, cands, points)
+    if best.resting < MIN_RESTING and best.objects >= NO_TOUCH_OBJECTS:
+        raise PlaneRefused(
+            f"the table plane is not clear among {n_points} points: {best.objects} points stand over candidate #{a} "
+            f"but only {best.resting} touch it (a wall behind the objects?; planes seen: {seen}); "
+            + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE, cands, points)
+    return best
 
 
 def table_from_cam_of_plane(normal: np.ndarray, offset: float, points_cam: np.ndarray,
@@ -205,33 +418,56 @@ def table_from_cam_of_plane(normal: np.ndarray, offset: float, points_cam: np.nd
 
 
 def estimate_table_plane(points_cam: np.ndarray, rng: np.random.Generator, threshold: float = 0.006,
-                         crop=None) -> tuple[np.ndarray, PlaneCandidate, list[PlaneCandidate]]:
+                         crop=None, up=None, pick: int | None = None
+                         ) -> tuple[np.ndarray, PlaneCandidate, list[PlaneCandidate]]:
     """``(table_from_cam (4, 4), the chosen plane, all candidates)`` from camera-frame points
-    (n, 3) metres; see ``estimate_table_from_cam``."""
+    (n, 3) metres; see ``estimate_table_from_cam``. ``pick`` (1-based) takes that candidate."""
     P = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-    cands = plane_candidates(P, rng, threshold=threshold, crop=crop)
+    cands = plane_candidates(P, rng, threshold=threshold, crop=crop, up=up)
     finite = np.all(np.isfinite(P), axis=1)
     n = int((finite & _crop(np.where(finite[:, None], P, 0.0), crop)).sum())
     if not cands:
         where = " within the workspace crop" if crop is not None else ""
-        raise GeometryError(f"no table plane found: no plane holds {100 * MIN_PLANE_FRACTION:.0f}% (and 300) of the "
-                            f"{n} valid points{where} (is the table in view and the depth valid?); " + HOW_TO_GIVE)
-    best = choose_support(cands, n)
+        seek = f" within {MAX_UP_DEG:.0f} deg of the up direction given" if up is not None else ""
+        raise PlaneRefused(f"no table plane found: no plane{seek} holds {100 * MIN_PLANE_FRACTION:.0f}% (and 300) of "
+                           f"the {n} valid points{where} (is the table in view and the depth valid?); " + HOW_TO_GIVE,
+                           [], P)
+    best = choose_support(cands, n, P, pick=pick)
     return table_from_cam_of_plane(best.normal, best.offset, P, best.inliers), best, cands
 
 
+def points_in_crop(points_cam: np.ndarray, crop=None) -> int:
+    """How many of the points (n, 3) camera metres are finite and inside ``crop`` (lo, hi)."""
+    P = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    finite = np.all(np.isfinite(P), axis=1)
+    return int((finite & _crop(np.where(finite[:, None], P, 0.0), crop)).sum())
+
+
+def up_of_camera(camera) -> np.ndarray | None:
+    """The up direction (3,) in the camera frame that a capture's camera knows, or None: the +z
+    axis of its ``base_from_cam`` (a robot base or world frame, +z up for a floor- or
+    table-mounted robot and for the world frames of the poses in tests/data/real)."""
+    T = getattr(camera, "base_from_cam", None)
+    if T is None:
+        return None
+    return np.asarray(T, dtype=np.float64)[2, :3].copy()
+
+
 def estimate_table_from_cam(points_cam: np.ndarray, rng: np.random.Generator,
-                            threshold: float = 0.006, crop=None) -> np.ndarray:
+                            threshold: float = 0.006, crop=None, up=None) -> np.ndarray:
     """Estimate ``table_from_cam`` (4, 4) float64 from camera-frame points (n, 3) metres, for any
-    camera pose above the table (tilted, straight down, rolled).
+    camera pose above the table (tilted, straight down, rolled, horizontal into a shelf when
+    ``up`` is known).
 
     The table is the supporting plane among the large planes (``plane_candidates``): the camera
     is above it (its normal is oriented towards the camera centre, never by the image's up), at
-    most ``MAX_BELOW`` of the points lie below it, and the camera looks down onto it; of those,
-    the one under the objects (``choose_support``: a table over a floor, a bin's floor). ``crop`` = (lo (3,), hi (3,)) camera-frame
-    metres keeps only the workspace's points. The table frame (docs/frames.md): +z the plane
-    normal facing the camera, the origin where the optical axis meets the plane, +x the camera's
-    x axis projected onto the plane. Raises ``GeometryError`` saying how to give the plane when
-    no supporting plane is found.
+    most ``MAX_BELOW`` of the points lie below it, the camera looks down onto it (or, with
+    ``up`` (3,) the up direction in the camera frame, its normal is within ``MAX_UP_DEG`` of
+    it), no parallel plane holding the objects lies between it and the camera (a floor under a
+    table), and of those the one the objects touch, clearly (``choose_support``). ``crop`` =
+    (lo (3,), hi (3,)) camera-frame metres keeps only the workspace's points. The table frame
+    (docs/frames.md): +z the plane normal facing the camera, the origin where the optical axis
+    meets the plane, +x the camera's x axis projected onto the plane. Raises ``PlaneRefused`` (a
+    ``GeometryError``) naming the candidates and the flags that settle it when no plane wins.
     """
-    return estimate_table_plane(points_cam, rng, threshold=threshold, crop=crop)[0]
+    return estimate_table_plane(points_cam, rng, threshold=threshold, crop=crop, up=up)[0]

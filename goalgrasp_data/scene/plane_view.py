@@ -65,12 +65,43 @@ def with_given_table(scene, table_from_cam_file: str | Path | None):
     return replace(scene, camera=scene.camera.with_table(read_table_from_cam(table_from_cam_file)))
 
 
+#: inlier colour of the pictures (BGR): magenta, which neither a wooden, a green nor a grey table has
+INLIER_BGR = (230, 40, 230)
+#: colours (BGR) of the plane candidates in a refusal's picture, candidate 1 first
+CANDIDATE_BGR = ((230, 40, 230), (40, 220, 255), (255, 160, 30), (40, 40, 230), (60, 220, 60), (255, 255, 255))
+
+
+def _tint(img: np.ndarray, mask: np.ndarray, bgr, alpha: float = 0.5) -> None:
+    """Blend ``bgr`` into ``img`` (H, W, 3) float32 over ``mask`` (H, W) bool, and draw the mask's
+    outline in full colour, 2 px (stays visible on a table of any colour)."""
+    import cv2
+
+    if not mask.any():
+        return
+    img[mask] = (1 - alpha) * img[mask] + alpha * np.asarray(bgr, np.float32)
+    m = mask.astype(np.uint8)
+    edge = cv2.morphologyEx(m, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)).astype(bool)
+    img[edge] = np.asarray(bgr, np.float32)
+
+
+def _write_png(img: np.ndarray, path: str | Path) -> None:
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial.png")
+    if not cv2.imwrite(str(tmp), img):
+        raise CaptureError(path, "could not be written")
+    tmp.replace(path)
+
+
 def plane_picture(scene, table_from_cam: np.ndarray, inliers_px: np.ndarray | None, path: str | Path,
                   max_height_m: float | None = None) -> None:
-    """Write a PNG of the fit: left, the colour image with the plane's inliers in green and the
-    points more than 2 cm below the plane in red; right, the height above the plane of every depth
-    pixel (metres, 0 .. ``max_height_m`` coloured, by default the 99th percentile of the heights
-    within 5-50 cm; below the plane red, no reading black). ``inliers_px`` (H, W) bool or None."""
+    """Write a PNG of the fit: left, the colour image with the plane's inliers in magenta (tinted,
+    outlined) and the points more than 2 cm below the plane in red; right, the height above the
+    plane of every depth pixel (metres, 0 .. ``max_height_m`` coloured, by default the 99th
+    percentile of the heights within 5-50 cm; below the plane red, no reading black).
+    ``inliers_px`` (H, W) bool or None."""
     import cv2
 
     from goalgrasp_data.geometry.pointcloud import backproject
@@ -83,7 +114,7 @@ def plane_picture(scene, table_from_cam: np.ndarray, inliers_px: np.ndarray | No
     left = scene.rgb[..., ::-1].astype(np.float32).copy()
     below = np.nan_to_num(h, nan=0.0) < -0.02
     if inliers_px is not None:
-        left[inliers_px] = 0.5 * left[inliers_px] + 0.5 * np.array([60, 220, 60], np.float32)
+        _tint(left, inliers_px, INLIER_BGR)
     left[below] = 0.4 * left[below] + 0.6 * np.array([40, 40, 230], np.float32)
     if max_height_m is None:
         up = h[np.nan_to_num(h, nan=0.0) > 0.005]
@@ -93,16 +124,56 @@ def plane_picture(scene, table_from_cam: np.ndarray, inliers_px: np.ndarray | No
     right[below] = (40, 40, 230)
     right[np.isnan(h)] = 0
     img = np.concatenate([left, right], axis=1).astype(np.uint8)
-    cv2.putText(img, "inliers (green), below the plane (red)", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                (255, 255, 255), 1, cv2.LINE_AA)
-    cv2.putText(img, f"height above the plane, 0 .. {max_height_m:.2f} m", (W + 8, 20), cv2.FONT_HERSHEY_SIMPLEX,
-                0.5, (255, 255, 255), 1, cv2.LINE_AA)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise CaptureError(path, "could not be written")
-    tmp.replace(path)
+    _label(img, "inliers (magenta), below the plane (red)", (8, 20))
+    _label(img, f"height above the plane, 0 .. {max_height_m:.2f} m", (W + 8, 20))
+    _write_png(img, path)
+
+
+def _label(img: np.ndarray, text: str, xy, colour=(255, 255, 255), scale: float = 0.5) -> None:
+    """Text with a dark outline (readable on any background)."""
+    import cv2
+
+    cv2.putText(img, text, xy, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, xy, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+def candidates_picture(scene, candidates, pixels: np.ndarray, path: str | Path, title: str = "") -> None:
+    """Write a PNG of the plane candidates of a refusal: left, the colour image with each
+    candidate's inliers in its colour (``CANDIDATE_BGR``, outlined) and its number at their
+    centre; right, one line per candidate (its number, colour, points, what touches it and why it
+    cannot be the support, ``PlaneCandidate.describe``). ``pixels`` (n, 2) int (u, v) are the
+    pixels of the points the candidates' ``inliers`` (n,) index."""
+    import cv2
+
+    H, W = scene.depth.shape
+    left = scene.rgb[..., ::-1].astype(np.float32).copy() * 0.7
+    px = np.asarray(pixels)
+    for i, c in enumerate(candidates):
+        m = np.zeros((H, W), bool)
+        p = px[np.asarray(c.inliers, bool)]
+        m[p[:, 1], p[:, 0]] = True
+        m = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        _tint(left, m, CANDIDATE_BGR[i % len(CANDIDATE_BGR)], alpha=0.6)
+    img = np.concatenate([left, np.zeros((H, W, 3), np.float32)], axis=1).astype(np.uint8)
+    for i, c in enumerate(candidates):
+        p = px[np.asarray(c.inliers, bool)]
+        if len(p):
+            u, v = np.median(p, axis=0).astype(int)
+            _label(img, f"#{i + 1}", (int(u) - 10, int(v) + 8), CANDIDATE_BGR[i % len(CANDIDATE_BGR)], 0.9)
+    _label(img, title or "plane candidates: no clear table", (8, 20))
+    y = 44
+    for i, c in enumerate(candidates):
+        words, line = c.describe(i).split(" "), ""
+        for w in words:                                    # wrap to the panel's width
+            if len(line) + len(w) > W // 8 and line:
+                _label(img, line, (W + 8, y), CANDIDATE_BGR[i % len(CANDIDATE_BGR)], 0.42)
+                y, line = y + 16, "   "
+            line += w + " "
+        _label(img, line, (W + 8, y), CANDIDATE_BGR[i % len(CANDIDATE_BGR)], 0.42)
+        y += 24
+    if not candidates:
+        _label(img, "no large plane found", (W + 8, y))
+    _write_png(img, path)
 
 
 def write_table_into_capture(folder: str | Path, table_from_cam: np.ndarray) -> Path:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from goalgrasp_data.geometry.plane import estimate_table_from_cam
+from goalgrasp_data.geometry.plane import estimate_table_from_cam, up_of_camera
 from goalgrasp_data.geometry.pointcloud import backproject
 from goalgrasp_data.geometry.transforms import transform_points
 from goalgrasp_data.scene.model import Scene
@@ -21,7 +21,8 @@ def table_from_cam_of(scene: Scene, seed: int = 0, crop=None) -> np.ndarray:
     """The scene's ``table_from_cam`` (4, 4, metres): the camera's own if it has one (a given
     plane always wins; refused when it puts the camera under its table), else the supporting
     plane fitted to the depth image's points (camera frame; ``crop`` = (lo (3,), hi (3,))
-    camera-frame metres keeps only the workspace's points), see ``estimate_table_from_cam``."""
+    camera-frame metres keeps only the workspace's points; the up direction of the camera's
+    ``base_from_cam``, if any, levels it), see ``estimate_table_from_cam``."""
     from goalgrasp_data.errors import GeometryError
     from goalgrasp_data.scene.plane_view import check_camera_above
 
@@ -30,7 +31,7 @@ def table_from_cam_of(scene: Scene, seed: int = 0, crop=None) -> np.ndarray:
         return check_camera_above(scene.camera.table_from_cam, f"{where}: table_from_cam")
     pts, _ = backproject(scene.depth, scene.camera.K, stride=2)
     try:
-        return estimate_table_from_cam(pts, np.random.default_rng(seed), crop=crop)
+        return estimate_table_from_cam(pts, np.random.default_rng(seed), crop=crop, up=up_of_camera(scene.camera))
     except GeometryError as e:
         raise GeometryError(f"{where}: {e}") from None
 
