@@ -246,6 +246,13 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             body["current"] = e.current
         return JSONResponse(body, status_code=status_of(e))
 
+    @app.exception_handler(OSError)
+    async def _os_error(request: Request, e: OSError):
+        # a full disk or a read-only folder while saving: the store has put every file back
+        what = f" ({Path(e.filename).name})" if getattr(e, "filename", None) else ""
+        return JSONResponse({"detail": f"{request.url.path}: {e.strerror or e}{what}; the label files are as they "
+                                       "were before this request"}, status_code=500)
+
     def scene_of(cid: str):
         folder = store.folder(cid)
         try:

@@ -105,7 +105,7 @@ def check_box3d(d: dict, where: str) -> list[str]:
         out.append(f"{where}/center: {_short(c)} is more than {MAX_CENTER_M} m from the table origin")
     if not ((s >= MIN_BOX_M).all() and (s <= MAX_BOX_M).all()):
         out.append(f"{where}/size: {_short(s)} m is out of range [{MIN_BOX_M}, {MAX_BOX_M}] m per side")
-    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0):
+    if np.abs(R).max() > 1 + 1e-4 or not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0):
         out.append(f"{where}/R: not a rotation matrix (orthonormal, det +1)")
     return out
 
