@@ -184,6 +184,30 @@ def load_json_file(path: str | Path, limit: int = MAX_JSON_BYTES):
     return load_json_text(_read(Path(path), limit, "JSON"), where=str(path), limit=limit)
 
 
+#: the widest whole number a config may hold: what an HDF5 / numpy int64 attribute takes
+MAX_INT = 2**63 - 1
+
+
+def check_numbers(data, where: str) -> None:
+    """Refuse (``ConfigError`` naming the field as ``a.b[0]``) a config value that no stage can
+    store or compute with: a float that is NaN or infinite (YAML ``.nan``, ``.inf``), a whole
+    number outside the signed 64-bit range. Walks mappings and lists (``MAX_DEPTH`` deep)."""
+    import math
+
+    stack = [(data, "")]
+    while stack:
+        x, path = stack.pop()
+        if isinstance(x, dict):
+            stack.extend((v, f"{path}.{k}" if path else str(k)) for k, v in x.items())
+        elif isinstance(x, (list, tuple)):
+            stack.extend((v, f"{path}[{i}]") for i, v in enumerate(x))
+        elif isinstance(x, float) and not math.isfinite(x):
+            raise ConfigError(f"{where}: {path or '(value)'}: {x} is not a finite number")
+        elif isinstance(x, int) and not isinstance(x, bool) and not -MAX_INT - 1 <= x <= MAX_INT:
+            raise ConfigError(f"{where}: {path or '(value)'}: {short(x, 30)} is outside the range a whole number "
+                              f"may take here ({-MAX_INT - 1} .. {MAX_INT})")
+
+
 def short(value, limit: int = 80) -> str:
     """``repr`` of a value cut to about ``limit`` characters (for error messages): containers
     are summarised before they are printed, so a huge value costs nothing to show."""

@@ -104,8 +104,11 @@ def _fill(raw: dict) -> tuple[dict, dict]:
 
 def pipeline_from_dict(raw: dict, base: str | Path, where: str = "pipeline") -> Pipeline:
     """Validate a pipeline given as a dict. Raises ``ConfigError`` naming every bad field."""
+    from goalgrasp_data.config_io import check_numbers
+
     if not isinstance(raw, dict):
         raise ConfigError(f"{where}: a pipeline must be a YAML mapping, got {type(raw).__name__}")
+    check_numbers(raw, where)                  # NaN, inf, integers past int64: before the schema's ranges
     problems = validate_json(raw, SCHEMA)
     if problems:
         raise ConfigError(f"{where}: invalid pipeline (schema {SCHEMA}):\n  " + "\n  ".join(problems))
