@@ -42,6 +42,10 @@ VALUES_PER_PIXEL = 4
 FILE_BYTES_PER_PIXEL = 8
 FILE_SLACK_BYTES = 16 << 20
 
+#: the dtype kinds an array file may hold: bool, integers, floats, complex, fixed-width strings
+#: (no objects, so no pickle; structured dtypes are refused too)
+PLAIN_KINDS = "biufcSU"
+
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EXR_MAGIC = b"\x76\x2f\x31\x01"
 
@@ -281,40 +285,83 @@ def write_image(path: str | Path, img: np.ndarray, params: list[int] | None = No
 # .npy
 
 def load_npy(path: str | Path, what: str = "array") -> np.ndarray:
-    """A ``.npy`` array, its header checked before anything is allocated: a plain numeric dtype
-    (no objects, so no pickle), at most ``VALUES_PER_PIXEL * max_pixels()`` values, and a file
+    """A ``.npy`` array, its header checked before anything is allocated: a plain dtype
+    (``PLAIN_KINDS``: no objects, so no pickle), at most ``VALUES_PER_PIXEL * max_pixels()`` values, and a file
     that holds as many bytes as the header declares. Any bytes in the path are fine."""
-    from numpy.lib import format as npf
-
     fd, size = _open_regular(path)
     with os.fdopen(fd, "rb") as f:
-        try:
-            version = npf.read_magic(f)
-            if version == (1, 0):
-                shape, fortran, dtype = npf.read_array_header_1_0(f)
-            elif version in ((2, 0), (3, 0)):
-                shape, fortran, dtype = npf.read_array_header_2_0(f)
-            else:
-                raise ValueError(f"unknown .npy format version {version}")
-        except (ValueError, EOFError, OSError, SyntaxError) as e:
-            raise CaptureError(_shown(path), f"cannot be read as a .npy array: {e}") from None
-        if dtype.hasobject or dtype.kind not in "biuf":
-            raise CaptureError(_shown(path), f"{what} has dtype {dtype}; only plain numbers (bool, int, float) are "
-                                             "read (an object array would need pickle, which is never used)")
-        count = math.prod(shape)
-        limit = VALUES_PER_PIXEL * max_pixels()
-        if count > limit:
-            raise CaptureError(_shown(path), f"{what}: its .npy header declares shape {tuple(shape)} = {count:,} values, "
-                                             f"more than the size limit of {limit:,} values ({VALUES_PER_PIXEL} per "
-                                             f"pixel); {_limit_hint(max_pixels(), -(-count // VALUES_PER_PIXEL))}")
-        need = count * dtype.itemsize
-        have = size - f.tell()
-        if have < need:
-            raise CaptureError(_shown(path), f"{what}: its .npy header declares shape {tuple(shape)} {dtype} "
-                                             f"({need:,} bytes) but the file holds {max(have, 0):,} bytes after the "
-                                             "header: truncated, or the header is wrong")
-        buf = bytearray(need)
-        if f.readinto(memoryview(buf)) != need:
-            raise CaptureError(_shown(path), f"{what}: the file ended before the {need:,} bytes its header declares")
-    a = np.frombuffer(buf, dtype=dtype, count=count)
-    return a.reshape(shape, order="F" if fortran else "C")
+        head = _npy_checked_header(f, _shown(path), what, size)
+        return _npy_body(f, *head, _shown(path), what)
+
+
+def _npy_checked_header(f, where: Path, what: str, have: int):
+    """(shape, fortran, dtype, count) of the ``.npy`` stream ``f`` positioned at its start, with
+    ``have`` bytes in all; refused as ``load_npy`` refuses."""
+    from numpy.lib import format as npf
+
+    try:
+        version = npf.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = npf.read_array_header_1_0(f)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = npf.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"unknown .npy format version {version}")
+    except (ValueError, EOFError, OSError, SyntaxError) as e:
+        raise CaptureError(where, f"{what} cannot be read as a .npy array: {e}") from None
+    if dtype.hasobject or dtype.kind not in PLAIN_KINDS:
+        raise CaptureError(where, f"{what} has dtype {dtype}; only plain numbers and fixed-width strings are read "
+                                  "(an object array would need pickle, which is never used)")
+    count = math.prod(shape)
+    limit = VALUES_PER_PIXEL * max_pixels()
+    if count > limit:
+        raise CaptureError(where, f"{what}: its .npy header declares shape {tuple(shape)} = {count:,} values, more than "
+                                  f"the size limit of {limit:,} values ({VALUES_PER_PIXEL} per pixel); "
+                                  f"{_limit_hint(max_pixels(), -(-count // VALUES_PER_PIXEL))}")
+    need = count * dtype.itemsize
+    left = have - f.tell()
+    if left < need:
+        raise CaptureError(where, f"{what}: its .npy header declares shape {tuple(shape)} {dtype} ({need:,} bytes) but "
+                                  f"the file holds {max(left, 0):,} bytes after the header: truncated, or the header "
+                                  "is wrong")
+    return shape, fortran, dtype, count
+
+
+def _npy_body(f, shape, fortran, dtype, count, where: Path, what: str) -> np.ndarray:
+    need = count * dtype.itemsize
+    buf = bytearray(need)
+    if f.readinto(memoryview(buf)) != need:
+        raise CaptureError(where, f"{what}: the file ended before the {need:,} bytes its header declares")
+    return np.frombuffer(buf, dtype=dtype, count=count).reshape(shape, order="F" if fortran else "C")
+
+
+def load_npz(source: str | Path | bytes, where: str | Path | None = None, what: str = "array") -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` (a path, or the file's bytes with ``where`` naming it in
+    errors), every member's header checked as ``load_npy`` checks a file's, against the size
+    its zip entry declares, before anything is allocated; a member that is not ``.npy`` is
+    refused. Keys are the member names without ``.npy``, as ``np.load`` gives them."""
+    import io
+    import zipfile
+    import zlib
+
+    if isinstance(source, bytes):
+        data, shown = source, Path(where or "arrays.npz")
+    else:
+        data, shown = read_file_bytes(source, VALUES_PER_PIXEL * max_pixels() * 8, what), _shown(source)
+    try:
+        z = zipfile.ZipFile(io.BytesIO(data))
+    except (zipfile.BadZipFile, OSError) as e:
+        raise CaptureError(shown, f"is not an .npz (zip of .npy arrays): {e}") from None
+    out = {}
+    with z:
+        for info in z.infolist():
+            if not info.filename.endswith(".npy"):
+                raise CaptureError(shown, f"holds {info.filename!r}, which is not an array (.npy)")
+            name = f"{what} {info.filename[:-4]!r}"
+            try:
+                with z.open(info) as f:
+                    head = _npy_checked_header(f, shown, name, info.file_size)
+                    out[info.filename[:-4]] = _npy_body(f, *head, shown, name)
+            except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
+                raise CaptureError(shown, f"{name} cannot be read: {type(e).__name__}: {e}") from None
+    return out

@@ -241,7 +241,7 @@ def test_a_lying_npy_header_is_refused_before_anything_is_allocated(tmp_path):
         load_npy(short)
     objs = tmp_path / "objs.npy"
     np.save(objs, np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    with pytest.raises(CaptureError, match="only plain numbers.*pickle"):
+    with pytest.raises(CaptureError, match="only plain numbers and fixed-width strings.*pickle"):
         load_npy(objs)
     good = tmp_path / "good.npy"
     a = np.arange(12, dtype=">i4").reshape(3, 4)
@@ -270,3 +270,38 @@ def test_a_graspnet_meta_file_declaring_a_huge_matrix_is_refused(tmp_path):
                      do_compression=True)
     with pytest.raises(CaptureError, match=r"declares intrinsic_matrix of shape \(300, 300\)"):
         _read_graspnet_meta(p)
+
+
+def test_npz_members_with_lying_headers_are_refused(tmp_path):
+    """A model's weights file (rcv.weights.read_arrays) or a grasps .npz (eval-grasps) whose
+    member declares (200000, 200000) float32: a MemoryError traceback before, a named refusal now."""
+    import io
+    import zipfile
+
+    from numpy.lib import format as npf
+
+    from goalgrasp_data.errors import ConfigError
+    from goalgrasp_data.grasp.evaluate import read_external_grasps
+    from goalgrasp_data.rcv.weights import read_arrays
+    from goalgrasp_data.safe_read import load_npz
+
+    b = io.BytesIO()
+    npf.write_array_header_1_0(b, {"descr": "<f4", "fortran_order": False, "shape": (200000, 200000)})
+    lie = tmp_path / "front.npz"
+    with zipfile.ZipFile(lie, "w") as z:
+        z.writestr("model.0.conv.weight.npy", b.getvalue() + b"\0" * 1000)
+    with pytest.raises(ConfigError, match=r"tensor 'model.0.conv.weight': its .npy header declares shape \(200000, 200000\)"):
+        read_arrays(lie)
+    grasps = tmp_path / "grasps.npz"
+    with zipfile.ZipFile(grasps, "w") as z:
+        z.writestr("poses.npy", b.getvalue() + b"\0" * 1000)
+    with pytest.raises(CaptureError, match=f"grasps 'poses': its .npy header declares shape.*{MAX_PIXELS_ENV}"):
+        read_external_grasps(grasps)
+    good = tmp_path / "good.npz"
+    np.savez_compressed(good, poses=np.tile(np.eye(4), (3, 1, 1)), width=np.full(3, 0.05), convention="graspnet")
+    d = load_npz(good)
+    assert d["poses"].shape == (3, 4, 4) and str(d["convention"]) == "graspnet"
+    with zipfile.ZipFile(tmp_path / "odd.npz", "w") as z:
+        z.writestr("run.py", "print(1)")
+    with pytest.raises(CaptureError, match="'run.py', which is not an array"):
+        load_npz(tmp_path / "odd.npz")

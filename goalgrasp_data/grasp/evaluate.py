@@ -72,11 +72,13 @@ def read_external_grasps(path: Path) -> GraspSet:
     approach, Y closing, origin at the grasp point) or ``z_approach`` (z approach, x closing,
     origin at the grasp point, as a TCP pose).
     """
+    from goalgrasp_data.safe_read import load_npy, load_npz
+
     path = Path(path)
     if not path.is_file():
         raise CaptureError(path, "grasp file is missing")
     if path.suffix == ".npy":
-        a = np.load(path, allow_pickle=False)
+        a = load_npy(path, "grasps")                   # header checked before allocating (safe_read)
         if a.ndim != 2 or a.shape[1] != 17:
             raise CaptureError(path, f"GraspNet grasps must be (n, 17) rows, got {a.shape}")
         R = a[:, 4:13].reshape(-1, 3, 3)
@@ -85,7 +87,7 @@ def read_external_grasps(path: Path) -> GraspSet:
         g.extra["score"] = a[:, 0].astype(float)
         return g
     if path.suffix == ".npz":
-        d = np.load(path, allow_pickle=False)
+        d = load_npz(path, what="grasps")
         if "poses" not in d or "width" not in d:
             raise CaptureError(path, f"npz grasps need 'poses' (n,4,4) and 'width' (n,); found {sorted(d.keys())}")
         P = d["poses"].astype(float)
