@@ -26,7 +26,6 @@ from __future__ import annotations
 import hashlib
 import io
 import logging
-import os
 import re
 import tempfile
 import zipfile
@@ -285,22 +284,21 @@ def checkpoint_weights(ckpt: dict, source: Path, view: str, out_dir: Path) -> di
     return save_weights(net, names, arch, ALLOWED_ARCHS[arch], imgsz, Path(out_dir) / weights_file(view))
 
 
-def convert_model_folder(src: str | Path, out: str | Path) -> dict:
+def convert_model_folder(src: str | Path, out: str | Path, overwrite: bool = False) -> dict:
     """Convert a legacy model folder (pickled ``{view}.pt``) into ``WEIGHTS_FORMAT`` in ``out``
     (written to a temporary folder, then renamed; ``src`` is left as it is). THIS UNPICKLES the
     ``.pt`` files (``torch.load(weights_only=False)``), which runs any code inside them: call it
     only on a folder from a source you trust. Returns the new manifest."""
     import json
-    import shutil
 
     import torch
 
     from goalgrasp_data.config_io import load_json_file
+    from goalgrasp_data.outputs import check_out, prepare_out
     from goalgrasp_data.rcv.yolo_env import ALL_VIEWS, setup_ultralytics
 
     src, out = Path(src), Path(out)
-    if src.resolve() == out.resolve():
-        raise ConfigError(f"{out}: write the converted model to a new folder, not over {src}")
+    check_out(out, command="rcv convert-model", inputs=[src], overwrite=overwrite)
     manifest = load_json_file(src / "manifest.json")
     if not is_legacy_folder(manifest):
         raise ConfigError(f"{src}: already in {WEIGHTS_FORMAT}; nothing to convert")
@@ -309,16 +307,11 @@ def convert_model_folder(src: str | Path, out: str | Path) -> dict:
     if lacking:
         raise ConfigError(f"{src}: the manifest lists {lacking} but {[f'{v}.pt' for v in lacking]} are missing")
     setup_ultralytics()
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    entries = {}
-    for v in views:
-        ckpt = torch.load(src / f"{v}.pt", map_location="cpu", weights_only=False)   # trusted by the caller, see above
-        entries[v] = checkpoint_weights(ckpt, src / f"{v}.pt", v, tmp)
-    manifest = {**manifest, "weights_format": WEIGHTS_FORMAT, "weights": entries}
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    with prepare_out(out, command="rcv convert-model", inputs=[src], overwrite=overwrite) as tmp:
+        entries = {}
+        for v in views:
+            ckpt = torch.load(src / f"{v}.pt", map_location="cpu", weights_only=False)   # trusted by the caller, see above
+            entries[v] = checkpoint_weights(ckpt, src / f"{v}.pt", v, tmp)
+        manifest = {**manifest, "weights_format": WEIGHTS_FORMAT, "weights": entries}
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return manifest
