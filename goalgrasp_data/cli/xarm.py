@@ -23,18 +23,35 @@ from goalgrasp_data.errors import GGDataError
 @click.option("--robot-model", "robot_model", default="xarm7", show_default=True,
               help="Robot and gripper model (xarm7: xArm7 + xArm Gripper).")
 @deprecated_option("--device", "--robot-model")
+@click.option("--min-conf", "min_conf", type=click.FloatRange(0, 1), default=None,
+              help="Detections below this confidence are no targets unless named with --target "
+                   "(default 0.1, measured: docs/xarm.md).")
+@click.option("--target", "targets", multiple=True,
+              help="Check this object as a target whatever its confidence: INDEX, SCENE_ID/INDEX or a category. "
+                   "Repeatable.")
+@click.option("--keepout", type=click.Path(dir_okay=False, exists=True), default=None,
+              help='JSON of keep-out boxes, base frame, metres: {"boxes": [{"name": ..., "center": [x, y, z], '
+                   '"size": [dx, dy, dz], "R": 3x3 (optional)}]}.')
+@click.option("--stand", type=click.Choice(["pole", "none"]), default="pole", show_default=True,
+              help="The camera's stand: a 40 mm column from the camera down to the table plane, or none.")
+@click.option("--margins", type=click.Choice(["measured", "none"]), default="measured", show_default=True,
+              help="Grow each box by its class's measured RCV uncertainty (xarm/box_margins.py), or not.")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Report JSON to write.")
 @overwrite_option
 @json_option
 @quiet_option
-def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_model, out, overwrite, as_json, quiet):
+def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_model, min_conf, targets, keepout, stand,
+                   margins, out, overwrite, as_json, quiet):
     """Will the dataset's grasps execute on an xArm7 with the xArm Gripper? Kinematic and
     collision checks per grasp (every failure recorded), optional physics replay, and a summary
-    per reason, category and scene mix.
+    per reason, category and scene mix. The collision world: the boxes grown by their measured
+    uncertainty, the capture's observed points, the camera with its stand, and --keepout boxes;
+    detections under --min-conf, or explained by a more confident one's box, are no targets.
 
     \b
     Example:
       gg-data check-xarm smoke_ds --sample 6 --out xarm.json
+      gg-data check-xarm smoke_ds --keepout room.json --target scene_000003/2 --out xarm.json
       gg-data check-xarm tabletop-1000 --sample 50 --sim --out xarm_sim.json
     """
     from pathlib import Path
@@ -43,11 +60,16 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
     from goalgrasp_data.schemas import validate_json
     from goalgrasp_data.xarm.report import check_dataset
 
+    from goalgrasp_data.xarm.world import DEFAULT_MIN_CONF, WorldConfig, read_keepout
+
     robot_model = from_deprecated("--robot-model", robot_model if robot_model != "xarm7" else None) or robot_model
-    out_checked(out, command="check-xarm", kind="file", overwrite=overwrite, inputs=[dataset, *given_paths(extrinsic)])
+    out_checked(out, command="check-xarm", kind="file", overwrite=overwrite,
+                inputs=[dataset, *given_paths(extrinsic), *given_paths(keepout)])
     try:
+        world = WorldConfig(min_conf=DEFAULT_MIN_CONF if min_conf is None else min_conf, targets=tuple(targets),
+                            keepout=read_keepout(keepout) if keepout else (), stand=stand, margins=margins)
         rep = check_dataset(dataset, sample, seed, extrinsic, sim, per_object, progress=not (quiet or as_json),
-                            device=robot_model)
+                            device=robot_model, world=world)
     except GGDataError as e:
         fail(e)
     problems = validate_json(rep, "reports/xarm_check.v1")
@@ -94,13 +116,16 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
 @click.option("--grasp", "grasp_id", required=True, help="Grasp id from the report (<scene_id>/<row>).")
 @click.option("--robot", default=None, help="Controller IP address (needed with --move).")
 @click.option("--move", is_flag=True, help="Really move the robot. Without it: a dry run that prints the commands.")
-def replay_xarm_cmd(report, grasp_id, robot, move):
+@click.option("--dataset", type=click.Path(file_okay=False, exists=True), default=None,
+              help="The dataset check-xarm read (default: the folder the report names); the checks are re-run on it.")
+def replay_xarm_cmd(report, grasp_id, robot, move, dataset):
     """Execute one checked grasp on an xArm7 in joint space from our IK, at reduced speed.
     A dry run unless --move. With --move the arm must already stand at the ready pose (read from
     the controller, within 0.2 degrees per joint; jog it there first), and the controller's FK is
     checked against ours at every waypoint before any motion. Every joint move sent is one the
     checks covered: ready -> [via] -> pre-grasp, the approach waypoints, and back.
-    The plan it prints is the plan it sends.
+    Before anything is printed the report's digests are verified and the checks are re-run on
+    the dataset: any difference from the report is refused. The plan it prints is the plan it sends.
 
     \b
     Example:
@@ -110,6 +135,6 @@ def replay_xarm_cmd(report, grasp_id, robot, move):
     from goalgrasp_data.xarm.replay import replay
 
     try:
-        replay(report, grasp_id, robot, move, echo=click.echo)
+        replay(report, grasp_id, robot, move, echo=click.echo, dataset=dataset)
     except GGDataError as e:
         fail(e)

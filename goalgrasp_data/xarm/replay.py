@@ -15,13 +15,19 @@ motion the checks swept) that ends before the next starts; every consecutive pai
 a move the checks swept in that direction with what the gripper then holds: the ``transfer``
 path and ``trajectory`` forward, the trajectory back, the ``held`` path (``covered_moves``).
 
-Refused before anything is printed or sent: reports older than schema 1.3.0 (1.0: the pre-grasp
+Refused before anything is printed or sent: reports older than schema 1.4.0 (1.0: the pre-grasp
 and grasp may lie on opposite roll twins; 1.1: the transfer ready <-> pre-grasp was never
-checked; 1.2: the way back with the object in the gripper was never checked), grasps that failed a check, a transfer path that does not start at this version's
+checked; 1.2: the way back with the object in the gripper was never checked; 1.3: no digest, no
+collision world to re-check with), grasps that failed a check, a transfer path that does not start at this version's
 ready pose or does not end at the trajectory's first waypoint, and trajectories that break the
 report's own limits: a joint change over ``max_joint_step_rad`` between consecutive waypoints, a
 TCP off the straight approach by more than ``max_line_dev_m``, or a TCP less than
-``MIN_TCP_Z_M`` above the table.
+``MIN_TCP_Z_M`` above the table. Then the plan is checked twice (``verify_plan``): the record's
+digests (sha256 over a canonical serialisation of the run's parameters, the scene's checked
+inputs and the record) must match, the report must come from this robot model and check code,
+and the checks are re-run on the dataset (``report.recheck``: the scene's content hash, the
+collision world rebuilt and compared, the grasp's batch checked again); any difference in
+``ok``, reasons or a joint configuration sent (over ``RECHECK_TOL_RAD``) is refused.
 
 Units at the SDK edge: degrees and millimetres (``is_radian=False``), gripper positions 0-850.
 """
@@ -54,7 +60,8 @@ def gripper_command(width_m: float) -> int:
 def check_report_version(report: dict, where: str = "report"):
     """Refuse reports older than ``report.MIN_REPLAY_VERSION``: before 1.1.0 their approach may
     flip the wrist, before 1.2.0 the move from the ready pose to the pre-grasp was never checked,
-    before 1.3.0 the way back with the object in the gripper was never checked."""
+    before 1.3.0 the way back with the object in the gripper was never checked, before 1.4.0 they
+    carry no digest nor collision world to re-run the checks with."""
     from goalgrasp_data.xarm.report import MIN_REPLAY_VERSION, SCHEMA_VERSION
 
     v = str(report.get("schema_version", "0.0.0"))
@@ -68,8 +75,9 @@ def check_report_version(report: dict, where: str = "report"):
                           "reports before 1.1.0 hold a pre-grasp and a grasp that may lie on opposite roll twins "
                           "(a wrist flip on the approach), reports before 1.2.0 a move from the ready pose to the "
                           "pre-grasp that no collision check covered, reports before 1.3.0 a way back with the "
-                          "object in the gripper that no collision check covered. Rerun check-xarm on the dataset and replay "
-                          "from the new report.")
+                          "object in the gripper that no collision check covered, reports before 1.4.0 no digest and "
+                          "no record of the collision world, so the checks cannot be re-run on the plan. Rerun "
+                          "check-xarm on the dataset and replay from the new report.")
 
 
 def find_grasp(report: dict, grasp_id: str) -> tuple[dict, dict]:
@@ -154,8 +162,11 @@ def covered_moves(report: dict, g: dict) -> list[tuple[np.ndarray, np.ndarray]]:
     return pairs(there) + pairs(W[::-1]) + pairs(H)
 
 
-def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) -> list[tuple]:
-    """The command sequence for one grasp: [(sdk method, kwargs)], degrees / SDK units."""
+def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0,
+         dataset: str | Path | None = None) -> list[tuple]:
+    """The command sequence for one grasp: [(sdk method, kwargs)], degrees / SDK units, after
+    ``verify_plan`` re-ran the checks on it (``dataset``: the dataset folder, default the
+    report's ``dataset_path``)."""
     check_report_version(report)
     scene, g = find_grasp(report, grasp_id)
     if not g["ok"]:
@@ -194,7 +205,73 @@ def plan(report: dict, grasp_id: str, width_m: float, table_z_m: float = 0.0) ->
     for a, b in zip(targets[:-1], targets[1:], strict=True):
         if not any(np.abs(a - x).max() < 1e-5 and np.abs(b - y).max() < 1e-5 for x, y in moves):
             raise GGDataError(f"grasp {grasp_id}: the plan holds a joint move no check covered; not moving")
+    verify_plan(report, scene, g, dataset)
     return steps
+
+
+#: the re-check's joint values may differ from the report's by this (radians): the report rounds
+#: to 1e-6 rad, and the same code on the same inputs repeats its numbers
+RECHECK_TOL_RAD = 1e-5
+#: what ``verify_plan`` compares, and how it names each
+_DIGEST_PARTS = (("run", "the run's parameters (config, world, gripper, robot model, placement)"),
+                 ("scene", "the scene's checked inputs (scene hash, boxes, targets, points, room)"),
+                 ("record", "the grasp's record (ok, reasons, joint solutions, paths)"),
+                 ("all", "the record's combined digest"))
+
+
+def verify_plan(report: dict, scene: dict, g: dict, dataset: str | Path | None = None):
+    """Refuse (ConfigError) unless the report's digests of grasp ``g`` match its content, the
+    report was made by this robot model (``report.robot_model_version``), and the checks, re-run
+    on the dataset (``report.recheck``), give the record again: the same ``ok`` and reasons, and
+    every joint configuration sent (``q_grasp``, ``q_pregrasp``, the trajectory, the transfer
+    and way-back paths) within ``RECHECK_TOL_RAD``."""
+    from goalgrasp_data.xarm.report import recheck, record_digests, robot_model_version
+
+    gid = g.get("id")
+    d = g.get("digests") or {}
+    now = record_digests(report, scene, g)
+    for part, what in _DIGEST_PARTS:
+        if d.get(part) != now[part]:
+            raise ConfigError(f"grasp {gid}: {what} differ from the digest check-xarm wrote ({part}); the report was "
+                              "edited after the checks; rerun check-xarm; not moving")
+    mine = robot_model_version(str(report.get("device", "xarm7")))
+    if report.get("robot_model") != mine:
+        raise ConfigError(f"grasp {gid}: the report was made with another robot model or checks (code sha256 "
+                          f"{str((report.get('robot_model') or {}).get('code_sha256'))[:12]}..., this version "
+                          f"{mine['code_sha256'][:12]}...); rerun check-xarm; not moving")
+    fresh = recheck(report, scene, g, dataset)
+    diff = _record_difference(g, fresh)
+    if diff:
+        raise ConfigError(f"grasp {gid}: the checks re-run on the dataset differ from the report: {diff}; "
+                          "not moving")
+
+
+def _record_difference(g: dict, fresh: dict) -> str | None:
+    """What differs between a report record and its re-check, in words, or None."""
+    for key in ("ok", "reasons"):
+        if g.get(key) != fresh.get(key):
+            return f"{key} {g.get(key)!r} in the report, {fresh.get(key)!r} re-checked"
+    pairs = [("q_grasp", g.get("q_grasp"), fresh.get("q_grasp")),
+             ("q_pregrasp", g.get("q_pregrasp"), fresh.get("q_pregrasp")),
+             ("trajectory", g.get("trajectory"), fresh.get("trajectory"))]
+    for key in ("transfer", "held"):
+        a, b = g.get(key) or {}, fresh.get(key) or {}
+        if bool(a) != bool(b) or a.get("ok") != b.get("ok") or a.get("via", None) != b.get("via", None):
+            return f"{key} {'ok ' + str(a.get('ok')) if a else 'missing'} in the report, " \
+                   f"{'ok ' + str(b.get('ok')) if b else 'missing'} re-checked"
+        pairs.append((f"{key}.path", a.get("path"), b.get("path")))
+    for name, x, y in pairs:
+        if (x is None) != (y is None):
+            return f"{name} {'missing' if x is None else 'present'} in the report, {'missing' if y is None else 'present'} re-checked"
+        if x is None:
+            continue
+        X, Y = np.asarray(x, float), np.asarray(y, float)
+        if X.shape != Y.shape:
+            return f"{name} has {X.shape[0]} configurations in the report, {Y.shape[0]} re-checked"
+        err = float(np.abs(X - Y).max()) if X.size else 0.0
+        if not err <= RECHECK_TOL_RAD:
+            return f"{name} differs by up to {err:.2e} rad (tolerance {RECHECK_TOL_RAD:.0e})"
+    return None
 
 
 def format_call(name: str, kw: dict) -> str:
@@ -235,9 +312,11 @@ def check_controller_fk(arm, q_list: list[np.ndarray]):
 
 
 def replay(report_path: str | Path, grasp_id: str, robot: str | None, move: bool = False, api_factory=None,
-           echo=print) -> list[tuple]:
+           echo=print, dataset: str | Path | None = None) -> list[tuple]:
     """Dry run (default): print the plan. ``move``: connect to ``robot`` through ``api_factory``
-    (default ``xarm.wrapper.XArmAPI``), check FK, then send the plan. Returns the plan."""
+    (default ``xarm.wrapper.XArmAPI``), check FK, then send the plan. Returns the plan. The plan
+    is built only after the checks were re-run on it (``verify_plan``; ``dataset`` the dataset
+    folder, default the report's ``dataset_path``)."""
     path = Path(report_path)
     from goalgrasp_data.config_io import REPORT_MAX_BYTES, load_json_file
 
@@ -247,7 +326,7 @@ def replay(report_path: str | Path, grasp_id: str, robot: str | None, move: bool
         raise ConfigError(f"cannot read the report: {e}") from None
     check_report_version(report, str(path))
     scene, g = find_grasp(report, grasp_id)
-    steps = plan(report, grasp_id, float(g["width_m"]), float(g.get("table_z_m", 0.0)))
+    steps = plan(report, grasp_id, float(g["width_m"]), float(g.get("table_z_m", 0.0)), dataset)
     for name, kw in steps:
         echo(format_call(name, kw))
     if not move:
