@@ -138,7 +138,7 @@ def test_check_xarm_report(ds, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     rep = json.loads(out.read_text())
     assert validate_json(rep, "reports/xarm_check.v1") == []
-    recs = [g for s in rep["scenes"] for g in s["grasps"]]
+    recs = [g for s in rep["scenes"] for g in s["grasps"] if not g.get("search")]    # the summary's records
     s = rep["summary"]
     assert s["grasps"] == len(recs) > 0 and s["ok"] == sum(g["ok"] for g in recs)
     assert sum(v["grasps"] for v in s["per_category"].values()) == len(recs)
@@ -435,7 +435,7 @@ def test_replay_refuses_reports_before_the_one_branch_approach(ds, tmp_path):
         for g in s["grasps"]:
             g.pop("transfer", None)
     path.write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match="1.3.0 or later.*no collision check covered"):
+    with pytest.raises(ConfigError, match="1.4.0 or later.*no collision check covered"):
         replay(path, gid, None, echo=lambda *_: None)
     old["schema_version"] = "1.0.0"
     for s in old["scenes"]:
@@ -584,7 +584,9 @@ def test_approach_gripper_is_checked_open_at_the_replay_width():
     G = _grasp(0.45, 0.0, 0.06, 0)[None]
     box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
     w, d = np.array([0.05]), np.array([0.02])
-    post = _box([0.45, 0.025 + 0.01 + 0.005, 0.05], [0.01, 0.004, 0.02])   # y 38-42 mm: fingers span 35-45 mm open 20 mm wider
+    # y 58-62 mm: the real fingers (31.9 mm from the pad face out) span 25-57 mm at the grasp
+    # width, 35-67 mm opened 20 mm wider; z 60-80 mm, beside the fingers above their tips
+    post = _box([0.45, 0.060, 0.07], [0.01, 0.004, 0.02])
     res = C.check_grasps(G, w, d, box, post)
     assert res["reasons"][0] & C.COLLISION_OBJECTS
     narrow = C.check_grasps(G, w, d, box, post, cfg=C.CheckConfig(open_extra_m=0.0))
@@ -704,8 +706,8 @@ def test_the_way_back_is_checked_with_the_object_in_the_gripper():
     that the retreat lifts the object into: refused; moved 8 cm aside, accepted."""
     from goalgrasp_data.xarm.model import Q_READY
 
-    G = _grasp(0.45, 0.0, 0.06, 0)[None]
-    box = _box([0.45, 0.0, 0.03], [0.05, 0.05, 0.06])
+    G = _grasp(0.50, 0.0, 0.06, 0)[None]
+    box = _box([0.50, 0.0, 0.03], [0.05, 0.05, 0.06])
     w, d = np.array([0.05]), np.array([0.02])
     free = C.check_grasps(G, w, d, box, NONE)
     assert free["reasons"][0] == 0 and free["held_samples"][0] >= 2
@@ -724,16 +726,17 @@ def test_the_way_back_is_checked_with_the_object_in_the_gripper():
     b2 = under_object(qv + 0.5 * (Q_READY - qv))
     cubes = (np.stack([b1, b2]), np.full((2, 3), 0.01), np.stack([np.eye(3)] * 2))
     res = C.check_grasps(G, w, d, box, cubes)
-    assert C.reason_names(int(res["reasons"][0])) == ["held_object_collision"], C.reason_names(int(res["reasons"][0]))
+    names = C.reason_names(int(res["reasons"][0]))        # (the arm's envelope passes near b2 on the approach too)
+    assert "held_object_collision" in names and "transfer_collision" not in names, names
     aside = C.check_grasps(G, w, d, box, _box(b1 + [0.0, 0.0, -0.08], [0.01, 0.01, 0.01]))
     assert aside["reasons"][0] == 0 and np.isnan(aside["held_via"][0]).all()
-    # the retreat: a thin shelf 2 cm above the object, over its part beyond the fingers (x > 0.47:
-    # the fingers are 2 cm wide about x = 0.45), reached only by the lifted object
-    shelf = _box([0.4725, 0.0, 0.08], [0.005, 0.05, 0.004])
+    # the retreat: a thin shelf 2 cm above the object, over its part beyond the fingers (x > 0.516:
+    # the real fingers are 3.2 cm wide about x = 0.50), reached only by the lifted object
+    shelf = _box([0.5225, 0.0, 0.08], [0.005, 0.05, 0.004])
     res = C.check_grasps(G, w, d, box, shelf)
     assert C.reason_names(int(res["reasons"][0])) == ["held_object_collision"], C.reason_names(int(res["reasons"][0]))
     assert res["held_retreat_gap_m"][0] <= 0
-    assert C.check_grasps(G, w, d, box, _box([0.5525, 0.0, 0.08], [0.005, 0.05, 0.004]))["reasons"][0] == 0
+    assert C.check_grasps(G, w, d, box, _box([0.6025, 0.0, 0.08], [0.005, 0.05, 0.004]))["reasons"][0] == 0
 
 
 def test_replay_refuses_a_grasp_whose_way_back_is_not_checked(ds, tmp_path):

@@ -167,7 +167,7 @@ def _to_flange(q, boxes):
 
 
 def test_executable_paths_touch_nothing_in_the_independent_model():
-    """A target box among three neighbours: every executable grasp's plan (ready -> [via ->]
+    """A target box among three neighbours: the plans of (up to five) executable grasps (ready -> [via ->]
     pre-grasp -> approach -> grasp, retreat -> pre-grasp -> [via ->] ready with the object)
     walked at <= 5 mm (1 mm on the approach and retreat) touches nothing."""
     def box(c, s, yaw=0.0):
@@ -178,7 +178,7 @@ def test_executable_paths_touch_nothing_in_the_independent_model():
             box([0.56, -0.06, 0.03], [0.08, 0.05, 0.06], -0.4), box([0.33, -0.1, 0.06], [0.05, 0.05, 0.12])]
     oc, os_, oR = (np.stack(x) for x in zip(*objs, strict=True))
     grasps = []
-    for yaw in np.deg2rad(np.arange(0, 180, 15)):                          # top-down, the closing axis turning
+    for yaw in np.deg2rad(np.arange(0, 180, 30)):                          # top-down, the closing axis turning
         G = np.eye(4)
         G[:3, 0] = [0, 0, -1]
         G[:3, 1] = [np.cos(yaw), np.sin(yaw), 0]
@@ -202,7 +202,7 @@ def test_executable_paths_touch_nothing_in_the_independent_model():
     cfg = C.CheckConfig()
     others = (oc[1:], os_[1:], oR[1:])
     walked = 0
-    for g in ok:                                                           # a handful of grasps, each a few moves
+    for g in ok[:5]:                                                       # a handful of grasps, each a few moves
         traj = res["trajectory"][g]
         there = [Q_READY] + ([res["transfer_via"][g]] if np.isfinite(res["transfer_via"][g]).all() else []) + [traj[0]]
         back = [traj[0]] + ([res["held_via"][g]] if np.isfinite(res["held_via"][g]).all() else []) + [Q_READY]

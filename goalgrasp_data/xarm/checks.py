@@ -115,7 +115,7 @@ def _gripper_boxes_base(grasps_G: np.ndarray, width, depth, gripper):
     """The gripper's envelope boxes (``envelope.gripper_boxes_grasp``: housing, knuckles and
     fingers, the pads ``width`` (n,) metres apart) at each grasp pose ``grasps_G`` (n, 4, 4),
     base frame, metres: centres (n, 7, 3), sizes (n, 7, 3), Rs (n, 7, 3, 3), base frame."""
-    c_loc, s_loc, R_loc = E.gripper_boxes_grasp(width, depth, gripper.finger_length_m)
+    c_loc, s_loc, R_loc = E.gripper_boxes_grasp(width, depth)
     R = grasps_G[:, :3, :3]
     centers = grasps_G[:, None, :3, 3] + np.einsum("nij,nkj->nki", R, c_loc)
     return centers, s_loc, np.einsum("nij,nkjl->nkil", R, R_loc)

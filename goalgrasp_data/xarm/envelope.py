@@ -18,8 +18,9 @@ from the meshes are kept here (the meshes are not part of the project):
   finger are each their mesh's bounding box in its own frame, placed by the four-bar linkage
   at the opening angle that puts the pads' inner faces ``width / 2`` from the centre
   (Menagerie's joint positions; the pads, 30 x 4 x 19 mm, ``pad_box1/2``, lie in the finger's
-  box). The finger box also covers the grasp stage's finger (``GripperSpec``: the fingertips at
-  the grasp's depth), which reaches 8-20 mm beyond the real fingertip.
+  box). The real fingertip lies 162-175 mm from the flange (open to closed), 7-20 mm short of
+  where the grasp stage's finger model puts it (``GripperSpec``: the tip at the grasp's depth,
+  10 mm beyond the TCP); the envelope is the real hand.
 
 Frames: the gripper's boxes are given in the grasp frame (X approach, Y closing, Z = X x Y;
 metres); Menagerie's gripper frame (z approach, y closing) sits on the flange, our TCP
@@ -113,11 +114,10 @@ def driver_angle(width: np.ndarray) -> np.ndarray:
     return np.clip(np.arccos(np.clip(c, -1.0, 1.0)) - phi0, *DRIVER_RANGE)
 
 
-def gripper_boxes_grasp(width: np.ndarray, depth: np.ndarray, finger_length_m: float) -> tuple:
+def gripper_boxes_grasp(width: np.ndarray, depth: np.ndarray) -> tuple:
     """The gripper's envelope boxes in each grasp frame: centres (n, 7, 3), sizes (n, 7, 3),
     Rs (n, 7, 3, 3) (columns the box axes), metres, for pad openings ``width`` (n,) and grasp
-    depths ``depth`` (n,) (the flange at X = depth - ``PAD_CENTRE_M`` - ``TCP_OFFSET_M``).
-    ``finger_length_m``: the grasp stage's finger, from X = depth back, is covered too."""
+    depths ``depth`` (n,) (the flange at X = depth - ``PAD_CENTRE_M`` - ``TCP_OFFSET_M``)."""
     w, d = np.asarray(width, float).reshape(-1), np.asarray(depth, float).reshape(-1)
     n = len(w)
     th = driver_angle(w)
@@ -129,10 +129,9 @@ def gripper_boxes_grasp(width: np.ndarray, depth: np.ndarray, finger_length_m: f
     R = np.tile(np.eye(3), (n, N_GRIPPER_BOXES, 1, 1))
     lo, hi = np.array(BASE_BOX)
     C[:, 0], S[:, 0] = _to_grasp((lo + hi) / 2, x0), _sizes(hi - lo, n)
-    # the finger (no rotation: the four-bar keeps it parallel), grown to the grasp stage's finger
+    # the finger (no rotation: the four-bar keeps it parallel)
     flo, fhi = np.array(FINGER_BOX)
-    z_lo = np.minimum(fz + flo[2], d - finger_length_m - x0)
-    z_hi = np.maximum(fz + fhi[2], d - x0)
+    z_lo, z_hi = fz + flo[2], fz + fhi[2]
     for side, k in ((1.0, 1), (-1.0, 4)):                 # left, right: mirrored in y
         yc = side * (fy + (flo[1] + fhi[1]) / 2)
         C[:, k] = np.stack([x0 + (z_lo + z_hi) / 2, yc, np.zeros(n)], 1)
