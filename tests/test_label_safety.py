@@ -366,7 +366,7 @@ def test_an_invalid_saved_file_loads_and_a_valid_edit_saves(caps, gt_docs, tmp_p
 def _mutations(rng, doc):
     """A seeded random edit of a valid document: a number made absurd, a type changed, a list
     emptied or grown, a key dropped or added."""
-    values = [0, -1, 1e-300, 1e300, 10 ** 20, 2 ** 53, -0.0, 0.5, 4096, 1e5, "x", None, True, [], {}, [1, 2], 3.7]
+    values = [0, -1, 1e-300, 1e300, 10 ** 20, 2 ** 53, 10 ** 400, -0.0, 0.5, 4096, 1e5, "x", None, True, [], {}, [1, 2], 3.7]
     paths = []
     stack = [((), doc)]
     while stack:
@@ -405,14 +405,28 @@ def test_random_documents_validate_or_name_a_field(gt_docs, caps):
     cam = read_capture(caps / "scene_000000").camera
     W, H = cam.width, cam.height
     assert check_doc(base, CLASSES, W, H) == []
+    leaves, stack = [], [((), base)]
+    while stack:                                                  # every number, in turn, made absurd
+        p, v = stack.pop()
+        if isinstance(v, dict):
+            stack += [((*p, k), w) for k, w in v.items()]
+        elif isinstance(v, list):
+            stack += [((*p, i), w) for i, w in enumerate(v)]
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            leaves.append(p)
+    for p in leaves:
+        for value in (10 ** 400, -1e300, 0):
+            d = copy.deepcopy(base)
+            _set(list(p), value)(d)
+            assert all(FIELD.match(q) for q in check_doc(d, CLASSES, W, H)), (p, value)
     refused = 0
-    for _ in range(400):
+    for _ in range(500):
         d = _mutations(rng, base)
         problems = check_doc(d, CLASSES, W, H)
         refused += bool(problems)
         for p in problems:
             assert FIELD.match(p), p
-    assert refused > 200                                          # the edits mostly break something
+    assert refused > 250                                          # the edits mostly break something
     c = make_client(caps)                                         # and through the server: 200 or a 4xx naming it
     for i in range(25):
         d = _mutations(rng, base)
