@@ -76,6 +76,21 @@ def capsules(q):
     return a, b, np.array([c["r"] for c in CAPS]), np.array([ORDER.index(c["body"]) for c in CAPS])
 
 
+def segment_distance(p1, q1, p2, q2):
+    """Closest distance (...) between segments p1-q1 and p2-q2 (..., 3), closed form (Ericson,
+    Real-Time Collision Detection 5.1.9), clamping each parameter to [0, 1]."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e, f = (d1 * d1).sum(-1), (d2 * d2).sum(-1), (d2 * r).sum(-1)
+    c, b = (d1 * r).sum(-1), (d1 * d2).sum(-1)
+    den = a * e - b * b
+    s = np.where(den > 1e-15, np.clip((b * f - c * e) / np.maximum(den, 1e-15), 0, 1), 0.0)
+    t = np.where(e > 1e-15, (b * s + f) / np.maximum(e, 1e-15), 0.0)
+    s = np.where(t < 0, np.where(a > 1e-15, np.clip(-c / np.maximum(a, 1e-15), 0, 1), 0.0),
+                 np.where(t > 1, np.where(a > 1e-15, np.clip((b - c) / np.maximum(a, 1e-15), 0, 1), 0.0), s))
+    t = np.clip(t, 0, 1)
+    return np.linalg.norm(p1 + s[..., None] * d1 - (p2 + t[..., None] * d2), axis=-1)
+
+
 def _seg_points(a, b, step=0.002):
     """Points (n, K, P, 3) along each capsule's axis, at most ``step`` apart."""
     P = int(np.ceil(np.linalg.norm(b - a, axis=-1).max() / step)) + 1
@@ -139,9 +154,7 @@ def _contacts(Q, boxes, table_z, grip_flange, held_flange):
         d = point_box_distance(pts.reshape(-1, 3), bc, bs, bR).reshape(pts.shape[:3] + (-1,))
         res["arm_boxes"] = (d - r[None, :, None, None]).min()
     i, j = np.nonzero(link[:, None] - link[None] >= 2)
-    sub = pts[:, :, ::4]
-    dd = np.linalg.norm(sub[:, i, :, None] - sub[:, j, None], axis=-1).min(axis=(2, 3)) - r[i] - r[j]
-    res["link_link"] = dd.min()
+    res["link_link"] = (segment_distance(a[:, i], b[:, i], a[:, j], b[:, j]) - r[i] - r[j]).min()
     T7 = menagerie_frames(Q)["link7"]
     for name, (fc, fs, fR), upto in (("gripper", grip_flange, 6), ("held", held_flange, 7)):
         if fc is None:
@@ -231,3 +244,13 @@ def _shift(G, s):
     out[:3, 3] += out[:3, 0] * s
     return out
 
+
+def test_segment_distance_matches_dense_sampling():
+    rng = np.random.default_rng(2)
+    p1, q1, p2, q2 = (rng.normal(size=(300, 3)) * 0.1 for _ in range(4))
+    t = np.linspace(0, 1, 801)
+    A = p1[:, None] + t[:, None] * (q1 - p1)[:, None]
+    B = p2[:, None] + t[:, None] * (q2 - p2)[:, None]
+    dense = np.linalg.norm(A[:, :, None] - B[:, None], axis=-1).min(axis=(1, 2))
+    d = segment_distance(p1, q1, p2, q2)
+    assert (d <= dense + 1e-12).all() and (dense - d).max() < 5e-4
