@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from goalgrasp_data.errors import GeometryError
-from goalgrasp_data.geometry.plane import estimate_table_from_cam, estimate_table_plane
+from goalgrasp_data.geometry.plane import PlaneRefused, estimate_table_from_cam, estimate_table_plane
 from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_z, transform_points
 
 
@@ -142,3 +142,83 @@ def test_workspace_crop_keeps_the_table_of_the_workspace():
     assert _angle(T, T_true) < 2.0 and T[2, 3] == pytest.approx(T_true[2, 3], abs=0.01)
     with pytest.raises(GeometryError, match="crop"):
         estimate_table_from_cam(pts, np.random.default_rng(0), crop=(crop[1], crop[0]))
+
+
+def _boxes_on(rng, z0: float, n: int, centre=(0.0, 0.0), spread=0.2, count=4, size=(0.04, 0.12)):
+    """Points (n, 3) table frame, metres: the surfaces (top and sides) of ``count`` boxes of
+    ``size`` (4-12 cm) standing at height ``z0``."""
+    parts = []
+    for _ in range(count):
+        c = np.asarray(centre) + rng.uniform(-spread, spread, 2)
+        s = rng.uniform(*size, 3)
+        p = rng.uniform(-0.5, 0.5, (n // count, 3))
+        face = rng.integers(0, 5, len(p))                # 0-3 the sides, 4 the top
+        ax = np.where(face < 4, face % 2, 2)
+        p[np.arange(len(p)), ax] = np.where(face < 4, np.where(face < 2, -0.5, 0.5), 0.5)
+        p = p * s
+        p[:, :2] += c
+        p[:, 2] += z0 + s[2] / 2
+        parts.append(p)
+    return np.concatenate(parts)
+
+
+def test_a_desk_against_a_wall_with_a_chair_under_it_is_the_table():
+    # the old choice took the wall: the desk had its front panel, a chair and the floor below it
+    rng = np.random.default_rng(11)
+    T_true = _pose(45.0, az_deg=-90.0, r=0.9)            # the camera at -y, looking at the wall at +y
+    desk = np.c_[rng.uniform(-0.6, 0.6, 5000), rng.uniform(-0.4, 0.4, 5000), rng.normal(0, 0.0015, 5000)]
+    wall = np.c_[rng.uniform(-1.0, 1.0, 9000), np.full(9000, 0.42), rng.uniform(-0.75, 0.6, 9000)]
+    floor = np.c_[rng.uniform(-1.0, 1.0, 6000), rng.uniform(-1.2, 0.42, 6000), np.full(6000, -0.75)]
+    floor = floor[~((np.abs(floor[:, 0]) < 0.6) & (np.abs(floor[:, 1]) < 0.4))]
+    panel = np.c_[rng.uniform(-0.6, 0.6, 800), np.full(800, -0.4), rng.uniform(-0.2, 0.0, 800)]
+    chair = np.c_[rng.uniform(-0.2, 0.2, 900), rng.uniform(-0.7, -0.45, 900), rng.uniform(-0.75, -0.3, 900)]
+    pts = _seen_from(T_true, np.concatenate([desk, wall, floor, panel, chair, _boxes_on(rng, 0.0, 2000)]))
+    T, best, cands = estimate_table_plane(pts, np.random.default_rng(0))
+    assert _angle(T, T_true) < 2.0 and T[2, 3] == pytest.approx(T_true[2, 3], abs=0.01)
+    assert len(cands) >= 3                               # the wall and the floor were candidates
+
+
+def test_two_tables_holding_objects_are_refused_with_the_candidates():
+    # a step: two parallel tops 25 cm apart, objects on both; the depth alone does not say which
+    rng = np.random.default_rng(12)
+    T_true = _pose(60.0)
+    low = np.c_[rng.uniform(-0.5, 0.0, (5000, 2)) + [0, 0.25], rng.normal(0, 0.0015, 5000)]
+    high = np.c_[rng.uniform(0.0, 0.5, (5000, 2)) - [0, 0.25], 0.25 + rng.normal(0, 0.0015, 5000)]
+    objs = np.concatenate([_boxes_on(rng, 0.0, 1500, (-0.25, 0.0), 0.1, 3), _boxes_on(rng, 0.25, 1500, (0.25, 0.0), 0.1, 3)])
+    pts = _seen_from(T_true, np.concatenate([low, high, objs]))
+    with pytest.raises(PlaneRefused) as e:
+        estimate_table_plane(pts, np.random.default_rng(0))
+    msg = str(e.value)
+    assert "not clear" in msg and "--pick" in msg and "--up" in msg and "--crop" in msg and "--workspace" in msg
+    assert len(e.value.candidates) >= 2 and e.value.points.shape == pts.shape
+    # a pick settles it: candidate N as numbered in the message
+    for k, c in enumerate(e.value.candidates):
+        T, best, _ = estimate_table_plane(pts, np.random.default_rng(0), pick=k + 1)
+        assert best.offset == pytest.approx(c.offset)
+
+
+def _shelf(rng):
+    """A camera looking horizontally into a shelf bin (table frame, metres): the bin floor at
+    z = 0 seen at a grazing angle, mostly under the items, a back wall 0.55 m ahead, a ceiling,
+    and boxes of 8-25 cm (books, tissue boxes) standing on the floor; ``table_from_cam`` of the
+    camera 0.12 m above the floor."""
+    T_true = look_at_cam(np.array([0.0, -0.5, 0.12]), np.array([0.0, 0.5, 0.12]))
+    floor = np.c_[rng.uniform(-0.25, 0.25, 1500), rng.uniform(-0.2, 0.05, 1500), rng.normal(0, 0.0015, 1500)]
+    back = np.c_[rng.uniform(-0.3, 0.3, 8000), np.full(8000, 0.05), rng.uniform(0.0, 0.35, 8000)]
+    ceil = np.c_[rng.uniform(-0.3, 0.3, 3000), rng.uniform(-0.2, 0.05, 3000), np.full(3000, 0.36)]
+    pts = np.concatenate([floor, back, ceil, _boxes_on(rng, 0.0, 6000, (0.0, -0.1), 0.12, 4, (0.08, 0.25))])
+    return T_true, _seen_from(T_true, pts)
+
+
+def test_a_horizontal_view_into_a_shelf_is_right_with_up():
+    rng = np.random.default_rng(13)
+    T_true, pts = _shelf(rng)
+    up = T_true[2, :3]                                   # the table's +z in the camera frame (an IMU, a pose)
+    T, best, _ = estimate_table_plane(pts, np.random.default_rng(0), up=up)
+    assert _angle(T, T_true) < 2.0 and T[2, 3] == pytest.approx(T_true[2, 3], abs=0.01)
+    # without up, a back wall with items in front of it looks like a table under a camera looking
+    # straight down (docs/your_own_objects.md says to give --up or base_from_cam there)
+    # an up direction nothing is level with: refused, naming it
+    with pytest.raises(PlaneRefused, match="up direction"):
+        estimate_table_plane(pts[np.abs(pts @ up + T_true[2, 3]) > 0.05], np.random.default_rng(0),
+                             up=np.cross(up, [1.0, 0.0, 0.0]))

@@ -61,11 +61,13 @@ def parse_up(text: str | None):
 def refused(e, scene, pix, out) -> GGDataError:
     """A plane refusal (``PlaneRefused``) with the picture of its candidates written to ``out``
     and named in the message, or the message saying how to get one when there is no ``out``."""
+    from goalgrasp_data.outputs import writing
     from goalgrasp_data.scene.plane_view import candidates_picture
 
     if out is None:
         return GGDataError(f"{e}; to see the candidates, rerun with --out PICTURE.png")
-    candidates_picture(scene, e.candidates, pix, out, title="no clear table plane: the candidates")
+    with writing(out):
+        candidates_picture(scene, e.candidates, pix, out, title="no clear table plane: the candidates")
     return GGDataError(f"{e}; the candidates are drawn in {out}")
 
 
@@ -75,7 +77,9 @@ def refused(e, scene, pix, out) -> GGDataError:
               help="PNG to write: the inliers over the colour image and the height map above the plane.")
 @click.option("--write", "write", is_flag=True,
               help="Write the estimated table_from_cam into the capture's camera.json (atomically).")
-@click.option("--overwrite", is_flag=True, help="With --write: replace a table_from_cam the capture already has.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing --out picture (atomically; never one inside the capture's folder), and with "
+                   "--write a table_from_cam the capture already has.")
 @click.option("--crop", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
               help="Workspace crop for the fit: only depth points inside this camera-frame box (metres) count.")
 @click.option("--workspace", "workspace", default=None, metavar="FILE|none", callback=_check_workspace,
@@ -116,8 +120,12 @@ def plane_cmd(capture, out, write, overwrite, crop, workspace, up, pick, seed, a
     from goalgrasp_data.scene.plane_view import camera_height, plane_picture, write_table_into_capture
     from goalgrasp_data.scene.workspace import resolve_workspace
 
+    from goalgrasp_data.cli._common import given_paths, out_checked
+    from goalgrasp_data.outputs import writing
+
     box = parse_crop(crop)
     up_given = parse_up(up)
+    out_checked(out, command="plane", kind="file", overwrite=overwrite, inputs=[capture, *given_paths(workspace)])
     try:
         scene = read_capture(capture)
         if write and scene.camera.table_from_cam is not None and not overwrite:
@@ -153,7 +161,8 @@ def plane_cmd(capture, out, write, overwrite, crop, workspace, up, pick, seed, a
             p = pix[best.inliers]
             inl[p[:, 1], p[:, 0]] = True
             inl = np.maximum.reduce([np.roll(np.roll(inl, dy, 0), dx, 1) for dy in (0, 1) for dx in (0, 1)])
-            plane_picture(scene, T, inl, out)
+            with writing(out):
+                plane_picture(scene, T, inl, out)
         if write:
             res["written"] = str(write_table_into_capture(capture, T))
     except GGDataError as e:

@@ -77,7 +77,7 @@ class PlaneCandidate:
     ``normal`` facing the camera (``offset`` > 0 is the camera centre's height above the plane,
     metres); ``inliers`` (n,) bool over the points given; ``below`` the share of the points more
     than ``BELOW_TOL_M`` below it (points on parallel candidates further down, such as a floor,
-    not counted); ``facing_deg`` how far the optical axis points down onto it (90 = straight down);
+    and on candidates across it, such as a wall reaching down past it, not counted); ``facing_deg`` how far the optical axis points down onto it (90 = straight down);
     ``objects`` how many points on no candidate, or on a smaller candidate across it (more than
     45 deg: a box's side, a tote's wall), stand on it (up to ``OBJECT_HEIGHT_M`` above);
     ``resting`` how many of those touch it (``2 threshold`` .. ``CONTACT_M`` above: the feet of
@@ -178,11 +178,19 @@ CONTACT_M = 0.04
 CLEAR_RATIO = 2.0
 #: ... and at least this many points touch it (with fewer, nothing is seen resting anywhere)
 MIN_RESTING = 40
+#: a plane the camera barely faces, or small, still competes with the best support when it holds
+#: this share of the best's points (a shelf bin's floor, 41-47% of its back wall's in
+#: tests/data/real/apc_shelf_*, without their poses; a box's face on a carpet, 14%, does not)
+RIVAL_SHARE = 0.25
 #: a support with this many points standing over it but fewer than ``MIN_RESTING`` touching it is
 #: a wall behind the objects rather than what holds them
 NO_TOUCH_OBJECTS = 400
 #: candidates within this many degrees of each other are parallel (a table and the floor under it)
 PARALLEL_DEG = 10.0
+#: a floor lies at least this far (metres) under the table over it (tables stand 0.6-0.8 m high);
+#: two parallel supports nearer than this that both hold objects (a step, a shelf over another)
+#: compete, and the depth alone does not settle them
+FLOOR_GAP_M = 0.4
 #: a candidate whose points lie within this median distance (metres) of a larger parallel one is
 #: part of it (a tote floor bowed by 1-2 cm: tests/data/real/arc_parallel_*)
 COPLANAR_M = 0.02
@@ -262,8 +270,9 @@ def _score(Q: np.ndarray, fits, threshold: float, up) -> list[dict]:
     for i, (normal, offset, mask) in enumerate(fits):
         h = Q @ normal + offset
         below = (h < -BELOW_TOL_M) & ~mask
-        for j, (n2, o2, m2) in enumerate(fits):          # a floor under a table is not "below" it
-            if j != i and n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 > offset:
+        for j, (n2, o2, m2) in enumerate(fits):          # a floor under a table is not "below" it,
+            if j != i and ((n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 > offset)   # nor a wall
+                           or abs(n2 @ normal) < np.cos(np.deg2rad(45.0))):                # reaching down past it
                 below &= ~m2
         standing = residual.copy()                       # on no plane, or on a smaller one across it (a box's side)
         for j, (n2, _, m2) in enumerate(fits):
@@ -279,15 +288,15 @@ def _score(Q: np.ndarray, fits, threshold: float, up) -> list[dict]:
 
 
 def _under(fits, scores) -> list[int | None]:
-    """For each fit, a parallel fit at least 5 cm nearer the camera (between it and what stands
-    above it), with at most ``MAX_BELOW`` of the points below it, that holds at least
+    """For each fit, a parallel fit at least ``FLOOR_GAP_M`` nearer the camera (between it and
+    what stands above it), with at most ``MAX_BELOW`` of the points below it, that holds at least
     ``MIN_RESTING`` resting points and 30% of this one's: the table over a floor. None where there
     is none."""
     out = []
     for i, (normal, offset, _) in enumerate(fits):
         hit = None
         for j, (n2, o2, _) in enumerate(fits):
-            if (j != i and n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 < offset - 0.05
+            if (j != i and n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 < offset - FLOOR_GAP_M
                     and scores[j]["below"] <= MAX_BELOW
                     and scores[j]["resting"] >= max(MIN_RESTING, 0.3 * scores[i]["resting"])):
                 hit = j
@@ -371,11 +380,13 @@ def choose_support(cands: list[PlaneCandidate], n_points: int, points: np.ndarra
             f"{MIN_FACING_DEG:.0f} deg (or it is within {MAX_UP_DEG:.0f} deg of the up direction given); "
             + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE, cands, points)
     best = sup[0]
-    # rivals: every other plane that is not a floor under a table nor part of a larger one, nor
-    # has much below it; one the camera barely faces or that is small still competes (a shelf
-    # bin's floor seen edge-on that the objects touch, against its back wall)
-    rivals = sorted((c for c in cands if c is not best and c.below <= MAX_BELOW and c.under is None
-                     and c.part_of is None), key=lambda c: c.resting, reverse=True)
+    # rivals: the other supports, and the planes that are not a floor under a table nor part of a
+    # larger one nor have much below them, and hold at least RIVAL_SHARE of the best's points:
+    # one the camera barely faces or that is small still competes (a shelf bin's floor seen
+    # edge-on that the objects touch, against its back wall; not a box's face on a carpet)
+    rivals = sorted((c for c in cands if c is not best and (c.supporting or (
+        c.below <= MAX_BELOW and c.under is None and c.part_of is None
+        and c.inliers.sum() >= RIVAL_SHARE * best.inliers.sum()))), key=lambda c: c.resting, reverse=True)
     a = cands.index(best) + 1
     if rivals and (best.resting < MIN_RESTING or best.resting < CLEAR_RATIO * rivals[0].resting):
         b = cands.index(rivals[0]) + 1

@@ -85,13 +85,12 @@ def _tint(img: np.ndarray, mask: np.ndarray, bgr, alpha: float = 0.5) -> None:
 
 
 def _write_png(img: np.ndarray, path: str | Path) -> None:
-    import cv2
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise CaptureError(path, "could not be written")
+    from goalgrasp_data.safe_read import write_image
+
+    write_image(tmp, img)                           # cv2.imwrite crashes on a path that is not UTF-8
     tmp.replace(path)
 
 
