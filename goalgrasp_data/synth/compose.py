@@ -73,6 +73,10 @@ class SynthConfig:
     arm_height_m: tuple[float, float] = (0.45, 0.65)
     arm_gap_m: tuple[float, float] = (0.03, 0.05)      # arm surface to the workspace's edge
     workspace_margin_m: float = 0.04                   # workspace box around the objects' footprints
+    #: what real rooms have (``synth.rooms.RoomConfig``): scene kinds (a finite table above a
+    #: floor with walls and furniture, a tote, a shelf bin, a textured table) and a real sensor's
+    #: depth artefacts; None (the default) renders the tabletop scenes exactly as before
+    room: object = None
 
     def __post_init__(self):
         names = [m for m, _ in self.mix]
@@ -82,6 +86,9 @@ class SynthConfig:
             raise ValueError(f"camera_pose must be one of {CAMERAS}, got {self.camera_pose!r}")
         if any(w < 0 for _, w in self.mix) or sum(w for _, w in self.mix) <= 0:
             raise ValueError(f"mix weights must be >= 0 and not all 0, got {dict(self.mix)}")
+        if self.room is not None and self.clutter and {k for k, w in self.room.kinds if w > 0} - {"table", "textured"}:
+            raise ValueError("clutter goes with the room kinds table and textured only (its arm and objects stand "
+                             "on a table wider than the view)")
         lo, hi = self.multi_objects
         if not 1 <= lo <= hi:
             raise ValueError(f"multi_objects must be 1 <= low <= high, got {self.multi_objects}")
@@ -200,15 +207,16 @@ def _in_view(box: Box3D, cam: Camera, cam_from_table, margin_px: int) -> bool:
                 and v.max() <= cam.height - 1 - margin_px)
 
 
-def place_random(cat, rng, placed, cam, cam_from_table, cfg, radius, centre=(0.0, 0.0), tries=40):
-    """Rejection-sample a free, fully visible resting pose within ``radius`` of ``centre``."""
+def place_random(cat, rng, placed, cam, cam_from_table, cfg, radius, centre=(0.0, 0.0), tries=40, support=None):
+    """Rejection-sample a free, fully visible resting pose within ``radius`` of ``centre``
+    (and, given ``support(box) -> bool``, one that stands on the support)."""
     for _ in range(tries):
         rad = radius * np.sqrt(rng.random())
         ang = rng.uniform(0, 2 * np.pi)
         xy = np.asarray(centre) + rad * np.array([np.cos(ang), np.sin(ang)])
         p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
         if _in_view(p.box, cam, cam_from_table, cfg.image_margin_px) and not _rects_overlap(
-                p.box, [q.box for q in placed], cfg.footprint_margin_m):
+                p.box, [q.box for q in placed], cfg.footprint_margin_m) and (support is None or support(p.box)):
             return p
     return None
 
@@ -296,7 +304,7 @@ def _shift(p: Placed, xy) -> Placed:
     return Placed(p.category, p.mesh, T, verts, box)
 
 
-def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings):
+def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings, support=None):
     cam_from_table = invert_rigid(table_from_cam)
     dist = np.linalg.norm(table_from_cam[:3, 3])
     radius = 0.3 * dist
@@ -305,19 +313,19 @@ def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings):
     placed: list[Placed] = []
     target_idx = None
     if mix == "single":
-        p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, 0.4 * radius)
+        p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, 0.4 * radius, support=support)
         return ([p], None) if p is not None else (None, None)
     if mix == "multi":
         k = int(rng.integers(cfg.multi_objects[0], cfg.multi_objects[1] + 1))
         for _ in range(k):
-            p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, radius)
+            p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, radius, support=support)
             if p is not None:
                 placed.append(p)
         return (placed, None) if len(placed) >= min(2, k) else (None, None)
     if mix == "bin":
         return _compose_bin(catalogue, cfg, rng, cam, cam_from_table, radius)
     # occluded: a target, an occluder in front of it, and up to two distractors behind or beside
-    tgt = place_random(pick(), rng, [], cam, cam_from_table, cfg, 0.3 * radius)
+    tgt = place_random(pick(), rng, [], cam, cam_from_table, cfg, 0.3 * radius, support=support)
     if tgt is None:
         return None, None
     occ = place_occluder(catalogue, tgt, rng, cam, cam_from_table, table_from_cam, cfg, timings)
@@ -326,7 +334,7 @@ def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings):
     placed = [tgt, occ]
     target_idx = 0
     for _ in range(int(rng.integers(0, 3))):
-        p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, radius)
+        p = place_random(pick(), rng, placed, cam, cam_from_table, cfg, radius, support=support)
         if p is not None and cfg.occluded_visible[0] <= _vf(tgt, placed[1:] + [p], cam, table_from_cam, timings):
             placed.append(p)
     return placed, target_idx
@@ -466,6 +474,8 @@ def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
     w = np.array([x for _, x in cfg.mix], dtype=float)
     drawn = names[int(rng.choice(len(names), p=w / w.sum()))]
     mix = mix or drawn
+    if cfg.room is not None:
+        return _make_room_scene(catalogue, cfg, seed, index, rng, mix, timings)
     t0 = time.perf_counter()
     for _ in range(12):
         table_from_cam = sample_camera(cfg, rng, low_half=(mix == "occluded"))
@@ -490,10 +500,13 @@ def make_scene(catalogue: Catalogue, cfg: SynthConfig, seed: int, index: int,
 
 
 def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings, tray=None,
-            clutter=None):
+            clutter=None, room=None):
     tw, tl = cfg.table_size_m
     table = trimesh.creation.box(extents=[tw, tl, 0.03])
     table.apply_translation([0, 0, -0.015])
+    layout = room[1] if room is not None else None
+    if layout is not None and layout.parts:            # the room's own support is geometry 0
+        table = layout.parts[0].mesh
     if tray is not None:                               # the walls render with the table (mask 0)
         table = trimesh.util.concatenate([table, tray.walls_mesh()])
     if clutter is not None and clutter[1] is not None:  # so does the arm
@@ -503,9 +516,31 @@ def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index,
     table_rgb = np.array([0.62, 0.45, 0.30]) * rng.uniform(0.8, 1.15) + rng.uniform(-0.04, 0.04, 3)
     el, az = np.deg2rad(rng.uniform(40, 80)), rng.uniform(0, 2 * np.pi)
     light = Light(np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]))
+    extras, albedo_fn = None, None
+    texture_seed = int(rng.integers(1 << 30))
+    if room is not None:
+        from goalgrasp_data.synth import rooms
+
+        kind, layout, rrng = room
+        own = rooms.light_of(kind, table_from_cam, rrng)
+        if own is not None:
+            light = Light(own)
+        extras = [(p.mesh.vertices, p.mesh.faces) for p in layout.parts[1:]] or None
+        if layout.parts or layout.table_texture is not None:
+            albedo_fn = rooms.surface_albedo(layout, np.clip(table_rgb, 0, 1), texture_seed, len(placed))
+    object_meshes = [(p.verts_table, p.mesh.faces) for p in placed]
     out = render_scene(cam, table_from_cam, (table.vertices, table.faces),
-                       [(p.verts_table, p.mesh.faces) for p in placed], colours, np.clip(table_rgb, 0, 1),
-                       light, cfg.noise, rng, timings, texture_seed=int(rng.integers(1 << 30)))
+                       object_meshes, colours, np.clip(table_rgb, 0, 1),
+                       light, cfg.noise, rng, timings, texture_seed=texture_seed, extra_meshes=extras,
+                       albedo_fn=albedo_fn)
+    depth = out.depth
+    if room is not None:
+        rec = rooms.support_record(kind, table_from_cam, layout)
+        if cfg.room.depth_noise is not None:
+            depth, counts = rooms.apply_depth_noise(out.depth, out.depth_clean, cam, table_from_cam,
+                                                    [(table.vertices, table.faces)] + object_meshes + list(extras or ()),
+                                                    cfg.room.depth_noise, rrng, timings)
+            rec["depth_noise"] = counts
     objects, meshes = [], {}
     for i, p in enumerate(placed):
         oid = i + 1
@@ -515,6 +550,8 @@ def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index,
         objects.append(ObjectGT(oid, p.category.name, p.category.shape_class, p.box, p.table_from_obj, rel,
                                 float(vis / amo) if amo else 0.0, vis, amo))
     extra = {"light_direction_table": light.direction_table.tolist()}
+    if room is not None:
+        extra["room"] = rec
     if tray is not None:
         extra["bin"] = {"inner_m": tray.inner.tolist(), "wall_height_m": tray.height,
                         "wall_thickness_m": tray.thickness, "yaw_rad": tray.yaw}
@@ -529,5 +566,100 @@ def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index,
                                                              "height_m": arm.height},
                             "outside_ids": list(range(n_in + 1, n_in + n_out + 1))}
     gt = SceneGT(tuple(objects), mix, int(seed), int(index), None if target_idx is None else target_idx + 1, extra)
-    scene = Scene(out.rgb, out.depth, cam, out.mask, gt, name=f"scene_{index:06d}", workspace=workspace)
+    scene = Scene(out.rgb, depth, cam, out.mask, gt, name=f"scene_{index:06d}", workspace=workspace)
     return scene, meshes
+
+
+def _make_room_scene(catalogue, cfg: SynthConfig, seed, index, rng, mix, timings):
+    """``make_scene`` with ``cfg.room`` (``synth.rooms``): the kind, layout, colours and depth
+    artefacts come from ``room_rng(seed, index)``, the camera and objects from ``rng``. A room
+    table's objects stand inside its edges (a ``bin`` mix there is ``multi``); a tote's and a
+    shelf's are 1..min(multi_objects high, 6 or 5) objects inside the container (mix ``bin``)."""
+    from goalgrasp_data.synth import rooms
+
+    rrng = rooms.room_rng(seed, index)
+    kind = rooms.draw_kind(cfg.room, rrng)
+    if kind == "room" and mix == "bin":
+        mix = "multi"
+    if kind in ("tote", "shelf"):
+        mix = "bin"
+    t0 = time.perf_counter()
+    tray, clutter = None, None
+    for _ in range(12):
+        if kind in ("table", "textured"):
+            table_from_cam = sample_camera(cfg, rng, low_half=(mix == "occluded"))
+        else:
+            table_from_cam = rooms.room_camera(kind, rng, cfg.roll_deg)
+        cam = cfg.camera(table_from_cam)
+        layout = rooms.layout_of(kind, table_from_cam, rrng, cfg.room)
+        if kind in ("tote", "shelf"):
+            placed, target_idx = _compose_inside(layout, catalogue, cfg, rng, cam, invert_rigid(table_from_cam)), None
+        else:
+            on = None if layout.support is None else (lambda b, r=layout.support: r.holds(b, 0.01))
+            placed, target_idx, *tr = _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings, support=on)
+            tray = tr[0] if tr else None
+            if placed and on is not None and not all(on(p.box) for p in placed):
+                placed = None                          # an occluder off the table's edge
+        if placed:
+            break
+    else:
+        raise GGDataError(f"scene {index} (seed {seed}, room kind {kind}, mix {mix}): no valid layout found in 12 tries")
+    if kind == "room":
+        _room_distractors(layout, catalogue, rrng)
+    if cfg.clutter:
+        ws, arm, outside = add_clutter(placed, catalogue, cfg, rng, cam, table_from_cam)
+        clutter = (ws, arm, len(placed), len(outside))
+        placed = placed + outside
+    t1 = time.perf_counter()
+    out = _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index, timings, tray, clutter,
+                  room=(kind, layout, rrng))
+    if timings is not None:
+        timings["compose_s"] = timings.get("compose_s", 0.0) + t1 - t0
+        timings["render_s"] = timings.get("render_s", 0.0) + time.perf_counter() - t1
+    return out
+
+
+def _compose_inside(layout, catalogue, cfg, rng, cam, cam_from_table):
+    """Objects inside a tote or a shelf bin (``layout.support``), free of each other, in view and
+    (a shelf) lower than the board above."""
+    rect = layout.support
+    names = catalogue.names()
+    k = int(rng.integers(1, min(cfg.multi_objects[1], layout.max_objects) + 1))
+    placed: list[Placed] = []
+    for _ in range(k):
+        for _ in range(40):
+            cat = catalogue[names[int(rng.integers(len(names)))]]
+            xy = rect.center + rot_z(rect.yaw)[:2, :2] @ ((rng.random(2) - 0.5) * 2 * rect.half)
+            p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
+            if (rect.holds(p.box, cfg.footprint_margin_m)
+                    and (layout.max_height is None or p.box.size[2] <= layout.max_height)
+                    and _in_view(p.box, cam, cam_from_table, cfg.image_margin_px)
+                    and not _rects_overlap(p.box, [q.box for q in placed], cfg.footprint_margin_m)):
+                placed.append(p)
+                break
+    return placed or None
+
+
+def _room_distractors(layout, catalogue, rrng):
+    """Catalogue objects beyond a room's table (rendered as parts of the room: mask 0, no box, not
+    objects of the table's scene): one on each piece of furniture with probability 0.6, and one on
+    the floor beside the table with probability 0.5."""
+    from goalgrasp_data.synth.rooms import Part
+
+    names = catalogue.names()
+    spots = [(np.asarray(f["xy_m"]), f["top_z_m"], 0.08) for f in layout.record["furniture"] if rrng.random() < 0.6]
+    if rrng.random() < 0.5:
+        t = layout.record["table"]
+        a = np.array([np.cos(t["yaw_rad"]), np.sin(t["yaw_rad"])])
+        b = np.array([-a[1], a[0]])
+        side = 1.0 if rrng.random() < 0.5 else -1.0
+        spots.append((np.asarray(t["center_xy_m"]) + b * side * (t["size_m"][1] / 2 + 0.2), layout.record["floor_z_m"], 0.05))
+    layout.record["distractor_objects"] = []
+    for xy, z, jitter in spots:
+        cat = catalogue[names[int(rrng.integers(len(names)))]]
+        p = _make_placed(cat, rrng, xy + rrng.uniform(-jitter, jitter, 2), rrng.uniform(-np.pi, np.pi))
+        m = trimesh.Trimesh(p.verts_table + np.array([0.0, 0.0, z]), p.mesh.faces, process=False)
+        rgb = np.clip(np.asarray(cat.colours[int(rrng.integers(len(cat.colours)))], dtype=float), 0, 1)
+        layout.parts.append(Part("distractor object", m, rgb))
+        layout.record["distractor_objects"].append({"category": cat.name, "xy_m": [float(v) for v in p.box.center[:2]],
+                                                    "z_m": float(z)})

@@ -202,23 +202,31 @@ def visible_and_amodal(object_meshes, camera, table_from_cam, mask, n_objects, t
 def render_scene(camera: Camera, table_from_cam: np.ndarray, table_mesh, object_meshes,
                  object_colours: np.ndarray, table_rgb: np.ndarray, light: Light,
                  noise: NoiseModel, rng: np.random.Generator, timings: dict | None = None,
-                 texture_seed: int = 0) -> RenderOutput:
+                 texture_seed: int = 0, extra_meshes=None, albedo_fn=None) -> RenderOutput:
     """Ray-cast one RGB-D frame.
 
     camera : intrinsics and size. table_from_cam : (4, 4) camera pose in the table frame.
     table_mesh, object_meshes[i] : (verts (v, 3) float metres in the table frame, faces (f, 3));
     object i gets id i + 1 in the mask. object_colours : (n, 3) albedo in [0, 1].
+    extra_meshes : optional further surroundings (verts, faces) rendered like the table (mask 0),
+    geometries ``n + 1 ...``; albedo_fn : optional ``f(gid (m,), pts (m, 3) table frame) -> (m, 3)``
+    albedo of what is not an object (the table, geometry 0, and the extras), in place of the
+    table's wood (``synth.rooms``). Without either the frame is what it always was.
     Returns a ``RenderOutput``: depth is z-depth in metres along the camera's optical axis.
     """
     H, W = camera.height, camera.width
     n = len(object_meshes)
     rays = camera_rays(camera, table_from_cam)
-    rs = _scene([table_mesh] + list(object_meshes), timings)
+    rs = _scene([table_mesh] + list(object_meshes) + list(extra_meshes or ()), timings)
     hit = _cast(rs, rays, timings)
     gid = hit["geometry_ids"]
     valid = gid != INVALID
     t = np.where(valid, hit["t_hit"], np.float32(0.0)).astype(np.float32)
     mask = np.where(valid, gid, 0).astype(np.int32)                  # table is geometry 0 -> 0
+    gid_all = mask
+    if extra_meshes:
+        gid_all = mask.copy()
+        mask[mask > n] = 0                                            # the extras are not objects
     d = np.ascontiguousarray(rays[:, 3:])
     nrm = hit["primitive_normals"]
     np.negative(nrm, out=nrm, where=(np.einsum("ij,ij->i", nrm, d) > 0)[:, None])  # face the camera
@@ -226,7 +234,8 @@ def render_scene(camera: Camera, table_from_cam: np.ndarray, table_mesh, object_
     dn = d * inv[:, None]                                             # unit view directions
     cos_inc = np.clip(-np.einsum("ij,ij->i", nrm, d) * inv, 0.0, 1.0) * valid
     pts = table_from_cam[:3, 3].astype(np.float32) + t[:, None] * d
-    rgb = _shade(rs, pts, nrm, dn, valid, mask, object_colours, table_rgb, light, timings, texture_seed)
+    rgb = _shade(rs, pts, nrm, dn, valid, mask, object_colours, table_rgb, light, timings, texture_seed,
+                 (albedo_fn, gid_all) if albedo_fn is not None else None)
     depth_clean = t.reshape(H, W)
     depth = _noisy_depth(depth_clean, cos_inc.reshape(H, W), valid.reshape(H, W), noise, rng)
     if noise.enabled and noise.rgb_sigma > 0:                         # sensor noise, per pixel
@@ -237,7 +246,7 @@ def render_scene(camera: Camera, table_from_cam: np.ndarray, table_mesh, object_
     return RenderOutput(rgb8, depth, depth_clean, mask, visible, amodal)
 
 
-def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, texture_seed):
+def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, texture_seed, surfaces=None):
     """Lambertian + specular shading with cast shadows at surface points (n, 3) float32, table
     frame. Returns (n, 3) float32 0..255 display values (gamma 2); no surface gives grey 38."""
     import open3d as o3d
@@ -249,7 +258,13 @@ def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, te
     shadow = rs.test_occlusions(o3d.core.Tensor(srays)).numpy()
     _tick(timings, t0)
     obj = np.flatnonzero(valid & (mask > 0))
-    albedo = table_texture_lookup(pts[:, :2], table_rgb, texture_seed)
+    if surfaces is None:
+        albedo = table_texture_lookup(pts[:, :2], table_rgb, texture_seed)
+    else:                                                   # synth.rooms: parts with their own albedo
+        fn, gid = surfaces
+        albedo = np.zeros((len(pts), 3), np.float32)
+        rest = np.flatnonzero(valid & (mask == 0))
+        albedo[rest] = fn(gid[rest], pts[rest])
     albedo[obj] = colours[mask[obj] - 1]
     lit = np.where(shadow, np.float32(0.25), np.float32(1.0))
     shade = light.ambient + (1 - light.ambient) * np.clip(nrm @ l, 0.0, 1.0) * lit
