@@ -38,11 +38,20 @@ _KIND_OPTIONS = {"graspnet": {"camera", "view"}, "azure-kinect": {"frame"},
                    "intrinsic_matrix (9 numbers, column-major) or fx, fy, cx, cy (optional width, height checked "
                    "against the image); or a camK-style 3x3 .npy.")
 @click.option("--depth-scale", "depth_scale", type=float, default=None,
-              help="generic: depth file units per metre (1000 = mm, 1 = metres, 10000 = 0.1 mm); default 1000 "
-                   "for integer depth, 1 for float depth. graspnet and azure-kinect read theirs from the files "
-                   "(factor_depth, config.json depth_scale).")
+              help="generic: depth file units per metre (1000 = mm, 1 = metres, 10000 = 0.1 mm); default: the "
+                   "intrinsics JSON's depth_scale, else 1000 for integer depth, 1 for float depth. graspnet and "
+                   "azure-kinect read theirs from the files (factor_depth, config.json depth_scale).")
+@click.option("--mask", "mask", type=click.Path(dir_okay=False), default=None,
+              help="Any --from: an object mask over the colour image (same W x H): instance ids per pixel, 0 = "
+                   "background, k = object k; a single-channel uint8/uint16 PNG or an integer .npy. Becomes "
+                   "mask.png, in place of the source's own.")
+@click.option("--workspace-mask", "workspace_mask", type=click.Path(dir_okay=False), default=None,
+              help="Any --from: a workspace mask over the colour image (same W x H; nonzero = inside), e.g. "
+                   "graspnet-baseline's workspace_mask.png. Becomes workspace_mask.png, in place of the source's "
+                   "own (schemas/capture/README.md, Workspace).")
 @json_option
-def import_cmd(src, kind, out, overwrite, camera, view, frame, depth, intrinsics, depth_scale, as_json):
+def import_cmd(src, kind, out, overwrite, camera, view, frame, depth, intrinsics, depth_scale, mask, workspace_mask,
+               as_json):
     """Import one RGB-D capture into our capture layout (schemas/capture/README.md).
 
     \b
@@ -50,13 +59,17 @@ def import_cmd(src, kind, out, overwrite, camera, view, frame, depth, intrinsics
     same W x H pixel grid: register it first, e.g. the Azure Kinect SDK's transformed depth or
     RealSense's align-to-colour). It is written as uint16 depth.png in 1/depth_scale m (the
     source's own scale, or mm for float depth) with camera.json; GraspNet's label image
-    becomes mask.png when present; table_from_cam comes from GraspNet's poses, else null
-    (estimated from the depth later). A median depth outside 0.05-15 m is refused as the wrong
-    unit, with the --depth-scale that fits. Every bad input exits 2 naming the file.
+    becomes mask.png when present (--mask gives one for any layout), graspnet-baseline's
+    workspace_mask.png the capture's workspace_mask.png (--workspace-mask gives one for any
+    layout); table_from_cam comes from GraspNet's poses, else null (estimated from the depth
+    later). A median depth outside 0.05-15 m is refused as the wrong unit, with the
+    --depth-scale that fits. An intrinsics JSON key this command does not read is refused by
+    name. Every bad input exits 2 naming the file.
 
     \b
     Examples:
       gg-data import scenes/scene_0000 --from graspnet --camera realsense --view 12 --out caps/gn_0000_12
+      gg-data import graspnet-baseline/doc/example_data --from graspnet --out caps/gn_example
       gg-data import recording/ --from azure-kinect --frame 00042 --out caps/desk
       gg-data import rgb.png --from generic --depth depth.npy --intrinsics camK.npy --out caps/mine
       gg-data import caps/desk --from ours --out backup/desk
@@ -73,23 +86,28 @@ def import_cmd(src, kind, out, overwrite, camera, view, frame, depth, intrinsics
         fail(GGDataError("--from generic needs --depth FILE and --intrinsics FILE beside the colour image SRC"))
     try:
         scene = import_capture(kind, src, out, overwrite=overwrite, camera=camera, ann_id=view, frame=frame,
-                               depth=depth, intrinsics=intrinsics, depth_scale=depth_scale)
+                               depth=depth, intrinsics=intrinsics, depth_scale=depth_scale, mask=mask,
+                               workspace_mask=workspace_mask)
     except (GGDataError, ValueError) as e:
         fail(e)
+    except OSError as e:           # reading a source (a write's is an OutputError above)
+        fail(GGDataError(f"{e.filename or src}: cannot be read: {e.strerror or e}"))
     import numpy as np
 
-    cam, d = scene.camera, scene.depth
+    cam, d, ws = scene.camera, scene.depth, scene.workspace
     valid = d > 0
     summary = {"out": str(out), "from": kind, "source": str(src), "width": cam.width, "height": cam.height,
                "K": cam.K.tolist(), "depth_scale": cam.depth_scale,
                "depth_valid_fraction": float(valid.mean()), "depth_median_m": float(np.median(d[valid])),
                "instance_mask": scene.instance_mask is not None, "table_from_cam": cam.table_from_cam is not None,
-               "gt": scene.gt is not None}
+               "gt": scene.gt is not None,
+               "workspace_mask": None if ws is None or ws.mask is None else ws.origin}
     if as_json:
         print_json(summary)
         return
     echo = Echo()
     echo(f"wrote {out}: {cam.width}x{cam.height}, fx {cam.K[0, 0]:.1f} fy {cam.K[1, 1]:.1f}, depth "
          f"{summary['depth_valid_fraction']:.0%} valid, median {summary['depth_median_m']:.3f} m, stored in "
-         f"1/{cam.depth_scale:g} m; mask {'yes' if summary['instance_mask'] else 'no'}; table_from_cam "
+         f"1/{cam.depth_scale:g} m; mask {'yes' if summary['instance_mask'] else 'no'}; workspace mask "
+         f"{'from ' + summary['workspace_mask'] if summary['workspace_mask'] else 'no'}; table_from_cam "
          f"{'given' if summary['table_from_cam'] else 'none (estimated from the depth when needed)'}")

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -311,11 +312,16 @@ def read_graspnet_view(scene_dir: str | Path, camera: str = "kinect", ann_id: in
         raise CaptureError(scene_dir, f"ann_id must be a non-negative integer, got {ann_id!r}")
     ann_id = int(ann_id)
     if not scene_dir.is_dir():
-        raise CaptureError(scene_dir, "GraspNet scene folder does not exist")
+        raise CaptureError(scene_dir, "GraspNet scene folder does not exist" if not os.path.lexists(scene_dir)
+                           else "is not a folder: --from graspnet reads a GraspNet-1Billion scene folder "
+                                "(scene_XXXX/<camera>/...) or graspnet-baseline's example folder (color.png, "
+                                "depth.png, meta.mat)")
     cam_dir = scene_dir / camera
     if not cam_dir.is_dir():
-        have = sorted(p.name for p in scene_dir.iterdir() if p.is_dir())
-        raise CaptureError(cam_dir, f"camera folder is missing (the scene has: {', '.join(have) or 'nothing'})")
+        raise CaptureError(cam_dir, f"camera folder is missing ({_folder_listing(scene_dir)}); --from graspnet reads "
+                                    "a GraspNet-1Billion scene folder (scene_XXXX/kinect/ or realsense/ with rgb/, "
+                                    "depth/, meta/) or graspnet-baseline's example folder (color.png, depth.png, "
+                                    "meta.mat, optional workspace_mask.png)")
     stem = f"{ann_id:04d}"
     rgb_path = cam_dir / "rgb" / f"{stem}.png"
     if not rgb_path.is_file():
@@ -347,8 +353,142 @@ def read_graspnet_view(scene_dir: str | Path, camera: str = "kinect", ann_id: in
                  name=f"{scene_dir.name}/{camera}/{stem}")
 
 
-__all__ = ["DEPTH_EXTS", "IMPORT_KINDS", "check_depth_units", "import_capture", "list_azure_kinect_frames",
-           "read_azure_kinect", "read_depth_file", "read_generic", "read_graspnet_view", "read_intrinsics_file"]
+# ----------------------------------------------------------------------------------------------
+# graspnet-baseline's example view (``doc/example_data``, what its demo.py reads)
+
+#: the files of graspnet-baseline's example layout (``workspace_mask.png`` is optional)
+GRASPNET_EXAMPLE_FILES = ("color.png", "depth.png", "meta.mat")
+GRASPNET_EXAMPLE_MASK = "workspace_mask.png"
+
+
+def _folder_listing(folder: Path) -> str:
+    """'folders: a, b; files: c, d' (at most 12 names each) for messages."""
+    entries = sorted(os.scandir(folder), key=lambda e: e.name)
+    dirs = [e.name for e in entries if e.is_dir()]
+    files = [e.name for e in entries if not e.is_dir()]
+    show = lambda names: (", ".join(names[:12]) + (f", ... ({len(names)})" if len(names) > 12 else "")) or "none"
+    return f"folders: {show(dirs)}; files: {show(files)}"
+
+
+def is_graspnet_example(folder: str | Path) -> bool:
+    """Whether ``folder`` is laid out as graspnet-baseline's ``doc/example_data`` (one of its
+    files there and no ``kinect/`` or ``realsense/`` camera folder) rather than a GraspNet-1Billion
+    scene folder."""
+    folder = Path(folder)
+    if not folder.is_dir() or any((folder / c).is_dir() for c in GRASPNET_CAMERAS):
+        return False
+    return any(os.path.lexists(folder / n) for n in (*GRASPNET_EXAMPLE_FILES, GRASPNET_EXAMPLE_MASK))
+
+
+def read_graspnet_example(folder: str | Path) -> Scene:
+    """Read graspnet-baseline's example layout (``doc/example_data``: one view, as its
+    ``demo.py`` reads it) into a Scene::
+
+        folder/color.png            colour, 8-bit
+        folder/depth.png            uint16 depth in 1/factor_depth m, registered to colour
+        folder/meta.mat             intrinsic_matrix (3x3, pixels) and factor_depth (read as for
+                                    GraspNet-1Billion: only those two variables, shapes checked first)
+        folder/workspace_mask.png   optional: nonzero = the workspace (demo.py keeps only the points
+                                    inside it), becomes the Scene's workspace mask
+
+    Returns a Scene in the OpenCV camera frame (x right, y down, z forward): rgb (H, W, 3) uint8;
+    depth (H, W) float32 z-depth in metres (0 = no reading); camera.K in pixels with
+    ``depth_scale = factor_depth``; ``table_from_cam`` None (estimated later); no instance mask.
+    Name: the folder's name.
+    """
+    from goalgrasp_data.scene.workspace import Workspace, read_mask
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CaptureError(folder, "graspnet-baseline example folder does not exist")
+    missing = [n for n in GRASPNET_EXAMPLE_FILES if not (folder / n).is_file()]
+    if missing:
+        raise CaptureError(folder / missing[0], f"is missing: graspnet-baseline's example layout (doc/example_data) "
+                                                f"is color.png, depth.png, meta.mat and optionally "
+                                                f"workspace_mask.png; the folder has {_folder_listing(folder)}")
+    meta_path = folder / "meta.mat"
+    K, factor_depth = _read_graspnet_meta(meta_path)
+    rgb = read_rgb(folder / "color.png")
+    H, W = rgb.shape[:2]
+    cam = _make_camera(meta_path, K=K, width=W, height=H, depth_scale=factor_depth)
+    depth = read_depth(folder / "depth.png", cam.depth_scale, (W, H))
+    ws = None
+    mask_path = folder / GRASPNET_EXAMPLE_MASK
+    if os.path.lexists(mask_path):
+        ws = Workspace(mask=read_mask(mask_path, (W, H)), origin=str(mask_path))
+    return Scene(rgb=rgb, depth=depth, camera=cam, name=folder.name, workspace=ws)
+
+
+# ----------------------------------------------------------------------------------------------
+# masks given beside any layout (``gg-data import --mask / --workspace-mask``)
+
+def read_instance_mask(path: str | Path, size: tuple[int, int]) -> np.ndarray:
+    """An object mask (instance ids per pixel) for a colour image of ``size`` (width, height), as
+    (H, W) int32: 0 background, k > 0 the object with id k (``schemas/capture/README.md``,
+    ``mask.png``). A single-channel uint8/uint16 PNG, or an integer/bool ``.npy``; values 0..65535.
+    Read through ``safe_read`` (size checked from the header first)."""
+    import cv2
+
+    from goalgrasp_data.safe_read import load_npy, read_image
+
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in (".png", ".npy"):
+        raise CaptureError(path, f"object mask must be a single-channel .png (uint8/uint16 ids) or an integer .npy, "
+                                 f"got {ext or 'no extension'!r} (a JPEG changes the ids: save a PNG)")
+    if not path.is_file():
+        raise CaptureError(path, "object mask file is missing")
+    m = np.asarray(load_npy(path, "object mask") if ext == ".npy"
+                   else read_image(path, cv2.IMREAD_UNCHANGED, what="object mask"))
+    if m.ndim == 3 and m.shape[2] in (3, 4):
+        raise CaptureError(path, f"object mask is a colour image (shape {m.shape}): it must hold one instance id per "
+                                 "pixel (single channel, 0 = background, k = object k); save the ids, not a "
+                                 "coloured visualisation")
+    if m.ndim != 2:
+        raise CaptureError(path, f"object mask must be (H, W) instance ids, got shape {m.shape}")
+    if m.dtype == bool:
+        m = m.astype(np.uint8)
+    if m.dtype.kind not in "ui":
+        raise CaptureError(path, f"object mask must hold integer instance ids, got {m.dtype}")
+    if (m.shape[1], m.shape[0]) != tuple(size):
+        raise CaptureError(path, f"object mask is {m.shape[1]}x{m.shape[0]} but the colour image is "
+                                 f"{size[0]}x{size[1]}; make the mask over this capture's colour image")
+    lo, hi = int(m.min()), int(m.max())
+    if lo < 0 or hi > 65535:
+        raise CaptureError(path, f"object mask ids must be 0..65535 (0 = background), got {lo}..{hi}")
+    if hi == 0:
+        raise CaptureError(path, "object mask is zero everywhere: no object in it (0 = background, k = object k)")
+    return m.astype(np.int32)
+
+
+def _given_masks(scene: Scene, mask, workspace_mask) -> Scene:
+    """``scene`` with the object mask and the workspace mask given on the command line (each
+    read against the scene's colour image size; a given one replaces the scene's own)."""
+    from goalgrasp_data.scene.workspace import Workspace, read_mask
+
+    size = (scene.camera.width, scene.camera.height)
+    if mask is not None:
+        m = read_instance_mask(mask, size)
+        if scene.gt is not None:
+            ids = {o.object_id for o in scene.gt.objects}
+            extra = sorted(set(np.unique(m).tolist()) - {0} - ids)
+            if extra:
+                raise CaptureError(Path(mask), f"object mask holds id(s) {extra[:10]} that the capture's gt.json has "
+                                               f"no object for (its ids: {sorted(ids)}); use those ids")
+        scene = replace(scene, instance_mask=m)
+    if workspace_mask is not None:
+        wm = read_mask(workspace_mask, size)
+        ws = scene.workspace
+        ws = Workspace(mask=wm, origin=str(workspace_mask)) if ws is None else \
+            replace(ws, mask=wm, origin=str(workspace_mask))
+        scene = replace(scene, workspace=ws)
+    return scene
+
+
+__all__ = ["DEPTH_EXTS", "IMPORT_KINDS", "INTRINSICS_KEYS", "Intrinsics", "check_depth_units", "import_capture",
+           "is_graspnet_example", "list_azure_kinect_frames", "read_azure_kinect", "read_depth_file", "read_generic",
+           "read_graspnet_example", "read_graspnet_view", "read_instance_mask", "read_intrinsics",
+           "read_intrinsics_file"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -449,23 +589,110 @@ def _k_from(path: Path, m, what: str) -> np.ndarray:
     return K
 
 
-def read_intrinsics_file(path: str | Path, width: int, height: int) -> np.ndarray:
-    """K (3, 3, pixels) from an intrinsics file for a ``width`` x ``height`` colour image.
+#: the keys an intrinsics JSON may hold (``read_intrinsics``); any other key is refused by name
+INTRINSICS_KEYS = {
+    "K": "3x3 row-major, pixels (our camera.json too)",
+    "intrinsic_matrix": "Open3D: 9 numbers column-major (or 3x3 row-major)",
+    "fx": "focal length x, pixels", "fy": "focal length y, pixels",
+    "cx": "principal point x, pixels", "cy": "principal point y, pixels",
+    "ppx": "RealSense's name for cx", "ppy": "RealSense's name for cy",
+    "width": "image width, must match the colour image", "height": "image height, must match",
+    "depth_scale": "depth file units per metre (1000 = mm, 10000 = 0.1 mm, 1 = metres)",
+    "coeffs": "RealSense distortion coefficients: all zero only (undistorted images)",
+    "model": "RealSense distortion model name (with coeffs all zero)",
+    "schema_version": "our camera.json", "table_from_cam": "our camera.json: 4x4 camera -> table, or null",
+    "base_from_cam": "our camera.json: 4x4 camera -> robot base", "device": "free text",
+    "serial_number": "Open3D Azure Kinect metadata (not used)", "color_mode": "Open3D Azure Kinect metadata (not used)",
+    "depth_mode": "Open3D Azure Kinect metadata (not used)",
+    "stream_length_usec": "Open3D Azure Kinect metadata (not used)",
+}
+#: keys other tools use for the depth unit: refused (never ignored), because ignoring them reads
+#: the depth in the wrong unit; the message says how to write it as ``depth_scale``
+DEPTH_UNIT_SPELLINGS = ("depthScale", "depthscale", "DepthScale", "depth_factor", "factor_depth", "depthFactor",
+                        "depth_unit", "depth_units", "depthUnit", "depth_scale_m", "depth_scale_mm", "depth_scaling",
+                        "scale", "units", "unit", "png_depth_scale")
+#: distortion keys of other tools: refused unless all zero (this project does not undistort)
+DISTORTION_SPELLINGS = ("D", "d", "dist", "distortion", "dist_coeffs", "distortion_coefficients", "distCoeffs",
+                        "k1", "k2", "k3", "p1", "p2")
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """What an intrinsics file says: ``K`` (3, 3) pixels; ``depth_scale`` (depth file units per
+    metre) where the file gives one, else None; ``table_from_cam`` / ``base_from_cam`` (4, 4,
+    metres, OpenCV camera frame) where the file (our ``camera.json``) gives them, else None."""
+
+    K: np.ndarray
+    depth_scale: float | None = None
+    table_from_cam: np.ndarray | None = None
+    base_from_cam: np.ndarray | None = None
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _depth_scale_value(path: Path, key: str, v) -> float:
+    if not _number(v) or not math.isfinite(v) or v <= 0:
+        raise CaptureError(path, f"{key} must be a positive number of depth units per metre (1000 = mm, "
+                                 f"10000 = 0.1 mm), got {v!r}")
+    if v < 1:
+        fix = f"pass --depth-scale {1 / v:g}" if key.startswith("--") else f"write \"{key}\": {1 / v:g}"
+        raise CaptureError(path, f"{key} is {v!r}, less than one unit per metre: that is metres per unit (as "
+                                 f"RealSense's get_depth_scale() gives it); here it is units per metre: {fix}")
+    return float(v)
+
+
+def _refuse_unknown_keys(path: Path, d: dict) -> None:
+    accepted = ", ".join(INTRINSICS_KEYS)
+    for key, v in d.items():
+        if key in DEPTH_UNIT_SPELLINGS or (key not in INTRINSICS_KEYS
+                                           and any(w in key.lower() for w in ("scale", "factor", "unit"))):
+            hint = ""
+            if _number(v) and math.isfinite(v) and v > 0:
+                hint = (f" (if {v:g} is units per metre: \"depth_scale\": {v:g}; if it is metres per unit: "
+                        f"\"depth_scale\": {1 / v:g})")
+            raise CaptureError(path, f"key {key!r} (value {v!r}) is not read: the depth unit is read only from "
+                                     f"depth_scale, in depth units per metre (1000 = mm, 10000 = 0.1 mm); rename "
+                                     f"it{hint}, or give --depth-scale. Accepted keys: {accepted}")
+        if key in DISTORTION_SPELLINGS:
+            raise CaptureError(path, f"key {key!r} (value {v!r}) is not read: this project does not undistort; "
+                                     "undistort the colour and depth images first and remove the key. Accepted "
+                                     f"keys: {accepted}")
+        if key not in INTRINSICS_KEYS:
+            raise CaptureError(path, f"unknown key {key!r} (value {v!r}); an intrinsics JSON holds only: "
+                                     f"{accepted}; remove the key, or rename it to the accepted one it means")
+
+
+def read_intrinsics(path: str | Path, width: int, height: int) -> Intrinsics:
+    """What an intrinsics file says about a ``width`` x ``height`` colour image (``Intrinsics``).
 
     ``.npy``: a 3x3 array (GraspNet's ``camK.npy``). ``.json``: an object with ``K`` (3x3, or 9
-    numbers row-major; our ``camera.json`` too), or Open3D's ``intrinsic_matrix`` (9 numbers
-    column-major, ``o3d.io.write_pinhole_camera_intrinsic``), or ``fx``, ``fy``, ``cx``, ``cy``;
-    optional ``width`` / ``height`` must match the image.
+    numbers row-major; our ``camera.json`` too, whose ``table_from_cam`` and ``base_from_cam``
+    are kept), or Open3D's ``intrinsic_matrix`` (9 numbers column-major,
+    ``o3d.io.write_pinhole_camera_intrinsic``), or ``fx``, ``fy``, ``cx`` (``ppx``), ``cy``
+    (``ppy``); optional ``width`` / ``height`` must match the image; optional ``depth_scale``
+    (depth units per metre). Every key outside ``INTRINSICS_KEYS`` is refused by name: an
+    ignored key could change what the numbers mean (a depth unit, a distortion).
     """
     path = Path(path)
     ext = path.suffix.lower()
     if ext == ".npy":
         if not path.is_file():
             raise CaptureError(path, "intrinsics file is missing")
-        return _k_from(path, _load_npy(path), "the intrinsics array")
+        return Intrinsics(_k_from(path, _load_npy(path), "the intrinsics array"))
     if ext != ".json":
         raise CaptureError(path, f"intrinsics must be a .json file or a 3x3 .npy (camK), got {ext or 'no extension'!r}")
     d = _read_json_object(path)
+    _refuse_unknown_keys(path, d)
+    for a, b in (("cx", "ppx"), ("cy", "ppy")):
+        if a in d and b in d:
+            raise CaptureError(path, f"gives both {a} and {b} (RealSense's name for {a}); keep one")
+        if b in d:
+            d = {**d, a: d[b]}
+    forms = [k for k in ("K", "intrinsic_matrix") if k in d] + (["fx"] if "fx" in d else [])
+    if len(forms) > 1:
+        raise CaptureError(path, f"gives the intrinsics twice ({', '.join(forms)}); keep one form")
     if "K" in d:
         K = _k_from(path, d["K"], "K")
     elif "intrinsic_matrix" in d:
@@ -478,35 +705,75 @@ def read_intrinsics_file(path: str | Path, width: int, height: int) -> np.ndarra
             K = _k_from(path, m, "intrinsic_matrix")
     elif all(k in d for k in ("fx", "fy", "cx", "cy")):
         vals = [d[k] for k in ("fx", "fy", "cx", "cy")]
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+        if not all(_number(v) for v in vals):
             raise CaptureError(path, f"fx, fy, cx, cy must be numbers, got {vals}")
         fx, fy, cx, cy = vals
         K = _k_from(path, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "fx, fy, cx, cy")
     else:
         raise CaptureError(path, "no intrinsics: expected K (3x3), Open3D's intrinsic_matrix, or fx, fy, cx, cy "
                                  f"(has: {', '.join(sorted(d)) or 'nothing'})")
+    for key in ("fx", "fy", "cx", "cy"):
+        if key in d and "fx" not in forms:
+            raise CaptureError(path, f"gives {key} beside {forms[0]}; keep one form of the intrinsics")
     for key, n in (("width", width), ("height", height)):
         if key in d and d[key] != n:
             raise CaptureError(path, f"{key} is {d[key]!r} but the colour image's is {n}: intrinsics for another "
                                      "resolution (scale fx, fy, cx, cy, or use the matching image)")
-    return K
+    if "coeffs" in d:
+        c = d["coeffs"]
+        if not (isinstance(c, list) and all(_number(v) for v in c)):
+            raise CaptureError(path, f"coeffs must be a list of numbers (RealSense distortion), got {c!r}")
+        if any(v != 0 for v in c):
+            raise CaptureError(path, f"coeffs {c} are not all zero: this project does not undistort; undistort "
+                                     "the colour and depth images first (RealSense: align to colour, whose "
+                                     "stream is rectified) and write coeffs as zeros")
+    scale = _depth_scale_value(path, "depth_scale", d["depth_scale"]) if "depth_scale" in d else None
+    mats = {}
+    for key in ("table_from_cam", "base_from_cam"):
+        v = d.get(key)
+        if v is None:
+            continue
+        try:
+            T = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise CaptureError(path, f"{key} must be a 4x4 matrix of numbers, got {v!r}") from None
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise CaptureError(path, f"{key} must be a finite 4x4 matrix (metres), got shape {T.shape}")
+        mats[key] = T
+    return Intrinsics(K, scale, mats.get("table_from_cam"), mats.get("base_from_cam"))
+
+
+def read_intrinsics_file(path: str | Path, width: int, height: int) -> np.ndarray:
+    """K (3, 3, pixels) of ``read_intrinsics``: the same checks (unknown keys refused)."""
+    return read_intrinsics(path, width, height).K
 
 
 def read_generic(rgb_path: str | Path, depth_path: str | Path, intrinsics_path: str | Path,
                  depth_scale: float | None = None) -> Scene:
     """A Scene from one colour image, one depth file registered to it (``read_depth_file``) and an
-    intrinsics file (``read_intrinsics_file``). Depth: (H, W) float32 z-depth in metres in the
-    OpenCV camera frame of the colour camera; ``camera.depth_scale`` is the integer file's scale,
-    or 1000 (mm, the precision our uint16 ``depth.png`` keeps) for float depth;
-    ``table_from_cam`` None (estimated later); no instance mask."""
-    rgb_path, depth_path = Path(rgb_path), Path(depth_path)
+    intrinsics file (``read_intrinsics``). Depth: (H, W) float32 z-depth in metres in the
+    OpenCV camera frame of the colour camera. The depth unit is ``depth_scale`` (the
+    ``--depth-scale``), else the intrinsics file's ``depth_scale``, else the file kind's default;
+    both given and different is refused. ``camera.depth_scale`` is an integer file's own scale
+    (its values, up to 65535, are stored unchanged), or 1000 (mm, the precision our uint16
+    ``depth.png`` keeps) for float depth and wider integers; ``table_from_cam`` the intrinsics
+    file's (our ``camera.json``) or None (estimated later); no instance mask."""
+    rgb_path, depth_path, intrinsics_path = Path(rgb_path), Path(depth_path), Path(intrinsics_path)
     rgb = read_rgb(rgb_path)
     H, W = rgb.shape[:2]
-    K = read_intrinsics_file(intrinsics_path, W, H)
+    intr = read_intrinsics(intrinsics_path, W, H)
+    if depth_scale is not None:
+        depth_scale = _depth_scale_value(depth_path, "--depth-scale", depth_scale)
+        if intr.depth_scale is not None and intr.depth_scale != depth_scale:
+            raise CaptureError(intrinsics_path, f"depth_scale is {intr.depth_scale:g} but --depth-scale is "
+                                                f"{depth_scale:g}; give one (or the same in both)")
+    elif intr.depth_scale is not None:
+        depth_scale = intr.depth_scale
     depth, scale, is_float = read_depth_file(depth_path, depth_scale, (W, H))
-    # stored as uint16 depth.png: the file's own scale where it fits, else millimetres
-    fits = not is_float and float(depth.max()) * scale <= 65535
-    cam = _make_camera(Path(intrinsics_path), K=K, width=W, height=H, depth_scale=scale if fits else 1000.0)
+    # stored as uint16 depth.png: an integer file's own values where they fit (bit for bit), else mm
+    fits = not is_float and float(np.rint(float(depth.max()) * scale)) <= 65535
+    cam = _make_camera(intrinsics_path, K=intr.K, width=W, height=H, depth_scale=scale if fits else 1000.0,
+                       table_from_cam=intr.table_from_cam, base_from_cam=intr.base_from_cam)
     check_depth_units(depth_path, depth, scale)
     return Scene(rgb=rgb, depth=depth, camera=cam, name=rgb_path.stem)
 
@@ -564,49 +831,70 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
     atomically (a hidden temporary sibling renamed into place). Returns the Scene written.
 
     ``kind``: ``ours`` (``src`` a capture folder: read and checked, then copied file for file,
-    meshes and labels included), ``graspnet`` (``src`` a scene folder; opts ``camera``,
-    ``ann_id``), ``azure-kinect`` (``src`` the recorder folder; opt ``frame``), ``generic``
-    (``src`` the colour image; opts ``depth``, ``intrinsics``, ``depth_scale``). Depth in every
-    kind must be plausible in metres (``check_depth_units``). Every bad input is a
-    ``CaptureError`` naming the file.
+    meshes and labels included), ``graspnet`` (``src`` a GraspNet-1Billion scene folder, opts
+    ``camera``, ``ann_id``; or graspnet-baseline's example folder, ``read_graspnet_example``,
+    which takes neither), ``azure-kinect`` (``src`` the recorder folder; opt ``frame``),
+    ``generic`` (``src`` the colour image; opts ``depth``, ``intrinsics``, ``depth_scale``).
+    Every kind takes opts ``mask`` (an object mask file, ``read_instance_mask``: becomes
+    ``mask.png``) and ``workspace_mask`` (a workspace mask image: becomes ``workspace_mask.png``);
+    each replaces the source's own and must be of the colour image's size. Depth in every kind
+    must be plausible in metres (``check_depth_units``). Every bad input is a ``CaptureError``
+    naming the file; a write that fails (full disk, read-only folder) an ``OutputError`` naming
+    ``out``.
     """
     import shutil
     import uuid
 
+    from goalgrasp_data.outputs import check_out, writing
     from goalgrasp_data.scene.capture_io import read_capture, replace_folder, write_capture
 
     if kind not in IMPORT_KINDS:
         raise ValueError(f"unknown capture layout {kind!r}; use one of {', '.join(IMPORT_KINDS)}")
     src, out = Path(src), Path(out)
-    from goalgrasp_data.outputs import check_out
+    mask, workspace_mask = opts.get("mask"), opts.get("workspace_mask")
 
     # an existing out is replaced only when it is an unchanged import or with --overwrite, never
     # one that is, holds or lies in an input (README "Conventions", goalgrasp_data/outputs.py)
-    check_out(out, command="import", inputs=[src, opts.get("depth"), opts.get("intrinsics")],
+    check_out(out, command="import", inputs=[src, opts.get("depth"), opts.get("intrinsics"), mask, workspace_mask],
               walks=[src] if kind == "ours" else [], overwrite=overwrite)
     if kind == "ours":
-        scene = read_capture(src)
+        files, dirs = _capture_tree(src)              # refuses links out of the capture first
+        scene = _given_masks(read_capture(src), mask, workspace_mask)
         check_depth_units(src / "depth.png", scene.depth, scene.camera.depth_scale)
         if out.resolve() == src.resolve() or src.resolve() in out.resolve().parents:
             raise CaptureError(out, f"is inside the capture {src} being imported; choose another --out")
-        files, dirs = _capture_tree(src)              # refuses links out of the capture first
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
-        try:
-            tmp.mkdir()
-            for rel in dirs:
-                (tmp / rel).mkdir()
-            for rel, real in files:
-                shutil.copyfile(real, tmp / rel)
-            copied = read_capture(tmp)                 # the copy reads back as the original did
-            if not (np.array_equal(copied.depth, scene.depth) and np.array_equal(copied.rgb, scene.rgb)):
-                raise CaptureError(tmp, "the copy does not read back as the original; disk problem?")
-            replace_folder(tmp, out, "import")
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        with writing(out):
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
+            try:
+                tmp.mkdir()
+                for rel in dirs:
+                    (tmp / rel).mkdir()
+                for rel, real in files:
+                    shutil.copyfile(real, tmp / rel)
+                _write_given_masks(tmp, scene, mask, workspace_mask)
+                copied = read_capture(tmp)                 # the copy reads back as the original did
+                same = np.array_equal(copied.depth, scene.depth) and np.array_equal(copied.rgb, scene.rgb)
+                if mask is not None:
+                    same &= np.array_equal(copied.instance_mask, scene.instance_mask)
+                if workspace_mask is not None:
+                    same &= copied.workspace is not None and np.array_equal(copied.workspace.mask, scene.workspace.mask)
+                if not same:
+                    raise CaptureError(tmp, "the copy does not read back as the original; disk problem?")
+                replace_folder(tmp, out, "import")
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
         return scene
-    if kind == "graspnet":
+    if kind == "graspnet" and is_graspnet_example(src):
+        given = [f"--{n}" for n, k in (("camera", "camera"), ("view", "ann_id")) if opts.get(k) is not None]
+        if given:
+            raise CaptureError(src, f"is graspnet-baseline's example layout (color.png, depth.png, meta.mat: one "
+                                    f"view of one camera); {' and '.join(given)} select a view of a GraspNet-1Billion "
+                                    "scene folder: drop them")
+        scene = read_graspnet_example(src)
+        check_depth_units(src / "depth.png", scene.depth, scene.camera.depth_scale)
+    elif kind == "graspnet":
         scene = read_graspnet_view(src, opts.get("camera") or "kinect", opts.get("ann_id") or 0)
         stem = f"{int(opts.get('ann_id') or 0):04d}"
         check_depth_units(src / (opts.get("camera") or "kinect") / "depth" / f"{stem}.png", scene.depth,
@@ -625,7 +913,33 @@ def import_capture(kind: str, src: str | Path, out: str | Path, overwrite: bool 
             raise CaptureError(src, "a generic import needs the depth file and the intrinsics file "
                                     "(--depth, --intrinsics)")
         scene = read_generic(src, opts["depth"], opts["intrinsics"], opts.get("depth_scale"))
-    if out.exists() and not any(out.iterdir()):
-        out.rmdir()
-    write_capture(scene, out, overwrite=True, command="import")      # out passed check_out above
+    scene = _given_masks(scene, mask, workspace_mask)
+    with writing(out):
+        if out.exists() and not out.is_symlink() and not any(out.iterdir()):
+            out.rmdir()
+        write_capture(scene, out, overwrite=True, command="import")      # out passed check_out above
     return scene
+
+
+def _write_given_masks(folder: Path, scene: Scene, mask, workspace_mask) -> None:
+    """Write the masks given to an import of our own layout into its copy ``folder``: ``mask.png``
+    (uint16 ids) and ``workspace_mask.png`` (0/255); a copied ``workspace.json`` that names
+    another mask file is pointed at ``workspace_mask.png`` (its box kept)."""
+    import json
+
+    import cv2
+
+    from goalgrasp_data.safe_read import write_image
+    from goalgrasp_data.scene.workspace import WORKSPACE_JSON, WORKSPACE_MASK
+
+    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    if mask is not None:
+        write_image(folder / "mask.png", scene.instance_mask.astype(np.uint16), png)
+    if workspace_mask is not None:
+        write_image(folder / WORKSPACE_MASK, scene.workspace.mask.astype(np.uint8) * 255, png)
+        js = folder / WORKSPACE_JSON
+        if js.is_file():
+            d = json.loads(js.read_text())        # read_capture(src) validated it
+            if d.get("mask") not in (None, WORKSPACE_MASK):
+                d["mask"] = WORKSPACE_MASK
+                js.write_text(json.dumps(d, indent=1))
