@@ -259,8 +259,10 @@ def test_convert_model_gives_the_same_network(tmp_path, monkeypatch):
     res = CliRunner().invoke(main, ["rcv", "convert-model", str(src), "--out", str(tmp_path / "new"),
                                     "--i-trust-this-model"])
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["classify.npz", "front.npz", "manifest.json",
-                                                                    "side.npz", "top.npz"]
+    from goalgrasp_data.outputs import MARKER    # the output marker (README "Conventions")
+
+    assert sorted(p.name for p in (tmp_path / "new").iterdir() if p.name != MARKER) == [
+        "classify.npz", "front.npz", "manifest.json", "side.npz", "top.npz"]
     model = RCVModel(tmp_path / "new")
     rng = np.random.default_rng(3)
     for v in VIEWS:

@@ -80,7 +80,9 @@ def test_label_set_and_one_epoch_training(tmp_path):
     assert m["views"] == ["front", "top", "side", "classify"] and m["classes"] == man["classes"]
     assert m["imgsz"]["classify"] == 96 and "metrics/accuracy_top1" in m["metrics"]["classify"]
     assert m["weights_format"] == "npz-state-dict.v1"
-    assert sorted(p.name for p in (tmp_path / "model").iterdir()) == sorted(
+    from goalgrasp_data.outputs import MARKER    # the output marker (README "Conventions")
+
+    assert sorted(p.name for p in (tmp_path / "model").iterdir() if p.name != MARKER) == sorted(
         [f"{v}.npz" for v in m["views"]] + ["manifest.json"])      # tensors only: no pickled .pt, no run folder
     for v in m["views"]:
         w = tmp_path / "model" / f"{v}.npz"

@@ -166,7 +166,9 @@ def test_two_captures_train_with_a_relative_out_and_write_only_there(my_scenes, 
     assert any(p.startswith("work/model/") for p in changed)
     assert not any((other / "runs").iterdir()) and sorted(p.name for p in other.iterdir()) == ["runs"]
     assert not list(work.glob(".model.partial-*"))
-    assert sorted(p.name for p in (work / "model").iterdir()) == [
+    from goalgrasp_data.outputs import MARKER    # the output marker (README "Conventions")
+
+    assert sorted(p.name for p in (work / "model").iterdir() if p.name != MARKER) == [
         "classify.npz", "front.npz", "manifest.json", "side.npz", "top.npz"]
     s = json.loads(settings.read_text())
     for k in ("runs_dir", "weights_dir", "datasets_dir"):

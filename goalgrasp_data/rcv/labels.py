@@ -176,11 +176,11 @@ def jittered_crops(rgb: np.ndarray, box2d, rng: np.random.Generator, repeats: in
 def write_crop(root: Path, split: str, category: str, name: str, image: np.ndarray) -> str:
     """One crop of the crop classifier's set (ImageFolder layout ``root/{split}/{class}/NAME.png``);
     returns its path relative to ``root``."""
-    import cv2
+    from goalgrasp_data.safe_read import write_image
 
     d = root / split / category
     d.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(d / f"{name}.png"), image[..., ::-1])
+    write_image(d / f"{name}.png", image[..., ::-1])     # safe_read: any bytes in the name
     return f"{split}/{category}/{name}.png"
 
 
@@ -201,7 +201,8 @@ def finish_crop_set(root: Path, written: list[str]) -> dict:
                 (root / sp / cat).mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(root / src, root / dst)
                 written.append(dst)
-    (root / "crops.txt").write_text("\n".join(sorted(written)) + "\n")
+    # a capture's name may hold any bytes: written back as those bytes (surrogateescape)
+    (root / "crops.txt").write_text("\n".join(sorted(written)) + "\n", errors="surrogateescape")
     return {sp: sum(r.startswith(sp + "/") for r in written) for sp in ("train", "val")}
 
 
@@ -469,7 +470,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     validates on its training images, with a warning. A label whose category is not in
     ``categories`` raises ``ConfigError`` naming the capture, the object and the catalogue.
     Returns the manifest (also ``out/labels.json``), with its ``warnings``."""
-    import cv2
+    from goalgrasp_data.safe_read import write_image
     import yaml
 
     from goalgrasp_data.scene.capture_io import read_capture
@@ -533,7 +534,7 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
             img_dir.mkdir(parents=True, exist_ok=True)
             lab_dir.mkdir(parents=True, exist_ok=True)
             img = ss[0].image
-            cv2.imwrite(str(img_dir / f"{name}.png"), img[..., ::-1])
+            write_image(img_dir / f"{name}.png", img[..., ::-1])     # safe_read: any bytes in the name
             (lab_dir / f"{name}.txt").write_text("\n".join(yolo_line(s, img.shape[1], img.shape[0]) for s in ss) + "\n")
             counts.setdefault(view, {"train": 0, "val": 0})[split] += 1
     if crops:
