@@ -47,6 +47,7 @@ def test_cli_detect_writes_boxes_in_both_frames(tmp_path, catalogue):
     T = np.array(data["table_from_cam"])
     lifted = [o for o in data["objects"] if "box_table" in o]
     assert lifted
+    assert f"kept {len(lifted)} box" in res.output and f"of {len(data['objects'])} detections" in res.output
     for o in lifted:                                   # the camera-frame box is the same box
         c_t, c_c = np.array(o["box_table"]["center"]), np.array(o["box_cam"]["center"])
         np.testing.assert_allclose(T[:3, :3] @ c_c + T[:3, 3], c_t, atol=1e-9)
@@ -720,3 +721,39 @@ def test_a_bar_seen_in_two_parts_behind_an_occluder_is_boxed_once(model, catalog
           Detection("pen", 0.5, np.zeros(4), yaw_box_at(pen2, yaw, z_min=0.0), pen2)]
     merge_split_bars(ds, model, limits, hidden, T, np.vstack([pen, pen2]))
     assert all(d.box_table is not None for d in ds)
+
+
+def test_no_detection_without_points_keeps_a_box(model, catalogue):
+    """A real capture (tests/data/real) made ``rcv detect``, ``grasps`` and ``build-dataset`` fail
+    with ``IndexError`` in ``merge_split_bars``: two bar detections stopped at "no top view
+    detection at level 2" but kept their level-1 box, with 0 points inside it. After each pass no
+    detection without points keeps a box; its stop says why, and the bar passes run on the rest."""
+    from goalgrasp_data.geometry.box3d import yaw_box_at
+    from goalgrasp_data.rcv.detect import Detection, fit_bars, kept_summary, no_box_without_points
+    from tests.test_box_fit import _bar_points
+
+    rng = np.random.default_rng(22)
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=4244, index=0, mix="occluded")
+    T = scene.camera.table_from_cam
+    pen = _bar_points(np.array([0.02, -0.03]), 0.148, 0.0118, np.radians(31.0), rng)
+    box = yaw_box_at(pen, np.radians(31.0), z_min=0.0)
+
+    def dets():
+        return [Detection("pen", 0.6, np.zeros(4), box, np.zeros((0, 3)), levels=2,
+                          stop="no top view detection at level 2"),
+                Detection("pen", 0.5, np.zeros(4), box, np.zeros((0, 3)), levels=2,
+                          stop="no top view detection at level 2"),
+                Detection("pen", 0.4, np.zeros(4), box, pen, levels=2, stop="max_levels"),
+                Detection("mug", 0.3, np.zeros(4), box, None, stop="converged")]
+
+    ds = dets()
+    fit_bars(ds, model, scene, T)                                 # the old code: IndexError here
+    for d in ds[:2] + ds[3:]:
+        assert d.box_table is None and d.points_table is None
+        assert d.stop.startswith("its box holds no depth points after bar fits")
+    assert "(was: no top view detection at level 2)" in ds[0].stop
+    assert ds[2].box_table is not None and len(ds[2].points_table) > 0
+    assert kept_summary(ds) == "kept 1 box of 4 detections (no box: 3 its box holds no depth points after bar fits)"
+    ds = no_box_without_points(dets(), "lifting")
+    assert [d.box_table is not None for d in ds] == [False, False, True, False]
+    assert kept_summary([]) == "kept 0 boxes of 0 detections"

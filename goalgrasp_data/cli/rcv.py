@@ -226,6 +226,10 @@ def rcv_detect_cmd(capture, model_dir, out, overwrite, conf, table_file, workspa
     for o in data["objects"]:
         size = "x".join(f"{x:.3f}" for x in o["box_table"]["size"]) if "box_table" in o else "-"
         echo(f"{o['id']:>3} {o['category']:<15} conf {o['confidence']:.2f} box {size} m  ({o['stop']})")
+    if dets:
+        from goalgrasp_data.rcv.detect import kept_summary
+
+        echo(f"{kept_summary(dets)}; wrote {out}")
 
 
 def _fmt(x):

@@ -611,6 +611,37 @@ def ground_hidden_bottoms(dets: list[Detection], model: RCVModel, scene, table_f
             d.category = voted_class(model, d.votes, d.box_table.size)
 
 
+def no_box_without_points(dets: list[Detection], step: str) -> list[Detection]:
+    """The rule every pass of RCV keeps: a detection whose box holds no depth points (its
+    ``points_table`` None or empty) keeps no box; its ``stop`` says so, after which ``step``, and
+    what it said before. In place; returns ``dets``. Run after each pass, so no later pass (nor a
+    caller: grasps, the dataset) meets a box it cannot measure (two bars of a real capture stopped
+    at "no top view detection at level 2" kept a box of 0 points, and ``merge_split_bars`` failed)."""
+    for d in dets:
+        if d.box_table is not None and (d.points_table is None or len(d.points_table) == 0):
+            d.box_table, d.points_table = None, None
+            d.stop = f"its box holds no depth points after {step}" + (f" (was: {d.stop})" if d.stop else "")
+    return dets
+
+
+def kept_summary(dets: list[Detection]) -> str:
+    """One line: how many detections kept a box, and why the others did not (their ``stop``
+    reasons counted, each reason with its numbers written N and what it says in parentheses or
+    after a colon left out, so "duplicate of detection 3 (...)" and "... of detection 7 (...)"
+    count as one reason)."""
+    import re
+    from collections import Counter
+
+    def reason(stop: str) -> str:
+        r = re.split(r"\s*[(:]", stop or "no reason", maxsplit=1)[0]
+        return re.sub(r"(?<![\w.])-?\d+(\.\d+)?\b", "N", r).strip()
+
+    kept = sum(d.box_table is not None for d in dets)
+    why = Counter(reason(d.stop) for d in dets if d.box_table is None)
+    rest = "; ".join(f"{n} {r}" for r, n in why.most_common())
+    return f"kept {kept} box{'es' if kept != 1 else ''} of {len(dets)} detections" + (f" (no box: {rest})" if rest else "")
+
+
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
                  refine: bool = True, use_size_prior: bool = True, proposals: bool = True,
@@ -636,17 +667,19 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         for d in extra:
             d.source = "points"
         dets += extra
-    dets = suppress_duplicates(dets)
+    dets = no_box_without_points(suppress_duplicates(dets), "duplicates")
     if complete:
         ground_hidden_bottoms(dets, model, scene, table_from_cam)
         for d in dets:
             if d.box_table is not None:
                 d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
+        no_box_without_points(dets, "completion")
     if fit_round:
         fit_round_bodies(dets, model, scene, table_from_cam)
+        no_box_without_points(dets, "round and bar fits")
     if proposals:
         drop_unsized_proposals(dets, model)
-    return suppress_explained(dets)
+    return no_box_without_points(suppress_explained(dets), "explained points")
 
 
 def round_kind(category) -> str | None:
@@ -764,6 +797,7 @@ def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=
                 continue
             d.category = best
         _take_bar(d, fit, scene_pts, model, scene, table_from_cam)
+    no_box_without_points(dets, "bar fits")
     if scene is not None and merge:
         merge_split_bars(dets, model, limits, scene, table_from_cam, scene_pts)
 
@@ -1008,12 +1042,13 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     lifted = _lift_front_boxes(scene, model, table_from_cam, boxes[idx], cls[idx], confs[idx], fvotes[idx],
                                max_levels, iou_stop, timings, refine, use_size_prior,
                                None if probs is None else probs[idx])
-    lifted = suppress_duplicates(lifted)
+    lifted = no_box_without_points(suppress_duplicates(lifted), "duplicates")
     if complete:
         ground_hidden_bottoms(lifted, model, scene, table_from_cam)
         for d in lifted:
             if d.box_table is not None:
                 d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
+        no_box_without_points(lifted, "completion")
     for i, d in zip(idx, lifted, strict=True):
         dets[int(i)] = d
     held = [d.box_table for d in lifted if d.box_table is not None]
@@ -1044,7 +1079,7 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     if fit_round:                                 # as mode 1: after completion, on every lifted box
         fit_round_bodies(dets, model, scene, table_from_cam)
     drop_unsized_proposals(dets, model)
-    return dets, [b for b in nb if b is not None]
+    return no_box_without_points(dets, "round and bar fits"), [b for b in nb if b is not None]
 
 
 #: second pass (measured on three held-out sets, shipped model; docs/decisions.md): half-hidden
@@ -1265,7 +1300,7 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
     for d in dets:                                    # a failed later level keeps the last good box
         if d.box_table is None and not d.stop:
             d.stop = "not lifted"
-    return dets
+    return no_box_without_points(dets, "lifting")
 
 
 #: 3D boxes overlapping a more confident detection by more than this IoU are the same object
