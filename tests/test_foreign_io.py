@@ -359,3 +359,163 @@ def test_graspnet_bad_poses(tmp_path):
     _raises(cam / "cam0_wrt_table.npy", read_graspnet_view, scene, ann_id=0, match="not a rigid transform")
     (cam / "cam0_wrt_table.npy").write_bytes(b"junk")
     _raises(cam / "cam0_wrt_table.npy", read_graspnet_view, scene, ann_id=0, match=".npy")
+
+
+# ------------------------------------------------------------------------------------------------
+# graspnet-baseline's example folder (doc/example_data: color.png, depth.png, meta.mat,
+# workspace_mask.png), built here from our own data: its files are under a non-commercial
+# licence that forbids redistribution, so none of them is in the repository.
+
+def _workspace_mask() -> np.ndarray:
+    m = np.zeros((H, W), bool)
+    m[8:40, 6:58] = True
+    return m
+
+
+def make_graspnet_example(root: Path, factor: float = 1000.0, mask: bool = True, compress: bool = False) -> Path:
+    """The four files as graspnet-baseline ships them: 8-bit RGB color.png, uint16 depth.png in
+    1/factor_depth m, meta.mat with the same four variables and classes (poses single (3, 4, n),
+    cls_indexes int64 (1, n), intrinsic_matrix double 3x3, factor_depth double 1x1) and a 1-bit
+    workspace_mask.png."""
+    from PIL import Image
+
+    folder = root / "example_data"
+    _write_rgb(folder / "color.png", _rgb(2))
+    _write_png(folder / "depth.png", _table_depth_mm(TABLE_FROM_CAM0, factor))
+    scipy.io.savemat(folder / "meta.mat", {
+        "poses": np.tile(np.eye(4)[:3, :, None], (1, 1, 3)).astype(np.float32),
+        "cls_indexes": np.array([[1, 3, 6]], np.int64), "intrinsic_matrix": K_TRUE,
+        "factor_depth": np.array([[factor]])}, do_compression=compress)
+    if mask:
+        Image.fromarray(_workspace_mask()).convert("1").save(folder / "workspace_mask.png")
+    return folder
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_graspnet_example_reads_its_four_files(tmp_path, compress):
+    from goalgrasp_data.scene.foreign_io import is_graspnet_example, read_graspnet_example
+
+    folder = make_graspnet_example(tmp_path, compress=compress)
+    assert is_graspnet_example(folder) and not is_graspnet_example(make_graspnet(tmp_path))
+    s = read_graspnet_example(folder)
+    np.testing.assert_array_equal(s.camera.K, K_TRUE)
+    assert s.camera.depth_scale == 1000.0 and s.camera.table_from_cam is None and s.instance_mask is None
+    np.testing.assert_allclose(s.depth, _table_depth_mm(TABLE_FROM_CAM0, 1000.0) / 1000.0, atol=1e-6)
+    np.testing.assert_array_equal(s.rgb, _rgb(2))
+    np.testing.assert_array_equal(s.workspace.mask, _workspace_mask())        # the 1-bit PNG, nonzero = inside
+    assert s.name == "example_data"
+
+
+def test_graspnet_example_factor_depth_no_mask_and_missing_files(tmp_path):
+    from goalgrasp_data.scene.foreign_io import read_graspnet_example
+
+    folder = make_graspnet_example(tmp_path, factor=10000.0, mask=False)
+    s = read_graspnet_example(folder)
+    assert s.camera.depth_scale == 10000.0 and s.workspace is None
+    np.testing.assert_allclose(s.depth, _table_depth_mm(TABLE_FROM_CAM0, 10000.0) / 10000.0, atol=1e-6)
+    (folder / "meta.mat").unlink()
+    e = _raises(folder / "meta.mat", read_graspnet_example, folder, match="is missing")
+    assert "color.png, depth.png" in str(e) and "files: color.png, depth.png" in str(e)   # what it has
+
+
+def test_graspnet_example_mask_of_another_size(tmp_path):
+    from goalgrasp_data.scene.foreign_io import read_graspnet_example
+
+    folder = make_graspnet_example(tmp_path)
+    _write_png(folder / "workspace_mask.png", np.full((H, W - 4), 255, np.uint8))
+    _raises(folder / "workspace_mask.png", read_graspnet_example, folder, match=f"{W - 4}x{H}")
+
+
+def test_meta_variables_are_read_by_their_headers_only(tmp_path):
+    """Only intrinsic_matrix and factor_depth are decoded; a struct or cell in their place (which
+    could wrap anything) is refused by its header, and a large variable we do not read (poses of
+    3000x3000 doubles, 72 MB inflated) is never inflated."""
+    import tracemalloc
+
+    from goalgrasp_data.scene.foreign_io import _read_graspnet_meta
+
+    meta = tmp_path / "meta.mat"
+    for bad, what in (({"a": np.zeros((300, 300))}, "struct"), (np.array(["a", "bb"], dtype=object), "cell"),
+                      (np.array(["abc"]), "char"), (K_TRUE * 1j, "complex")):
+        scipy.io.savemat(meta, {"intrinsic_matrix": bad, "factor_depth": np.array([[1000.0]])}, do_compression=True)
+        _raises(meta, _read_graspnet_meta, meta, match=what)
+    scipy.io.savemat(meta, {"poses": np.zeros((3000, 3000)), "intrinsic_matrix": K_TRUE,
+                            "factor_depth": np.array([[1000.0]])}, do_compression=True)
+    assert meta.stat().st_size < 200_000
+    tracemalloc.start()
+    K, f = _read_graspnet_meta(meta)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    np.testing.assert_array_equal(K, K_TRUE)
+    assert f == 1000.0 and peak < 8 << 20, peak
+    # a damaged compressed stream, a file cut inside a variable, a v7.3 header
+    raw = meta.read_bytes()
+    meta.write_bytes(raw[:-40])
+    _raises(meta, _read_graspnet_meta, meta, match=".mat")
+    meta.write_bytes(raw[:124] + b"\x00\x02IM" + raw[128:])
+    _raises(meta, _read_graspnet_meta, meta, match="v7.3")
+
+
+# ------------------------------------------------------------------------------------------------
+# object masks and intrinsics files given beside any layout
+
+def test_read_instance_mask_kinds_and_refusals(tmp_path):
+    from goalgrasp_data.scene.foreign_io import read_instance_mask
+
+    ids = _label().astype(np.uint16) * 300                      # ids above 255 need uint16
+    _write_png(tmp_path / "ids.png", ids)
+    np.testing.assert_array_equal(read_instance_mask(tmp_path / "ids.png", (W, H)), ids)
+    np.save(tmp_path / "ids.npy", ids.astype(np.int64))
+    np.testing.assert_array_equal(read_instance_mask(tmp_path / "ids.npy", (W, H)), ids)
+    np.save(tmp_path / "one.npy", ids > 0)
+    np.testing.assert_array_equal(read_instance_mask(tmp_path / "one.npy", (W, H)), (ids > 0).astype(np.int32))
+    cases = {"colour.png": (np.dstack([ids.astype(np.uint8)] * 3), "colour image"),
+             "small.png": (ids[:, :-2], f"{W - 2}x{H}"), "zero.png": (ids * 0, "zero everywhere"),
+             "float.npy": (ids.astype(np.float32), "integer"), "neg.npy": (ids.astype(np.int32) - 1, "0..65535"),
+             "big.npy": (ids.astype(np.int32) * 300, "0..65535")}
+    for name, (arr, match) in cases.items():
+        p = tmp_path / name
+        np.save(p, arr) if name.endswith(".npy") else _write_png(p, arr)
+        _raises(p, read_instance_mask, p, (W, H), match=match)
+    _write_png(tmp_path / "ids.jpg", ids.astype(np.uint8))
+    _raises(tmp_path / "ids.jpg", read_instance_mask, tmp_path / "ids.jpg", (W, H), match="JPEG")
+    _raises(tmp_path / "nope.png", read_instance_mask, tmp_path / "nope.png", (W, H), match="missing")
+
+
+@pytest.mark.parametrize("extra, match", [
+    ({"depthScale": 10000}, "'depthScale'"), ({"factor_depth": 10000}, "\"depth_scale\": 10000"),
+    ({"depth_unit": 0.0001}, "\"depth_scale\": 10000"), ({"scale": 1000}, "depth_scale"),
+    ({"distortion": [0.1, 0, 0, 0, 0]}, "undistort"), ({"coeffs": [0.1, 0, 0, 0, 0]}, "undistort"),
+    ({"camera_name": "front"}, "unknown key 'camera_name'"), ({"depth_scale": 0.001}, "\"depth_scale\": 1000"),
+    ({"depth_scale": "mm"}, "positive number"), ({"fx": 50.0}, "keep one form"),
+])
+def test_intrinsics_keys_not_read_are_refused(tmp_path, extra, match):
+    from goalgrasp_data.scene.foreign_io import INTRINSICS_KEYS, read_intrinsics
+
+    p = tmp_path / "k.json"
+    p.write_text(json.dumps({"K": K_TRUE.tolist(), **extra}))
+    e = _raises(p, read_intrinsics, p, W, H, match=match)
+    key = next(iter(extra))
+    if key not in INTRINSICS_KEYS:
+        assert "Accepted keys: K, intrinsic_matrix" in str(e) or "holds only: K, intrinsic_matrix" in str(e)
+
+
+def test_intrinsics_accepted_forms(tmp_path):
+    from goalgrasp_data.scene.foreign_io import read_intrinsics
+
+    p = tmp_path / "k.json"
+    # RealSense's names (pyrealsense2 intrinsics dumped as JSON), no distortion
+    p.write_text(json.dumps({"width": W, "height": H, "fx": FX, "fy": FY, "ppx": CX, "ppy": CY,
+                             "model": "distortion.inverse_brown_conrady", "coeffs": [0, 0, 0, 0, 0]}))
+    i = read_intrinsics(p, W, H)
+    np.testing.assert_array_equal(i.K, K_TRUE)
+    assert i.depth_scale is None
+    p.write_text(json.dumps({**_azure_intrinsic_json(), "depth_scale": 10000}))        # Open3D + our key
+    i = read_intrinsics(p, W, H)
+    np.testing.assert_allclose(i.K, K_TRUE)
+    assert i.depth_scale == 10000.0
+    T = np.eye(4)
+    T[2, 3] = 0.7
+    p.write_text(json.dumps({"schema_version": "1.0.0", "width": W, "height": H, "K": K_TRUE.tolist(),
+                             "depth_scale": 1000, "table_from_cam": T.tolist(), "device": "x"}))   # our camera.json
+    np.testing.assert_array_equal(read_intrinsics(p, W, H).table_from_cam, T)

@@ -14,7 +14,8 @@ import pytest
 
 from goalgrasp_data.scene.capture_io import read_capture, write_capture
 from tests.test_foreign_io import (CAM0_FROM_CAM1, H, K_TRUE, TABLE_FROM_CAM0, W, _label, _plane_mm, _rgb,
-                                   _write_rgb, make_azure, make_graspnet)
+                                   _table_depth_mm, _workspace_mask, _write_png, _write_rgb, make_azure, make_graspnet,
+                                   make_graspnet_example)
 
 BIN = Path(sys.executable).parent
 
@@ -198,3 +199,193 @@ def test_generic_bad_inputs_name_the_file(tmp_path):
     assert r.returncode == 2 and "--view is not read with --from generic" in r.stderr
     r = gg(rgb, "--from", "generic", "--out", tmp_path / "x")
     assert r.returncode == 2 and "--depth" in r.stderr
+
+
+def cli(*args):
+    """The real command in this process (click's runner): exit code, stdout, stderr."""
+    from click.testing import CliRunner
+
+    from goalgrasp_data.cli import main
+
+    r = CliRunner().invoke(main, ["import", *map(str, args)])
+    assert r.exception is None or isinstance(r.exception, SystemExit), r.exc_info
+    return r.exit_code, r.stdout, r.stderr
+
+
+def cli_bad(path, *args, match: str = ""):
+    code, out, err = cli(*args)
+    assert code == 2, (code, out, err)
+    assert str(path) in err and match in err, err
+    assert "Traceback" not in err
+    return err
+
+
+# ------------------------------------------------------------------------------------------------
+# graspnet-baseline's example folder (four files; built from our data: see make_graspnet_example)
+
+def test_graspnet_baseline_example_folder(tmp_path):
+    folder = make_graspnet_example(tmp_path)
+    s = ok(folder, "--from", "graspnet", "--out", tmp_path / "ex")
+    assert s["width"] == W and s["depth_scale"] == 1000.0 and not s["instance_mask"]
+    assert s["workspace_mask"] == str(folder / "workspace_mask.png")
+    cap = read_capture(tmp_path / "ex")
+    np.testing.assert_allclose(cap.camera.K, K_TRUE)
+    np.testing.assert_allclose(cap.depth, _table_depth_mm(TABLE_FROM_CAM0, 1000.0) / 1000.0, atol=1e-6)
+    np.testing.assert_array_equal(cap.workspace.mask, _workspace_mask())       # the capture's own workspace now
+    assert (tmp_path / "ex" / "workspace_mask.png").is_file()
+    # it is one view: the view options of a GraspNet-1Billion scene are refused, not ignored
+    cli_bad(folder, folder, "--from", "graspnet", "--view", 3, "--out", tmp_path / "v3", match="drop them")
+    (folder / "meta.mat").unlink()
+    err = cli_bad(folder / "meta.mat", folder, "--from", "graspnet", "--out", tmp_path / "nometa", match="is missing")
+    assert "files: color.png, depth.png, workspace_mask.png" in err
+    # a folder of neither layout says what it holds and which layouts --from graspnet reads
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("x")
+    err = cli_bad(other / "kinect", other, "--from", "graspnet", "--out", tmp_path / "o", match="files: notes.txt")
+    assert "example folder (color.png, depth.png, meta.mat" in err
+    assert not any((tmp_path / n).exists() for n in ("v3", "nometa", "o"))
+
+
+# ------------------------------------------------------------------------------------------------
+# --mask and --workspace-mask, on every --from
+
+def _ids() -> np.ndarray:
+    m = np.zeros((H, W), np.uint16)
+    m[10:30, 5:25] = 2
+    m[12:44, 30:60] = 7
+    return m
+
+
+def test_masks_given_on_every_kind(tmp_path, catalogue):
+    from goalgrasp_data.synth.compose import SynthConfig, make_scene
+
+    _write_png(tmp_path / "ids.png", _ids())
+    np.save(tmp_path / "ids.npy", _ids().astype(np.int32))
+    ws = np.zeros((H, W), np.uint8)
+    ws[4:44, 4:60] = 255
+    _write_png(tmp_path / "ws.png", ws)
+    rgb, dp, kp = _generic(tmp_path, _plane_mm(0), ".png")
+    srcs = {"generic": (rgb, "--depth", dp, "--intrinsics", kp), "azure-kinect": (make_azure(tmp_path, 1),),
+            "graspnet": (make_graspnet(tmp_path, n_views=1),), "graspnet-example": (make_graspnet_example(tmp_path),)}
+    for kind, src in srcs.items():
+        for mask in ("ids.png", "ids.npy"):
+            out = tmp_path / f"{kind}-{mask}"
+            code, stdout, err = cli(*src, "--from", kind.removesuffix("-example"), "--mask", tmp_path / mask,
+                                    "--workspace-mask", tmp_path / "ws.png", "--out", out, "--json")
+            assert code == 0, err
+            assert json.loads(stdout)["workspace_mask"] == str(tmp_path / "ws.png")
+            cap = read_capture(out)
+            np.testing.assert_array_equal(cap.instance_mask, _ids())       # replaces GraspNet's label image
+            np.testing.assert_array_equal(cap.workspace.mask, ws > 0)      # replaces the example's own mask
+    # ours: the copy gets them; a workspace.json that named another mask now names this one, box kept
+    scene, meshes = make_scene(catalogue, SynthConfig(), seed=8, index=0, mix="multi")
+    src = tmp_path / "ours"
+    write_capture(scene, src, meshes=meshes)
+    assert len(np.unique(scene.instance_mask)) > 2
+    size = (scene.camera.width, scene.camera.height)
+    big_ws = np.zeros(size[::-1], np.uint8)
+    big_ws[50:-50, 60:-60] = 255
+    _write_png(tmp_path / "big_ws.png", big_ws)
+    _write_png(src / "old_mask.png", np.full(size[::-1], 255, np.uint8))
+    (src / "workspace.json").write_text(json.dumps({"schema_version": "1.0.0", "mask": "old_mask.png",
+                                                    "box_table": {"min": [-0.3, -0.3, None], "max": [0.3, 0.3, None]}}))
+    ids = np.asarray(scene.instance_mask, np.uint16)
+    ids[ids == ids.max()] = 0                                              # a mask of our own: one object less
+    _write_png(tmp_path / "big_ids.png", ids)
+    code, _, err = cli(src, "--from", "ours", "--mask", tmp_path / "big_ids.png", "--workspace-mask",
+                       tmp_path / "big_ws.png", "--out", tmp_path / "ours-copy")
+    assert code == 0, err
+    cap = read_capture(tmp_path / "ours-copy")
+    np.testing.assert_array_equal(cap.instance_mask, ids)
+    np.testing.assert_array_equal(cap.workspace.mask, big_ws > 0)
+    assert cap.workspace.has_box and json.loads((tmp_path / "ours-copy" / "workspace.json").read_text())["mask"] \
+        == "workspace_mask.png"
+    assert (src / "old_mask.png").read_bytes() == (tmp_path / "ours-copy" / "old_mask.png").read_bytes()
+    # an id the capture's gt.json has no object for is refused
+    ids[0, 0] = 999
+    _write_png(tmp_path / "big_ids.png", ids)
+    cli_bad(tmp_path / "big_ids.png", src, "--from", "ours", "--mask", tmp_path / "big_ids.png",
+            "--out", tmp_path / "ours-bad", match="999")
+    assert not (tmp_path / "ours-bad").exists()
+
+
+def test_bad_masks_name_the_file_and_write_nothing(tmp_path):
+    rgb, dp, kp = _generic(tmp_path, _plane_mm(0), ".png")
+    base = (rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "cap")
+    _write_png(tmp_path / "small.png", _ids()[:, :-8])
+    _write_png(tmp_path / "colour.png", np.dstack([_ids().astype(np.uint8)] * 3))
+    _write_png(tmp_path / "zero.png", np.zeros((H, W), np.uint8))
+    _write_png(tmp_path / "ws_small.png", np.full((H - 2, W), 255, np.uint8))
+    cli_bad(tmp_path / "small.png", *base, "--mask", tmp_path / "small.png", match=f"is {W - 8}x{H} but the colour")
+    cli_bad(tmp_path / "colour.png", *base, "--mask", tmp_path / "colour.png", match="colour image")
+    cli_bad(tmp_path / "zero.png", *base, "--mask", tmp_path / "zero.png", match="zero everywhere")
+    cli_bad(tmp_path / "nope.png", *base, "--mask", tmp_path / "nope.png", match="missing")
+    cli_bad(tmp_path / "ws_small.png", *base, "--workspace-mask", tmp_path / "ws_small.png", match=f"{W}x{H - 2}")
+    cli_bad(tmp_path / "zero.png", *base, "--workspace-mask", tmp_path / "zero.png", match="zero everywhere")
+    assert not (tmp_path / "cap").exists() and not list(tmp_path.glob(".cap*"))
+    # a mask is an input: --out over it is refused, --overwrite or not
+    cli_bad(tmp_path / "in", *base[:-2], "--mask", tmp_path / "in" / "m.png", "--out", tmp_path / "in", "--overwrite",
+            match="holds the input")
+
+
+# ------------------------------------------------------------------------------------------------
+# depth units: the intrinsics file's depth_scale, --depth-scale, uint16 kept as it is
+
+def _depth_in(scale: float, saturated: bool = True) -> np.ndarray:
+    """uint16 depth of a plane 0.60-0.69 m in 1/scale m, every unit used (not multiples of 10),
+    one pixel at 65535 (a sensor's 'too far' value)."""
+    m = 0.60 + 0.002 * np.arange(H)[:, None] + 0.0001 * (np.arange(W)[None] % 7)
+    d = np.rint(np.broadcast_to(m, (H, W)) * scale).astype(np.uint16)
+    if saturated:
+        d[0, 0] = 65535
+    return d
+
+
+@pytest.mark.parametrize("scale", [10000.0, 5000.0, 4000.0, 1000.0, 999.5])
+def test_uint16_depth_in_any_scale_is_kept_as_it_is(tmp_path, scale):
+    raw = _depth_in(scale)
+    rgb, dp, kp = _generic(tmp_path, raw, ".png")
+    code, out, err = cli(rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--depth-scale", scale,
+                         "--out", tmp_path / "cap", "--json")
+    assert code == 0, err
+    assert json.loads(out)["depth_scale"] == scale
+    stored = cv2.imread(str(tmp_path / "cap" / "depth.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(stored, raw)                          # bit for bit, 65535 included
+    np.testing.assert_allclose(read_capture(tmp_path / "cap").depth, raw / scale, rtol=1e-6)
+
+
+def test_intrinsics_depth_scale_is_honoured_and_conflicts_refused(tmp_path):
+    raw = _depth_in(10000.0)
+    rgb, dp, kp = _generic(tmp_path, raw, ".png", kfmt={"K": K_TRUE.tolist(), "depth_scale": 10000})
+    code, out, err = cli(rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "cap",
+                         "--json")
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["depth_scale"] == 10000.0 and abs(s["depth_median_m"] - 0.647) < 0.01      # not 6.47 m
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "cap" / "depth.png"), cv2.IMREAD_UNCHANGED), raw)
+    code, out, err = cli(rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--depth-scale", 10000,
+                         "--out", tmp_path / "cap2")
+    assert code == 0, err                                               # the same in both: fine
+    cli_bad(kp, rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--depth-scale", 1000,
+            "--out", tmp_path / "cap3", match="depth_scale is 10000 but --depth-scale is 1000")
+    cli_bad(dp, rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--depth-scale", 0.0001,
+            "--out", tmp_path / "cap3", match="pass --depth-scale 10000")
+    # a depth-unit key under another name is refused with the file, the key, its value and the fix
+    kp.write_text(json.dumps({"K": K_TRUE.tolist(), "depthScale": 10000}))
+    err = cli_bad(kp, rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "cap3",
+                  match="key 'depthScale' (value 10000) is not read")
+    assert "\"depth_scale\": 10000" in err and "Accepted keys: K, intrinsic_matrix" in err
+    assert not (tmp_path / "cap3").exists()
+
+
+def test_write_failures_are_messages(tmp_path):
+    """--out under a file (NotADirectoryError): named, not a traceback (also for --from ours)."""
+    rgb, dp, kp = _generic(tmp_path, _plane_mm(0), ".png")
+    (tmp_path / "afile").write_text("x")
+    err = cli_bad(tmp_path / "afile" / "cap", rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp,
+                  "--out", tmp_path / "afile" / "cap", match="cannot write there")
+    assert "nothing was replaced" in err
+    ok(rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "cap")
+    cli_bad(tmp_path / "afile" / "copy", tmp_path / "cap", "--from", "ours", "--out", tmp_path / "afile" / "copy",
+            match="cannot write there")

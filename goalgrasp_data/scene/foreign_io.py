@@ -240,9 +240,131 @@ def _graspnet_table_from_cam(cam_dir: Path, ann_id: int) -> np.ndarray | None:
 #: beyond META_MAX_BYTES is not one
 META_KEYS = ("intrinsic_matrix", "factor_depth")
 META_MAX_BYTES = 16 << 20
+#: MAT v5 array classes (mxDOUBLE_CLASS .. mxUINT64_CLASS) those two variables may have
+META_CLASSES = {6: "double", 7: "single", 8: "int8", 9: "uint8", 10: "int16", 11: "uint16", 12: "int32",
+                13: "uint32", 14: "int64", 15: "uint64"}
+_MAT_CLASS_NAMES = {1: "cell", 2: "struct", 3: "object", 4: "char", 5: "sparse", 16: "function handle",
+                    17: "opaque object", **META_CLASSES}
+#: the most bytes one of those two variables takes in a MAT file (a 4x4 double is 200)
+META_VAR_MAX_BYTES = 4096
+_MI_MATRIX, _MI_COMPRESSED = 14, 15
+
+
+class _MatError(ValueError):
+    pass
+
+
+def _mat_sub(b: bytes, p: int, e: str) -> tuple[int, bytes, int]:
+    """(type, payload, next offset) of the MAT v5 data element at ``p`` of ``b`` (the small
+    element format included); ``_MatError`` where ``b`` ends first."""
+    import struct
+
+    if p + 8 > len(b):
+        raise _MatError("a data element is cut off")
+    t, n = struct.unpack(e + "II", b[p:p + 8])
+    if t >> 16:                                   # small element: size in the upper half, data in 4 bytes
+        return t & 0xFFFF, b[p + 4:p + 4 + (t >> 16)], p + 8
+    if p + 8 + n > len(b):
+        raise _MatError("a data element is cut off")
+    return t, b[p + 8:p + 8 + n], p + 8 + (n + 7) // 8 * 8
+
+
+def _mat_matrix_head(el: bytes, e: str) -> tuple[str, int, int, tuple[int, ...]]:
+    """(name, class code, flags, dims) from the first sub-elements of a miMATRIX element ``el``
+    (its tag included); reads only those few bytes."""
+    import struct
+
+    t, flags, p = _mat_sub(el, 8, e)
+    if t != 6 or len(flags) < 4:
+        raise _MatError("an array's flags are malformed")
+    f = struct.unpack(e + "I", flags[:4])[0]
+    t, dims, p = _mat_sub(el, p, e)
+    if t != 5 or len(dims) % 4:
+        raise _MatError("an array's dimensions are malformed")
+    t, name, p = _mat_sub(el, p, e)
+    if t != 1:
+        raise _MatError("an array's name is malformed")
+    return (name.decode("latin-1"), f & 0xFF, f, tuple(struct.unpack(e + f"{len(dims) // 4}i", dims)))
+
+
+def _mat_variables(data: bytes, path: Path, wanted: tuple[str, ...]) -> tuple[list[str], bytes]:
+    """Walk a MAT v5 file's top-level variables by their headers alone: (every variable's name,
+    a MAT file of only the ``wanted`` ones). A compressed variable is inflated only as far as
+    its header (its first 512 bytes) unless it is wanted; a wanted one must be a plain numeric
+    array (no struct, cell or object, which could hold anything) of at most 16 values and
+    ``META_VAR_MAX_BYTES`` bytes, checked before it is inflated. Raises ``CaptureError``."""
+    import struct
+    import zlib
+
+    if len(data) < 136:
+        raise CaptureError(path, f"is {len(data)} bytes, too short for a MATLAB v5 .mat file")
+    endian = data[126:128]
+    if endian not in (b"IM", b"MI"):
+        raise CaptureError(path, "is not a MATLAB v5/v7 .mat file (no MAT header); GraspNet's meta files are "
+                                 "v5 .mat files written by scipy.io.savemat or MATLAB's save -v7")
+    e = "<" if endian == b"IM" else ">"
+    version = struct.unpack(e + "H", data[124:126])[0]
+    if version != 0x0100:
+        raise CaptureError(path, f"is a MAT file of version {version:#06x} (v7.3 is HDF5); save it as a v5/v7 "
+                                 "(save -v7, or scipy.io.savemat)")
+    names, keep, p = [], {}, 128
+    try:
+        while p + 8 <= len(data):
+            t, n = struct.unpack(e + "II", data[p:p + 8])
+            if t >> 16:                           # a small element at the top level holds no variable
+                p += 8
+                continue
+            body = data[p + 8:p + 8 + n]
+            if len(body) < n:
+                raise _MatError("the file ends inside a variable")
+            nxt = p + 8 + n if t == _MI_COMPRESSED else p + 8 + (n + 7) // 8 * 8
+            if t in (_MI_MATRIX, _MI_COMPRESSED):
+                z = zlib.decompressobj() if t == _MI_COMPRESSED else None
+                head = z.decompress(body, 512) if z else data[p:p + 8 + min(n, 512)]
+                if len(head) < 8 or struct.unpack(e + "I", head[:4])[0] != _MI_MATRIX:
+                    p = nxt
+                    continue
+                name, cls, flags, dims = _mat_matrix_head(head, e)
+                names.append(name)
+                if name in wanted:
+                    if name in keep:
+                        raise CaptureError(path, f"holds the variable {name} twice")
+                    if cls not in META_CLASSES or flags & 0x800:
+                        what = "complex" if flags & 0x800 else f"a MATLAB {_MAT_CLASS_NAMES.get(cls, f'class {cls}')}"
+                        raise CaptureError(path, f"{name} is {what}, not a real numeric array; intrinsic_matrix "
+                                                 "must be a 3x3 double matrix and factor_depth one number")
+                    if math.prod(dims) > 16:
+                        raise CaptureError(path, f"declares {name} of shape {dims}; intrinsic_matrix is 3x3 and "
+                                                 "factor_depth one number")
+                    size = 8 + struct.unpack(e + "I", head[4:8])[0]
+                    if size > META_VAR_MAX_BYTES:
+                        raise CaptureError(path, f"declares {size:,} bytes for {name} (shape {dims}); more than "
+                                                 f"{META_VAR_MAX_BYTES} bytes is not a meta file's {name}")
+                    el = head
+                    while z is not None and len(el) < size and (z.unconsumed_tail or not z.eof):
+                        more = z.decompress(z.unconsumed_tail, size - len(el))
+                        if not more:
+                            break
+                        el += more
+                    el = el[:size] if z else data[p:p + size]
+                    if len(el) < size:
+                        raise _MatError(f"{name} is cut off")
+                    keep[name] = el + b"\0" * (-len(el) % 8)
+            p = nxt
+    except zlib.error as err:
+        raise CaptureError(path, f"cannot be read as a MATLAB .mat file: a compressed variable is damaged ({err})") from None
+    except _MatError as err:
+        raise CaptureError(path, f"cannot be read as a MATLAB .mat file: {err}") from None
+    header = data[:116] + b"\0" * 8 + data[124:128]
+    return names, header + b"".join(keep.values())
 
 
 def _read_graspnet_meta(path: Path) -> tuple[np.ndarray, float]:
+    """(K (3, 3) pixels, factor_depth units per metre) of a GraspNet meta ``.mat``. The file is
+    walked by its headers (``_mat_variables``): only ``intrinsic_matrix`` and ``factor_depth``
+    are decoded, each a small plain numeric array, checked before it is inflated; scipy.io.loadmat
+    is handed a MAT file holding only those two (loadmat reads MATLAB arrays into numpy and runs
+    no code; it is never given a struct, cell or object)."""
     import io
 
     import scipy.io
@@ -250,31 +372,19 @@ def _read_graspnet_meta(path: Path) -> tuple[np.ndarray, float]:
     from goalgrasp_data.safe_read import read_file_bytes
 
     data = read_file_bytes(path, META_MAX_BYTES, "meta file")
+    names, only = _mat_variables(data, path, META_KEYS)
+    missing = [k for k in META_KEYS if k not in names]
+    if missing:
+        raise CaptureError(path, f"missing key(s) {', '.join(missing)} (has: {', '.join(sorted(names)) or 'none'}); "
+                                 "a GraspNet meta file needs intrinsic_matrix (3x3) and factor_depth")
     try:
-        # only the two variables read, after their shapes in the headers (whosmat) are checked:
-        # a compressed variable declaring a huge array is never inflated
-        shapes = {name: shape for name, shape, _ in scipy.io.whosmat(io.BytesIO(data))}
-        big = {k: v for k, v in shapes.items() if k in META_KEYS and math.prod(v) > 16}
-        if big:
-            raise CaptureError(path, f"declares {', '.join(f'{k} of shape {v}' for k, v in big.items())}; "
-                                     "intrinsic_matrix is 3x3 and factor_depth one number")
-        meta = scipy.io.loadmat(io.BytesIO(data), variable_names=list(META_KEYS))
-        meta.update({k: None for k in shapes if k not in meta})      # named in the error below
-    except CaptureError:
-        raise
-    except NotImplementedError as e:   # MATLAB v7.3 (HDF5) files
-        raise CaptureError(path, f"cannot be read by scipy.io.loadmat ({e}); save it as a v5/v7 .mat") from None
+        meta = scipy.io.loadmat(io.BytesIO(only))
     except Exception as e:  # noqa: BLE001 - scipy raises ValueError, TypeError, OSError, ... on bad files
         raise CaptureError(path, f"cannot be read as a MATLAB .mat file: {type(e).__name__}: {e}") from None
-    missing = [k for k in META_KEYS if k not in meta]
-    if missing:
-        have = sorted(k for k in meta if not k.startswith("__"))
-        raise CaptureError(path, f"missing key(s) {', '.join(missing)} (has: {', '.join(have) or 'none'}); "
-                                 "a GraspNet meta file needs intrinsic_matrix (3x3) and factor_depth")
     try:
         K = np.asarray(meta["intrinsic_matrix"], dtype=np.float64)
         factor = np.asarray(meta["factor_depth"], dtype=np.float64).ravel()
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, KeyError) as e:
         raise CaptureError(path, f"intrinsic_matrix / factor_depth are not numeric: {e}") from None
     if K.shape != (3, 3):
         raise CaptureError(path, f"intrinsic_matrix must be 3x3, got shape {K.shape}")
