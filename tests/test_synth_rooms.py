@@ -251,3 +251,26 @@ def test_plane_finds_the_support_or_refuses(catalogue, tmp_path, kind, up):
     assert all(v in ("right", "refused") for v in verdicts), verdicts
     if kind in ("table", "textured", "room"):
         assert verdicts.count("right") >= 2, verdicts          # a table in view is found, not just refused
+
+
+def test_cli_and_pipeline_carry_the_room(tmp_path):
+    """``gg-data synth --room ... --depth-noise`` writes room scenes and refuses to resume a folder
+    with other room settings; ``pipelines/rooms.yaml`` reads into the same RoomConfig form."""
+    from goalgrasp_data.cli.synth import synth_cmd
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.scene.capture_io import read_gt
+    from goalgrasp_data.synth.source import synth_config_of
+
+    out = tmp_path / "rooms"
+    r = CliRunner().invoke(synth_cmd, ["--out", str(out), "--scenes", "1", "--room", "tote=1", "--depth-noise", "--quiet"])
+    assert r.exit_code == 0, r.output
+    gt = read_gt(out / "scene_000000" / "gt.json")
+    assert gt.extra["room"]["kind"] == "tote" and gt.mix == "bin" and "depth_noise" in gt.extra["room"]
+    man = json.loads((out / "synth.json").read_text())
+    assert man["room"]["kinds"] == {"tote": 1.0} and man["room"]["depth_noise"]["shadow_baseline_m"] == 0.05
+    r = CliRunner().invoke(synth_cmd, ["--out", str(out), "--scenes", "1", "--room", "shelf=1", "--quiet"])
+    assert r.exit_code != 0 and "room" in r.output
+    r = CliRunner().invoke(synth_cmd, ["--out", str(tmp_path / "x"), "--scenes", "1", "--room", "attic=1"])
+    assert r.exit_code != 0 and "attic" in r.output and "shelf" in r.output
+    cfg = synth_config_of(load_pipeline("pipelines/rooms.yaml").source)
+    assert {k for k, _ in cfg.room.kinds} == set(KINDS) and cfg.room.depth_noise == DepthNoise()

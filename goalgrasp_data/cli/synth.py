@@ -28,8 +28,15 @@ CAMERAS = ("stand", "down", "rolled", "steep", "any")
               help="Clutter outside a workspace: each scene's objects define a crop box (written as the capture's "
                    "workspace.json); a tall arm-like cylinder stands beyond its far side and one or two more "
                    "objects lie outside it.")
+@click.option("--room", "room", default=None, metavar="KIND=WEIGHT,...",
+              help="Scene kinds drawn per scene (docs/synth.md, Rooms): table, room (a finite table above a floor, "
+                   "walls, furniture), tote (straight down), shelf (a bin seen horizontally), textured; e.g. "
+                   "room=2,tote=1,shelf=1.")
+@click.option("--depth-noise", "depth_noise", is_flag=True,
+              help="Depth as real sensors give it: holes and flying pixels at edges, projector shadows, cropped "
+                   "borders (with --room, or on table scenes).")
 @quiet_option
-def synth_cmd(out, scenes, seed, mix, catalogue, camera, clutter, quiet):
+def synth_cmd(out, scenes, seed, mix, catalogue, camera, clutter, room, depth_noise, quiet):
     """Render synthetic tabletop RGB-D scenes with ground truth.
 
     Each scene is a capture folder (rgb.png, depth.png in mm, camera.json, mask.png, gt.json,
@@ -41,15 +48,20 @@ def synth_cmd(out, scenes, seed, mix, catalogue, camera, clutter, quiet):
       gg-data synth --out scenes --scenes 100 --seed 7 --mix single=0.3,multi=0.4,occluded=0.3
       gg-data synth --out bins --scenes 20 --mix bin=1 --camera down
       gg-data synth --out cluttered --scenes 10 --mix multi=1 --clutter
+      gg-data synth --out rooms --scenes 20 --room room=2,tote=1,shelf=1,textured=1 --depth-noise
     """
     from goalgrasp_data.cli._common import EXIT_PARTIAL
-    from goalgrasp_data.synth.runner import check_synth_out, parse_mix, run_synth
+    from goalgrasp_data.synth.runner import check_synth_out, parse_kinds, parse_mix, run_synth
 
     echo = Echo()
     try:
         check_synth_out(out, catalogue)
+        rooms = None
+        if room or depth_noise:
+            rooms = {"kinds": parse_kinds(room) if room else {"table": 1.0},
+                     "depth_noise": bool(depth_noise)}
         rep = run_synth(out, scenes, seed, parse_mix(mix), catalogue, progress=not quiet, camera=camera,
-                       clutter=clutter)
+                       clutter=clutter, room=rooms)
     except GGDataError as e:
         fail(e)
     if not rep.written and not rep.failed:

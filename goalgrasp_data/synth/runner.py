@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -64,19 +65,43 @@ def parse_mix(text: str) -> tuple[tuple[str, float], ...]:
     return tuple(out)
 
 
+def parse_kinds(text: str) -> dict[str, float]:
+    """Parse ``--room room=2,tote=1`` into ``{kind: weight}`` (``synth.rooms.KINDS``)."""
+    from goalgrasp_data.synth.rooms import KINDS
+
+    out = {}
+    for part in [p for p in text.split(",") if p.strip()]:
+        k, sep, v = part.partition("=")
+        k = k.strip()
+        if k not in KINDS:
+            raise ConfigError(f"--room: unknown scene kind {k!r}; use {', '.join(KINDS)} as KIND=WEIGHT, e.g. room=2,tote=1")
+        try:
+            out[k] = float(v) if sep else 1.0
+        except ValueError:
+            raise ConfigError(f"--room: weight of {k!r} must be a number, got {v!r}") from None
+        if not math.isfinite(out[k]) or out[k] < 0:
+            raise ConfigError(f"--room: weight of {k!r} must be a finite number >= 0, got {v!r}")
+    if not out or sum(out.values()) <= 0:
+        raise ConfigError("--room: give at least one positive weight, e.g. room=1")
+    return out
+
+
 def _atomic_write_json(path: Path, data: dict):
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
     os.replace(tmp, path)
 
 
-def _identity(seed: int, mix, catalogue_path: Path, camera: str = "stand", clutter: bool = False) -> dict:
+def _identity(seed: int, mix, catalogue_path: Path, camera: str = "stand", clutter: bool = False,
+              room=None) -> dict:
     ident = {"seed": int(seed), "mix": dict(mix),
              "catalogue_sha256": hashlib.sha256(Path(catalogue_path).read_bytes()).hexdigest()}
     if camera != "stand":                              # folders of the default pose read as before
         ident["camera"] = camera
     if clutter:
         ident["clutter"] = True
+    if room is not None:                               # synth.rooms.RoomConfig
+        ident["room"] = room.record()
     return ident
 
 
@@ -93,12 +118,13 @@ def check_synth_out(out: str | Path, catalogue_path: str | Path | None = None) -
 
 def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_path=None,
               progress: bool = True, limit: int | None = None, camera: str = "stand",
-              clutter: bool = False) -> SynthReport:
+              clutter: bool = False, room=None) -> SynthReport:
     """Generate scenes ``0 .. scenes-1`` into ``out``; existing complete scenes are kept.
 
     Raises ``ConfigError`` if ``out`` already holds scenes made with another seed, mix or
     catalogue (they would not belong together). ``limit`` stops after writing that many scenes
-    (for tests of resumption).
+    (for tests of resumption). ``room``: a ``synth.rooms.RoomConfig``, or its plain form (a
+    pipeline's ``source.room``), or None for the tabletop scenes.
     """
     from tqdm import tqdm
 
@@ -111,12 +137,16 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     catalogue_path = Path(catalogue_path) if catalogue_path else DEFAULT_CATALOGUE
     catalogue = load_catalogue(catalogue_path)
     catalogue.require_meshes("gg-data synth's scenes")
+    if isinstance(room, dict):
+        from goalgrasp_data.synth.rooms import room_config_of
+
+        room = room_config_of(room)
     try:
         kw = {"mix": tuple(mix)} if mix else {}
-        cfg = SynthConfig(camera_pose=camera, clutter=bool(clutter), **kw)
+        cfg = SynthConfig(camera_pose=camera, clutter=bool(clutter), room=room, **kw)
     except ValueError as e:
-        raise ConfigError(f"--camera / --mix: {e}") from None
-    ident = _identity(seed, cfg.mix, catalogue_path, cfg.camera_pose, cfg.clutter)
+        raise ConfigError(f"--camera / --mix / --room: {e}") from None
+    ident = _identity(seed, cfg.mix, catalogue_path, cfg.camera_pose, cfg.clutter, cfg.room)
     check_synth_out(out, catalogue_path)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -131,7 +161,7 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
             manifest = load_json_file(man_path)
         except ConfigError as e:
             raise ConfigError(f"corrupt manifest: {e}; move the folder aside or delete {MANIFEST}") from None
-        old = {k: manifest.get(k) for k in set(ident) | ({"camera", "clutter"} & set(manifest))}
+        old = {k: manifest.get(k) for k in set(ident) | ({"camera", "clutter", "room"} & set(manifest))}
         if old != ident:
             diff = [k for k in old if old.get(k) != ident.get(k)]
             raise ConfigError(f"{out} holds scenes made with other settings ({', '.join(diff)}: "

@@ -19,4 +19,8 @@ def synth_config_of(src: dict):
         kw["camera_pose"] = str(src["camera"])
     if src.get("clutter"):
         kw["clutter"] = True
+    if src.get("room") is not None:
+        from goalgrasp_data.synth.rooms import room_config_of
+
+        kw["room"] = room_config_of(src["room"])
     return SynthConfig(**kw)
