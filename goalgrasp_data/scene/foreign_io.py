@@ -547,7 +547,8 @@ def read_instance_mask(path: str | Path, size: tuple[int, int]) -> np.ndarray:
         raise CaptureError(path, f"object mask must be a single-channel .png (uint8/uint16 ids) or an integer .npy, "
                                  f"got {ext or 'no extension'!r} (a JPEG changes the ids: save a PNG)")
     if not path.is_file():
-        raise CaptureError(path, "object mask file is missing")
+        raise CaptureError(path, "object mask file is missing" if not os.path.lexists(path) else
+                           "object mask is not a regular file (a FIFO, device or dangling link): give the mask file")
     m = np.asarray(load_npy(path, "object mask") if ext == ".npy"
                    else read_image(path, cv2.IMREAD_UNCHANGED, what="object mask"))
     if m.ndim == 3 and m.shape[2] in (3, 4):
