@@ -266,6 +266,58 @@ def test_readers_refuse_a_hand_edited_file_by_name_and_go_on(caps, gt_docs, tmp_
     assert json.loads((tmp_path / "set" / "labels.json").read_text())["scenes"] == 2
 
 
+# ---------- item 17: files handed to label-import that are not what they say ----------
+
+@pytest.mark.parametrize("fmt, make, words", [
+    ("coco", lambda t: (t / "cocodir").mkdir() or t / "cocodir", ["cocodir: is a folder", "--format yolo"]),
+    ("coco", lambda t: (t / "a.json").write_bytes(b'{"images": [], "categories": [{"id": 1, "name": "apple\xff"}], '
+                                                  b'"annotations": []}') and t / "a.json",
+     ["a.json: not UTF-8 text (byte 54)"]),
+    ("coco", lambda t: os.mkfifo(t / "f.json") or t / "f.json", ["f.json: is a FIFO"]),
+    ("yolo", lambda t: [(t / "y" / "labels").mkdir(parents=True), (t / "y" / "data.yaml").write_text("names: [apple]"),
+                        (t / "y" / "labels" / "scene_000000.txt").write_bytes(b"0 0.5 0.5 0.1 0.1 \xff\xfe\n")] and t / "y",
+     ["scene_000000.txt: not UTF-8 text (byte 18)"]),
+], ids=["coco-folder", "coco-not-utf8", "coco-fifo", "yolo-not-utf8"])
+def test_label_import_of_a_folder_fifo_or_non_utf8_file_is_named(caps, tmp_path, fmt, make, words):
+    """label-import DIR --format coco gave IsADirectoryError, a COCO or YOLO file with bytes that
+    are not UTF-8 a UnicodeDecodeError traceback; each is now a message naming the file, exit 2,
+    nothing written (the CLI in its own process, so a FIFO waited on is a timeout)."""
+    src = make(tmp_path)
+    p = subprocess.run([sys.executable, "-c", "from goalgrasp_data.cli import main; main()", "label-import", str(caps),
+                        str(src), "--format", fmt], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr and p.stderr.startswith("error: "), p.stderr[-2000:]
+    for w in words:
+        assert w in p.stderr, p.stderr
+    assert labels_files(caps) == {}
+
+
+def test_label_export_reads_images_in_a_folder_named_with_any_bytes(captures_src, gt_docs, tmp_path):
+    """label-export decoded each image with cv2.imread(path), which ends the process (SIGSEGV) on
+    a path that is not UTF-8 (here the folder of captures, b'caps\\xff'); the bytes are now read by
+    Python (safe_read.read_image). A capture whose own name is not UTF-8 is skipped by name (the
+    label tool's capture names are letters, digits, '.', '_', '-')."""
+    root = os.fsencode(tmp_path) + b"/caps\xff"
+    os.mkdir(root)
+    for cid in sorted(gt_docs)[:2]:
+        dst = root + b"/" + cid.encode()
+        shutil.copytree(captures_src / cid, os.fsdecode(dst))
+        with open(dst + b"/labels.json", "w") as f:
+            f.write(json.dumps(gt_docs[cid]))
+    for fmt, out in (("coco", tmp_path / "c.json"), ("yolo", tmp_path / "y")):
+        p = subprocess.run([sys.executable, "-c", "from goalgrasp_data.cli import main; main()", "label-export", root,
+                            "--format", fmt, "--include", "all", "--out", str(out)], capture_output=True, timeout=300)
+        assert p.returncode == 0, (p.returncode, p.stderr[-2000:])
+        assert b"skipped" not in p.stderr, p.stderr
+    assert len(json.loads((tmp_path / "c.json").read_text())["images"]) == 2
+    assert len(list((tmp_path / "y" / "images").rglob("*.png"))) == 2
+    shutil.copytree(captures_src / "scene_000002", os.fsdecode(root + b"/scene\xfe"))
+    p = subprocess.run([sys.executable, "-c", "from goalgrasp_data.cli import main; main()", "label-export", root,
+                        "--format", "coco", "--include", "all", "--out", str(tmp_path / "c2.json")], capture_output=True,
+                       timeout=300)
+    assert p.returncode == 0 and b"skipped scene\\udcfe: 'scene\\udcfe' is not a capture name" in p.stderr, p.stderr
+
+
 # ---------- item 14: a FIFO named labels.json or gt.json ----------
 
 def _in_thread(fn, timeout_s=30):

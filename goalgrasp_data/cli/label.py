@@ -143,7 +143,8 @@ def label_import_cmd(captures_dir, source, fmt, catalogue_file):
             boxes, unmatched = interchange.parse_yolo(interchange.read_yolo_folder(Path(source)), classes,
                                                       interchange.image_sizes(store))
         else:
-            boxes, unmatched = interchange.parse_coco(Path(source).read_text(), classes, set(store.captures()), source)
+            text = interchange.read_coco_file(Path(source))
+            boxes, unmatched = interchange.parse_coco(text, classes, set(store.captures()), source)
         r = interchange.apply_import(store, boxes, unmatched)
     except GGDataError as e:
         fail(e)

@@ -80,16 +80,17 @@ def _export_image(store, cid: str, doc: dict, skipped: dict, classes: list[str])
     not decode, a ``labels.json`` that fails the label validator against this image and
     ``classes``, e.g. a hand-edited box of negative width): one bad capture never stops the
     export of the others."""
-    import cv2
+    from goalgrasp_data.safe_read import read_image
 
     try:
         src = store.file(cid, doc.get("image", "rgb.png"))
     except GGDataError as e:
         skipped[cid] = str(e)
         return None, None
-    img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        skipped[cid] = f"{store.rel(src)}: image does not decode"
+    try:                        # bytes read by Python, size checked from the header (no path reaches OpenCV)
+        img = read_image(src)
+    except GGDataError as e:
+        skipped[cid] = f"{store.rel(src)}: image cannot be exported: {getattr(e, 'problem', e)}"
         return None, None
     problems = check_doc(doc, classes, img.shape[1], img.shape[0])
     if problems:
@@ -324,6 +325,23 @@ def read_yolo_folder(folder: Path) -> dict[str, str]:
             except GGDataError as e:
                 raise LabelImportError(str(e)) from None
     return files
+
+
+def read_coco_file(path: Path) -> str:
+    """The text of a COCO file to import: a regular file (a folder, FIFO or device is refused by
+    name, never waited on) of at most ``config_io.MAX_JSON_BYTES``, in UTF-8."""
+    from goalgrasp_data.config_io import MAX_JSON_BYTES
+
+    path = Path(path)
+    if path.is_dir():
+        raise LabelImportError(f"{path}: is a folder; a COCO import is one .json file (a YOLO export is a folder: "
+                               "--format yolo)")
+    try:
+        return read_regular_bytes(path, MAX_JSON_BYTES).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise LabelImportError(f"{path}: not UTF-8 text (byte {e.start}); save it as UTF-8") from None
+    except GGDataError as e:
+        raise LabelImportError(str(e)) from None
 
 
 def _clip(boxes: list[tuple], W: int, H: int) -> list[tuple]:
