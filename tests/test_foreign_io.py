@@ -519,3 +519,24 @@ def test_intrinsics_accepted_forms(tmp_path):
     p.write_text(json.dumps({"schema_version": "1.0.0", "width": W, "height": H, "K": K_TRUE.tolist(),
                              "depth_scale": 1000, "table_from_cam": T.tolist(), "device": "x"}))   # our camera.json
     np.testing.assert_array_equal(read_intrinsics(p, W, H).table_from_cam, T)
+
+
+def test_azure_intrinsic_json_keys(tmp_path):
+    """The recorder's intrinsic.json: Open3D's metadata keys pass, its depth_scale (Open3D's
+    RGBDVideoMetadata writes one, units per metre) is used, a conflict with config.json and any
+    other key are refused by name."""
+    folder = make_azure(tmp_path, n_frames=1)
+    ij = folder / "intrinsic.json"
+    meta = {**_azure_intrinsic_json(), "device_name": "RealSense D435", "color_format": "RGB8",
+            "depth_format": "Z16", "fps": 30, "enable_imu": False}
+    ij.write_text(json.dumps({**meta, "depth_scale": 4000.0}))
+    s = read_azure_kinect(folder)
+    assert s.camera.depth_scale == 4000.0
+    np.testing.assert_allclose(s.depth, _plane_mm(0) / 4000.0, atol=1e-7)
+    (folder / "config.json").write_text(json.dumps({"depth_scale": 1000}))
+    _raises(folder / "config.json", read_azure_kinect, folder, match="intrinsic.json's is 4000")
+    (folder / "config.json").unlink()
+    ij.write_text(json.dumps({**meta, "depthScale": 4000.0}))
+    _raises(ij, read_azure_kinect, folder, match="'depthScale' (value 4000.0) is not read")
+    ij.write_text(json.dumps({**meta, "K": K_TRUE.tolist()}))
+    _raises(ij, read_azure_kinect, folder, match="unknown key 'K'")

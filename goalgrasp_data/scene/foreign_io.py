@@ -46,6 +46,10 @@ from goalgrasp_data.scene.model import Camera, Scene
 
 AZURE_COLOR_EXTS = (".jpg", ".jpeg", ".png")
 GRASPNET_CAMERAS = ("kinect", "realsense")
+#: what Open3D's sensor metadata JSON holds beside the intrinsics (``MKVMetadata`` of the Azure
+#: Kinect recorder, ``t.io.RGBDVideoMetadata`` of the RealSense one): informational only
+OPEN3D_METADATA_KEYS = ("serial_number", "color_mode", "depth_mode", "stream_length_usec", "enable_imu",
+                        "device_name", "color_format", "depth_format", "fps")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -110,9 +114,16 @@ def list_azure_kinect_frames(folder: str | Path) -> list[str]:
     return sorted(files, key=_frame_sort_key)
 
 
-def _read_azure_intrinsic(path: Path) -> tuple[np.ndarray, int, int]:
-    """(K, width, height) from Open3D's PinholeCameraIntrinsic JSON (``intrinsic_matrix`` column-major)."""
+#: the keys of the recorder's ``intrinsic.json`` (Open3D's PinholeCameraIntrinsic JSON and its
+#: sensor metadata); any other is refused by name
+AZURE_INTRINSIC_KEYS = ("width", "height", "intrinsic_matrix", "depth_scale", *OPEN3D_METADATA_KEYS)
+
+
+def _read_azure_intrinsic(path: Path) -> tuple[np.ndarray, int, int, float | None]:
+    """(K, width, height, depth_scale or None) from Open3D's PinholeCameraIntrinsic JSON
+    (``intrinsic_matrix`` column-major) with its sensor metadata; unknown keys refused."""
     d = _read_json_object(path)
+    _refuse_unknown_keys(path, d, AZURE_INTRINSIC_KEYS)
     missing = [k for k in ("width", "height", "intrinsic_matrix") if k not in d]
     if missing:
         raise CaptureError(path, f"missing key(s) {', '.join(missing)}: expected Open3D's PinholeCameraIntrinsic "
@@ -129,7 +140,8 @@ def _read_azure_intrinsic(path: Path) -> tuple[np.ndarray, int, int]:
         raise CaptureError(path, f"intrinsic_matrix {m} is not a pinhole matrix in Open3D's column-major order "
                                  f"(read as K = {K.tolist()}, last row must be [0, 0, 1]); if it was written "
                                  "row-major, transpose it")
-    return K, w, h
+    scale = _depth_scale_value(path, "depth_scale", d["depth_scale"]) if "depth_scale" in d else None
+    return K, w, h, scale
 
 
 def read_azure_kinect(folder: str | Path, frame: int | str = 0) -> Scene:
@@ -169,8 +181,8 @@ def read_azure_kinect(folder: str | Path, frame: int | str = 0) -> Scene:
     else:
         raise CaptureError(folder, f"frame must be an index (int) or a frame name (str), got {frame!r}")
 
-    K, w, h = _read_azure_intrinsic(folder / "intrinsic.json")
-    depth_scale = 1000.0
+    K, w, h, intr_scale = _read_azure_intrinsic(folder / "intrinsic.json")
+    depth_scale = 1000.0 if intr_scale is None else intr_scale
     cfg_path = folder / "config.json"
     if cfg_path.exists():
         cfg = _read_json_object(cfg_path)
@@ -178,6 +190,9 @@ def read_azure_kinect(folder: str | Path, frame: int | str = 0) -> Scene:
             ds = cfg["depth_scale"]
             if isinstance(ds, bool) or not isinstance(ds, (int, float)) or not (math.isfinite(ds) and ds > 0):
                 raise CaptureError(cfg_path, f"depth_scale must be a positive number (units per metre), got {ds!r}")
+            if intr_scale is not None and float(ds) != intr_scale:
+                raise CaptureError(cfg_path, f"depth_scale is {ds:g} but intrinsic.json's is {intr_scale:g}; "
+                                             "keep one (or the same in both)")
             depth_scale = float(ds)
     cam = _make_camera(folder / "intrinsic.json", K=K, width=w, height=h, depth_scale=depth_scale)
 
@@ -713,9 +728,7 @@ INTRINSICS_KEYS = {
     "model": "RealSense distortion model name (with coeffs all zero)",
     "schema_version": "our camera.json", "table_from_cam": "our camera.json: 4x4 camera -> table, or null",
     "base_from_cam": "our camera.json: 4x4 camera -> robot base", "device": "free text",
-    "serial_number": "Open3D Azure Kinect metadata (not used)", "color_mode": "Open3D Azure Kinect metadata (not used)",
-    "depth_mode": "Open3D Azure Kinect metadata (not used)",
-    "stream_length_usec": "Open3D Azure Kinect metadata (not used)",
+    **{k: "Open3D sensor metadata (not used)" for k in OPEN3D_METADATA_KEYS},
 }
 #: keys other tools use for the depth unit: refused (never ignored), because ignoring them reads
 #: the depth in the wrong unit; the message says how to write it as ``depth_scale``
@@ -754,11 +767,13 @@ def _depth_scale_value(path: Path, key: str, v) -> float:
     return float(v)
 
 
-def _refuse_unknown_keys(path: Path, d: dict) -> None:
-    accepted = ", ".join(INTRINSICS_KEYS)
+def _refuse_unknown_keys(path: Path, d: dict, keys=None) -> None:
+    """Refuse every key of ``d`` outside ``keys`` (default ``INTRINSICS_KEYS``), naming it, its
+    value and the accepted keys; a depth-unit or distortion key also gets its fix."""
+    keys = INTRINSICS_KEYS if keys is None else keys
+    accepted = ", ".join(keys)
     for key, v in d.items():
-        if key in DEPTH_UNIT_SPELLINGS or (key not in INTRINSICS_KEYS
-                                           and any(w in key.lower() for w in ("scale", "factor", "unit"))):
+        if key in DEPTH_UNIT_SPELLINGS or (key not in keys and any(w in key.lower() for w in ("scale", "factor", "unit"))):
             hint = ""
             if _number(v) and math.isfinite(v) and v > 0:
                 hint = (f" (if {v:g} is units per metre: \"depth_scale\": {v:g}; if it is metres per unit: "
@@ -770,7 +785,7 @@ def _refuse_unknown_keys(path: Path, d: dict) -> None:
             raise CaptureError(path, f"key {key!r} (value {v!r}) is not read: this project does not undistort; "
                                      "undistort the colour and depth images first and remove the key. Accepted "
                                      f"keys: {accepted}")
-        if key not in INTRINSICS_KEYS:
+        if key not in keys:
             raise CaptureError(path, f"unknown key {key!r} (value {v!r}); an intrinsics JSON holds only: "
                                      f"{accepted}; remove the key, or rename it to the accepted one it means")
 
