@@ -389,3 +389,48 @@ def test_write_failures_are_messages(tmp_path):
     ok(rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "cap")
     cli_bad(tmp_path / "afile" / "copy", tmp_path / "cap", "--from", "ours", "--out", tmp_path / "afile" / "copy",
             match="cannot write there")
+
+
+# ------------------------------------------------------------------------------------------------
+# a real capture in its source's own encoding: arc-robot-vision's SR300 tote (tests/data/real,
+# Apache-2.0), whose repository stores uint16 depth in 0.1 mm and K as a tab-separated .txt
+
+REAL = Path(__file__).parent / "data" / "real" / "arc_suction_tote"
+
+
+def _as_arc_source(tmp_path) -> tuple[Path, Path, Path]:
+    """The committed fixture written back in the source's encoding: depth x 10 (0.1 mm, exact
+    from whole mm) and K in arc-robot-vision's ``test-camera-intrinsics.txt`` format."""
+    cap = read_capture(REAL)
+    d = tmp_path / "arc"
+    d.mkdir()
+    _write_png(d / "test-image.depth.png", np.rint(cap.depth * 10000).astype(np.uint16))
+    _write_rgb(d / "test-image.color.png", cap.rgb)
+    (d / "test-camera-intrinsics.txt").write_text(
+        "".join("".join(f"  {v:.8e}\t" for v in row) + "\n" for row in cap.camera.K) + "\n")
+    return d / "test-image.color.png", d / "test-image.depth.png", d / "test-camera-intrinsics.txt"
+
+
+def test_real_capture_in_its_source_encoding(tmp_path):
+    cap = read_capture(REAL)
+    rgb, dp, kp = _as_arc_source(tmp_path)
+    r = gg(rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--depth-scale", 10000,
+           "--out", tmp_path / "cap", "--json")
+    assert r.returncode == 0, r.stderr
+    assert "warning" not in r.stderr
+    s = json.loads(r.stdout)
+    assert s["depth_scale"] == 10000.0 and 0.5 < s["depth_median_m"] < 0.8
+    got = read_capture(tmp_path / "cap")
+    np.testing.assert_allclose(got.camera.K, cap.camera.K, rtol=1e-8)
+    np.testing.assert_allclose(got.depth, cap.depth, atol=1e-6)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "cap" / "depth.png"), cv2.IMREAD_UNCHANGED),
+                                  cv2.imread(str(dp), cv2.IMREAD_UNCHANGED))        # the source's values, kept
+    # forgetting --depth-scale reads 0.65 m as 6.5 m: inside the unit bounds, so it is written, but
+    # it is not silent
+    r = gg(rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "mm")
+    assert r.returncode == 0 and "warning: median depth 6.5" in r.stderr and "--depth-scale 10000" in r.stderr
+    # a .txt that is not 9 numbers is named
+    kp.write_text("616.5 0 311.3\n0 616.5 231.0\n")
+    bad(kp, rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "k6", match="holds 6")
+    kp.write_text("616.5 0 311.3\n0 fy 231.0\n0 0 1\n")
+    bad(kp, rgb, "--from", "generic", "--depth", dp, "--intrinsics", kp, "--out", tmp_path / "kfy", match="'fy'")

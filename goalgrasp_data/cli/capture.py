@@ -7,6 +7,9 @@ import click
 from goalgrasp_data.cli._common import Echo, fail, json_option, print_json
 from goalgrasp_data.errors import GGDataError
 
+#: a generic import whose median depth (mm assumed) is beyond this many metres is warned about:
+#: likely 0.1 mm depth read as mm (0.65 m -> 6.5 m, still inside the refused-unit bounds)
+FAR_MEDIAN_M = 3.0
 #: the options each --from reads (the others are refused with it, so a typo is not ignored)
 _KIND_OPTIONS = {"graspnet": {"camera", "view"}, "azure-kinect": {"frame"},
                  "generic": {"depth", "intrinsics", "depth_scale"}, "ours": set()}
@@ -36,7 +39,8 @@ _KIND_OPTIONS = {"graspnet": {"camera", "view"}, "azure-kinect": {"frame"},
 @click.option("--intrinsics", type=click.Path(dir_okay=False), default=None,
               help="generic: the colour camera's intrinsics, pixels: a JSON with K (3x3, row-major), Open3D's "
                    "intrinsic_matrix (9 numbers, column-major) or fx, fy, cx, cy (optional width, height checked "
-                   "against the image); or a camK-style 3x3 .npy.")
+                   "against the image, optional depth_scale; any other key is refused); a camK-style 3x3 .npy; or "
+                   "a .txt of the 3x3 matrix (9 numbers, row by row).")
 @click.option("--depth-scale", "depth_scale", type=float, default=None,
               help="generic: depth file units per metre (1000 = mm, 1 = metres, 10000 = 0.1 mm); default: the "
                    "intrinsics JSON's depth_scale, else 1000 for integer depth, 1 for float depth. graspnet and "
@@ -102,10 +106,15 @@ def import_cmd(src, kind, out, overwrite, camera, view, frame, depth, intrinsics
                "instance_mask": scene.instance_mask is not None, "table_from_cam": cam.table_from_cam is not None,
                "gt": scene.gt is not None,
                "workspace_mask": None if ws is None or ws.mask is None else ws.origin}
+    echo = Echo(as_json)
+    if summary["depth_median_m"] > FAR_MEDIAN_M and depth_scale is None and cam.depth_scale == 1000.0 \
+            and kind == "generic":
+        echo.err(f"warning: median depth {summary['depth_median_m']:.2f} m is far for a tabletop; if the depth file "
+                 "is in 0.1 mm (RealSense SR300, PrimeSense/YCB-Video, arc-robot-vision), import again with "
+                 "--depth-scale 10000")
     if as_json:
         print_json(summary)
         return
-    echo = Echo()
     echo(f"wrote {out}: {cam.width}x{cam.height}, fx {cam.K[0, 0]:.1f} fy {cam.K[1, 1]:.1f}, depth "
          f"{summary['depth_valid_fraction']:.0%} valid, median {summary['depth_median_m']:.3f} m, stored in "
          f"1/{cam.depth_scale:g} m; mask {'yes' if summary['instance_mask'] else 'no'}; workspace mask "

@@ -790,11 +790,37 @@ def _refuse_unknown_keys(path: Path, d: dict, keys=None) -> None:
                                      f"{accepted}; remove the key, or rename it to the accepted one it means")
 
 
+def _read_k_text(path: Path) -> list[float]:
+    """The nine numbers of a 3x3 matrix written as text (three rows, whitespace or commas between
+    numbers: arc-robot-vision's ``*-intrinsics.txt``, ``np.savetxt``), row-major."""
+    from goalgrasp_data.safe_read import read_file_bytes
+
+    if not path.is_file():
+        raise CaptureError(path, "intrinsics file is missing")
+    try:
+        text = read_file_bytes(path, 64 << 10, "intrinsics file").decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise CaptureError(path, f"not UTF-8 text (byte {e.start}); a .txt intrinsics file holds 9 numbers") from None
+    tokens = text.replace(",", " ").split()
+    vals = []
+    for t in tokens:
+        try:
+            vals.append(float(t))
+        except ValueError:
+            raise CaptureError(path, f"{t[:40]!r} is not a number; a .txt intrinsics file holds the 3x3 matrix "
+                                     "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] as 9 numbers, row by row") from None
+    if len(vals) != 9:
+        raise CaptureError(path, f"holds {len(vals)} numbers; a .txt intrinsics file holds the 3x3 matrix as 9 "
+                                 "numbers, row by row")
+    return vals
+
+
 def read_intrinsics(path: str | Path, width: int, height: int) -> Intrinsics:
     """What an intrinsics file says about a ``width`` x ``height`` colour image (``Intrinsics``).
 
-    ``.npy``: a 3x3 array (GraspNet's ``camK.npy``). ``.json``: an object with ``K`` (3x3, or 9
-    numbers row-major; our ``camera.json`` too, whose ``table_from_cam`` and ``base_from_cam``
+    ``.npy``: a 3x3 array (GraspNet's ``camK.npy``). ``.txt``: the 3x3 matrix as 9 numbers, row
+    by row (arc-robot-vision's ``camera-intrinsics.txt``, ``np.savetxt``). ``.json``: an object
+    with ``K`` (3x3, or 9 numbers row-major; our ``camera.json`` too, whose ``table_from_cam`` and ``base_from_cam``
     are kept), or Open3D's ``intrinsic_matrix`` (9 numbers column-major,
     ``o3d.io.write_pinhole_camera_intrinsic``), or ``fx``, ``fy``, ``cx`` (``ppx``), ``cy``
     (``ppy``); optional ``width`` / ``height`` must match the image; optional ``depth_scale``
@@ -807,8 +833,11 @@ def read_intrinsics(path: str | Path, width: int, height: int) -> Intrinsics:
         if not path.is_file():
             raise CaptureError(path, "intrinsics file is missing")
         return Intrinsics(_k_from(path, _load_npy(path), "the intrinsics array"))
+    if ext == ".txt":
+        return Intrinsics(_k_from(path, _read_k_text(path), "the 3x3 matrix"))
     if ext != ".json":
-        raise CaptureError(path, f"intrinsics must be a .json file or a 3x3 .npy (camK), got {ext or 'no extension'!r}")
+        raise CaptureError(path, f"intrinsics must be a .json file, a 3x3 .npy (camK) or a 3x3 .txt, got "
+                                 f"{ext or 'no extension'!r}")
     d = _read_json_object(path)
     _refuse_unknown_keys(path, d)
     for a, b in (("cx", "ppx"), ("cy", "ppy")):
