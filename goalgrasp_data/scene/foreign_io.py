@@ -726,6 +726,11 @@ INTRINSICS_KEYS = {
     "depth_scale": "depth file units per metre (1000 = mm, 10000 = 0.1 mm, 1 = metres)",
     "coeffs": "RealSense distortion coefficients: all zero only (undistorted images)",
     "model": "RealSense distortion model name (with coeffs all zero)",
+    "D": "ROS CameraInfo distortion: all zero only", "distortion_model": "ROS CameraInfo (with D all zero)",
+    "R": "ROS CameraInfo rectification rotation (stereo; not used)",
+    "P": "ROS CameraInfo projection matrix (not used: K is)", "binning_x": "ROS CameraInfo: 0 or 1",
+    "binning_y": "ROS CameraInfo: 0 or 1", "roi": "ROS CameraInfo: empty or the whole image",
+    "header": "ROS CameraInfo message header (not used)",
     "schema_version": "our camera.json", "table_from_cam": "our camera.json: 4x4 camera -> table, or null",
     "base_from_cam": "our camera.json: 4x4 camera -> robot base", "device": "free text",
     **{k: "Open3D sensor metadata (not used)" for k in OPEN3D_METADATA_KEYS},
@@ -735,9 +740,13 @@ INTRINSICS_KEYS = {
 DEPTH_UNIT_SPELLINGS = ("depthScale", "depthscale", "DepthScale", "depth_factor", "factor_depth", "depthFactor",
                         "depth_unit", "depth_units", "depthUnit", "depth_scale_m", "depth_scale_mm", "depth_scaling",
                         "scale", "units", "unit", "png_depth_scale")
-#: distortion keys of other tools: refused unless all zero (this project does not undistort)
-DISTORTION_SPELLINGS = ("D", "d", "dist", "distortion", "dist_coeffs", "distortion_coefficients", "distCoeffs",
+#: distortion keys of other tools: refused, with how to go on (this project does not undistort);
+#: the accepted ones (``coeffs``, ``D``) only when all zero
+DISTORTION_SPELLINGS = ("d", "dist", "distortion", "dist_coeffs", "distortion_coefficients", "distCoeffs",
                         "k1", "k2", "k3", "p1", "p2")
+_UNDISTORT = ("this project does not undistort: undistort the colour and depth images first; if they are "
+              "rectified already (ROS image_rect, RealSense aligned colour), give the rectified camera's matrix as K "
+              "(ROS: the first three columns of P) and write the distortion as zeros")
 
 
 @dataclass(frozen=True)
@@ -782,9 +791,8 @@ def _refuse_unknown_keys(path: Path, d: dict, keys=None) -> None:
                                      f"depth_scale, in depth units per metre (1000 = mm, 10000 = 0.1 mm); rename "
                                      f"it{hint}, or give --depth-scale. Accepted keys: {accepted}")
         if key in DISTORTION_SPELLINGS:
-            raise CaptureError(path, f"key {key!r} (value {v!r}) is not read: this project does not undistort; "
-                                     "undistort the colour and depth images first and remove the key. Accepted "
-                                     f"keys: {accepted}")
+            raise CaptureError(path, f"key {key!r} (value {v!r}) is not read: {_UNDISTORT}, and remove the key. "
+                                     f"Accepted keys: {accepted}")
         if key not in keys:
             raise CaptureError(path, f"unknown key {key!r} (value {v!r}); an intrinsics JSON holds only: "
                                      f"{accepted}; remove the key, or rename it to the accepted one it means")
@@ -874,14 +882,25 @@ def read_intrinsics(path: str | Path, width: int, height: int) -> Intrinsics:
         if key in d and d[key] != n:
             raise CaptureError(path, f"{key} is {d[key]!r} but the colour image's is {n}: intrinsics for another "
                                      "resolution (scale fx, fy, cx, cy, or use the matching image)")
-    if "coeffs" in d:
-        c = d["coeffs"]
+    for key in ("coeffs", "D"):
+        c = d.get(key)
+        if c is None:
+            continue
         if not (isinstance(c, list) and all(_number(v) for v in c)):
-            raise CaptureError(path, f"coeffs must be a list of numbers (RealSense distortion), got {c!r}")
+            raise CaptureError(path, f"{key} must be a list of numbers (distortion coefficients), got {c!r}")
         if any(v != 0 for v in c):
-            raise CaptureError(path, f"coeffs {c} are not all zero: this project does not undistort; undistort "
-                                     "the colour and depth images first (RealSense: align to colour, whose "
-                                     "stream is rectified) and write coeffs as zeros")
+            raise CaptureError(path, f"{key} {c} is not all zero: {_UNDISTORT}")
+    for key in ("binning_x", "binning_y"):
+        if key in d and d[key] not in (0, 1):
+            raise CaptureError(path, f"{key} is {d[key]!r}: K and width/height describe the unbinned image; give "
+                                     "the binned image's intrinsics (divide fx, fy, cx, cy by the binning) as K")
+    roi = d.get("roi")
+    if roi is not None:
+        full = isinstance(roi, dict) and (roi.get("width", 0), roi.get("height", 0)) in ((0, 0), (width, height)) \
+            and not roi.get("x_offset") and not roi.get("y_offset")
+        if not full:
+            raise CaptureError(path, f"roi {roi!r} is a crop of the image: K is the full image's; give the crop's "
+                                     "intrinsics (cx, cy minus the offsets) as K and drop roi")
     scale = _depth_scale_value(path, "depth_scale", d["depth_scale"]) if "depth_scale" in d else None
     mats = {}
     for key in ("table_from_cam", "base_from_cam"):
