@@ -77,11 +77,14 @@ def test_a_capture_folder_named_with_any_bytes_is_read_imported_and_labelled(cap
     r = gg("grasps", cap, "--boxes", "gt", "--out", root + b"/grasps\xff.npz", timeout=300)
     assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
     assert os.path.isfile(root + b"/grasps\xff.npz")
-    # a folder of captures with a name that is not UTF-8 (its captures named plainly)
+    r = gg("plane", cap, "--out", root + b"/plane\xff.png", timeout=300)        # writes a picture there
+    assert r.returncode in (0, 3) and os.path.isfile(root + b"/plane\xff.png"), (r.returncode, r.stderr[-2000:])
+    # a folder of captures, and captures, with names that are not UTF-8 (the label set's images
+    # are named after the captures)
     caps2 = os.fsencode(tmp_path) + b"/set\xff"
     os.mkdir(caps2)
     for i in range(2):
-        _copy(capture, Path(os.fsdecode(caps2 + b"/scene_%06d" % i)))
+        _copy(capture, Path(os.fsdecode(caps2 + b"/scene\xfe%d" % i)))
     r = gg("rcv", "labels", caps2, "--out", tmp_path / "labels", timeout=300)
     assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
     assert (tmp_path / "labels" / "labels.json").is_file()
@@ -305,3 +308,29 @@ def test_npz_members_with_lying_headers_are_refused(tmp_path):
         z.writestr("run.py", "print(1)")
     with pytest.raises(CaptureError, match="'run.py', which is not an array"):
         load_npz(tmp_path / "odd.npz")
+
+
+def test_review_of_a_grasps_npz_with_a_lying_header_is_refused(capture, tmp_path):
+    """`review CAPTURE --grasps G.npz` read G with np.load: a member declaring (200000, 200000)
+    float32 was a MemoryError traceback; it is refused by name from its header now."""
+    import io
+    import zipfile
+
+    from numpy.lib import format as npf
+
+    b = io.BytesIO()
+    npf.write_array_header_1_0(b, {"descr": "<f4", "fortran_order": False, "shape": (200000, 200000)})
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    g = tmp_path / "grasps.npz"
+    np.savez(g, width=np.zeros(1), depth=np.zeros(1), score=np.zeros(1), filter_bits=np.zeros(1, np.int64),
+             object_offsets=np.array([0, 1]), objects_category=np.array([load_catalogue().names()[0]]),
+             objects_confidence=np.ones(1), objects_box_center_cam=np.zeros((1, 3)),
+             objects_box_size=np.full((1, 3), 0.05), objects_box_R_cam=np.eye(3)[None])
+    with zipfile.ZipFile(g, "a") as z:                # every other member a valid grasps file has
+        z.writestr("poses.npy", b.getvalue() + b"\0" * 1000)
+    r = gg("review", capture, "--grasps", g, "--out", tmp_path / "x.rrd")
+    err = r.stderr.decode()
+    assert r.returncode == 2, (r.returncode, err[-2000:])
+    assert f"{g}: grasps 'poses': its .npy header declares shape (200000, 200000)" in err and MAX_PIXELS_ENV in err, err
+    assert "Traceback" not in err and not (tmp_path / "x.rrd").exists()

@@ -306,14 +306,16 @@ def arrays_from_capture(capture: str | Path, grasps_npz: str | Path) -> tuple[di
     p = Path(grasps_npz)
     if not p.is_file():
         raise GGDataError(f"{p}: grasps file not found; make one with `gg-data grasps {capture} --out {p.name}`")
-    d = np.load(p, allow_pickle=False)
+    from goalgrasp_data.safe_read import load_npz
+
+    d = load_npz(p, what="grasps")                     # every member's header checked before allocating
     need = {"poses", "width", "depth", "score", "filter_bits", "object_offsets", "objects_category",
             "objects_confidence", "objects_box_center_cam", "objects_box_size", "objects_box_R_cam"}
-    if need - set(d.files):
-        raise GGDataError(f"{p}: not a `gg-data grasps` file (missing {sorted(need - set(d.files))})")
+    if need - set(d):
+        raise GGDataError(f"{p}: not a `gg-data grasps` file (missing {sorted(need - set(d))})")
     # the boxes are in the camera frame; back to the table frame the grasps were made in (stored
     # since the grasps file holds table_from_cam; older files: the capture's own or estimated one)
-    T = np.asarray(d["table_from_cam"], float) if "table_from_cam" in d.files else table_from_cam_of(scene)
+    T = np.asarray(d["table_from_cam"], float) if "table_from_cam" in d else table_from_cam_of(scene)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise GGDataError(f"{p}: table_from_cam must be a finite 4x4 matrix, got shape {T.shape}")
     cats = load_catalogue().names()
@@ -336,7 +338,7 @@ def arrays_from_capture(capture: str | Path, grasps_npz: str | Path) -> tuple[di
                   "gt_objects/box_size": np.array([o.box_table.size for o in scene.gt.objects]),
                   "gt_objects/box_R": np.array([o.box_table.R for o in scene.gt.objects]),
                   "gt_objects/class_id": np.array([cats.index(o.category) for o in scene.gt.objects])})
-    attrs = {"index": 0, "box_source": str(d["box_source"]) if "box_source" in d.files else "-",
+    attrs = {"index": 0, "box_source": str(d["box_source"]) if "box_source" in d else "-",
              "mix": scene.gt.mix if scene.gt is not None else ""}
     return a, attrs, cats
 
