@@ -365,3 +365,41 @@ def load_npz(source: str | Path | bytes, where: str | Path | None = None, what: 
             except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
                 raise CaptureError(shown, f"{name} cannot be read: {type(e).__name__}: {e}") from None
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# meshes
+
+#: mesh formats read from a capture (``write_capture`` stores PLY); parsed by trimesh from bytes,
+#: so an OBJ's ``mtllib`` or any other reference to a further file is never opened
+MESH_TYPES = ("ply", "obj", "stl", "off")
+#: largest mesh file read (a scanned object of a few million faces as binary PLY is ~100 MB)
+MAX_MESH_BYTES = 256 << 20
+
+
+def read_mesh(path: str | Path, inside: str | Path | None = None, what: str = "mesh"):
+    """A triangle mesh (trimesh, ``process=False``) from a regular file of at most
+    ``MAX_MESH_BYTES`` in one of ``MESH_TYPES``; with ``inside``, the file (links resolved) must
+    lie in that folder (a ``gt.json`` naming ``../../x.ply`` is refused). ``CaptureError``
+    naming the file otherwise."""
+    import io
+
+    import trimesh
+
+    p = Path(path)
+    if inside is not None:
+        root, real = os.path.realpath(inside), os.path.realpath(p)
+        if os.path.commonpath([root, real]) != root:
+            raise CaptureError(p, f"{what} lies outside {inside} (resolves to {real}); only files inside the "
+                                  "capture are read")
+    kind = p.suffix.lower().lstrip(".")
+    if kind not in MESH_TYPES:
+        raise CaptureError(p, f"{what} must be one of {', '.join('.' + t for t in MESH_TYPES)}")
+    data = read_file_bytes(p, MAX_MESH_BYTES, what)
+    try:
+        m = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
+    except Exception as e:                       # noqa: BLE001 - any parser failure is a damaged file
+        raise CaptureError(p, f"{what} cannot be read as {kind.upper()} ({type(e).__name__}: {e})") from None
+    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+        raise CaptureError(p, f"{what} holds no triangles")
+    return m

@@ -334,3 +334,33 @@ def test_review_of_a_grasps_npz_with_a_lying_header_is_refused(capture, tmp_path
     assert r.returncode == 2, (r.returncode, err[-2000:])
     assert f"{g}: grasps 'poses': its .npy header declares shape (200000, 200000)" in err and MAX_PIXELS_ENV in err, err
     assert "Traceback" not in err and not (tmp_path / "x.rrd").exists()
+
+
+def test_ground_truth_meshes_are_read_from_inside_the_capture_only(capture, tmp_path):
+    """eval-grasps and build-dataset's analytic quality handed gt.json's ``mesh`` path to
+    trimesh.load: ``../x.ply`` read a file outside the capture. The mesh is now read from bytes
+    (safe_read.read_mesh): inside the capture, a regular file, a known format, size-checked."""
+    import trimesh
+
+    from goalgrasp_data.grasp.evaluate import load_scene_meshes
+    from goalgrasp_data.safe_read import read_mesh
+
+    src = _copy(capture, tmp_path / "src")
+    scene = read_capture(src)
+    got = load_scene_meshes(src, scene)
+    first = src / scene.gt.objects[0].mesh
+    ref = trimesh.load(first, force="mesh", process=False)
+    assert np.array_equal(read_mesh(first).vertices, ref.vertices) and np.array_equal(got[0][1], ref.faces)
+    outside = tmp_path / "outside.ply"
+    outside.write_bytes(first.read_bytes())
+    gt = json.loads((src / "gt.json").read_text())
+    gt["objects"][0]["mesh"] = "../outside.ply"
+    (src / "gt.json").write_text(json.dumps(gt))
+    with pytest.raises(CaptureError, match="mesh lies outside .* only files inside the capture are read"):
+        load_scene_meshes(src, read_capture(src))
+    (src / "meshes" / "x.glb").write_bytes(b"glTF")
+    with pytest.raises(CaptureError, match=r"mesh must be one of \.ply"):
+        read_mesh(src / "meshes" / "x.glb")
+    (src / "meshes" / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999\n")
+    with pytest.raises(CaptureError, match="bad.ply: mesh cannot be read as PLY|holds no triangles"):
+        read_mesh(src / "meshes" / "bad.ply")

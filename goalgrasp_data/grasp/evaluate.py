@@ -46,7 +46,7 @@ class ObjectRecord:
 
 def load_scene_meshes(scene_dir: Path, scene) -> list[tuple[np.ndarray, np.ndarray]]:
     """The ground-truth meshes of a synthetic scene in the table frame, in gt object order."""
-    import trimesh
+    from goalgrasp_data.safe_read import read_mesh
 
     out = []
     for o in scene.gt.objects:
@@ -56,7 +56,7 @@ def load_scene_meshes(scene_dir: Path, scene) -> list[tuple[np.ndarray, np.ndarr
         path = scene_dir / o.mesh
         if not path.is_file():
             raise CaptureError(path, "mesh file is missing")
-        m = trimesh.load(path, force="mesh", process=False)
+        m = read_mesh(path, inside=scene_dir)           # inside the capture, size-checked, parsed from bytes
         T = np.asarray(o.table_from_obj, float)
         out.append((np.asarray(m.vertices) @ T[:3, :3].T + T[:3, 3], np.asarray(m.faces)))
     return out
