@@ -179,9 +179,12 @@ def scene_arrays(scene, objects, grasps, class_index: dict[str, int], shape_of: 
     counts = np.bincount(owner[keep], minlength=k).astype(np.int64) if n_all and k else np.zeros(k, np.int64)
     a.update({
         "objects/object_id": np.array([o.object_id for o in objects], np.int32),
-        "objects/class_id": np.array([class_index[x] for x in cats], np.int16),
+        # an unknown:<shape_class> box (RCV, no class explains it) has no catalogue index: -1
+        "objects/class_id": np.array([class_index[x] if x in class_index or not x.startswith("unknown:") else -1
+                                      for x in cats], np.int16),
         "objects/category": _fixed(cats, 32),
-        "objects/shape_class": _fixed([shape_of[x] for x in cats], 16),
+        "objects/shape_class": _fixed([shape_of[x] if x in shape_of or not x.startswith("unknown:")
+                                       else x.removeprefix("unknown:") for x in cats], 16),
         "objects/confidence": np.array([o.confidence for o in objects], np.float32),
         "objects/visible_fraction": vf,
         "objects/box_center": np.asarray(c, np.float64).reshape(k, 3),

@@ -179,6 +179,7 @@ def read_boxes_file(path, table_from_cam: np.ndarray, categories=None) -> tuple[
     from goalgrasp_data.config_io import load_json_file
     from goalgrasp_data.errors import ConfigError
     from goalgrasp_data.geometry.transforms import invert_rigid
+    from goalgrasp_data.synth.catalogue import unknown_category
 
     path = Path(path)
     if not path.is_file():
@@ -219,7 +220,7 @@ def read_boxes_file(path, table_from_cam: np.ndarray, categories=None) -> tuple[
         cat = o.get("category")
         if not isinstance(cat, str) or not cat:
             raise CaptureError(path, f"objects[{i}] (id {oid}): category must be a class name, got {cat!r}")
-        if categories is not None and cat not in categories:
+        if categories is not None and cat not in categories and unknown_category(cat) is None:
             raise CaptureError(path, f"objects[{i}] (id {oid}): category {cat!r} is not in the catalogue "
                                      f"({', '.join(categories)}); pass the catalogue that has it (--catalogue FILE)")
         conf = o.get("confidence", o.get("score", 1.0)) if kind == "rcv-detect" else \

@@ -82,6 +82,20 @@ class Category:
                    and k not in ("taper", "wall", "lid", "head_length"))
 
 
+def unknown_category(name: str) -> Category | None:
+    """The generic category of ``unknown:<shape_class>`` (a box RCV fitted to points that no
+    class explains, ``rcv.passes.unknown``): that shape class, no mesh, no grasp parameters, so
+    the grasp stage takes the shape class's heuristic with its defaults; None for another name.
+    Not in ``Catalogue.names()``."""
+    if not isinstance(name, str) or not name.startswith("unknown:"):
+        return None
+    try:
+        sc = ShapeClass(name[len("unknown:"):])
+    except ValueError:
+        return None
+    return Category(name, sc, None, {}, "any", (), {}, None, None)
+
+
 @dataclass(frozen=True)
 class Catalogue:
     categories: dict[str, Category]
@@ -93,6 +107,9 @@ class Catalogue:
 
     def __getitem__(self, name: str) -> Category:
         if name not in self.categories:
+            unknown = unknown_category(name)
+            if unknown is not None:             # a box RCV fitted to points no class explains
+                return unknown
             where = f" ({self.path})" if self.path else ""
             raise ConfigError(f"unknown category {name!r}; the catalogue{where} has {self.names()}")
         return self.categories[name]
