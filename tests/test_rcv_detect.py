@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from goalgrasp_data.cli import main
 from goalgrasp_data.geometry import box_iou_3d
-from goalgrasp_data.rcv.detect import DEFAULT_MODEL, RCVModel, detect_scene
+from goalgrasp_data.rcv.detect import DEFAULT_MODEL, Detection, RCVModel, detect_scene
 from goalgrasp_data.scene.capture_io import write_capture
 from goalgrasp_data.synth.compose import SynthConfig, make_scene
 
@@ -757,3 +757,145 @@ def test_no_detection_without_points_keeps_a_box(model, catalogue):
     ds = no_box_without_points(dets(), "lifting")
     assert [d.box_table is not None for d in ds] == [False, False, True, False]
     assert kept_summary([]) == "kept 0 boxes of 0 detections"
+
+
+# -- the passes after the network (rcv/passes): boxes on the table, unknown: boxes, trust ----------
+
+def _multi_scene(catalogue, seed=4242, index=1):
+    scene, _ = make_scene(catalogue, SynthConfig(), seed=seed, index=index, mix="multi")
+    return scene
+
+
+def test_every_blob_no_detection_explains_gets_an_unknown_box_of_its_points(catalogue):
+    """With no detection at all, every object standing on the table of a render (at least 300
+    visible pixels) gets an ``unknown:<shape>`` box of its points (3D IoU >= 0.3 against its
+    ground truth, the side hidden from the camera missing), from the points alone."""
+    from goalgrasp_data.rcv.passes import Context, run_passes
+
+    scene = _multi_scene(catalogue)
+    T = scene.camera.table_from_cam
+    dets = run_passes([], Context(scene, None, T))
+    assert dets and all(d.source == "blob" and d.category.startswith("unknown:") for d in dets)
+    assert all(d.box_table is not None and len(d.points_table) >= 60 and d.confidence == 0.02 for d in dets)
+    assert all(d.support is not None and d.support > 0.5 for d in dets)
+    seen = [o for o in scene.gt.objects if (scene.instance_mask == o.object_id).sum() >= 300]
+    assert seen
+    for o in seen:
+        iou = max(box_iou_3d(([d.box_table.center], [d.box_table.size], [d.box_table.R]),
+                             ([o.box_table.center], [o.box_table.size], [o.box_table.R]))[0, 0] for d in dets)
+        assert iou >= 0.3, (o.category, iou)
+    # the shipped catalogue resolves every unknown: name to a generic category of that shape class
+    for d in dets:
+        cat = catalogue[d.category]
+        assert str(cat.shape_class) == d.category.split(":", 1)[1] and d.category not in catalogue.names()
+
+
+def test_shape_classes_from_points_alone():
+    from goalgrasp_data.geometry.box3d import yaw_box_from_points
+    from goalgrasp_data.rcv.passes.unknown import shape_from_points
+
+    rng = np.random.default_rng(5)
+    n = 4000
+
+    def boxed(P):
+        return shape_from_points(P, yaw_box_from_points(P, z_min=0.0))
+
+    a = rng.uniform(0, 2 * np.pi, n)
+    can = np.c_[0.035 * np.cos(a), 0.035 * np.sin(a), rng.uniform(0, 0.12, n)]           # upright can
+    lying = np.c_[rng.uniform(-0.1, 0.1, n), 0.03 * np.cos(a), 0.03 + 0.03 * np.sin(a)]  # a can on its side
+    u, v = rng.uniform(-1, 1, n), rng.uniform(0, 2 * np.pi, n)
+    ball = np.c_[0.04 * np.sqrt(1 - u * u) * np.cos(v), 0.04 * np.sqrt(1 - u * u) * np.sin(v), 0.04 + 0.04 * u]
+    face = rng.integers(0, 5, n)                                                          # a box's sides and top
+    p = rng.uniform(-0.5, 0.5, (n, 3))
+    p[np.arange(n), np.where(face < 4, face % 2, 2)] = np.where(face < 4, np.where(face < 2, -0.5, 0.5), 0.5)
+    box = p * [0.16, 0.06, 0.21] + [0, 0, 0.105]
+    pen = np.c_[rng.uniform(-0.07, 0.07, n), 0.006 * np.cos(a), 0.006 + 0.006 * np.sin(a)]
+    assert [str(boxed(P)) for P in (can, lying, ball, box, pen)] == ["cylinder", "cylinder", "sphere", "box", "tool"]
+
+
+def test_boxes_beyond_the_table_or_floating_over_seen_space_are_dropped(catalogue):
+    from dataclasses import replace
+
+    from goalgrasp_data.geometry.box3d import Box3D
+    from goalgrasp_data.rcv.passes import Context, run_passes
+
+    scene = _multi_scene(catalogue)
+    T = scene.camera.table_from_cam
+    ctx = Context(scene, None, T)
+    assert ctx.table is not None and ctx.table.n_points > 1000
+    o = scene.gt.objects[0]
+    pts = np.asarray(o.box_table.center)[None] + np.zeros((20, 3))
+    on = Detection(o.category, 0.9, np.zeros(4), o.box_table, pts)
+    far = replace(on, box_table=Box3D.from_yaw(o.box_table.center + [5.0, 0, 0], o.box_table.size, 0.0))
+    up = replace(on, box_table=Box3D.from_yaw(o.box_table.center + [0, 0, 0.4], o.box_table.size, 0.0))
+    out = run_passes([on, far, up], ctx, without=("unknown_blobs",))
+    assert out[0].box_table is not None and out[0].support is not None
+    assert out[1].box_table is None and out[1].stop.startswith("beyond the table")
+    assert out[2].box_table is None and out[2].stop.startswith("not standing on the table")
+    assert on.box_table is not None and far.box_table is not None      # the passes return new detections
+    with pytest.raises(ValueError, match="no pass named"):
+        run_passes([on], ctx, without=("no_such_pass",))
+
+
+def test_support_says_how_much_of_a_box_is_its_object(catalogue):
+    from goalgrasp_data.geometry.box3d import Box3D
+    from goalgrasp_data.rcv.passes.trust import support_fraction
+
+    scene = _multi_scene(catalogue)
+    T = scene.camera.table_from_cam
+    vis = [o for o in scene.gt.objects if o.visible_fraction > 0.8]
+    assert vis
+    for o in vis:                                       # on its object (a banana fills 41 % of its box)
+        assert support_fraction(o.box_table, scene, T) > (0.3 if str(o.shape_class) == "curved" else 0.5)
+    empty = Box3D.from_yaw(np.array([0.6, 0.6, 0.05]), np.array([0.08, 0.08, 0.1]), 0.0)
+    s = support_fraction(empty, scene, T)               # over the bare table (or off the image)
+    assert s is None or s < 0.1
+
+
+def test_no_pass_breaks_the_rule_on_random_detections(catalogue):
+    """Seeded random detections (0, 1, 2 or many points, boxes of zero, tiny and huge size, every
+    class, none) through every pass: none raises, and every output either has a box with points
+    or no box and a stop reason."""
+    from goalgrasp_data.geometry.box3d import Box3D
+    from goalgrasp_data.rcv.passes import AFTER_NETWORK, AFTER_TARGET, Context, run_passes
+
+    scene = _multi_scene(catalogue, index=2)
+    T = scene.camera.table_from_cam
+    rng = np.random.default_rng(36)
+    names = catalogue.names() + ["unknown:box"]
+    for trial in range(12):
+        dets = []
+        for _ in range(int(rng.integers(0, 6))):
+            size = rng.choice([0.0, 1e-4, 0.05, 3.0], 3)
+            box = None if rng.random() < 0.2 else Box3D.trusted(rng.uniform(-0.4, 0.4, 3), size, np.eye(3))
+            k = int(rng.choice([0, 1, 2, 50]))
+            pts = None if rng.random() < 0.2 else rng.uniform(-0.3, 0.3, (k, 3))
+            dets.append(Detection(str(rng.choice(names)), float(rng.uniform(0, 1)), np.zeros(4), box, pts,
+                                  stop=str(rng.choice(["", "max_levels"]))))
+        for passes in (AFTER_NETWORK, AFTER_TARGET):
+            out = run_passes(dets, Context(scene, None, T, extent=bool(trial % 2)), passes)
+            for d in out:
+                if d.box_table is not None:
+                    assert d.points_table is not None and len(d.points_table) and np.all(d.box_table.size > 0)
+                else:
+                    assert d.stop
+
+
+def test_unknown_boxes_get_the_grasps_of_their_shape_class(catalogue):
+    """``unknown:<shape>`` resolves to its shape class's generator with default parameters: the
+    grasps of an ``unknown:cylinder`` box are those of a catalogue cylinder without grasp
+    parameters on the same box and points; an ``unknown:`` name with no shape class is refused."""
+    from goalgrasp_data.errors import ConfigError
+    from goalgrasp_data.geometry.box3d import Box3D
+    from goalgrasp_data.grasp.scene import ObjectInput, scene_grasps
+
+    T = _multi_scene(catalogue).camera.table_from_cam
+    box = Box3D.from_yaw(np.array([0.0, 0.0, 0.05]), np.array([0.07, 0.07, 0.10]), 0.3)
+    assert not catalogue["small_cylinder"].grasp
+    runs = [scene_grasps([ObjectInput(box, name, 0.5, None, 1)], T, catalogue, seed=3)
+            for name in ("unknown:cylinder", "small_cylinder")]
+    assert len(runs[0].grasps) > 0
+    np.testing.assert_array_equal(runs[0].grasps.T, runs[1].grasps.T)
+    np.testing.assert_array_equal(runs[0].grasps.kind, runs[1].grasps.kind)
+    with pytest.raises(ConfigError, match="unknown category"):
+        catalogue["unknown:blob"]

@@ -53,9 +53,12 @@ class Detection:
     """One RCV object. box_table : yaw-only Box3D, table frame, metres. category, confidence.
     points_table : (n, 3) the frustum points inside the box. front_box : [u0, v0, u1, v1] px.
     levels : recursion levels run. stop : "converged" | "max_levels" | a failure reason
-    (then box_table is None). source : "front" (the front detector's box) or "points" (a box
-    around points no front detection explained, ``point_proposals``). votes : (n_classes,) the
-    class votes summed over the views (``class_scores``' input), or None."""
+    (then box_table is None). source : "front" (the front detector's box), "points" (a box
+    around points no front detection explained, ``point_proposals``, lifted by the cross views)
+    or "blob" (a box fitted to such points that no network box explains, class
+    ``unknown:<shape_class>``, ``rcv.passes.unknown``). votes : (n_classes,) the class votes
+    summed over the views (``class_scores``' input), or None. support : the share of what the
+    camera sees through the box that is its object (``rcv.passes.trust``), or None."""
 
     category: str
     confidence: float
@@ -67,6 +70,7 @@ class Detection:
     view_conf: dict = field(default_factory=dict)
     source: str = "front"
     votes: np.ndarray | None = None
+    support: float | None = None
 
 
 class RCVModel:
@@ -645,7 +649,8 @@ def kept_summary(dets: list[Detection]) -> str:
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
                  refine: bool = True, use_size_prior: bool = True, proposals: bool = True,
-                 complete: bool = True, fit_round: bool = True) -> list[Detection]:
+                 complete: bool = True, fit_round: bool = True, extent: bool = True,
+                 without: tuple = ()) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
     ``conf`` is the front-view threshold (default: the model's ``detect_conf``). ``refine``
     corrects the final boxes with ``refine_with_points``; ``use_size_prior`` weighs the class vote
@@ -654,7 +659,11 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
     confidence ``PROPOSAL_CONF``, for objects the front detector missed. ``complete``: boxes
     short of their class's mean size grow where the camera cannot see (``complete_hidden``);
     ``points_table`` stays the points of the box before it grew. ``fit_round``: then boxes of
-    round classes move onto the body their points show (``fit_round_bodies``)."""
+    round classes move onto the body their points show (``fit_round_bodies``). Then the passes
+    of ``rcv.passes.AFTER_NETWORK`` (boxes only on the table, ``unknown:`` boxes for the blobs no
+    detection explains, each box's support), leaving out those named in ``without``; ``extent``
+    False: no box is dropped for lying beyond the table's visible extent (a workspace restricts
+    the points instead)."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     boxes, cls, confs, fvotes = group_front(front, len(model.classes))
     args = (max_levels, iou_stop, timings, refine, use_size_prior)
@@ -679,7 +688,10 @@ def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float
         no_box_without_points(dets, "round and bar fits")
     if proposals:
         drop_unsized_proposals(dets, model)
-    return no_box_without_points(suppress_explained(dets), "explained points")
+    dets = no_box_without_points(suppress_explained(dets), "explained points")
+    from goalgrasp_data.rcv.passes import AFTER_NETWORK, Context, run_passes
+
+    return run_passes(dets, Context(scene, model, table_from_cam, extent=extent), AFTER_NETWORK, without)
 
 
 def round_kind(category) -> str | None:
@@ -1005,7 +1017,8 @@ def target_front_indices(target, classes: list[str], fvotes: np.ndarray) -> np.n
 def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, conf: float | None = None,
                   max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
                   refine: bool = True, use_size_prior: bool = True,
-                  complete: bool = True, fit_round: bool = True) -> tuple[list[Detection], list[Box3D]]:
+                  complete: bool = True, fit_round: bool = True, extent: bool = True,
+                  without: tuple = ()) -> tuple[list[Detection], list[Box3D]]:
     """Mode 2 of RCV (one target): lift only what the target's grasps need. ``table_from_cam``
     (4, 4) metres; ``target`` a class name or a 1-based object id (as ``detect_scene`` numbers them).
 
@@ -1026,7 +1039,8 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     float32 noise between batch sizes (~1e-5 px), except where mode 1 suppresses it as a
     duplicate of another object (``suppress_duplicates``, ``suppress_explained``), and an object whose class reaches the target only at a later
     level is a neighbour here; a point proposal is lifted from its blob here, which mode 1 cuts
-    by all the lifted boxes, so its box may differ (docs/rcv.md)."""
+    by all the lifted boxes, so its box may differ (docs/rcv.md). The passes after it are
+    ``rcv.passes.AFTER_TARGET`` (``extent`` and ``without`` as in ``detect_scene``)."""
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     boxes, cls, confs, fvotes = group_front(front, len(model.classes))
     probs = model.classify(scene.rgb, boxes, timings)             # the same batch as mode 1's
@@ -1035,7 +1049,7 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     is_id = not (isinstance(target, str) and not target.isdigit())
     if is_id and len(idx) == 0 and int(target) > len(boxes):     # a point proposal: only mode 1 knows it
         dets = detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
-                            use_size_prior, True, complete, fit_round)
+                            use_size_prior, True, complete, fit_round, extent=extent, without=without)
         return dets, []
     dets = [Detection(model.classes[int(c)], float(s), b, stop="not lifted: mode 2 lifts only the target's boxes")
             for b, c, s in zip(boxes, cls, confs, strict=True)]
@@ -1075,11 +1089,15 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
         # none of the cheap path's boxes is the target: what mode 1 finds only with every object
         # lifted (a blob that is the target once its neighbours' boxes cut it out) it finds here too
         return detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
-                            use_size_prior, True, complete, fit_round), []
+                            use_size_prior, True, complete, fit_round, extent=extent, without=without), []
     if fit_round:                                 # as mode 1: after completion, on every lifted box
         fit_round_bodies(dets, model, scene, table_from_cam)
     drop_unsized_proposals(dets, model)
-    return no_box_without_points(dets, "round and bar fits"), [b for b in nb if b is not None]
+    dets = no_box_without_points(dets, "round and bar fits")
+    from goalgrasp_data.rcv.passes import AFTER_TARGET, Context, run_passes
+
+    ctx = Context(scene, model, table_from_cam, extent=extent)
+    return run_passes(dets, ctx, AFTER_TARGET, without), [b for b in nb if b is not None]
 
 
 #: second pass (measured on three held-out sets, shipped model; docs/decisions.md): half-hidden
@@ -1384,7 +1402,9 @@ def suppress_explained(dets: list[Detection], share: float = NMS_POINT_SHARE,
 
 
 def detections_to_json(dets: list[Detection], table_from_cam: np.ndarray) -> dict:
-    """JSON of detections: boxes in the table and camera frames (metres), class, confidence."""
+    """JSON of detections (``schemas/boxes/README.md``): boxes in the table and camera frames
+    (metres), class, confidence, source, how far to trust each box (``boxed_by``, ``support``,
+    ``n_points``) and why a detection has no box."""
     cam_from_table = invert_rigid(table_from_cam)
     objs = []
     for i, d in enumerate(dets):
@@ -1394,6 +1414,8 @@ def detections_to_json(dets: list[Detection], table_from_cam: np.ndarray) -> dic
             o["box_table"] = d.box_table.to_dict()
             o["box_cam"] = d.box_table.transformed(cam_from_table).to_dict()
             o["n_points"] = int(len(d.points_table)) if d.points_table is not None else 0
+            o["boxed_by"] = "points" if d.source == "blob" else "network"
+            o["support"] = None if d.support is None else round(float(d.support), 4)
         objs.append(o)
     return {"schema_version": "1.0.0", "frame_note": "box_table: table frame (z up); box_cam: OpenCV camera frame; metres",
             "table_from_cam": np.asarray(table_from_cam).tolist(), "objects": objs}

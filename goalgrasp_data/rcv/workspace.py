@@ -52,9 +52,9 @@ def detect_in_workspace(scene, model, table_from_cam: np.ndarray, ws: Workspace 
 
     inner = restrict_scene(scene, ws, table_from_cam)
     if target is None:
-        dets, nb = detect_scene(inner, model, table_from_cam, conf=conf, **kw), []
+        dets, nb = detect_scene(inner, model, table_from_cam, conf=conf, extent=ws is None, **kw), []
     else:
-        dets, nb = detect_target(inner, model, table_from_cam, target, conf=conf, **kw)
+        dets, nb = detect_target(inner, model, table_from_cam, target, conf=conf, extent=ws is None, **kw)
     if ws is not None:
         mark_outside(dets, scene, inner, ws, table_from_cam)
         nb = [b for b in nb if ws.points_inside(b.center[None], table_from_cam, scene.camera.K)[0]]
