@@ -197,16 +197,6 @@ def test_room_config_refuses_bad_fields():
 
 
 # --------------------------------------------------------------------------------- plane stage
-#: kinds on which ``gg-data plane`` (geometry/plane.py) is silently wrong today, with why; the
-#: tests are strict xfails, so they fail loudly the day the plane gets them right (or refuses)
-PLANE_WRONG = {
-    ("tote", False): "plane takes the floor under the tote (parallel, 28 mm below the tote's floor) on scene 0",
-    ("shelf", False): "without --up, plane takes the shelf's back wall (90 deg off) on scenes 0 and 3",
-    ("shelf", True): "with --up, plane takes the board of the bin below (0 deg, 300-310 mm off) on scenes 0 and 3",
-    ("room", True): "with --up, plane takes the room's floor (0.77 m below the table) on scene 3",
-}
-
-
 def _plane(cap, *args):
     from goalgrasp_data.cli.plane import plane_cmd
 
@@ -214,16 +204,16 @@ def _plane(cap, *args):
     return r.exit_code, r.output
 
 
-def _plane_verdicts(catalogue, tmp_path, kind, up: bool, indices=(0, 1, 2)):
+def _plane_verdicts(catalogue, tmp_path, kind, up: bool, seed: int, indices):
     """``gg-data plane`` on scenes of ``kind`` (written without their table_from_cam): per scene
-    "right" (within 2 deg and 10 mm of the recorded support), "refused" (exit != 0 naming why) or
-    what it took instead (another plane of the room)."""
+    "right" (within 2 deg and 10 mm of the recorded support), "refused" (exit != 0 naming the flags
+    that settle it) or "wrong (...)". ``up``: ``--up`` the true up direction (an IMU's)."""
     from goalgrasp_data.scene.capture_io import write_capture
 
     out = []
     for i in indices:
-        scene, meshes = make_scene(catalogue, cfg_of(kind, DepthNoise()), 0, i)
-        cap = tmp_path / f"{kind}_{i}"
+        scene, meshes = make_scene(catalogue, cfg_of(kind, DepthNoise()), seed, i)
+        cap = tmp_path / f"{kind}_{seed}_{i}"
         write_capture(replace(scene, camera=scene.camera.with_table(None)), cap, meshes=meshes)
         sp = scene.gt.extra["room"]["support_plane"]
         args = ["--up", ",".join(f"{x:.9f}" for x in sp["normal_cam"])] if up else []
@@ -239,15 +229,29 @@ def _plane_verdicts(catalogue, tmp_path, kind, up: bool, indices=(0, 1, 2)):
     return out
 
 
-PLANE_CASES = [(k, False) for k in KINDS] + [("room", True), ("tote", True), ("shelf", True)]
+#: (id, kind, --up, seed, scene indices, why it is an expected failure or None). The expected
+#: failures are the scenes on which ``gg-data plane`` (geometry/plane.py) is silently wrong today;
+#: they are strict, so they fail the suite the day the plane gets them right or refuses them
+#: (then the reason comes out). ``benchmarks/plane_rooms.py`` gives the counts over more scenes.
+PLANE_CASES = [
+    ("table", "table", False, 0, (0, 1, 2), None),
+    ("textured", "textured", False, 0, (0, 1, 2), None),
+    ("room", "room", False, 0, (0, 1, 2), None),
+    ("room-slab-floor", "room", False, 1, (13, 14, 19),
+     "plane takes the front face of the slab under the table (scenes 13, 14, 90 deg) or the room's floor (19)"),
+    ("room-up", "room", True, 0, (0, 1, 2, 3), "with --up, plane takes the room's floor (0.77 m below the table) on scene 3"),
+    ("tote", "tote", False, 0, (0, 1, 2), "plane takes the floor under the tote (parallel, 28 mm below the tote's floor) on scene 0"),
+    ("tote-up", "tote", True, 0, (0, 1, 2), None),
+    ("shelf", "shelf", False, 0, (0, 1, 2), "without --up, plane takes the shelf's back wall (90 deg off) on scene 0"),
+    ("shelf-up", "shelf", True, 0, (0, 1, 2), "with --up, plane takes the floor of the bin below (0 deg, 30 cm) on scene 0"),
+]
 
 
-@pytest.mark.parametrize("kind,up", [
-    pytest.param(k, up, marks=pytest.mark.xfail(strict=True, reason=PLANE_WRONG[(k, up)]))
-    if (k, up) in PLANE_WRONG else (k, up) for k, up in PLANE_CASES],
-    ids=[f"{k}{'-up' if up else ''}" for k, up in PLANE_CASES])
-def test_plane_finds_the_support_or_refuses(catalogue, tmp_path, kind, up):
-    verdicts = _plane_verdicts(catalogue, tmp_path, kind, up, (0, 1, 2, 3) if (kind, up) == ("room", True) else (0, 1, 2))
+@pytest.mark.parametrize("kind,up,seed,indices", [
+    pytest.param(k, up, seed, ix, id=name, marks=[pytest.mark.xfail(strict=True, reason=why)] if why else [])
+    for name, k, up, seed, ix, why in PLANE_CASES])
+def test_plane_finds_the_support_or_refuses(catalogue, tmp_path, kind, up, seed, indices):
+    verdicts = _plane_verdicts(catalogue, tmp_path, kind, up, seed, indices)
     assert all(v in ("right", "refused") for v in verdicts), verdicts
     if kind in ("table", "textured", "room"):
         assert verdicts.count("right") >= 2, verdicts          # a table in view is found, not just refused

@@ -276,6 +276,9 @@ def room_layout(table_from_cam, rrng, room: RoomConfig) -> Layout:
         inset = float(rrng.uniform(0.03, 0.08))
         parts.append(Part("slab", slab([*c, -(thick + drop) / 2], [depth - 2 * inset, width - 2 * inset, drop - thick],
                                        yaw), _rgb(rrng, [0.8, 0.8, 0.78])))
+    front = None
+    if not legs:
+        front = ("slab front", np.r_[a, 0.0], np.r_[c + a * (depth / 2 - inset), 0.0])
     floor_rgb = _rgb(rrng, [[0.45, 0.42, 0.40], [0.55, 0.38, 0.25], [0.30, 0.32, 0.36]][int(rrng.integers(3))])
     parts.append(Part("floor", slab([0.0, 0.0, -drop - 0.01], [10.0, 10.0, 0.02]), floor_rgb,
                       ("tiles", "wood", "speckle")[int(rrng.integers(3))], float(rrng.uniform(0.08, 0.3))))
@@ -286,6 +289,8 @@ def room_layout(table_from_cam, rrng, room: RoomConfig) -> Layout:
     parts.append(Part("wall", slab([*(back - a * 0.05), -drop + wall_h / 2], [0.1, 8.0, wall_h], yaw), wall_rgb))
     planes = [("floor", np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -drop])),
               ("back wall", np.r_[a, 0.0], np.r_[back, 0.0])]
+    if front is not None:
+        planes.append(front)
     side = None
     if rrng.random() < 0.5:
         sb = 1.0 if rrng.random() < 0.5 else -1.0
@@ -378,6 +383,8 @@ def shelf_layout(rrng) -> Layout:
     parts.append(Part("floor", slab([0.0, -1.0, -(H + t) - 0.6], [6.0, 6.0, 0.02]), _rgb(rrng, [0.4, 0.4, 0.42])))
     planes = [("shelf back", np.array([0.0, -1.0, 0.0]), np.array([0.0, backy, 0.0])),
               ("board above", np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, H])),
+              ("floor of the bin below", np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -(H + t)])),
+              ("floor of the bin above", np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, H + t])),
               ("side wall", np.array([1.0, 0.0, 0.0]), np.array([-W / 2, 0.0, 0.0])),
               ("side wall", np.array([-1.0, 0.0, 0.0]), np.array([W / 2, 0.0, 0.0]))]
     rec = {"shelf": {"inner_m": [W, D], "height_m": H, "board_m": t, "lip_m": lip, "neighbour_boxes": distractors}}
