@@ -152,8 +152,70 @@ def _edits(rep):
         r["config"]["clearance_m"] = 0.0
         return ok["id"]
 
+    def held_via(r):
+        g = rec(r, ok["id"])
+        H = g["held"]["path"]
+        mid = (0.5 * (np.asarray(H[0]) + np.asarray(H[-1])) + [0, -0.05, 0, 0, 0, 0, 0]).round(6).tolist()
+        g["held"]["path"] = [H[0], mid, *H[1:]]
+        return g["id"]
+
+    def one_joint(r):
+        g = rec(r, ok["id"])
+        g["trajectory"][2][3] = round(g["trajectory"][2][3] + 0.01, 6)
+        return g["id"]
+
+    def target_box(r):
+        s = next(s for s, g in _records(r) if g["id"] == ok["id"])
+        o = next(o for o in s["objects"] if o["index"] == ok["object_index"])
+        o["box"]["size"] = [x + 0.01 for x in o["box"]["size"]]
+        return ok["id"]
+
+    def no_camera(r):
+        s = next(s for s, g in _records(r) if g["id"] == ok["id"])
+        s["keepout"] = [k for k in s["keepout"] if k["name"] != "camera"]
+        return ok["id"]
+
+    def world(key, value):
+        def edit(r):
+            r["world"][key] = value
+            return ok["id"]
+        return edit
+
+    def placed(r):
+        s = next(s for s, g in _records(r) if g["id"] == ok["id"])
+        B = np.asarray(s["base_from_cam"], float)
+        B[1, 3] += 0.01
+        r["base_from_cam"] = B.tolist()
+        return ok["id"]
+
     return [("ok flipped on a failed grasp", flip), ("via pose inserted", via), ("all joints +0.01 rad", shift),
-            ("a box moved 2 cm", box), ("config clearance 0", config)]
+            ("a box moved 2 cm", box), ("config clearance 0", config),
+            ("a via pose inserted into the way back", held_via), ("one joint of one waypoint +0.01 rad", one_joint),
+            ("the target's box grown 1 cm", target_box), ("the camera taken out of the room", no_camera),
+            ("world: observed points off", world("points", False)), ("world: no camera stand", world("stand", "none")),
+            ("the robot placed 1 cm aside", placed)]
+
+
+def _flips(rep):
+    """(reason, edit) per failure reason of the report: ok set on a failed grasp that has that reason."""
+    seen = {}
+    for _, g in _records(rep):
+        if g["ok"] or g["trajectory"] is None:
+            continue
+        for reason in g["reasons"]:
+            seen.setdefault(reason, g["id"])
+
+    def flip(gid):
+        def edit(r):
+            g = next(g for _, g in _records(r) if g["id"] == gid)
+            g["ok"], g["reasons"] = True, []
+            for k in ("transfer", "held"):
+                if g.get(k):
+                    g[k]["ok"] = True
+            return gid
+        return edit
+
+    return [(f"ok flipped on a {reason} grasp", flip(gid)) for reason, gid in sorted(seen.items())]
 
 
 def test_untouched_report_replays_and_the_plan_printed_is_the_plan_sent(report, tmp_path):
@@ -168,9 +230,15 @@ def test_untouched_report_replays_and_the_plan_printed_is_the_plan_sent(report, 
     assert [p for p in printed if "set_servo_angle" in p] == [format_call(n, kw) for n, kw in sent]
 
 
+#: edits that leave the plan as it was (only the digest, or the re-run checks, can see them)
+WORLD_EDITS = {"a box moved 2 cm", "config clearance 0", "the target's box grown 1 cm", "the camera taken out of the room",
+               "world: observed points off", "world: no camera stand", "the robot placed 1 cm aside", "via pose inserted",
+               "all joints +0.01 rad"}
+
+
 def test_every_edited_report_is_refused_before_anything_moves(report, tmp_path):
     """Each edit, with the digests as written (the digest refuses) and recomputed after the edit
-    (the checks re-run on the dataset refuse): 10 of 10 refused, nothing sent, nothing printed."""
+    (the checks re-run on the dataset refuse): 24 of 24 refused, nothing sent, nothing printed."""
     base = json.loads(report.read_text())
     refused = []
     for name, edit in _edits(base):
@@ -181,10 +249,26 @@ def test_every_edited_report_is_refused_before_anything_moves(report, tmp_path):
             assert was, f"{name} (digests recomputed: {restamp}) was not refused"
             assert not sent and not [p for p in printed if "set_servo_angle" in p], name
             assert "rerun check-xarm" in msg or "not moving" in msg or "failed the checks" in msg, msg
-            if not restamp and name != "ok flipped on a failed grasp":
+            if not restamp and name in WORLD_EDITS:        # the plan itself is intact: the digest refuses
                 assert "digest" in msg, msg
             refused.append((name, restamp, msg))
-    assert len(refused) == 10
+    assert len(refused) == 2 * len(_edits(base)) == 24
+
+
+def test_ok_flipped_on_a_grasp_of_each_failure_reason_is_refused(report, tmp_path):
+    """Every failure reason the report holds (e.g. collision_objects, collision_table,
+    self_collision, joint_limit_margin): ok set on one such grasp is refused, with the digests as
+    written and recomputed (by the digest, the plan's own checks or the re-run). Nothing is sent."""
+    base = json.loads(report.read_text())
+    flips = _flips(base)
+    assert len(flips) >= 3, [n for n, _ in flips]
+    for name, edit in flips:
+        for restamp in (False, True):
+            rep = json.loads(report.read_text())
+            gid = edit(rep)
+            was, msg, sent, _ = _try(rep, gid, tmp_path, restamp)
+            assert was and not sent, (name, restamp)
+            assert "digest" in msg or "rerun check-xarm" in msg or "not moving" in msg, msg
 
 
 def test_recomputed_digests_leave_the_recheck_to_refuse(report, tmp_path):
@@ -341,3 +425,65 @@ def test_keepout_files_are_validated_and_block_the_arm(ds, tmp_path):
     recs = [g for _, g in _records(rep)]
     assert recs and all("collision_keepout" in g["reasons"] for g in recs)
     assert "lamp" in [k["name"] for k in rep["scenes"][0]["keepout"]]
+
+
+def _host(a: dict) -> int:
+    """The object with the most accepted grasps."""
+    off, fb = np.asarray(a["objects/grasp_offsets"]), np.asarray(a["grasps/filter_bits"])
+    return int(np.argmax([(fb[off[j]:off[j + 1]] == 0).sum() for j in range(len(off) - 1)]))
+
+
+def _with_detections(a: dict, cats: list, extra: list, host: int) -> dict:
+    """Scene arrays ``a`` with detections appended: ``extra`` [(category, confidence, center (3),
+    size (3))] (table frame, metres, the yaw of object ``host``), each given a copy of the host's
+    grasps (moved by the box centre's offset), as a detector's phantom would get its own."""
+    a = dict(a)
+    off = np.asarray(a["objects/grasp_offsets"])
+    rows = np.arange(off[host], off[host + 1])
+    for cat, conf, c, s in extra:
+        shift = np.asarray(c, float) - np.asarray(a["objects/box_center"][host], float)
+        cam_shift = np.linalg.inv(a["camera/table_from_cam"])[:3, :3] @ shift
+        for k in [k for k in a if k.startswith("grasps/")]:
+            v = np.asarray(a[k])
+            add = v[rows].copy()
+            if k == "grasps/pose":
+                add[:, :3, 3] += cam_shift
+            a[k] = np.concatenate([v, add])
+        n_g = len(a["grasps/score"])
+        a["objects/grasp_offsets"] = np.concatenate([np.asarray(a["objects/grasp_offsets"]), [n_g]])
+        for k, v in (("class_id", cats.index(cat)), ("confidence", conf), ("box_center", c), ("box_size", s),
+                     ("box_R", a["objects/box_R"][host])):
+            a[f"objects/{k}"] = np.concatenate([np.asarray(a[f"objects/{k}"]), np.asarray([v])])
+    return a
+
+
+def test_the_issues_phantoms_get_no_executable_grasp(ds):
+    """The two phantoms the audit found, rebuilt on a real scene: a 0.24 "screw" that is a piece
+    of an object (its box inside that object's, its points the object's) and a 0.08
+    "small_box" standing on that object's top. Each has a copy of the object's grasps; neither is
+    a target (explained by the object; below --min-conf 0.1), so none of their grasps is checked
+    or executable. Named with --target (SCENE/INDEX or the category), they are checked."""
+    from goalgrasp_data.grasp.gripper import GripperSpec
+    from goalgrasp_data.xarm.checks import CheckConfig
+    from goalgrasp_data.xarm.report import NOT_A_TARGET, check_scene_world
+    from goalgrasp_data.xarm.world import WorldConfig
+
+    sid, attrs, a, cats = _scene(ds, 1)
+    h = _host(a)
+    c0, s0 = np.asarray(a["objects/box_center"][h], float), np.asarray(a["objects/box_size"][h], float)
+    n = len(a["objects/confidence"])
+    piece = (c0 + [0, 0, s0[2] / 4], s0 * [0.5, 0.5, 0.5])
+    on_top = (c0 + [0, 0, s0[2] / 2 + 0.02], np.array([0.04, 0.04, 0.04]))
+    a2 = _with_detections(a, cats, [("screw", 0.24, *piece), ("small_box", 0.08, *on_top)], h)
+    W, recs = check_scene_world(attrs, a2, None, CheckConfig(), GripperSpec(), cats, 3, world=WorldConfig(),
+                                scene_id=sid)
+    assert W["target"][:n].all() and not W["target"][n] and not W["target"][n + 1]
+    assert "explained by another detection" in W["why"][n] and W["explained_by"][n] == h
+    assert "below --min-conf 0.1" in W["why"][n + 1]
+    ph = [r for r in recs if r["object_index"] >= n]
+    assert len(ph) == 6 and all(not r["ok"] and r["reasons"] == [NOT_A_TARGET] for r in ph)
+    W2, recs2 = check_scene_world(attrs, a2, None, CheckConfig(), GripperSpec(), cats, 3,
+                                  world=WorldConfig(targets=(f"{sid}/{n}", "small_box")), scene_id=sid)
+    assert W2["target"][n] and W2["target"][n + 1]
+    assert [r for r in recs2 if r["object_index"] >= n] and \
+        all(NOT_A_TARGET not in r["reasons"] for r in recs2 if r["object_index"] >= n)
