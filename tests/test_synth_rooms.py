@@ -272,6 +272,8 @@ def test_cli_and_pipeline_carry_the_room(tmp_path):
     assert gt.extra["room"]["kind"] == "tote" and gt.mix == "bin" and "depth_noise" in gt.extra["room"]
     man = json.loads((out / "synth.json").read_text())
     assert man["room"]["kinds"] == {"tote": 1.0} and man["room"]["depth_noise"]["shadow_baseline_m"] == 0.05
+    r = CliRunner().invoke(synth_cmd, ["--out", str(out), "--scenes", "1", "--room", "tote=1", "--depth-noise", "--quiet"])
+    assert r.exit_code == 0 and "nothing to do" in r.output, r.output          # the same settings resume
     r = CliRunner().invoke(synth_cmd, ["--out", str(out), "--scenes", "1", "--room", "shelf=1", "--quiet"])
     assert r.exit_code != 0 and "room" in r.output
     r = CliRunner().invoke(synth_cmd, ["--out", str(tmp_path / "x"), "--scenes", "1", "--room", "attic=1"])
