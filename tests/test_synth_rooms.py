@@ -280,3 +280,5 @@ def test_cli_and_pipeline_carry_the_room(tmp_path):
     assert r.exit_code != 0 and "attic" in r.output and "shelf" in r.output
     cfg = synth_config_of(load_pipeline("pipelines/rooms.yaml").source)
     assert {k for k, _ in cfg.room.kinds} == set(KINDS) and cfg.room.depth_noise == DepthNoise()
+    with pytest.raises(ConfigError, match="clutter"):
+        synth_config_of({"kind": "synth", "scenes": 1, "clutter": True, "room": {"kinds": {"shelf": 1}}})

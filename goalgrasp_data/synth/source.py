@@ -23,4 +23,9 @@ def synth_config_of(src: dict):
         from goalgrasp_data.synth.rooms import room_config_of
 
         kw["room"] = room_config_of(src["room"])
-    return SynthConfig(**kw)
+    try:
+        return SynthConfig(**kw)
+    except ValueError as e:                            # e.g. clutter with the room kinds
+        from goalgrasp_data.errors import ConfigError
+
+        raise ConfigError(f"source: {e}") from None
