@@ -10,9 +10,11 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "goalgrasp_data"
 
 #: stages from the bottom up: each may import those before it, never those after it. ``review``,
-#: ``xarm`` and ``label`` are side by side (none imports another); ``cli`` sits on top.
+#: ``xarm`` and ``label`` are side by side (none imports another); ``cli`` sits on top. ``safe_read``
+#: (reading files we are handed) and ``outputs`` (the one ``--out`` rule) sit just above ``errors``.
 ORDER = [
-    ["errors", "resources", "provenance", "atomic_io"], ["config_io"], ["schemas"], ["geometry"], ["scene"], ["synth"],
+    ["errors", "resources", "provenance", "atomic_io"], ["safe_read", "outputs"], ["config_io"], ["schemas"],
+    ["geometry"], ["scene"], ["synth"],
     ["rcv"], ["grasp"], ["physics"], ["dataset"], ["review", "xarm", "label"], ["cli"],
 ]
 LEVEL = {stage: i for i, group in enumerate(ORDER) for stage in group}
