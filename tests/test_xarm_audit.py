@@ -4,7 +4,10 @@ capsules in Menagerie's body frames (``xarm7_envelope_capsules.json``) re-walk e
 the executable grasps of a synthetic scene as replay-xarm sends them (joint-space linear
 between the planned configurations), at <= 5 mm TCP spacing (1 mm on the approach and the
 retreat), and find no contact: arm vs table (not the base links), arm vs boxes, gripper vs
-boxes, held object vs links and neighbours, link vs link. Frames: base (z up), metres."""
+boxes, held object vs links and neighbours, link vs link. The same walk on a small RCV set
+(``benchmarks/audit_xarm_paths.py``'s ``walk_audit``) against the detected and the ground-truth
+boxes, the camera and its stand; a camera in the swept volume refuses the paths through it.
+Frames: base (z up), metres."""
 
 from __future__ import annotations
 
@@ -13,6 +16,8 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
+import pytest
+import yaml
 
 from goalgrasp_data.geometry.box3d import boxes_overlap, point_box_distance
 from goalgrasp_data.grasp.gripper import GripperSpec
@@ -254,3 +259,147 @@ def test_segment_distance_matches_dense_sampling():
     dense = np.linalg.norm(A[:, :, None] - B[:, None], axis=-1).min(axis=(1, 2))
     d = segment_distance(p1, q1, p2, q2)
     assert (d <= dense + 1e-12).all() and (dense - d).max() < 5e-4
+
+
+# --- the audit on real scenes, and the camera in the room --------------------------------------
+
+def _audit_module():
+    """``benchmarks/audit_xarm_paths.py``: the re-walk of a report on its dataset, this model."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "audit_xarm_paths.py"
+    spec = importlib.util.spec_from_file_location("audit_xarm_paths", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def rcv_set(tmp_path_factory):
+    """Two synthetic scenes (two and three objects) with the shipped RCV model's boxes and the
+    ground-truth boxes stored, checked by check-xarm's own path (6 grasps per object: 15 of 18
+    executable)."""
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.runner import build_dataset
+    from goalgrasp_data.xarm.report import check_dataset
+
+    base = tmp_path_factory.mktemp("xarm_audit")
+    raw = {"schema_version": "1.0", "name": "audit", "seed": 0,
+           "source": {"kind": "synth", "scenes": 2, "mix": {"single": 1, "multi": 1}, "multi_objects": [2, 2]},
+           "boxes": "rcv", "store": {"shard_mb": 50, "rejected": False, "gt_boxes": True, "images": True}}
+    (base / "p.yaml").write_text(yaml.safe_dump(raw))
+    build_dataset(load_pipeline(base / "p.yaml"), base / "ds", progress=False)
+    return base / "ds", check_dataset(base / "ds", 2, max_per_object=6, progress=False)
+
+
+def test_every_executable_path_of_an_rcv_set_touches_neither_detected_nor_true_boxes(rcv_set):
+    """check-xarm's executable grasps on RCV boxes, re-walked (<= 5 mm, 1 mm on the approach and
+    retreat) by the independent model: no contact with the detected boxes, the ground-truth boxes
+    of the same scenes, the camera and its stand, the table or the robot itself; no executable
+    grasp on a detection that is no object's most confident one."""
+    ds, rep = rcv_set
+    walk = _audit_module().walk_audit(rep, ds)
+    assert walk["executable"] >= 10, rep["summary"]
+    assert walk["grasps_with_contact"] == {"detected boxes": 0, "ground-truth boxes": 0, "camera and stand": 0,
+                                           "robot itself / table": 0}, walk["per_check"]
+    assert walk["phantom_targets_executable"] == {}
+    assert {"gt:gripper", "gt:held", "gt:arm", "room:arm", "table", "self_links"} <= set(walk["per_check"])
+
+
+def test_the_walk_sees_a_box_on_the_approach():
+    """The audit is not blind: a 2 cm cube on the approach line, 5 cm before the grasp, is a
+    gripper contact in ``walk_leg``; 30 cm aside it is none."""
+    A = _audit_module()
+    G = np.eye(4)
+    G[:3, 0], G[:3, 1] = [0, 0, -1.0], [0, 1.0, 0]
+    G[:3, 2] = np.cross(G[:3, 0], G[:3, 1])
+    G[:3, 3] = [0.45, 0.0, 0.05]
+    tcp = C.base_from_tcp_of_grasps(G[None], np.array([0.02]))[0]
+    W = C.approach_waypoints(tcp[None], 0.10, 6)[0]
+    q, ok = C.ik(W, np.tile(Q_READY, (6, 1)))
+    assert ok.all()
+    Q = A._walk(q, 0.001)
+    grip = _to_flange(q[-1], tuple(x[0] for x in C._gripper_boxes_base(G[None], np.array([0.07]), np.array([0.02]),
+                                                                        None)))
+    for shift, hit in ((0.0, True), (0.3, False)):
+        cube = (np.array([[0.45, shift, 0.05 + 0.10]]), np.full((1, 3), 0.02), np.eye(3)[None])
+        m = A.walk_leg(Q, -1.0, {"x": {"arm": cube, "grip": cube, "held": cube}}, grip)
+        assert (m["x:gripper"] < 0) == hit, (shift, m)
+
+
+def _scene4():
+    """The four-box scene of the test above and its nine grasps: (objects, G (9, 4, 4))."""
+    def box(c, s, yaw=0.0):
+        cz, sz = np.cos(yaw), np.sin(yaw)
+        return np.array(c, float), np.array(s, float), np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1.0]])
+
+    objs = [box([0.45, 0.0, 0.04], [0.05, 0.06, 0.08]), box([0.45, 0.13, 0.05], [0.06, 0.06, 0.10], 0.3),
+            box([0.56, -0.06, 0.03], [0.08, 0.05, 0.06], -0.4), box([0.33, -0.1, 0.06], [0.05, 0.05, 0.12])]
+    grasps = []
+    for yaw in np.deg2rad(np.arange(0, 180, 30)):
+        G = np.eye(4)
+        G[:3, 0] = [0, 0, -1]
+        G[:3, 1] = [np.cos(yaw), np.sin(yaw), 0]
+        G[:3, 2] = np.cross(G[:3, 0], G[:3, 1])
+        G[:3, 3] = [0.45, 0.0, 0.08]
+        grasps.append(G)
+    for ang in np.deg2rad([150, 180, 210]):
+        X = np.array([-np.cos(ang), -np.sin(ang), 0.0])
+        G = np.eye(4)
+        G[:3, 0], G[:3, 1] = X, [0, 0, 1.0]
+        G[:3, 2] = np.cross(X, G[:3, 1])
+        G[:3, 3] = [0.45, 0.0, 0.04] - X * 0.025
+        grasps.append(G)
+    return objs, np.stack(grasps)
+
+
+def test_a_camera_in_the_swept_volume_refuses_the_paths_through_it():
+    """The camera (its body at a pose ``base_from_cam``) and its stand are keep-out boxes
+    (``world.room_boxes``): put where an executable grasp's transfer passes (the wrist halfway
+    from the ready pose to the pre-grasp), the independent model walks that old path into it,
+    the checks now refuse it as ``collision_keepout``, and every grasp still executable walks
+    clear of the camera and the stand."""
+    from goalgrasp_data.xarm.model import joint_frames
+    from goalgrasp_data.xarm.world import WorldConfig, room_boxes
+
+    A = _audit_module()
+    objs, G = _scene4()
+    oc, os_, oR = (np.stack(x) for x in zip(*objs, strict=True))
+    n = len(G)
+    w, d = np.full(n, 0.05), np.full(n, 0.02)
+    tb = tuple(np.repeat(x[None], n, 0) for x in objs[0])
+    mask = np.tile([False, True, True, True], (n, 1))
+    free = C.check_grasps(G, w, d, tb, (oc, os_, oR), table_z=0.0, obstacle_mask=mask)
+    ok = np.flatnonzero(free["reasons"] == 0)
+    assert len(ok) >= 3
+    g = ok[0]
+    P = [Q_READY, *([free["transfer_via"][g]] if np.isfinite(free["transfer_via"][g]).all() else []),
+         free["trajectory"][g][0]]
+    mid = 0.5 * (np.asarray(P[0]) + np.asarray(P[1]))
+    wrist = joint_frames(mid[None])[0, 5, :3, 3]
+    B = np.eye(4)                                        # the camera looking down (optical z = -base z)
+    B[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    B[:3, 3] = wrist - B[:3, :3] @ np.array([0.0, 0.0, -0.063])           # its body centred on the wrist
+    room = room_boxes(B, np.eye(4), WorldConfig())
+    assert [r[0] for r in room] == ["camera", "camera_stand"]
+    rm = tuple(np.array([r[k] for r in room]) for k in (1, 2, 3))
+    sets = {"room": {"arm": rm, "grip": rm, "held": rm}}
+
+    def walk(res, k):
+        there = [Q_READY, *([res["transfer_via"][k]] if np.isfinite(res["transfer_via"][k]).all() else []),
+                 res["trajectory"][k][0]]
+        back = [res["trajectory"][k][0], *([res["held_via"][k]] if np.isfinite(res["held_via"][k]).all() else []),
+                Q_READY]
+        at_pre = C._gripper_boxes_base(_shift(G[k], -0.10)[None], np.array([0.07]), d[k:k + 1], None)
+        grip = _to_flange(res["trajectory"][k][0], tuple(x[0] for x in at_pre))
+        held = {"room": _to_flange(res["trajectory"][k][-1], tuple(x[None] for x in objs[0]))}
+        legs = [A.walk_leg(A._walk(np.array(there), 0.005), 0.0, sets, grip),
+                A.walk_leg(A._walk(res["trajectory"][k], 0.001), 0.0, sets, grip),
+                A.walk_leg(A._walk(np.array(back), 0.005), 0.0, sets, grip, held)]
+        return min(m[f"room:{p}"] for m in legs for p in ("arm", "gripper", "held"))
+
+    assert walk(free, g) < 0                             # the old path runs through the camera
+    res = C.check_grasps(G, w, d, tb, (oc, os_, oR), table_z=0.0, obstacle_mask=mask, keepout=rm)
+    assert "collision_keepout" in C.reason_names(int(res["reasons"][g]))
+    for k in np.flatnonzero(res["reasons"] == 0):
+        assert walk(res, k) > 0, k
