@@ -21,6 +21,10 @@ STRIDE = 2
 MARGIN_M = 0.01
 #: a reading inside the box but this low (table frame z, metres) is the table seen through it
 TABLE_M = 0.01
+#: a box with less support than this is a box on nothing (``on_nothing``). On the 16 real
+#: captures of tests/data/real with a plane, no box matching a hand-labelled object (2D IoU >= 0.5)
+#: was under 0.15; the 11 boxes under it matched none (5 on poseannotator_mallet's carpet)
+SUPPORT_MIN = 0.15
 
 
 def support_fraction(box, scene, table_from_cam: np.ndarray) -> float | None:
@@ -78,5 +82,19 @@ def trust(dets: list, ctx) -> list:
     for d in dets:
         if d.box_table is not None:
             d = replace(d, support=support_fraction(d.box_table, ctx.scene, ctx.table_from_cam))
+        out.append(d)
+    return out
+
+
+def on_nothing(dets: list, ctx) -> list:
+    """Drop the boxes whose ``support`` (``trust``) is below ``SUPPORT_MIN``: the camera sees
+    through them (a box on a carpet's texture, the bare table, a wall's print). The detection
+    stays with its reason. Does nothing to a box whose support is None (nothing says)."""
+    out = []
+    for d in dets:
+        if d.box_table is not None and d.support is not None and d.support < SUPPORT_MIN:
+            d = replace(d, box_table=None, points_table=None,
+                        stop=f"on nothing: the camera sees through its box ({d.support:.0%} of the readings through it "
+                             f"are its object, under {SUPPORT_MIN:.0%})")
         out.append(d)
     return out
