@@ -224,10 +224,13 @@ def _to_flange(q, boxes):
 
 
 def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: float = 0.001,
-               progress: bool = False) -> dict:
+               progress: bool = False, scenes: list[str] | None = None) -> dict:
     """The independent re-walk (module docstring) of every executable grasp of ``report`` on
-    ``dataset`` (the one it checked). Returns counts of grasps with any contact per obstacle set
-    and part, the smallest distance of each (mm), the worst grasps, and the phantom targets."""
+    ``dataset`` (the one it checked; only the scenes ``scenes`` where given). Returns counts of
+    grasps with any contact per obstacle set and part and in all, the smallest distance of each
+    (mm), the worst grasps, the ids of the grasps with a contact per set, and the executable
+    grasps on phantom targets (no ground-truth object, or not its object's most confident
+    detection)."""
     from goalgrasp_data.dataset.reader import DatasetReader
     from goalgrasp_data.xarm.checks import CheckConfig, _gripper_boxes_base
     from goalgrasp_data.xarm.report import default_base_from_table
@@ -243,10 +246,11 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
     phantom_exec = Counter()
     overlap_rest = 0
     exec_ids = []
+    ids: dict[str, list[str]] = {}
     try:
         for s in report["scenes"]:
             recs = [g for g in s["grasps"] if g["ok"]]
-            if not recs:
+            if not recs or (scenes and s["scene_id"] not in scenes):
                 continue
             attrs, a = r.scene(s["scene_id"])
             T_tc = np.asarray(a["camera/table_from_cam"], float)
@@ -325,6 +329,8 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
                         hit.add(k.split(":")[0] if ":" in k else "robot")
                 for h in hit:
                     per[f"any:{h}"] += 1
+                    ids.setdefault(h, []).append(g["id"])
+                per["any:any"] += bool(hit)
                 if progress:
                     print(f"{n_exec} {g['id']} {sorted(hit)}", file=sys.stderr)
     finally:
@@ -335,7 +341,8 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
             "spacing_mm": 1000 * spacing, "fine_mm": 1000 * fine,
             "grasps_with_contact": {"detected boxes": per["any:detected"] + 0, "ground-truth boxes": per["any:gt"],
                                     "camera and stand": per["any:room"],
-                                    "robot itself / table": per["any:robot"]},
+                                    "robot itself / table": per["any:robot"], "any": per["any:any"]},
+            "contact_ids": ids,
             "per_check": {k: {"grasps_with_contact": per[k], "min_distance_mm": round(1000 * worst[k], 2),
                               "worst": worst_id.get(k)} for k in keys},
             "robot_checks": list(robot_keys),
@@ -363,11 +370,12 @@ def main():
     ap.add_argument("--fine", type=float, default=0.001, help="TCP spacing on the approach and retreat, metres")
     ap.add_argument("--before", default=None, help="another report of the same dataset: the per-reason table")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--scenes", nargs="*", default=None, help="walk only these scene ids")
     args = ap.parse_args()
     rep = json.loads(Path(args.report).read_text())
     out = {"approach": audit(rep, args.substeps, args.threshold)}
     if args.dataset:
-        out["walk"] = walk_audit(rep, args.dataset, args.spacing, args.fine, args.progress)
+        out["walk"] = walk_audit(rep, args.dataset, args.spacing, args.fine, args.progress, args.scenes)
     if args.before:
         out["per_reason"] = per_reason_table(json.loads(Path(args.before).read_text()), rep)
     print(json.dumps(out, indent=1))
