@@ -12,8 +12,8 @@ capture's own, else estimated from its depth), ``RCVModel(--model)`` with ``--ca
 capture's own workspace if it has one (``resolve_workspace``), ``detect_in_workspace`` and
 ``detections_to_json``. A **box** is an object of that JSON with a 3D box (``box_table``): the
 ones ``grasps`` generates grasps on. Detections without one (``stop`` says why) are counted
-apart. A capture whose plane is refused gets no box: its objects count as missed and its
-refusal is reported.
+apart. A capture whose plane is refused, or on which the command fails (a crash), gets no box:
+its objects count as missed and the refusal or the crash is reported (``refused``).
 
 **Matching** is in the image (pixels, 2D IoU), with the detector's own 2D box (``front_box_px``
 of the boxes JSON: the front detection's box, or for a point proposal / ``unknown:`` box the
@@ -161,6 +161,12 @@ def detect(folder: Path, model, catalogue) -> tuple[dict | None, str | None, flo
         dets, _ = detect_in_workspace(scene, model, T, ws)
     except (GGDataError, ValueError) as e:
         return None, f"{type(e).__name__}: {str(e).splitlines()[0][:160]}", time.perf_counter() - t0
+    except Exception as e:                            # a crash of the command: reported, the others go on
+        import traceback
+
+        where = traceback.extract_tb(e.__traceback__)[-1]
+        return None, f"crash: {type(e).__name__}: {str(e)[:120]} ({Path(where.filename).name}:{where.lineno} {where.name})", \
+            time.perf_counter() - t0
     data = detections_to_json(dets, T)
     data["K"] = scene.camera.K.tolist()
     data["size"] = [scene.camera.width, scene.camera.height]
@@ -235,7 +241,7 @@ def table(res: dict) -> str:
     for r in res["captures"]:
         lines.append(f"{r['capture']:<22} {r['labels']:>6} {r['boxes']:>5} {r['found']:>5} {r['right_class']:>5} "
                      f"{r['stray']:>5} {r['partial']:>4} {r['unknown_boxes']:>3} {r['proj_found']:>7}  "
-                     f"{('plane: ' + r['refused']) if r['refused'] else ''}")
+                     f"{r['refused'][:110] if r['refused'] else ''}")
     t = res["total"]
     lines.append("-" * len(head))
     lines.append(f"{'total':<22} {t['labels']:>6} {t['boxes']:>5} {t['found']:>5} {t['right_class']:>5} {t['stray']:>5} "
@@ -243,7 +249,7 @@ def table(res: dict) -> str:
     lines.append(f"found {t['found']}/{t['labels']} = {100 * t['recall']:.0f} % (projected 3D box: "
                  f"{100 * t['proj_recall']:.0f} %), right class {t['right_class']}/{t['labels']} = "
                  f"{100 * t['recall_right_class']:.0f} %, stray {t['stray']}/{t['boxes']} = "
-                 f"{100 * t['stray_share']:.0f} % of boxes, {t['refused']} capture(s) with the plane refused")
+                 f"{100 * t['stray_share']:.0f} % of boxes, {t['refused']} capture(s) refused or failed")
     return "\n".join(lines)
 
 
@@ -258,7 +264,10 @@ def main(argv=None):
     a = ap.parse_args(argv)
     root = Path(a.root)
     names = a.only or labelled_captures(root)
-    res = evaluate(names, a.model, a.catalogue, a.iou, root)
+    import contextlib
+
+    with contextlib.redirect_stdout(sys.stderr):      # the detectors' own messages stay off --json's stdout
+        res = evaluate(names, a.model, a.catalogue, a.iou, root)
     print(json.dumps(res, indent=1) if a.json else table(res))
 
 
