@@ -301,7 +301,8 @@ def test_every_executable_path_of_an_rcv_set_touches_neither_detected_nor_true_b
     walk = _audit_module().walk_audit(rep, ds)
     assert walk["executable"] >= 10, rep["summary"]
     assert walk["grasps_with_contact"] == {"detected boxes": 0, "ground-truth boxes": 0, "camera and stand": 0,
-                                           "robot itself / table": 0}, walk["per_check"]
+                                           "robot itself / table": 0, "any": 0}, walk["per_check"]
+    assert walk["contact_ids"] == {}
     assert walk["phantom_targets_executable"] == {}
     assert {"gt:gripper", "gt:held", "gt:arm", "room:arm", "table", "self_links"} <= set(walk["per_check"])
 
