@@ -392,3 +392,91 @@ def test_ray_workers_of_a_killed_driver_stop_and_write_nothing(ref, tmp_path):
     rep = build_dataset(load_pipeline(pipe), ds, progress=False)
     assert len(rep.built) + rep.already == 3
     assert_same_dataset(ref[1], ds)
+
+
+# -- 5. issue 29: identities, orphans, paths, manifests, edge values --------------------------------
+def children_of(pid: int) -> dict[int, str]:
+    """{pid: command line} of the live descendants of ``pid``, read from /proc."""
+    parent: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                pass
+    out, todo = {}, [pid]
+    while todo:
+        p = todo.pop()
+        for c, pp in parent.items():
+            if pp == p and c not in out:
+                try:
+                    out[c] = (Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"))
+                except OSError:
+                    out[c] = ""
+                todo.append(c)
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_pool_workers_exit_when_the_driver_is_killed(ref, tmp_path):
+    """Issue 29 finding 7: kill -9 of a --workers 2 build's driver left both pool workers and the
+    resource tracker alive for good. They now exit with it (parent-death signal, and a thread
+    that watches the parent), and the next build resumes to the reference arrays."""
+    pipe, _ = ref
+    ds = tmp_path / "ds"
+    a = subprocess.Popen(GG + ["build-dataset", "--pipeline", str(pipe), "--out", str(ds), "--workers", "2", "--quiet"],
+                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV,
+                         start_new_session=True)
+    kids: dict[int, str] = {}
+    try:
+        end = time.time() + 240
+        while time.time() < end and a.poll() is None:
+            kids = children_of(a.pid)
+            if sum("spawn_main" in c for c in kids.values()) >= 2 and any("resource_tracker" in c for c in kids.values()):
+                break
+            time.sleep(0.1)
+        time.sleep(1.0)
+        kids = children_of(a.pid) or kids
+        assert a.poll() is None, "the build finished before it could be killed"
+        assert sum("spawn_main" in c for c in kids.values()) >= 2, kids
+        os.kill(a.pid, signal.SIGKILL)                                # the driver only
+        a.wait()
+        end = time.time() + 60
+        while time.time() < end and any(alive(p) for p in kids):
+            time.sleep(0.05)
+        assert not [p for p in kids if alive(p)], {p: kids[p] for p in kids if alive(p)}
+    finally:
+        try:
+            os.killpg(a.pid, signal.SIGKILL)                          # the group this test started
+        except ProcessLookupError:
+            pass
+    rep = build_dataset(load_pipeline(pipe), ds, progress=False)
+    assert len(rep.built) + rep.already == 3
+    assert_same_dataset(ref[1], ds)
+
+
+def test_a_build_that_stops_at_once_leaves_no_folder(ref, tmp_path):
+    """A build refused after taking the folder's lock (a grasp config that cannot be read) leaves
+    no new folder with a .lock behind."""
+    pipe, _ = ref
+    p = load_pipeline(pipe)
+    bad = tmp_path / "grasp.yaml"
+    bad.write_text("gripper: [1, 2")
+    from goalgrasp_data.dataset.pipeline import Pipeline
+
+    q = Pipeline(dict(p.raw, grasp_config=str(bad)), p.base, p.path, p.store, p.splits)
+    with pytest.raises(ConfigError):
+        build_dataset(q, tmp_path / "new", progress=False)
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("a user's file")
+    with pytest.raises(ConfigError):
+        build_dataset(q, tmp_path / "mine", progress=False)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "a user's file"

@@ -74,10 +74,11 @@ def build_dataset_cmd(pipeline, out, workers, executor, ray_address, limit, work
 
 
 def _is_dataset_folder(folder) -> bool:
-    """A folder ``build-dataset`` writes into in place: it holds a manifest, shards or staged scenes."""
-    from goalgrasp_data.dataset.store import MANIFEST, SHARDS, STAGING
+    """A folder ``build-dataset`` writes into in place: it holds a manifest, shards, staged scenes
+    or the build's lock (a build that has just started: the build then refuses naming its holder)."""
+    from goalgrasp_data.dataset.store import LOCK, MANIFEST, SHARDS, STAGING
 
-    return any((folder / n).exists() for n in (MANIFEST, SHARDS, STAGING))
+    return any((folder / n).exists() for n in (MANIFEST, SHARDS, STAGING, LOCK))
 
 
 def _check_dataset_out(out, p, inputs) -> None:
@@ -212,9 +213,45 @@ def export_graspnet_cmd(dataset, out, camera, rejected, split, overwrite, quiet)
 
     out_checked(out, command="export graspnet", inputs=[dataset], overwrite=overwrite)
     try:
-        with prepare_out(out, command="export graspnet", inputs=[dataset], overwrite=overwrite) as tmp:
+        with _writer_lock_of(out), \
+                prepare_out(out, command="export graspnet", inputs=[dataset], overwrite=overwrite) as tmp:
             n = export_graspnet(dataset, tmp, camera=camera, rejected=rejected, split=split, progress=not quiet)
     except GGDataError as e:
         fail(e)
     Echo()(f"wrote {n['scenes']} scenes, {n['grasps']} grasps to {out}")
     report_damaged(n["damaged"], "export")
+
+
+def _writer_lock_of(out):
+    """A context that holds the writer's lock of ``out`` (``DATASET/.lock``, ``fcntl.flock``) when
+    ``out`` holds a lock file, while an export replaces the folder: one that a build (or another
+    export) is writing is refused, naming the holder, even with --overwrite. The lock file is only
+    locked, never written (an unchanged export stays unchanged)."""
+    import contextlib
+    import fcntl
+    import os
+    import stat
+
+    from goalgrasp_data.dataset.store import LOCK, DatasetError, _holder
+
+    path = os.path.join(os.fspath(out), LOCK)
+    try:
+        if not stat.S_ISREG(os.lstat(path).st_mode):
+            return contextlib.nullcontext()
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:                                   # no lock file: nobody writes the folder
+        return contextlib.nullcontext()
+
+    @contextlib.contextmanager
+    def held():
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise DatasetError(f"--out {out}: is being written by {_holder(fd)}; one writer per dataset "
+                                   "folder: wait for it to finish (or stop it), then rerun") from None
+            yield
+        finally:
+            os.close(fd)
+
+    return held()

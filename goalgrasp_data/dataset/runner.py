@@ -17,7 +17,7 @@ from goalgrasp_data import __version__
 from goalgrasp_data.dataset.build import Failure, process_block, process_item, scene_items
 from goalgrasp_data.dataset.pipeline import Pipeline, config_json
 from goalgrasp_data.dataset.record import SCHEMA_VERSION
-from goalgrasp_data.dataset.store import DatasetStore, lock_folder
+from goalgrasp_data.dataset.store import LOCK, SHARDS, STAGING, DatasetStore, lock_folder
 from goalgrasp_data.errors import ConfigError
 
 EXECUTORS = ("local", "ray")
@@ -81,6 +81,40 @@ def _serial(raw, base, items):
         yield process_item(raw, base, it)
 
 
+#: seconds between a pool worker's checks that its driver is still alive (where the parent-death
+#: signal is not available, or missed it)
+WATCH_S = 1.0
+
+
+def _worker_init(driver_pid: int):
+    """Initializer of every pool worker: the worker dies with its driver. On Linux the kernel
+    sends it SIGKILL when the driver exits (``prctl(PR_SET_PDEATHSIG)``, even after ``kill -9``
+    of the driver); a daemon thread also checks every ``WATCH_S`` that the driver is still its
+    parent (other systems, and a driver that died before the signal was armed)."""
+    import signal
+    import sys
+    import threading
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1                         # linux/prctl.h
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):            # no libc prctl: the watcher alone
+            pass
+    if os.getppid() != driver_pid:                   # the driver died before the signal was armed
+        os._exit(1)
+
+    def watch():
+        while True:
+            time.sleep(WATCH_S)
+            if os.getppid() != driver_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="driver-watch", daemon=True).start()
+
+
 def _local_pool(raw, base, items, workers):
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -90,7 +124,8 @@ def _local_pool(raw, base, items, workers):
     saved = {k: os.environ.get(k) for k in WORKER_ENV}
     os.environ.update(WORKER_ENV)                     # workers start on demand: keep it while the pool lives
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                 initargs=(os.getpid(),)) as ex:
             pending = set()
             it = iter(items)
             for x in it:                                   # keep 2 x workers in flight
@@ -156,7 +191,9 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
     if limit is not None and limit < 0:
         raise ConfigError(f"--limit must be >= 0, got {limit}")
     t_start = time.perf_counter()
+    created = not Path(out).exists()
     lock = lock_folder(out, "gg-data build-dataset")      # first: a second build refuses at once
+    store = None
     try:
         items = scene_items(p)
         attrs, cats = _root_attrs(p)
@@ -165,7 +202,22 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
                                   p.store["image_compression"], lock=lock)
         return _run(p, out, store, items, workers, executor, limit, progress, ray_address, t_start)
     finally:
+        if created and store is None:                  # stopped before it wrote a scene: leave no folder
+            _remove_empty_build_folder(Path(out))
         lock.release()
+
+
+def _remove_empty_build_folder(out: Path):
+    """Remove what a build that stopped at once created in the new folder ``out``, while it still
+    holds the folder's lock (so no other build can have taken it): its ``.lock``, empty
+    ``shards/`` and ``staging/``, and the folder, each folder only if nothing else is there."""
+    try:
+        (out / LOCK).unlink(missing_ok=True)
+        for d in (out / SHARDS, out / STAGING, out):
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+    except OSError:                                     # someone else's file appeared: leave it all
+        pass
 
 
 def _run(p, out, store, items, workers, executor, limit, progress, ray_address, t_start) -> BuildReport:
