@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -251,6 +252,39 @@ def test_flipped_bytes_are_never_served_and_exactly_that_scene_is_rebuilt(ref, t
     assert_same_dataset(ref[1], ds)
 
 
+def test_a_damaged_first_shard_leaves_the_other_shards_readable(ref, tmp_path):
+    """Issue 29 finding 6: four flipped bytes in the first shard (its global heap, which holds
+    the root attributes) ended info, validate, export and review in 'OSError: Can't synchronously
+    read data' (exit 1), and export wrote nothing, not even the intact shard's scene. The readers
+    now name the damaged shard's scenes, read the root attributes from the intact shard, go on with
+    it and exit 3 (validate 1); the build rebuilds exactly the damaged shard's scenes."""
+    pipe, _ = ref
+    ds = copy_of(ref, tmp_path)
+    shard = ds / "shards" / "shard-00000.h5"
+    data = bytearray(shard.read_bytes())
+    i = data.find(b"GCOL")                              # the first global heap collection
+    assert i > 0
+    data[i:i + 4] = bytes(x ^ 0xFF for x in data[i:i + 4])
+    shard.write_bytes(bytes(data))
+    info = gg("info", ds)
+    assert info.returncode == 3 and "Traceback" not in info.stderr, info.stderr[-2000:]
+    assert "unreadable scene_000000" in info.stdout and "shard-00000.h5" in info.stdout
+    readers_report(ds, tmp_path, ["scene_000000", "scene_000001"], "shard-00000.h5")
+    assert np.array_equal(np.load(tmp_path / "gn" / "scene_000002" / "kinect" / "0000.npy"),
+                          np.load(export_of(ref[1], tmp_path / "gn_ref") / "scene_000002" / "kinect" / "0000.npy"))
+    rep = build_dataset(load_pipeline(pipe), ds, progress=False)
+    assert sorted(rep.built) == ["scene_000000", "scene_000001"] == sorted(rep.rebuilt)
+    assert validate_dataset(ds) == []
+    assert_same_dataset(ref[1], ds)
+
+
+def export_of(ds: Path, out: Path) -> Path:
+    from goalgrasp_data.dataset.export import export_graspnet
+
+    export_graspnet(ds, out, progress=False)
+    return out
+
+
 def test_a_changed_scene_attribute_fails_its_hash(ref, tmp_path):
     """Scene attributes were not hashed: target_id 1 -> 99 stayed 'valid'."""
     pipe, _ = ref
@@ -395,6 +429,57 @@ def test_ray_workers_of_a_killed_driver_stop_and_write_nothing(ref, tmp_path):
 
 
 # -- 5. issue 29: identities, orphans, paths, manifests, edge values --------------------------------
+def staged_by(pipe: Path, ds: Path, monkeypatch, n: int = 2):
+    """The folder a build of ``pipe`` leaves when it is stopped after staging ``n`` scenes and before
+    packing any (as a kill -9 there does): real staged files and their manifest."""
+    from goalgrasp_data.dataset.store import DatasetStore
+
+    with monkeypatch.context() as mp:
+        mp.setattr(DatasetStore, "pack", lambda self, final=False: None)
+        build_dataset(load_pipeline(pipe), ds, limit=n, progress=False)
+    assert sorted(p.name for p in (ds / "staging").glob("*.h5")) == [f"scene_00000{i}.h5" for i in range(n)]
+
+
+def folder_bytes(ds: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(ds)): p.read_bytes() for p in sorted(ds.rglob("*")) if p.is_file() and p.name != LOCK}
+
+
+def test_staged_scenes_of_another_pipeline_are_refused_not_adopted(ref, tmp_path, monkeypatch):
+    """Issue 29 finding 3: build seed 0, stop with 3 scenes staged, delete manifest.json, build
+    seed 1 into the same folder: '3 already there', exit 0, valid, scenes of seed 0. Staged files
+    now carry the pipeline identity: the other pipeline's build refuses, naming the folder, the
+    file and what differs, and changes nothing; the same pipeline adopts them."""
+    pipe, _ = ref
+    other = write_pipeline(tmp_path / "other", source=load_pipeline(pipe).source, seed=4,
+                           store={"shard_mb": 3.0, "compression": "lzf"})
+    ds = tmp_path / "ds"
+    staged_by(other, ds, monkeypatch)
+    (ds / "manifest.json").unlink()
+    before = folder_bytes(ds)
+    with pytest.raises(ConfigError, match=r"--out .*ds: staging/scene_000000.h5 was built with other "
+                                          r"settings \(seed: 4 vs 3"):
+        build_dataset(load_pipeline(pipe), ds, progress=False)
+    res = gg("build-dataset", "--pipeline", pipe, "--out", ds, "--quiet")
+    assert res.returncode == 2 and "staging/scene_000000.h5 was built with other settings" in res.stderr
+    assert folder_bytes(ds) == before                                   # nothing adopted, moved or deleted
+    rep = build_dataset(load_pipeline(other), ds, progress=False)       # its own pipeline adopts them
+    assert rep.already == 2 and sorted(rep.built) == ["scene_000002"]
+
+
+def test_a_staged_file_without_identity_is_set_aside_and_rebuilt(ref, tmp_path, monkeypatch):
+    pipe, _ = ref
+    ds = tmp_path / "ds"
+    staged_by(pipe, ds, monkeypatch)
+    (ds / "manifest.json").unlink()
+    with h5py.File(ds / "staging" / "scene_000001.h5", "r+") as f:
+        del f.attrs["identity"]
+    rep = build_dataset(load_pipeline(pipe), ds, progress=False)
+    assert rep.already == 1 and sorted(rep.built) == ["scene_000001", "scene_000002"]
+    assert any("staging/scene_000001.h5: carries no identity attribute" in n for n in rep.notes)
+    assert [p.name.split(".h5")[0] for p in (ds / "damaged").iterdir()] == ["staging-scene_000001"]   # kept
+    assert_same_dataset(ref[1], ds)
+
+
 def children_of(pid: int) -> dict[int, str]:
     """{pid: command line} of the live descendants of ``pid``, read from /proc."""
     parent: dict[int, int] = {}
@@ -462,6 +547,179 @@ def test_pool_workers_exit_when_the_driver_is_killed(ref, tmp_path):
     assert_same_dataset(ref[1], ds)
 
 
+def with_scene_renamed(ds: Path, sid: str, new: str):
+    """Rename scene ``sid`` to ``new`` in its shard (group, shard record) and the manifest, hashes
+    intact (the scene id is no part of a scene's hash)."""
+    m = json.loads((ds / "manifest.json").read_text())
+    shard = m["scenes"][sid]["shard"]
+    with h5py.File(ds / shard, "r+") as f:
+        s = f["scenes"]
+        for part in Path(new).parent.parts:                    # '../../x': groups named '..'
+            s = s.require_group(part)
+        f["scenes"].move(sid, new)
+        rec = json.loads(bytes(f["shard_record"][()]).decode())
+        rec["scenes"][new] = rec["scenes"].pop(sid)
+        rec["shard"]["scenes"] = [new if x == sid else x for x in rec["shard"]["scenes"]]
+        del f["shard_record"]
+        f["shard_record"] = np.frombuffer(json.dumps(rec, sort_keys=True).encode(), np.uint8)
+    m["scenes"][new] = m["scenes"].pop(sid)
+    m["order"] = [new if x == sid else x for x in m["order"]]
+    for s in m["shards"]:
+        s["scenes"] = [new if x == sid else x for x in s["scenes"]]
+    (ds / "manifest.json").write_text(json.dumps(m))
+
+
+def test_export_never_writes_outside_out(ref, tmp_path):
+    """Issue 29 finding 10: a scene id '../../x' (hash still valid) made export graspnet write
+    x/kinect/0000.npy two levels above --out. Scene ids are checked where the manifest is read,
+    and every export path is checked to lie inside --out."""
+    from goalgrasp_data.dataset.export import inside
+
+    pipe, _ = ref
+    ds = copy_of(ref, tmp_path)
+    with_scene_renamed(ds, "scene_000000", "../../x")
+    out = tmp_path / "a" / "b" / "gn"
+    res = gg("export", "graspnet", ds, "--out", out)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "'../../x' is not a scene id" in res.stderr and "corrupt manifest" in res.stderr
+    assert not (tmp_path / "a" / "x").exists() and not (tmp_path / "x").exists()
+    with pytest.raises(DatasetError, match="outside --out"):
+        inside(out, "..", "..", "x")
+    with pytest.raises(DatasetError, match="outside --out"):
+        inside(out, "/etc")
+    assert inside(out, "scene_000001", "kinect") == (out / "scene_000001" / "kinect").resolve()
+    rep = build_dataset(load_pipeline(pipe), ds, progress=False)       # the build sets the shard aside
+    assert sorted(rep.built) == ["scene_000000", "scene_000001"] and list((ds / "damaged").iterdir())
+    assert_same_dataset(ref[1], ds)
+
+
+def test_scene_ids_are_one_path_component():
+    """What a manifest, a shard record and a captures folder may name a scene: one path component
+    (spaces and other scripts fine), never one that leaves its folder or cannot be a file name."""
+    from goalgrasp_data.dataset.store import is_scene_id
+
+    good = ["scene_000001", "cap_0", "my capture", "Küche-2", "カップ", "a..b", "-x", "x" * 200]
+    bad = ["../../x", "..", ".", ".hidden", "a/b", "/etc", "a\\b", "a\nb", "abc\n", "a\x00b", "cap\udcff", "",
+           "x" * 201, "カ" * 67, 5, None, ["x"]]
+    assert [s for s in good if not is_scene_id(s)] == []
+    assert [s for s in bad if is_scene_id(s)] == []
+
+
+MANIFEST_EDITS = {
+    "a scene entry that is not an object": lambda m: m["scenes"].__setitem__("scene_000001", 5),
+    "no identity": lambda m: m.pop("identity"),
+    "a shard entry that is text": lambda m: m["shards"].__setitem__(0, "shard-00000.h5"),
+    "a status that is a number": lambda m: m["scenes"]["scene_000002"].__setitem__("status", 7),
+    "NaN bytes": lambda m: m["scenes"]["scene_000002"].__setitem__("bytes", float("nan")),
+}
+
+
+@pytest.mark.parametrize("edit", sorted(MANIFEST_EDITS))
+def test_a_malformed_manifest_is_reported_and_rebuilt(ref, tmp_path, edit):
+    """Issue 29 finding 15: malformed manifests gave AttributeError / KeyError / TypeError
+    tracebacks in every reader and in the build. Readers now say what is wrong and what to do; the
+    build keeps the file aside and rebuilds the manifest from the shards."""
+    from goalgrasp_data.dataset.export import export_graspnet
+    from goalgrasp_data.dataset.loader import ObjectDataset, SceneDataset
+
+    pipe, _ = ref
+    ds = copy_of(ref, tmp_path)
+    m = json.loads((ds / "manifest.json").read_text())
+    MANIFEST_EDITS[edit](m)
+    (ds / "manifest.json").write_text(json.dumps(m))
+    for read in (DatasetReader, validate_dataset, dataset_info, SceneDataset, ObjectDataset,
+                 lambda d: export_graspnet(d, tmp_path / "gn", progress=False)):
+        with pytest.raises(DatasetError, match=r"manifest.json: corrupt manifest \(.*rerun the `gg-data build-dataset`"):
+            read(ds)
+    if edit == "no identity":
+        res = gg("info", ds)
+        assert res.returncode == 2 and "corrupt manifest (identity: missing" in res.stderr, res.stderr
+    rep = build_dataset(load_pipeline(pipe), ds, progress=False)
+    assert rep.built == [] and rep.already == 3 and any("was corrupt" in n for n in rep.notes)
+    assert len(list(ds.glob("manifest.json.corrupt-*"))) == 1                      # kept, not deleted
+    assert validate_dataset(ds) == []
+    assert_same_dataset(ref[1], ds)
+
+
+MORE_MANIFESTS = {
+    "a list": lambda m: [m],
+    "scenes a list": lambda m: dict(m, scenes=list(m["scenes"])),
+    "shards an object": lambda m: dict(m, shards={"0": m["shards"][0]}),
+    "order a number": lambda m: dict(m, order=3),
+    "order leaving the folder": lambda m: dict(m, order=["../x"]),
+    "a scene without index": lambda m: m["scenes"]["scene_000000"].pop("index") and m,
+    "a done scene without shard": lambda m: m["scenes"]["scene_000000"].__setitem__("shard", None) or m,
+    "a shard path out of the folder": lambda m: m["scenes"]["scene_000000"].__setitem__("shard", "../../etc/x.h5")
+    or m,
+    "a shard entry without closed": lambda m: m["shards"][0].pop("closed") and m,
+    "a shard name out of the folder": lambda m: m["shards"][0].__setitem__("name", "../x.h5") or m,
+    "schema_version a number": lambda m: dict(m, schema_version=1.3),
+    "identity config text": lambda m: dict(m, identity={"config": "x", "files": {}}),
+    "objects a string": lambda m: m["scenes"]["scene_000000"].__setitem__("objects", "3") or m,
+}
+
+
+def test_every_reader_names_a_malformed_manifest(ref, tmp_path):
+    """Issue 29 finding 15, more shapes of damage: every reader raises the named 'corrupt manifest'
+    error (no AttributeError, KeyError or TypeError), and so do a manifest nested 100000 deep and
+    one that is not UTF-8."""
+    from goalgrasp_data.dataset.export import export_graspnet
+    from goalgrasp_data.dataset.loader import ObjectDataset, SceneDataset
+
+    ds = copy_of(ref, tmp_path)
+    good = (ds / "manifest.json").read_text()
+    texts = {k: json.dumps(edit(json.loads(good))) for k, edit in MORE_MANIFESTS.items()}
+    texts["nested 100000 deep"] = "[" * 100000 + "]" * 100000
+    texts["not UTF-8"] = None                                    # written as bytes below
+    readers = (DatasetReader, validate_dataset, dataset_info, SceneDataset, ObjectDataset,
+               lambda d: export_graspnet(d, tmp_path / "gn", progress=False))
+    for what, text in texts.items():
+        if text is None:
+            (ds / "manifest.json").write_bytes(good.encode().replace(b'"scene_000000"', b'"scene_\xff"'))
+        else:
+            (ds / "manifest.json").write_text(text)
+        for read in readers:
+            with pytest.raises(DatasetError, match=r"manifest.json: corrupt manifest \("):
+                read(ds)
+        assert not (tmp_path / "gn").exists(), what
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("seed", 100000000000000000000000, "seed: 100000000000000000000000 is outside the range"),
+    ("seed", 2**63, "seed: 9223372036854775808 is outside the range"),
+    ("store.shard_mb", float("inf"), "store.shard_mb: inf is not a finite number"),
+    ("store.shard_mb", 1e9, "store/shard_mb: 1000000000.0 is more than the maximum of 1000000"),
+    ("splits.fractions.train", float("nan"), "splits.fractions.train: nan is not a finite number"),
+    ("source.mix.single", float("inf"), "source.mix.single: inf is not a finite number"),
+    ("source.scenes", 10**12, "source/scenes: 1000000000000 is more than the maximum of 10000000"),
+])
+def test_pipeline_edge_values_are_refused_at_load(tmp_path, field, value, words):
+    """Issue 29 finding 16: seed 1e23 staged then failed packing on every rerun, shard_mb .inf
+    gave an OverflowError and left a folder with .lock, fractions.train .nan was written as NaN
+    into manifest.json. They are refused when the pipeline is read, naming the field."""
+    from test_dataset import PIPE
+
+    raw = json.loads(json.dumps(PIPE))
+    *path, last = field.split(".")
+    d = raw
+    for k in path:
+        d = d.setdefault(k, {})
+    d[last] = value
+    if last == "train":
+        d.update(val=0.2, test=0.2)
+    p = tmp_path / "pipe.yaml"
+    import yaml
+
+    p.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match=re.escape(words)):
+        load_pipeline(p)
+    res = gg("build-dataset", "--pipeline", p, "--out", tmp_path / "ds", "--quiet") if field == "store.shard_mb" \
+        and value == float("inf") else None
+    if res is not None:
+        assert res.returncode == 2 and words in res.stderr and "Traceback" not in res.stderr
+        assert not (tmp_path / "ds").exists()
+
+
 def test_a_build_that_stops_at_once_leaves_no_folder(ref, tmp_path):
     """A build refused after taking the folder's lock (a grasp config that cannot be read) leaves
     no new folder with a .lock behind."""
@@ -480,3 +738,12 @@ def test_a_build_that_stops_at_once_leaves_no_folder(ref, tmp_path):
     with pytest.raises(ConfigError):
         build_dataset(q, tmp_path / "mine", progress=False)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "a user's file"
+
+
+def test_json_writes_refuse_nan():
+    from goalgrasp_data.dataset.store import dump_json, parse_json
+
+    with pytest.raises(ValueError):
+        dump_json({"x": float("nan")})
+    with pytest.raises(ValueError, match="NaN is not a JSON number"):
+        parse_json('{"x": NaN}')

@@ -47,9 +47,25 @@ def scene_items(p: Pipeline) -> list[Item]:
     src = p.source
     if src["kind"] == "synth":
         return [Item(i, scene_dir_name(i)) for i in range(int(src["scenes"]))]
-    root = p.resolve(src["path"])
-    folders = sorted(d.name for d in root.iterdir() if d.is_dir() and not d.name.startswith("."))
+    folders, _ = capture_folders(p)
     return [Item(i, name, name) for i, name in enumerate(folders)]
+
+
+def capture_folders(p: Pipeline) -> tuple[list[str], dict[str, str]]:
+    """The capture folders of a captures pipeline, sorted: (names usable as scene ids, {printable
+    name: why not} of the others). A scene id names a staged file, an HDF5 group and an export
+    folder, so it must be one plain path component (``store.SCENE_ID``); a folder whose name is
+    not (spaces, other scripts, bytes that are not UTF-8) is left out by name: rename it."""
+    import os
+
+    from goalgrasp_data.dataset.store import SCENE_ID_RULE, is_scene_id
+
+    root = p.resolve(p.source["path"])
+    names = sorted(d.name for d in root.iterdir() if d.is_dir() and not d.name.startswith("."))
+    bad = {os.fsencode(n).decode("utf-8", "backslashreplace"): n for n in names if not is_scene_id(n)}
+    why = {shown: (f"capture folder '{shown}': its name cannot be a scene id ({SCENE_ID_RULE}); rename the "
+                   "folder and rerun") for shown in bad}
+    return [n for n in names if is_scene_id(n)], why
 
 
 def scene_split(seed: int, scene_id: str, fractions: dict) -> str:

@@ -6,7 +6,9 @@ the array graspnetAPI's ``GraspGroup().from_npy`` loads; ``rgb/0000.png``, ``dep
 
 Each scene is checked against its content hash before anything of it is written; a damaged
 or unreadable one is skipped and reported (file and scene), and the others are exported. The
-output folder is locked (``store.DatasetLock``) while the export writes it.
+output folder is locked (``store.DatasetLock``) while the export writes it. Every path written
+is resolved and checked to lie inside ``out`` (scene ids are checked when the manifest is read,
+``store.SCENE_ID``; this is the second check).
 """
 
 from __future__ import annotations
@@ -17,8 +19,18 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.dataset.reader import DatasetReader
-from goalgrasp_data.dataset.store import DatasetLock, atomic_write_bytes
+from goalgrasp_data.dataset.store import REBUILD_HINT, DatasetError, DatasetLock, atomic_write_bytes, is_scene_id
 from goalgrasp_data.errors import ConfigError
+
+
+def inside(out: Path, *parts: str) -> Path:
+    """``out / parts...``, refused (``DatasetError``) unless it resolves to a path inside ``out``
+    (a scene id such as ``../../x`` would name a folder outside)."""
+    root = out.resolve()
+    p = root.joinpath(*parts).resolve()
+    if p == root or not p.is_relative_to(root):
+        raise DatasetError(f"{'/'.join(parts)!r}: would be written outside --out {out}; not written")
+    return p
 
 
 def graspnet_rows(arrays: dict[str, np.ndarray], height_m: float, rejected: bool = False) -> np.ndarray:
@@ -72,7 +84,10 @@ def export_graspnet(dataset: str | Path, out: str | Path, camera: str = "kinect"
         raise ConfigError(f"--camera {camera!r}: use a plain folder name such as kinect")
     out.mkdir(parents=True, exist_ok=True)
     with DatasetLock(out, "gg-data export graspnet"):
-        height = json.loads(r.root_attrs.get("gripper", "{}")).get("height_m", 0.02)
+        try:
+            height = float(json.loads(r.root_attrs.get("gripper", "{}")).get("height_m", 0.02))
+        except (ValueError, TypeError, AttributeError) as e:
+            raise DatasetError(f"{dataset}: root attribute gripper is damaged ({e}); {REBUILD_HINT}") from None
         atomic_write_bytes(out / "categories.json", json.dumps(r.categories(), indent=1).encode())
         n_scenes = n_grasps = 0
         damaged: dict[str, str] = {}
@@ -81,7 +96,14 @@ def export_graspnet(dataset: str | Path, out: str | Path, camera: str = "kinect"
             bar.update(1)
             if split is not None and attrs.get("split") != split:
                 continue
-            d = out / sid / camera
+            if not is_scene_id(sid):                    # the reader checked it; never write outside out
+                damaged[sid] = f"{sid!r}: not a scene id; not exported"
+                continue
+            try:
+                d = inside(out, sid, camera)
+            except DatasetError as e:
+                damaged[sid] = str(e)
+                continue
             for sub in ("", "rgb", "depth"):
                 (d / sub).mkdir(parents=True, exist_ok=True)
             rows = graspnet_rows(a, height, rejected)

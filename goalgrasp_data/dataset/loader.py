@@ -12,7 +12,10 @@ costs one crc32 pass over the bytes read, measured in ``benchmarks/bench_dataset
 layout 1.0 datasets, without those checksums, it checks the scene's sha256. ``ObjectDataset``
 checks the whole scene's sha256 (every array and attribute, ``DatasetReader.scene``) on the
 first item of each scene in each process. A damaged or unreadable scene raises
-``DatasetError`` naming the shard file and the scene. ``gg-data validate`` checks everything.
+``DatasetError`` naming the shard file and the scene (every h5py and OS error is turned into
+it), with or without ``verify``; a scene is served only with every dataset the layout requires
+among those asked for (``schemas/dataset/hdf5.v1.json``: a damaged name is a missing dataset).
+``gg-data validate`` checks everything.
 """
 
 from __future__ import annotations
@@ -23,7 +26,10 @@ import numpy as np
 import torch
 
 from goalgrasp_data.dataset.reader import DatasetReader
-from goalgrasp_data.dataset.store import READ_ERRORS, REBUILD_HINT, ChecksumMismatch, DatasetError, read_datasets
+from goalgrasp_data.dataset.record import layout_spec
+from goalgrasp_data.dataset.store import (READ_ERRORS, REBUILD_HINT, ChecksumMismatch, DatasetError, layout_problems,
+                                          read_datasets)
+from goalgrasp_data.errors import ConfigError
 
 SCENE_FIELDS = ("camera/K", "camera/table_from_cam", "rgb", "depth", "objects/class_id", "objects/confidence",
                 "objects/box_center", "objects/box_size", "objects/box_R", "objects/grasp_offsets",
@@ -72,6 +78,11 @@ class SceneDataset(_Base):
     ``accepted_only`` drops rejected candidates and fixes ``objects/grasp_offsets``."""
 
     def __init__(self, root, split=None, fields=SCENE_FIELDS, accepted_only: bool = False, verify: bool = True):
+        spec = layout_spec()["datasets"]
+        unknown = [f for f in fields if f not in spec]
+        if unknown:
+            raise ConfigError(f"fields: {unknown[:5]} are not datasets of the layout (schemas/dataset/README.md); "
+                              f"e.g. {list(SCENE_FIELDS[:4])}")
         super().__init__(root, split, verify)
         self.fields = tuple(fields)
         self.accepted_only = accepted_only
@@ -81,18 +92,19 @@ class SceneDataset(_Base):
 
     def __getitem__(self, i):
         sid = self.scene_ids[i]
-        g = self.reader.group(sid)
         names = tuple(self.fields) + (("grasps/filter_bits",) if self.accepted_only else ())
         try:
+            g = self.reader.group(sid)
             out = read_datasets(g, names, check=self.verify)
+            if out is None:                     # layout 1.0: no per-array checksums, the scene hash
+                _, arrays = self.reader.scene(sid, verify=True)
+                out = {f: arrays[f] for f in names if f in arrays}
+            self._check_fields(g, sid, names, out)
         except ChecksumMismatch as e:
             raise DatasetError(f"{self.reader.where(sid)}: {e} (data changed on disk); {REBUILD_HINT}") from None
         except READ_ERRORS as e:
             raise DatasetError(f"{self.reader.where(sid)}: unreadable ({type(e).__name__}: {e}); "
                                f"{REBUILD_HINT}") from None
-        if out is None:                         # layout 1.0: no per-array checksums, the scene hash
-            _, arrays = self.reader.scene(sid, verify=True)
-            out = {f: arrays[f] for f in names if f in arrays}
         fb = out.pop("grasps/filter_bits") if self.accepted_only and "grasps/filter_bits" not in self.fields \
             else out.get("grasps/filter_bits")
         if self.accepted_only:
@@ -105,6 +117,24 @@ class SceneDataset(_Base):
         item = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items() if v.dtype.kind != "S"}
         item["scene_id"] = sid
         return item
+
+    def _check_fields(self, g, sid: str, names, out: dict):
+        """``DatasetError`` when a dataset asked for is missing and the layout requires it, or is
+        missing while the scene holds a dataset the layout does not know (a damaged name); an
+        optional dataset the scene never had is left out."""
+        missing = [n for n in names if n not in out]
+        if not missing:
+            return
+        spec = layout_spec()["datasets"]
+        bad = [f"{n}: missing" for n in missing if not spec[n].get("optional")]
+        if not bad:                                   # only optional ones: were they there under another name?
+            import h5py
+
+            have = []
+            g.visititems(lambda name, obj: have.append(name) if isinstance(obj, h5py.Dataset) else None)
+            bad = [p for p in layout_problems(have) if not p.endswith(": missing")]
+        if bad:
+            raise DatasetError(f"{self.reader.where(sid)}: damaged ({'; '.join(bad[:3])}); {REBUILD_HINT}")
 
 
 class ObjectDataset(_Base):
@@ -134,6 +164,13 @@ class ObjectDataset(_Base):
         j = int(i - self._first[s])
         sid = self.scene_ids[s]
         self._check_once(sid)
+        try:
+            return self._item(i, j, sid)
+        except (*READ_ERRORS, IndexError) as e:
+            raise DatasetError(f"{self.reader.where(sid)}: object {j} unreadable ({type(e).__name__}: {e}); "
+                               f"{REBUILD_HINT}") from None
+
+    def _item(self, i: int, j: int, sid: str) -> dict:
         g = self.reader.group(sid)
         off = g["objects/grasp_offsets"][j:j + 2]
         sl = slice(int(off[0]), int(off[1]))

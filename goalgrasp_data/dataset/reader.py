@@ -19,8 +19,9 @@ import numpy as np
 from goalgrasp_data.dataset.record import (BOX_BITS, OBSERVED_BITS, check_arrays, observed_bits_staged,
                                            success_within_stroke)
 from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, SHARD_RECORD, SHARDS, STAGING,
-                                          ChecksumMismatch, DatasetError, check_schema_version, read_datasets,
-                                          read_scene_group, scene_hash, verified_scene)
+                                          ChecksumMismatch, DatasetError, check_schema_version, layout_problems,
+                                          manifest_problems, parse_json, read_datasets, read_scene_group, scene_hash,
+                                          root_hash, shard_record_problems, verified_scene)
 
 
 class DatasetReader:
@@ -39,18 +40,21 @@ class DatasetReader:
             raise DatasetError(f"{self.root}: not a dataset folder (no {MANIFEST}); build one with "
                                "`gg-data build-dataset --pipeline smoke --out DIR`")
         try:
-            self.manifest = json.loads(path.read_text())
-            if not isinstance(self.manifest.get("scenes"), dict) or not isinstance(self.manifest.get("shards"), list):
-                raise ValueError("no scenes or shards")
-        except (ValueError, UnicodeDecodeError, AttributeError) as e:
+            self.manifest = parse_json(path.read_text())
+            bad = manifest_problems(self.manifest)
+            if bad:
+                raise ValueError("; ".join(bad[:3]) + (f" and {len(bad) - 3} more problems" if len(bad) > 3 else ""))
+        except (OSError, ValueError, RecursionError) as e:
             raise DatasetError(f"{path}: corrupt manifest ({e}); rerun the `gg-data build-dataset` command that "
-                               "made it: it rebuilds the manifest from the shards") from None
+                               "made it (same --pipeline and --out; --limit 0 builds nothing new): it keeps this "
+                               "file aside and rebuilds the manifest from the shards") from None
         self.schema_version = str(self.manifest.get("schema_version", "0"))
         check_schema_version(self.schema_version, str(path))
         sc = self.manifest["scenes"]
         self.scene_ids = [s for s in self.manifest.get("order", sorted(sc)) if sc.get(s, {}).get("status") == "done"]
         self._files = {}
         self._broken: dict[Path, str] = {}
+        self._root_info: tuple[dict, list[str]] | None = None
 
     def shard_of(self, scene_id: str) -> Path:
         e = self.manifest["scenes"].get(scene_id)
@@ -76,10 +80,12 @@ class DatasetReader:
                 raise DatasetError(self._broken[path])
             try:
                 f = h5py.File(path, "r")
+                version = f.attrs.get("schema_version", "0")
             except READ_ERRORS as e:
                 self._broken[path] = f"{path}: cannot open the shard ({type(e).__name__}: {e}); {REBUILD_HINT}"
                 raise DatasetError(self._broken[path]) from None
-            check_schema_version(f.attrs.get("schema_version", "0"), str(path))
+            check_schema_version(version.decode("utf-8", "replace") if isinstance(version, bytes) else version,
+                                 str(path))
             self._files[path] = f
         return f
 
@@ -92,20 +98,29 @@ class DatasetReader:
                                f"{REBUILD_HINT}") from None
 
     def _version_of(self, f) -> str:
-        v = f.attrs.get("schema_version", self.schema_version)
-        return str(v.decode() if isinstance(v, bytes) else v)
+        try:
+            v = f.attrs.get("schema_version", self.schema_version)
+        except READ_ERRORS as e:
+            raise DatasetError(f"{f.filename}: root attribute schema_version unreadable ({type(e).__name__}: {e}); "
+                               f"{REBUILD_HINT}") from None
+        return str(v.decode("utf-8", "replace") if isinstance(v, bytes) else v)
 
     def scene(self, scene_id: str, verify: bool = True) -> tuple[dict, dict[str, np.ndarray]]:
         """(attrs, arrays) of a scene; with ``verify`` (default) checked against its content hash.
-        Raises ``DatasetError`` naming the shard and scene when it cannot be read or was changed."""
+        Raises ``DatasetError`` naming the shard and scene when it cannot be read, was changed or
+        lacks a dataset the layout requires (with or without ``verify``)."""
         g = self.group(scene_id)
         if verify:
             return verified_scene(g, self.manifest["scenes"][scene_id].get("sha256"), self._version_of(g.file),
                                   self.where(scene_id))
         try:
-            return read_scene_group(g)
+            attrs, arrays = read_scene_group(g)
         except READ_ERRORS as e:
             raise DatasetError(f"{self.where(scene_id)}: unreadable ({type(e).__name__}: {e}); {REBUILD_HINT}") from None
+        bad = layout_problems(arrays)
+        if bad:
+            raise DatasetError(f"{self.where(scene_id)}: damaged ({'; '.join(bad[:3])}); {REBUILD_HINT}")
+        return attrs, arrays
 
     def scenes(self, ids=None, verify: bool = True, problems: dict | None = None):
         """Yield (scene id, attrs, arrays) of ``ids`` (default all); a scene that cannot be read or
@@ -124,24 +139,35 @@ class DatasetReader:
     def shards(self) -> list[Path]:
         return [self.root / SHARDS / s["name"] for s in self.manifest["shards"]]
 
-    def _first_shard(self):
-        """The first shard that opens (the root attributes are the same on every shard)."""
+    def _from_shards(self, read, what: str):
+        """``read(h5 file)`` of the first shard where it succeeds (the root attributes and
+        categories are the same on every shard, so a damaged one is passed over); None when there
+        is no shard; ``DatasetError`` naming each shard's problem when it fails on all."""
         errors = []
         for p in self.shards:
             try:
-                return self._h5(p)
+                return read(self._h5(p))
             except DatasetError as e:
                 errors.append(str(e))
+            except READ_ERRORS as e:
+                errors.append(f"{p}: {what} unreadable ({type(e).__name__}: {e})")
         if errors:
-            raise DatasetError(f"{self.root}: no shard can be opened: " + "; ".join(errors[:3]))
+            raise DatasetError(f"{self.root}: no shard has readable {what}: " + "; ".join(errors[:3]) +
+                               f"; {REBUILD_HINT}")
         return None
+
+    def _root(self) -> tuple[dict, list[str]]:
+        """(root attributes, category names) of the first shard where they read, their JSON parses
+        and they match the shard record's ``root_sha256`` (``_read_root``)."""
+        if self._root_info is None:
+            self._root_info = self._from_shards(_read_root, "root attributes and categories") or ({}, [])
+        return self._root_info
 
     @property
     def root_attrs(self) -> dict:
-        f = self._first_shard()
-        if f is None:
-            return {}
-        return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
+        """The root attributes (``schemas/dataset/hdf5.v1.json``, root_attrs) as plain values, of
+        the first shard whose root attributes are intact (``_root``)."""
+        return self._root()[0]
 
     def catalogue(self) -> dict | None:
         """The record (``synth.catalogue.Catalogue.record()``: classes, shape classes, sha256) of
@@ -150,26 +176,56 @@ class DatasetReader:
         v = self.root_attrs.get("catalogue")
         if v is None:
             return None
-        try:
-            return json.loads(v)
-        except ValueError as e:
-            raise DatasetError(f"{self.root}: root attribute catalogue is not JSON ({e})") from None
+        rec = json.loads(v)                          # parsed by _read_root_attrs already
+        if not isinstance(rec, dict):
+            raise DatasetError(f"{self.root}: root attribute catalogue is not a catalogue record")
+        return rec
 
     def categories(self) -> list[str]:
-        f = self._first_shard()
-        if f is None:
-            return []
-        return [c.decode() for c in f["categories/name"][()]]
+        """The class names (``categories/name``, class-id order), from the shard of ``root_attrs``."""
+        return self._root()[1]
 
     def close(self):
         for f in self._files.values():
-            f.close()
+            try:
+                f.close()
+            except READ_ERRORS:
+                pass
         self._files.clear()
 
     def __getstate__(self):                  # a reader sent to a DataLoader worker reopens its files
         d = dict(self.__dict__)
         d["_files"] = {}
         return d
+
+
+#: root attributes holding JSON (a shard whose copy does not parse is passed over by the readers)
+JSON_ROOT_ATTRS = ("pipeline", "identity", "gripper", "grasp_config", "grasp_kinds", "filter_bits", "rcv_model",
+                   "catalogue", "sim_outcomes", "sim_config")
+
+
+def _read_root(f, check: bool = True) -> tuple[dict, list[str]]:
+    """A shard's root attributes as plain values and its category names; ``ValueError`` when a
+    JSON-valued attribute does not parse or (with ``check``) they differ from the shard record's
+    ``root_sha256``."""
+    out = {}
+    for k, v in f.attrs.items():
+        v = v.item() if isinstance(v, np.generic) else v
+        if isinstance(v, bytes):
+            v = v.decode("utf-8")
+        if k in JSON_ROOT_ATTRS:
+            if not isinstance(v, str):
+                raise ValueError(f"root attribute {k} is not text")
+            json.loads(v)
+        out[k] = v
+    names = [c.decode("utf-8") for c in f["categories/name"][()]]
+    shapes = [c.decode("utf-8") for c in f["categories/shape_class"][()]] if "categories/shape_class" in f else []
+    if check and SHARD_RECORD in f:
+        rec = parse_json(bytes(f[SHARD_RECORD][()]).decode())
+        want = rec.get("root_sha256") if isinstance(rec, dict) else None
+        if want is not None and want != root_hash(out, list(zip(names, shapes, strict=True))):
+            raise ValueError("root attributes or categories changed since the build (root_sha256)")
+    return out, names
 
 
 def _check_catalogue_attr(f, name: str) -> list[str]:
@@ -229,10 +285,17 @@ def validate_dataset(root: str | Path) -> list[str]:
                 out.append(f"{path.name}: holds scenes {sorted(have - want)[:5]} not in the manifest and lacks "
                            f"{sorted(want - have)[:5]} (an interrupted build: rerun it)")
             out += _check_catalogue_attr(f, path.name)
+            try:
+                _read_root(f)
+            except (ValueError, KeyError) as e:
+                out.append(f"{path.name}: {e}")
             if SHARD_RECORD in f:
-                rec = json.loads(bytes(f[SHARD_RECORD][()]).decode())
-                if rec.get("shard", {}).get("scenes") != entry["scenes"] or any(
-                        rec["scenes"].get(sid, {}).get("sha256") != r.manifest["scenes"].get(sid, {}).get("sha256")
+                rec = parse_json(bytes(f[SHARD_RECORD][()]).decode())
+                bad = shard_record_problems(rec, path.name)
+                if bad:
+                    out.append(f"{path.name}: its shard record is damaged ({bad[0]})")
+                elif rec["shard"]["scenes"] != entry["scenes"] or any(
+                        rec["scenes"][sid].get("sha256") != r.manifest["scenes"].get(sid, {}).get("sha256")
                         for sid in entry["scenes"]):
                     out.append(f"{path.name}: its shard record disagrees with manifest.json (a stale manifest: "
                                "rerun the build to rebuild it from the shards)")
@@ -240,56 +303,74 @@ def validate_dataset(root: str | Path) -> list[str]:
                 out.append(f"{path.name}: no {SHARD_RECORD} (required from layout 1.1)")
         except READ_ERRORS as e:
             out.append(f"{path.name}: unreadable ({type(e).__name__}: {e})")
+    try:                                   # the intact root attributes; else (each shard's problem is listed
+        ra, cats = r._root()               # above) the first that parse, so that the scene checks still run
+    except DatasetError:
+        try:
+            ra, cats = r._from_shards(lambda f: _read_root(f, check=False), "root attributes") or ({}, [])
+        except DatasetError:
+            ra, cats = {}, []
     stroke = (0.0, 0.1)
     try:
-        stroke = tuple(json.loads(r.root_attrs.get("gripper", "{}")).get("stroke_m", stroke))
-        n_cat = len(r.categories())
-    except (ValueError, DatasetError):
-        n_cat = 0
+        stroke = tuple(float(x) for x in json.loads(ra.get("gripper", "{}")).get("stroke_m", stroke))[:2]
+    except (ValueError, TypeError, AttributeError) as e:
+        out.append(f"root attribute gripper: {e}")
+    n_cat = len(cats)
     try:                                   # the filter bits the shards declare (root attribute filter_bits)
-        known = sum(int(k) for k in json.loads(r.root_attrs.get("filter_bits", "{}")))
-    except (ValueError, TypeError, DatasetError):
+        known = sum(int(k) for k in json.loads(ra.get("filter_bits", "{}")))
+    except (ValueError, TypeError, AttributeError):
         known = None
     for sid in r.scene_ids:
         try:
-            g = r.group(sid)
-            attrs, arrays = r.scene(sid, verify=False)
-            version = r._version_of(g.file)
+            out += _validate_scene(r, sid, stroke, known, n_cat)
         except DatasetError as e:
             out.append(f"{sid}: cannot read ({e})")
-            continue
-        out += check_arrays(arrays, sid, stroke)
-        try:
-            read_datasets(g, sorted(arrays), check=True)
-        except ChecksumMismatch as e:
-            out.append(f"{sid}: {e} (in {r.shard_of(sid).name})")
-        except READ_ERRORS:
-            pass
-        h = scene_hash(attrs, arrays, version)
-        if attrs.get("sha256") != h or r.manifest["scenes"][sid].get("sha256") != h:
-            out.append(f"{sid}: content hash does not match the one recorded at build time (data or attributes "
-                       f"changed on disk, in {r.shard_of(sid).name})")
-        fb = arrays.get("grasps/filter_bits")
-        if known is not None and fb is not None and len(fb):
-            stray = int(np.bitwise_or.reduce(fb.astype(np.int64))) & ~known
-            if stray:
-                out.append(f"{sid}/grasps/filter_bits: bits {stray} are not named in the root attribute filter_bits "
-                           f"(known: {known})")
-            both = int(np.count_nonzero(((fb & OBSERVED_BITS) != 0) & ((fb & BOX_BITS) != 0)))
-            if both and observed_bits_staged(version):
-                out.append(f"{sid}/grasps/filter_bits: {both} candidates carry an observed bit (64/128) beside a box "
-                           "bit (1-32); from layout 1.2 the observed checks run only where every box filter passed")
-        ok, w = arrays.get("grasps/quality/success"), arrays.get("grasps/width")
-        if ok is not None and w is not None and len(ok) == len(w) and success_within_stroke(version):
-            wide = int(np.count_nonzero(ok & (w > stroke[1] + 1e-6)))
-            if wide:
-                out.append(f"{sid}/grasps/quality/success: {wide} grasps wider than the gripper's stroke "
-                           f"({stroke[1] * 1e3:.0f} mm) are marked successful; from layout 1.3 they are not")
-        for key in ("objects/class_id", "gt_objects/class_id"):
-            c = arrays.get(key)
-            if c is not None and len(c) and (c.min() < 0 or c.max() >= n_cat):
-                out.append(f"{sid}/{key}: class ids outside [0, {n_cat})")
+        except (*READ_ERRORS, IndexError, AttributeError, ArithmeticError) as e:   # damaged beyond the checks
+            out.append(f"{sid}: cannot check ({type(e).__name__}: {e}; in {r.shard_of(sid).name})")
     r.close()
+    return out
+
+
+def _validate_scene(r: DatasetReader, sid: str, stroke, known: int | None, n_cat: int) -> list[str]:
+    """The problems of one scene of ``r`` (``validate_dataset``)."""
+    out = []
+    g = r.group(sid)
+    version = r._version_of(g.file)
+    try:
+        attrs, arrays = read_scene_group(g)
+    except READ_ERRORS as e:
+        return [f"{sid}: cannot read ({r.where(sid)}: unreadable ({type(e).__name__}: {e}))"]
+    out += check_arrays(arrays, sid, stroke)
+    try:
+        read_datasets(g, sorted(arrays), check=True)
+    except ChecksumMismatch as e:
+        out.append(f"{sid}: {e} (in {r.shard_of(sid).name})")
+    except READ_ERRORS:
+        pass
+    h = scene_hash(attrs, arrays, version)
+    if attrs.get("sha256") != h or r.manifest["scenes"][sid].get("sha256") != h:
+        out.append(f"{sid}: content hash does not match the one recorded at build time (data or attributes "
+                   f"changed on disk, in {r.shard_of(sid).name})")
+    fb = arrays.get("grasps/filter_bits")
+    if known is not None and fb is not None and len(fb):
+        stray = int(np.bitwise_or.reduce(fb.astype(np.int64))) & ~known
+        if stray:
+            out.append(f"{sid}/grasps/filter_bits: bits {stray} are not named in the root attribute filter_bits "
+                       f"(known: {known})")
+        both = int(np.count_nonzero(((fb & OBSERVED_BITS) != 0) & ((fb & BOX_BITS) != 0)))
+        if both and observed_bits_staged(version):
+            out.append(f"{sid}/grasps/filter_bits: {both} candidates carry an observed bit (64/128) beside a box "
+                       "bit (1-32); from layout 1.2 the observed checks run only where every box filter passed")
+    ok, w = arrays.get("grasps/quality/success"), arrays.get("grasps/width")
+    if ok is not None and w is not None and len(ok) == len(w) and success_within_stroke(version):
+        wide = int(np.count_nonzero(ok & (w > stroke[1] + 1e-6)))
+        if wide:
+            out.append(f"{sid}/grasps/quality/success: {wide} grasps wider than the gripper's stroke "
+                       f"({stroke[1] * 1e3:.0f} mm) are marked successful; from layout 1.3 they are not")
+    for key in ("objects/class_id", "gt_objects/class_id"):
+        c = arrays.get(key)
+        if c is not None and len(c) and (c.min() < 0 or c.max() >= n_cat):
+            out.append(f"{sid}/{key}: class ids outside [0, {n_cat})")
     return out
 
 
@@ -305,19 +386,18 @@ def dataset_info(root: str | Path) -> dict:
     for sid in r.scene_ids:
         try:
             counts = _scene_counts(r.group(sid))
-        except (DatasetError, *READ_ERRORS) as e:
+        except (DatasetError, *READ_ERRORS, IndexError, AttributeError) as e:
             msg = str(e) if isinstance(e, DatasetError) else f"{r.where(sid)}: unreadable ({type(e).__name__}: {e})"
             unreadable[sid] = msg
             continue
-        g_split, g_mix, cats_, shapes_, gt_cats, off, acc, succ_, sim_ = counts
+        g_split, g_mix, cats_, shapes_, gt_cats, off, acc, succ_, sim_, acc_per = counts
         split[g_split] += 1
         mix[g_mix] += 1
         cat.update(cats_)
         shape.update(shapes_)
         cat_gt.update(gt_cats)
-        cs = np.concatenate([[0], np.cumsum(acc)])
         per_obj += np.diff(off).tolist()
-        acc_obj += (cs[off[1:]] - cs[off[:-1]]).tolist()
+        acc_obj += acc_per.tolist()
         n_grasps += len(acc)
         n_acc += int(acc.sum())
         if succ_ is not None:
@@ -371,27 +451,41 @@ def _catalogue_info(r) -> dict | None:
     return None if rec is None else {k: rec.get(k) for k in ("classes", "shape_classes", "sha256")}
 
 
+INFO_FIELDS = ("objects/category", "objects/shape_class", "gt_objects/category", "objects/grasp_offsets",
+               "grasps/filter_bits", "grasps/quality/success", "grasps/sim/outcome")
+
+
 def _scene_counts(g):
-    """What ``info`` counts of one scene group (reads its small arrays only, not the images):
-    split, mix, categories, shape classes, gt categories, grasp offsets, accepted (0/1), analytic
-    success of the accepted (or None) and physics replay (replayed, held) (or None)."""
-    cats = [c.decode() for c in g["objects/category"][()]]
-    shapes = [c.decode() for c in g["objects/shape_class"][()]]
-    gt = [c.decode() for c in g["gt_objects/category"][()]] if "gt_objects/category" in g else []
-    off = g["objects/grasp_offsets"][()]
-    fb = g["grasps/filter_bits"][()]
+    """What ``info`` counts of one scene group (reads its small arrays only, not the images, each
+    checked against its crc32): split, mix, categories, shape classes, gt categories, grasp
+    offsets, accepted (0/1), analytic success of the accepted (or None), physics replay
+    (replayed, held) (or None) and accepted grasps per object. ``ValueError`` when the arrays are
+    damaged or disagree."""
+    a = read_datasets(g, INFO_FIELDS, check=True)
+    if a is None:                                    # layout 1.0: no crc32 (validate hashes the scenes)
+        a = read_datasets(g, INFO_FIELDS)
+    for name in ("objects/category", "objects/shape_class", "objects/grasp_offsets", "grasps/filter_bits"):
+        if name not in a:
+            raise ValueError(f"{name} missing")
+    cats = [c.decode("utf-8", "replace") for c in a["objects/category"]]
+    shapes = [c.decode("utf-8", "replace") for c in a["objects/shape_class"]]
+    gt = [c.decode("utf-8", "replace") for c in a.get("gt_objects/category", [])]
+    off, fb = a["objects/grasp_offsets"].astype(np.int64), a["grasps/filter_bits"]
+    if len(cats) != len(shapes) or off.ndim != 1 or len(off) != len(cats) + 1 or off[0] != 0 or \
+            np.any(np.diff(off) < 0) or off[-1] != len(fb):
+        raise ValueError("objects and grasps arrays disagree in length")
     acc = (fb == 0).astype(np.int64)
     succ = None
-    if "grasps/quality/success" in g:
-        q = g["grasps/quality/success"][()]
+    if "grasps/quality/success" in a:
+        q = a["grasps/quality/success"]
         succ = (int((q & (fb == 0)).sum()), int(acc.sum()))
     sim = None
-    if "grasps/sim/outcome" in g:
-        so = g["grasps/sim/outcome"][()]
+    if "grasps/sim/outcome" in a:
+        so = a["grasps/sim/outcome"]
         sim = (int((so >= 0).sum()), int((so == 0).sum()))
-    if len(cats) != len(shapes) or len(off) != len(cats) + 1 or (len(off) and off[-1] != len(fb)):
-        raise ValueError("objects and grasps arrays disagree in length")
-    return g.attrs["split"], g.attrs["mix"] or "-", cats, shapes, gt, off, acc, succ, sim
+    cs = np.concatenate([[0], np.cumsum(acc)])
+    split, mix = g.attrs["split"], g.attrs["mix"]
+    return (str(split), str(mix) or "-", cats, shapes, gt, off, acc, succ, sim, cs[off[1:]] - cs[off[:-1]])
 
 
 def _reason_kind(reason: str) -> str:

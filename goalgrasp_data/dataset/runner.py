@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from goalgrasp_data import __version__
-from goalgrasp_data.dataset.build import Failure, process_block, process_item, scene_items
+from goalgrasp_data.dataset.build import Failure, capture_folders, process_block, process_item, scene_items
 from goalgrasp_data.dataset.pipeline import Pipeline, config_json
 from goalgrasp_data.dataset.record import SCHEMA_VERSION
 from goalgrasp_data.dataset.store import LOCK, SHARDS, STAGING, DatasetStore, lock_folder
@@ -200,7 +200,10 @@ def build_dataset(p: Pipeline, out: str | Path, workers: int = 1, executor: str 
         store = DatasetStore.open(out, p.identity(), attrs, cats, [it.scene_id for it in items],
                                   int(p.store["shard_mb"] * 1e6), p.store["compression"],
                                   p.store["image_compression"], lock=lock)
-        return _run(p, out, store, items, workers, executor, limit, progress, ray_address, t_start)
+        report = _run(p, out, store, items, workers, executor, limit, progress, ray_address, t_start)
+        if p.source["kind"] == "captures":              # folders that cannot be scenes: by name
+            report.failed.update(capture_folders(p)[1])
+        return report
     finally:
         if created and store is None:                  # stopped before it wrote a scene: leave no folder
             _remove_empty_build_folder(Path(out))

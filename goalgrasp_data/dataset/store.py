@@ -53,10 +53,151 @@ SHARD_RECORD = "shard_record"
 SHARD_NAME = re.compile(r"^shard-(\d{5})\.h5$")
 LIBVER = ("earliest", "v110")          # readable by Debian's h5dump too (STACK.md)
 ROW_CHUNK = 8192
+#: what a scene id may be: one path component (it names a staged file, an HDF5 group and an
+#: export folder, ``<id>.h5`` within a file system's 255 bytes) of 1 to 200 bytes of UTF-8 text,
+#: with no ``/``, ``\\`` or control character, not starting with ``.`` (so never ``.`` or ``..``);
+#: spaces and other scripts are fine
+SCENE_ID = re.compile(r"[^./\\\x00-\x1f\x7f][^/\\\x00-\x1f\x7f]*")
+SCENE_ID_BYTES = 200
+SCENE_ID_RULE = ("one path component of 1 to 200 bytes: UTF-8 text without '/', '\\' or control characters, "
+                 "not starting with '.'")
+STATUSES = ("done", "staged", "failed")
+SHARD_PATH = re.compile(r"^shards/shard-\d{5}\.h5$")
 
 
 class DatasetError(GGDataError):
     """A dataset folder or file is unusable (wrong schema version, disk full, corrupt manifest)."""
+
+
+def is_scene_id(sid) -> bool:
+    """Whether ``sid`` is a usable scene id (``SCENE_ID``)."""
+    if not isinstance(sid, str) or SCENE_ID.fullmatch(sid) is None:
+        return False
+    try:
+        n = len(sid.encode("utf-8"))               # a lone surrogate: bytes of a name that is not UTF-8
+    except UnicodeEncodeError:
+        return False
+    return n <= SCENE_ID_BYTES
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def parse_json(text: str):
+    """``json.loads`` that refuses NaN and Infinity (not JSON; we never write them)."""
+    return json.loads(text, parse_constant=_no_constant)
+
+
+def dump_json(data, **kw) -> str:
+    """``json.dumps`` that refuses NaN and Infinity (``ValueError``) instead of writing them."""
+    return json.dumps(data, allow_nan=False, **kw)
+
+
+def _is_int(x, low: int = 0) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= low
+
+
+def _scene_entry_problems(sid, e) -> list[str]:
+    where = f"scenes[{sid!r}]"
+    if not is_scene_id(sid):
+        return [f"{where}: {sid!r} is not a scene id ({SCENE_ID_RULE})"]
+    if not isinstance(e, dict):
+        return [f"{where}: {type(e).__name__} where an object is expected"]
+    out = []
+    st = e.get("status")
+    if st not in STATUSES:
+        out.append(f"{where}.status: {st!r} is not one of {list(STATUSES)}")
+    if not _is_int(e.get("index")):
+        out.append(f"{where}.index: {e.get('index')!r} is not a whole number >= 0")
+    if st == "done" and not (isinstance(e.get("shard"), str) and SHARD_PATH.match(e["shard"])):
+        out.append(f"{where}.shard: {e.get('shard')!r} is not shards/shard-NNNNN.h5")
+    if st in ("done", "staged") and not isinstance(e.get("sha256"), str):
+        out.append(f"{where}.sha256: missing")
+    for k in ("bytes", "objects", "grasps"):
+        if k in e and not _is_int(e[k]):
+            out.append(f"{where}.{k}: {e[k]!r} is not a whole number >= 0")
+    for k in ("split", "reason"):
+        if k in e and not isinstance(e[k], str):
+            out.append(f"{where}.{k}: {e[k]!r} is not text")
+    return out
+
+
+def _shard_entry_problems(i, s) -> list[str]:
+    where = f"shards[{i}]"
+    if not isinstance(s, dict):
+        return [f"{where}: {type(s).__name__} where an object is expected"]
+    out = []
+    if not (isinstance(s.get("name"), str) and SHARD_NAME.match(s["name"])):
+        out.append(f"{where}.name: {s.get('name')!r} is not shard-NNNNN.h5")
+    sc = s.get("scenes")
+    if not isinstance(sc, list) or not all(is_scene_id(x) for x in sc):
+        out.append(f"{where}.scenes: not a list of scene ids ({SCENE_ID_RULE})")
+    if not _is_int(s.get("bytes")):
+        out.append(f"{where}.bytes: {s.get('bytes')!r} is not a whole number >= 0")
+    if not isinstance(s.get("closed"), bool):
+        out.append(f"{where}.closed: {s.get('closed')!r} is not true or false")
+    return out
+
+
+def manifest_problems(m) -> list[str]:
+    """What makes ``m`` (a parsed ``manifest.json``) unusable to the readers and the build: the
+    structure every one of them relies on (types, statuses, scene ids, shard names), at most 10
+    problems. [] = usable (``validate`` checks it against the full schema too)."""
+    if not isinstance(m, dict):
+        return [f"{type(m).__name__} where an object is expected"]
+    out = []
+    for k in ("schema_version", "generator"):
+        if not isinstance(m.get(k), str):
+            out.append(f"{k}: missing or not text")
+    ident = m.get("identity")
+    if not isinstance(ident, dict) or not isinstance(ident.get("config"), dict) or \
+            not isinstance(ident.get("files"), dict):
+        out.append("identity: missing, or not an object of config and files")
+    sc, sh = m.get("scenes"), m.get("shards")
+    if not isinstance(sc, dict):
+        out.append("scenes: missing or not an object")
+    else:
+        for sid, e in sc.items():
+            out += _scene_entry_problems(sid, e)
+            if len(out) >= 10:
+                return out[:10]
+    if not isinstance(sh, list):
+        out.append("shards: missing or not a list")
+    else:
+        for i, s in enumerate(sh):
+            out += _shard_entry_problems(i, s)
+    if "order" in m and (not isinstance(m["order"], list) or not all(is_scene_id(x) for x in m["order"])):
+        out.append(f"order: not a list of scene ids ({SCENE_ID_RULE})")
+    return out[:10]
+
+
+def shard_record_problems(rec, name: str) -> list[str]:
+    """What makes a shard's own record (``/shard_record``) unusable: its shard entry (named
+    ``name``) and a manifest entry of status ``done`` for each of its scenes."""
+    if not isinstance(rec, dict) or not isinstance(rec.get("scenes"), dict):
+        return ["not an object of shard and scenes"]
+    out = _shard_entry_problems(0, rec.get("shard"))
+    if out:
+        return out
+    if rec["shard"]["name"] != name:
+        return [f"names shard {rec['shard']['name']!r}"]
+    for sid in rec["shard"]["scenes"]:
+        out += _scene_entry_problems(sid, rec["scenes"].get(sid))
+    return out[:10]
+
+
+def root_hash(attrs: dict, categories: list[tuple[str, str]]) -> str:
+    """sha256 of a shard's root attributes (``record.canonical_attrs``) and its categories (name,
+    shape class), kept in its shard record as ``root_sha256``: the readers pass over a shard whose
+    root attributes changed (layout 1.3 shards written before it have none)."""
+    import hashlib
+
+    from goalgrasp_data.dataset.record import canonical_attrs
+
+    h = hashlib.sha256(canonical_attrs(attrs))
+    h.update(b"|" + json.dumps([[str(n), str(c)] for n, c in categories]).encode())
+    return h.hexdigest()
 
 
 def atomic_write_bytes(path: Path, data: bytes):
@@ -143,7 +284,7 @@ def read_datasets(h5group, names, check: bool = False) -> dict[str, np.ndarray] 
             d = h5py.h5d.open(gid, name.encode())
         except KeyError:
             continue
-        x = np.empty(d.shape, d.dtype)
+        x = _alloc(d, name)
         if x.size:
             d.read(h5py.h5s.ALL, h5py.h5s.ALL, x)
         if check:
@@ -156,6 +297,35 @@ def read_datasets(h5group, names, check: bool = False) -> dict[str, np.ndarray] 
         out[name] = x
     if bad:
         raise ChecksumMismatch(bad)
+    return out
+
+
+#: a stored dataset is read only when its shape holds at most this many times the bytes it takes
+#: in the file (plus ``READ_SLACK``): a damaged shape would otherwise allocate (and fill) terabytes
+READ_RATIO = 256
+READ_SLACK = 64 << 20
+
+
+def _alloc(d, name: str) -> np.ndarray:
+    """An empty array for h5py dataset id ``d``, refused (``ValueError``) when its shape claims far
+    more bytes than the file holds for it (a damaged dataspace)."""
+    n = d.dtype.itemsize
+    for k in d.shape:
+        n *= k
+    if n > READ_SLACK and n > READ_RATIO * d.get_storage_size() + READ_SLACK:
+        raise ValueError(f"{name}: shape {d.shape} claims {n} bytes, the file holds {d.get_storage_size()}")
+    return np.empty(d.shape, d.dtype)
+
+
+def layout_problems(names) -> list[str]:
+    """Dataset paths of a scene that break the layout spec: required ones missing, unknown ones
+    present (a damaged name)."""
+    from goalgrasp_data.dataset.record import layout_spec
+
+    spec = layout_spec()["datasets"]
+    names = set(names)
+    out = [f"{n}: missing" for n in spec if n not in names and not spec[n].get("optional")]
+    out += [f"{n}: not a dataset of the layout" for n in sorted(names - set(spec))]
     return out
 
 
@@ -185,12 +355,15 @@ def verified_scene(h5group, expected: str | None, schema_version: str, where: st
     shard file and scene) when it cannot be read or its content changed since the build."""
     try:
         attrs, arrays = read_scene_group(h5group)
+        h = scene_hash(attrs, arrays, schema_version)
     except READ_ERRORS as e:
         raise DatasetError(f"{where}: unreadable ({type(e).__name__}: {e}); {REBUILD_HINT}") from None
-    h = scene_hash(attrs, arrays, schema_version)
     if attrs.get("sha256") != h or (expected is not None and expected != h):
         raise DatasetError(f"{where}: content hash does not match the one recorded at build time (data or "
                            f"attributes changed on disk); {REBUILD_HINT}")
+    bad = layout_problems(arrays)
+    if bad:
+        raise DatasetError(f"{where}: damaged ({'; '.join(bad[:3])}); {REBUILD_HINT}")
     return attrs, arrays
 
 
@@ -206,7 +379,7 @@ def read_shard_record(path: Path) -> dict:
                    for k in ("schema_version", "generator", "identity") if k in f.attrs}
             out["record"] = None
             if SHARD_RECORD in f:
-                out["record"] = json.loads(bytes(f[SHARD_RECORD][()]).decode())
+                out["record"] = parse_json(bytes(f[SHARD_RECORD][()]).decode())
             out["groups"] = sorted(f["scenes"].keys()) if "scenes" in f else []
     except READ_ERRORS as e:
         raise DatasetError(f"{path}: cannot open the shard ({type(e).__name__}: {e})") from None
@@ -335,11 +508,11 @@ class DatasetStore:
             m = None
             if path.exists():
                 try:
-                    m = json.loads(path.read_text())
-                    if not isinstance(m, dict) or not isinstance(m.get("scenes"), dict) or \
-                            not isinstance(m.get("shards"), list):
-                        raise ValueError("not a manifest object")
-                except (ValueError, UnicodeDecodeError) as e:
+                    m = parse_json(path.read_text())
+                    bad = manifest_problems(m)
+                    if bad:
+                        raise ValueError("; ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else ""))
+                except (ValueError, UnicodeDecodeError, RecursionError) as e:
                     aside = path.with_name(f"{MANIFEST}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
                     os.replace(path, aside)
                     notes.append(f"{path.name} was corrupt ({e}); kept as {aside.name}, rebuilt from the shards")
@@ -349,7 +522,7 @@ class DatasetStore:
                 if m.get("identity") != identity or m.get("generator") != f"goalgrasp-data {__version__}":
                     raise ConfigError(f"--out {root}: holds a dataset built with other settings "
                                       f"({'; '.join(_settings_diff(m, identity))}); use another --out or the same pipeline")
-            elif path.exists() is False and any((root / SHARDS).glob("shard-*.h5")):
+            elif not notes and any((root / SHARDS).glob("shard-*.h5")):
                 notes.append(f"{MANIFEST} was missing; rebuilt from the shards")
             fresh = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
                      "identity": identity, "scenes": {}, "shards": []}
@@ -388,25 +561,13 @@ class DatasetStore:
             raise DatasetError(f"{where}: a shard of dataset layout {ver}, which carries no shard record; this "
                                f"tool writes {SCHEMA_VERSION}: build into a new folder (validate, info, export and "
                                "the loaders still read the old one)")
-        want = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
-                "identity": json.dumps(self.m["identity"], sort_keys=True)}
-        for k, v in want.items():
-            got = info.get(k)
-            if k == "identity" and got is not None:
-                try:
-                    same = json.loads(got) == self.m["identity"]
-                except ValueError:
-                    same = False
-            else:
-                same = got == v
-            if not same and got is not None:
-                diff = (_identity_diff(_loads(got), self.m["identity"]) if k == "identity"
-                        else [f"{k} {got!r} vs {v!r}"])
-                raise ConfigError(f"--out {self.root}: {where} was built with other settings ({'; '.join(diff)}); "
-                                  "use another --out or the same pipeline (nothing was changed)")
+        why = self._foreign(info, where)
+        if why:
+            return None, {"*": why}
         rec = info["record"]
-        if not isinstance(rec, dict) or not isinstance(rec.get("shard"), dict) or rec["shard"].get("name") != path.name:
-            return None, {"*": f"{where}: no valid shard record (damaged file)"}
+        bad_rec = shard_record_problems(rec, path.name)
+        if bad_rec:
+            return None, {"*": f"{where}: no valid shard record ({bad_rec[0]}; a damaged file)"}
         bad = {}
         try:
             with h5py.File(path, "r") as f:
@@ -424,6 +585,47 @@ class DatasetStore:
         except READ_ERRORS as e:
             return None, {"*": f"{where}: cannot open the shard ({e})"}
         return rec, bad
+
+    def _foreign(self, info: dict, where: str) -> str | None:
+        """Check the identity attributes (``_identity_attrs``) of a shard or staged file (``info``:
+        its root attributes) against this build. Raises ``ConfigError`` naming the folder, the file
+        and what differs when another build (other settings or tool version) wrote it; returns why
+        it cannot be accounted for when an attribute is missing or unreadable (a damaged file, or
+        one no build of ours wrote), else None."""
+        mine = self._identity_attrs()
+        for k in ("schema_version", "generator", "identity"):
+            got = info.get(k)
+            if isinstance(got, bytes):
+                got = got.decode("utf-8", "replace")
+            if not isinstance(got, str):
+                return f"{where}: carries no {k} attribute (damaged, or not written by this build)"
+            if k == "identity":
+                try:
+                    other = parse_json(got)
+                except ValueError:
+                    return f"{where}: its identity attribute is not JSON (damaged)"
+                if other != self.m["identity"]:
+                    diff = _identity_diff(other if isinstance(other, dict) else {}, self.m["identity"])
+                    raise ConfigError(f"--out {self.root}: {where} was built with other settings "
+                                      f"({'; '.join(diff)}; that build vs this one); use another --out or the same "
+                                      "pipeline (nothing was changed)")
+            elif got != mine[k]:
+                raise ConfigError(f"--out {self.root}: {where} was built with other settings ({k} "
+                                  f"{got!r} vs {mine[k]!r}); use another --out or the same pipeline (nothing was "
+                                  "changed)")
+        return None
+
+    def _staged_identity(self, f: Path) -> str | None:
+        """``_foreign`` for staged file ``f`` (its root attributes); a file that cannot be opened
+        is left to the content check that follows."""
+        import h5py
+
+        try:
+            with h5py.File(f, "r") as h:
+                info = {k: h.attrs[k] for k in ("schema_version", "generator", "identity") if k in h.attrs}
+        except READ_ERRORS:
+            return None
+        return self._foreign(info, f"{STAGING}/{f.name}")
 
     def _reconcile(self):
         """Bring manifest, shards and staged files in line after an interruption, a lost or
@@ -490,15 +692,24 @@ class DatasetStore:
                 del scenes[sid]
         # staged files: keep the good ones (adopt those the manifest does not know)
         stale_staged = []
-        staged_files = {f.stem: f for f in (root / STAGING).glob("*.h5")}
+        # staged files are ours only with a scene id for a name (others are left alone) and this
+        # build's identity: one of another build makes the build refuse, before anything changes
+        staged_files = {f.stem: f for f in sorted((root / STAGING).glob("*.h5")) if is_scene_id(f.stem)}
+        unaccounted = {sid: why for sid, f in staged_files.items() if (why := self._staged_identity(f))}
         unpacked = {sid for _, _, good in unpack for sid in good}
         for sid, f in staged_files.items():
             if sid in unpacked:                           # about to be overwritten by the shard's copy
                 continue
+            e = scenes.get(sid)
+            if sid in unaccounted:                        # no identity: not adopted, kept aside
+                self.notes.append(f"{unaccounted[sid]}: moved to {DAMAGED}/")
+                aside.append(f)
+                if e and e["status"] == "staged":
+                    del scenes[sid]
+                continue
             if sid in where_done:
                 stale_staged.append(f)                    # a copy of a scene a good shard holds
                 continue
-            e = scenes.get(sid)
             try:
                 with h5py.File(f, "r") as h:
                     attrs, arrays = verified_scene(h["scenes"][sid],
@@ -526,6 +737,7 @@ class DatasetStore:
                     tmp = dst_path.with_name(f".{dst_path.name}.partial-{os.getpid()}")
                     try:
                         with h5py.File(tmp, "w", libver=LIBVER) as dst:
+                            self._mark(dst)
                             src.copy(src["scenes"][sid], dst.create_group("scenes"), name=sid)
                         os.replace(tmp, dst_path)
                     except (OSError, RuntimeError) as e:
@@ -550,7 +762,7 @@ class DatasetStore:
     def _save(self):
         path = self.root / MANIFEST
         try:
-            atomic_write_bytes(path, json.dumps(self.m, indent=0, sort_keys=True).encode())
+            atomic_write_bytes(path, dump_json(self.m, indent=0, sort_keys=True).encode())
         except OSError as e:
             raise _disk_error(path, e) from None
 
@@ -581,6 +793,7 @@ class DatasetStore:
             digest = rec.content_hash()
             rec.attrs["sha256"] = digest
             with h5py.File(tmp, "w", libver=LIBVER) as f:
+                self._mark(f)
                 write_scene_group(f.create_group("scenes").create_group(rec.scene_id), rec, self.compression,
                                   self.image_compression)
             os.replace(tmp, path)
@@ -593,6 +806,15 @@ class DatasetStore:
                                           "objects": int(len(rec.arrays["objects/object_id"])),
                                           "grasps": int(len(rec.arrays["grasps/width"]))}
         self._save()
+
+    def _identity_attrs(self) -> dict:
+        """What a staged file or a shard carries to say which build wrote it."""
+        return {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
+                "identity": dump_json(self.m["identity"], sort_keys=True)}
+
+    def _mark(self, h5file):
+        for k, v in self._identity_attrs().items():
+            h5file.attrs[k] = v
 
     def fail(self, scene_id: str, index: int, reason: str):
         self.m["scenes"][scene_id] = {"index": index, "status": "failed", "shard": None, "reason": reason}
@@ -643,16 +865,16 @@ class DatasetStore:
         # the shard's own record: its manifest entries, from which a lost manifest is rebuilt
         record = {"shard": entry, "scenes": {sid: dict(self.m["scenes"][sid], status="done", shard=f"{SHARDS}/{name}")
                                              for sid in entry["scenes"]}}
+        attrs = dict(self.root_attrs, identity=dump_json(self.m["identity"], sort_keys=True), git_commit=git_commit())
+        record["root_sha256"] = root_hash(attrs, self.categories)
         try:
             with h5py.File(tmp, "w", libver=LIBVER) as dst:
-                for k, v in self.root_attrs.items():
+                for k, v in attrs.items():
                     dst.attrs[k] = v
-                dst.attrs["identity"] = json.dumps(self.m["identity"], sort_keys=True)
-                dst.attrs["git_commit"] = git_commit()
                 cats = self.categories
                 dst["categories/name"] = np.array([c.encode() for c, _ in cats], "S32")
                 dst["categories/shape_class"] = np.array([s.encode() for _, s in cats], "S16")
-                dst[SHARD_RECORD] = np.frombuffer(json.dumps(record, sort_keys=True).encode(), np.uint8)
+                dst[SHARD_RECORD] = np.frombuffer(dump_json(record, sort_keys=True).encode(), np.uint8)
                 sg = dst.create_group("scenes")
                 if open_shard:
                     with h5py.File(path, "r") as old:
@@ -702,14 +924,6 @@ def _settings_diff(m: dict, identity: dict) -> list[str]:
     if m.get("generator") != f"goalgrasp-data {__version__}":
         diff.append(f"generator {m.get('generator')!r} vs goalgrasp-data {__version__}")
     return diff or ["identity differs"]
-
-
-def _loads(text) -> dict:
-    try:
-        d = json.loads(text)
-    except (TypeError, ValueError):
-        return {}
-    return d if isinstance(d, dict) else {}
 
 
 def _identity_diff(old: dict, new: dict) -> list[str]:
