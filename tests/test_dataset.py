@@ -180,7 +180,8 @@ def test_info_counts(tiny):
     cli = subprocess.run(GG + ["info", str(out)], capture_output=True, text=True, cwd=REPO)
     assert cli.returncode == 0 and "grasps" in cli.stdout and "splits" in cli.stdout
     ok = subprocess.run(GG + ["validate", str(out), "--json"], capture_output=True, text=True, cwd=REPO)
-    assert ok.returncode == 0 and json.loads(ok.stdout) == {"dataset": str(out), "valid": True, "problems": []}
+    assert ok.returncode == 0 and json.loads(ok.stdout) == {"dataset": str(out), "valid": True, "problems": [],
+                                                            "incomplete": None}
 
 
 def test_resume_of_a_complete_build_does_nothing(tiny, tmp_path):

@@ -370,8 +370,31 @@ def test_a_build_with_failed_scenes_exits_3_and_info_names_them(tmp_path, catalo
     assert "built 1 scenes, 1 failed" in res.stdout and "failed cap_1: " in res.stdout
     assert "1 scenes failed: cap_1" in res.stderr
     info = gg("info", tmp_path / "ds")
-    assert info.returncode == 0 and "failed scenes: cap_1" in info.stdout
+    assert info.returncode == 3 and "failed scenes: cap_1" in info.stdout       # docs/dataset.md: 3
+    assert "not complete: 1 of 2 planned scenes built, 1 failed (cap_1" in info.stderr
     assert np.array_equal(DatasetReader(tmp_path / "ds").scene("cap_0")[1]["camera/K"], scene.camera.K)
+    v = gg("validate", tmp_path / "ds")
+    assert v.returncode == 3 and "valid" not in v.stdout and "1 of 2 planned scenes built, 1 failed" in v.stderr
+
+
+def test_validate_of_a_dataset_with_no_built_scene_is_not_valid(tmp_path):
+    """Issue 31: validate said 'valid' for a dataset of 0 built and 1 failed scene, info exited 0;
+    and a capture folder whose name cannot be a scene id is left out by name."""
+    caps = tmp_path / "captures"
+    (caps / "cap_0").mkdir(parents=True)
+    (caps / "cap_0" / "rgb.png").write_bytes(b"not a png")
+    os.mkdir(os.fsencode(caps) + b"/cap\xff")                      # not UTF-8: cannot be a scene id
+    pipe = write_pipeline(tmp_path / "cfg", source={"kind": "captures", "path": "../captures"}, boxes="gt")
+    res = gg("build-dataset", "--pipeline", pipe, "--out", tmp_path / "ds", "--quiet")
+    assert res.returncode == 3 and "built 0 scenes, 2 failed" in res.stdout
+    assert "capture folder 'cap\\xff': its name cannot be a scene id" in res.stdout, res.stdout
+    v = gg("validate", tmp_path / "ds")
+    assert v.returncode == 3 and "not complete: 0 of 1 planned scenes built, 1 failed (cap_0" in v.stderr
+    assert "valid" not in v.stdout
+    vj = gg("validate", tmp_path / "ds", "--json")
+    assert vj.returncode == 3 and json.loads(vj.stdout)["valid"] is False
+    info = gg("info", tmp_path / "ds")
+    assert info.returncode == 3 and "failed scenes: cap_0" in info.stdout
 
 
 def test_ray_workers_of_a_killed_driver_stop_and_write_nothing(ref, tmp_path):

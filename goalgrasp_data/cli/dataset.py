@@ -99,21 +99,24 @@ def _check_dataset_out(out, p, inputs) -> None:
 def validate_cmd(dataset, as_json):
     """Check a dataset: manifest and shards agree, every dataset has the layout's dtype and
     shape, rotations are orthonormal, widths within the stroke, CSR offsets consistent, no
-    NaN, content hashes unchanged. Exit status 1 when a problem is found.
+    NaN, content hashes unchanged. Exit status 1 when a problem is found; 3 when what is built
+    is valid but the dataset is not complete (no scene built, failed or unpacked scenes).
 
     \b
     Example:
       gg-data validate smoke_ds
       gg-data validate smoke_ds --json
     """
-    from goalgrasp_data.dataset.reader import validate_dataset
+    from goalgrasp_data.dataset.reader import dataset_gaps, validate_dataset
 
     try:
         problems = validate_dataset(dataset)
+        gaps = dataset_gaps(dataset)
     except GGDataError as e:
         fail(e)
     if as_json:
-        print_json({"dataset": str(dataset), "valid": not problems, "problems": problems})
+        print_json({"dataset": str(dataset), "valid": not problems and gaps is None, "problems": problems,
+                    "incomplete": gaps})
     echo = Echo(as_json)
     for p in problems:
         echo(p)
@@ -121,6 +124,10 @@ def validate_cmd(dataset, as_json):
         if not as_json:
             Echo.err(f"{dataset}: {len(problems)} problems")
         raise SystemExit(1)
+    if gaps:
+        if not as_json:
+            Echo.err(gaps)
+        raise SystemExit(EXIT_PARTIAL)
     echo(f"{dataset}: valid")
 
 
@@ -129,8 +136,8 @@ def validate_cmd(dataset, as_json):
 @json_option
 def info_cmd(dataset, as_json):
     """Counts per category, shape class and split, grasps per object, failures, size on disk.
-    Failed scenes are listed by id; scenes that cannot be read are listed with their shard, and
-    then the exit status is 3.
+    Failed scenes are listed by id, scenes that cannot be read with their shard; the exit status
+    is then 3 (also when no scene is built or the build is unfinished).
 
     \b
     Example:
@@ -144,7 +151,7 @@ def info_cmd(dataset, as_json):
         fail(e)
     if as_json:
         print_json(info)
-        if info["unreadable"]:
+        if info["unreadable"] or info["incomplete"]:
             raise SystemExit(EXIT_PARTIAL)
         return
     echo = Echo()
@@ -179,7 +186,9 @@ def info_cmd(dataset, as_json):
         echo(f"unreadable {sid}: {why}")
     if "note" in info:
         echo(f"note    {info['note']}")
-    if info["unreadable"]:
+    if info["incomplete"]:
+        Echo.err(info["incomplete"])
+    if info["unreadable"] or info["incomplete"]:
         raise SystemExit(EXIT_PARTIAL)
 
 

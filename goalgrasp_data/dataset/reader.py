@@ -428,6 +428,7 @@ def dataset_info(root: str | Path) -> dict:
         "failure_reasons": dict(Counter(_reason_kind(v) for v in failed.values()).most_common()),
         "unreadable": dict(sorted(unreadable.items())),
         "catalogue": _catalogue_info(r),
+        "incomplete": dataset_gaps(root),
     }
     if succ:
         s, a = np.sum(succ, axis=0)
@@ -486,6 +487,31 @@ def _scene_counts(g):
     cs = np.concatenate([[0], np.cumsum(acc)])
     split, mix = g.attrs["split"], g.attrs["mix"]
     return (str(split), str(mix) or "-", cats, shapes, gt, off, acc, succ, sim, cs[off[1:]] - cs[off[:-1]])
+
+
+def dataset_gaps(root: str | Path) -> str | None:
+    """Why a dataset is not complete, or None: no scene built, failed scenes (they are retried by
+    the next build), scenes staged but not packed (an interrupted build), or planned scenes never
+    tried. ``validate`` and ``info`` exit 3 with this message (a dataset may be valid and still
+    not what its pipeline planned)."""
+    r = DatasetReader(root)
+    sc, order = r.manifest["scenes"], r.manifest.get("order", [])
+    failed = sorted(s for s, e in sc.items() if e["status"] == "failed")
+    staged = [s for s, e in sc.items() if e["status"] == "staged"]
+    untried = [s for s in order if s not in sc]
+    done = len(r.scene_ids)
+    if not (failed or staged or untried) and done:
+        return None
+    parts = [f"{done} of {len(order) or len(sc)} planned scenes built"]
+    if failed:
+        parts.append(f"{len(failed)} failed ({', '.join(failed[:5])}{', ...' if len(failed) > 5 else ''}; "
+                     "`gg-data info` says why)")
+    if staged:
+        parts.append(f"{len(staged)} staged but not packed")
+    if untried:
+        parts.append(f"{len(untried)} not built yet")
+    return (f"{r.root}: not complete: " + ", ".join(parts) +
+            "; fix what failed and rerun the same `gg-data build-dataset` command to finish it")
 
 
 def _reason_kind(reason: str) -> str:
