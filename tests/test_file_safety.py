@@ -364,3 +364,26 @@ def test_ground_truth_meshes_are_read_from_inside_the_capture_only(capture, tmp_
     (src / "meshes" / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999\n")
     with pytest.raises(CaptureError, match="bad.ply: mesh cannot be read as PLY|holds no triangles"):
         read_mesh(src / "meshes" / "bad.ply")
+
+
+def test_rcv_train_into_a_folder_named_with_any_bytes(capture, tmp_path):
+    """ultralytics writes its paths into YAML, which raised UnicodeEncodeError on an --out named
+    b'm\\xfe' (captures in b'set\\xff' are fine: ultralytics sees only our links); its data and
+    runs now go to a temporary folder of their own, removed afterwards."""
+    import glob
+    import tempfile
+
+    from goalgrasp_data.rcv.train import train_rcv
+
+    caps = os.fsencode(tmp_path) + b"/set\xff"
+    os.mkdir(caps)
+    for i in range(2):
+        _copy(capture, Path(os.fsdecode(caps + b"/scene%d" % i)))
+    r = gg("rcv", "labels", caps, "--out", tmp_path / "ls", timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    before = set(glob.glob(os.path.join(tempfile.gettempdir(), "gg-data-rcv-train-*")))
+    out = os.fsdecode(os.fsencode(tmp_path) + b"/m\xfe")
+    m = train_rcv(tmp_path / "ls", out, epochs=1, imgsz=64, batch=8, views=("front",))
+    assert m["views"] == ["front"] and {"front.npz", "manifest.json"} <= set(os.listdir(out))
+    assert set(glob.glob(os.path.join(tempfile.gettempdir(), "gg-data-rcv-train-*"))) == before
+    assert sorted(os.listdir(tmp_path)) == sorted(os.fsdecode(n) for n in (b"ls", b"m\xfe", b"set\xff"))

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 from goalgrasp_data import __version__
@@ -174,13 +176,18 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
     staged = prepare_out(out, command="rcv train", overwrite=overwrite, walks=[labels_dir],
                          inputs=[labels_dir, catalogue_file, resolve_from(from_model) if from_model else None])
     tmp = staged.path.resolve()
-    runs = tmp / "runs"                             # absolute: ultralytics puts a relative project under its runs_dir
+    # ultralytics writes its paths into YAML files, which fails on a name that is not UTF-8 (an
+    # --out named with other bytes): its data and runs then go to a temporary folder of their own
+    work = tmp if _utf8(tmp) else Path(tempfile.mkdtemp(prefix="gg-data-rcv-train-"))
+    runs = work / "runs"                            # absolute: ultralytics puts a relative project under its runs_dir
     metrics, entries, loaded = {}, {}, {}
     try:
+        if not _utf8(work):
+            raise ConfigError(f"{work}: the temporary folder of training is not a UTF-8 path; set TMPDIR to one")
         # ultralytics gets a data.yaml of ours and links to the label set's files, never the set's
         # own data.yaml (it runs a `download:` string) or folders (it writes and unpickles *.cache
         # there); every view's inputs are checked before the first one trains
-        datas = {v: training_data(labels_dir, v, labels["classes"], tmp / "data") for v in views}
+        datas = {v: training_data(labels_dir, v, labels["classes"], work / "data") for v in views}
         for v in views:
             model = YOLO(str(bundled_yaml(MODEL_YAMLS[v], None, runs)))
             report: dict = {}
@@ -201,6 +208,8 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
             metrics[v] = {k: float(val) for k, val in rd.items() if isinstance(val, (int, float))}
     except BaseException:
         staged.discard()
+        if work != tmp:
+            shutil.rmtree(work, ignore_errors=True)
         raise
     manifest = {"schema_version": "1.0.0", "generator": f"goalgrasp-data {__version__}", "views": list(views),
                 "model_yamls": {v: MODEL_YAMLS[v] for v in views}, "classes": labels["classes"],
@@ -215,9 +224,20 @@ def train_rcv(labels_dir: str | Path, out: str | Path, epochs: dict | int = 50, 
         manifest["size_prior"] = labels["size_prior"]
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     shutil.rmtree(runs, ignore_errors=True)
-    shutil.rmtree(tmp / "data", ignore_errors=True)
+    shutil.rmtree(work / "data", ignore_errors=True)
+    if work != tmp:
+        shutil.rmtree(work, ignore_errors=True)
     staged.commit()
     return manifest
+
+
+def _utf8(p: Path) -> bool:
+    """Whether path ``p`` is valid UTF-8 (a name read with other bytes holds surrogates)."""
+    try:
+        os.fsdecode(p).encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def merge_manifests(parts: list[tuple[tuple[str, ...], dict]]) -> dict:
