@@ -478,6 +478,7 @@ def test_staged_scenes_of_another_pipeline_are_refused_not_adopted(ref, tmp_path
     ds = tmp_path / "ds"
     staged_by(other, ds, monkeypatch)
     (ds / "manifest.json").unlink()
+    (ds / "staging" / ".scene_000002.h5.partial-99999").write_bytes(b"what a kill -9 left half-written")
     before = folder_bytes(ds)
     with pytest.raises(ConfigError, match=r"--out .*ds: staging/scene_000000.h5 was built with other "
                                           r"settings \(seed: 4 vs 3"):
@@ -485,6 +486,12 @@ def test_staged_scenes_of_another_pipeline_are_refused_not_adopted(ref, tmp_path
     res = gg("build-dataset", "--pipeline", pipe, "--out", ds, "--quiet")
     assert res.returncode == 2 and "staging/scene_000000.h5 was built with other settings" in res.stderr
     assert folder_bytes(ds) == before                                   # nothing adopted, moved or deleted
+    (ds / "manifest.json").write_text("{")                              # a corrupt manifest stays where it is
+    before = folder_bytes(ds)
+    with pytest.raises(ConfigError, match="staging/scene_000000.h5 was built with other settings"):
+        build_dataset(load_pipeline(pipe), ds, progress=False)
+    assert folder_bytes(ds) == before
+    (ds / "manifest.json").unlink()
     rep = build_dataset(load_pipeline(other), ds, progress=False)       # its own pipeline adopts them
     assert rep.already == 2 and sorted(rep.built) == ["scene_000002"]
 

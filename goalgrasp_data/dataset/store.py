@@ -506,6 +506,7 @@ class DatasetStore:
             notes = []
             path = root / MANIFEST
             m = None
+            aside = None
             if path.exists():
                 try:
                     m = parse_json(path.read_text())
@@ -531,7 +532,12 @@ class DatasetStore:
             store.m["order"] = list(order)
             store.lock = lock if own else None
             store.notes = notes
-            store._reconcile()
+            try:
+                store._reconcile()
+            except ConfigError:                       # refused (files of another build): as it was
+                if aside is not None and not path.exists():
+                    os.replace(aside, path)
+                raise
             store._save()
             return store
         except BaseException:
@@ -633,9 +639,6 @@ class DatasetStore:
         import h5py
 
         root, old = self.root, self.m
-        for d in (root, root / SHARDS, root / STAGING):          # temporary files of dead writers
-            for tmp in d.glob(".*.partial-*"):
-                tmp.unlink(missing_ok=True)
         files = {int(SHARD_NAME.match(f.name).group(1)): f for f in (root / SHARDS).glob("shard-*.h5")
                  if SHARD_NAME.match(f.name)}
         n = max([len(old["shards"])] + [k + 1 for k in files])
@@ -730,6 +733,9 @@ class DatasetStore:
             if e["status"] == "staged" and sid not in staged_files and sid not in unpacked:
                 del scenes[sid]                           # staged, file never renamed into place
         # changes, in an order that a kill at any point leaves repairable the same way
+        for d in (root, root / SHARDS, root / STAGING):          # temporary files of dead writers
+            for tmp in d.glob(".*.partial-*"):
+                tmp.unlink(missing_ok=True)
         for f, rec, good in unpack:
             with h5py.File(f, "r") as src:
                 for sid in good:
