@@ -150,6 +150,7 @@ def test_a_linked_capture_folder_is_named_and_the_rest_imported(caps, tmp_path):
     (tmp_path / "y" / "labels" / "scene_000002.txt").write_text("0 0.5 0.5 0.2 0.2\n")
     r = CliRunner().invoke(main, ["label-import", str(caps), str(tmp_path / "y"), "--format", "yolo"])
     assert r.exit_code == 0 and "added 1 boxes" in r.output, r.output
+    assert "warning: left out linked: linked is a link" in r.output and "left out linked_out" in r.output, r.output
 
 
 def test_an_import_is_undone_when_a_later_file_cannot_be_renamed(caps, gt_docs, monkeypatch):

@@ -148,6 +148,8 @@ def label_import_cmd(captures_dir, source, fmt, catalogue_file):
         r = interchange.apply_import(store, boxes, unmatched)
     except GGDataError as e:
         fail(e)
+    for cid, why in r.get("refused", {}).items():      # a linked capture folder, an unreadable camera.json
+        Echo.err(f"warning: left out {cid}: {why}")
     Echo()(f"added {r['added']} boxes to {r['images']} images, skipped {r['skipped']} already there"
                 + (f"; no capture for {len(r['unmatched'])} files: {', '.join(r['unmatched'][:5])}"
                    if r["unmatched"] else ""))
