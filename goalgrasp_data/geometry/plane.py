@@ -77,7 +77,7 @@ class PlaneCandidate:
     ``normal`` facing the camera (``offset`` > 0 is the camera centre's height above the plane,
     metres); ``inliers`` (n,) bool over the points given; ``below`` the share of the points more
     than ``BELOW_TOL_M`` below it (points on parallel candidates further down, such as a floor,
-    and on candidates across it, such as a wall reaching down past it, not counted); ``facing_deg`` how far the optical axis points down onto it (90 = straight down);
+    and on candidates or walls (``_structure_fits``) across it, such as a wall reaching down past it, not counted); ``facing_deg`` how far the optical axis points down onto it (90 = straight down);
     ``objects`` how many points on no candidate, or on a smaller candidate across it (more than
     45 deg: a box's side, a tote's wall), stand on it (up to ``OBJECT_HEIGHT_M`` above);
     ``resting`` how many of those touch it (``2 threshold`` .. ``CONTACT_M`` above: the feet of
@@ -194,6 +194,13 @@ FLOOR_GAP_M = 0.4
 #: a candidate whose points lie within this median distance (metres) of a larger parallel one is
 #: part of it (a tote floor bowed by 1-2 cm: tests/data/real/arc_parallel_*)
 COPLANAR_M = 0.02
+#: walls that are no candidate (a room's walls, a slab's front, a furniture side, with ``up`` all
+#: that is not level) are fitted down to this share of the (cropped) points (and 300), at most
+#: ``STRUCTURE_PLANES`` of them, and kept where they extend at least ``STRUCTURE_EXTENT_M``
+#: (metres; a mug's side fitted as a plane does not): their points are not "below" a candidate
+STRUCTURE_FRACTION = 0.01
+STRUCTURE_PLANES = 6
+STRUCTURE_EXTENT_M = 0.4
 
 
 def _crop(points: np.ndarray, crop) -> np.ndarray:
@@ -261,16 +268,49 @@ def _level_weak(Q: np.ndarray, fits, up) -> tuple[list, list[bool]]:
     return out, levelled
 
 
-def _score(Q: np.ndarray, fits, threshold: float, up) -> list[dict]:
+def _extent(P: np.ndarray) -> float:
+    """The longest extent (metres) of points ``P`` (n, 3) on a plane: the 2nd..98th percentile
+    range along their principal direction."""
+    c = P - P.mean(0)
+    d = np.linalg.svd(c[:: max(1, len(c) // 2000)], full_matrices=False)[2][0]
+    t = c @ d
+    lo, hi = np.percentile(t, [2.0, 98.0])
+    return float(hi - lo)
+
+
+def _structure_fits(Q: np.ndarray, fits, rng, threshold: float, up) -> list:
+    """The walls of a capture that are no candidate: planes ``(normal, offset, inliers over Q)``
+    of the points ``Q`` (n, 3) camera metres on no candidate in ``fits``, fitted in any direction
+    (sequential RANSAC) down to ``STRUCTURE_FRACTION`` of the points (and 300), kept where they
+    are more than 45 deg from every candidate (with ``up``: from up): a wall, a shelf's back or
+    side, a slab's front, a furniture side. What lies on them is not below a candidate."""
+    rest = ~np.logical_or.reduce([m for _, _, m in fits]) if fits else np.ones(len(Q), dtype=bool)
+    idx = np.flatnonzero(rest)
+    need = max(300, int(STRUCTURE_FRACTION * len(Q)))
+    if len(idx) < need:
+        return []
+    out = []
+    for normal, offset, m in _sequential_fits(Q[idx], rng, threshold, STRUCTURE_PLANES, need, None):
+        refs = [up] if up is not None else [n2 for n2, _, _ in fits]
+        if all(abs(normal @ r) < np.cos(np.deg2rad(45.0)) for r in refs) and _extent(Q[idx[m]]) >= STRUCTURE_EXTENT_M:
+            mask = np.zeros(len(Q), dtype=bool)
+            mask[idx[m]] = True
+            out.append((normal, offset, mask))
+    return out
+
+
+def _score(Q: np.ndarray, fits, threshold: float, up, walls=()) -> list[dict]:
     """Per fit: ``below``, ``objects``, ``resting``, ``facing_deg``, ``up_deg`` (see
-    ``PlaneCandidate``) over the points ``Q`` (n, 3) camera metres; vectorised over points."""
+    ``PlaneCandidate``) over the points ``Q`` (n, 3) camera metres; vectorised over points.
+    ``walls``: the planes of ``_structure_fits``, whose points are not below a fit (a wall
+    reaching down past a table, which with ``up`` is no candidate)."""
     n = len(Q)
     residual = ~np.logical_or.reduce([m for _, _, m in fits])
     out = []
     for i, (normal, offset, mask) in enumerate(fits):
         h = Q @ normal + offset
         below = (h < -BELOW_TOL_M) & ~mask
-        for j, (n2, o2, m2) in enumerate(fits):          # a floor under a table is not "below" it,
+        for j, (n2, o2, m2) in enumerate([*fits, *walls]):   # a floor under a table is not "below" it,
             if j != i and ((n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 > offset)   # nor a wall
                            or abs(n2 @ normal) < np.cos(np.deg2rad(45.0))):                # reaching down past it
                 below &= ~m2
@@ -346,7 +386,8 @@ def plane_candidates(points_cam: np.ndarray, rng: np.random.Generator, threshold
     fits, levelled = _level_weak(Q, _sequential_fits(Q, rng, threshold, max_planes, need, up), up)
     if not fits:
         return []
-    scores = _score(Q, fits, threshold, up)
+    walls = _structure_fits(Q, fits, rng, threshold, up)
+    scores = _score(Q, fits, threshold, up, walls)
     under, part = _under(fits, scores), _part_of(Q, fits)
     out = []
     for (normal, offset, mask), sc, u, lv, pt in zip(fits, scores, under, levelled, part, strict=True):
@@ -383,10 +424,13 @@ def choose_support(cands: list[PlaneCandidate], n_points: int, points: np.ndarra
     # rivals: the other supports, and the planes that are not a floor under a table nor part of a
     # larger one nor have much below them, and hold at least RIVAL_SHARE of the best's points:
     # one the camera barely faces or that is small still competes (a shelf bin's floor seen
-    # edge-on that the objects touch, against its back wall; not a box's face on a carpet)
+    # edge-on that the objects touch, against its back wall; not a box's face on a carpet), or
+    # that more points touch clearly than the best however small it is (a tote's floor over the
+    # floor the tote stands on, which fills the view)
     rivals = sorted((c for c in cands if c is not best and (c.supporting or (
         c.below <= MAX_BELOW and c.under is None and c.part_of is None
-        and c.inliers.sum() >= RIVAL_SHARE * best.inliers.sum()))), key=lambda c: c.resting, reverse=True)
+        and (c.inliers.sum() >= RIVAL_SHARE * best.inliers.sum() or (c.resting > CLEAR_RATIO * best.resting
+             and (c.up_deg is None or c.up_deg <= MAX_UP_DEG)))))), key=lambda c: c.resting, reverse=True)
     a = cands.index(best) + 1
     if rivals and (best.resting < MIN_RESTING or best.resting < CLEAR_RATIO * rivals[0].resting):
         b = cands.index(rivals[0]) + 1
