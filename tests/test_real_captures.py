@@ -4,7 +4,9 @@
 No command crashes on any of them: each exits 0, or 2 with a message (a refused plane). The plane
 is right (within 2 deg and 10 mm of the capture's hand reference, reference.json) or refused with
 its picture; never silently wrong. ``rcv detect`` and ``grasps`` run on half-resolution copies
-(every second depth pixel, the colour image resized, K scaled), so a capture takes seconds.
+(every second depth pixel, the colour image resized, K scaled), ``rcv detect`` itself on one
+capture of each source and its code with one loaded model on the others, so a capture takes
+seconds.
 """
 
 from __future__ import annotations
@@ -48,13 +50,21 @@ def test_plane_is_right_or_refused_with_its_picture(name, tmp_path):
 
 
 def _half(name: str, out: Path) -> Path:
-    """A half-resolution copy of a real capture in ``out`` (metres depth, every second pixel)."""
+    """A half-resolution copy of a real capture in ``out`` (metres depth, every second pixel),
+    with the table plane of the full-resolution capture (``table_from_cam_of``) where it is not
+    refused: the plane is the plane test's business, the copy's fewer points may not settle it."""
     import cv2
 
+    from goalgrasp_data.errors import GGDataError
     from goalgrasp_data.scene.capture_io import read_capture, write_capture
+    from goalgrasp_data.scene.points import table_from_cam_of
 
     s = read_capture(REAL / name)
     c = s.camera
+    try:
+        c = c.with_table(table_from_cam_of(s))
+    except GGDataError:
+        pass
     K = np.array(c.K, float)
     K[:2, :2] /= 2.0
     K[:2, 2] = (K[:2, 2] + 0.5) / 2.0 - 0.5
@@ -66,18 +76,17 @@ def _half(name: str, out: Path) -> Path:
     return write_capture(small, out / name)
 
 
-@pytest.mark.parametrize("name", CAPTURES)
-def test_detect_and_grasps_do_not_crash(name, tmp_path):
-    cap = _half(name, tmp_path)
-    boxes = tmp_path / "boxes.json"
-    r = cli("rcv", "detect", str(cap), "--out", str(boxes))
-    assert r.exit_code in (0, 2), (r.exit_code, r.output, r.stderr)
-    if r.exit_code == 2:                              # the plane is refused: named, no box file
-        assert "plane" in r.stderr and not boxes.exists(), r.stderr
-        return
-    doc = json.loads(boxes.read_text())
-    kept = [o for o in doc["objects"] if "box_table" in o]
-    assert f"kept {len(kept)} box" in r.stdout
+@pytest.fixture(scope="module")
+def model():
+    from goalgrasp_data.rcv.detect import RCVModel
+    from goalgrasp_data.synth.catalogue import load_catalogue
+
+    m = RCVModel()
+    m.use_catalogue(load_catalogue())
+    return m
+
+
+def _check_boxes(doc: dict) -> None:
     for o in doc["objects"]:                          # a box has points and says how far to trust it
         if "box_table" in o:
             assert o["n_points"] > 0 and o["boxed_by"] in ("network", "points")
@@ -86,7 +95,60 @@ def test_detect_and_grasps_do_not_crash(name, tmp_path):
                 assert o["boxed_by"] == "points" and o["source"] == "blob"
         else:
             assert o["stop"]
+
+
+#: ``rcv detect`` itself on one capture of each source (each call loads the model: seconds);
+#: the others run its code in-process with one model (``_detect``)
+CLI_DETECT = {"6dof_mustard", "arc_parallel_0", "apc_shelf_14", "arc_suction_tote"}
+
+
+def _detect(cap: Path, out: Path, model) -> str | None:
+    """What ``gg-data rcv detect CAP --out OUT`` does, with a loaded ``model``: the boxes JSON
+    written, or the message of a refusal (the plane)."""
+    from goalgrasp_data.errors import GGDataError
+    from goalgrasp_data.rcv.detect import detections_to_json, kept_summary
+    from goalgrasp_data.rcv.workspace import detect_in_workspace
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.scene.points import table_from_cam_of
+    from goalgrasp_data.scene.workspace import resolve_workspace
+
+    scene = read_capture(cap)
+    try:
+        T = table_from_cam_of(scene)
+    except GGDataError as e:
+        return str(e)
+    ws = resolve_workspace(scene, None)
+    dets, _ = detect_in_workspace(scene, model, T, ws)
+    data = detections_to_json(dets, T)
+    out.write_text(json.dumps(data))
+    assert kept_summary(dets).startswith(f"kept {sum('box_table' in o for o in data['objects'])} box")
+    return None
+
+
+@pytest.mark.parametrize("name", CAPTURES)
+def test_detect_and_grasps_do_not_crash(name, tmp_path, model):
+    cap = _half(name, tmp_path)
+    boxes = tmp_path / "boxes.json"
+    if name in CLI_DETECT:
+        r = cli("rcv", "detect", str(cap), "--out", str(boxes))
+        assert r.exit_code in (0, 2), (r.exit_code, r.output, r.stderr)
+        refused = r.stderr if r.exit_code == 2 else None
+        if not refused:
+            assert "kept " in r.stdout and " box" in r.stdout
+    else:
+        refused = _detect(cap, boxes, model)
+    if refused:                                       # the plane is refused: named, no box file
+        assert "plane" in refused and not boxes.exists(), refused
+        return
+    _check_boxes(json.loads(boxes.read_text()))
     g = tmp_path / "grasps.npz"
     r = cli("grasps", str(cap), "--boxes", str(boxes), "--out", str(g))
     assert r.exit_code == 0, (r.output, r.stderr)
     assert g.is_file()
+
+
+def test_grasps_on_rcv_boxes_do_not_crash(tmp_path):
+    """``grasps`` with its default box source (RCV, the shipped model) on a real tote."""
+    cap = _half("arc_parallel_1", tmp_path)
+    r = cli("grasps", str(cap), "--out", str(tmp_path / "g.npz"))
+    assert r.exit_code == 0, (r.output, r.stderr)
