@@ -312,6 +312,19 @@ def test_label_export_reads_images_in_a_folder_named_with_any_bytes(captures_src
         assert b"skipped" not in p.stderr, p.stderr
     assert len(json.loads((tmp_path / "c.json").read_text())["images"]) == 2
     assert len(list((tmp_path / "y" / "images").rglob("*.png"))) == 2
+    import yaml
+
+    assert yaml.safe_load((tmp_path / "y" / "data.yaml").read_text())["path"] == str(tmp_path / "y")
+    # an export into a folder named with such bytes: data.yaml is still YAML (no path:, which
+    # ultralytics then takes as the data.yaml's folder)
+    p = subprocess.run([sys.executable, "-c", "from goalgrasp_data.cli import main; main()", "label-export", root,
+                        "--format", "yolo", "--include", "all", "--out", os.fsencode(tmp_path) + b"/y\xfe"],
+                       capture_output=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    with open(os.fsencode(tmp_path) + b"/y\xfe/data.yaml", "rb") as f:
+        d = yaml.safe_load(f.read().decode("utf-8"))
+    assert "path" not in d and d["train"] == "images/train"
     shutil.copytree(captures_src / "scene_000002", os.fsdecode(root + b"/scene\xfe"))
     p = subprocess.run([sys.executable, "-c", "from goalgrasp_data.cli import main; main()", "label-export", root,
                         "--format", "coco", "--include", "all", "--out", str(tmp_path / "c2.json")], capture_output=True,

@@ -104,7 +104,8 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
     """Write an ultralytics detection dataset of the RGB labels of ``docs`` (the caller picks
     them: ``document.export_docs``): ``images/{train,val}/<capture>.<ext>``, ``labels/{train,val}/
     <capture>.txt`` (``cls cx cy w h``, normalised) and ``data.yaml`` (absolute ``path``, as
-    ultralytics resolves it). An image with no objects is a true negative (an empty label file).
+    ultralytics resolves it; left out for a folder whose name is not UTF-8, which YAML text cannot
+    hold: ultralytics then resolves against the data.yaml's folder). An image with no objects is a true negative (an empty label file).
     When no image falls in val, ``val`` points at the train images. Atomic: the folder appears
     whole (``outputs.prepare_out``: an existing ``out`` is replaced only when it is an unchanged
     export, or with ``overwrite``; never one that is, holds or lies in one of ``inputs``). Returns
@@ -135,10 +136,23 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
         counts["objects"] += len(lines)
     # a small set can leave val empty: then val is the train images (ultralytics needs one)
     val = "images/val" if counts["val"] else "images/train"
-    data = {"path": str(out.resolve()), "train": "images/train", "val": val, "names": dict(enumerate(classes))}
+    # ultralytics resolves train/val against path:, or without it against the data.yaml's folder;
+    # a folder named with bytes that are not UTF-8 cannot be written as YAML text, so it is left out
+    root = str(out.resolve())
+    data = {**({"path": root} if _utf8(root) else {}), "train": "images/train", "val": val,
+            "names": dict(enumerate(classes))}
     (tmp / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     staged.commit()
     return {**counts, "images": counts["train"] + counts["val"], "skipped": skipped}
+
+
+def _utf8(text: str) -> bool:
+    """Whether ``text`` (a path) is valid UTF-8 (a name read with other bytes holds surrogates)."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def export_coco(store, docs: dict[str, dict], classes: list[str], out: Path, overwrite: bool = False,
