@@ -105,8 +105,8 @@ def export_yolo(store, docs: dict[str, dict], classes: list[str], out: Path, val
     them: ``document.export_docs``): ``images/{train,val}/<capture>.<ext>``, ``labels/{train,val}/
     <capture>.txt`` (``cls cx cy w h``, normalised) and ``data.yaml`` (absolute ``path``, as
     ultralytics resolves it; left out for a folder whose name is not UTF-8, which YAML text cannot
-    hold: ultralytics then resolves against the data.yaml's folder). An image with no objects is a true negative (an empty label file).
-    When no image falls in val, ``val`` points at the train images. Atomic: the folder appears
+    hold: ultralytics then resolves against the data.yaml's folder). An image with no objects is
+    a true negative (an empty label file). When no image falls in val, ``val`` points at the train images. Atomic: the folder appears
     whole (``outputs.prepare_out``: an existing ``out`` is replaced only when it is an unchanged
     export, or with ``overwrite``; never one that is, holds or lies in one of ``inputs``). Returns
     counts and ``skipped`` {capture: why} for images that could not be exported."""
