@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import shutil
 from pathlib import Path
 
@@ -115,11 +116,27 @@ def read_all(ds: Path, out: Path) -> dict:
     return got
 
 
-def flip_bits(path: Path, rng: random.Random, n: int):
+#: the first bytes of a shard: superblock, root group, its attributes' heap and the first B-trees
+METADATA_BYTES = 8192
+#: signatures of HDF5 metadata blocks (B-tree nodes, local and global heaps, symbol table nodes)
+SIGNATURES = re.compile(rb"TREE|HEAP|GCOL|SNOD")
+
+
+def damage(path: Path, trial: int):
+    """Trial ``trial``'s damage to shard file ``path`` (seeded), 1-4 changes of one of three kinds
+    by ``trial % 3``: a flipped bit anywhere in the file; an inverted byte among its first
+    ``METADATA_BYTES``; an inverted byte among the 32 from a metadata block's signature."""
+    rng = random.Random(29_000 + trial)
     data = bytearray(path.read_bytes())
-    for _ in range(n):
-        i = rng.randrange(len(data))
-        data[i] ^= 1 << rng.randrange(8)
+    blocks = [m.start() for m in SIGNATURES.finditer(data)]
+    for _ in range(1 + trial % 4):
+        kind = trial % 3
+        if kind == 0:
+            data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        elif kind == 1:
+            data[rng.randrange(min(len(data), METADATA_BYTES))] ^= 0xFF
+        else:
+            data[min(len(data) - 1, rng.choice(blocks) + rng.randrange(32))] ^= 0xFF
     path.write_bytes(bytes(data))
 
 
@@ -162,7 +179,7 @@ def test_bit_flips_in_a_shard_are_named_or_harmless(built, tmp_path, block):
     for t in range(block * TRIALS // 3, (block + 1) * TRIALS // 3):
         ds = tmp_path / f"t{t}"
         shutil.copytree(ds0, ds)
-        flip_bits(ds / "shards" / shard, random.Random(29_000 + t), 1 + t % 4)
+        damage(ds / "shards" / shard, t)
         got = read_all(ds, tmp_path / f"gn{t}")
         check_trial(got, ref, sid, shard)
         outcomes["named" if got["damage"] else "intact"] += 1
