@@ -37,6 +37,7 @@ goes through.
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import time
 from pathlib import Path
@@ -401,11 +402,13 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         out_dir.mkdir(exist_ok=True)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         docs = export_docs(docs, include)
+        # a new name per export: two exports in the same second get -2, -3, ... (never replaced)
+        suffix = "" if fmt == "yolo" else ".json"
+        out = next(p for p in (out_dir / f"{fmt}-{stamp}{f'-{i}' if i > 1 else ''}{suffix}" for i in range(1, 10 ** 6))
+                   if not os.path.lexists(p))
         if fmt == "yolo":
-            out = out_dir / f"yolo-{stamp}"
             counts = interchange.export_yolo(store, docs, classes, out, float(vf))
         else:
-            out = out_dir / f"coco-{stamp}.json"
             counts = interchange.export_coco(store, docs, classes, out)
         skipped = {cid: clean(m) for cid, m in bad.items()} | counts.pop("skipped", {})
         return {"path": store.rel(out), "counts": counts, "include": include, "skipped": dict(sorted(skipped.items()))}
