@@ -40,7 +40,9 @@ capsules in a box (the grasp's own target included until the grasp); the gripper
 the approach the target counts for the housing and knuckles, not the fingers, which reach
 around it); the held object in another box (a neighbour its box overlaps at rest excepted, as
 in the checks, counted under ``overlap_at_rest``); the gripper in the links of frames 0-5, the
-held object in those of frames 0-6; link pairs two or more frames apart.
+held object in those of frames 0-6; link pairs two or more frames apart. Reported apart, not a
+contact: the open fingers in the target's own box on the approach (``fingers_on_own_target``,
+per category), which is also where a finger enters a mug's or a bowl's cavity.
 """
 
 from __future__ import annotations
@@ -200,6 +202,8 @@ def walk_leg(Q, table_z, sets, grip_flange, held=None, held_allow=None):
                 g = _overlap_depth(gflat, S["grip"])                              # (k * nb, b)
                 if S.get("target_palm_only") is not None:               # the target: fingers may reach round it
                     fingers = np.isin(np.arange(len(g)) % nb, (1, 4))
+                    key = f"{name}:fingers_on_own_target"
+                    out[key] = min(out.get(key, np.inf), float(g[fingers, S["target_palm_only"]].min()))
                     g[fingers, S["target_palm_only"]] = np.inf
                 out[f"{name}:gripper"] = min(out[f"{name}:gripper"], float(g.min()))
             h = hflat.get(name, hflat.get("detected"))
@@ -247,6 +251,7 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
     overlap_rest = 0
     exec_ids = []
     ids: dict[str, list[str]] = {}
+    fingers_cat = Counter()
     try:
         for s in report["scenes"]:
             recs = [g for g in s["grasps"] if g["ok"]]
@@ -326,6 +331,9 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
                             worst_id[k] = g["id"]
                     if v < 0:
                         per[k] += 1
+                        if k.endswith("fingers_on_own_target"):        # apart: a box holds a cavity
+                            fingers_cat[f"{k.split(':')[0]}:{g['category']}"] += 1
+                            continue
                         hit.add(k.split(":")[0] if ":" in k else "robot")
                 for h in hit:
                     per[f"any:{h}"] += 1
@@ -347,6 +355,7 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
                               "worst": worst_id.get(k)} for k in keys},
             "robot_checks": list(robot_keys),
             "phantom_targets_executable": dict(phantom_exec),
+            "fingers_on_own_target_per_category": dict(fingers_cat),
             "neighbour_overlaps_at_rest_excepted": overlap_rest}
 
 

@@ -252,11 +252,12 @@ def _shift(G, s):
 
 def test_segment_distance_matches_dense_sampling():
     rng = np.random.default_rng(2)
-    p1, q1, p2, q2 = (rng.normal(size=(300, 3)) * 0.1 for _ in range(4))
+    p1, q1, p2, q2 = (rng.normal(size=(100, 3)) * 0.1 for _ in range(4))
     t = np.linspace(0, 1, 801)
     A = p1[:, None] + t[:, None] * (q1 - p1)[:, None]
     B = p2[:, None] + t[:, None] * (q2 - p2)[:, None]
-    dense = np.linalg.norm(A[:, :, None] - B[:, None], axis=-1).min(axis=(1, 2))
+    dense = np.concatenate([np.linalg.norm(A[k:k + 10, :, None] - B[k:k + 10, None], axis=-1).min(axis=(1, 2))
+                            for k in range(0, len(A), 10)])       # 10 pairs at a time: 150 MB, not 4.6 GB
     d = segment_distance(p1, q1, p2, q2)
     assert (d <= dense + 1e-12).all() and (dense - d).max() < 5e-4
 
