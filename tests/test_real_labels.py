@@ -67,13 +67,13 @@ def test_label_helpers():
 
 @pytest.fixture(scope="module")
 def two():
-    return real_recall.evaluate(["6dof_red_mug", "apc_shelf_07"])
+    return real_recall.evaluate(["6dof_sugar", "arc_parallel_1"])
 
 
 def test_recall_evaluation_on_two_captures(two):
     res = two
     rows = res["captures"]
-    assert [r["capture"] for r in rows] == ["6dof_red_mug", "apc_shelf_07"]
+    assert [r["capture"] for r in rows] == ["6dof_sugar", "arc_parallel_1"]
     for r in rows:
         doc = json.loads((REAL / r["capture"] / "labels.json").read_text())
         assert r["labels"] == len(doc["objects"]) == len(r["label_objects"])
@@ -100,5 +100,5 @@ def test_recall_evaluation_on_two_captures(two):
     assert t["recall"] == pytest.approx(t["found"] / t["labels"])
     assert 0 <= t["stray_share"] <= 1
     text = real_recall.table(res)
-    assert "6dof_red_mug" in text and "total" in text and f"{t['found']}/{t['labels']}" in text
+    assert "6dof_sugar" in text and "total" in text and f"{t['found']}/{t['labels']}" in text
     json.dumps(res)                                  # the --json output is plain JSON
