@@ -229,32 +229,32 @@ def _plane_verdicts(catalogue, tmp_path, kind, up: bool, seed: int, indices):
     return out
 
 
-#: (id, kind, --up, seed, scene indices, why it is an expected failure or None). The expected
-#: failures are the scenes on which ``gg-data plane`` (geometry/plane.py) is silently wrong today;
-#: they are strict, so they fail the suite the day the plane gets them right or refuses them
-#: (then the reason comes out). ``benchmarks/plane_rooms.py`` gives the counts over more scenes.
+#: (id, kind, --up, seed, scene indices, how many must be right, why it is an expected failure or
+#: None). The expected failures are the scenes on which ``gg-data plane`` (geometry/plane.py) is
+#: silently wrong today; they are strict, so they fail the suite the day the plane gets them right
+#: or refuses them (then the reason comes out). ``benchmarks/plane_rooms.py`` gives the counts over
+#: more scenes. room-slab-floor are scenes where it once took the front face of the slab under the
+#: table (13, 14) or the room's floor (19): now refused, never wrong.
 PLANE_CASES = [
-    ("table", "table", False, 0, (0, 1, 2), None),
-    ("textured", "textured", False, 0, (0, 1, 2), None),
-    ("room", "room", False, 0, (0, 1, 2), None),
-    ("room-slab-floor", "room", False, 1, (13, 14, 19),
-     "plane takes the front face of the slab under the table (scenes 13, 14, 90 deg) or the room's floor (19)"),
-    ("room-up", "room", True, 0, (0, 1, 2, 3), None),
-    ("tote", "tote", False, 0, (0, 1, 2), None),
-    ("tote-up", "tote", True, 0, (0, 1, 2), None),
-    ("shelf", "shelf", False, 0, (0, 1, 2), "without --up, plane takes the shelf's back wall (90 deg off) on scene 0"),
-    ("shelf-up", "shelf", True, 0, (0, 1, 2), "with --up, plane takes the floor of the bin below (0 deg, 30 cm) on scene 0"),
+    ("table", "table", False, 0, (0, 1, 2), 2, None),
+    ("textured", "textured", False, 0, (0, 1, 2), 2, None),
+    ("room", "room", False, 0, (0, 1, 2), 2, None),
+    ("room-slab-floor", "room", False, 1, (13, 14, 19), 0, None),
+    ("room-up", "room", True, 0, (0, 1, 2, 3), 3, None),
+    ("tote", "tote", False, 0, (0, 1, 2), 0, None),
+    ("tote-up", "tote", True, 0, (0, 1, 2), 3, None),
+    ("shelf", "shelf", False, 0, (0, 1, 2), 0, None),
+    ("shelf-up", "shelf", True, 0, (0, 1, 2), 0, "with --up, plane takes the floor of the bin below (0 deg, 30 cm) on scene 0"),
 ]
 
 
-@pytest.mark.parametrize("kind,up,seed,indices", [
-    pytest.param(k, up, seed, ix, id=name, marks=[pytest.mark.xfail(strict=True, reason=why)] if why else [])
-    for name, k, up, seed, ix, why in PLANE_CASES])
-def test_plane_finds_the_support_or_refuses(catalogue, tmp_path, kind, up, seed, indices):
+@pytest.mark.parametrize("kind,up,seed,indices,min_right", [
+    pytest.param(k, up, seed, ix, mr, id=name, marks=[pytest.mark.xfail(strict=True, reason=why)] if why else [])
+    for name, k, up, seed, ix, mr, why in PLANE_CASES])
+def test_plane_finds_the_support_or_refuses(catalogue, tmp_path, kind, up, seed, indices, min_right):
     verdicts = _plane_verdicts(catalogue, tmp_path, kind, up, seed, indices)
     assert all(v in ("right", "refused") for v in verdicts), verdicts
-    if kind in ("table", "textured", "room"):
-        assert verdicts.count("right") >= 2, verdicts          # a table in view is found, not just refused
+    assert verdicts.count("right") >= min_right, verdicts      # a support in view is found, not just refused
 
 
 def test_cli_and_pipeline_carry_the_room(tmp_path):

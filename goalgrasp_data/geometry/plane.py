@@ -79,7 +79,8 @@ class PlaneCandidate:
     than ``BELOW_TOL_M`` below it (points on parallel candidates further down, such as a floor,
     and on candidates or walls (``_structure_fits``) across it, such as a wall reaching down past it, not counted); ``facing_deg`` how far the optical axis points down onto it (90 = straight down);
     ``objects`` how many points on no candidate, or on a smaller candidate across it (more than
-    45 deg: a box's side, a tote's wall), stand on it (up to ``OBJECT_HEIGHT_M`` above);
+    45 deg) shorter than ``STRUCTURE_EXTENT_M`` (a box's side, a tote's wall; not a shelf's floor
+    and sides in front of its back wall, nor a table top over the front of its slab), stand on it (up to ``OBJECT_HEIGHT_M`` above);
     ``resting`` how many of those touch it (``2 threshold`` .. ``CONTACT_M`` above: the feet of
     what stands on it); ``up_deg`` the angle between its normal and the given up direction (None:
     none given); ``under`` the index of a parallel candidate between it and the camera that holds
@@ -194,10 +195,24 @@ FLOOR_GAP_M = 0.4
 #: a candidate whose points lie within this median distance (metres) of a larger parallel one is
 #: part of it (a tote floor bowed by 1-2 cm: tests/data/real/arc_parallel_*)
 COPLANAR_M = 0.02
+#: without a known up direction, a candidate the optical axis meets at least ``STEEP_DEG`` with
+#: one across it (more than 45 deg) that it meets at under ``GRAZING_DEG`` and that
+#: ``NO_TOUCH_OBJECTS`` points stand over, wins only with ``ACROSS_CLEAR_RATIO`` times what
+#: touches that one (a shelf's back wall against the bin's floor: 1.6-4.7 times in the shelf
+#: renders of benchmarks/plane_rooms.py; no real capture has such a pair)
+STEEP_DEG = 60.0
+GRAZING_DEG = 25.0
+ACROSS_CLEAR_RATIO = 5.0
+#: a support meeting another candidate in an outer edge (``_convex_partner``) must have more than
+#: this many times its touching points standing over it: the front of a slab under a table top
+#: has only the top's edge in front of it (1.0-1.1 times in the room renders); the real captures'
+#: supports have 1.47 (a white bowl, a white mug) to 10.8
+LEDGE_RATIO = 1.25
 #: walls that are no candidate (a room's walls, a slab's front, a furniture side, with ``up`` all
 #: that is not level) are fitted down to this share of the (cropped) points (and 300), at most
 #: ``STRUCTURE_PLANES`` of them, and kept where they extend at least ``STRUCTURE_EXTENT_M``
-#: (metres; a mug's side fitted as a plane does not): their points are not "below" a candidate
+#: (metres; a mug's side fitted as a plane does not): their points are not "below" a candidate.
+#: A candidate across another that extends this far is no object standing on it either
 STRUCTURE_FRACTION = 0.01
 STRUCTURE_PLANES = 6
 STRUCTURE_EXTENT_M = 0.4
@@ -306,6 +321,7 @@ def _score(Q: np.ndarray, fits, threshold: float, up, walls=()) -> list[dict]:
     reaching down past a table, which with ``up`` is no candidate)."""
     n = len(Q)
     residual = ~np.logical_or.reduce([m for _, _, m in fits])
+    extents = [_extent(Q[m]) for _, _, m in fits]
     out = []
     for i, (normal, offset, mask) in enumerate(fits):
         h = Q @ normal + offset
@@ -314,9 +330,10 @@ def _score(Q: np.ndarray, fits, threshold: float, up, walls=()) -> list[dict]:
             if j != i and ((n2 @ normal > np.cos(np.deg2rad(PARALLEL_DEG)) and o2 > offset)   # nor a wall
                            or abs(n2 @ normal) < np.cos(np.deg2rad(45.0))):                # reaching down past it
                 below &= ~m2
-        standing = residual.copy()                       # on no plane, or on a smaller one across it (a box's side)
-        for j, (n2, _, m2) in enumerate(fits):
-            if j != i and abs(n2 @ normal) < np.cos(np.deg2rad(45.0)) and m2.sum() < mask.sum():
+        standing = residual.copy()                       # on no plane, or on a smaller one across it (a box's
+        for j, (n2, _, m2) in enumerate(fits):           # side; not a shelf's floor in front of its back wall)
+            if (j != i and abs(n2 @ normal) < np.cos(np.deg2rad(45.0)) and m2.sum() < mask.sum()
+                    and extents[j] < STRUCTURE_EXTENT_M):
                 standing |= m2
         above = standing & (h > 2 * threshold)
         out.append({"below": float(below.sum() / max(n, 1)),
@@ -405,7 +422,10 @@ def choose_support(cands: list[PlaneCandidate], n_points: int, points: np.ndarra
     direction agreeing, no table between it and what rests), the one most points touch
     (``resting``); it must win clearly (``CLEAR_RATIO`` times the next, and at least
     ``MIN_RESTING``) unless it is the only one. ``pick`` (1-based) takes that candidate whatever
-    its score. Raises ``PlaneRefused`` (a ``GeometryError`` carrying the candidates, so a caller
+    its score. Without ``up`` it also refuses a steeply seen best with a grazing candidate across it
+    that objects stand over (``ACROSS_CLEAR_RATIO``: a shelf's back wall and floor) and a best that
+    meets a candidate in an outer edge with nothing taller than ``CONTACT_M`` over it
+    (``LEDGE_RATIO``: a slab's front). Raises ``PlaneRefused`` (a ``GeometryError`` carrying the candidates, so a caller
     can draw them) naming each candidate and the flags that settle it, when none wins."""
     if pick is not None:
         if not 1 <= pick <= len(cands):
@@ -438,12 +458,52 @@ def choose_support(cands: list[PlaneCandidate], n_points: int, points: np.ndarra
             f"the table plane is not clear among {n_points} points: candidates #{a} and #{b} could both hold the "
             f"objects ({best.resting} and {rivals[0].resting} points touching them; planes seen: {seen}); "
             + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE, cands, points)
+    # a plane the camera faces steeply with objects standing over it, and across it a plane seen at
+    # a grazing angle that objects stand over too: a shelf's back wall and the bin's floor look
+    # like a tote's floor and its wall; without up only a clear win in what touches settles it
+    across = [c for c in cands if c is not best and abs(c.normal @ best.normal) < np.cos(np.deg2rad(45.0))
+              and c.objects >= NO_TOUCH_OBJECTS and c.below <= MAX_BELOW and c.under is None and c.part_of is None
+              and c.up_deg is None and c.facing_deg < GRAZING_DEG]
+    if best.up_deg is None and best.facing_deg >= STEEP_DEG and across:
+        c = max(across, key=lambda c: c.resting)
+        if best.resting < ACROSS_CLEAR_RATIO * c.resting:
+            b = cands.index(c) + 1
+            raise PlaneRefused(
+                f"the table plane is not clear among {n_points} points: the camera looks {best.facing_deg:.0f} deg onto "
+                f"candidate #{a} and {c.facing_deg:.0f} deg onto candidate #{b} across it, and objects stand over both "
+                f"({best.resting} and {c.resting} points touching them): a shelf's back wall and its floor, or a "
+                f"tote's floor and its wall? (planes seen: {seen}); " + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE,
+                cands, points)
+    edge = _convex_partner(best, cands, points)
+    if edge is not None and best.objects < LEDGE_RATIO * best.resting:
+        b = cands.index(edge) + 1
+        raise PlaneRefused(
+            f"the table plane is not clear among {n_points} points: candidate #{a} meets candidate #{b} in an outer "
+            f"edge (each lies behind the other) and what stands over #{a} is all within {100 * CONTACT_M:.0f} cm of it "
+            f"(the front of a slab under a table top?; planes seen: {seen}); " + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE,
+            cands, points)
     if best.resting < MIN_RESTING and best.objects >= NO_TOUCH_OBJECTS:
         raise PlaneRefused(
             f"the table plane is not clear among {n_points} points: {best.objects} points stand over candidate #{a} "
             f"but only {best.resting} touch it (a wall behind the objects?; planes seen: {seen}); "
             + HOW_TO_SETTLE + "; or " + HOW_TO_GIVE, cands, points)
     return best
+
+
+def _convex_partner(best: PlaneCandidate, cands: list[PlaneCandidate], points) -> PlaneCandidate | None:
+    """A candidate across ``best`` (more than 45 deg) meeting it in an outer edge, as a box's top
+    meets its side: the median of each one's inliers lies more than ``BELOW_TOL_M`` behind the
+    other plane (``points`` (n, 3) camera metres, the candidates' inliers over them); None if none."""
+    if points is None:
+        return None
+    P = np.asarray(points, dtype=np.float64)
+    for c in cands:
+        if c is best or abs(c.normal @ best.normal) >= np.cos(np.deg2rad(45.0)):
+            continue
+        if (np.median(P[c.inliers] @ best.normal + best.offset) < -BELOW_TOL_M
+                and np.median(P[best.inliers] @ c.normal + c.offset) < -BELOW_TOL_M):
+            return c
+    return None
 
 
 def table_from_cam_of_plane(normal: np.ndarray, offset: float, points_cam: np.ndarray,
