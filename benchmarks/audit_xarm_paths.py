@@ -215,6 +215,82 @@ def walk_leg(Q, table_z, sets, grip_flange, held=None, held_allow=None):
     return out
 
 
+#: the gripper's boxes (``envelope.gripper_boxes_grasp``'s order): which part each is
+GRIP_PARTS = ("housing", "finger", "outer_knuckle", "inner_knuckle", "finger", "outer_knuckle", "inner_knuckle")
+#: the real mesh's sample spacing: the mesh subdivided until no edge is longer (metres), its vertices the points
+MESH_EDGE_M = 0.0015
+
+
+class SceneMeshes:
+    """The true meshes of a synthetic dataset's scenes, regenerated from the dataset's pipeline
+    (``make_scene(catalogue, its source, its seed, scene index)``, as the physics replay does),
+    each checked against the stored ground-truth poses (``gt_objects/table_from_obj``)."""
+
+    def __init__(self, reader):
+        raw = json.loads(reader.root_attrs["pipeline"])
+        if raw.get("source", {}).get("kind") != "synth":
+            raise ValueError(f"{reader.root}: the real-mesh audit needs a synthetic dataset (source.kind: synth), "
+                             f"got {raw.get('source', {}).get('kind')!r}")
+        from goalgrasp_data.synth.catalogue import load_catalogue
+        from goalgrasp_data.synth.source import synth_config_of
+
+        self.cfg, self.seed, self.cat = synth_config_of(raw["source"]), int(raw["seed"]), load_catalogue()
+
+    def points_base(self, attrs: dict, a: dict, T_bt: np.ndarray, edge: float = MESH_EDGE_M) -> list[np.ndarray]:
+        """Per ground-truth object (the order of ``gt_objects/*``): its mesh's surface points (m, 3),
+        base frame, metres (``T_bt`` = base_from_table), the mesh subdivided until no edge is longer
+        than ``edge`` (every surface point within ``edge`` of a sample)."""
+        import trimesh.remesh
+        from goalgrasp_data.synth.compose import make_scene
+
+        scene, meshes = make_scene(self.cat, self.cfg, self.seed, int(attrs["index"]))
+        objs = scene.gt.objects
+        T_store = np.asarray(a["gt_objects/table_from_obj"], float)
+        T_new = np.array([o.table_from_obj for o in objs]).reshape(-1, 4, 4)
+        if T_new.shape != T_store.shape or np.abs(T_new - T_store).max() > 1e-6:
+            raise ValueError(f"scene {attrs['scene_id']}: the regenerated scene's object poses differ from "
+                             "gt_objects/table_from_obj (another catalogue or generator than the dataset's)")
+        out = []
+        for o in objs:
+            m = meshes[o.mesh]
+            v, _ = trimesh.remesh.subdivide_to_size(np.asarray(m.vertices, float), np.asarray(m.faces), edge,
+                                                    max_iter=20)
+            T = T_bt @ o.table_from_obj
+            out.append(v @ T[:3, :3].T + T[:3, 3])
+        return out
+
+
+def mesh_leg(Q, grip_flange, tree, points) -> dict:
+    """The deepest reach of the gripper's boxes (``grip_flange``, Menagerie's link7 frame) into a
+    true mesh over configurations ``Q`` (k, 7): ``points`` (m, 3) its surface samples, base frame,
+    ``tree`` their ``scipy.spatial.cKDTree``. Depth of a sample in a box: how far inside the box's
+    nearest face it lies (metres, > 0 inside). Returns {depth: the largest (-inf: no sample in any
+    box), part: that box's part (``GRIP_PARTS``), sample: that configuration's index, last: the
+    depth at the last configuration}."""
+    from test_xarm_audit import menagerie_frames
+
+    best = {"depth": -np.inf, "part": None, "sample": None, "last": -np.inf}
+    for a0 in range(0, len(Q), CHUNK):
+        q = Q[a0:a0 + CHUNK]
+        gc, gR, (c, s, R), gfs = _on_flange(menagerie_frames(q)["link7"], grip_flange)
+        near = tree.query_ball_point(c, 0.5 * np.linalg.norm(s, axis=1) + 1e-9)
+        n = np.fromiter((len(x) for x in near), int, len(near))
+        if not n.sum():
+            continue
+        bi = np.repeat(np.arange(len(c)), n)
+        pi = np.concatenate([np.asarray(x, int) for x in near if len(x)])
+        loc = np.einsum("nji,nj->ni", R[bi], points[pi] - c[bi])
+        dep = (0.5 * s[bi] - np.abs(loc)).min(axis=1)
+        per_box = np.full(len(c), -np.inf)
+        np.maximum.at(per_box, bi, dep)
+        k = int(per_box.argmax())
+        if per_box[k] > best["depth"]:
+            best.update(depth=float(per_box[k]), part=GRIP_PARTS[k % len(gfs)], sample=a0 + k // len(gfs))
+        if a0 + len(q) == len(Q):
+            best["last"] = float(per_box[-len(gfs):].max())
+    return best
+
+
 def _walk(q_path, spacing):
     from test_xarm_audit import _walk as walk
 
@@ -228,13 +304,18 @@ def _to_flange(q, boxes):
 
 
 def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: float = 0.001,
-               progress: bool = False, scenes: list[str] | None = None) -> dict:
+               progress: bool = False, scenes: list[str] | None = None, real_mesh: bool | None = None) -> dict:
     """The independent re-walk (module docstring) of every executable grasp of ``report`` on
     ``dataset`` (the one it checked; only the scenes ``scenes`` where given). Returns counts of
     grasps with any contact per obstacle set and part and in all, the smallest distance of each
     (mm), the worst grasps, the ids of the grasps with a contact per set, and the executable
     grasps on phantom targets (no ground-truth object, or not its object's most confident
-    detection)."""
+    detection). ``real_mesh`` (default: where the dataset is synthetic and stores its ground
+    truth): the open gripper's boxes, on the way there and the approach down to the grasp pose
+    before closing, against the target's true mesh (``SceneMeshes``, ``mesh_leg``), under
+    ``real_target_mesh``."""
+    from scipy.spatial import cKDTree
+
     from goalgrasp_data.dataset.reader import DatasetReader
     from goalgrasp_data.xarm.checks import CheckConfig, _gripper_boxes_base
     from goalgrasp_data.xarm.report import default_base_from_table
@@ -252,6 +333,10 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
     exec_ids = []
     ids: dict[str, list[str]] = {}
     fingers_cat = Counter()
+    if real_mesh is None:
+        real_mesh = json.loads(r.root_attrs.get("pipeline", "{}")).get("source", {}).get("kind") == "synth"
+    sm = SceneMeshes(r) if real_mesh else None
+    mesh_rows, mesh_all = [], []
     try:
         for s in report["scenes"]:
             recs = [g for g in s["grasps"] if g["ok"]]
@@ -269,6 +354,12 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
             gidx = np.asarray(a["objects/gt_index"]) if "objects/gt_index" in a else np.full(len(det[0]), -1)
             conf = np.asarray(a["objects/confidence"], float)
             room = room_boxes(B, T_bt, WorldConfig())
+            if sm is not None:
+                if not has_gt:
+                    raise ValueError(f"{dataset}: scene {s['scene_id']} stores no gt_objects (the real-mesh audit "
+                                     "needs the ground truth; pass real_mesh=False)")
+                mpts = sm.points_base(attrs, a, T_bt)
+                trees = {}
             rm = (np.array([x[1] for x in room]).reshape(-1, 3), np.array([x[2] for x in room]).reshape(-1, 3),
                   np.array([x[3] for x in room]).reshape(-1, 3, 3))
             for g in recs:                             # per grasp: each has its own paths and world
@@ -314,6 +405,19 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
                 Qs = {"there": _walk(there, spacing), "app": _walk(W, fine), "ret": _walk(W[::-1], fine),
                       "back": _walk(back, spacing)}
                 n_walked += sum(len(x) for x in Qs.values())
+                if sm is not None and gt_j >= 0:         # the open hand vs the target's true mesh
+                    if gt_j not in trees:
+                        trees[gt_j] = cKDTree(mpts[gt_j])
+                    there_m = mesh_leg(Qs["there"], grip_open, trees[gt_j], mpts[gt_j])
+                    app_m = mesh_leg(Qs["app"], grip_open, trees[gt_j], mpts[gt_j])
+                    leg, mb = max((("transfer", there_m), ("approach", app_m)), key=lambda x: x[1]["depth"])
+                    row = {"id": g["id"], "category": g["category"], "depth_mm": round(1000 * mb["depth"], 2),
+                           "part": mb["part"], "leg": leg,
+                           "at_grasp_open_mm": round(1000 * app_m["last"], 2) if app_m["last"] > -np.inf else None,
+                           "approach_fraction": round(mb["sample"] / max(len(Qs["app"]) - 1, 1), 3)
+                           if leg == "approach" else None,
+                           "fingers_in_own_box": False}
+                    mesh_all.append(row)
                 m = Counter()
                 back_sets = {**{nm: sets_back[nm] for nm in held}, "room": sets_back["room"]}
                 res = [walk_leg(Qs["there"], tz, sets_there, grip_open),
@@ -333,6 +437,8 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
                         per[k] += 1
                         if k.endswith("fingers_on_own_target"):        # apart: a box holds a cavity
                             fingers_cat[f"{k.split(':')[0]}:{g['category']}"] += 1
+                            if k == "gt:fingers_on_own_target" and mesh_all and mesh_all[-1]["id"] == g["id"]:
+                                mesh_all[-1]["fingers_in_own_box"] = True
                             continue
                         hit.add(k.split(":")[0] if ":" in k else "robot")
                 for h in hit:
@@ -344,6 +450,19 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
     finally:
         r.close()
     keys = sorted(worst)
+    mesh_out = None
+    if sm is not None:
+        hits = [x for x in mesh_all if x["depth_mm"] > 0]
+        mesh_out = {"grasps_checked": len(mesh_all), "sample_edge_mm": 1000 * MESH_EDGE_M,
+                    "grasps_entering": len(hits),
+                    "grasps_entering_over_1mm": sum(x["depth_mm"] > 1 for x in hits),
+                    "per_part": dict(Counter(x["part"] for x in hits)),
+                    "per_category": dict(Counter(x["category"] for x in hits)),
+                    "at_grasp_open": sum((x["at_grasp_open_mm"] or -1) > 0 for x in hits),
+                    "max_depth_mm": max((x["depth_mm"] for x in hits), default=0.0),
+                    "fingers_in_own_box": sum(x["fingers_in_own_box"] for x in mesh_all),
+                    "fingers_in_own_box_entering_mesh": sum(x["fingers_in_own_box"] for x in hits),
+                    "entering": sorted(hits, key=lambda x: -x["depth_mm"])}
     robot_keys = ("table", "self_links", "gripper_links", "held_links")
     return {"schema_version": report.get("schema_version"), "executable": n_exec, "configurations": n_walked,
             "spacing_mm": 1000 * spacing, "fine_mm": 1000 * fine,
@@ -356,7 +475,8 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
             "robot_checks": list(robot_keys),
             "phantom_targets_executable": dict(phantom_exec),
             "fingers_on_own_target_per_category": dict(fingers_cat),
-            "neighbour_overlaps_at_rest_excepted": overlap_rest}
+            "neighbour_overlaps_at_rest_excepted": overlap_rest,
+            **({"real_target_mesh": mesh_out} if mesh_out is not None else {})}
 
 
 def per_reason_table(before: dict, after: dict) -> list[tuple[str, int, int]]:
@@ -380,11 +500,14 @@ def main():
     ap.add_argument("--before", default=None, help="another report of the same dataset: the per-reason table")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--scenes", nargs="*", default=None, help="walk only these scene ids")
+    ap.add_argument("--no-real-mesh", action="store_true",
+                    help="skip the open hand vs the target's true mesh (synthetic datasets)")
     args = ap.parse_args()
     rep = json.loads(Path(args.report).read_text())
     out = {"approach": audit(rep, args.substeps, args.threshold)}
     if args.dataset:
-        out["walk"] = walk_audit(rep, args.dataset, args.spacing, args.fine, args.progress, args.scenes)
+        out["walk"] = walk_audit(rep, args.dataset, args.spacing, args.fine, args.progress, args.scenes,
+                                 real_mesh=False if args.no_real_mesh else None)
     if args.before:
         out["per_reason"] = per_reason_table(json.loads(Path(args.before).read_text()), rep)
     print(json.dumps(out, indent=1))

@@ -293,19 +293,71 @@ def rcv_set(tmp_path_factory):
     return base / "ds", check_dataset(base / "ds", 2, max_per_object=6, progress=False)
 
 
-def test_every_executable_path_of_an_rcv_set_touches_neither_detected_nor_true_boxes(rcv_set):
+@pytest.fixture(scope="module")
+def rcv_walk(rcv_set):
+    """The independent re-walk of the RCV set's report, the real-mesh check included."""
+    ds, rep = rcv_set
+    return _audit_module().walk_audit(rep, ds)
+
+
+def test_every_executable_path_of_an_rcv_set_touches_neither_detected_nor_true_boxes(rcv_set, rcv_walk):
     """check-xarm's executable grasps on RCV boxes, re-walked (<= 5 mm, 1 mm on the approach and
     retreat) by the independent model: no contact with the detected boxes, the ground-truth boxes
     of the same scenes, the camera and its stand, the table or the robot itself; no executable
     grasp on a detection that is no object's most confident one."""
     ds, rep = rcv_set
-    walk = _audit_module().walk_audit(rep, ds)
+    walk = rcv_walk
     assert walk["executable"] >= 10, rep["summary"]
     assert walk["grasps_with_contact"] == {"detected boxes": 0, "ground-truth boxes": 0, "camera and stand": 0,
                                            "robot itself / table": 0, "any": 0}, walk["per_check"]
     assert walk["contact_ids"] == {}
     assert walk["phantom_targets_executable"] == {}
     assert {"gt:gripper", "gt:held", "gt:arm", "room:arm", "table", "self_links"} <= set(walk["per_check"])
+
+
+def test_no_open_hand_enters_its_targets_true_mesh_before_closing(rcv_set, rcv_walk):
+    """Every executable grasp's open gripper (all seven boxes: housing, knuckles, fingers), on the
+    way there and down the approach to the grasp pose before closing, against the target's true
+    mesh (regenerated from the dataset's pipeline, sampled at <= 1.5 mm): no sample inside any box.
+    The check is not blind: the same mesh moved so that one sample lies at a finger box's centre
+    (put there by our grasp-frame boxes, found by the walk through Menagerie's flange) is that
+    box's half-thickness deep in it, and the regenerated mesh lies in its ground-truth box."""
+    from scipy.spatial import cKDTree
+
+    from goalgrasp_data.dataset.reader import DatasetReader
+    from goalgrasp_data.xarm.report import default_base_from_table
+
+    A = _audit_module()
+    ds, rep = rcv_set
+    m = rcv_walk["real_target_mesh"]
+    assert m["grasps_checked"] == rcv_walk["executable"] >= 10
+    assert m["grasps_entering"] == 0 and m["entering"] == [], m["entering"]
+    s = next(x for x in rep["scenes"] if any(g["ok"] for g in x["grasps"]))
+    g = next(g for g in s["grasps"] if g["ok"])
+    r = DatasetReader(ds)
+    try:
+        attrs, a = r.scene(s["scene_id"])
+        T_tc = np.asarray(a["camera/table_from_cam"], float)
+        B = default_base_from_table() @ T_tc                # base_from_cam, as check-xarm placed it
+        T_bt = B @ np.linalg.inv(T_tc)
+        pts = A.SceneMeshes(r).points_base(attrs, a, T_bt)
+    finally:
+        r.close()
+    k = int(a["objects/gt_index"][g["object_index"]])
+    gt = A._boxes_base(a["gt_objects/box_center"][k], a["gt_objects/box_size"][k], a["gt_objects/box_R"][k], T_bt)
+    assert (point_box_distance(pts[k], *gt) < 1e-6).all()
+    row = int(g["grasp"])
+    G = B @ np.asarray(a["grasps/pose"][row], float)
+    w, d = float(a["grasps/width"][row]), float(a["grasps/depth"][row])
+    q = np.asarray(g["trajectory"], float)[-1:]
+    boxes = tuple(x[0] for x in C._gripper_boxes_base(G[None], np.array([min(w + rep["config"]["open_extra_m"],
+                                                                                0.084)]), np.array([d]), None))
+    flange = _to_flange(q[0], boxes)
+    res = A.mesh_leg(q, flange, cKDTree(pts[k]), pts[k])
+    assert res["depth"] <= 0, res
+    P = pts[k] + (boxes[0][1] - pts[k][np.linalg.norm(pts[k] - boxes[0][1], axis=1).argmin()])  # one at its centre
+    res = A.mesh_leg(q, flange, cKDTree(P), P)
+    assert res["part"] == "finger" and res["depth"] == pytest.approx(0.5 * boxes[1][1].min(), abs=1e-6), res
 
 
 def test_the_walk_sees_a_box_on_the_approach():
