@@ -88,7 +88,9 @@ class PlaneCandidate:
     direction (a support barely seen, ``WEAK_SHARE``) rather than its own fit; ``part_of`` the
     index of a larger candidate whose plane its points lie on (``COPLANAR_M``: two patches of one
     bowed tote floor), or None; ``share`` its inliers' share of the (cropped) points that are not
-    on a parallel candidate more than 5 cm under it (a floor under a table does not count)."""
+    on a parallel candidate more than 5 cm under it (a floor under a table does not count); ``faint``
+    a level plane found with ``up`` under ``MIN_PLANE_FRACTION`` (``_more_levels``): never chosen
+    by itself, but a rival of the best when what touches it does not clearly lose."""
 
     normal: np.ndarray
     offset: float
@@ -102,6 +104,7 @@ class PlaneCandidate:
     levelled: bool = False
     part_of: int | None = None
     share: float = 1.0
+    faint: bool = False
 
     @property
     def gates(self) -> list[str]:
@@ -119,6 +122,8 @@ class PlaneCandidate:
             out.append(f"under candidate #{self.under + 1}, which holds what rests")
         if self.part_of is not None:
             out.append(f"part of candidate #{self.part_of + 1}")
+        if self.faint:
+            out.append(f"under {100 * MIN_PLANE_FRACTION:.0f}% of the points (pick it with --pick if it is the table)")
         return out
 
     @property
@@ -216,6 +221,12 @@ LEDGE_RATIO = 1.25
 STRUCTURE_FRACTION = 0.01
 STRUCTURE_PLANES = 6
 STRUCTURE_EXTENT_M = 0.4
+#: with a known up direction, level planes under ``MIN_PLANE_FRACTION`` are still sought down to
+#: this share of the points (``_more_levels``: a shelf bin's floor under its items, 3-11% in the
+#: shelf renders), when ``STRUCTURE_EXTENT_M`` long and this far (metres) from the other candidates;
+#: such a plane is never taken by itself, only a rival (``PlaneCandidate.faint``)
+LEVEL_FRACTION = 0.015
+LEVEL_SEP_M = 0.05
 
 
 def _crop(points: np.ndarray, crop) -> np.ndarray:
@@ -314,6 +325,31 @@ def _structure_fits(Q: np.ndarray, fits, rng, threshold: float, up) -> list:
     return out
 
 
+def _more_levels(Q: np.ndarray, fits, walls, rng, threshold: float, up) -> list:
+    """With a known ``up`` (unit, camera frame): more level planes ``(normal, offset, inliers
+    over Q)`` among the points ``Q`` (n, 3) camera metres on no fit and no wall, down to
+    ``LEVEL_FRACTION`` of the points (and 300), at most three, each at least ``STRUCTURE_EXTENT_M``
+    long (an item's top is not) and ``LEVEL_SEP_M`` above or below every fit along ``up``: a
+    shelf bin's floor seen edge-on under its items, whose points are too few for a candidate
+    while the floor of the bin below is one."""
+    used = np.logical_or.reduce([m for _, _, m in [*fits, *walls]])
+    rest = np.flatnonzero(~used)
+    need = max(300, int(LEVEL_FRACTION * len(Q)))
+    if len(rest) < need:
+        return []
+    heights = [float(np.median(Q[m] @ up)) for _, _, m in fits]
+    out = []
+    for normal, offset, m in _sequential_fits(Q[rest], rng, threshold, 3, need, up):
+        pts = Q[rest[m]]
+        h = float(np.median(pts @ up))
+        if _extent(pts) < STRUCTURE_EXTENT_M or any(abs(h - h2) < LEVEL_SEP_M for h2 in heights):
+            continue
+        mask = np.zeros(len(Q), dtype=bool)
+        mask[rest[m]] = True
+        out.append((normal, offset, mask))
+    return out
+
+
 def _score(Q: np.ndarray, fits, threshold: float, up, walls=()) -> list[dict]:
     """Per fit: ``below``, ``objects``, ``resting``, ``facing_deg``, ``up_deg`` (see
     ``PlaneCandidate``) over the points ``Q`` (n, 3) camera metres; vectorised over points.
@@ -404,14 +440,18 @@ def plane_candidates(points_cam: np.ndarray, rng: np.random.Generator, threshold
     if not fits:
         return []
     walls = _structure_fits(Q, fits, rng, threshold, up)
+    faint = [False] * len(fits)
+    if up is not None:                                   # level supports barely seen (a shelf bin's floor)
+        more = _level_weak(Q, _more_levels(Q, fits, walls, rng, threshold, up), up)
+        fits, levelled, faint = fits + more[0], levelled + more[1], faint + [True] * len(more[0])
     scores = _score(Q, fits, threshold, up, walls)
     under, part = _under(fits, scores), _part_of(Q, fits)
     out = []
-    for (normal, offset, mask), sc, u, lv, pt in zip(fits, scores, under, levelled, part, strict=True):
+    for (normal, offset, mask), sc, u, lv, pt, ft in zip(fits, scores, under, levelled, part, faint, strict=True):
         full = np.zeros(len(P), dtype=bool)
         full[idx[mask]] = True
         out.append(PlaneCandidate(normal, offset, full, under=u, levelled=lv, part_of=pt,
-                                  share=_share(fits, normal, offset, mask), **sc))
+                                  share=_share(fits, normal, offset, mask), faint=ft, **sc))
     return out
 
 
@@ -446,10 +486,11 @@ def choose_support(cands: list[PlaneCandidate], n_points: int, points: np.ndarra
     # one the camera barely faces or that is small still competes (a shelf bin's floor seen
     # edge-on that the objects touch, against its back wall; not a box's face on a carpet), or
     # that more points touch clearly than the best however small it is (a tote's floor over the
-    # floor the tote stands on, which fills the view)
+    # floor the tote stands on, which fills the view), or a faint level plane (a shelf bin's floor
+    # under its items, over the floor of the bin below)
     rivals = sorted((c for c in cands if c is not best and (c.supporting or (
         c.below <= MAX_BELOW and c.under is None and c.part_of is None
-        and (c.inliers.sum() >= RIVAL_SHARE * best.inliers.sum() or (c.resting > CLEAR_RATIO * best.resting
+        and (c.inliers.sum() >= RIVAL_SHARE * best.inliers.sum() or c.faint or (c.resting > CLEAR_RATIO * best.resting
              and (c.up_deg is None or c.up_deg <= MAX_UP_DEG)))))), key=lambda c: c.resting, reverse=True)
     a = cands.index(best) + 1
     if rivals and (best.resting < MIN_RESTING or best.resting < CLEAR_RATIO * rivals[0].resting):
