@@ -2,7 +2,12 @@
 ``[score, width, height, depth, R (9, row-major), t (3), object_id]`` in the camera frame (metres),
 the array graspnetAPI's ``GraspGroup().from_npy`` loads; ``rgb/0000.png``, ``depth/0000.png``
 (uint16 millimetres, as GraspNet's) and ``camK.npy`` beside it. ``object_id`` is the class id
-(the index into ``categories.json``), since GraspNet's object ids name object models.
+(the index into ``categories.json``), since GraspNet's object ids name object models. An
+``unknown:<shape_class>`` object (a box RCV fitted to points no class explains; class id -1)
+keeps its grasps, under object id -1: ``unknown_categories.json`` says so, with the unknown
+categories and shape classes of the objects exported (``{"object_id": -1, "categories": {}}``
+when there are none). GraspNet's own evaluation loads an object model per id and has none for
+-1: drop rows with ``object_id == -1`` before it.
 
 Each scene is checked against its content hash before anything of it is written; a damaged
 or unreadable one is skipped and reported (file and scene), and the others are exported. The
@@ -19,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from goalgrasp_data.dataset.reader import DatasetReader
+from goalgrasp_data.dataset.record import UNKNOWN_CLASS_ID
 from goalgrasp_data.dataset.store import REBUILD_HINT, DatasetError, DatasetLock, atomic_write_bytes, is_scene_id
 from goalgrasp_data.errors import ConfigError
 
@@ -90,6 +96,7 @@ def export_graspnet(dataset: str | Path, out: str | Path, camera: str = "kinect"
             raise DatasetError(f"{dataset}: root attribute gripper is damaged ({e}); {REBUILD_HINT}") from None
         atomic_write_bytes(out / "categories.json", json.dumps(r.categories(), indent=1).encode())
         n_scenes = n_grasps = 0
+        unknown: dict[str, str] = {}                    # unknown:<shape_class> -> shape class, exported
         damaged: dict[str, str] = {}
         bar = tqdm(total=len(r.scene_ids), desc="export graspnet", unit="scene", disable=not progress)
         for sid, attrs, a in r.scenes(problems=damaged):
@@ -107,6 +114,9 @@ def export_graspnet(dataset: str | Path, out: str | Path, camera: str = "kinect"
             for sub in ("", "rgb", "depth"):
                 (d / sub).mkdir(parents=True, exist_ok=True)
             rows = graspnet_rows(a, height, rejected)
+            for j in np.flatnonzero(a["objects/class_id"] == UNKNOWN_CLASS_ID):
+                unknown[a["objects/category"][j].decode("utf-8", "replace")] = \
+                    a["objects/shape_class"][j].decode("utf-8", "replace")
             atomic_write_bytes(d / "0000.npy", _npy_bytes(rows))
             atomic_write_bytes(d / "camK.npy", _npy_bytes(a["camera/K"]))
             if "rgb" in a:
@@ -117,5 +127,7 @@ def export_graspnet(dataset: str | Path, out: str | Path, camera: str = "kinect"
             n_scenes += 1
             n_grasps += len(rows)
         bar.close()
+        atomic_write_bytes(out / "unknown_categories.json", json.dumps(
+            {"object_id": UNKNOWN_CLASS_ID, "categories": dict(sorted(unknown.items()))}, indent=1).encode())
     r.close()
     return {"scenes": n_scenes, "grasps": n_grasps, "damaged": damaged}

@@ -138,7 +138,8 @@ class SceneDataset(_Base):
 
 
 class ObjectDataset(_Base):
-    """Items (one per detected object): ``class_id``, ``confidence``, ``box_center`` / ``box_size``
+    """Items (one per detected object): ``class_id`` (-1 for an ``unknown:<shape_class>`` object,
+    which no catalogue class explains), ``confidence``, ``box_center`` / ``box_size``
     (3,) / ``box_R`` (3, 3) (table frame, m), ``table_from_cam`` (4, 4), ``grasps/<f>`` for
     ``GRASP_FIELDS`` (accepted only unless ``accepted_only=False``; the ``max_grasps`` best by
     score when given), ``quality/success`` where stored, ``points`` (``points``, 3) object points

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from goalgrasp_data.dataset.record import (BOX_BITS, OBSERVED_BITS, check_arrays, observed_bits_staged,
-                                           success_within_stroke)
+from goalgrasp_data.dataset.record import (BOX_BITS, OBSERVED_BITS, UNKNOWN_CLASS_ID, UNKNOWN_PREFIX, check_arrays,
+                                           observed_bits_staged, success_within_stroke, unknown_categories)
 from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, SHARD_RECORD, SHARDS, STAGING,
                                           ChecksumMismatch, DatasetError, check_schema_version, layout_problems,
                                           manifest_problems, parse_json, read_datasets, read_scene_group, scene_hash,
@@ -182,8 +182,22 @@ class DatasetReader:
         return rec
 
     def categories(self) -> list[str]:
-        """The class names (``categories/name``, class-id order), from the shard of ``root_attrs``."""
+        """The class names (``categories/name``, class-id order), from the shard of ``root_attrs``.
+        ``unknown:<shape_class>`` objects (class id -1) are not among them: ``unknown_categories``."""
         return self._root()[1]
+
+    def unknown_categories(self) -> dict[str, str]:
+        """{``unknown:<shape_class>``: shape class}: the categories of objects no catalogue class
+        explains (class id -1), from the root attribute ``unknown_categories``; for a dataset
+        written before it was recorded, every shape class's (``record.unknown_categories``)."""
+        v = self.root_attrs.get("unknown_categories")
+        if v is None:
+            return unknown_categories()
+        rec = json.loads(v)                          # parsed by _read_root already
+        if _unknown_record_problem(rec):
+            raise DatasetError(f"{self.root}: root attribute unknown_categories: {_unknown_record_problem(rec)}; "
+                               f"{REBUILD_HINT}")
+        return dict(rec)
 
     def close(self):
         for f in self._files.values():
@@ -201,7 +215,19 @@ class DatasetReader:
 
 #: root attributes holding JSON (a shard whose copy does not parse is passed over by the readers)
 JSON_ROOT_ATTRS = ("pipeline", "identity", "gripper", "grasp_config", "grasp_kinds", "filter_bits", "rcv_model",
-                   "catalogue", "sim_outcomes", "sim_config")
+                   "catalogue", "sim_outcomes", "sim_config", "unknown_categories")
+
+
+def _unknown_record_problem(rec) -> str | None:
+    """What is wrong with a root attribute ``unknown_categories`` (parsed), or None: it must be
+    {``unknown:<shape_class>``: shape class} over shape classes of ``scene.model.ShapeClass``."""
+    known = set(unknown_categories().values())
+    if not isinstance(rec, dict):
+        return f"not a {{name: shape class}} object ({type(rec).__name__})"
+    for name, sc in rec.items():
+        if not isinstance(sc, str) or sc not in known or name != f"{UNKNOWN_PREFIX}{sc}":
+            return f"{name!r}: {sc!r} is not unknown:<shape class> of a shape class ({', '.join(sorted(known))})"
+    return None
 
 
 def _read_root(f, check: bool = True) -> tuple[dict, list[str]]:
@@ -315,14 +341,21 @@ def validate_dataset(root: str | Path) -> list[str]:
         stroke = tuple(float(x) for x in json.loads(ra.get("gripper", "{}")).get("stroke_m", stroke))[:2]
     except (ValueError, TypeError, AttributeError) as e:
         out.append(f"root attribute gripper: {e}")
-    n_cat = len(cats)
+    try:                                   # the unknown:<shape_class> names objects may have (class id -1)
+        unknown = json.loads(ra["unknown_categories"]) if "unknown_categories" in ra else unknown_categories()
+        bad = _unknown_record_problem(unknown)
+    except ValueError as e:
+        unknown, bad = {}, str(e)
+    if bad:
+        out.append(f"root attribute unknown_categories: {bad}")
+        unknown = {}
     try:                                   # the filter bits the shards declare (root attribute filter_bits)
         known = sum(int(k) for k in json.loads(ra.get("filter_bits", "{}")))
     except (ValueError, TypeError, AttributeError):
         known = None
     for sid in r.scene_ids:
         try:
-            out += _validate_scene(r, sid, stroke, known, n_cat)
+            out += _validate_scene(r, sid, stroke, known, cats, unknown)
         except DatasetError as e:
             out.append(f"{sid}: cannot read ({e})")
         except (*READ_ERRORS, IndexError, AttributeError, ArithmeticError) as e:   # damaged beyond the checks
@@ -331,8 +364,10 @@ def validate_dataset(root: str | Path) -> list[str]:
     return out
 
 
-def _validate_scene(r: DatasetReader, sid: str, stroke, known: int | None, n_cat: int) -> list[str]:
-    """The problems of one scene of ``r`` (``validate_dataset``)."""
+def _validate_scene(r: DatasetReader, sid: str, stroke, known: int | None, cats: list[str],
+                    unknown: dict[str, str]) -> list[str]:
+    """The problems of one scene of ``r`` (``validate_dataset``). ``cats``: the class names
+    (class-id order); ``unknown``: {``unknown:<shape_class>``: shape class} the dataset records."""
     out = []
     g = r.group(sid)
     version = r._version_of(g.file)
@@ -367,10 +402,46 @@ def _validate_scene(r: DatasetReader, sid: str, stroke, known: int | None, n_cat
         if wide:
             out.append(f"{sid}/grasps/quality/success: {wide} grasps wider than the gripper's stroke "
                        f"({stroke[1] * 1e3:.0f} mm) are marked successful; from layout 1.3 they are not")
-    for key in ("objects/class_id", "gt_objects/class_id"):
-        c = arrays.get(key)
-        if c is not None and len(c) and (c.min() < 0 or c.max() >= n_cat):
-            out.append(f"{sid}/{key}: class ids outside [0, {n_cat})")
+    out += _check_classes(sid, arrays, cats, unknown)
+    return out
+
+
+def _check_classes(sid: str, arrays: dict, cats: list[str], unknown: dict[str, str]) -> list[str]:
+    """Problems of a scene's class ids: each in [0, len(cats)) naming its object's category, or
+    ``UNKNOWN_CLASS_ID`` (objects only, not ground truth) on an ``unknown:<shape_class>`` category
+    that ``unknown`` records, stored with that shape class."""
+    out, n_cat = [], len(cats)
+    for pre in ("objects", "gt_objects"):
+        c = arrays.get(f"{pre}/class_id")
+        if c is None or not len(c):
+            continue
+        c = c.astype(np.int64)
+        unk = c == UNKNOWN_CLASS_ID if pre == "objects" else np.zeros(len(c), bool)
+        if np.any(~unk & ((c < 0) | (c >= n_cat))):
+            allowed = f" or {UNKNOWN_CLASS_ID} (an unknown:<shape_class> object)" if pre == "objects" else ""
+            out.append(f"{sid}/{pre}/class_id: class ids outside [0, {n_cat}){allowed}")
+            continue
+        names = arrays.get(f"{pre}/category")
+        if names is None or len(names) != len(c):
+            continue                                # check_arrays reports the length
+        names = [x.decode("utf-8", "replace") for x in names]
+        shapes = arrays.get(f"{pre}/shape_class")
+        shapes = [x.decode("utf-8", "replace") for x in shapes] if shapes is not None and len(shapes) == len(c) \
+            else None
+        for j in np.flatnonzero(unk):
+            name = names[j]
+            if name not in unknown:
+                out.append(f"{sid}/{pre}/class_id: object {j} has class id {UNKNOWN_CLASS_ID}, which only an "
+                           f"unknown:<shape_class> category recorded in the root attribute unknown_categories "
+                           f"has, but its category is {name!r}")
+            elif shapes is not None and shapes[j] != unknown[name]:
+                out.append(f"{sid}/{pre}/shape_class: object {j} ({name}) has shape class {shapes[j]!r}, "
+                           f"its name says {unknown[name]!r}")
+        wrong = [int(j) for j in np.flatnonzero(~unk) if names[j] != cats[c[j]]]
+        if wrong:
+            j = wrong[0]
+            out.append(f"{sid}/{pre}/category: {len(wrong)} objects' category is not the class their class id "
+                       f"names (object {j}: {names[j]!r}, class id {c[j]} = {cats[c[j]]!r})")
     return out
 
 
@@ -419,6 +490,8 @@ def dataset_info(root: str | Path) -> dict:
         "objects": int(len(po)), "objects_per_category": dict(sorted(cat.items())),
         "gt_objects_per_category": dict(sorted(cat_gt.items())),
         "objects_per_shape_class": dict(sorted(shape.items())),
+        # objects no catalogue class explains (class id -1), by their unknown:<shape_class> category
+        "unknown_objects": {c: n for c, n in sorted(cat.items()) if c.startswith(UNKNOWN_PREFIX)},
         "grasps": {"candidates": int(n_grasps), "accepted": int(n_acc),
                    "per_object_mean": round(float(po.mean()), 1) if len(po) else 0.0,
                    "accepted_per_object_mean": round(float(ao.mean()), 1) if len(ao) else 0.0,

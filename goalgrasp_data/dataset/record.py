@@ -32,6 +32,19 @@ OBSERVED_STAGED_FROM = (1, 2)
 #: the first layout whose grasps/quality/success needs the opening within the gripper's stroke
 SUCCESS_IN_STROKE_FROM = (1, 3)
 MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
+#: objects/class_id of an ``unknown:<shape_class>`` object (a box RCV fitted to points that no
+#: catalogue class explains, ``rcv.passes.unknown``): it indexes no entry of /categories
+UNKNOWN_CLASS_ID = -1
+UNKNOWN_PREFIX = "unknown:"
+
+
+def unknown_categories() -> dict[str, str]:
+    """{``unknown:<shape_class>``: shape class} for every shape class: the categories a dataset may
+    hold beside its catalogue's (class id ``UNKNOWN_CLASS_ID``), recorded in the root attribute
+    ``unknown_categories``."""
+    from goalgrasp_data.scene.model import ShapeClass
+
+    return {f"{UNKNOWN_PREFIX}{sc.value}": sc.value for sc in ShapeClass}
 
 
 @lru_cache(maxsize=1)
@@ -180,11 +193,11 @@ def scene_arrays(scene, objects, grasps, class_index: dict[str, int], shape_of: 
     a.update({
         "objects/object_id": np.array([o.object_id for o in objects], np.int32),
         # an unknown:<shape_class> box (RCV, no class explains it) has no catalogue index: -1
-        "objects/class_id": np.array([class_index[x] if x in class_index or not x.startswith("unknown:") else -1
-                                      for x in cats], np.int16),
+        "objects/class_id": np.array([class_index[x] if x in class_index or not x.startswith(UNKNOWN_PREFIX)
+                                      else UNKNOWN_CLASS_ID for x in cats], np.int16),
         "objects/category": _fixed(cats, 32),
-        "objects/shape_class": _fixed([shape_of[x] if x in shape_of or not x.startswith("unknown:")
-                                       else x.removeprefix("unknown:") for x in cats], 16),
+        "objects/shape_class": _fixed([shape_of[x] if x in shape_of or not x.startswith(UNKNOWN_PREFIX)
+                                       else x.removeprefix(UNKNOWN_PREFIX) for x in cats], 16),
         "objects/confidence": np.array([o.confidence for o in objects], np.float32),
         "objects/visible_fraction": vf,
         "objects/box_center": np.asarray(c, np.float64).reshape(k, 3),

@@ -16,7 +16,7 @@ from pathlib import Path
 from goalgrasp_data import __version__
 from goalgrasp_data.dataset.build import Failure, capture_folders, process_block, process_item, scene_items
 from goalgrasp_data.dataset.pipeline import Pipeline, config_json
-from goalgrasp_data.dataset.record import SCHEMA_VERSION
+from goalgrasp_data.dataset.record import SCHEMA_VERSION, unknown_categories
 from goalgrasp_data.dataset.store import LOCK, SHARDS, STAGING, DatasetStore, lock_folder
 from goalgrasp_data.errors import ConfigError
 
@@ -67,7 +67,9 @@ def _root_attrs(p: Pipeline) -> tuple[dict, list[tuple[str, str]]]:
              "seed": p.seed, "gripper": json.dumps(gripper.to_dict(), sort_keys=True),
              "grasp_config": json.dumps(asdict(cfg), sort_keys=True), "grasp_kinds": json.dumps(list(KINDS)),
              "filter_bits": json.dumps({str(k): v for k, v in FILTER_NAMES.items()}),
-             "rcv_model": json.dumps(rcv, sort_keys=True), "catalogue": json.dumps(cat.record(), sort_keys=True)}
+             "rcv_model": json.dumps(rcv, sort_keys=True), "catalogue": json.dumps(cat.record(), sort_keys=True),
+             # the unknown:<shape_class> categories objects may have beside the catalogue's (class id -1)
+             "unknown_categories": json.dumps(unknown_categories(), sort_keys=True)}
     if p.raw.get("sim_verify") is not None:
         from goalgrasp_data.physics.sim import OUTCOMES, SimConfig
 
