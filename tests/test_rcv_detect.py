@@ -899,3 +899,41 @@ def test_unknown_boxes_get_the_grasps_of_their_shape_class(catalogue):
     np.testing.assert_array_equal(runs[0].grasps.kind, runs[1].grasps.kind)
     with pytest.raises(ConfigError, match="unknown category"):
         catalogue["unknown:blob"]
+
+
+def _fragment_dets():
+    """A wall piece (a vertical slab 20 x 10 cm, 3 mm noise, standing on the table), a rim piece
+    (the same slab 8 cm up), a box-shaped object (its top and two faces) and a screw lying down,
+    each as a point-proposal detection; table frame, metres."""
+    from goalgrasp_data.rcv.passes.unknown import fit_blob_box
+
+    rng = np.random.default_rng(0)
+    u, w = rng.uniform(0, 0.2, 800), rng.uniform(0.0, 0.1, 800)
+    wall = np.stack([0.3 + rng.normal(0, 0.003, 800), u, w], 1)
+    rim = wall + [0.0, 0.0, 0.08]
+    a, b = rng.uniform(0, 0.08, (2, 600))
+    box = np.concatenate([np.stack([a, b, np.full(600, 0.06)], 1),          # top
+                          np.stack([a, np.zeros(600), b * 0.75], 1),        # front face
+                          np.stack([np.zeros(600), a, b * 0.75], 1)])       # side face
+    screw = np.stack([rng.uniform(0, 0.08, 300), rng.normal(0, 0.002, 300), rng.uniform(0, 0.01, 300)], 1)
+    return [Detection("unknown:box", 0.02, np.array([0.0, 0, 10, 10]), fit_blob_box(P), P, source=s)
+            for P, s in ((wall, "points"), (rim, "blob"), (box, "points"), (screw, "points"))]
+
+
+def test_no_fragments_drops_walls_and_rims_lifted_from_points_only():
+    from dataclasses import replace
+
+    from goalgrasp_data.rcv.passes import Context
+    from goalgrasp_data.rcv.passes.fragments import fragment_reason, no_fragments
+
+    dets = _fragment_dets()
+    assert "planar fragment" in fragment_reason(dets[0].points_table)
+    assert "not standing" in fragment_reason(dets[1].points_table)
+    ctx = Context(scene=None, model=None, table_from_cam=np.eye(4))
+    out = no_fragments(dets, ctx)
+    assert [d.box_table is None for d in out] == [True, True, False, False]
+    assert "wall or a rim" in out[0].stop and "not standing" in out[1].stop
+    assert dets[0].box_table is not None                     # the list it was given is left alone
+    front = no_fragments([replace(dets[0], source="front")], ctx)   # the network's boxes are its own
+    assert front[0].box_table is not None
+    assert ctx.notes["no_fragments"] == {"dropped": 0}

@@ -12,7 +12,7 @@ points in the table frame and the table's visible extent.
 
 The passes here are those added for real captures (issue "Real captures, not renders"):
 ``on_the_table`` (``rcv.passes.table``), ``unknown_blobs`` (``rcv.passes.unknown``),
-``trust`` and ``on_nothing`` (``rcv.passes.trust``). ``AFTER_NETWORK`` is mode 1's list (``rcv.detect.detect_scene``),
+``no_fragments`` (``rcv.passes.fragments``), ``trust`` and ``on_nothing`` (``rcv.passes.trust``). ``AFTER_NETWORK`` is mode 1's list (``rcv.detect.detect_scene``),
 ``AFTER_TARGET`` mode 2's (``detect_target``: its other objects are neighbour boxes already).
 An ablation is one argument: ``run_passes(dets, ctx, without=("unknown_blobs",))``.
 """
@@ -104,13 +104,15 @@ def run_passes(dets: list, ctx: Context, passes=None, without=()) -> list:
 
 
 def _passes():
+    from goalgrasp_data.rcv.passes.fragments import no_fragments
     from goalgrasp_data.rcv.passes.table import on_the_table
     from goalgrasp_data.rcv.passes.trust import on_nothing, trust
     from goalgrasp_data.rcv.passes.unknown import unknown_blobs
 
-    return ([("on_the_table", on_the_table), ("unknown_blobs", unknown_blobs), ("trust", trust),
-             ("on_nothing", on_nothing)],
-            [("on_the_table", on_the_table), ("trust", trust), ("on_nothing", on_nothing)])
+    return ([("on_the_table", on_the_table), ("unknown_blobs", unknown_blobs), ("no_fragments", no_fragments),
+             ("trust", trust), ("on_nothing", on_nothing)],
+            [("on_the_table", on_the_table), ("no_fragments", no_fragments), ("trust", trust),
+             ("on_nothing", on_nothing)])
 
 
 AFTER_NETWORK, AFTER_TARGET = _passes()
