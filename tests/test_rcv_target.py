@@ -157,5 +157,9 @@ def test_cli_grasps_target_runs_mode2(tmp_path, catalogue, monkeypatch):
     assert calls == ["screw"]
     z = np.load(out, allow_pickle=False)
     assert set(z["objects_category"].tolist()) == {"screw"} and len(z["poses"]) > 0
-    r = CliRunner().invoke(main, ["grasps", str(tmp_path / "s"), "--target", "spoon", "--out", str(out)])
-    assert r.exit_code != 0 and "spoon" in r.output and "model's classes" in r.output
+    # a target the model has no class for is refused (a fresh --out: the one --out rule refuses an
+    # existing file first) and nothing is written
+    out2 = tmp_path / "g2.npz"
+    r = CliRunner().invoke(main, ["grasps", str(tmp_path / "s"), "--target", "spoon", "--out", str(out2)])
+    assert r.exit_code != 0 and "spoon" in r.output and "model's classes" in r.output, r.output
+    assert not out2.exists()
