@@ -325,9 +325,10 @@ def _structure_fits(Q: np.ndarray, fits, rng, threshold: float, up) -> list:
     return out
 
 
-def _more_levels(Q: np.ndarray, fits, walls, rng, threshold: float, up) -> list:
+def _more_levels(Q: np.ndarray, fits, walls, threshold: float, up) -> list:
     """With a known ``up`` (unit, camera frame): more level planes ``(normal, offset, inliers
-    over Q)`` among the points ``Q`` (n, 3) camera metres on no fit and no wall, down to
+    over Q)`` among the points ``Q`` (n, 3) camera metres on no fit and no wall: peaks of their
+    heights along ``up`` (``2 threshold`` bins, three times the bins 3-8 away) of at least
     ``LEVEL_FRACTION`` of the points (and 300), at most three, each at least ``STRUCTURE_EXTENT_M``
     long (an item's top is not) and ``LEVEL_SEP_M`` above or below every fit along ``up``: a
     shelf bin's floor seen edge-on under its items, whose points are too few for a candidate
@@ -339,7 +340,19 @@ def _more_levels(Q: np.ndarray, fits, walls, rng, threshold: float, up) -> list:
         return []
     heights = [float(np.median(Q[m] @ up)) for _, _, m in fits]
     out = []
-    for normal, offset, m in _sequential_fits(Q[rest], rng, threshold, 3, need, up):
+    t = Q[rest] @ up                                      # heights along up: a level plane is a peak
+    b = np.floor((t - t.min()) / (2 * threshold)).astype(int)
+    cnt = np.bincount(b)
+    peaks = []
+    for k in np.argsort(cnt)[::-1][:12]:
+        if cnt[k] < need or len(peaks) >= 3:
+            break
+        ring = np.r_[cnt[max(0, k - 8):max(0, k - 2)], cnt[k + 3:k + 9]]   # a wall adds to every height alike
+        if len(ring) and cnt[k] < 3 * np.median(ring):
+            continue
+        tk = float(np.median(t[b == k]))
+        peaks.append((up.copy(), -tk, np.abs(t - tk) < threshold))
+    for normal, offset, m in peaks:
         pts = Q[rest[m]]
         h = float(np.median(pts @ up))
         if _extent(pts) < STRUCTURE_EXTENT_M or any(abs(h - h2) < LEVEL_SEP_M for h2 in heights):
@@ -442,7 +455,7 @@ def plane_candidates(points_cam: np.ndarray, rng: np.random.Generator, threshold
     walls = _structure_fits(Q, fits, rng, threshold, up)
     faint = [False] * len(fits)
     if up is not None:                                   # level supports barely seen (a shelf bin's floor)
-        more = _level_weak(Q, _more_levels(Q, fits, walls, rng, threshold, up), up)
+        more = _level_weak(Q, _more_levels(Q, fits, walls, threshold, up), up)
         fits, levelled, faint = fits + more[0], levelled + more[1], faint + [True] * len(more[0])
     scores = _score(Q, fits, threshold, up, walls)
     under, part = _under(fits, scores), _part_of(Q, fits)
