@@ -242,7 +242,7 @@ PLANE_CASES = [
     ("room-slab-floor", "room", False, 1, (13, 14, 19), 0, None),
     ("room-up", "room", True, 0, (0, 1, 2, 3), 3, None),
     ("tote", "tote", False, 0, (0, 1, 2), 0, None),
-    ("tote-up", "tote", True, 0, (0, 1, 2), 2, None),
+    ("tote-up", "tote", True, 0, (0, 1, 2), 3, None),
     ("shelf", "shelf", False, 0, (0, 1, 2), 0, None),
     ("shelf-up", "shelf", True, 0, (0, 1, 2), 0, None),
 ]
