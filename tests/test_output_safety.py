@@ -257,6 +257,23 @@ def test_a_full_or_read_only_disk_is_a_message_and_leaves_nothing(dataset, captu
     assert r.stdout.strip() == ""                     # ls -A of the small file system: nothing left there
 
 
+def test_review_on_a_full_disk_answers_every_time(dataset, tmp_path):
+    """About one run in five of `review --out` on a full disk hung for good (rerun's flush waited on
+    a file writer that had stopped, then its exit did); four runs, each must answer with the message
+    (a hang is the subprocess timeout)."""
+    if not _can_mount(tmp_path):
+        pytest.skip("needs unshare and mount (root in a mount namespace) for a real small file system")
+    (tmp_path / "mnt").mkdir()
+    for _ in range(4):
+        try:
+            r = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t tmpfs -o size=300k tmpfs {tmp_path / 'mnt'} && "
+                                f"{BIN / 'gg-data'} review '{dataset}' --out {tmp_path / 'mnt' / 'x.rrd'} -q; rc=$?; "
+                                f"ls -A {tmp_path / 'mnt'}; exit $rc"], capture_output=True, text=True, timeout=240)
+        except subprocess.TimeoutExpired:
+            pytest.fail("review on a full disk did not answer within 240 s")
+        assert r.returncode == 2 and "could not be written" in r.stderr and r.stdout.strip() == "", r.stderr[-2000:]
+
+
 # ------------------------------------------------------------------------------------------------
 # the rule itself
 def test_check_out_rules(tmp_path):

@@ -42,7 +42,7 @@ def review_cmd(source, scenes, grasps_npz, out, overwrite, spawn, serve, top_k, 
     """
     from pathlib import Path
 
-    from goalgrasp_data.review.recording import review_capture, review_dataset
+    from goalgrasp_data.review.recording import RecordingWriteError, review_capture, review_dataset
 
     out = from_deprecated("--out", out)
     if sum([out is not None, spawn, serve]) != 1:
@@ -61,6 +61,14 @@ def review_cmd(source, scenes, grasps_npz, out, overwrite, spawn, serve, top_k, 
                                   "--grasps FILE.npz from `gg-data grasps`")
             n = review_capture(source, grasps_npz, out, spawn, serve, top_k, all_grasps, points_stride,
                                overwrite=overwrite)
+    except RecordingWriteError as e:                  # rerun's broken file sink can hang the exit: leave now
+        import os
+        import sys
+
+        Echo.err(f"error: {e}")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(2)
     except GGDataError as e:
         fail(e)
     msg = f"{n['scenes']} scenes, {n['top']} top grasps, {n['rejected']} rejected candidates drawn"

@@ -29,6 +29,7 @@ import numpy as np
 
 from goalgrasp_data.errors import ConfigError, GGDataError
 from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.outputs import OutputError
 from goalgrasp_data.review.drawing import first_bit, gripper_wireframes, quaternions_xyzw, score_colours
 
 APP_ID = "goalgrasp-data review"
@@ -178,6 +179,11 @@ def log_scene(rec, step: int, scene_id: str, attrs: dict, a: dict, gripper: Grip
     return {"top": len(top), "rejected": len(rej), "xarm": len(xarm or [])}
 
 
+class RecordingWriteError(OutputError):
+    """The ``.rrd`` could not be written whole (full disk, ...). rerun's broken file sink can then
+    hang the interpreter's exit, so the CLI exits at once after the message (``os._exit``)."""
+
+
 def _staged(save: str | Path | None, inputs, overwrite: bool):
     """The staging of the ``.rrd`` to write (``outputs.prepare_out``), or None when streaming: the
     recording is written beside ``save`` and renamed over it when complete (``_finish``), so a
@@ -195,21 +201,50 @@ def _finish(rec, staged) -> None:
     and the staging is removed."""
     import os
 
-    from goalgrasp_data.outputs import OutputError
-
     try:
-        rec.flush()
-        if staged is not None:
+        if staged is None:
+            rec.flush()
+        else:
+            _flush_file(rec, staged.path)
             rec.disconnect()                             # closes the file sink: everything is on disk
     except RuntimeError as e:
         if staged is None:
             raise
         staged.discard()
         free = os.statvfs(staged.out.parent).f_bavail * os.statvfs(staged.out.parent).f_frsize
-        raise OutputError(f"--out {staged.out}: the recording could not be written ({e}; {free} bytes free "
-                          f"there); nothing was replaced. Free some space or choose another folder") from None
+        raise RecordingWriteError(f"--out {staged.out}: the recording could not be written ({e}; {free} bytes "
+                                  f"free there); nothing was replaced. Free some space or choose another folder") from None
     if staged is not None:
         staged.commit()
+
+
+#: seconds a flush to the .rrd may go without the file growing before the write counts as failed
+#: (rerun's file writer can stop on a full disk and leave an unbounded flush waiting for good)
+FLUSH_STALL_S = 20.0
+
+
+def _flush_file(rec, path: Path) -> None:
+    """``rec.flush()`` into the file ``path``, waited on in steps of 2 s while the file grows; a
+    ``RuntimeError`` once it has not grown for ``FLUSH_STALL_S`` seconds."""
+    import os
+    import time
+
+    last, since = -1, time.monotonic()
+    while True:
+        try:
+            rec.flush(timeout_sec=2.0)
+            return
+        except RuntimeError as e:
+            if "timed out" not in str(e).lower():        # the writer failed (e.g. "File-writer thread shut down")
+                raise
+            try:
+                size = os.stat(path).st_size
+            except OSError:
+                size = -1
+            if size != last:
+                last, since = size, time.monotonic()
+            elif time.monotonic() - since > FLUSH_STALL_S:
+                raise RuntimeError(f"{e}; the file stopped growing at {size} bytes") from None
 
 
 def _recording(save: str | Path | None, spawn: bool, serve: bool):
