@@ -43,6 +43,20 @@ in the checks, counted under ``overlap_at_rest``); the gripper in the links of f
 held object in those of frames 0-6; link pairs two or more frames apart. Reported apart, not a
 contact: the open fingers in the target's own box on the approach (``fingers_on_own_target``,
 per category), which is also where a finger enters a mug's or a bowl's cavity.
+
+**The real target** (``real_target_mesh``, synthetic datasets; ``--no-real-mesh`` leaves it out).
+A box holds no shape, so the open hand is also tested against the target's true mesh: the
+scene regenerated from the dataset's pipeline (``make_scene`` with its source and seed, as the
+physics replay does; the object poses must equal ``gt_objects/table_from_obj``), the mesh
+subdivided until no edge exceeds 1.5 mm (its vertices the samples: every surface point within
+1.5 mm of one), in the base frame by the ground-truth pose. All seven gripper boxes (housing,
+knuckles, fingers), open at the approach width, at every sample of the way there and of the
+approach down to the grasp pose before closing: per grasp the deepest sample inside any box
+(how far inside the box's nearest face; outside, minus the gap, down to 10 mm), the part, the
+leg and where on the approach. A grasp with a sample inside is one whose open hand enters the
+real object before closing (``grasps_entering``; the closing itself is the grasp, not tested).
+The arm and the way back need no mesh: the ground-truth box holds the whole mesh, and they are
+tested against it above.
 """
 
 from __future__ import annotations
@@ -217,6 +231,8 @@ def walk_leg(Q, table_z, sets, grip_flange, held=None, held_allow=None):
 
 #: the gripper's boxes (``envelope.gripper_boxes_grasp``'s order): which part each is
 GRIP_PARTS = ("housing", "finger", "outer_knuckle", "inner_knuckle", "finger", "outer_knuckle", "inner_knuckle")
+#: how far outside a box the real-mesh check measures the gap (metres; farther: -inf)
+MESH_NEAR_M = 0.010
 #: the real mesh's sample spacing: the mesh subdivided until no edge is longer (metres), its vertices the points
 MESH_EDGE_M = 0.0015
 
@@ -264,7 +280,8 @@ def mesh_leg(Q, grip_flange, tree, points) -> dict:
     """The deepest reach of the gripper's boxes (``grip_flange``, Menagerie's link7 frame) into a
     true mesh over configurations ``Q`` (k, 7): ``points`` (m, 3) its surface samples, base frame,
     ``tree`` their ``scipy.spatial.cKDTree``. Depth of a sample in a box: how far inside the box's
-    nearest face it lies (metres, > 0 inside). Returns {depth: the largest (-inf: no sample in any
+    nearest face it lies (metres, > 0 inside), outside it minus its distance to the box (down to
+    ``MESH_NEAR_M``). Returns {depth: the largest (-inf: no sample within ``MESH_NEAR_M`` of any
     box), part: that box's part (``GRIP_PARTS``), sample: that configuration's index, last: the
     depth at the last configuration}."""
     from test_xarm_audit import menagerie_frames
@@ -273,14 +290,16 @@ def mesh_leg(Q, grip_flange, tree, points) -> dict:
     for a0 in range(0, len(Q), CHUNK):
         q = Q[a0:a0 + CHUNK]
         gc, gR, (c, s, R), gfs = _on_flange(menagerie_frames(q)["link7"], grip_flange)
-        near = tree.query_ball_point(c, 0.5 * np.linalg.norm(s, axis=1) + 1e-9)
+        near = tree.query_ball_point(c, 0.5 * np.linalg.norm(s, axis=1) + MESH_NEAR_M)
         n = np.fromiter((len(x) for x in near), int, len(near))
         if not n.sum():
             continue
         bi = np.repeat(np.arange(len(c)), n)
         pi = np.concatenate([np.asarray(x, int) for x in near if len(x)])
         loc = np.einsum("nji,nj->ni", R[bi], points[pi] - c[bi])
-        dep = (0.5 * s[bi] - np.abs(loc)).min(axis=1)
+        e = np.abs(loc) - 0.5 * s[bi]                                   # > 0: outside along that axis
+        dep = np.where((e <= 0).all(axis=1), -e.max(axis=1), -np.linalg.norm(np.maximum(e, 0), axis=1))
+        dep[dep < -MESH_NEAR_M] = -np.inf                               # the query ball reaches farther
         per_box = np.full(len(c), -np.inf)
         np.maximum.at(per_box, bi, dep)
         k = int(per_box.argmax())
@@ -336,7 +355,7 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
     if real_mesh is None:
         real_mesh = json.loads(r.root_attrs.get("pipeline", "{}")).get("source", {}).get("kind") == "synth"
     sm = SceneMeshes(r) if real_mesh else None
-    mesh_rows, mesh_all = [], []
+    mesh_all = []
     try:
         for s in report["scenes"]:
             recs = [g for g in s["grasps"] if g["ok"]]
@@ -417,6 +436,8 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
                            "approach_fraction": round(mb["sample"] / max(len(Qs["app"]) - 1, 1), 3)
                            if leg == "approach" else None,
                            "fingers_in_own_box": False}
+                    if mb["depth"] == -np.inf:
+                        row["depth_mm"] = None                 # nothing within MESH_NEAR_M
                     mesh_all.append(row)
                 m = Counter()
                 back_sets = {**{nm: sets_back[nm] for nm in held}, "room": sets_back["room"]}
@@ -452,7 +473,9 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
     keys = sorted(worst)
     mesh_out = None
     if sm is not None:
-        hits = [x for x in mesh_all if x["depth_mm"] > 0]
+        hits = [x for x in mesh_all if (x["depth_mm"] or -np.inf) > 0]
+        near = [x for x in mesh_all if x["depth_mm"] is not None]
+        closest = max(near, key=lambda x: x["depth_mm"], default=None)
         mesh_out = {"grasps_checked": len(mesh_all), "sample_edge_mm": 1000 * MESH_EDGE_M,
                     "grasps_entering": len(hits),
                     "grasps_entering_over_1mm": sum(x["depth_mm"] > 1 for x in hits),
@@ -460,6 +483,10 @@ def walk_audit(report: dict, dataset: str | Path, spacing: float = 0.005, fine: 
                     "per_category": dict(Counter(x["category"] for x in hits)),
                     "at_grasp_open": sum((x["at_grasp_open_mm"] or -1) > 0 for x in hits),
                     "max_depth_mm": max((x["depth_mm"] for x in hits), default=0.0),
+                    f"within_{1000 * MESH_NEAR_M:.0f}_mm": len(near),
+                    "closest": closest,
+                    "closest_per_category_mm": {c: max(x["depth_mm"] for x in near if x["category"] == c)
+                                                for c in sorted({x["category"] for x in near})},
                     "fingers_in_own_box": sum(x["fingers_in_own_box"] for x in mesh_all),
                     "fingers_in_own_box_entering_mesh": sum(x["fingers_in_own_box"] for x in hits),
                     "entering": sorted(hits, key=lambda x: -x["depth_mm"])}
