@@ -85,9 +85,30 @@ def test_a_capture_folder_named_with_any_bytes_is_read_imported_and_labelled(cap
     os.mkdir(caps2)
     for i in range(2):
         _copy(capture, Path(os.fsdecode(caps2 + b"/scene\xfe%d" % i)))
-    r = gg("rcv", "labels", caps2, "--out", tmp_path / "labels", timeout=300)
+    labels = os.fsencode(tmp_path) + b"/labels\xff"                  # and a label set named so
+    r = gg("rcv", "labels", caps2, "--out", labels, timeout=300)
     assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
-    assert (tmp_path / "labels" / "labels.json").is_file()
+    assert os.path.isfile(labels + b"/labels.json")
+    import yaml
+
+    for view in ("front", "top", "side"):                               # YAML text cannot hold the name:
+        with open(labels + b"/" + view.encode() + b"/data.yaml") as f:  # no path:, and it reads back
+            data = yaml.safe_load(f)
+        assert "path" not in data and data["train"].startswith("images/"), data
+
+
+def test_build_dataset_of_captures_in_a_folder_named_with_any_bytes(capture, tmp_path):
+    """build-dataset hashes a capture's folder name as its bytes: it builds and resumes (it raised
+    UnicodeEncodeError on every run)."""
+    proj = os.fsencode(tmp_path) + b"/proj\xff"
+    os.mkdir(proj)
+    for i in range(2):
+        _copy(capture, Path(os.fsdecode(proj + b"/caps/scene%d" % i)))
+    with open(proj + b"/p.yaml", "w") as f:
+        f.write('schema_version: "1.0"\nname: b\nseed: 0\nboxes: gt\nsource: {kind: captures, path: caps}\n')
+    for want in (b"built 2 scenes", b"2 already there"):
+        r = gg("build-dataset", "--pipeline", proj + b"/p.yaml", "--out", proj + b"/ds", "-q", timeout=600)
+        assert r.returncode == 0 and want in r.stdout + r.stderr, (r.returncode, r.stderr[-2000:])
 
 
 def test_an_error_about_a_file_with_any_bytes_names_it(tmp_path):

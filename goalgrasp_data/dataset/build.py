@@ -283,7 +283,8 @@ _WORKERS: dict[str, Worker] = {}
 def _key(raw: dict, base: str) -> str:
     import json
 
-    return hashlib.sha256((json.dumps(raw, sort_keys=True) + "|" + base).encode()).hexdigest()
+    # a folder's name may hold any bytes (surrogate-escaped by os.fsdecode): hashed as those bytes
+    return hashlib.sha256((json.dumps(raw, sort_keys=True) + "|" + base).encode("utf-8", "surrogateescape")).hexdigest()
 
 
 def init_process(threads: int = 1):

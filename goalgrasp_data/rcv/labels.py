@@ -548,6 +548,10 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
             warnings.append(f"the {view} view has {c[have]} image(s), all in the {have} split (the captures of the "
                             f"other split have no {view} labels); it validates on the images it trains on")
         data = {"path": str((out / view).resolve()), **parts, "names": dict(enumerate(categories))}
+        try:
+            data["path"].encode("utf-8")
+        except UnicodeEncodeError:      # YAML text cannot hold a name that is not UTF-8: train/val resolve
+            del data["path"]            # against data.yaml's own folder (rcv train reads neither path: nor download:)
         (tmp / view / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     manifest = {"schema_version": LABEL_SCHEMA_VERSION, "views": sorted(counts), "classes": categories,
                 "images": counts, "levels": LEVELS, "view_scale_m": VIEW_SCALE_M, "view_size_px": VIEW_SIZE_PX,
