@@ -930,6 +930,7 @@ def test_no_fragments_drops_walls_and_rims_lifted_from_points_only():
     assert "planar fragment" in fragment_reason(dets[0].points_table)
     assert "not standing" in fragment_reason(dets[1].points_table)
     ctx = Context(scene=None, model=None, table_from_cam=np.eye(4))
+    ctx.__dict__["cloud"] = (np.zeros((0, 3)), np.zeros((0, 2), int))     # no table seen: its noise unknown
     out = no_fragments(dets, ctx)
     assert [d.box_table is None for d in out] == [True, True, False, False]
     assert "wall or a rim" in out[0].stop and "not standing" in out[1].stop
@@ -937,3 +938,21 @@ def test_no_fragments_drops_walls_and_rims_lifted_from_points_only():
     front = no_fragments([replace(dets[0], source="front")], ctx)   # the network's boxes are its own
     assert front[0].box_table is not None
     assert ctx.notes["no_fragments"] == {"dropped": 0}
+
+
+def test_no_fragments_drops_ripples_of_a_noisy_table_only():
+    from goalgrasp_data.rcv.passes import Context
+    from goalgrasp_data.rcv.passes.fragments import no_fragments, table_noise_m
+
+    rng = np.random.default_rng(1)
+    screw = _fragment_dets()[3]                               # 1 cm high, median about 5 mm
+    xy = rng.uniform(-0.2, 0.2, (4000, 2))
+    for sigma, kept in ((0.0005, True), (0.004, False)):
+        table = np.column_stack([xy, rng.normal(0, sigma, 4000)])
+        assert abs(table_noise_m(table, np.zeros((1, 2)))[0] - sigma) < 0.3 * sigma + 2e-4
+        ctx = Context(scene=None, model=None, table_from_cam=np.eye(4))
+        ctx.__dict__["cloud"] = (table, np.zeros((4000, 2), int))
+        out = no_fragments([screw], ctx)
+        assert (out[0].box_table is not None) == kept
+        if not kept:
+            assert "depth noise" in out[0].stop

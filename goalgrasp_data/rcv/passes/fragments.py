@@ -22,6 +22,31 @@ PLANE_SPREAD = 2.5
 #: ... and the plane is tilted at least this far from horizontal (degrees): a wall, tilted or
 #: not; a flat object's top seen from above is horizontal
 TILT_DEG = 30.0
+#: a blob whose points' median height is at most NOISE_K times the table's own depth noise near
+#: it (1.4826 x the median absolute deviation of the heights of the table points, within
+#: ``table.BAND_M`` of the plane, within NOISE_NEAR_M of the box's centre in xy) is a ripple of
+#: that noise, not an object; a render without noise has none, so nothing is dropped there
+NOISE_K = 2.5
+NOISE_NEAR_M = 0.15
+#: with fewer table points than this near a box, its noise is not known (nothing is dropped)
+NOISE_MIN_POINTS = 100
+
+
+def table_noise_m(cloud_table: np.ndarray, centers_xy: np.ndarray) -> np.ndarray:
+    """(k,) the table's depth noise (metres; 1.4826 x MAD of the heights of the points of
+    ``cloud_table`` (n, 3, table frame) within ``table.BAND_M`` of the plane) within
+    ``NOISE_NEAR_M`` (xy) of each of ``centers_xy`` (k, 2); NaN where fewer than
+    ``NOISE_MIN_POINTS`` are there. Vectorised over points."""
+    from goalgrasp_data.rcv.passes.table import BAND_M
+
+    Q = np.asarray(cloud_table, float).reshape(-1, 3)
+    Q = Q[(Q[:, 2] > BAND_M[0]) & (Q[:, 2] < BAND_M[1])]
+    out = np.full(len(centers_xy), np.nan)
+    for k, c in enumerate(np.asarray(centers_xy, float).reshape(-1, 2)):
+        z = Q[np.einsum("ij,ij->i", Q[:, :2] - c, Q[:, :2] - c) < NOISE_NEAR_M ** 2, 2]
+        if len(z) >= NOISE_MIN_POINTS:
+            out[k] = 1.4826 * float(np.median(np.abs(z - np.median(z))))
+    return out
 
 
 def fragment_reason(points_table: np.ndarray) -> str | None:
@@ -49,12 +74,23 @@ def fragment_reason(points_table: np.ndarray) -> str | None:
 
 def no_fragments(dets: list, ctx) -> list:
     """Drop the box of each detection lifted from points alone (``source`` "points" or "blob")
-    whose points are no object on the table (``fragment_reason``); it stays in the list with the
-    reason as its ``stop``. Table frame, metres."""
+    whose points are no object on the table (``fragment_reason``), or a ripple of the table's
+    own depth noise (their median height at most ``NOISE_K`` x ``table_noise_m`` near the box);
+    it stays in the list with the reason as its ``stop``. Table frame, metres."""
+    live = [i for i, d in enumerate(dets)
+            if d.box_table is not None and d.source in ("points", "blob") and d.points_table is not None
+            and len(d.points_table)]
+    noise = table_noise_m(ctx.cloud[0], np.array([dets[i].box_table.center[:2] for i in live]).reshape(-1, 2)) \
+        if live else np.zeros(0)
+    sigma = dict(zip(live, noise, strict=True))
     out, dropped = [], 0
-    for d in dets:
-        if d.box_table is not None and d.source in ("points", "blob") and d.points_table is not None:
+    for i, d in enumerate(dets):
+        if i in sigma:
             why = fragment_reason(d.points_table)
+            med = float(np.median(d.points_table[:, 2]))
+            if why is None and np.isfinite(sigma[i]) and med <= NOISE_K * sigma[i]:
+                why = (f"a ripple of the table's depth noise: its points' median height {med * 1000:.0f} mm is within "
+                       f"{NOISE_K:g} x the table's noise there ({sigma[i] * 1000:.1f} mm)")
             if why:
                 d = replace(d, box_table=None, points_table=None, stop=why)
                 dropped += 1
