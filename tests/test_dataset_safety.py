@@ -777,3 +777,44 @@ def test_json_writes_refuse_nan():
         dump_json({"x": float("nan")})
     with pytest.raises(ValueError, match="NaN is not a JSON number"):
         parse_json('{"x": NaN}')
+
+
+def test_a_shard_that_points_h5py_at_other_files_is_never_read(ref, tmp_path):
+    """HDF5 external storage and external links make h5py read files the dataset does not hold:
+    a scene group that is an ExternalLink to a copy of itself (its hash would still match) and a
+    dataset whose bytes live in another file are refused by scene, and nothing of those files is
+    served."""
+    import shutil
+
+    ds = copy_of(ref, tmp_path)
+    shard = ds / "shards" / "shard-00000.h5"
+    other = tmp_path / "elsewhere.h5"
+    shutil.copyfile(shard, other)
+    secret = tmp_path / "secret.bin"
+    with h5py.File(shard, "a") as f:
+        del f["scenes"]["scene_000000"]
+        f["scenes"]["scene_000000"] = h5py.ExternalLink(str(other), "/scenes/scene_000000")
+        g = f["scenes"]["scene_000001"]
+        names = []
+        g.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) and o.dtype == np.uint8
+                     and o.ndim >= 2 else None)
+        name = names[0]
+        shape, n = g[name].shape, int(np.prod(g[name].shape))
+        secret.write_bytes(bytes(range(256)) * (n // 256 + 1))
+        del g[name]
+        g.create_dataset(name, shape=shape, dtype=np.uint8, external=[(str(secret), 0, n)])
+    # without the check both read: the link opens the copy, the dataset the secret file
+    with h5py.File(shard, "r") as f:
+        assert f["scenes"]["scene_000000"].file.filename == str(other)
+        assert f["scenes"]["scene_000001"][name][()].ravel()[:3].tolist() == [0, 1, 2]
+    r = DatasetReader(ds)
+    with pytest.raises(DatasetError, match="ExternalLink"):
+        r.scene("scene_000000")
+    with pytest.raises(DatasetError, match="in other files"):
+        r.scene("scene_000001")
+    with pytest.raises(DatasetError, match="in other files"):
+        r.scene("scene_000001", verify=False)
+    attrs, arrays = r.scene("scene_000002")                     # the other shard is served
+    assert arrays
+    v = gg("validate", ds)
+    assert v.returncode == 1 and "scene_000000" in v.stdout and "scene_000001" in v.stdout, v.stdout

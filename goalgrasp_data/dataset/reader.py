@@ -90,8 +90,14 @@ class DatasetReader:
         return f
 
     def group(self, scene_id: str):
+        import h5py
+
         f = self._h5(self.shard_of(scene_id))
         try:
+            link = f["scenes"].get(scene_id, getlink=True)
+            if link is not None and not isinstance(link, h5py.HardLink):     # never opens another file
+                raise DatasetError(f"{self.where(scene_id)}: the scene is a {type(link).__name__}, not a group "
+                                   f"of the shard; a dataset we built never holds one; {REBUILD_HINT}")
             return f["scenes"][scene_id]
         except READ_ERRORS as e:
             raise DatasetError(f"{self.where(scene_id)}: missing or unreadable ({type(e).__name__}: {e}); "

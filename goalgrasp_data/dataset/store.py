@@ -333,8 +333,22 @@ def read_scene_group(h5group) -> tuple[dict, dict[str, np.ndarray]]:
     """(attrs, {relative path: array}) of a stored scene group."""
     import h5py
 
+    foreign = []                    # a link or storage that makes h5py read another file is refused
+
+    def _link(name, link):
+        if not isinstance(link, h5py.HardLink):
+            foreign.append(f"{name}: a {type(link).__name__}")
+
+    h5group.visititems_links(_link)
     names = []
     h5group.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+    for n in names:
+        d = h5group[n]
+        if d.external is not None or d.is_virtual:
+            foreign.append(f"{n}: stores its data {'in other files' if d.external else 'as a virtual dataset'}")
+    if foreign:
+        raise ValueError(f"holds what is not in the shard ({'; '.join(foreign[:3])}); a dataset we built never "
+                         f"does, so it is not read")
     attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h5group.attrs.items()}
     return attrs, read_datasets(h5group, names)
 
