@@ -222,3 +222,29 @@ def test_a_horizontal_view_into_a_shelf_is_right_with_up():
     with pytest.raises(PlaneRefused, match="up direction"):
         estimate_table_plane(pts[np.abs(pts @ up + T_true[2, 3]) > 0.05], np.random.default_rng(0),
                              up=np.cross(up, [1.0, 0.0, 0.0]))
+
+
+def test_a_level_view_puts_the_table_origin_among_the_planes_points():
+    """A camera looking level into a shelf bin meets the bin's floor far beyond what it sees (an
+    axis 0.05 deg below level met it 1.6 km away and every label view was refused as 'more than
+    100 m from the table origin'): the origin is then the inliers' centroid on the plane."""
+    from goalgrasp_data.geometry.plane import table_from_cam_of_plane
+
+    tilt = np.deg2rad(0.05)                                  # the optical axis 0.05 deg below level
+    normal = np.array([0.0, -np.cos(tilt), -np.sin(tilt)])   # up, facing the camera (y_cam down)
+    offset = 0.15                                            # floor 15 cm below the camera
+    xs, zs = np.meshgrid(np.linspace(-0.2, 0.2, 21), np.linspace(0.3, 0.7, 21))
+    y = (-offset - normal[0] * xs - normal[2] * zs) / normal[1]
+    pts = np.stack([xs, y, zs], -1).reshape(-1, 3)
+    T = table_from_cam_of_plane(normal, offset, pts, np.arange(len(pts)))
+    origin_cam = np.linalg.inv(T)[:3, 3]
+    assert abs(normal @ origin_cam + offset) < 1e-9                      # on the plane
+    assert np.linalg.norm(origin_cam - pts.mean(0)) < 0.01                # among its points
+    # a camera looking down meets the plane within its points: the origin is still the axis hit
+    normal2 = np.array([0.0, -np.cos(0.8), np.sin(0.8)])
+    hit = np.array([0.0, 0.0, 0.6])
+    off2 = -normal2 @ hit
+    pts2 = hit + np.random.default_rng(0).normal(size=(200, 3)) * 0.1
+    pts2 -= (pts2 @ normal2 + off2)[:, None] * normal2
+    T2 = table_from_cam_of_plane(normal2, off2, pts2, np.arange(200))
+    assert np.allclose(np.linalg.inv(T2)[:3, 3], hit, atol=1e-9)

@@ -564,15 +564,18 @@ def table_from_cam_of_plane(normal: np.ndarray, offset: float, points_cam: np.nd
                             inliers: np.ndarray) -> np.ndarray:
     """``table_from_cam`` (4, 4) of the plane ``normal . p + offset = 0`` (camera frame, metres,
     unit normal facing the camera): +z the normal, origin where the optical axis meets the plane
-    (or the inliers' centroid projected onto it if the axis misses it), +x the camera's x axis
-    projected onto the plane."""
+    (or the inliers' centroid projected onto it if the axis misses it or meets it beyond all of
+    its points: a camera looking level into a shelf bin met the bin's floor 1.6 km away), +x the
+    camera's x axis projected onto the plane."""
     normal = np.asarray(normal, dtype=np.float64)
     z_dir = np.array([0.0, 0.0, 1.0])
     denom = normal @ z_dir
-    if abs(denom) > 1e-6 and -offset / denom > 0:
+    pts = np.asarray(points_cam, dtype=np.float64)[inliers]
+    far = 1.25 * float(np.linalg.norm(pts, axis=1).max()) if len(pts) else np.inf
+    if abs(denom) > 1e-6 and 0 < -offset / denom <= far:
         origin = z_dir * (-offset / denom)
     else:
-        c = np.asarray(points_cam, dtype=np.float64)[inliers].mean(0)
+        c = pts.mean(0)
         origin = c - (normal @ c + offset) * normal
     x = np.array([1.0, 0.0, 0.0]) - normal[0] * normal
     if np.linalg.norm(x) < 1e-6:
