@@ -20,8 +20,9 @@ THIN_M = 0.01
 #: second axis at least PLANE_SPREAD times THIN_M: a line, a bar lying down, is not a plane) ...
 PLANE_SPREAD = 2.5
 #: ... and the plane is tilted at least this far from horizontal (degrees): a wall, tilted or
-#: not; a flat object's top seen from above is horizontal
-TILT_DEG = 30.0
+#: not; a flat object's top seen from above is horizontal, and a banana's or a bar's upper side
+#: lying on the table leans less (34 deg in a render with 8 mm thickness)
+TILT_DEG = 50.0
 #: a blob whose points' median height is at most NOISE_K times the table's own depth noise near
 #: it (1.4826 x the median absolute deviation of the heights of the table points, within
 #: ``table.BAND_M`` of the plane, within NOISE_NEAR_M of the box's centre in xy) is a ripple of
