@@ -278,3 +278,19 @@ def test_workspace_box_and_mask_together():
     T = np.eye(4)                                  # table frame = camera frame here
     P = np.array([[0.0, 0, 1], [0.0, 0, 2], [0.9, 0.9, 1], [0.0, 0, -1]])
     assert ws.points_inside(P, T, K).tolist() == [True, False, False, False]
+
+
+def test_a_workspace_mask_that_is_a_fifo_is_named_not_waited_on(tmp_path):
+    """A FIFO named as the mask is refused at once as not a regular file (read_mask never opens
+    it); a mask that is not there is called missing."""
+    import os
+
+    from goalgrasp_data.errors import CaptureError
+    from goalgrasp_data.scene.workspace import read_mask
+
+    fifo = tmp_path / "mask.png"
+    os.mkfifo(fifo)
+    with pytest.raises(CaptureError, match="not a regular file"):
+        read_mask(fifo)
+    with pytest.raises(CaptureError, match="is missing"):
+        read_mask(tmp_path / "none.png")

@@ -16,6 +16,7 @@ wins over a pipeline's ``workspace:``, which wins over the capture's own (``work
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -143,7 +144,8 @@ def read_mask(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarr
 
     path = Path(path)
     if not path.is_file():
-        raise CaptureError(path, "workspace mask file is missing")
+        what = "is not a regular file (a FIFO, device or link to nothing)" if os.path.lexists(path) else "is missing"
+        raise CaptureError(path, f"workspace mask file {what}; give an 8-bit PNG, nonzero = inside")
     m = read_image(path, what="workspace mask")     # any bytes in the path; size checked from the header
     if m is None:
         raise CaptureError(path, "workspace mask cannot be decoded as an image (write an 8-bit PNG, nonzero = inside)")
