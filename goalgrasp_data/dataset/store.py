@@ -339,7 +339,10 @@ def read_scene_group(h5group) -> tuple[dict, dict[str, np.ndarray]]:
         if not isinstance(link, h5py.HardLink):
             foreign.append(f"{name}: a {type(link).__name__}")
 
-    h5group.visititems_links(_link)
+    try:
+        h5group.visititems_links(_link)
+    except SystemError as e:        # h5py re-raises a damaged link's RuntimeError from its lock as SystemError
+        raise RuntimeError(f"links unreadable ({e.__cause__ or e})") from None
     names = []
     h5group.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
     for n in names:
