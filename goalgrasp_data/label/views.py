@@ -121,11 +121,16 @@ def suggestions(scene, table_from_cam: np.ndarray, model, min_score: float | Non
     (default: the model's ``detect_conf``) becomes an object record with ``source = model``, its
     score (the front detection's confidence), class, front box, and the levels a person would draw
     if they agreed with the model's box (``levels_for_box``). Below the model's own proposal
-    confidence (``PROPOSAL_CONF``) the point proposals run too. ``progress(step)`` is told what runs."""
+    confidence (``PROPOSAL_CONF``) the point proposals run too, and the ``no_fragments`` pass is left
+    out: a person judges every box lifted from points there (an object whose lower part is hidden
+    behind another does not reach the table in its points, and that pass would drop it).
+    ``progress(step)`` is told what runs."""
     from goalgrasp_data.rcv.detect import PROPOSAL_CONF, detect_scene
 
     t = model.detect_conf if min_score is None else float(min_score)
-    dets = [d for d in detect_scene(scene, model, table_from_cam, conf=max(t, 1e-3), proposals=t <= PROPOSAL_CONF)
+    low = t <= PROPOSAL_CONF              # a person reviews each: every box lifted from points is shown,
+    dets = [d for d in detect_scene(scene, model, table_from_cam, conf=max(t, 1e-3), proposals=low,  # those
+                                    without=("no_fragments",) if low else ())          # no_fragments drops too
             if d.box_table is not None and d.confidence >= t]
     out = []
     for i, d in enumerate(dets):
