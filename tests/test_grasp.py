@@ -354,8 +354,8 @@ def test_cli_grasps(tmp_path):
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
     assert "surviving" in res.output and str(d["objects_category"][0]) in res.output
     res = runner.invoke(main, ["grasps", str(scenes / "scene_000000"), "--boxes", "gt", "--target", "teapot",
-                               "--out", str(out)])
-    assert res.exit_code == 2 and "matches no object" in res.output
+                               "--out", str(tmp_path / "g2.npz")])      # a new --out: an existing one needs --overwrite
+    assert res.exit_code == 2 and "matches no object" in res.output and not (tmp_path / "g2.npz").exists()
 
 
 def test_gripper_and_grasp_config_from_yaml(tmp_path):

@@ -116,7 +116,11 @@ def test_own_objects_from_import_to_a_validated_dataset(tmp_path):
     held = caps / names[-1]
     gg("rcv", "detect", held, "--model", tmp_path / "model", "--catalogue", MY_OBJECTS, "--out", tmp_path / "boxes.json")
     boxes = json.loads((tmp_path / "boxes.json").read_text())
-    assert {o["category"] for o in boxes["objects"]} <= set(mine)
+    from goalgrasp_data.synth.catalogue import unknown_category
+
+    cats = {o["category"] for o in boxes["objects"]}       # the catalogue's classes, or a box fitted to
+    assert {c for c in cats if unknown_category(c) is None} <= set(mine)   # points no class explains
+    assert all(unknown_category(c) is not None for c in cats - set(mine)), cats
     bad = gg("rcv", "detect", held, "--model", tmp_path / "model", "--out", tmp_path / "b2.json", ok=False)
     assert bad.returncode == 2 and "catalogue" in bad.stderr and not (tmp_path / "b2.json").exists()
     # and a dataset of every capture with the fine-tuned model's boxes

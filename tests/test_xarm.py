@@ -747,7 +747,7 @@ def test_replay_refuses_a_grasp_whose_way_back_is_not_checked(ds, tmp_path):
     old = json.loads(json.dumps(rep))
     old["schema_version"] = "1.2.0"
     path.write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match="1.3.0 or later.*object in the gripper"):
+    with pytest.raises(ConfigError, match="1.4.0 or later.*object in the gripper"):
         replay(path, gid, None, echo=lambda *_: None)
     cur = json.loads(json.dumps(rep))
     _grasp_rec(cur, gid)["held"] = None                   # a current report edited: no held record
@@ -758,9 +758,9 @@ def test_replay_refuses_a_grasp_whose_way_back_is_not_checked(ds, tmp_path):
 
 def test_the_plan_goes_back_along_the_checked_way_back(ds, tmp_path):
     """After the close, the plan sends the trajectory back to the pre-grasp, then the report's
-    held path (here with a via pose written into it): nothing else, and never the way there
-    reversed unless that is the held path. A held path that does not start at the pre-grasp is
-    refused before anything is printed."""
+    held path: nothing else, and never the way there reversed unless that is the held path. A via
+    pose written into the held path is refused (the digests), and a held path that does not start
+    at the pre-grasp is refused before anything is printed."""
     from goalgrasp_data.xarm.replay import plan
 
     rep, gid = _report_with(ds, tmp_path)
@@ -772,12 +772,15 @@ def test_the_plan_goes_back_along_the_checked_way_back(ds, tmp_path):
     after = targets(steps[closed(steps):])
     expect = list(W[-2::-1]) + [np.asarray(q) for q in g["held"]["path"][1:]]
     assert len(after) == len(expect) and all(np.allclose(a, b, atol=1e-6) for a, b in zip(after, expect, strict=True))
-    # a via on the way back (a checked one would come from check-xarm; written in here)
+    # a via on the way back written into the report: the way back the plan is built from holds it,
+    # and the plan is refused, for the report no longer matches the digest check-xarm wrote
+    from goalgrasp_data.xarm.replay import held_path
+
     via = (np.asarray(g["held"]["path"][0]) + np.asarray(g["held"]["path"][-1])) / 2
     g["held"]["path"] = [g["held"]["path"][0], via.tolist(), g["held"]["path"][-1]]
-    steps = plan(rep, gid, g["width_m"], g["table_z_m"])
-    after = targets(steps[closed(steps):])
-    assert np.allclose(after[len(W) - 1], via, atol=1e-6) and len(after) == len(W) + 1
+    assert np.allclose(held_path(g, W)[1], via, atol=1e-9)
+    with pytest.raises(ConfigError, match="differ from the digest check-xarm wrote"):
+        plan(rep, gid, g["width_m"], g["table_z_m"])
     g["held"]["path"][0] = (np.asarray(g["held"]["path"][0]) + 0.01).tolist()
     with pytest.raises(ConfigError, match="way back does not run from the trajectory's pre-grasp"):
         plan(rep, gid, g["width_m"], g["table_z_m"])
