@@ -15,6 +15,8 @@ Endpoints (all JSON; a capture id is a folder name under the captures root):
 * ``POST /api/export`` ``{"format": "yolo" | "coco", "include": "done" | "all"}``: writes under
   ``ROOT/exports/``; captures that cannot be read are skipped and listed.
 * ``POST /api/import`` ``{"format": ..., "files": {name: text}}``: merges RGB boxes (interchange).
+* ``POST /api/reclass`` ``{"from": A, "to": B}``: every object of class A in the folder becomes B
+  (a class of this server's catalogue), all images saved together or none.
 
 A local server is still a server: any web page the user opens may send requests to 127.0.0.1.
 So (``Guard``) every request must name one of the hosts the server is bound for in its ``Host``
@@ -30,8 +32,10 @@ missing depth, bad JSON, NaN, a number out of range, a box with no area, a label
 not a regular file), each with ``detail`` naming the file or field; nothing is written on an
 error. Saves and imports pass the one label validator (``rcv.label_doc``); an import is all or
 nothing. ``GET .../labels`` also serves a saved document that fails the validator (one the
-older code wrote), with its ``problems``, so the user can fix it: a save that makes it valid
-goes through.
+older code wrote, or one labelled under another catalogue), with its ``problems`` and the
+objects whose class is not one of the server's (``outside``), so the user can fix it: a save goes
+through when every object it changes is valid; objects kept exactly as the file holds them keep
+their old problems without blocking it (re-classing or deleting one object saves).
 """
 
 from __future__ import annotations
@@ -190,7 +194,8 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, max_objects: int = DEFAULT_MAX_OBJECTS,
                preload_model: bool = False, model_threads: int = 1):
     """The app over ``captures_dir`` (an ASGI app: ``Guard`` around FastAPI). ``model_dir``: an
-    RCV model for pre-labels (None: the shipped model if its classes match), loaded at start when
+    RCV model for pre-labels (None: the shipped model; one whose classes are not all ``classes``
+    suggests the shape classes of its boxes, ``label.model``), loaded at start when
     ``preload_model``, else on first use, and run on one thread of ``model_threads`` torch threads
     (``label.model``). ``host`` is the address the server binds; it, the loopback names and
     ``allow_hosts`` are the hosts accepted. ``max_body_bytes`` bounds a request body and
@@ -215,9 +220,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     if model_dir is not None:           # a bad or pickled (legacy) model folder is refused before serving
         from goalgrasp_data.rcv.detect import RCVModel
 
-        missing = sorted(set(RCVModel(model_dir).classes) - set(classes))
-        if missing:
-            raise CaptureError(model_dir, f"model classes {missing} are not label classes")
+        RCVModel(model_dir)
     runner = ModelRunner(model_dir, classes, model_threads)
     if preload_model:
         runner.load()
@@ -267,6 +270,8 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     def config():
         return {"classes": classes, "levels": LEVELS, "keys": keys, "root": store.root.name,
                 "model": str(model_dir) if model_dir else "shipped RCV model", "token": token,
+                # a model of other classes suggests shape classes (unknown:<shape_class>) to class
+                "model_shapes": bool(runner.outside), "unknown_prefix": "unknown:",
                 "token_header": TOKEN_HEADER, "min_score": runner.detect_conf,
                 "limits": {"max_body_bytes": max_body_bytes, "max_objects": max_objects}}
 
@@ -296,14 +301,29 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         return FileResponse(p, media_type="image/png" if p.suffix == ".png" else "image/jpeg",
                             headers={"Cache-Control": "no-cache"})
 
+    def outside(doc: dict) -> list[dict]:
+        """The objects of ``doc`` whose class is not one of this server's classes (labelled under
+        another catalogue): the page names them and offers re-class or delete."""
+        return [{"id": o.get("id"), "category": o.get("category")} for o in doc.get("objects", [])
+                if isinstance(o, dict) and o.get("category") not in classes]
+
+    def feedback_all(scene, T, doc: dict) -> dict:
+        out = {}
+        for o in doc.get("objects", []):
+            try:
+                out[o["id"]] = _box_feedback(scene, T, o)
+            except (ValueError, KeyError, TypeError, IndexError, GGDataError):   # a level that does not lift
+                out[o["id"]] = None
+        return out
+
     @app.get("/api/captures/{cid}/labels")
     def get_labels(cid: str):
         scene, T = scene_of(cid)
         doc = store.read(cid)
         problems = check_doc(doc, classes, scene.camera.width, scene.camera.height)
         return {"doc": doc, "width": scene.camera.width, "height": scene.camera.height, "status": doc_status(doc),
-                "problems": problems,
-                "boxes": {o["id"]: _box_feedback(scene, T, o) for o in doc["objects"]} if not problems else {}}
+                "problems": problems, "outside": outside(doc), "classes": classes,
+                "boxes": feedback_all(scene, T, doc) if not problems or all("/category:" in p for p in problems) else {}}
 
     def _box_feedback(scene, T, o):
         b = final_box(T, o)
@@ -313,6 +333,16 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         from goalgrasp_data.label.views import wireframe_px
 
         return {"box_table": box_json(b), "wireframe": wireframe_px(b, scene.camera.K, invert_rigid(T))}
+
+    def unchanged(doc: dict, saved: dict) -> set[int]:
+        """Indices of the objects of ``doc`` that are in the saved file as they are (by id, the
+        derived ``box_table`` aside): their problems (a class of another catalogue, say) were
+        there before and do not block a save that fixes another object."""
+        def bare(o):
+            return {k: v for k, v in o.items() if k != "box_table"} if isinstance(o, dict) else o
+        old = {o.get("id"): bare(o) for o in saved.get("objects", []) if isinstance(o, dict)}
+        objs = doc.get("objects") if isinstance(doc.get("objects"), list) else []
+        return {i for i, o in enumerate(objs) if isinstance(o, dict) and o.get("id") in old and old[o["id"]] == bare(o)}
 
     @app.put("/api/captures/{cid}/labels")
     def put_labels(cid: str, body: dict = Body(...)):
@@ -331,6 +361,18 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         doc.pop("revision", None)
         doc.setdefault("schema_version", "1.1.0")
         problems = check_doc(doc, classes, scene.camera.width, scene.camera.height)
+        try:
+            saved_doc = store.read(cid)
+        except GGDataError:
+            saved_doc = {}
+        keep = unchanged(doc, saved_doc) if problems else set()
+        if keep:
+            # the objects carried over unchanged keep their old problems; every other object and
+            # the document itself are checked in full (on a copy without the carried objects)
+            rest = dict(doc, objects=[o for i, o in enumerate(doc["objects"]) if i not in keep])
+            problems = check_doc(rest, classes, scene.camera.width, scene.camera.height)
+            problems += [p for p in check_doc(doc, None, scene.camera.width, scene.camera.height)
+                         if (not p.startswith("objects/") or "/id:" in p) and p not in problems]
         if problems:
             raise HTTPException(422, f"{cid}/labels.json not saved: " + "; ".join(problems[:5]))
         import numpy as np
@@ -340,19 +382,46 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             try:
                 b = final_box(T, o)
             except ValueError as e:
+                if i in keep:
+                    continue
                 raise HTTPException(422, f"{cid}/labels.json not saved: {where} does not lift to a box ({e})") from None
             if b is None:
                 o.pop("box_table", None)
                 continue
             bad = (["not finite"] if not all(np.isfinite(a).all() for a in (b.center, b.size, b.R))
                    else check_box3d(box_json(b), "box"))
+            if bad and i in keep:
+                continue
             if bad:
                 raise HTTPException(422, f"{cid}/labels.json not saved: {where} lifts to a box out of range "
                                     f"({'; '.join(bad)}): check its top and side boxes and its view's scale_m")
             o["box_table"] = box_json(b)
         saved = store.write(cid, doc, body["base_revision"])
-        return {"doc": saved, "status": doc_status(saved),
-                "boxes": {o["id"]: _box_feedback(scene, T, o) for o in saved["objects"]}}
+        return {"doc": saved, "status": doc_status(saved), "outside": outside(saved),
+                "boxes": feedback_all(scene, T, saved)}
+
+    @app.post("/api/reclass")
+    def reclass(body: dict = Body(...)):
+        """Every object of class ``from`` in the folder becomes class ``to`` (one of this server's
+        classes): one all-or-nothing save of every image holding one (``write_many``)."""
+        src, dst = body.get("from"), body.get("to")
+        if not isinstance(src, str) or not src or len(src) > 200:
+            raise HTTPException(422, f"from must be a class name, got {src!r}")
+        if dst not in classes:
+            raise HTTPException(422, f"to must be one of {classes}, got {dst!r}")
+        docs, bad = store.read_all()
+        saves = {}
+        for cid, d in docs.items():
+            objs = d.get("objects", [])
+            if any(isinstance(o, dict) and o.get("category") == src for o in objs):
+                new = dict(d, objects=[dict(o, category=dst) if isinstance(o, dict) and o.get("category") == src else o
+                                       for o in objs])
+                new.pop("revision", None)
+                saves[cid] = (new, int(d.get("revision", 0)))
+        written = store.write_many(saves) if saves else {}
+        n = sum(1 for cid in saves for o in docs[cid]["objects"] if isinstance(o, dict) and o.get("category") == src)
+        return {"from": src, "to": dst, "images": sorted(written), "objects": n,
+                "unreadable": {cid: clean(m) for cid, m in sorted(bad.items())}}
 
     @app.post("/api/captures/{cid}/views")
     def views(cid: str, body: dict = Body(...)):

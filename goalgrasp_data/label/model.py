@@ -29,12 +29,14 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-from goalgrasp_data.errors import CaptureError
-
 
 class ModelRunner:
     """The RCV model of ``model_dir`` (None: the shipped model) on one thread with ``threads``
-    torch threads (0: leave torch's default). Its classes must be label ``classes``."""
+    torch threads (0: leave torch's default). A model whose classes are not all label
+    ``classes`` (the shipped model under a user's catalogue) still suggests: its detections of
+    other classes carry the shape class of their points, ``unknown:<shape_class>``
+    (``views.label_category``), and the detector's boxes fitted to points no class explains
+    show at any threshold (``views.suggestions``; ``shapes`` True)."""
 
     def __init__(self, model_dir, classes: list[str], threads: int = 1):
         self.model_dir, self.classes, self.threads = model_dir, list(classes), int(threads)
@@ -42,13 +44,19 @@ class ModelRunner:
         self._model = None
         self._lock = threading.Lock()
         self._detect_conf = 0.25
+        #: the model's classes outside the label classes (their boxes carry shape classes)
+        self.outside: list[str] = []
         try:                                           # the manifest only; the weights load in ``load``
             from goalgrasp_data.rcv.detect import RCVModel
 
-            self._detect_conf = RCVModel(model_dir).detect_conf
+            m = RCVModel(model_dir)
+            self.model_classes = list(m.classes)
+            self.outside = [c for c in m.classes if c not in self.classes]
+            self._detect_conf = m.detect_conf
         except Exception:                              # noqa: BLE001 - reported by ``load`` / ``suggest``
-            pass
-        self._status = {"phase": "not loaded", "step": "", "since": time.time(), "queued": 0, "load_s": None}
+            self.model_classes = []
+        self._status = {"phase": "not loaded", "step": "", "since": time.time(), "queued": 0, "load_s": None,
+                        "shapes": bool(self.outside)}
 
     def _init_thread(self):
         if self.threads > 0:
@@ -71,13 +79,11 @@ class ModelRunner:
             return self._model
         from goalgrasp_data.rcv.detect import RCVModel
 
-        self._set(phase="loading", step="loading the model", since=time.time())
+        if self._status["phase"] != "loading":
+            self._set(phase="loading", step="loading the model", since=time.time())
         t0 = time.perf_counter()
         try:
             m = RCVModel(self.model_dir)
-            missing = sorted(set(m.classes) - set(self.classes))
-            if missing:
-                raise CaptureError(self.model_dir or "the shipped model", f"model classes {missing} are not label classes")
             for v in ("front", "top", "side") + (("classify",) if m.has_classifier else ()):
                 m._model(v)                            # every YOLO file read now, not on the first request
         except Exception as e:
@@ -88,13 +94,16 @@ class ModelRunner:
         return m
 
     def load(self):
-        """Start loading the model on its thread (returns at once; a Future)."""
+        """Start loading the model on its thread (returns at once; a Future). The status says
+        ``loading`` from this call on, so a page asking at once never reads "not loaded"."""
+        if self._model is None:
+            self._set(phase="loading", step="loading the model", since=time.time())
         return self._ex.submit(self._load)
 
     @property
     def detect_conf(self) -> float:
         """The model's validated front-view threshold (manifest ``detect_conf``): the default score threshold."""
-        return self._model.detect_conf if self._model is not None else self._detect_conf
+        return self._detect_conf
 
     def suggest(self, scene, table_from_cam, min_score: float | None = None) -> list[dict]:
         """Pre-labels of one capture (``views.suggestions``), run on the model thread; blocks the
@@ -111,8 +120,8 @@ class ModelRunner:
 
             self._set(phase="running", step="detecting", since=time.time())
             try:
-                return suggestions(scene, table_from_cam, m, min_score,
-                                   progress=lambda step: self._set(step=step))
+                return suggestions(scene, table_from_cam, m, self.detect_conf if min_score is None else min_score,
+                                   progress=lambda step: self._set(step=step), classes=self.classes)
             finally:
                 self._set(phase="ready", step="", since=time.time())
 

@@ -116,7 +116,23 @@ def final_box(table_from_cam: np.ndarray, obj: dict) -> Box3D | None:
     return lift_level(obj["levels"][-1], table_from_cam) if obj.get("levels") else None
 
 
-def suggestions(scene, table_from_cam: np.ndarray, model, min_score: float | None = None, progress=None) -> list[dict]:
+def label_category(det, classes) -> str:
+    """The class a suggestion carries: the detection's class where it is one of the label
+    ``classes``; else the shape class of its points by geometry alone, ``unknown:<shape_class>``
+    (``rcv.passes.unknown``: the detector's own name for a blob no class explains), which the
+    user turns into one of their classes with one key. ``classes`` None: every class is kept."""
+    from goalgrasp_data.rcv.passes.unknown import shape_from_points, shape_of, unknown_name
+
+    if classes is None or det.category in classes or shape_of(det.category) is not None:
+        return det.category
+    pts = det.points_table
+    if det.box_table is None or pts is None or len(pts) < MIN_POINTS:
+        return unknown_name("box")
+    return unknown_name(shape_from_points(pts, det.box_table))
+
+
+def suggestions(scene, table_from_cam: np.ndarray, model, min_score: float | None = None, progress=None,
+                classes: list[str] | None = None) -> list[dict]:
     """Model pre-labels: RCV on the capture; each lifted detection scoring at least ``min_score``
     (default: the model's ``detect_conf``) becomes an object record with ``source = model``, its
     score (the front detection's confidence), class, front box, and the levels a person would draw
@@ -124,23 +140,39 @@ def suggestions(scene, table_from_cam: np.ndarray, model, min_score: float | Non
     confidence (``PROPOSAL_CONF``) the point proposals run too, and the ``no_fragments`` pass is left
     out: a person judges every box lifted from points there (an object whose lower part is hidden
     behind another does not reach the table in its points, and that pass would drop it).
-    ``progress(step)`` is told what runs."""
+    ``classes``: the label classes; a detection of a model class outside them carries the shape
+    class of its points instead (``label_category``), so a model trained on other classes still
+    finds the objects. ``progress(step)`` is told what runs."""
     from goalgrasp_data.rcv.detect import PROPOSAL_CONF, detect_scene
 
     t = model.detect_conf if min_score is None else float(min_score)
     low = t <= PROPOSAL_CONF              # a person reviews each: every box lifted from points is shown,
+    shapes = classes is not None and any(c not in classes for c in model.classes)
     dets = [d for d in detect_scene(scene, model, table_from_cam, conf=max(t, 1e-3), proposals=low,  # those
                                     without=("no_fragments",) if low else ())          # no_fragments drops too
-            if d.box_table is not None and d.confidence >= t]
+            if d.box_table is not None and (d.confidence >= t or (shapes and _shown_blob(d)))]
     out = []
     for i, d in enumerate(dets):
         if progress:
             progress(f"levels of box {i + 1} of {len(dets)}")
         pts, cols = frustum_points(scene, d.front_box, table_from_cam)
-        out.append({"category": d.category, "source": "model", "score": round(float(d.confidence), 4),
+        out.append({"category": label_category(d, classes), "source": "model", "score": round(float(d.confidence), 4),
                     "front": np.round(d.front_box, 2).tolist(),
                     "levels": levels_for_box(pts, cols, table_from_cam, d.box_table)})
     return out
+
+
+#: a blob box (``rcv.passes.unknown``) shown as a shape-class suggestion at any threshold needs a
+#: front box of at least this many pixels a side (smaller ones are depth fragments at the edges)
+BLOB_MIN_PX = 24
+
+
+def _shown_blob(d) -> bool:
+    """Whether an ``unknown:`` blob box is suggested under a model of other classes whatever the
+    threshold: the detector fitted it to points no class explains, which is what such a model
+    finds of a user's objects."""
+    b = np.asarray(d.front_box, float)
+    return d.source == "blob" and min(b[2] - b[0], b[3] - b[1]) >= BLOB_MIN_PX
 
 
 class SceneCache:
