@@ -156,3 +156,45 @@ def test_data_hash_is_the_same_wherever_the_labels_are(tmp_path):
     lab = sorted((tmp_path / "b" / "other" / "top" / "labels").rglob("*.txt"))[0]
     lab.write_text(lab.read_text() + "0 0.5 0.5 0.5 0.5 0.6 0.6 0.4 0.6\n")
     assert data_hash(tmp_path / "a" / "labels") != data_hash(tmp_path / "b" / "other")
+
+
+def test_rcv_labels_label_export_and_the_page_take_the_same_images_and_name_every_skip(tmp_path):
+    """One definition of a labelled image (``label_selection``): done by default, ``--include all``
+    also the images not done that hold boxes. Both commands name every image they skip (not done)
+    and every object lacking levels; the page's list says the same statuses."""
+    import shutil
+    from pathlib import Path
+
+    from fastapi.testclient import TestClient
+
+    from goalgrasp_data.label.app import create_app
+
+    real = Path(__file__).parent / "data" / "real"
+    caps = tmp_path / "caps"
+    for n in ("6dof_red_mug", "6dof_blue_mug", "6dof_green_bowl", "6dof_white_bowl"):
+        shutil.copytree(real / n, caps / n)
+
+    def edit(n, f):
+        p = caps / n / "labels.json"
+        d = json.loads(p.read_text())
+        f(d)
+        p.write_text(json.dumps(d))
+
+    edit("6dof_green_bowl", lambda d: d.update(reviewed=False))                      # not done
+    edit("6dof_white_bowl", lambda d: d["objects"][0].update(levels=[]))             # done, 0 of 2 levels
+    r = CliRunner().invoke(main, ["rcv", "labels", str(caps), "--out", str(tmp_path / "set")])
+    assert r.exit_code == 0, r.output
+    assert "skipped 6dof_green_bowl: not marked done (1 object(s))" in r.output
+    assert "6dof_white_bowl: object 1 (bowl): 0 of 2 levels" in r.output
+    m = json.loads((tmp_path / "set" / "labels.json").read_text())
+    assert m["scenes"] == 3 and m["skipped"] == {"6dof_green_bowl": m["skipped"]["6dof_green_bowl"]}
+    r = CliRunner().invoke(main, ["label-export", str(caps), "--format", "coco", "--out", str(tmp_path / "c.json")])
+    assert r.exit_code == 0 and "skipped 6dof_green_bowl: not marked done" in r.output, r.output
+    coco = json.loads((tmp_path / "c.json").read_text())
+    assert sorted(im["file_name"].split("/")[0] for im in coco["images"]) == ["6dof_blue_mug", "6dof_red_mug",
+                                                                             "6dof_white_bowl"]
+    lst = TestClient(create_app(caps), base_url="http://127.0.0.1").get("/api/captures").json()
+    assert [c["status"] for c in lst["captures"]] == ["done", "in progress", "done", "done"]
+    r = CliRunner().invoke(main, ["rcv", "labels", str(caps), "--out", str(tmp_path / "all"), "--include", "all"])
+    assert r.exit_code == 0 and "skipped" not in r.output, r.output
+    assert json.loads((tmp_path / "all" / "labels.json").read_text())["scenes"] == 4

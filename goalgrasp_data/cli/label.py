@@ -73,8 +73,9 @@ def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_b
 @catalogue_option
 def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, catalogue_file):
     """Export the RGB labels as a YOLO dataset (ultralytics data.yaml layout) or a COCO file.
-    Both take the same images: those marked done, unless --include all. A capture that cannot be
-    read is skipped with a warning; the others are exported.
+    Both take the same images as `gg-data rcv labels` and the page: those marked done, unless
+    --include all. Every image skipped is named with the reason (not done, cannot be read); the
+    others are exported.
 
     \b
     Example:
@@ -84,7 +85,7 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, c
     from pathlib import Path
 
     from goalgrasp_data.label import interchange
-    from goalgrasp_data.label.document import export_docs
+    from goalgrasp_data.label.document import select_docs
     from goalgrasp_data.label.store import LabelStore
     from goalgrasp_data.synth.catalogue import load_catalogue
 
@@ -98,7 +99,7 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, c
                               "give the folder that holds the capture folders")
         docs, bad = store.read_all()
         classes = load_catalogue(catalogue_file).names()
-        docs = export_docs(docs, include)
+        docs, not_taken, notes = select_docs(docs, include)
         if fmt == "yolo":
             c = interchange.export_yolo(store, docs, classes, out, val_fraction, overwrite=overwrite,
                                         inputs=[captures_dir])
@@ -108,6 +109,8 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, c
             msg = f"wrote {out}: {c['images']} images, {c['objects']} boxes"
         for cid, why in sorted({**bad, **c["skipped"]}.items()):
             Echo.err(f"warning: skipped {cid}: {why}")
+        for cid, why in not_taken.items():           # the same definition as `rcv labels` and the page
+            Echo.err(f"note: skipped {cid}: {why}")
         Echo()(msg + ("" if include == "all" else " (images marked done; --include all for the rest)"))
     except GGDataError as e:
         fail(e)

@@ -46,7 +46,10 @@ def _catalogue(path):
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the train/val split and box jitter.")
 @click.option("--val-fraction", type=float, default=0.2, show_default=True,
               help="Share of captures kept for validation (at least one capture always goes to each split).")
-def rcv_labels_cmd(captures_dir, out, overwrite, catalogue, seed, val_fraction):
+@click.option("--include", type=click.Choice(["done", "all"]), default="done", show_default=True,
+              help="labels.json images taken: done (marked done in gg-data label), or all (also those not done "
+                   "that hold boxes); the same rule as label-export. Every one skipped is named.")
+def rcv_labels_cmd(captures_dir, out, overwrite, catalogue, seed, val_fraction, include):
     """Write RCV training labels from a folder of captures (ultralytics layout).
 
     Every sub-folder of CAPTURES_DIR that is a capture (holds camera.json), whatever its name, is
@@ -72,7 +75,7 @@ def rcv_labels_cmd(captures_dir, out, overwrite, catalogue, seed, val_fraction):
         cat, cat_path = _catalogue(catalogue)
         dirs, unlabelled = labelled_captures(captures_dir)
         m = write_label_set(dirs + unlabelled, out, cat.names(), seed=seed, val_fraction=val_fraction, catalogue=cat,
-                            catalogue_file=cat_path, overwrite=overwrite, inputs=[captures_dir])
+                            catalogue_file=cat_path, overwrite=overwrite, inputs=[captures_dir], include=include)
     except (GGDataError, ValueError) as e:
         fail(e)
     if unlabelled:

@@ -205,7 +205,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
     from fastapi.staticfiles import StaticFiles
 
     from goalgrasp_data.label import interchange
-    from goalgrasp_data.label.document import check_doc, doc_status, export_docs, incomplete, progress
+    from goalgrasp_data.label.document import check_doc, doc_status, incomplete, progress, select_docs
     from goalgrasp_data.label.model import ModelRunner
     from goalgrasp_data.label.store import Conflict, Forbidden, LabelStore, NotFound, Outside
     from goalgrasp_data.label.views import SceneCache, box_json, final_box, next_level
@@ -470,7 +470,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             raise Outside(f"{store.root.name}/exports is a link; exports are written only inside the captures folder")
         out_dir.mkdir(exist_ok=True)
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        docs = export_docs(docs, include)
+        docs, not_taken, notes = select_docs(docs, include)
         # a new name per export: two exports in the same second get -2, -3, ... (never replaced)
         suffix = "" if fmt == "yolo" else ".json"
         out = next(p for p in (out_dir / f"{fmt}-{stamp}{f'-{i}' if i > 1 else ''}{suffix}" for i in range(1, 10 ** 6))
@@ -480,7 +480,8 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         else:
             counts = interchange.export_coco(store, docs, classes, out)
         skipped = {cid: clean(m) for cid, m in bad.items()} | counts.pop("skipped", {})
-        return {"path": store.rel(out), "counts": counts, "include": include, "skipped": dict(sorted(skipped.items()))}
+        return {"path": store.rel(out), "counts": counts, "include": include, "skipped": dict(sorted(skipped.items())),
+                "not_taken": not_taken, "notes": notes}
 
     @app.post("/api/import")
     def import_(body: dict = Body(...)):

@@ -64,14 +64,29 @@ def progress(docs: dict[str, dict]) -> dict:
             "per_class": dict(sorted(per_class.items()))}
 
 
-def export_docs(docs: dict[str, dict], include: str = "done") -> dict[str, dict]:
-    """The documents an export takes (YOLO and COCO take the same ones): ``done`` the images
-    the user marked done (an empty done image is a true negative); ``all`` also the images with
-    boxes that are not done yet (never an image with no boxes that is not done)."""
+def select_docs(docs: dict[str, dict], include: str = "done") -> tuple[dict[str, dict], dict[str, str], dict[str, list[str]]]:
+    """The documents an export or a label set takes (``rcv.labels.label_selection``, the one
+    definition of a labelled image: done, or with ``all`` also not done with boxes), the images
+    it skips ``{id: why}``, and the notes of the images taken ``{id: [object lacking levels...]}``."""
+    from goalgrasp_data.rcv.labels import label_selection
+
     if include not in ("done", "all"):
         raise ValueError(f"include must be 'done' or 'all', got {include!r}")
-    return {cid: d for cid, d in sorted(docs.items())
-            if is_done(d) or (include == "all" and d.get("objects"))}
+    taken, skipped, notes = {}, {}, {}
+    for cid, d in sorted(docs.items()):
+        ok, why = label_selection(d, include)
+        if ok:
+            taken[cid] = d
+            if why:
+                notes[cid] = why
+        else:
+            skipped[cid] = why[0]
+    return taken, skipped, notes
+
+
+def export_docs(docs: dict[str, dict], include: str = "done") -> dict[str, dict]:
+    """The documents an export takes (YOLO and COCO take the same ones, ``select_docs``)."""
+    return select_docs(docs, include)[0]
 
 
 def next_id(doc: dict) -> int:

@@ -387,6 +387,29 @@ def size_prior(sizes: dict[str, list]) -> dict:
 
 
 #: fewer labelled captures than this and ``write_label_set`` warns: the validation split (at least
+#: what ``include`` may say of a folder's labelled images (``label_selection``)
+INCLUDE_CHOICES = ("done", "all")
+
+
+def label_selection(doc: dict, include: str = "done") -> tuple[bool, list[str]]:
+    """The one definition of a labelled image, shared by ``gg-data rcv labels``, ``label-export``
+    and the labelling page: a ``labels.json`` document counts when the user marked the image done
+    (its ``reviewed`` flag, key ``r``); with ``include="all"`` also when it holds an object but is
+    not done yet (an empty image counts only when done: a true negative). Returns (taken, notes):
+    why it is skipped, or, when taken, each object that lacks some of its ``LEVELS`` levels (its
+    front box is used, the cross views of its missing levels are not)."""
+    if include not in INCLUDE_CHOICES:
+        raise ValueError(f"include must be one of {INCLUDE_CHOICES}, got {include!r}")
+    objs = [o for o in doc.get("objects", []) if isinstance(o, dict)]
+    if not doc.get("reviewed") and (include == "done" or not objs):
+        return False, [f"not marked done ({len(objs)} object(s)); mark it done in `gg-data label` (key r)"
+                       + (" or pass --include all" if objs and include == "done" else "")]
+    notes = [f"object {o.get('id')} ({o.get('category')}): {len(o.get('levels', []))} of {LEVELS} levels, so its "
+             "front box is used and the cross views of its missing levels are not"
+             for o in objs if len(o.get("levels", [])) < LEVELS]
+    return True, notes
+
+
 #: one capture, ``val_fraction`` of them) is too small for its metrics to say much
 FEW_CAPTURES = 10
 
@@ -458,14 +481,16 @@ def split_captures(n: int, seed: int, val_fraction: float) -> tuple[list[str], l
 
 def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[str], seed: int = 0,
                     val_fraction: float = 0.2, catalogue=None, catalogue_file: str | Path | None = None,
-                    overwrite: bool = False, inputs=()) -> dict:
+                    overwrite: bool = False, inputs=(), include: str = "done") -> dict:
     """Write one ultralytics dataset per view under ``out/{front,top,side}/`` (``images/{train,val}``,
     ``labels/{train,val}``, ``data.yaml`` with absolute paths) from synthetic scenes' ground truth
     or each capture's ``labels.json`` (which wins where a capture has both), and the crop
     classifier's set of front-box crops under ``out/classify/`` (``write_crop``, ``finish_crop_set``).
     ``categories`` are the class names in index order (``Catalogue.names()``); ``catalogue``
     (a ``Catalogue``, optional) is recorded in the manifest and ``catalogue_file`` named in errors.
-    Captures without labels are skipped and counted (``unlabelled``). Captures are split by
+    Captures without labels are skipped and counted (``unlabelled``); a ``labels.json`` counts as
+    ``label_selection`` says (``include``: done images, or ``all``), every capture it skips and
+    every object lacking levels named in the ``warnings`` (``skipped``: {capture: why}). Captures are split by
     ``split_captures`` (neither split empty); a view whose images all landed in one split
     validates on its training images, with a warning. A label whose category is not in
     ``categories`` raises ``ConfigError`` naming the capture, the object and the catalogue.
@@ -484,11 +509,19 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
     labelled = [d for d in dirs if is_labelled(d)]
     unlabelled = len(dirs) - len(labelled)
     docs, refused = read_capture_labels(labelled)         # a bad labels.json skips its capture, named
+    notes = []
+    for d, doc in sorted(docs.items()):                   # the one definition of a labelled image
+        taken, why = label_selection(doc, include)
+        if not taken:
+            refused[d] = why[0]
+        else:
+            notes += [f"{d.name}: {w}" for w in why]
     labelled = [d for d in labelled if d not in refused]
     if refused and len(labelled) < 2:
-        raise ConfigError("; ".join(refused.values()) + f" ({len(labelled)} capture(s) left to train on)")
+        raise ConfigError("; ".join(f"skipped {d.name}: {why}" for d, why in sorted(refused.items()))
+                          + f" ({len(labelled)} capture(s) left to train on)")
     splits, warnings = split_captures(len(labelled), seed, val_fraction)
-    warnings += [f"skipped {d.name}: {why}" for d, why in refused.items()]
+    warnings += [f"skipped {d.name}: {why}" for d, why in sorted(refused.items())] + notes
     staged = prepare_out(out, command="rcv labels", inputs=[*dirs, *inputs, catalogue_file],
                          walks=[*dirs, *inputs], overwrite=overwrite)
     tmp = staged.path
@@ -557,7 +590,8 @@ def write_label_set(scene_dirs: list[Path], out: str | Path, categories: list[st
                 "images": counts, "levels": LEVELS, "view_scale_m": VIEW_SCALE_M, "view_size_px": VIEW_SIZE_PX,
                 "table_clear_m": TABLE_CLEAR_M, "grow_m": GROW_M, "seed": seed, "scenes": len(labelled),
                 "unlabelled": unlabelled, "splits": {"train": splits.count("train"), "val": splits.count("val")},
-                "size_prior": size_prior(sizes), "warnings": warnings}
+                "size_prior": size_prior(sizes), "warnings": warnings, "include": include,
+                "skipped": {d.name: why for d, why in sorted(refused.items())}}
     if catalogue is not None:
         manifest["catalogue"] = catalogue.record()
     (tmp / "labels.json").write_text(json.dumps(manifest, indent=1))
