@@ -321,8 +321,8 @@ def yaw_box_at(points_table: np.ndarray, yaw: float, z_min: float | None = None)
     table frame, metres; height from ``z_min`` (or the lowest point) to the top. Canonical form."""
     P = np.asarray(points_table, dtype=np.float64).reshape(-1, 3)
     c, s = np.cos(yaw), np.sin(yaw)
-    u = P[:, :2] @ np.array([c, s])
-    w = P[:, :2] @ np.array([-s, c])
+    u = P[:, 0] * c + P[:, 1] * s                # elementwise, not BLAS: the same bits on every CPU
+    w = P[:, 1] * c - P[:, 0] * s
     cu, cw = 0.5 * (u.max() + u.min()), 0.5 * (w.max() + w.min())
     z0 = P[:, 2].min() if z_min is None else float(z_min)
     z1 = P[:, 2].max()
@@ -351,10 +351,12 @@ def yaw_box_from_points(points_table: np.ndarray, z_min: float | None = None) ->
     edges = np.roll(hull, -1, axis=0) - hull
     ang = np.unique(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), np.pi / 2))
     c, s = np.cos(ang), np.sin(ang)
-    u = hull @ np.stack([c, s])                                   # (h, e) along edge direction
-    w = hull @ np.stack([-s, c])
+    u = hull[:, :1] * c + hull[:, 1:] * s                         # (h, e) along edge direction
+    w = hull[:, 1:] * c - hull[:, :1] * s                         # (elementwise, not BLAS: same bits on every CPU)
     area = (u.max(0) - u.min(0)) * (w.max(0) - w.min(0))
-    k = int(np.argmin(area))
+    # equal areas (a regular polygon's edges) must not be told apart by rounding noise: compare
+    # on a grid of 1e-12 of the smallest, the lowest angle wins a tie
+    k = int(np.argmin(np.round(area / max(float(area.min()), 1e-300) * 1e12)))
     a = ang[k]
     cu = 0.5 * (u[:, k].max() + u[:, k].min())
     cw = 0.5 * (w[:, k].max() + w[:, k].min())
@@ -385,8 +387,8 @@ def boxes_overlap(boxes_a, boxes_b) -> np.ndarray:
     axes = np.concatenate([A, B, cross], axis=1)                      # (p, 15, 3)
     d = cb[j] - ca[i]
     sep = np.abs(np.einsum("pkc,pc->pk", axes, d))
-    proj_a = np.abs(axes @ np.swapaxes(A, 1, 2))                       # (p, 15, 3): |L . A_k|
-    proj_b = np.abs(axes @ np.swapaxes(B, 1, 2))
+    proj_a = np.abs(np.einsum("pkc,pjc->pkj", axes, A))                # (p, 15, 3): |L . A_k| (einsum: no BLAS)
+    proj_b = np.abs(np.einsum("pkc,pjc->pkj", axes, B))
     r = np.einsum("pkj,pj->pk", proj_a, 0.5 * sa[i]) + np.einsum("pkj,pj->pk", proj_b, 0.5 * sb[j])
     out[i, j] = ~np.any(sep > r + 1e-12, axis=1)
     return out

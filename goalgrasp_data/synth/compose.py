@@ -23,8 +23,9 @@ from goalgrasp_data.errors import GGDataError
 from goalgrasp_data.geometry.box3d import (
     Box3D, box_corners, boxes_overlap, canonical_yaw_box, stack_boxes, yaw_box_at, yaw_box_from_points,
 )
-from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_z
+from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam
 from goalgrasp_data.scene.model import Camera, ObjectGT, Scene, SceneGT
+from goalgrasp_data.synth import exact
 from goalgrasp_data.synth.catalogue import Catalogue, Category
 from goalgrasp_data.synth.render import Light, NoiseModel, render_scene, visible_fraction_candidates
 from goalgrasp_data.synth.templates import N_VARIANTS, template
@@ -131,8 +132,8 @@ def sample_camera(cfg: SynthConfig, rng: np.random.Generator, target=(0.0, 0.0, 
     eye = np.asarray(target) + r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     T = look_at_cam(eye, target)
     roll = np.eye(4)
-    roll[:3, :3] = rot_z(np.deg2rad(rng.uniform(-cfg.roll_deg, cfg.roll_deg)))
-    return T @ roll
+    roll[:3, :3] = exact.rot_z(np.deg2rad(rng.uniform(-cfg.roll_deg, cfg.roll_deg)))
+    return exact.snap(exact.mm(exact.snap(T), roll))     # the same bits on every machine (synth.exact)
 
 
 def _sample_other_camera(cfg: SynthConfig, rng, target, low_half: bool) -> np.ndarray:
@@ -156,8 +157,8 @@ def _sample_other_camera(cfg: SynthConfig, rng, target, low_half: bool) -> np.nd
     T = look_at_cam(eye, target, up=(0.0, 0.0, 1.0) if el < np.deg2rad(89.5) else -horiz)
     roll_deg = rng.uniform(-cfg.roll_deg, cfg.roll_deg) + (180.0 if kind == "rolled" else 0.0)
     roll = np.eye(4)
-    roll[:3, :3] = rot_z(np.deg2rad(roll_deg))
-    return T @ roll
+    roll[:3, :3] = exact.rot_z(np.deg2rad(roll_deg))
+    return exact.snap(exact.mm(exact.snap(T), roll))
 
 
 def _make_placed(cat: Category, rng, xy, yaw) -> Placed:
@@ -167,21 +168,25 @@ def _make_placed(cat: Category, rng, xy, yaw) -> Placed:
     rest = tpl.rest_from_obj[k].copy()
     rest[:3, 3] *= s                                   # the scaled mesh rests the same way
     place = np.eye(4)
-    place[:3, :3] = rot_z(yaw)
-    place[:2, 3] = xy
-    table_from_obj = place @ rest
-    mesh = trimesh.Trimesh(tpl.mesh.vertices * s, tpl.mesh.faces, process=False)
-    verts = mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3]
-    verts[:, 2] -= verts[:, 2].min()                   # exact contact with z = 0
-    table_from_obj[2, 3] -= (mesh.vertices @ table_from_obj[:3, :3].T + table_from_obj[:3, 3])[:, 2].min()
+    place[:3, :3] = exact.rot_z(yaw)
+    place[:2, 3] = exact.snap(xy)
+    # BLAS-free products of snapped factors, snapped again (synth.exact): the pose, the
+    # vertices and the box are the same bits on every machine, and so is every decision on them
+    table_from_obj = exact.snap(exact.mm(place, rest))
+    mesh = trimesh.Trimesh(exact.snap(tpl.mesh.vertices * s), tpl.mesh.faces, process=False)
+    verts = exact.transform(table_from_obj, mesh.vertices)
+    z_low = verts[:, 2].min()
+    verts[:, 2] -= z_low                               # exact contact with z = 0
+    table_from_obj[2, 3] -= z_low
+    verts = exact.snap(verts)
     if cat.rest == "upright":
         # an upright object's own axes are yaw-only: its box follows them (a mug's box runs
         # along its handle, 0.116 x 0.080 as DESIGN.md lists it, not the diagonal
         # minimum-area rectangle that a thin handle allows)
-        box = yaw_box_at(verts, float(np.arctan2(table_from_obj[1, 0], table_from_obj[0, 0])), z_min=0.0)
+        box = yaw_box_at(verts, float(exact.snap(np.arctan2(table_from_obj[1, 0], table_from_obj[0, 0]))), z_min=0.0)
     else:
         box = yaw_box_from_points(verts, z_min=0.0)
-    return Placed(cat, mesh, table_from_obj, verts, box)
+    return Placed(cat, mesh, table_from_obj, verts, exact.snap_box(box))
 
 
 def _grown(boxes: list[Box3D], margin: float):
@@ -198,7 +203,7 @@ def _rects_overlap(box: Box3D, others: list[Box3D], margin: float) -> bool:
 
 def _in_view(box: Box3D, cam: Camera, cam_from_table, margin_px: int) -> bool:
     corners = box_corners(box.center[None], box.size[None], box.R[None])[0]
-    pc = corners @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    pc = exact.transform(cam_from_table, corners)
     if np.any(pc[:, 2] < 0.15):
         return False
     u = cam.K[0, 0] * pc[:, 0] / pc[:, 2] + cam.K[0, 2]
@@ -213,7 +218,7 @@ def place_random(cat, rng, placed, cam, cam_from_table, cfg, radius, centre=(0.0
     for _ in range(tries):
         rad = radius * np.sqrt(rng.random())
         ang = rng.uniform(0, 2 * np.pi)
-        xy = np.asarray(centre) + rad * np.array([np.cos(ang), np.sin(ang)])
+        xy = np.asarray(centre) + rad * exact.snap([np.cos(ang), np.sin(ang)])
         p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
         if _in_view(p.box, cam, cam_from_table, cfg.image_margin_px) and not _rects_overlap(
                 p.box, [q.box for q in placed], cfg.footprint_margin_m) and (support is None or support(p.box)):
@@ -242,11 +247,11 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
     goal = 0.5 * (lo + hi)
     t_xy = target.box.center[:2]
     to_cam = table_from_cam[:2, 3] - t_xy
-    u = to_cam / max(np.linalg.norm(to_cam), 1e-9)
+    u = exact.snap(to_cam / max(exact.norm(to_cam), 1e-9))
     v = np.array([-u[1], u[0]])
     t_h = target.box.size[2]
     names = [n for n in catalogue.names() if catalogue[n].nominal_height() >= 1.1 * t_h] or catalogue.names()
-    r_t = 0.5 * np.linalg.norm(target.box.size[:2])
+    r_t = 0.5 * exact.norm(target.box.size[:2])
     for _ in range(tries):
         cat = catalogue[names[int(rng.integers(len(names)))]]
         probe = _make_placed(cat, rng, np.zeros(2), rng.uniform(-np.pi, np.pi))
@@ -257,7 +262,7 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
             probe = _make_placed(cat, rng, np.zeros(2), rng.uniform(-np.pi, np.pi))
         else:
             continue
-        r_o = 0.5 * np.linalg.norm(probe.box.size[:2])
+        r_o = 0.5 * exact.norm(probe.box.size[:2])
         offsets = np.linspace(-(r_t + r_o), r_t + r_o, 13)
         gap = cfg.footprint_margin_m + rng.uniform(0.0, 0.02)
         lat = offsets[:, None] * v[None]
@@ -270,6 +275,7 @@ def place_occluder(catalogue, target: Placed, rng, cam, cam_from_table, table_fr
                                          [(c.verts_table, c.mesh.faces) for c in cands],
                                          cam, table_from_cam, timings=timings)
         ok = (vf >= lo) & (vf <= hi)
+        # visible fractions are ratios of pixel counts: exact, and the first of equal ones wins
         best = cands[int(np.argmin(np.where(ok, np.abs(vf - goal), np.inf)))] if ok.any() else None
         if best is not None:
             return best
@@ -306,7 +312,7 @@ def _shift(p: Placed, xy) -> Placed:
 
 def _compose(mix, catalogue, cfg, rng, cam, table_from_cam, timings, support=None):
     cam_from_table = invert_rigid(table_from_cam)
-    dist = np.linalg.norm(table_from_cam[:3, 3])
+    dist = exact.norm(table_from_cam[:3, 3])
     radius = 0.3 * dist
     names = catalogue.names()
     pick = lambda: catalogue[names[int(rng.integers(len(names)))]]   # noqa: E731
@@ -364,14 +370,13 @@ class Bin:
             parts.append(w)
         m = trimesh.util.concatenate(parts)
         T = np.eye(4)
-        T[:3, :3] = rot_z(self.yaw)
-        m.apply_transform(T)
-        return m
+        T[:3, :3] = exact.rot_z(self.yaw)
+        return trimesh.Trimesh(exact.snap(exact.transform(T, m.vertices)), m.faces, process=False)
 
     def holds(self, box: Box3D, margin: float) -> bool:
         """Whether ``box``'s footprint lies inside the walls with ``margin`` metres to spare."""
         c = box_corners(box.center[None], box.size[None], box.R[None])[0][:, :2]
-        local = c @ rot_z(self.yaw)[:2, :2]             # table xy -> bin xy
+        local = exact.mm(c, exact.rot_z(self.yaw)[:2, :2])  # table xy -> bin xy
         return bool(np.all(np.abs(local) <= 0.5 * self.inner - margin))
 
 
@@ -387,7 +392,7 @@ def _compose_bin(catalogue, cfg, rng, cam, cam_from_table, radius):
         for _ in range(40):
             cat = catalogue[names[int(rng.integers(len(names)))]]
             xy = (rng.random(2) - 0.5) * tray.inner
-            xy = rot_z(tray.yaw)[:2, :2] @ xy
+            xy = exact.mv(exact.rot_z(tray.yaw)[:2, :2], xy)
             p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
             if (tray.holds(p.box, cfg.footprint_margin_m) and _in_view(p.box, cam, cam_from_table, cfg.image_margin_px)
                     and not _rects_overlap(p.box, [q.box for q in placed], cfg.footprint_margin_m)):
@@ -408,7 +413,7 @@ class Arm:
     def mesh(self) -> trimesh.Trimesh:
         m = trimesh.creation.cylinder(radius=self.radius, height=self.height, sections=32)
         m.apply_translation([self.xy[0], self.xy[1], self.height / 2])
-        return m
+        return trimesh.Trimesh(exact.snap(m.vertices), m.faces, process=False)
 
 
 def _footprint(boxes: list[Box3D]) -> tuple[np.ndarray, np.ndarray]:
@@ -515,7 +520,7 @@ def _render(placed, target_idx, mix, cfg, rng, cam, table_from_cam, seed, index,
                                 + rng.uniform(-0.05, 0.05, 3), 0, 1) for p in placed])
     table_rgb = np.array([0.62, 0.45, 0.30]) * rng.uniform(0.8, 1.15) + rng.uniform(-0.04, 0.04, 3)
     el, az = np.deg2rad(rng.uniform(40, 80)), rng.uniform(0, 2 * np.pi)
-    light = Light(np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]))
+    light = Light(exact.snap([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]))
     extras, albedo_fn = None, None
     texture_seed = int(rng.integers(1 << 30))
     if room is not None:
@@ -629,7 +634,7 @@ def _compose_inside(layout, catalogue, cfg, rng, cam, cam_from_table):
     for _ in range(k):
         for _ in range(40):
             cat = catalogue[names[int(rng.integers(len(names)))]]
-            xy = rect.center + rot_z(rect.yaw)[:2, :2] @ ((rng.random(2) - 0.5) * 2 * rect.half)
+            xy = rect.center + exact.mv(exact.rot_z(rect.yaw)[:2, :2], (rng.random(2) - 0.5) * 2 * rect.half)
             p = _make_placed(cat, rng, xy, rng.uniform(-np.pi, np.pi))
             if (rect.holds(p.box, cfg.footprint_margin_m)
                     and (layout.max_height is None or p.box.size[2] <= layout.max_height)

@@ -13,7 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.scene.model import Camera
+from goalgrasp_data.synth.exact import transform
 
 INVALID = np.uint32(0xFFFFFFFF)   # RaycastingScene.INVALID_ID
 
@@ -93,7 +95,9 @@ def camera_rays(camera: Camera, table_from_cam: np.ndarray, rows=None, cols=None
     d_cam = _cam_dirs(camera)
     if rows is not None:
         d_cam = d_cam[np.asarray(rows) * camera.width + np.asarray(cols)]
-    d_tab = d_cam @ table_from_cam[:3, :3].T.astype(np.float32)
+    # einsum, not BLAS: the rays (and so every hit) are the same bits on every CPU (synth.exact)
+    d_tab = np.einsum("nj,ij->ni", d_cam, np.asarray(table_from_cam, np.float64)[:3, :3].astype(np.float32),
+                      optimize=False)
     o = np.broadcast_to(table_from_cam[:3, 3].astype(np.float32), d_tab.shape)
     return np.concatenate([o, d_tab], axis=1)
 
@@ -127,12 +131,14 @@ def _cast(rs, rays, timings):
 
 def table_texture(xy: np.ndarray, base_rgb: np.ndarray, seed: int) -> np.ndarray:
     """Procedural wood-like albedo (n, 3) in [0, 1] at table points ``xy`` (n, 2) metres."""
-    ph = np.float32((seed % 997) * 0.37)
-    x, y = xy[:, 0].astype(np.float32), xy[:, 1].astype(np.float32)
+    # float64, put on a 2**-20 grid, then float32: numpy's float32 sine has a SIMD variant per
+    # instruction set whose last bits differ; float64's differs far below the grid (synth.exact)
+    ph = float(np.float32((seed % 997) * 0.37))
+    x, y = xy[:, 0].astype(np.float32).astype(np.float64), xy[:, 1].astype(np.float32).astype(np.float64)
     warp = 0.004 * np.sin(40.0 * y + ph) + 0.002 * np.sin(113.0 * y + 2 * ph)
     grain = 0.5 + 0.5 * np.sin(2 * np.pi * (x + warp) * 55.0 + 3.0 * np.sin(7.0 * y + ph))
     planks = 0.06 * np.sin(2 * np.pi * np.floor(y / 0.12) * 0.618 + ph)
-    shade = 0.85 + 0.12 * grain ** 3 + planks
+    shade = (np.round((0.85 + 0.12 * grain ** 3 + planks) * 2.0 ** 20) * 2.0 ** -20).astype(np.float32)
     return np.clip(base_rgb.astype(np.float32)[None] * shade[:, None], 0, 1)
 
 
@@ -174,9 +180,9 @@ def visible_and_amodal(object_meshes, camera, table_from_cam, mask, n_objects, t
     visible = np.bincount(mask.ravel(), minlength=n_objects + 1)[1:n_objects + 1]
     if n_objects == 0:
         return visible, np.zeros(0, np.int64)
-    cam_from_table = np.linalg.inv(table_from_cam)
+    cam_from_table = invert_rigid(np.asarray(table_from_cam, np.float64))
     allv = np.concatenate([v for v, _ in object_meshes])
-    pc = allv @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    pc = transform(cam_from_table, allv)
     pc = pc[pc[:, 2] > 1e-3]
     K = camera.K
     u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
@@ -252,7 +258,7 @@ def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, te
     import open3d as o3d
 
     l = np.asarray(light.direction_table, dtype=np.float32)
-    l = l / np.linalg.norm(l)
+    l = l / np.sqrt(np.einsum("i,i->", l, l, optimize=False))
     srays = np.concatenate([pts + np.float32(1e-4) * nrm, np.broadcast_to(l, pts.shape)], axis=1)
     t0 = time.perf_counter()
     shadow = rs.test_occlusions(o3d.core.Tensor(srays)).numpy()
@@ -267,11 +273,17 @@ def _shade(rs, pts, nrm, dn, valid, mask, colours, table_rgb, light, timings, te
         albedo[rest] = fn(gid[rest], pts[rest])
     albedo[obj] = colours[mask[obj] - 1]
     lit = np.where(shadow, np.float32(0.25), np.float32(1.0))
-    shade = light.ambient + (1 - light.ambient) * np.clip(nrm @ l, 0.0, 1.0) * lit
+    shade = light.ambient + (1 - light.ambient) * np.clip(np.einsum("ij,j->i", nrm, l, optimize=False), 0.0, 1.0) * lit
     lin = albedo * shade[:, None]
     half = l[None] - dn[obj]
     half /= np.linalg.norm(half, axis=1, keepdims=True)
-    lin[obj] += (0.25 * np.clip((nrm[obj] * half).sum(1), 0, 1) ** 40 * lit[obj])[:, None]
+    c = np.clip((nrm[obj] * half).sum(1), 0, 1)
+    c8 = c * c
+    c8 = c8 * c8
+    c8 = c8 * c8
+    c32 = c8 * c8
+    c32 = c32 * c32                                   # c ** 40 by products: no libm power (its
+    lin[obj] += (0.25 * (c32 * c8) * lit[obj])[:, None]   # last bits vary with the CPU)
     out = np.float32(255.0) * np.sqrt(np.clip(lin, 0, 1))
     out[~valid] = 38.0
     return out
@@ -317,8 +329,8 @@ def visible_fraction_candidates(target, candidates, camera: Camera, table_from_c
     import open3d as o3d
 
     verts = target[0]
-    cam_from_table = np.linalg.inv(table_from_cam)
-    pc = verts @ cam_from_table[:3, :3].T + cam_from_table[:3, 3]
+    cam_from_table = invert_rigid(np.asarray(table_from_cam, np.float64))
+    pc = transform(cam_from_table, verts)
     K = camera.K
     u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
     v = K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]

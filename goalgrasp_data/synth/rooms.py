@@ -21,7 +21,8 @@ import trimesh
 
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.geometry.box3d import Box3D, box_corners
-from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam, rot_z
+from goalgrasp_data.geometry.transforms import invert_rigid, look_at_cam
+from goalgrasp_data.synth import exact
 
 #: scene kinds: ``table`` (the tabletop scenes of ``SynthConfig``, a table wider than the view),
 #: ``room`` (a finite table 0.6-0.8 m above a floor, its edge, legs or slab in view, one or two
@@ -192,7 +193,7 @@ class Rect:
     def holds(self, box: Box3D, margin: float) -> bool:
         """Whether ``box``'s footprint lies inside with ``margin`` metres to spare."""
         c = box_corners(box.center[None], box.size[None], box.R[None])[0][:, :2] - self.center
-        local = c @ rot_z(self.yaw)[:2, :2]
+        local = exact.mm(c, exact.rot_z(self.yaw)[:2, :2])
         return bool(np.all(np.abs(local) <= self.half - margin))
 
 
@@ -200,10 +201,9 @@ def slab(center, extents, yaw: float = 0.0) -> trimesh.Trimesh:
     """A box mesh (table frame) of ``extents`` (3,) centred at ``center`` (3,), turned by ``yaw``."""
     m = trimesh.creation.box(extents=np.asarray(extents, dtype=float))
     T = np.eye(4)
-    T[:3, :3] = rot_z(yaw)
+    T[:3, :3] = exact.rot_z(yaw)
     T[:3, 3] = center
-    m.apply_transform(T)
-    return m
+    return trimesh.Trimesh(exact.snap(exact.transform(T, m.vertices)), m.faces, process=False)   # synth.exact
 
 
 @dataclass
@@ -238,8 +238,8 @@ class Layout:
 
 def _towards_camera(table_from_cam) -> np.ndarray:
     u = np.asarray(table_from_cam, dtype=float)[:2, 3].copy()
-    n = np.linalg.norm(u)
-    return u / n if n > 1e-9 else np.array([0.0, -1.0])
+    n = exact.norm(u)
+    return exact.snap(u / n) if n > 1e-9 else np.array([0.0, -1.0])
 
 
 def _rgb(rrng, base, jitter=0.06):
@@ -253,8 +253,8 @@ def room_layout(table_from_cam, rrng, room: RoomConfig) -> Layout:
     half the scenes a side wall, 1-3 pieces of furniture (boxes on the floor) beside or behind
     the table."""
     u = _towards_camera(table_from_cam)
-    yaw = float(np.arctan2(u[1], u[0]) + rrng.uniform(-0.17, 0.17))
-    a = np.array([np.cos(yaw), np.sin(yaw)])            # table axis towards the camera
+    yaw = float(exact.snap(np.arctan2(u[1], u[0]) + rrng.uniform(-0.17, 0.17)))
+    a = exact.snap([np.cos(yaw), np.sin(yaw)])          # table axis towards the camera
     b = np.array([-a[1], a[0]])
     (w0, w1), (d0, d1) = room.room_table_m
     width, depth = float(rrng.uniform(w0, w1)), float(rrng.uniform(d0, d1))
@@ -332,20 +332,20 @@ def tote_layout(rrng) -> Layout:
     rgb = _rgb(rrng, [[0.15, 0.30, 0.65], [0.70, 0.20, 0.15], [0.25, 0.25, 0.27], [0.85, 0.65, 0.10]][int(rrng.integers(4))])
     ax, ay = inner / 2
     parts = [Part("tote floor", slab([0.0, 0.0, -ft / 2], [2 * ax + 2 * t, 2 * ay + 2 * t, ft], yaw), rgb)]
-    R = rot_z(yaw)[:2, :2]
+    R = exact.rot_z(yaw)[:2, :2]
     for ext, xy in (((2 * ax + 2 * t, t, h + ft), (0.0, ay + t / 2)), ((2 * ax + 2 * t, t, h + ft), (0.0, -ay - t / 2)),
                     ((t, 2 * ay, h + ft), (ax + t / 2, 0.0)), ((t, 2 * ay, h + ft), (-ax - t / 2, 0.0))):
-        parts.append(Part("tote wall", slab([*(R @ np.array(xy)), (h - ft) / 2], ext, yaw), rgb * 0.9))
+        parts.append(Part("tote wall", slab([*exact.mv(R, np.array(xy)), (h - ft) / 2], ext, yaw), rgb * 0.9))
     for sx in (-1, 1):                                  # feet under the floor
         for sy in (-1, 1):
-            p = R @ np.array([sx * (ax - 0.02), sy * (ay - 0.02)])
+            p = exact.mv(R, np.array([sx * (ax - 0.02), sy * (ay - 0.02)]))
             parts.append(Part("tote foot", slab([*p, -ft - feet / 2], [0.04, 0.04, feet], yaw), rgb * 0.8))
     under = -ft - feet
     parts.append(Part("floor", slab([0.0, 0.0, under - 0.01], [8.0, 8.0, 0.02]),
                       _rgb(rrng, [0.5, 0.5, 0.5]), "speckle", 0.01))
     planes = [("floor under the tote", np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, under]))]
     for nx, ny, px, py in ((0, -1, 0, ay), (0, 1, 0, -ay), (-1, 0, ax, 0), (1, 0, -ax, 0)):
-        planes.append(("tote wall", np.r_[R @ np.array([nx, ny]), 0.0], np.r_[R @ np.array([px, py]), 0.0]))
+        planes.append(("tote wall", np.r_[exact.mv(R, np.array([nx, ny])), 0.0], np.r_[exact.mv(R, np.array([px, py])), 0.0]))
     rec = {"tote": {"inner_m": inner.tolist(), "wall_height_m": h, "wall_thickness_m": t, "floor_thickness_m": ft,
                     "feet_m": feet, "yaw_rad": yaw}, "floor_z_m": under}
     return Layout("tote", parts, Rect(np.zeros(2), inner / 2, yaw), planes, rec, max_objects=6)
@@ -425,8 +425,8 @@ def room_camera(kind: str, rng: np.random.Generator, roll_deg: float = 4.0) -> n
     eye = target + r * np.array([np.cos(el) * horiz[0], np.cos(el) * horiz[1], np.sin(el)])
     T = look_at_cam(eye, target, up=(0.0, 0.0, 1.0) if el < np.deg2rad(89.5) else -horiz)
     roll = np.eye(4)
-    roll[:3, :3] = rot_z(np.deg2rad(rng.uniform(-roll_deg, roll_deg)))
-    return T @ roll
+    roll[:3, :3] = exact.rot_z(np.deg2rad(rng.uniform(-roll_deg, roll_deg)))
+    return exact.snap(exact.mm(exact.snap(T), roll))    # the same bits on every machine (synth.exact)
 
 
 def layout_of(kind: str, table_from_cam, rrng, room: RoomConfig) -> Layout:
@@ -450,7 +450,7 @@ def light_of(kind: str, table_from_cam, rrng) -> np.ndarray | None:
     u = _towards_camera(table_from_cam)
     az = np.arctan2(u[1], u[0]) + rrng.uniform(-0.8, 0.8)
     el = np.deg2rad(rrng.uniform(25.0, 45.0) if kind == "shelf" else rrng.uniform(45.0, 80.0))
-    return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return exact.snap([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
 
 
 def support_record(kind: str, table_from_cam, layout: Layout) -> dict:
@@ -461,8 +461,8 @@ def support_record(kind: str, table_from_cam, layout: Layout) -> dict:
     R, t = cam_from_table[:3, :3], cam_from_table[:3, 3]
 
     def plane(n, p):
-        nc, pc = R @ n, R @ p + t
-        off = -float(nc @ pc)
+        nc, pc = exact.mv(R, n), exact.mv(R, p) + t
+        off = -float(np.einsum("i,i->", nc, pc, optimize=False))
         if off < 0:                                       # the camera (origin) on the + side
             nc, off = -nc, -off
         return {"normal_cam": [float(x) for x in nc], "offset_m": off}
@@ -478,25 +478,28 @@ def support_record(kind: str, table_from_cam, layout: Layout) -> dict:
 def pattern(xy: np.ndarray, kind: str, scale: float, phase: float) -> np.ndarray:
     """A texture value (n,) float32 in [0, 1] at points ``xy`` (n, 2) metres: ``checker``,
     ``tiles`` (light tiles, dark grout), ``stripes``, ``marble`` (warped sines), ``speckle``
-    (hashed cells), ``wood`` (grain), ``plain`` (1)."""
-    x = xy[:, 0].astype(np.float32) / np.float32(scale) + np.float32(phase)
-    y = xy[:, 1].astype(np.float32) / np.float32(scale) + np.float32(0.37 * phase)
+    (hashed cells), ``wood`` (grain), ``plain`` (1). Evaluated in float64 and put on a 2**-20 grid
+    before the float32 result: numpy's float32 sine has a SIMD variant per instruction set whose
+    last bits differ, float64's differs far below that grid (``synth.exact``)."""
+    x = (xy[:, 0].astype(np.float32) / np.float32(scale) + np.float32(phase)).astype(np.float64)
+    y = (xy[:, 1].astype(np.float32) / np.float32(scale) + np.float32(0.37 * phase)).astype(np.float64)
     if kind == "checker":
-        return ((np.floor(x) + np.floor(y)) % 2).astype(np.float32)
-    if kind == "tiles":
+        v = (np.floor(x) + np.floor(y)) % 2
+    elif kind == "tiles":
         fx, fy = x - np.floor(x), y - np.floor(y)
-        return np.where((fx < 0.06) | (fy < 0.06), np.float32(0.0), np.float32(1.0))
-    if kind == "stripes":
-        return (0.5 + 0.5 * np.sign(np.sin(2 * np.pi * (x + 0.3 * y)))).astype(np.float32)
-    if kind == "marble":
-        v = np.sin(2 * np.pi * (x + 0.8 * np.sin(1.7 * y) + 0.4 * np.sin(3.1 * x + y)))
-        return (0.5 + 0.5 * v).astype(np.float32)
-    if kind == "speckle":
-        h = np.sin(np.floor(x) * np.float32(12.9898) + np.floor(y) * np.float32(78.233)) * np.float32(43758.547)
-        return (h - np.floor(h)).astype(np.float32)
-    if kind == "wood":
-        return (0.75 + 0.25 * np.sin(2 * np.pi * (x * 8 + 0.3 * np.sin(3 * y)))).astype(np.float32)
-    return np.ones(len(xy), np.float32)
+        v = np.where((fx < 0.06) | (fy < 0.06), 0.0, 1.0)
+    elif kind == "stripes":
+        v = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * (x + 0.3 * y)))
+    elif kind == "marble":
+        v = 0.5 + 0.5 * np.sin(2 * np.pi * (x + 0.8 * np.sin(1.7 * y) + 0.4 * np.sin(3.1 * x + y)))
+    elif kind == "speckle":
+        h = np.sin(np.floor(x) * 12.9898 + np.floor(y) * 78.233) * 43758.547
+        v = h - np.floor(h)
+    elif kind == "wood":
+        v = 0.75 + 0.25 * np.sin(2 * np.pi * (x * 8 + 0.3 * np.sin(3 * y)))
+    else:
+        return np.ones(len(xy), np.float32)
+    return (np.round(v * 2.0 ** 20) * 2.0 ** -20).astype(np.float32)
 
 
 def surface_albedo(layout: Layout, table_rgb: np.ndarray, texture_seed: int, n_objects: int):

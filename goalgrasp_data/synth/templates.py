@@ -48,7 +48,7 @@ N_VARIANTS = 8
 UPRIGHT_COS = np.cos(np.deg2rad(10.0))
 _SCALE_FREE = ("bend_deg", "taper")      # parameters that do not scale with size
 #: bump when a template's content changes without a change to this module's or meshes' source
-TEMPLATE_VERSION = 1
+TEMPLATE_VERSION = 2
 CACHE_ENV = "GG_DATA_TEMPLATE_CACHE"
 
 
@@ -77,12 +77,79 @@ def _variant_rng(name: str, variant: int) -> np.random.Generator:
 _CACHE: dict[tuple, Template] = {}
 
 
+#: stable poses whose resting normals agree to this (unit vector components) are one pose
+NORMAL_Q = 1e-6
+#: probabilities are compared and ordered on this grid
+PROB_Q = 2.0 ** -30
+
+
+def stable_poses(mesh: trimesh.Trimesh, com) -> tuple[np.ndarray, np.ndarray]:
+    """Resting poses ``(k, 4, 4)`` (obj -> table, the mesh touching z = 0 from above) and their
+    probabilities ``(k,)`` (summing to 1), the same bits on every machine.
+
+    trimesh's ``compute_stable_poses`` finds the resting faces of the convex hull (the centre of
+    mass ``com`` projecting inside them) and their quasi-static probabilities, but its arithmetic
+    goes through BLAS, so its last bits depend on the CPU's BLAS kernel, and it orders poses by
+    ``argsort`` of those probabilities: the equal probabilities of a symmetric object (a box's
+    opposite faces, a can's 48 sides) came out in another order on another kernel, and the same
+    random draw then picked another pose. Here the result is put in a canonical form: poses whose
+    resting normals agree to ``NORMAL_Q`` are merged (their probabilities summed in the order of
+    the normals), the probabilities are put on the ``PROB_Q`` grid, the poses are ordered by
+    descending probability and then by the normal's components (a tie-break by value, not by
+    noise), and each pose is rebuilt from its snapped normal with BLAS-free arithmetic
+    (``synth.exact``): the same rotation trimesh builds (z = -normal, x horizontal), lifted so
+    the lowest vertex rests on z = 0."""
+    from goalgrasp_data.synth.exact import snap
+
+    poses, probs = trimesh.poses.compute_stable_poses(mesh, center_mass=com)
+    poses, probs = np.asarray(poses, float).reshape(-1, 4, 4), np.asarray(probs, float).ravel()
+    normals = -poses[:, 2, :3]                       # the resting face's outward normal, obj frame
+    keys = np.round(normals / NORMAL_Q).astype(np.int64)
+    order = np.lexsort(keys.T[::-1])                 # by the normal's (x, y, z) on the grid
+    merged: dict[tuple, list] = {}
+    for i in order:
+        k = tuple(int(v) for v in keys[i])
+        if k in merged:
+            merged[k][1] += probs[i]
+        else:
+            merged[k] = [normals[i], float(probs[i])]
+    uniq = sorted(merged)                            # keys in lexicographic order
+    p = np.round(np.array([merged[k][1] for k in uniq]) / PROB_Q) * PROB_Q
+    keep = p > 0
+    if not keep.any():
+        keep[:] = True
+        p[:] = 1.0
+    uniq = [k for k, m in zip(uniq, keep, strict=True) if m]
+    p = p[keep]
+    rank = sorted(range(len(uniq)), key=lambda j: (-p[j], uniq[j]))
+    V = np.asarray(mesh.vertices, np.float64)
+    out = np.zeros((len(rank), 4, 4))
+    for r, j in enumerate(rank):
+        n = snap(merged[uniq[j]][0])
+        z = -n / np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        x = np.array([-z[1], z[0], 0.0])
+        lx = np.sqrt(x[0] * x[0] + x[1] * x[1])
+        x = np.array([1.0, 0.0, 0.0]) if lx == 0.0 else x / lx
+        y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
+        y = y / np.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+        R = snap(np.stack([x, y, z]))
+        out[r, :3, :3] = R
+        out[r, :3, 3] = [0.0, 0.0, -float(np.einsum("nj,j->n", V, R[2], optimize=False).min())]
+        out[r, 3, 3] = 1.0
+    pr = p[rank]
+    return out, pr / pr.sum()
+
+
 def _make_template(category: Category, variant: int) -> Template:
+    from goalgrasp_data.synth.exact import snap
+
     params = category.draw_params(_variant_rng(category.name, variant))
     mesh = build_mesh(category.mesh, params)
-    com = mesh.center_mass if mesh.is_volume else mesh.bounds.mean(0)
-    poses, probs = trimesh.poses.compute_stable_poses(mesh, center_mass=com)
-    poses, probs = np.asarray(poses, float), np.asarray(probs, float)
+    # the builders' trigonometry and trimesh's transforms differ in the last bits from machine to
+    # machine: the vertices (and so the hull, the centre of mass, every pose) start from a grid
+    mesh = trimesh.Trimesh(snap(mesh.vertices), np.asarray(mesh.faces), process=False)
+    com = snap(mesh.center_mass if mesh.is_volume else mesh.bounds.mean(0))
+    poses, probs = stable_poses(mesh, com)
     if category.rest == "upright":
         keep = poses[:, 2, 2] >= UPRIGHT_COS          # obj +z maps to table +z
         if not keep.any():
