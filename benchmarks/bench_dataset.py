@@ -19,6 +19,18 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
 
 ``--dataset DIR`` skips 1 and 2 and measures 3 on an existing dataset.
 
+5. Image compression (``image_filters``): the dataset's scenes written again through the store as
+   before (every dataset chunked, rgb and depth unfiltered), then with datasets of at most
+   ``store.SMALL_BYTES`` contiguous and rgb and depth unfiltered, lzf and gzip (level 4, byte
+   shuffle, one chunk per image; the default now), the rest lzf: bytes on disk per scene (shard
+   files / scenes) and,
+   in the same run, ``SceneDataset`` scenes per second (every array, crc32 checked) and
+   ``ObjectDataset(points=1024)`` objects per second (one process) on each.
+6. The loader a training loop runs (``loader_workers``): ``ObjectDataset(points=1024)`` through a
+   torch ``DataLoader`` with ``--workers`` worker processes, shuffled, batch 32: objects per
+   second over the first epoch (the workers' start and each scene's first check included) and
+   over the two epochs after it, and the same with 0 workers (the main process) for the speed-up.
+
 4. Warm-up apart from the steady state (``steady_state``, keys in ``end_to_end`` and
    ``template_cache``): a worker's first scene carries its start (imports, RCV model, templates),
    so the rate is read after each worker's first scene, and 1000 scenes are extrapolated as the
@@ -257,17 +269,102 @@ def object_points(ds: Path, points: int = 1024) -> dict:
             "points_over_points0": tn / t0, "whole_frame_over_window": tr / tn}
 
 
+def image_filters(ds: Path, tmp: Path, reps: int = 3) -> list[dict]:
+    """Size per scene and read speed with rgb and depth stored unfiltered, lzf and gzip (item 5)."""
+    from goalgrasp_data.dataset.loader import ObjectDataset, SceneDataset
+    from goalgrasp_data.dataset.reader import DatasetReader
+    from goalgrasp_data.dataset.record import SceneRecord
+    from goalgrasp_data.dataset.store import DatasetStore
+
+    r = DatasetReader(ds)
+    recs = []
+    for sid in r.scene_ids:
+        attrs, arrays = r.scene(sid)
+        recs.append(SceneRecord(sid, int(attrs["index"]), {k: v for k, v in attrs.items() if k != "sha256"}, arrays))
+    root_attrs = {k: v for k, v in r.root_attrs.items() if k != "git_commit"}
+    cats = list(zip(r.categories(), ["box"] * len(r.categories()), strict=True))
+    r.close()
+    from goalgrasp_data.dataset import store as store_mod
+
+    out = []
+    small = store_mod.SMALL_BYTES
+    # "before": the writer before images were compressed (every dataset chunked, images unfiltered)
+    for label, image_compression, small_bytes in (("before", "none", 0), ("none", "none", small),
+                                                  ("lzf", "lzf", small), ("gzip", "gzip", small)):
+        folder = tmp / f"img_{label}"
+        store_mod.SMALL_BYTES = small_bytes
+        try:
+            st = DatasetStore.open(folder, {"config": {"bench": label}, "files": {}}, root_attrs, cats,
+                                   [x.scene_id for x in recs], 64 * 10**6, "lzf", image_compression)
+            t0 = time.perf_counter()
+            for rec in recs:
+                st.stage(rec)
+                st.pack()
+            st.pack(final=True)
+            write_s = time.perf_counter() - t0
+            st.close()
+        finally:
+            store_mod.SMALL_BYTES = small
+        on_disk = sum(p.stat().st_size for p in (folder / "shards").glob("*.h5"))
+        fields = sorted(recs[0].arrays)
+        scenes_per_s = _items_per_s(SceneDataset(folder, fields=fields), reps)
+        objs = ObjectDataset(folder, points=1024)
+        objects_per_s = _items_per_s(objs, reps) if len(objs) else 0.0
+        out.append({"writer": label, "image_compression": image_compression, "scenes": len(recs),
+                    "mb_per_scene": on_disk / len(recs) / 1e6, "write_ms_per_scene": 1e3 * write_s / len(recs),
+                    "scene_dataset_scenes_per_s": scenes_per_s, "object_dataset_objects_per_s": objects_per_s})
+        shutil.rmtree(folder)
+    base = out[0]["mb_per_scene"]
+    for o in out:
+        o["size_vs_before"] = o["mb_per_scene"] / base
+    return out
+
+
+def loader_workers(ds: Path, workers: int, epochs: int = 3, points: int = 1024) -> dict:
+    """Objects per second through a ``DataLoader`` of ``ObjectDataset(points=points)`` (item 6)."""
+    import torch
+
+    from goalgrasp_data.dataset.loader import ObjectDataset, collate_ragged
+
+    out = {"points": points, "epochs": epochs}
+    for w in sorted({0, workers}):
+        objs = ObjectDataset(ds, points=points, max_grasps=64)
+        dl = torch.utils.data.DataLoader(objs, batch_size=32, shuffle=True, num_workers=w, collate_fn=collate_ragged,
+                                         persistent_workers=w > 0, generator=torch.Generator().manual_seed(0))
+        times = []
+        for epoch in range(epochs):
+            if hasattr(objs, "set_epoch"):
+                objs.set_epoch(epoch)
+            t0 = time.perf_counter()
+            n = sum(len(b["scene_id"]) for b in dl)
+            times.append(time.perf_counter() - t0)
+        out[f"workers_{w}"] = {"objects": n, "first_epoch_objects_per_s": n / times[0],
+                               "later_epochs_objects_per_s": n * (epochs - 1) / sum(times[1:])}
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--dataset", default=None, help="an existing dataset: measure loading only")
+    ap.add_argument("--only", default=None, choices=["images", "loader"],
+                    help="measure only the image filters (5) or the loader with DataLoader workers (6)")
     ap.add_argument("--no-cache-figures", action="store_true",
                     help="Skip the two extra builds (template cache off, warm) of the template_cache figures.")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(dir=os.environ.get("GG_BENCH_TMP")) as t:
         tmp = Path(t)
+        if args.only:
+            if not args.dataset:
+                ap.error("--only needs --dataset")
+            res = {"images": image_filters(Path(args.dataset), tmp)} if args.only == "images" else \
+                {"loader": loader_workers(Path(args.dataset), args.workers)}
+            print(json.dumps(res, indent=1))
+            if args.json:
+                Path(args.json).write_text(json.dumps(res, indent=1))
+            return
         if args.dataset:
             e2e, writes, tcache, ds = None, None, None, Path(args.dataset)
         else:
@@ -279,8 +376,11 @@ def main():
                       (("lzf", "none"), ("lzf", "lzf"), ("gzip", "gzip"), ("none", "none"))]
         load = load_throughput(ds, tmp)
         objects = object_points(ds)
+        images = image_filters(ds, tmp)
+        loader = loader_workers(ds, args.workers)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
-           "end_to_end": e2e, "write": writes, "load": load, "object_points": objects, "template_cache": tcache}
+           "end_to_end": e2e, "write": writes, "load": load, "object_points": objects, "template_cache": tcache,
+           "images": images, "loader": loader}
     print(json.dumps(res, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

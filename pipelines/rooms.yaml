@@ -25,7 +25,7 @@ store:
   quality: true
   images: true
   compression: lzf
-  image_compression: none
+  image_compression: gzip   # rgb and depth, lossless: under half the bytes of none (docs/dataset.md)
   shard_mb: 64
 splits:
   fractions: {train: 0.6, val: 0.2, test: 0.2}

@@ -18,7 +18,7 @@ store:
   quality: true
   images: true
   compression: lzf           # everything but rgb and depth
-  image_compression: none   # rgb and depth: most of the bytes, slow to compress (docs/benchmarks.md)
+  image_compression: gzip   # rgb and depth, lossless: under half the bytes of none (docs/dataset.md)
   shard_mb: 8               # small, so even this build makes more than one shard
 splits:
   fractions: {train: 0.6, val: 0.2, test: 0.2}

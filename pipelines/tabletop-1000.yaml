@@ -22,7 +22,7 @@ store:
   quality: true             # analytic quality of every candidate against the true meshes
   images: true
   compression: lzf           # everything but rgb and depth
-  image_compression: none   # rgb and depth: most of the bytes, slow to compress (docs/benchmarks.md)
+  image_compression: gzip   # rgb and depth, lossless: under half the bytes of none (docs/dataset.md)
   shard_mb: 512
 splits:
   fractions: {train: 0.8, val: 0.1, test: 0.1}

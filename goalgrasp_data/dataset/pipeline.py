@@ -21,7 +21,7 @@ PIPELINES_DIR = data_dir("pipelines")
 SPLITS = ("train", "val", "test")
 
 _STORE_DEFAULTS = {"rejected": True, "gt_boxes": True, "quality": True, "images": True,
-                   "compression": "lzf", "image_compression": "none", "shard_mb": 512}
+                   "compression": "lzf", "image_compression": "gzip", "shard_mb": 512}
 _SPLIT_DEFAULTS = {"fractions": {"train": 0.8, "val": 0.1, "test": 0.1}, "novel_categories": []}
 
 

@@ -233,16 +233,24 @@ FILTERS = {"gzip": dict(compression="gzip", compression_opts=4, shuffle=True),
            "lzf": dict(compression="lzf", shuffle=True), "none": {}}
 
 
+#: a dataset of at most this many bytes is stored contiguous and unfiltered: a chunked dataset
+#: carries a chunk index of its own, about 2 KB each, more than such an array compresses by (a
+#: scene holds about 40 of them: 0.08 MB of a 1.4 MB scene, measured in benchmarks/bench_dataset.py)
+SMALL_BYTES = 16 << 10
+
+
 def write_scene_group(h5group, rec: SceneRecord, compression: str, image_compression: str = "none"):
-    """Write a record into an (empty) h5py group: attrs and chunked, compressed datasets
-    (``image_compression`` for rgb and depth, ``compression`` for the rest)."""
+    """Write a record into an (empty) h5py group: attrs and datasets, the large ones chunked and
+    compressed (``image_compression`` for rgb and depth, one chunk per image, ``compression`` for
+    the rest), those of at most ``SMALL_BYTES`` contiguous. Every filter is lossless: the arrays
+    read back bit for bit (their crc32 and the scene hash are of the arrays written)."""
     for k, v in rec.attrs.items():
         h5group.attrs[k] = v
     for name, a in sorted(rec.arrays.items()):
         a = np.ascontiguousarray(a)
         comp = FILTERS[image_compression if name in IMAGES else compression]
         kw = {}
-        if a.size and a.ndim and comp:
+        if a.size and a.ndim and comp and a.nbytes > SMALL_BYTES:
             chunks = (a.shape if a.ndim >= 2 and name in ("rgb", "depth", "instance_mask")
                       else (min(a.shape[0], ROW_CHUNK),) + a.shape[1:])
             kw = dict(comp, chunks=chunks)
