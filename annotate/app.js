@@ -13,8 +13,10 @@ const S = {
   view: { s: 1, ox: 0, oy: 0 }, cross: null, cls: 0, drawForce: false,
   chain: Promise.resolve(), lastViewsMs: null, pending: 0,
 };
-const COLOURS = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0", "#f032e6", "#bcf60c",
-  "#fabebe", "#008080", "#e6beff", "#9a6324", "#fffac8", "#800000", "#aaffc3"];
+// bright colours only: each stays readable on a dark object and on the labels' dark backing
+const COLOURS = ["#ff5a6e", "#5fe07a", "#6fa8ff", "#ffa24c", "#d58cff", "#46f0f0", "#ff7ae8", "#d4ff4d",
+  "#ffc2c2", "#3fe0d0", "#e6beff", "#ffd27a", "#fffac8", "#ff9f9f", "#aaffc3"];
+const UNKNOWN = "unknown:";                      // a shape-class suggestion: the user gives it a class
 const HANDLE = 7;
 
 // ---------- API ----------
@@ -60,11 +62,24 @@ async function init() {
   }
   kl.insertAdjacentHTML("beforeend", "<dt>1-9</dt><dd>class (of the selected box, and of new boxes); every class: " +
     `${S.config.keys.class_picker} and type its name</dd><dt>Enter</dt><dd>confirm this level's top and side boxes</dd>`);
+  pollModel();
   await refreshList();
   const want = decodeURIComponent(location.hash.slice(1));
   const first = S.captures.find((c) => c.id === want) || S.captures.find((c) => c.status !== "done") || S.captures[0];
   if (first) await openCapture(first.id);
   window.gg.ready = true;
+}
+
+// the model loads when the server starts: the header says so until it is ready
+async function pollModel() {
+  const el = $("model-state");
+  try {
+    const st = await api("GET", "/api/model"); S.model = st;
+    el.textContent = st.phase === "loading" ? `model loading… ${st.elapsed_s.toFixed(0)} s` : st.phase === "error" ? "model: error" : "model ready";
+    el.title = st.phase === "error" ? st.step : (S.config.model_shapes ? "the model does not know this catalogue's classes: its suggestions carry a shape class (unknown:…), give each its class with a number key" : "");
+    el.className = st.phase === "error" ? "err" : st.phase === "loading" ? "" : "ok";
+    if (st.phase === "loading" || st.phase === "not loaded") setTimeout(pollModel, 500);
+  } catch (e) { setTimeout(pollModel, 1000); }
 }
 
 async function refreshList() {
@@ -74,8 +89,8 @@ async function refreshList() {
   sel.innerHTML = "";
   for (const c of S.captures) {
     const o = document.createElement("option"); o.value = c.id;
-    o.textContent = `${c.id} · ${c.status}${c.status === "done" ? " ✓" : ""}`;
-    o.title = c.error || (c.incomplete ? `${c.incomplete} objects without all their levels` : ""); sel.appendChild(o);
+    o.textContent = `${c.status === "done" ? "✓" : c.status === "in progress" ? "…" : c.status === "error" ? "✗" : "○"} ${c.id}`;
+    o.title = `${c.id}: ${c.status}` + (c.error ? ` (${c.error})` : c.incomplete ? `, ${c.incomplete} objects without all their levels` : ""); sel.appendChild(o);
   }
   if (cur) sel.value = cur;
   const p = S.progress;
@@ -109,6 +124,7 @@ async function openCapture(cid) {
   if (token !== S.openToken) return;
   Object.assign(S, { img, W: r.width, H: r.height, doc: r.doc, rev: r.doc.revision, saved: JSON.stringify(r.doc), boxes: r.boxes });
   if (!$("message").className) message("");
+  renderOutside();
   $("reviewed").checked = !!S.doc.reviewed;
   fitView(); renderAll(); setSaveState(`rev ${S.rev}`, "ok");
 }
@@ -125,6 +141,7 @@ function commit(mutate) {
 function undo() { if (!S.doc || !S.history.length) return; S.future.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.history.pop()); afterHistory(); }
 function redo() { if (!S.doc || !S.future.length) return; S.history.push(JSON.stringify(S.doc)); S.doc = JSON.parse(S.future.pop()); afterHistory(); }
 function afterHistory() {
+  if ($("message").className === "info") message("");      // a note about the undone change is stale now
   if (S.sel && !objById(S.sel)) S.sel = null;
   S.cross = null; $("reviewed").checked = !!S.doc.reviewed; save(); renderAll();
   if (S.sel) openCross(S.sel);
@@ -137,7 +154,7 @@ function save() {
       const r = await api("PUT", `/api/captures/${encodeURIComponent(cid)}/labels`, { base_revision: S.rev, doc: snapshot });
       if (cid !== S.cid) return;
       S.rev = r.doc.revision; S.saved = JSON.stringify(r.doc); S.boxes = r.boxes;
-      setSaveState(`saved rev ${S.rev}`, "ok");
+      setSaveState(`saved rev ${S.rev}`, "ok"); renderOutside();
       refreshList(); drawFront();
     } catch (e) {
       if (cid !== S.cid) return;
@@ -152,6 +169,7 @@ function save() {
       } else {
         message(`Not saved: ${e.message}`);
         S.doc = JSON.parse(S.saved);
+        S.history.pop(); S.future = [];           // the refused change is not in the history to undo
         setSaveState("not saved", "err");
       }
       renderAll();
@@ -164,6 +182,7 @@ const objById = (id) => S.doc && S.doc.objects.find((o) => o.id === id);
 const nextId = () => Math.max(0, ...S.doc.objects.map((o) => o.id)) + 1;
 
 function setClass(i) {
+  if (!S.sel && S.selSug != null && S.suggestions[S.selSug]) { acceptSuggestion(i); return; }
   S.cls = i; $("class").value = i;
   const o = objById(S.sel);
   if (o && o.category !== S.config.classes[i]) commit(() => { o.category = S.config.classes[i]; o.source = "human"; delete o.score; });
@@ -198,14 +217,24 @@ function drawFront() {
     const fb = S.boxes[o.id];
     if (fb && fb.wireframe) drawWire(fb.wireframe, o.id === S.sel ? "#7fff7f" : "rgba(127,255,127,.65)");
   }
-  for (const o of S.doc.objects) drawRect(o.front, classColour(o.category), o.id === S.sel, `${o.id} ${o.category}${o.levels.length < S.config.levels ? " (" + o.levels.length + "/" + S.config.levels + ")" : ""}`, false);
-  S.suggestions.forEach((sg, i) => {
-    drawRect(sg.front, "#e8c547", i === S.selSug, `${sg.category} ${sg.score.toFixed(2)}`, true);
+  S.labelRects = [];
+  for (const o of S.doc.objects) drawRect(o.front, S.config.classes.includes(o.category) ? classColour(o.category) : "#ff3030", o.id === S.sel, `${o.id} ${o.category}${o.levels.length < S.config.levels ? " (" + o.levels.length + "/" + S.config.levels + ")" : ""}`, false);
+  visibleSuggestions().forEach(({ sg, i }) => {
+    drawRect(sg.front, "#e8c547", i === S.selSug, `${sg.category.startsWith(UNKNOWN) ? sg.category.slice(UNKNOWN.length) + "?" : sg.category} ${sg.score.toFixed(2)}`, true);
     if (i === S.selSug && sg.feedback && sg.feedback.wireframe) drawWire(sg.feedback.wireframe, "rgba(232,197,71,.8)");
   });
   if (S.drag && S.drag.kind === "new") drawRect(S.drag.box, classColour(S.config.classes[S.cls]), true, "", false);
   if (S.pendingBox) drawRect(S.pendingBox, classColour(S.config.classes[S.cls]), true, "…", true);
 }
+// a suggestion over an object already labelled (IoU > 0.5, or mostly inside it) is not shown:
+// accepting it would make a duplicate
+function boxIoU(a, b) {
+  const w = Math.max(0, Math.min(a[2], b[2]) - Math.max(a[0], b[0])), h = Math.max(0, Math.min(a[3], b[3]) - Math.max(a[1], b[1]));
+  const ar = (x) => Math.max(1e-9, (x[2] - x[0]) * (x[3] - x[1])), i = w * h;
+  return { iou: i / (ar(a) + ar(b) - i), inA: i / ar(a) };
+}
+function covered(sg) { return S.doc && S.doc.objects.some((o) => { const q = boxIoU(sg.front, o.front); return q.iou > 0.5 || q.inA > 0.8; }); }
+function visibleSuggestions() { return S.suggestions.map((sg, i) => ({ sg, i })).filter(({ sg }) => !covered(sg)); }
 function wrapText(ctx, text, x, y, w, lh) {
   let line = "";
   for (const word of text.split(" ")) {
@@ -220,7 +249,15 @@ function drawRect(b, colour, selected, label, dashed) {
   if (dashed) fctx.setLineDash([6, 4]);
   fctx.strokeRect(x0, y0, x1 - x0, y1 - y0); fctx.setLineDash([]);
   if (selected && !dashed) { fctx.fillStyle = colour; for (const [x, y] of [[x0, y0], [x1, y0], [x0, y1], [x1, y1]]) fctx.fillRect(x - 4, y - 4, 8, 8); }
-  if (label) { fctx.font = "12px sans-serif"; const w = fctx.measureText(label).width + 6; fctx.fillStyle = "rgba(0,0,0,.6)"; fctx.fillRect(x0, y0 - 16, w, 16); fctx.fillStyle = colour; fctx.fillText(label, x0 + 3, y0 - 4); }
+  if (label) {
+    // each label takes a free place: above the box, else moved down inside it, never over another label
+    fctx.font = "12px sans-serif"; const w = fctx.measureText(label).width + 6, rs = S.labelRects || [];
+    let ly = y0 - 16;
+    const hits = (y) => rs.some((r) => x0 < r[0] + r[2] && r[0] < x0 + w && y < r[1] + 16 && r[1] < y + 16);
+    for (let k = 0; k < 40 && hits(ly); k++) ly += 16;
+    rs.push([x0, ly, w]);
+    fctx.fillStyle = "rgba(0,0,0,.75)"; fctx.fillRect(x0, ly, w, 16); fctx.fillStyle = colour; fctx.fillText(label, x0 + 3, ly + 12);
+  }
   fctx.restore();
 }
 function drawWire(w, colour) {
@@ -239,7 +276,7 @@ function hitFront(x, y) {
   const [u, v] = toImg(x, y);
   const inside = (b) => u >= b[0] && u <= b[2] && v >= b[1] && v <= b[3];
   const area = (b) => (b[2] - b[0]) * (b[3] - b[1]);
-  const sgs = S.suggestions.map((sg, i) => ({ sg, i })).filter(({ sg }) => inside(sg.front)).sort((a, b) => area(a.sg.front) - area(b.sg.front));
+  const sgs = visibleSuggestions().filter(({ sg }) => inside(sg.front)).sort((a, b) => area(a.sg.front) - area(b.sg.front));
   const objs = S.doc.objects.filter((ob) => inside(ob.front)).sort((a, b) => area(a.front) - area(b.front));
   if (objs.length) return { kind: "move", id: objs[0].id };
   if (sgs.length) return { kind: "suggestion", i: sgs[0].i };
@@ -468,11 +505,14 @@ async function confirmLevel() {
     commit(() => { o.levels = o.levels.slice(0, c.level - 1).concat([lev]); o.source = "human"; delete o.score; });
   }
   if (c.level < S.config.levels) await openCross(c.id, c.level + 1);
-  else { await S.chain; renderSide(); }
+  else { await S.chain; if (S.cross && S.cross.id === c.id) { S.cross.finished = true; S.cross.edited = false; } renderSide(); }
 }
 function renderCrossControls() {
-  $("confirm-level").disabled = !valid(S.cross);
-  const c = S.cross;
+  const c = S.cross, fin = !!(c && c.finished && !c.edited);
+  $("confirm-level").disabled = !valid(c) || fin;
+  $("confirm-level").textContent = fin ? "✓ finished" : "confirm level (Enter)";
+  const st = $("finished"); st.hidden = !fin;
+  if (fin) st.textContent = `Object ${c.id} is finished: all ${S.config.levels} levels labelled. Draw the next box, pick a suggestion, or mark the image done (${S.config.keys.reviewed}).`;
   $("box-info").textContent = c ? `top ${c.top ? c.top.slice(0, 4).map((x) => x.toFixed(1)).join(", ") + ", " + (wrapAngle(c.top[4]) * 180 / Math.PI).toFixed(1) + "°" : "-"} · side ${c.side ? c.side.map((x) => x.toFixed(1)).join(", ") : "-"} · ${c.data.n_points} points` : "";
 }
 function renderSide() {
@@ -486,7 +526,7 @@ function renderSide() {
     }
   }
   const fb = o && S.boxes[o.id];
-  $("level-label").textContent = !o ? "(select or draw a box)" : S.cross ? `object ${o.id}, level ${S.cross.level} of ${S.config.levels}` : "";
+  $("level-label").textContent = !o ? "(select or draw a box)" : S.cross ? (S.cross.finished && !S.cross.edited ? `object ${o.id} ✓ finished` : `object ${o.id}, level ${S.cross.level} of ${S.config.levels}`) : "";
   if (o && o.levels.length >= S.config.levels && fb && fb.box_table) $("level-label").textContent += ` · box ${fb.box_table.size.map((x) => (x * 100).toFixed(1)).join(" × ")} cm`;
   drawViews(); renderCrossControls();
 }
@@ -503,16 +543,49 @@ function renderAll() {
     ul.appendChild(li);
   }
   const su = $("suggestions"); su.innerHTML = "";
-  S.suggestions.forEach((sg, i) => {
-    const li = document.createElement("li"); li.textContent = `suggestion: ${sg.category} ${sg.score.toFixed(2)} (press ${S.config.keys.accept_suggestion})`;
+  visibleSuggestions().forEach(({ sg, i }) => {
+    const unk = sg.category.startsWith(UNKNOWN);
+    const li = document.createElement("li"); li.textContent = unk ? `suggestion: a ${sg.category.slice(UNKNOWN.length)} shape ${sg.score.toFixed(2)} (press its class: 1-${Math.min(9, S.config.classes.length)} or ${S.config.keys.class_picker})`
+      : `suggestion: ${sg.category} ${sg.score.toFixed(2)} (press ${S.config.keys.accept_suggestion})`;
     if (i === S.selSug) li.className = "sel";
     li.onclick = () => { S.selSug = i; S.sel = null; renderAll(); }; su.appendChild(li);
   });
   $("undo").disabled = !S.history.length; $("redo").disabled = !S.future.length;
+  renderOutside();
   $("reviewed").checked = !!(S.doc && S.doc.reviewed);
   const so = objById(S.sel);                      // the class list shows the selected box's class
   if (so && S.config.classes.indexOf(so.category) >= 0) { S.cls = S.config.classes.indexOf(so.category); $("class").value = S.cls; }
   renderSide();
+}
+
+// ---------- objects of another catalogue: named, re-classed or deleted one by one, or folder-wide ----------
+function renderOutside() {
+  const box = $("outside-box"), out = S.doc ? S.doc.objects.filter((o) => !S.config.classes.includes(o.category)) : [];
+  const key = JSON.stringify(out.map((o) => [o.id, o.category]));
+  if (key === S.outsideKey) return;              // rebuilt only when its objects change
+  S.outsideKey = key;
+  box.hidden = !out.length; if (!out.length) { box.innerHTML = ""; return; }
+  const opts = (sel) => `<option value="">class…</option>` + S.config.classes.map((c) => `<option${c === sel ? " selected" : ""}>${c}</option>`).join("");
+  const cats = [...new Set(out.map((o) => o.category))];
+  box.innerHTML = `<strong>${out.length} object${out.length > 1 ? "s are" : " is"} not of this catalogue</strong> (labelled under another one): ` +
+    "give each a class or delete it; each fix saves.<ul>" +
+    out.map((o) => `<li data-id="${o.id}">${o.id} <b></b> <select class="fix-class">${opts()}</select> <button class="fix-delete">delete</button></li>`).join("") +
+    `</ul><div>every <select id="fix-from">${cats.map((c) => `<option></option>`).join("")}</select> in the folder becomes <select id="fix-to">${opts()}</select> <button id="fix-all">apply</button></div>`;
+  box.querySelectorAll("li").forEach((li, k) => { li.querySelector("b").textContent = out[k].category; });
+  box.querySelectorAll("#fix-from option").forEach((op, k) => { op.textContent = cats[k]; op.value = cats[k]; });
+  box.querySelectorAll(".fix-class").forEach((sel) => { sel.onchange = () => { const id = +sel.closest("li").dataset.id, c = sel.value; if (!c) return;
+    commit((doc) => { const o = doc.objects.find((x) => x.id === id); o.category = c; o.source = "human"; delete o.score; }); renderOutside(); }; });
+  box.querySelectorAll(".fix-delete").forEach((b) => { b.onclick = () => { const id = +b.closest("li").dataset.id; if (S.sel === id) { S.sel = null; S.cross = null; }
+    commit((doc) => { doc.objects = doc.objects.filter((x) => x.id !== id); }); renderOutside(); }; });
+  $("fix-all").onclick = async () => {
+    const from = $("fix-from").value, to = $("fix-to").value; if (!to) { message("pick the class it becomes"); return; }
+    await S.chain;
+    try {
+      const r = await api("POST", "/api/reclass", { from, to });
+      message(`${r.objects} objects of class ${from} in ${r.images.length} images are now ${to}`, true);
+      await openCapture(S.cid); await refreshList();
+    } catch (e) { message(e.message); }
+  };
 }
 
 // ---------- suggestions, navigation, import / export ----------
@@ -531,9 +604,11 @@ async function suggest() {
   try {
     const r = await api("POST", `/api/captures/${encodeURIComponent(cid)}/suggest`, { min_score: t });
     if (cid === S.cid) {
-      S.suggestions = r.suggestions.filter((sg) => sg.score >= t).sort((a, b) => b.score - a.score);
-      S.selSug = S.suggestions.length ? 0 : null; S.suggestMs = performance.now() - t0;
-      message(`${S.suggestions.length} suggestions scoring ${t.toFixed(2)} or more (${(S.suggestMs / 1000).toFixed(1)} s)`, true);
+      S.suggestions = r.suggestions.filter((sg) => sg.score >= t || sg.category.startsWith(UNKNOWN)).sort((a, b) => b.score - a.score);
+      const vis = visibleSuggestions(), hidden = S.suggestions.length - vis.length;
+      S.selSug = vis.length ? vis[0].i : null; S.suggestMs = performance.now() - t0; window.gg.suggestMs.push(S.suggestMs);
+      message(`${vis.length} suggestions (${(S.suggestMs / 1000).toFixed(1)} s)` + (hidden ? `; ${hidden} over labelled objects hidden` : "") +
+        (vis.some(({ sg }) => sg.category.startsWith(UNKNOWN)) ? ": give a shape suggestion its class with a number key" : ""), true);
     }
   } catch (e) { message(e.message); }
   finally { clearInterval(poll); prog.hidden = true; S.suggesting = false; $("suggest").disabled = false; }
@@ -541,20 +616,32 @@ async function suggest() {
 }
 $("min-score").addEventListener("change", (e) => {
   const t = Math.max(0, Math.min(1, +e.target.value || 0)); e.target.value = t; localStorage.setItem("gg.minScore", String(t));
-  S.suggestions = S.suggestions.filter((sg) => sg.score >= t); if (S.selSug != null && S.selSug >= S.suggestions.length) S.selSug = null;
+  S.suggestions = S.suggestions.filter((sg) => sg.score >= t || sg.category.startsWith(UNKNOWN)); if (S.selSug != null && S.selSug >= S.suggestions.length) S.selSug = null;
   renderAll(); e.target.blur();
 });
-function acceptSuggestion() {
-  if (!S.suggestions.length) return;
-  const i = S.selSug != null ? S.selSug : 0, sg = S.suggestions[i], id = nextId();
-  S.suggestions.splice(i, 1); S.selSug = null;
+// accept the selected (or best) suggestion; with class index ``cls`` it takes that class (a number
+// key or the picker on a selected suggestion), which a shape-class suggestion (unknown:...) needs
+function acceptSuggestion(cls) {
+  const vis = visibleSuggestions(); if (!vis.length) return;
+  const i = S.selSug != null && !covered(S.suggestions[S.selSug] || { front: [0, 0, 0, 0] }) ? S.selSug : vis[0].i, sg = S.suggestions[i];
+  let category = sg.category;
+  if (cls != null) category = S.config.classes[cls];
+  else if (!S.config.classes.includes(category)) {
+    S.selSug = i; renderAll();
+    message(`This suggestion is a ${category.slice(UNKNOWN.length)} shape: press the number of its class (1-${Math.min(9, S.config.classes.length)}) or ${S.config.keys.class_picker} to type it`, true);
+    return;
+  }
+  const id = nextId();
+  S.suggestions.splice(i, 1);
+  S.selSug = null;
   S.sel = id;                                    // selected before the render, so the class list shows its class
-  commit((doc) => doc.objects.push({ id, category: sg.category, source: "model", score: sg.score, front: sg.front, levels: sg.levels }));
+  if (cls != null) { S.cls = cls; $("class").value = cls; }
+  commit((doc) => doc.objects.push({ id, category, source: "model", score: sg.score, front: sg.front, levels: sg.levels }));
   openCross(id);
 }
 function deleteSelected() {
   if (S.sel) { const id = S.sel; S.sel = null; S.cross = null; commit((doc) => { doc.objects = doc.objects.filter((o) => o.id !== id); }); }
-  else if (S.selSug != null) { S.suggestions.splice(S.selSug, 1); S.selSug = null; renderAll(); }
+  else if (S.selSug != null) { S.suggestions.splice(S.selSug, 1); const v = visibleSuggestions(); S.selSug = v.length ? v[0].i : null; renderAll(); }
 }
 function go(step) {
   const i = S.captures.findIndex((c) => c.id === S.cid), j = i + step;
@@ -571,7 +658,8 @@ async function exportAs(format) {
   try {
     const r = await api("POST", "/api/export", { format }), sk = Object.keys(r.skipped);
     message(`exported ${format.toUpperCase()} of the ${r.counts.images} images marked done to ${r.path}` +
-      (sk.length ? `; skipped ${sk.length} that cannot be read: ${sk.map((k) => `${k} (${r.skipped[k]})`).join("; ")}` : ""), !sk.length);
+      (sk.length ? `; skipped ${sk.length} that cannot be read: ${sk.map((k) => `${k} (${r.skipped[k]})`).join("; ")}` : "") +
+      (Object.keys(r.not_taken || {}).length ? `; not done, left out: ${Object.keys(r.not_taken).join(", ")}` : ""), !sk.length);
     window.gg.lastExport = r;
   }
   catch (e) { message(e.message); }
@@ -641,7 +729,7 @@ document.addEventListener("keydown", (e) => {
 
 // test and scripting hooks: coordinates of image pixels on screen, state, timings
 window.gg = {
-  ready: false, viewsMs: [], lastExport: null,
+  ready: false, viewsMs: [], suggestMs: [], lastExport: null,
   state: () => S, doc: () => S.doc,
   idle: async () => {                             // the box being checked, then every save, have finished
     try { await S.pendingViews; } catch (e) { /* reported on the page */ }

@@ -156,10 +156,35 @@ def suggestions(scene, table_from_cam: np.ndarray, model, min_score: float | Non
         if progress:
             progress(f"levels of box {i + 1} of {len(dets)}")
         pts, cols = frustum_points(scene, d.front_box, table_from_cam)
-        out.append({"category": label_category(d, classes), "source": "model", "score": round(float(d.confidence), 4),
+        cat = label_category(d, classes)
+        box = d.box_table
+        if cat not in model.classes:          # a shape class: no class prior shaped the box, its points do
+            box = points_box(pts, box)
+        out.append({"category": cat, "source": "model", "score": round(float(d.confidence), 4),
                     "front": np.round(d.front_box, 2).tolist(),
-                    "levels": levels_for_box(pts, cols, table_from_cam, d.box_table)})
+                    "levels": levels_for_box(pts, cols, table_from_cam, box)})
     return out
+
+
+#: a shape-class suggestion's box takes the frustum's points whose footprint is within this of
+#: the detector's box (metres), at every height above the table
+POINTS_BOX_GROW_M = 0.02
+
+
+def points_box(points: np.ndarray, box: Box3D) -> Box3D:
+    """The box of a shape-class suggestion (table frame, metres): fitted to the frustum's points
+    (n, 3) that stand within ``POINTS_BOX_GROW_M`` of the detector's ``box`` footprint, from the
+    table up (``rcv.passes.unknown.fit_blob_box``). A detector of other classes sizes its boxes
+    by those classes (a mustard bottle's box cut at a jar's height); the points give the object's
+    own extent. ``box`` itself where fewer than ``MIN_POINTS`` points are near it."""
+    from goalgrasp_data.geometry.box3d import points_in_boxes
+    from goalgrasp_data.rcv.passes.unknown import fit_blob_box
+
+    tall = np.array([box.size[0], box.size[1], 10.0])                 # every height
+    keep = points_in_boxes(points, [box.center], [tall], [box.R], margin=POINTS_BOX_GROW_M)[:, 0]
+    if keep.sum() < MIN_POINTS:
+        return box
+    return fit_blob_box(points[keep])
 
 
 #: a blob box (``rcv.passes.unknown``) shown as a shape-class suggestion at any threshold needs a
