@@ -67,16 +67,37 @@ def cache_dir() -> Path:
     return cache_root() / "onnx"
 
 
+def _installed_version(package: str, attr: str = "__version__", module: str = "__init__") -> str:
+    """The version string a package states (``package.attr`` as written in ``package/module.py``),
+    read from its source without importing it (importing torch costs seconds); imports it only
+    where the file does not state it literally."""
+    import importlib
+    import importlib.util
+    import re
+
+    spec = importlib.util.find_spec(package)
+    if spec is not None and spec.submodule_search_locations:
+        f = Path(next(iter(spec.submodule_search_locations))) / f"{module}.py"
+        try:
+            m = re.search(rf"^{attr}\s*=\s*['\"]([^'\"]+)['\"]", f.read_text(), re.M)
+        except OSError:
+            m = None
+        if m:
+            return m.group(1)
+    mod = importlib.import_module(package if module == "__init__" else f"{package}.{module}")
+    return str(getattr(mod, attr))
+
+
 def cache_key(view: str, meta: dict) -> str:
     """The cache key of one view's export: its weights (sha256 of the ``.npz``), architecture,
-    task, class names and image size, and the versions of what builds the graph."""
-    import onnx
-    import torch
-    import ultralytics
-
+    task, class names and image size, and the versions of what builds the graph (torch,
+    ultralytics, onnx: read from their sources, not imported, so a cached graph loads without
+    them)."""
     entry = {"view": view, "weights": meta.get("sha256"), "arch": meta.get("arch"), "task": meta.get("task"),
-             "names": list(meta.get("names", [])), "imgsz": meta.get("imgsz"), "torch": torch.__version__,
-             "ultralytics": ultralytics.__version__, "onnx": onnx.__version__, "opset": OPSET, "code": CODE_VERSION}
+             "names": list(meta.get("names", [])), "imgsz": meta.get("imgsz"),
+             "torch": _installed_version("torch", module="version"),
+             "ultralytics": _installed_version("ultralytics"),
+             "onnx": _installed_version("onnx", "version", module="version"), "opset": OPSET, "code": CODE_VERSION}
     return hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()
 
 
@@ -119,12 +140,11 @@ def export_onnx(net) -> bytes:
 
 def session(graph: bytes, threads: int | None = None):
     """An ONNX Runtime CPU session of ``graph`` with ``threads`` intra-op threads (default:
-    ``torch.get_num_threads()``, so ``OMP_NUM_THREADS`` / ``torch.set_num_threads`` rule both)."""
+    ``default_threads()``)."""
     import onnxruntime as ort
-    import torch
 
     so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads or torch.get_num_threads())
+    so.intra_op_num_threads = int(threads or default_threads())
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
     # no spin-waiting between runs: a spinning pool thread takes the core our own code runs on
@@ -132,6 +152,26 @@ def session(graph: bytes, threads: int | None = None):
     # 0.79-0.89 s on PyTorch; 0.69-0.77 s without spinning, docs/benchmarks.md)
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(graph, so, providers=["CPUExecutionProvider"])
+
+
+def default_threads() -> int:
+    """Intra-op threads of a session: ``torch.get_num_threads()`` where torch is already loaded
+    (so ``torch.set_num_threads`` rules both), else ``OMP_NUM_THREADS``, else the CPUs this
+    process may use (torch is not imported for this)."""
+    import sys
+
+    if "torch" in sys.modules:
+        return int(sys.modules["torch"].get_num_threads())
+    try:
+        n = int(os.environ.get("OMP_NUM_THREADS", "0"))
+    except ValueError:
+        n = 0
+    if n > 0:
+        return n
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):
+        return max(os.cpu_count() or 1, 1)
 
 
 def check_export(net, sess, imgsz: int) -> float:
@@ -227,6 +267,8 @@ def use_onnx(net, view: str, meta: dict) -> bool:
     if backend() == "torch":
         STATUS[view] = f"torch ({BACKEND_ENV}=torch)"
         return False
+    if isinstance(getattr(net, "forward", None), OnnxForward):     # a LightPredictor's network: on ONNX already
+        return True
     try:
         sess = onnx_session(net, view, meta)
     except Exception as e:
@@ -235,3 +277,273 @@ def use_onnx(net, view: str, meta: dict) -> bool:
         return False
     net.forward = OnnxForward(sess)
     return True
+
+
+# ------------------------------------------------------------------------------------------------
+# Prediction without torch: a cached graph, ultralytics' pre- and post-processing in numpy
+# ------------------------------------------------------------------------------------------------
+#: ultralytics' predict defaults RCV uses (``Model.predict``: rect letterbox; NMS IoU 0.7, 300
+#: boxes at most, class-aware with a 7680 px offset per class, 30000 candidates at most)
+NMS_IOU, MAX_DET, MAX_WH, MAX_NMS, STRIDE, PAD_VALUE = 0.7, 300, 7680, 30000, 32, 114
+
+
+class _Array(np.ndarray):
+    """A numpy array that answers ``.cpu()`` and ``.numpy()`` as a CPU tensor does, so RCV reads
+    a ``LightPredictor``'s results as it reads ultralytics' ``Results``."""
+
+    def cpu(self):
+        return self
+
+    def numpy(self):
+        return np.asarray(self)
+
+
+def _arr(a) -> _Array:
+    return np.asarray(a).view(_Array)
+
+
+class _Boxes:
+    """What RCV reads of ultralytics' ``Boxes`` / ``OBB``: ``xyxy`` (detect) or ``xywhr`` (obb),
+    ``conf``, ``cls`` (float32, like theirs)."""
+
+    def __init__(self, data: np.ndarray, rotated: bool):
+        self.data = data
+        if rotated:                                          # rows [x, y, w, h, conf, cls, angle]
+            self.xywhr = _arr(np.concatenate([data[:, :4], data[:, 6:7]], 1))
+        else:                                                # rows [x1, y1, x2, y2, conf, cls]
+            self.xyxy = _arr(data[:, :4])
+        self.conf = _arr(data[:, 4])
+        self.cls = _arr(data[:, 5])
+
+    def __len__(self):
+        return len(self.data)
+
+
+class _Probs:
+    def __init__(self, p: np.ndarray):
+        self.data = _arr(p)
+
+
+class _Result:
+    def __init__(self, names: dict, boxes=None, obb=None, probs=None):
+        self.names, self.boxes, self.obb, self.probs = names, boxes, obb, probs
+
+
+class _Net:
+    """Stands in for the network of an ``ultralytics.YOLO``: ``forward`` is the session's
+    ``OnnxForward``, ``names`` / ``task`` as the manifest gives them."""
+
+    def __init__(self, sess, names: dict, task: str):
+        self.forward = OnnxForward(sess)
+        self.names, self.task = names, task
+
+
+def letterbox(img: np.ndarray, size: int, auto: bool) -> np.ndarray:
+    """ultralytics' ``LetterBox(size, auto=auto, stride=32)`` of one image: resized (bilinear) to
+    fit ``size`` x ``size`` with its aspect kept, padded grey (114) to the square, or with
+    ``auto`` to the next multiple of 32 only."""
+    import cv2
+
+    h0, w0 = img.shape[:2]
+    r = min(size / h0, size / w0)
+    new_unpad = max(round(w0 * r), 1), max(round(h0 * r), 1)
+    dw, dh = size - new_unpad[0], size - new_unpad[1]
+    if auto:
+        dw, dh = np.mod(dw, STRIDE), np.mod(dh, STRIDE)
+    dw, dh = dw / 2, dh / 2
+    top, bottom = round(dh - 0.1), round(dh + 0.1)
+    left, right = round(dw - 0.1), round(dw + 0.1)
+    if (w0, h0) != new_unpad:
+        img = cv2.resize(img, new_unpad, interpolation=cv2.INTER_LINEAR)
+    return cv2.copyMakeBorder(img, top, bottom, left, right, cv2.BORDER_CONSTANT, value=(PAD_VALUE,) * 3)
+
+
+def _scale_boxes(img1_shape, boxes: np.ndarray, img0_shape, xywh: bool) -> np.ndarray:
+    """ultralytics' ``ops.scale_boxes``: boxes (n, 4) float32 from the letterboxed image back to
+    the original's pixels (xyxy clipped to the image; xywh not)."""
+    gain = min(img1_shape[0] / img0_shape[0], img1_shape[1] / img0_shape[1])
+    new_h, new_w = (max(round(x * gain), 1) for x in img0_shape[:2])
+    gain_y, gain_x = new_h / img0_shape[0], new_w / img0_shape[1]
+    pad_x, pad_y = round((img1_shape[1] - new_w) / 2 - 0.1), round((img1_shape[0] - new_h) / 2 - 0.1)
+    b = boxes.copy()
+    b[:, 0] -= np.float32(pad_x)
+    b[:, 1] -= np.float32(pad_y)
+    if not xywh:
+        b[:, 2] -= np.float32(pad_x)
+        b[:, 3] -= np.float32(pad_y)
+    b[:, 0] /= np.float32(gain_x)
+    b[:, 1] /= np.float32(gain_y)
+    b[:, 2] /= np.float32(gain_x)
+    b[:, 3] /= np.float32(gain_y)
+    if not xywh:
+        h, w = img0_shape[:2]
+        b[:, [0, 2]] = b[:, [0, 2]].clip(0, w)
+        b[:, [1, 3]] = b[:, [1, 3]].clip(0, h)
+    return b
+
+
+def _order(scores: np.ndarray) -> np.ndarray:
+    return np.argsort(-scores, kind="stable")
+
+
+def nms_xyxy(boxes: np.ndarray, scores: np.ndarray, iou_thr: float) -> np.ndarray:
+    """Greedy NMS (torchvision's ``nms``): indices kept, by descending score; boxes (n, 4) xyxy."""
+    x1, y1, x2, y2 = boxes.T
+    areas = (x2 - x1) * (y2 - y1)
+    order = _order(scores)
+    keep = []
+    while order.size:
+        i = order[0]
+        keep.append(i)
+        rest = order[1:]
+        w = np.clip(np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest]), 0, None)
+        h = np.clip(np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest]), 0, None)
+        inter = w * h
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iou = inter / (areas[i] + areas[rest] - inter)
+        order = rest[~(iou > iou_thr)]                      # torchvision drops only IoU > thr (NaN kept)
+    return np.asarray(keep, np.int64)
+
+
+def _covariance(b: np.ndarray):
+    a, bb, c = b[:, 2] ** 2 / np.float32(12), b[:, 3] ** 2 / np.float32(12), b[:, 4]
+    cos, sin = np.cos(c), np.sin(c)
+    cos2, sin2 = cos ** 2, sin ** 2
+    return a * cos2 + bb * sin2, a * sin2 + bb * cos2, (a - bb) * cos * sin
+
+
+def batch_probiou(b1: np.ndarray, b2: np.ndarray, eps: float = 1e-7) -> np.ndarray:
+    """ultralytics' ``metrics.batch_probiou`` (n, m) of rotated boxes (n, 5), (m, 5) xywhr."""
+    eps = np.float32(eps)
+    x1, y1 = b1[:, 0:1], b1[:, 1:2]
+    x2, y2 = b2[None, :, 0], b2[None, :, 1]
+    a1, bb1, c1 = (v[:, None] for v in _covariance(b1))
+    a2, bb2, c2 = (v[None] for v in _covariance(b2))
+    den = (a1 + a2) * (bb1 + bb2) - (c1 + c2) ** 2 + eps
+    t1 = (((a1 + a2) * (y1 - y2) ** 2 + (bb1 + bb2) * (x1 - x2) ** 2) / den) * np.float32(0.25)
+    t2 = (((c1 + c2) * (x2 - x1) * (y1 - y2)) / den) * np.float32(0.5)
+    t3 = np.log(((a1 + a2) * (bb1 + bb2) - (c1 + c2) ** 2)
+                / (4 * np.sqrt(np.clip(a1 * bb1 - c1 ** 2, 0, None) * np.clip(a2 * bb2 - c2 ** 2, 0, None)) + eps)
+                + eps) * np.float32(0.5)
+    bd = np.clip(t1 + t2 + t3, eps, np.float32(100.0))
+    hd = np.sqrt(np.float32(1.0) - np.exp(-bd) + eps)
+    return np.float32(1) - hd
+
+
+def nms_rotated(boxes: np.ndarray, scores: np.ndarray, iou_thr: float) -> np.ndarray:
+    """ultralytics' fast NMS of rotated boxes (``TorchNMS.fast_nms`` with ``batch_probiou``):
+    a box is dropped when any higher-scoring box overlaps it past ``iou_thr``."""
+    if not len(boxes):
+        return np.zeros(0, np.int64)
+    order = _order(scores)
+    ious = np.triu(batch_probiou(boxes[order], boxes[order]), k=1)
+    return order[~(ious > iou_thr).any(0)]
+
+
+def non_max_suppression(pred: np.ndarray, conf: float, rotated: bool, nc: int) -> list[np.ndarray]:
+    """ultralytics' ``nms.non_max_suppression`` (best class per box, class-aware) of a batch of
+    raw outputs (b, 4 + nc [+ angle], anchors) float32: per image (k, 6) [x1, y1, x2, y2, conf,
+    cls], or with ``rotated`` (k, 7) [x, y, w, h, conf, cls, angle]."""
+    extra = pred.shape[1] - nc - 4
+    out = []
+    for x in pred.transpose(0, 2, 1):
+        x = x[x[:, 4:4 + nc].max(1) > conf]
+        if not rotated:
+            xy, wh = x[:, :2], x[:, 2:4] / np.float32(2)
+            x = np.concatenate([xy - wh, xy + wh, x[:, 4:]], 1)
+        if not len(x):
+            out.append(np.zeros((0, 6 + extra), np.float32))
+            continue
+        cls = x[:, 4:4 + nc]
+        j = cls.argmax(1)
+        c = cls[np.arange(len(x)), j]
+        x = np.concatenate([x[:, :4], c[:, None], j[:, None].astype(np.float32), x[:, 4 + nc:]], 1)[c > conf]
+        if len(x) > MAX_NMS:
+            x = x[_order(x[:, 4])[:MAX_NMS]]
+        off = x[:, 5:6] * np.float32(MAX_WH)
+        if rotated:
+            i = nms_rotated(np.concatenate([x[:, :2] + off, x[:, 2:4], x[:, -1:]], 1), x[:, 4], NMS_IOU)
+        else:
+            i = nms_xyxy(x[:, :4] + off, x[:, 4], NMS_IOU)
+        out.append(x[i[:MAX_DET]])
+    return out
+
+
+class LightPredictor:
+    """One RCV view's network on ONNX Runtime with ultralytics' prediction around it
+    (letterbox, NMS, scaling back; for the classifier its crop transform) done in numpy and
+    OpenCV, so inference imports neither torch, torchvision, ultralytics nor onnx.
+    ``predict`` takes and returns what ``ultralytics.YOLO.predict`` does for what RCV reads of
+    it: BGR uint8 images in, per image a result with ``boxes`` (detect: ``xyxy``, ``cls``,
+    ``conf``), ``obb`` (``xywhr``, ...) or ``probs.data`` (classify), pixels of the image given.
+    Built by ``light_predictor`` from a cached, checked graph only."""
+
+    def __init__(self, sess, view: str, meta: dict):
+        self.sess, self.view = sess, view
+        self.task = meta["task"]
+        self.names = dict(enumerate(meta["names"]))
+        self.model = _Net(sess, self.names, self.task)
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        return self.sess.run(None, {"images": np.ascontiguousarray(x, np.float32)})[0]
+
+    def predict(self, images_bgr, imgsz: int, conf: float = 0.25, verbose: bool = False, device: str = "cpu"):
+        images = [np.asarray(im) for im in images_bgr]
+        if not images:
+            return []
+        size = max(-(-int(imgsz) // STRIDE) * STRIDE, STRIDE)
+        if self.task == "classify":
+            return self._classify(images, int(imgsz))
+        auto = len({im.shape for im in images}) == 1
+        lb = np.stack([letterbox(im, size, auto) for im in images])
+        x = lb[..., ::-1].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255)
+        rotated = self.task == "obb"
+        preds = non_max_suppression(self._run(x), conf, rotated, len(self.names))
+        out = []
+        for p, im in zip(preds, images, strict=True):
+            p = p.copy()
+            p[:, :4] = _scale_boxes(x.shape[2:], p[:, :4], im.shape, xywh=rotated)
+            b = _Boxes(p, rotated)
+            out.append(_Result(self.names, obb=b) if rotated else _Result(self.names, boxes=b))
+        return out
+
+    def _classify(self, images: list[np.ndarray], size: int):
+        """torchvision's ``Resize(size)`` (shorter side, bilinear, on PIL), ``CenterCrop(size)``,
+        ``ToTensor`` of the RGB crops, as ultralytics' ``classify_transforms`` (mean 0, std 1)."""
+        batch = []
+        for im in images:
+            rgb = np.ascontiguousarray(im[..., ::-1])
+            h, w = rgb.shape[:2]
+            if (h, w) != (size, size):
+                from PIL import Image
+
+                short, long_ = (w, h) if w <= h else (h, w)
+                nl = int(size * long_ / short)
+                nw, nh = (size, nl) if w <= h else (nl, size)
+                rgb = np.asarray(Image.fromarray(rgb).resize((nw, nh), Image.BILINEAR))
+                top, left = int(round((nh - size) / 2.0)), int(round((nw - size) / 2.0))
+                rgb = rgb[top:top + size, left:left + size]
+            batch.append(rgb.transpose(2, 0, 1))
+        x = np.stack(batch).astype(np.float32) / np.float32(255)
+        probs = self._run(x)
+        return [_Result(self.names, probs=_Probs(p)) for p in probs]
+
+
+def light_predictor(view: str, meta: dict) -> LightPredictor | None:
+    """A ``LightPredictor`` of one view from its cached, checked export (``onnx_session``'s
+    entry for these weights and versions), or None where there is none yet or it does not check
+    out (the caller then loads the network with torch, which exports and caches it) or where
+    ``GG_DATA_RCV_BACKEND`` asks for torch."""
+    if backend() == "torch":
+        return None
+    key = cache_key(view, meta)
+    path = _entry(cache_dir(), view, key)
+    if not path.is_file():
+        return None
+    try:
+        sess = session(_read_entry(path, key))
+    except Exception as e:                          # truncated, not a zip, wrong content: never trusted
+        log.warning("ONNX cache entry %s is unusable (%s: %s); exporting again", path, type(e).__name__, e)
+        return None
+    STATUS[view] = "onnx (cache)"
+    return LightPredictor(sess, view, meta)

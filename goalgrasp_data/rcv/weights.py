@@ -208,7 +208,21 @@ def load_yolo(model_dir: Path, view: str, meta: dict):
     """An ``ultralytics.YOLO`` for one view of a model folder in ``WEIGHTS_FORMAT``: the network
     rebuilt from ``meta["arch"]`` (``arch_dict``), its tensors loaded strictly from ``meta["file"]``
     (``read_arrays``), class names and training image size from ``meta``, set up as a ``.pt``
-    load would leave it (float32, eval mode), with Conv+BN fused and the weights channels-last."""
+    load would leave it (float32, eval mode), with Conv+BN fused and the weights channels-last.
+
+    Where the view's ONNX export is cached already (``rcv.runtime``, default backend) this returns
+    a ``runtime.LightPredictor`` instead: the same forward and ultralytics' pre- and
+    post-processing in numpy, without importing torch, torchvision, ultralytics or onnx (the
+    detections are the same, ``tests/test_rcv_runtime.py``). Either way the weights file is
+    checked against ``meta["sha256"]`` first (a file swapped since the folder was opened is
+    refused), and the cache entry is keyed by that hash."""
+    from goalgrasp_data.rcv.runtime import light_predictor
+
+    path = Path(model_dir) / meta["file"]
+    arrays = read_arrays(path, meta.get("sha256"))
+    light = light_predictor(view, meta)
+    if light is not None:
+        return light
     import torch
 
     from goalgrasp_data.rcv.yolo_env import setup_ultralytics
@@ -216,8 +230,6 @@ def load_yolo(model_dir: Path, view: str, meta: dict):
     setup_ultralytics()
     from ultralytics import YOLO
 
-    path = Path(model_dir) / meta["file"]
-    arrays = read_arrays(path, meta.get("sha256"))
     names = list(meta["names"])
     from ultralytics.utils import LOGGER
 

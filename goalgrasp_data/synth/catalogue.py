@@ -20,8 +20,18 @@ import numpy as np
 from goalgrasp_data.errors import ConfigError
 from goalgrasp_data.resources import data_dir
 from goalgrasp_data.scene.model import ShapeClass
-from goalgrasp_data.synth.meshes import MESH_BUILDERS
 
+#: the procedural meshes a category may name (``synth.meshes.MESH_BUILDERS``' keys) with the size
+#: parameters each builder reads, in the order it reads them: listed here so reading a catalogue
+#: does not import trimesh (tests/test_import_light.py checks them against the builders)
+MESH_PARAMS = {
+    "box": ("x", "y", "z"), "cylinder": ("diameter", "height"), "ellipsoid": ("x", "y", "z"),
+    "bowl": ("diameter", "height", "wall"), "mug": ("diameter", "height", "wall", "handle"),
+    "jar": ("diameter", "height", "lid"), "tube": ("length", "diameter", "bend_deg", "taper"),
+    "ring": ("inner_diameter", "outer_diameter", "width"),
+    "screw": ("diameter", "length", "head_diameter", "head_length"), "pen": ("diameter", "length"),
+}
+MESH_KINDS = tuple(sorted(MESH_PARAMS))
 DEFAULT_CATALOGUE = data_dir("pipelines") / "categories.yaml"
 _KEYS = {"shape_class", "mesh", "size", "rest", "colours", "grasp", "mass", "box_size_m"}
 #: density (kg/m^3) of a category whose catalogue entry gives no mass: a light household object
@@ -195,8 +205,8 @@ def _parse_category(name: str, d, where: str) -> Category:
         have, lack = ("mesh", "size") if "mesh" in d else ("size", "mesh")
         raise ConfigError(f"{at}: gives {have} but no {lack}; a synthetic stand-in needs both (or leave both out)")
     mesh = d.get("mesh")
-    if mesh is not None and (not isinstance(mesh, str) or mesh not in MESH_BUILDERS):
-        raise ConfigError(f"{at}.mesh {mesh!r} is not one of {sorted(MESH_BUILDERS)}")
+    if mesh is not None and (not isinstance(mesh, str) or mesh not in MESH_KINDS):
+        raise ConfigError(f"{at}.mesh {mesh!r} is not one of {sorted(MESH_KINDS)}")
     size = {}
     if mesh is not None and not isinstance(d["size"], dict):
         raise ConfigError(f"{at}.size must map each of the mesh's parameters to [low, high], got {d['size']!r}")
@@ -247,14 +257,12 @@ def load_catalogue(path: str | Path | None = None) -> Catalogue:
             raise ConfigError(f"{path}: category name {n!r} must be a word of at most 32 letters, digits, "
                               "'_', '-' or '.'")
     cats = {n: _parse_category(n, d, str(path)) for n, d in data["categories"].items()}
-    # a mesh builder must accept the sizes given: build each once at its mid-range to check
-    from goalgrasp_data.synth.meshes import build_mesh
+    # a mesh builder must find the sizes it reads (MESH_PARAMS; checked without building meshes,
+    # so reading a catalogue does not import trimesh)
     for c in cats.values():
         if c.mesh is None:
             continue
-        mid = {k: 0.5 * (lo + hi) for k, (lo, hi) in c.size.items()}
-        try:
-            build_mesh(c.mesh, mid)
-        except KeyError as e:
-            raise ConfigError(f"{path}: categories.{c.name}.size lacks {e} needed by mesh {c.mesh!r}") from None
+        lack = [k for k in MESH_PARAMS[c.mesh] if k not in c.size]
+        if lack:
+            raise ConfigError(f"{path}: categories.{c.name}.size lacks {lack[0]!r} needed by mesh {c.mesh!r}")
     return Catalogue(cats, path)
