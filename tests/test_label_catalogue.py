@@ -108,3 +108,77 @@ def test_an_image_of_another_catalogue_names_its_objects_and_saves_one_fix(tmp_p
     cats = [o["category"] for o in json.loads((caps / "arc_parallel_1" / "labels.json").read_text())["objects"]]
     assert cats == ["jar", "tuna_can", "screw", "tuna_can"]
     assert c.post("/api/reclass", json={"from": "jar", "to": "pen"}).status_code == 422   # not a class here
+
+
+def _rot(axis, deg):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.deg2rad(deg) * np.asarray(axis, float)).as_matrix()
+
+
+def test_the_top_view_turns_to_match_the_photo_of_a_near_top_down_camera():
+    """A camera looking straight down, tilted 8° to its side: the top view's "far" (the tilt)
+    is the photo's left or right, so the view turns a quarter; a camera looking across the table
+    needs no turn."""
+    from goalgrasp_data.geometry.transforms import invert_rigid
+    from goalgrasp_data.label.views import photo_turn
+    from goalgrasp_data.rcv.crossview import views_for_points
+
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    down = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])       # camera x = table x, z = table -z
+    turns = {}
+    for name, R in {"across": _rot([1, 0, 0], -120), "down_tilted_side": _rot([0, 1, 0], 8) @ down,
+                    "down_tilted_forward": _rot([1, 0, 0], 8) @ down}.items():
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = [0.0, 0.0, 0.6] if name != "across" else [0.0, -0.5, 0.4]     # metres above the table
+        v = views_for_points(np.zeros((1, 3)), T, 0.002, 256, np.array([0.0, 0.0, 0.05]))["top"]
+        turns[name] = photo_turn(v, K, invert_rigid(T))
+    assert turns["across"] == 0
+    assert turns["down_tilted_side"] in (1, 3)
+    assert turns["down_tilted_forward"] in (0, 2)
+
+
+def test_cross_views_drop_flying_pixels_and_dim_the_other_objects(tmp_path):
+    """On a real capture with four objects: the views of one object dim the points of the other
+    labelled objects (their 3D boxes sent as ``others``); the depth streaks between an edge and the
+    background (flying pixels) are not in the views shown."""
+    import base64
+
+    import cv2
+
+    from goalgrasp_data.label.views import flying_points
+    from goalgrasp_data.scene.capture_io import read_capture
+
+    caps = copy_real(tmp_path, ["arc_parallel_0"])
+    c = client_of(create_app(caps))
+    r = c.get("/api/captures/arc_parallel_0/labels").json()
+    o = r["doc"]["objects"][3]                            # the jar, whose frustum holds a pen
+    others = [b["box_table"] for k, b in r["boxes"].items() if b and int(k) != o["id"]]
+
+    def views(oth):
+        j = c.post("/api/captures/arc_parallel_0/views", json={"front": o["front"], "levels": [], "others": oth}).json()
+        return {k: cv2.imdecode(np.frombuffer(base64.b64decode(j["images"][k].split(",")[1]), np.uint8), 1).astype(int)
+                for k in ("top", "side")}
+
+    plain, dimmed = views([]), views(others)
+    for k in ("top", "side"):
+        lit = plain[k].sum(2) > 0
+        darker = (dimmed[k].sum(2) < 0.5 * plain[k].sum(2)) & lit
+        assert darker.sum() > 50, k                        # some points belong to the neighbours
+        assert darker.sum() < 0.9 * lit.sum(), k           # the object's own points keep their colour
+    bad = c.post("/api/captures/arc_parallel_0/views", json={"front": o["front"], "levels": [],
+                                                             "others": [{"center": [0, 0]}]})
+    assert bad.status_code == 422 and "others/0" in bad.json()["detail"]
+    rng = np.random.default_rng(1)
+    plane = np.c_[rng.uniform(0, 0.1, (20000, 2)), np.zeros(20000)]                # a surface, 0.7 mm apart
+    ray = np.linspace([0.05, 0.05, 0.0], [0.05, 0.2, 0.25], 60)                     # a streak, 5 mm apart
+    fly = flying_points(np.r_[plane, ray])
+    assert fly[-55:].all() and fly[:-60].mean() < 0.01                              # (its foot is on the surface)
+    scene = read_capture(REAL / "poseannotator_mallet")                             # streaks off its edges
+    from goalgrasp_data.rcv.labels import frustum_points
+    from goalgrasp_data.scene.points import table_from_cam_of
+
+    o = json.loads((REAL / "poseannotator_mallet" / "labels.json").read_text())["objects"][1]
+    pts, _ = frustum_points(scene, np.array(o["front"]), table_from_cam_of(scene))
+    assert 0.01 < flying_points(pts).mean() < 0.06

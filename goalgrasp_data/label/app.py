@@ -55,7 +55,7 @@ DEFAULT_KEYS = {
     "draw": "b", "next": "n", "previous": "p", "next_unlabelled": "u", "save": "ctrl+s",
     "undo": "ctrl+z", "redo": "ctrl+y", "delete": "Delete", "accept_suggestion": "a",
     "suggest": "m", "reviewed": "r", "rotate_left": "[", "rotate_right": "]", "reset_zoom": "0",
-    "next_object": "Tab", "cancel": "Escape", "class_picker": "c",
+    "next_object": "Tab", "cancel": "Escape", "class_picker": "c", "turn_top": "t",
 }
 #: hosts every server accepts (loopback); the ``--host`` it binds and ``--allow-host`` add to them
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
@@ -425,6 +425,8 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
 
     @app.post("/api/captures/{cid}/views")
     def views(cid: str, body: dict = Body(...)):
+        import numpy as np
+
         t0 = time.perf_counter()
         scene, T = scene_of(cid)
         front, levels = body.get("front"), body.get("levels", [])
@@ -436,7 +438,23 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         problems = check_doc(probe, classes, scene.camera.width, scene.camera.height)
         if problems:
             raise HTTPException(422, "; ".join(p.replace("objects/0/", "") for p in problems[:5]))
-        out = next_level(scene, T, front, levels)
+        others = body.get("others", [])
+        if not isinstance(others, list) or len(others) > max_objects:
+            raise HTTPException(422, f"others must be a list of at most {max_objects} boxes")
+        from goalgrasp_data.geometry import Box3D
+
+        boxes = []
+        for i, b in enumerate(others):                 # the other objects' 3D boxes: their points are dimmed
+            try:
+                ok = (isinstance(b, dict) and np.shape(b["center"]) == (3,) and np.shape(b["size"]) == (3,)
+                      and np.shape(b["R"]) == (3, 3))
+                bad = check_box3d(b, f"others/{i}") if ok else [f"others/{i}: must be {{center: [3], size: [3], R: [3x3]}}"]
+            except (KeyError, TypeError, ValueError):
+                bad = [f"others/{i}: must be {{center: [3], size: [3], R: [3x3]}} numbers"]
+            if bad:
+                raise HTTPException(422, "; ".join(bad[:3]))
+            boxes.append(Box3D.from_dict(b))
+        out = next_level(scene, T, front, levels, boxes)
         out["server_ms"] = round(1000 * (time.perf_counter() - t0), 2)
         return out
 

@@ -21,7 +21,8 @@ from goalgrasp_data.geometry.box3d import EDGES, Box3D, box_corners
 from goalgrasp_data.geometry.pointcloud import project_points
 from goalgrasp_data.geometry.transforms import invert_rigid, transform_points
 from goalgrasp_data.rcv.crossview import box_to_view_aabb, box_to_view_obb
-from goalgrasp_data.rcv.labels import LEVELS, frustum_points, level_views, levels_for_box, lift_level, view_record
+from goalgrasp_data.rcv.labels import (LEVELS, frustum_points, level_views, levels_for_box, lift_level,
+                                       render_from_record, view_record)
 
 MIN_POINTS = 10
 
@@ -53,12 +54,93 @@ def box_json(box: Box3D) -> dict:
     return {k: np.round(np.asarray(v, float), 6).tolist() for k, v in d.items()}
 
 
-def next_level(scene, table_from_cam: np.ndarray, front, levels: list[dict]) -> dict:
+#: flying pixels: a point with fewer than ``FLYING_MIN`` points (itself included) in the 3 x 3 x 3
+#: cells of ``FLYING_CELL_M`` around its own is one of the sparse streaks a real sensor leaves
+#: along the rays between an object's edge and what is behind it (a surface seen at 0.5-1 m holds
+#: tens to hundreds there; measured on tests/data/real, this drops 1.5-4 % of a frustum's points,
+#: 98-99 % the same ones as a 5 mm ball with at least 10 points)
+FLYING_CELL_M = 0.0035
+FLYING_MIN = 16
+#: points of other objects, or outside the current box, keep this share of their colour
+DIM = 0.3
+
+
+def flying_points(points: np.ndarray) -> np.ndarray:
+    """(n,) bool: the flying pixels among points (n, 3) metres (``FLYING_MIN`` in the 27 cells of
+    ``FLYING_CELL_M`` around each point's cell). Vectorised: the occupied cells sorted once, each
+    neighbour offset looked up with ``searchsorted``. For the cross views shown to the user only:
+    training and the saved view records use every point."""
+    P = np.asarray(points, float).reshape(-1, 3)
+    if len(P) == 0:
+        return np.zeros(0, bool)
+    q = np.floor(P / FLYING_CELL_M).astype(np.int64)
+    q -= q.min(0) - 1
+    n = int(q.max()) + 2
+    key = (q[:, 0] * n + q[:, 1]) * n + q[:, 2]
+    cells, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    near = np.zeros(len(cells), np.int64)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                k = cells + (dx * n + dy) * n + dz
+                j = np.minimum(np.searchsorted(cells, k), len(cells) - 1)
+                near += np.where(cells[j] == k, cnt[j], 0)
+    return near[inv.ravel()] < FLYING_MIN
+
+
+def display_points(scene, front, table_from_cam: np.ndarray, others=(), current: Box3D | None = None):
+    """The frustum points the user sees (``rcv.labels.frustum_points`` less the flying pixels,
+    ``flying_points``): (n, 3) table frame, metres, and colours (n, 3) uint8, those of other
+    objects (inside a box of ``others``, outside ``current``) or outside ``current`` (the box of
+    the level before) dimmed to ``DIM``."""
+    from goalgrasp_data.geometry.box3d import points_in_boxes
+
+    pts, cols = frustum_points(scene, np.asarray(front, float), table_from_cam)
+    keep = ~flying_points(pts)
+    pts, cols = pts[keep], cols[keep].astype(np.float32)
+    dim = np.zeros(len(pts), bool)
+    if others:
+        C, S, R = (np.stack(x) for x in zip(*[(b.center, b.size, b.R) for b in others], strict=True))
+        dim |= points_in_boxes(pts, C, S, R, margin=0.003).any(axis=1)
+    if current is not None:
+        inside = points_in_boxes(pts, [current.center], [current.size], [current.R], margin=0.003)[:, 0]
+        dim = (dim & ~inside) | ~inside
+    cols[dim] *= DIM
+    return pts, cols.astype(np.uint8)
+
+
+def photo_turn(top_view, K: np.ndarray, cam_from_table: np.ndarray) -> int:
+    """Quarter turns (0-3, clockwise on screen) that bring the top view's "up" nearest to "up" in
+    the photo: 0 for a camera looking across the table (far is up in both); a camera looking
+    nearly straight down sees the table turned, by up to 180°."""
+    c = np.asarray(top_view.center_table, float)
+    step = 0.01
+    pts = np.stack([c, c + [step, 0, 0], c + [0, step, 0]])
+    uv, z = project_points(transform_points(cam_from_table, pts), K)
+    if np.any(z <= 0):
+        return 0
+    J = np.stack([uv[1] - uv[0], uv[2] - uv[0]], axis=1) / step        # image px per table metre (x, y)
+    try:
+        t = np.linalg.solve(J, [0.0, -1.0])                          # table direction of photo-up
+    except np.linalg.LinAlgError:
+        return 0
+    t = np.r_[t / max(np.linalg.norm(t), 1e-12), 0.0]
+    w, _ = top_view.table_to_px(np.stack([c, c + 0.01 * t]))
+    d = w[1] - w[0]
+    phi = np.arctan2(d[1], d[0])                                     # where photo-up points in the view
+    turn = (-np.pi / 2 - phi) % (2 * np.pi)                          # the screen turn that puts it up
+    return int(np.round(turn / (np.pi / 2))) % 4
+
+
+def next_level(scene, table_from_cam: np.ndarray, front, levels: list[dict], others=()) -> dict:
     """What the tool shows after a front box (``[u0, v0, u1, v1]`` px) and ``levels`` (records
     already labelled, in order): the lifted box of the last level (table frame, metres) with its
     wireframe in the image, and, while fewer than ``LEVELS`` are labelled, the next level's view
     record, its top and side images (PNG data URLs) with the pixel extent of their points
-    (``[u0, v0, u1, v1]``, for zooming), and the previous box projected into them as a starting point (top: ``[cu, cv, w, h, angle]``, side: ``[u0, v0, u1, v1]``)."""
+    (``[u0, v0, u1, v1]``, for zooming), and the previous box projected into them as a starting point (top: ``[cu, cv, w, h, angle]``, side: ``[u0, v0, u1, v1]``).
+    The images shown leave out flying pixels and dim the points of ``others`` (the 3D boxes of
+    the other labelled objects) and those outside the previous level's box (``display_points``);
+    ``turn.top`` is the quarter turns that match the top view to the photo (``photo_turn``)."""
     front = np.asarray(front, float)
     pts, cols = frustum_points(scene, front, table_from_cam)
     if len(pts) < MIN_POINTS:
@@ -76,7 +158,10 @@ def next_level(scene, table_from_cam: np.ndarray, front, levels: list[dict]) -> 
         raise LabelInputError(f"no points left inside the level {len(levels)} box: redraw that level's boxes")
     out["n_points"] = int(len(kept))
     out["view"] = view_record(views, prev)
-    out["images"] = {k: png_data_url(v.image) for k, v in views.items()}
+    dp, dc = display_points(scene, front, table_from_cam, others, prev)
+    shown = render_from_record(dp, dc, table_from_cam, out["view"])        # the same canvases, cleaner
+    out["images"] = {k: png_data_url(v.image) for k, v in shown.items()}
+    out["turn"] = {"top": photo_turn(views["top"].view, scene.camera.K, cam_from_table)}
     out["extent"] = {k: _extent(v.index >= 0) for k, v in views.items()}
     out["cues"] = view_cues(views["side"].view)
     if prev is not None:
