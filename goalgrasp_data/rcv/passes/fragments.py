@@ -2,7 +2,10 @@
 ``source`` "blob") only where those points are an object standing on the table: not a piece of
 a wall or a rim (a tote's, a shelf bin's), which the network never called an object.
 
-A box of the network (``source`` "front") is left alone: its image evidence is its own.
+A box of the network (``source`` "front") keeps its box unless the surface its points lie on
+(``unknown.standing_segments``: the points above the table cut at depth jumps) is larger than
+any object (a wall, a tote's side) or floats over space the camera sees: its image evidence is
+its own, but those surfaces are no object on the table.
 """
 
 from __future__ import annotations
@@ -73,8 +76,41 @@ def fragment_reason(points_table: np.ndarray) -> str | None:
     return None
 
 
+#: a box whose points lie at least this share on one surface (``unknown.standing_segments``) is
+#: on that surface
+ON_SURFACE_SHARE = 0.5
+#: which surfaces no box is on, whatever its source: one larger than any object (a wall, a tote's
+#: side); and which no box lifted from points alone is on
+NO_BOX_ON = ("large", "not standing")
+NO_POINT_BOX_ON = ("large", "thin", "small", "not standing", "beyond", "wall")
+WHY_TEXT = {"large": "a surface larger than any object (a wall, a tote's or a bin's side, furniture)",
+            "thin": "a surface thinner than any object (a rim, a wall's edge)",
+            "small": "a surface too small to be an object",
+            "not standing": "a surface that does not reach down to the table (the camera sees the space under it)",
+            "beyond": "a surface beyond the table's extent",
+            "wall": "a piece of a wall",
+            None: "no surface standing on the table"}
+
+
+def surface_reason(d, ctx) -> str | None:
+    """Why a boxed detection ``d`` is on no object by the surface its points lie on
+    (``unknown.standing_segments``), or None: any box on a surface of ``NO_BOX_ON``; a box
+    lifted from points alone (``source`` "points" or "blob") on one of ``NO_POINT_BOX_ON`` or
+    with less than ``ON_SURFACE_SHARE`` of its points on any one surface standing on the table."""
+    from goalgrasp_data.rcv.passes.unknown import standing_segments
+
+    seg = standing_segments(ctx)
+    k, share = seg.share_of(d.points_table, ctx.scene, ctx.table_from_cam)
+    why = seg.why[k] if k >= 0 and share >= ON_SURFACE_SHARE else "none"
+    if why in NO_BOX_ON or (d.source in ("points", "blob") and (why in NO_POINT_BOX_ON or why == "none")):
+        what = WHY_TEXT.get(why if why != "none" else None)
+        return f"on {what}: {share:.0%} of its points lie on it"
+    return None
+
+
 def no_fragments(dets: list, ctx) -> list:
-    """Drop the box of each detection lifted from points alone (``source`` "points" or "blob")
+    """Drop the box of each detection on a surface that is no object (``surface_reason``), and of
+    each detection lifted from points alone (``source`` "points" or "blob")
     whose points are no object on the table (``fragment_reason``), or a ripple of the table's
     own depth noise (their median height at most ``NOISE_K`` x ``table_noise_m`` near the box);
     it stays in the list with the reason as its ``stop``. Table frame, metres."""
@@ -86,6 +122,12 @@ def no_fragments(dets: list, ctx) -> list:
     sigma = dict(zip(live, noise, strict=True))
     out, dropped = [], 0
     for i, d in enumerate(dets):
+        if d.box_table is not None and d.points_table is not None and len(d.points_table):
+            why = surface_reason(d, ctx)
+            if why:
+                out.append(replace(d, box_table=None, points_table=None, stop=why))
+                dropped += 1
+                continue
         if i in sigma:
             why = fragment_reason(d.points_table)
             med = float(np.median(d.points_table[:, 2]))
