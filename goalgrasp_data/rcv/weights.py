@@ -196,12 +196,30 @@ def read_arrays(path: Path, sha256: str | None = None) -> dict[str, np.ndarray]:
     return arrays
 
 
+#: (resolved path, sha256) of the weights files ``verify_weights`` read whole in this process
+_VERIFIED: set[tuple[str, str]] = set()
+
+
 def verify_weights(model_dir: Path, manifest: dict, views: list[str]) -> None:
     """Read every listed view's weights file (``read_arrays``: hash, zip of numeric ``.npy`` only)
     without building a network, so a bad file is refused when the folder is opened."""
     for v in views:
         meta = manifest["weights"][v]
-        read_arrays(Path(model_dir) / meta["file"], meta.get("sha256"))
+        path = Path(model_dir) / meta["file"]
+        read_arrays(path, meta.get("sha256"))
+        if meta.get("sha256"):
+            _VERIFIED.add((str(path.resolve()), meta["sha256"]))
+
+
+def _verified_before(path: Path, sha256: str | None) -> bool:
+    """Whether ``path`` was read whole by ``verify_weights`` in this process under ``sha256`` and
+    still hashes to it (a file swapped since is not: ``read_arrays`` then refuses it)."""
+    if not sha256 or (str(path.resolve()), sha256) not in _VERIFIED:
+        return False
+    try:
+        return _sha256(path) == sha256
+    except OSError:
+        return False
 
 
 def load_yolo(model_dir: Path, view: str, meta: dict):
@@ -219,10 +237,12 @@ def load_yolo(model_dir: Path, view: str, meta: dict):
     from goalgrasp_data.rcv.runtime import light_predictor
 
     path = Path(model_dir) / meta["file"]
-    arrays = read_arrays(path, meta.get("sha256"))
+    if not _verified_before(path, meta.get("sha256")):
+        read_arrays(path, meta.get("sha256"))
     light = light_predictor(view, meta)
     if light is not None:
         return light
+    arrays = read_arrays(path, meta.get("sha256"))
     import torch
 
     from goalgrasp_data.rcv.yolo_env import setup_ultralytics
