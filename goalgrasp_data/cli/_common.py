@@ -192,3 +192,68 @@ def catalogue_option(f):
     return click.option("--catalogue", "catalogue_file", type=click.Path(dir_okay=False, exists=True), default=None,
                         help=CATALOGUE_HELP)(f)
 
+
+
+def profile_option(f):
+    """``--profile``: the seconds each stage of the command took, on stderr (stdout unchanged)."""
+    return click.option("--profile", is_flag=True,
+                        help="Print the seconds each stage took (start-up and imports included) on stderr.")(f)
+
+
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux ``/proc``), or None where that is not known."""
+    import os
+
+    try:
+        start_ticks = float(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(uptime - start_ticks / os.sysconf("SC_CLK_TCK"), 0.0)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class Stages:
+    """Wall seconds per stage of one command (``--profile``): ``with stages("read capture"):``
+    times a block, ``stages.add(name, seconds)`` records a time measured inside a stage (shown
+    indented under it), ``stages.report()`` prints them on stderr, the first row being the
+    interpreter's start and the imports before the command ran. Does nothing when off."""
+
+    def __init__(self, on: bool):
+        self.on = bool(on)
+        self.rows: list[tuple[str, float, int]] = []
+        if self.on:
+            age = _process_age()
+            if age is not None:
+                self.rows.append(("start-up (interpreter, imports of gg-data)", age, 0))
+
+    def __call__(self, name: str):
+        import contextlib
+        import time
+
+        @contextlib.contextmanager
+        def timed():
+            at = len(self.rows)
+            if self.on:
+                self.rows.append((name, float("nan"), 0))      # its place, before what is added inside
+            t0 = time.perf_counter()
+            try:
+                yield
+            finally:
+                if self.on:
+                    self.rows[at] = (name, time.perf_counter() - t0, 0)
+
+        return timed()
+
+    def add(self, name: str, seconds: float) -> None:
+        if self.on:
+            self.rows.append((name, float(seconds), 1))
+
+    def report(self) -> None:
+        if not self.on:
+            return
+        width = max([len(n) + 2 * d for n, _, d in self.rows] + [10])
+        for name, s, depth in self.rows:
+            click.echo(f"profile: {'  ' * depth}{name:<{width - 2 * depth}} {s:8.3f} s", err=True)
+        age = _process_age()
+        if age is not None:
+            click.echo(f"profile: {'total (process so far)':<{width}} {age:8.3f} s", err=True)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import click
 
-from goalgrasp_data.cli._common import (Echo, catalogue_option, deprecated_option, fail, from_deprecated, given_paths,
+from goalgrasp_data.cli._common import (Echo, Stages, catalogue_option, deprecated_option, fail, from_deprecated, given_paths,
                                         json_or_out, json_or_out_option, out_checked, overwrite_option, print_json,
-                                        quiet_option, scene_dirs, write_json_atomic)
+                                        profile_option, quiet_option, scene_dirs, write_json_atomic)
 from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP, workspace_option
 from goalgrasp_data.errors import GGDataError
 
@@ -34,8 +34,9 @@ GRASP_CONFIG_HELP = "Grasp config YAML (gripper and grasp sections); default pip
 @workspace_option
 @catalogue_option
 @deprecated_option("--config", "--grasp-config", type=click.Path(dir_okay=False, exists=True))
+@profile_option
 def grasps_cmd(scene_dir, boxes, model_dir, target, out, overwrite, seed, grasp_config, table_file, workspace,
-               catalogue_file):
+               catalogue_file, profile):
     """Dense heuristic grasps for the objects of one capture (paper Alg. 2).
 
     Writes an .npz with poses (N,4,4, camera frame: columns X approach, Y closing, Z; translation
@@ -54,37 +55,47 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, overwrite, seed, grasp_
     Each box's class names its catalogue entry (--catalogue), whose shape class picks the grasp
     generator and whose grasp parameters it takes.
     """
-    from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
-    from goalgrasp_data.grasp.scene import scene_grasps
-    from goalgrasp_data.grasp.sources import MODEL_SOURCES
-    from goalgrasp_data.grasp.workspace import grasps_in_workspace, objects_in_workspace
-    from goalgrasp_data.scene.workspace import resolve_workspace
-    from goalgrasp_data.scene.capture_io import read_capture
-    from goalgrasp_data.scene.plane_view import with_given_table
-    from goalgrasp_data.synth.catalogue import load_catalogue
+    stages = Stages(profile)
+    with stages("imports of the command"):
+        from goalgrasp_data.grasp.io import load_grasp_config, write_grasps_npz
+        from goalgrasp_data.grasp.scene import scene_grasps
+        from goalgrasp_data.grasp.sources import MODEL_SOURCES
+        from goalgrasp_data.grasp.workspace import grasps_in_workspace, objects_in_workspace
+        from goalgrasp_data.scene.workspace import resolve_workspace
+        from goalgrasp_data.scene.capture_io import read_capture
+        from goalgrasp_data.scene.plane_view import with_given_table
+        from goalgrasp_data.synth.catalogue import load_catalogue
 
-    from goalgrasp_data.outputs import writing
+        from goalgrasp_data.outputs import writing
 
     grasp_config = from_deprecated("--grasp-config", grasp_config)
     out_checked(out, command="grasps", kind="file", overwrite=overwrite,
                 inputs=[scene_dir, *given_paths(boxes, model_dir, grasp_config, table_file, workspace, catalogue_file)])
     echo = Echo()
     try:
-        gripper, cfg = load_grasp_config(grasp_config)
-        scene = with_given_table(read_capture(scene_dir), table_file)
-        catalogue = load_catalogue(catalogue_file)
-        source, boxes_file = _box_source(boxes, scene_dir)
-        ws = resolve_workspace(scene, workspace)
-        model = _rcv_model(model_dir, catalogue) if source in MODEL_SOURCES else model_dir
-        objects, table_from_cam, skipped = objects_in_workspace(scene, ws, source, model, boxes_file,
-                                                                catalogue.names(), target=target)
-        from goalgrasp_data.grasp.observed import observation_from_scene
+        with stages("read the capture, configs, catalogue"):
+            gripper, cfg = load_grasp_config(grasp_config)
+            scene = with_given_table(read_capture(scene_dir), table_file)
+            catalogue = load_catalogue(catalogue_file)
+            source, boxes_file = _box_source(boxes, scene_dir)
+            ws = resolve_workspace(scene, workspace)
+        with stages("open the model"):
+            model = _rcv_model(model_dir, catalogue) if source in MODEL_SOURCES else model_dir
+            if profile and source in MODEL_SOURCES:
+                for v in model.views:                    # the networks' sessions, timed apart
+                    model._model(v)
+        with stages(f"boxes ({source})"):
+            objects, table_from_cam, skipped = objects_in_workspace(scene, ws, source, model, boxes_file,
+                                                                    catalogue.names(), target=target)
+        with stages("observed geometry"):
+            from goalgrasp_data.grasp.observed import observation_from_scene
 
-        obs = observation_from_scene(scene, table_from_cam) if cfg.observed_filters else None
-        res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, target=target,
-                           observation=obs)
-        res, n_out = grasps_in_workspace(res, ws, table_from_cam, scene.camera.K)
-        with writing(out):
+            obs = observation_from_scene(scene, table_from_cam) if cfg.observed_filters else None
+        with stages("grasps (generate, filter, score)"):
+            res = scene_grasps(objects, table_from_cam, catalogue, gripper, cfg, seed=seed, target=target,
+                               observation=obs)
+            res, n_out = grasps_in_workspace(res, ws, table_from_cam, scene.camera.K)
+        with stages("write"), writing(out):
             write_grasps_npz(out, res, scene.camera, source, table_from_cam)
     except (GGDataError, ValueError) as e:
         fail(e)
@@ -101,6 +112,7 @@ def grasps_cmd(scene_dir, boxes, model_dir, target, out, overwrite, seed, grasp_
     if source in ("labels", "file"):
         echo(f"boxes from {boxes_file}")
     echo(f"wrote {len(res.grasps)} grasps ({int(res.survivors.sum())} surviving) to {out}")
+    stages.report()
 
 
 def _rcv_model(model_dir, catalogue):

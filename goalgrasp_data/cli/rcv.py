@@ -6,7 +6,7 @@ import click
 
 from goalgrasp_data.cli._common import (Echo, fail, given_paths, json_option, json_or_out, json_or_out_option,
                                         out_checked, overwrite_option, print_json, scene_dirs, write_json_atomic)
-from goalgrasp_data.cli._common import catalogue_option
+from goalgrasp_data.cli._common import Stages, catalogue_option, profile_option
 from goalgrasp_data.cli.plane import TABLE_FROM_CAM_HELP, workspace_option
 from goalgrasp_data.errors import GGDataError
 
@@ -186,7 +186,8 @@ def rcv_convert_cmd(model_dir, out, overwrite, trusted):
 @workspace_option
 @catalogue_option
 @json_option
-def rcv_detect_cmd(capture, model_dir, out, overwrite, conf, table_file, workspace, catalogue_file, as_json):
+@profile_option
+def rcv_detect_cmd(capture, model_dir, out, overwrite, conf, table_file, workspace, catalogue_file, as_json, profile):
     """3D boxes of the objects in one capture (recursive cross-view inference).
 
     The model must fit the catalogue (--catalogue): the one recorded in its folder at training,
@@ -199,28 +200,43 @@ def rcv_detect_cmd(capture, model_dir, out, overwrite, conf, table_file, workspa
       gg-data rcv detect captures/desk --workspace table_only.json --out boxes.json
       gg-data rcv detect captures/desk --model my_model --catalogue my_objects.yaml --out boxes.json
     """
-    from goalgrasp_data.rcv.detect import RCVModel, detections_to_json
-    from goalgrasp_data.rcv.workspace import detect_in_workspace
-    from goalgrasp_data.scene.workspace import resolve_workspace
-    from goalgrasp_data.scene.capture_io import read_capture
-    from goalgrasp_data.scene.plane_view import with_given_table
-    from goalgrasp_data.scene.points import table_from_cam_of
-    from goalgrasp_data.synth.catalogue import load_catalogue
+    stages = Stages(profile)
+    with stages("imports of the command"):
+        from goalgrasp_data.rcv.detect import RCVModel, detections_to_json
+        from goalgrasp_data.rcv.workspace import detect_in_workspace
+        from goalgrasp_data.scene.workspace import resolve_workspace
+        from goalgrasp_data.scene.capture_io import read_capture
+        from goalgrasp_data.scene.plane_view import with_given_table
+        from goalgrasp_data.scene.points import table_from_cam_of
+        from goalgrasp_data.synth.catalogue import load_catalogue
 
     out_checked(out, command="rcv detect", kind="file", overwrite=overwrite,
                 inputs=[capture, *given_paths(model_dir, table_file, workspace, catalogue_file)])
+    timings = {} if profile else None
     try:
-        scene = with_given_table(read_capture(capture), table_file)
-        T = table_from_cam_of(scene)
-        model = RCVModel(model_dir)
-        model.use_catalogue(load_catalogue(catalogue_file))
+        with stages("read the capture, table plane"):
+            scene = with_given_table(read_capture(capture), table_file)
+            T = table_from_cam_of(scene)
+        with stages("open the model, catalogue"):
+            model = RCVModel(model_dir)
+            model.use_catalogue(load_catalogue(catalogue_file))
         ws = resolve_workspace(scene, workspace)
-        dets, _ = detect_in_workspace(scene, model, T, ws, conf=conf)
+        if profile:
+            with stages("load the networks (ONNX Runtime sessions)"):
+                for v in model.views:
+                    model._model(v)
+        with stages("detect"):
+            dets, _ = detect_in_workspace(scene, model, T, ws, conf=conf, timings=timings)
+        for k, v in sorted((timings or {}).items()):
+            if isinstance(v, (int, float)):
+                stages.add(k, v)
     except (GGDataError, ValueError) as e:
         fail(e)
-    data = detections_to_json(dets, T)
-    data["workspace"] = None if ws is None else ws.to_record()
-    write_json_atomic(out, data)
+    with stages("write"):
+        data = detections_to_json(dets, T)
+        data["workspace"] = None if ws is None else ws.to_record()
+        write_json_atomic(out, data)
+    stages.report()
     if as_json:
         print_json(data)
     echo = Echo(as_json)

@@ -19,11 +19,22 @@ def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = No
     if D.ndim != 2:
         raise ValueError(f"depth_m must be (H, W), got {D.shape}")
     K = np.asarray(K, dtype=np.float64)
-    sel = np.isfinite(D) & (D > 0)
+    r0 = c0 = 0
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != D.shape:
             raise ValueError(f"mask shape {mask.shape} differs from depth shape {D.shape}")
+        # only the mask's bounding rows and columns are looked at (a front box of a 1280x720
+        # image is a small part of it); the points and their order are the same
+        rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+        if len(rows) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 2), np.int64)
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        if stride > 1:                                   # the window starts on the stride's grid
+            r0, c0 = r0 - r0 % stride, c0 - c0 % stride
+        D, mask = D[r0:r1, c0:c1], mask[r0:r1, c0:c1]
+    sel = np.isfinite(D) & (D > 0)
+    if mask is not None:
         sel &= mask
     if stride > 1:
         keep = np.zeros_like(sel)
@@ -31,6 +42,7 @@ def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = No
         sel &= keep
     v, u = np.nonzero(sel)
     z = D[v, u].astype(np.float64)
+    v, u = v + r0, u + c0
     x = (u - K[0, 2]) * z / K[0, 0]
     y = (v - K[1, 2]) * z / K[1, 1]
     return np.stack([x, y, z], axis=1), np.stack([u, v], axis=1).astype(np.int64)
