@@ -55,7 +55,7 @@ async function init() {
     delete: "delete the selected box", accept_suggestion: "accept the selected (or best) suggestion",
     suggest: "model suggestions", reviewed: "mark the image done (or not)", class_picker: "pick a class by typing its name", rotate_left: "rotate top box -5° (shift: 1°)",
     rotate_right: "rotate top box +5° (shift: 1°)", reset_zoom: "reset zoom", next_object: "select the next object",
-    cancel: "deselect" };
+    cancel: "deselect", turn_top: "turn the top view by 90° (it starts turned to match the photo)" };
   for (const [a, k] of Object.entries(S.config.keys)) {
     const dt = document.createElement("dt"); dt.textContent = k; const dd = document.createElement("dd"); dd.textContent = labels[a] || a;
     dt.dataset.action = a; kl.append(dt, dd);
@@ -334,7 +334,7 @@ window.addEventListener("mouseup", async () => {
     if (nb.some((a, k) => Math.abs(a - d.orig[k]) > 0.01)) {
       const cid = S.cid; S.t0 = performance.now();
       let r = null;
-      try { r = await (S.pendingViews = fetchViews(nb, [])); } catch (e) { message(`The box was put back: ${e.message}`); }
+      try { r = await (S.pendingViews = fetchViews(nb, [], d.id)); } catch (e) { message(`The box was put back: ${e.message}`); }
       if (!r || cid !== S.cid) { S.t0 = null; renderAll(); return; }
       const hadLevels = o.levels.length > 0;
       commit(() => { o.front = nb; o.levels = []; o.source = "human"; delete o.score; delete o.box_table; });
@@ -352,7 +352,9 @@ window.addEventListener("resize", () => { fitView(); drawFront(); });
 
 // ---------- cross views: top (oriented box) and side, one recursion level at a time ----------
 const vcan = { top: $("top"), side: $("side") };
-const fetchViews = (front, levels) => api("POST", `/api/captures/${encodeURIComponent(S.cid)}/views`, { front, levels });
+// the other objects' 3D boxes go along: their points are dimmed in the views
+const fetchViews = (front, levels, id) => api("POST", `/api/captures/${encodeURIComponent(S.cid)}/views`, { front, levels,
+  others: Object.entries(S.boxes || {}).filter(([k, fb]) => +k !== id && fb && fb.box_table && objById(+k)).map(([, fb]) => fb.box_table) });
 // a top box turned by pi is the same box: angles are shown and started in (-90°, 90°]
 const wrapAngle = (a) => { let x = a - Math.PI * Math.round(a / Math.PI); if (x <= -Math.PI / 2 + 1e-9) x += Math.PI; return x; };
 async function openCross(id, level, pre) {
@@ -361,7 +363,7 @@ async function openCross(id, level, pre) {
   const token = (S.crossToken = (S.crossToken || 0) + 1);
   let r = pre;
   if (!r) {
-    try { r = await fetchViews(o.front, o.levels.slice(0, k - 1)); }
+    try { r = await fetchViews(o.front, o.levels.slice(0, k - 1), id); }
     catch (e) { if (token === S.crossToken) { S.cross = null; message(e.message); renderSide(); } return; }
   }
   if (token !== S.crossToken) return;
@@ -370,12 +372,14 @@ async function openCross(id, level, pre) {
   if (token !== S.crossToken) return;
   const vt = {};
   for (const n of ["top", "side"]) vt[n] = fitContent(r.extent[n], vcan[n]);
+  vt.top.rot = ((r.turn ? r.turn.top : 0) + (S.topTurn || 0)) % 4;      // the photo's up is up
   const stored = o.levels[k - 1];
   const same = stored && JSON.stringify(stored.view) === JSON.stringify(r.view);
   const guessTop = r.guess ? r.guess.top.slice() : null;
   if (guessTop) guessTop[4] = wrapAngle(guessTop[4]);
   S.cross = { id, level: k, data: r, imgs, top: same ? stored.top.slice() : guessTop,
-    side: same ? stored.side.slice() : (r.guess ? r.guess.side.slice() : null), edited: !same && !!r.guess, sel: null, vt };
+    side: same ? stored.side.slice() : (r.guess ? r.guess.side.slice() : null), edited: !same && !!r.guess, sel: null, vt,
+    finished: same && k === S.config.levels && o.levels.length >= S.config.levels };   // every level there already
   if (S.t0) { S.lastViewsMs = performance.now() - S.t0; window.gg.viewsMs.push(S.lastViewsMs); S.t0 = null; }
   renderSide();
 }
@@ -396,10 +400,10 @@ function drawViews() {
     ctx.setTransform(1, 0, 0, 1, 0, 0); ctx.fillStyle = "#000"; ctx.fillRect(0, 0, cv.width, cv.height);
     if (!S.cross) continue;
     const t = S.cross.vt[n];
-    ctx.setTransform(t.s, 0, 0, t.s, t.ox, t.oy); ctx.imageSmoothingEnabled = false;
+    ctx.setTransform(viewM(n)); ctx.imageSmoothingEnabled = false;
     ctx.drawImage(S.cross.imgs[n], 0, 0);
     drawCues(ctx, n, t, cv);
-    ctx.setTransform(t.s, 0, 0, t.s, t.ox, t.oy);
+    ctx.setTransform(viewM(n));
     const b = S.cross[n]; if (!b) continue;
     const o = objById(S.cross.id); ctx.strokeStyle = o ? classColour(o.category) : "#fff"; ctx.lineWidth = 1.5 / t.s;
     const pts = n === "top" ? obbCorners(b) : [[b[0], b[1]], [b[2], b[1]], [b[2], b[3]], [b[0], b[3]]];
@@ -421,7 +425,11 @@ function drawCues(ctx, n, t, cv) {
   }
   ctx.setTransform(1, 0, 0, 1, 0, 0);
   ctx.font = "11px sans-serif"; ctx.fillStyle = "#8fd3ff";
-  if (n === "top") { const w = ctx.measureText("camera ▼").width; ctx.fillText("camera ▼", (cv.width - w) / 2, cv.height - 6); }
+  if (n === "top") {
+    const k = t.rot || 0, lab = ["camera ▼", "◀ camera", "camera ▲", "camera ▶"][k], w = ctx.measureText(lab).width;
+    const [x, y] = [[(cv.width - w) / 2, cv.height - 6], [4, cv.height / 2], [(cv.width - w) / 2, 14], [cv.width - w - 4, cv.height / 2]][k];
+    ctx.fillText(lab, x, y);
+  }
   else ctx.fillText("◀ camera", 4, cv.height - 6);
   // a bar of a round length between 30 and 120 canvas pixels at the current zoom
   const pxPerM = t.s / q.scale_m;
@@ -434,17 +442,31 @@ function drawCues(ctx, n, t, cv) {
   const lab = m < 0.01 ? `${m * 1000} mm` : `${m * 100} cm`; ctx.fillText(lab, x0 + L / 2 - ctx.measureText(lab).width / 2, y0 - 4);
   S.cross.scaleBar = S.cross.scaleBar || {}; S.cross.scaleBar[n] = { m, px: L };
 }
+// a view's pixels on its canvas: zoom s and offset (ox, oy), then ``rot`` quarter turns (clockwise)
+// about the canvas centre (the top view is turned to match the photo, views.photo_turn, and by t)
+function turnM(n) {
+  const cv = vcan[n], k = (S.cross && S.cross.vt[n].rot) || 0;
+  return new DOMMatrix().translate(cv.width / 2, cv.height / 2).rotate(90 * k).translate(-cv.width / 2, -cv.height / 2);
+}
+function viewM(n) { const t = S.cross.vt[n]; return turnM(n).translate(t.ox, t.oy).scale(t.s); }
+function turnTop() {
+  if (!S.cross) return;
+  S.topTurn = ((S.topTurn || 0) + 1) % 4; S.cross.vt.top.rot = ((S.cross.data.turn ? S.cross.data.turn.top : 0) + S.topTurn) % 4;
+  drawViews(); renderSide();
+}
 function viewPos(n, e) {
   const r = vcan[n].getBoundingClientRect(), t = S.cross.vt[n];
   const x = (e.clientX - r.left) * vcan[n].width / r.width, y = (e.clientY - r.top) * vcan[n].height / r.height;
-  return [(x - t.ox) / t.s - 0.5, (y - t.oy) / t.s - 0.5];
+  const p = viewM(n).inverse().transformPoint(new DOMPoint(x, y));
+  return [p.x - 0.5, p.y - 0.5];
 }
 for (const n of ["top", "side"]) {
   vcan[n].addEventListener("contextmenu", (e) => e.preventDefault());
   vcan[n].addEventListener("wheel", (e) => {                 // zoom at the cursor
     if (!S.cross) return; e.preventDefault();
     const t = S.cross.vt[n], r = vcan[n].getBoundingClientRect(), f = Math.exp(-e.deltaY * 0.0015);
-    const x = (e.clientX - r.left) * vcan[n].width / r.width, y = (e.clientY - r.top) * vcan[n].height / r.height;
+    const q = turnM(n).inverse().transformPoint(new DOMPoint((e.clientX - r.left) * vcan[n].width / r.width, (e.clientY - r.top) * vcan[n].height / r.height));
+    const x = q.x, y = q.y;
     t.ox = x - (x - t.ox) * f; t.oy = y - (y - t.oy) * f; t.s *= f; drawViews();
   }, { passive: false });
   vcan[n].addEventListener("mousedown", (e) => {
@@ -470,7 +492,9 @@ window.addEventListener("mousemove", (e) => {
   const d = S.vdrag; if (!d || !S.cross) return;
   if (d.kind === "pan") {
     const t = S.cross.vt[d.n], r = vcan[d.n].getBoundingClientRect();
-    t.ox = d.ox + (e.clientX - d.x) * vcan[d.n].width / r.width; t.oy = d.oy + (e.clientY - d.y) * vcan[d.n].height / r.height;
+    const inv = turnM(d.n).inverse(), sx = vcan[d.n].width / r.width, sy = vcan[d.n].height / r.height;
+    const a = inv.transformPoint(new DOMPoint(d.x * sx, d.y * sy)), b = inv.transformPoint(new DOMPoint(e.clientX * sx, e.clientY * sy));
+    t.ox = d.ox + b.x - a.x; t.oy = d.oy + b.y - a.y;
     drawViews(); return;
   }
   const [u, v] = viewPos(d.n, e);
@@ -526,6 +550,8 @@ function renderSide() {
     }
   }
   const fb = o && S.boxes[o.id];
+  const rot = S.cross ? S.cross.vt.top.rot || 0 : 0;
+  $("top-caption").textContent = `top: looking down${rot ? ` · turned ${90 * rot}° to match the photo` : ""} (${S.config.keys.turn_top}: turn 90°; [ ] rotate the box)`;
   $("level-label").textContent = !o ? "(select or draw a box)" : S.cross ? (S.cross.finished && !S.cross.edited ? `object ${o.id} ✓ finished` : `object ${o.id}, level ${S.cross.level} of ${S.config.levels}`) : "";
   if (o && o.levels.length >= S.config.levels && fb && fb.box_table) $("level-label").textContent += ` · box ${fb.box_table.size.map((x) => (x * 100).toFixed(1)).join(" × ")} cm`;
   drawViews(); renderCrossControls();
@@ -722,7 +748,7 @@ document.addEventListener("keydown", (e) => {
   ({ draw: () => { S.drawForce = true; }, next: () => go(1), previous: () => go(-1), next_unlabelled: nextUnlabelled,
     save: () => save(), undo, redo, delete: deleteSelected, accept_suggestion: acceptSuggestion, suggest,
     reviewed: () => commit((doc) => { doc.reviewed = !doc.reviewed; }), class_picker: openPicker,
-    rotate_left: () => rotateTop(-5), rotate_right: () => rotateTop(5), reset_zoom: () => { fitView(); drawFront(); },
+    turn_top: turnTop, rotate_left: () => rotateTop(-5), rotate_right: () => rotateTop(5), reset_zoom: () => { fitView(); drawFront(); },
     next_object: () => { if (!S.doc.objects.length) return; const i = S.doc.objects.findIndex((o) => o.id === S.sel); S.sel = S.doc.objects[(i + 1) % S.doc.objects.length].id; openCross(S.sel); renderAll(); },
     cancel: () => { S.sel = null; S.selSug = null; S.cross = null; renderAll(); } })[act]();
 });
@@ -737,8 +763,8 @@ window.gg = {
   },
   imageToClient: (u, v) => { const r = front.getBoundingClientRect(), [x, y] = toCanvas(u, v); return [r.left + x, r.top + y]; },
   viewToClient: (n, u, v) => {
-    const r = vcan[n].getBoundingClientRect(), t = S.cross.vt[n];
-    return [r.left + (t.ox + (u + 0.5) * t.s) * r.width / vcan[n].width, r.top + (t.oy + (v + 0.5) * t.s) * r.height / vcan[n].height];
+    const r = vcan[n].getBoundingClientRect(), p = viewM(n).transformPoint(new DOMPoint(u + 0.5, v + 0.5));
+    return [r.left + p.x * r.width / vcan[n].width, r.top + p.y * r.height / vcan[n].height];
   },
 };
 init().catch((e) => message(`could not start: ${e.message}`));

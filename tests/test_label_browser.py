@@ -498,7 +498,8 @@ def test_done_is_what_the_user_says(fs):
                                           "objects": []}) == 200
     page.reload()
     page.wait_for_function("window.gg && window.gg.ready")
-    assert "in progress" in page.locator("#capture option[value=scene_000000]").inner_text()
+    opt = page.locator("#capture option[value=scene_000000]")        # the full name, its status a mark and a title
+    assert opt.inner_text() == "… scene_000000" and "in progress" in opt.get_attribute("title")
     assert "done 1 / 4" in page.locator("#progress").inner_text()
     page.select_option("#capture", "scene_000003")
     page.wait_for_function("gg.state().cid === 'scene_000003' && gg.doc() !== null")

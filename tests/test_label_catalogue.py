@@ -182,3 +182,20 @@ def test_cross_views_drop_flying_pixels_and_dim_the_other_objects(tmp_path):
     o = json.loads((REAL / "poseannotator_mallet" / "labels.json").read_text())["objects"][1]
     pts, _ = frustum_points(scene, np.array(o["front"]), table_from_cam_of(scene))
     assert 0.01 < flying_points(pts).mean() < 0.06
+
+
+def test_an_image_opened_is_detected_once_in_the_background(tmp_path):
+    """With ``prefetch`` (what `gg-data label` serves) opening an image queues its detection while
+    the model is idle; the suggestions asked for then are those, not a second run."""
+    caps = copy_real(tmp_path, ["6dof_sugar"], keep_labels=False)
+    app = create_app(caps, classes=MINE, preload_model=True, prefetch=True)
+    c = client_of(app)
+    assert c.get("/api/captures/6dof_sugar/labels").status_code == 200
+    runner = app.state.runner
+    deadline = time.time() + 300
+    while not runner._cache and time.time() < deadline:           # detected on the model's thread
+        time.sleep(0.2)
+    (key, t), made = next(iter(runner._cache.items()))
+    assert key[0] == "6dof_sugar" and t == runner.detect_conf
+    r = c.post("/api/captures/6dof_sugar/suggest", json={"min_score": t}).json()
+    assert [s["front"] for s in r["suggestions"]] == [s["front"] for s in made] and len(runner._cache) == 1

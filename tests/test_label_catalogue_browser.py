@@ -68,3 +68,44 @@ def test_label_with_the_classes_of_a_user_catalogue(tmp_path):
         page.keyboard.press("Escape")
         assert errors == []
         page.close()
+
+
+def test_an_image_of_another_catalogue_is_fixed_object_by_object(tmp_path):
+    """A real capture labelled with the synthetic classes, opened under a user catalogue: a panel
+    names the four objects outside it; re-classing one in the panel saves (the other three keep
+    their classes), deleting one saves, and "every pen becomes" re-classes the rest."""
+    import shutil
+
+    caps = tmp_path / "caps"
+    shutil.copytree(Path(__file__).parent / "data" / "real" / "arc_parallel_0", caps / "arc_parallel_0")
+    mine = load_catalogue(MY_OBJECTS).names()
+    app = create_app(caps, classes=mine)
+    with browser(tmp_path / "chromium") as ctx, serve_app(app) as url:
+        page = ctx.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{url}/#arc_parallel_0")
+        page.wait_for_function("window.gg && window.gg.ready")
+        box = page.locator("#outside-box")
+        assert box.is_visible() and "4 objects are not of this catalogue" in box.inner_text()
+        assert page.locator("#outside-box li b").all_inner_texts() == ["pen", "screw", "pen", "jar"]
+
+        def saved():
+            return [o["category"] for o in json.loads((caps / "arc_parallel_0" / "labels.json").read_text())["objects"]]
+
+        page.locator("#outside-box li").nth(3).locator("select").select_option("mustard_bottle")
+        page.evaluate("gg.idle()")
+        assert saved() == ["pen", "screw", "pen", "mustard_bottle"]
+        page.wait_for_function("document.querySelectorAll('#outside-box li').length === 3")
+        page.locator("#outside-box li").nth(1).locator(".fix-delete").click()           # the screw
+        page.evaluate("gg.idle()")
+        assert saved() == ["pen", "pen", "mustard_bottle"]
+        page.wait_for_function("document.querySelectorAll('#outside-box li').length === 2")
+        page.select_option("#fix-from", "pen")
+        page.select_option("#fix-to", "marker")
+        page.click("#fix-all")
+        page.wait_for_function("document.getElementById('outside-box').hidden")
+        assert saved() == ["marker", "marker", "mustard_bottle"]
+        assert page.locator("#message").inner_text().startswith("2 objects of class pen in 1 images are now marker")
+        assert errors == []
+        page.close()

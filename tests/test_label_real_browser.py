@@ -115,6 +115,12 @@ def test_label_three_real_captures_with_a_user_catalogue_counting_actions(tmp_pa
             page.wait_for_function("gg.doc().objects.length === 1 && gg.doc().objects[0].levels.length === 2")
             page.evaluate("gg.idle()")
             per_object[cid] = (how, act.total() - before)
+            if how == "suggestion":                                 # asked again: the one taken stays hidden
+                page.keyboard.press("m")
+                page.wait_for_function("!gg.state().suggesting")
+                assert page.evaluate("gg.state().suggestions.length") >= 1
+                assert page.evaluate("visibleSuggestions().every(({ sg }) => "
+                                     "boxIoU(sg.front, gg.doc().objects[0].front).iou <= 0.5)")
             act.key("r")                                            # done
             page.evaluate("gg.idle()")
             saved = json.loads((caps / cid / "labels.json").read_text())

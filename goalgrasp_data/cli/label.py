@@ -49,7 +49,7 @@ def label_cmd(captures_dir, model_dir, port, host, allow_hosts, keys_file, max_b
         classes = load_catalogue(catalogue_file).names()
         app = create_app(captures_dir, model_dir, load_keys(keys_file), classes, host=host, allow_hosts=allow_hosts,
                          max_body_bytes=int(max_body_mb * 1e6), max_objects=max_objects, preload_model=True,
-                         model_threads=model_threads)
+                         model_threads=model_threads, prefetch=True)
     except GGDataError as e:
         fail(e)
     import uvicorn

@@ -192,14 +192,16 @@ def _too_big(n: int, limit: int, pre: str = "") -> str:
 def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, keys: dict | None = None,
                classes: list[str] | None = None, *, host: str = "127.0.0.1", allow_hosts=(),
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, max_objects: int = DEFAULT_MAX_OBJECTS,
-               preload_model: bool = False, model_threads: int = 1):
+               preload_model: bool = False, model_threads: int = 1, prefetch: bool = False):
     """The app over ``captures_dir`` (an ASGI app: ``Guard`` around FastAPI). ``model_dir``: an
     RCV model for pre-labels (None: the shipped model; one whose classes are not all ``classes``
     suggests the shape classes of its boxes, ``label.model``), loaded at start when
     ``preload_model``, else on first use, and run on one thread of ``model_threads`` torch threads
     (``label.model``). ``host`` is the address the server binds; it, the loopback names and
     ``allow_hosts`` are the hosts accepted. ``max_body_bytes`` bounds a request body and
-    ``max_objects`` the objects of one image (413 beyond)."""
+    ``max_objects`` the objects of one image (413 beyond). ``prefetch``: an image opened (its
+    labels read) is detected in the background while the model is idle, so its suggestions are
+    there when asked for (``ModelRunner.prefetch``; ``gg-data label`` does)."""
     from fastapi import Body, FastAPI, HTTPException, Request
     from fastapi.responses import FileResponse, JSONResponse
     from fastapi.staticfiles import StaticFiles
@@ -316,10 +318,15 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
                 out[o["id"]] = None
         return out
 
+    def scene_key(cid: str):
+        return (cid,) + SceneCache._key(store.folder(cid))
+
     @app.get("/api/captures/{cid}/labels")
     def get_labels(cid: str):
         scene, T = scene_of(cid)
         doc = store.read(cid)
+        if prefetch:
+            runner.prefetch(scene, T, scene_key(cid))
         problems = check_doc(doc, classes, scene.camera.width, scene.camera.height)
         return {"doc": doc, "width": scene.camera.width, "height": scene.camera.height, "status": doc_status(doc),
                 "problems": problems, "outside": outside(doc), "classes": classes,
@@ -465,7 +472,7 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
         if t is not None and (not isinstance(t, (int, float)) or not 0 <= t <= 1):
             raise HTTPException(422, f"min_score must be a number in [0, 1], got {t!r}")
         t0 = time.perf_counter()
-        sug = runner.suggest(scene, T, t)
+        sug = runner.suggest(scene, T, t, key=scene_key(cid))
         for s in sug:
             s["feedback"] = _box_feedback(scene, T, s)
         st = runner.status()

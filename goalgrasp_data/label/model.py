@@ -42,6 +42,7 @@ class ModelRunner:
         self.model_dir, self.classes, self.threads = model_dir, list(classes), int(threads)
         self._ex = ThreadPoolExecutor(1, thread_name_prefix="gg-label-model", initializer=self._init_thread)
         self._model = None
+        self._cache: dict = {}
         self._lock = threading.Lock()
         self._detect_conf = 0.25
         #: the model's classes outside the label classes (their boxes carry shape classes)
@@ -105,27 +106,57 @@ class ModelRunner:
         """The model's validated front-view threshold (manifest ``detect_conf``): the default score threshold."""
         return self._detect_conf
 
-    def suggest(self, scene, table_from_cam, min_score: float | None = None) -> list[dict]:
+    #: suggestions kept per (capture key, threshold): a capture opened is detected once
+    CACHE_SIZE = 16
+
+    def _run(self, scene, table_from_cam, min_score, key):
+        if key is not None and key in self._cache:
+            return self._cache[key]
+        m = self._load()
+        from goalgrasp_data.label.views import suggestions
+
+        self._set(phase="running", step="detecting", since=time.time())
+        try:
+            out = suggestions(scene, table_from_cam, m, self.detect_conf if min_score is None else min_score,
+                              progress=lambda step: self._set(step=step), classes=self.classes)
+        finally:
+            self._set(phase="ready", step="", since=time.time())
+        if key is not None:
+            self._cache[key] = out
+            while len(self._cache) > self.CACHE_SIZE:
+                self._cache.pop(next(iter(self._cache)))
+        return out
+
+    def suggest(self, scene, table_from_cam, min_score: float | None = None, key=None) -> list[dict]:
         """Pre-labels of one capture (``views.suggestions``), run on the model thread; blocks the
         calling request thread until they are ready. Scores below ``min_score`` (default: the
-        model's ``detect_conf``) are not lifted at all."""
+        model's ``detect_conf``) are not lifted at all. ``key`` (the capture's files and their
+        times): the answer is kept, and one already made for it (``prefetch``) is given at once."""
+        import copy
+
         with self._lock:
             self._status["queued"] += 1
 
         def job():
             with self._lock:
                 self._status["queued"] -= 1
-            m = self._load()
-            from goalgrasp_data.label.views import suggestions
+            t = self.detect_conf if min_score is None else float(min_score)
+            return self._run(scene, table_from_cam, t, None if key is None else (key, t))
 
-            self._set(phase="running", step="detecting", since=time.time())
-            try:
-                return suggestions(scene, table_from_cam, m, self.detect_conf if min_score is None else min_score,
-                                   progress=lambda step: self._set(step=step), classes=self.classes)
-            finally:
-                self._set(phase="ready", step="", since=time.time())
+        return copy.deepcopy(self._ex.submit(job).result())
 
-        return self._ex.submit(job).result()
+    def prefetch(self, scene, table_from_cam, key) -> bool:
+        """Detect a capture just opened in the background, at the default threshold, when nothing
+        waits for the model (after its load, if it is loading): its suggestions are then ready
+        when asked for.
+        Returns whether a job was queued."""
+        with self._lock:
+            busy = self._status["queued"] > 0 or self._status["phase"] not in ("ready", "loading")
+        t = self.detect_conf
+        if busy or (key, t) in self._cache:
+            return False
+        self._ex.submit(lambda: self._run(scene, table_from_cam, t, (key, t)))
+        return True
 
     def close(self):
         self._ex.shutdown(wait=False, cancel_futures=True)
