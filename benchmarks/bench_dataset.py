@@ -30,6 +30,7 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
    torch ``DataLoader`` with ``--workers`` worker processes, shuffled, batch 32: objects per
    second over the first epoch (the workers' start and each scene's first check included) and
    over the two epochs after it, and the same with 0 workers (the main process) for the speed-up.
+   ``--replicate N`` measures it on N copies of the dataset's scenes (new ids, default filters).
 
 4. Warm-up apart from the steady state (``steady_state``, keys in ``end_to_end`` and
    ``template_cache``): a worker's first scene carries its start (imports, RCV model, templates),
@@ -320,13 +321,42 @@ def image_filters(ds: Path, tmp: Path, reps: int = 3) -> list[dict]:
     return out
 
 
+def replicated(ds: Path, tmp: Path, copies: int) -> Path:
+    """A dataset of ``copies`` copies of every scene of ``ds`` under new ids (``<id>_cNN``), written
+    by the store with its default filters: enough objects for a loader's rate without a long build."""
+    from goalgrasp_data.dataset.reader import DatasetReader
+    from goalgrasp_data.dataset.record import SceneRecord
+    from goalgrasp_data.dataset.store import DatasetStore
+
+    r = DatasetReader(ds)
+    recs = []
+    for c in range(copies):
+        for sid in r.scene_ids:
+            attrs, arrays = r.scene(sid)
+            new = f"{sid}_c{c:02d}"
+            recs.append(SceneRecord(new, len(recs), {**{k: v for k, v in attrs.items() if k != "sha256"},
+                                                     "scene_id": new, "index": len(recs)}, arrays))
+    root_attrs = {k: v for k, v in r.root_attrs.items() if k != "git_commit"}
+    cats = list(zip(r.categories(), ["box"] * len(r.categories()), strict=True))
+    r.close()
+    out = tmp / "replicated"
+    st = DatasetStore.open(out, {"config": {"bench": "replicated"}, "files": {}}, root_attrs, cats,
+                           [x.scene_id for x in recs], 64 * 10**6, "lzf", "gzip")
+    for rec in recs:
+        st.stage(rec)
+        st.pack()
+    st.pack(final=True)
+    st.close()
+    return out
+
+
 def loader_workers(ds: Path, workers: int, epochs: int = 3, points: int = 1024) -> dict:
     """Objects per second through a ``DataLoader`` of ``ObjectDataset(points=points)`` (item 6)."""
     import torch
 
     from goalgrasp_data.dataset.loader import ObjectDataset, collate_ragged
 
-    out = {"points": points, "epochs": epochs}
+    out = {"points": points, "epochs": epochs, "dataset": ds.name}
     for w in sorted({0, workers}):
         objs = ObjectDataset(ds, points=points, max_grasps=64)
         dl = torch.utils.data.DataLoader(objs, batch_size=32, shuffle=True, num_workers=w, collate_fn=collate_ragged,
@@ -349,6 +379,8 @@ def main():
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--dataset", default=None, help="an existing dataset: measure loading only")
+    ap.add_argument("--replicate", type=int, default=0,
+                    help="loader figures (6) on this many copies of the dataset's scenes (more objects)")
     ap.add_argument("--only", default=None, choices=["images", "loader"],
                     help="measure only the image filters (5) or the loader with DataLoader workers (6)")
     ap.add_argument("--no-cache-figures", action="store_true",
@@ -360,7 +392,8 @@ def main():
             if not args.dataset:
                 ap.error("--only needs --dataset")
             res = {"images": image_filters(Path(args.dataset), tmp)} if args.only == "images" else \
-                {"loader": loader_workers(Path(args.dataset), args.workers)}
+                {"loader": loader_workers(replicated(Path(args.dataset), tmp, args.replicate) if args.replicate
+                                          else Path(args.dataset), args.workers)}
             print(json.dumps(res, indent=1))
             if args.json:
                 Path(args.json).write_text(json.dumps(res, indent=1))
@@ -377,7 +410,7 @@ def main():
         load = load_throughput(ds, tmp)
         objects = object_points(ds)
         images = image_filters(ds, tmp)
-        loader = loader_workers(ds, args.workers)
+        loader = loader_workers(replicated(ds, tmp, args.replicate) if args.replicate else ds, args.workers)
     res = {"machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
            "end_to_end": e2e, "write": writes, "load": load, "object_points": objects, "template_cache": tcache,
            "images": images, "loader": loader}

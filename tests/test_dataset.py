@@ -24,7 +24,7 @@ from goalgrasp_data.dataset.pipeline import load_pipeline, pipeline_from_dict
 from goalgrasp_data.dataset.reader import DatasetReader, dataset_info, validate_dataset
 from goalgrasp_data.dataset.record import SCHEMA_VERSION, SceneRecord, check_arrays
 from goalgrasp_data.dataset.runner import build_dataset
-from goalgrasp_data.dataset.store import DatasetError
+from goalgrasp_data.dataset.store import SMALL_BYTES, DatasetError
 from goalgrasp_data.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -147,7 +147,7 @@ def test_build_writes_layout_and_validates(tiny):
     assert not list((out / "staging").glob("*.h5"))
     r = DatasetReader(out)
     root = r.root_attrs
-    assert root["schema_version"] == SCHEMA_VERSION == "1.3.0" and root["generator"].startswith("goalgrasp-data ")
+    assert root["schema_version"] == SCHEMA_VERSION == "1.4.0" and root["generator"].startswith("goalgrasp-data ")
     assert json.loads(root["pipeline"])["name"] == "test-tiny" and root["seed"] == 3
     assert json.loads(root["gripper"])["stroke_m"] == [0.0, 0.084]
     assert str(REPO) not in json.dumps({k: str(v) for k, v in root.items()})      # no absolute paths
@@ -162,8 +162,10 @@ def test_build_writes_layout_and_validates(tiny):
         n_quality += int(a["grasps/quality/success"].sum()) if "grasps/quality/success" in a else 0
         with h5py.File(r.shard_of(sid), "r") as f:
             d = f["scenes"][sid]["grasps/pose"]
-            if len(d) > 1:
+            if d.nbytes > SMALL_BYTES:                  # large datasets chunked and compressed
                 assert d.compression == "lzf" and d.chunks is not None
+            else:                                       # small ones contiguous (store.SMALL_BYTES)
+                assert d.compression is None and d.chunks is None
     assert n_rejected > 0                               # rejected candidates are kept, flagged
     assert n_quality > 0                                # analytic quality on synthetic scenes
     r.close()
@@ -493,7 +495,7 @@ def test_loaders_with_dataloader_workers(tiny):
     r = DatasetReader(out)
     scenes = SceneDataset(out)
     assert len(scenes) == len(r.scene_ids)
-    objs = ObjectDataset(out, max_grasps=16, points=128)
+    objs = ObjectDataset(out, max_grasps=16, points=128, sort=True)     # best 16 by score
     assert len(objs) == sum(len(r.scene(s)[1]["objects/object_id"]) for s in r.scene_ids)
     dl = torch.utils.data.DataLoader(objs, batch_size=2, num_workers=2, collate_fn=collate_ragged)
     seen = 0
@@ -558,7 +560,8 @@ def test_object_points_read_only_the_box_window(tiny):
         if len(pts) == 0:
             assert not item["points"].numpy().any()
             continue
-        pick = np.random.default_rng([3, i]).choice(len(pts), 64, replace=len(pts) < 64)
+        pick = np.random.default_rng([3, 0, i]).choice(   # seed, epoch 0, item
+           len(pts), 64, replace=len(pts) < 64)
         np.testing.assert_allclose(item["points"].numpy(), pts[pick].astype(np.float32), atol=1e-6)
         compared += 1
     assert compared >= len(objs) // 2

@@ -284,3 +284,26 @@ def test_validation_errors(box_mesh):
         analytic_quality(P, **ok, meshes=[box_mesh], gripper=GRIPPER, mus=(0.0, 0.4))
     q = analytic_quality(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64), [box_mesh], GRIPPER)
     assert q["min_mu"].shape == (0,) and q["contact_left"].shape == (0, 3)
+
+
+def test_graded_label_on_graspnet_grid_with_contacts_and_normals(box_mesh):
+    """The graded label is the smallest mu of GraspNet-1Billion's grid 0.1..1.0 at which two
+    contacts are antipodal: for a normal tilted by t from the line of the contacts, the smallest
+    grid mu >= tan(t), all angles in one call; a grasp of a box reports its contacts' normals
+    (the faces', into the box) and the binary label follows min_mu <= 0.4."""
+    from goalgrasp_data.grasp.quality import GRADED_MUS
+
+    assert GRADED_MUS == (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    t = np.deg2rad([0.0, 4.0, 8.0, 15.0, 25.0, 35.0, 44.0, 50.0])
+    c1, c2 = np.tile([0.0, 0.02, 0.0], (len(t), 1)), np.tile([0.0, -0.02, 0.0], (len(t), 1))
+    n1 = np.stack([np.zeros_like(t), -np.cos(t), np.sin(t)], axis=1)
+    n2 = np.tile([0.0, 1.0, 0.0], (len(t), 1))
+    want = [min([m for m in GRADED_MUS if np.tan(x) <= m], default=np.inf) for x in t]
+    assert want == [0.1, 0.1, 0.2, 0.3, 0.5, 0.8, 1.0, np.inf]
+    np.testing.assert_array_equal(antipodal_min_mu(c1, c2, n1, n2, GRADED_MUS), want)
+    q = run(np.stack([pose([0, 0, 0.1], DOWN, Y_AXIS), pose([0.3, 0, 0.1], DOWN, Y_AXIS)]), 0.07, 0.02, [box_mesh],
+            mus=GRADED_MUS)
+    assert q["min_mu"][0] == 0.1 and q["success_mu04"][0]
+    np.testing.assert_allclose(q["normal_left"][0], [0.0, -1.0, 0.0], atol=1e-6)    # +y face, into the box
+    np.testing.assert_allclose(q["normal_right"][0], [0.0, 1.0, 0.0], atol=1e-6)
+    assert q["min_mu"][1] == np.inf and np.isnan(q["normal_left"][1]).all()           # closing on air

@@ -68,6 +68,46 @@ def capture_folders(p: Pipeline) -> tuple[list[str], dict[str, str]]:
     return [n for n in names if is_scene_id(n)], why
 
 
+#: ``splits.by``: what a split holds out. ``scene``: scenes (the default, and the only kind before);
+#: ``template``: object templates (a category's mesh variant, ``gt_objects/template``);
+#: ``category``: whole categories
+SPLIT_BY = ("scene", "template", "category")
+#: a scene holding objects of several splits goes to the most held-out one: no object of the test
+#: split is ever seen in train or val, as a target or as clutter
+_SPLIT_RANK = {"train": 0, "val": 1, "test": 2}
+
+
+def key_split(seed: int, key: str, fractions: dict) -> str:
+    """train / val / test of a template (``<category>#<variant>``) or a category from a hash of
+    (dataset seed, key), like ``scene_split``: the same for every scene that holds it."""
+    return scene_split(seed, key, fractions)
+
+
+def held_out_split(seed: int, keys, fractions: dict) -> str:
+    """The split of a scene whose objects have the template or category ``keys``: the most held
+    out of theirs (test over val over train); train when there are none."""
+    splits = [key_split(seed, k, fractions) for k in keys]
+    return max(splits, key=_SPLIT_RANK.__getitem__, default="train")
+
+
+def template_variant(category, mesh) -> int:
+    """The template variant (``synth.templates``, 0 .. N_VARIANTS - 1) a synthetic object's mesh
+    was scaled from: the one with the same faces whose vertices, times one scale, are the mesh's
+    (``synth.compose``: vertices = template vertices x s, snapped); -1 when none matches."""
+    from goalgrasp_data.synth.templates import N_VARIANTS, template
+
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    for k in range(N_VARIANTS):
+        tpl = template(category, k)
+        tv, tf = np.asarray(tpl.mesh.vertices, np.float64), np.asarray(tpl.mesh.faces)
+        if tv.shape != v.shape or tf.shape != f.shape or not np.array_equal(tf, f):
+            continue
+        s = float(np.einsum("ij,ij->", v, tv) / max(np.einsum("ij,ij->", tv, tv), 1e-30))
+        if np.allclose(v, tv * s, rtol=0, atol=1e-6):
+            return k
+    return -1
+
+
 def scene_split(seed: int, scene_id: str, fractions: dict) -> str:
     """train / val / test from a hash of (dataset seed, scene id): stable under resume, order and
     executor, and independent of which other scenes exist."""
@@ -123,6 +163,9 @@ class Worker:
             from goalgrasp_data.synth.compose import make_scene
 
             scene, meshes = make_scene(self.catalogue, self.synth_config(), self.p.seed, item.index)
+            # the template each object was made from (the ground truth does not name it)
+            self._templates = np.array([template_variant(self.catalogue[o.category], meshes[o.mesh])
+                                        for o in scene.gt.objects], np.int16)
             # object-frame meshes and poses for the physics replay (sim_verify)
             self._sim_scene = ([(np.asarray(meshes[o.mesh].vertices), np.asarray(meshes[o.mesh].faces))
                                 for o in scene.gt.objects], [o.table_from_obj for o in scene.gt.objects],
@@ -157,6 +200,7 @@ class Worker:
         from goalgrasp_data.synth.templates import template_seconds
 
         t = {}
+        self._templates = None
         t0 = time.perf_counter()
         tpl0 = template_seconds()
         scene, meshes, scene_seed = self.load_scene(item)
@@ -187,9 +231,11 @@ class Worker:
         arrays = scene_arrays(scene, res.objects, res, self.class_index, self.shape_of, quality, gt_M,
                               self.p.store["images"], store_gt, keep)
         gt = scene.gt
+        if store_gt and self._templates is not None and "gt_objects/object_id" in arrays:
+            arrays["gt_objects/template"] = self._templates
         novel = set(self.p.splits["novel_categories"])
         cats = {o.category for o in res.objects} | ({o.category for o in gt.objects} if gt else set())
-        split = "novel" if cats & novel else scene_split(self.p.seed, item.scene_id, self.p.splits["fractions"])
+        split = "novel" if cats & novel else self._split(item, res, gt)
         attrs = {"scene_id": item.scene_id, "index": item.index,
                  "source": "synth" if self.p.source["kind"] == "synth" else "capture",
                  "seed": scene_seed, "mix": (gt.mix or "") if gt else "", "box_source": src, "split": split,
@@ -208,13 +254,27 @@ class Worker:
             raise GGDataError("record breaks the dataset layout: " + "; ".join(problems[:3]))
         return SceneRecord(item.scene_id, item.index, attrs, arrays, t)
 
+    def _split(self, item: Item, res, gt) -> str:
+        """The scene's split by ``splits.by`` (``SPLIT_BY``): its id's hash, or the most held-out
+        split of its objects' templates (ground-truth objects of a synthetic scene; a scene
+        without them falls back to its categories) or categories (detected and ground truth)."""
+        by = self.p.splits.get("by", "scene")
+        fr = self.p.splits["fractions"]
+        if by == "scene":
+            return scene_split(self.p.seed, item.scene_id, fr)
+        if by == "template" and gt is not None and self._templates is not None:
+            keys = {f"{o.category}#{int(v)}" for o, v in zip(gt.objects, self._templates, strict=True)}
+        else:
+            keys = {o.category for o in res.objects} | ({o.category for o in gt.objects} if gt else set())
+        return held_out_split(self.p.seed, sorted(keys), fr)
+
     def _quality(self, res, scene, T, meshes):
         """Analytic quality of every candidate on the true meshes (table frame, metres; ``T`` is
         ``table_from_cam``), for grasps of objects matched to a ground-truth box; unmatched
         objects' grasps fail with M = 0."""
         from goalgrasp_data.dataset.record import match_to_gt
         from goalgrasp_data.geometry.transforms import invert_rigid
-        from goalgrasp_data.grasp.quality import analytic_quality
+        from goalgrasp_data.grasp.quality import GRADED_MUS, analytic_quality
         from goalgrasp_data.grasp.scene import stability
 
         g = res.grasps
@@ -222,13 +282,17 @@ class Worker:
         gi = match_to_gt([o.box_table for o in res.objects], [o.box_table for o in scene.gt.objects])
         per = np.repeat(gi, np.diff(res.offsets)) if n else np.zeros(0, np.int32)
         ok = per >= 0
+        nan3 = np.full((n, 3), np.nan)
         q = {"success_mu04": np.zeros(n, bool), "min_mu": np.full(n, np.inf), "collision": np.zeros(n, bool),
-             "contact_both": np.zeros(n, bool)}
+             "contact_both": np.zeros(n, bool), "contact_left": nan3, "contact_right": nan3.copy(),
+             "normal_left": nan3.copy(), "normal_right": nan3.copy()}
         M = np.zeros(n)
         if ok.any():
             sel = np.flatnonzero(ok)
             gt_ = g.select(sel).transformed(T, "table")
-            qq = analytic_quality(gt_.poses, gt_.width, gt_.depth, per[sel], meshes, self.gripper, table_z=0.0)
+            # the graded label: the smallest mu of GraspNet-1Billion's grid 0.1..1.0 at which it holds
+            qq = analytic_quality(gt_.poses, gt_.width, gt_.depth, per[sel], meshes, self.gripper, table_z=0.0,
+                                  mus=GRADED_MUS)
             for k in q:
                 q[k][sel] = qq[k]
             cam_from_table = invert_rigid(T)

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from goalgrasp_data.dataset.record import (BOX_BITS, OBSERVED_BITS, UNKNOWN_CLASS_ID, UNKNOWN_PREFIX, check_arrays,
-                                           observed_bits_staged, success_within_stroke, unknown_categories)
+from goalgrasp_data.dataset.record import (BOX_BITS, GRADED_GRID, OBSERVED_BITS, UNKNOWN_CLASS_ID, UNKNOWN_PREFIX,
+                                           check_arrays, derived_success, graded_labels, observed_bits_staged,
+                                           success_within_stroke, unknown_categories)
 from goalgrasp_data.dataset.store import (MANIFEST, READ_ERRORS, REBUILD_HINT, SHARD_RECORD, SHARDS, STAGING,
                                           ChecksumMismatch, DatasetError, check_schema_version, layout_problems,
                                           manifest_problems, parse_json, read_datasets, read_scene_group, scene_hash,
@@ -408,6 +409,19 @@ def _validate_scene(r: DatasetReader, sid: str, stroke, known: int | None, cats:
         if wide:
             out.append(f"{sid}/grasps/quality/success: {wide} grasps wider than the gripper's stroke "
                        f"({stroke[1] * 1e3:.0f} mm) are marked successful; from layout 1.3 they are not")
+    mu = arrays.get("grasps/quality/min_mu")
+    if ok is not None and mu is not None and w is not None and graded_labels(version) \
+            and all(f"grasps/quality/{k}" in arrays for k in ("collision", "contact_both")):
+        off_grid = ~(np.isin(mu, np.array(GRADED_GRID, np.float32)) | np.isposinf(mu))
+        if off_grid.any():
+            out.append(f"{sid}/grasps/quality/min_mu: {int(off_grid.sum())} values off the graded grid "
+                       f"0.1..1.0 (e.g. {float(mu[off_grid][0]):.4g}); from layout 1.4 min_mu is on it, inf if none")
+        want = derived_success(mu, arrays["grasps/quality/collision"], arrays["grasps/quality/contact_both"], w,
+                               stroke[1])
+        differ = int(np.count_nonzero(want != ok))
+        if differ:
+            out.append(f"{sid}/grasps/quality/success: {differ} grasps disagree with the success derived from "
+                       "min_mu (min_mu <= 0.4, no collision, both fingers on the target, within the stroke)")
     out += _check_classes(sid, arrays, cats, unknown)
     return out
 

@@ -20,8 +20,12 @@ SPEC_PATH = data_dir("schemas") / "dataset" / "hdf5.v1.json"
 #: optional grasps/sim/outcome (physics-verified labels). 1.2: the observed bits (64, 128) are
 #: evaluated only for candidates that pass bits 1-32 (a rejected grasp keeps its first reason).
 #: 1.3: grasps/quality/success also needs the opening within the gripper's stroke (a rejected
-#: candidate wider than the stroke was labelled a success where the fingers, that far apart, held)
-SCHEMA_VERSION = "1.3.0"
+#: candidate wider than the stroke was labelled a success where the fingers, that far apart, held).
+#: 1.4: grasps/quality/min_mu is the graded label on GraspNet-1Billion's grid 0.1..1.0 (before:
+#: 0.2..1.2 in steps of 0.2), success is derived from it (unchanged meaning), and the contact points
+#: and normals are stored (grasps/quality/contact_left, contact_right, normal_left, normal_right),
+#: and synthetic objects' template variants (gt_objects/template, for splits.by: template)
+SCHEMA_VERSION = "1.4.0"
 #: the first layout whose scene hash covers the scene attributes too (1.0.x hashed the arrays only)
 ATTRS_HASHED_FROM = (1, 1)
 #: grasps/filter_bits groups (grasp.scene): the box filters (Eq. 2-5, table, box collision) and the
@@ -31,6 +35,14 @@ OBSERVED_BITS = 64 | 128
 OBSERVED_STAGED_FROM = (1, 2)
 #: the first layout whose grasps/quality/success needs the opening within the gripper's stroke
 SUCCESS_IN_STROKE_FROM = (1, 3)
+#: the first layout whose min_mu is on the graded grid and whose success is derived from it
+GRADED_FROM = (1, 4)
+#: the graded label's grid (grasp.quality.GRADED_MUS) and the mu of the binary success label
+GRADED_GRID = tuple(round(0.1 * k, 1) for k in range(1, 11))
+SUCCESS_MU = 0.4
+#: datasets where NaN means "none" (a finger that touches no target has no contact point or normal)
+NAN_ALLOWED = ("grasps/quality/contact_left", "grasps/quality/contact_right", "grasps/quality/normal_left",
+               "grasps/quality/normal_right")
 MATCH_IOU = 0.1          # a detection is matched to the ground-truth box it overlaps most, above this
 #: objects/class_id of an ``unknown:<shape_class>`` object (a box RCV fitted to points that no
 #: catalogue class explains, ``rcv.passes.unknown``): it indexes no entry of /categories
@@ -106,6 +118,19 @@ def observed_bits_staged(schema_version: str) -> bool:
 def success_within_stroke(schema_version: str) -> bool:
     """Whether layout ``schema_version`` counts no grasp wider than the stroke a success (>= 1.3)."""
     return layout_at_least(schema_version, SUCCESS_IN_STROKE_FROM)
+
+
+def graded_labels(schema_version: str) -> bool:
+    """Whether layout ``schema_version`` stores min_mu on the 0.1..1.0 grid, success derived (>= 1.4)."""
+    return layout_at_least(schema_version, GRADED_FROM)
+
+
+def derived_success(min_mu: np.ndarray, collision: np.ndarray, contact_both: np.ndarray, width: np.ndarray,
+                    stroke_max_m: float) -> np.ndarray:
+    """The binary label from the graded one (layout >= 1.4): holds at mu 0.4 (``min_mu`` as
+    stored, float32), no collision, both fingers on the target, opening within the stroke (m)."""
+    return ((np.asarray(min_mu) <= np.float32(SUCCESS_MU)) & ~np.asarray(collision, bool)
+            & np.asarray(contact_both, bool) & (np.asarray(width) <= stroke_max_m + 1e-6))
 
 
 def hashes_attrs(schema_version: str) -> bool:
@@ -243,6 +268,9 @@ def scene_arrays(scene, objects, grasps, class_index: dict[str, int], shape_of: 
             "grasps/quality/contact_both": quality["contact_both"][keep].astype(bool),
             "grasps/quality/gt_stability": np.asarray(gt_stability, np.float32)[keep],
         })
+        for k in ("contact_left", "contact_right", "normal_left", "normal_right"):
+            if k in quality:                         # table frame, metres / unit; NaN where no contact
+                a[f"grasps/quality/{k}"] = np.asarray(quality[k], np.float32).reshape(-1, 3)[keep]
     return a
 
 
@@ -280,6 +308,8 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(
     for name in set(arrays) - set(spec):
         out.append(f"{where}/{name}: not in layout v1")
     for name, x in arrays.items():
+        if name in NAN_ALLOWED:
+            continue
         if x.dtype.kind == "f" and np.isnan(x).any():
             out.append(f"{where}/{name}: {int(np.isnan(x).sum())} NaN values")
     P = arrays.get("grasps/pose")

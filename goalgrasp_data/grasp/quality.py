@@ -45,6 +45,12 @@ from goalgrasp_data.grasp.gripper import GripperSpec, gripper_boxes
 
 #: default friction coefficients tested for force closure (GraspNet-1Billion's list)
 DEFAULT_MUS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)
+#: the grid of the stored graded label (``grasps/quality/min_mu``, dataset layout 1.4): mu from
+#: 0.1 to 1.0 in steps of 0.1, GraspNet-1Billion's annotation grid (Fang et al., "GraspNet-1Billion:
+#: A Large-Scale Benchmark for General Object Grasping", CVPR 2020, Sec. 3.3: each grasp is
+#: tested at decreasing mu and labelled with the smallest at which it holds; its score there is
+#: 1.1 - mu). 0.4 is on the grid, so ``success_mu04`` means the same as on ``DEFAULT_MUS``.
+GRADED_MUS = tuple(round(0.1 * k, 1) for k in range(1, 11))
 _PAD_X_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)   # 0: fingertip (X = depth), 1: the pad end nearest T
 _PAD_Z_FRACTIONS = (0.0, -0.4, 0.4)       # times finger_width_m
 _POINTS_PER_CHUNK = 1_000_000             # collision samples handled per Open3D call
@@ -91,20 +97,23 @@ def analytic_quality(poses: np.ndarray, width: np.ndarray, depth: np.ndarray, ta
     nan3 = np.full_like(con["left"], np.nan)
     left = np.where(con["ok_left"][:, None], con["left"], nan3)
     right = np.where(con["ok_right"][:, None], con["right"], nan3)
+    n_left = np.where(con["ok_left"][:, None], con["normal_left"], nan3)
+    n_right = np.where(con["ok_right"][:, None], con["normal_right"], nan3)
     c_w = np.abs(np.einsum("ni,ni->n", left - right, P[:, :3, 1]))
     # a 101 mm opening closes on an 89 mm box as well as any, but the xArm Gripper opens to 84 mm:
     # 708 of 35,267 analytic successes of a 200-scene build were such rejected candidates
     within = w <= gripper.stroke_m[1] + 1e-9
     return {"collision": collision, "contact_both": both, "min_mu": min_mu, "contact_left": left,
-            "contact_right": right, "contact_width": np.where(both, c_w, np.nan), "within_stroke": within,
+            "contact_right": right, "normal_left": n_left, "normal_right": n_right,
+            "contact_width": np.where(both, c_w, np.nan), "within_stroke": within,
             "success_mu04": within & ~collision & both & (min_mu <= 0.4)}
 
 
 def _empty_result() -> dict[str, np.ndarray]:
     z, z3 = np.zeros(0), np.zeros((0, 3))
     return {"collision": z.astype(bool), "contact_both": z.astype(bool), "min_mu": z, "contact_left": z3,
-            "contact_right": z3.copy(), "contact_width": z.copy(), "within_stroke": z.astype(bool),
-            "success_mu04": z.astype(bool)}
+            "contact_right": z3.copy(), "normal_left": z3.copy(), "normal_right": z3.copy(),
+            "contact_width": z.copy(), "within_stroke": z.astype(bool), "success_mu04": z.astype(bool)}
 
 
 # ---------------------------------------------------------------------------------------------
