@@ -270,11 +270,20 @@ def levels_for_box(points, colours, table_from_cam, box: Box3D, n_levels: int = 
     """The level records a person would write when every box they draw is the projection of
     ``box`` (table frame, metres): level 1 in the frustum views, level k > 1 in the views around
     the box lifted at level k - 1. Used for model pre-labels and ground-truth label files."""
+    from types import SimpleNamespace
+
     levels, prev = [], None
     for _ in range(n_levels):
-        _, _, views = level_views(points, colours, table_from_cam, prev)
-        if views is None:
+        # the canvases of ``level_views`` without rendering them: a record and two projections need
+        # only the views' geometry (the same centre, scale and size, so the same records)
+        if prev is not None:
+            center = prev.center
+        elif len(points):
+            center = 0.5 * (points.min(0) + points.max(0))
+        else:
             break
+        ortho = views_for_points(points, table_from_cam, VIEW_SCALE_M, VIEW_SIZE_PX, center)
+        views = {k: SimpleNamespace(view=v) for k, v in ortho.items()}
         levels.append({"view": view_record(views, prev), "top": box_to_view_obb(box, views["top"].view).tolist(),
                        "side": box_to_view_aabb(box, views["side"].view).tolist()})
         prev = lift_level(levels[-1], table_from_cam)
