@@ -36,7 +36,9 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.grasp.gripper import GripperSpec
+from goalgrasp_data.synth import exact
 
 LIFT_M = 0.10
 HELD_RISE_M = 0.08
@@ -198,7 +200,7 @@ def _quat_wxyz(R: np.ndarray) -> np.ndarray:
 
 
 def _rot_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    c = (np.trace(Ra.T @ Rb) - 1) / 2
+    c = (np.einsum("ij,ij->", Ra, Rb, optimize=False) - 1) / 2      # trace(Ra^T Rb), no BLAS
     return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
 
 
@@ -305,7 +307,7 @@ class GraspSim:
         for k in range(d.ncon):                       # the few active contacts of this instant
             c = d.contact[k]
             g1, g2 = int(c.geom1), int(c.geom2)
-            if abs(float(np.dot(c.frame[:3], Y))) < GRIP_COS:
+            if abs(float(np.einsum("i,i->", np.asarray(c.frame[:3]), Y, optimize=False))) < GRIP_COS:
                 continue                              # a fingertip on top of it, not a pinch
             for side, pad in enumerate(self.pads):
                 if (g1 == pad and self.geom_obj[g2] == target) or (g2 == pad and self.geom_obj[g1] == target):
@@ -358,7 +360,7 @@ class GraspSim:
                     hit = self._touched_by_hand()
                     if not touched[target]:
                         state["moved_before_touch"] = max(state["moved_before_touch"],
-                                                          float(np.linalg.norm(d.xpos[tb] - p_start[target])))
+                                                          exact.norm(d.xpos[tb] - p_start[target]))
                     touched[hit[hit >= 0]] = True
                     if trace:
                         f = self._touching(target)
@@ -382,7 +384,7 @@ class GraspSim:
         move(p_grasp, p_grasp, close_s)
         tl, tr, fl, fr, pts = self._touching(target)
         p_close = d.xpos[tb].copy()
-        hand_from_obj_closed = np.linalg.inv(self._body_T(self.hand)) @ self._body_T(tb)
+        hand_from_obj_closed = exact.mm(invert_rigid(self._body_T(self.hand)), self._body_T(tb))
         lift = p_grasp + np.array([0, 0, LIFT_M])
         state["phase"] = 2
         move(p_grasp, lift, cfg.lift_s)
@@ -390,7 +392,7 @@ class GraspSim:
         move(lift, lift, cfg.hold_s)
         z1 = float(d.xpos[tb, 2])
         el, er, _, _, _ = self._touching(target)
-        hand_from_obj_end = np.linalg.inv(self._body_T(self.hand)) @ self._body_T(tb)
+        hand_from_obj_end = exact.mm(invert_rigid(self._body_T(self.hand)), self._body_T(tb))
         gap = float(sum(d.qpos[self.jadr[j]] for j in ("jl", "jr")))
         rise = z1 - z0
         p_end = np.array([d.xpos[b] for b in self.obj_ids]).reshape(-1, 3)
@@ -405,11 +407,11 @@ class GraspSim:
             held = False
         elif held:
             outcome = "held"
-        elif np.linalg.norm(p_app - p_start[target]) > MOVED_M:
+        elif exact.norm(p_app - p_start[target]) > MOVED_M:
             outcome = "pushed_on_approach" if touched[target] or state["moved_before_touch"] <= MOVED_M \
                 else "rolled_before_contact"
         elif not (tl and tr):
-            outcome = "squeezed_out" if np.linalg.norm(p_close - p_app) > MOVED_M else "missed"
+            outcome = "squeezed_out" if exact.norm(p_close - p_app) > MOVED_M else "missed"
         elif self._on_hull(target, pts):
             outcome = "finger_on_hull"
         elif 2 * self._mu() * min(fl, fr) < self.masses[target] * 9.81:
@@ -435,8 +437,7 @@ class GraspSim:
         import open3d as o3d
 
         o = self.objects[target]
-        T = np.linalg.inv(self._body_T(self.obj_ids[target]))
-        P = np.asarray(pts) @ T[:3, :3].T + T[:3, 3]
+        P = exact.transform(invert_rigid(self._body_T(self.obj_ids[target])), np.asarray(pts))
         rs = o3d.t.geometry.RaycastingScene()
         rs.add_triangles(o3d.core.Tensor(np.asarray(o.V, np.float32)), o3d.core.Tensor(np.asarray(o.F, np.uint32)))
         sd = rs.compute_signed_distance(o3d.core.Tensor(P.astype(np.float32))).numpy()   # > 0 outside
@@ -513,7 +514,8 @@ class SceneReplayer:
 def hand_pose(table_from_cam: np.ndarray, cam_from_grasp: np.ndarray, depth: float) -> np.ndarray:
     """``table_from_hand`` (4, 4, metres): the grasp frame moved ``depth`` along its approach X
     to the fingertips (the replay's hand frame)."""
-    G = np.asarray(table_from_cam, np.float64) @ np.asarray(cam_from_grasp, np.float64)
+    # einsum, not BLAS: the same hand pose (and so the same episode) on every CPU (synth.exact)
+    G = exact.mm(table_from_cam, cam_from_grasp)
     H = G.copy()
     H[:3, 3] = G[:3, 3] + G[:3, 0] * float(depth)
     return H
