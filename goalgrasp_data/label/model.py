@@ -60,10 +60,15 @@ class ModelRunner:
                         "shapes": bool(self.outside)}
 
     def _init_thread(self):
-        if self.threads > 0:
-            import torch
+        """The model thread's torch thread count, where torch is in the process at all: the
+        shipped model runs on onnxruntime, and importing torch only to set it cost 4.6 s of the
+        server's start (measured on the busy 2-core machine). ``_run`` sets it later if torch
+        came in with a model."""
+        import sys
 
-            torch.set_num_threads(self.threads)
+        if self.threads > 0 and "torch" in sys.modules and not getattr(self, "_torch_set", False):
+            sys.modules["torch"].set_num_threads(self.threads)
+            self._torch_set = True
 
     def _set(self, **kw):
         with self._lock:
@@ -87,12 +92,25 @@ class ModelRunner:
             m = RCVModel(self.model_dir)
             for v in ("front", "top", "side") + (("classify",) if m.has_classifier else ()):
                 m._model(v)                            # every YOLO file read now, not on the first request
+            self._set(step="warming up")
+            self._warm_up(m)
         except Exception as e:
             self._set(phase="error", step=str(e), since=time.time())
             raise
         self._model = m
         self._set(phase="ready", step="", since=time.time(), load_s=round(time.perf_counter() - t0, 2))
         return m
+
+    @staticmethod
+    def _warm_up(m):
+        """One call of each view's network on a blank image, so that the first suggestion does not
+        pay the runtime's first-call setup (measured: seconds on a busy 2-core machine)."""
+        import numpy as np
+
+        for v, size in (("front", (480, 640)), ("top", (256, 256)), ("side", (256, 256))):
+            m.predict(v, [np.zeros(size + (3,), np.uint8)], 0.99)
+        if m.has_classifier:
+            m.classify(np.zeros((480, 640, 3), np.uint8), np.array([[100.0, 100, 200, 200]]))
 
     def load(self):
         """Start loading the model on its thread (returns at once; a Future). The status says
@@ -113,6 +131,7 @@ class ModelRunner:
         if key is not None and key in self._cache:
             return self._cache[key]
         m = self._load()
+        self._init_thread()
         from goalgrasp_data.label.views import suggestions
 
         self._set(phase="running", step="detecting", since=time.time())
