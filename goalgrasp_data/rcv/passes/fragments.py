@@ -79,6 +79,8 @@ def fragment_reason(points_table: np.ndarray) -> str | None:
 #: a box whose points lie at least this share on one surface (``unknown.standing_segments``) is
 #: on that surface
 ON_SURFACE_SHARE = 0.5
+#: ... and on a surface larger than any object with this share
+ON_WALL_SHARE = 0.4
 #: which surfaces no box is on, whatever its source: one larger than any object (a wall, a tote's
 #: side); and which no box lifted from points alone is on
 NO_BOX_ON = ("large", "not standing")
@@ -96,12 +98,27 @@ def surface_reason(d, ctx) -> str | None:
     """Why a boxed detection ``d`` is on no object by the surface its points lie on
     (``unknown.standing_segments``), or None: any box on a surface of ``NO_BOX_ON``; a box
     lifted from points alone (``source`` "points" or "blob") on one of ``NO_POINT_BOX_ON`` or
-    with less than ``ON_SURFACE_SHARE`` of its points on any one surface standing on the table."""
+    with less than ``ON_SURFACE_SHARE`` of its points on any one surface standing on the table.
+    A box at least ``ON_WALL_SHARE`` on a surface larger than any object is on it. A network box
+    on a surface that floats keeps its box where its own points reach within ``STAND_M`` of the
+    table or the space under them is hidden (``unknown._hidden_below``): a box's top face seen at
+    a grazing angle is cut from its sides by the depth jump, and a round body's lowest points
+    curve away from the camera. Nothing is said without a depth image."""
     from goalgrasp_data.rcv.passes.unknown import standing_segments
 
+    if getattr(ctx.scene, "depth", None) is None:
+        return None                                   # no depth image: no surfaces to say by
     seg = standing_segments(ctx)
     k, share = seg.share_of(d.points_table, ctx.scene, ctx.table_from_cam)
     why = seg.why[k] if k >= 0 and share >= ON_SURFACE_SHARE else "none"
+    if k >= 0 and seg.why[k] == "large" and share >= ON_WALL_SHARE:
+        why = "large"
+    if why == "not standing" and d.source == "front":
+        from goalgrasp_data.rcv.passes.unknown import _hidden_below
+
+        P = np.asarray(d.points_table, float)     # its own points may reach the table past the surface
+        if float(P[:, 2].min()) <= STAND_M or _hidden_below(P, ctx):
+            return None
     if why in NO_BOX_ON or (d.source in ("points", "blob") and (why in NO_POINT_BOX_ON or why == "none")):
         what = WHY_TEXT.get(why if why != "none" else None)
         return f"on {what}: {share:.0%} of its points lie on it"

@@ -245,7 +245,10 @@ def standing_segments(ctx) -> Segments:
     ``ctx.notes["segments"]``). A segment is an object where it has at least ``4 x MIN_POINTS``
     measured points, its lowest 3 % within ``STAND_M`` of the table, a box between ``MIN_SIDE_M``
     and ``MAX_SIDE_M`` a side, part of its footprint inside the table's extent (where known and
-    switched on) and is no piece of wall."""
+    switched on) and is no piece of wall; where its lowest points are higher, it is still one when
+    the space under them is hidden behind a nearer surface (``_hidden_below``). A segment larger
+    than any object has its walls peeled off (``_peel_walls``) and what is left of it is looked
+    at as segments of their own (an object lying against a tote's wall)."""
     from goalgrasp_data.rcv.passes.table import EXTENT_MARGIN_M, _footprint, on_a_wall
 
     if "segments" in ctx.notes:
@@ -276,19 +279,89 @@ def standing_segments(ctx) -> Segments:
 
     points = [pts_all[a:b] for a, b in zip(starts, ends, strict=True)]
     fits = [an_object(P) for P in points]
+    ids = list(ids)
+    for k in [k for k, f in enumerate(fits) if f[1] == "large"]:
+        for sub in _peel_walls(lab, int(ids[k]), Pmap, meas):
+            P = Pmap[(lab == sub) & meas]
+            ids.append(sub)
+            points.append(P)
+            fits.append(an_object(P))
+    ids = np.asarray(ids, dtype=lab.dtype)
+    order = np.argsort(ids)
+    ids, points, fits = ids[order], [points[i] for i in order], [fits[i] for i in order]
     seg = Segments(lab, ids, points, [f[0] for f in fits], [f[1] for f in fits])
     ctx.notes["segments"] = seg
     return seg
 
 
+#: the walls peeled off a segment larger than any object (``_peel_walls``): at most PEEL_PLANES
+#: planes, each of at least PEEL_SHARE of the segment's measured points within PEEL_M of it
+#: (RANSAC, ``geometry.plane.fit_plane_ransac``) and at least PEEL_TILT_DEG from horizontal
+PEEL_PLANES = 8
+PEEL_SHARE = 0.05
+PEEL_M = 0.012
+PEEL_TILT_DEG = 40.0
+#: a piece left whose points lie (median) within PEEL_NEAR_M of a wall taken is that wall's fringe
+PEEL_NEAR_M = 0.03
+
+
+def _peel_walls(lab: np.ndarray, label: int, Pmap: np.ndarray, meas: np.ndarray) -> list[int]:
+    """Cut the walls (``PEEL_*``) out of the segment ``label`` of ``lab`` (H, W; changed in place:
+    what is left of it once its walls are taken, 4-connected components of at least
+    ``SEG_MIN_PIXELS``, gets new labels) and return the new labels: an object lying against a
+    tote's wall or standing in front of a bin's back wall, which no depth jump parts from it.
+    ``Pmap`` (H, W, 3) table frame metres; ``meas`` the pixels with a reading."""
+    import cv2
+
+    from goalgrasp_data.errors import GeometryError
+    from goalgrasp_data.geometry.plane import fit_plane_ransac
+
+    pix = lab == label
+    rest = pix.copy()
+    rng = np.random.default_rng(0)
+    planes = []
+    for _ in range(PEEL_PLANES):
+        P = Pmap[rest & meas]
+        if len(P) < SEG_MIN_PIXELS:
+            break
+        try:
+            n, d, _ = fit_plane_ransac(P, rng, threshold=PEEL_M, iterations=200, min_inlier_fraction=PEEL_SHARE,
+                                       min_inliers=SEG_MIN_PIXELS)
+        except GeometryError:
+            break
+        if np.degrees(np.arccos(min(abs(float(n[2])), 1.0))) < PEEL_TILT_DEG:
+            break
+        on = rest & (np.abs(Pmap @ n + d) < PEEL_M)
+        rest &= ~on
+        planes.append((n, d))
+    if rest.sum() == pix.sum():
+        return []
+    m = cv2.morphologyEx(rest.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n_c, cc, st, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
+    new, top = [], int(lab.max())
+    for c in range(1, n_c):
+        if st[c, cv2.CC_STAT_AREA] >= SEG_MIN_PIXELS:
+            Q = Pmap[(cc == c) & meas]
+            near = np.min([np.abs(Q @ n + d) for n, d in planes], axis=0) if len(Q) else np.zeros(1)
+            if float(np.median(near)) < PEEL_NEAR_M:
+                continue                              # the wall's own fringe
+            top += 1
+            lab[cc == c] = top
+            new.append(top)
+    return new
+
+
 def _claim_segments(dets: list, ctx, seg: Segments) -> tuple[list, set]:
     """Each segment that is an object and on which at least ``CLAIM_SHARE`` of the points of one
-    or more kept boxes lie: the most confident of them (a network box that ``no_fragments`` or
-    ``on_nothing`` will keep) takes the segment's image extent as its front box
-    (``front_box_of``); the others lose their box (a part or a duplicate of the same object).
-    Returns the new list and the segments claimed (indices into ``seg.ids``)."""
+    or more kept boxes lie (each a box that ``no_fragments`` and ``on_nothing`` will keep): the
+    one whose own front box overlaps the segment's image extent most (2D IoU; then the most
+    confident) keeps its class and confidence and takes that extent as its front box
+    (``front_box_of``), with the 3D box, points and source of the one whose box holds most of the
+    segment's points (itself on a tie); the others lose their box (a part or a duplicate of the
+    same object). Returns the new list and the segments claimed (indices into ``seg.ids``)."""
     from dataclasses import replace
 
+    from goalgrasp_data.geometry.box3d import points_in_boxes
     from goalgrasp_data.rcv.detect import iou_xyxy
     from goalgrasp_data.rcv.passes.fragments import fragment_reason
     from goalgrasp_data.rcv.passes.trust import SUPPORT_MIN, support_fraction
@@ -310,7 +383,12 @@ def _claim_segments(dets: list, ctx, seg: Segments) -> tuple[list, set]:
         front = front_box_of(seg.points[k], ctx.scene, ctx.table_from_cam)
         agree = iou_xyxy(np.array([dets[j].front_box for j in js], float).reshape(-1, 4), front[None])[:, 0]
         js = [js[i] for i in np.lexsort((-np.array([dets[j].confidence for j in js]), -agree))]
-        out[js[0]] = replace(dets[js[0]], front_box=front)
+        P = seg.points[k]
+        held = [int(points_in_boxes(P, dets[j].box_table.center[None], dets[j].box_table.size[None],
+                                    dets[j].box_table.R[None], margin=0.01)[:, 0].sum()) for j in js]
+        best = js[int(np.argmax(held))]               # the first of the most holding: the claimant on a tie
+        out[js[0]] = replace(dets[js[0]], front_box=front, box_table=dets[best].box_table,
+                             points_table=dets[best].points_table, source=dets[best].source)
         for j in js[1:]:
             out[j] = replace(dets[j], box_table=None, points_table=None,
                              stop=f"a part or a duplicate of the {dets[js[0]].category} on the same surface")
