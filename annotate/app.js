@@ -520,6 +520,7 @@ function rotateTop(deg) { if (!S.cross || !S.cross.top) return; S.cross.top[4] =
 const valid = (c) => c && c.top && c.side && c.top[2] >= 1 && c.top[3] >= 1 && c.side[2] - c.side[0] >= 1 && c.side[3] - c.side[1] >= 1;
 async function confirmLevel() {
   const c = S.cross; if (!valid(c)) return;
+  if (c.finished && !c.edited) return;                // every level is there as shown: nothing to confirm
   const o = objById(c.id); if (!o) return;
   const r3 = (a) => a.map((x) => Math.round(x * 1000) / 1000);
   const lev = { view: c.data.view, top: r3(c.top), side: r3(c.side) };
