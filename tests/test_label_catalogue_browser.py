@@ -93,6 +93,15 @@ def test_an_image_of_another_catalogue_is_fixed_object_by_object(tmp_path):
         def saved():
             return [o["category"] for o in json.loads((caps / "arc_parallel_0" / "labels.json").read_text())["objects"]]
 
+        # moving the box of an object still outside the catalogue is refused (it changed, so it must
+        # be valid): nothing saved, nothing to undo
+        page.click("#objects li >> nth=0")
+        page.wait_for_function("gg.state().cross && gg.state().sel === 1")
+        f = page.evaluate("gg.doc().objects[0].front")
+        drag(page, img(page, (f[0] + f[2]) / 2, (f[1] + f[3]) / 2), img(page, (f[0] + f[2]) / 2 + 6, (f[1] + f[3]) / 2))
+        page.wait_for_function("document.getElementById('save-state').textContent === 'not saved'")
+        assert "'pen' is not one of" in page.locator("#message").inner_text()
+        assert page.locator("#undo").is_disabled() and page.evaluate("gg.doc().objects[0].front") == f
         page.locator("#outside-box li").nth(3).locator("select").select_option("mustard_bottle")
         page.evaluate("gg.idle()")
         assert saved() == ["pen", "screw", "pen", "mustard_bottle"]
@@ -107,5 +116,15 @@ def test_an_image_of_another_catalogue_is_fixed_object_by_object(tmp_path):
         page.wait_for_function("document.getElementById('outside-box').hidden")
         assert saved() == ["marker", "marker", "mustard_bottle"]
         assert page.locator("#message").inner_text().startswith("2 objects of class pen in 1 images are now marker")
+        # a moved box loses its levels and says so; undo brings them back and the note goes
+        page.click("#objects li >> nth=0")
+        page.wait_for_function("gg.state().cross && gg.state().sel === 1")
+        f = page.evaluate("gg.doc().objects[0].front")
+        drag(page, img(page, (f[0] + f[2]) / 2, (f[1] + f[3]) / 2), img(page, (f[0] + f[2]) / 2 + 6, (f[1] + f[3]) / 2))
+        page.wait_for_function("document.getElementById('message').textContent.startsWith('The front box changed')")
+        page.evaluate("gg.idle()")
+        page.keyboard.press("Control+z")
+        page.evaluate("gg.idle()")
+        assert page.locator("#message").is_hidden() and page.evaluate("gg.doc().objects[0].levels.length") == 2
         assert errors == []
         page.close()
