@@ -73,23 +73,26 @@ def main():
             os.environ[BACKEND_ENV] = old
     t_ref, ref_diff = [], 0.0
     t1, t2, rows = [], [], []
+    c1, c2 = [], []                                  # CPU seconds (this process), beside the wall
     for sc in scenes:
         gt = sc.gt
         tgt = gt.by_id(gt.target_id).category if gt.target_id is not None else gt.objects[0].category
-        t0 = time.perf_counter()
+        t0, p0 = time.perf_counter(), time.process_time()
         o1, T, _ = objects_from_scene(sc, "rcv", model)
         try:
             r1 = scene_grasps(o1, T, cat, gripper, cfg, seed=1, target=tgt)
         except Exception:                                              # mode 1 did not find it
             r1 = None
         t1.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        c1.append(time.process_time() - p0)
+        t0, p0 = time.perf_counter(), time.process_time()
         o2, T, _ = objects_from_scene(sc, "rcv", model, target=tgt)
         try:
             r2 = scene_grasps(o2, T, cat, gripper, cfg, seed=1, target=tgt)
         except Exception:
             r2 = None
         t2.append(time.perf_counter() - t0)
+        c2.append(time.process_time() - p0)
         if ref is not None:
             t0 = time.perf_counter()
             o3, T3, _ = objects_from_scene(sc, "rcv", ref, target=tgt)
@@ -134,7 +137,8 @@ def main():
                        grasps=n_g, survival_flips=flips,
                        survivors_mode1=int(r1.survivors.sum()), survivors_mode2=int(r2.survivors.sum()))
         rows.append(row)
-        ts = {"mode1_s": round(t1[-1], 3), "mode2_s": round(t2[-1], 3)}
+        ts = {"mode1_s": round(t1[-1], 3), "mode2_s": round(t2[-1], 3), "mode1_cpu_s": round(c1[-1], 3),
+              "mode2_cpu_s": round(c2[-1], 3)}
         if ref is not None:
             ts[f"mode2_{args.reference_backend}_s"] = round(t_ref[-1], 3)
         print(json.dumps({**row, **ts}), flush=True)
@@ -145,6 +149,8 @@ def main():
            "mode1_s_per_target_median": round(float(np.median(t1)), 3), "mode1_s_per_target_mean": round(float(t1.mean()), 3),
            "mode2_s_per_target_median": round(float(np.median(t2)), 3), "mode2_s_per_target_mean": round(float(t2.mean()), 3),
            "mode2_over_mode1_median": round(float(np.median(t2 / t1)), 3),
+           "mode1_cpu_s_median": round(float(np.median(c1)), 3), "mode2_cpu_s_median": round(float(np.median(c2)), 3),
+           "mode1_cpu_s_max": round(float(np.max(c1)), 3), "mode2_cpu_s_max": round(float(np.max(c2)), 3),
            "mode1_target_objects": n1, "same_in_mode2": sum(r.get("same_box", 0) for r in rows),
            "mode2_target_objects": sum(r["mode2_targets"] for r in rows),
            "grasps_compared": sum(r.get("grasps", 0) for r in rows),
