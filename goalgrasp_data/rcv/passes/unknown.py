@@ -162,21 +162,25 @@ def fit_blob_box(points_table: np.ndarray):
     return canonical_yaw_box(center, [max(u1 - u0, 1e-3), max(w1 - w0, 1e-3)], max(z1, 1e-3), yaw)
 
 
-def front_box_of(points_table: np.ndarray, scene, table_from_cam: np.ndarray) -> np.ndarray:
+def front_box_of(points_table: np.ndarray, scene, table_from_cam: np.ndarray, pct=TRIM_PCT) -> np.ndarray:
     """[u0, v0, u1, v1] pixels: the image extent of points (n, 3) (table frame, metres) between
-    the ``TRIM_PCT`` percentiles, inside the image."""
+    the ``pct`` percentiles (default ``TRIM_PCT``), inside the image."""
     from goalgrasp_data.geometry.pointcloud import project_points
     from goalgrasp_data.geometry.transforms import invert_rigid, transform_points
 
     uv, _ = project_points(transform_points(invert_rigid(table_from_cam), points_table), scene.camera.K)
     uv = uv[np.isfinite(uv).all(1)]
     H, W = scene.depth.shape[:2]
-    lo, hi = np.percentile(uv, TRIM_PCT, axis=0)
+    lo, hi = np.percentile(uv, pct, axis=0)
     return np.array([max(lo[0], 0.0), max(lo[1], 0.0), min(hi[0], W - 1.0), min(hi[1], H - 1.0)])
 
 
 #: a kept box whose points lie at least this share on one segment that is an object belongs to it
 CLAIM_SHARE = 0.5
+#: a segment's image extent is that of all its points: the depth jumps have cut it from the
+#: flying pixels at its edges (the 1st-99th percentiles, TRIM_PCT, found 16 of the 45 objects
+#: of tests/data/real, all of them 18)
+SEG_PCT = (0.0, 100.0)
 
 
 @dataclass(eq=False)
@@ -380,7 +384,7 @@ def _claim_segments(dets: list, ctx, seg: Segments) -> tuple[list, set]:
             owner.setdefault(k, []).append(j)
     out = list(dets)
     for k, js in owner.items():
-        front = front_box_of(seg.points[k], ctx.scene, ctx.table_from_cam)
+        front = front_box_of(seg.points[k], ctx.scene, ctx.table_from_cam, SEG_PCT)
         agree = iou_xyxy(np.array([dets[j].front_box for j in js], float).reshape(-1, 4), front[None])[:, 0]
         js = [js[i] for i in np.lexsort((-np.array([dets[j].confidence for j in js]), -agree))]
         P = seg.points[k]
@@ -422,7 +426,7 @@ def unknown_blobs(dets: list, ctx) -> list:
             skipped += 1
             continue
         shape = shape_from_points(P, box)
-        front = front_box_of(P, ctx.scene, ctx.table_from_cam)
+        front = front_box_of(P, ctx.scene, ctx.table_from_cam, SEG_PCT)
         new.append(Detection(unknown_name(shape), UNKNOWN_CONF, front, box, P, levels=0,
                              stop="fitted to its points", source="blob"))
     ctx.notes["unknown_blobs"] = {"boxed": len(new), "left": skipped, "claimed": len(claimed)}
