@@ -200,15 +200,38 @@ def read_arrays(path: Path, sha256: str | None = None) -> dict[str, np.ndarray]:
 _VERIFIED: set[tuple[str, str]] = set()
 
 
+def _verified_marker(sha256: str) -> Path:
+    """The cache's record that a weights file of this content (sha256) was read whole and held
+    numeric arrays only (``cache_root()/verified_weights/<sha256>``, empty)."""
+    from goalgrasp_data.resources import cache_root
+
+    return cache_root() / "verified_weights" / sha256
+
+
 def verify_weights(model_dir: Path, manifest: dict, views: list[str]) -> None:
     """Read every listed view's weights file (``read_arrays``: hash, zip of numeric ``.npy`` only)
-    without building a network, so a bad file is refused when the folder is opened."""
+    without building a network, so a bad file is refused when the folder is opened. A file whose
+    sha256 is the manifest's and whose content (that sha256) was read whole before on this machine
+    (a marker in the cache, written after such a read) is only hashed: the same bytes were
+    checked already. Any other file is read whole."""
     for v in views:
         meta = manifest["weights"][v]
         path = Path(model_dir) / meta["file"]
-        read_arrays(path, meta.get("sha256"))
-        if meta.get("sha256"):
-            _VERIFIED.add((str(path.resolve()), meta["sha256"]))
+        sha = meta.get("sha256")
+        if sha and re.fullmatch(r"[0-9a-f]{64}", str(sha)) and _verified_marker(sha).is_file() \
+                and path.is_file() and path.stat().st_size <= MAX_WEIGHTS_BYTES and _sha256(path) == sha:
+            _VERIFIED.add((str(path.resolve()), sha))
+            continue
+        read_arrays(path, sha)
+        if sha:
+            _VERIFIED.add((str(path.resolve()), sha))
+            if re.fullmatch(r"[0-9a-f]{64}", str(sha)):
+                try:
+                    marker = _verified_marker(sha)
+                    marker.parent.mkdir(parents=True, exist_ok=True)
+                    marker.touch()
+                except OSError:                      # a read-only cache: the file is read whole each time
+                    pass
 
 
 def _verified_before(path: Path, sha256: str | None) -> bool:
