@@ -78,6 +78,7 @@ def run(args):
     from goalgrasp_data.synth import templates
     from goalgrasp_data.synth.catalogue import load_catalogue
     from goalgrasp_data.synth.compose import SynthConfig, make_scene
+    from goalgrasp_data.synth.exact import openblas_state
     from goalgrasp_data.synth.render import N_TEXTURES, table_texture_lookup
 
     cat = load_catalogue()
@@ -130,6 +131,7 @@ def run(args):
     own = gen_s - ray
     res = {
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
+        "openblas": openblas_state(),                 # the kernel this run's numpy used (scenes do not depend on it)
         "scenes": args.scenes,
         "reference_all_templates_s": None if ref_s is None else round(ref_s, 3),
         "reference_templates": len(cat.names()) * templates.N_VARIANTS,

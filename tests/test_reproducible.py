@@ -85,22 +85,9 @@ def versions() -> dict:
 
 def blas_state() -> dict:
     """The OpenBLAS kernel and thread count this process runs with (numpy's bundled OpenBLAS)."""
-    import ctypes
-    import glob
+    from goalgrasp_data.synth.exact import openblas_state
 
-    libs = sorted(glob.glob(os.path.join(os.path.dirname(np.__file__) + ".libs", "libscipy_openblas*.so")))
-    out = {"kernel": None, "threads": None}
-    for lib in libs:
-        L = ctypes.CDLL(lib)
-        for suffix in ("64_", ""):
-            try:
-                f = getattr(L, f"scipy_openblas_get_corename{suffix}")
-            except AttributeError:
-                continue
-            f.restype = ctypes.c_char_p
-            out = {"kernel": f().decode(), "threads": int(getattr(L, f"scipy_openblas_get_num_threads{suffix}")())}
-            return out
-    return out
+    return openblas_state()
 
 
 def generate() -> dict:

@@ -68,3 +68,26 @@ def snap_box(box):
     from goalgrasp_data.geometry.box3d import Box3D
 
     return Box3D.trusted(snap(box.center), snap(box.size), snap(box.R))
+
+
+def openblas_state() -> dict:
+    """``{"kernel": name, "threads": n}`` of the OpenBLAS that numpy's wheel bundles (the kernel
+    ``OPENBLAS_CORETYPE`` or the CPU chose), or Nones where it cannot be asked. For records of
+    which kernel a run used (the reproducibility test, ``benchmarks/bench_synth.py``); the scenes
+    do not depend on it."""
+    import ctypes
+    import glob
+    import os
+
+    for lib in sorted(glob.glob(os.path.join(os.path.dirname(np.__file__) + ".libs", "libscipy_openblas*.so"))):
+        try:
+            L = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for suffix in ("64_", ""):
+            f = getattr(L, f"scipy_openblas_get_corename{suffix}", None)
+            n = getattr(L, f"scipy_openblas_get_num_threads{suffix}", None)
+            if f is not None and n is not None:
+                f.restype = ctypes.c_char_p
+                return {"kernel": f().decode(), "threads": int(n())}
+    return {"kernel": None, "threads": None}
