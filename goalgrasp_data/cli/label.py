@@ -99,6 +99,7 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, c
                               "give the folder that holds the capture folders")
         docs, bad = store.read_all()
         classes = load_catalogue(catalogue_file).names()
+        all_docs = docs
         docs, not_taken, notes = select_docs(docs, include)
         if fmt == "yolo":
             c = interchange.export_yolo(store, docs, classes, out, val_fraction, overwrite=overwrite,
@@ -109,8 +110,13 @@ def label_export_cmd(captures_dir, fmt, out, val_fraction, include, overwrite, c
             msg = f"wrote {out}: {c['images']} images, {c['objects']} boxes"
         for cid, why in sorted({**bad, **c["skipped"]}.items()):
             Echo.err(f"warning: skipped {cid}: {why}")
+        never = [cid for cid in not_taken if not all_docs[cid].get("objects") and not all_docs[cid].get("revision")]
         for cid, why in not_taken.items():           # the same definition as `rcv labels` and the page
-            Echo.err(f"note: skipped {cid}: {why}")
+            if cid not in never:
+                Echo.err(f"note: skipped {cid}: {why}")
+        if never:
+            Echo.err(f"note: {len(never)} image(s) not labelled yet, left out: {', '.join(never[:10])}"
+                     + (", ..." if len(never) > 10 else ""))
         Echo()(msg + ("" if include == "all" else " (images marked done; --include all for the rest)"))
     except GGDataError as e:
         fail(e)

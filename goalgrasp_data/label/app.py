@@ -34,8 +34,9 @@ error. Saves and imports pass the one label validator (``rcv.label_doc``); an im
 nothing. ``GET .../labels`` also serves a saved document that fails the validator (one the
 older code wrote, or one labelled under another catalogue), with its ``problems`` and the
 objects whose class is not one of the server's (``outside``), so the user can fix it: a save goes
-through when every object it changes is valid; objects kept exactly as the file holds them keep
-their old problems without blocking it (re-classing or deleting one object saves).
+through when every object it changes is valid; an object kept exactly as the file holds it keeps
+a class of another catalogue without blocking it (re-classing or deleting one object saves),
+while any other problem of it still refuses the save.
 """
 
 from __future__ import annotations
@@ -374,12 +375,17 @@ def create_app(captures_dir: str | Path, model_dir: str | Path | None = None, ke
             saved_doc = {}
         keep = unchanged(doc, saved_doc) if problems else set()
         if keep:
-            # the objects carried over unchanged keep their old problems; every other object and
-            # the document itself are checked in full (on a copy without the carried objects)
+            # an object carried over unchanged keeps a class of another catalogue (its only
+            # problem that does not block); every other object, every other problem and the
+            # document itself are checked in full (the changed objects on a copy without the others)
+            def index(p):
+                part = p.split("/")
+                return int(part[1]) if p.startswith("objects/") and len(part) > 2 and part[1].isdigit() else None
+
             rest = dict(doc, objects=[o for i, o in enumerate(doc["objects"]) if i not in keep])
             problems = check_doc(rest, classes, scene.camera.width, scene.camera.height)
             problems += [p for p in check_doc(doc, None, scene.camera.width, scene.camera.height)
-                         if (not p.startswith("objects/") or "/id:" in p) and p not in problems]
+                         if (index(p) is None or index(p) in keep or "/id:" in p) and p not in problems]
         if problems:
             raise HTTPException(422, f"{cid}/labels.json not saved: " + "; ".join(problems[:5]))
         import numpy as np
