@@ -592,7 +592,8 @@ function renderOutside() {
   if (key === S.outsideKey) return;              // rebuilt only when its objects change
   S.outsideKey = key;
   box.hidden = !out.length; if (!out.length) { box.innerHTML = ""; return; }
-  const opts = (sel) => `<option value="">class…</option>` + S.config.classes.map((c) => `<option${c === sel ? " selected" : ""}>${c}</option>`).join("");
+  const esc = (x) => String(x).replace(/[&<>"']/g, (ch) => `&#${ch.charCodeAt(0)};`);   // names are text, never markup
+  const opts = (sel) => `<option value="">class…</option>` + S.config.classes.map((c) => `<option value="${esc(c)}"${c === sel ? " selected" : ""}>${esc(c)}</option>`).join("");
   const cats = [...new Set(out.map((o) => o.category))];
   box.innerHTML = `<strong>${out.length} object${out.length > 1 ? "s are" : " is"} not of this catalogue</strong> (labelled under another one): ` +
     "give each a class or delete it; each fix saves.<ul>" +
