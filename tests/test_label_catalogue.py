@@ -199,3 +199,29 @@ def test_an_image_opened_is_detected_once_in_the_background(tmp_path):
     assert key[0] == "6dof_sugar" and t == runner.detect_conf
     r = c.post("/api/captures/6dof_sugar/suggest", json={"min_score": t}).json()
     assert [s["front"] for s in r["suggestions"]] == [s["front"] for s in made] and len(runner._cache) == 1
+
+
+def test_the_side_view_dims_the_surfaces_it_sees_from_behind():
+    """The cracker box's panel that faces the camera's left is seen from behind by the side view
+    (from the camera's right): its print would read mirrored, so it is dimmed there; the top view
+    and the points themselves (``frustum_normals`` = ``frustum_points``) are unchanged."""
+    import base64
+
+    import cv2
+
+    from goalgrasp_data.label.views import frustum_normals, next_level
+    from goalgrasp_data.rcv.labels import frustum_points, render_from_record
+    from goalgrasp_data.scene.capture_io import read_capture
+    from goalgrasp_data.scene.points import table_from_cam_of
+
+    scene = read_capture(REAL / "6dof_cheezit")
+    T = table_from_cam_of(scene)
+    o = json.loads((REAL / "6dof_cheezit" / "labels.json").read_text())["objects"][0]
+    p1, c1 = frustum_points(scene, np.array(o["front"]), T)
+    p2, c2, n = frustum_normals(scene, np.array(o["front"]), T)
+    assert np.array_equal(p1, p2) and np.array_equal(c1, c2) and n.shape == p1.shape
+    r = next_level(scene, T, o["front"], [])
+    side = cv2.imdecode(np.frombuffer(base64.b64decode(r["images"]["side"].split(",")[1]), np.uint8), 1)
+    plain = render_from_record(p1, c1, T, r["view"])["side"].image
+    lit = plain.sum(2) > 0
+    assert side[lit].mean() < 0.8 * plain[lit].mean()

@@ -95,9 +95,9 @@ def display_points(scene, front, table_from_cam: np.ndarray, others=(), current:
     the level before) dimmed to ``DIM``."""
     from goalgrasp_data.geometry.box3d import points_in_boxes
 
-    pts, cols = frustum_points(scene, np.asarray(front, float), table_from_cam)
+    pts, cols, normals = frustum_normals(scene, np.asarray(front, float), table_from_cam)
     keep = ~flying_points(pts)
-    pts, cols = pts[keep], cols[keep].astype(np.float32)
+    pts, cols, normals = pts[keep], cols[keep].astype(np.float32), normals[keep]
     dim = np.zeros(len(pts), bool)
     if others:
         C, S, R = (np.stack(x) for x in zip(*[(b.center, b.size, b.R) for b in others], strict=True))
@@ -106,7 +106,39 @@ def display_points(scene, front, table_from_cam: np.ndarray, others=(), current:
         inside = points_in_boxes(pts, [current.center], [current.size], [current.R], margin=0.003)[:, 0]
         dim = (dim & ~inside) | ~inside
     cols[dim] *= DIM
-    return pts, cols.astype(np.uint8)
+    return pts, cols.astype(np.uint8), normals
+
+
+def frustum_normals(scene, front, table_from_cam: np.ndarray):
+    """``rcv.labels.frustum_points`` (the same points, in the same order: (n, 3) table frame,
+    metres, and colours (n, 3) uint8) with each point's surface normal (n, 3), unit, turned to
+    face the camera, from its depth neighbours (NaN where a neighbour has no depth)."""
+    from goalgrasp_data.geometry.pointcloud import backproject
+    from goalgrasp_data.rcv.labels import TABLE_CLEAR_M
+
+    u0, v0, u1, v1 = [int(round(x)) for x in front]
+    m = np.zeros(scene.depth.shape, bool)
+    m[max(v0, 0):v1 + 1, max(u0, 0):u1 + 1] = True
+    pts, px = backproject(scene.depth, scene.camera.K, mask=m)
+    pts = transform_points(table_from_cam, pts)
+    G = np.full(scene.depth.shape + (3,), np.nan)
+    G[px[:, 1], px[:, 0]] = pts
+    H, W = scene.depth.shape
+    u, v = px[:, 0], px[:, 1]
+    du = G[v, np.minimum(u + 1, W - 1)] - G[v, np.maximum(u - 1, 0)]
+    dv = G[np.minimum(v + 1, H - 1), u] - G[np.maximum(v - 1, 0), u]
+    n = np.cross(du, dv)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    to_cam = np.asarray(table_from_cam, float)[:3, 3] - pts
+    n *= np.where(np.einsum("ij,ij->i", n, to_cam) < 0, -1.0, 1.0)[:, None]
+    keep = pts[:, 2] >= TABLE_CLEAR_M
+    return pts[keep], scene.rgb[px[keep, 1], px[keep, 0]], n[keep]
+
+
+#: a surface the side view sees from behind (its normal at least this far from the viewer, as a
+#: cosine) is one the camera saw from its other side: its print would read mirrored, so it is dimmed
+BACK_COS = -0.25
+BACK_DIM = 0.45
 
 
 def photo_turn(top_view, K: np.ndarray, cam_from_table: np.ndarray) -> int:
@@ -139,7 +171,8 @@ def next_level(scene, table_from_cam: np.ndarray, front, levels: list[dict], oth
     record, its top and side images (PNG data URLs) with the pixel extent of their points
     (``[u0, v0, u1, v1]``, for zooming), and the previous box projected into them as a starting point (top: ``[cu, cv, w, h, angle]``, side: ``[u0, v0, u1, v1]``).
     The images shown leave out flying pixels and dim the points of ``others`` (the 3D boxes of
-    the other labelled objects) and those outside the previous level's box (``display_points``);
+    the other labelled objects) and those outside the previous level's box (``display_points``),
+    and, in the side view, the surfaces it sees from behind (``BACK_COS``: mirrored print);
     ``turn.top`` is the quarter turns that match the top view to the photo (``photo_turn``)."""
     front = np.asarray(front, float)
     pts, cols = frustum_points(scene, front, table_from_cam)
@@ -158,8 +191,14 @@ def next_level(scene, table_from_cam: np.ndarray, front, levels: list[dict], oth
         raise LabelInputError(f"no points left inside the level {len(levels)} box: redraw that level's boxes")
     out["n_points"] = int(len(kept))
     out["view"] = view_record(views, prev)
-    dp, dc = display_points(scene, front, table_from_cam, others, prev)
+    dp, dc, dn = display_points(scene, front, table_from_cam, others, prev)
     shown = render_from_record(dp, dc, table_from_cam, out["view"])        # the same canvases, cleaner
+    toward = -views["side"].view.axes[2]                                   # from the points to the side viewer
+    back = np.einsum("ij,j->i", np.nan_to_num(dn), toward) < BACK_COS
+    if back.any():                                                         # seen from behind: dimmed
+        sc = dc.astype(np.float32)
+        sc[back] *= BACK_DIM
+        shown["side"] = render_from_record(dp, sc.astype(np.uint8), table_from_cam, out["view"])["side"]
     out["images"] = {k: png_data_url(v.image) for k, v in shown.items()}
     out["turn"] = {"top": photo_turn(views["top"].view, scene.camera.K, cam_from_table)}
     out["extent"] = {k: _extent(v.index >= 0) for k, v in views.items()}
