@@ -29,7 +29,10 @@ Run: .venv/bin/python benchmarks/bench_dataset.py [--scenes 16] [--workers 2] [-
 6. The loader a training loop runs (``loader_workers``): ``ObjectDataset(points=1024)`` through a
    torch ``DataLoader`` with ``--workers`` worker processes, shuffled, batch 32: objects per
    second over the first epoch (the workers' start and each scene's first check included) and
-   over the two epochs after it, and the same with 0 workers (the main process) for the speed-up.
+   over the two epochs after it, and the same with 0 workers (the main process) for the speed-up;
+   then with ``--workers`` persistent workers fed by ``SceneAffineBatches`` (each worker reads
+   and caches only its own scenes), serving every grasp field and only five
+   (``grasp_fields``: pose, width, depth, score, quality/success).
    ``--replicate N`` measures it on N copies of the dataset's scenes (new ids, default filters).
 
 4. Warm-up apart from the steady state (``steady_state``, keys in ``end_to_end`` and
@@ -356,20 +359,34 @@ def loader_workers(ds: Path, workers: int, epochs: int = 3, points: int = 1024) 
 
     from goalgrasp_data.dataset.loader import ObjectDataset, collate_ragged
 
+    from goalgrasp_data.dataset.loader import SceneAffineBatches
+
     out = {"points": points, "epochs": epochs, "dataset": ds.name}
-    for w in sorted({0, workers}):
-        objs = ObjectDataset(ds, points=points, max_grasps=64)
-        dl = torch.utils.data.DataLoader(objs, batch_size=32, shuffle=True, num_workers=w, collate_fn=collate_ragged,
-                                         persistent_workers=w > 0, generator=torch.Generator().manual_seed(0))
+    runs = [(w, "shuffle") for w in sorted({0, workers})] + \
+        ([(workers, "scene_affine"), (workers, "scene_affine_5_fields")] if workers > 0 else [])
+    for w, how in runs:
+        objs = ObjectDataset(ds, points=points, max_grasps=64,
+                             grasp_fields=("pose", "width", "depth", "score", "quality/success")
+                             if how.endswith("fields") else None)
+        if how == "shuffle":
+            sampler = None
+            dl = torch.utils.data.DataLoader(objs, batch_size=32, shuffle=True, num_workers=w,
+                                             collate_fn=collate_ragged, persistent_workers=w > 0,
+                                             generator=torch.Generator().manual_seed(0))
+        else:
+            sampler = SceneAffineBatches(objs, 32, w)
+            dl = torch.utils.data.DataLoader(objs, batch_sampler=sampler, num_workers=w, collate_fn=collate_ragged,
+                                             persistent_workers=True)
         times = []
         for epoch in range(epochs):
-            if hasattr(objs, "set_epoch"):
-                objs.set_epoch(epoch)
+            objs.set_epoch(epoch)
+            if sampler is not None:
+                sampler.set_epoch(epoch)
             t0 = time.perf_counter()
             n = sum(len(b["scene_id"]) for b in dl)
             times.append(time.perf_counter() - t0)
-        out[f"workers_{w}"] = {"objects": n, "first_epoch_objects_per_s": n / times[0],
-                               "later_epochs_objects_per_s": n * (epochs - 1) / sum(times[1:])}
+        out[f"workers_{w}_{how}"] = {"objects": n, "first_epoch_objects_per_s": n / times[0],
+                                     "later_epochs_objects_per_s": n * (epochs - 1) / sum(times[1:])}
     return out
 
 

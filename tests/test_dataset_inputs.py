@@ -287,3 +287,32 @@ def test_the_example_trains_off_the_test_split_saves_and_evaluates(built, tmp_pa
     s, y = np.array([0.1, 0.4, 0.4, 0.9, 0.2]), np.array([0, 1, 0, 1, 0], bool)
     pairs = [(a > b) + 0.5 * (a == b) for a in s[y] for b in s[~y]]
     assert mod.auc(s, y) == pytest.approx(np.mean(pairs))
+
+
+def test_scene_affine_batches_cover_every_object_once_and_keep_scenes_to_one_worker(built):
+    import torch
+
+    from goalgrasp_data.dataset.loader import ObjectDataset, SceneAffineBatches, collate_ragged
+
+    d = ObjectDataset(built, points=32, grasp_fields=("pose", "quality/success"))
+    assert {k for k in d[0] if k.startswith("grasps/")} == {"grasps/pose", "grasps/quality/success"}
+    sampler = SceneAffineBatches(d, batch_size=2, num_workers=2, seed=1)
+    for epoch in (0, 1):
+        sampler.set_epoch(epoch)
+        batches = list(sampler)
+        assert len(batches) == len(sampler)
+        flat = [i for b in batches for i in b]
+        assert sorted(flat) == list(range(len(d)))                     # each object once an epoch
+        for b in batches:                     # a batch holds the scenes of one worker (scene index % 2)
+            assert len({int(d._scene_of[i]) % 2 for i in b}) == 1
+    dl = torch.utils.data.DataLoader(d, batch_sampler=sampler, num_workers=2, collate_fn=collate_ragged)
+    got = {}
+    for b in dl:
+        for k in range(len(b["scene_id"])):
+            got[(b["scene_id"][k], b["object_index"][k])] = b["grasps/pose"][k].numpy()
+    assert len(got) == len(d)
+    for i in range(len(d)):
+        it = d[i]
+        assert np.array_equal(got[(it["scene_id"], it["object_index"])], it["grasps/pose"].numpy())
+    with pytest.raises(Exception, match="grasp_fields: \\['nope'\\]"):
+        ObjectDataset(built, grasp_fields=("nope",))

@@ -271,7 +271,8 @@ class ObjectDataset(_Base):
     * ``grasps/<f>`` for every grasp dataset the scene stores: ``GRASP_FIELDS`` (pose, width, depth,
       score, stability, d1, d2, filter_bits, kind) and, where stored, ``grasps/quality/*``
       (success, min_mu, collision, contact_both, gt_stability, ...) and ``grasps/sim/outcome``;
-      ``quality/success`` too, as before;
+      ``quality/success`` too, as before; ``grasp_fields`` (names under ``grasps/``, e.g.
+      ``("pose", "width", "quality/success")``) serves only those (fewer tensors per batch);
     * ``grasps/pose`` is ``<grasp_frame>_from_grasp`` (``FRAMES``: ``camera`` as stored, ``table``,
       or ``object``: the box frame, origin its centre, axes ``box_R``'s columns), metres;
     * order: shuffled with a seed of (``seed``, epoch, index), unless ``sort=True``: then by
@@ -294,7 +295,7 @@ class ObjectDataset(_Base):
     def __init__(self, root, split=None, accepted_only: bool = True, max_grasps: int | None = None,
                  points: int = 0, seed: int = 0, verify: bool = True, grasp_frame: str = "camera",
                  points_frame: str = "table", sort: bool = False, table_margin_m: float | None = None,
-                 scene_cache: int = 256, points_cache_mb: float = 256.0):
+                 scene_cache: int = 256, points_cache_mb: float = 256.0, grasp_fields=None):
         _check_frame("grasp_frame", grasp_frame)
         _check_frame("points_frame", points_frame)
         if int(points) < 0:
@@ -313,6 +314,13 @@ class ObjectDataset(_Base):
         self.points_frame = points_frame
         self.sort = bool(sort)
         self.table_margin_m = table_margin_m
+        if grasp_fields is not None:
+            spec = layout_spec()["datasets"]
+            bad = [f for f in grasp_fields if f"grasps/{f}" not in spec]
+            if bad:
+                raise ConfigError(f"grasp_fields: {bad[:5]} are not grasp datasets of the layout "
+                                  f"(schemas/dataset/README.md); e.g. {list(GRASP_FIELDS[:4])}")
+        self.grasp_fields = None if grasp_fields is None else tuple(grasp_fields)
         self.scene_cache = int(scene_cache)
         self.points_cache_mb = float(points_cache_mb)
         from collections import OrderedDict
@@ -416,8 +424,9 @@ class ObjectDataset(_Base):
             "table_from_cam": torch.from_numpy(np.array(T)),
             "scene_id": sid, "object_index": j,
         }
+        want = None if self.grasp_fields is None else {f"grasps/{f}" for f in self.grasp_fields}
         for name, x in a.items():
-            if name.startswith("grasps/"):
+            if name.startswith("grasps/") and (want is None or name in want):
                 v = x[sl][sel]
                 if name == "grasps/pose":
                     v = _to_frame(v, self.grasp_frame, T, c, R)
@@ -429,6 +438,51 @@ class ObjectDataset(_Base):
             pts = _sample(rng, self._object_points(sid, j), self.points)
             item["points"] = torch.from_numpy(_points_to_frame(pts, self.points_frame, T, c, R))
         return item
+
+
+class SceneAffineBatches(torch.utils.data.Sampler):
+    """Batches of ``ObjectDataset`` items for a ``DataLoader(batch_sampler=...)`` with
+    ``num_workers`` workers, each batch drawn from the scenes of one worker: scene ``s`` belongs to
+    worker ``s % num_workers`` (its position in ``dataset.scene_ids``), batch ``k`` to worker
+    ``k % num_workers``. torch hands batches to its workers in turn, so each worker reads (and
+    caches) only its own scenes: with persistent workers every later epoch is served from the
+    workers' caches. Within a worker's scenes the objects are shuffled each epoch (seed of
+    ``seed`` and ``set_epoch``); every object is in exactly one batch per epoch. Only the speed
+    depends on torch's dispatch order; the items do not."""
+
+    def __init__(self, dataset: "ObjectDataset", batch_size: int, num_workers: int, seed: int = 0,
+                 drop_last: bool = False):
+        if int(batch_size) < 1:
+            raise ConfigError(f"batch_size: {batch_size} must be >= 1")
+        self.scene_of = np.asarray(dataset._scene_of)
+        self.batch_size = int(batch_size)
+        self.workers = max(int(num_workers), 1)
+        self.seed = seed
+        self.drop_last = drop_last
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int):
+        self.epoch = int(epoch)
+
+    def _per_worker(self) -> list[list[np.ndarray]]:
+        rng = np.random.default_rng([self.seed, self.epoch, 2])
+        out = []
+        for w in range(self.workers):
+            idx = rng.permutation(np.flatnonzero(self.scene_of % self.workers == w))
+            cuts = range(0, len(idx), self.batch_size)
+            b = [idx[c:c + self.batch_size] for c in cuts]
+            out.append([x for x in b if len(x) == self.batch_size or not self.drop_last])
+        return out
+
+    def __iter__(self):
+        per = self._per_worker()
+        for k in range(max((len(b) for b in per), default=0)):
+            for w in range(self.workers):           # batch k * workers + w goes to worker w
+                if k < len(per[w]):                 # (once one worker is out of batches, the
+                    yield per[w][k].tolist()        # others' last few go to whichever is next)
+
+    def __len__(self):
+        return sum(len(b) for b in self._per_worker())
 
 
 def _box_window_points(depth, K: np.ndarray, table_from_cam: np.ndarray, center: np.ndarray, size: np.ndarray,
@@ -459,12 +513,19 @@ def _box_window_points(depth, K: np.ndarray, table_from_cam: np.ndarray, center:
 
 
 def collate_ragged(batch: list[dict]) -> dict:
-    """Stack what has one shape across the batch; keep the rest (ragged grasps, ids) as lists."""
+    """Stack what has one shape across the batch; keep the rest (ragged grasps, ids) as lists.
+    The tensors of a ragged list are views into one tensor per key: a ``DataLoader`` worker then
+    hands the batch over in one shared-memory block per key, not one per object and field (which
+    cost more than reading the items)."""
     out = {}
     for k in batch[0]:
         vals = [b[k] for b in batch]
         if isinstance(vals[0], torch.Tensor) and all(v.shape == vals[0].shape for v in vals):
             out[k] = torch.stack(vals)
+        elif isinstance(vals[0], torch.Tensor) and all(isinstance(v, torch.Tensor) and v.dim() >= 1 and
+                                                       v.shape[1:] == vals[0].shape[1:] and v.dtype == vals[0].dtype
+                                                       for v in vals):
+            out[k] = list(torch.split(torch.cat(vals), [len(v) for v in vals]))
         else:
             out[k] = vals
     return out
