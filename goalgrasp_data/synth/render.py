@@ -294,7 +294,10 @@ def _noisy_depth(depth, cos_inc, valid, noise: NoiseModel, rng) -> np.ndarray:
     if not noise.enabled:
         return np.where(valid, depth, 0).astype(np.float32)
     z = depth
-    theta = np.arccos(np.clip(cos_inc, 0.0, 1.0))
+    # float64 arccos on a 2**-20 grid, then float32: numpy's float32 arccos has SIMD variants (AVX-512)
+    # whose last bits differ, and a depth a last bit off can round to another millimetre (synth.exact)
+    theta = np.arccos(np.clip(cos_inc.astype(np.float64), 0.0, 1.0))
+    theta = (np.round(theta * 2.0 ** 20) * 2.0 ** -20).astype(np.float32)
     ang = np.minimum(theta, np.float32(np.deg2rad(89.0)))
     sigma = (noise.sigma_a_m + noise.sigma_b_m * (z - 0.4) ** 2
              + noise.sigma_c_m / np.sqrt(np.maximum(z, 1e-3)) * ang ** 2 / (np.pi / 2 - ang) ** 2)
