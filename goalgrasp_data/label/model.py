@@ -19,8 +19,15 @@ public ``RCVModel.load()`` reading every view's weights (``_load`` calls the per
 itself), and one place in ``rcv.detect`` that sets torch's thread count for inference rather
 than leaving it to the process default.
 
-``status()`` is what the page polls to show progress: the phase (``loading``, ``ready``,
-``running``, ``error``), what the running request is doing, and for how long.
+Since then the shipped model runs on onnxruntime: torch is set only where a model brought it
+into the process (importing it to set its thread count cost 4.6 s of the start), each network
+is called once on a blank image at load (the first suggestion does not pay the runtime's
+setup), and each capture's suggestions are kept (``CACHE_SIZE``) and can be made ahead
+(``prefetch``, when an image opens).
+
+``status()`` is what the page polls to show progress: the phase (``loading`` from the moment
+``load`` is called, ``ready``, ``running``, ``error``), what the running request is doing, and
+for how long.
 """
 
 from __future__ import annotations
