@@ -57,17 +57,22 @@ def _run(tmp_path, *args) -> dict:
     assert rec.is_file(), r.stderr
     out = json.loads(rec.read_text())
     assert out["code"] == 0, r.stderr
+    out["stderr"] = r.stderr
     return out
 
 
 @pytest.mark.parametrize("command", ["rcv detect", "grasps", "plane"])
 def test_inference_loads_no_training_stack(capture, tmp_path, command):
-    extra = {"rcv detect": ["--out", tmp_path / "boxes.json"], "grasps": ["--out", tmp_path / "g.npz"],
-             "plane": ["--json"]}[command]
+    extra = {"rcv detect": ["--out", tmp_path / "boxes.json", "--profile"],
+             "grasps": ["--out", tmp_path / "g.npz", "--profile"], "plane": ["--json"]}[command]
     out = _run(tmp_path, *command.split(), capture, *extra)
     assert out["heavy"] == [], f"gg-data {command} imported {out['heavy']}"
     if command == "rcv detect":
         assert json.loads((tmp_path / "boxes.json").read_text())
+    if "--profile" in extra:                          # the seconds per stage, on stderr
+        rows = [ln for ln in out["stderr"].splitlines() if ln.startswith("profile: ")]
+        assert any("start-up" in ln for ln in rows) and any("write" in ln for ln in rows), out["stderr"]
+        assert all(ln.rstrip().endswith(" s") for ln in rows), rows
 
 
 def test_catalogue_mesh_parameters_are_the_builders():
