@@ -78,7 +78,7 @@ def scene_digests(scene) -> dict:
 def versions() -> dict:
     """What a digest depends on besides the code: the package, numpy, Open3D, trimesh and the
     catalogue's bytes (the same fields a dataset's root attributes record, ``dataset.runner``)."""
-    from goalgrasp_data.dataset.runner import digest_versions
+    from goalgrasp_data.synth.runner import digest_versions
 
     return digest_versions(CATALOGUE)
 

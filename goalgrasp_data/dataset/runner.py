@@ -45,35 +45,12 @@ class BuildReport:
     scene_timings: list = field(default_factory=list)
 
 
-def digest_versions(catalogue_path) -> dict:
-    """What a synthetic scene's bytes depend on besides the seed and the settings (docs/synth.md,
-    "What is promised"): this package's version, numpy's, Open3D's (its ray casts are the depth
-    and the mask), trimesh's (the meshes and their stable poses) and the sha256 of the
-    catalogue's bytes. Two builds that agree on these and on the pipeline have the same arrays."""
-    import hashlib
-    from importlib.metadata import PackageNotFoundError, version
-
-    import numpy
-    import trimesh
-
-    def dist(*names):
-        for n in names:
-            try:
-                return version(n)
-            except PackageNotFoundError:
-                continue
-        return None
-
-    return {"goalgrasp-data": __version__, "numpy": numpy.__version__, "open3d": dist("open3d-cpu", "open3d"),
-            "trimesh": trimesh.__version__,
-            "catalogue_sha256": hashlib.sha256(Path(catalogue_path).read_bytes()).hexdigest()}
-
-
 def _root_attrs(p: Pipeline) -> tuple[dict, list[tuple[str, str]]]:
     from goalgrasp_data.grasp.graspset import KINDS
     from goalgrasp_data.grasp.io import load_grasp_config
     from goalgrasp_data.grasp.scene import FILTER_NAMES
     from goalgrasp_data.synth.catalogue import DEFAULT_CATALOGUE, load_catalogue
+    from goalgrasp_data.synth.runner import digest_versions
 
     cat = load_catalogue(p.resolve(p.source.get("catalogue")))
     if p.source["kind"] == "synth":

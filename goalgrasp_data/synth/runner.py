@@ -105,6 +105,29 @@ def _identity(seed: int, mix, catalogue_path: Path, camera: str = "stand", clutt
     return ident
 
 
+def digest_versions(catalogue_path) -> dict:
+    """What a synthetic scene's bytes depend on besides the seed and the settings (docs/synth.md,
+    "What is promised"): this package's version, numpy's, Open3D's (its ray casts are the depth
+    and the mask), trimesh's (the meshes and their stable poses) and the sha256 of the
+    catalogue's bytes. Two builds that agree on these and on the pipeline have the same arrays."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import numpy
+    import trimesh
+
+    def dist(*names):
+        for n in names:
+            try:
+                return version(n)
+            except PackageNotFoundError:
+                continue
+        return None
+
+    return {"goalgrasp-data": __version__, "numpy": numpy.__version__, "open3d": dist("open3d-cpu", "open3d"),
+            "trimesh": trimesh.__version__,
+            "catalogue_sha256": hashlib.sha256(Path(catalogue_path).read_bytes()).hexdigest()}
+
+
 def is_synth_folder(folder: Path) -> bool:
     """A folder ``run_synth`` writes into: it holds ``synth.json``."""
     return (Path(folder) / MANIFEST).is_file()
@@ -169,6 +192,10 @@ def run_synth(out: str | Path, scenes: int, seed: int = 0, mix=None, catalogue_p
     for stale in out.glob(".scene_*.partial-*"):           # leftovers of an interrupted write
         shutil.rmtree(stale, ignore_errors=True)
     manifest.update(ident)
+    versions = digest_versions(catalogue_path)                  # what the bytes depend on (docs/synth.md)
+    if manifest.get("versions") not in (None, versions):        # scenes of a resumed folder came from other versions
+        manifest.setdefault("earlier_versions", []).append(manifest["versions"])
+    manifest["versions"] = versions
     manifest.update({"generator": f"goalgrasp-data {__version__}", "schema_version": "1.0.0",
                      "scenes": max(int(scenes), int(manifest.get("scenes", 0)))})
     failed = {int(k): v for k, v in manifest.get("failed", {}).items()}
