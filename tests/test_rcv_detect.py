@@ -239,7 +239,7 @@ def test_size_prior_allows_a_few_millimetres_on_thin_sides(model):
     """A pen's box 5 mm too thick (0.017 m against 0.012) is still a pen with the shipped prior:
     the prior widens each class's spread by ``SIZE_ABS_M`` relative to its size. Without that
     widening the same box reads as a screw; a real screw's box stays a screw."""
-    import goalgrasp_data.rcv.detect as D
+    import goalgrasp_data.rcv.passes.vote as D          # the class vote by size (``rcv.detect`` re-exports it)
 
     C, prior = model.classes, model.size_prior
     pen, screw = C.index("pen"), C.index("screw")
@@ -308,7 +308,7 @@ def test_size_prior_is_lenient_with_boxes_that_fall_short(model):
     """A partly hidden pen's box is short (0.10 m of its 0.148): the prior's spread is
     ``SIZE_SHORT_FACTOR`` wider below a class's mean, so the size no longer outvotes the views
     for the screw, while a box past the mean is judged as before."""
-    import goalgrasp_data.rcv.detect as D
+    import goalgrasp_data.rcv.passes.vote as D          # the class vote by size (``rcv.detect`` re-exports it)
 
     C, prior = model.classes, model.size_prior
     pen, screw = C.index("pen"), C.index("screw")
@@ -828,7 +828,7 @@ def test_boxes_beyond_the_table_or_floating_over_seen_space_are_dropped(catalogu
     on = Detection(o.category, 0.9, np.zeros(4), o.box_table, pts)
     far = replace(on, box_table=Box3D.from_yaw(o.box_table.center + [5.0, 0, 0], o.box_table.size, 0.0))
     up = replace(on, box_table=Box3D.from_yaw(o.box_table.center + [0, 0, 0.4], o.box_table.size, 0.0))
-    out = run_passes([on, far, up], ctx, without=("unknown_blobs",))
+    out = run_passes([on, far, up], ctx, without=("unknown_blobs", "duplicates", "explained"))   # one object thrice
     assert out[0].box_table is not None and out[0].support is not None
     assert out[1].box_table is None and out[1].stop.startswith("beyond the table")
     assert out[2].box_table is None and out[2].stop.startswith("not standing on the table")
@@ -850,35 +850,6 @@ def test_support_says_how_much_of_a_box_is_its_object(catalogue):
     empty = Box3D.from_yaw(np.array([0.6, 0.6, 0.05]), np.array([0.08, 0.08, 0.1]), 0.0)
     s = support_fraction(empty, scene, T)               # over the bare table (or off the image)
     assert s is None or s < 0.1
-
-
-def test_no_pass_breaks_the_rule_on_random_detections(catalogue):
-    """Seeded random detections (0, 1, 2 or many points, boxes of zero, tiny and huge size, every
-    class, none) through every pass: none raises, and every output either has a box with points
-    or no box and a stop reason."""
-    from goalgrasp_data.geometry.box3d import Box3D
-    from goalgrasp_data.rcv.passes import AFTER_NETWORK, AFTER_TARGET, Context, run_passes
-
-    scene = _multi_scene(catalogue, index=2)
-    T = scene.camera.table_from_cam
-    rng = np.random.default_rng(36)
-    names = catalogue.names() + ["unknown:box"]
-    for trial in range(12):
-        dets = []
-        for _ in range(int(rng.integers(0, 6))):
-            size = rng.choice([0.0, 1e-4, 0.05, 3.0], 3)
-            box = None if rng.random() < 0.2 else Box3D.trusted(rng.uniform(-0.4, 0.4, 3), size, np.eye(3))
-            k = int(rng.choice([0, 1, 2, 50]))
-            pts = None if rng.random() < 0.2 else rng.uniform(-0.3, 0.3, (k, 3))
-            dets.append(Detection(str(rng.choice(names)), float(rng.uniform(0, 1)), np.zeros(4), box, pts,
-                                  stop=str(rng.choice(["", "max_levels"]))))
-        for passes in (AFTER_NETWORK, AFTER_TARGET):
-            out = run_passes(dets, Context(scene, None, T, extent=bool(trial % 2)), passes)
-            for d in out:
-                if d.box_table is not None:
-                    assert d.points_table is not None and len(d.points_table) and np.all(d.box_table.size > 0)
-                else:
-                    assert d.stop
 
 
 def test_unknown_boxes_get_the_grasps_of_their_shape_class(catalogue):

@@ -1,4 +1,5 @@
-"""``gg-data rcv detect``: recursive cross-view inference with a trained model folder.
+"""``gg-data rcv detect``: recursive cross-view inference with a trained model folder; this module
+is the network stage, what follows it is ``rcv.passes``.
 
 1. The front detector finds each object's class, confidence and amodal 2D box in the RGB image
    (its per-class boxes grouped into one per object, ``group_front``); the crop classifier, when
@@ -8,23 +9,23 @@
    ``lift_box`` turns them into a yaw-only 3D box.
 3. The next level keeps the points inside that box (grown by ``GROW_M``) and renders views
    centred on it; repeat until the box changes less than ``iou_stop`` or ``max_levels``.
-All crops of a level go to the detectors in one batched call per view.
-4. A second pass (ours) lifts boxes around the above-table points that no lifted box holds
+All crops of a level go to the detectors in one batched call per view; duplicates
+(``rcv.passes.duplicates``) stop between levels. The final box is corrected by its points
+(``refine_with_points``) and its class voted (``rcv.passes.vote``).
+4. A second lift (ours) of boxes around the above-table points that no lifted box holds
    (``point_proposals``: connected blobs of those pixels), for one level, with a confidence below
    the front detector's, so objects the front detector missed (thin, or mostly hidden) are found.
-Lifted boxes that overlap a more confident one (3D IoU > 0.25) are the same object and lose their
-box (``suppress_duplicates``); so do, on the final boxes, those whose points lie inside more
-confident boxes (``suppress_explained``).
-5. Amodal completion (ours, ``complete_hidden``): a box short of its class's mean size grows
-   towards it on a face the camera cannot see past (the slab behind a nearer surface), so a
-   partly hidden object's box reaches behind its occluder. Before it, a box floating over hidden
-   space reaches down to the table (``ground_hidden_bottoms``: the side view saw only what stood
-   above a nearer object).
+5. The passes (``rcv.passes``): mode 1 runs ``AFTER_NETWORK`` (duplicates, grounding, completion,
+   the bar and round fits, unsized proposals, explained points, then the real-capture passes),
+   mode 2 (``detect_target``) its three lists. ``without=(name, ...)`` leaves passes or network
+   options out; the older flags (``refine``, ``use_size_prior``, ``proposals``, ``complete``,
+   ``fit_round``) map onto it.
 Outputs per object: Box3D in the table frame and in the camera frame,
 class (the one with the most confidence summed over the front view, the crop classifier and every
 level's top and side views, weighed by how the box's size fits each class), confidence
 (the front detection's), the points inside the final box (the paper's ``obj_pcs``), levels run, and why it
 stopped. Objects that cannot be lifted are reported with their reason, never silently dropped.
+The passes' functions and constants are importable from here under their old names.
 """
 
 from __future__ import annotations
@@ -39,7 +40,36 @@ from goalgrasp_data.geometry.box3d import Box3D, box_iou_3d, points_in_boxes
 from goalgrasp_data.geometry.transforms import invert_rigid
 from goalgrasp_data.rcv.crossview import lift_box, lift_boxes
 from goalgrasp_data.rcv.labels import TABLE_SNAP_M, frustum_points, level_views
+from goalgrasp_data.rcv.passes import AFTER_NETWORK, AFTER_TARGET, TARGET_LIFTED, TARGET_PROPOSALS, Context, \
+    check_without, keep_rule, run_passes
+from goalgrasp_data.rcv.passes.duplicates import suppress_duplicates
+from goalgrasp_data.rcv.passes.round import _default_catalogue, _round_kinds, _shape_classes
+from goalgrasp_data.rcv.passes.vote import (SIZE_ABS_M, SIZE_SHORT_FACTOR, SIZE_SIGMA, SIZE_WEIGHT,  # noqa: F401
+                                            VOTE_FLOOR, class_mean_sorted, class_scores, size_log_likelihood,
+                                            voted_class)
 from goalgrasp_data.rcv.yolo_env import VIEWS
+
+#: names the passes took with them, importable from here as before (``__getattr__``)
+_MOVED = {"rcv.passes.complete": ("COMPLETE_SHORT", "COMPLETE_HIDDEN_SHARE", "COMPLETE_DEPTH_M", "COMPLETE_GAIN",
+                                  "complete_hidden", "complete_to_class", "_hidden_share"),
+          "rcv.passes.ground": ("GROUND_MIN_GAP_M", "GROUND_HIDDEN_SHARE"),
+          "rcv.passes.bars": ("BAR_SIZE_STD", "BAR_WIDTH_NOISE_M", "MERGE_BAR_ANGLE_DEG", "MERGE_EXTENT_PCT",
+                              "MERGE_GAP_SAMPLES_PER_CM", "_bar_limits", "_bar_axis", "bar_limits"),
+          "rcv.passes.round": ("LYING_ELONGATED", "round_kind"),
+          "rcv.passes.duplicates": ("NMS_IOU_3D", "NMS_POINT_SHARE", "NMS_POINT_MARGIN_M"),
+          "rcv.passes.explained": ("suppress_explained",),
+          "rcv.passes.unsized": ("PROPOSAL_MIN_SIZE_LL",),
+          "rcv.passes.inplace": ("ground_hidden_bottoms", "drop_unsized_proposals", "fit_bars", "merge_split_bars",
+                                 "fit_round_bodies")}
+
+
+def __getattr__(name):
+    import importlib
+
+    for mod, names in _MOVED.items():
+        if name in names:
+            return getattr(importlib.import_module(f"goalgrasp_data.{mod}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "rcv_default"
 #: recursion levels. Measured on 16 held-out scenes (seed 999, shipped model): mean best IoU
@@ -232,42 +262,9 @@ class RCVModel:
 #: prior can pick a class no view offered 0.660 / 0.837; plus the crop classifier at weight 1:
 #: 0.664 / 0.842, 3: 0.667 / 0.851, 6: 0.663 / 0.844
 CLS_WEIGHT = 3.0
-#: vote every class gets, so a box whose size fits only a class no view named can still take it
-VOTE_FLOOR = 0.05
 #: front boxes overlapping a more confident one by more than this 2D IoU are the same object
 #: (ultralytics' own NMS threshold); their classes join its vote
 FRONT_GROUP_IOU = 0.7
-
-
-#: weight of the size prior's log likelihood against the log of the summed votes. Measured with
-#: ``pick_pair`` (seed 998 / 999 / 997, objects >= 90 % visible, IoU / AP@0.25): 1: 0.716 / 0.930,
-#: 0.676 / 0.914, 0.773 / 0.961; 0.7: 0.716 / 0.930, 0.693 / 0.936, 0.773 / 0.961; 0.5: 0.715 /
-#: 0.928, 0.693 / 0.939, 0.773 / 0.963 (half hidden on seed 998: 0.361 -> 0.418). Once the crop
-#: classifier joined the vote, the full prior overruled it too often (a slightly thick pen's box
-#: reads as a screw's)
-SIZE_WEIGHT = 0.5
-
-
-def class_scores(votes: np.ndarray, size: np.ndarray | None, prior: dict, classes: list[str]) -> np.ndarray:
-    """Log score per class (len(classes),) of one object: the log of its summed view votes plus
-    ``VOTE_FLOOR``, plus ``SIZE_WEIGHT`` times how its box size ``size`` (3,) metres fits each
-    class's training sizes (``size_log_likelihood``; skipped without a box or a prior)."""
-    score = np.log(np.asarray(votes, float) + VOTE_FLOOR)
-    if size is not None and prior:
-        score = score + SIZE_WEIGHT * size_log_likelihood(size, prior, classes)
-    return score
-
-
-def voted_class(model: "RCVModel", votes: np.ndarray, size: np.ndarray | None, prior: dict | None = None) -> str:
-    """The class name ``class_scores`` ranks first for ``votes`` and a box of ``size`` (3,)
-    metres, with ``model``'s size prior (or ``prior``)."""
-    prior = model.size_prior if prior is None else prior
-    return model.classes[int(np.argmax(class_scores(votes, size, prior, model.classes)))]
-
-
-def class_mean_sorted(model: "RCVModel", category: str) -> np.ndarray:
-    """The mean box size (3,) metres of ``category`` in ``model``'s size prior, large to small."""
-    return np.sort(np.exp(np.asarray(model.size_prior[category]["log_mean"], float)))[::-1]
 
 
 def iou_xyxy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -372,19 +369,6 @@ def pick_pair(top_pred, side_pred, top_view, side_view, box2d: np.ndarray, camer
     return int(a[k]), int(b[k])
 
 
-#: spread (log size) added to each class's own when a lifted box's size is compared with it.
-#: Tuned on 60 held-out scenes of seed 998 (objects >= 90 % visible, mean IoU / AP@0.25):
-#: no prior 0.556 / 0.676; 0.08: 0.606 / 0.770; 0.11: 0.604 / 0.758; 0.15: 0.604 / 0.758;
-#: 0.25: 0.588 / 0.730; 0.4: 0.588 / 0.729 (docs/rcv.md)
-SIZE_SIGMA = 0.1
-
-
-#: absolute error (metres) of a lifted box's sides, added to the size prior's spread in log
-#: units relative to each class's mean size: the cross views are rendered at 2 mm per pixel and
-#: their boxes are a few pixels off, which is a large share of a pen's 12 mm but not of a box's
-#: 200 mm. Measured on 60 held-out scenes of seed 998 (objects >= 90 % visible, IoU / AP@0.25,
-#: with ``pick_pair``): 0 mm 0.720 / 0.922; 5 mm 0.724 / 0.935
-SIZE_ABS_M = 0.005
 def catalogue_difference(trained: dict, given: dict) -> list[str]:
     """What differs between the catalogue record a model was trained with (``trained``, its
     manifest's ``catalogue``) and ``given`` (``Catalogue.record()``): classes only in one, and
@@ -402,30 +386,6 @@ def catalogue_difference(trained: dict, given: dict) -> list[str]:
     if changed:
         out.append(f"shape classes differ ({', '.join(changed)})")
     return out
-
-
-#: the spread of sides shorter than the class's mean is this many times wider: a box lifted from
-#: partly hidden points falls short of the object more often than it overshoots it. Measured
-#: (seed 998 / 999 / 997, IoU / AP@0.25 of objects >= 90 % visible; half hidden): 1: 0.715 / 0.928,
-#: 0.693 / 0.939, 0.773 / 0.963; 0.325 / 0.418, 0.474 / 0.600, 0.494 / 0.668. 1.5: 0.717 / 0.939,
-#: 0.693 / 0.932, 0.764 / 0.949; 0.356 / 0.471, 0.572 / 0.760, 0.501 / 0.719. 2: 0.712 / 0.939,
-#: 0.680 / 0.922, 0.762 / 0.889; 0.410 / 0.615, 0.606 / 0.827, 0.501 / 0.705
-SIZE_SHORT_FACTOR = 1.5
-
-
-def size_log_likelihood(size: np.ndarray, prior: dict, classes: list[str]) -> np.ndarray:
-    """How well a box of ``size`` (3,) metres fits each class's training sizes (``prior``, see
-    ``rcv.labels.size_prior``): the log of a Gaussian on the log of the sizes sorted large to
-    small, with the class's spread widened by ``SIZE_SIGMA`` and by ``SIZE_ABS_M`` relative to its
-    mean size, and by ``SIZE_SHORT_FACTOR`` for sides shorter than the mean. (len(classes),); 0 for a class without a prior. Vectorised over classes."""
-    L = np.log(np.sort(np.maximum(np.asarray(size, float), 1e-4))[::-1])
-    has = np.array([c in prior for c in classes])
-    mu = np.array([prior[c]["log_mean"] if c in prior else [0.0] * 3 for c in classes])
-    sd = np.array([prior[c]["log_std"] if c in prior else [0.0] * 3 for c in classes])
-    var = sd ** 2 + SIZE_SIGMA ** 2 + (SIZE_ABS_M / np.exp(mu)) ** 2
-    var = np.where(L[None] < mu, var * SIZE_SHORT_FACTOR ** 2, var)
-    ll = -0.5 * np.sum((L[None] - mu) ** 2 / var, axis=1)
-    return np.where(has, ll, 0.0)
 
 
 #: refinement by the object's points (measured on 60 held-out scenes, seed 998: mean IoU of
@@ -478,154 +438,9 @@ def refine_with_points(box: Box3D, points_table: np.ndarray) -> Box3D:
     return canonical_yaw_box(center, size[:2], size[2], box.yaw)
 
 
-#: amodal completion by the class's size (ours; see ``complete_hidden``). Measured (shipped
-#: model; half-hidden objects, mean IoU, seeds 998 / 999 / 997 / 996 / 995 / 994): 0.417 / 0.572
-#: / 0.501 / 0.349 / 0.436 / 0.521 without, 0.468 / 0.589 / 0.526 / 0.396 / 0.469 / 0.539 with;
-#: objects >= 90 % visible level or up (seed 994: 0.746 -> 0.751). Counting only a nearer
-#: surface outside the box as hiding (not the object's own) gave less: 0.459 / 0.596 / 0.527 /
-#: 0.383 / 0.462 / 0.539. A side shorter than this share of the class's mean size may grow
-COMPLETE_SHORT = 0.85
-#: share of the samples beyond a face that must lie behind a nearer surface (or show no depth)
-COMPLETE_HIDDEN_SHARE = 0.8
-#: a sample is hidden when the depth image is this much nearer than the sample (metres)
-COMPLETE_DEPTH_M = 0.01
-#: how far towards the class's mean size a hidden side grows (1 = all the way)
-COMPLETE_GAIN = 1.0
-
-
-def complete_hidden(box: Box3D, mean_size_sorted: np.ndarray, scene, table_from_cam: np.ndarray,
-                    order=None) -> Box3D:
-    """Grow a lifted box (table frame, metres) towards its class's mean size where the growth
-    would be out of the camera's sight. For each horizontal box axis whose side is shorter than
-    ``COMPLETE_SHORT`` × the class's mean for that rank (``mean_size_sorted`` (3,) metres, large
-    to small, as the size prior keeps them), each of its two faces is tested: samples in the slab
-    the growth would add are projected into the depth image (``scene.camera``, ``table_from_cam``
-    (4, 4)); if at least ``COMPLETE_HIDDEN_SHARE`` of them lie behind a nearer surface (or on a
-    pixel without depth), the object could continue there unseen. The side grows by
-    ``COMPLETE_GAIN`` × the shortfall, on its hidden face (split between them when both are
-    hidden). A face the camera sees past (the table or background beyond it) stays: the object
-    ends there. Vectorised over the samples of all faces (one projection). ``order`` (3,): the
-    box axes from the one that should be longest to the shortest, where the box's own sizes do not
-    tell (a lying can fitted along an axis as short as its diameter); default by size."""
-    from goalgrasp_data.geometry.box3d import canonical_yaw_box
-
-    size = np.asarray(box.size, float)
-    rank = np.argsort(-size, kind="stable") if order is None else np.asarray(order, int)   # longest first
-    target = np.empty(3)
-    target[rank] = np.asarray(mean_size_sorted, float)
-    grow = COMPLETE_GAIN * np.maximum(target - size, 0.0)
-    grow[2] = 0.0                                            # the height is the side view's
-    todo = [a for a in (0, 1) if size[a] < COMPLETE_SHORT * target[a] and grow[a] > 0.005]
-    if not todo:
-        return box
-    g = np.linspace(0.15, 0.85, 3)
-    t, u, w = (x.ravel() for x in np.meshgrid(g, g, g, indexing="ij"))
-    faces = [(a, sign) for a in todo for sign in (-1.0, 1.0)]             # at most 4 faces
-    loc = np.zeros((len(faces), t.size, 3))                               # box frame, metres
-    for f, (a, sign) in enumerate(faces):
-        loc[f, :, a] = sign * (0.5 * size[a] + t * grow[a])
-        loc[f, :, 1 - a] = (u - 0.5) * size[1 - a]
-        loc[f, :, 2] = (w - 0.5) * size[2]
-    share = _hidden_share(box.center + loc @ box.R.T, scene, table_from_cam)
-    hidden = dict(zip(faces, share >= COMPLETE_HIDDEN_SHARE, strict=True))
-    lo, hi = -0.5 * size, 0.5 * size
-    for a in todo:
-        part = 0.5 if hidden[(a, -1.0)] and hidden[(a, 1.0)] else 1.0
-        lo[a] -= part * grow[a] * hidden[(a, -1.0)]
-        hi[a] += part * grow[a] * hidden[(a, 1.0)]
-    center = box.center + box.R @ (0.5 * (lo + hi))         # only x, y move: z and height stand
-    size = hi - lo
-    return canonical_yaw_box(center, size[:2], size[2], box.yaw)
-
-
-def complete_to_class(box: Box3D, category: str, model: "RCVModel", scene, table_from_cam: np.ndarray) -> Box3D:
-    """``complete_hidden`` of ``box`` (table frame, metres; ``table_from_cam`` (4, 4)) towards the
-    mean size of ``category`` in ``model``'s size prior; the box as it is for a class without one."""
-    if category not in model.size_prior:
-        return box
-    return complete_hidden(box, np.exp(model.size_prior[category]["log_mean"]), scene, table_from_cam)
-
-
-#: a lifted box whose bottom is this far above the table (metres) may stand on hidden ground
-GROUND_MIN_GAP_M = 0.015
-#: share of the gap's samples that must lie behind a nearer surface: lower than
-#: ``COMPLETE_HIDDEN_SHARE``, as the object's own front face hides its body only ``COMPLETE_DEPTH_M``
-#: behind it (the gap under a half-hidden box's cut top half: 0.63-1.0 of its samples behind,
-#: tests/test_rcv_detect.py; a gap over the seen table: none)
-GROUND_HIDDEN_SHARE = 0.6
-
-
-def _hidden_share(samples_table: np.ndarray, scene, table_from_cam: np.ndarray) -> np.ndarray:
-    """Per row of ``samples_table`` (f, s, 3) (table frame, metres): the share of its samples in
-    front of which the depth image shows a nearer surface by ``COMPLETE_DEPTH_M`` (or no depth),
-    among those the camera's image holds; 0 where none projects in front of the camera."""
-    from goalgrasp_data.geometry.pointcloud import project_points
-    from goalgrasp_data.geometry.transforms import transform_points
-
-    f = samples_table.shape[0]
-    H, W = scene.depth.shape[:2]
-    pts_cam = transform_points(invert_rigid(table_from_cam), samples_table.reshape(-1, 3))
-    uv, z = project_points(pts_cam, scene.camera.K)
-    px = np.round(np.nan_to_num(uv, nan=-1.0)).astype(int)
-    seen = np.isfinite(uv).all(1) & (z > 0)
-    inside = seen & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
-    d = np.zeros(len(z))
-    d[inside] = scene.depth[px[inside, 1], px[inside, 0]]
-    behind = ((d <= 0) | ~np.isfinite(d) | (d < z - COMPLETE_DEPTH_M)) & seen
-    return behind.reshape(f, -1).sum(1) / np.maximum(seen.reshape(f, -1).sum(1), 1)
-
-
-def ground_hidden_bottoms(dets: list[Detection], model: RCVModel, scene, table_from_cam: np.ndarray) -> None:
-    """Lower to the table (in place) the bottom of a lifted box (table frame, metres) that floats
-    more than ``GROUND_MIN_GAP_M`` above it over space the camera cannot see: the side view saw
-    only what stood above a nearer object (a roll of tape behind a box, boxed as its top arc; a
-    tall can whose foot is hidden). The gap under the box is sampled (3 x 3 x 3 over its
-    footprint and height); where at least ``GROUND_HIDDEN_SHARE`` of the samples lie behind a
-    nearer surface and none lies inside another lifted box (a support: a stacked object, a bin
-    around it), the box reaches down to the table and its class is voted again with the new size
-    (``class_scores``). A gap the camera sees through (the table beyond it) stays: something the
-    boxes do not hold carries the object. Vectorised over the boxes (one projection)."""
-    from goalgrasp_data.geometry.box3d import canonical_yaw_box, stack_boxes
-
-    live = [d for d in dets if d.box_table is not None]
-    if not live:
-        return
-    bottom = np.array([d.box_table.center[2] - 0.5 * d.box_table.size[2] for d in live])
-    todo = np.flatnonzero(bottom > GROUND_MIN_GAP_M)
-    if not len(todo):
-        return
-    g = np.linspace(0.15, 0.85, 3)
-    u, v, t = (x.ravel() for x in np.meshgrid(g, g, g, indexing="ij"))
-    c, sz, R = stack_boxes([d.box_table for d in live])
-    loc = np.zeros((len(todo), u.size, 3))                    # box frame, metres
-    loc[:, :, 0] = (u - 0.5) * sz[todo, 0:1]
-    loc[:, :, 1] = (v - 0.5) * sz[todo, 1:2]
-    samples = c[todo, None, :] + np.einsum("kij,ksj->ksi", R[todo], loc)
-    samples[:, :, 2] = t * bottom[todo, None]                 # between the table and the bottom
-    share = _hidden_share(samples, scene, table_from_cam)
-    occupied = points_in_boxes(samples.reshape(-1, 3), c, sz, R).reshape(len(todo), u.size, len(live))
-    occupied[np.arange(len(todo)), :, todo] = False           # its own box does not reach there
-    ground = (share >= GROUND_HIDDEN_SHARE) & ~occupied.any(axis=(1, 2))
-    for i in todo[ground]:
-        d = live[i]
-        b = d.box_table
-        top = b.center[2] + 0.5 * b.size[2]
-        d.box_table = canonical_yaw_box(np.array([b.center[0], b.center[1], 0.5 * top]), b.size[:2], top, b.yaw)
-        if d.votes is not None and model.size_prior:
-            d.category = voted_class(model, d.votes, d.box_table.size)
-
-
-def no_box_without_points(dets: list[Detection], step: str) -> list[Detection]:
-    """The rule every pass of RCV keeps: a detection whose box holds no depth points (its
-    ``points_table`` None or empty) keeps no box; its ``stop`` says so, after which ``step``, and
-    what it said before. In place; returns ``dets``. Run after each pass, so no later pass (nor a
-    caller: grasps, the dataset) meets a box it cannot measure (two bars of a real capture stopped
-    at "no top view detection at level 2" kept a box of 0 points, and ``merge_split_bars`` failed)."""
-    for d in dets:
-        if d.box_table is not None and (d.points_table is None or len(d.points_table) == 0):
-            d.box_table, d.points_table = None, None
-            d.stop = f"its box holds no depth points after {step}" + (f" (was: {d.stop})" if d.stop else "")
-    return dets
+def no_box_without_points(dets: list, step: str) -> list:
+    """The rule between passes (``rcv.passes.keep_rule``, after ``step``): a new list."""
+    return keep_rule(dets, step)
 
 
 def kept_summary(dets: list[Detection]) -> str:
@@ -646,349 +461,60 @@ def kept_summary(dets: list[Detection]) -> str:
     return f"kept {kept} box{'es' if kept != 1 else ''} of {len(dets)} detections" + (f" (no box: {rest})" if rest else "")
 
 
+def _without(without, refine=True, use_size_prior=True, proposals=True, complete=True, fit_round=True) -> tuple:
+    """``without`` (``rcv.passes.check_without``) with the older flags mapped onto it: ``refine``
+    False -> "refine", ``use_size_prior`` -> "size_prior", ``proposals`` -> "proposals",
+    ``complete`` -> "ground" and "complete", ``fit_round`` -> "fit_bars", "merge_bars", "fit_round"."""
+    off = [n for flag, names in ((refine, ("refine",)), (use_size_prior, ("size_prior",)), (proposals, ("proposals",)),
+                                 (complete, ("ground", "complete")), (fit_round, ("fit_bars", "merge_bars", "fit_round")))
+           if not flag for n in names]
+    return tuple(dict.fromkeys(check_without(without) + tuple(off)))
+
+
 def detect_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
                  max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
                  refine: bool = True, use_size_prior: bool = True, proposals: bool = True,
                  complete: bool = True, fit_round: bool = True, extent: bool = True,
                  without: tuple = ()) -> list[Detection]:
     """Run RCV on one capture (see the module docstring). ``table_from_cam`` (4, 4) metres.
-    ``conf`` is the front-view threshold (default: the model's ``detect_conf``). ``refine``
-    corrects the final boxes with ``refine_with_points``; ``use_size_prior`` weighs the class vote
-    by ``size_log_likelihood`` when the model has a size prior. ``proposals``: a second pass
-    lifts boxes around the points no detection explained (``point_proposals``), with
-    confidence ``PROPOSAL_CONF``, for objects the front detector missed. ``complete``: boxes
-    short of their class's mean size grow where the camera cannot see (``complete_hidden``);
-    ``points_table`` stays the points of the box before it grew. ``fit_round``: then boxes of
-    round classes move onto the body their points show (``fit_round_bodies``). Then the passes
-    of ``rcv.passes.AFTER_NETWORK`` (boxes only on the table, ``unknown:`` boxes for the blobs no
-    detection explains, each box's support), leaving out those named in ``without``; ``extent``
-    False: no box is dropped for lying beyond the table's visible extent (a workspace restricts
-    the points instead)."""
-    front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
-    boxes, cls, confs, fvotes = group_front(front, len(model.classes))
-    args = (max_levels, iou_stop, timings, refine, use_size_prior)
-    dets = _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, *args)
-    if proposals:
-        pb = point_proposals(scene, [d.box_table for d in dets if d.box_table is not None], table_from_cam)
-        extra = _lift_front_boxes(scene, model, table_from_cam, pb, np.zeros(len(pb), int),
-                                  np.full(len(pb), PROPOSAL_CONF), np.zeros((len(pb), len(model.classes))),
-                                  min(max_levels, PROPOSAL_LEVELS), *args[1:])
-        for d in extra:
-            d.source = "points"
-        dets += extra
-    dets = no_box_without_points(suppress_duplicates(dets), "duplicates")
-    if complete:
-        ground_hidden_bottoms(dets, model, scene, table_from_cam)
-        for d in dets:
-            if d.box_table is not None:
-                d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
-        no_box_without_points(dets, "completion")
-    if fit_round:
-        fit_round_bodies(dets, model, scene, table_from_cam)
-        no_box_without_points(dets, "round and bar fits")
-    if proposals:
-        drop_unsized_proposals(dets, model)
-    dets = no_box_without_points(suppress_explained(dets), "explained points")
-    from goalgrasp_data.rcv.passes import AFTER_NETWORK, Context, run_passes
-
+    ``conf`` is the front-view threshold (default: the model's ``detect_conf``). Then the passes
+    of ``rcv.passes.AFTER_NETWORK``, leaving out those named in ``without``, which also takes the
+    network stage's options: "refine" (no ``refine_with_points`` of the final boxes), "size_prior"
+    (the class vote without ``size_log_likelihood``), "proposals" (no second lift around the
+    points no detection explained, ``point_proposals``, at confidence ``PROPOSAL_CONF``). The
+    older flags are the same as names in ``without`` (``_without``). ``extent`` False: no box is
+    dropped for lying beyond the table's visible extent (a workspace restricts the points
+    instead)."""
+    without = _without(without, refine, use_size_prior, proposals, complete, fit_round)
+    dets = lift_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, without)
     return run_passes(dets, Context(scene, model, table_from_cam, extent=extent), AFTER_NETWORK, without)
 
 
-def round_kind(category) -> str | None:
-    """The round body (``geometry.round_fit.ROUND_KINDS``) a catalogue entry's box is fitted to,
-    or None: spheres an ellipsoid; cylinders a cylinder; a container a cylinder, or its rim when
-    it is open at the top (with a handle, the rim at the box's body end); rings their outer wall
-    (the inner one, seen through the hole, pulled a plain cylinder's circle inwards: seed 303
-    tape top-5 M x beta 0.47 -> 0.43); curved bodies a bent tube (seed 101 cucumbers 0.41 ->
-    0.84; a banana's arc is refused as too bent and keeps its box). None for a closed container
-    with a handle, tools and boxes."""
-    shape = str(category.shape_class)
-    params = category.grasp if isinstance(getattr(category, "grasp", None), dict) else {}
-    if shape == "sphere":
-        return "ellipsoid"
-    if shape == "cylinder":
-        return "cylinder"
-    if shape == "ring":
-        return "ring"
-    if shape == "curved":
-        return "tube"
-    if shape == "container":
-        if params.get("handle"):
-            return "handle_rim" if params.get("open_top") else None
-        return "rim" if params.get("open_top") else "cylinder"
-    return None
+def lift_scene(scene, model: RCVModel, table_from_cam: np.ndarray, conf: float | None = None,
+               max_levels: int = MAX_LEVELS, iou_stop: float = 0.95, timings: dict | None = None,
+               without: tuple = ()) -> list[Detection]:
+    """Mode 1's network stage alone: every front box lifted, then the point proposals (unless
+    ``without`` names "proposals"); what ``detect_scene`` hands to its passes."""
+    front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
+    boxes, cls, confs, fvotes = group_front(front, len(model.classes))
+    args = (max_levels, iou_stop, timings, "refine" not in without, "size_prior" not in without)
+    dets = _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, *args)
+    if "proposals" not in without:
+        pb = point_proposals(scene, [d.box_table for d in dets if d.box_table is not None], table_from_cam)
+        dets += _lift_proposals(scene, model, table_from_cam, pb, min(max_levels, PROPOSAL_LEVELS), *args[1:])
+    return dets
 
 
-def _round_kinds(classes: list[str], catalogue) -> dict:
-    """{class: ``round_kind``} for the model's ``classes`` that ``catalogue`` has and that are
-    round ({} without a catalogue)."""
-    if catalogue is None:
-        return {}
-    return {c: k for c in classes if c in catalogue.names() and (k := round_kind(catalogue[c])) is not None}
-
-
-def _shape_classes(classes: list[str], catalogue, shape: str) -> set:
-    """The model's ``classes`` that ``catalogue`` has with shape class ``shape`` (none without a
-    catalogue)."""
-    if catalogue is None:
-        return set()
-    return {c for c in classes if c in catalogue.names() and str(catalogue[c].shape_class) == shape}
-
-
-def _default_catalogue():
-    """The shipped catalogue, or None where it cannot be read."""
-    from goalgrasp_data.synth.catalogue import load_catalogue
-
-    try:
-        return load_catalogue()
-    except ConfigError:                              # pragma: no cover - the shipped catalogue
-        return None
-
-
-#: a bar's fit may be this many standard deviations of its class's log size longer or wider
-#: than the class's mean (plus ``BAR_WIDTH_NOISE_M`` across: depth noise at a pen's edges)
-BAR_SIZE_STD = 2.0
-BAR_WIDTH_NOISE_M = 0.004
-
-
-def _bar_limits(prior: dict) -> tuple[float, float]:
-    """(max_length, max_width) metres of a bar class's fitted box from its size prior."""
-    m, sd = np.asarray(prior["log_mean"], float), np.asarray(prior.get("log_std", [0.0] * 3), float)
-    top = np.exp(m + BAR_SIZE_STD * sd)
-    return float(top[0]), float(top[1] + BAR_WIDTH_NOISE_M)
-
-
-def _scene_points_above_table(scene, table_from_cam: np.ndarray) -> np.ndarray:
-    """Every valid depth point of ``scene`` (table frame, metres) higher than the table's fringe
-    (``rcv.labels.TABLE_CLEAR_M``), as the detections' own points are taken."""
-    from goalgrasp_data.geometry.pointcloud import backproject
-    from goalgrasp_data.geometry.transforms import transform_points
-    from goalgrasp_data.rcv.labels import TABLE_CLEAR_M
-
-    pts = transform_points(table_from_cam, backproject(scene.depth, scene.camera.K)[0])
-    return pts[pts[:, 2] >= TABLE_CLEAR_M]
-
-
-def fit_bars(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None, merge: bool = True) -> None:
-    """Box each detection that is a thin object lying on the table along the line its points show
-    (``geometry.box_fit.fit_bar``; table frame, metres), in place. A detection of a bar class
-    (``model.bar_classes``) whose points make a bar within its class's limits (``_bar_limits``)
-    takes the bar's box; one of another class whose points make a bar as thin as a bar class
-    allows is voted again with the bar's size (``class_scores``) and, where a bar class wins,
-    takes that class and the box. With ``scene`` and ``table_from_cam`` (4, 4) the bar grows along
-    its line over the scene's points to its class's length (a pen boxed 0.10 m long of its 0.16 m),
-    and the detection's points become the scene's points in the new box (5 mm margin, as
-    ``_lift_front_boxes`` takes them); a round bar then takes a lying cylinder's cross-section
-    (``fit_round_box``, refused by a screw's head), and a hidden end grows by the class's length
-    (``complete_hidden``). Measured (docs/rcv.md, step 11 *Bars*): held-out objects >= 90 %
-    visible 0.727 -> 0.782 mean IoU (seed 999), 0.771 -> 0.802 (seed 996). Then, with ``scene`` and
-    ``merge``, two boxes of one bar seen in two parts become one (``merge_split_bars``): a caller
-    whose detections are known to be distinct objects (instance masks) passes ``merge=False``."""
-    from goalgrasp_data.geometry.box_fit import fit_bar
-
-    limits = {c: _bar_limits(model.size_prior[c]) for c in model.bar_classes if c in model.size_prior}
-    if not limits:
-        return
-    widest = max(w for _, w in limits.values())
-    scene_pts = None
-    for d in dets:
-        if d.box_table is None or d.points_table is None:
-            continue
-        is_bar = d.category in limits
-        if not is_bar and (d.votes is None or not model.size_prior):
-            continue
-        if scene is not None and scene_pts is None:
-            scene_pts = _scene_points_above_table(scene, table_from_cam)
-        length, width = limits[d.category] if is_bar else (max(v for v, _ in limits.values()), widest)
-        fit, info = fit_bar(d.box_table, d.points_table, scene_pts, length, width)
-        if not info["fitted"]:
-            continue
-        if not is_bar:
-            best = voted_class(model, d.votes, fit.size)
-            if best not in limits or fit.size[1] > limits[best][1] or fit.size[0] > limits[best][0]:
-                continue
-            d.category = best
-        _take_bar(d, fit, scene_pts, model, scene, table_from_cam)
-    no_box_without_points(dets, "bar fits")
-    if scene is not None and merge:
-        merge_split_bars(dets, model, limits, scene, table_from_cam, scene_pts)
-
-
-def _take_bar(d: Detection, fit: Box3D, scene_pts, model: RCVModel, scene, table_from_cam) -> None:
-    """Detection ``d`` takes the bar box ``fit`` (table frame, metres), in place: its points become
-    the scene's points ``scene_pts`` (table frame) in the box (5 mm margin, as
-    ``_lift_front_boxes`` takes them), a round bar takes a lying cylinder's cross-section, and with
-    ``scene`` and ``table_from_cam`` (4, 4) a hidden end grows by the class's length."""
-    from goalgrasp_data.geometry.round_fit import fit_round_box
-
-    if scene_pts is not None:
-        keep = points_in_boxes(scene_pts, [fit.center], [fit.size], [fit.R], margin=0.005)[:, 0]
-        d.points_table = scene_pts[keep]
-    # a round bar (a pen) then takes its cross-section from a lying cylinder's fit: its seen
-    # points lean to the camera's side, 1-2 mm off its axis; a screw's head makes the fit refuse
-    cyl, cinfo = fit_round_box(fit, d.points_table, "cylinder")
-    d.box_table = cyl if cinfo["fitted"] and cinfo.get("axis") == 0 else fit
-    if scene is not None:
-        # a bar cut by an occluder grows by its class's length where the camera cannot see,
-        # as the detector's amodal box had (a half-hidden screw: 0.056 m of its 0.097 seen)
-        d.box_table = complete_hidden(d.box_table, class_mean_sorted(model, d.category), scene, table_from_cam,
-                                      order=[0, 1, 2])
-
-
-#: two bar boxes of one class are one bar split by an occluder when their axes differ by at most
-#: this many degrees (a short part's axis is uncertain: a part 2.5 times as long as wide, the least
-#: a bar fit takes, leaves 22 degrees), the shorter's centre lies within the class's width of the
-#: longer's line, they reach no longer than the class's length together, and the gap between them
-#: is hidden
-MERGE_BAR_ANGLE_DEG = 30.0
-#: percentiles of a part's points along the line that give its seen ends
-MERGE_EXTENT_PCT = (1.0, 99.0)
-#: samples per centimetre along the gap between two parts of a bar (``merge_split_bars``)
-MERGE_GAP_SAMPLES_PER_CM = 4
-
-
-def _bar_axis(b: Box3D) -> np.ndarray:
-    """The unit long axis (2,) in the table plane of a lying bar's box (table frame)."""
-    a = b.R[:2, int(np.argmax(b.size[:2]))]
-    return a / max(np.linalg.norm(a), 1e-12)
-
-
-def merge_split_bars(dets: list[Detection], model: RCVModel, limits: dict, scene, table_from_cam: np.ndarray,
-                     scene_pts: np.ndarray | None = None) -> None:
-    """One bar seen in two parts is boxed as one (in place; table frame, metres). A pen or screw
-    lying behind a narrower object shows its two ends, and RCV lifts each as a short bar of the
-    same class (seed 202 scene 14: a screw 86 mm long, its middle hidden by a jar, boxed twice,
-    26 degrees apart, one box grown 26 mm past the tip). Two boxes of one bar class (``limits``:
-    class -> (max length, max width), ``_bar_limits``) are merged when their axes are within
-    ``MERGE_BAR_ANGLE_DEG``, the shorter's centre lies within the class's width of the longer's
-    line, their seen points span no more than the class's length along it, and the gap between
-    them along the line, sampled at half the bars' height, is hidden by a nearer surface
-    (``_hidden_share`` at least ``COMPLETE_HIDDEN_SHARE``; no gap: they overlap). The union of
-    their points is boxed again along its line (``fit_bar``, gaps allowed), the more confident
-    detection takes the box (``_take_bar``) and the other loses its box (``stop`` says where the
-    box it joined lies).
-    ``scene_pts``: the scene's points above the table (table frame), taken here when None."""
-    from goalgrasp_data.geometry.box_fit import fit_bar
-
-    bars = [i for i, d in enumerate(dets) if d.box_table is not None and d.points_table is not None
-            and d.category in limits and d.box_table.size[2] < min(d.box_table.size[:2].max(), limits[d.category][1])]
-    cos_max = np.cos(np.radians(MERGE_BAR_ANGLE_DEG))
-    for a, i in enumerate(bars):
-        for j in bars[a + 1:]:
-            di, dj = dets[i], dets[j]
-            if di.box_table is None or dj.box_table is None or di.category != dj.category:
-                continue
-            length, width = limits[di.category]
-            bi, bj, pi, pj = di.box_table, dj.box_table, di.points_table, dj.points_table
-            if bj.size.max() > bi.size.max():            # the longer part's line is the bar's
-                bi, bj, pi, pj = bj, bi, pj, pi
-            ax, aj = _bar_axis(bi), _bar_axis(bj)
-            if abs(ax @ aj) < cos_max:
-                continue
-            nrm = np.array([-ax[1], ax[0]])
-            if abs((bj.center[:2] - bi.center[:2]) @ nrm) > width:
-                continue
-            # each part's seen extent along the line (its box may have grown into hidden space)
-            lo_i, hi_i = np.percentile((pi[:, :2] - bi.center[:2]) @ ax, MERGE_EXTENT_PCT)
-            lo_j, hi_j = np.percentile((pj[:, :2] - bi.center[:2]) @ ax, MERGE_EXTENT_PCT)
-            if max(hi_i, hi_j) - min(lo_i, lo_j) > length:
-                continue
-            gap0, gap1 = (hi_i, lo_j) if lo_j > hi_i else (hi_j, lo_i)
-            if gap1 > gap0:                           # a gap: it must be hidden space
-                n = max(int(np.ceil((gap1 - gap0) * 100 * MERGE_GAP_SAMPLES_PER_CM)), 2)
-                t = np.linspace(gap0, gap1, n)
-                side = (0.5 * (bi.center[:2] + bj.center[:2]) - bi.center[:2]) @ nrm
-                xy = bi.center[:2] + np.outer(t, ax) + side * nrm
-                z = 0.25 * (bi.size[2] + bj.size[2])
-                samples = np.c_[xy, np.full(n, z)][None]
-                if _hidden_share(samples, scene, table_from_cam)[0] < COMPLETE_HIDDEN_SHARE:
-                    continue
-            keep, drop = (i, j) if di.confidence >= dj.confidence else (j, i)
-            if scene_pts is None:
-                scene_pts = _scene_points_above_table(scene, table_from_cam)
-            union = np.concatenate([di.points_table, dj.points_table])
-            fit, info = fit_bar(dets[keep].box_table, union, scene_pts, length, width, min_fill=0.0)
-            if not info["fitted"] or fit.size.max() > length:
-                continue
-            _take_bar(dets[keep], fit, scene_pts, model, scene, table_from_cam)
-            dets[drop].box_table, dets[drop].points_table = None, None
-            x, y = dets[keep].box_table.center[:2]
-            dets[drop].stop = (f"merged into the more confident {dets[keep].category} box at ({x:.3f}, {y:.3f}) m "
-                               "(table frame): one bar seen in two parts")
-
-
-def _revote_by_footprint(d: Detection, model: RCVModel) -> None:
-    """A detection of a class that is not a box whose upper points fill a rectangle
-    (``fit_footprint``) is voted again with that rectangle's size (``class_scores``); where a box
-    class then wins, it takes that class (the footprint fit follows in ``fit_round_bodies``).
-    A small box standing on its end, 0.085 x 0.039 m, boxed 0.086 x 0.064 and classed as a jar,
-    reads as the small box it is once its footprint is measured."""
-    from goalgrasp_data.geometry.box_fit import fit_footprint
-
-    fit, info = fit_footprint(d.box_table, d.points_table)
-    if not info["fitted"]:
-        return
-    best = voted_class(model, d.votes, fit.size)
-    if best in model.footprint_classes:
-        d.category = best
-
-
-#: a lying cylinder's class is elongated when its mean length is this many times its diameter:
-#: its fitted box then completes its length along the fitted axis (``fit_round_bodies``)
-LYING_ELONGATED = 1.15
-
-
-def fit_round_bodies(dets: list[Detection], model: RCVModel, scene=None, table_from_cam=None,
-                     merge_bars: bool = True) -> None:
-    """Fit each lifted box of a round class (``model.round_kinds``) to the body its points show
-    (``geometry.round_fit.fit_round_box``, table frame, metres), in place; a box whose fit is not
-    trusted stays. Measured on 3 x 40 scenes (seeds 101 / 202 / 303, docs/rcv.md): RCV-box top-5
-    M x beta 0.448 / 0.521 / 0.541 without, 0.533 / 0.579 / 0.584 with it. With ``scene`` and
-    ``table_from_cam`` (4, 4), a lying cylinder of an elongated class (``LYING_ELONGATED``) whose
-    fitted length falls short of its class's grows along its fitted axis where the camera cannot
-    see (``complete_hidden``): a box as long as it is wide reads as an upright can to the grasp
-    generator. A box of a box class (``model.footprint_classes``) turns to the rectangle of its
-    upper points (``geometry.box_fit.fit_footprint``) and then completes its hidden sides again
-    with ``scene``; so does a ring standing on its edge before its ring fit (its yaw; seeds 101 /
-    202 / 303 RCV-box top-5 M x beta 0.592 / 0.603 / 0.613 -> 0.592 / 0.611 / 0.619). Tools
-    lying on the table are boxed along their line first (``fit_bars``; 0.592 / 0.610 / 0.619 ->
-    0.613 / 0.619 / 0.634). ``merge_bars``: as ``fit_bars``' ``merge``."""
-    from goalgrasp_data.geometry.box_fit import fit_footprint
-    from goalgrasp_data.geometry.round_fit import fit_round_box, round_axis
-
-    fit_bars(dets, model, scene, table_from_cam, merge=merge_bars)
-    for d in dets:
-        if d.box_table is None or d.points_table is None:
-            continue
-        if (d.category not in model.footprint_classes and d.category not in model.bar_classes
-                and d.votes is not None and model.size_prior):
-            _revote_by_footprint(d, model)
-        if d.category in model.footprint_classes:
-            d.box_table, info = fit_footprint(d.box_table, d.points_table)
-            if info["fitted"] and scene is not None:
-                d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
-        kind = model.round_kinds.get(d.category)
-        axis = None
-        if kind == "ring" and round_axis(d.box_table.size) != 2:
-            # a ring standing on its edge: its upper points' rectangle gives the yaw the ring fit
-            # keeps, and its axis stays the thinner horizontal side (a cut footprint can look round)
-            d.box_table, axis = fit_footprint(d.box_table, d.points_table)[0], 1
-        lying = None
-        if kind == "cylinder" and d.category in model.size_prior:
-            # an elongated class's box as high as the class's diameter lies, however square its
-            # footprint looks (a small can half hidden, boxed 0.066 x 0.061 of its 0.099 x 0.063)
-            mean = class_mean_sorted(model, d.category)
-            h = d.box_table.size[2]
-            if mean[0] >= LYING_ELONGATED * mean[1] and abs(h - mean[1]) < abs(h - mean[0]):
-                lying = True
-        if kind:
-            d.box_table, info = fit_round_box(d.box_table, d.points_table, kind, _axis=axis, lying=lying)
-            prior = model.size_prior.get(d.category) if scene is not None else None
-            if info.get("axis") is not None and prior is not None:
-                mean = class_mean_sorted(model, d.category)
-                if mean[0] >= LYING_ELONGATED * mean[1]:
-                    a = info["axis"]
-                    d.box_table = complete_hidden(d.box_table, mean, scene, table_from_cam, order=[a, 1 - a, 2])
+def _lift_proposals(scene, model, table_from_cam, pb, levels, iou_stop, timings, refine, use_size_prior,
+                    probs=False) -> list[Detection]:
+    """The point proposals' front boxes ``pb`` (k, 4) pixels lifted (``source`` "points",
+    confidence ``PROPOSAL_CONF``, no front votes)."""
+    extra = _lift_front_boxes(scene, model, table_from_cam, pb, np.zeros(len(pb), int), np.full(len(pb), PROPOSAL_CONF),
+                              np.zeros((len(pb), len(model.classes))), levels, iou_stop, timings, refine,
+                              use_size_prior, probs)
+    for d in extra:
+        d.source = "points"
+    return extra
 
 
 #: mode 2: a front box whose class vote before lifting (front detector + crop classifier) ranks
@@ -1037,10 +563,13 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
 
     Against ``detect_scene``: a lifted box equals mode 1's up to the cross-view detectors'
     float32 noise between batch sizes (~1e-5 px), except where mode 1 suppresses it as a
-    duplicate of another object (``suppress_duplicates``, ``suppress_explained``), and an object whose class reaches the target only at a later
-    level is a neighbour here; a point proposal is lifted from its blob here, which mode 1 cuts
-    by all the lifted boxes, so its box may differ (docs/rcv.md). The passes after it are
-    ``rcv.passes.AFTER_TARGET`` (``extent`` and ``without`` as in ``detect_scene``)."""
+    duplicate of another object (the passes ``duplicates`` and ``explained``), and an object whose class
+    reaches the target only at a later level is a neighbour here; a point proposal is lifted from its blob here, which mode 1 cuts
+    by all the lifted boxes, so its box may differ (docs/rcv.md). The passes: ``TARGET_LIFTED`` on
+    the target's lifted boxes, ``TARGET_PROPOSALS`` once blobs were lifted, ``AFTER_TARGET`` on all
+    (``rcv.passes``; ``extent`` and ``without`` as in ``detect_scene``)."""
+    without = _without(without, refine, use_size_prior, True, complete, fit_round)
+    refine, use_size_prior = "refine" not in without, "size_prior" not in without
     front = model.predict("front", [scene.rgb], model.detect_conf if conf is None else conf, timings)[0]
     boxes, cls, confs, fvotes = group_front(front, len(model.classes))
     probs = model.classify(scene.rgb, boxes, timings)             # the same batch as mode 1's
@@ -1048,55 +577,38 @@ def detect_target(scene, model: RCVModel, table_from_cam: np.ndarray, target, co
     idx = target_front_indices(target, model.classes, votes)
     is_id = not (isinstance(target, str) and not target.isdigit())
     if is_id and len(idx) == 0 and int(target) > len(boxes):     # a point proposal: only mode 1 knows it
-        dets = detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
-                            use_size_prior, True, complete, fit_round, extent=extent, without=without)
-        return dets, []
+        return detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, extent=extent,
+                            without=without), []
     dets = [Detection(model.classes[int(c)], float(s), b, stop="not lifted: mode 2 lifts only the target's boxes")
             for b, c, s in zip(boxes, cls, confs, strict=True)]
+    ctx = Context(scene, model, table_from_cam, extent=extent)
     lifted = _lift_front_boxes(scene, model, table_from_cam, boxes[idx], cls[idx], confs[idx], fvotes[idx],
                                max_levels, iou_stop, timings, refine, use_size_prior,
                                None if probs is None else probs[idx])
-    lifted = no_box_without_points(suppress_duplicates(lifted), "duplicates")
-    if complete:
-        ground_hidden_bottoms(lifted, model, scene, table_from_cam)
-        for d in lifted:
-            if d.box_table is not None:
-                d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
-        no_box_without_points(lifted, "completion")
-    for i, d in zip(idx, lifted, strict=True):
-        dets[int(i)] = d
+    lifted = run_passes(lifted, ctx, TARGET_LIFTED, without)
     held = [d.box_table for d in lifted if d.box_table is not None]
     nb, pb = _neighbour_blobs(scene, held, table_from_cam)
-    if not is_id and len(pb):
+    extra = []
+    if not is_id and len(pb) and "proposals" not in without:
         # blobs the crop classifier may call the target are lifted as mode 1 lifts point proposals
         pprobs = model.classify(scene.rgb, pb, timings)
         pv = CLS_WEIGHT * pprobs if pprobs is not None else np.zeros((len(pb), len(model.classes)))
         pick = target_front_indices(target, model.classes, pv)
-        extra = _lift_front_boxes(scene, model, table_from_cam, pb[pick], np.zeros(len(pick), int),
-                                  np.full(len(pick), PROPOSAL_CONF), np.zeros((len(pick), len(model.classes))),
-                                  min(max_levels, PROPOSAL_LEVELS), iou_stop, timings, refine, use_size_prior,
-                                  None if pprobs is None else pprobs[pick])
-        for d in extra:
-            d.source = "points"
-        suppress_duplicates(lifted + extra)
+        extra = _lift_proposals(scene, model, table_from_cam, pb[pick], min(max_levels, PROPOSAL_LEVELS), iou_stop,
+                                timings, refine, use_size_prior, None if pprobs is None else pprobs[pick])
+        both = run_passes(lifted + extra, ctx, TARGET_PROPOSALS, without)
+        lifted, extra = both[:len(lifted)], both[len(lifted):]
         for j, d in zip(pick, extra, strict=True):
             if d.box_table is not None:
-                if complete:
-                    d.box_table = complete_to_class(d.box_table, d.category, model, scene, table_from_cam)
                 nb[int(j)] = None                       # lifted: its own box stands for the blob
-        dets += extra
+    for i, d in zip(idx, lifted, strict=True):
+        dets[int(i)] = d
+    dets += extra
     if not is_id and not any(d.category == target and d.box_table is not None for d in dets):
         # none of the cheap path's boxes is the target: what mode 1 finds only with every object
         # lifted (a blob that is the target once its neighbours' boxes cut it out) it finds here too
-        return detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, refine,
-                            use_size_prior, True, complete, fit_round, extent=extent, without=without), []
-    if fit_round:                                 # as mode 1: after completion, on every lifted box
-        fit_round_bodies(dets, model, scene, table_from_cam)
-    drop_unsized_proposals(dets, model)
-    dets = no_box_without_points(dets, "round and bar fits")
-    from goalgrasp_data.rcv.passes import AFTER_TARGET, Context, run_passes
-
-    ctx = Context(scene, model, table_from_cam, extent=extent)
+        return detect_scene(scene, model, table_from_cam, conf, max_levels, iou_stop, timings, extent=extent,
+                            without=without), []
     return run_passes(dets, ctx, AFTER_TARGET, without), [b for b in nb if b is not None]
 
 
@@ -1115,12 +627,6 @@ PROPOSAL_MARGIN_M = 0.01
 #: proposal: 80 finds half-hidden lying screws (88-140 pixels after the opening; seed 303's two
 #: occluded targets), with ``PROPOSAL_MIN_SIZE_LL`` refusing what it adds that no class fits
 PROPOSAL_MIN_PIXELS = 80
-#: a proposal's final box must fit its class's sizes at least this well (``size_log_likelihood``):
-#: a proposal has no front detection behind it, and what fits no class is a piece of something
-#: (a mug's handle left outside its box, boxed 0.099 x 0.015 x 0.061 and classed a screw). On
-#: seeds 101 / 202 / 303 every proposal matching no object (IoU < 0.1; 11) scored -6.0 or less,
-#: every one matching its object (IoU >= 0.25; 16) -1.8 or more
-PROPOSAL_MIN_SIZE_LL = -4.0
 #: the mask is built on every PROPOSAL_STRIDE-th row and column (a proposal only needs a blob's extent)
 PROPOSAL_STRIDE = 2
 
@@ -1154,23 +660,6 @@ def _free_blobs(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray):
     big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] * S * S >= PROPOSAL_MIN_PIXELS)
     big = big[big > 0]
     return pts[free], lab[px[free, 1], px[free, 0]], stats[big], big
-
-
-def drop_unsized_proposals(dets: list[Detection], model: RCVModel) -> None:
-    """Take the box (in place; ``stop`` says why) of each point proposal (``source`` "points")
-    whose final box fits its class's sizes worse than ``PROPOSAL_MIN_SIZE_LL``
-    (``size_log_likelihood``; table frame, metres). Front detections keep theirs: the front
-    detector saw them. Without a size prior nothing changes."""
-    if not model.size_prior:
-        return
-    for d in dets:
-        if d.source != "points" or d.box_table is None or d.category not in model.size_prior:
-            continue
-        ll = float(size_log_likelihood(d.box_table.size, model.size_prior, [d.category])[0])
-        if ll < PROPOSAL_MIN_SIZE_LL:
-            d.box_table, d.points_table = None, None
-            d.stop = (f"a point proposal whose box fits no {d.category}'s size (log-likelihood {ll:.1f} < "
-                      f"{PROPOSAL_MIN_SIZE_LL})")
 
 
 def point_proposals(scene, boxes_table: list[Box3D], table_from_cam: np.ndarray) -> np.ndarray:
@@ -1296,7 +785,9 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
         if level < max_levels:                        # duplicates stop before the next level
             live = [st for st in active if not st[0].stop and st[3] is not None]
             pos = {id(d): i for i, d in enumerate(dets)}       # by identity: Detection holds arrays
-            suppress_duplicates(dets, among=[pos[id(st[0])] for st in live])
+            for old, d in zip(dets, suppress_duplicates(dets, among=[pos[id(st[0])] for st in live]), strict=True):
+                if d is not old:                          # the recursion's own records take the stop
+                    old.box_table, old.points_table, old.stop = None, None, d.stop
             for st in live:
                 if st[0].box_table is None:
                     st[3] = None
@@ -1318,87 +809,7 @@ def _lift_front_boxes(scene, model, table_from_cam, boxes, cls, confs, fvotes, m
     for d in dets:                                    # a failed later level keeps the last good box
         if d.box_table is None and not d.stop:
             d.stop = "not lifted"
-    return no_box_without_points(dets, "lifting")
-
-
-#: 3D boxes overlapping a more confident detection by more than this IoU are the same object
-NMS_IOU_3D = 0.25
-#: ... and so is a detection of the same class whose points lie at least this share inside a more
-#: confident one's box (grown by ``NMS_POINT_MARGIN_M``): a thin object lifted twice at two yaws
-#: overlaps itself by a small IoU (a pen's two boxes on seed 101: 0.2; its grasps then all
-#: failed Eq. 5 and box collision against its own twin; top-5 M x beta 0.533 -> 0.540)
-NMS_POINT_SHARE = 0.8
-NMS_POINT_MARGIN_M = 0.005
-
-
-def suppress_duplicates(dets: list[Detection], iou_thr: float = NMS_IOU_3D,
-                        among: list[int] | None = None) -> list[Detection]:
-    """3D non-maximum suppression: a lifted box (table frame) that overlaps a more confident
-    lifted box by more than ``iou_thr``, or of the same class with ``NMS_POINT_SHARE`` of its
-    points (``points_table``, where it has them) inside that box, loses its box (kept in the
-    list, ``stop`` says which detection it duplicates), so one object does not crowd out its own
-    grasps through Eq. 5.
-    ``among``: only these indices of ``dets`` take part (``detect_scene`` uses it between levels,
-    so a duplicate stops before it costs the next level's crops)."""
-    idx = range(len(dets)) if among is None else among
-    lifted = [i for i in idx if dets[i].box_table is not None]
-    if len(lifted) < 2:
-        return dets
-    from goalgrasp_data.geometry.box3d import stack_boxes
-
-    order = sorted(lifted, key=lambda i: -dets[i].confidence)
-    boxes = stack_boxes([dets[i].box_table for i in order])
-    iou = box_iou_3d(boxes, boxes)
-    # share[a, b]: of detection a's points, the share inside b's box, where a and b are one class
-    share = np.zeros_like(iou)
-    cats = np.array([dets[i].category for i in order])
-    for a, i in enumerate(order):
-        same = np.flatnonzero((cats == cats[a]) & (np.arange(len(order)) != a))
-        P = dets[i].points_table
-        if len(same) and P is not None and len(P):
-            share[a, same] = points_in_boxes(P, boxes[0][same], boxes[1][same], boxes[2][same],
-                                             margin=NMS_POINT_MARGIN_M).mean(axis=0)
-    kept: list[int] = []
-    for a, i in enumerate(order):
-        dup = next((b for b in kept if iou[a, b] > iou_thr or share[a, b] >= NMS_POINT_SHARE), None)
-        if dup is None:
-            kept.append(a)
-        else:
-            dets[i].stop = (f"duplicate of detection {order[dup] + 1} (3D IoU {iou[a, dup]:.2f}, "
-                            f"{share[a, dup]:.0%} of its points in that box)")
-            dets[i].box_table = None
-            dets[i].points_table = None
-    return dets
-
-
-def suppress_explained(dets: list[Detection], share: float = NMS_POINT_SHARE,
-                       margin_m: float = NMS_POINT_MARGIN_M) -> list[Detection]:
-    """Cross-class duplicates by points: a lifted detection whose points (``points_table``, table
-    frame) lie at least ``share`` inside the union of the more confident kept boxes (any class,
-    grown by ``margin_m`` metres) explains nothing those boxes do not, and loses its box (kept in
-    the list, ``stop`` says why). ``detect_scene`` runs it on the final boxes: a small box lifted
-    over a pen and the edge of its neighbour overlaps neither by a 3D IoU NMS would see, and
-    its box failed every grasp of the pen through Eq. 5 (seed 101 scene 36; on seeds 101 / 202
-    every detection this rule drops matches no object a more confident box had not already)."""
-    lifted = sorted((i for i, d in enumerate(dets) if d.box_table is not None), key=lambda i: -dets[i].confidence)
-    if len(lifted) < 2:
-        return dets
-    from goalgrasp_data.geometry.box3d import stack_boxes
-
-    C, S, R = stack_boxes([dets[i].box_table for i in lifted])
-    kept: list[int] = [0]
-    for a in range(1, len(lifted)):                  # per detection; its points are one call
-        P = dets[lifted[a]].points_table
-        if P is not None and len(P):
-            k = np.asarray(kept)
-            inside = points_in_boxes(P, C[k], S[k], R[k], margin=margin_m).any(axis=1).mean()
-            if inside >= share:
-                d = dets[lifted[a]]
-                d.stop = f"explained by more confident boxes ({inside:.0%} of its points inside them)"
-                d.box_table, d.points_table = None, None
-                continue
-        kept.append(a)
-    return dets
+    return keep_rule(dets, "lifting")
 
 
 def detections_to_json(dets: list[Detection], table_from_cam: np.ndarray) -> dict:
