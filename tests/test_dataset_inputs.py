@@ -81,7 +81,8 @@ def test_shards_with_uncompressed_images_stay_readable(built, tmp_path):
     for sid, (attrs, arrays) in ref.items():
         a2, x2 = r.scene(sid, verify=True)
         assert a2 == attrs and sorted(x2) == sorted(arrays)
-        assert all(np.array_equal(x2[k], arrays[k]) and x2[k].dtype == arrays[k].dtype for k in arrays)
+        assert all(np.array_equal(x2[k], arrays[k], equal_nan=x2[k].dtype.kind == "f") and x2[k].dtype == arrays[k].dtype
+                   for k in arrays)
     r.close()
     assert validate_dataset(old) == []
 
@@ -112,7 +113,8 @@ def test_object_items_serve_every_stored_grasp_field_in_the_frame_asked_for(buil
         for k in stored:                                                      # every stored field
             assert k in items["camera"], k
             if k != "grasps/pose":
-                assert np.array_equal(items["camera"][k].numpy(), a[k][sl][order]), k
+                x = a[k][sl][order]
+                assert np.array_equal(items["camera"][k].numpy(), x, equal_nan=x.dtype.kind == "f"), k
         n_quality += "grasps/quality/min_mu" in items["camera"]
         P = a["grasps/pose"][sl][order].astype(np.float64)
         T = a["camera/table_from_cam"]
@@ -316,3 +318,60 @@ def test_scene_affine_batches_cover_every_object_once_and_keep_scenes_to_one_wor
         assert np.array_equal(got[(it["scene_id"], it["object_index"])], it["grasps/pose"].numpy())
     with pytest.raises(Exception, match="grasp_fields: \\['nope'\\]"):
         ObjectDataset(built, grasp_fields=("nope",))
+
+
+# -- hard negatives ----------------------------------------------------------------------------------
+def test_perturbations_stay_within_their_bounds_and_keep_the_grasp_convention():
+    from goalgrasp_data.grasp.graspset import GraspSet, frames_from_xy
+    from goalgrasp_data.grasp.perturb import PerturbConfig, perturb
+
+    rng = np.random.default_rng(0)
+    n = 50
+    R = frames_from_xy(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)))
+    g = GraspSet(R, rng.normal(size=(n, 3)) * 0.1, rng.uniform(0.02, 0.08, n), np.full(n, 0.02),
+                 np.zeros(n, np.int16), "cam")
+    cfg = PerturbConfig(per_grasp=3, shift_m=0.01, tilt_rad=np.deg2rad(15), width_m=0.01)
+    p = perturb(g, np.random.default_rng(1), cfg)
+    src = p.extra["perturbed_from"]
+    assert len(p) == 3 * n and np.array_equal(src, np.repeat(np.arange(n), 3))
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", p.R, p.R), np.broadcast_to(np.eye(3), (3 * n, 3, 3)),
+                               atol=1e-9)
+    assert np.allclose(np.linalg.det(p.R), 1.0)
+    d = p.T - g.T[src]
+    assert np.abs(np.einsum("ni,ni->n", d, g.R[src][:, :, 0])).max() < 1e-9       # no shift along X
+    assert np.abs(d).max() <= 0.01 * np.sqrt(2) + 1e-9
+    cos = np.einsum("ni,ni->n", p.R[:, :, 0], g.R[src][:, :, 0])
+    assert np.all(cos >= np.cos(np.deg2rad(15) * np.sqrt(2)) - 1e-9) and (cos < 1 - 1e-6).any()
+    assert np.abs(p.width - g.width[src]).max() <= 0.01 + 1e-12
+    with pytest.raises(ValueError, match="per_grasp"):
+        PerturbConfig(per_grasp=-1)
+
+
+def test_a_build_with_hard_negatives_labels_copies_on_both_sides_of_the_boundaries(tmp_path):
+    pipe = dict(PIPE, name="test-hard", seed=8, hard_negatives={"per_grasp": 2},
+                source=dict(PIPE["source"], scenes=2, mix={"single": 1, "multi": 1}))
+    (tmp_path / "cfg").mkdir()
+    path = tmp_path / "cfg" / "pipe.yaml"
+    path.write_text(yaml.safe_dump(pipe))
+    out = tmp_path / "ds"
+    rep = build_dataset(load_pipeline(path), out, progress=False)
+    assert len(rep.built) == 2
+    assert validate_dataset(out) == []
+    r = DatasetReader(out)
+    copies = acc_copies = ok_copies = 0
+    for sid in r.scene_ids:
+        _, a = r.scene(sid)
+        pf, fb, off = a["grasps/perturbed_from"], a["grasps/filter_bits"], a["objects/grasp_offsets"]
+        for j in range(len(off) - 1):
+            rows = np.arange(off[j], off[j + 1])
+            own, cp = rows[pf[rows] < 0], rows[pf[rows] >= 0]
+            assert np.all(np.isin(pf[cp], own))                     # copies of this object's grasps
+            assert np.all(fb[pf[cp]] == 0)                          # ... of accepted ones
+            assert len(cp) == 2 * int((fb[own] == 0).sum())
+            assert own.max(initial=-1) < cp.min(initial=len(pf))   # after the object's own grasps
+        cp = pf >= 0
+        copies += int(cp.sum())
+        acc_copies += int((fb[cp] == 0).sum())
+        ok_copies += int(a["grasps/quality/success"][cp].sum())
+    r.close()
+    assert copies > 0 and 0 < acc_copies < copies and 0 < ok_copies < copies   # both sides of each boundary

@@ -220,6 +220,11 @@ class Worker:
         obs = observation_from_scene(scene, T) if self.cfg.observed_filters else None
         res = scene_grasps(objects, T, self.catalogue, self.gripper, self.cfg, seed=gseed, observation=obs)
         res, n_out = grasps_in_workspace(res, ws, T, scene.camera.K)
+        if self.p.raw.get("hard_negatives") is not None:      # perturbed copies of accepted grasps
+            from goalgrasp_data.grasp.perturb import PerturbConfig, with_perturbations
+
+            res = with_perturbations(res, objects, T, self.gripper, self.cfg, obs,
+                                     PerturbConfig.from_dict(self.p.raw["hard_negatives"]), gseed)
         keep = None if self.p.store["rejected"] else res.grasps.extra["filter_bits"] == 0
         t["grasps_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()

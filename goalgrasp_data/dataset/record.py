@@ -260,6 +260,13 @@ def scene_arrays(scene, objects, grasps, class_index: dict[str, int], shape_of: 
         "grasps/d2": ex["d2"].astype(np.float32),
         "grasps/filter_bits": ex["filter_bits"].astype(np.uint8),
     })
+    if "perturbed_from" in ex:                    # hard negatives (grasp.perturb): rows renumbered by keep
+        new_row = np.cumsum(keep) - 1
+        src = np.asarray(ex["perturbed_from"], np.int64)
+        ok = src >= 0
+        kept_src = np.zeros(len(src), bool)
+        kept_src[ok] = keep[src[ok]]
+        a["grasps/perturbed_from"] = np.where(kept_src, new_row[np.maximum(src, 0)], -1).astype(np.int32)
     if quality is not None:
         a.update({
             "grasps/quality/success": quality["success_mu04"][keep].astype(bool),
@@ -346,6 +353,10 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str = "scene", stroke_m=(
                    f"{'below' if T[2, 3] < 0 else 'on'} its table (height {float(T[2, 3]):.3f} m in the table frame, "
                    "must be > 0): the table plane is upside down; fix the capture's table_from_cam "
                    "(gg-data plane CAPTURE) and rebuild the scene")
+    pf = arrays.get("grasps/perturbed_from")
+    if pf is not None and len(pf) and (pf.min() < -1 or pf.max() >= len(pf)):
+        out.append(f"{where}/grasps/perturbed_from: values must be -1 or a grasp row 0..{len(pf) - 1}, "
+                   f"got {pf.min()}..{pf.max()}")
     so = arrays.get("grasps/sim/outcome")
     if so is not None and len(so):
         from goalgrasp_data.physics.sim import OUTCOMES
