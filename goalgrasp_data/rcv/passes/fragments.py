@@ -4,8 +4,8 @@ a wall or a rim (a tote's, a shelf bin's), which the network never called an obj
 
 A box of the network (``source`` "front") keeps its box unless the surface its points lie on
 (``unknown.standing_segments``: the points above the table cut at depth jumps) is larger than
-any object (a wall, a tote's side) or floats over space the camera sees: its image evidence is
-its own, but those surfaces are no object on the table.
+any object (a wall, a tote's side), floats over space the camera sees or lies beyond the table's
+extent: its image evidence is its own, but those surfaces are no object on the table.
 """
 
 from __future__ import annotations
@@ -82,8 +82,9 @@ ON_SURFACE_SHARE = 0.5
 #: ... and on a surface larger than any object with this share
 ON_WALL_SHARE = 0.4
 #: which surfaces no box is on, whatever its source: one larger than any object (a wall, a tote's
-#: side); and which no box lifted from points alone is on
-NO_BOX_ON = ("large", "not standing")
+#: side), one that floats, one beyond the table's extent (on the real captures: stray 8/32 -> 7/31,
+#: found 18 of 45 unchanged); and which no box lifted from points alone is on
+NO_BOX_ON = ("large", "not standing", "beyond")
 NO_POINT_BOX_ON = ("large", "thin", "small", "not standing", "beyond", "wall")
 WHY_TEXT = {"large": "a surface larger than any object (a wall, a tote's or a bin's side, furniture)",
             "thin": "a surface thinner than any object (a rim, a wall's edge)",
