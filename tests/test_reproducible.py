@@ -3,7 +3,7 @@
 ``tests/data/digests/synth.json`` holds a digest per scene (sha256 of ``gt.json`` as
 ``write_capture`` writes it, and of the depth as ``depth.png`` holds it (uint16 mm), the instance
 mask and the rgb arrays) for two (seed, index) pairs of every scene kind: single, multi, occluded,
-bin, clutter, room, tote, shelf, textured and the depth-sensor model, on small images of a
+bin, clutter, the opt-in camera poses, room, tote, shelf, textured and the depth-sensor model, on small images of a
 six-category catalogue (``tests/data/digests/catalogue.yaml``). Each setting regenerates them in a
 fresh process with the template cache off (every stable pose recomputed there) and with what
 another CPU would change: OpenBLAS's thread count (``OMP_NUM_THREADS`` 1 and 2) and kernel
@@ -40,7 +40,8 @@ CATALOGUE = HERE / "data" / "digests" / "catalogue.yaml"
 GG = [str(Path(sys.executable).with_name("gg-data"))]
 #: 128 x 112 pixels with the Kinect's field of view (fx = 504 px at 640 wide)
 SMALL = dict(width=128, height=112, fx=100.8, fy=100.8, cx=63.5, cy=55.5, multi_objects=(2, 4))
-KINDS = ("single", "multi", "occluded", "bin", "clutter", "room", "tote", "shelf", "textured", "depth-noise")
+KINDS = ("single", "multi", "occluded", "bin", "clutter", "camera-any", "room", "tote", "shelf", "textured",
+         "depth-noise")
 SCENES = ((0, 0), (7, 3))                 # (seed, index)
 ARRAYS = ("gt.json", "depth", "mask", "rgb")
 
@@ -56,6 +57,8 @@ def _config(kind: str):
         return SynthConfig(**SMALL, mix=(("bin", 1.0),)), None
     if kind == "clutter":
         return SynthConfig(**SMALL, clutter=True), "multi"
+    if kind == "camera-any":                             # the opt-in camera poses (down, rolled, steep)
+        return SynthConfig(**SMALL, camera_pose="any"), "multi"
     if kind == "depth-noise":
         return SynthConfig(**SMALL, room=RoomConfig(kinds=(("table", 1.0),), depth_noise=DepthNoise())), None
     return SynthConfig(**SMALL, room=RoomConfig(kinds=((kind, 1.0),))), None
