@@ -30,11 +30,11 @@ ENV = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
 
 @pytest.fixture(scope="module")
 def ref(tmp_path_factory):
-    """Reference: an uninterrupted build of 3 scenes, shard_mb 3 -> a closed shard of 2 scenes and
-    an open one of 1."""
+    """Reference: an uninterrupted build of 3 scenes, shard_mb 2 -> a closed shard of 2 scenes and
+    an open one of 1 (images gzip-compressed: a scene is 1.2-1.5 MB on disk)."""
     base = tmp_path_factory.mktemp("safety")
     pipe = write_pipeline(base / "cfg", source={"kind": "synth", "scenes": 3, "mix": {"single": 1, "multi": 1},
-                                                "multi_objects": [2, 3]})
+                                                "multi_objects": [2, 3]}, store={"shard_mb": 2.0, "compression": "lzf"})
     out = base / "ref"
     rep = build_dataset(load_pipeline(pipe), out, progress=False)
     assert sorted(rep.built) == ["scene_000000", "scene_000001", "scene_000002"] and not rep.failed
@@ -187,8 +187,12 @@ def flip_bytes(path: Path, sid: str, name: str, n: int = 16):
     with h5py.File(path, "r") as f:
         d = f["scenes"][sid][name]
         off = d.id.get_offset()
-        assert off is not None, "contiguous dataset expected"
-        off += d.id.get_storage_size() // 2
+        if off is None:                      # chunked (a compressed image: one chunk): its bytes
+            c = d.id.get_chunk_info(0)
+            off, size = c.byte_offset, c.size
+        else:
+            size = d.id.get_storage_size()
+        off += size // 2
     with open(path, "r+b") as f:
         f.seek(off)
         b = bytearray(f.read(n))
@@ -246,7 +250,10 @@ def test_flipped_bytes_are_never_served_and_exactly_that_scene_is_rebuilt(ref, t
     flip_bytes(ds / "shards" / "shard-00000.h5", "scene_000001", "depth")
     readers_report(ds, tmp_path, ["scene_000001"], "shard-00000.h5: scene scene_000001")
     v = validate_dataset(ds)
-    assert any("crc32 of depth" in p for p in v) and any("content hash" in p for p in v)
+    # uncompressed depth: the bytes read, their crc32 and the scene hash differ; gzip-compressed
+    # depth (the default): the inflate fails, and validate names the scene as unreadable
+    assert (any("crc32 of depth" in p for p in v) and any("content hash" in p for p in v)) or \
+        any(p.startswith("scene_000001: cannot read") and "unreadable" in p for p in v), v
     rep = build_dataset(load_pipeline(pipe), ds, progress=False)
     assert rep.built == ["scene_000001"] and list(rep.rebuilt) == ["scene_000001"]
     assert_same_dataset(ref[1], ds)
@@ -340,7 +347,10 @@ def test_a_layout_1_0_dataset_still_validates_and_reads(ref, tmp_path):
 
     sd = SceneDataset(ds)
     assert np.array_equal(sd[0]["depth"].numpy(), A["scene_000000"][1]["depth"])
-    flip_bytes(ds / "shards" / "shard-00000.h5", "scene_000000", "depth")
+    sd.reader.close()
+    with h5py.File(ds / "shards" / "shard-00000.h5", "r+") as f:   # a changed value that still inflates
+        d = f["scenes"]["scene_000000"]["depth"]
+        d[100, 100:116] = d[100, 100:116] + 0.25
     with pytest.raises(DatasetError, match="shard-00000.h5: scene scene_000000: content hash"):
         SceneDataset(ds)[0]                      # the 1.0 scene hash still guards the loader
     with pytest.raises(DatasetError, match=f"layout 1.0.0; this tool writes {SCHEMA_VERSION}.*new folder"):
@@ -474,7 +484,7 @@ def test_staged_scenes_of_another_pipeline_are_refused_not_adopted(ref, tmp_path
     file and what differs, and changes nothing; the same pipeline adopts them."""
     pipe, _ = ref
     other = write_pipeline(tmp_path / "other", source=load_pipeline(pipe).source, seed=4,
-                           store={"shard_mb": 3.0, "compression": "lzf"})
+                           store={"shard_mb": 2.0, "compression": "lzf"})
     ds = tmp_path / "ds"
     staged_by(other, ds, monkeypatch)
     (ds / "manifest.json").unlink()

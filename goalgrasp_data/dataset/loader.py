@@ -18,8 +18,8 @@ With ``verify`` (the default) nothing damaged is served. ``SceneDataset`` checks
 serves against that array's crc32 (stored on each dataset at build time; the cheap check: it
 costs one crc32 pass over the bytes read, measured in ``benchmarks/bench_dataset.py``); for
 layout 1.0 datasets, without those checksums, it checks the scene's sha256. ``ObjectDataset``
-reads each scene once per process, every array it serves from (all but rgb and the instance
-mask), with the same per-array check. A damaged or unreadable scene raises
+checks the whole scene's sha256 (every array and attribute, ``DatasetReader.scene``) when it
+first reads a scene in a process (it keeps what it read for later items and epochs). A damaged or unreadable scene raises
 ``DatasetError`` naming the shard file and the scene (every h5py and OS error is turned into
 it), with or without ``verify``; a scene is served only with every dataset the layout requires
 among those asked for (``schemas/dataset/hdf5.v1.json``: a damaged name is a missing dataset).
@@ -286,9 +286,9 @@ class ObjectDataset(_Base):
     replacement only when fewer remain; ``table_margin_m`` drops those less than that high above
     the table plane first (the table under the object, inside the box's margin).
 
-    Each process reads a scene once, every array but rgb and the instance mask (depth only with
-    ``points``), each checked against its crc32 with ``verify`` (the cheap check of
-    ``SceneDataset``; layout 1.0, without them: the scene's sha256), and keeps its small arrays (``scene_cache`` scenes, least recently used out) and its objects' points (up to
+    Each process reads a scene once (with ``verify``, the whole scene, checked against its sha256:
+    a damaged scene is never served, whatever of it an item uses; without, only what items use)
+    and keeps its small arrays (``scene_cache`` scenes, least recently used out) and its objects' points (up to
     ``points_cache_mb``) for later items and epochs, so a later item costs no HDF5 read and no
     image decompression."""
 
@@ -349,16 +349,14 @@ class ObjectDataset(_Base):
         if a is not None:
             self._scenes.move_to_end(sid)
             return a
-        names = _scene_small_fields() + (("depth",) if self.points else ())
-        g = self.reader.group(sid)
-        try:
-            full = read_datasets(g, names, check=self.verify)
-        except ChecksumMismatch as e:
-            raise DatasetError(f"{self.reader.where(sid)}: {e} (data changed on disk); {REBUILD_HINT}") from None
-        if full is None:                     # layout 1.0: no per-array checksums, the scene hash
+        if self.verify:                      # the whole scene against its sha256, once per process
             _, full = self.reader.scene(sid, verify=True)
-        self._verified.add(sid)
-        self._check_fields(g, sid, names, full)
+            self._verified.add(sid)
+        else:
+            names = _scene_small_fields() + (("depth",) if self.points else ())
+            g = self.reader.group(sid)
+            full = read_datasets(g, names)
+            self._check_fields(g, sid, names, full)
         a = {k: v for k, v in full.items() if k not in ("rgb", "depth", "instance_mask")}
         if self.points and (sid, 0) not in self._points_cache:
             self._cache_points(sid, full)
