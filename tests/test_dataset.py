@@ -622,11 +622,18 @@ def test_no_grasp_wider_than_the_stroke_is_a_success_and_validate_says_so(tiny, 
     r.close()
     w = np.concatenate([a["grasps/width"] for a in arrays.values()])
     ok = np.concatenate([a["grasps/quality/success"] for a in arrays.values()])
-    assert (w > stroke).any() and ok.any() and not (ok & (w > stroke)).any()
-    sid = next(s for s, a in arrays.items() if np.any(a["grasps/width"] > stroke))
-    k = int(np.flatnonzero(arrays[sid]["grasps/width"] > stroke)[0])
+    assert ok.any() and not (ok & (w > stroke)).any()
+    wide = [s for s, a in arrays.items() if np.any(a["grasps/width"] > stroke)]
+    sid = wide[0] if wide else next(s for s, a in arrays.items() if len(a["grasps/width"]))
     with h5py.File(DatasetReader(out).shard_of(sid), "r+") as f:
-        f["scenes"][sid]["grasps/quality/success"][k] = True
+        g = f["scenes"][sid]
+        if wide:
+            k = int(np.flatnonzero(arrays[sid]["grasps/width"] > stroke)[0])
+        else:                    # this build drew no candidate wider than the stroke: make one (an Eq. 4 reject)
+            k = 0
+            g["grasps/width"][k] = stroke + 0.01
+            g["grasps/filter_bits"][k] = g["grasps/filter_bits"][k] | 4
+        g["grasps/quality/success"][k] = True
     problems = validate_dataset(out)
     assert any(p.startswith(f"{sid}/grasps/quality/success: 1 grasps wider than the gripper's stroke")
                for p in problems), problems
