@@ -367,7 +367,7 @@ def _claim_segments(dets: list, ctx, seg: Segments) -> tuple[list, set]:
 
     from goalgrasp_data.geometry.box3d import points_in_boxes
     from goalgrasp_data.rcv.detect import iou_xyxy
-    from goalgrasp_data.rcv.passes.fragments import fragment_reason
+    from goalgrasp_data.rcv.passes.lifted import fragment_reason
     from goalgrasp_data.rcv.passes.trust import SUPPORT_MIN, support_fraction
 
     owner = {}
