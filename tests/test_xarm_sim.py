@@ -1,6 +1,8 @@
 """The physics replay's model, part by part, each measured in a real MuJoCo episode
 (``goalgrasp_data.physics.sim``): grip force, closing speed, friction, mass, shape, settle."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -282,3 +284,34 @@ def test_sim_verify_stage_stores_outcomes_and_resumes(tmp_path):
     (tmp_path / "q.yaml").write_text(yaml.safe_dump(bad))
     with pytest.raises(ConfigError, match="sim_verify"):
         load_pipeline(tmp_path / "q.yaml")
+
+
+def test_replay_regenerates_meshes_only_from_the_catalogue_the_dataset_was_built_from(tmp_path):
+    """A dataset whose pipeline named its own catalogue: the physics replay refuses to regenerate
+    its meshes from the shipped catalogue (the objects would not be the scene's), names the flag,
+    refuses another file, and takes the catalogue it was built from."""
+    import yaml
+
+    from goalgrasp_data.dataset.pipeline import load_pipeline
+    from goalgrasp_data.dataset.reader import DatasetReader
+    from goalgrasp_data.dataset.runner import build_dataset
+    from goalgrasp_data.physics.sim import SceneReplayer
+    from goalgrasp_data.synth.catalogue import DEFAULT_CATALOGUE
+
+    own = tmp_path / "my_catalogue.yaml"
+    own.write_text("# our own copy\n" + Path(DEFAULT_CATALOGUE).read_text())
+    raw = {"schema_version": "1.0", "name": "cat", "seed": 3,
+           "source": {"kind": "synth", "scenes": 1, "mix": {"single": 1}, "catalogue": "my_catalogue.yaml"},
+           "boxes": "gt", "store": {"images": False, "shard_mb": 50}}
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(raw))
+    build_dataset(load_pipeline(tmp_path / "p.yaml"), tmp_path / "ds", progress=False)
+    r = DatasetReader(tmp_path / "ds")
+    try:
+        with pytest.raises(ConfigError, match="my_catalogue.yaml.*--catalogue FILE"):
+            SceneReplayer(r)
+        with pytest.raises(ConfigError, match="sha256"):
+            SceneReplayer(r, catalogue=DEFAULT_CATALOGUE)
+        rep = SceneReplayer(r, catalogue=own)
+        assert rep.catalogue.path == own and rep.catalogue.names()
+    finally:
+        r.close()

@@ -18,6 +18,9 @@ from goalgrasp_data.errors import GGDataError
 @click.option("--extrinsic", type=click.Path(dir_okay=False, exists=True), default=None,
               help="JSON with base_from_cam (4x4, metres); default: the robot stands 0.45 m behind the table origin.")
 @click.option("--sim", is_flag=True, help="Also replay each grasp in MuJoCo physics (synthetic scenes).")
+@click.option("--catalogue", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="With --sim: the catalogue the dataset was built from, where its pipeline named one "
+                   "(the replay regenerates the meshes from it; checked against the dataset's record).")
 @click.option("--per-object", type=click.IntRange(min=1), default=20, show_default=True,
               help="Best accepted grasps checked per object.")
 @click.option("--robot-model", "robot_model", default="xarm7", show_default=True,
@@ -40,8 +43,8 @@ from goalgrasp_data.errors import GGDataError
 @overwrite_option
 @json_option
 @quiet_option
-def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_model, min_conf, targets, keepout, stand,
-                   margins, out, overwrite, as_json, quiet):
+def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, catalogue, per_object, robot_model, min_conf, targets,
+                   keepout, stand, margins, out, overwrite, as_json, quiet):
     """Will the dataset's grasps execute on an xArm7 with the xArm Gripper? Kinematic and
     collision checks per grasp (every failure recorded), optional physics replay, and a summary
     per reason, category and scene mix. The collision world: the boxes grown by their measured
@@ -64,12 +67,12 @@ def check_xarm_cmd(dataset, sample, seed, extrinsic, sim, per_object, robot_mode
 
     robot_model = from_deprecated("--robot-model", robot_model if robot_model != "xarm7" else None) or robot_model
     out_checked(out, command="check-xarm", kind="file", overwrite=overwrite,
-                inputs=[dataset, *given_paths(extrinsic), *given_paths(keepout)])
+                inputs=[dataset, *given_paths(extrinsic), *given_paths(keepout), *given_paths(catalogue)])
     try:
         world = WorldConfig(min_conf=DEFAULT_MIN_CONF if min_conf is None else min_conf, targets=tuple(targets),
                             keepout=read_keepout(keepout) if keepout else (), stand=stand, margins=margins)
         rep = check_dataset(dataset, sample, seed, extrinsic, sim, per_object, progress=not (quiet or as_json),
-                            device=robot_model, world=world)
+                            device=robot_model, world=world, catalogue=catalogue)
     except GGDataError as e:
         fail(e)
     problems = validate_json(rep, "reports/xarm_check.v1")

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -448,11 +449,18 @@ class SceneReplayer:
     """Replays the checked grasps of synthetic dataset scenes (meshes regenerated from the
     dataset's pipeline). Records get ``sim`` = {held, outcome, rise_m, ...} or a reason."""
 
-    def __init__(self, reader, cfg: SimConfig | None = None):
+    def __init__(self, reader, cfg: SimConfig | None = None, catalogue=None):
+        """``catalogue``: the catalogue file the dataset was built from (``source.catalogue`` of its
+        pipeline, which a dataset stores relative to a pipeline folder it does not know); default:
+        the shipped catalogue where the pipeline named none. The meshes are regenerated from it, so
+        it is checked against what the dataset recorded before any scene is replayed
+        (``ConfigError`` naming the file and what to pass)."""
         self.raw = json.loads(reader.root_attrs["pipeline"])
         self.cfg = cfg or SimConfig()
         self.stats: dict = {}
         self.settle: list[dict] = []
+        if self.raw.get("source", {}).get("kind") == "synth":
+            self._cat = _replay_catalogue(reader, self.raw, catalogue)
 
     def _meshes(self, index: int):
         from goalgrasp_data.synth.source import synth_config_of
@@ -467,6 +475,42 @@ class SceneReplayer:
 
             self._cat = load_catalogue()
         return self._cat
+
+
+def _replay_catalogue(reader, raw: dict, path=None):
+    """The catalogue a physics replay regenerates a synthetic dataset's meshes from: ``path``, or
+    the shipped one where the dataset's pipeline named no ``source.catalogue``. Refused
+    (``ConfigError``) where the pipeline named one and none is given, or where the file's sha256
+    (``versions.catalogue_sha256``, datasets from 0.2 on) or its classes and shape classes
+    (``catalogue`` record, older datasets) differ from what the dataset recorded: replaying with
+    other meshes would judge every grasp on objects that were never in the scene."""
+    import hashlib
+
+    from goalgrasp_data.errors import ConfigError
+    from goalgrasp_data.synth.catalogue import DEFAULT_CATALOGUE, load_catalogue
+
+    where = getattr(reader, "root", None) or "the dataset"
+    named = raw.get("source", {}).get("catalogue")
+    if path is None and named:
+        raise ConfigError(f"{where}: its pipeline built the scenes from the catalogue {named!r} (source.catalogue); "
+                          "the physics replay regenerates the meshes from it: pass --catalogue FILE (that file)")
+    file = Path(path) if path is not None else Path(DEFAULT_CATALOGUE)
+    cat = load_catalogue(file)
+    attrs = reader.root_attrs
+    versions = json.loads(attrs["versions"]) if "versions" in attrs else {}
+    if versions.get("catalogue_sha256"):
+        got = hashlib.sha256(file.read_bytes()).hexdigest()
+        if got != versions["catalogue_sha256"]:
+            raise ConfigError(f"{where}: built from a catalogue with sha256 {versions['catalogue_sha256'][:12]}..., "
+                              f"not {file} ({got[:12]}...): the physics replay needs the catalogue the scenes were "
+                              "made from (--catalogue FILE)")
+    elif "catalogue" in attrs:
+        rec = json.loads(attrs["catalogue"])
+        if rec.get("sha256") and rec["sha256"] != cat.record()["sha256"]:
+            raise ConfigError(f"{where}: built from a catalogue of other classes than {file} (classes "
+                              f"{rec.get('classes')}): the physics replay needs the catalogue the scenes were made "
+                              "from (--catalogue FILE)")
+    return cat
 
     def scene_sim(self, attrs: dict, a: dict, gripper: GripperSpec):
         """(GraspSim, gt objects) of a dataset scene, or (None, reason)."""

@@ -315,9 +315,11 @@ def _group(records, key):
 def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: str | Path | None = None,
                   sim: bool = False, max_per_object: int | None = 20, cfg: CheckConfig | None = None,
                   progress: bool = True, device: str = "xarm7", sim_config=None,
-                  world: WorldConfig | None = None) -> dict:
+                  world: WorldConfig | None = None, catalogue: str | Path | None = None) -> dict:
     """Check ``sample`` scenes drawn (with ``seed``) from a dataset; returns the report dict.
     ``sim_config``: the physics replay's ``sim.SimConfig`` (default: its stated model);
+    ``catalogue``: the catalogue file a synthetic dataset was built from, for the replay's meshes
+    (needed where its pipeline named one; checked against the dataset's record);
     ``world``: how the collision world is built (targets, margins, points, room; ``WorldConfig``).
     Every scene record carries the inputs its checks saw (boxes, targets, the observed points'
     hash, the room) and every grasp record a digest over them, the run's parameters and itself
@@ -350,7 +352,7 @@ def check_dataset(dataset: str | Path, sample: int, seed: int = 0, extrinsic: st
     if sim:
         from goalgrasp_data.physics.sim import SceneReplayer
 
-        replay = SceneReplayer(r, sim_config)
+        replay = SceneReplayer(r, sim_config, catalogue=catalogue)
     for sid in tqdm(ids, desc="check-xarm", unit="scene", disable=not progress):
         attrs, a = r.scene(sid)
         if sim:
