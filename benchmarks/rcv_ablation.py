@@ -94,14 +94,14 @@ def main():
     net_of = {v: ((v,) if v in NETWORK_OPTIONS else ()) for v in variants}
     cache: dict = {}
 
-    def stage(scene, model, T, net):
-        key = (id(model), scene.name, net)
+    def stage(scene, model, T, net, where):
+        key = (id(model), str(where), net)             # scene names repeat across folders
         if key not in cache:
             cache[key] = detect.lift_scene(scene, model, T, without=net)
         return cache[key]
 
-    def dets_for(scene, model, T, v, extent=True):
-        return run_passes(stage(scene, model, T, net_of[v]), Context(scene, model, T, extent=extent),
+    def dets_for(scene, model, T, v, where, extent=True):
+        return run_passes(stage(scene, model, T, net_of[v], where), Context(scene, model, T, extent=extent),
                           AFTER_NETWORK, (v,) if v != "all" else ())
 
     res = {"variants": variants, "rcv": {}, "grasps": {}, "scenes": {}}
@@ -114,7 +114,7 @@ def main():
             scene = read_capture(d)
             T = scene.camera.table_from_cam
             for v in variants:
-                per[v][f"{d.parent.name}/{d.name}"] = _records(scene, dets_for(scene, model, T, v))
+                per[v][f"{d.parent.name}/{d.name}"] = _records(scene, dets_for(scene, model, T, v, d))
         res["rcv"] = {v: _rcv_scores(per[v]) for v in variants}
         res["scenes"]["rcv"] = [f"{d.parent.name}/{d.name}" for d in rcv_dirs]
     g_dirs = dirs(args.grasp_scenes)
@@ -124,11 +124,11 @@ def main():
         gmodel = detect.RCVModel()
         gmodel.use_catalogue(catalogue)
         real = detect.detect_scene
-        current = {"v": "all"}
+        current = {"v": "all", "dir": None}
 
         def patched(scene, model, T, conf=None, extent=True, **kw):
             assert conf is None and not kw, (conf, kw)
-            return dets_for(scene, model, T, current["v"], extent)
+            return dets_for(scene, model, T, current["v"], current["dir"], extent)
 
         recs = {v: [] for v in variants}
         extras = {v: [] for v in variants}
@@ -138,9 +138,10 @@ def main():
             for d in g_dirs:
                 scene = read_capture(d)
                 T = scene.camera.table_from_cam
+                current["dir"] = d
                 base = None
                 for v in variants:
-                    sig = _signature(dets_for(scene, gmodel, T, v))
+                    sig = _signature(dets_for(scene, gmodel, T, v, d))
                     if base is not None and sig == base[0]:
                         r, e = base[1], base[2]
                     else:
