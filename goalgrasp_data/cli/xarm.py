@@ -19,8 +19,8 @@ from goalgrasp_data.errors import GGDataError
               help="JSON with base_from_cam (4x4, metres); default: the robot stands 0.45 m behind the table origin.")
 @click.option("--sim", is_flag=True, help="Also replay each grasp in MuJoCo physics (synthetic scenes).")
 @click.option("--catalogue", type=click.Path(dir_okay=False, exists=True), default=None,
-              help="With --sim: the catalogue the dataset was built from, where its pipeline named one "
-                   "(the replay regenerates the meshes from it; checked against the dataset's record).")
+              help="With --sim: the catalogue file the dataset was built from (default pipelines/categories.yaml; "
+                   "needed where its pipeline named its own: the replay regenerates the meshes from it, checked against the dataset's record).")
 @click.option("--per-object", type=click.IntRange(min=1), default=20, show_default=True,
               help="Best accepted grasps checked per object.")
 @click.option("--robot-model", "robot_model", default="xarm7", show_default=True,

@@ -445,37 +445,6 @@ class GraspSim:
         return bool((sd > HULL_GAP_M).any())
 
 
-class SceneReplayer:
-    """Replays the checked grasps of synthetic dataset scenes (meshes regenerated from the
-    dataset's pipeline). Records get ``sim`` = {held, outcome, rise_m, ...} or a reason."""
-
-    def __init__(self, reader, cfg: SimConfig | None = None, catalogue=None):
-        """``catalogue``: the catalogue file the dataset was built from (``source.catalogue`` of its
-        pipeline, which a dataset stores relative to a pipeline folder it does not know); default:
-        the shipped catalogue where the pipeline named none. The meshes are regenerated from it, so
-        it is checked against what the dataset recorded before any scene is replayed
-        (``ConfigError`` naming the file and what to pass)."""
-        self.raw = json.loads(reader.root_attrs["pipeline"])
-        self.cfg = cfg or SimConfig()
-        self.stats: dict = {}
-        self.settle: list[dict] = []
-        if self.raw.get("source", {}).get("kind") == "synth":
-            self._cat = _replay_catalogue(reader, self.raw, catalogue)
-
-    def _meshes(self, index: int):
-        from goalgrasp_data.synth.source import synth_config_of
-        from goalgrasp_data.synth.compose import make_scene
-
-        return make_scene(self.catalogue, synth_config_of(self.raw["source"]), int(self.raw["seed"]), index)
-
-    @property
-    def catalogue(self):
-        if not hasattr(self, "_cat"):
-            from goalgrasp_data.synth.catalogue import load_catalogue
-
-            self._cat = load_catalogue()
-        return self._cat
-
 
 def _replay_catalogue(reader, raw: dict, path=None):
     """The catalogue a physics replay regenerates a synthetic dataset's meshes from: ``path``, or
@@ -511,6 +480,39 @@ def _replay_catalogue(reader, raw: dict, path=None):
                               f"{rec.get('classes')}): the physics replay needs the catalogue the scenes were made "
                               "from (--catalogue FILE)")
     return cat
+
+
+class SceneReplayer:
+    """Replays the checked grasps of synthetic dataset scenes (meshes regenerated from the
+    dataset's pipeline). Records get ``sim`` = {held, outcome, rise_m, ...} or a reason."""
+
+    def __init__(self, reader, cfg: SimConfig | None = None, catalogue=None):
+        """``catalogue``: the catalogue file the dataset was built from (``source.catalogue`` of its
+        pipeline, which a dataset stores relative to a pipeline folder it does not know); default:
+        the shipped catalogue where the pipeline named none. The meshes are regenerated from it, so
+        it is checked against what the dataset recorded before any scene is replayed
+        (``ConfigError`` naming the file and what to pass)."""
+        self.raw = json.loads(reader.root_attrs["pipeline"])
+        self.cfg = cfg or SimConfig()
+        self.stats: dict = {}
+        self.settle: list[dict] = []
+        if self.raw.get("source", {}).get("kind") == "synth":
+            self._cat = _replay_catalogue(reader, self.raw, catalogue)
+
+    def _meshes(self, index: int):
+        from goalgrasp_data.synth.source import synth_config_of
+        from goalgrasp_data.synth.compose import make_scene
+
+        return make_scene(self.catalogue, synth_config_of(self.raw["source"]), int(self.raw["seed"]), index)
+
+    @property
+    def catalogue(self):
+        if not hasattr(self, "_cat"):
+            from goalgrasp_data.synth.catalogue import load_catalogue
+
+            self._cat = load_catalogue()
+        return self._cat
+
 
     def scene_sim(self, attrs: dict, a: dict, gripper: GripperSpec):
         """(GraspSim, gt objects) of a dataset scene, or (None, reason)."""
