@@ -123,7 +123,7 @@ def ds(tmp_path_factory):
     from goalgrasp_data.dataset.runner import build_dataset
 
     base = tmp_path_factory.mktemp("xarm")
-    raw = {"schema_version": "1.0", "name": "xarm", "seed": 2,
+    raw = {"schema_version": "1.0", "name": "xarm", "seed": 5,
            "source": {"kind": "synth", "scenes": 3, "mix": {"single": 1, "multi": 1}, "multi_objects": [2, 3]},
            "boxes": "gt", "store": {"shard_mb": 50}}
     (base / "p.yaml").write_text(yaml.safe_dump(raw))
