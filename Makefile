@@ -41,7 +41,7 @@ demo: deps
 
 test: deps
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 figures: deps
 	$(BIN)/python docs/figures/frames_diagram.py
