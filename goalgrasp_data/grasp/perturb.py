@@ -88,26 +88,13 @@ def perturb(grasps: GraspSet, rng: np.random.Generator, cfg: PerturbConfig = Per
 
 
 def label(g_cam: GraspSet, obj, others: list, table_from_cam: np.ndarray, gripper, cfg, observation=None) -> GraspSet:
-    """Filter bits, stability, d1, d2 and score of grasps ``g_cam`` (camera frame) of object ``obj``
-    (``grasp.scene.ObjectInput``; ``others`` the scene's other objects) by the checks of
-    ``grasp.scene.object_grasps``: the observed checks (with refinement) when ``observation`` is
-    given and the config enables them, else Eq. 2-5 and the gripper bits."""
-    from goalgrasp_data.geometry.transforms import invert_rigid
-    from goalgrasp_data.grasp.scene import filter_bits, observed_checks, stability
+    """Filter bits, stability, d1, d2 and score of grasps ``g_cam`` (camera frame, metres) of object
+    ``obj`` (``grasp.scene.ObjectInput``; ``others`` the scene's other objects; ``table_from_cam``
+    (4, 4) metres) by the same checks as the grasps they were made from
+    (``grasp.scene.label_grasps``)."""
+    from goalgrasp_data.grasp.scene import label_grasps
 
-    cam_from_table = invert_rigid(np.asarray(table_from_cam, np.float64))
-    box_cam = obj.box_table.transformed(cam_from_table)
-    others_cam = [o.box_table.transformed(cam_from_table) for o in others]
-    gravity_cam = cam_from_table[:3, :3] @ np.array([0.0, 0.0, -1.0])
-    if observation is not None and cfg.observed_filters:
-        g_cam, bits = observed_checks(g_cam, obj, cam_from_table, observation, (box_cam, others_cam, gravity_cam),
-                                      gripper, cfg)
-    else:
-        bits = filter_bits(g_cam, box_cam, others_cam, gravity_cam, gripper, cfg)
-    M, d1, d2 = stability(g_cam, box_cam, cfg.alpha)
-    g_cam.extra.update(filter_bits=bits, stability=M, d1=d1, d2=d2, score=M * float(obj.confidence),
-                       object_id=np.full(len(g_cam), obj.object_id, np.int32))
-    return g_cam
+    return label_grasps(g_cam, obj, others, table_from_cam, gripper, cfg, observation)
 
 
 def with_perturbations(res, objects: list, table_from_cam: np.ndarray, gripper, cfg, observation,

@@ -241,6 +241,18 @@ def object_grasps(obj: ObjectInput, others: list[ObjectInput], table_from_cam: n
     g_obj = registry[cat.shape_class](shape, gripper, cfg, rng)
     cam_from_table = invert_rigid(table_from_cam)
     g_cam = g_obj.transformed(cam_from_table @ table_from_obj, "cam")
+    return label_grasps(g_cam, obj, others, table_from_cam, gripper, cfg, observation)
+
+
+def label_grasps(g_cam: GraspSet, obj: ObjectInput, others: list[ObjectInput], table_from_cam: np.ndarray,
+                 gripper: GripperSpec, cfg: GraspConfig, observation=None) -> GraspSet:
+    """Filter bits, stability, d1, d2 and score of the grasps ``g_cam`` (camera frame, metres) of
+    ``obj`` (``others``: the scene's other objects; boxes in the table frame, ``table_from_cam``
+    (4, 4) camera -> table, metres): the observed checks (with their refinement) where
+    ``observation`` is given and the config enables them, else Eq. 2-5 and the gripper bits.
+    Returns the grasps (refined ones where the observed checks moved them) with those fields in
+    ``extra``. Used by ``object_grasps`` and for the perturbed copies (``grasp.perturb``)."""
+    cam_from_table = invert_rigid(np.asarray(table_from_cam, np.float64))
     box_cam = obj.box_table.transformed(cam_from_table)
     others_cam = [o.box_table.transformed(cam_from_table) for o in others]
     gravity_cam = cam_from_table[:3, :3] @ np.array([0.0, 0.0, -1.0])
