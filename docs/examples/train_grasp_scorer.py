@@ -151,7 +151,11 @@ def evaluate(dataset: str, model: str, split="test", k: int = 5, bootstrap: int 
     idx = rng.integers(0, n, size=(bootstrap, n))               # bootstrap over objects, vectorised
 
     def interval(x: np.ndarray) -> list[float]:
-        m = np.nanmean(x[idx], axis=1)
+        import warnings
+
+        with warnings.catch_warnings():     # a draw of objects that all lack a per-object AUC (one
+            warnings.simplefilter("ignore", RuntimeWarning)     # label only) has no mean: NaN, left out
+            m = np.nanmean(x[idx], axis=1)
         return [float(np.nanpercentile(m, 2.5)), float(np.nanpercentile(m, 97.5))]
 
     res = {"split": split, "objects": n, "grasps": int(sum(len(y) for y in all_y)),
