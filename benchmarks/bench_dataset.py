@@ -137,10 +137,10 @@ def template_cache(tmp: Path, scenes: int, workers: int) -> dict:
     return out
 
 
-def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: str) -> dict:
+def _records_of(ds: Path):
+    """``(records, root_attrs, categories)`` of every built scene of ``ds``, as a build writes them."""
     from goalgrasp_data.dataset.reader import DatasetReader
     from goalgrasp_data.dataset.record import SceneRecord
-    from goalgrasp_data.dataset.store import DatasetStore
 
     r = DatasetReader(ds)
     recs = []
@@ -150,6 +150,13 @@ def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: s
     root_attrs = {k: v for k, v in r.root_attrs.items() if k != "git_commit"}
     cats = list(zip(r.categories(), ["box"] * len(r.categories()), strict=True))
     r.close()
+    return recs, root_attrs, cats
+
+
+def write_throughput(ds: Path, tmp: Path, compression: str, image_compression: str) -> dict:
+    from goalgrasp_data.dataset.store import DatasetStore
+
+    recs, root_attrs, cats = _records_of(ds)
     nbytes = sum(rec.nbytes for rec in recs)
     out = tmp / f"w_{compression}_{image_compression}"
     t0 = time.perf_counter()
@@ -276,18 +283,9 @@ def object_points(ds: Path, points: int = 1024) -> dict:
 def image_filters(ds: Path, tmp: Path, reps: int = 3) -> list[dict]:
     """Size per scene and read speed with rgb and depth stored unfiltered, lzf and gzip (item 5)."""
     from goalgrasp_data.dataset.loader import ObjectDataset, SceneDataset
-    from goalgrasp_data.dataset.reader import DatasetReader
-    from goalgrasp_data.dataset.record import SceneRecord
     from goalgrasp_data.dataset.store import DatasetStore
 
-    r = DatasetReader(ds)
-    recs = []
-    for sid in r.scene_ids:
-        attrs, arrays = r.scene(sid)
-        recs.append(SceneRecord(sid, int(attrs["index"]), {k: v for k, v in attrs.items() if k != "sha256"}, arrays))
-    root_attrs = {k: v for k, v in r.root_attrs.items() if k != "git_commit"}
-    cats = list(zip(r.categories(), ["box"] * len(r.categories()), strict=True))
-    r.close()
+    recs, root_attrs, cats = _records_of(ds)
     from goalgrasp_data.dataset import store as store_mod
 
     out = []
