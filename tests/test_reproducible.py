@@ -304,6 +304,8 @@ def test_build_arrays_equal_across_workers_and_executors(tmp_path):
     with h5py.File(sorted((tmp_path / "w1" / "shards").glob("*.h5"))[0], "r") as f:
         recorded = json.loads(f.attrs["versions"])
     assert recorded == versions()
+    manifest = json.loads((tmp_path / "w1" / "manifest.json").read_text())     # and the manifest, for readers
+    assert manifest["versions"] == recorded                                       # that open no shard
 
 
 if __name__ == "__main__":

@@ -552,6 +552,10 @@ class DatasetStore:
                 notes.append(f"{MANIFEST} was missing; rebuilt from the shards")
             fresh = {"schema_version": SCHEMA_VERSION, "generator": f"goalgrasp-data {__version__}",
                      "identity": identity, "scenes": {}, "shards": []}
+            if "versions" in root_attrs:     # what a scene's bytes depend on (docs/synth.md): this run's
+                fresh["versions"] = json.loads(root_attrs["versions"])
+                if m is not None:
+                    m["versions"] = fresh["versions"]      # each shard keeps its own in its root attributes
             store = cls(root, m if m is not None else fresh, root_attrs, categories, shard_bytes, compression,
                         image_compression)
             store.m["order"] = list(order)
