@@ -70,6 +70,17 @@ def browser(user_data_dir):
             ctx.close()
 
 
+def open_capture(ctx, url: str, capture_id: str):
+    """A new page of the label app at ``capture_id``, ready; returns ``(page, errors)``: the
+    page's uncaught script errors as they come."""
+    page = ctx.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{url}/#{capture_id}")
+    page.wait_for_function("window.gg && window.gg.ready")
+    return page, errors
+
+
 def drag(page, start, end, steps: int = 8, button: str = "left"):
     """A mouse drag between two client points."""
     page.mouse.move(*start)

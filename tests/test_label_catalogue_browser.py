@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from browser import browser, chromium_path, drag, img, serve_app  # noqa: E402
+from browser import browser, chromium_path, drag, img, open_capture, serve_app  # noqa: E402
 
 from goalgrasp_data.label.app import create_app  # noqa: E402
 from goalgrasp_data.rcv.labels import labels_json_from_gt  # noqa: E402
@@ -36,11 +36,7 @@ def test_label_with_the_classes_of_a_user_catalogue(tmp_path):
     mine = load_catalogue(MY_OBJECTS).names()
     app = create_app(caps, classes=mine)                           # what `gg-data label --catalogue` serves
     with browser(tmp_path / "chromium") as ctx, serve_app(app) as url:
-        page = ctx.new_page()
-        errors = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(f"{url}/#{cid}")
-        page.wait_for_function("window.gg && window.gg.ready")
+        page, errors = open_capture(ctx, url, cid)
         assert page.evaluate("gg.state().config.classes") == mine
         o = gt["objects"][0]
         drag(page, img(page, *o["front"][:2]), img(page, *o["front"][2:]))
@@ -81,11 +77,7 @@ def test_an_image_of_another_catalogue_is_fixed_object_by_object(tmp_path):
     mine = load_catalogue(MY_OBJECTS).names()
     app = create_app(caps, classes=mine)
     with browser(tmp_path / "chromium") as ctx, serve_app(app) as url:
-        page = ctx.new_page()
-        errors = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(f"{url}/#arc_parallel_0")
-        page.wait_for_function("window.gg && window.gg.ready")
+        page, errors = open_capture(ctx, url, "arc_parallel_0")
         box = page.locator("#outside-box")
         assert box.is_visible() and "4 objects are not of this catalogue" in box.inner_text()
         assert page.locator("#outside-box li b").all_inner_texts() == ["pen", "screw", "pen", "jar"]
